@@ -1,0 +1,5 @@
+import sys
+
+from linesam.cli import main
+
+sys.exit(main())

@@ -1,0 +1,144 @@
+"""The one estimator interface that every back-end implements, and the back-end registry.
+
+A back-end is created from a validated config section and a :class:`Context` (what the dataset
+says about its sensors), consumes :class:`~linesam.datasets.scenario.Step` objects one at a time,
+and reports an :class:`Estimate` after each step and a :class:`Result` at the end. The CLI and
+the evaluation only ever talk to this interface, so adding a back-end is registering a class.
+"""
+
+from __future__ import annotations
+
+import abc
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import numpy as np
+from numpy.typing import NDArray
+
+from linesam.config import ConfigSection
+from linesam.datasets.scenario import Step
+from linesam.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class Context:
+    """What an estimator may know about the dataset before the first step.
+
+    ``clutter_density``: expected clutter lines per step per unit of (rho [m], theta [rad])
+    measurement space, as declared by the sensor model (0 if none).
+    ``initial_pose`` / ``initial_pose_cov``: the prior on the first pose (map frame).
+    """
+
+    clutter_density: float = 0.0
+    initial_pose: NDArray[np.float64] = field(default_factory=lambda: np.zeros(3))
+    initial_pose_cov: NDArray[np.float64] = field(default_factory=lambda: np.diag([1e-6] * 3))
+
+
+@dataclass(frozen=True)
+class MapEstimate:
+    """Map lines in the map frame: ``lines`` (K, 2) normal form, ``covs`` (K, 2, 2) in that
+    parameterisation, ``weights`` (K,) (1 for methods without weights), ``ids`` (K,) stable
+    identities (-1 where a method has none), ``extents`` (K, 2, 2) end points of the observed
+    part of each line (NaN where unknown)."""
+
+    lines: NDArray[np.float64]
+    covs: NDArray[np.float64]
+    weights: NDArray[np.float64]
+    ids: NDArray[np.int64]
+    extents: NDArray[np.float64]
+
+    def __len__(self) -> int:
+        return int(self.lines.shape[0])
+
+    @staticmethod
+    def empty() -> MapEstimate:
+        return MapEstimate(np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros(0),
+                           np.zeros(0, dtype=np.int64), np.zeros((0, 2, 2)))
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """The estimate after one step. ``pose``/``pose_cov`` are ``None`` for mapping-only methods
+    (they use the true pose)."""
+
+    step: int
+    map: MapEstimate
+    pose: NDArray[np.float64] | None = None
+    pose_cov: NDArray[np.float64] | None = None
+
+
+@dataclass
+class Result:
+    """What a back-end leaves at the end: its final estimate, the trajectory it estimated
+    online (N, 3) or ``None``, an optional smoothed trajectory, and free-form diagnostics."""
+
+    final: Estimate
+    trajectory: NDArray[np.float64] | None = None
+    smoothed_trajectory: NDArray[np.float64] | None = None
+    diagnostics: dict[str, Any] = field(default_factory=dict)
+
+
+class Estimator(abc.ABC):
+    """Base class of every back-end.
+
+    Subclasses set ``name``, ``Config`` (a :class:`ConfigSection`) and ``description``, and
+    implement :meth:`step` and :meth:`estimate`. ``uses_true_pose`` marks mapping-only methods.
+    """
+
+    name: ClassVar[str]
+    description: ClassVar[str] = ""
+    Config: ClassVar[type[ConfigSection]]
+    uses_true_pose: ClassVar[bool] = False
+
+    def __init__(self, config: ConfigSection, context: Context) -> None:
+        self.config = config
+        self.context = context
+        self._trajectory: list[NDArray[np.float64]] = []
+
+    @abc.abstractmethod
+    def step(self, step: Step) -> None:
+        """Consume one step (prediction with its odometry, then its measurements)."""
+
+    @abc.abstractmethod
+    def estimate(self) -> Estimate:
+        """The current estimate (after the last consumed step)."""
+
+    def result(self) -> Result:
+        """The final result; back-ends that smooth override this."""
+        traj = np.array(self._trajectory) if self._trajectory else None
+        return Result(self.estimate(), traj)
+
+
+_REGISTRY: dict[str, type[Estimator]] = {}
+
+
+def register(cls: type[Estimator]) -> type[Estimator]:
+    """Class decorator: make a back-end available by its ``name``."""
+    if cls.name in _REGISTRY and _REGISTRY[cls.name] is not cls:
+        raise ValueError(f"back-end name {cls.name!r} registered twice")
+    _REGISTRY[cls.name] = cls
+    return cls
+
+
+def available() -> dict[str, type[Estimator]]:
+    """Registered back-ends by name (importing :mod:`linesam.backends` registers the built-ins)."""
+    return dict(sorted(_REGISTRY.items()))
+
+
+def backend_class(name: str) -> type[Estimator]:
+    try:
+        return _REGISTRY[name]
+    except KeyError:
+        raise ConfigError(
+            f"unknown back-end {name!r} (available: {', '.join(available())})"
+        ) from None
+
+
+def create(name: str, config: dict[str, Any] | None, context: Context) -> Estimator:
+    """Instantiate back-end ``name`` from a (partial) config mapping, validated."""
+    cls = backend_class(name)
+    return cls(cls.Config.from_mapping(config or {}, f"backends.{name}"), context)
+
+
+EstimatorFactory = Callable[[], Estimator]

@@ -1,0 +1,115 @@
+"""The ``linesam`` command line. Every user error is one line on stderr and exit status 2."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from linesam.errors import LinesamError
+
+
+def _backends_arg(text: str) -> list[str]:
+    from linesam.backends import backend_class
+
+    names = [t.strip() for t in text.split(",") if t.strip()]
+    if not names:
+        raise LinesamError("--backends needs at least one name")
+    for n in names:
+        backend_class(n)
+    return names
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from linesam.evaluation.experiment import DEFAULT_BACKENDS, ExperimentConfig
+    from linesam.evaluation.outputs import parse_seeds, run_many, run_single
+
+    if args.dataset != "arena":
+        raise LinesamError(f"unknown dataset {args.dataset!r} (available: arena)")
+    cfg = ExperimentConfig.load(args.config)
+    if args.steps is not None:
+        if args.steps < 1:
+            raise LinesamError("--steps must be at least 1")
+        cfg = dataclasses.replace(cfg, arena=dataclasses.replace(
+            cfg.arena, path=dataclasses.replace(cfg.arena.path, steps=args.steps)))
+    if args.conditions:
+        names = [c.strip() for c in args.conditions.split(",") if c.strip()]
+        missing = [c for c in names if c not in cfg.conditions]
+        if missing:
+            raise LinesamError(f"unknown condition {missing[0]!r} "
+                               f"(configured: {', '.join(cfg.conditions)})")
+        cfg = dataclasses.replace(cfg, conditions={c: cfg.conditions[c] for c in names})
+    backends = _backends_arg(args.backends) if args.backends else list(DEFAULT_BACKENDS)
+    out = Path(args.out)
+    if args.seeds:
+        seeds = parse_seeds(args.seeds)
+        agg = run_many(cfg, backends, seeds, out, args.jobs, args.quiet, args.seeds)
+        if not args.quiet:
+            print(f"{agg['n_seeds']} seeds -> {out / 'report.md'}")
+            for line in agg["findings"]:
+                print(line)
+        return 0
+    seed = cfg.seed if args.seed is None else args.seed
+    res = run_single(cfg, backends, seed, out, args.quiet)
+    if not args.quiet:
+        print(f"seed {seed} -> {out / 'report.md'}")
+        for cond, data in res["conditions"].items():
+            for b, d in data["backends"].items():
+                s = d["summary"]
+                print(f"  {cond:12s} {b:4s} final RMSE d_h {s['final_rmse_dh'] or float('nan'):.3f}"
+                      f" m, found {s['final_found']}/5, ghosts {s['final_spurious']}, "
+                      f"{s['mean_time_per_step_ms']:.2f} ms/step")
+    return 0
+
+
+def cmd_backends(args: argparse.Namespace) -> int:
+    from linesam.backends import available
+
+    for name, cls in available().items():
+        print(f"{name:8s} {cls.description}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="linesam", description="Underwater SLAM with sonar line "
+                                "features: run estimators on datasets and score them.")
+    sub = p.add_subparsers(dest="command", required=True)
+    r = sub.add_parser("run", help="run back-ends on a dataset and write results, figures and "
+                       "a report", description="Run the named back-ends on the same measurement"
+                       " stream of each condition and write results.json, steps.csv, figures "
+                       "and report.md into --out (many seeds: runs/, aggregate.json, "
+                       "summary.csv).")
+    r.add_argument("--dataset", default="arena", help="dataset name (default: arena)")
+    r.add_argument("--backends", help="comma-separated back-end names (default: kf,phd; "
+                   "see `linesam backends`)")
+    r.add_argument("--seed", type=int, help="seed of a single run (default: config's seed, 0)")
+    r.add_argument("--seeds", help="many seeds, e.g. 0-19 or 0,3,5-7 (run in parallel)")
+    r.add_argument("--jobs", type=int, help="worker processes for --seeds (default: cores)")
+    r.add_argument("--config", help="TOML configuration file (see README)")
+    r.add_argument("--conditions", help="comma-separated subset of the configured conditions")
+    r.add_argument("--steps", type=int, help="override arena.path.steps")
+    r.add_argument("--out", required=True, help="output folder (created if needed)")
+    r.add_argument("--quiet", action="store_true", help="no progress bars or summary")
+    r.set_defaults(func=cmd_run)
+    b = sub.add_parser("backends", help="list the registered back-ends",
+                       description="List the registered back-ends.")
+    b.set_defaults(func=cmd_backends)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args))
+    except LinesamError as exc:
+        print(f"linesam: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("linesam: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,341 @@
+"""The simulated five-wall arena after the thesis's Figure 4.8, its vehicle path and sonar.
+
+Map frame: metres, origin at the arena's centre, x to the right, y up. Landmarks (1-based, as
+in the thesis's figures; arena coordinates are linesam's own, consistent with the figure):
+
+1. top wall, ``y = +7`` from (-4, 7) to (8, 7);
+2. upper-left wall from (-8, 0) to (-4, 7);
+3. lower-left wall from (-4, -7) to (-8, 0);
+4. bottom wall, ``y = -7`` from (8, -7) to (-4, -7);
+5. an arc of the circle with centre (3, 0) and radius sqrt(74) from (8, -7) anticlockwise
+   through (3 + sqrt(74), 0) to (8, 7); scored against its closest tangent.
+
+The arena is convex. The vehicle starts at the origin with a random heading, drives
+``leg_steps`` steps forward with random steering, returns to the origin (one step) with a new
+random heading, and repeats. A forward-looking sonar (ray cast over its field of view, nearest
+hit per beam, incidence limit) yields one line per detected wall and one or more tangent lines
+per visible piece of the arc.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from linesam.config import ConfigSection, check_range
+from linesam.datasets.scenario import (
+    GroundTruth,
+    Landmark,
+    LineMeasurements,
+    Odometry,
+    Scenario,
+    SensorView,
+    Step,
+)
+from linesam.geometry.angles import wrap_angle
+from linesam.geometry.lines import normalise, project_to_line, signed_distance
+from linesam.geometry.segments import Arc, arc_tangent_angles, ray_segment_hits, segment_lines
+from linesam.geometry.transforms import between, g, h, transform_point_to_vehicle
+
+ARC_CENTRE = (3.0, 0.0)
+ARC_RADIUS = float(np.sqrt(74.0))
+
+
+def arena_truth() -> GroundTruth:
+    """The five ground-truth landmarks of the arena (map frame, metres)."""
+    phi0 = float(np.arctan2(-7.0, 5.0))
+    arc = Arc(ARC_CENTRE, ARC_RADIUS, start=phi0, span=-2.0 * phi0)
+    seg = lambda a, b: np.array([a, b], dtype=float)  # noqa: E731
+    return GroundTruth(
+        (
+            Landmark(1, "top wall", seg((-4, 7), (8, 7))),
+            Landmark(2, "upper-left wall", seg((-8, 0), (-4, 7))),
+            Landmark(3, "lower-left wall", seg((-4, -7), (-8, 0))),
+            Landmark(4, "bottom wall", seg((8, -7), (-4, -7))),
+            Landmark(5, "arc", arc=arc),
+        )
+    )
+
+
+@dataclass(frozen=True)
+class PathConfig(ConfigSection):
+    """Vehicle path: step length [m], steering std [deg], steps per leg, safety margin [m]."""
+
+    steps: int = 50
+    step_length: float = 0.5
+    steering_std_deg: float = 20.0
+    leg_steps: int = 10
+    wall_margin: float = 1.0
+    dt: float = 1.0
+    odometry_std: tuple[float, float, float] = (0.05, 0.05, 1.0)
+
+    def validate(self, where: str) -> None:
+        check_range(where, "steps", self.steps, 1, 1_000_000)
+        check_range(where, "step_length", self.step_length, 1e-3, 3.0)
+        check_range(where, "steering_std_deg", self.steering_std_deg, 0.0, 180.0)
+        check_range(where, "leg_steps", self.leg_steps, 1, 1000)
+        check_range(where, "wall_margin", self.wall_margin, 0.0, 5.0)
+        check_range(where, "dt", self.dt, 1e-6, 1e6)
+        for i, v in enumerate(self.odometry_std):
+            check_range(where, f"odometry_std[{i}]", v, 0.0, 10.0)
+
+
+@dataclass(frozen=True)
+class SonarConfig(ConfigSection):
+    """Forward-looking sonar model; angles in degrees, distances in metres.
+
+    ``noise_std`` = (rho [m], theta [deg]); ``noise_frame`` "map" adds the noise after the
+    transform to the map frame with the true pose (the thesis's set-up), "vehicle" before it.
+    ``clutter_rate`` is the Poisson mean of random clutter lines per step, drawn uniformly in
+    ``rho in [0, clutter_rho_max]``, ``theta in (-pi, pi]`` of the noise frame.
+    """
+
+    fov_deg: float = 90.0
+    max_range: float = 10.0
+    max_incidence_deg: float = 60.0
+    beams: int = 91
+    min_hits: int = 3
+    p_detect: float = 0.99
+    noise_std: tuple[float, float] = (0.15, 2.0)
+    noise_frame: str = "map"
+    clutter_rate: float = 0.0
+    clutter_rho_max: float = 15.0
+    arc_max_span_deg: float = 30.0
+    pan_deg: float = 0.0
+
+    def validate(self, where: str) -> None:
+        check_range(where, "fov_deg", self.fov_deg, 1.0, 360.0)
+        check_range(where, "max_range", self.max_range, 0.1, 1000.0)
+        check_range(where, "max_incidence_deg", self.max_incidence_deg, 0.0, 90.0)
+        check_range(where, "beams", self.beams, 2, 100_000)
+        check_range(where, "min_hits", self.min_hits, 1, 100_000)
+        check_range(where, "p_detect", self.p_detect, 0.0, 1.0)
+        check_range(where, "noise_std[0]", self.noise_std[0], 0.0, 100.0)
+        check_range(where, "noise_std[1]", self.noise_std[1], 0.0, 180.0)
+        if self.noise_frame not in ("map", "vehicle"):
+            from linesam.errors import ConfigError
+
+            raise ConfigError(f"{where}.noise_frame must be 'map' or 'vehicle', "
+                              f"got {self.noise_frame!r}")
+        check_range(where, "clutter_rate", self.clutter_rate, 0.0, 1000.0)
+        check_range(where, "clutter_rho_max", self.clutter_rho_max, 0.1, 1000.0)
+        check_range(where, "arc_max_span_deg", self.arc_max_span_deg, 1.0, 360.0)
+        check_range(where, "pan_deg", self.pan_deg, -180.0, 180.0)
+
+    @property
+    def noise_cov(self) -> NDArray[np.float64]:
+        return np.diag([self.noise_std[0] ** 2, np.deg2rad(self.noise_std[1]) ** 2])
+
+    @property
+    def clutter_density(self) -> float:
+        """Clutter intensity per unit of measurement space [1 / (m rad)] (uniform clutter)."""
+        return self.clutter_rate / (self.clutter_rho_max * 2.0 * np.pi)
+
+    def view(self, pan: float | None = None) -> SensorView:
+        return SensorView(
+            pan=np.deg2rad(self.pan_deg) if pan is None else pan,
+            fov=np.deg2rad(self.fov_deg),
+            max_range=self.max_range,
+            max_incidence=np.deg2rad(self.max_incidence_deg),
+        )
+
+
+def _inside(truth: GroundTruth, p: NDArray, margin: float) -> bool:
+    for lm in truth.landmarks:
+        if lm.arc is not None:
+            if np.hypot(*(p - np.asarray(lm.arc.centre))) > lm.arc.radius - margin:
+                return False
+        elif signed_distance(lm.line(), p) > -margin:  # the origin side is the inside
+            return False
+    return True
+
+
+def simulate_path(cfg: PathConfig, truth: GroundTruth, rng: np.random.Generator) -> NDArray:
+    """True poses ``(steps, 3)``: legs of ``leg_steps`` forward steps from the origin.
+
+    Steering that would take the vehicle within ``wall_margin`` of a wall is re-drawn (up to 50
+    times, widening); a vehicle boxed in turns round.
+    """
+    poses = np.zeros((cfg.steps, 3))
+    poses[0] = (0.0, 0.0, rng.uniform(-np.pi, np.pi))
+    in_leg = 0
+    steer = np.deg2rad(cfg.steering_std_deg)
+    for k in range(1, cfg.steps):
+        prev = poses[k - 1]
+        if in_leg >= cfg.leg_steps:
+            poses[k] = (0.0, 0.0, rng.uniform(-np.pi, np.pi))
+            in_leg = 0
+            continue
+        for attempt in range(50):
+            psi = wrap_angle(prev[2] + rng.normal(0.0, steer * (1 + attempt / 5)))
+            nxt = prev[:2] + cfg.step_length * np.array([np.cos(psi), np.sin(psi)])
+            if _inside(truth, nxt, cfg.wall_margin):
+                break
+        else:
+            psi = wrap_angle(prev[2] + np.pi)
+            nxt = prev[:2] + cfg.step_length * np.array([np.cos(psi), np.sin(psi)])
+        poses[k] = (nxt[0], nxt[1], psi)
+        in_leg += 1
+    return poses
+
+
+def _ray_cast(truth: GroundTruth, pose: NDArray, view: SensorView, beams: int):
+    """Nearest hit per beam: (range (B,), landmark position in truth (B,), points (B, 2),
+    incidence (B,), normal angle at the hit (B,)). Beams that hit nothing have range inf."""
+    bearings = pose[2] + view.pan + np.linspace(-view.fov / 2, view.fov / 2, beams)
+    u = np.stack([np.cos(bearings), np.sin(bearings)], axis=1)
+    o = pose[:2]
+    lms = truth.landmarks
+    ranges = np.full((beams, len(lms)), np.inf)
+    straight = [i for i, lm in enumerate(lms) if lm.arc is None]
+    if straight:
+        segs = np.stack([lms[i].segment for i in straight])
+        ranges[:, straight] = ray_segment_hits(o, u, segs)
+    for i, lm in enumerate(lms):
+        if lm.arc is not None:
+            ranges[:, i] = lm.arc.ray_hits(o, u)
+    which = np.argmin(ranges, axis=1)
+    rng_ = ranges[np.arange(beams), which]
+    pts = o + rng_[:, None] * u
+    normal_angle = np.zeros(beams)
+    for i, lm in enumerate(lms):
+        sel = which == i
+        if lm.arc is not None:
+            d = pts[sel] - np.asarray(lm.arc.centre)
+            normal_angle[sel] = np.arctan2(d[:, 1], d[:, 0])
+        else:
+            normal_angle[sel] = lm.line()[1]
+    cos_inc = np.abs(np.cos(bearings - normal_angle))
+    incidence = np.arccos(np.clip(cos_inc, 0.0, 1.0))
+    return rng_, which, pts, incidence, normal_angle
+
+
+def observe(
+    truth: GroundTruth,
+    pose: NDArray,
+    cfg: SonarConfig,
+    view: SensorView,
+    rng: np.random.Generator,
+) -> LineMeasurements:
+    """Simulate one sonar scan from the true ``pose``; see :class:`SonarConfig`."""
+    rng_, which, pts, incidence, _ = _ray_cast(truth, pose, view, cfg.beams)
+    ok = (rng_ <= view.max_range) & (incidence <= view.max_incidence)
+    true_lines, seg_map, ids = [], [], []
+    for i, lm in enumerate(truth.landmarks):
+        sel = ok & (which == i)
+        if sel.sum() < cfg.min_hits:
+            continue
+        hit = pts[sel]
+        if lm.arc is None:
+            pieces = [(lm.line(), hit)]
+        else:
+            d = hit - np.asarray(lm.arc.centre)
+            phi = np.arctan2(d[:, 1], d[:, 0])
+            rel = np.mod(phi - lm.arc.start, 2 * np.pi)
+            mids = arc_tangent_angles(lm.arc, phi, np.deg2rad(cfg.arc_max_span_deg))
+            n = len(mids)
+            edges = np.linspace(rel.min(), rel.max(), n + 1)
+            piece = np.clip(np.searchsorted(edges, rel, side="right") - 1, 0, n - 1)
+            pieces = [
+                (lm.arc.tangent(mids[j]), hit[piece == j])
+                for j in range(n)
+                if (piece == j).sum() >= cfg.min_hits
+            ]
+        for line, hp in pieces:
+            if rng.random() >= cfg.p_detect:
+                continue
+            s = project_to_line(line, hp)
+            ends = line[0] * np.array([np.cos(line[1]), np.sin(line[1])]) + np.outer(
+                [s.min(), s.max()], [-np.sin(line[1]), np.cos(line[1])]
+            )
+            true_lines.append(line)
+            seg_map.append(ends)
+            ids.append(lm.index)
+    n_clutter = rng.poisson(cfg.clutter_rate) if cfg.clutter_rate > 0 else 0
+    return _noisy_measurements(
+        pose, np.array(true_lines).reshape(-1, 2), np.array(seg_map).reshape(-1, 2, 2),
+        np.array(ids, dtype=np.int64), n_clutter, cfg, rng,
+    )
+
+
+def _noisy_measurements(pose, true_map, seg_map, ids, n_clutter, cfg: SonarConfig, rng):
+    R = cfg.noise_cov
+    std = np.sqrt(np.diag(R))
+    m = len(true_map)
+    clutter = np.stack(
+        [rng.uniform(0.0, cfg.clutter_rho_max, n_clutter), rng.uniform(-np.pi, np.pi, n_clutter)],
+        axis=1,
+    )
+    if cfg.noise_frame == "map":
+        z_map = normalise(np.concatenate([true_map + rng.normal(size=(m, 2)) * std, clutter]))
+        R_map = np.broadcast_to(R, (len(z_map), 2, 2)).copy()
+        tv = h(pose, z_map)
+        z_v, R_v = tv.line, tv.J_line @ R_map @ np.swapaxes(tv.J_line, -1, -2)
+    else:
+        tv = h(pose, true_map).line
+        z_v = normalise(np.concatenate([tv + rng.normal(size=(m, 2)) * std, clutter]))
+        R_v = np.broadcast_to(R, (len(z_v), 2, 2)).copy()
+        tm = g(pose, z_v)
+        z_map, R_map = tm.line, tm.J_line @ R_v @ np.swapaxes(tm.J_line, -1, -2)
+    seg_v = np.full((len(z_v), 2, 2), np.nan)
+    if m:
+        seg_v[:m] = transform_point_to_vehicle(pose, seg_map)
+    truth_id = np.concatenate([ids, -np.ones(n_clutter, dtype=np.int64)])
+    return LineMeasurements(z_v, R_v, seg_v, z_map, R_map, truth_id)
+
+
+@dataclass(frozen=True)
+class ArenaConfig(ConfigSection):
+    """The arena dataset: path and sonar sections."""
+
+    path: PathConfig = PathConfig()
+    sonar: SonarConfig = SonarConfig()
+
+
+def make_arena(
+    cfg: ArenaConfig, seed: int | np.random.SeedSequence, pans: NDArray | None = None
+) -> Scenario:
+    """Build the arena scenario. Independent streams for path, detection/noise and odometry are
+    spawned from ``numpy.random.SeedSequence(seed)``; the global generator is never used.
+
+    ``pans`` (steps,) optionally sets the sonar pan [rad] per step (default: ``sonar.pan_deg``).
+    """
+    ss = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
+    r_path, r_sonar, r_odo = (np.random.default_rng(s) for s in ss.spawn(3))
+    truth = arena_truth()
+    poses = simulate_path(cfg.path, truth, r_path)
+    steps: list[Step] = []
+    odo_std = np.array(cfg.path.odometry_std) * np.array([1.0, 1.0, np.pi / 180.0])
+    for k, pose in enumerate(poses):
+        view = cfg.sonar.view(None if pans is None else float(pans[k]))
+        meas = observe(truth, pose, cfg.sonar, view, r_sonar)
+        odo = None
+        if k > 0:
+            true_delta = between(poses[k - 1], pose)
+            scale = max(1.0, float(np.hypot(*true_delta[:2])) / cfg.path.step_length)
+            cov = np.diag(odo_std**2) * scale
+            noisy = true_delta + r_odo.normal(size=3) * np.sqrt(np.diag(cov))
+            noisy[2] = wrap_angle(noisy[2])
+            odo = Odometry(noisy, cov)
+        steps.append(Step(k, k * cfg.path.dt, odo, meas, view, pose.copy()))
+    meta = {
+        "dataset": "arena",
+        "clutter_density": cfg.sonar.clutter_density,
+        "measurement_space": {"rho_max": cfg.sonar.clutter_rho_max},
+        "noise_frame": cfg.sonar.noise_frame,
+    }
+    return Scenario("arena", steps, truth, meta)
+
+
+__all__ = [
+    "ArenaConfig",
+    "PathConfig",
+    "SonarConfig",
+    "arena_truth",
+    "make_arena",
+    "observe",
+    "segment_lines",
+    "simulate_path",
+]

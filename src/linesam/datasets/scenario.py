@@ -1,0 +1,164 @@
+"""The data model every dataset produces and every estimator consumes.
+
+A :class:`Scenario` is a time-ordered list of :class:`Step` objects plus what is known of the
+ground truth. A step carries the odometry since the previous step, the line measurements taken
+at the step's pose and, when known, the true pose. Frames and units follow
+:mod:`linesam.geometry`: metres, radians, poses ``(x, y, psi)`` in the map frame, lines
+``(rho, theta)`` in normal form.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from linesam.errors import InputError
+from linesam.geometry.segments import Arc, segment_lines
+
+
+@dataclass(frozen=True)
+class Odometry:
+    """Motion since the previous step, in the previous vehicle frame: ``(dx, dy, dpsi)``.
+
+    ``cov`` is its 3x3 covariance (m^2, rad^2).
+    """
+
+    delta: NDArray[np.float64]
+    cov: NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class LineMeasurements:
+    """The line measurements of one step (M lines; M may be 0).
+
+    ``z_vehicle`` (M, 2) and ``R_vehicle`` (M, 2, 2): lines in the vehicle frame, normal form.
+    ``z_map`` and ``R_map``: the same measurements taken to the map frame with the true pose
+    (``None`` when the pose is not known, e.g. real data). ``segments_vehicle`` (M, 2, 2): the
+    observed end points in the vehicle frame (NaN where unknown, e.g. clutter).
+    ``truth_id`` (M,): index of the ground-truth landmark that produced each line, -1 for
+    clutter; for evaluation and debugging only, never used by an estimator.
+    """
+
+    z_vehicle: NDArray[np.float64]
+    R_vehicle: NDArray[np.float64]
+    segments_vehicle: NDArray[np.float64]
+    z_map: NDArray[np.float64] | None = None
+    R_map: NDArray[np.float64] | None = None
+    truth_id: NDArray[np.int64] | None = None
+
+    def __len__(self) -> int:
+        return int(self.z_vehicle.shape[0])
+
+    @staticmethod
+    def empty(with_map: bool = True) -> LineMeasurements:
+        z = np.zeros((0, 2))
+        r = np.zeros((0, 2, 2))
+        return LineMeasurements(
+            z, r, np.zeros((0, 2, 2)), z.copy() if with_map else None,
+            r.copy() if with_map else None, np.zeros(0, dtype=np.int64),
+        )
+
+
+@dataclass(frozen=True)
+class SensorView:
+    """Where the sonar looked at this step: pan angle relative to the vehicle x axis [rad],
+    horizontal field of view [rad], maximum range [m] and maximum incidence angle [rad]."""
+
+    pan: float
+    fov: float
+    max_range: float
+    max_incidence: float
+
+
+@dataclass(frozen=True)
+class Step:
+    """One time step. ``odometry`` is ``None`` for the first step."""
+
+    index: int
+    time: float
+    odometry: Odometry | None
+    measurements: LineMeasurements
+    view: SensorView | None = None
+    true_pose: NDArray[np.float64] | None = None
+
+    def validate(self) -> None:
+        """Raise :class:`InputError` naming this step when any number is non-finite."""
+        checks: dict[str, Any] = {"time": self.time}
+        if self.odometry is not None:
+            checks["odometry.delta"] = self.odometry.delta
+            checks["odometry.cov"] = self.odometry.cov
+        m = self.measurements
+        checks["measurements.z_vehicle"] = m.z_vehicle
+        checks["measurements.R_vehicle"] = m.R_vehicle
+        if m.z_map is not None:
+            checks["measurements.z_map"] = m.z_map
+            checks["measurements.R_map"] = m.R_map
+        if self.true_pose is not None:
+            checks["true_pose"] = self.true_pose
+        for name, value in checks.items():
+            if not np.all(np.isfinite(np.asarray(value, dtype=float))):
+                raise InputError(f"step {self.index}: non-finite value in {name}")
+
+
+@dataclass(frozen=True)
+class Landmark:
+    """A ground-truth landmark: a straight wall (``segment`` (2, 2)) or an arc."""
+
+    index: int  # 1-based, as in the thesis's figures
+    name: str
+    segment: NDArray[np.float64] | None = None
+    arc: Arc | None = None
+
+    @property
+    def is_arc(self) -> bool:
+        return self.arc is not None
+
+    def line(self) -> NDArray[np.float64]:
+        """The normal-form map line of a straight wall (arcs have no single line)."""
+        if self.segment is None:
+            raise ValueError(f"landmark {self.index} is an arc: use closest_line()")
+        return segment_lines(self.segment)
+
+    def closest_line(self, lines: NDArray, h: float) -> tuple[NDArray, NDArray]:
+        """The landmark's line closest in ``d_h`` to each of ``lines`` (the arc: its closest
+        tangent) and that distance."""
+        from linesam.geometry.lines import d_h
+
+        if self.arc is not None:
+            return self.arc.closest_tangent(lines, h)
+        ln = np.broadcast_to(self.line(), np.shape(lines)).copy()
+        return ln, d_h(lines, ln, h)
+
+
+@dataclass(frozen=True)
+class GroundTruth:
+    """Ground-truth landmarks (walls and arcs) of a scenario, in the map frame."""
+
+    landmarks: tuple[Landmark, ...]
+
+    def distance_matrix(self, lines: NDArray, h: float) -> NDArray[np.float64]:
+        """``d_h`` from each of ``lines`` (N, 2) to each landmark (arc: closest tangent): (N, L)."""
+        lines = np.asarray(lines, dtype=float).reshape(-1, 2)
+        if len(lines) == 0:
+            return np.zeros((0, len(self.landmarks)))
+        return np.stack([lm.closest_line(lines, h)[1] for lm in self.landmarks], axis=1)
+
+
+@dataclass
+class Scenario:
+    """A dataset instance: steps, ground truth and the metadata needed to reproduce it."""
+
+    name: str
+    steps: list[Step]
+    truth: GroundTruth | None = None
+    metadata: dict[str, Any] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.steps)
+
+    def validate(self) -> None:
+        for step in self.steps:
+            step.validate()

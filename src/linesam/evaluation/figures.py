@@ -1,0 +1,179 @@
+"""Figures of an arena experiment (matplotlib, Agg backend; PNG files written atomically).
+
+Reproduces the thesis's Figures 4.9/4.12 (parameter space), 4.10 (visibility map) and 4.11
+(landmark RMSE per step), plus a map view of the arena, for any set of back-ends.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+
+from linesam.datasets.scenario import GroundTruth
+from linesam.evaluation.experiment import ConditionRun
+from linesam.evaluation.io import save_figure
+from linesam.geometry.lines import direction, foot_point
+
+STYLE = {"kf": ("tab:blue", "s"), "phd": ("tab:red", "o")}
+_FALLBACK = ["tab:green", "tab:purple", "tab:orange", "tab:brown", "tab:pink", "tab:olive"]
+
+
+def style(name: str, i: int = 0) -> tuple[str, str]:
+    return STYLE.get(name, (_FALLBACK[i % len(_FALLBACK)], "^"))
+
+
+def _truth_param(ax, truth: GroundTruth) -> None:
+    first = True
+    for lm in truth.landmarks:
+        lab = "True" if first else None
+        if lm.arc is not None:
+            tl = lm.arc.tangent(lm.arc.start + np.linspace(0, lm.arc.span, 200))
+            ax.plot(tl[:, 0], np.rad2deg(tl[:, 1]), "k-", lw=2, label=lab)
+            mid = tl[100]
+        else:
+            mid = lm.line()
+            ax.plot(mid[0], np.rad2deg(mid[1]), "k*", ms=14, label=lab)
+        ax.annotate(str(lm.index), (mid[0], np.rad2deg(mid[1])), textcoords="offset points",
+                    xytext=(8, 8), fontsize=11, weight="bold")
+        first = False
+
+
+def parameter_space(run: ConditionRun, path: Path, title: str) -> None:
+    """Measurements, truth and every back-end's lines in (rho [m], theta [deg]).
+
+    Back-ends whose lines carry weights other than 1 (PHD) are drawn at every step with marker
+    area proportional to the weight; the others show their final map.
+    """
+    fig, ax = plt.subplots(figsize=(8, 6))
+    z = np.concatenate([s.measurements.z_map for s in run.scenario.steps])
+    ax.scatter(z[:, 0], np.rad2deg(z[:, 1]), s=6, c="0.6", label="Measurement", zorder=1)
+    _truth_param(ax, run.scenario.truth)
+    for i, (name, br) in enumerate(run.backends.items()):
+        color, marker = style(name, i)
+        weighted = any(np.any(np.abs(e.map.weights - 1.0) > 1e-9) for e in br.estimates)
+        if weighted:
+            pts = [(e.map.lines, e.map.weights) for e in br.estimates if len(e.map)]
+            if pts:
+                ln = np.concatenate([p[0] for p in pts])
+                w = np.concatenate([p[1] for p in pts])
+                ax.scatter(ln[:, 0], np.rad2deg(ln[:, 1]), s=25 * w, facecolors="none",
+                           edgecolors=color, marker=marker, label=f"{name.upper()} (all steps)",
+                           zorder=3)
+        else:
+            ln = br.estimates[-1].map.lines
+            ax.scatter(ln[:, 0], np.rad2deg(ln[:, 1]), s=60, c=color, marker=marker,
+                       label=f"{name.upper()} (final)", zorder=4)
+    ax.set_xlabel("ρ (m)")
+    ax.set_ylabel("θ (°)")
+    ax.set_ylim(-200, 200)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper left", fontsize=8)
+    save_figure(fig, path)
+
+
+def visibility_map(run: ConditionRun, path: Path) -> None:
+    """Which ground-truth landmark each back-end represents at each step (thesis Fig. 4.10)."""
+    fig, ax = plt.subplots(figsize=(8, 3.5))
+    n = len(run.backends)
+    for i, (name, br) in enumerate(run.backends.items()):
+        color, marker = style(name, i)
+        off = (i - (n - 1) / 2) * 0.18
+        xs, ys = [], []
+        for row in br.steps:
+            for lm in row["represented"]:
+                xs.append(row["step"])
+                ys.append(lm + off)
+        ax.scatter(xs, ys, s=14, c=color, marker=marker, label=name.upper())
+    nl = len(run.scenario.truth.landmarks)
+    ax.set_yticks(range(1, nl + 1))
+    ax.set_ylim(0.5, nl + 0.5)
+    ax.set_xlabel("Steps")
+    ax.set_ylabel("Landmark index")
+    ax.set_title(f"Landmark visibility ({run.name})")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper right", fontsize=8, ncol=n)
+    save_figure(fig, path)
+
+
+def rmse_per_step(run: ConditionRun, path: Path) -> None:
+    """Landmark RMSE of d_h per step for each back-end (thesis Fig. 4.11)."""
+    fig, ax = plt.subplots(figsize=(8, 3.5))
+    for i, (name, br) in enumerate(run.backends.items()):
+        color, _ = style(name, i)
+        y = [np.nan if r["rmse_dh"] is None else r["rmse_dh"] for r in br.steps]
+        ax.plot([r["step"] for r in br.steps], y, color=color, label=name.upper())
+    ax.set_xlabel("Steps")
+    ax.set_ylabel("RMSE of $d_h$ (m)")
+    ax.set_title(f"Landmark RMSE per step ({run.name})")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    save_figure(fig, path)
+
+
+def arena_map(run: ConditionRun, path: Path) -> None:
+    """Map view: walls, the vehicle path and each back-end's final lines (clipped)."""
+    fig, ax = plt.subplots(figsize=(7, 6))
+    truth = run.scenario.truth
+    for lm in truth.landmarks:
+        pts = lm.arc.polyline() if lm.arc is not None else lm.segment
+        ax.plot(pts[:, 0], pts[:, 1], "k-", lw=3)
+        c = pts[len(pts) // 2] if lm.arc is not None else pts.mean(0)
+        ax.annotate(str(lm.index), c, xytext=(6, 6), textcoords="offset points", weight="bold")
+    poses = np.array([s.true_pose for s in run.scenario.steps])
+    ax.plot(poses[:, 0], poses[:, 1], "-", color="0.4", lw=1, marker=".", label="AUV path")
+    for i, (name, br) in enumerate(run.backends.items()):
+        color, _ = style(name, i)
+        for j, ln in enumerate(br.estimates[-1].map.lines):
+            p0 = foot_point(ln)
+            d = direction(ln[1])
+            seg = np.array([p0 - 30 * d, p0 + 30 * d])
+            ax.plot(seg[:, 0], seg[:, 1], "--", color=color, lw=1,
+                    label=f"{name.upper()} final lines" if j == 0 else None)
+    ax.set_xlim(-10, 13)
+    ax.set_ylim(-9, 9)
+    ax.set_aspect("equal")
+    ax.set_xlabel("X (m)")
+    ax.set_ylabel("Y (m)")
+    ax.set_title(f"Arena, path and final maps ({run.name})")
+    ax.legend(loc="lower left", fontsize=8)
+    save_figure(fig, path)
+
+
+def seeds_rmse(series: dict[str, np.ndarray], path: Path, title: str) -> None:
+    """Mean and 10-90 % band over seeds of the per-step RMSE, per back-end."""
+    fig, ax = plt.subplots(figsize=(8, 3.5))
+    for i, (name, arr) in enumerate(series.items()):
+        color, _ = style(name, i)
+        steps = np.arange(arr.shape[1])
+        with np.errstate(all="ignore"):
+            ax.plot(steps, np.nanmean(arr, 0), color=color, label=f"{name.upper()} mean")
+            ax.fill_between(steps, np.nanpercentile(arr, 10, 0), np.nanpercentile(arr, 90, 0),
+                            color=color, alpha=0.2)
+    ax.set_xlabel("Steps")
+    ax.set_ylabel("RMSE of $d_h$ (m)")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    save_figure(fig, path)
+
+
+def seeds_found(found: dict[str, np.ndarray], n_landmarks: int, path: Path, title: str) -> None:
+    """Histogram over seeds of the number of landmarks found at the final step."""
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    width = 0.8 / max(len(found), 1)
+    for i, (name, arr) in enumerate(found.items()):
+        color, _ = style(name, i)
+        counts = np.bincount(arr.astype(int), minlength=n_landmarks + 1)
+        ax.bar(np.arange(n_landmarks + 1) + (i - (len(found) - 1) / 2) * width, counts,
+               width=width, color=color, label=name.upper())
+    ax.set_xlabel(f"Landmarks found at the final step (of {n_landmarks})")
+    ax.set_ylabel("Seeds")
+    ax.set_title(title)
+    ax.legend(fontsize=8)
+    save_figure(fig, path)

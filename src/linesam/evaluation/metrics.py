@@ -1,0 +1,113 @@
+"""Map metrics against ground truth: ``d_h`` association, RMSE, landmark counts, OSPA.
+
+Every estimated line is associated with the ground-truth landmark closest to it in ``d_h``
+(for an arc: its closest tangent). Definitions used in every report:
+
+* ``rmse_dh``: ``sqrt(mean_i d_h(l_i, closest truth)^2)`` over all estimated lines ``l_i``
+  (ghost lines included, as in the thesis; NaN for an empty map);
+* a line *represents* its landmark when that distance is at most ``match_threshold`` [m];
+  ``found``: landmarks represented by at least one line; ``spurious`` (ghosts): lines that
+  represent no landmark; ``duplicates``: representing lines beyond the first per landmark;
+  ``missed_seen``: landmarks measured at least once so far but not represented now;
+* ``ospa``: OSPA distance (Schuhmacher et al., 2008) of order ``p`` with cut-off ``c`` between the
+  estimated lines and the landmarks seen so far, base distance ``d_h`` to the landmark.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.optimize import linear_sum_assignment
+
+from linesam.config import ConfigSection, check_range
+from linesam.datasets.scenario import GroundTruth
+
+
+@dataclass(frozen=True)
+class EvaluationConfig(ConfigSection):
+    """``h_deg``: angular scale of d_h [deg]; ``match_threshold`` [m]; OSPA ``ospa_cutoff`` [m]
+    and ``ospa_order``."""
+
+    h_deg: float = 10.0
+    match_threshold: float = 1.0
+    ospa_cutoff: float = 2.0
+    ospa_order: float = 2.0
+
+    def validate(self, where: str) -> None:
+        check_range(where, "h_deg", self.h_deg, 1e-3, 180.0)
+        check_range(where, "match_threshold", self.match_threshold, 1e-6, 1e3)
+        check_range(where, "ospa_cutoff", self.ospa_cutoff, 1e-6, 1e3)
+        check_range(where, "ospa_order", self.ospa_order, 1.0, 100.0)
+
+    @property
+    def h(self) -> float:
+        return float(np.deg2rad(self.h_deg))
+
+
+def associate(lines: NDArray, truth: GroundTruth, h: float) -> tuple[NDArray, NDArray, NDArray]:
+    """Closest landmark (index into ``truth.landmarks``) and its d_h for each line, plus the full
+    (N, L) distance matrix."""
+    D = truth.distance_matrix(lines, h)
+    if D.shape[0] == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros(0), D
+    j = np.argmin(D, axis=1)
+    return j, D[np.arange(len(j)), j], D
+
+
+def ospa(D: NDArray, cutoff: float, order: float) -> float:
+    """OSPA from a distance matrix ``D`` (estimates x truths); 0 when both sets are empty."""
+    m, n = D.shape
+    if m == 0 and n == 0:
+        return 0.0
+    if m == 0 or n == 0:
+        return float(cutoff)
+    Dc = np.minimum(D, cutoff) ** order
+    r, c = linear_sum_assignment(Dc)
+    total = Dc[r, c].sum() + cutoff**order * abs(m - n)
+    return float((total / max(m, n)) ** (1.0 / order))
+
+
+@dataclass(frozen=True)
+class MapScore:
+    """Scores of one map estimate at one step (see the module docstring)."""
+
+    rmse_dh: float
+    n_lines: int
+    found: int
+    spurious: int
+    duplicates: int
+    missed_seen: int
+    ospa: float
+    represented: tuple[int, ...]  # 1-based landmark numbers represented in the map
+
+    def to_dict(self) -> dict:
+        return {
+            "rmse_dh": None if np.isnan(self.rmse_dh) else float(self.rmse_dh),
+            "n_lines": self.n_lines, "found": self.found, "spurious": self.spurious,
+            "duplicates": self.duplicates, "missed_seen": self.missed_seen,
+            "ospa": float(self.ospa), "represented": list(self.represented),
+        }
+
+
+def score_map(
+    lines: NDArray, truth: GroundTruth, seen: set[int], cfg: EvaluationConfig
+) -> MapScore:
+    """Score map ``lines`` (N, 2) given the 1-based landmark numbers ``seen`` so far."""
+    j, d, D = associate(lines, truth, cfg.h)
+    numbers = np.array([lm.index for lm in truth.landmarks])
+    rmse = float(np.sqrt(np.mean(d**2))) if len(d) else float("nan")
+    good = d <= cfg.match_threshold
+    rep = sorted({int(numbers[k]) for k in j[good]})
+    seen_cols = [i for i, num in enumerate(numbers) if int(num) in seen]
+    return MapScore(
+        rmse_dh=rmse,
+        n_lines=len(d),
+        found=len(rep),
+        spurious=int((~good).sum()),
+        duplicates=int(good.sum()) - len(rep),
+        missed_seen=len(seen - set(rep)),
+        ospa=ospa(D[:, seen_cols], cfg.ospa_cutoff, cfg.ospa_order),
+        represented=tuple(rep),
+    )

@@ -1,0 +1,214 @@
+"""Writing an experiment's outputs: results JSON/CSV, figures and the Markdown report.
+
+Single seed: ``results.json``, ``steps.csv``, ``fig_*.png``, ``report.md``.
+Many seeds: ``runs/seed-NNNN.json`` (one per seed; a re-run skips seeds whose file exists
+with the same configuration digest), ``aggregate.json``, ``summary.csv``, figures, ``report.md``.
+Every file is written atomically; ``results.json``/``aggregate.json`` last.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from linesam.evaluation import figures as F
+from linesam.evaluation.experiment import (
+    ConditionRun,
+    ExperimentConfig,
+    results_dict,
+    run_experiment,
+)
+from linesam.evaluation.io import ensure_writable_dir, write_json, write_text
+from linesam.evaluation.report import COLUMNS, aggregate_report, single_report
+
+STEP_FIELDS = ["condition", "backend", "step", "rmse_dh", "n_lines", "found", "spurious",
+               "duplicates", "missed_seen", "ospa", "time_s"]
+
+
+def _steps_csv(res: dict[str, Any]) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(STEP_FIELDS)
+    for cond, data in res["conditions"].items():
+        for b, d in data["backends"].items():
+            for r in d["steps"]:
+                w.writerow([cond, b, *(("" if r[k] is None else r[k]) for k in STEP_FIELDS[2:])])
+    return buf.getvalue()
+
+
+def figures_for(runs: dict[str, ConditionRun], out: Path) -> dict[str, list[tuple[str, str]]]:
+    figs: dict[str, list[tuple[str, str]]] = {}
+    for cond, run in runs.items():
+        items = []
+        fname = f"fig_{cond}_parameter_space.png"
+        F.parameter_space(run, out / fname, f"Parameter space ({cond})")
+        items.append((fname, f"Measurements, truth and map lines in parameter space ({cond}); "
+                             "PHD marker area = weight (thesis Fig. 4.9 / 4.12)."))
+        fname = f"fig_{cond}_visibility.png"
+        F.visibility_map(run, out / fname)
+        items.append((fname, f"Landmarks represented per step ({cond}; thesis Fig. 4.10)."))
+        fname = f"fig_{cond}_rmse.png"
+        F.rmse_per_step(run, out / fname)
+        items.append((fname, f"Landmark RMSE of d_h per step ({cond}; thesis Fig. 4.11)."))
+        fname = f"fig_{cond}_map.png"
+        F.arena_map(run, out / fname)
+        items.append((fname, f"Arena, vehicle path and final map lines ({cond})."))
+        figs[cond] = items
+    return figs
+
+
+def run_single(cfg: ExperimentConfig, backends: list[str], seed: int, out: Path,
+               quiet: bool = False) -> dict[str, Any]:
+    ensure_writable_dir(out)
+    total = len(cfg.conditions) * len(backends) * cfg.arena.path.steps
+    with tqdm(total=total, desc=f"seed {seed}", unit="step", disable=quiet,
+              leave=False) as bar:
+        runs = run_experiment(cfg, backends, seed, bar)
+    res = results_dict(runs, cfg, backends, seed)
+    figs = figures_for(runs, out)
+    write_text(out / "steps.csv", _steps_csv(res))
+    write_text(out / "report.md", single_report(res, figs))
+    write_json(out / "results.json", res)
+    return res
+
+
+def parse_seeds(text: str) -> list[int]:
+    """``"0-19"``, ``"3"`` or ``"0,2,5-7"`` to a sorted list of distinct seeds."""
+    from linesam.errors import ConfigError
+
+    seeds: set[int] = set()
+    try:
+        for part in text.split(","):
+            a, _, b = part.strip().partition("-")
+            lo, hi = int(a), int(b) if b else int(a)
+            if lo < 0 or hi < lo:
+                raise ValueError
+            seeds.update(range(lo, hi + 1))
+    except ValueError:
+        raise ConfigError(f"--seeds {text!r}: expected e.g. 0-19 or 0,3,5-7") from None
+    return sorted(seeds)
+
+
+def _seed_worker(cfg_dict: dict, backends: list[str], seed: int, path: str) -> str:
+    """Run one seed in a worker process and write its result file (graphs are rebuilt here,
+    never pickled)."""
+    cfg = ExperimentConfig.from_mapping(cfg_dict)
+    runs = run_experiment(cfg, backends, seed)
+    write_json(path, results_dict(runs, cfg, backends, seed))
+    return path
+
+
+def _stats(vals: list[Any]) -> dict[str, Any] | None:
+    v = np.array([np.nan if x is None else x for x in vals], dtype=float)
+    if not np.any(np.isfinite(v)):
+        return None
+    return {"mean": float(np.nanmean(v)), "std": float(np.nanstd(v)),
+            "min": float(np.nanmin(v)), "max": float(np.nanmax(v)), "n": int(np.isfinite(v).sum())}
+
+
+def aggregate_findings(results: list[dict[str, Any]]) -> list[str]:
+    out = []
+    n = len(results)
+    def s(r, c, b):
+        return r["conditions"][c]["backends"][b]["summary"]
+    c0 = results[0]["conditions"]
+    if "low_noise" in c0 and {"kf", "phd"} <= set(c0["low_noise"]["backends"]):
+        better = sum((s(r, "low_noise", "kf")["mean_rmse_dh"] or np.inf)
+                     < (s(r, "low_noise", "phd")["mean_rmse_dh"] or np.inf) for r in results)
+        kf_alive = sum(s(r, "low_noise", "kf")["deaths"] == 0 for r in results)
+        phd_die = sum(s(r, "low_noise", "phd")["deaths"] > 0 for r in results)
+        phd_reb = sum(s(r, "low_noise", "phd")["rebirths"] > 0 for r in results)
+        out += [
+            f"- Low noise, KF mean RMSE d_h below GM-PHD's: {better} of {n} seeds.",
+            f"- Low noise, KF never loses a landmark once seen: {kf_alive} of {n} seeds; "
+            f"GM-PHD loses at least one landmark in {phd_die} of {n} seeds and has a landmark "
+            f"reborn in {phd_reb} of {n}.",
+        ]
+    if "heavy_noise" in c0 and {"kf", "phd"} <= set(c0["heavy_noise"]["backends"]):
+        found = [s(r, "heavy_noise", "phd")["final_found"] for r in results]
+        kf_sp = [s(r, "heavy_noise", "kf")["final_spurious"] for r in results]
+        phd_sp = [s(r, "heavy_noise", "phd")["final_spurious"] for r in results]
+        hist = np.bincount(found, minlength=6)
+        out += [
+            f"- Heavy noise and clutter, walls GM-PHD recovers at the final step: mean "
+            f"{np.mean(found):.2f} of 5; seeds with 5/4/3/2/1/0 walls: "
+            f"{'/'.join(str(hist[k]) for k in range(5, -1, -1))}.",
+            f"- Heavy noise and clutter, spurious lines at the final step: KF mean "
+            f"{np.mean(kf_sp):.1f} (range {min(kf_sp)}-{max(kf_sp)}), GM-PHD mean "
+            f"{np.mean(phd_sp):.1f} (range {min(phd_sp)}-{max(phd_sp)}).",
+        ]
+    return out
+
+
+def run_many(cfg: ExperimentConfig, backends: list[str], seeds: list[int], out: Path,
+             jobs: int | None = None, quiet: bool = False, seeds_label: str = "") -> dict:
+    from linesam import __version__
+
+    ensure_writable_dir(out / "runs")
+    digest = cfg.digest(backends)
+    paths = {s: out / "runs" / f"seed-{s:04d}.json" for s in seeds}
+    todo = []
+    for s, p in paths.items():
+        try:
+            if json.loads(p.read_text())["config_digest"] == digest:
+                continue
+        except (OSError, ValueError, KeyError):
+            pass
+        todo.append(s)
+    jobs = jobs or min(len(todo), os.cpu_count() or 1) or 1
+    with tqdm(total=len(seeds), initial=len(seeds) - len(todo), desc="seeds", unit="seed",
+              disable=quiet) as bar:
+        if jobs == 1:
+            for s in todo:
+                _seed_worker(cfg.to_dict(), backends, s, str(paths[s]))
+                bar.update(1)
+        else:
+            with ProcessPoolExecutor(max_workers=jobs) as pool:
+                futs = [pool.submit(_seed_worker, cfg.to_dict(), backends, s, str(paths[s]))
+                        for s in todo]
+                for f in as_completed(futs):
+                    f.result()
+                    bar.update(1)
+    results = [json.loads(paths[s].read_text()) for s in seeds]
+    conds = list(results[0]["conditions"])
+    agg: dict[str, Any] = {
+        "linesam_version": __version__, "dataset": "arena", "seeds": seeds,
+        "seeds_label": seeds_label or f"{seeds[0]}-{seeds[-1]}", "n_seeds": len(seeds),
+        "config_digest": digest, "config": cfg.to_dict(), "conditions": {},
+    }
+    rows = []
+    figs: dict[str, list[tuple[str, str]]] = {}
+    for c in conds:
+        agg["conditions"][c] = {}
+        series, found = {}, {}
+        for b in backends:
+            sums = [r["conditions"][c]["backends"][b]["summary"] for r in results]
+            agg["conditions"][c][b] = {k: _stats([x[k] for x in sums]) for k, _, _ in COLUMNS}
+            for r, x in zip(results, sums, strict=True):
+                rows.append([r["seed"], c, b, *(x[k] for k, _, _ in COLUMNS)])
+            series[b] = np.array([[np.nan if st["rmse_dh"] is None else st["rmse_dh"]
+                                   for st in r["conditions"][c]["backends"][b]["steps"]]
+                                  for r in results])
+            found[b] = np.array([x["final_found"] for x in sums])
+        f1, f2 = f"fig_seeds_{c}_rmse.png", f"fig_seeds_{c}_found.png"
+        F.seeds_rmse(series, out / f1, f"RMSE of d_h per step over {len(seeds)} seeds ({c})")
+        F.seeds_found(found, 5, out / f2, f"Landmarks found at the final step ({c})")
+        figs[c] = [(f1, f"Mean and 10-90 % band of the per-step RMSE ({c})."),
+                   (f2, f"Landmarks found at the final step, histogram over seeds ({c}).")]
+    agg["findings"] = aggregate_findings(results)
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["seed", "condition", "backend", *(k for k, _, _ in COLUMNS)])
+    w.writerows([["" if v is None else v for v in row] for row in rows])
+    write_text(out / "summary.csv", buf.getvalue())
+    write_text(out / "report.md", aggregate_report(agg, figs))
+    write_json(out / "aggregate.json", agg)
+    return agg

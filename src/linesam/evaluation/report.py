@@ -1,0 +1,137 @@
+"""Markdown reports of arena experiments (one seed, or many seeds aggregated)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+D_H_TEXT = (
+    "Landmark error is the weighted Euclidean line distance "
+    "`d_h(a, b) = min over b' in {b, twin(b)} sqrt((rho_a - rho_b')^2 + (1 m * wrap(theta_a - "
+    "theta_b') / h)^2)` with h = {h} deg (an angular error of h weighs like 1 m), each map line "
+    "scored against its closest ground-truth landmark (the arc: its closest tangent). "
+    "`RMSE d_h` is over all map lines at a step, ghosts included. A line *represents* a landmark "
+    "when d_h <= {tau} m; *ghosts* represent none. OSPA: cut-off {c} m, order {p}, against the "
+    "landmarks measured so far."
+)
+
+COLUMNS = [
+    ("final_rmse_dh", "final RMSE d_h (m)", "{:.3f}"),
+    ("mean_rmse_dh", "mean RMSE d_h (m)", "{:.3f}"),
+    ("final_found", "landmarks found (of 5)", "{}"),
+    ("final_spurious", "ghosts (final)", "{}"),
+    ("mean_spurious", "ghosts (mean)", "{:.2f}"),
+    ("final_lines", "map lines (final)", "{}"),
+    ("final_ospa", "OSPA final (m)", "{:.3f}"),
+    ("alive_fraction", "seen landmarks alive", "{:.2f}"),
+    ("deaths", "deaths", "{}"),
+    ("rebirths", "rebirths", "{}"),
+    ("mean_time_per_step_ms", "time/step (ms)", "{:.2f}"),
+]
+
+
+def _fmt(v: Any, fmt: str) -> str:
+    return "n/a" if v is None else fmt.format(v)
+
+
+def d_h_text(ev: dict[str, Any]) -> str:
+    return (D_H_TEXT.replace("{h}", f"{ev['h_deg']:g}")
+            .replace("{tau}", f"{ev['match_threshold']:g}")
+            .replace("{c}", f"{ev['ospa_cutoff']:g}").replace("{p}", f"{ev['ospa_order']:g}"))
+
+
+def table(summaries: dict[str, dict[str, Any]]) -> str:
+    head = "| back-end | " + " | ".join(c[1] for c in COLUMNS) + " |"
+    sep = "|---" * (len(COLUMNS) + 1) + "|"
+    rows = [f"| {b} | " + " | ".join(_fmt(s.get(k), f) for k, _, f in COLUMNS) + " |"
+            for b, s in summaries.items()]
+    return "\n".join([head, sep, *rows])
+
+
+def single_findings(res: dict[str, Any]) -> list[str]:
+    """The thesis's claims checked on this seed (only when both kf and phd ran)."""
+    out = []
+    conds = res["conditions"]
+    low, heavy = conds.get("low_noise"), conds.get("heavy_noise")
+    if low and {"kf", "phd"} <= set(low["backends"]):
+        k, p = low["backends"]["kf"]["summary"], low["backends"]["phd"]["summary"]
+        holds = (k["mean_rmse_dh"] or np.inf) < (p["mean_rmse_dh"] or np.inf)
+        out.append(f"- Low noise, KF more accurate than GM-PHD (mean RMSE d_h): "
+                   f"**{'holds' if holds else 'does not hold'}** "
+                   f"(KF {_fmt(k['mean_rmse_dh'], '{:.3f}')} m, "
+                   f"PHD {_fmt(p['mean_rmse_dh'], '{:.3f}')} m).")
+        out.append(f"- Low noise, KF keeps every seen landmark: alive fraction "
+                   f"{_fmt(k['alive_fraction'], '{:.2f}')}, {k['deaths']} deaths; GM-PHD: alive "
+                   f"fraction {_fmt(p['alive_fraction'], '{:.2f}')}, {p['deaths']} deaths and "
+                   f"{p['rebirths']} rebirths.")
+    if heavy and {"kf", "phd"} <= set(heavy["backends"]):
+        k, p = heavy["backends"]["kf"]["summary"], heavy["backends"]["phd"]["summary"]
+        out.append(f"- Heavy noise and clutter: GM-PHD finds {p['final_found']} of 5 walls with "
+                   f"{p['final_spurious']} ghosts at the end; the KF map holds "
+                   f"{k['final_lines']} lines of which {k['final_spurious']} are spurious.")
+    return out
+
+
+def single_report(res: dict[str, Any], figures: dict[str, list[tuple[str, str]]]) -> str:
+    cfg = res["config"]
+    lines = [
+        f"# linesam arena comparison (seed {res['seed']})",
+        "",
+        f"linesam {res['linesam_version']}; dataset `arena` (simulated five-wall arena, "
+        f"{cfg['arena']['path']['steps']} steps); configuration digest `{res['config_digest']}`.",
+        "",
+        d_h_text(cfg["evaluation"]),
+        "",
+    ]
+    findings = single_findings(res)
+    if findings:
+        lines += ["## The thesis's findings on this seed", "", *findings, ""]
+    for cond, data in res["conditions"].items():
+        c = cfg["conditions"][cond]
+        lines += [
+            f"## Condition `{cond}`",
+            "",
+            f"Sonar noise std {c.get('noise_std')} (m, deg), clutter rate "
+            f"{c.get('clutter_rate')} lines/step; "
+            f"{sum(data['measurements_per_step'])} measurements in all.",
+            "",
+            table({b: d["summary"] for b, d in data["backends"].items()}),
+            "",
+        ]
+        for fname, caption in figures.get(cond, []):
+            lines += [f"![{caption}]({fname})", "", f"*{caption}*", ""]
+    return "\n".join(lines)
+
+
+def aggregate_report(agg: dict[str, Any], figures: dict[str, list[tuple[str, str]]]) -> str:
+    lines = [
+        f"# linesam arena comparison over {agg['n_seeds']} seeds ({agg['seeds_label']})",
+        "",
+        f"linesam {agg['linesam_version']}; configuration digest `{agg['config_digest']}`. "
+        "Each seed's full result is in `runs/`; `summary.csv` holds one row per seed, condition "
+        "and back-end. Values are mean ± standard deviation over seeds [min, max].",
+        "",
+        d_h_text(agg["config"]["evaluation"]),
+        "",
+    ]
+    if agg.get("findings"):
+        lines += ["## The thesis's findings over seeds", "", *agg["findings"], ""]
+    for cond, per_backend in agg["conditions"].items():
+        lines += [f"## Condition `{cond}`", "",
+                  "| back-end | " + " | ".join(c[1] for c in COLUMNS) + " |",
+                  "|---" * (len(COLUMNS) + 1) + "|"]
+        for b, stats in per_backend.items():
+            cells = []
+            for k, _, f in COLUMNS:
+                s = stats.get(k)
+                if s is None or s["mean"] is None:
+                    cells.append("n/a")
+                    continue
+                mean = f"{s['mean']:.2f}" if f == "{}" else f.format(s["mean"])
+                cells.append(f"{mean} ± {s['std']:.2f} [{s['min']:.3g}, {s['max']:.3g}]")
+            lines.append(f"| {b} | " + " | ".join(cells) + " |")
+        lines.append("")
+        for fname, caption in figures.get(cond, []):
+            lines += [f"![{caption}]({fname})", "", f"*{caption}*", ""]
+    return "\n".join(lines)

@@ -1,0 +1,24 @@
+import numpy as np
+import pytest
+from hypothesis import settings
+
+settings.register_profile("default", max_examples=200, deadline=None)
+settings.load_profile("default")
+
+
+def numerical_jacobian(f, x, eps=1e-6):
+    """Central differences of f: R^n -> R^m at x (angle outputs are not wrapped here: callers
+    keep the evaluation away from the wrap)."""
+    x = np.asarray(x, dtype=float)
+    f0 = np.asarray(f(x))
+    J = np.zeros((f0.size, x.size))
+    for i in range(x.size):
+        d = np.zeros_like(x)
+        d[i] = eps
+        J[:, i] = (np.asarray(f(x + d)) - np.asarray(f(x - d))).ravel() / (2 * eps)
+    return J
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(12345)
