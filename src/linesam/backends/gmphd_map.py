@@ -12,7 +12,9 @@ kept in a signed chart so that a line through the map origin does not flip. Per 
    ``w p_D q(z) / (kappa + sum p_D w q(z))``; missed detections keep ``(1 - p_D) w``;
 3. measurement-driven birth: each measurement seeds a component at ``z`` with covariance
    ``birth_cov_scale * R`` and weight ``birth_weight * (1 - explained)``, where ``explained`` is
-   the share of the measurement taken by existing components (used at the next step);
+   the share of the measurement taken by existing components (used at the next step); a
+   measured line that is not in view under the same visibility model seeds nothing (under
+   that model it can only be clutter);
 4. pruning below ``prune_threshold``, merging within squared Mahalanobis distance
    ``merge_threshold`` (on the manifold: aligned charts), capping at ``max_components``;
 5. extraction of components with weight above ``extract_threshold``.
@@ -45,7 +47,7 @@ class PHDConfig(ConfigSection):
 
     p_survival: float = 0.97
     p_detect: float = 0.99
-    birth_weight: float = 0.1
+    birth_weight: float = 0.03
     birth_cov_scale: float = 1.0
     prune_threshold: float = 1e-5
     merge_threshold: float = 4.0
@@ -199,6 +201,10 @@ class GMPHDMap(Estimator):
         upd, explained = phd_update(pred, z, R, seg, p_d, self.kappa, self._gate2)
         self.mix = prune_merge_cap(upd, c.prune_threshold, c.merge_threshold, c.max_components)
         bw = c.birth_weight * np.clip(1.0 - explained, 0.0, 1.0)
+        if step.view is not None and len(z):
+            # a measured line the model cannot see can only be clutter: no birth from it
+            bw = np.where(lines_in_view(z, seg, step.true_pose, step.view,
+                                        c.min_visible_length), bw, 0.0)
         keep = bw > c.prune_threshold
         n = int(keep.sum())
         self._births = Mixture(

@@ -32,7 +32,7 @@ class KFMapConfig(ConfigSection):
     or "nn"."""
 
     gate_probability: float = 0.99
-    new_landmark_probability: float = 0.999
+    new_landmark_probability: float = 0.9999
     association: str = "gnn"
 
     def validate(self, where: str) -> None:

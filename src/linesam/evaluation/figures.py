@@ -6,6 +6,7 @@ Reproduces the thesis's Figures 4.9/4.12 (parameter space), 4.10 (visibility map
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import matplotlib
@@ -151,7 +152,8 @@ def seeds_rmse(series: dict[str, np.ndarray], path: Path, title: str) -> None:
     for i, (name, arr) in enumerate(series.items()):
         color, _ = style(name, i)
         steps = np.arange(arr.shape[1])
-        with np.errstate(all="ignore"):
+        with warnings.catch_warnings():  # steps where every seed's map is empty
+            warnings.simplefilter("ignore", RuntimeWarning)
             ax.plot(steps, np.nanmean(arr, 0), color=color, label=f"{name.upper()} mean")
             ax.fill_between(steps, np.nanpercentile(arr, 10, 0), np.nanpercentile(arr, 90, 0),
                             color=color, alpha=0.2)
