@@ -24,7 +24,7 @@ def test_help_on_every_subcommand():
 
 def test_run_end_to_end_short(tmp_path, capsys):
     out = tmp_path / "o"
-    code, stdout, _ = _run(["run", "--steps", "15", "--out", str(out), "--quiet"], capsys)
+    code, _stdout, _ = _run(["run", "--steps", "15", "--out", str(out), "--quiet"], capsys)
     assert code == 0
     res = json.loads((out / "results.json").read_text())
     assert res["seed"] == 0 and set(res["conditions"]) == {"low_noise", "heavy_noise"}

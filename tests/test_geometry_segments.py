@@ -41,7 +41,7 @@ def test_closest_tangent_beats_brute_force(r, t):
 
 def test_closest_tangent_of_a_tangent_is_itself():
     for phi in np.linspace(ARC.start, ARC.start + ARC.span, 7):
-        tan, dist = ARC.closest_tangent(ARC.tangent(phi))
+        _tan, dist = ARC.closest_tangent(ARC.tangent(phi))
         assert dist < 1e-6
 
 
