@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from linesam.backends.association import aligned_innovations
+from linesam.backends.association import aligned_innovations, gate, inv2
 from linesam.backends.base import Context, Estimate, Estimator, MapEstimate, register
 from linesam.backends.kf_map import joseph_update
 from linesam.backends.mapping import map_frame_measurements
@@ -134,34 +134,47 @@ def phd_update(
 
 
 def prune_merge_cap(mix: Mixture, prune: float, merge: float, cap: int) -> Mixture:
-    """Vo and Ma's pruning, greedy merging (heaviest first, on the manifold) and capping."""
+    """Vo and Ma's pruning, greedy merging (heaviest first, on the manifold) and capping.
+
+    The merge distance of a candidate ``i`` to the heaviest remaining ``j`` is
+    ``(m_i - m_j)^T P_i^-1 (m_i - m_j)`` with ``m_i``, ``P_i`` written in ``j``'s chart.
+    """
     mix = mix.take(mix.w > prune)
-    out: list[Mixture] = []
-    remaining = np.argsort(-mix.w)
+    order = np.argsort(-mix.w)
+    mix = mix.take(order)
+    Pinv, _ = inv2(mix.P)  # the twin flip commutes with inversion: flip(P)^-1 = flip(P^-1)
+    has_ext = np.all(np.isfinite(mix.extent), axis=(1, 2))
+    w_out, m_out, P_out, lab_out, ext_out = [], [], [], [], []
+    remaining = np.arange(len(mix))
     while len(remaining):
         j = remaining[0]
-        cand = remaining
-        m_al, flip = align_to(mix.m[j][None, :], mix.m[cand])
-        P_al = flip_covariance(mix.P[cand], flip)
+        m_al, flip = align_to(mix.m[j], mix.m[remaining])
         diff = m_al - mix.m[j]
-        # distance in each candidate's own covariance, as in Vo and Ma (Table II)
-        Pinv = np.linalg.inv(P_al)
-        d2 = np.einsum("ki,kij,kj->k", diff, Pinv, diff)
-        close = d2 <= merge
+        Pi = flip_covariance(Pinv[remaining], flip)
+        close = np.einsum("ki,kij,kj->k", diff, Pi, diff) <= merge
         close[0] = True
-        w = mix.w[cand[close]]
+        idx = remaining[close]
+        w = mix.w[idx]
         wsum = w.sum()
         mean = (w[:, None] * m_al[close]).sum(0) / wsum
         dm = m_al[close] - mean
-        cov = (w[:, None, None] * (P_al[close] + dm[:, :, None] * dm[:, None, :])).sum(0) / wsum
-        cov = 0.5 * (cov + cov.T)
-        ext = merge_extent(mean[None], mix.extent[cand[close]].reshape(1, -1, 2))
-        out.append(Mixture(np.array([wsum]), mean[None], cov[None],
-                           mix.label[j:j + 1].copy(), ext))
-        remaining = cand[~close]
-    merged = Mixture.concat(out) if out else Mixture.empty()
+        P_al = flip_covariance(mix.P[idx], flip[close])
+        cov = (w[:, None, None] * (P_al + dm[:, :, None] * dm[:, None, :])).sum(0) / wsum
+        w_out.append(wsum)
+        m_out.append(mean)
+        P_out.append(0.5 * (cov + cov.T))
+        lab_out.append(mix.label[j])
+        if np.any(has_ext[idx]):
+            ext_out.append(merge_extent(mean[None], mix.extent[idx].reshape(1, -1, 2))[0])
+        else:
+            ext_out.append(np.full((2, 2), np.nan))
+        remaining = remaining[~close]
+    if not w_out:
+        return Mixture.empty()
+    merged = Mixture(np.array(w_out), np.array(m_out), np.array(P_out),
+                     np.array(lab_out, dtype=np.int64), np.array(ext_out))
     if len(merged) > cap:
-        merged = merged.take(np.argsort(-merged.w)[:cap])
+        merged = merged.take(np.argsort(-merged.w, kind="stable")[:cap])
     return merged
 
 
@@ -181,8 +194,6 @@ class GMPHDMap(Estimator):
         density = context.clutter_density if config.clutter_density is None \
             else config.clutter_density
         self.kappa = max(density, config.min_clutter_density)
-        from linesam.backends.association import gate
-
         self._gate2 = gate(config.gate_probability)
 
     def step(self, step: Step) -> None:
