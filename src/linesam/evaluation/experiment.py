@@ -145,6 +145,11 @@ def summarise(steps: list[dict[str, Any]], n_landmarks: int) -> dict[str, Any]:
     last = steps[-1]
     deaths, rebirths = _lifecycle([tuple(s["represented"]) for s in steps], n_landmarks)
     seen_total = sum(s["found"] + s["missed_seen"] for s in steps)
+    by_lm = {}
+    for num in range(1, n_landmarks + 1):
+        vals = [s["rmse_by_landmark"][str(num)] for s in steps
+                if str(num) in s["rmse_by_landmark"]]
+        by_lm[str(num)] = float(np.mean(vals)) if vals else None
     return {
         "final_rmse_dh": None if np.isnan(rmse[-1]) else float(rmse[-1]),
         "mean_rmse_dh": float(np.nanmean(rmse)) if np.any(np.isfinite(rmse)) else None,
@@ -159,6 +164,7 @@ def summarise(steps: list[dict[str, Any]], n_landmarks: int) -> dict[str, Any]:
         else None,
         "deaths": deaths,
         "rebirths": rebirths,
+        "mean_rmse_by_landmark": by_lm,
         "mean_time_per_step_ms": 1e3 * float(np.mean([s["time_s"] for s in steps])),
         "max_time_per_step_ms": 1e3 * float(np.max([s["time_s"] for s in steps])),
     }

@@ -81,6 +81,7 @@ class MapScore:
     missed_seen: int
     ospa: float
     represented: tuple[int, ...]  # 1-based landmark numbers represented in the map
+    rmse_by_landmark: dict[int, float]  # RMSE d_h of the lines associated with each landmark
 
     def to_dict(self) -> dict:
         return {
@@ -88,6 +89,7 @@ class MapScore:
             "n_lines": self.n_lines, "found": self.found, "spurious": self.spurious,
             "duplicates": self.duplicates, "missed_seen": self.missed_seen,
             "ospa": float(self.ospa), "represented": list(self.represented),
+            "rmse_by_landmark": {str(k): v for k, v in self.rmse_by_landmark.items()},
         }
 
 
@@ -110,4 +112,6 @@ def score_map(
         missed_seen=len(seen - set(rep)),
         ospa=ospa(D[:, seen_cols], cfg.ospa_cutoff, cfg.ospa_order),
         represented=tuple(rep),
+        rmse_by_landmark={int(numbers[k]): float(np.sqrt(np.mean(d[j == k] ** 2)))
+                          for k in np.unique(j)},
     )

@@ -192,6 +192,9 @@ def run_many(cfg: ExperimentConfig, backends: list[str], seeds: list[int], out: 
         for b in backends:
             sums = [r["conditions"][c]["backends"][b]["summary"] for r in results]
             agg["conditions"][c][b] = {k: _stats([x[k] for x in sums]) for k, _, _ in COLUMNS}
+            agg["conditions"][c][b]["mean_rmse_by_landmark"] = {
+                lm: _stats([x["mean_rmse_by_landmark"][lm] for x in sums])
+                for lm in sums[0]["mean_rmse_by_landmark"]}
             for r, x in zip(results, sums, strict=True):
                 rows.append([r["seed"], c, b, *(x[k] for k, _, _ in COLUMNS)])
             series[b] = np.array([[np.nan if st["rmse_dh"] is None else st["rmse_dh"]

@@ -98,6 +98,11 @@ def single_report(res: dict[str, Any], figures: dict[str, list[tuple[str, str]]]
             "",
             table({b: d["summary"] for b, d in data["backends"].items()}),
             "",
+            "Mean over steps of the RMSE d_h (m) of the lines associated with each landmark: "
+            + "; ".join(f"{b}: " + ", ".join(f"{k}: {_fmt(v, '{:.3f}')}" for k, v in
+                                             d["summary"]["mean_rmse_by_landmark"].items())
+                        for b, d in data["backends"].items()) + ".",
+            "",
         ]
         for fname, caption in figures.get(cond, []):
             lines += [f"![{caption}]({fname})", "", f"*{caption}*", ""]
@@ -131,6 +136,13 @@ def aggregate_report(agg: dict[str, Any], figures: dict[str, list[tuple[str, str
                 mean = f"{s['mean']:.2f}" if f == "{}" else f.format(s["mean"])
                 cells.append(f"{mean} ± {s['std']:.2f} [{s['min']:.3g}, {s['max']:.3g}]")
             lines.append(f"| {b} | " + " | ".join(cells) + " |")
+        lines.append("")
+        lines.append("Mean RMSE d_h (m) of the lines associated with each landmark, mean over "
+                     "seeds: " + "; ".join(
+                         f"{b}: " + ", ".join(
+                             f"{k}: {'n/a' if v is None else format(v['mean'], '.3f')}"
+                             for k, v in st["mean_rmse_by_landmark"].items())
+                         for b, st in per_backend.items()) + ".")
         lines.append("")
         for fname, caption in figures.get(cond, []):
             lines += [f"![{caption}]({fname})", "", f"*{caption}*", ""]
