@@ -141,3 +141,10 @@ def test_no_partial_results_when_failing(tmp_path, monkeypatch, capsys):
         main(["run", "--steps", "3", "--out", str(out), "--quiet"])
     assert not (out / "results.json").exists() and not (out / "report.md").exists()
     assert Path(out).exists()
+
+
+def test_bad_jobs_and_seed(tmp_path, capsys):
+    code, _, err = _run(["run", "--seeds", "0-1", "--jobs", "0", "--out", str(tmp_path)], capsys)
+    assert code == 2 and "--jobs" in err
+    code, _, err = _run(["run", "--seed", "-4", "--out", str(tmp_path)], capsys)
+    assert code == 2 and "--seed" in err

@@ -42,6 +42,10 @@ def cmd_run(args: argparse.Namespace) -> int:
                                f"(configured: {', '.join(cfg.conditions)})")
         cfg = dataclasses.replace(cfg, conditions={c: cfg.conditions[c] for c in names})
     backends = _backends_arg(args.backends) if args.backends else list(DEFAULT_BACKENDS)
+    if args.jobs is not None and args.jobs < 1:
+        raise LinesamError("--jobs must be at least 1")
+    if args.seed is not None and args.seed < 0:
+        raise LinesamError("--seed must be a non-negative integer")
     out = Path(args.out)
     if args.seeds:
         seeds = parse_seeds(args.seeds)
