@@ -1,10 +1,11 @@
 """Estimator back-ends behind one interface (:mod:`linesam.backends.base`).
 
-Importing this package registers the built-in back-ends: ``kf`` (KF line mapping) and ``phd``
-(GM-PHD line mapping).
+Importing this package registers the built-in back-ends: ``kf`` (KF line mapping), ``phd``
+(GM-PHD line mapping), ``dr`` (dead reckoning), ``ekf`` (EKF-SLAM), ``ukf`` (UKF-SLAM) and
+``submap`` (EKF sub-map SLAM with sequential map joining).
 """
 
-from linesam.backends import gmphd_map, kf_map  # noqa: F401  (registration)
+from linesam.backends import dead_reckoning, ekf_slam, gmphd_map, kf_map, ukf_slam  # noqa: F401
 from linesam.backends.base import (
     Context,
     Estimate,

@@ -60,12 +60,15 @@ class MapEstimate:
 @dataclass(frozen=True)
 class Estimate:
     """The estimate after one step. ``pose``/``pose_cov`` are ``None`` for mapping-only methods
-    (they use the true pose)."""
+    (they use the true pose). ``nis``/``nis_dof``: normalised innovation squared of the step's
+    update and its degrees of freedom (2 per associated measurement; ``None``/0 if none)."""
 
     step: int
     map: MapEstimate
     pose: NDArray[np.float64] | None = None
     pose_cov: NDArray[np.float64] | None = None
+    nis: float | None = None
+    nis_dof: int = 0
 
 
 @dataclass

@@ -1,0 +1,44 @@
+"""``ekf``: EKF-SLAM with infinite-line landmarks and the piecewise observation model.
+
+Prediction with the step's odometry (``x (+) u``, covariance ``Q``); update with the
+vehicle-frame line measurements through the piecewise ``h`` (see
+:mod:`linesam.backends.line_ekf`); association by :mod:`linesam.backends.slam_association`.
+"""
+
+from __future__ import annotations
+
+from linesam.backends.base import Context, Estimate, Estimator, register
+from linesam.backends.line_ekf import LineEKF
+from linesam.backends.slam_common import (
+    SLAMConfig,
+    odometry_of,
+    pose_estimate,
+    vehicle_measurements,
+)
+from linesam.datasets.scenario import Step
+
+
+@register
+class EKFSLAM(Estimator):
+    name = "ekf"
+    description = "EKF-SLAM, pose + line map, piecewise observation model"
+    Config = SLAMConfig
+
+    def __init__(self, config: SLAMConfig, context: Context) -> None:
+        super().__init__(config, context)
+        self.ekf = LineEKF(context.initial_pose, context.initial_pose_cov)
+        self._step = -1
+        self._nis = (None, 0)
+
+    def step(self, step: Step) -> None:
+        self._step = step.index
+        odo = odometry_of(step)
+        if odo is not None:
+            self.ekf.predict(*odo)
+        z, R = vehicle_measurements(step)
+        self._nis = self.ekf.process(z, R, self.config.association, step.index)
+        self._trajectory.append(self.ekf.x[:3].copy())
+
+    def estimate(self) -> Estimate:
+        e = self.ekf
+        return pose_estimate(self._step, e.x, e.P, e.ids, *self._nis)

@@ -1,0 +1,175 @@
+"""The EKF over a vehicle pose and infinite-line landmarks (shared by ``ekf`` and ``submap``).
+
+State ``x = (x, y, psi, rho_1, theta_1, ..., rho_L, theta_L)``: the pose in the map frame and the
+lines in the map frame, each line in a signed chart (``rho`` may become negative; normalised
+only on output) so that a line through the origin does not flip. The observation model is the
+piecewise ``h`` of :mod:`linesam.geometry.transforms`: the predicted vehicle-frame line is
+written in the sign whose normal is closest to the measured normal, and the rho row of its
+Jacobian is negated with it, so the residual is continuous across the branch change (a vehicle
+crossing a line, a line through the origin). New lines enter through ``g`` with full
+cross-covariances.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from linesam.backends.association import inv2
+from linesam.backends.motion import motion
+from linesam.backends.slam_association import AssociationConfig, associate
+from linesam.errors import EstimationError
+from linesam.geometry.angles import wrap_angle
+from linesam.geometry.lines import line_residual
+from linesam.geometry.transforms import g, h
+
+
+def predicted_observations(x: NDArray, z: NDArray):
+    """Innovations and Jacobian blocks of every measurement against every landmark.
+
+    Returns ``nu`` (M, L, 2), ``Jp`` (M, L, 2, 3), ``Jl`` (M, L, 2, 2) with the branch chosen
+    per pair by alignment to the measured line.
+    """
+    lines = x[3:].reshape(-1, 2)
+    pred = h(x[:3], lines, signed=True)  # (L, ...)
+    nu, flip = line_residual(z[:, None, :], pred.line[None, :, :])
+    sign = np.where(flip, -1.0, 1.0)[..., None]
+    Jp = np.broadcast_to(pred.J_pose, (*flip.shape, 2, 3)).copy()
+    Jl = np.broadcast_to(pred.J_line, (*flip.shape, 2, 2)).copy()
+    Jp[..., 0, :] *= sign
+    Jl[..., 0, :] *= sign
+    return nu, Jp, Jl
+
+
+class LineEKF:
+    """Pose + line-map EKF. ``ids`` are stable landmark identities."""
+
+    def __init__(self, pose: NDArray, pose_cov: NDArray) -> None:
+        self.x = np.asarray(pose, dtype=float).copy()
+        self.P = np.asarray(pose_cov, dtype=float).copy()
+        self.ids = np.zeros(0, dtype=np.int64)
+        self.next_id = 0
+
+    @property
+    def n_lines(self) -> int:
+        return (len(self.x) - 3) // 2
+
+    def predict(self, u: NDArray, Q: NDArray) -> None:
+        self.x[:3], F, G = motion(self.x[:3], u)
+        self.P[:3, :] = F @ self.P[:3, :]
+        self.P[:, :3] = self.P[:, :3] @ F.T
+        self.P[:3, :3] += G @ Q @ G.T
+        self._symmetrise()
+
+    def _symmetrise(self) -> None:
+        self.P = 0.5 * (self.P + self.P.T)
+
+    def _H(self, pairs, Jp, Jl) -> NDArray:
+        H = np.zeros((2 * len(pairs), len(self.x)))
+        for r, (i, j) in enumerate(pairs):
+            H[2 * r:2 * r + 2, :3] = Jp[i, j]
+            H[2 * r:2 * r + 2, 3 + 2 * j:5 + 2 * j] = Jl[i, j]
+        return H
+
+    def individual_compatibility(self, z: NDArray, R: NDArray):
+        """IC distances (M, L) and the pieces needed for joint tests and the update."""
+        L = self.n_lines
+        if L == 0 or len(z) == 0:
+            return np.zeros((len(z), L)), None
+        nu, Jp, Jl = predicted_observations(self.x, z)
+        Pxx = self.P[:3, :3]
+        idx = 3 + 2 * np.arange(L)
+        Pxl = np.stack([self.P[:3, i:i + 2] for i in idx])  # (L, 3, 2)
+        Pll = np.stack([self.P[i:i + 2, i:i + 2] for i in idx])  # (L, 2, 2)
+        S = (Jp @ Pxx @ np.swapaxes(Jp, -1, -2)
+             + Jp @ Pxl[None] @ np.swapaxes(Jl, -1, -2)
+             + Jl @ np.swapaxes(Pxl, -1, -2)[None] @ np.swapaxes(Jp, -1, -2)
+             + Jl @ Pll[None] @ np.swapaxes(Jl, -1, -2)
+             + R[:, None])
+        S_inv, det = inv2(S)
+        d2 = np.einsum("mli,mlij,mlj->ml", nu, S_inv, nu)
+        d2 = np.where(det > 0, d2, np.inf)
+        return d2, (nu, Jp, Jl)
+
+    def joint_d2(self, pairs, parts, R) -> float:
+        nu, Jp, Jl = parts
+        H = self._H(pairs, Jp, Jl)
+        v = np.concatenate([nu[i, j] for i, j in pairs])
+        S = H @ self.P @ H.T + _blockdiag([R[i] for i, _ in pairs])
+        try:
+            return float(v @ np.linalg.solve(S, v))
+        except np.linalg.LinAlgError:
+            return np.inf
+
+    def update(self, pairs, parts, R, step_index: int) -> float:
+        """EKF update with the stacked associated measurements; returns the NIS."""
+        nu, Jp, Jl = parts
+        H = self._H(pairs, Jp, Jl)
+        v = np.concatenate([nu[i, j] for i, j in pairs])
+        Rs = _blockdiag([R[i] for i, _ in pairs])
+        S = H @ self.P @ H.T + Rs
+        S = 0.5 * (S + S.T)
+        try:
+            cho = np.linalg.cholesky(S)
+        except np.linalg.LinAlgError:
+            raise EstimationError(
+                f"step {step_index}: innovation covariance is not positive definite "
+                f"(min eigenvalue {np.linalg.eigvalsh(S).min():.3g}); not inverting it"
+            ) from None
+        if np.linalg.cond(S) > 1e12:
+            raise EstimationError(f"step {step_index}: innovation covariance is singular "
+                                  f"(condition number {np.linalg.cond(S):.3g})")
+        PHt = self.P @ H.T
+        W = np.linalg.solve(cho.T, np.linalg.solve(cho, PHt.T)).T  # K = P H^T S^-1
+        y = np.linalg.solve(cho, v)
+        self.x += W @ v
+        self.x[2] = wrap_angle(self.x[2])
+        self.x[4::2] = wrap_angle(self.x[4::2])
+        # Joseph form expanded: (I-KH)P(I-KH)^T + KRK^T = P - K H P - P H^T K^T + K S K^T
+        KHP = W @ PHt.T
+        self.P = self.P - KHP - KHP.T + W @ S @ W.T
+        self._symmetrise()
+        return float(y @ y)
+
+    def add_lines(self, z: NDArray, R: NDArray) -> None:
+        """Initialise landmarks from vehicle-frame measurements through ``g``."""
+        for zi, Ri in zip(z, R, strict=True):
+            tr = g(self.x[:3], zi)
+            Gx, Gz = tr.J_pose, tr.J_line
+            n = len(self.x)
+            Pln = Gx @ self.P[:3, :]  # (2, n)
+            Pll = Gx @ self.P[:3, :3] @ Gx.T + Gz @ Ri @ Gz.T
+            P = np.zeros((n + 2, n + 2))
+            P[:n, :n] = self.P
+            P[n:, :n] = Pln
+            P[:n, n:] = Pln.T
+            P[n:, n:] = Pll
+            self.P = P
+            self._symmetrise()
+            self.x = np.concatenate([self.x, tr.line])
+            self.ids = np.append(self.ids, self.next_id)
+            self.next_id += 1
+
+    def process(self, z: NDArray, R: NDArray, cfg: AssociationConfig, step_index: int):
+        """Associate, update, initialise new lines. Returns ``(nis, dof)``."""
+        if len(z) == 0:
+            return None, 0
+        d2, parts = self.individual_compatibility(z, R)
+        assigned, new = associate(
+            d2, (lambda pairs: self.joint_d2(pairs, parts, R)) if parts else (lambda p: 0.0),
+            cfg)
+        pairs = [(i, int(j)) for i, j in enumerate(assigned) if j >= 0]
+        nis = None
+        if pairs:
+            nis = self.update(pairs, parts, R, step_index)
+        if np.any(new):
+            self.add_lines(z[new], R[new])
+        return nis, 2 * len(pairs)
+
+
+def _blockdiag(blocks) -> NDArray:
+    n = 2 * len(blocks)
+    out = np.zeros((n, n))
+    for k, b in enumerate(blocks):
+        out[2 * k:2 * k + 2, 2 * k:2 * k + 2] = b
+    return out

@@ -1,0 +1,201 @@
+"""``ukf``: UKF-SLAM on the same state as ``ekf`` (pose + signed-chart map lines).
+
+The unscented transform is applied to the part of the state each operation touches, and the
+cross-covariance with the rest of the state follows by linear regression (exact when the rest is
+jointly Gaussian with that part, which it is under the filter's own assumptions):
+
+* prediction: sigma points over (pose, odometry noise), propagated through ``x (+) (u + w)``;
+* update: sigma points over (pose, associated lines); each sigma point's predicted line is
+  written in the sign closest to the measured line (:func:`linesam.geometry.lines.line_residual`),
+  so a sigma point that falls on the other branch of the piecewise model yields a residual next
+  to the others instead of one shifted by pi, and cannot corrupt the mean;
+* new lines: sigma points over (pose, measurement) through ``g``, lines aligned to the central
+  sigma point before averaging.
+
+Angles are averaged as wrapped differences from the central sigma point. Scaled sigma points
+(alpha, beta, kappa); the defaults (1, 0, 0) give positive weights, so every covariance is a
+positively weighted sum of outer products (PSD by construction). Individual compatibility for
+association uses the EKF linearisation (shared with ``ekf``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from linesam.backends.base import Context, Estimate, Estimator, register
+from linesam.backends.line_ekf import LineEKF, _blockdiag
+from linesam.backends.slam_common import (
+    SLAMConfig,
+    odometry_of,
+    pose_estimate,
+    vehicle_measurements,
+)
+from linesam.config import check_range
+from linesam.datasets.scenario import Step
+from linesam.errors import EstimationError
+from linesam.geometry.angles import angle_diff, wrap_angle
+from linesam.geometry.lines import align_to, line_residual
+from linesam.geometry.transforms import compose, g, h
+
+
+@dataclass(frozen=True)
+class UKFConfig(SLAMConfig):
+    """Scaled unscented transform parameters."""
+
+    alpha: float = 1.0
+    beta: float = 0.0
+    kappa: float = 0.0
+
+    def validate(self, where: str) -> None:
+        check_range(where, "alpha", self.alpha, 1e-3, 10.0)
+        check_range(where, "beta", self.beta, 0.0, 10.0)
+        check_range(where, "kappa", self.kappa, 0.0, 100.0)
+
+
+def sigma_points(mean: NDArray, cov: NDArray, alpha: float, beta: float, kappa: float):
+    """``(X (2n+1, n), wm, wc)`` scaled sigma points (Julier 2002)."""
+    n = len(mean)
+    lam = alpha**2 * (n + kappa) - n
+    try:
+        L = np.linalg.cholesky((n + lam) * 0.5 * (cov + cov.T))
+    except np.linalg.LinAlgError:
+        w, V = np.linalg.eigh(0.5 * (cov + cov.T))
+        L = V * np.sqrt(np.clip(w, 0.0, None) * (n + lam))
+    X = np.vstack([mean, mean + L.T, mean - L.T])
+    wm = np.full(2 * n + 1, 1.0 / (2 * (n + lam)))
+    wc = wm.copy()
+    wm[0] = lam / (n + lam)
+    wc[0] = wm[0] + 1 - alpha**2 + beta
+    return X, wm, wc
+
+
+def _angle_mean(X: NDArray, wm: NDArray, angle_cols) -> tuple[NDArray, NDArray]:
+    """Weighted mean with angle columns averaged as wrapped differences from X[0]; returns the
+    mean and the deviations (angles wrapped)."""
+    D = X - X[0]
+    D[:, angle_cols] = angle_diff(X[:, angle_cols], X[0, angle_cols])
+    mean_d = wm @ D
+    mean = X[0] + mean_d
+    mean[angle_cols] = wrap_angle(mean[angle_cols])
+    return mean, D - mean_d
+
+
+class LineUKF(LineEKF):
+    def __init__(self, pose, pose_cov, cfg: UKFConfig) -> None:
+        super().__init__(pose, pose_cov)
+        self.ut = (cfg.alpha, cfg.beta, cfg.kappa)
+
+    def predict(self, u: NDArray, Q: NDArray) -> None:
+        Pxx = self.P[:3, :3]
+        mean = np.concatenate([self.x[:3], np.zeros(3)])
+        cov = np.zeros((6, 6))
+        cov[:3, :3], cov[3:, 3:] = Pxx, Q
+        X, wm, wc = sigma_points(mean, cov, *self.ut)
+        Y = compose(X[:, :3], u + X[:, 3:])
+        y, dY = _angle_mean(Y, wm, [2])
+        dX = X[:, :3] - self.x[:3]
+        Pyy = (wc[:, None] * dY).T @ dY
+        Cyx = (wc[:, None] * dY).T @ dX  # (3, 3)
+        A = np.linalg.solve(Pxx.T, Cyx.T).T if np.linalg.cond(Pxx) < 1e14 else np.eye(3)
+        self.P[:3, 3:] = A @ self.P[:3, 3:]
+        self.P[3:, :3] = self.P[:3, 3:].T
+        self.P[:3, :3] = Pyy
+        self.x[:3] = y
+        self._symmetrise()
+
+    def update(self, pairs, parts, R, step_index: int) -> float:
+        lines = sorted({j for _, j in pairs})
+        sub = np.r_[0, 1, 2, *[3 + 2 * j + k for j in lines for k in (0, 1)]]
+        pos = {j: 3 + 2 * r for r, j in enumerate(lines)}
+        Psub = self.P[np.ix_(sub, sub)]
+        X, wm, wc = sigma_points(self.x[sub], Psub, *self.ut)
+        z = self._z
+        res = []
+        for i, j in pairs:
+            pred = h(X[:, :3], X[:, pos[j]:pos[j] + 2], signed=True).line
+            r, _ = line_residual(z[i][None, :], pred)
+            res.append(r)
+        Rz = np.concatenate(res, axis=1)  # (2n+1, 2k) residuals z - h(sigma)
+        nu = wm @ Rz
+        dZ = -(Rz - nu)  # deviations of predicted measurements
+        dX = X - X[0]
+        ang = [2, *[pos[j] + 1 for j in lines]]
+        dX[:, ang] = angle_diff(X[:, ang], X[0, ang])
+        dX = dX - wm @ dX
+        S = (wc[:, None] * dZ).T @ dZ + _blockdiag([R[i] for i, _ in pairs])
+        S = 0.5 * (S + S.T)
+        Csub = (wc[:, None] * dX).T @ dZ  # (n_sub, 2k)
+        try:
+            cho = np.linalg.cholesky(S)
+        except np.linalg.LinAlgError:
+            raise EstimationError(f"step {step_index}: innovation covariance is not positive "
+                                  "definite; not inverting it") from None
+        C = self.P[:, sub] @ np.linalg.solve(Psub, Csub)
+        K = np.linalg.solve(cho.T, np.linalg.solve(cho, C.T)).T
+        self.x += K @ nu
+        self.x[2] = wrap_angle(self.x[2])
+        self.x[4::2] = wrap_angle(self.x[4::2])
+        self.P = self.P - K @ S @ K.T
+        self._symmetrise()
+        y = np.linalg.solve(cho, nu)
+        return float(y @ y)
+
+    def add_lines(self, z: NDArray, R: NDArray) -> None:
+        for zi, Ri in zip(z, R, strict=True):
+            mean = np.concatenate([self.x[:3], zi])
+            cov = np.zeros((5, 5))
+            cov[:3, :3], cov[3:, 3:] = self.P[:3, :3], Ri
+            X, wm, wc = sigma_points(mean, cov, *self.ut)
+            Lm = g(X[:, :3], X[:, 3:]).line
+            Lm, _ = align_to(Lm[0], Lm)
+            lbar, dL = _angle_mean(Lm, wm, [1])
+            dX = X[:, :3] - X[0, :3]
+            dX[:, 2] = angle_diff(X[:, 2], X[0, 2])
+            dX = dX - wm @ dX
+            Pll = (wc[:, None] * dL).T @ dL
+            Clx = (wc[:, None] * dL).T @ dX  # (2, 3)
+            A = np.linalg.solve(self.P[:3, :3].T, Clx.T).T
+            Pln = A @ self.P[:3, :]
+            n = len(self.x)
+            P = np.zeros((n + 2, n + 2))
+            P[:n, :n] = self.P
+            P[n:, :n] = Pln
+            P[:n, n:] = Pln.T
+            P[n:, n:] = 0.5 * (Pll + Pll.T)
+            self.P = P
+            self.x = np.concatenate([self.x, lbar])
+            self.ids = np.append(self.ids, self.next_id)
+            self.next_id += 1
+
+    def process(self, z, R, cfg, step_index):
+        self._z = z
+        return super().process(z, R, cfg, step_index)
+
+
+@register
+class UKFSLAM(Estimator):
+    name = "ukf"
+    description = "UKF-SLAM, pose + line map, branch-aware sigma points"
+    Config = UKFConfig
+
+    def __init__(self, config: UKFConfig, context: Context) -> None:
+        super().__init__(config, context)
+        self.ukf = LineUKF(context.initial_pose, context.initial_pose_cov, config)
+        self._step = -1
+        self._nis = (None, 0)
+
+    def step(self, step: Step) -> None:
+        self._step = step.index
+        odo = odometry_of(step)
+        if odo is not None:
+            self.ukf.predict(*odo)
+        z, R = vehicle_measurements(step)
+        self._nis = self.ukf.process(z, R, self.config.association, step.index)
+        self._trajectory.append(self.ukf.x[:3].copy())
+
+    def estimate(self) -> Estimate:
+        u = self.ukf
+        return pose_estimate(self._step, u.x, u.P, u.ids, *self._nis)
