@@ -23,12 +23,12 @@ def _backends_arg(text: str) -> list[str]:
 def cmd_run(args: argparse.Namespace) -> int:
     import dataclasses
 
-    from linesam.evaluation.experiment import DEFAULT_BACKENDS, ExperimentConfig
+    from linesam.evaluation.experiment import ExperimentConfig
     from linesam.evaluation.outputs import parse_seeds, run_many, run_single
 
     if args.dataset != "arena":
         raise LinesamError(f"unknown dataset {args.dataset!r} (available: arena)")
-    cfg = ExperimentConfig.load(args.config)
+    cfg = ExperimentConfig.load(args.config, args.preset)
     if args.steps is not None:
         if args.steps < 1:
             raise LinesamError("--steps must be at least 1")
@@ -41,7 +41,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             raise LinesamError(f"unknown condition {missing[0]!r} "
                                f"(configured: {', '.join(cfg.conditions)})")
         cfg = dataclasses.replace(cfg, conditions={c: cfg.conditions[c] for c in names})
-    backends = _backends_arg(args.backends) if args.backends else list(DEFAULT_BACKENDS)
+    backends = _backends_arg(args.backends) if args.backends else cfg.default_backends
     if args.jobs is not None and args.jobs < 1:
         raise LinesamError("--jobs must be at least 1")
     if args.seed is not None and args.seed < 0:
@@ -62,8 +62,11 @@ def cmd_run(args: argparse.Namespace) -> int:
         for cond, data in res["conditions"].items():
             for b, d in data["backends"].items():
                 s = d["summary"]
-                print(f"  {cond:12s} {b:4s} final RMSE d_h {s['final_rmse_dh'] or float('nan'):.3f}"
-                      f" m, found {s['final_found']}/5, ghosts {s['final_spurious']}, "
+                ate = f", ATE {s['ate_pos_m']:.3f} m" if "ate_pos_m" in s else ""
+                rmse = s["final_rmse_dh"]
+                print(f"  {cond:12s} {b:6s} final RMSE d_h "
+                      f"{'n/a' if rmse is None else f'{rmse:.3f} m'}, found "
+                      f"{s['final_found']}/5, ghosts {s['final_spurious']}{ate}, "
                       f"{s['mean_time_per_step_ms']:.2f} ms/step")
     return 0
 
@@ -86,7 +89,11 @@ def build_parser() -> argparse.ArgumentParser:
                        "and report.md into --out (many seeds: runs/, aggregate.json, "
                        "summary.csv).")
     r.add_argument("--dataset", default="arena", help="dataset name (default: arena)")
-    r.add_argument("--backends", help="comma-separated back-end names (default: kf,phd; "
+    r.add_argument("--preset", choices=["mapping", "slam"],
+                   help="default conditions and back-ends: 'mapping' (the thesis's KF vs GM-PHD "
+                   "mapping, low_noise and heavy_noise; the default) or 'slam' (dr, ekf, ukf, "
+                   "submap, kf, phd on the slam and nonlinear conditions)")
+    r.add_argument("--backends", help="comma-separated back-end names (default: the preset's; "
                    "see `linesam backends`)")
     r.add_argument("--seed", type=int, help="seed of a single run (default: config's seed, 0)")
     r.add_argument("--seeds", help="many seeds, e.g. 0-19 or 0,3,5-7 (run in parallel)")

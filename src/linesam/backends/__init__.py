@@ -5,7 +5,14 @@ Importing this package registers the built-in back-ends: ``kf`` (KF line mapping
 ``submap`` (EKF sub-map SLAM with sequential map joining).
 """
 
-from linesam.backends import dead_reckoning, ekf_slam, gmphd_map, kf_map, ukf_slam  # noqa: F401
+from linesam.backends import (  # noqa: F401  (registration)
+    dead_reckoning,
+    ekf_slam,
+    gmphd_map,
+    kf_map,
+    submap_slam,
+    ukf_slam,
+)
 from linesam.backends.base import (
     Context,
     Estimate,

@@ -19,7 +19,8 @@ def inv2(S: NDArray) -> tuple[NDArray, NDArray]:
     """Inverse and determinant of stacked 2x2 matrices ``(..., 2, 2)`` (closed form)."""
     a, b, c, d = S[..., 0, 0], S[..., 0, 1], S[..., 1, 0], S[..., 1, 1]
     det = a * d - b * c
-    inv = np.stack([np.stack([d, -b], -1), np.stack([-c, a], -1)], -2) / det[..., None, None]
+    with np.errstate(divide="ignore", invalid="ignore"):  # callers check det
+        inv = np.stack([np.stack([d, -b], -1), np.stack([-c, a], -1)], -2) / det[..., None, None]
     return inv, det
 
 

@@ -16,6 +16,7 @@ An :class:`ExperimentConfig` comes from a TOML file (all keys optional, unknown 
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import hashlib
 import json
@@ -25,11 +26,12 @@ from typing import Any
 
 import numpy as np
 
-from linesam.backends import Context, Estimate, backend_class, create
+from linesam.backends import Context, Estimate, Result, backend_class, create
 from linesam.config import load_toml
-from linesam.datasets.arena import ArenaConfig, SonarConfig, make_arena
+from linesam.datasets.arena import ArenaConfig, PathConfig, SonarConfig, make_arena
 from linesam.datasets.scenario import Scenario
 from linesam.errors import ConfigError
+from linesam.evaluation import trajectory as T
 from linesam.evaluation.metrics import EvaluationConfig, score_map
 
 #: The thesis's two conditions (Sec. 4.5): low noise, then heavy noise with clutter lines.
@@ -37,7 +39,20 @@ DEFAULT_CONDITIONS: dict[str, dict[str, Any]] = {
     "low_noise": {"noise_std": [0.15, 2.0], "clutter_rate": 0.0},
     "heavy_noise": {"noise_std": [0.5, 5.0], "clutter_rate": 5.0},
 }
-DEFAULT_BACKENDS = ("kf", "phd")
+#: SLAM conditions: vehicle-frame measurement noise and odometry that drifts visibly; the
+#: non-linear variant has large heading noise and turn rates.
+SLAM_CONDITIONS: dict[str, dict[str, Any]] = {
+    "slam": {"noise_frame": "vehicle", "noise_std": [0.15, 2.0], "clutter_rate": 0.0,
+             "path": {"odometry_std": [0.05, 0.05, 2.0]}},
+    "nonlinear": {"noise_frame": "vehicle", "noise_std": [0.15, 2.0], "clutter_rate": 0.0,
+                  "path": {"steering_std_deg": 60.0, "odometry_std": [0.1, 0.1, 10.0]}},
+}
+#: name -> (default conditions, default back-ends)
+PRESETS: dict[str, tuple[dict[str, dict[str, Any]], tuple[str, ...]]] = {
+    "mapping": (DEFAULT_CONDITIONS, ("kf", "phd")),
+    "slam": (SLAM_CONDITIONS, ("dr", "ekf", "ukf", "submap", "kf", "phd")),
+}
+DEFAULT_BACKENDS = PRESETS["mapping"][1]
 
 
 @dataclass(frozen=True)
@@ -49,10 +64,21 @@ class ExperimentConfig:
     conditions: dict[str, dict[str, Any]] = field(
         default_factory=lambda: {k: dict(v) for k, v in DEFAULT_CONDITIONS.items()}
     )
+    preset: str = "mapping"
+
+    @property
+    def default_backends(self) -> list[str]:
+        return list(PRESETS[self.preset][1])
 
     @staticmethod
-    def from_mapping(data: dict[str, Any] | None) -> ExperimentConfig:
+    def from_mapping(data: dict[str, Any] | None, preset: str | None = None) -> ExperimentConfig:
+        """Build from a TOML mapping; ``preset`` (or the mapping's ``preset`` key) chooses the
+        default conditions and back-ends: "mapping" (the thesis's KF vs GM-PHD) or "slam"."""
         data = dict(data or {})
+        preset = preset or data.get("preset", "mapping")
+        if preset not in PRESETS:
+            raise ConfigError(f"unknown preset {preset!r} (available: {', '.join(PRESETS)})")
+        data.pop("preset", None)
         known = {f.name for f in dataclasses.fields(ExperimentConfig)}
         unknown = sorted(set(data) - known)
         if unknown:
@@ -67,31 +93,38 @@ class ExperimentConfig:
             raise ConfigError("backends must be a table of back-end tables")
         for name, section in backends.items():
             backend_class(name).Config.from_mapping(section, f"backends.{name}")
-        conditions = data.get("conditions", DEFAULT_CONDITIONS)
+        conditions = data.get("conditions", PRESETS[preset][0])
         if not isinstance(conditions, dict) or not conditions:
             raise ConfigError("conditions must be a non-empty table of tables")
         cfg = ExperimentConfig(seed, arena, evaluation, dict(backends),
-                               {k: dict(v) for k, v in conditions.items()})
+                               {k: copy.deepcopy(v) for k, v in conditions.items()}, preset)
         for name in cfg.conditions:
-            cfg.sonar_for(name)
+            cfg.arena_for(name)
         return cfg
 
     @staticmethod
-    def load(path: str | None) -> ExperimentConfig:
-        return ExperimentConfig.from_mapping(load_toml(path) if path else {})
-
-    def sonar_for(self, condition: str) -> SonarConfig:
-        over = self.conditions[condition]
-        if not isinstance(over, dict):
-            raise ConfigError(f"conditions.{condition} must be a table")
-        merged = {**self.arena.sonar.to_dict(), **over}
-        return SonarConfig.from_mapping(merged, f"conditions.{condition}")
+    def load(path: str | None, preset: str | None = None) -> ExperimentConfig:
+        return ExperimentConfig.from_mapping(load_toml(path) if path else {}, preset)
 
     def arena_for(self, condition: str) -> ArenaConfig:
-        return dataclasses.replace(self.arena, sonar=self.sonar_for(condition))
+        """The arena configuration of a condition: its sonar keys and its ``path`` table
+        override the ``[arena]`` sections."""
+        over = self.conditions[condition]
+        where = f"conditions.{condition}"
+        if not isinstance(over, dict):
+            raise ConfigError(f"{where} must be a table")
+        sonar_over = {k: v for k, v in over.items() if k != "path"}
+        path_over = over.get("path", {})
+        if not isinstance(path_over, dict):
+            raise ConfigError(f"{where}.path must be a table")
+        sonar = SonarConfig.from_mapping({**self.arena.sonar.to_dict(), **sonar_over}, where)
+        path = PathConfig.from_mapping({**self.arena.path.to_dict(), **path_over},
+                                       f"{where}.path")
+        return ArenaConfig(path=path, sonar=sonar)
 
     def to_dict(self) -> dict[str, Any]:
         return {
+            "preset": self.preset,
             "seed": self.seed,
             "arena": self.arena.to_dict(),
             "evaluation": self.evaluation.to_dict(),
@@ -115,6 +148,7 @@ class BackendRun:
     steps: list[dict[str, Any]]
     estimates: list[Estimate]
     summary: dict[str, Any]
+    result: Result | None = None
 
 
 @dataclass
@@ -170,13 +204,46 @@ def summarise(steps: list[dict[str, Any]], n_landmarks: int) -> dict[str, Any]:
     }
 
 
+def summarise_trajectory(
+    steps: list[dict[str, Any]], est: np.ndarray, true: np.ndarray, final: np.ndarray | None
+) -> dict[str, Any]:
+    """Trajectory scores of a pose-estimating back-end (see linesam.evaluation.trajectory)."""
+    pos, head = T.ate(est, true)
+    rpe_t, rpe_r = T.rpe(est, true, 1)
+    nees = np.array([r["nees"] for r in steps], dtype=float)
+    lo, hi = T.chi2_bounds(3)
+    nis = [(r["nis"], r["nis_dof"]) for r in steps if r.get("nis") is not None]
+    nis_sum, dof_sum = sum(n for n, _ in nis), sum(d for _, d in nis)
+    out = {
+        "ate_pos_m": pos,
+        "ate_heading_deg": float(np.rad2deg(head)),
+        "final_pos_err_m": float(steps[-1]["pos_err"]),
+        "rpe_trans_m": rpe_t,
+        "rpe_rot_deg": float(np.rad2deg(rpe_r)),
+        "mean_nees": float(np.mean(nees)),
+        "nees_in_bounds": float(np.mean((nees >= lo) & (nees <= hi))),
+        "mean_nis_per_dof": float(nis_sum / dof_sum) if dof_sum else None,
+    }
+    if final is not None:
+        fpos, fhead = T.ate(final, true)
+        out["ate_final_trajectory_m"] = fpos
+        out["ate_final_trajectory_heading_deg"] = float(np.rad2deg(fhead))
+    return out
+
+
 def run_condition(
     scenario: Scenario, backends: list[str], cfg: ExperimentConfig, progress=None
 ) -> ConditionRun:
     """Run each back-end on the same scenario and score every step."""
     scenario.validate()
     truth = scenario.truth
-    context = Context(clutter_density=float(scenario.metadata.get("clutter_density", 0.0)))
+    first = scenario.steps[0].true_pose
+    context = Context(
+        clutter_density=float(scenario.metadata.get("clutter_density", 0.0)),
+        initial_pose=np.zeros(3) if first is None else np.asarray(first, float).copy(),
+    )
+    true_poses = (np.array([st.true_pose for st in scenario.steps])
+                  if first is not None else None)
     seen_per_step: list[set[int]] = []
     seen: set[int] = set()
     for st in scenario.steps:
@@ -192,12 +259,26 @@ def run_condition(
             est.step(st)
             dt = time.perf_counter() - t0
             e = est.estimate()
-            rows.append({"step": st.index, "time_s": dt,
-                         **score_map(e.map.lines, truth, seen_k, cfg.evaluation).to_dict()})
+            row = {"step": st.index, "time_s": dt,
+                   **score_map(e.map.lines, truth, seen_k, cfg.evaluation).to_dict()}
+            if e.pose is not None and st.true_pose is not None:
+                err = T.pose_error(e.pose, st.true_pose)
+                row.update(pos_err=float(np.hypot(err[0], err[1])),
+                           heading_err_deg=float(np.rad2deg(err[2])),
+                           nees=T.nees(e.pose, e.pose_cov, st.true_pose),
+                           nis=e.nis, nis_dof=e.nis_dof)
+            rows.append(row)
             snaps.append(e)
             if progress is not None:
                 progress.update(1)
-        runs[name] = BackendRun(name, rows, snaps, summarise(rows, len(truth.landmarks)))
+        result = est.result()
+        summary = summarise(rows, len(truth.landmarks))
+        if snaps[-1].pose is not None and true_poses is not None:
+            online = np.array([e.pose for e in snaps])
+            summary.update(summarise_trajectory(rows, online, true_poses,
+                                                result.smoothed_trajectory))
+            summary.update({f"diag_{k}": v for k, v in result.diagnostics.items()})
+        runs[name] = BackendRun(name, rows, snaps, summary, result)
     return ConditionRun(scenario.name, scenario, runs)
 
 

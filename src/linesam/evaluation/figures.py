@@ -20,7 +20,9 @@ from linesam.evaluation.experiment import ConditionRun
 from linesam.evaluation.io import save_figure
 from linesam.geometry.lines import direction, foot_point
 
-STYLE = {"kf": ("tab:blue", "s"), "phd": ("tab:red", "o")}
+STYLE = {"kf": ("tab:blue", "s"), "phd": ("tab:red", "o"), "dr": ("0.5", "x"),
+         "ekf": ("tab:green", "^"), "ukf": ("tab:purple", "v"), "submap": ("tab:orange", "D"),
+         "batch": ("tab:brown", "P"), "isam2": ("tab:cyan", "*")}
 _FALLBACK = ["tab:green", "tab:purple", "tab:orange", "tab:brown", "tab:pink", "tab:olive"]
 
 
@@ -177,5 +179,101 @@ def seeds_found(found: dict[str, np.ndarray], n_landmarks: int, path: Path, titl
     ax.set_xlabel(f"Landmarks found at the final step (of {n_landmarks})")
     ax.set_ylabel("Seeds")
     ax.set_title(title)
+    ax.legend(fontsize=8)
+    save_figure(fig, path)
+
+
+def _ellipse(mean: np.ndarray, cov: np.ndarray, k: float = 2.4477) -> np.ndarray:
+    """95 % (chi-square 2 dof) position ellipse as a (100, 2) polyline."""
+    w, V = np.linalg.eigh(0.5 * (cov + cov.T))
+    t = np.linspace(0, 2 * np.pi, 100)
+    circle = np.stack([np.cos(t), np.sin(t)], 1) * (k * np.sqrt(np.clip(w, 0, None)))
+    return mean + circle @ V.T
+
+
+def pose_backends(run: ConditionRun) -> dict:
+    return {n: b for n, b in run.backends.items() if b.estimates and b.estimates[-1].pose
+            is not None}
+
+
+def trajectories(run: ConditionRun, path: Path, every: int = 5) -> None:
+    """Truth and each pose-estimating back-end's trajectory over the arena walls, with 95 %
+    position ellipses every ``every`` steps."""
+    fig, ax = plt.subplots(figsize=(7.5, 6.5))
+    for lm in run.scenario.truth.landmarks:
+        pts = lm.arc.polyline() if lm.arc is not None else lm.segment
+        ax.plot(pts[:, 0], pts[:, 1], "k-", lw=3)
+    truth = np.array([s.true_pose for s in run.scenario.steps])
+    ax.plot(truth[:, 0], truth[:, 1], "k--", lw=1.2, label="truth")
+    for i, (name, br) in enumerate(pose_backends(run).items()):
+        color, _ = style(name, i + 2)
+        p = np.array([e.pose for e in br.estimates])
+        ax.plot(p[:, 0], p[:, 1], "-", color=color, lw=1.2, label=name)
+        for e in br.estimates[::every]:
+            el = _ellipse(e.pose[:2], e.pose_cov[:2, :2])
+            ax.plot(el[:, 0], el[:, 1], "-", color=color, lw=0.6, alpha=0.7)
+        if br.result is not None and br.result.smoothed_trajectory is not None:
+            s = br.result.smoothed_trajectory
+            ax.plot(s[:, 0], s[:, 1], ":", color=color, lw=1.5, label=f"{name} (smoothed)")
+    ax.set_aspect("equal")
+    ax.set_xlim(-10, 13)
+    ax.set_ylim(-9, 9)
+    ax.set_xlabel("X (m)")
+    ax.set_ylabel("Y (m)")
+    ax.set_title(f"Trajectories with 95 % ellipses every {every} steps ({run.name})")
+    ax.legend(loc="lower left", fontsize=8)
+    save_figure(fig, path)
+
+
+def error_over_time(run: ConditionRun, path: Path) -> None:
+    """Position error per step of each pose-estimating back-end."""
+    fig, ax = plt.subplots(figsize=(8, 3.5))
+    for i, (name, br) in enumerate(pose_backends(run).items()):
+        color, _ = style(name, i + 2)
+        ax.plot([r["step"] for r in br.steps], [r["pos_err"] for r in br.steps], color=color,
+                label=name)
+    ax.set_xlabel("Steps")
+    ax.set_ylabel("position error (m)")
+    ax.set_title(f"Absolute position error per step ({run.name})")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    save_figure(fig, path)
+
+
+def nees_over_time(run: ConditionRun, path: Path, bounds: tuple[float, float]) -> None:
+    """Pose NEES per step with the 95 % chi-square bounds (3 dof), log scale."""
+    fig, ax = plt.subplots(figsize=(8, 3.5))
+    for i, (name, br) in enumerate(pose_backends(run).items()):
+        color, _ = style(name, i + 2)
+        ax.semilogy([r["step"] for r in br.steps], [max(r["nees"], 1e-6) for r in br.steps],
+                    color=color, label=name)
+    for b in bounds:
+        ax.axhline(b, color="k", ls="--", lw=0.8)
+    ax.set_xlabel("Steps")
+    ax.set_ylabel("pose NEES")
+    ax.set_title(f"Pose NEES with 95 % bounds ({run.name})")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    save_figure(fig, path)
+
+
+def seeds_series(series: dict[str, np.ndarray], path: Path, title: str, ylabel: str,
+                 bounds: tuple[float, float] | None = None, log: bool = False) -> None:
+    """Mean over seeds per step of a per-step quantity, per back-end (optional bounds)."""
+    fig, ax = plt.subplots(figsize=(8, 3.5))
+    for i, (name, arr) in enumerate(series.items()):
+        color, _ = style(name, i + 2)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            ax.plot(np.arange(arr.shape[1]), np.nanmean(arr, 0), color=color, label=name)
+    if bounds:
+        for b in bounds:
+            ax.axhline(b, color="k", ls="--", lw=0.8)
+    if log:
+        ax.set_yscale("log")
+    ax.set_xlabel("Steps")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     save_figure(fig, path)

@@ -20,6 +20,7 @@ import numpy as np
 from tqdm import tqdm
 
 from linesam.evaluation import figures as F
+from linesam.evaluation import trajectory as T
 from linesam.evaluation.experiment import (
     ConditionRun,
     ExperimentConfig,
@@ -27,10 +28,11 @@ from linesam.evaluation.experiment import (
     run_experiment,
 )
 from linesam.evaluation.io import ensure_writable_dir, write_json, write_text
-from linesam.evaluation.report import COLUMNS, aggregate_report, single_report
+from linesam.evaluation.report import ALL_COLUMNS, aggregate_report, single_report
 
 STEP_FIELDS = ["condition", "backend", "step", "rmse_dh", "n_lines", "found", "spurious",
-               "duplicates", "missed_seen", "ospa", "time_s"]
+               "duplicates", "missed_seen", "ospa", "time_s", "pos_err", "heading_err_deg",
+               "nees", "nis", "nis_dof"]
 
 
 def _steps_csv(res: dict[str, Any]) -> str:
@@ -40,7 +42,8 @@ def _steps_csv(res: dict[str, Any]) -> str:
     for cond, data in res["conditions"].items():
         for b, d in data["backends"].items():
             for r in d["steps"]:
-                w.writerow([cond, b, *(("" if r[k] is None else r[k]) for k in STEP_FIELDS[2:])])
+                w.writerow([cond, b, *(("" if r.get(k) is None else r[k])
+                                       for k in STEP_FIELDS[2:])])
     return buf.getvalue()
 
 
@@ -61,8 +64,35 @@ def figures_for(runs: dict[str, ConditionRun], out: Path) -> dict[str, list[tupl
         fname = f"fig_{cond}_map.png"
         F.arena_map(run, out / fname)
         items.append((fname, f"Arena, vehicle path and final map lines ({cond})."))
+        if F.pose_backends(run):
+            fname = f"fig_{cond}_trajectories.png"
+            F.trajectories(run, out / fname)
+            items.append((fname, f"Trajectories with 95 % position ellipses ({cond})."))
+            fname = f"fig_{cond}_ate.png"
+            F.error_over_time(run, out / fname)
+            items.append((fname, f"Absolute position error per step ({cond})."))
+            fname = f"fig_{cond}_nees.png"
+            F.nees_over_time(run, out / fname, T.chi2_bounds(3))
+            items.append((fname, f"Pose NEES per step with 95 % chi-square bounds ({cond})."))
         figs[cond] = items
     return figs
+
+
+def export_estimates(runs: dict[str, ConditionRun], out: Path) -> None:
+    """Trajectories in TUM format (truth and every pose-estimating back-end; ``_final`` for a
+    smoothed trajectory) and final maps as CSV, one file per condition and back-end."""
+    for cond, run in runs.items():
+        times = np.array([s.time for s in run.scenario.steps])
+        truth = np.array([s.true_pose for s in run.scenario.steps])
+        write_text(out / f"traj_{cond}_truth.tum", T.tum_text(times, truth))
+        for b, br in run.backends.items():
+            write_text(out / f"map_{cond}_{b}.csv", T.map_csv(br.estimates[-1]))
+            if br.estimates[-1].pose is not None:
+                poses = np.array([e.pose for e in br.estimates])
+                write_text(out / f"traj_{cond}_{b}.tum", T.tum_text(times, poses))
+            if br.result is not None and br.result.smoothed_trajectory is not None:
+                write_text(out / f"traj_{cond}_{b}_final.tum",
+                           T.tum_text(times, br.result.smoothed_trajectory))
 
 
 def run_single(cfg: ExperimentConfig, backends: list[str], seed: int, out: Path,
@@ -74,6 +104,7 @@ def run_single(cfg: ExperimentConfig, backends: list[str], seed: int, out: Path,
         runs = run_experiment(cfg, backends, seed, bar)
     res = results_dict(runs, cfg, backends, seed)
     figs = figures_for(runs, out)
+    export_estimates(runs, out)
     write_text(out / "steps.csv", _steps_csv(res))
     write_text(out / "report.md", single_report(res, figs))
     write_json(out / "results.json", res)
@@ -191,12 +222,13 @@ def run_many(cfg: ExperimentConfig, backends: list[str], seeds: list[int], out: 
         series, found = {}, {}
         for b in backends:
             sums = [r["conditions"][c]["backends"][b]["summary"] for r in results]
-            agg["conditions"][c][b] = {k: _stats([x[k] for x in sums]) for k, _, _ in COLUMNS}
+            agg["conditions"][c][b] = {k: _stats([x.get(k) for x in sums])
+                                       for k, _, _ in ALL_COLUMNS}
             agg["conditions"][c][b]["mean_rmse_by_landmark"] = {
                 lm: _stats([x["mean_rmse_by_landmark"][lm] for x in sums])
                 for lm in sums[0]["mean_rmse_by_landmark"]}
             for r, x in zip(results, sums, strict=True):
-                rows.append([r["seed"], c, b, *(x[k] for k, _, _ in COLUMNS)])
+                rows.append([r["seed"], c, b, *(x.get(k) for k, _, _ in ALL_COLUMNS)])
             series[b] = np.array([[np.nan if st["rmse_dh"] is None else st["rmse_dh"]
                                    for st in r["conditions"][c]["backends"][b]["steps"]]
                                   for r in results])
@@ -206,10 +238,26 @@ def run_many(cfg: ExperimentConfig, backends: list[str], seeds: list[int], out: 
         F.seeds_found(found, 5, out / f2, f"Landmarks found at the final step ({c})")
         figs[c] = [(f1, f"Mean and 10-90 % band of the per-step RMSE ({c})."),
                    (f2, f"Landmarks found at the final step, histogram over seeds ({c}).")]
+        pose_b = [b for b in backends
+                  if "nees" in results[0]["conditions"][c]["backends"][b]["steps"][0]]
+        if pose_b:
+            def series(key, c=c, pose_b=pose_b):
+                return {b: np.array([[st[key] for st in r["conditions"][c]["backends"][b]["steps"]]
+                                     for r in results], dtype=float) for b in pose_b}
+            f3, f4 = f"fig_seeds_{c}_ate.png", f"fig_seeds_{c}_nees.png"
+            F.seeds_series(series("pos_err"), out / f3,
+                           f"Position error per step, mean over {len(seeds)} seeds ({c})",
+                           "position error (m)")
+            F.seeds_series(series("nees"), out / f4,
+                           f"Average pose NEES over {len(seeds)} seeds ({c})", "average NEES",
+                           T.chi2_bounds(3, len(seeds)), log=True)
+            figs[c] += [(f3, f"Mean position error per step over seeds ({c})."),
+                        (f4, f"Average NEES per step over seeds with the 95 % bounds of an "
+                             f"average of {len(seeds)} chi-square(3) values ({c}).")]
     agg["findings"] = aggregate_findings(results)
     buf = io.StringIO()
     w = csv.writer(buf)
-    w.writerow(["seed", "condition", "backend", *(k for k, _, _ in COLUMNS)])
+    w.writerow(["seed", "condition", "backend", *(k for k, _, _ in ALL_COLUMNS)])
     w.writerows([["" if v is None else v for v in row] for row in rows])
     write_text(out / "summary.csv", buf.getvalue())
     write_text(out / "report.md", aggregate_report(agg, figs))

@@ -16,6 +16,10 @@ D_H_TEXT = (
     "landmarks measured so far."
 )
 
+TRAJ_NOTE = ("ATE and NEES over the online (filtered) estimate of every step, no alignment; "
+             "'final trajectory' is the back-end's own final trajectory where it smooths; "
+             "NEES 95 % bounds for one run: [0.22, 9.35]")
+
 COLUMNS = [
     ("final_rmse_dh", "final RMSE d_h (m)", "{:.3f}"),
     ("mean_rmse_dh", "mean RMSE d_h (m)", "{:.3f}"),
@@ -31,6 +35,23 @@ COLUMNS = [
 ]
 
 
+TRAJ_COLUMNS = [
+    ("ate_pos_m", "ATE position (m)", "{:.3f}"),
+    ("ate_heading_deg", "ATE heading (deg)", "{:.2f}"),
+    ("ate_final_trajectory_m", "ATE final trajectory (m)", "{:.3f}"),
+    ("final_pos_err_m", "final position error (m)", "{:.3f}"),
+    ("rpe_trans_m", "RPE/step (m)", "{:.3f}"),
+    ("rpe_rot_deg", "RPE/step (deg)", "{:.2f}"),
+    ("mean_nees", "mean NEES (3 dof)", "{:.2f}"),
+    ("nees_in_bounds", "NEES in 95 % bounds", "{:.2f}"),
+    ("mean_nis_per_dof", "mean NIS/dof", "{:.2f}"),
+    ("final_rmse_dh", "map RMSE d_h final (m)", "{:.3f}"),
+    ("final_lines", "map lines", "{}"),
+    ("mean_time_per_step_ms", "time/step (ms)", "{:.2f}"),
+]
+ALL_COLUMNS = COLUMNS + [c for c in TRAJ_COLUMNS if c[0] not in {k for k, _, _ in COLUMNS}]
+
+
 def _fmt(v: Any, fmt: str) -> str:
     return "n/a" if v is None else fmt.format(v)
 
@@ -41,10 +62,10 @@ def d_h_text(ev: dict[str, Any]) -> str:
             .replace("{c}", f"{ev['ospa_cutoff']:g}").replace("{p}", f"{ev['ospa_order']:g}"))
 
 
-def table(summaries: dict[str, dict[str, Any]]) -> str:
-    head = "| back-end | " + " | ".join(c[1] for c in COLUMNS) + " |"
-    sep = "|---" * (len(COLUMNS) + 1) + "|"
-    rows = [f"| {b} | " + " | ".join(_fmt(s.get(k), f) for k, _, f in COLUMNS) + " |"
+def table(summaries: dict[str, dict[str, Any]], columns=COLUMNS) -> str:
+    head = "| back-end | " + " | ".join(c[1] for c in columns) + " |"
+    sep = "|---" * (len(columns) + 1) + "|"
+    rows = [f"| {b} | " + " | ".join(_fmt(s.get(k), f) for k, _, f in columns) + " |"
             for b, s in summaries.items()]
     return "\n".join([head, sep, *rows])
 
@@ -96,8 +117,14 @@ def single_report(res: dict[str, Any], figures: dict[str, list[tuple[str, str]]]
             f"{c.get('clutter_rate')} lines/step; "
             f"{sum(data['measurements_per_step'])} measurements in all.",
             "",
+            "Map:",
+            "",
             table({b: d["summary"] for b, d in data["backends"].items()}),
             "",
+            *([f"Trajectory (pose-estimating back-ends; {TRAJ_NOTE}):", "",
+               table({b: d["summary"] for b, d in data["backends"].items()
+                      if "ate_pos_m" in d["summary"]}, TRAJ_COLUMNS), ""]
+              if any("ate_pos_m" in d["summary"] for d in data["backends"].values()) else []),
             "Mean over steps of the RMSE d_h (m) of the lines associated with each landmark: "
             + "; ".join(f"{b}: " + ", ".join(f"{k}: {_fmt(v, '{:.3f}')}" for k, v in
                                              d["summary"]["mean_rmse_by_landmark"].items())
@@ -123,20 +150,13 @@ def aggregate_report(agg: dict[str, Any], figures: dict[str, list[tuple[str, str
     if agg.get("findings"):
         lines += ["## The thesis's findings over seeds", "", *agg["findings"], ""]
     for cond, per_backend in agg["conditions"].items():
-        lines += [f"## Condition `{cond}`", "",
-                  "| back-end | " + " | ".join(c[1] for c in COLUMNS) + " |",
-                  "|---" * (len(COLUMNS) + 1) + "|"]
-        for b, stats in per_backend.items():
-            cells = []
-            for k, _, f in COLUMNS:
-                s = stats.get(k)
-                if s is None or s["mean"] is None:
-                    cells.append("n/a")
-                    continue
-                mean = f"{s['mean']:.2f}" if f == "{}" else f.format(s["mean"])
-                cells.append(f"{mean} ± {s['std']:.2f} [{s['min']:.3g}, {s['max']:.3g}]")
-            lines.append(f"| {b} | " + " | ".join(cells) + " |")
-        lines.append("")
+        lines += [f"## Condition `{cond}`", ""]
+        pose = {b: st for b, st in per_backend.items() if st.get("ate_pos_m")}
+        for title, columns, backends in (("Map", COLUMNS, per_backend),
+                                          ("Trajectory", TRAJ_COLUMNS, pose)):
+            if not backends:
+                continue
+            lines += _agg_table(title, columns, backends)
         lines.append("Mean RMSE d_h (m) of the lines associated with each landmark, mean over "
                      "seeds: " + "; ".join(
                          f"{b}: " + ", ".join(
@@ -147,3 +167,20 @@ def aggregate_report(agg: dict[str, Any], figures: dict[str, list[tuple[str, str
         for fname, caption in figures.get(cond, []):
             lines += [f"![{caption}]({fname})", "", f"*{caption}*", ""]
     return "\n".join(lines)
+
+
+def _agg_table(title, columns, per_backend) -> list[str]:
+    lines = [f"{title}:", "", "| back-end | " + " | ".join(c[1] for c in columns) + " |",
+             "|---" * (len(columns) + 1) + "|"]
+    for b, stats in per_backend.items():
+        cells = []
+        for k, _, f in columns:
+            s = stats.get(k)
+            if s is None or s["mean"] is None:
+                cells.append("n/a")
+                continue
+            mean = f"{s['mean']:.2f}" if f == "{}" else f.format(s["mean"])
+            cells.append(f"{mean} ± {s['std']:.2f} [{s['min']:.3g}, {s['max']:.3g}]")
+        lines.append(f"| {b} | " + " | ".join(cells) + " |")
+    lines.append("")
+    return lines

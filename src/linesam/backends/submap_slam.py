@@ -1,0 +1,195 @@
+"""``submap``: EKF sub-map SLAM with sequential map joining (Tardós et al., 2002).
+
+A local map is an EKF-SLAM (:class:`~linesam.backends.line_ekf.LineEKF`) started at the current
+vehicle pose, which is its base frame: the local vehicle pose starts at the origin with zero
+uncertainty, and the local lines are in the base frame. A local map is closed when it holds
+``max_lines`` lines or the vehicle has travelled ``max_distance`` metres in it; it is then joined
+into the global map, whose state is ``(base pose in the map frame, global lines)``:
+
+1. stack the global and the local state (independent: block-diagonal covariance);
+2. take the local lines to the map frame through ``g`` at the base pose and the vehicle pose
+   through ``base (+) local pose`` (first-order covariance transform);
+3. match the transformed local lines to global lines (individual compatibility of their
+   difference, on the manifold, gated at ``join_gate_probability``; global nearest neighbour)
+   and impose each match as an exact constraint (EKF update with zero-noise innovation), then
+   drop the local copy.
+
+After every step :meth:`SubmapSLAM.estimate` returns the join of the global map and the open
+local map (computed on a copy, not stored), so per-step evaluation sees the global result.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.stats import chi2
+
+from linesam.backends.association import nearest_neighbour
+from linesam.backends.base import Context, Estimate, Estimator, register
+from linesam.backends.line_ekf import LineEKF
+from linesam.backends.motion import motion
+from linesam.backends.slam_common import (
+    SLAMConfig,
+    odometry_of,
+    pose_estimate,
+    vehicle_measurements,
+)
+from linesam.config import check_range
+from linesam.datasets.scenario import Step
+from linesam.geometry.angles import angle_diff, wrap_angle
+from linesam.geometry.lines import align_to
+from linesam.geometry.transforms import g
+
+CONSTRAINT_VARIANCE = 1e-10  # numerical stand-in for an exact equality constraint
+
+
+@dataclass(frozen=True)
+class SubmapConfig(SLAMConfig):
+    """``max_lines``, ``max_distance`` [m]: when to close a local map; ``join_gate_probability``:
+    chi-square gate for matching lines shared by the global and a local map."""
+
+    max_lines: int = 10
+    max_distance: float = 15.0
+    join_gate_probability: float = 0.99
+
+    def validate(self, where: str) -> None:
+        check_range(where, "max_lines", self.max_lines, 1, 100_000)
+        check_range(where, "max_distance", self.max_distance, 1e-3, 1e6)
+        check_range(where, "join_gate_probability", self.join_gate_probability, 0.5, 1 - 1e-12)
+
+
+@dataclass
+class GlobalMap:
+    """``x = (base pose, lines)`` in the map frame with covariance ``P``; ``ids`` per line."""
+
+    x: NDArray[np.float64]
+    P: NDArray[np.float64]
+    ids: NDArray[np.int64]
+
+
+def join(glob: GlobalMap, local: LineEKF, gate_probability: float, next_id: int
+         ) -> tuple[GlobalMap, int]:
+    """Sequential map joining of ``local`` (base = ``glob``'s pose) into ``glob``."""
+    nG, nL = len(glob.x), len(local.x)
+    LG, LL = (nG - 3) // 2, (nL - 3) // 2
+    base = glob.x[:3]
+    pose, F, G = motion(base, local.x[:3])
+    tr = g(base, local.x[3:].reshape(-1, 2), signed=True) if LL else None
+    # new state y = (pose, global lines, local lines in the map frame)
+    ny = nG + 2 * LL
+    J = np.zeros((ny, nG + nL))
+    J[:3, :3], J[:3, nG:nG + 3] = F, G
+    J[3:nG, 3:nG] = np.eye(nG - 3)
+    y = np.concatenate([pose, glob.x[3:], tr.line.ravel() if LL else []])
+    for k in range(LL):
+        r = nG + 2 * k
+        J[r:r + 2, :3] = tr.J_pose[k]
+        J[r:r + 2, nG + 3 + 2 * k:nG + 5 + 2 * k] = tr.J_line[k]
+    Pj = np.zeros((nG + nL, nG + nL))
+    Pj[:nG, :nG], Pj[nG:, nG:] = glob.P, local.P
+    P = J @ Pj @ J.T
+    matched = np.full(LL, -1)
+    if LG and LL:
+        gl = y[3:nG].reshape(-1, 2)
+        ll = y[nG:].reshape(-1, 2)
+        al, flip = align_to(gl[None, :, :], ll[:, None, :])  # (LL, LG, 2)
+        diff = np.stack([al[..., 0] - gl[None, :, 0], angle_diff(al[..., 1], gl[None, :, 1])],
+                        -1)
+        d2 = np.full((LL, LG), np.inf)
+        for a in range(LL):
+            ia = nG + 2 * a
+            for b in range(LG):
+                ib = 3 + 2 * b
+                T = np.diag([-1.0, 1.0]) if flip[a, b] else np.eye(2)
+                C = (T @ P[ia:ia + 2, ia:ia + 2] @ T + P[ib:ib + 2, ib:ib + 2]
+                     - T @ P[ia:ia + 2, ib:ib + 2] - P[ib:ib + 2, ia:ia + 2] @ T)
+                d2[a, b] = diff[a, b] @ np.linalg.solve(C, diff[a, b])
+        matched = nearest_neighbour(d2, chi2.ppf(gate_probability, 2), "gnn")
+        pairs = [(a, int(b)) for a, b in enumerate(matched) if b >= 0]
+        if pairs:
+            H = np.zeros((2 * len(pairs), ny))
+            v = np.zeros(2 * len(pairs))
+            for r, (a, b) in enumerate(pairs):
+                T = np.diag([-1.0, 1.0]) if flip[a, b] else np.eye(2)
+                H[2 * r:2 * r + 2, nG + 2 * a:nG + 2 * a + 2] = T
+                H[2 * r:2 * r + 2, 3 + 2 * b:5 + 2 * b] = -np.eye(2)
+                v[2 * r:2 * r + 2] = -diff[a, b]
+            S = H @ P @ H.T + CONSTRAINT_VARIANCE * np.eye(len(v))
+            K = np.linalg.solve(S, H @ P).T
+            y = y + K @ v
+            P = P - K @ S @ K.T
+            P = 0.5 * (P + P.T)
+    keep = np.ones(ny, dtype=bool)
+    for a, b in enumerate(matched):
+        if b >= 0:
+            keep[nG + 2 * a:nG + 2 * a + 2] = False
+    n_new = int((matched < 0).sum())
+    new_ids = np.arange(next_id, next_id + n_new, dtype=np.int64)
+    next_id += n_new
+    y = y[keep]
+    y[2] = wrap_angle(y[2])
+    y[4::2] = wrap_angle(y[4::2])
+    P = P[np.ix_(keep, keep)]
+    out_ids = np.concatenate([glob.ids, new_ids])
+    return GlobalMap(y, 0.5 * (P + P.T), out_ids), next_id
+
+
+@register
+class SubmapSLAM(Estimator):
+    name = "submap"
+    description = "EKF sub-map SLAM with sequential map joining"
+    Config = SubmapConfig
+
+    def __init__(self, config: SubmapConfig, context: Context) -> None:
+        super().__init__(config, context)
+        self.glob = GlobalMap(np.asarray(context.initial_pose, float).copy(),
+                              np.asarray(context.initial_pose_cov, float).copy(),
+                              np.zeros(0, dtype=np.int64))
+        self._new_local()
+        self._next_id = 0
+        self._step = -1
+        self._nis = (None, 0)
+        self.n_joins = 0
+
+    def _new_local(self) -> None:
+        self.local = LineEKF(np.zeros(3), np.zeros((3, 3)))
+        self.travelled = 0.0
+
+    def _global_pose(self) -> tuple[NDArray, NDArray]:
+        pose, F, G = motion(self.glob.x[:3], self.local.x[:3])
+        P = F @ self.glob.P[:3, :3] @ F.T + G @ self.local.P[:3, :3] @ G.T
+        return pose, 0.5 * (P + P.T)
+
+    def step(self, step: Step) -> None:
+        self._step = step.index
+        odo = odometry_of(step)
+        if odo is not None:
+            self.local.predict(*odo)
+            self.travelled += float(np.hypot(*odo[0][:2]))
+        z, R = vehicle_measurements(step)
+        self._nis = self.local.process(z, R, self.config.association, step.index)
+        c = self.config
+        if self.local.n_lines >= c.max_lines or self.travelled >= c.max_distance:
+            self.glob, self._next_id = join(self.glob, self.local, c.join_gate_probability,
+                                            self._next_id)
+            self.n_joins += 1
+            self._new_local()
+        self._trajectory.append(self._global_pose()[0])
+
+    def joined(self) -> GlobalMap:
+        """The global map joined with the open local map (the current global result)."""
+        if self.local.n_lines == 0 and not np.any(self.local.x[:3]):
+            return self.glob
+        gm, _ = join(self.glob, self.local, self.config.join_gate_probability, self._next_id)
+        return gm
+
+    def estimate(self) -> Estimate:
+        gm = self.joined()
+        return pose_estimate(self._step, gm.x, gm.P, gm.ids, *self._nis)
+
+    def result(self):
+        r = super().result()
+        r.diagnostics["local_maps_joined"] = self.n_joins
+        return r

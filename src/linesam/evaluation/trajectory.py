@@ -1,0 +1,84 @@
+"""Trajectory metrics and export: ATE, RPE, NEES/NIS with chi-square bounds, TUM files.
+
+Definitions (map frame, no alignment: every back-end starts from the known initial pose):
+
+* ``pos_err``: ``|p_est - p_true|`` [m]; ``heading_err``: ``wrap(psi_est - psi_true)`` [rad];
+  ATE = RMSE of those over the steps;
+* RPE over ``delta`` steps: the error of the relative motion ``T_k^-1 T_{k+delta}`` between the
+  estimate and the truth, translation [m] and rotation [rad], RMSE over ``k``;
+* NEES: ``e^T P^-1 e`` with ``e = (dx, dy, wrap(dpsi))`` (3 dof); NIS: the update's normalised
+  innovation squared (2 dof per associated line). Bounds: the two-sided 95 % chi-square interval,
+  for an average over ``N`` runs ``chi2(0.025 / 0.975, N dof) / N``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.stats import chi2
+
+from linesam.geometry.angles import angle_diff, wrap_angle
+from linesam.geometry.transforms import between
+
+
+def pose_error(est: NDArray, true: NDArray) -> NDArray:
+    """``(dx, dy, wrap(dpsi))`` for poses ``(..., 3)``."""
+    e = np.asarray(est, float) - np.asarray(true, float)
+    e[..., 2] = wrap_angle(e[..., 2])
+    return e
+
+
+def nees(est: NDArray, cov: NDArray, true: NDArray) -> float:
+    e = pose_error(est, true)
+    try:
+        return float(e @ np.linalg.solve(cov, e))
+    except np.linalg.LinAlgError:
+        return float("inf")
+
+
+def chi2_bounds(dof: int, runs: int = 1, p: float = 0.95) -> tuple[float, float]:
+    """Two-sided ``p`` interval of the average of ``runs`` chi-square(dof) values."""
+    a = (1 - p) / 2
+    return (float(chi2.ppf(a, dof * runs) / runs), float(chi2.ppf(1 - a, dof * runs) / runs))
+
+
+def ate(est: NDArray, true: NDArray) -> tuple[float, float]:
+    """``(position RMSE [m], heading RMSE [rad])`` of two ``(N, 3)`` trajectories."""
+    e = pose_error(est, true)
+    return float(np.sqrt(np.mean(e[:, 0] ** 2 + e[:, 1] ** 2))), float(
+        np.sqrt(np.mean(e[:, 2] ** 2)))
+
+
+def rpe(est: NDArray, true: NDArray, delta: int = 1) -> tuple[float, float]:
+    """``(translation RMSE [m], rotation RMSE [rad])`` of the relative motion over ``delta``."""
+    est, true = np.asarray(est, float), np.asarray(true, float)
+    if len(est) <= delta:
+        return float("nan"), float("nan")
+    de = between(est[:-delta], est[delta:])
+    dt = between(true[:-delta], true[delta:])
+    # error of the estimated relative motion expressed in the true one's frame
+    err = between(dt, de)
+    return float(np.sqrt(np.mean(err[:, 0] ** 2 + err[:, 1] ** 2))), float(
+        np.sqrt(np.mean(angle_diff(de[:, 2], dt[:, 2]) ** 2)))
+
+
+def tum_text(times: NDArray, poses: NDArray) -> str:
+    """TUM trajectory format ``t x y z qx qy qz qw`` (z = 0, rotation about z by psi)."""
+    lines = ["# timestamp tx ty tz qx qy qz qw"]
+    for t, (x, y, psi) in zip(times, poses, strict=True):
+        lines.append(f"{t:.6f} {x:.6f} {y:.6f} 0.000000 0.000000 0.000000 "
+                     f"{np.sin(psi / 2):.9f} {np.cos(psi / 2):.9f}")
+    return "\n".join(lines) + "\n"
+
+
+def map_csv(est) -> str:
+    """A map estimate as CSV: id, rho, theta (normal form), covariance, weight, extent."""
+    rows = ["id,rho_m,theta_rad,var_rho,cov_rho_theta,var_theta,weight,x0,y0,x1,y1"]
+    m = est.map
+    for k in range(len(m)):
+        ext = m.extents[k].ravel()
+        rows.append(",".join([str(int(m.ids[k])), f"{m.lines[k, 0]:.6f}", f"{m.lines[k, 1]:.6f}",
+                              f"{m.covs[k, 0, 0]:.6g}", f"{m.covs[k, 0, 1]:.6g}",
+                              f"{m.covs[k, 1, 1]:.6g}", f"{m.weights[k]:.6g}",
+                              *("" if not np.isfinite(v) else f"{v:.4f}" for v in ext)]))
+    return "\n".join(rows) + "\n"

@@ -1,0 +1,191 @@
+import numpy as np
+import pytest
+
+from conftest import numerical_jacobian
+from linesam.backends import Context, create
+from linesam.backends.line_ekf import LineEKF, predicted_observations
+from linesam.backends.motion import motion
+from linesam.backends.slam_association import AssociationConfig, associate, jcbb
+from linesam.backends.ukf_slam import LineUKF, UKFConfig
+from linesam.datasets.arena import ArenaConfig, PathConfig, SonarConfig, make_arena
+from linesam.datasets.scenario import LineMeasurements, Odometry, SensorView, Step
+from linesam.errors import EstimationError, InputError
+from linesam.geometry import d_h, h, normalise
+from linesam.geometry.lines import line_residual
+from linesam.geometry.transforms import compose
+
+VIEW = SensorView(0.0, 2 * np.pi, 50.0, np.pi / 2)
+
+
+def test_motion_jacobians(rng):
+    for _ in range(50):
+        x = np.r_[rng.uniform(-5, 5, 2), rng.uniform(-3, 3)]
+        u = np.r_[rng.uniform(-1, 1, 2), rng.uniform(-0.5, 0.5)]
+        _, F, G = motion(x, u)
+        np.testing.assert_allclose(F, numerical_jacobian(lambda p, u=u: compose(p, u), x),
+                                   atol=1e-7)
+        np.testing.assert_allclose(G, numerical_jacobian(lambda q, x=x: compose(x, q), u),
+                                   atol=1e-7)
+
+
+@pytest.mark.parametrize("offset", [2.0, 1e-3, -1e-3, -2.0])
+def test_filter_observation_jacobians_across_the_branch(offset, rng):
+    line = np.array([3.0, 0.4])
+    n = np.array([np.cos(0.4), np.sin(0.4)])
+    p = (3.0 + offset) * n + 1.5 * np.array([-n[1], n[0]])
+    x = np.r_[p, 0.7, line]
+    z = h(x[:3], line).line[None]  # measured in normal form on its own branch
+    nu, Jp, Jl = predicted_observations(x, z)
+    assert np.all(np.abs(nu) < 1e-12)
+
+    def resid(state):
+        pred = h(state[:3], state[3:], signed=True).line
+        return line_residual(z[0], pred)[0]
+
+    J = numerical_jacobian(resid, x)
+    np.testing.assert_allclose(np.hstack([Jp[0, 0], Jl[0, 0]]), -J, atol=1e-6)
+
+
+def _step(k, u, Q, z, R, pose):
+    z = np.atleast_2d(z)
+    m = LineMeasurements(z, np.broadcast_to(R, (len(z), 2, 2)).copy(),
+                         np.full((len(z), 2, 2), np.nan))
+    odo = None if u is None else Odometry(np.asarray(u, float), np.asarray(Q, float))
+    return Step(k, float(k), odo, m, VIEW, np.asarray(pose, float))
+
+
+@pytest.mark.parametrize("name", ["ekf", "ukf", "submap"])
+def test_vehicle_driving_across_a_mapped_line(name, rng):
+    walls = np.array([[3.0, 0.0], [6.0, np.pi / 2]])  # x = 3 (crossed), y = 6
+    R = np.diag([0.05**2, np.deg2rad(1) ** 2])
+    Q = np.diag([0.02**2, 0.02**2, np.deg2rad(0.5) ** 2])
+    est = create(name, {}, Context(initial_pose=np.zeros(3)))
+    pose = np.zeros(3)
+    for k in range(25):
+        u = None
+        if k:
+            u_true = np.array([0.25, 0.0, 0.0])
+            pose = compose(pose, u_true)
+            u = u_true + rng.normal(0, np.sqrt(np.diag(Q)))
+        z = normalise(h(pose, walls).line + rng.normal(0, np.sqrt(np.diag(R)), (2, 2)))
+        est.step(_step(k, u, Q, z, R, pose))
+        e = est.estimate()
+        assert np.all(np.isfinite(e.pose)) and np.all(np.isfinite(e.map.lines))
+        err = e.pose - pose
+        assert err @ np.linalg.solve(e.pose_cov, err) < 25  # consistent while crossing
+    assert 5.5 < pose[0] < 6.5  # the vehicle really crossed x = 3
+    assert len(e.map) == 2
+    assert min(d_h(e.map.lines, walls[0], 1.0)) < 0.1
+
+
+@pytest.mark.parametrize("name", ["ekf", "ukf", "submap"])
+def test_covariance_symmetric_psd_over_2000_steps(name):
+    cfg = ArenaConfig(path=PathConfig(steps=2000, odometry_std=(0.05, 0.05, 2.0)),
+                      sonar=SonarConfig(noise_frame="vehicle"))
+    sc = make_arena(cfg, 11)
+    est = create(name, {"max_distance": 30.0} if name == "submap" else {},
+                 Context(initial_pose=sc.steps[0].true_pose))
+    for s in sc.steps:
+        est.step(s)
+        if s.index % 50 == 0 or s.index == 1999:
+            P = est.estimate().pose_cov
+            filt = getattr(est, "ekf", None) or getattr(est, "ukf", None)
+            full = filt.P if filt is not None else est.joined().P
+            for M in (P, full):
+                assert np.allclose(M, M.T, atol=1e-12)
+                assert np.linalg.eigvalsh(M).min() > -1e-9
+    e = est.estimate()
+    err = np.hypot(*(e.pose[:2] - sc.steps[-1].true_pose[:2]))
+    assert err < 1.0
+
+
+def test_jcbb_rejects_what_individual_compatibility_accepts():
+    # two parallel walls 0.6 m apart; the pose is uncertain along their normal
+    x = np.array([0.0, 0.0, 0.0, 5.0, 0.0, 5.6, 0.0])
+    P = np.diag([0.25, 0.01, 1e-6, 1e-4, 1e-6, 1e-4, 1e-6])
+    ekf = LineEKF(x[:3], P[:3, :3])
+    ekf.x, ekf.P, ekf.ids = x.copy(), P.copy(), np.arange(2)
+    R = np.broadcast_to(np.diag([0.01, 1e-4]), (2, 2, 2)).copy()
+    z = np.array([[4.4, 0.0], [5.0, 0.0]])  # the vehicle is really at x = 0.6
+    d2, parts = ekf.individual_compatibility(z, R)
+    gate = 9.21
+    assert d2[1, 0] <= gate and d2[0, 1] <= gate  # IC accepts the crossed pairing
+    cfg_nn = AssociationConfig(method="nn")
+    joint = lambda pairs: ekf.joint_d2(pairs, parts, R)  # noqa: E731
+    nn, _ = associate(d2, joint, cfg_nn)
+    np.testing.assert_array_equal(nn, [1, 0])  # greedy NN takes z2 -> wall 1 first: wrong
+    assert joint([(0, 1), (1, 0)]) > 20  # jointly incompatible
+    jc = jcbb(d2 <= gate, d2, joint, 0.99)
+    np.testing.assert_array_equal(jc, [0, 1])
+
+
+def test_map_joining_matches_single_ekf_noise_free():
+    cfg = ArenaConfig(path=PathConfig(steps=120, odometry_std=(1e-4, 1e-4, 1e-3)),
+                      sonar=SonarConfig(noise_frame="vehicle", noise_std=(1e-3, 0.01)))
+    sc = make_arena(cfg, 2)
+    ctx = Context(initial_pose=sc.steps[0].true_pose)
+    ekf, sub = create("ekf", {}, ctx), create("submap", {"max_distance": 8.0}, ctx)
+    for s in sc.steps:
+        ekf.step(s)
+        sub.step(s)
+    assert sub.n_joins >= 3
+    a, b = ekf.estimate(), sub.estimate()
+    D = d_h(a.map.lines[:, None], b.map.lines[None], 1.0)
+    assert np.all(D.min(axis=1) < 5e-3) and np.all(D.min(axis=0) < 5e-3)
+    assert np.hypot(*(a.pose[:2] - b.pose[:2])) < 5e-3
+
+
+def test_ukf_sigma_points_across_the_branch_do_not_corrupt_the_mean():
+    line = np.array([3.0, 0.0])
+    x0 = np.array([2.95, 0.0, 0.0])  # 5 cm from the line, 0.5 m position uncertainty
+    ukf = LineUKF(x0, np.diag([0.25, 0.25, 1e-4]), UKFConfig())
+    ukf.x = np.r_[x0, line]
+    P = np.zeros((5, 5))
+    P[:3, :3] = np.diag([0.25, 0.25, 1e-4])
+    P[3:, 3:] = np.diag([1e-4, 1e-5])
+    ukf.P = P
+    ukf.ids, ukf.next_id = np.arange(1), 1
+    R = np.diag([0.01**2, 1e-6])[None]
+    z = h(x0, line).line[None]
+    _d2, parts = ukf.individual_compatibility(z, R)
+    ukf._z = z
+    ukf.update([(0, 0)], parts, R, 0)
+    assert abs(ukf.x[0] - 2.95) < 0.02 and abs(ukf.x[4]) < 1e-3  # theta not flipped by pi
+    assert np.linalg.eigvalsh(ukf.P).min() > -1e-12
+
+
+def test_ukf_is_not_the_ekf():
+    cfg = ArenaConfig(path=PathConfig(steps=60, steering_std_deg=60.0,
+                                      odometry_std=(0.1, 0.1, 10.0)),
+                      sonar=SonarConfig(noise_frame="vehicle"))
+    sc = make_arena(cfg, 1)
+    ctx = Context(initial_pose=sc.steps[0].true_pose)
+    e, u = create("ekf", {}, ctx), create("ukf", {}, ctx)
+    for s in sc.steps:
+        e.step(s)
+        u.step(s)
+    assert not np.allclose(e.estimate().pose_cov, u.estimate().pose_cov, rtol=1e-6)
+
+
+def test_bad_input_is_reported():
+    est = create("ekf", {}, Context())
+    bad = _step(4, [np.nan, 0, 0], np.eye(3), [[1.0, 0.0]], np.eye(2), np.zeros(3))
+    with pytest.raises(InputError, match="step 4: non-finite odometry"):
+        est.step(bad)
+    ekf = LineEKF(np.zeros(3), np.zeros((3, 3)))
+    ekf.add_lines(np.array([[2.0, 0.0]]), np.zeros((1, 2, 2)))
+    z, R = np.array([[2.0, 0.0]]), np.zeros((1, 2, 2))
+    _, parts = ekf.individual_compatibility(z, R)
+    with pytest.raises(EstimationError, match="step 7: innovation covariance"):
+        ekf.update([(0, 0)], parts, R, 7)
+
+
+def test_dead_reckoning_integrates_odometry():
+    Q = np.diag([0.01, 0.01, 0.001])
+    dr = create("dr", {}, Context())
+    for k in range(5):
+        dr.step(_step(k, None if k == 0 else [1.0, 0.0, np.pi / 2], Q, np.zeros((0, 2)),
+                      np.eye(2), np.zeros(3)))
+    e = dr.estimate()
+    np.testing.assert_allclose(e.pose[:2], [0.0, 0.0], atol=1e-12)  # four quarter turns
+    assert np.trace(e.pose_cov) > 4 * 0.01 and len(e.map) == 0
