@@ -66,7 +66,7 @@ def cmd_run(args: argparse.Namespace) -> int:
                 rmse = s["final_rmse_dh"]
                 print(f"  {cond:12s} {b:6s} final RMSE d_h "
                       f"{'n/a' if rmse is None else f'{rmse:.3f} m'}, found "
-                      f"{s['final_found']}/5, ghosts {s['final_spurious']}{ate}, "
+                      f"{s['final_found']}/{s['n_landmarks']}, ghosts {s['final_spurious']}{ate}, "
                       f"{s['mean_time_per_step_ms']:.2f} ms/step")
     return 0
 

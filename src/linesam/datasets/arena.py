@@ -43,8 +43,9 @@ ARC_CENTRE = (3.0, 0.0)
 ARC_RADIUS = float(np.sqrt(74.0))
 
 
-def arena_truth() -> GroundTruth:
-    """The five ground-truth landmarks of the arena (map frame, metres)."""
+def arena_truth(include_arc: bool = True) -> GroundTruth:
+    """The five ground-truth landmarks of the arena (map frame, metres); without the arc
+    (landmark 5) when ``include_arc`` is false (the right side is then open)."""
     phi0 = float(np.arctan2(-7.0, 5.0))
     arc = Arc(ARC_CENTRE, ARC_RADIUS, start=phi0, span=-2.0 * phi0)
     seg = lambda a, b: np.array([a, b], dtype=float)  # noqa: E731
@@ -54,7 +55,7 @@ def arena_truth() -> GroundTruth:
             Landmark(2, "upper-left wall", seg((-8, 0), (-4, 7))),
             Landmark(3, "lower-left wall", seg((-4, -7), (-8, 0))),
             Landmark(4, "bottom wall", seg((8, -7), (-4, -7))),
-            Landmark(5, "arc", arc=arc),
+            *([Landmark(5, "arc", arc=arc)] if include_arc else []),
         )
     )
 
@@ -288,10 +289,12 @@ def _noisy_measurements(pose, true_map, seg_map, ids, n_clutter, cfg: SonarConfi
 
 @dataclass(frozen=True)
 class ArenaConfig(ConfigSection):
-    """The arena dataset: path and sonar sections."""
+    """The arena dataset: path and sonar sections; ``include_arc = false`` removes landmark 5
+    (every wall is then a true line, the setting in which SLAM filters can be consistent)."""
 
     path: PathConfig = PathConfig()
     sonar: SonarConfig = SonarConfig()
+    include_arc: bool = True
 
 
 def make_arena(
@@ -304,8 +307,8 @@ def make_arena(
     """
     ss = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
     r_path, r_sonar, r_odo = (np.random.default_rng(s) for s in ss.spawn(3))
-    truth = arena_truth()
-    poses = simulate_path(cfg.path, truth, r_path)
+    truth = arena_truth(cfg.include_arc)
+    poses = simulate_path(cfg.path, arena_truth(), r_path)  # same paths with or without arc
     steps: list[Step] = []
     odo_std = np.array(cfg.path.odometry_std) * np.array([1.0, 1.0, np.pi / 180.0])
     for k, pose in enumerate(poses):

@@ -44,6 +44,8 @@ DEFAULT_CONDITIONS: dict[str, dict[str, Any]] = {
 SLAM_CONDITIONS: dict[str, dict[str, Any]] = {
     "slam": {"noise_frame": "vehicle", "noise_std": [0.15, 2.0], "clutter_rate": 0.0,
              "path": {"odometry_std": [0.05, 0.05, 2.0]}},
+    "slam_no_arc": {"noise_frame": "vehicle", "noise_std": [0.15, 2.0], "clutter_rate": 0.0,
+                    "include_arc": False, "path": {"odometry_std": [0.05, 0.05, 2.0]}},
     "nonlinear": {"noise_frame": "vehicle", "noise_std": [0.15, 2.0], "clutter_rate": 0.0,
                   "path": {"steering_std_deg": 60.0, "odometry_std": [0.1, 0.1, 10.0]}},
 }
@@ -113,14 +115,17 @@ class ExperimentConfig:
         where = f"conditions.{condition}"
         if not isinstance(over, dict):
             raise ConfigError(f"{where} must be a table")
-        sonar_over = {k: v for k, v in over.items() if k != "path"}
+        sonar_over = {k: v for k, v in over.items() if k not in ("path", "include_arc")}
         path_over = over.get("path", {})
         if not isinstance(path_over, dict):
             raise ConfigError(f"{where}.path must be a table")
         sonar = SonarConfig.from_mapping({**self.arena.sonar.to_dict(), **sonar_over}, where)
         path = PathConfig.from_mapping({**self.arena.path.to_dict(), **path_over},
                                        f"{where}.path")
-        return ArenaConfig(path=path, sonar=sonar)
+        include_arc = over.get("include_arc", self.arena.include_arc)
+        if not isinstance(include_arc, bool):
+            raise ConfigError(f"{where}.include_arc must be true or false")
+        return ArenaConfig(path=path, sonar=sonar, include_arc=include_arc)
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -185,6 +190,7 @@ def summarise(steps: list[dict[str, Any]], n_landmarks: int) -> dict[str, Any]:
                 if str(num) in s["rmse_by_landmark"]]
         by_lm[str(num)] = float(np.mean(vals)) if vals else None
     return {
+        "n_landmarks": n_landmarks,
         "final_rmse_dh": None if np.isnan(rmse[-1]) else float(rmse[-1]),
         "mean_rmse_dh": float(np.nanmean(rmse)) if np.any(np.isfinite(rmse)) else None,
         "max_rmse_dh": float(np.nanmax(rmse)) if np.any(np.isfinite(rmse)) else None,

@@ -179,6 +179,47 @@ def aggregate_findings(results: list[dict[str, Any]]) -> list[str]:
     return out
 
 
+def slam_findings(results: list[dict[str, Any]]) -> list[str]:
+    """SLAM comparisons over seeds for every condition with pose-estimating back-ends."""
+    out = []
+    n = len(results)
+    for c, cdata in results[0]["conditions"].items():
+        pose_b = [b for b, d in cdata["backends"].items() if "ate_pos_m" in d["summary"]]
+        if not pose_b:
+            continue
+        def summ(b, key, c=c):
+            return np.array([r["conditions"][c]["backends"][b]["summary"][key] for r in results],
+                            dtype=float)
+        ate = {b: summ(b, "ate_pos_m") for b in pose_b}
+        parts = [f"{b} {np.mean(ate[b]):.3f} m" for b in pose_b]
+        out.append(f"- `{c}`: mean ATE (position RMSE over the online estimates) "
+                   + ", ".join(parts) + ".")
+        if "dr" in ate:
+            better = [f"{b} {int(np.sum(ate[b] < ate['dr']))}/{n}" for b in pose_b if b != "dr"]
+            if better:
+                out.append(f"- `{c}`: seeds in which the ATE is below dead reckoning's: "
+                           + ", ".join(better) + ".")
+        lo, hi = T.chi2_bounds(3, n)
+        for b in pose_b:
+            nees = np.array([[st["nees"] for st in r["conditions"][c]["backends"][b]["steps"]]
+                             for r in results], dtype=float)
+            avg = nees.mean(axis=0)[1:]  # step 0 is the exactly known start
+            inside = float(np.mean((avg >= lo) & (avg <= hi)))
+            out.append(f"- `{c}`, {b}: average NEES over seeds inside its 95 % bounds "
+                       f"[{lo:.2f}, {hi:.2f}] at {100 * inside:.0f} % of the steps; mean "
+                       f"{avg.mean():.2f} (3 = consistent).")
+        if {"ekf", "ukf"} <= set(ate):
+            d = ate["ukf"] - ate["ekf"]
+            out.append(f"- `{c}`: UKF ATE below EKF ATE in {int(np.sum(d < 0))}/{n} seeds; mean "
+                       f"difference UKF - EKF {np.mean(d):+.4f} m (std {np.std(d):.4f}).")
+        if {"ekf", "submap"} <= set(ate):
+            te, ts = summ("ekf", "mean_time_per_step_ms"), summ("submap", "mean_time_per_step_ms")
+            out.append(f"- `{c}`: sub-maps vs EKF: mean ATE {np.mean(ate['submap']):.3f} vs "
+                       f"{np.mean(ate['ekf']):.3f} m, time per step {np.mean(ts):.2f} vs "
+                       f"{np.mean(te):.2f} ms.")
+    return out
+
+
 def run_many(cfg: ExperimentConfig, backends: list[str], seeds: list[int], out: Path,
              jobs: int | None = None, quiet: bool = False, seeds_label: str = "") -> dict:
     from linesam import __version__
@@ -235,7 +276,8 @@ def run_many(cfg: ExperimentConfig, backends: list[str], seeds: list[int], out: 
             found[b] = np.array([x["final_found"] for x in sums])
         f1, f2 = f"fig_seeds_{c}_rmse.png", f"fig_seeds_{c}_found.png"
         F.seeds_rmse(series, out / f1, f"RMSE of d_h per step over {len(seeds)} seeds ({c})")
-        F.seeds_found(found, 5, out / f2, f"Landmarks found at the final step ({c})")
+        n_lm = results[0]["conditions"][c]["backends"][backends[0]]["summary"]["n_landmarks"]
+        F.seeds_found(found, n_lm, out / f2, f"Landmarks found at the final step ({c})")
         figs[c] = [(f1, f"Mean and 10-90 % band of the per-step RMSE ({c})."),
                    (f2, f"Landmarks found at the final step, histogram over seeds ({c}).")]
         pose_b = [b for b in backends
@@ -254,7 +296,7 @@ def run_many(cfg: ExperimentConfig, backends: list[str], seeds: list[int], out: 
             figs[c] += [(f3, f"Mean position error per step over seeds ({c})."),
                         (f4, f"Average NEES per step over seeds with the 95 % bounds of an "
                              f"average of {len(seeds)} chi-square(3) values ({c}).")]
-    agg["findings"] = aggregate_findings(results)
+    agg["findings"] = aggregate_findings(results) + slam_findings(results)
     buf = io.StringIO()
     w = csv.writer(buf)
     w.writerow(["seed", "condition", "backend", *(k for k, _, _ in ALL_COLUMNS)])

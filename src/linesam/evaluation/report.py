@@ -23,7 +23,7 @@ TRAJ_NOTE = ("ATE and NEES over the online (filtered) estimate of every step, no
 COLUMNS = [
     ("final_rmse_dh", "final RMSE d_h (m)", "{:.3f}"),
     ("mean_rmse_dh", "mean RMSE d_h (m)", "{:.3f}"),
-    ("final_found", "landmarks found (of 5)", "{}"),
+    ("final_found", "landmarks found", "{}"),
     ("final_spurious", "ghosts (final)", "{}"),
     ("mean_spurious", "ghosts (mean)", "{:.2f}"),
     ("final_lines", "map lines (final)", "{}"),
@@ -88,7 +88,8 @@ def single_findings(res: dict[str, Any]) -> list[str]:
                    f"{p['rebirths']} rebirths.")
     if heavy and {"kf", "phd"} <= set(heavy["backends"]):
         k, p = heavy["backends"]["kf"]["summary"], heavy["backends"]["phd"]["summary"]
-        out.append(f"- Heavy noise and clutter: GM-PHD finds {p['final_found']} of 5 walls with "
+        out.append(f"- Heavy noise and clutter: GM-PHD finds {p['final_found']} of "
+                   f"{p['n_landmarks']} walls with "
                    f"{p['final_spurious']} ghosts at the end; the KF map holds "
                    f"{k['final_lines']} lines of which {k['final_spurious']} are spurious.")
     return out
