@@ -65,7 +65,8 @@ def main() -> None:
     print("|---" * (len(edges) + 3) + "|")
     base = {}
     for name in ("ekf", "ukf", "submap"):
-        est = create(name, {"max_lines": 10} if name == "submap" else {}, Context())
+        est = create(name, {"max_lines": 40, "max_distance": 20.0} if name == "submap" else {},
+                     Context())
         times, sizes, joins = [], [], []
         for s in steps:
             j0 = getattr(est, "n_joins", 0)

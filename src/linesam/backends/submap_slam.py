@@ -26,7 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.stats import chi2
 
-from linesam.backends.association import nearest_neighbour
+from linesam.backends.association import inv2, nearest_neighbour
 from linesam.backends.base import Context, Estimate, Estimator, register
 from linesam.backends.line_ekf import LineEKF
 from linesam.backends.motion import motion
@@ -71,25 +71,36 @@ class GlobalMap:
 
 def join(glob: GlobalMap, local: LineEKF, gate_probability: float, next_id: int
          ) -> tuple[GlobalMap, int]:
-    """Sequential map joining of ``local`` (base = ``glob``'s pose) into ``glob``."""
+    """Sequential map joining of ``local`` (base = ``glob``'s pose) into ``glob``.
+
+    Cost O(n_global^2) plus the constraint update: the first-order transform exploits that only
+    the pose and the local lines change, and the two maps are independent before joining.
+    """
     nG, nL = len(glob.x), len(local.x)
     LG, LL = (nG - 3) // 2, (nL - 3) // 2
     base = glob.x[:3]
     pose, F, G = motion(base, local.x[:3])
     tr = g(base, local.x[3:].reshape(-1, 2), signed=True) if LL else None
-    # new state y = (pose, global lines, local lines in the map frame)
     ny = nG + 2 * LL
-    J = np.zeros((ny, nG + nL))
-    J[:3, :3], J[:3, nG:nG + 3] = F, G
-    J[3:nG, 3:nG] = np.eye(nG - 3)
     y = np.concatenate([pose, glob.x[3:], tr.line.ravel() if LL else []])
+    Jx = tr.J_pose.reshape(-1, 3) if LL else np.zeros((0, 3))  # (2LL, 3) d local lines / base
+
+    def rows(M: NDArray) -> NDArray:  # apply d y / d (global state) on the left
+        out = np.empty((ny, M.shape[1]))
+        out[:3] = F @ M[:3]
+        out[3:nG] = M[3:nG]
+        out[nG:] = Jx @ M[:3]
+        return out
+
+    P = rows(rows(glob.P).T).T  # A P_G A^T
+    # B P_L B^T: the pose depends on the local pose (G), local lines on themselves (J_line)
+    B = np.zeros((3 + 2 * LL, nL))
+    B[:3, :3] = G
     for k in range(LL):
-        r = nG + 2 * k
-        J[r:r + 2, :3] = tr.J_pose[k]
-        J[r:r + 2, nG + 3 + 2 * k:nG + 5 + 2 * k] = tr.J_line[k]
-    Pj = np.zeros((nG + nL, nG + nL))
-    Pj[:nG, :nG], Pj[nG:, nG:] = glob.P, local.P
-    P = J @ Pj @ J.T
+        B[3 + 2 * k:5 + 2 * k, 3 + 2 * k:5 + 2 * k] = tr.J_line[k]
+    PL = B @ local.P @ B.T
+    idx = np.r_[0:3, nG:ny]
+    P[np.ix_(idx, idx)] += PL
     matched = np.full(LL, -1)
     if LG and LL:
         gl = y[3:nG].reshape(-1, 2)
@@ -97,29 +108,28 @@ def join(glob: GlobalMap, local: LineEKF, gate_probability: float, next_id: int
         al, flip = align_to(gl[None, :, :], ll[:, None, :])  # (LL, LG, 2)
         diff = np.stack([al[..., 0] - gl[None, :, 0], angle_diff(al[..., 1], gl[None, :, 1])],
                         -1)
-        d2 = np.full((LL, LG), np.inf)
-        for a in range(LL):
-            ia = nG + 2 * a
-            for b in range(LG):
-                ib = 3 + 2 * b
-                T = np.diag([-1.0, 1.0]) if flip[a, b] else np.eye(2)
-                C = (T @ P[ia:ia + 2, ia:ia + 2] @ T + P[ib:ib + 2, ib:ib + 2]
-                     - T @ P[ia:ia + 2, ib:ib + 2] - P[ib:ib + 2, ia:ia + 2] @ T)
-                d2[a, b] = diff[a, b] @ np.linalg.solve(C, diff[a, b])
+        Paa = np.stack([P[nG + 2 * a:nG + 2 * a + 2, nG + 2 * a:nG + 2 * a + 2]
+                        for a in range(LL)])
+        Pbb = np.stack([P[3 + 2 * b:5 + 2 * b, 3 + 2 * b:5 + 2 * b] for b in range(LG)])
+        Pab = P[nG:, 3:nG].reshape(LL, 2, LG, 2).transpose(0, 2, 1, 3)  # (LL, LG, 2, 2)
+        T = np.where(flip[..., None, None], np.diag([-1.0, 1.0]), np.eye(2))
+        C = (T @ Paa[:, None] @ T + Pbb[None] - T @ Pab - np.swapaxes(Pab, -1, -2) @ T)
+        C_inv, det = inv2(C)
+        d2 = np.where(det > 0, np.einsum("abi,abij,abj->ab", diff, C_inv, diff), np.inf)
         matched = nearest_neighbour(d2, chi2.ppf(gate_probability, 2), "gnn")
         pairs = [(a, int(b)) for a, b in enumerate(matched) if b >= 0]
         if pairs:
             H = np.zeros((2 * len(pairs), ny))
             v = np.zeros(2 * len(pairs))
             for r, (a, b) in enumerate(pairs):
-                T = np.diag([-1.0, 1.0]) if flip[a, b] else np.eye(2)
-                H[2 * r:2 * r + 2, nG + 2 * a:nG + 2 * a + 2] = T
+                H[2 * r:2 * r + 2, nG + 2 * a:nG + 2 * a + 2] = T[a, b]
                 H[2 * r:2 * r + 2, 3 + 2 * b:5 + 2 * b] = -np.eye(2)
                 v[2 * r:2 * r + 2] = -diff[a, b]
-            S = H @ P @ H.T + CONSTRAINT_VARIANCE * np.eye(len(v))
-            K = np.linalg.solve(S, H @ P).T
+            PHt = P @ H.T
+            S = H @ PHt + CONSTRAINT_VARIANCE * np.eye(len(v))
+            K = np.linalg.solve(S, PHt.T).T
             y = y + K @ v
-            P = P - K @ S @ K.T
+            P = P - K @ PHt.T
             P = 0.5 * (P + P.T)
     keep = np.ones(ny, dtype=bool)
     for a, b in enumerate(matched):

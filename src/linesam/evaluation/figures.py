@@ -241,19 +241,33 @@ def error_over_time(run: ConditionRun, path: Path) -> None:
 
 
 def nees_over_time(run: ConditionRun, path: Path, bounds: tuple[float, float]) -> None:
-    """Pose NEES per step with the 95 % chi-square bounds (3 dof), log scale."""
-    fig, ax = plt.subplots(figsize=(8, 3.5))
+    """Pose NEES per step with the 95 % chi-square bounds (3 dof), and the update's NIS per
+    degree of freedom with the 95 % bounds of chi-square(dof) / dof (log scales)."""
+    from scipy.stats import chi2
+
+    fig, (ax, ax2) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
     for i, (name, br) in enumerate(pose_backends(run).items()):
         color, _ = style(name, i + 2)
-        ax.semilogy([r["step"] for r in br.steps], [max(r["nees"], 1e-6) for r in br.steps],
-                    color=color, label=name)
+        shown = [r for r in br.steps if r["nees"] > 0]  # the exactly known start has NEES 0
+        ax.semilogy([r["step"] for r in shown], [r["nees"] for r in shown], color=color,
+                    label=name)
+        rows = [r for r in br.steps if r.get("nis") is not None and r.get("nis_dof")]
+        if rows:
+            ax2.semilogy([r["step"] for r in rows], [r["nis"] / r["nis_dof"] for r in rows],
+                         ".-", color=color, lw=0.8, label=name)
     for b in bounds:
         ax.axhline(b, color="k", ls="--", lw=0.8)
-    ax.set_xlabel("Steps")
+    for dof, ls in ((2, "--"), (6, ":")):
+        for q in (0.025, 0.975):
+            ax2.axhline(chi2.ppf(q, dof) / dof, color="k", ls=ls, lw=0.8)
     ax.set_ylabel("pose NEES")
-    ax.set_title(f"Pose NEES with 95 % bounds ({run.name})")
-    ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=8)
+    ax.set_title(f"Pose NEES (95 % bounds, 3 dof) and NIS per dof ({run.name})")
+    ax2.set_ylabel("NIS / dof")
+    ax2.set_xlabel("Steps")
+    ax2.set_title("NIS per dof; bounds for 2 dof (--) and 6 dof (:)", fontsize=9)
+    for a in (ax, ax2):
+        a.grid(alpha=0.3, which="both")
+        a.legend(fontsize=8)
     save_figure(fig, path)
 
 

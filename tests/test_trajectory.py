@@ -1,0 +1,73 @@
+import json
+
+import numpy as np
+from hypothesis import given
+from hypothesis import strategies as st
+
+from linesam.cli import main
+from linesam.evaluation.trajectory import ate, chi2_bounds, nees, pose_error, rpe, tum_text
+
+
+def test_ate_rpe_known_values():
+    true = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [2.0, 0.0, 0.0]])
+    est = true + np.array([0.0, 0.3, 0.0])
+    pos, head = ate(est, true)
+    assert np.isclose(pos, 0.3) and head == 0.0
+    t, r = rpe(est, true, 1)
+    assert np.isclose(t, 0.0, atol=1e-12) and np.isclose(r, 0.0)  # a constant offset
+    est2 = true.copy()
+    est2[2, 0] = 2.5
+    t2, _ = rpe(est2, true, 1)
+    assert np.isclose(t2, np.sqrt(0.25 / 2))
+
+
+def test_pose_error_wraps_heading():
+    e = pose_error([0, 0, np.pi - 0.01], [0, 0, -np.pi + 0.01])
+    assert np.isclose(e[2], -0.02)
+
+
+def test_nees_and_bounds():
+    P = np.diag([0.04, 0.01, 0.0001])
+    assert np.isclose(nees([0.2, 0.1, 0.01], P, [0, 0, 0]), 3.0)
+    lo, hi = chi2_bounds(3)
+    assert np.isclose(lo, 0.2158, atol=1e-3) and np.isclose(hi, 9.348, atol=1e-3)
+    lo50, hi50 = chi2_bounds(3, 50)
+    assert 2.3 < lo50 < 3 < hi50 < 3.8
+
+
+@given(st.lists(st.tuples(st.floats(-100, 100), st.floats(-100, 100),
+                          st.floats(-np.pi, np.pi)), min_size=1, max_size=20))
+def test_tum_round_trip(poses):
+    poses = np.array(poses)
+    text = tum_text(np.arange(len(poses)) * 0.5, poses)
+    rows = np.loadtxt(text.splitlines()[1:], ndmin=2)
+    assert rows.shape == (len(poses), 8)
+    np.testing.assert_allclose(rows[:, 1:3], poses[:, :2], atol=1e-5)
+    np.testing.assert_allclose(rows[:, 3:6], 0.0)  # z, qx, qy
+    psi = 2 * np.arctan2(rows[:, 6], rows[:, 7])
+    np.testing.assert_allclose(np.angle(np.exp(1j * (psi - poses[:, 2]))), 0.0, atol=1e-7)
+    np.testing.assert_allclose(np.hypot(rows[:, 6], rows[:, 7]), 1.0, atol=1e-8)
+
+
+def test_slam_run_end_to_end(tmp_path, capsys):
+    out = tmp_path / "s"
+    code = main(["run", "--preset", "slam", "--steps", "20", "--conditions", "slam",
+                 "--out", str(out), "--quiet"])
+    assert code == 0
+    res = json.loads((out / "results.json").read_text())
+    b = res["conditions"]["slam"]["backends"]
+    assert set(b) == {"dr", "ekf", "ukf", "submap", "kf", "phd"}
+    for name in ("dr", "ekf", "ukf", "submap"):
+        s = b[name]["summary"]
+        assert s["ate_pos_m"] >= 0 and s["mean_nees"] > 0 and "rpe_trans_m" in s
+        assert "nees" in b[name]["steps"][5] and (out / f"traj_slam_{name}.tum").exists()
+    assert b["ekf"]["summary"]["ate_pos_m"] < b["dr"]["summary"]["ate_pos_m"]
+    assert "ate_pos_m" not in b["kf"]["summary"]
+    csv = (out / "map_slam_ekf.csv").read_text().splitlines()
+    assert csv[0].startswith("id,rho_m,theta_rad") and len(csv) > 2
+    report = (out / "report.md").read_text()
+    assert "ATE position (m)" in report and "fig_slam_trajectories.png" in report
+    for f in ("fig_slam_trajectories.png", "fig_slam_nees.png", "fig_slam_ate.png"):
+        assert (out / f).read_bytes()[:4] == b"\x89PNG"
+    truth = np.loadtxt((out / "traj_slam_truth.tum").read_text().splitlines()[1:])
+    assert truth.shape == (20, 8)
