@@ -10,6 +10,7 @@ from linesam.backends import (  # noqa: F401  (registration)
     ekf_slam,
     gmphd_map,
     kf_map,
+    smoothers,
     submap_slam,
     ukf_slam,
 )

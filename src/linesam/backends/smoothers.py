@@ -1,0 +1,314 @@
+"""Factor-graph smoothing back-ends: ``isam2`` (incremental) and ``batch`` (full smoothing).
+
+Both build the same graph online, one step at a time: a prior on the first pose,
+``BetweenFactorPose2`` odometry, a heading factor where the step has a compass reading, and one
+:func:`~linesam.factors.line_factor.scan_factor` per scan holding all of its line observations
+(the custom factor with the piecewise model). Data association uses the current iSAM2 estimate
+and marginal covariances (pose and lines, block-diagonal) with the same gates and JCBB option as
+the filters (:mod:`linesam.backends.slam_association`); new lines are initialised through
+``g``. After every step the iSAM2 estimate and its marginals are the back-end's estimate.
+
+``isam2``'s final trajectory is its last estimate of all poses. ``batch`` re-solves the whole
+graph at the end with Levenberg-Marquardt (or Gauss-Newton / Dogleg), initialised from dead
+reckoning and the lines' first observations, and reports that as its final trajectory; its
+per-step estimates are the incremental ones. A failed or non-converged batch solve is reported
+in the diagnostics (and the report), and the incremental solution is kept.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import gtsam
+import numpy as np
+from numpy.typing import NDArray
+
+from linesam.backends.base import Context, Estimate, Estimator, Result, register
+from linesam.backends.line_ekf import LineEKF
+from linesam.backends.motion import motion
+from linesam.backends.slam_association import associate
+from linesam.backends.slam_common import (
+    SLAMConfig,
+    map_estimate,
+    odometry_of,
+    vehicle_measurements,
+)
+from linesam.config import check_range
+from linesam.datasets.scenario import Step
+from linesam.errors import ConfigError, EstimationError
+from linesam.factors.line_factor import (
+    heading_factor,
+    odometry_factor,
+    pose_prior,
+    scan_factor,
+)
+from linesam.geometry.transforms import compose, g
+
+
+def X(i: int) -> int:
+    return gtsam.symbol("x", i)
+
+
+def L(i: int) -> int:
+    return gtsam.symbol("l", i)
+
+
+@dataclass(frozen=True)
+class SmootherConfig(SLAMConfig):
+    """``optimizer`` for the batch solve: "lm", "gn" or "dogleg"; ``max_iterations``;
+    iSAM2 ``relinearize_threshold`` and ``relinearize_skip``; ``robust``: "none", "huber" or
+    "cauchy" on the line factors with parameter ``robust_k``; ``min_prior_variance``: floor
+    of the first pose's prior variances."""
+
+    optimizer: str = "lm"
+    max_iterations: int = 100
+    relinearize_threshold: float = 0.01
+    relinearize_skip: int = 1
+    robust: str = "none"
+    robust_k: float = 1.345
+    min_prior_variance: float = 1e-9
+
+    def validate(self, where: str) -> None:
+        if self.optimizer not in ("lm", "gn", "dogleg"):
+            raise ConfigError(f"{where}.optimizer must be 'lm', 'gn' or 'dogleg'")
+        if self.robust not in ("none", "huber", "cauchy"):
+            raise ConfigError(f"{where}.robust must be 'none', 'huber' or 'cauchy'")
+        check_range(where, "max_iterations", self.max_iterations, 1, 100_000)
+        check_range(where, "relinearize_threshold", self.relinearize_threshold, 0.0, 10.0)
+        check_range(where, "relinearize_skip", self.relinearize_skip, 1, 1000)
+        check_range(where, "robust_k", self.robust_k, 1e-6, 1e6)
+        check_range(where, "min_prior_variance", self.min_prior_variance, 1e-15, 1.0)
+
+
+@dataclass
+class GraphRecord:
+    """What the graph holds, in plain numbers (for rebuilding, export and batch init)."""
+
+    prior: tuple[NDArray, NDArray] | None = None
+    odometry: list[tuple[int, NDArray, NDArray]] = field(default_factory=list)  # (k, u, Q)
+    headings: list[tuple[int, float, float]] = field(default_factory=list)
+    scans: list[tuple[int, list[int], NDArray, NDArray]] = field(default_factory=list)
+    first_seen: dict[int, tuple[int, NDArray]] = field(default_factory=dict)  # line -> (k, z)
+
+
+def build_graph(rec: GraphRecord, robust: str = "none", robust_k: float = 1.345
+                ) -> gtsam.NonlinearFactorGraph:
+    """The factor graph of a record (rebuilt from numbers: CustomFactors cannot be pickled)."""
+    graph = gtsam.NonlinearFactorGraph()
+    if rec.prior is not None:
+        graph.add(pose_prior(X(0), *rec.prior))
+    for k, u, Q in rec.odometry:
+        graph.add(odometry_factor(X(k - 1), X(k), u, Q))
+    for k, heading, sigma in rec.headings:
+        graph.add(heading_factor(X(k), heading, sigma))
+    rb = None if robust == "none" else robust
+    for k, lines, z, R in rec.scans:
+        graph.add(scan_factor(X(k), [L(j) for j in lines], z, R, rb, robust_k))
+    return graph
+
+
+def dead_reckoning_values(rec: GraphRecord, n_poses: int) -> gtsam.Values:
+    """Initial values: poses by composing odometry from the prior, lines through ``g`` from
+    their first observation at the dead-reckoned pose."""
+    vals = gtsam.Values()
+    poses = np.zeros((n_poses, 3))
+    poses[0] = rec.prior[0]
+    odo = {k: u for k, u, _ in rec.odometry}
+    for k in range(1, n_poses):
+        poses[k] = compose(poses[k - 1], odo[k])
+    for k in range(n_poses):
+        vals.insert(X(k), gtsam.Pose2(*poses[k]))
+    for j, (k, z) in rec.first_seen.items():
+        vals.insert(L(j), g(poses[k], z).line)
+    return vals
+
+
+def optimize(graph, initial, cfg: SmootherConfig) -> tuple[gtsam.Values, dict[str, Any]]:
+    """Batch solve; returns the values and diagnostics (iterations, converged, errors)."""
+    if cfg.optimizer == "lm":
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(cfg.max_iterations)
+        opt = gtsam.LevenbergMarquardtOptimizer(graph, initial, params)
+    elif cfg.optimizer == "gn":
+        params = gtsam.GaussNewtonParams()
+        params.setMaxIterations(cfg.max_iterations)
+        opt = gtsam.GaussNewtonOptimizer(graph, initial, params)
+    else:
+        params = gtsam.DoglegParams()
+        params.setMaxIterations(cfg.max_iterations)
+        opt = gtsam.DoglegOptimizer(graph, initial, params)
+    e0 = graph.error(initial)
+    t0 = time.perf_counter()
+    result = opt.optimize()
+    info = {"iterations": int(opt.iterations()), "initial_error": float(e0),
+            "final_error": float(graph.error(result)), "time_s": time.perf_counter() - t0}
+    info["converged"] = info["iterations"] < cfg.max_iterations
+    return result, info
+
+
+class _LineSmoother(Estimator):
+    Config = SmootherConfig
+
+    def __init__(self, config: SmootherConfig, context: Context) -> None:
+        super().__init__(config, context)
+        p = gtsam.ISAM2Params()
+        p.setRelinearizeThreshold(config.relinearize_threshold)
+        p.relinearizeSkip = config.relinearize_skip
+        self.isam = gtsam.ISAM2(p)
+        self.rec = GraphRecord()
+        self.n_poses = 0
+        self.n_lines = 0
+        self.pose = np.asarray(context.initial_pose, float).copy()
+        self.pose_cov = np.asarray(context.initial_pose_cov, float).copy()
+        self.lines = np.zeros((0, 2))
+        self.line_covs = np.zeros((0, 2, 2))
+        self._nis: tuple[float | None, int] = (None, 0)
+        self._step = -1
+        self.dropped = 0
+
+    # -- one step ---------------------------------------------------------------------------
+    def step(self, step: Step) -> None:
+        k = self.n_poses
+        self._step = step.index
+        graph, vals = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        odo = odometry_of(step)
+        if k == 0:
+            cov = np.maximum(self.pose_cov, np.diag([self.config.min_prior_variance] * 3)) \
+                if np.all(np.diag(self.pose_cov) < self.config.min_prior_variance) else \
+                self.pose_cov + np.eye(3) * self.config.min_prior_variance
+            self.rec.prior = (self.pose.copy(), cov)
+            graph.add(pose_prior(X(0), self.pose, cov))
+            pred, pred_cov = self.pose.copy(), cov
+        else:
+            if odo is None:
+                raise EstimationError(f"step {step.index}: the smoothers need odometry between "
+                                      "consecutive steps")
+            u, Q = odo
+            self.rec.odometry.append((k, u.copy(), Q.copy()))
+            graph.add(odometry_factor(X(k - 1), X(k), u, Q))
+            pred, F, G = motion(self.pose, u)
+            pred_cov = F @ self.pose_cov @ F.T + G @ Q @ G.T
+        vals.insert(X(k), gtsam.Pose2(*pred))
+        z, R = vehicle_measurements(step)
+        self._nis = (None, 0)
+        if len(z):
+            ids, keep = self._associate(pred, pred_cov, z, R, vals)
+            if ids:
+                zk, Rk = z[keep].copy(), R[keep].copy()
+                self.rec.scans.append((k, ids, zk, Rk))
+                rb = None if self.config.robust == "none" else self.config.robust
+                graph.add(scan_factor(X(k), [L(j) for j in ids], zk, Rk, rb,
+                                      self.config.robust_k))
+        try:
+            self.isam.update(graph, vals)
+        except RuntimeError as exc:  # e.g. an indeterminant linear system
+            raise EstimationError(f"step {step.index}: iSAM2 update failed: {exc}") from None
+        self.n_poses += 1
+        self._refresh()
+        self._trajectory.append(self.pose.copy())
+
+    def _associate(self, pred, pred_cov, z, R, vals) -> tuple[list[int], NDArray]:
+        """Line index per kept measurement and the mask of kept measurements (associated or
+        new; the others are ambiguous and dropped). Inserts new lines into ``vals``."""
+        n = self.n_lines
+        ekf = LineEKF(pred, pred_cov)
+        if n:
+            ekf.x = np.concatenate([pred, self.lines.ravel()])
+            P = np.zeros((3 + 2 * n, 3 + 2 * n))
+            P[:3, :3] = pred_cov
+            for j in range(n):
+                P[3 + 2 * j:5 + 2 * j, 3 + 2 * j:5 + 2 * j] = self.line_covs[j]
+            ekf.P = P
+        d2, parts = ekf.individual_compatibility(z, R)
+        assigned, new = associate(
+            d2, (lambda pairs: ekf.joint_d2(pairs, parts, R)) if parts else (lambda p: 0.0),
+            self.config.association)
+        pairs = [(i, int(j)) for i, j in enumerate(assigned) if j >= 0]
+        if pairs:
+            nu = np.concatenate([parts[0][i, j] for i, j in pairs])
+            H = ekf._H(pairs, parts[1], parts[2])
+            S = H @ ekf.P @ H.T + _blockdiag([R[i] for i, _ in pairs])
+            self._nis = (float(nu @ np.linalg.solve(S, nu)), 2 * len(pairs))
+        ids, keep = [], np.zeros(len(z), dtype=bool)
+        for i in range(len(z)):
+            if assigned[i] >= 0:
+                ids.append(int(assigned[i]))
+            elif new[i]:
+                j = self.n_lines
+                vals.insert(L(j), g(pred, z[i]).line)
+                self.rec.first_seen[j] = (self.n_poses, z[i].copy())
+                self.n_lines += 1
+                ids.append(j)
+            else:
+                continue
+            keep[i] = True
+        self.dropped += int((~keep).sum())
+        return ids, keep
+
+    def _refresh(self) -> None:
+        est = self.isam.calculateEstimate()
+        k = self.n_poses - 1
+        p = est.atPose2(X(k))
+        self.pose = np.array([p.x(), p.y(), p.theta()])
+        self.pose_cov = self.isam.marginalCovariance(X(k))
+        if self.n_lines:
+            self.lines = np.stack([est.atVector(L(j)) for j in range(self.n_lines)])
+            self.line_covs = np.stack([self.isam.marginalCovariance(L(j))
+                                       for j in range(self.n_lines)])
+
+    def estimate(self) -> Estimate:
+        m = map_estimate(self.lines, self.line_covs, np.arange(self.n_lines))
+        return Estimate(self._step, m, self.pose.copy(), self.pose_cov.copy(), *self._nis)
+
+    def smoothed_isam2(self) -> NDArray:
+        est = self.isam.calculateEstimate()
+        return np.array([[est.atPose2(X(k)).x(), est.atPose2(X(k)).y(),
+                          est.atPose2(X(k)).theta()] for k in range(self.n_poses)])
+
+
+def _blockdiag(blocks) -> NDArray:
+    n = 2 * len(blocks)
+    out = np.zeros((n, n))
+    for i, b in enumerate(blocks):
+        out[2 * i:2 * i + 2, 2 * i:2 * i + 2] = b
+    return out
+
+
+@register
+class ISAM2Smoother(_LineSmoother):
+    name = "isam2"
+    description = "iSAM2 incremental smoothing with custom line factors"
+
+    def result(self) -> Result:
+        r = super().result()
+        r.smoothed_trajectory = self.smoothed_isam2()
+        r.diagnostics["dropped_measurements"] = self.dropped
+        return r
+
+
+@register
+class BatchSmoother(_LineSmoother):
+    name = "batch"
+    description = "batch smoothing (LM / GN / Dogleg) of the whole graph, custom line factors"
+
+    def result(self) -> Result:
+        r = super().result()
+        graph = build_graph(self.rec, self.config.robust, self.config.robust_k)
+        init = dead_reckoning_values(self.rec, self.n_poses)
+        try:
+            values, info = optimize(graph, init, self.config)
+        except RuntimeError as exc:
+            r.smoothed_trajectory = self.smoothed_isam2()
+            r.diagnostics["batch_warning"] = f"batch solve failed ({exc}); incremental kept"
+            return r
+        if not info["converged"]:
+            r.diagnostics["batch_warning"] = (f"batch solve did not converge in "
+                                              f"{info['iterations']} iterations")
+        r.diagnostics.update({f"batch_{k}": v for k, v in info.items()})
+        r.smoothed_trajectory = np.array(
+            [[values.atPose2(X(k)).x(), values.atPose2(X(k)).y(), values.atPose2(X(k)).theta()]
+             for k in range(self.n_poses)])
+        self.final_values = values
+        return r

@@ -1,0 +1,127 @@
+"""GTSAM factors for infinite-line landmarks with the piecewise observation model.
+
+Parameterisation: a vehicle pose is a ``gtsam.Pose2`` (map frame); a line landmark is a
+``Vector2`` value ``(rho, theta)`` in the map frame in a *signed chart* (rho may become negative
+during optimisation; reported lines are normalised), so the optimiser never meets the jump of
+the normal form at a line through the map origin (the ``rho ~ 0`` twin).
+
+Observation: the measured vehicle-frame line ``z`` (normal form) against ``h(pose, line)``.
+The error is ``e = h_aligned(pose, line) - z`` (rho in metres, theta wrapped into ``(-pi, pi]``)
+where ``h_aligned`` is the unconstrained ``(rho_v', theta_v')`` or its twin
+``(-rho_v', theta_v' + pi)``, whichever has its normal closest to the measured normal; the
+twin negates the rho row of both Jacobians. This is the piecewise model of the thesis with a
+residual that is continuous where the branch changes (vehicle crossing the line) because the
+branch is chosen relative to the measurement, not by the sign of ``rho_v'``.
+
+Jacobians are with respect to GTSAM's tangent spaces: ``Pose2.retract`` applies
+``(dx, dy, dpsi)`` in the body frame, so the map-frame Jacobian is multiplied by
+``blockdiag(R(psi), 1)``; a ``Vector2`` retracts additively.
+
+:func:`scan_factor` puts all line observations of one pose (one scan) into one
+``gtsam.CustomFactor`` (keys: the pose then the lines), which divides the number of Python
+callbacks by the number of lines per scan; :func:`line_factor` is the one-observation form.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import gtsam
+import numpy as np
+from numpy.typing import NDArray
+
+from linesam.geometry.lines import line_residual
+from linesam.geometry.transforms import h
+
+
+def line_error(pose: NDArray, lines: NDArray, z: NDArray) -> tuple[NDArray, NDArray, NDArray]:
+    """Errors and tangent-space Jacobians of k observations from one pose.
+
+    ``pose`` (3,) map frame; ``lines`` (k, 2) signed chart; ``z`` (k, 2) measured normal form.
+    Returns ``e`` (k, 2), ``J_pose`` (k, 2, 3) w.r.t. the Pose2 tangent, ``J_line`` (k, 2, 2).
+    """
+    pred = h(pose, lines, signed=True)
+    res, flip = line_residual(z, pred.line)  # z - h_aligned
+    sign = np.where(flip, -1.0, 1.0)[:, None]
+    Jp = pred.J_pose.copy()
+    Jl = pred.J_line.copy()
+    Jp[:, 0, :] *= sign
+    Jl[:, 0, :] *= sign
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    Rb = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return -res, Jp @ Rb, Jl
+
+
+def _pose_vec(p: gtsam.Pose2) -> NDArray:
+    return np.array([p.x(), p.y(), p.theta()])
+
+
+def scan_factor(pose_key: int, line_keys: Sequence[int], z: NDArray, R: NDArray,
+                robust: str | None = None, robust_k: float = 1.345) -> gtsam.CustomFactor:
+    """One CustomFactor for all line observations of one pose.
+
+    ``z`` (k, 2) measured vehicle-frame lines, ``R`` (k, 2, 2) their covariances. ``robust``:
+    None, "huber" or "cauchy" (``gtsam.noiseModel.Robust`` with parameter ``robust_k``, applied
+    to the whole scan's whitened error).
+    """
+    z = np.asarray(z, dtype=float).reshape(-1, 2)
+    R = np.asarray(R, dtype=float).reshape(-1, 2, 2)
+    k = len(z)
+    if k == 0 or len(line_keys) != k:
+        raise ValueError("scan_factor needs one line key per measurement")
+    if not (np.all(np.isfinite(z)) and np.all(np.isfinite(R))):
+        raise ValueError("scan_factor: non-finite measurement")
+    cov = np.zeros((2 * k, 2 * k))
+    for i in range(k):
+        cov[2 * i:2 * i + 2, 2 * i:2 * i + 2] = R[i]
+    noise = gtsam.noiseModel.Gaussian.Covariance(cov)
+    if robust is not None:
+        est = {"huber": gtsam.noiseModel.mEstimator.Huber,
+               "cauchy": gtsam.noiseModel.mEstimator.Cauchy}[robust].Create(robust_k)
+        noise = gtsam.noiseModel.Robust.Create(est, noise)
+    keys = [int(pose_key), *map(int, line_keys)]
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, H: list | None) -> NDArray:
+        pose = _pose_vec(values.atPose2(keys[0]))
+        lines = np.stack([values.atVector(kk) for kk in keys[1:]])
+        e, Jp, Jl = line_error(pose, lines, z)
+        if H is not None:
+            H[0] = Jp.reshape(2 * k, 3)
+            for i in range(k):
+                Ji = np.zeros((2 * k, 2))
+                Ji[2 * i:2 * i + 2] = Jl[i]
+                H[1 + i] = Ji
+        return e.reshape(2 * k)
+
+    return gtsam.CustomFactor(noise, keys, error)
+
+
+def line_factor(pose_key: int, line_key: int, z: NDArray, R: NDArray, **kw) -> gtsam.CustomFactor:
+    """The one-observation line factor."""
+    return scan_factor(pose_key, [line_key], np.reshape(z, (1, 2)), np.reshape(R, (1, 2, 2)),
+                       **kw)
+
+
+def line_prior(line_key: int, mean: NDArray, cov: NDArray) -> gtsam.NonlinearFactor:
+    """A Gaussian prior on a line (native ``PriorFactorVector``), signed chart."""
+    return gtsam.PriorFactorVector(int(line_key), np.asarray(mean, float),
+                                   gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov, float)))
+
+
+def odometry_factor(key_a: int, key_b: int, u: NDArray, Q: NDArray) -> gtsam.NonlinearFactor:
+    """``BetweenFactorPose2`` for a motion ``u = (dx, dy, dpsi)`` in the frame of ``key_a``."""
+    return gtsam.BetweenFactorPose2(int(key_a), int(key_b), gtsam.Pose2(*map(float, u)),
+                                    gtsam.noiseModel.Gaussian.Covariance(np.asarray(Q, float)))
+
+
+def heading_factor(pose_key: int, heading: float, sigma: float) -> gtsam.NonlinearFactor:
+    """An absolute heading (compass) observation: a ``PriorFactorPose2`` whose position sigmas
+    are 1e6 m (no position information); its heading error is exact, its position part
+    carries no weight."""
+    noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([1e6, 1e6, float(sigma)]))
+    return gtsam.PriorFactorPose2(int(pose_key), gtsam.Pose2(0.0, 0.0, float(heading)), noise)
+
+
+def pose_prior(pose_key: int, pose: NDArray, cov: NDArray) -> gtsam.NonlinearFactor:
+    return gtsam.PriorFactorPose2(int(pose_key), gtsam.Pose2(*map(float, pose)),
+                                  gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov, float)))
