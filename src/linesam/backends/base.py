@@ -80,6 +80,7 @@ class Result:
     trajectory: NDArray[np.float64] | None = None
     smoothed_trajectory: NDArray[np.float64] | None = None
     diagnostics: dict[str, Any] = field(default_factory=dict)
+    exports: dict[str, str] = field(default_factory=dict)  # file suffix -> text (e.g. graph)
 
 
 class Estimator(abc.ABC):

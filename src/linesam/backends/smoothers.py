@@ -262,6 +262,11 @@ class _LineSmoother(Estimator):
         m = map_estimate(self.lines, self.line_covs, np.arange(self.n_lines))
         return Estimate(self._step, m, self.pose.copy(), self.pose_cov.copy(), *self._nis)
 
+    def graph_text(self, poses: NDArray | None) -> str:
+        from linesam.factors.graph_io import graph_text
+
+        return graph_text(self.rec, poses, self.lines if self.n_lines else None)
+
     def smoothed_isam2(self) -> NDArray:
         est = self.isam.calculateEstimate()
         return np.array([[est.atPose2(X(k)).x(), est.atPose2(X(k)).y(),
@@ -285,6 +290,7 @@ class ISAM2Smoother(_LineSmoother):
         r = super().result()
         r.smoothed_trajectory = self.smoothed_isam2()
         r.diagnostics["dropped_measurements"] = self.dropped
+        r.exports["graph.txt"] = self.graph_text(r.smoothed_trajectory)
         return r
 
 
@@ -302,13 +308,23 @@ class BatchSmoother(_LineSmoother):
         except RuntimeError as exc:
             r.smoothed_trajectory = self.smoothed_isam2()
             r.diagnostics["batch_warning"] = f"batch solve failed ({exc}); incremental kept"
+            r.exports["graph.txt"] = self.graph_text(r.smoothed_trajectory)
             return r
         if not info["converged"]:
             r.diagnostics["batch_warning"] = (f"batch solve did not converge in "
                                               f"{info['iterations']} iterations")
         r.diagnostics.update({f"batch_{k}": v for k, v in info.items()})
-        r.smoothed_trajectory = np.array(
-            [[values.atPose2(X(k)).x(), values.atPose2(X(k)).y(), values.atPose2(X(k)).theta()]
-             for k in range(self.n_poses)])
+        r.smoothed_trajectory = poses_of(values, self.n_poses)
         self.final_values = values
+        r.exports["graph.txt"] = self.graph_text(r.smoothed_trajectory)
         return r
+
+
+def poses_of(values: gtsam.Values, n_poses: int) -> NDArray:
+    """``(n_poses, 3)`` poses ``x0..x{n-1}`` of a Values."""
+    return np.array([[values.atPose2(X(k)).x(), values.atPose2(X(k)).y(),
+                      values.atPose2(X(k)).theta()] for k in range(n_poses)])
+
+
+def lines_of(values: gtsam.Values, n_lines: int) -> NDArray:
+    return np.array([values.atVector(L(j)) for j in range(n_lines)]).reshape(-1, 2)

@@ -90,6 +90,9 @@ def export_estimates(runs: dict[str, ConditionRun], out: Path) -> None:
             if br.estimates[-1].pose is not None:
                 poses = np.array([e.pose for e in br.estimates])
                 write_text(out / f"traj_{cond}_{b}.tum", T.tum_text(times, poses))
+            for suffix, text in (br.result.exports if br.result is not None else {}).items():
+                write_text(out / f"{suffix.split('.')[0]}_{cond}_{b}.{suffix.split('.', 1)[1]}",
+                           text)
             if br.result is not None and br.result.smoothed_trajectory is not None:
                 write_text(out / f"traj_{cond}_{b}_final.tum",
                            T.tum_text(times, br.result.smoothed_trajectory))

@@ -1,0 +1,131 @@
+import gtsam
+import numpy as np
+import pytest
+
+from linesam.factors import heading_factor, line_error, line_factor, odometry_factor, scan_factor
+from linesam.factors.line_factor import pose_prior
+from linesam.geometry import d_h, h, normalise
+
+X, L = (lambda i: gtsam.symbol("x", i)), (lambda i: gtsam.symbol("l", i))
+
+
+def _numeric_jacobians(factor, values, keys, eps=1e-6):
+    """Central differences of the unwhitened error in each variable's tangent space."""
+    def err(v):
+        return factor.unwhitenedError(v)
+
+    out = []
+    for key in keys:
+        is_pose = gtsam.Symbol(key).chr() == ord("x")
+        dim = 3 if is_pose else 2
+        J = np.zeros((len(err(values)), dim))
+        for i in range(dim):
+            d = np.zeros(dim)
+            d[i] = eps
+            vp, vm = gtsam.Values(values), gtsam.Values(values)
+            if is_pose:
+                p = values.atPose2(key)
+                vp.update(key, p.retract(d))
+                vm.update(key, p.retract(-d))
+            else:
+                vp.update(key, values.atVector(key) + d)
+                vm.update(key, values.atVector(key) - d)
+            J[:, i] = (err(vp) - err(vm)) / (2 * eps)
+        out.append(J)
+    return out
+
+
+def _analytic(factor, values):
+    lin = factor.linearize(values)  # whitened: undo with the noise model's R
+    A, _ = lin.jacobian()
+    R = factor.noiseModel().R()
+    return np.linalg.solve(R, A)
+
+
+@pytest.mark.parametrize("offset", [3.0, 0.02, 1e-4, -1e-4, -0.02, -3.0])
+def test_line_factor_jacobians_both_branches_and_at_the_boundary(offset, rng):
+    for _ in range(10):
+        theta = rng.uniform(-np.pi, np.pi)
+        rho = rng.uniform(0.0, 8.0) if offset > 2 else rng.uniform(2.0, 8.0)
+        n = np.array([np.cos(theta), np.sin(theta)])
+        p = (rho + offset) * n + rng.uniform(-3, 3) * np.array([-n[1], n[0]])
+        pose = np.r_[p, rng.uniform(-np.pi, np.pi)]
+        line = np.array([rho, theta])
+        z = normalise(h(pose, line).line + rng.normal(0, 0.01, 2))
+        f = line_factor(X(0), L(0), z, np.diag([0.01, 0.001]))
+        v = gtsam.Values()
+        v.insert(X(0), gtsam.Pose2(*pose))
+        v.insert(L(0), line + rng.normal(0, 0.01, 2))
+        Jnum = np.hstack(_numeric_jacobians(f, v, [X(0), L(0)]))
+        np.testing.assert_allclose(_analytic(f, v), Jnum, atol=2e-6, rtol=1e-5)
+
+
+def test_line_factor_near_map_origin_and_residual_continuity():
+    pose = np.array([2.0, 1.0, 0.4])
+    for rho in (1e-6, 0.0, -1e-6):
+        line = np.array([rho, 0.9])
+        z = normalise(h(pose, line).line)
+        f = line_factor(X(0), L(0), z, np.diag([0.01, 0.001]))
+        v = gtsam.Values()
+        v.insert(X(0), gtsam.Pose2(*pose))
+        v.insert(L(0), line)
+        assert f.error(v) < 1e-20
+        Jnum = np.hstack(_numeric_jacobians(f, v, [X(0), L(0)]))
+        np.testing.assert_allclose(_analytic(f, v), Jnum, atol=2e-6)
+    # a vehicle 1 mm either side of the line: the error stays small (no pi jump)
+    line = np.array([4.0, 0.0])
+    z = h([3.999, 0.0, 0.0], line).line
+    e, _, _ = line_error(np.array([4.001, 0.0, 0.0]), line[None], z[None])
+    assert np.all(np.abs(e) < 3e-3)
+
+
+def test_scan_factor_jacobians_and_shape(rng):
+    pose = np.array([0.5, -0.3, 0.2])
+    lines = np.array([[5.0, 0.1], [3.0, 1.7], [0.2, -2.0]])
+    z = normalise(h(pose, lines).line)
+    R = np.broadcast_to(np.diag([0.01, 0.001]), (3, 2, 2)).copy()
+    f = scan_factor(X(0), [L(0), L(1), L(2)], z, R)
+    v = gtsam.Values()
+    v.insert(X(0), gtsam.Pose2(*(pose + 0.01)))
+    for j in range(3):
+        v.insert(L(j), lines[j] + rng.normal(0, 0.01, 2))
+    Jnum = np.hstack(_numeric_jacobians(f, v, [X(0), L(0), L(1), L(2)]))
+    A = _analytic(f, v)
+    assert A.shape == (6, 9)
+    np.testing.assert_allclose(A, Jnum, atol=2e-6)
+
+
+def test_bad_factor_input():
+    with pytest.raises(ValueError, match="non-finite"):
+        line_factor(X(0), L(0), [np.nan, 0.0], np.eye(2))
+    with pytest.raises(ValueError, match="one line key per measurement"):
+        scan_factor(X(0), [L(0)], np.zeros((2, 2)), np.stack([np.eye(2)] * 2))
+
+
+def test_tiny_graph_converges_to_known_solution():
+    walls = np.array([[4.0, 0.0], [3.0, np.pi / 2], [5.0, np.pi]])
+    poses = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.1], [2.0, 0.5, 0.3]])
+    graph = gtsam.NonlinearFactorGraph()
+    graph.add(pose_prior(X(0), poses[0], np.diag([1e-6] * 3)))
+    R = np.diag([0.01**2, 0.001**2])
+    from linesam.geometry.transforms import between
+
+    for k in range(1, 3):
+        graph.add(odometry_factor(X(k - 1), X(k), between(poses[k - 1], poses[k]),
+                                  np.diag([0.1, 0.1, 0.01])))
+    for k in range(3):
+        z = normalise(h(poses[k], walls).line)
+        graph.add(scan_factor(X(k), [L(0), L(1), L(2)], z, np.stack([R] * 3)))
+    graph.add(heading_factor(X(2), poses[2, 2], 0.01))
+    init = gtsam.Values()
+    for k in range(3):
+        init.insert(X(k), gtsam.Pose2(*(poses[k] + [0.3, -0.2, 0.05])))
+    for j in range(3):
+        init.insert(L(j), walls[j] + [0.3, 0.05])
+    res = gtsam.LevenbergMarquardtOptimizer(graph, init).optimize()
+    for k in range(3):
+        p = res.atPose2(X(k))
+        np.testing.assert_allclose([p.x(), p.y(), p.theta()], poses[k], atol=1e-6)
+    for j in range(3):
+        assert d_h(res.atVector(L(j)), walls[j], 1.0) < 1e-6
+    assert graph.error(res) < 1e-9
