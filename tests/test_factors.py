@@ -129,3 +129,17 @@ def test_tiny_graph_converges_to_known_solution():
     for j in range(3):
         assert d_h(res.atVector(L(j)), walls[j], 1.0) < 1e-6
     assert graph.error(res) < 1e-9
+
+
+def test_fast_scan_path_matches_vectorised_line_error(rng):
+    from linesam.factors.line_factor import _scan_error
+
+    for _ in range(200):
+        pose = np.r_[rng.uniform(-6, 6, 2), rng.uniform(-np.pi, np.pi)]
+        lines = np.c_[rng.uniform(-1, 8, 4), rng.uniform(-4, 4, 4)]
+        z = normalise(np.c_[rng.uniform(0, 8, 4), rng.uniform(-np.pi, np.pi, 4)])
+        e, Jp, Jl = line_error(pose, lines, z)
+        e2, Jp2, Jl2 = _scan_error(*pose, lines, z, 4, True)
+        np.testing.assert_allclose(e2, e.ravel(), atol=1e-12)
+        np.testing.assert_allclose(Jp2, Jp.reshape(8, 3), atol=1e-12)
+        np.testing.assert_allclose(Jl2, Jl, atol=1e-12)

@@ -71,6 +71,30 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_solve_graph(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from linesam.evaluation.io import ensure_writable_dir, write_json, write_text
+    from linesam.evaluation.trajectory import tum_text
+    from linesam.factors.graph_io import solve_graph_file
+
+    out = ensure_writable_dir(args.out)
+    try:
+        poses, lines, info = solve_graph_file(args.graph, args.optimizer, args.max_iterations)
+    except RuntimeError as exc:  # GTSAM's failures (e.g. an indeterminant system)
+        raise LinesamError(f"{args.graph}: optimisation failed: {exc}") from None
+    write_text(out / "trajectory.tum", tum_text(np.arange(len(poses), dtype=float), poses))
+    rows = ["id,rho_m,theta_rad"] + [f"{j},{ln[0]:.6f},{ln[1]:.6f}" for j, ln in
+                                     enumerate(lines)]
+    write_text(out / "map.csv", "\n".join(rows) + "\n")
+    write_json(out / "solve.json", {"graph": str(args.graph), **info,
+                                    "poses": len(poses), "lines": len(lines)})
+    print(f"{len(poses)} poses, {len(lines)} lines, {info['iterations']} iterations, error "
+          f"{info['initial_error']:.4g} -> {info['final_error']:.4g}"
+          + ("" if info["converged"] else " (did not converge)"))
+    return 0
+
+
 def cmd_backends(args: argparse.Namespace) -> int:
     from linesam.backends import available
 
@@ -104,6 +128,15 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", required=True, help="output folder (created if needed)")
     r.add_argument("--quiet", action="store_true", help="no progress bars or summary")
     r.set_defaults(func=cmd_run)
+    s = sub.add_parser("solve-graph", help="re-load an exported factor graph and solve it",
+                       description="Solve a graph file written by the isam2/batch back-ends "
+                       "(graph_*.txt; format in linesam.factors.graph_io) and write "
+                       "trajectory.tum, map.csv and solve.json into --out.")
+    s.add_argument("graph", help="graph file")
+    s.add_argument("--out", required=True, help="output folder")
+    s.add_argument("--optimizer", choices=["lm", "gn", "dogleg"], default="lm")
+    s.add_argument("--max-iterations", type=int, default=100)
+    s.set_defaults(func=cmd_solve_graph)
     b = sub.add_parser("backends", help="list the registered back-ends",
                        description="List the registered back-ends.")
     b.set_defaults(func=cmd_backends)

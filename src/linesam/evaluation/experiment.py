@@ -52,7 +52,7 @@ SLAM_CONDITIONS: dict[str, dict[str, Any]] = {
 #: name -> (default conditions, default back-ends)
 PRESETS: dict[str, tuple[dict[str, dict[str, Any]], tuple[str, ...]]] = {
     "mapping": (DEFAULT_CONDITIONS, ("kf", "phd")),
-    "slam": (SLAM_CONDITIONS, ("dr", "ekf", "ukf", "submap", "kf", "phd")),
+    "slam": (SLAM_CONDITIONS, ("dr", "ekf", "ukf", "submap", "batch", "isam2", "kf", "phd")),
 }
 DEFAULT_BACKENDS = PRESETS["mapping"][1]
 
@@ -301,6 +301,16 @@ def run_experiment(
     return out
 
 
+def _final_diffs(run: ConditionRun) -> dict[str, float]:
+    """Largest position difference between every two back-ends' final (smoothed) trajectories,
+    e.g. ``"batch-isam2"``: how closely incremental smoothing matches the batch optimum."""
+    finals = {b: br.result.smoothed_trajectory for b, br in run.backends.items()
+              if br.result is not None and br.result.smoothed_trajectory is not None}
+    names = sorted(finals)
+    return {f"{a}-{b}": float(np.max(np.hypot(*(finals[a][:, :2] - finals[b][:, :2]).T)))
+            for i, a in enumerate(names) for b in names[i + 1:]}
+
+
 def results_dict(
     runs: dict[str, ConditionRun], cfg: ExperimentConfig, backends: list[str], seed: int
 ) -> dict[str, Any]:
@@ -318,6 +328,7 @@ def results_dict(
         "conditions": {
             c: {
                 "measurements_per_step": [len(s.measurements) for s in r.scenario.steps],
+                "final_trajectory_max_diff_m": _final_diffs(r),
                 "backends": {b: {"summary": br.summary, "steps": br.steps}
                              for b, br in r.backends.items()},
             }

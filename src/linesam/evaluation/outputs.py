@@ -215,6 +215,21 @@ def slam_findings(results: list[dict[str, Any]]) -> list[str]:
             d = ate["ukf"] - ate["ekf"]
             out.append(f"- `{c}`: UKF ATE below EKF ATE in {int(np.sum(d < 0))}/{n} seeds; mean "
                        f"difference UKF - EKF {np.mean(d):+.4f} m (std {np.std(d):.4f}).")
+        finals = {b: summ(b, "ate_final_trajectory_m") for b in pose_b if
+                  "ate_final_trajectory_m" in cdata["backends"][b]["summary"]}
+        filters = [b for b in pose_b if b not in finals and b != "dr"]
+        for s_name, fin in finals.items():
+            for f_name in filters:
+                out.append(f"- `{c}`: {s_name} final (smoothed) ATE below {f_name}'s "
+                           f"trajectory ATE in {int(np.sum(fin < ate[f_name]))}/{n} seeds "
+                           f"(means {np.mean(fin):.3f} vs {np.mean(ate[f_name]):.3f} m).")
+        diffs = [r["conditions"][c].get("final_trajectory_max_diff_m", {}).get("batch-isam2")
+                 for r in results]
+        diffs = np.array([d for d in diffs if d is not None])
+        if len(diffs):
+            out.append(f"- `{c}`: largest position difference between the final isam2 and batch "
+                       f"trajectories: median {np.median(diffs):.2e} m, max {diffs.max():.2e} m "
+                       f"over {len(diffs)} seeds.")
         if {"ekf", "submap"} <= set(ate):
             te, ts = summ("ekf", "mean_time_per_step_ms"), summ("submap", "mean_time_per_step_ms")
             out.append(f"- `{c}`: sub-maps vs EKF: mean ATE {np.mean(ate['submap']):.3f} vs "

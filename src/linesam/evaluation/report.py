@@ -126,6 +126,8 @@ def single_report(res: dict[str, Any], figures: dict[str, list[tuple[str, str]]]
                table({b: d["summary"] for b, d in data["backends"].items()
                       if "ate_pos_m" in d["summary"]}, TRAJ_COLUMNS), ""]
               if any("ate_pos_m" in d["summary"] for d in data["backends"].values()) else []),
+            *[f"**Warning** ({b}): {v}" + "\n" for b, d in data["backends"].items()
+              for k, v in d["summary"].items() if "warning" in k],
             "Mean over steps of the RMSE d_h (m) of the lines associated with each landmark: "
             + "; ".join(f"{b}: " + ", ".join(f"{k}: {_fmt(v, '{:.3f}')}" for k, v in
                                              d["summary"]["mean_rmse_by_landmark"].items())

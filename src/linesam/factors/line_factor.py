@@ -24,6 +24,7 @@ callbacks by the number of lines per scan; :func:`line_factor` is the one-observ
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import gtsam
@@ -50,6 +51,41 @@ def line_error(pose: NDArray, lines: NDArray, z: NDArray) -> tuple[NDArray, NDAr
     c, s = np.cos(pose[2]), np.sin(pose[2])
     Rb = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
     return -res, Jp @ Rb, Jl
+
+
+def _scan_error(x: float, y: float, psi: float, lines: NDArray, z: NDArray, k: int,
+                want_jac: bool):
+    """Scalar fast path of :func:`line_error` for one scan (the factor callback's hot path):
+    plain floats avoid numpy's per-call overhead on 2-vectors. Same conventions."""
+    e = np.empty(2 * k)
+    Jp = np.zeros((2 * k, 3)) if want_jac else None
+    Jl = np.zeros((k, 2, 2)) if want_jac else None
+    cp, sp = math.cos(psi), math.sin(psi)
+    two_pi = 2.0 * math.pi
+    for i in range(k):
+        rho_m, th_m = float(lines[i, 0]), float(lines[i, 1])
+        c, s = math.cos(th_m), math.sin(th_m)
+        rho_v = rho_m - (x * c + y * s)
+        th_v = th_m - psi
+        zr, zt = float(z[i, 0]), float(z[i, 1])
+        dth = (zt - th_v + math.pi) % two_pi - math.pi
+        sign = 1.0
+        if abs(dth) > math.pi / 2:  # the twin's normal is closer to the measured normal
+            sign = -1.0
+            rho_v, th_v = -rho_v, th_v + math.pi
+            dth = (zt - th_v + math.pi) % two_pi - math.pi
+        e[2 * i] = rho_v - zr
+        e[2 * i + 1] = -dth
+        if want_jac:
+            # map-frame pose Jacobian (-c, -s, 0) rotated into the Pose2 tangent
+            jx, jy = -c * sign, -s * sign
+            Jp[2 * i, 0] = jx * cp + jy * sp
+            Jp[2 * i, 1] = -jx * sp + jy * cp
+            Jp[2 * i + 1, 2] = -1.0
+            Jl[i, 0, 0] = sign
+            Jl[i, 0, 1] = sign * (x * s - y * c)
+            Jl[i, 1, 1] = 1.0
+    return e, Jp, Jl
 
 
 def _pose_vec(p: gtsam.Pose2) -> NDArray:
@@ -82,16 +118,16 @@ def scan_factor(pose_key: int, line_keys: Sequence[int], z: NDArray, R: NDArray,
     keys = [int(pose_key), *map(int, line_keys)]
 
     def error(this: gtsam.CustomFactor, values: gtsam.Values, H: list | None) -> NDArray:
-        pose = _pose_vec(values.atPose2(keys[0]))
-        lines = np.stack([values.atVector(kk) for kk in keys[1:]])
-        e, Jp, Jl = line_error(pose, lines, z)
-        if H is not None:
-            H[0] = Jp.reshape(2 * k, 3)
+        p = values.atPose2(keys[0])
+        lines = np.array([values.atVector(kk) for kk in keys[1:]])
+        e, Jp, Jl = _scan_error(p.x(), p.y(), p.theta(), lines, z, k, H is not None)
+        if H is not None:  # every Jacobian must be filled (an unfilled one crashes GTSAM)
+            H[0] = Jp
             for i in range(k):
                 Ji = np.zeros((2 * k, 2))
                 Ji[2 * i:2 * i + 2] = Jl[i]
                 H[1 + i] = Ji
-        return e.reshape(2 * k)
+        return e
 
     return gtsam.CustomFactor(noise, keys, error)
 

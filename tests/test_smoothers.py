@@ -1,0 +1,114 @@
+import json
+
+import numpy as np
+import pytest
+
+from linesam.backends import Context, create
+from linesam.cli import main
+from linesam.datasets.arena import ArenaConfig, PathConfig, SonarConfig, make_arena
+from linesam.errors import InputError
+from linesam.evaluation.trajectory import ate
+from linesam.factors.graph_io import graph_text, read_graph, solve_graph_file
+
+
+def _scenario(steps=40, seed=0):
+    cfg = ArenaConfig(path=PathConfig(steps=steps, odometry_std=(0.05, 0.05, 2.0)),
+                      sonar=SonarConfig(noise_frame="vehicle"))
+    return make_arena(cfg, seed)
+
+
+def _run(name, sc, **cfg):
+    est = create(name, cfg, Context(initial_pose=sc.steps[0].true_pose))
+    for s in sc.steps:
+        est.step(s)
+    return est
+
+
+def test_smoothers_beat_dead_reckoning_and_agree():
+    sc = _scenario()
+    truth = np.array([s.true_pose for s in sc.steps])
+    dr = np.array(_run("dr", sc).result().trajectory)
+    isam = _run("isam2", sc)
+    batch = _run("batch", sc)
+    ri, rb = isam.result(), batch.result()
+    assert ate(ri.smoothed_trajectory, truth)[0] < 0.5 * ate(dr, truth)[0]
+    assert ate(rb.smoothed_trajectory, truth)[0] < 0.5 * ate(dr, truth)[0]
+    diff = np.hypot(*(ri.smoothed_trajectory[:, :2] - rb.smoothed_trajectory[:, :2]).T)
+    assert diff.max() < 0.02
+    assert rb.diagnostics["batch_converged"]
+    e = isam.estimate()
+    assert np.all(np.linalg.eigvalsh(e.pose_cov) > 0) and len(e.map) >= 3
+
+
+def test_graph_round_trip_reproduces_the_optimum(tmp_path):
+    sc = _scenario(30, 1)
+    batch = _run("batch", sc)
+    r = batch.result()
+    path = tmp_path / "g.txt"
+    path.write_text(r.exports["graph.txt"])
+    poses, _lines, _info = solve_graph_file(path)
+    np.testing.assert_allclose(poses[:, :2], r.smoothed_trajectory[:, :2], atol=1e-4)
+    rec, n, _, _ = read_graph(path)
+    assert n == 30 and len(rec.scans) == len(batch.rec.scans)
+    # from dead reckoning (no estimates in the file) the same optimum is reached
+    path2 = tmp_path / "g2.txt"
+    path2.write_text(graph_text(batch.rec))
+    poses2, _, _ = solve_graph_file(path2)
+    np.testing.assert_allclose(poses2[:, :2], r.smoothed_trajectory[:, :2], atol=1e-4)
+
+
+@pytest.mark.parametrize(
+    ("body", "message"),
+    [
+        ("PRIOR 0 0 0 0 1 0 0 1 0 1\nSCAN 5 1 0 3.0 0.1 0.01 0 0.001\n",
+         "g.txt:3: SCAN references pose 5, which the graph does not have"),
+        ("PRIOR 0 0 0 0 1 0 0 1 0\n", "g.txt:2: PRIOR record is missing field c_psipsi"),
+        ("PRIOR 0 0 0 x 1 0 0 1 0 1\n", "g.txt:2: PRIOR field psi is not a number: 'x'"),
+        ("PRIOR 0 0 0 0 1 0 0 1 0 1\nSCAN 0 1 0 nan 0.1 0.01 0 0.001\n",
+         "g.txt:3: SCAN field rho_1 is not finite"),
+        ("ODOM 1 1 0 0 1 0 0 1 0 1\n", "no PRIOR record"),
+        ("PRIOR 0 0 0 0 1 0 0 1 0 1\nFOO 1\n", "g.txt:3: unknown record type 'FOO'"),
+    ],
+)
+def test_malformed_graph_files(tmp_path, body, message):
+    path = tmp_path / "g.txt"
+    path.write_text("LINESAM_GRAPH 1\n" + body)
+    with pytest.raises(InputError) as exc:
+        read_graph(path)
+    assert message in str(exc.value)
+    bad = tmp_path / "h.txt"
+    bad.write_text("something else\n")
+    with pytest.raises(InputError, match="h.txt:1: expected the header"):
+        read_graph(bad)
+
+
+def test_non_converged_batch_is_reported(tmp_path, capsys):
+    out = tmp_path / "o"
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[backends.batch]\nmax_iterations = 1\n")
+    code = main(["run", "--preset", "slam", "--conditions", "slam", "--backends", "batch,isam2",
+                 "--steps", "25", "--config", str(cfg), "--out", str(out), "--quiet"])
+    assert code == 0
+    res = json.loads((out / "results.json").read_text())
+    summ = res["conditions"]["slam"]["backends"]["batch"]["summary"]
+    assert "did not converge" in summ["diag_batch_warning"]
+    assert "**Warning** (batch): batch solve did not converge" in (out / "report.md").read_text()
+    assert (out / "graph_slam_batch.txt").read_text().startswith("LINESAM_GRAPH 1")
+    assert (out / "traj_slam_isam2_final.tum").exists()
+    assert "batch-isam2" in res["conditions"]["slam"]["final_trajectory_max_diff_m"]
+    code = main(["solve-graph", str(out / "graph_slam_batch.txt"), "--out", str(tmp_path / "s")])
+    assert code == 0
+    solved = json.loads((tmp_path / "s" / "solve.json").read_text())
+    assert solved["poses"] == 25 and solved["converged"]
+
+
+def test_smoother_needs_odometry():
+    sc = _scenario(3)
+    est = create("isam2", {}, Context(initial_pose=sc.steps[0].true_pose))
+    est.step(sc.steps[0])
+    from dataclasses import replace
+
+    from linesam.errors import EstimationError
+
+    with pytest.raises(EstimationError, match="step 1: the smoothers need odometry"):
+        est.step(replace(sc.steps[1], odometry=None))
