@@ -56,7 +56,7 @@ def test_slam_run_end_to_end(tmp_path, capsys):
     assert code == 0
     res = json.loads((out / "results.json").read_text())
     b = res["conditions"]["slam"]["backends"]
-    assert set(b) == {"dr", "ekf", "ukf", "submap", "kf", "phd"}
+    assert set(b) == {"dr", "ekf", "ukf", "submap", "batch", "isam2", "kf", "phd"}
     for name in ("dr", "ekf", "ukf", "submap"):
         s = b[name]["summary"]
         assert s["ate_pos_m"] >= 0 and s["mean_nees"] > 0 and "rpe_trans_m" in s
