@@ -34,6 +34,8 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_arena.py
+	$(BIN)/python benchmarks/bench_slam.py
+	$(BIN)/python benchmarks/bench_smoothers.py
 
 clean:
 	rm -rf $(VENV) out

@@ -143,3 +143,38 @@ def test_fast_scan_path_matches_vectorised_line_error(rng):
         np.testing.assert_allclose(e2, e.ravel(), atol=1e-12)
         np.testing.assert_allclose(Jp2, Jp.reshape(8, 3), atol=1e-12)
         np.testing.assert_allclose(Jl2, Jl, atol=1e-12)
+
+
+def test_robust_and_prior_factors():
+    from linesam.factors import line_prior
+
+    pose = np.array([0.0, 0.0, 0.0])
+    line = np.array([5.0, 0.0])
+    outlier = np.array([2.0, 0.0])  # 3 m off
+    v = gtsam.Values()
+    v.insert(X(0), gtsam.Pose2(*pose))
+    v.insert(L(0), line)
+    R = np.diag([0.01, 0.001])
+    plain = line_factor(X(0), L(0), outlier, R)
+    huber = line_factor(X(0), L(0), outlier, R, robust="huber")
+    cauchy = line_factor(X(0), L(0), outlier, R, robust="cauchy")
+    assert cauchy.error(v) < huber.error(v) < plain.error(v)
+    assert np.isclose(plain.error(v), 0.5 * 9.0 / 0.01)
+    prior = line_prior(L(0), line + np.array([0.1, 0.0]), np.diag([0.01, 0.01]))
+    assert np.isclose(prior.error(v), 0.5)
+
+
+def test_indeterminant_system_raises_runtime_error():
+    from linesam.backends.smoothers import GraphRecord, SmootherConfig, build_graph, optimize
+
+    rec = GraphRecord()  # no prior: the pose chain has no anchor
+    rec.odometry.append((1, np.array([1.0, 0.0, 0.0]), np.eye(3) * 0.01))
+    graph = build_graph(rec)
+    init = gtsam.Values()
+    init.insert(X(0), gtsam.Pose2())
+    init.insert(X(1), gtsam.Pose2(0.5, 0.2, 0.0))  # off the optimum: GN must solve
+    with pytest.raises(RuntimeError):  # GTSAM's indeterminant-system error, caught by type
+        optimize(graph, init, SmootherConfig(optimizer="gn"))
+    isam = gtsam.ISAM2()
+    with pytest.raises(RuntimeError):
+        isam.update(graph, init)

@@ -248,13 +248,14 @@ class _LineSmoother(Estimator):
         return ids, keep
 
     def _refresh(self) -> None:
-        est = self.isam.calculateEstimate()
+        # per-key estimates: calculateEstimate() of every variable would be O(poses) per step
         k = self.n_poses - 1
-        p = est.atPose2(X(k))
+        p = self.isam.calculateEstimatePose2(X(k))
         self.pose = np.array([p.x(), p.y(), p.theta()])
         self.pose_cov = self.isam.marginalCovariance(X(k))
         if self.n_lines:
-            self.lines = np.stack([est.atVector(L(j)) for j in range(self.n_lines)])
+            self.lines = np.stack([self.isam.calculateEstimateVector(L(j))
+                                   for j in range(self.n_lines)])
             self.line_covs = np.stack([self.isam.marginalCovariance(L(j))
                                        for j in range(self.n_lines)])
 
