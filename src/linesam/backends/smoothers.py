@@ -58,17 +58,19 @@ def L(i: int) -> int:
 @dataclass(frozen=True)
 class SmootherConfig(SLAMConfig):
     """``optimizer`` for the batch solve: "lm", "gn" or "dogleg"; ``max_iterations``;
-    iSAM2 ``relinearize_threshold`` and ``relinearize_skip``; ``robust``: "none", "huber" or
+    iSAM2 ``relinearize_threshold``, ``relinearize_skip`` and ``wildfire_threshold`` (how
+    small a change stops the partial back-substitution); ``robust``: "none", "huber" or
     "cauchy" on the line factors with parameter ``robust_k``; ``min_prior_variance``: floor
     of the first pose's prior variances."""
 
     optimizer: str = "lm"
     max_iterations: int = 100
-    relinearize_threshold: float = 0.01
-    relinearize_skip: int = 1
+    relinearize_threshold: float = 0.1
+    relinearize_skip: int = 10
     robust: str = "none"
     robust_k: float = 1.345
     min_prior_variance: float = 1e-9
+    wildfire_threshold: float = 0.001
 
     def validate(self, where: str) -> None:
         if self.optimizer not in ("lm", "gn", "dogleg"):
@@ -80,6 +82,7 @@ class SmootherConfig(SLAMConfig):
         check_range(where, "relinearize_skip", self.relinearize_skip, 1, 1000)
         check_range(where, "robust_k", self.robust_k, 1e-6, 1e6)
         check_range(where, "min_prior_variance", self.min_prior_variance, 1e-15, 1.0)
+        check_range(where, "wildfire_threshold", self.wildfire_threshold, 0.0, 10.0)
 
 
 @dataclass
@@ -156,6 +159,9 @@ class _LineSmoother(Estimator):
         p = gtsam.ISAM2Params()
         p.setRelinearizeThreshold(config.relinearize_threshold)
         p.relinearizeSkip = config.relinearize_skip
+        gn = gtsam.ISAM2GaussNewtonParams()
+        gn.setWildfireThreshold(config.wildfire_threshold)
+        p.setOptimizationParams(gn)
         self.isam = gtsam.ISAM2(p)
         self.rec = GraphRecord()
         self.n_poses = 0
