@@ -1,0 +1,1 @@
+"""The St. Pere Pescador abandoned-marina dataset (Ribas et al., JFR 2008)."""
