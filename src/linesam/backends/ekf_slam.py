@@ -35,6 +35,8 @@ class EKFSLAM(Estimator):
         odo = odometry_of(step)
         if odo is not None:
             self.ekf.predict(*odo)
+        if step.heading is not None and self.config.use_heading:
+            self.ekf.update_heading(*step.heading, step.index)
         z, R = vehicle_measurements(step)
         self._nis = self.ekf.process(z, R, self.config.association, step.index)
         self._trajectory.append(self.ekf.x[:3].copy())

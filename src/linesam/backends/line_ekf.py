@@ -131,6 +131,18 @@ class LineEKF:
         self._symmetrise()
         return float(y @ y)
 
+    def update_heading(self, psi: float, sigma: float, step_index: int) -> None:
+        """Linear update with an absolute heading observation ``psi`` (std ``sigma``)."""
+        v = float(wrap_angle(psi - self.x[2]))
+        S = self.P[2, 2] + sigma**2
+        if not S > 0:
+            raise EstimationError(f"step {step_index}: heading innovation variance {S:.3g}")
+        K = self.P[:, 2] / S
+        self.x += K * v
+        self.x[2] = wrap_angle(self.x[2])
+        self.P = self.P - np.outer(K, self.P[2, :])
+        self._symmetrise()
+
     def add_lines(self, z: NDArray, R: NDArray) -> None:
         """Initialise landmarks from vehicle-frame measurements through ``g``."""
         for zi, Ri in zip(z, R, strict=True):

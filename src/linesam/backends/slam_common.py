@@ -20,6 +20,7 @@ class SLAMConfig(ConfigSection):
     """Association settings (``[backends.NAME.association]``)."""
 
     association: AssociationConfig = field(default_factory=AssociationConfig)
+    use_heading: bool = True  # use a step's compass heading where the dataset has one
 
 
 def odometry_of(step: Step) -> tuple[NDArray, NDArray] | None:

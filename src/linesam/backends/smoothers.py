@@ -197,6 +197,10 @@ class _LineSmoother(Estimator):
             pred, F, G = motion(self.pose, u)
             pred_cov = F @ self.pose_cov @ F.T + G @ Q @ G.T
         vals.insert(X(k), gtsam.Pose2(*pred))
+        if step.heading is not None and self.config.use_heading:
+            psi, sigma = step.heading
+            self.rec.headings.append((k, float(psi), float(sigma)))
+            graph.add(heading_factor(X(k), psi, sigma))
         z, R = vehicle_measurements(step)
         self._nis = (None, 0)
         if len(z):

@@ -192,6 +192,8 @@ class UKFSLAM(Estimator):
         odo = odometry_of(step)
         if odo is not None:
             self.ukf.predict(*odo)
+        if step.heading is not None and self.config.use_heading:
+            self.ukf.update_heading(*step.heading, step.index)
         z, R = vehicle_measurements(step)
         self._nis = self.ukf.process(z, R, self.config.association, step.index)
         self._trajectory.append(self.ukf.x[:3].copy())

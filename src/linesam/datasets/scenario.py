@@ -83,6 +83,7 @@ class Step:
     measurements: LineMeasurements
     view: SensorView | None = None
     true_pose: NDArray[np.float64] | None = None
+    heading: tuple[float, float] | None = None  # compass (psi [rad], std [rad]) if any
 
     def validate(self) -> None:
         """Raise :class:`InputError` naming this step when any number is non-finite."""

@@ -199,7 +199,8 @@ def summarise(steps: list[dict[str, Any]], n_landmarks: int) -> dict[str, Any]:
         "mean_spurious": float(np.mean([s["spurious"] for s in steps])),
         "final_lines": last["n_lines"],
         "final_ospa": last["ospa"],
-        "mean_ospa": float(np.mean([s["ospa"] for s in steps])),
+        "mean_ospa": float(np.mean([s["ospa"] for s in steps])) if last["ospa"] is not None
+        else None,
         "alive_fraction": float(sum(s["found"] for s in steps) / seen_total) if seen_total
         else None,
         "deaths": deaths,

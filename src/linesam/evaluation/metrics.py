@@ -88,7 +88,8 @@ class MapScore:
             "rmse_dh": None if np.isnan(self.rmse_dh) else float(self.rmse_dh),
             "n_lines": self.n_lines, "found": self.found, "spurious": self.spurious,
             "duplicates": self.duplicates, "missed_seen": self.missed_seen,
-            "ospa": float(self.ospa), "represented": list(self.represented),
+            "ospa": None if np.isnan(self.ospa) else float(self.ospa),
+            "represented": list(self.represented),
             "rmse_by_landmark": {str(k): v for k, v in self.rmse_by_landmark.items()},
         }
 
@@ -96,7 +97,13 @@ class MapScore:
 def score_map(
     lines: NDArray, truth: GroundTruth, seen: set[int], cfg: EvaluationConfig
 ) -> MapScore:
-    """Score map ``lines`` (N, 2) given the 1-based landmark numbers ``seen`` so far."""
+    """Score map ``lines`` (N, 2) given the 1-based landmark numbers ``seen`` so far.
+
+    Without ground-truth landmarks (real data) only ``n_lines`` is meaningful; the scores are
+    NaN / 0."""
+    if not truth.landmarks:
+        return MapScore(float("nan"), len(np.reshape(lines, (-1, 2))), 0, 0, 0, 0,
+                        float("nan"), (), {})
     j, d, D = associate(lines, truth, cfg.h)
     numbers = np.array([lm.index for lm in truth.landmarks])
     rmse = float(np.sqrt(np.mean(d**2))) if len(d) else float("nan")

@@ -1,0 +1,157 @@
+"""The marina as a linesam :class:`~linesam.datasets.scenario.Scenario`.
+
+Steps are taken every ``step_beams`` sonar beams (default 100 = half a turn of the head, ~6.8 s).
+At each step: the odometry since the previous step from DVL dead reckoning with its covariance,
+a compass heading observation (MTi, through the compass offset), and the lines the voting
+front-end extracts in the vehicle frame at the step's time (beams placed with the dead-reckoned
+pose at their own times). The reference pose (``true_pose``) is the DGPS position with the MTi
+heading (DGPS has no heading). The sonar log is streamed; only the half-turn buffer is kept.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from linesam.config import ConfigSection, check_range
+from linesam.datasets.marina.logs import LineCounts, MarinaLogs, stream_is
+from linesam.datasets.marina.navigation import (
+    Heading,
+    MountingConfig,
+    dead_reckoning,
+    dgps_ground_truth,
+)
+from linesam.datasets.scenario import (
+    GroundTruth,
+    Landmark,
+    LineMeasurements,
+    Odometry,
+    Scenario,
+    SensorView,
+    Step,
+)
+from linesam.frontend.msis import BeamConfig, VotingConfig, VotingExtractor, beam_returns
+from linesam.geometry.transforms import g, transform_point_to_map
+
+
+@dataclass(frozen=True)
+class MarinaConfig(ConfigSection):
+    """Mounting, front-end and step settings for the marina."""
+
+    mounting: MountingConfig = field(default_factory=MountingConfig)
+    beams: BeamConfig = field(default_factory=BeamConfig)
+    voting: VotingConfig = field(default_factory=VotingConfig)
+    step_beams: int = 100
+    max_steps: int = 0  # 0: the whole mission
+    extra_line_std: tuple[float, float] = (0.2, 2.0)  # (m, deg) added to the voting Gaussian
+
+    def validate(self, where: str) -> None:
+        check_range(where, "step_beams", self.step_beams, 1, 100_000)
+        check_range(where, "max_steps", self.max_steps, 0, 10_000_000)
+
+
+def sonar_pose(vehicle: NDArray, m: MountingConfig) -> NDArray:
+    """Sonar head pose(s) (map frame) from vehicle pose(s) ``(..., 3)``."""
+    xy = transform_point_to_map(vehicle, np.broadcast_to([m.sonar_x, m.sonar_y],
+                                                         (*vehicle.shape[:-1], 2)))
+    return np.concatenate([xy, (vehicle[..., 2] + np.deg2rad(m.sonar_yaw_deg))[..., None]], -1)
+
+
+@dataclass
+class FrontEndStats:
+    beams: int = 0
+    returns: int = 0
+    lines: int = 0
+    seconds: float = 0.0
+    counts: LineCounts = field(default_factory=LineCounts)
+    scans: list = field(default_factory=list)  # (step index, returns xy in vehicle frame, lines)
+
+
+def wall_truth(walls: NDArray) -> GroundTruth:
+    return GroundTruth(tuple(Landmark(i + 1, f"wall {i + 1}", segment=w)
+                             for i, w in enumerate(walls)))
+
+
+def build_scenario(logs: MarinaLogs, is_path: str | Path, cfg: MarinaConfig,
+                   walls: NDArray | None = None, keep_scans: tuple[int, ...] = (),
+                   progress=None) -> tuple[Scenario, FrontEndStats]:
+    """Stream the sonar log through the front-end and build the marina scenario."""
+    m = cfg.mounting
+    gt = dgps_ground_truth(logs)
+    head = Heading(logs, m)
+    t_nav0 = max(logs.dvl["time"][0], logs.mti["time"][0], gt.time[0])
+    t_nav1 = min(logs.dvl["time"][-1], logs.mti["time"][-1], gt.time[-1])
+    start = np.r_[gt.at(np.array([t_nav0]))[0], head.at(np.array([t_nav0]))[0]]
+    dr = dead_reckoning(logs, m, start[:2], t_nav0)
+    extractor = VotingExtractor(cfg.voting)
+    stats = FrontEndStats()
+    steps: list[Step] = []
+    view = SensorView(0.0, 2 * np.pi, cfg.beams.max_range, np.deg2rad(cfg.voting.max_incidence_deg))
+    sd = np.array([cfg.extra_line_std[0], np.deg2rad(cfg.extra_line_std[1])])
+    beams_since = 0
+    last_t = None
+    hstd = np.deg2rad(m.heading_std_deg)
+    for chunk in stream_is(is_path, logs.setup.n_bins, counts=stats.counts):
+        t0 = time.perf_counter()
+        inside = (chunk.time >= t_nav0) & (chunk.time <= t_nav1)
+        stats.beams += len(chunk)
+        if not np.any(inside):
+            stats.seconds += time.perf_counter() - t0
+            continue
+        idx_all = np.flatnonzero(inside)
+        # cut the chunk at step boundaries
+        pos = 0
+        while pos < len(idx_all):
+            take = idx_all[pos:pos + (cfg.step_beams - beams_since)]
+            pos += len(take)
+            beams_since += len(take)
+            t = chunk.time[take]
+            poses = sonar_pose(dr.at(t), m)  # each beam with the DR pose at its own time
+            b, r, w = beam_returns(chunk.bins[take], logs.setup.bin_size, cfg.beams)
+            stats.returns += len(r)
+            extractor.add_beams(poses, chunk.angle[take], t, b, r, w)
+            if beams_since < cfg.step_beams:
+                continue
+            beams_since = 0
+            ts = float(t[-1])
+            vpose = dr.at(np.array([ts]))[0]
+            keep_scan = len(steps) in keep_scans
+            buf_before = extractor.buffer if keep_scan else None
+            lines = extractor.extract(vpose)
+            stats.lines += len(lines.z)
+            R = lines.R + np.diag(sd**2)[None]
+            true_pose = np.r_[gt.at(np.array([ts]))[0], head.at(np.array([ts]))[0]]
+            tm = g(true_pose, lines.z)
+            meas = LineMeasurements(lines.z, R, lines.segments, tm.line,
+                                    tm.J_line @ R @ np.swapaxes(tm.J_line, -1, -2),
+                                    -np.ones(len(lines.z), dtype=np.int64))
+            odo = None
+            if last_t is not None:
+                u, Q = dr.odometry(last_t, ts, m)
+                odo = Odometry(u, Q)
+            steps.append(Step(len(steps), ts, odo, meas, view, true_pose,
+                              heading=(float(head.at(np.array([ts]))[0]), float(hstd))))
+            if keep_scan:
+                from linesam.geometry.transforms import transform_point_to_vehicle
+
+                o = transform_point_to_vehicle(vpose, buf_before.o)
+                bb = buf_before.b - vpose[2]
+                pts = o + buf_before.r[:, None] * np.stack([np.cos(bb), np.sin(bb)], 1)
+                stats.scans.append((len(steps) - 1, pts, buf_before.w, lines))
+            last_t = ts
+            if cfg.max_steps and len(steps) >= cfg.max_steps:
+                break
+        stats.seconds += time.perf_counter() - t0
+        if progress is not None:
+            progress.update(len(chunk))
+        if cfg.max_steps and len(steps) >= cfg.max_steps:
+            break
+    truth = wall_truth(walls) if walls is not None else GroundTruth(())
+    meta = {"dataset": "marina", "clutter_density": 0.0, "t_start": t_nav0,
+            "dgps_time": gt.time, "dgps_xy": gt.xy,
+            "initial_pose": steps[0].true_pose if steps else start}
+    return Scenario("marina", steps, truth, meta), stats

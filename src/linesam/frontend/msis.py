@@ -1,0 +1,273 @@
+"""Mechanically scanned imaging sonar (MSIS) front-end: beam processing and line voting.
+
+Beam processing (:class:`BeamConfig`): bins above ``threshold`` between the near-field mask
+``min_range`` and the far-field mask ``max_range``, optionally only the ``max_returns``
+strongest of each beam. Each return is placed with the sonar pose **at its own beam's time**
+(the pose source is dead reckoning or a SLAM estimate), which removes the motion distortion
+of a slowly rotating head.
+
+Line extraction by voting after Ribas et al. (2008) (:class:`VotingConfig`): a buffer holds the
+returns of the latest ``buffer_angle`` (half a turn) of head rotation; at each extraction they
+are expressed in the vehicle frame of the extraction time and every return votes, once per
+cell, for all lines ``(rho, theta)`` it could belong to: bearings across the beam ``aperture``
+and line normals within ``max_incidence`` of the beam. The accumulator has the sonar's
+resolution (``theta_step`` x ``rho_step``). The best cell is accepted when it has at least
+``min_votes`` votes and the sector of normals it could be seen from (``theta +- max_incidence``)
+has been fully scanned by the buffered beams; the line's Gaussian comes from the spread of the
+cells its voters voted for near the peak (plus the cell's quantisation variance); its voters are
+removed from the buffer, and the search repeats (at most ``max_lines`` per extraction).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from linesam.config import ConfigSection, check_range
+from linesam.geometry.angles import TWO_PI, angle_diff, wrap_angle
+from linesam.geometry.lines import normalise, project_to_line
+from linesam.geometry.transforms import transform_point_to_vehicle
+
+
+@dataclass(frozen=True)
+class BeamConfig(ConfigSection):
+    """Intensity ``threshold`` (0-255), near/far masks [m], strongest returns per beam (0: all)."""
+
+    threshold: int = 90
+    min_range: float = 1.5
+    max_range: float = 30.0
+    max_returns: int = 3
+
+    def validate(self, where: str) -> None:
+        check_range(where, "threshold", self.threshold, 0, 255)
+        check_range(where, "min_range", self.min_range, 0.0, 1000.0)
+        check_range(where, "max_range", self.max_range, self.min_range, 1000.0)
+        check_range(where, "max_returns", self.max_returns, 0, 10_000)
+
+
+@dataclass(frozen=True)
+class VotingConfig(ConfigSection):
+    """Voting parameters (angles in degrees, distances in metres)."""
+
+    buffer_angle_deg: float = 180.0
+    aperture_deg: float = 3.0
+    aperture_samples: int = 3
+    max_incidence_deg: float = 60.0
+    theta_step_deg: float = 1.8
+    rho_step: float = 0.1
+    min_votes: int = 18
+    max_lines: int = 10
+    window_cells: int = 3
+
+    def validate(self, where: str) -> None:
+        check_range(where, "buffer_angle_deg", self.buffer_angle_deg, 10.0, 360.0)
+        check_range(where, "aperture_deg", self.aperture_deg, 0.0, 45.0)
+        check_range(where, "aperture_samples", self.aperture_samples, 1, 101)
+        check_range(where, "max_incidence_deg", self.max_incidence_deg, 0.0, 89.0)
+        check_range(where, "theta_step_deg", self.theta_step_deg, 0.01, 30.0)
+        check_range(where, "rho_step", self.rho_step, 1e-3, 10.0)
+        check_range(where, "min_votes", self.min_votes, 1, 1_000_000)
+        check_range(where, "max_lines", self.max_lines, 1, 1000)
+        check_range(where, "window_cells", self.window_cells, 0, 100)
+
+
+def beam_returns(bins: NDArray, bin_size: float, cfg: BeamConfig) -> tuple[NDArray, NDArray,
+                                                                           NDArray]:
+    """``(beam index, range [m], intensity)`` of the selected returns of a chunk of beams."""
+    _n, nb = bins.shape
+    rng = (np.arange(nb) + 0.5) * bin_size
+    mask = (bins >= cfg.threshold) & (rng >= cfg.min_range)[None] & (rng <= cfg.max_range)[None]
+    if cfg.max_returns > 0:
+        inten = np.where(mask, bins.astype(np.int32), -1)
+        k = min(cfg.max_returns, nb)
+        top = np.argpartition(-inten, k - 1, axis=1)[:, :k]
+        keep = np.zeros_like(mask)
+        np.put_along_axis(keep, top, True, axis=1)
+        mask &= keep
+    b, j = np.nonzero(mask)
+    return b, rng[j], bins[b, j].astype(float)
+
+
+@dataclass
+class Returns:
+    """Buffered returns in the odometry (map) frame: sonar origin ``o`` (K, 2), bearing ``b``
+    (K,), range ``r`` (K,), intensity ``w`` (K,), the head's cumulative rotation ``rot`` (K,)
+    when the beam was taken, and the beam's time ``t`` (K,)."""
+
+    o: NDArray
+    b: NDArray
+    r: NDArray
+    w: NDArray
+    rot: NDArray
+    t: NDArray
+
+    @staticmethod
+    def empty() -> Returns:
+        z = np.zeros(0)
+        return Returns(np.zeros((0, 2)), z, z.copy(), z.copy(), z.copy(), z.copy())
+
+    def __len__(self) -> int:
+        return len(self.r)
+
+    def take(self, m) -> Returns:
+        return Returns(self.o[m], self.b[m], self.r[m], self.w[m], self.rot[m], self.t[m])
+
+    @staticmethod
+    def concat(a: Returns, b: Returns) -> Returns:
+        return Returns(np.concatenate([a.o, b.o]), np.concatenate([a.b, b.b]),
+                       np.concatenate([a.r, b.r]), np.concatenate([a.w, b.w]),
+                       np.concatenate([a.rot, b.rot]), np.concatenate([a.t, b.t]))
+
+
+@dataclass
+class ExtractedLines:
+    """Lines in the vehicle frame at the extraction time: ``z`` (M, 2) normal form, ``R``
+    (M, 2, 2), ``segments`` (M, 2, 2) end points of the voters, ``votes`` (M,)."""
+
+    z: NDArray
+    R: NDArray
+    segments: NDArray
+    votes: NDArray
+
+
+class VotingExtractor:
+    """The half-turn buffer and the voting line extractor (see the module docstring)."""
+
+    def __init__(self, cfg: VotingConfig) -> None:
+        self.cfg = cfg
+        self.buffer = Returns.empty()
+        self.rotation = 0.0  # cumulative head rotation of the newest beam [rad]
+        self.n_theta = round(360.0 / cfg.theta_step_deg)
+        self.dth = TWO_PI / self.n_theta
+        self._last_angle: float | None = None
+        self.scanned_lo = None  # cumulative rotation of the oldest buffered beam
+
+    def add_beams(self, sonar_poses: NDArray, angles: NDArray, times: NDArray,
+                  beam_idx: NDArray, ranges: NDArray, intensity: NDArray) -> None:
+        """Add one chunk: ``sonar_poses`` (n, 3) map frame at each beam's time (heading
+        includes the mounting yaw), transducer ``angles`` (n,), the returns of those beams."""
+        prev = self._last_angle if self._last_angle is not None else angles[0]
+        d = angle_diff(np.r_[prev, angles[:-1]], angles) * -1.0  # rotation from beam to beam
+        steps = np.cumsum(np.abs(d))
+        rot = self.rotation + steps
+        if len(angles):
+            self.rotation = float(rot[-1])
+            self._last_angle = float(angles[-1])
+        bearing = sonar_poses[:, 2] + angles
+        new = Returns(sonar_poses[beam_idx, :2], bearing[beam_idx], ranges, intensity,
+                      rot[beam_idx], times[beam_idx])
+        self.buffer = Returns.concat(self.buffer, new)
+        keep = self.buffer.rot >= self.rotation - np.deg2rad(self.cfg.buffer_angle_deg)
+        self.buffer = self.buffer.take(keep)
+        self._beam_bearings = getattr(self, "_beam_bearings", np.zeros(0))
+        self._beam_rot = getattr(self, "_beam_rot", np.zeros(0))
+        self._beam_bearings = np.concatenate([self._beam_bearings, bearing])
+        self._beam_rot = np.concatenate([self._beam_rot, rot])
+        k = self._beam_rot >= self.rotation - np.deg2rad(self.cfg.buffer_angle_deg)
+        self._beam_bearings, self._beam_rot = self._beam_bearings[k], self._beam_rot[k]
+
+    def _votes(self, o, b, r):
+        c = self.cfg
+        ap = np.deg2rad(c.aperture_deg)
+        offs = np.linspace(-ap / 2, ap / 2, c.aperture_samples) if c.aperture_samples > 1 \
+            else np.zeros(1)
+        n_inc = int(np.floor(np.deg2rad(c.max_incidence_deg) / self.dth))
+        bb = b[:, None] + offs[None, :]  # (K, A)
+        qx = o[:, 0, None] + r[:, None] * np.cos(bb)
+        qy = o[:, 1, None] + r[:, None] * np.sin(bb)
+        th_idx = np.rint(bb[:, :, None] / self.dth).astype(np.int64) + np.arange(-n_inc,
+                                                                                  n_inc + 1)
+        th = th_idx * self.dth  # (K, A, I)
+        rho = qx[:, :, None] * np.cos(th) + qy[:, :, None] * np.sin(th)
+        ri = np.floor(rho / c.rho_step).astype(np.int64)
+        ti = np.mod(th_idx, self.n_theta)
+        ok = ri >= 0
+        ret = np.broadcast_to(np.arange(len(r))[:, None, None], ri.shape)
+        return ret[ok], ti[ok], ri[ok]
+
+    def extract(self, vehicle_pose: NDArray) -> ExtractedLines:
+        """Extract lines in the vehicle frame of ``vehicle_pose`` (map frame) from the buffer."""
+        c = self.cfg
+        out_z: list = []
+        out_R: list = []
+        out_seg: list = []
+        out_v: list = []
+        if len(self.buffer) == 0:
+            return _empty_lines()
+        buf = self.buffer
+        o = transform_point_to_vehicle(vehicle_pose, buf.o)
+        b = wrap_angle(buf.b - vehicle_pose[2])
+        beams = wrap_angle(self._beam_bearings - vehicle_pose[2])
+        alive = np.ones(len(buf), dtype=bool)
+        ret, ti, ri = self._votes(o, b, buf.r)
+        n_rho = int(ri.max()) + 1 if len(ri) else 1
+        cell = ti * n_rho + ri
+        # one vote per (return, cell)
+        pair = np.unique(ret * (self.n_theta * n_rho) + cell)
+        ret_u, cell_u = pair // (self.n_theta * n_rho), pair % (self.n_theta * n_rho)
+        blocked = np.zeros(self.n_theta * n_rho, dtype=bool)  # sector not fully scanned yet
+        found = 0
+        while found < c.max_lines:
+            use = alive[ret_u]
+            if not np.any(use):
+                break
+            acc = np.bincount(cell_u[use], minlength=self.n_theta * n_rho)
+            acc[blocked] = 0
+            best = int(np.argmax(acc))
+            if acc[best] < c.min_votes:
+                break
+            t_best, r_best = divmod(best, n_rho)
+            if not self._sector_scanned(beams, t_best * self.dth):
+                blocked[best] = True
+                continue
+            found += 1
+            voters = np.unique(ret_u[(cell_u == best) & use])
+            line, R = self._gaussian(voters, ret_u, cell_u, alive, t_best, r_best, n_rho)
+            pts = np.stack([o[voters, 0] + buf.r[voters] * np.cos(b[voters]),
+                            o[voters, 1] + buf.r[voters] * np.sin(b[voters])], axis=1)
+            s = project_to_line(line, pts)
+            foot = line[0] * np.array([np.cos(line[1]), np.sin(line[1])])
+            dirv = np.array([-np.sin(line[1]), np.cos(line[1])])
+            out_z.append(line)
+            out_R.append(R)
+            out_seg.append(np.stack([foot + s.min() * dirv, foot + s.max() * dirv]))
+            out_v.append(int(acc[best]))
+            alive[voters] = False
+        self.buffer = buf.take(alive)
+        if not out_z:
+            return _empty_lines()
+        return ExtractedLines(np.array(out_z), np.array(out_R), np.array(out_seg),
+                              np.array(out_v))
+
+    def _sector_scanned(self, beams: NDArray, theta: float) -> bool:
+        """Every normal within max_incidence of ``theta`` has been swept by a buffered beam."""
+        half = np.deg2rad(self.cfg.max_incidence_deg)
+        need = theta + np.linspace(-half, half, 9)
+        d = np.abs(angle_diff(need[:, None], beams[None, :]))
+        return bool(np.all(d.min(axis=1) <= 2 * self.dth))
+
+    def _gaussian(self, voters, ret_u, cell_u, alive, t_best, r_best, n_rho):
+        c = self.cfg
+        sel = np.isin(ret_u, voters) & alive[ret_u]
+        t_c, r_c = np.divmod(cell_u[sel], n_rho)
+        dt = ((t_c - t_best + self.n_theta // 2) % self.n_theta) - self.n_theta // 2
+        win = (np.abs(dt) <= c.window_cells) & (np.abs(r_c - r_best) <= 3 * c.window_cells)
+        th = (t_best + dt[win]) * self.dth
+        rho = (r_c[win] + 0.5) * c.rho_step
+        if len(th) < 3:
+            th = np.array([t_best * self.dth])
+            rho = np.array([(r_best + 0.5) * c.rho_step])
+        mean = np.array([rho.mean(), th.mean()])
+        cov = np.cov(np.stack([rho, th]), bias=True) if len(th) > 1 else np.zeros((2, 2))
+        cov = np.atleast_2d(cov) + np.diag([c.rho_step**2 / 12, self.dth**2 / 12])
+        line = normalise(mean)
+        if mean[0] < 0:
+            cov[0, 1] = cov[1, 0] = -cov[0, 1]
+        return line, 0.5 * (cov + cov.T)
+
+
+def _empty_lines() -> ExtractedLines:
+    return ExtractedLines(np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros((0, 2, 2)),
+                          np.zeros(0, dtype=np.int64))
