@@ -35,7 +35,7 @@ from linesam.geometry.transforms import transform_point_to_vehicle
 class BeamConfig(ConfigSection):
     """Intensity ``threshold`` (0-255), near/far masks [m], strongest returns per beam (0: all)."""
 
-    threshold: int = 90
+    threshold: int = 60
     min_range: float = 1.5
     max_range: float = 30.0
     max_returns: int = 3

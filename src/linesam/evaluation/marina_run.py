@@ -1,0 +1,157 @@
+"""``linesam marina``: the whole marina pipeline and its evaluation against DGPS.
+
+Trajectory errors are against the DGPS positions at the step times: *raw* (in the map frame,
+every back-end starts at the first DGPS fix with the MTi heading) and *aligned* (after the
+least-squares SE(2) alignment of the estimate onto DGPS, Umeyama without scale): both are
+reported and labelled. Relative error per 10 m: for every step, the error of the displacement
+to the first step at least 10 m further along the DGPS track, as a percentage of the true
+displacement. Real-time factor: mission seconds / processing seconds (the front-end's, and
+each back-end's on top of it).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from tqdm import tqdm
+
+from linesam.backends import backend_class
+from linesam.config import ConfigSection, load_toml
+from linesam.datasets.marina.logs import PREFIX, load_logs
+from linesam.datasets.marina.scenario import MarinaConfig, build_scenario
+from linesam.datasets.marina.sonar_sim import SonarSimConfig, write_is_log
+from linesam.datasets.marina.walls import load_walls
+from linesam.errors import ConfigError, InputError
+from linesam.evaluation.experiment import ExperimentConfig, run_condition
+from linesam.evaluation.io import ensure_writable_dir, write_json, write_text
+from linesam.evaluation.metrics import EvaluationConfig
+
+MARINA_BACKENDS = ("dr", "ekf", "ukf", "submap", "batch", "isam2", "kf", "phd")
+
+
+@dataclass(frozen=True)
+class MarinaRunConfig(ConfigSection):
+    marina: MarinaConfig = field(default_factory=MarinaConfig)
+    sonar_sim: SonarSimConfig = field(default_factory=SonarSimConfig)
+    evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
+    backends: dict = field(default_factory=dict)
+
+    @classmethod
+    def load(cls, path: str | None) -> MarinaRunConfig:
+        data = load_toml(path) if path else {}
+        backends = data.pop("backends", {})
+        if not isinstance(backends, dict):
+            raise ConfigError("backends must be a table of back-end tables")
+        for name, sec in backends.items():
+            backend_class(name).Config.from_mapping(sec, f"backends.{name}")
+        base = cls.from_mapping(data, "")
+        return dataclasses.replace(base, backends=backends)
+
+
+def se2_align(est: NDArray, ref: NDArray) -> tuple[NDArray, float, NDArray]:
+    """Least-squares rotation + translation of ``est`` (N, 2) onto ``ref`` (Umeyama, no scale).
+    Returns the aligned points, the rotation [rad] and the translation."""
+    mu_e, mu_r = est.mean(0), ref.mean(0)
+    H = (est - mu_e).T @ (ref - mu_r)
+    U, _, Vt = np.linalg.svd(H)
+    D = np.diag([1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    Rm = Vt.T @ D @ U.T
+    t = mu_r - Rm @ mu_e
+    return est @ Rm.T + t, float(np.arctan2(Rm[1, 0], Rm[0, 0])), t
+
+
+def error_per_10m(est: NDArray, ref: NDArray) -> float:
+    """Mean relative displacement error [%] over 10 m of travel along the reference track."""
+    dist = np.r_[0.0, np.cumsum(np.hypot(*np.diff(ref, axis=0).T))]
+    errs = []
+    for i in range(len(ref)):
+        j = np.searchsorted(dist, dist[i] + 10.0)
+        if j >= len(ref):
+            break
+        dt = ref[j] - ref[i]
+        de = est[j] - est[i]
+        errs.append(np.hypot(*(de - dt)) / max(np.hypot(*dt), 1e-9))
+    return float(100 * np.mean(errs)) if errs else float("nan")
+
+
+def trajectory_scores(est: NDArray, ref: NDArray) -> dict[str, float]:
+    raw = np.hypot(*(est - ref).T)
+    aligned, rot, _ = se2_align(est, ref)
+    al = np.hypot(*(aligned - ref).T)
+    return {"ate_raw_m": float(np.sqrt(np.mean(raw**2))), "final_err_raw_m": float(raw[-1]),
+            "ate_aligned_m": float(np.sqrt(np.mean(al**2))),
+            "alignment_rotation_deg": float(np.rad2deg(rot)),
+            "error_per_10m_pct": error_per_10m(est, ref)}
+
+
+def run_marina(data: Path | None, nav: Path, simulate: bool, backends: list[str], out: Path,
+               cfg: MarinaRunConfig, quiet: bool = False, max_steps: int | None = None
+               ) -> dict[str, Any]:
+    out = ensure_writable_dir(out)
+    logs = load_logs(data if data is not None else nav)
+    mcfg = cfg.marina if max_steps is None else dataclasses.replace(cfg.marina,
+                                                                   max_steps=max_steps)
+    walls = None
+    if simulate:
+        walls = load_walls()
+        is_path = out / f"{PREFIX}IS.log"
+        with tqdm(total=len(logs.is_timestamps), desc="simulating sonar", unit="beam",
+                  disable=quiet) as bar:
+            write_is_log(logs, walls, is_path, mcfg.mounting, cfg.sonar_sim, progress=bar)
+    else:
+        is_path = logs.is_path
+        if not is_path.exists():
+            raise InputError(f"{is_path}: the sonar log is not in {logs.folder} (use "
+                             "--simulate-sonar to run on a simulated one)")
+    n_beams = len(logs.is_timestamps) if logs.is_timestamps is not None else None
+    with tqdm(total=n_beams, desc="front-end", unit="beam", disable=quiet) as bar:
+        scen, fe = build_scenario(logs, is_path, mcfg, walls, keep_scans=(40,), progress=bar)
+    if len(scen.steps) < 2:
+        raise InputError(f"{is_path}: fewer than two steps overlap the navigation logs")
+    exp = ExperimentConfig(evaluation=cfg.evaluation, backends=cfg.backends)
+    mission_s = scen.steps[-1].time - scen.steps[0].time
+    with tqdm(total=len(backends) * len(scen.steps), desc="back-ends", unit="step",
+              disable=quiet) as bar:
+        run = run_condition(scen, backends, exp, bar)
+    ref = np.array([s.true_pose[:2] for s in scen.steps])
+    result: dict[str, Any] = {
+        "dataset": "marina", "sonar": "simulated (SYNTHETIC walls)" if simulate else "recorded",
+        "log_lines": {**logs.counts(), "IS": {"data": fe.counts.data,
+                                              "comments": fe.counts.comments,
+                                              "blank": fe.counts.blank}},
+        "steps": len(scen.steps), "mission_s": mission_s,
+        "front_end": {"beams": fe.beams, "returns": fe.returns, "lines": fe.lines,
+                      "seconds": fe.seconds, "beams_per_s": fe.beams / max(fe.seconds, 1e-9),
+                      "real_time_factor": mission_s / max(fe.seconds, 1e-9)},
+        "config": {"marina": mcfg.to_dict(), "sonar_sim": cfg.sonar_sim.to_dict(),
+                   "evaluation": cfg.evaluation.to_dict(), "backends": cfg.backends},
+        "backends": {},
+    }
+    for name, br in run.backends.items():
+        s = dict(br.summary)
+        proc = sum(r["time_s"] for r in br.steps)
+        s["processing_s"] = proc
+        s["real_time_factor"] = mission_s / max(proc, 1e-9)
+        if br.estimates[-1].pose is not None:
+            est = np.array([e.pose[:2] for e in br.estimates])
+            s.update({f"online_{k}": v for k, v in trajectory_scores(est, ref).items()})
+            if br.result is not None and br.result.smoothed_trajectory is not None:
+                s.update({f"final_{k}": v for k, v in
+                          trajectory_scores(br.result.smoothed_trajectory[:, :2], ref).items()})
+        result["backends"][name] = {"summary": s, "steps": br.steps}
+    from linesam.evaluation import marina_report
+
+    figs = marina_report.figures(run, fe, walls, out)
+    from linesam.evaluation.outputs import export_estimates
+
+    export_estimates({"marina": run}, out)
+    write_text(out / "report.md", marina_report.report(result, figs))
+    write_json(out / "results.json", result)
+    return result
+
+
