@@ -1,0 +1,215 @@
+import dataclasses
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from linesam.cli import main
+from linesam.datasets.marina.logs import (
+    LineCounts,
+    Table,
+    load_logs,
+    nmea_to_degrees,
+    read_dgps,
+    read_dvl,
+    read_mti,
+    stream_is,
+)
+from linesam.datasets.marina.navigation import (
+    MountingConfig,
+    dead_reckoning,
+    dgps_ground_truth,
+    estimate_mounting,
+)
+from linesam.datasets.marina.scenario import MarinaConfig, build_scenario
+from linesam.datasets.marina.sonar_sim import SonarSimConfig, beam_poses, write_is_log
+from linesam.datasets.marina.walls import generate_walls, load_walls
+from linesam.errors import InputError
+from linesam.geometry import d_h
+from linesam.geometry.segments import segment_lines
+
+DATA = Path(os.environ.get("LINESAM_DATA",
+                           Path(__file__).resolve().parents[1].parent / "shared" / "datasets"
+                           / "stpere-marina"))
+needs_data = pytest.mark.skipif(not (DATA / "_040825_1735_DVL.log").exists(),
+                                reason=f"the marina navigation logs are not at {DATA}")
+
+
+@pytest.fixture(scope="module")
+def logs():
+    return load_logs(DATA)
+
+
+@needs_data
+def test_every_line_of_the_real_logs_is_accounted_for(logs):
+    c = logs.counts()
+    assert c["DVL"]["data"] == 5045 and c["MTI"]["data"] == 33457
+    assert c["DGPS"]["data"] == 3342 and c["IS_timestamps"]["data"] == 46259
+    for name, fname in (("DVL", "DVL"), ("MTI", "MTI"), ("DGPS", "DGPS")):
+        n_lines = len((DATA / f"_040825_1735_{fname}.log").read_bytes().splitlines())
+        assert c[name]["total"] == n_lines
+    assert c["DVL"]["invalid_bottom"] == 84 and c["DVL"]["invalid_water"] == 161
+    assert logs.setup.n_bins == 500 and np.isclose(np.rad2deg(logs.setup.step), 1.8)
+    assert np.all(np.isnan(logs.dvl["bottom_vx_mps"][logs.dvl["bottom_valid"] == 0]))
+    assert np.nanmax(np.abs(logs.dvl["bottom_vx_mps"])) < 2.0  # cm/s -> m/s
+
+
+def test_nmea_positions():
+    np.testing.assert_allclose(nmea_to_degrees([4212.225, 306.2832]),
+                               [42 + 12.225 / 60, 3 + 6.2832 / 60])
+
+
+@needs_data
+def test_dgps_frame_and_dead_reckoning(logs):
+    gt = dgps_ground_truth(logs)
+    np.testing.assert_allclose(gt.xy[0], 0.0, atol=1e-9)
+    assert 600 < np.sum(np.hypot(*np.diff(gt.xy, axis=0).T)) < 800
+    m = MountingConfig()
+    dr = dead_reckoning(logs, m, gt.at(np.array([logs.dvl["time"][0]]))[0])
+    err = np.hypot(*(dr.at(gt.time)[:, :2] - gt.xy).T)
+    assert np.sqrt(np.mean(err**2)) < 15.0
+    est = estimate_mounting(logs)
+    assert abs(est["compass_offset_deg"] - m.compass_offset_deg) < 1.0
+    assert abs(est["dvl_yaw_deg"] - m.dvl_yaw_deg) < 1.0 and est["dvl_flip_y"] == m.dvl_flip_y
+
+
+@needs_data
+def test_shipped_wall_map_is_the_generated_one(logs):
+    walls = generate_walls(dgps_ground_truth(logs).xy)
+    np.testing.assert_allclose(load_walls(), walls, atol=1e-3)
+    doc = json.loads((Path(__file__).resolve().parents[1] / "src" / "linesam" / "data"
+                      / "marina_walls_synthetic.json").read_text())
+    assert doc["synthetic"] is True and "SYNTHETIC" in doc["description"]
+
+
+def _short_logs(logs, n):
+    ts = logs.is_timestamps
+    t0 = logs.dvl["time"][0] + 5.0
+    sel = np.flatnonzero(ts["time"] >= t0)[:n]
+    cols = {k: v[sel] for k, v in ts.columns.items()}
+    return dataclasses.replace(logs, is_timestamps=Table(ts.path, cols, LineCounts(len(sel))))
+
+
+@needs_data
+def test_simulated_log_round_trip_and_wall_recovery(logs, tmp_path):
+    short = _short_logs(logs, 1200)
+    m = MountingConfig()
+    t = short.is_timestamps["time"]
+    p = beam_poses(short, t[:1], m)[0]
+    # a box of walls 6-9 m around the start: all must be recovered from the simulated sonar
+    c = p[:2]
+    box = np.array([[c + [-6, -7], c + [8, -7]], [c + [8, -7], c + [8, 9]],
+                    [c + [8, 9], c + [-6, 9]], [c + [-6, 9], c + [-6, -7]]], dtype=float)
+    path = tmp_path / "_040825_1735_IS.log"
+    cfg = SonarSimConfig(seed=3)
+    n = write_is_log(short, box, path, m, cfg)
+    assert n == 1200
+    head = path.read_text(encoding="latin-1").splitlines()
+    assert head[0].startswith("%") and len(head[7].split()) == 503
+    beams = list(stream_is(path, 500, chunk=500))
+    assert sum(len(b) for b in beams) == 1200 and beams[0].bins.dtype == np.uint8
+    np.testing.assert_allclose(np.concatenate([b.time for b in beams]), t, atol=1e-3)
+    scen, fe = build_scenario(short, path, MarinaConfig(), box)
+    assert fe.lines >= 4
+    truth = segment_lines(box)
+    found = set()
+    for s in scen.steps:
+        for z in s.measurements.z_map:
+            dd = d_h(z[None], truth, np.deg2rad(10))
+            if dd.min() < 0.6:
+                found.add(int(np.argmin(dd)))
+    assert found == {0, 1, 2, 3}
+
+
+@pytest.mark.parametrize(
+    ("content", "message"),
+    [
+        ("% h\n1093455407.1 2007 3\n", ":2: expected 32 fields, found 3"),
+        ("1093455407.1 " + " ".join(["1"] * 20) + " x " + " ".join(["1"] * 10) + "\n",
+         ":1: field 'percent_good' is not a number: 'x'"),
+        ("", "no data rows"),
+        ("% only comments\n\n", "no data rows"),
+    ],
+)
+def test_malformed_dvl(tmp_path, content, message):
+    f = tmp_path / "_DVL.log"
+    f.write_text(content, encoding="latin-1")
+    with pytest.raises(InputError) as exc:
+        read_dvl(f)
+    assert str(f) in str(exc.value) and message in str(exc.value)
+
+
+def test_malformed_mti_and_dgps(tmp_path):
+    f = tmp_path / "m.log"
+    f.write_text("% x\r\n1 2 3 4 5 6 7 8 9\r\n")
+    with pytest.raises(InputError, match=r"m.log:2: expected 10 fields, found 9"):
+        read_mti(f)
+    f.write_text("1 4212.225 306.2832 1 -2.1 51.8 23.6 24 0.1 abc\n")
+    with pytest.raises(InputError, match=r"m.log:1: field 'speed_kmh' is not a number"):
+        read_dgps(f)
+
+
+@pytest.mark.parametrize(
+    ("row", "message"),
+    [
+        ("1.0 2 0.1 " + " ".join(["5"] * 499), "expected 503 fields"),
+        ("1.0 2 0.1 " + " ".join(["5"] * 498) + " 7 x", "field 'bin500' is not an integer"),
+        ("1.0 2 0.1 " + " ".join(["5"] * 499) + " 300", "'bin500' = 300 is outside 0-255"),
+        ("1.0 2 abc " + " ".join(["5"] * 500), "field 'transducerAngle' is not a number"),
+    ],
+)
+def test_malformed_is_log(tmp_path, row, message):
+    f = tmp_path / "_IS.log"
+    f.write_text("% header\n" + "1.0 2 0.1 " + " ".join(["5"] * 500) + "\n" + row + "\n")
+    with pytest.raises(InputError) as exc:
+        list(stream_is(f, 500))
+    assert f"{f}:3:" in str(exc.value) and message in str(exc.value)
+    f.write_text("")
+    with pytest.raises(InputError, match="no sonar beams"):
+        list(stream_is(f, 500))
+
+
+@needs_data
+def test_marina_command_end_to_end(tmp_path, capsys):
+    out = tmp_path / "m"
+    code = main(["marina", "--simulate-sonar", "--nav", str(DATA), "--backends",
+                 "dr,ekf,isam2,kf", "--max-steps", "25", "--out", str(out), "--quiet"])
+    assert code == 0
+    res = json.loads((out / "results.json").read_text())
+    assert res["steps"] == 25 and "SYNTHETIC" in res["sonar"]
+    for b in ("dr", "ekf", "isam2"):
+        s = res["backends"][b]["summary"]
+        assert s["online_ate_raw_m"] >= 0 and s["online_ate_aligned_m"] <= s["online_ate_raw_m"]
+        assert s["real_time_factor"] > 1
+    assert res["front_end"]["real_time_factor"] > 10
+    for f in ("report.md", "fig_marina_trajectories.png", "fig_marina_error.png",
+              "traj_marina_ekf.tum", "_040825_1735_IS.log"):
+        assert (out / f).exists()
+    assert "ATE SE(2)-aligned" in (out / "report.md").read_text()
+
+
+def test_marina_command_errors(tmp_path, capsys):
+    code = main(["marina", "--out", str(tmp_path / "o")])
+    assert code == 2 and "--data DIR" in capsys.readouterr().err
+    empty = tmp_path / "nodata"
+    empty.mkdir()
+    code = main(["marina", "--data", str(empty), "--out", str(tmp_path / "o2")])
+    err = capsys.readouterr().err
+    assert code == 2 and "_SETUP.log" in err and err.count("\n") == 1
+    assert not (tmp_path / "o2" / "results.json").exists()
+
+
+@needs_data
+def test_marina_with_a_broken_sonar_log_writes_nothing(tmp_path, capsys):
+    data = tmp_path / "d"
+    data.mkdir()
+    for f in DATA.iterdir():
+        (data / f.name).symlink_to(f)
+    (data / "_040825_1735_IS.log").write_text("% h\n1093455407.0 1 0.0 1 2 3\n")
+    out = tmp_path / "o"
+    code = main(["marina", "--data", str(data), "--out", str(out), "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 2 and "_IS.log:2: expected 503 fields" in err
+    assert not (out / "results.json").exists() and not (out / "report.md").exists()
