@@ -213,3 +213,20 @@ def test_marina_with_a_broken_sonar_log_writes_nothing(tmp_path, capsys):
     err = capsys.readouterr().err
     assert code == 2 and "_IS.log:2: expected 503 fields" in err
     assert not (out / "results.json").exists() and not (out / "report.md").exists()
+
+
+@needs_data
+def test_pointcloud_route_on_the_marina(logs, tmp_path):
+    short = _short_logs(logs, 800)
+    m = MountingConfig()
+    c = beam_poses(short, short.is_timestamps["time"][:1], m)[0, :2]
+    box = np.array([[c + [-6, -7], c + [8, -7]], [c + [8, -7], c + [8, 9]]], dtype=float)
+    path = tmp_path / "_040825_1735_IS.log"
+    write_is_log(short, box, path, m, SonarSimConfig(seed=1))
+    cfg = dataclasses.replace(MarinaConfig(), extractor="pointcloud")
+    scen, fe = build_scenario(short, path, cfg, box)
+    assert fe.lines >= 2
+    truth = segment_lines(box)
+    best = [d_h(z[None], truth, np.deg2rad(10)).min() for s in scen.steps
+            for z in s.measurements.z_map]
+    assert min(best) < 0.5

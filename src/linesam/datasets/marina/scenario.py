@@ -35,7 +35,8 @@ from linesam.datasets.scenario import (
     Step,
 )
 from linesam.frontend.msis import BeamConfig, VotingConfig, VotingExtractor, beam_returns
-from linesam.geometry.transforms import g, transform_point_to_map
+from linesam.frontend.pointcloud import PointCloudConfig, extract_lines_pointcloud
+from linesam.geometry.transforms import g, transform_point_to_map, transform_point_to_vehicle
 
 
 @dataclass(frozen=True)
@@ -45,6 +46,8 @@ class MarinaConfig(ConfigSection):
     mounting: MountingConfig = field(default_factory=MountingConfig)
     beams: BeamConfig = field(default_factory=BeamConfig)
     voting: VotingConfig = field(default_factory=VotingConfig)
+    extractor: str = "voting"  # or "pointcloud" (open3d route, linesam.frontend.pointcloud)
+    pointcloud: PointCloudConfig = field(default_factory=PointCloudConfig)
     step_beams: int = 100
     max_steps: int = 0  # 0: the whole mission
     extra_line_std: tuple[float, float] = (0.2, 2.0)  # (m, deg) added to the voting Gaussian
@@ -52,6 +55,10 @@ class MarinaConfig(ConfigSection):
     def validate(self, where: str) -> None:
         check_range(where, "step_beams", self.step_beams, 1, 100_000)
         check_range(where, "max_steps", self.max_steps, 0, 10_000_000)
+        if self.extractor not in ("voting", "pointcloud"):
+            from linesam.errors import ConfigError
+
+            raise ConfigError(f"{where}.extractor must be 'voting' or 'pointcloud'")
 
 
 def sonar_pose(vehicle: NDArray, m: MountingConfig) -> NDArray:
@@ -69,6 +76,13 @@ class FrontEndStats:
     seconds: float = 0.0
     counts: LineCounts = field(default_factory=LineCounts)
     scans: list = field(default_factory=list)  # (step index, returns xy in vehicle frame, lines)
+
+
+def buffer_points(buf, vehicle_pose: NDArray) -> NDArray:
+    """The buffered returns as points (K, 2) in the vehicle frame of ``vehicle_pose``."""
+    o = transform_point_to_vehicle(vehicle_pose, buf.o)
+    bb = buf.b - vehicle_pose[2]
+    return o + buf.r[:, None] * np.stack([np.cos(bb), np.sin(bb)], 1)
 
 
 def wall_truth(walls: NDArray) -> GroundTruth:
@@ -121,7 +135,12 @@ def build_scenario(logs: MarinaLogs, is_path: str | Path, cfg: MarinaConfig,
             vpose = dr.at(np.array([ts]))[0]
             keep_scan = len(steps) in keep_scans
             buf_before = extractor.buffer if keep_scan else None
-            lines = extractor.extract(vpose)
+            if cfg.extractor == "voting":
+                lines = extractor.extract(vpose)
+            else:  # the buffer's returns as points in the vehicle frame; a fresh buffer after
+                lines = extract_lines_pointcloud(buffer_points(extractor.buffer, vpose),
+                                                 cfg.pointcloud)
+                extractor.buffer = extractor.buffer.take(np.zeros(len(extractor.buffer), bool))
             stats.lines += len(lines.z)
             R = lines.R + np.diag(sd**2)[None]
             true_pose = np.r_[gt.at(np.array([ts]))[0], head.at(np.array([ts]))[0]]
@@ -136,12 +155,8 @@ def build_scenario(logs: MarinaLogs, is_path: str | Path, cfg: MarinaConfig,
             steps.append(Step(len(steps), ts, odo, meas, view, true_pose,
                               heading=(float(head.at(np.array([ts]))[0]), float(hstd))))
             if keep_scan:
-                from linesam.geometry.transforms import transform_point_to_vehicle
-
-                o = transform_point_to_vehicle(vpose, buf_before.o)
-                bb = buf_before.b - vpose[2]
-                pts = o + buf_before.r[:, None] * np.stack([np.cos(bb), np.sin(bb)], 1)
-                stats.scans.append((len(steps) - 1, pts, buf_before.w, lines))
+                stats.scans.append((len(steps) - 1, buffer_points(buf_before, vpose),
+                                    buf_before.w, lines))
             last_t = ts
             if cfg.max_steps and len(steps) >= cfg.max_steps:
                 break

@@ -1,0 +1,89 @@
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from linesam.frontend.msis import BeamConfig, VotingConfig, VotingExtractor, beam_returns
+from linesam.frontend.pointcloud import PointCloudConfig, extract_lines_pointcloud, fit_line
+from linesam.geometry import d_h
+from linesam.geometry.segments import ray_segment_hits, segment_lines
+
+
+def test_beam_returns_masks_and_strongest():
+    bins = np.zeros((2, 100), dtype=np.uint8)
+    bins[0, [5, 30, 31, 60, 99]] = [200, 100, 150, 120, 250]
+    bins[1, 40] = 50  # below threshold
+    b, r, w = beam_returns(bins, 0.1, BeamConfig(threshold=60, min_range=1.0, max_range=9.0,
+                                                 max_returns=2))
+    assert list(b) == [0, 0] and np.allclose(sorted(r), [3.15, 6.05]) and set(w) == {150, 120}
+
+
+STEP = np.deg2rad(1.8)
+
+
+def _synthetic_scan(walls, pose, n_beams=200, step=STEP, noise=0.03, seed=0):
+    """Beams of a static sonar at ``pose`` against walls: one return per beam at the wall."""
+    rng = np.random.default_rng(seed)
+    angles = np.arange(n_beams) * step
+    bearing = pose[2] + angles
+    u = np.stack([np.cos(bearing), np.sin(bearing)], 1)
+    r = ray_segment_hits(pose[:2], u, walls).min(axis=1)
+    hit = np.isfinite(r)
+    return angles, hit, r + rng.normal(0, noise, len(r))
+
+
+def test_voting_recovers_walls_from_a_static_scan():
+    walls = np.array([[[4.0, -6.0], [4.0, 6.0]], [[-5.0, 3.0], [6.0, 3.0]],
+                      [[-5.0, -5.0], [6.0, -5.0]]])
+    pose = np.array([0.3, 0.2, 0.4])
+    angles, hit, r = _synthetic_scan(walls, pose, n_beams=200)
+    ex = VotingExtractor(VotingConfig(buffer_angle_deg=360.0, min_votes=10))
+    poses = np.tile(pose, (len(angles), 1))
+    idx = np.flatnonzero(hit)
+    ex.add_beams(poses, angles, np.arange(len(angles)) * 0.07, idx, r[idx], np.full(len(idx), 200.))
+    lines = ex.extract(pose)
+    from linesam.geometry.transforms import h
+
+    truth_v = h(pose, segment_lines(walls)).line
+    D = d_h(lines.z[:, None], truth_v[None], np.deg2rad(10))
+    assert np.all(D.min(axis=0) < 0.25), D.min(axis=0)
+    for i, j in enumerate(D.argmin(axis=1)):  # the Gaussian covers the truth
+        e = lines.z[i] - truth_v[j]
+        e[1] = np.angle(np.exp(1j * e[1]))
+        assert e @ np.linalg.solve(lines.R[i], e) < 30
+    assert len(ex.buffer) < len(idx) * 0.5  # winning returns were removed
+
+
+def test_voting_waits_until_the_sector_is_scanned():
+    walls = np.array([[[4.0, -6.0], [4.0, 6.0]]])
+    pose = np.zeros(3)
+    angles, hit, r = _synthetic_scan(walls, pose, n_beams=30)  # 54 deg: < 2 x 60 deg sector
+    ex = VotingExtractor(VotingConfig(min_votes=5))
+    idx = np.flatnonzero(hit)
+    ex.add_beams(np.tile(pose, (30, 1)), angles, np.zeros(30), idx, r[idx], np.ones(len(idx)))
+    assert len(ex.extract(pose).z) == 0
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.floats(0.5, 10.0), st.floats(-np.pi, np.pi), st.integers(0, 1000))
+def test_tls_fit_and_covariance(rho, theta, seed):
+    rng = np.random.default_rng(seed)
+    n = np.array([np.cos(theta), np.sin(theta)])
+    d = np.array([-n[1], n[0]])
+    t = rng.uniform(-4, 4, 200)
+    pts = rho * n + t[:, None] * d + rng.normal(0, 0.05, 200)[:, None] * n
+    line, cov, rms = fit_line(pts)
+    assert d_h(line, [rho, theta], 1.0) < 0.05 and rms < 0.1
+    assert np.all(np.linalg.eigvalsh(cov) > 0)
+
+
+def test_pointcloud_route_with_outliers():
+    rng = np.random.default_rng(1)
+    t = rng.uniform(-3, 3, 150)
+    a = np.c_[np.full(150, 5.0), t] + rng.normal(0, 0.03, (150, 2))
+    b = np.c_[t - 1, np.full(150, -4.0)] + rng.normal(0, 0.03, (150, 2))
+    noise = rng.uniform(-8, 8, (15, 2))
+    lines = extract_lines_pointcloud(np.vstack([a, b, noise]), PointCloudConfig())
+    truth = np.array([[5.0, 0.0], [4.0, -np.pi / 2]])
+    assert len(lines.z) == 2
+    D = d_h(lines.z[:, None], truth[None], np.deg2rad(10))
+    assert np.all(D.min(axis=1) < 0.1)
