@@ -14,6 +14,10 @@ into the global map, whose state is ``(base pose in the map frame, global lines)
    and impose each match as an exact constraint (EKF update with zero-noise innovation), then
    drop the local copy.
 
+A compass heading, where the data has one, updates the local map as ``psi - base heading``
+with the base's heading variance added to the observation's (an approximation: the
+correlation of the base with the global map is ignored).
+
 After every step :meth:`SubmapSLAM.estimate` returns the join of the global map and the open
 local map (computed on a copy, not stored), so per-step evaluation sees the global result.
 """
@@ -178,6 +182,12 @@ class SubmapSLAM(Estimator):
         if odo is not None:
             self.local.predict(*odo)
             self.travelled += float(np.hypot(*odo[0][:2]))
+        if step.heading is not None and self.config.use_heading:
+            # compass in the local frame: psi - base heading; the base's heading variance is
+            # added as independent noise (its correlation with the global map is ignored)
+            psi, sigma = step.heading
+            self.local.update_heading(float(psi - self.glob.x[2]),
+                                      float(np.sqrt(sigma**2 + self.glob.P[2, 2])), step.index)
         z, R = vehicle_measurements(step)
         self._nis = self.local.process(z, R, self.config.association, step.index)
         c = self.config
