@@ -78,7 +78,7 @@ def main() -> None:
             else:
                 times.append(dt)
                 sizes.append(len(est.glob.x) // 2 if name == "submap" else
-                             (len(getattr(est, name).x) - 3) // 2)
+                             (len(est.filter.x) - 3) // 2)
         times, sizes = np.array(times), np.array(sizes)
         cells = []
         for lo, hi in itertools.pairwise(edges):

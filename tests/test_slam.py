@@ -89,7 +89,7 @@ def test_covariance_symmetric_psd_over_2000_steps(name):
         est.step(s)
         if s.index % 50 == 0 or s.index == 1999:
             P = est.estimate().pose_cov
-            filt = getattr(est, "ekf", None) or getattr(est, "ukf", None)
+            filt = getattr(est, "filter", None)
             full = filt.P if filt is not None else est.joined().P
             for M in (P, full):
                 assert np.allclose(M, M.T, atol=1e-12)

@@ -18,29 +18,38 @@ from linesam.backends.slam_common import (
 from linesam.datasets.scenario import Step
 
 
-@register
-class EKFSLAM(Estimator):
-    name = "ekf"
-    description = "EKF-SLAM, pose + line map, piecewise observation model"
-    Config = SLAMConfig
+class FilterSLAM(Estimator):
+    """A SLAM filter over one :class:`LineEKF`-shaped state (``self.filter``): predict with the
+    odometry, update with the compass heading where there is one, then with the lines."""
 
-    def __init__(self, config: SLAMConfig, context: Context) -> None:
+    def __init__(self, config: SLAMConfig, context: Context, filt: LineEKF) -> None:
         super().__init__(config, context)
-        self.ekf = LineEKF(context.initial_pose, context.initial_pose_cov)
+        self.filter = filt
         self._step = -1
-        self._nis = (None, 0)
+        self._nis: tuple[float | None, int] = (None, 0)
 
     def step(self, step: Step) -> None:
         self._step = step.index
         odo = odometry_of(step)
         if odo is not None:
-            self.ekf.predict(*odo)
+            self.filter.predict(*odo)
         if step.heading is not None and self.config.use_heading:
-            self.ekf.update_heading(*step.heading, step.index)
+            self.filter.update_heading(*step.heading, step.index)
         z, R = vehicle_measurements(step)
-        self._nis = self.ekf.process(z, R, self.config.association, step.index)
-        self._trajectory.append(self.ekf.x[:3].copy())
+        self._nis = self.filter.process(z, R, self.config.association, step.index)
+        self._trajectory.append(self.filter.x[:3].copy())
 
     def estimate(self) -> Estimate:
-        e = self.ekf
-        return pose_estimate(self._step, e.x, e.P, e.ids, *self._nis)
+        f = self.filter
+        return pose_estimate(self._step, f.x, f.P, f.ids, *self._nis)
+
+
+@register
+class EKFSLAM(FilterSLAM):
+    name = "ekf"
+    description = "EKF-SLAM, pose + line map, piecewise observation model"
+    Config = SLAMConfig
+
+    def __init__(self, config: SLAMConfig, context: Context) -> None:
+        super().__init__(config, context, LineEKF(context.initial_pose,
+                                                  context.initial_pose_cov))

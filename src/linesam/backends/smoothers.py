@@ -26,7 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from linesam.backends.base import Context, Estimate, Estimator, Result, register
-from linesam.backends.line_ekf import LineEKF
+from linesam.backends.line_ekf import LineEKF, _blockdiag
 from linesam.backends.motion import motion
 from linesam.backends.slam_association import associate
 from linesam.backends.slam_common import (
@@ -282,14 +282,6 @@ class _LineSmoother(Estimator):
         est = self.isam.calculateEstimate()
         return np.array([[est.atPose2(X(k)).x(), est.atPose2(X(k)).y(),
                           est.atPose2(X(k)).theta()] for k in range(self.n_poses)])
-
-
-def _blockdiag(blocks) -> NDArray:
-    n = 2 * len(blocks)
-    out = np.zeros((n, n))
-    for i, b in enumerate(blocks):
-        out[2 * i:2 * i + 2, 2 * i:2 * i + 2] = b
-    return out
 
 
 @register

@@ -25,16 +25,11 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from linesam.backends.base import Context, Estimate, Estimator, register
+from linesam.backends.base import Context, register
+from linesam.backends.ekf_slam import FilterSLAM
 from linesam.backends.line_ekf import LineEKF, _blockdiag
-from linesam.backends.slam_common import (
-    SLAMConfig,
-    odometry_of,
-    pose_estimate,
-    vehicle_measurements,
-)
+from linesam.backends.slam_common import SLAMConfig
 from linesam.config import check_range
-from linesam.datasets.scenario import Step
 from linesam.errors import EstimationError
 from linesam.geometry.angles import angle_diff, wrap_angle
 from linesam.geometry.lines import align_to, line_residual
@@ -176,28 +171,11 @@ class LineUKF(LineEKF):
 
 
 @register
-class UKFSLAM(Estimator):
+class UKFSLAM(FilterSLAM):
     name = "ukf"
     description = "UKF-SLAM, pose + line map, branch-aware sigma points"
     Config = UKFConfig
 
     def __init__(self, config: UKFConfig, context: Context) -> None:
-        super().__init__(config, context)
-        self.ukf = LineUKF(context.initial_pose, context.initial_pose_cov, config)
-        self._step = -1
-        self._nis = (None, 0)
-
-    def step(self, step: Step) -> None:
-        self._step = step.index
-        odo = odometry_of(step)
-        if odo is not None:
-            self.ukf.predict(*odo)
-        if step.heading is not None and self.config.use_heading:
-            self.ukf.update_heading(*step.heading, step.index)
-        z, R = vehicle_measurements(step)
-        self._nis = self.ukf.process(z, R, self.config.association, step.index)
-        self._trajectory.append(self.ukf.x[:3].copy())
-
-    def estimate(self) -> Estimate:
-        u = self.ukf
-        return pose_estimate(self._step, u.x, u.P, u.ids, *self._nis)
+        super().__init__(config, context,
+                         LineUKF(context.initial_pose, context.initial_pose_cov, config))

@@ -90,6 +90,18 @@ def _lines(path: Path) -> Iterator[tuple[int, str]]:
             yield n, raw.rstrip("\r\n")
 
 
+def _data_lines(path: Path, counts: LineCounts) -> Iterator[tuple[int, list[str]]]:
+    """``(line number, fields)`` of the data lines; comments and blank lines are counted."""
+    for n, line in _lines(path):
+        s = line.strip()
+        if not s:
+            counts.blank += 1
+        elif s.startswith("%"):
+            counts.comments += 1
+        else:
+            yield n, s.split()
+
+
 def _floats(path: Path, n: int, parts: list[str], names: list[str]) -> list[float]:
     out = []
     for name, text in zip(names, parts, strict=True):
@@ -111,15 +123,7 @@ def read_table(path: str | Path, names: list[str], min_fields: int | None = None
     rows: list[list[float]] = []
     numbers: list[int] = []
     need = len(names)
-    for n, line in _lines(p):
-        s = line.strip()
-        if not s:
-            counts.blank += 1
-            continue
-        if s.startswith("%"):
-            counts.comments += 1
-            continue
-        parts = s.split()
+    for n, parts in _data_lines(p, counts):
         if len(parts) != need and not (min_fields and len(parts) >= min_fields):
             raise InputError(f"{p}:{n}: expected {need} fields, found {len(parts)} "
                              f"(truncated or malformed line)")
@@ -229,15 +233,7 @@ def stream_is(path: str | Path, n_bins: int, chunk: int = 512,
             lst.clear()
         return out
 
-    for n, line in _lines(p):
-        s = line.strip()
-        if not s:
-            counts.blank += 1
-            continue
-        if s.startswith("%"):
-            counts.comments += 1
-            continue
-        parts = s.split()
+    for n, parts in _data_lines(p, counts):
         if len(parts) != need:
             raise InputError(f"{p}:{n}: expected {need} fields (time, sensor time, angle and "
                              f"{n_bins} bins), found {len(parts)}")
