@@ -230,3 +230,26 @@ def test_pointcloud_route_on_the_marina(logs, tmp_path):
     best = [d_h(z[None], truth, np.deg2rad(10)).min() for s in scen.steps
             for z in s.measurements.z_map]
     assert min(best) < 0.5
+
+
+@needs_data
+def test_motion_correction_from_a_backend_estimate(logs, tmp_path):
+    from linesam.backends import Context, create
+
+    short = _short_logs(logs, 1000)
+    m = MountingConfig()
+    c = beam_poses(short, short.is_timestamps["time"][:1], m)[0, :2]
+    box = np.array([[c + [-6, -7], c + [8, -7]], [c + [8, -7], c + [8, 9]],
+                    [c + [8, 9], c + [-6, 9]]], dtype=float)
+    path = tmp_path / "_040825_1735_IS.log"
+    write_is_log(short, box, path, m, SonarSimConfig(seed=2))
+    cfg = dataclasses.replace(MarinaConfig(), step_beams=50)  # buffer spans two steps
+    scen_dr, _ = build_scenario(short, path, cfg, box)
+    est = create("ekf", {}, Context(initial_pose=scen_dr.steps[0].true_pose))
+    scen_ekf, _ = build_scenario(short, path, cfg, box, estimator=est)
+    assert len(scen_ekf.steps) == len(scen_dr.steps)
+    assert est.estimate().step == len(scen_dr.steps) - 1
+    za = np.concatenate([s.measurements.z_vehicle for s in scen_dr.steps])
+    zb = np.concatenate([s.measurements.z_vehicle for s in scen_ekf.steps])
+    assert len(zb) > 0
+    assert len(za) != len(zb) or not np.allclose(za, zb)  # the placement really changed

@@ -1,5 +1,9 @@
 """``linesam marina``: the whole marina pipeline and its evaluation against DGPS.
 
+With ``[marina] motion_correction = "estimate"`` each pose-estimating back-end runs in the loop
+of its own front-end pass (beams placed from its estimate) and is then scored on the stream it
+produced; by default every back-end sees the same dead-reckoning-corrected stream.
+
 Trajectory errors are against the DGPS positions at the step times: *raw* (in the map frame,
 every back-end starts at the first DGPS fix with the MTi heading) and *aligned* (after the
 least-squares SE(2) alignment of the estimate onto DGPS, Umeyama without scale): both are
@@ -20,7 +24,7 @@ import numpy as np
 from numpy.typing import NDArray
 from tqdm import tqdm
 
-from linesam.backends import backend_class
+from linesam.backends import Context, backend_class, create
 from linesam.config import ConfigSection, load_toml
 from linesam.datasets.marina.logs import PREFIX, load_logs
 from linesam.datasets.marina.scenario import MarinaConfig, build_scenario
@@ -115,9 +119,17 @@ def run_marina(data: Path | None, nav: Path, simulate: bool, backends: list[str]
         raise InputError(f"{is_path}: fewer than two steps overlap the navigation logs")
     exp = ExperimentConfig(evaluation=cfg.evaluation, backends=cfg.backends)
     mission_s = scen.steps[-1].time - scen.steps[0].time
+    in_loop = []
+    if mcfg.motion_correction == "estimate":  # pose back-ends get their own measurement stream
+        in_loop = [b for b in backends if not backend_class(b).uses_true_pose and b != "dr"]
     with tqdm(total=len(backends) * len(scen.steps), desc="back-ends", unit="step",
               disable=quiet) as bar:
-        run = run_condition(scen, backends, exp, bar)
+        run = run_condition(scen, [b for b in backends if b not in in_loop], exp, bar)
+        for b in in_loop:
+            est = create(b, cfg.backends.get(b, {}), Context(
+                initial_pose=scen.steps[0].true_pose.copy()))
+            scen_b, _ = build_scenario(logs, is_path, mcfg, walls, estimator=est)
+            run.backends[b] = run_condition(scen_b, [b], exp, bar).backends[b]
     ref = np.array([s.true_pose[:2] for s in scen.steps])
     result: dict[str, Any] = {
         "dataset": "marina", "sonar": "simulated (SYNTHETIC walls)" if simulate else "recorded",

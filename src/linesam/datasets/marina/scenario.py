@@ -50,11 +50,16 @@ class MarinaConfig(ConfigSection):
     pointcloud: PointCloudConfig = field(default_factory=PointCloudConfig)
     step_beams: int = 100
     max_steps: int = 0  # 0: the whole mission
+    motion_correction: str = "dr"  # or "estimate": beams placed from each back-end's estimate
     extra_line_std: tuple[float, float] = (0.2, 2.0)  # (m, deg) added to the voting Gaussian
 
     def validate(self, where: str) -> None:
         check_range(where, "step_beams", self.step_beams, 1, 100_000)
         check_range(where, "max_steps", self.max_steps, 0, 10_000_000)
+        if self.motion_correction not in ("dr", "estimate"):
+            from linesam.errors import ConfigError
+
+            raise ConfigError(f"{where}.motion_correction must be 'dr' or 'estimate'")
         if self.extractor not in ("voting", "pointcloud"):
             from linesam.errors import ConfigError
 
@@ -90,10 +95,32 @@ def wall_truth(walls: NDArray) -> GroundTruth:
                              for i, w in enumerate(walls)))
 
 
+class PoseSource:
+    """Vehicle poses at beam times: dead reckoning, optionally re-anchored on an estimator's
+    latest pose estimate (``anchor``): ``pose(t) = anchor (+) (dr(t_anchor)^-1 (+) dr(t))``."""
+
+    def __init__(self, dr) -> None:
+        self.dr = dr
+        self.anchor: tuple[float, NDArray] | None = None
+
+    def at(self, t: NDArray) -> NDArray:
+        p = self.dr.at(t)
+        if self.anchor is None:
+            return p
+        from linesam.geometry.transforms import between, compose
+
+        t0, est = self.anchor
+        return compose(est, between(self.dr.at(np.array([t0]))[0], p))
+
+
 def build_scenario(logs: MarinaLogs, is_path: str | Path, cfg: MarinaConfig,
                    walls: NDArray | None = None, keep_scans: tuple[int, ...] = (),
-                   progress=None) -> tuple[Scenario, FrontEndStats]:
-    """Stream the sonar log through the front-end and build the marina scenario."""
+                   progress=None, estimator=None) -> tuple[Scenario, FrontEndStats]:
+    """Stream the sonar log through the front-end and build the marina scenario.
+
+    With an ``estimator`` (a back-end) it runs in the loop: each step is handed to it as soon
+    as it is built, and the next beams are placed from its estimate (motion correction from the
+    SLAM estimate instead of dead reckoning)."""
     m = cfg.mounting
     gt = dgps_ground_truth(logs)
     head = Heading(logs, m)
@@ -101,6 +128,7 @@ def build_scenario(logs: MarinaLogs, is_path: str | Path, cfg: MarinaConfig,
     t_nav1 = min(logs.dvl["time"][-1], logs.mti["time"][-1], gt.time[-1])
     start = np.r_[gt.at(np.array([t_nav0]))[0], head.at(np.array([t_nav0]))[0]]
     dr = dead_reckoning(logs, m, start[:2], t_nav0)
+    source = PoseSource(dr)
     extractor = VotingExtractor(cfg.voting)
     stats = FrontEndStats()
     steps: list[Step] = []
@@ -124,7 +152,7 @@ def build_scenario(logs: MarinaLogs, is_path: str | Path, cfg: MarinaConfig,
             pos += len(take)
             beams_since += len(take)
             t = chunk.time[take]
-            poses = sonar_pose(dr.at(t), m)  # each beam with the DR pose at its own time
+            poses = sonar_pose(source.at(t), m)  # each beam with the pose at its own time
             b, r, w = beam_returns(chunk.bins[take], logs.setup.bin_size, cfg.beams)
             stats.returns += len(r)
             extractor.add_beams(poses, chunk.angle[take], t, b, r, w)
@@ -132,7 +160,7 @@ def build_scenario(logs: MarinaLogs, is_path: str | Path, cfg: MarinaConfig,
                 continue
             beams_since = 0
             ts = float(t[-1])
-            vpose = dr.at(np.array([ts]))[0]
+            vpose = source.at(np.array([ts]))[0]
             keep_scan = len(steps) in keep_scans
             buf_before = extractor.buffer if keep_scan else None
             if cfg.extractor == "voting":
@@ -158,6 +186,11 @@ def build_scenario(logs: MarinaLogs, is_path: str | Path, cfg: MarinaConfig,
                 stats.scans.append((len(steps) - 1, buffer_points(buf_before, vpose),
                                     buf_before.w, lines))
             last_t = ts
+            if estimator is not None:
+                estimator.step(steps[-1])
+                est = estimator.estimate()
+                if est.pose is not None:
+                    source.anchor = (ts, est.pose.copy())
             if cfg.max_steps and len(steps) >= cfg.max_steps:
                 break
         stats.seconds += time.perf_counter() - t0
