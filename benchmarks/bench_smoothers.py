@@ -67,8 +67,11 @@ def isam2_scaling(poses: int) -> None:
     print(f"\n## iSAM2 vs EKF time per step on one arena run of {poses} poses\n")
     marks = [m for m in (100, 500, 1000, 2000, 3000, 5000, 10000) if m <= poses]
     res = {}
-    for name in ("ekf", "isam2"):
-        est = create(name, {}, ctx)
+    variants = {"ekf": ("ekf", {}), "isam2": ("isam2", {}),
+                "isam2 fixed lag 50": ("isam2", {"fixed_lag_steps": 50}),
+                "isam2 fixed lag 200": ("isam2", {"fixed_lag_steps": 200})}
+    for name, (backend, conf) in variants.items():
+        est = create(backend, conf, ctx)
         times = np.zeros(poses)
         t_all = time.perf_counter()
         for s in sc.steps:
@@ -81,9 +84,12 @@ def isam2_scaling(poses: int) -> None:
     for name, (times, total) in res.items():
         cells = [f"{1e3 * np.median(times[max(0, m - 50):m]):.2f}" for m in marks]
         print(f"| {name} | " + " | ".join(cells) + f" | {total:.1f} |")
-    t = res["isam2"][0]
-    print(f"\niSAM2 step time growth, median of the last 50 steps / median of steps 50-100: "
-          f"{np.median(t[-50:]) / np.median(t[50:100]):.1f}x")
+    print()
+    for name in variants:
+        if name.startswith("isam2"):
+            t = res[name][0]
+            print(f"{name}: step time growth, median of the last 50 steps / median of steps "
+                  f"50-100: {np.median(t[-50:]) / np.median(t[50:100]):.1f}x")
     return est
 
 

@@ -112,3 +112,23 @@ def test_smoother_needs_odometry():
 
     with pytest.raises(EstimationError, match="step 1: the smoothers need odometry"):
         est.step(replace(sc.steps[1], odometry=None))
+
+
+def test_fixed_lag_isam2_bounds_the_window():
+    sc = _scenario(120, 2)
+    truth = np.array([s.true_pose for s in sc.steps])
+    dr = np.array(_run("dr", sc).result().trajectory)
+    lag = _run("isam2", sc, fixed_lag_steps=20)
+    window_poses = [k for k in lag.solver.window if chr(gtsam_chr(k)) == "x"]
+    assert len(window_poses) <= 22
+    r = lag.result()
+    assert r.smoothed_trajectory.shape == (120, 3)
+    assert ate(r.smoothed_trajectory, truth)[0] < ate(dr, truth)[0]
+    e = lag.estimate()
+    assert np.all(np.isfinite(e.map.covs)) and np.all(np.linalg.eigvalsh(e.pose_cov) > 0)
+
+
+def gtsam_chr(key):
+    import gtsam
+
+    return gtsam.Symbol(key).chr()

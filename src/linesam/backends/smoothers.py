@@ -59,9 +59,12 @@ def L(i: int) -> int:
 class SmootherConfig(SLAMConfig):
     """``optimizer`` for the batch solve: "lm", "gn" or "dogleg"; ``max_iterations``;
     iSAM2 ``relinearize_threshold``, ``relinearize_skip`` and ``wildfire_threshold`` (how
-    small a change stops the partial back-substitution); ``robust``: "none", "huber" or
-    "cauchy" on the line factors with parameter ``robust_k``; ``min_prior_variance``: floor
-    of the first pose's prior variances."""
+    small a change stops the partial back-substitution); ``fixed_lag_steps`` > 0 makes
+    ``isam2`` a fixed-lag smoother (``gtsam.IncrementalFixedLagSmoother``): poses older than the
+    lag and lines unseen for that long are marginalised, which bounds the step time; a line
+    that was marginalised is no longer associated (a re-observation starts a new line);
+    ``robust``: "none", "huber" or "cauchy" on the line factors with parameter
+    ``robust_k``; ``min_prior_variance``: floor of the first pose's prior variances."""
 
     optimizer: str = "lm"
     max_iterations: int = 100
@@ -71,6 +74,7 @@ class SmootherConfig(SLAMConfig):
     robust_k: float = 1.345
     min_prior_variance: float = 1e-9
     wildfire_threshold: float = 0.001
+    fixed_lag_steps: int = 0
 
     def validate(self, where: str) -> None:
         if self.optimizer not in ("lm", "gn", "dogleg"):
@@ -83,6 +87,7 @@ class SmootherConfig(SLAMConfig):
         check_range(where, "robust_k", self.robust_k, 1e-6, 1e6)
         check_range(where, "min_prior_variance", self.min_prior_variance, 1e-15, 1.0)
         check_range(where, "wildfire_threshold", self.wildfire_threshold, 0.0, 10.0)
+        check_range(where, "fixed_lag_steps", self.fixed_lag_steps, 0, 10_000_000)
 
 
 @dataclass
@@ -151,6 +156,80 @@ def optimize(graph, initial, cfg: SmootherConfig) -> tuple[gtsam.Values, dict[st
     return result, info
 
 
+class _FullISAM2:
+    """The exact iSAM2 solver (every variable kept)."""
+
+    def __init__(self, params: gtsam.ISAM2Params) -> None:
+        self.isam = gtsam.ISAM2(params)
+
+    def update(self, graph, vals, stamps: dict[int, float]) -> None:
+        self.isam.update(graph, vals)
+
+    def active(self, key: int) -> bool:
+        return True
+
+    def pose(self, key: int) -> NDArray:
+        p = self.isam.calculateEstimatePose2(key)
+        return np.array([p.x(), p.y(), p.theta()])
+
+    def vector(self, key: int) -> NDArray:
+        return self.isam.calculateEstimateVector(key)
+
+    def cov(self, key: int) -> NDArray:
+        return self.isam.marginalCovariance(key)
+
+    def all_poses(self, n: int) -> NDArray:
+        return poses_of(self.isam.calculateEstimate(), n)
+
+
+class _FixedLag:
+    """Fixed-lag iSAM2: variables older than the lag are marginalised; their last estimates and
+    covariances are kept for reporting."""
+
+    def __init__(self, params: gtsam.ISAM2Params, lag: float) -> None:
+        self.s = gtsam.IncrementalFixedLagSmoother(lag, params)
+        self.frozen: dict[int, tuple[NDArray, NDArray | None]] = {}
+        self.window: set[int] = set()
+        self._last: dict[int, tuple[NDArray, NDArray | None]] = {}
+
+    def update(self, graph, vals, stamps: dict[int, float]) -> None:
+        before = self.window | set(stamps)
+        self.s.update(graph, vals, stamps)
+        est = self.s.calculateEstimate()
+        now = set(est.keys())
+        for key in before - now:  # just marginalised: keep their last values
+            if key in self._last:
+                self.frozen[key] = self._last[key]
+        self.window = now
+        self._last = {}
+        for key in now:
+            sym = gtsam.Symbol(key)
+            val = (np.array([est.atPose2(key).x(), est.atPose2(key).y(), est.atPose2(key)
+                             .theta()]) if sym.chr() == ord("x") else est.atVector(key))
+            self._last[key] = (val, None)
+
+    def active(self, key: int) -> bool:
+        return key in self.window
+
+    def pose(self, key: int) -> NDArray:
+        return self._last[key][0] if key in self._last else self.frozen[key][0]
+
+    def vector(self, key: int) -> NDArray:
+        return self.pose(key)
+
+    def cov(self, key: int) -> NDArray:
+        if key in self.window:
+            c = self.s.marginalCovariance(key)
+            if key in self._last:
+                self._last[key] = (self._last[key][0], c)
+            return c
+        c = self.frozen[key][1]
+        return c if c is not None else np.eye(2) * 1e6
+
+    def all_poses(self, n: int) -> NDArray:
+        return np.array([self.pose(X(k)) for k in range(n)])
+
+
 class _LineSmoother(Estimator):
     Config = SmootherConfig
 
@@ -162,7 +241,8 @@ class _LineSmoother(Estimator):
         gn = gtsam.ISAM2GaussNewtonParams()
         gn.setWildfireThreshold(config.wildfire_threshold)
         p.setOptimizationParams(gn)
-        self.isam = gtsam.ISAM2(p)
+        self.solver = (_FixedLag(p, float(config.fixed_lag_steps)) if config.fixed_lag_steps
+                       else _FullISAM2(p))
         self.rec = GraphRecord()
         self.n_poses = 0
         self.n_lines = 0
@@ -203,6 +283,7 @@ class _LineSmoother(Estimator):
             graph.add(heading_factor(X(k), psi, sigma))
         z, R = vehicle_measurements(step)
         self._nis = (None, 0)
+        ids: list[int] = []
         if len(z):
             ids, keep = self._associate(pred, pred_cov, z, R, vals)
             if ids:
@@ -211,8 +292,9 @@ class _LineSmoother(Estimator):
                 rb = None if self.config.robust == "none" else self.config.robust
                 graph.add(scan_factor(X(k), [L(j) for j in ids], zk, Rk, rb,
                                       self.config.robust_k))
+        stamps = {X(k): float(k), **{L(j): float(k) for j in ids}}
         try:
-            self.isam.update(graph, vals)
+            self.solver.update(graph, vals, stamps)
         except RuntimeError as exc:  # e.g. an indeterminant linear system
             raise EstimationError(f"step {step.index}: iSAM2 update failed: {exc}") from None
         self.n_poses += 1
@@ -231,7 +313,10 @@ class _LineSmoother(Estimator):
             for j in range(n):
                 P[3 + 2 * j:5 + 2 * j, 3 + 2 * j:5 + 2 * j] = self.line_covs[j]
             ekf.P = P
+            inactive = [j for j in range(n) if not self.solver.active(L(j))]
         d2, parts = ekf.individual_compatibility(z, R)
+        if n and inactive:
+            d2[:, inactive] = np.inf  # marginalised lines can no longer take measurements
         assigned, new = associate(
             d2, (lambda pairs: ekf.joint_d2(pairs, parts, R)) if parts else (lambda p: 0.0),
             self.config.association)
@@ -260,14 +345,12 @@ class _LineSmoother(Estimator):
     def _refresh(self) -> None:
         # per-key estimates: calculateEstimate() of every variable would be O(poses) per step
         k = self.n_poses - 1
-        p = self.isam.calculateEstimatePose2(X(k))
-        self.pose = np.array([p.x(), p.y(), p.theta()])
-        self.pose_cov = self.isam.marginalCovariance(X(k))
+        s = self.solver
+        self.pose = s.pose(X(k))
+        self.pose_cov = s.cov(X(k))
         if self.n_lines:
-            self.lines = np.stack([self.isam.calculateEstimateVector(L(j))
-                                   for j in range(self.n_lines)])
-            self.line_covs = np.stack([self.isam.marginalCovariance(L(j))
-                                       for j in range(self.n_lines)])
+            self.lines = np.stack([s.vector(L(j)) for j in range(self.n_lines)])
+            self.line_covs = np.stack([s.cov(L(j)) for j in range(self.n_lines)])
 
     def estimate(self) -> Estimate:
         m = map_estimate(self.lines, self.line_covs, np.arange(self.n_lines))
@@ -279,9 +362,7 @@ class _LineSmoother(Estimator):
         return graph_text(self.rec, poses, self.lines if self.n_lines else None)
 
     def smoothed_isam2(self) -> NDArray:
-        est = self.isam.calculateEstimate()
-        return np.array([[est.atPose2(X(k)).x(), est.atPose2(X(k)).y(),
-                          est.atPose2(X(k)).theta()] for k in range(self.n_poses)])
+        return self.solver.all_poses(self.n_poses)
 
 
 @register
