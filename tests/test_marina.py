@@ -253,3 +253,20 @@ def test_motion_correction_from_a_backend_estimate(logs, tmp_path):
     zb = np.concatenate([s.measurements.z_vehicle for s in scen_ekf.steps])
     assert len(zb) > 0
     assert len(za) != len(zb) or not np.allclose(za, zb)  # the placement really changed
+
+
+@needs_data
+def test_merged_event_stream(logs, tmp_path):
+    from linesam.datasets.marina.logs import event_stream
+
+    short = _short_logs(logs, 300)
+    path = tmp_path / "_040825_1735_IS.log"
+    write_is_log(short, load_walls(), path, MountingConfig(), SonarSimConfig())
+    times, counts = [], {}
+    for ev in event_stream(logs, path):
+        times.append(ev.time)
+        counts[ev.source] = counts.get(ev.source, 0) + 1
+        if ev.source == "IS":
+            assert ev.beam[1].shape == (500,)
+    assert np.all(np.diff(times) >= 0)
+    assert counts == {"DVL": 5045, "MTI": 33457, "DGPS": 3342, "IS": 300}

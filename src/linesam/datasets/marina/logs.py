@@ -300,3 +300,41 @@ def load_logs(folder: str | Path, prefix: str = PREFIX) -> MarinaLogs:
         read_mti(f / f"{prefix}MTI.log"), read_dgps(f / f"{prefix}DGPS.log"),
         read_is_timestamps(ts) if ts.exists() else None,
     )
+
+
+@dataclass(frozen=True)
+class Event:
+    """One record of the merged stream: ``time`` [s], ``source`` ("DVL", "MTI", "DGPS", "IS"),
+    ``index`` (row of that log, 0-based) and, for a sonar beam, ``beam`` (angle, bins)."""
+
+    time: float
+    source: str
+    index: int
+    beam: tuple[float, NDArray[np.uint8]] | None = None
+
+    def __lt__(self, other: Event) -> bool:  # heapq.merge orders by time, then source
+        return (self.time, self.source) < (other.time, other.source)
+
+
+def event_stream(logs: MarinaLogs, is_path: str | Path | None = None) -> Iterator[Event]:
+    """All records of the mission merged into one time-ordered stream (stable per source);
+    the sonar log, when given, is streamed chunk by chunk, never loaded whole."""
+    import heapq
+
+    def table_events(name: str, t: Table) -> Iterator[Event]:
+        order = np.argsort(t["time"], kind="stable")
+        for i in order:
+            yield Event(float(t["time"][i]), name, int(i))
+
+    def beam_events() -> Iterator[Event]:
+        k = 0
+        for chunk in stream_is(is_path, logs.setup.n_bins):
+            for j in range(len(chunk)):
+                yield Event(float(chunk.time[j]), "IS", k, (float(chunk.angle[j]), chunk.bins[j]))
+                k += 1
+
+    sources = [table_events("DVL", logs.dvl), table_events("MTI", logs.mti),
+               table_events("DGPS", logs.dgps)]
+    if is_path is not None:
+        sources.append(beam_events())
+    yield from heapq.merge(*sources)
