@@ -35,7 +35,7 @@ def test_voting_recovers_walls_from_a_static_scan():
     walls = np.array([[[4.0, -6.0], [4.0, 6.0]], [[-5.0, 3.0], [6.0, 3.0]],
                       [[-5.0, -5.0], [6.0, -5.0]]])
     pose = np.array([0.3, 0.2, 0.4])
-    angles, hit, r = _synthetic_scan(walls, pose, n_beams=200)
+    angles, hit, r = _synthetic_scan(walls, pose, n_beams=300)  # 1.5 turns
     ex = VotingExtractor(VotingConfig(buffer_angle_deg=360.0, min_votes=10))
     poses = np.tile(pose, (len(angles), 1))
     idx = np.flatnonzero(hit)

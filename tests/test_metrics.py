@@ -48,3 +48,19 @@ def test_eval_config_validation():
 
     with pytest.raises(ConfigError, match="evaluation.h_deg"):
         EvaluationConfig.from_mapping({"h_deg": -1}, "evaluation")
+
+
+def test_local_d_h_removes_the_lever_arm():
+    from linesam.datasets.scenario import GroundTruth, Landmark
+    from linesam.geometry.segments import segment_lines
+
+    wall = np.array([[200.0, -5.0], [200.0, 5.0]])  # far from the origin
+    truth = GroundTruth((Landmark(1, "w", segment=wall),))
+    line = segment_lines(wall)
+    tilted = np.array([line[0] + 200.0 * np.deg2rad(1.0) * 0, line[1] + np.deg2rad(1.0)])
+    # the same wall seen with 1 deg of angle error about its midpoint:
+    mid = wall.mean(0)
+    tilted[0] = mid @ np.array([np.cos(tilted[1]), np.sin(tilted[1])])
+    far = truth.distance_matrix(tilted[None], np.deg2rad(10))[0, 0]
+    near = truth.distance_matrix(tilted[None], np.deg2rad(10), local=True)[0, 0]
+    assert np.isclose(near, 0.1, atol=1e-6) and far > near

@@ -123,14 +123,26 @@ class Landmark:
             raise ValueError(f"landmark {self.index} is an arc: use closest_line()")
         return segment_lines(self.segment)
 
-    def closest_line(self, lines: NDArray, h: float) -> tuple[NDArray, NDArray]:
+    def closest_line(self, lines: NDArray, h: float, local: bool = False
+                     ) -> tuple[NDArray, NDArray]:
         """The landmark's line closest in ``d_h`` to each of ``lines`` (the arc: its closest
-        tangent) and that distance."""
+        tangent) and that distance. ``local``: for a wall, measure ``d_h`` with both lines
+        written in a frame at the wall's midpoint (same axes), so that an angular error is not
+        amplified into a rho error by the distance of the wall from the map origin."""
         from linesam.geometry.lines import d_h
 
         if self.arc is not None:
             return self.arc.closest_tangent(lines, h)
         ln = np.broadcast_to(self.line(), np.shape(lines)).copy()
+        if local:
+            mid = self.segment.mean(axis=0)
+
+            def shift(a):
+                a = np.array(a, dtype=float, copy=True)
+                a[..., 0] -= mid[0] * np.cos(a[..., 1]) + mid[1] * np.sin(a[..., 1])
+                return a
+
+            return ln, d_h(shift(lines), shift(ln), h)
         return ln, d_h(lines, ln, h)
 
 
@@ -140,12 +152,14 @@ class GroundTruth:
 
     landmarks: tuple[Landmark, ...]
 
-    def distance_matrix(self, lines: NDArray, h: float) -> NDArray[np.float64]:
-        """``d_h`` from each of ``lines`` (N, 2) to each landmark (arc: closest tangent): (N, L)."""
+    def distance_matrix(self, lines: NDArray, h: float, local: bool = False
+                        ) -> NDArray[np.float64]:
+        """``d_h`` from each of ``lines`` (N, 2) to each landmark (arc: closest tangent): (N, L);
+        ``local``: see :meth:`Landmark.closest_line`."""
         lines = np.asarray(lines, dtype=float).reshape(-1, 2)
         if len(lines) == 0:
             return np.zeros((0, len(self.landmarks)))
-        return np.stack([lm.closest_line(lines, h)[1] for lm in self.landmarks], axis=1)
+        return np.stack([lm.closest_line(lines, h, local)[1] for lm in self.landmarks], axis=1)
 
 
 @dataclass

@@ -42,7 +42,8 @@ MARINA_BACKENDS = ("dr", "ekf", "ukf", "submap", "batch", "isam2", "kf", "phd")
 class MarinaRunConfig(ConfigSection):
     marina: MarinaConfig = field(default_factory=MarinaConfig)
     sonar_sim: SonarSimConfig = field(default_factory=SonarSimConfig)
-    evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
+    evaluation: EvaluationConfig = field(
+        default_factory=lambda: EvaluationConfig(local_dh=True))
     backends: dict = field(default_factory=dict)
 
     @classmethod
@@ -53,6 +54,7 @@ class MarinaRunConfig(ConfigSection):
             raise ConfigError("backends must be a table of back-end tables")
         for name, sec in backends.items():
             backend_class(name).Config.from_mapping(sec, f"backends.{name}")
+        data.setdefault("evaluation", {}).setdefault("local_dh", True)
         base = cls.from_mapping(data, "")
         return dataclasses.replace(base, backends=backends)
 

@@ -28,12 +28,14 @@ from linesam.datasets.scenario import GroundTruth
 @dataclass(frozen=True)
 class EvaluationConfig(ConfigSection):
     """``h_deg``: angular scale of d_h [deg]; ``match_threshold`` [m]; OSPA ``ospa_cutoff`` [m]
-    and ``ospa_order``."""
+    and ``ospa_order``; ``local_dh``: measure d_h to a wall at the wall's midpoint (for maps
+    far from their origin, where a small angle error is a large rho error)."""
 
     h_deg: float = 10.0
     match_threshold: float = 1.0
     ospa_cutoff: float = 2.0
     ospa_order: float = 2.0
+    local_dh: bool = False
 
     def validate(self, where: str) -> None:
         check_range(where, "h_deg", self.h_deg, 1e-3, 180.0)
@@ -46,10 +48,11 @@ class EvaluationConfig(ConfigSection):
         return float(np.deg2rad(self.h_deg))
 
 
-def associate(lines: NDArray, truth: GroundTruth, h: float) -> tuple[NDArray, NDArray, NDArray]:
+def associate(lines: NDArray, truth: GroundTruth, h: float, local: bool = False
+              ) -> tuple[NDArray, NDArray, NDArray]:
     """Closest landmark (index into ``truth.landmarks``) and its d_h for each line, plus the full
-    (N, L) distance matrix."""
-    D = truth.distance_matrix(lines, h)
+    (N, L) distance matrix (``local``: d_h at each wall's midpoint)."""
+    D = truth.distance_matrix(lines, h, local)
     if D.shape[0] == 0:
         return np.zeros(0, dtype=np.int64), np.zeros(0), D
     j = np.argmin(D, axis=1)
@@ -104,7 +107,7 @@ def score_map(
     if not truth.landmarks:
         return MapScore(float("nan"), len(np.reshape(lines, (-1, 2))), 0, 0, 0, 0,
                         float("nan"), (), {})
-    j, d, D = associate(lines, truth, cfg.h)
+    j, d, D = associate(lines, truth, cfg.h, cfg.local_dh)
     numbers = np.array([lm.index for lm in truth.landmarks])
     rmse = float(np.sqrt(np.mean(d**2))) if len(d) else float("nan")
     good = d <= cfg.match_threshold

@@ -12,10 +12,12 @@ are expressed in the vehicle frame of the extraction time and every return votes
 cell, for all lines ``(rho, theta)`` it could belong to: bearings across the beam ``aperture``
 and line normals within ``max_incidence`` of the beam. The accumulator has the sonar's
 resolution (``theta_step`` x ``rho_step``). The best cell is accepted when it has at least
-``min_votes`` votes and the sector of normals it could be seen from (``theta +- max_incidence``)
-has been fully scanned by the buffered beams; the line's Gaussian comes from the spread of the
-cells its voters voted for near the peak (plus the cell's quantisation variance); its voters are
-removed from the buffer, and the search repeats (at most ``max_lines`` per extraction).
+``min_votes`` votes and the sector holding it has been fully scanned: its voters' beams lie
+inside the buffered sweep with ``edge_beams`` beams of margin at both ends (the head has swept
+past the line, and the line was not cut off by the start of the buffer); the line's Gaussian
+comes from the spread of the cells its voters voted for near the peak (plus the cell's
+quantisation variance); its voters are removed from the buffer, and the search repeats (at most
+``max_lines`` per extraction).
 """
 
 from __future__ import annotations
@@ -60,6 +62,7 @@ class VotingConfig(ConfigSection):
     min_votes: int = 18
     max_lines: int = 10
     window_cells: int = 3
+    edge_beams: int = 3
 
     def validate(self, where: str) -> None:
         check_range(where, "buffer_angle_deg", self.buffer_angle_deg, 10.0, 360.0)
@@ -71,6 +74,7 @@ class VotingConfig(ConfigSection):
         check_range(where, "min_votes", self.min_votes, 1, 1_000_000)
         check_range(where, "max_lines", self.max_lines, 1, 1000)
         check_range(where, "window_cells", self.window_cells, 0, 100)
+        check_range(where, "edge_beams", self.edge_beams, 0, 10_000)
 
 
 def beam_returns(bins: NDArray, bin_size: float, cfg: BeamConfig) -> tuple[NDArray, NDArray,
@@ -142,7 +146,7 @@ class VotingExtractor:
         self.n_theta = round(360.0 / cfg.theta_step_deg)
         self.dth = TWO_PI / self.n_theta
         self._last_angle: float | None = None
-        self.scanned_lo = None  # cumulative rotation of the oldest buffered beam
+        self.step = np.deg2rad(1.8)  # angular step between beams, updated from the data
 
     def add_beams(self, sonar_poses: NDArray, angles: NDArray, times: NDArray,
                   beam_idx: NDArray, ranges: NDArray, intensity: NDArray) -> None:
@@ -151,6 +155,8 @@ class VotingExtractor:
         prev = self._last_angle if self._last_angle is not None else angles[0]
         d = angle_diff(np.r_[prev, angles[:-1]], angles) * -1.0  # rotation from beam to beam
         steps = np.cumsum(np.abs(d))
+        if len(d) > 1:
+            self.step = float(np.median(np.abs(d[1:]))) or self.step
         rot = self.rotation + steps
         if len(angles):
             self.rotation = float(rot[-1])
@@ -161,12 +167,6 @@ class VotingExtractor:
         self.buffer = Returns.concat(self.buffer, new)
         keep = self.buffer.rot >= self.rotation - np.deg2rad(self.cfg.buffer_angle_deg)
         self.buffer = self.buffer.take(keep)
-        self._beam_bearings = getattr(self, "_beam_bearings", np.zeros(0))
-        self._beam_rot = getattr(self, "_beam_rot", np.zeros(0))
-        self._beam_bearings = np.concatenate([self._beam_bearings, bearing])
-        self._beam_rot = np.concatenate([self._beam_rot, rot])
-        k = self._beam_rot >= self.rotation - np.deg2rad(self.cfg.buffer_angle_deg)
-        self._beam_bearings, self._beam_rot = self._beam_bearings[k], self._beam_rot[k]
 
     def _votes(self, o, b, r):
         c = self.cfg
@@ -199,7 +199,6 @@ class VotingExtractor:
         buf = self.buffer
         o = transform_point_to_vehicle(vehicle_pose, buf.o)
         b = wrap_angle(buf.b - vehicle_pose[2])
-        beams = wrap_angle(self._beam_bearings - vehicle_pose[2])
         alive = np.ones(len(buf), dtype=bool)
         ret, ti, ri = self._votes(o, b, buf.r)
         n_rho = int(ri.max()) + 1 if len(ri) else 1
@@ -209,8 +208,9 @@ class VotingExtractor:
         ret_u, cell_u = pair // (self.n_theta * n_rho), pair % (self.n_theta * n_rho)
         blocked = np.zeros(self.n_theta * n_rho, dtype=bool)  # sector not fully scanned yet
         found = 0
+        deferred = np.zeros(len(buf), dtype=bool)
         while found < c.max_lines:
-            use = alive[ret_u]
+            use = alive[ret_u] & ~deferred[ret_u]
             if not np.any(use):
                 break
             acc = np.bincount(cell_u[use], minlength=self.n_theta * n_rho)
@@ -219,11 +219,22 @@ class VotingExtractor:
             if acc[best] < c.min_votes:
                 break
             t_best, r_best = divmod(best, n_rho)
-            if not self._sector_scanned(beams, t_best * self.dth):
+            voters = np.unique(ret_u[(cell_u == best) & use])
+            # the line's support: every live return near the candidate line (not only this
+            # cell's voters), so a line is never accepted from a part of its returns
+            th, rh = t_best * self.dth, (r_best + 0.5) * c.rho_step
+            px = o[:, 0] + buf.r * np.cos(b)
+            py = o[:, 1] + buf.r * np.sin(b)
+            near = alive & (np.abs(px * np.cos(th) + py * np.sin(th) - rh)
+                            <= 3 * c.rho_step + buf.r * np.deg2rad(c.aperture_deg))
+            support = near | np.isin(np.arange(len(buf)), voters)
+            if not self._sector_scanned(buf.rot[support]):
+                # an incomplete line: its returns wait for a later extraction and may not
+                # make up other (partial) lines now
+                deferred |= support
                 blocked[best] = True
                 continue
             found += 1
-            voters = np.unique(ret_u[(cell_u == best) & use])
             line, R = self._gaussian(voters, ret_u, cell_u, alive, t_best, r_best, n_rho)
             pts = np.stack([o[voters, 0] + buf.r[voters] * np.cos(b[voters]),
                             o[voters, 1] + buf.r[voters] * np.sin(b[voters])], axis=1)
@@ -241,12 +252,14 @@ class VotingExtractor:
         return ExtractedLines(np.array(out_z), np.array(out_R), np.array(out_seg),
                               np.array(out_v))
 
-    def _sector_scanned(self, beams: NDArray, theta: float) -> bool:
-        """Every normal within max_incidence of ``theta`` has been swept by a buffered beam."""
-        half = np.deg2rad(self.cfg.max_incidence_deg)
-        need = theta + np.linspace(-half, half, 9)
-        d = np.abs(angle_diff(need[:, None], beams[None, :]))
-        return bool(np.all(d.min(axis=1) <= 2 * self.dth))
+    def _sector_scanned(self, voter_rot: NDArray) -> bool:
+        """The sector holding the line has been fully scanned: its voters' beams lie inside the
+        buffered sweep with ``edge_beams`` beams of margin on both sides, so the head has swept
+        past the line's angular extent (no more votes will come) and its start is not cut off."""
+        margin = self.cfg.edge_beams * self.step
+        oldest = self.rotation - np.deg2rad(self.cfg.buffer_angle_deg)
+        return bool(voter_rot.min() - oldest >= margin and self.rotation - voter_rot.max()
+                    >= margin)
 
     def _gaussian(self, voters, ret_u, cell_u, alive, t_best, r_best, n_rho):
         c = self.cfg

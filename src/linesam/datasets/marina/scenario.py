@@ -1,6 +1,7 @@
 """The marina as a linesam :class:`~linesam.datasets.scenario.Scenario`.
 
-Steps are taken every ``step_beams`` sonar beams (default 100 = half a turn of the head, ~6.8 s).
+Steps are taken every ``step_beams`` sonar beams (default 25, a quarter of the half-turn buffer,
+~1.7 s), so that every line is extracted from a buffer in which its sector is complete.
 At each step: the odometry since the previous step from DVL dead reckoning with its covariance,
 a compass heading observation (MTi, through the compass offset), and the lines the voting
 front-end extracts in the vehicle frame at the step's time (beams placed with the dead-reckoned
@@ -48,7 +49,7 @@ class MarinaConfig(ConfigSection):
     voting: VotingConfig = field(default_factory=VotingConfig)
     extractor: str = "voting"  # or "pointcloud" (open3d route, linesam.frontend.pointcloud)
     pointcloud: PointCloudConfig = field(default_factory=PointCloudConfig)
-    step_beams: int = 100
+    step_beams: int = 25
     max_steps: int = 0  # 0: the whole mission
     motion_correction: str = "dr"  # or "estimate": beams placed from each back-end's estimate
     extra_line_std: tuple[float, float] = (0.2, 2.0)  # (m, deg) added to the voting Gaussian
@@ -132,7 +133,7 @@ def build_scenario(logs: MarinaLogs, is_path: str | Path, cfg: MarinaConfig,
     extractor = VotingExtractor(cfg.voting)
     stats = FrontEndStats()
     steps: list[Step] = []
-    view = SensorView(0.0, 2 * np.pi, cfg.beams.max_range, np.deg2rad(cfg.voting.max_incidence_deg))
+    step_angles: list[NDArray] = []
     sd = np.array([cfg.extra_line_std[0], np.deg2rad(cfg.extra_line_std[1])])
     beams_since = 0
     last_t = None
@@ -156,9 +157,18 @@ def build_scenario(logs: MarinaLogs, is_path: str | Path, cfg: MarinaConfig,
             b, r, w = beam_returns(chunk.bins[take], logs.setup.bin_size, cfg.beams)
             stats.returns += len(r)
             extractor.add_beams(poses, chunk.angle[take], t, b, r, w)
+            step_angles.append(chunk.angle[take])
             if beams_since < cfg.step_beams:
                 continue
             beams_since = 0
+            # the sector the head swept during the buffer: the step's sensor view
+            swept = np.concatenate(step_angles)[-int(np.ceil(np.deg2rad(
+                cfg.voting.buffer_angle_deg) / logs.setup.step)):]
+            step_angles = [swept]
+            centre = float(np.angle(np.mean(np.exp(1j * swept))))
+            view = SensorView(float(np.deg2rad(m.sonar_yaw_deg) + centre),
+                              float(min(2 * np.pi, np.deg2rad(cfg.voting.buffer_angle_deg))),
+                              cfg.beams.max_range, float(np.deg2rad(cfg.voting.max_incidence_deg)))
             ts = float(t[-1])
             vpose = source.at(np.array([ts]))[0]
             keep_scan = len(steps) in keep_scans
