@@ -270,3 +270,17 @@ def test_merged_event_stream(logs, tmp_path):
             assert ev.beam[1].shape == (500,)
     assert np.all(np.diff(times) >= 0)
     assert counts == {"DVL": 5045, "MTI": 33457, "DGPS": 3342, "IS": 300}
+
+
+@needs_data
+def test_marina_command_with_in_loop_motion_correction(tmp_path, capsys):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text('[marina]\nmotion_correction = "estimate"\n')
+    out = tmp_path / "m"
+    code = main(["marina", "--simulate-sonar", "--nav", str(DATA), "--backends", "dr,ekf",
+                 "--max-steps", "20", "--config", str(cfg), "--out", str(out), "--quiet"])
+    assert code == 0
+    res = json.loads((out / "results.json").read_text())
+    ekf = res["backends"]["ekf"]
+    assert len(ekf["steps"]) == 20 and ekf["summary"]["online_ate_raw_m"] >= 0
+    assert all(r["time_s"] > 0 for r in ekf["steps"])

@@ -9,7 +9,6 @@ the evaluation only ever talk to this interface, so adding a back-end is registe
 from __future__ import annotations
 
 import abc
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -144,5 +143,3 @@ def create(name: str, config: dict[str, Any] | None, context: Context) -> Estima
     cls = backend_class(name)
     return cls(cls.Config.from_mapping(config or {}, f"backends.{name}"), context)
 
-
-EstimatorFactory = Callable[[], Estimator]

@@ -36,7 +36,7 @@ from linesam.datasets.scenario import (
 )
 from linesam.geometry.angles import wrap_angle
 from linesam.geometry.lines import normalise, project_to_line, signed_distance
-from linesam.geometry.segments import Arc, arc_tangent_angles, ray_segment_hits, segment_lines
+from linesam.geometry.segments import Arc, arc_tangent_angles, ray_segment_hits
 from linesam.geometry.transforms import between, g, h, transform_point_to_vehicle
 
 ARC_CENTRE = (3.0, 0.0)
@@ -339,6 +339,5 @@ __all__ = [
     "arena_truth",
     "make_arena",
     "observe",
-    "segment_lines",
     "simulate_path",
 ]

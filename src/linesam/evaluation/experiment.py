@@ -238,54 +238,73 @@ def summarise_trajectory(
     return out
 
 
+def seen_landmarks(scenario: Scenario) -> list[set[int]]:
+    """Per step, the 1-based landmark numbers measured at least once so far."""
+    out: list[set[int]] = []
+    seen: set[int] = set()
+    for st in scenario.steps:
+        ids = st.measurements.truth_id
+        seen |= {int(i) for i in ids if i > 0} if ids is not None else set()
+        out.append(set(seen))
+    return out
+
+
+def context_of(scenario: Scenario) -> Context:
+    """What a back-end may know before the first step: clutter density, initial pose."""
+    first = scenario.steps[0].true_pose
+    return Context(
+        clutter_density=float(scenario.metadata.get("clutter_density", 0.0)),
+        initial_pose=np.zeros(3) if first is None else np.asarray(first, float).copy(),
+    )
+
+
+def score_backend(name: str, scenario: Scenario, estimates: list[Estimate],
+                  times: list[float], result: Result, cfg: ExperimentConfig,
+                  seen_per_step: list[set[int]] | None = None) -> BackendRun:
+    """Score one back-end's per-step estimates (and step times) on a scenario."""
+    truth = scenario.truth
+    seen_per_step = seen_per_step or seen_landmarks(scenario)
+    rows = []
+    for st, e, dt, seen_k in zip(scenario.steps, estimates, times, seen_per_step, strict=True):
+        row = {"step": st.index, "time_s": dt,
+               **score_map(e.map.lines, truth, seen_k, cfg.evaluation).to_dict()}
+        if e.pose is not None and st.true_pose is not None:
+            err = T.pose_error(e.pose, st.true_pose)
+            row.update(pos_err=float(np.hypot(err[0], err[1])),
+                       heading_err_deg=float(np.rad2deg(err[2])),
+                       nees=T.nees(e.pose, e.pose_cov, st.true_pose),
+                       nis=e.nis, nis_dof=e.nis_dof)
+        rows.append(row)
+    summary = summarise(rows, len(truth.landmarks))
+    if estimates[-1].pose is not None and scenario.steps[0].true_pose is not None:
+        online = np.array([e.pose for e in estimates])
+        true_poses = np.array([st.true_pose for st in scenario.steps])
+        summary.update(summarise_trajectory(rows, online, true_poses,
+                                            result.smoothed_trajectory))
+        summary.update({f"diag_{k}": v for k, v in result.diagnostics.items()})
+    return BackendRun(name, rows, estimates, summary, result)
+
+
 def run_condition(
     scenario: Scenario, backends: list[str], cfg: ExperimentConfig, progress=None
 ) -> ConditionRun:
     """Run each back-end on the same scenario and score every step."""
     scenario.validate()
-    truth = scenario.truth
-    first = scenario.steps[0].true_pose
-    context = Context(
-        clutter_density=float(scenario.metadata.get("clutter_density", 0.0)),
-        initial_pose=np.zeros(3) if first is None else np.asarray(first, float).copy(),
-    )
-    true_poses = (np.array([st.true_pose for st in scenario.steps])
-                  if first is not None else None)
-    seen_per_step: list[set[int]] = []
-    seen: set[int] = set()
-    for st in scenario.steps:
-        ids = st.measurements.truth_id
-        seen |= {int(i) for i in ids if i > 0} if ids is not None else set()
-        seen_per_step.append(set(seen))
+    context = context_of(scenario)
+    seen_per_step = seen_landmarks(scenario)
     runs: dict[str, BackendRun] = {}
     for name in backends:
         est = create(name, cfg.backends.get(name, {}), context)
-        rows, snaps = [], []
-        for st, seen_k in zip(scenario.steps, seen_per_step, strict=True):
+        snaps, times = [], []
+        for st in scenario.steps:
             t0 = time.perf_counter()
             est.step(st)
-            dt = time.perf_counter() - t0
-            e = est.estimate()
-            row = {"step": st.index, "time_s": dt,
-                   **score_map(e.map.lines, truth, seen_k, cfg.evaluation).to_dict()}
-            if e.pose is not None and st.true_pose is not None:
-                err = T.pose_error(e.pose, st.true_pose)
-                row.update(pos_err=float(np.hypot(err[0], err[1])),
-                           heading_err_deg=float(np.rad2deg(err[2])),
-                           nees=T.nees(e.pose, e.pose_cov, st.true_pose),
-                           nis=e.nis, nis_dof=e.nis_dof)
-            rows.append(row)
-            snaps.append(e)
+            times.append(time.perf_counter() - t0)
+            snaps.append(est.estimate())
             if progress is not None:
                 progress.update(1)
-        result = est.result()
-        summary = summarise(rows, len(truth.landmarks))
-        if snaps[-1].pose is not None and true_poses is not None:
-            online = np.array([e.pose for e in snaps])
-            summary.update(summarise_trajectory(rows, online, true_poses,
-                                                result.smoothed_trajectory))
-            summary.update({f"diag_{k}": v for k, v in result.diagnostics.items()})
-        runs[name] = BackendRun(name, rows, snaps, summary, result)
+        runs[name] = score_backend(name, scenario, snaps, times, est.result(), cfg,
+                                   seen_per_step)
     return ConditionRun(scenario.name, scenario, runs)
 
 

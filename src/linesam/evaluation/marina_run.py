@@ -1,8 +1,8 @@
 """``linesam marina``: the whole marina pipeline and its evaluation against DGPS.
 
 With ``[marina] motion_correction = "estimate"`` each pose-estimating back-end runs in the loop
-of its own front-end pass (beams placed from its estimate) and is then scored on the stream it
-produced; by default every back-end sees the same dead-reckoning-corrected stream.
+of its own front-end pass (beams placed from its estimate) and its in-loop estimates are scored
+on the stream it produced; by default every back-end sees the same dead-reckoning-corrected stream.
 
 Trajectory errors are against the DGPS positions at the step times: *raw* (in the map frame,
 every back-end starts at the first DGPS fix with the MTi heading) and *aligned* (after the
@@ -24,14 +24,19 @@ import numpy as np
 from numpy.typing import NDArray
 from tqdm import tqdm
 
-from linesam.backends import Context, backend_class, create
+from linesam.backends import backend_class, create
 from linesam.config import ConfigSection, load_toml
 from linesam.datasets.marina.logs import PREFIX, load_logs
 from linesam.datasets.marina.scenario import MarinaConfig, build_scenario
 from linesam.datasets.marina.sonar_sim import SonarSimConfig, write_is_log
 from linesam.datasets.marina.walls import load_walls
 from linesam.errors import ConfigError, InputError
-from linesam.evaluation.experiment import ExperimentConfig, run_condition
+from linesam.evaluation.experiment import (
+    ExperimentConfig,
+    context_of,
+    run_condition,
+    score_backend,
+)
 from linesam.evaluation.io import ensure_writable_dir, write_json, write_text
 from linesam.evaluation.metrics import EvaluationConfig
 
@@ -127,11 +132,12 @@ def run_marina(data: Path | None, nav: Path, simulate: bool, backends: list[str]
     with tqdm(total=len(backends) * len(scen.steps), desc="back-ends", unit="step",
               disable=quiet) as bar:
         run = run_condition(scen, [b for b in backends if b not in in_loop], exp, bar)
-        for b in in_loop:
-            est = create(b, cfg.backends.get(b, {}), Context(
-                initial_pose=scen.steps[0].true_pose.copy()))
-            scen_b, _ = build_scenario(logs, is_path, mcfg, walls, estimator=est)
-            run.backends[b] = run_condition(scen_b, [b], exp, bar).backends[b]
+        for b in in_loop:  # scored on the stream it produced, from its in-loop estimates
+            est = create(b, cfg.backends.get(b, {}), context_of(scen))
+            scen_b, fe_b = build_scenario(logs, is_path, mcfg, walls, estimator=est)
+            run.backends[b] = score_backend(b, scen_b, fe_b.estimates, fe_b.estimator_times,
+                                            est.result(), exp)
+            bar.update(len(scen_b.steps))
     ref = np.array([s.true_pose[:2] for s in scen.steps])
     result: dict[str, Any] = {
         "dataset": "marina", "sonar": "simulated (SYNTHETIC walls)" if simulate else "recorded",

@@ -48,33 +48,34 @@ def _steps_csv(res: dict[str, Any]) -> str:
 
 
 def figures_for(runs: dict[str, ConditionRun], out: Path) -> dict[str, list[tuple[str, str]]]:
+    """Draw every condition's figures; returns (file, caption) per condition for the report."""
+    map_figs = [
+        ("parameter_space", lambda r, p, c: F.parameter_space(r, p, f"Parameter space ({c})"),
+         "Measurements, truth and map lines in parameter space ({c}); PHD marker area = weight "
+         "(thesis Fig. 4.9 / 4.12)."),
+        ("visibility", lambda r, p, c: F.visibility_map(r, p),
+         "Landmarks represented per step ({c}; thesis Fig. 4.10)."),
+        ("rmse", lambda r, p, c: F.rmse_per_step(r, p),
+         "Landmark RMSE of d_h per step ({c}; thesis Fig. 4.11)."),
+        ("map", lambda r, p, c: F.arena_map(r, p),
+         "Arena, vehicle path and final map lines ({c})."),
+    ]
+    pose_figs = [
+        ("trajectories", lambda r, p, c: F.trajectories(r, p),
+         "Trajectories with 95 % position ellipses ({c})."),
+        ("ate", lambda r, p, c: F.error_over_time(r, p),
+         "Absolute position error per step ({c})."),
+        ("nees", lambda r, p, c: F.nees_over_time(r, p, T.chi2_bounds(3)),
+         "Pose NEES per step with 95 % chi-square bounds ({c})."),
+    ]
     figs: dict[str, list[tuple[str, str]]] = {}
     for cond, run in runs.items():
-        items = []
-        fname = f"fig_{cond}_parameter_space.png"
-        F.parameter_space(run, out / fname, f"Parameter space ({cond})")
-        items.append((fname, f"Measurements, truth and map lines in parameter space ({cond}); "
-                             "PHD marker area = weight (thesis Fig. 4.9 / 4.12)."))
-        fname = f"fig_{cond}_visibility.png"
-        F.visibility_map(run, out / fname)
-        items.append((fname, f"Landmarks represented per step ({cond}; thesis Fig. 4.10)."))
-        fname = f"fig_{cond}_rmse.png"
-        F.rmse_per_step(run, out / fname)
-        items.append((fname, f"Landmark RMSE of d_h per step ({cond}; thesis Fig. 4.11)."))
-        fname = f"fig_{cond}_map.png"
-        F.arena_map(run, out / fname)
-        items.append((fname, f"Arena, vehicle path and final map lines ({cond})."))
-        if F.pose_backends(run):
-            fname = f"fig_{cond}_trajectories.png"
-            F.trajectories(run, out / fname)
-            items.append((fname, f"Trajectories with 95 % position ellipses ({cond})."))
-            fname = f"fig_{cond}_ate.png"
-            F.error_over_time(run, out / fname)
-            items.append((fname, f"Absolute position error per step ({cond})."))
-            fname = f"fig_{cond}_nees.png"
-            F.nees_over_time(run, out / fname, T.chi2_bounds(3))
-            items.append((fname, f"Pose NEES per step with 95 % chi-square bounds ({cond})."))
-        figs[cond] = items
+        todo = map_figs + (pose_figs if F.pose_backends(run) else [])
+        figs[cond] = []
+        for key, draw, caption in todo:
+            fname = f"fig_{cond}_{key}.png"
+            draw(run, out / fname, cond)
+            figs[cond].append((fname, caption.format(c=cond)))
     return figs
 
 

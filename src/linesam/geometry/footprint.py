@@ -13,7 +13,7 @@ from numpy.typing import NDArray
 
 from linesam.datasets.scenario import SensorView
 from linesam.geometry.angles import angle_diff
-from linesam.geometry.lines import direction, normal, point_on_line, project_to_line
+from linesam.geometry.lines import normal, point_on_line, project_to_line
 
 
 def visible_length(
@@ -89,4 +89,4 @@ def merge_extent(lines: NDArray, extent_points: NDArray) -> NDArray[np.float64]:
     return out
 
 
-__all__ = ["direction", "lines_in_view", "merge_extent", "visible_length"]
+__all__ = ["lines_in_view", "merge_extent", "visible_length"]

@@ -82,6 +82,8 @@ class FrontEndStats:
     seconds: float = 0.0
     counts: LineCounts = field(default_factory=LineCounts)
     scans: list = field(default_factory=list)  # (step index, returns xy in vehicle frame, lines)
+    estimates: list = field(default_factory=list)  # an in-loop estimator's estimate per step
+    estimator_times: list = field(default_factory=list)  # and its step times [s]
 
 
 def buffer_points(buf, vehicle_pose: NDArray) -> NDArray:
@@ -197,8 +199,11 @@ def build_scenario(logs: MarinaLogs, is_path: str | Path, cfg: MarinaConfig,
                                     buf_before.w, lines))
             last_t = ts
             if estimator is not None:
+                t_est = time.perf_counter()
                 estimator.step(steps[-1])
+                stats.estimator_times.append(time.perf_counter() - t_est)
                 est = estimator.estimate()
+                stats.estimates.append(est)
                 if est.pose is not None:
                     source.anchor = (ts, est.pose.copy())
             if cfg.max_steps and len(steps) >= cfg.max_steps:
