@@ -216,3 +216,19 @@ def test_a_grid_too_large_is_refused_before_it_is_built(tmp_path, capsys):
     assert main(["sweep", "--config", str(big), "--out", str(tmp_path / "o")]) == 2
     assert "40000 points; at most 10000" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize(("body", "line", "field"), [
+    ('[sweep]\nseeds = "0-1"\nbogus = 1\n', 3, "sweep.bogus"),
+    ('[sweep]\nseeds = "0"\n\n[sweep.grid]\n"arena.path.steps" = [4, -3]\n', 5,
+     "sweep.grid.arena.path.steps"),
+    ('[sweep]\nseeds = "0"\nbackends = "ekf"\n', 3, "sweep.backends"),
+])
+def test_sweep_config_errors_name_file_and_line(tmp_path, capsys, body, line, field):
+    cfg = tmp_path / "sweep.toml"
+    cfg.write_text(body)
+    assert main(["sweep", "--config", str(cfg), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert err.startswith(f"linesam: error: {cfg}:{line}: ") and field in err, err
+    assert not (tmp_path / "out").exists()

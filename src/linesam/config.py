@@ -35,7 +35,9 @@ from typing import Any, Self
 from linesam.errors import ConfigError
 
 
-def _error(key: str, message: str) -> ConfigError:
+def keyed_error(key: str, message: str) -> ConfigError:
+    """A ConfigError that remembers its dotted ``key``, so :func:`config_file` can name the
+    line that sets it."""
     exc = ConfigError(message)
     exc.key = key  # type: ignore[attr-defined]  # for config_file's line lookup
     return exc
@@ -50,7 +52,7 @@ class Range:
 
     def check(self, key: str, value: float) -> None:
         if not (self.lo <= value <= self.hi):
-            raise _error(key, f"{key} = {value!r} is out of range [{self.lo}, {self.hi}]")
+            raise keyed_error(key, f"{key} = {value!r} is out of range [{self.lo}, {self.hi}]")
 
 
 def check_range(where: str, key: str, value: float, lo: float, hi: float) -> None:
@@ -61,16 +63,16 @@ def check_range(where: str, key: str, value: float, lo: float, hi: float) -> Non
 def _number(where: str, value: Any, integer: bool) -> int | float:
     if integer:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise _error(where, f"{where} must be an integer, got {value!r}")
+            raise keyed_error(where, f"{where} must be an integer, got {value!r}")
         return value
     if isinstance(value, bool) or not isinstance(value, int | float):
-        raise _error(where, f"{where} must be a number, got {value!r}")
+        raise keyed_error(where, f"{where} must be a number, got {value!r}")
     try:
         v = float(value)
     except OverflowError:  # an integer beyond the float range
         v = math.inf
     if not math.isfinite(v):
-        raise _error(where, f"{where} must be a finite number, got {value!r}")
+        raise keyed_error(where, f"{where} must be a finite number, got {value!r}")
     return v
 
 
@@ -89,13 +91,14 @@ def _coerce(where: str, tp: Any, value: Any) -> Any:
     if origin is typing.Literal:
         choices = typing.get_args(tp)
         if isinstance(value, bool) or value not in choices:
-            raise _error(where, f"{where} must be one of {', '.join(map(repr, choices))}, "
+            raise keyed_error(where, f"{where} must be one of {', '.join(map(repr, choices))}, "
                          f"got {value!r}")
         return value
     if origin is tuple:
         args = typing.get_args(tp)
         if not isinstance(value, list | tuple) or len(value) != len(args):
-            raise _error(where, f"{where} must be a list of {len(args)} numbers, got {value!r}")
+            raise keyed_error(where,
+                              f"{where} must be a list of {len(args)} numbers, got {value!r}")
         return tuple(_coerce(f"{where}[{i}]", a, v) for i, (a, v) in enumerate(zip(args, value,
                                                                                     strict=True)))
     if origin is typing.Union or origin is types.UnionType:
@@ -107,15 +110,15 @@ def _coerce(where: str, tp: Any, value: Any) -> Any:
         return _number(where, value, tp is int)
     if tp is bool:
         if not isinstance(value, bool):
-            raise _error(where, f"{where} must be true or false, got {value!r}")
+            raise keyed_error(where, f"{where} must be true or false, got {value!r}")
         return value
     if tp is str:
         if not isinstance(value, str):
-            raise _error(where, f"{where} must be a string, got {value!r}")
+            raise keyed_error(where, f"{where} must be a string, got {value!r}")
         return value
     if tp is dict or origin is dict:
         if not isinstance(value, dict):
-            raise _error(where, f"{where} must be a table, got {type(value).__name__}")
+            raise keyed_error(where, f"{where} must be a table, got {type(value).__name__}")
         return value
     raise TypeError(f"{where}: unsupported configuration type {tp!r}")  # a declaration bug
 
@@ -134,14 +137,14 @@ class ConfigSection:
         if data is None:
             data = {}
         if not isinstance(data, dict):
-            raise _error(where, f"{where or cls.__name__} must be a table, got "
+            raise keyed_error(where, f"{where or cls.__name__} must be a table, got "
                          f"{type(data).__name__} {data!r}")
         hints = cls.hints()
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(data) - names)
         prefix = f"{where}." if where else ""
         if unknown:
-            raise _error(f"{prefix}{unknown[0]}", f"unknown key {prefix}{unknown[0]} "
+            raise keyed_error(f"{prefix}{unknown[0]}", f"unknown key {prefix}{unknown[0]} "
                          f"(known: {', '.join(sorted(names))})")
         kwargs = {k: _coerce(f"{prefix}{k}", hints[k], v) for k, v in data.items()}
         obj = cls(**kwargs)

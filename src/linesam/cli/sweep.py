@@ -21,7 +21,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         if args.seeds is not None and isinstance(data.setdefault("sweep", {}), dict):
             data["sweep"]["seeds"] = args.seeds
         sweep = parse_sweep(data, args.preset, lambda cfg: preset_backends(cfg.preset),
-                            parse_seeds, where=f"{args.config}: sweep")
+                            parse_seeds, where="sweep")
     out = Path(args.out)
     res = run_sweep(sweep, out, args.executor, args.jobs, args.scheduler, args.quiet)
     if not args.quiet:

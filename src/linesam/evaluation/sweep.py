@@ -37,6 +37,7 @@ from typing import Any
 
 from tqdm import tqdm
 
+from linesam.config import keyed_error
 from linesam.errors import ConfigError
 from linesam.evaluation.executor import Executor
 from linesam.evaluation.experiment import ExperimentConfig, results_dict, run_experiment
@@ -151,7 +152,7 @@ def _set_dotted(data: dict[str, Any], key: str, value: Any, where: str) -> None:
     for p in parts[:-1]:
         nxt = node.setdefault(p, {})
         if not isinstance(nxt, dict):
-            raise ConfigError(f"{where}: {key!r}: {p!r} is not a table")
+            raise keyed_error(f"sweep.grid.{key}", f"{where}: {key!r}: {p!r} is not a table")
         node = nxt
     node[parts[-1]] = copy.deepcopy(value)
 
@@ -169,32 +170,36 @@ def parse_sweep(data: dict[str, Any], preset: str | None, default_backends: Call
     data = copy.deepcopy(data)
     table = data.pop("sweep", None)
     if not isinstance(table, dict):
-        raise ConfigError(f"{where}: the configuration has no [sweep] table")
+        raise keyed_error("sweep", f"{where}: the configuration has no [sweep] table")
     unknown = sorted(set(table) - {"seeds", "backends", "grid", "conditions"})
     if unknown:
-        raise ConfigError(f"{where}.{unknown[0]}: unknown key (known: backends, conditions, "
+        raise keyed_error(f"sweep.{unknown[0]}",
+                          f"{where}.{unknown[0]}: unknown key (known: backends, conditions, "
                           "grid, seeds)")
     only = table.get("conditions")
     if only is not None and (not isinstance(only, list) or not only
                              or not all(isinstance(c, str) for c in only)):
-        raise ConfigError(f"{where}.conditions must be a non-empty list of condition names")
+        raise keyed_error("sweep.conditions",
+                          f"{where}.conditions must be a non-empty list of condition names")
     seeds = table.get("seeds", "0")
     if isinstance(seeds, int) and not isinstance(seeds, bool):
         seeds = str(seeds)
     if not isinstance(seeds, str):
-        raise ConfigError(f"{where}.seeds must be a string such as \"0-19\"")
+        raise keyed_error("sweep.seeds", f"{where}.seeds must be a string such as \"0-19\"")
     seed_list = parse_seeds(seeds)
     grid = table.get("grid", {})
     if not isinstance(grid, dict):
-        raise ConfigError(f"{where}.grid must be a table of lists")
+        raise keyed_error("sweep.grid", f"{where}.grid must be a table of lists")
     for k, v in grid.items():
         if not isinstance(v, list) or not v:
-            raise ConfigError(f"{where}.grid.{k} must be a non-empty list of values")
+            raise keyed_error(f"sweep.grid.{k}",
+                              f"{where}.grid.{k} must be a non-empty list of values")
     n_points = 1
     for v in grid.values():
         n_points *= len(v)
     if n_points > MAX_POINTS:  # counted before any point's configuration is built
-        raise ConfigError(f"{where}.grid has {n_points} points; at most {MAX_POINTS} per sweep")
+        raise keyed_error("sweep.grid",
+                          f"{where}.grid has {n_points} points; at most {MAX_POINTS} per sweep")
     base_backends = table.get("backends")
     points = []
     for combo in itertools.product(*grid.values()):
@@ -204,18 +209,28 @@ def parse_sweep(data: dict[str, Any], preset: str | None, default_backends: Call
         for k, v in over.items():
             if k != "backends":
                 _set_dotted(d, k, v, f"{where}.grid")
-        cfg = ExperimentConfig.from_mapping(d, preset)
+        try:
+            cfg = ExperimentConfig.from_mapping(d, preset)
+        except ConfigError as exc:  # name the grid entry when the bad value came from it
+            key = getattr(exc, "key", None) or ""
+            hit = next((g for g in over if key == g or key.startswith(g + ".")), None)
+            if hit is None:
+                raise
+            raise keyed_error(f"sweep.grid.{hit}",
+                              f"{where}.grid.{hit} = {over[hit]!r}: {exc}") from None
         if only is not None:  # run only these of the (preset + configured) conditions
             missing = [c for c in only if c not in cfg.conditions]
             if missing:
-                raise ConfigError(f"{where}.conditions: unknown condition {missing[0]!r} "
+                raise keyed_error("sweep.conditions",
+                                  f"{where}.conditions: unknown condition {missing[0]!r} "
                                   f"(configured: {', '.join(cfg.conditions)})")
             cfg = dataclasses.replace(cfg, conditions={c: cfg.conditions[c] for c in only})
         if backends is None:
             backends = default_backends(cfg)
         if not isinstance(backends, list) or not backends or not all(
                 isinstance(b, str) for b in backends):
-            raise ConfigError(f"{where}.backends must be a non-empty list of back-end names")
+            raise keyed_error("sweep.backends",
+                              f"{where}.backends must be a non-empty list of back-end names")
         from linesam.backends import backend_class
 
         for b in backends:
@@ -223,7 +238,8 @@ def parse_sweep(data: dict[str, Any], preset: str | None, default_backends: Call
         points.append(SweepPoint(over, cfg, list(backends)))
     digests = [p.digest for p in points]
     if len(set(digests)) != len(digests):
-        raise ConfigError(f"{where}.grid: two grid points give the same configuration")
+        raise keyed_error("sweep.grid",
+                          f"{where}.grid: two grid points give the same configuration")
     return Sweep(points, seed_list)
 
 
