@@ -1,4 +1,5 @@
 import dataclasses
+import itertools
 import json
 from pathlib import Path
 
@@ -18,6 +19,7 @@ from linesam.datasets.marina.logs import (
     stream_is,
 )
 from linesam.datasets.marina.navigation import (
+    Heading,
     MountingConfig,
     dead_reckoning,
     dgps_ground_truth,
@@ -35,6 +37,7 @@ from linesam.errors import InputError
 from linesam.evaluation.marina import with_marina_timing
 from linesam.geometry import d_h
 from linesam.geometry.segments import segment_lines
+from linesam.geometry.transforms import between
 
 DATA = marina_logs_folder()
 needs_data = pytest.mark.skipif(not (DATA / "_040825_1735_DVL.log").exists(),
@@ -165,7 +168,7 @@ def test_simulated_log_round_trip_and_wall_recovery(logs, tmp_path):
     beams = list(stream_is(path, 500, chunk=500))
     assert sum(len(b) for b in beams) == 1200 and beams[0].bins.dtype == np.uint8
     np.testing.assert_allclose(np.concatenate([b.time for b in beams]), t, atol=1e-3)
-    scen, fe = build_scenario(short, path, MarinaConfig(scan_covariance=True), box)
+    scen, fe = build_scenario(short, path, MarinaConfig(), box)  # scan covariance by default
     assert fe.lines >= 4
     truth = segment_lines(box)
     found = set()
@@ -186,8 +189,8 @@ def test_simulated_log_round_trip_and_wall_recovery(logs, tmp_path):
         for i in range(len(ms)):
             np.testing.assert_allclose(Rj[2 * i:2 * i + 2, 2 * i:2 * i + 2], ms.R_vehicle[i])
         assert Rj[1, 3] > 0  # the shared heading error: theta-theta covariance
-    scen0, _ = build_scenario(short, path, MarinaConfig(), box)
-    assert all(s.measurements.R_joint is None for s in scen0.steps)  # off by default
+    scen0, _ = build_scenario(short, path, MarinaConfig(scan_covariance=False), box)
+    assert all(s.measurements.R_joint is None for s in scen0.steps)
 
 
 @pytest.mark.parametrize(
@@ -402,3 +405,30 @@ def test_marina_results_json_is_identical_across_runs_but_for_timing(tmp_path):
         text = (out / "results.json").read_text()
         docs.append(text[:text.index(',\n "timing": ')])
     assert docs[0] == docs[1]
+
+
+@needs_data
+def test_odometry_covariance_matches_the_dead_reckoning_error(logs):
+    """The marina odometry's position variance (DVL + ``position_walk_std``) against the error
+    of the dead-reckoned relative motion to DGPS (with the MTi heading) over steps of the marina's
+    1.73 s during the sonar log, summed over 1 and 32 steps in the map frame: white (the sums
+    grow as the modelled variance does) and of the modelled size (0.075, the former default,
+    gives 3.5-4x too little)."""
+    m = MountingConfig()
+    gt = dgps_ground_truth(logs)
+    head = Heading(logs, m)
+    t0 = max(logs.dvl["time"][0], logs.mti["time"][0], gt.time[0])
+    t1 = min(logs.dvl["time"][-1], logs.mti["time"][-1], gt.time[-1])
+    dr = dead_reckoning(logs, m, gt.at(np.array([t0]))[0], t0)
+    sonar = logs.is_timestamps["time"]
+    t = np.arange(max(t0, sonar[0]), min(t1, sonar[-1]), 1.73)
+    true = np.column_stack([gt.at(t), head.at(t)])
+    odo = [dr.odometry(a, b, m) for a, b in itertools.pairwise(t)]
+    e = between(true[:-1], true[1:])[:, :2] - np.array([u[:2] for u, _ in odo])
+    c, s = np.cos(true[:-1, 2]), np.sin(true[:-1, 2])
+    e_map = np.stack([c * e[:, 0] - s * e[:, 1], s * e[:, 0] + c * e[:, 1]], axis=1)
+    var = np.array([Q[0, 0] for _, Q in odo])
+    for n in (1, 32):
+        ce, cv = np.cumsum(e_map, axis=0), np.cumsum(var)
+        ratio = np.mean((ce[n:] - ce[:-n]) ** 2) / np.mean(cv[n:] - cv[:-n])
+        assert 0.7 < ratio < 1.4, (n, ratio)

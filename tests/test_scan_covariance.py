@@ -7,7 +7,8 @@ from hypothesis import strategies as st
 from linesam.backends.line_ekf import LineEKF
 from linesam.backends.slam_association import AssociationConfig
 from linesam.datasets.marina.scenario import scan_joint_covariance
-from linesam.geometry.transforms import g
+from linesam.geometry.lines import normalise
+from linesam.geometry.transforms import between, g
 
 Z = np.array([[4.0, 0.3], [7.0, 1.9], [3.0, -2.5]])
 R = np.tile(np.diag([0.05**2, np.deg2rad(1.0) ** 2]), (3, 1, 1))
@@ -75,3 +76,27 @@ def test_filter_uses_the_joint_covariance():
     np.testing.assert_allclose(posterior(blocks), P_ind, atol=1e-12)  # same as independent
     P_corr = posterior(scan_joint_covariance(Z, R, np.diag([0.0, 0.0, np.deg2rad(2.0) ** 2])))
     assert P_corr[2, 2] > 2.0 * P_ind[2, 2]  # the shared heading error is not averaged away
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.floats(0.5, 30.0), st.floats(-3.1, 3.1), st.floats(-3.0, 3.0),
+       st.floats(-1.0, 1.0), st.floats(-0.3, 0.3))
+def test_joint_term_matches_the_motion_correction(rho, theta, ux, uy, upsi):
+    """The path covariance is that of the dead-reckoned motion ``u`` from a beam's time to the
+    scan's (frame at the beam's time); the beam's line reaches the scan frame through the
+    inverse of ``u``. For the isotropic position covariance of the marina odometry, the
+    Jacobian of that whole operation (finite differences in ``u``'s noise) gives the same
+    ``J P J^T`` as the one taken at the identity on the scan-frame line."""
+    z_beam = np.array([rho, theta])
+    u = np.array([ux, uy, upsi])
+    P = np.diag([0.08, 0.08, np.deg2rad(1.0) ** 2])
+
+    def line_in_scan_frame(w):
+        return g(between(u + w, np.zeros(3)), z_beam, signed=True).line
+
+    eps = 1e-6
+    J = np.stack([(line_in_scan_frame(eps * e) - line_in_scan_frame(-eps * e)) / (2 * eps)
+                  for e in np.eye(3)], axis=1)
+    z_scan = normalise(line_in_scan_frame(np.zeros(3)))
+    C = scan_joint_covariance(z_scan[None], np.zeros((1, 2, 2)), P)
+    np.testing.assert_allclose(C, J @ P @ J.T, rtol=1e-5, atol=1e-10)

@@ -56,12 +56,12 @@ class MountingConfig(ConfigSection):
     heading_std_deg: Annotated[float, Range(1e-3, 90.0)] = 3.0
     heading_rate_std_deg: Annotated[float, Range(1e-4, 90.0)] = 0.3
     # random walk of the dead-reckoned position [m / sqrt(s)] added to the odometry covariance.
-    # Measured against DGPS over 2-6 s windows: 0.175 (estimate_mounting's "position_walk_std";
-    # the DVL variances alone give 1/30 of it). Default 0.075, from a sweep on the simulated
-    # marina (0, 0.05, 0.075, 0.1, 0.175): at 0.175 the filters are conservative (ekf NEES 1.3)
-    # but isam2 failed (8.9 m ATE); at 0.075 mean NEES ekf 4.8, ukf 6.3, submap 4.2, isam2 5.6
-    # (docs/results-marina.md)
-    position_walk_std: Annotated[float, Range(0.0, 10.0)] = 0.075
+    # Measured on the marina steps (1.73 s) against DGPS: the step odometry's position error is
+    # white (lag-1 autocorrelation 0.03-0.05) and its variance summed over 1 to 128 steps is
+    # 3.5-4.1x what the DVL variances plus a 0.075 walk predict, i.e. a walk of 0.15; the lines
+    # of one scan covary in rho by 0.083 m^2 (empirical), 0.075 modelled with 0.15 (0.021 with
+    # 0.075). estimate_mounting's 2-6 s windows give 0.175 (std, mean removed)
+    position_walk_std: Annotated[float, Range(0.0, 10.0)] = 0.15
 
 
 @dataclass

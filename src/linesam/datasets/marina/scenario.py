@@ -63,10 +63,11 @@ class MarinaConfig(ConfigSection):
     # (several returns per beam on an inclined wall; measured on the simulated log)
     detect_min_span_deg: Annotated[float, Range(0.0, 360.0)] = 24.0
     # the lines of one scan share the motion correction's dead-reckoning error: joint
-    # covariance R + J P_path J^T (scan_covariance), P_path scaled by scan_path_scale. Off by
-    # default: measured on the simulated marina (position walk 0.175) it raised ekf's aligned
-    # ATE from 1.89 to 2.89 m and its NEES from 1.3 to 6.5
-    scan_covariance: bool = False
+    # covariance R + J P_path J^T (scan_covariance), P_path scaled by scan_path_scale. Measured
+    # on the simulated marina (walk 0.15): the modelled rho cross-covariance of two lines of one
+    # scan is 0.075 m^2 against 0.083 empirical; on, every pose back-end's aligned ATE and NEES
+    # fall (ekf 1.93 -> 1.60 m, NEES 1.72 -> 1.49; submap 2.75 -> 2.07 m)
+    scan_covariance: bool = True
     scan_path_scale: Annotated[float, Range(0.0, 1e4)] = 1.0
 
 
