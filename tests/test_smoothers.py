@@ -30,9 +30,10 @@ def test_smoothers_beat_dead_reckoning_and_agree():
     truth = np.array([s.true_pose for s in sc.steps])
     dr = np.array(_run("dr", sc).result().trajectory)
     # without a robust kernel (the default) iSAM2 converges to the batch optimum (with a Huber
-    # kernel its weights lag until relinearised: batch then has the lower error)
+    # kernel its weights lag until relinearised: batch then has the lower error); the batch's
+    # hindsight re-association is off: both solve the same graph
     isam = _run("isam2", sc, robust="none")
-    batch = _run("batch", sc, robust="none")
+    batch = _run("batch", sc, robust="none", reassociation_rounds=0)
     ri, rb = isam.result(), batch.result()
     assert ate(ri.smoothed_trajectory, truth)[0] < 0.5 * ate(dr, truth)[0]
     assert ate(rb.smoothed_trajectory, truth)[0] < 0.5 * ate(dr, truth)[0]
@@ -52,10 +53,11 @@ def test_graph_round_trip_reproduces_the_optimum(tmp_path):
     poses, _lines, _info = solve_graph_file(path)
     np.testing.assert_allclose(poses[:, :2], r.smoothed_trajectory[:, :2], atol=1e-4)
     rec, n, _, _ = read_graph(path)
-    assert n == 30 and len(rec.scans) == len(batch.rec.scans)
+    # the file holds the graph the batch solved last (after its re-association)
+    assert n == 30 and len(rec.scans) == len(batch.final_record.scans)
     # from dead reckoning (no estimates in the file) the same optimum is reached
     path2 = tmp_path / "g2.txt"
-    path2.write_text(graph_text(batch.rec))
+    path2.write_text(graph_text(batch.final_record))
     poses2, _, _ = solve_graph_file(path2)
     np.testing.assert_allclose(poses2[:, :2], r.smoothed_trajectory[:, :2], atol=1e-4)
 
@@ -258,3 +260,58 @@ def test_smoother_pose_covariance_is_map_frame_like_the_ekf():
         covs[name] = est.estimate().pose_cov
     np.testing.assert_allclose(covs["isam2"], covs["ekf"], rtol=0.05, atol=1e-6)
     assert covs["isam2"][1, 1] > 2 * covs["isam2"][0, 0]  # along-track (y) is the larger
+
+
+def test_reassociation_merges_a_split_line_and_drops_an_outlier():
+    """A line split into two ids (never measured in one scan) is merged back and a measurement
+    20 sigma off its line is dropped, beyond what the unmodified graph's round does."""
+    import copy
+
+    import gtsam
+
+    from linesam.backends.smoothers import SmootherConfig, optimize, reassociate
+    from linesam.factors.graph import L, build_graph
+
+    sc = _scenario(30, 1)
+    batch = _run("batch", sc, reassociation_rounds=0)
+    batch.result()
+    rec = copy.deepcopy(batch.rec)
+    counts = {}
+    for _, ids, _, _ in rec.scans:
+        for j in ids:
+            counts[j] = counts.get(j, 0) + 1
+    a, b = sorted(counts, key=counts.get)[-2:]  # the two most measured lines
+    n = len(rec.first_seen)
+    with_a = [s for s, (_, ids, _, _) in enumerate(rec.scans) if a in ids]
+    for s in with_a[len(with_a) // 2:]:  # the second half of line a's measurements: line n
+        k, ids, z, R = rec.scans[s]
+        rec.scans[s] = (k, [n if j == a else j for j in ids], z, R)
+    k0, ids0, z0, _ = rec.scans[with_a[len(with_a) // 2]]
+    rec.first_seen[n] = (k0, z0[ids0.index(n)].copy())
+    s_out = next(s for s, (_, ids, _, _) in enumerate(rec.scans) if b in ids)
+    k, ids, z, R = rec.scans[s_out]
+    z = z.copy()
+    z[ids.index(b), 0] += 20 * np.sqrt(R[ids.index(b)][0, 0])
+    rec.scans[s_out] = (k, ids, z, R)
+    init = gtsam.Values(batch.final_values)
+    init.insert(L(n), batch.final_values.atVector(L(a)))
+    graph = build_graph(rec)
+    values, _ = optimize(graph, init, SmootherConfig())
+    new, stats = reassociate(rec, graph, values, SmootherConfig())
+    # the unmodified graph's own merges (a wall the extent check split), if any, plus ours
+    _, base = reassociate(batch.rec, build_graph(batch.rec), batch.final_values,
+                          SmootherConfig())
+    assert stats == {"dropped": base["dropped"] + 1, "merged": base["merged"] + 1}
+    used = {j for _, ids, _, _ in new.scans for j in ids}
+    assert n not in used and a in used and n not in new.first_seen
+    assert sum(len(ids) for _, ids, _, _ in new.scans) == sum(counts.values()) - stats["dropped"]
+
+
+def test_batch_reassociation_is_reported_and_keeps_the_graph_export_consistent(tmp_path):
+    sc = _scenario(30, 1)
+    r = _run("batch", sc).result()
+    assert {"batch_reassociation_dropped", "batch_reassociation_merged"} <= set(r.diagnostics)
+    path = tmp_path / "g.txt"
+    path.write_text(r.exports["graph.txt"])
+    poses, _, _ = solve_graph_file(path)
+    np.testing.assert_allclose(poses[:, :2], r.smoothed_trajectory[:, :2], atol=1e-4)

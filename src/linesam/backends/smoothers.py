@@ -28,6 +28,16 @@ and dead reckoning was never lower by more than 1e-9 relative. Each solve's fina
 iterations and stopping reason are in the diagnostics. A failed or
 non-converged batch solve is reported in the diagnostics (and the report), and the incremental
 solution is kept.
+
+``batch`` then re-associates with hindsight (``reassociation_rounds``, :func:`reassociate`): at
+the optimum, a measurement whose residual is beyond a chi-square gate is dropped, and two lines
+never measured in one scan whose difference is within a gate of their joint marginal are merged
+(a wall the online extent check split into two lines, because its two ends were seen apart);
+the graph is solved again. Its final trajectory, marginals and ``graph.txt`` are those of the
+last graph (``final_record``). Measured with ``scripts/diag_smoothing_gain.py`` on seeds 0-19
+of ``--preset slam`` (mean final ATE / EKF online ATE, without -> with): slam 0.744 -> 0.716,
+slam_no_arc 0.797 -> 0.798, nonlinear 0.954 -> 0.942; mean NEES of the smoothed poses 3.95 ->
+3.55, 2.77 -> 2.81, 162 -> 154.
 """
 
 from __future__ import annotations
@@ -40,6 +50,7 @@ from typing import Annotated, Any, Literal
 import gtsam
 import numpy as np
 from numpy.typing import NDArray
+from scipy.stats import chi2
 
 from linesam.backends.base import Context, Estimate, Estimator, Result, register
 from linesam.backends.line_ekf import LineEKF, _blockdiag
@@ -67,11 +78,13 @@ from linesam.factors.graph import (
 )
 from linesam.factors.line_factor import (
     heading_factor,
+    line_error,
     odometry_factor,
     pose_prior,
     scan_factor,
 )
 from linesam.factors.solve import LMSettings, levenberg_marquardt
+from linesam.geometry.lines import TWIN_JACOBIAN, align_to
 from linesam.geometry.transforms import g
 from linesam.steps import Step
 
@@ -88,7 +101,11 @@ class SmootherConfig(SLAMConfig):
     ``robust_k``; ``min_prior_variance``: floor of the first pose's prior variances;
     ``batch_init``: where the batch solve starts: "ladder" (from the iSAM2 estimate; from dead
     reckoning too only if that solve fails or does not converge; the lower final error wins),
-    "both" (always both), "isam2" or "dead_reckoning"."""
+    "both" (always both), "isam2" or "dead_reckoning"; ``reassociation_rounds``: rounds of
+    hindsight re-association after the batch solve (:func:`reassociate`: measurements whose
+    residual at the optimum is beyond the ``outlier_probability`` gate are dropped, lines that
+    are the same line within the ``merge_probability`` gate are merged, then the graph is
+    solved again), 0: none."""
 
     optimizer: Literal["lm", "gn", "dogleg"] = "lm"
     max_iterations: Annotated[int, Range(1, 100_000)] = 100
@@ -100,6 +117,9 @@ class SmootherConfig(SLAMConfig):
     wildfire_threshold: Annotated[float, Range(0.0, 10.0)] = 0.001
     fixed_lag_steps: Annotated[int, Range(0, 10_000_000)] = 0
     batch_init: Literal["ladder", "both", "isam2", "dead_reckoning"] = "ladder"
+    reassociation_rounds: Annotated[int, Range(0, 100)] = 3
+    outlier_probability: Annotated[float, Range(0.5, 1 - 1e-12)] = 0.999
+    merge_probability: Annotated[float, Range(0.5, 1 - 1e-12)] = 0.99
 
 
 def optimize(graph, initial, cfg: SmootherConfig) -> tuple[gtsam.Values, dict[str, Any]]:
@@ -237,6 +257,124 @@ class _FixedLag:
             else:
                 out.insert(key, np.asarray(val, float))
         return out
+
+
+def _scan_blocks(rec: GraphRecord, s: int) -> NDArray:
+    """(m, 2, 2) covariance blocks of scan ``s``'s measurements (its joint covariance's
+    diagonal blocks where it has one)."""
+    k, ids, _, R = rec.scans[s]
+    Rj = rec.scan_covs.get(k)
+    if Rj is None:
+        return np.asarray(R, float).reshape(-1, 2, 2)
+    return np.stack([Rj[2 * i:2 * i + 2, 2 * i:2 * i + 2] for i in range(len(ids))])
+
+
+def _keep_in_scan(rec: GraphRecord, s: int, keep: NDArray, ids: list[int]) -> tuple | None:
+    """Scan ``s`` restricted to the measurements ``keep`` with line ids ``ids`` (one per kept
+    measurement); ``None`` if none is kept. The joint covariance keeps its kept rows."""
+    k, _, z, R = rec.scans[s]
+    if not keep.any():
+        return None
+    rows = np.ravel([[2 * i, 2 * i + 1] for i in np.flatnonzero(keep)])
+    Rj = rec.scan_covs.get(k)
+    return (k, ids, z[keep], R[keep], None if Rj is None else Rj[np.ix_(rows, rows)])
+
+
+def measurement_d2(rec: GraphRecord, values: gtsam.Values) -> list[NDArray]:
+    """Per scan, the squared Mahalanobis distance ``e^T R^-1 e`` (2 dof) of each measurement's
+    residual at ``values`` (the piecewise model of :func:`line_error`)."""
+    out = []
+    for s, (k, ids, z, _) in enumerate(rec.scans):
+        p = values.atPose2(X(k))
+        lines = np.array([values.atVector(L(j)) for j in ids])
+        e, _, _ = line_error(np.array([p.x(), p.y(), p.theta()]), lines, z)
+        out.append(np.einsum("mi,mij,mj->m", e, np.linalg.inv(_scan_blocks(rec, s)), e))
+    return out
+
+
+def merge_candidates(rec: GraphRecord, graph, values: gtsam.Values, probability: float
+                     ) -> list[tuple[float, int, int]]:
+    """Pairs of lines ``(d2, a, b)`` that are the same line within the chi-square gate (2 dof)
+    at ``values``: ``d2`` is the squared Mahalanobis distance of their difference (``b`` in
+    ``a``'s chart, twinned if needed) under their joint marginal. Lines measured in one scan
+    are never the same line (a scan yields one line per landmark). Sorted by ``d2``."""
+    lines = sorted({j for _, ids, _, _ in rec.scans for j in ids})
+    if len(lines) < 2:
+        return []
+    together = {(a, b) for _, ids, _, _ in rec.scans for a in ids for b in ids}
+    gate = chi2.ppf(probability, 2)
+    est = {j: values.atVector(L(j)) for j in lines}
+    marg = gtsam.Marginals(graph, values)
+    out = []
+    for ia, a in enumerate(lines):
+        for b in lines[ia + 1:]:
+            if (a, b) in together:
+                continue
+            lb, flip = align_to(est[a], est[b])
+            d = lb - est[a]
+            if abs(d[0]) > 5.0 or abs(d[1]) > 0.5:  # far apart: no covariance query needed
+                continue
+            C = marg.jointMarginalCovariance(gtsam.KeyVector([L(a), L(b)])).fullMatrix()
+            J = np.hstack([-np.eye(2), TWIN_JACOBIAN if flip else np.eye(2)])
+            S = J @ C @ J.T
+            d2 = float(d @ np.linalg.solve(S, d))
+            if d2 <= gate:
+                out.append((d2, a, b))
+    return sorted(out)
+
+
+def reassociate(rec: GraphRecord, graph, values: gtsam.Values, cfg: SmootherConfig
+                ) -> tuple[GraphRecord, dict[str, int]]:
+    """One round of hindsight re-association at the batch optimum ``values`` of ``graph``
+    (built from ``rec``): drop each measurement whose residual is beyond the
+    ``outlier_probability`` gate, and merge line pairs that are the same line within the
+    ``merge_probability`` gate (:func:`merge_candidates`; each line in at most one merge per
+    round, the most compatible pairs first; the merged line keeps the lower id). Returns the
+    new record (line ids unchanged, merged ones no longer used) and the counts."""
+    gate = chi2.ppf(cfg.outlier_probability, 2)
+    d2 = measurement_d2(rec, values)
+    try:
+        pairs = merge_candidates(rec, graph, values, cfg.merge_probability)
+    except RuntimeError:  # an indeterminant system: no marginals, no merges
+        pairs = []
+    into: dict[int, int] = {}
+    for _, a, b in pairs:
+        if a not in into and b not in into and a not in into.values() \
+                and b not in into.values():
+            into[b] = a
+    new = GraphRecord(rec.prior, rec.odometry, rec.headings, [], {}, {})
+    dropped = 0
+    for s, (_, ids, _, _) in enumerate(rec.scans):
+        keep = d2[s] <= gate
+        dropped += int((~keep).sum())
+        scan = _keep_in_scan(rec, s, keep, [into.get(j, j) for j, kp in zip(ids, keep,
+                                                                            strict=True) if kp])
+        if scan is None:
+            continue
+        k, kept_ids, z, R, Rj = scan
+        new.scans.append((k, kept_ids, z, R))
+        if Rj is not None:
+            new.scan_covs[k] = Rj
+    used = {j for _, ids, _, _ in new.scans for j in ids}
+    new.first_seen = {j: v for j, v in rec.first_seen.items() if j in used}
+    return new, {"dropped": dropped, "merged": len(into)}
+
+
+def renumbered(rec: GraphRecord, values: gtsam.Values, n_poses: int
+               ) -> tuple[GraphRecord, gtsam.Values]:
+    """``rec`` with its used lines numbered 0.. in id order, and ``values`` restricted to the
+    poses and those lines (renumbered alike)."""
+    used = sorted({j for _, ids, _, _ in rec.scans for j in ids})
+    new_id = {j: n for n, j in enumerate(used)}
+    out = GraphRecord(rec.prior, rec.odometry, rec.headings,
+                      [(k, [new_id[j] for j in ids], z, R) for k, ids, z, R in rec.scans],
+                      {new_id[j]: rec.first_seen[j] for j in used}, dict(rec.scan_covs))
+    vals = gtsam.Values()
+    for k in range(n_poses):
+        vals.insert(X(k), values.atPose2(X(k)))
+    for j in used:
+        vals.insert(L(new_id[j]), values.atVector(L(j)))
+    return out, vals
 
 
 def _body_to_map(psi: float) -> NDArray:
@@ -488,6 +626,27 @@ class BatchSmoother(_LineSmoother):
         r.diagnostics.update({f"batch_{k}": v for k, v in info.items()})
         r.diagnostics["batch_init"] = best
         r.diagnostics["batch_time_s"] = sum(i["time_s"] for _, i in solves.values())
+        rec = self.rec
+        dropped = merged = 0
+        for _ in range(self.config.reassociation_rounds):
+            new_rec, counts = reassociate(rec, graph, values, self.config)
+            if not (counts["dropped"] or counts["merged"]):
+                break
+            new_rec, init = renumbered(new_rec, values, self.n_poses)
+            new_graph = build_graph(new_rec, self.config.robust, self.config.robust_k)
+            try:
+                new_values, new_info = optimize(new_graph, init, self.config)
+            except RuntimeError as exc:
+                r.diagnostics["reassociation_warning"] = f"re-solve failed ({exc})"
+                break
+            rec, graph, values = new_rec, new_graph, new_values
+            dropped += counts["dropped"]
+            merged += counts["merged"]
+            r.diagnostics["batch_time_s"] += new_info["time_s"]
+            r.diagnostics["batch_reassociated_final_error"] = new_info["final_error"]
+        r.diagnostics["batch_reassociation_dropped"] = dropped
+        r.diagnostics["batch_reassociation_merged"] = merged
+        self.final_record = rec
         r.smoothed_trajectory = poses_of(values, self.n_poses)
         try:  # the exact marginal of each pose at the batch optimum
             marg = gtsam.Marginals(graph, values)
@@ -497,7 +656,9 @@ class BatchSmoother(_LineSmoother):
         except RuntimeError as exc:
             r.diagnostics["batch_marginals_warning"] = f"marginals failed ({exc})"
         self.final_values = values
-        r.exports["graph.txt"] = self.graph_text(r.smoothed_trajectory)
+        r.exports["graph.txt"] = self.graph_text(r.smoothed_trajectory) if rec is self.rec \
+            else graph_io.graph_text(rec, r.smoothed_trajectory,
+                                     lines_of(values, len(rec.first_seen)))
         return r
 
 
