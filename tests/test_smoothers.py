@@ -315,3 +315,23 @@ def test_batch_reassociation_is_reported_and_keeps_the_graph_export_consistent(t
     path.write_text(r.exports["graph.txt"])
     poses, _, _ = solve_graph_file(path)
     np.testing.assert_allclose(poses[:, :2], r.smoothed_trajectory[:, :2], atol=1e-4)
+
+
+def test_realignment_undoes_a_rotated_association_after_a_weak_heading_step():
+    """Arena ``nonlinear``, seed 1: after the return to the origin at step 22 (heading std 25
+    deg, drawn +40 deg) the association locks onto the map rotated by about 60 deg; the
+    realignment finds the rotation and the smoothed trajectory follows the truth again."""
+    from linesam.evaluation.experiment import ExperimentConfig
+
+    cfg = ExperimentConfig.load(None, "slam").arena_for("nonlinear")
+    sc = make_arena(cfg, np.random.SeedSequence(1))
+    truth = np.array([s.true_pose for s in sc.steps])
+    off = _run("batch", sc, realign_heading_std_deg=0.0).result()
+    on = _run("batch", sc).result()
+    assert on.diagnostics["batch_realigned_segments"] >= 1
+    assert off.diagnostics["batch_realigned_segments"] == 0
+    assert ate(off.smoothed_trajectory, truth)[0] > 1.0
+    assert ate(on.smoothed_trajectory, truth)[0] < 0.5
+    # steady odometry (slam condition): no step is weak, nothing moves
+    r = _run("batch", _scenario(30, 1)).result()
+    assert r.diagnostics["batch_realigned_segments"] == 0

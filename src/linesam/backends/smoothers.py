@@ -34,10 +34,12 @@ the optimum, a measurement whose residual is beyond a chi-square gate is dropped
 never measured in one scan whose difference is within a gate of their joint marginal are merged
 (a wall the online extent check split into two lines, because its two ends were seen apart);
 the graph is solved again. Its final trajectory, marginals and ``graph.txt`` are those of the
-last graph (``final_record``). Measured with ``scripts/diag_smoothing_gain.py`` on seeds 0-19
-of ``--preset slam`` (mean final ATE / EKF online ATE, without -> with): slam 0.744 -> 0.716,
-slam_no_arc 0.797 -> 0.798, nonlinear 0.954 -> 0.942; mean NEES of the smoothed poses 3.95 ->
-3.55, 2.77 -> 2.81, 162 -> 154.
+last graph (``final_record``). On seeds 0-49 of ``--preset slam`` (mean final ATE / EKF online
+ATE, the same graph without re-association, i.e. iSAM2's final, -> batch with it): slam 0.794 ->
+0.750, slam_no_arc 0.815 -> 0.776, nonlinear 0.967 -> 0.948; mean NEES of the smoothed poses
+4.79 -> 4.59, 3.15 -> 3.11, 160 -> 153. It cannot undo a consistent wrong association: on
+``nonlinear`` 15 of 50 seeds lock onto the arena's near 60-degree rotational alias after a
+return to the origin (``scripts/diag_smoothing_gain.py``).
 """
 
 from __future__ import annotations
@@ -84,8 +86,9 @@ from linesam.factors.line_factor import (
     scan_factor,
 )
 from linesam.factors.solve import LMSettings, levenberg_marquardt
+from linesam.geometry.angles import wrap_angle
 from linesam.geometry.lines import TWIN_JACOBIAN, align_to
-from linesam.geometry.transforms import g
+from linesam.geometry.transforms import between, g
 from linesam.steps import Step
 
 
@@ -105,7 +108,10 @@ class SmootherConfig(SLAMConfig):
     hindsight re-association after the batch solve (:func:`reassociate`: measurements whose
     residual at the optimum is beyond the ``outlier_probability`` gate are dropped, lines that
     are the same line within the ``merge_probability`` gate are merged, then the graph is
-    solved again), 0: none."""
+    solved again), 0: none; ``realign_heading_std_deg`` > 0: before that, the pieces of the
+    trajectory after each odometry step of heading std above it are re-aligned
+    (:func:`realign_segments`), 0: off (15 deg: above the per-step heading std of the arena's
+    ``nonlinear`` condition, 10 deg, below its returns to the origin, 18-31 deg)."""
 
     optimizer: Literal["lm", "gn", "dogleg"] = "lm"
     max_iterations: Annotated[int, Range(1, 100_000)] = 100
@@ -120,6 +126,7 @@ class SmootherConfig(SLAMConfig):
     reassociation_rounds: Annotated[int, Range(0, 100)] = 3
     outlier_probability: Annotated[float, Range(0.5, 1 - 1e-12)] = 0.999
     merge_probability: Annotated[float, Range(0.5, 1 - 1e-12)] = 0.99
+    realign_heading_std_deg: Annotated[float, Range(0.0, 180.0)] = 15.0
 
 
 def optimize(graph, initial, cfg: SmootherConfig) -> tuple[gtsam.Values, dict[str, Any]]:
@@ -358,6 +365,134 @@ def reassociate(rec: GraphRecord, graph, values: gtsam.Values, cfg: SmootherConf
     used = {j for _, ids, _, _ in new.scans for j in ids}
     new.first_seen = {j: v for j, v in rec.first_seen.items() if j in used}
     return new, {"dropped": dropped, "merged": len(into)}
+
+
+def _odometry_d2(P: NDArray, k: int, u: NDArray, Q: NDArray) -> float:
+    """Squared Mahalanobis distance of odometry step ``k`` (pose k-1 to k) at poses ``P``."""
+    r = between(P[k - 1], P[k]) - u
+    r[2] = wrap_angle(r[2])
+    return float(r @ np.linalg.solve(Q, r))
+
+
+def _rotate_about(P: NDArray, c: NDArray, d: float) -> NDArray:
+    """Poses (N, 3) rotated by ``d`` [rad] about the map point ``c``."""
+    Rm = np.array([[np.cos(d), -np.sin(d)], [np.sin(d), np.cos(d)]])
+    out = P.copy()
+    out[:, :2] = (P[:, :2] - c) @ Rm.T + c
+    out[:, 2] = wrap_angle(P[:, 2] + d)
+    return out
+
+
+def _d2_to_lines(pose: NDArray, z: NDArray, R: NDArray, lines: NDArray) -> NDArray:
+    """(m, L) squared Mahalanobis distances (measurement covariances ``R`` (m, 2, 2)) of the
+    measurements ``z`` (m, 2) from ``pose`` to each of ``lines`` (L, 2)."""
+    m, n = len(z), len(lines)
+    e, _, _ = line_error(pose, np.tile(lines, (m, 1)), np.repeat(z, n, 0))
+    Ri = np.repeat(np.linalg.inv(R), n, 0)
+    return np.einsum("mi,mij,mj->m", e, Ri, e).reshape(m, n)
+
+
+def _segment_cost(P: NDArray, a: int, b: int, d: float, odo: dict, seg: list, ref: NDArray,
+                  new_gate: float) -> tuple[float, NDArray]:
+    """Cost of rotating poses ``a..b-1`` by ``d`` about pose ``a`` (see
+    :func:`realign_segments`) and the rotated poses. ``seg``: the segment's scans as
+    ``(pose index, z, R blocks)``; ``ref``: the lines first seen before it."""
+    Pn = P.copy()
+    Pn[a:b] = _rotate_about(P[a:b], P[a, :2], d)
+    c = _odometry_d2(Pn, a, *odo[a]) + (_odometry_d2(Pn, b, *odo[b]) if b in odo else 0.0)
+    for k, z, R in seg:
+        c += float(np.minimum(_d2_to_lines(Pn[k], z, R, ref).min(axis=1), new_gate).sum())
+    return c, Pn
+
+
+def realign_segments(rec: GraphRecord, values: gtsam.Values, n_poses: int,
+                     cfg: SmootherConfig) -> tuple[GraphRecord, gtsam.Values, int]:
+    """Re-align the trajectory pieces that follow a weak heading link, against the map before.
+
+    An odometry step whose heading std exceeds ``realign_heading_std_deg`` barely fixes the
+    heading of what follows; in a scene with a near rotational symmetry (the arena seen from
+    its centre) the association can then lock onto a rotated copy of the map, consistently, so
+    no residual test sees it. Segments (poses from one weak step to the next) are taken in time
+    order; for each, rigid rotations ``d`` about its first pose (a grid of 2.5 deg within three
+    heading stds) are scored by the odometry distances of its two weak steps plus, per
+    measurement of the segment, its smallest distance to a line first seen *before* the
+    segment, capped at the new-landmark gate. If the best rotation beats none by more than
+    the ``outlier_probability`` gate (2 dof), the segment's poses and the lines first seen in
+    it are rotated, and each of its measurements within the association gate of an earlier
+    line is re-associated with it (one per line per scan; the others keep a line of the
+    segment or are dropped). Returns the record, the values and the number of segments moved.
+    """
+    n_lines = len(rec.first_seen)
+    P = poses_of(values, n_poses)
+    lines = {j: values.atVector(L(j)) for j in rec.first_seen}
+    odo = {k: (u, Q) for k, u, Q in rec.odometry}
+    limit = np.deg2rad(cfg.realign_heading_std_deg)
+    weak = [k for k, _, Q in rec.odometry if np.sqrt(Q[2, 2]) > limit]
+    if not weak:
+        return rec, values, 0
+    ic_gate = chi2.ppf(cfg.association.gate_probability, 2)
+    new_gate = chi2.ppf(cfg.association.new_landmark_probability, 2)
+    margin = chi2.ppf(cfg.outlier_probability, 2)
+    scans = [list(sc) for sc in rec.scans]
+    moved = 0
+    for a, b in zip(weak, [*weak[1:], n_poses], strict=True):
+        before = [j for j in range(n_lines) if rec.first_seen[j][0] < a]
+        in_seg = [s for s, sc in enumerate(scans) if a <= sc[0] < b]
+        if not before or not in_seg:
+            continue
+        ref = np.array([lines[j] for j in before])
+        span = min(3.0 * np.sqrt(odo[a][1][2, 2]), np.pi)
+        grid = np.deg2rad(2.5) * np.arange(-np.floor(span / np.deg2rad(2.5)),
+                                           np.floor(span / np.deg2rad(2.5)) + 1)
+
+        seg = [(scans[s][0], scans[s][2], _scan_blocks(rec, s)) for s in in_seg]
+        costs = [_segment_cost(P, a, b, d, odo, seg, ref, new_gate)[0] for d in grid]
+        best = int(np.argmin(costs))
+        c0 = _segment_cost(P, a, b, 0.0, odo, seg, ref, new_gate)[0]
+        if not c0 - costs[best] > margin:
+            continue
+        d = float(grid[best])
+        centre = P[a, :2].copy()
+        P = _segment_cost(P, a, b, d, odo, seg, ref, new_gate)[1]
+        seg_lines = {j for j in range(n_lines) if a <= rec.first_seen[j][0] < b}
+        for j in seg_lines:  # a line n . p = rho moved with the segment
+            n_old = np.array([np.cos(lines[j][1]), np.sin(lines[j][1])])
+            th = lines[j][1] + d
+            n_new = np.array([np.cos(th), np.sin(th)])
+            lines[j] = np.array([lines[j][0] - n_old @ centre + n_new @ centre, th])
+        for s in in_seg:
+            k, ids, z, R = scans[s]
+            D = _d2_to_lines(P[k], z, _scan_blocks(rec, s), ref)
+            new_ids = list(ids)
+            taken: set[int] = set()
+            for i in np.argsort(D.min(axis=1)):
+                jr = int(np.argmin(D[i]))
+                if D[i, jr] <= ic_gate and before[jr] not in taken:
+                    new_ids[i] = before[jr]
+                    taken.add(before[jr])
+                elif ids[i] not in seg_lines:
+                    new_ids[i] = -1  # its earlier line no longer fits: dropped
+            scans[s] = [k, new_ids, z, R]
+        moved += 1
+    if not moved:
+        return rec, values, 0
+    new = GraphRecord(rec.prior, rec.odometry, rec.headings, [], {}, {})
+    for s, (_, ids, _, _) in enumerate(scans):
+        keep = np.array([j >= 0 for j in ids])
+        sc = _keep_in_scan(rec, s, keep, [j for j in ids if j >= 0])
+        if sc is None:
+            continue
+        new.scans.append(sc[:4])
+        if sc[4] is not None:
+            new.scan_covs[sc[0]] = sc[4]
+    used = {j for _, ids, _, _ in new.scans for j in ids}
+    new.first_seen = {j: v for j, v in rec.first_seen.items() if j in used}
+    vals = gtsam.Values()
+    for k in range(n_poses):
+        vals.insert(X(k), gtsam.Pose2(*P[k]))
+    for j in used:
+        vals.insert(L(j), lines[j])
+    return new, vals, moved
 
 
 def renumbered(rec: GraphRecord, values: gtsam.Values, n_poses: int
@@ -627,7 +762,23 @@ class BatchSmoother(_LineSmoother):
         r.diagnostics["batch_init"] = best
         r.diagnostics["batch_time_s"] = sum(i["time_s"] for _, i in solves.values())
         rec = self.rec
-        dropped = merged = 0
+        dropped = merged = moved = 0
+        # one pass (a second one changed the mean ATE on nonlinear seeds 0-19 by +0.005 m)
+        for _ in range(1 if self.config.realign_heading_std_deg > 0 else 0):
+            new_rec, init, n_moved = realign_segments(rec, values, self.n_poses, self.config)
+            if not n_moved:
+                break
+            new_rec, init = renumbered(new_rec, init, self.n_poses)
+            new_graph = build_graph(new_rec, self.config.robust, self.config.robust_k)
+            try:
+                new_values, new_info = optimize(new_graph, init, self.config)
+            except RuntimeError as exc:
+                r.diagnostics["realign_warning"] = f"re-solve failed ({exc})"
+                break
+            rec, graph, values = new_rec, new_graph, new_values
+            moved += n_moved
+            r.diagnostics["batch_time_s"] += new_info["time_s"]
+        r.diagnostics["batch_realigned_segments"] = moved
         for _ in range(self.config.reassociation_rounds):
             new_rec, counts = reassociate(rec, graph, values, self.config)
             if not (counts["dropped"] or counts["merged"]):
