@@ -111,7 +111,10 @@ class SmootherConfig(SLAMConfig):
     solved again), 0: none; ``realign_heading_std_deg`` > 0: before that, the pieces of the
     trajectory after each odometry step of heading std above it are re-aligned
     (:func:`realign_segments`), 0: off (15 deg: above the per-step heading std of the arena's
-    ``nonlinear`` condition, 10 deg, below its returns to the origin, 18-31 deg)."""
+    ``nonlinear`` condition, 10 deg, below its returns to the origin, 18-31 deg);
+    ``realign_margin``: how much lower a rotation's cost must be than none's to be taken (0:
+    the least cost wins). Chosen on ``nonlinear`` seeds 50-99 (mean batch / EKF ATE): off 0.941,
+    margin 30 0.876, 13.8 0.817, 6 0.754, 0 0.738."""
 
     optimizer: Literal["lm", "gn", "dogleg"] = "lm"
     max_iterations: Annotated[int, Range(1, 100_000)] = 100
@@ -127,6 +130,7 @@ class SmootherConfig(SLAMConfig):
     outlier_probability: Annotated[float, Range(0.5, 1 - 1e-12)] = 0.999
     merge_probability: Annotated[float, Range(0.5, 1 - 1e-12)] = 0.99
     realign_heading_std_deg: Annotated[float, Range(0.0, 180.0)] = 15.0
+    realign_margin: Annotated[float, Range(0.0, 1e6)] = 0.0
 
 
 def optimize(graph, initial, cfg: SmootherConfig) -> tuple[gtsam.Values, dict[str, Any]]:
@@ -417,9 +421,9 @@ def realign_segments(rec: GraphRecord, values: gtsam.Values, n_poses: int,
     heading stds) are scored by the odometry distances of its two weak steps plus, per
     measurement of the segment, its smallest distance to a line first seen *before* the
     segment, capped at the new-landmark gate. If the best rotation beats none by more than
-    the ``outlier_probability`` gate (2 dof), the segment's poses and the lines first seen in
-    it are rotated, and each of its measurements within the association gate of an earlier
-    line is re-associated with it (one per line per scan; the others keep a line of the
+    ``realign_margin`` (same units), the segment's poses and the lines first seen in it are
+    rotated, and each of its measurements within the association gate of an earlier line is
+    re-associated with it (one per line per scan; the others keep a line of the
     segment or are dropped). Returns the record, the values and the number of segments moved.
     """
     n_lines = len(rec.first_seen)
@@ -432,7 +436,7 @@ def realign_segments(rec: GraphRecord, values: gtsam.Values, n_poses: int,
         return rec, values, 0
     ic_gate = chi2.ppf(cfg.association.gate_probability, 2)
     new_gate = chi2.ppf(cfg.association.new_landmark_probability, 2)
-    margin = chi2.ppf(cfg.outlier_probability, 2)
+    margin = cfg.realign_margin
     scans = [list(sc) for sc in rec.scans]
     moved = 0
     for a, b in zip(weak, [*weak[1:], n_poses], strict=True):
