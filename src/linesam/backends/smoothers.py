@@ -37,9 +37,13 @@ the graph is solved again. Its final trajectory, marginals and ``graph.txt`` are
 last graph (``final_record``). On seeds 0-49 of ``--preset slam`` (mean final ATE / EKF online
 ATE, the same graph without re-association, i.e. iSAM2's final, -> batch with it): slam 0.794 ->
 0.750, slam_no_arc 0.815 -> 0.776, nonlinear 0.967 -> 0.948; mean NEES of the smoothed poses
-4.79 -> 4.59, 3.15 -> 3.11, 160 -> 153. It cannot undo a consistent wrong association: on
-``nonlinear`` 15 of 50 seeds lock onto the arena's near 60-degree rotational alias after a
-return to the origin (``scripts/diag_smoothing_gain.py``).
+4.79 -> 4.59, 3.15 -> 3.11, 160 -> 153. Residual tests cannot see a *consistent* wrong
+association: on ``nonlinear`` the EKF and the online smoothers lock onto the arena's near
+60-degree rotational alias in 15 of 50 seeds, mostly right after a return to the origin (heading
+std 18-31 deg). Before the re-association, :func:`realign_segments` scores rotations of the
+trajectory after each such weak heading step against the earlier map; with it, ``nonlinear``
+0.948 -> 0.859 on seeds 0-49 (0.941 -> 0.738 on 50-99), NEES 153 -> 123
+(``scripts/diag_smoothing_gain.py``).
 """
 
 from __future__ import annotations
