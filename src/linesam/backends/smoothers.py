@@ -28,6 +28,22 @@ and dead reckoning was never lower by more than 1e-9 relative. Each solve's fina
 iterations and stopping reason are in the diagnostics. A failed or
 non-converged batch solve is reported in the diagnostics (and the report), and the incremental
 solution is kept.
+
+``batch`` then re-associates with hindsight (``reassociation_rounds``, :func:`reassociate`): at
+the optimum, a measurement whose residual is beyond a chi-square gate is dropped, and two lines
+never measured in one scan whose difference is within a gate of their joint marginal are merged
+(a wall the online extent check split into two lines, because its two ends were seen apart);
+the graph is solved again. Its final trajectory, marginals and ``graph.txt`` are those of the
+last graph (``final_record``). On seeds 0-49 of ``--preset slam`` (mean final ATE / EKF online
+ATE, the same graph without re-association, i.e. iSAM2's final, -> batch with it): slam 0.794 ->
+0.750, slam_no_arc 0.815 -> 0.776, nonlinear 0.967 -> 0.948; mean NEES of the smoothed poses
+4.79 -> 4.59, 3.15 -> 3.11, 160 -> 153. Residual tests cannot see a *consistent* wrong
+association: on ``nonlinear`` the EKF and the online smoothers lock onto the arena's near
+60-degree rotational alias in 15 of 50 seeds, mostly right after a return to the origin (heading
+std 18-31 deg). Before the re-association, :func:`realign_segments` scores rotations of the
+trajectory after each such weak heading step against the earlier map; with it, ``nonlinear``
+0.948 -> 0.859 on seeds 0-49 (0.941 -> 0.738 on 50-99), NEES 153 -> 123
+(``scripts/diag_smoothing_gain.py``).
 """
 
 from __future__ import annotations
@@ -40,6 +56,7 @@ from typing import Annotated, Any, Literal
 import gtsam
 import numpy as np
 from numpy.typing import NDArray
+from scipy.stats import chi2
 
 from linesam.backends.base import Context, Estimate, Estimator, Result, register
 from linesam.backends.line_ekf import LineEKF, _blockdiag
@@ -67,12 +84,15 @@ from linesam.factors.graph import (
 )
 from linesam.factors.line_factor import (
     heading_factor,
+    line_error,
     odometry_factor,
     pose_prior,
     scan_factor,
 )
 from linesam.factors.solve import LMSettings, levenberg_marquardt
-from linesam.geometry.transforms import g
+from linesam.geometry.angles import wrap_angle
+from linesam.geometry.lines import TWIN_JACOBIAN, align_to
+from linesam.geometry.transforms import between, g
 from linesam.steps import Step
 
 
@@ -88,7 +108,17 @@ class SmootherConfig(SLAMConfig):
     ``robust_k``; ``min_prior_variance``: floor of the first pose's prior variances;
     ``batch_init``: where the batch solve starts: "ladder" (from the iSAM2 estimate; from dead
     reckoning too only if that solve fails or does not converge; the lower final error wins),
-    "both" (always both), "isam2" or "dead_reckoning"."""
+    "both" (always both), "isam2" or "dead_reckoning"; ``reassociation_rounds``: rounds of
+    hindsight re-association after the batch solve (:func:`reassociate`: measurements whose
+    residual at the optimum is beyond the ``outlier_probability`` gate are dropped, lines that
+    are the same line within the ``merge_probability`` gate are merged, then the graph is
+    solved again), 0: none; ``realign_heading_std_deg`` > 0: before that, the pieces of the
+    trajectory after each odometry step of heading std above it are re-aligned
+    (:func:`realign_segments`), 0: off (15 deg: above the per-step heading std of the arena's
+    ``nonlinear`` condition, 10 deg, below its returns to the origin, 18-31 deg);
+    ``realign_margin``: how much lower a rotation's cost must be than none's to be taken (0:
+    the least cost wins). Chosen on ``nonlinear`` seeds 50-99 (mean batch / EKF ATE): off 0.941,
+    margin 30 0.876, 13.8 0.817, 6 0.754, 0 0.738."""
 
     optimizer: Literal["lm", "gn", "dogleg"] = "lm"
     max_iterations: Annotated[int, Range(1, 100_000)] = 100
@@ -100,6 +130,11 @@ class SmootherConfig(SLAMConfig):
     wildfire_threshold: Annotated[float, Range(0.0, 10.0)] = 0.001
     fixed_lag_steps: Annotated[int, Range(0, 10_000_000)] = 0
     batch_init: Literal["ladder", "both", "isam2", "dead_reckoning"] = "ladder"
+    reassociation_rounds: Annotated[int, Range(0, 100)] = 3
+    outlier_probability: Annotated[float, Range(0.5, 1 - 1e-12)] = 0.999
+    merge_probability: Annotated[float, Range(0.5, 1 - 1e-12)] = 0.99
+    realign_heading_std_deg: Annotated[float, Range(0.0, 180.0)] = 15.0
+    realign_margin: Annotated[float, Range(0.0, 1e6)] = 0.0
 
 
 def optimize(graph, initial, cfg: SmootherConfig) -> tuple[gtsam.Values, dict[str, Any]]:
@@ -237,6 +272,252 @@ class _FixedLag:
             else:
                 out.insert(key, np.asarray(val, float))
         return out
+
+
+def _scan_blocks(rec: GraphRecord, s: int) -> NDArray:
+    """(m, 2, 2) covariance blocks of scan ``s``'s measurements (its joint covariance's
+    diagonal blocks where it has one)."""
+    k, ids, _, R = rec.scans[s]
+    Rj = rec.scan_covs.get(k)
+    if Rj is None:
+        return np.asarray(R, float).reshape(-1, 2, 2)
+    return np.stack([Rj[2 * i:2 * i + 2, 2 * i:2 * i + 2] for i in range(len(ids))])
+
+
+def _keep_in_scan(rec: GraphRecord, s: int, keep: NDArray, ids: list[int]) -> tuple | None:
+    """Scan ``s`` restricted to the measurements ``keep`` with line ids ``ids`` (one per kept
+    measurement); ``None`` if none is kept. The joint covariance keeps its kept rows."""
+    k, _, z, R = rec.scans[s]
+    if not keep.any():
+        return None
+    rows = np.ravel([[2 * i, 2 * i + 1] for i in np.flatnonzero(keep)])
+    Rj = rec.scan_covs.get(k)
+    return (k, ids, z[keep], R[keep], None if Rj is None else Rj[np.ix_(rows, rows)])
+
+
+def measurement_d2(rec: GraphRecord, values: gtsam.Values) -> list[NDArray]:
+    """Per scan, the squared Mahalanobis distance ``e^T R^-1 e`` (2 dof) of each measurement's
+    residual at ``values`` (the piecewise model of :func:`line_error`)."""
+    out = []
+    for s, (k, ids, z, _) in enumerate(rec.scans):
+        p = values.atPose2(X(k))
+        lines = np.array([values.atVector(L(j)) for j in ids])
+        e, _, _ = line_error(np.array([p.x(), p.y(), p.theta()]), lines, z)
+        out.append(np.einsum("mi,mij,mj->m", e, np.linalg.inv(_scan_blocks(rec, s)), e))
+    return out
+
+
+def merge_candidates(rec: GraphRecord, graph, values: gtsam.Values, probability: float
+                     ) -> list[tuple[float, int, int]]:
+    """Pairs of lines ``(d2, a, b)`` that are the same line within the chi-square gate (2 dof)
+    at ``values``: ``d2`` is the squared Mahalanobis distance of their difference (``b`` in
+    ``a``'s chart, twinned if needed) under their joint marginal. Lines measured in one scan
+    are never the same line (a scan yields one line per landmark). Sorted by ``d2``."""
+    lines = sorted({j for _, ids, _, _ in rec.scans for j in ids})
+    if len(lines) < 2:
+        return []
+    together = {(a, b) for _, ids, _, _ in rec.scans for a in ids for b in ids}
+    gate = chi2.ppf(probability, 2)
+    est = {j: values.atVector(L(j)) for j in lines}
+    marg = gtsam.Marginals(graph, values)
+    out = []
+    for ia, a in enumerate(lines):
+        for b in lines[ia + 1:]:
+            if (a, b) in together:
+                continue
+            lb, flip = align_to(est[a], est[b])
+            d = lb - est[a]
+            if abs(d[0]) > 5.0 or abs(d[1]) > 0.5:  # far apart: no covariance query needed
+                continue
+            C = marg.jointMarginalCovariance(gtsam.KeyVector([L(a), L(b)])).fullMatrix()
+            J = np.hstack([-np.eye(2), TWIN_JACOBIAN if flip else np.eye(2)])
+            S = J @ C @ J.T
+            d2 = float(d @ np.linalg.solve(S, d))
+            if d2 <= gate:
+                out.append((d2, a, b))
+    return sorted(out)
+
+
+def reassociate(rec: GraphRecord, graph, values: gtsam.Values, cfg: SmootherConfig
+                ) -> tuple[GraphRecord, dict[str, int]]:
+    """One round of hindsight re-association at the batch optimum ``values`` of ``graph``
+    (built from ``rec``): drop each measurement whose residual is beyond the
+    ``outlier_probability`` gate, and merge line pairs that are the same line within the
+    ``merge_probability`` gate (:func:`merge_candidates`; each line in at most one merge per
+    round, the most compatible pairs first; the merged line keeps the lower id). Returns the
+    new record (line ids unchanged, merged ones no longer used) and the counts."""
+    gate = chi2.ppf(cfg.outlier_probability, 2)
+    d2 = measurement_d2(rec, values)
+    try:
+        pairs = merge_candidates(rec, graph, values, cfg.merge_probability)
+    except RuntimeError:  # an indeterminant system: no marginals, no merges
+        pairs = []
+    into: dict[int, int] = {}
+    for _, a, b in pairs:
+        if a not in into and b not in into and a not in into.values() \
+                and b not in into.values():
+            into[b] = a
+    new = GraphRecord(rec.prior, rec.odometry, rec.headings, [], {}, {})
+    dropped = 0
+    for s, (_, ids, _, _) in enumerate(rec.scans):
+        keep = d2[s] <= gate
+        dropped += int((~keep).sum())
+        scan = _keep_in_scan(rec, s, keep, [into.get(j, j) for j, kp in zip(ids, keep,
+                                                                            strict=True) if kp])
+        if scan is None:
+            continue
+        k, kept_ids, z, R, Rj = scan
+        new.scans.append((k, kept_ids, z, R))
+        if Rj is not None:
+            new.scan_covs[k] = Rj
+    used = {j for _, ids, _, _ in new.scans for j in ids}
+    new.first_seen = {j: v for j, v in rec.first_seen.items() if j in used}
+    return new, {"dropped": dropped, "merged": len(into)}
+
+
+def _odometry_d2(P: NDArray, k: int, u: NDArray, Q: NDArray) -> float:
+    """Squared Mahalanobis distance of odometry step ``k`` (pose k-1 to k) at poses ``P``."""
+    r = between(P[k - 1], P[k]) - u
+    r[2] = wrap_angle(r[2])
+    return float(r @ np.linalg.solve(Q, r))
+
+
+def _rotate_about(P: NDArray, c: NDArray, d: float) -> NDArray:
+    """Poses (N, 3) rotated by ``d`` [rad] about the map point ``c``."""
+    Rm = np.array([[np.cos(d), -np.sin(d)], [np.sin(d), np.cos(d)]])
+    out = P.copy()
+    out[:, :2] = (P[:, :2] - c) @ Rm.T + c
+    out[:, 2] = wrap_angle(P[:, 2] + d)
+    return out
+
+
+def _d2_to_lines(pose: NDArray, z: NDArray, R: NDArray, lines: NDArray) -> NDArray:
+    """(m, L) squared Mahalanobis distances (measurement covariances ``R`` (m, 2, 2)) of the
+    measurements ``z`` (m, 2) from ``pose`` to each of ``lines`` (L, 2)."""
+    m, n = len(z), len(lines)
+    e, _, _ = line_error(pose, np.tile(lines, (m, 1)), np.repeat(z, n, 0))
+    Ri = np.repeat(np.linalg.inv(R), n, 0)
+    return np.einsum("mi,mij,mj->m", e, Ri, e).reshape(m, n)
+
+
+def _segment_cost(P: NDArray, a: int, b: int, d: float, odo: dict, seg: list, ref: NDArray,
+                  new_gate: float) -> tuple[float, NDArray]:
+    """Cost of rotating poses ``a..b-1`` by ``d`` about pose ``a`` (see
+    :func:`realign_segments`) and the rotated poses. ``seg``: the segment's scans as
+    ``(pose index, z, R blocks)``; ``ref``: the lines first seen before it."""
+    Pn = P.copy()
+    Pn[a:b] = _rotate_about(P[a:b], P[a, :2], d)
+    c = _odometry_d2(Pn, a, *odo[a]) + (_odometry_d2(Pn, b, *odo[b]) if b in odo else 0.0)
+    for k, z, R in seg:
+        c += float(np.minimum(_d2_to_lines(Pn[k], z, R, ref).min(axis=1), new_gate).sum())
+    return c, Pn
+
+
+def realign_segments(rec: GraphRecord, values: gtsam.Values, n_poses: int,
+                     cfg: SmootherConfig) -> tuple[GraphRecord, gtsam.Values, int]:
+    """Re-align the trajectory pieces that follow a weak heading link, against the map before.
+
+    An odometry step whose heading std exceeds ``realign_heading_std_deg`` barely fixes the
+    heading of what follows; in a scene with a near rotational symmetry (the arena seen from
+    its centre) the association can then lock onto a rotated copy of the map, consistently, so
+    no residual test sees it. Segments (poses from one weak step to the next) are taken in time
+    order; for each, rigid rotations ``d`` about its first pose (a grid of 2.5 deg within three
+    heading stds) are scored by the odometry distances of its two weak steps plus, per
+    measurement of the segment, its smallest distance to a line first seen *before* the
+    segment, capped at the new-landmark gate. If the best rotation beats none by more than
+    ``realign_margin`` (same units), the segment's poses and the lines first seen in it are
+    rotated, and each of its measurements within the association gate of an earlier line is
+    re-associated with it (one per line per scan; the others keep a line of the
+    segment or are dropped). Returns the record, the values and the number of segments moved.
+    """
+    n_lines = len(rec.first_seen)
+    P = poses_of(values, n_poses)
+    lines = {j: values.atVector(L(j)) for j in rec.first_seen}
+    odo = {k: (u, Q) for k, u, Q in rec.odometry}
+    limit = np.deg2rad(cfg.realign_heading_std_deg)
+    weak = [k for k, _, Q in rec.odometry if np.sqrt(Q[2, 2]) > limit]
+    if not weak:
+        return rec, values, 0
+    ic_gate = chi2.ppf(cfg.association.gate_probability, 2)
+    new_gate = chi2.ppf(cfg.association.new_landmark_probability, 2)
+    margin = cfg.realign_margin
+    scans = [list(sc) for sc in rec.scans]
+    moved = 0
+    for a, b in zip(weak, [*weak[1:], n_poses], strict=True):
+        before = [j for j in range(n_lines) if rec.first_seen[j][0] < a]
+        in_seg = [s for s, sc in enumerate(scans) if a <= sc[0] < b]
+        if not before or not in_seg:
+            continue
+        ref = np.array([lines[j] for j in before])
+        span = min(3.0 * np.sqrt(odo[a][1][2, 2]), np.pi)
+        grid = np.deg2rad(2.5) * np.arange(-np.floor(span / np.deg2rad(2.5)),
+                                           np.floor(span / np.deg2rad(2.5)) + 1)
+
+        seg = [(scans[s][0], scans[s][2], _scan_blocks(rec, s)) for s in in_seg]
+        costs = [_segment_cost(P, a, b, d, odo, seg, ref, new_gate)[0] for d in grid]
+        best = int(np.argmin(costs))
+        c0 = _segment_cost(P, a, b, 0.0, odo, seg, ref, new_gate)[0]
+        if not c0 - costs[best] > margin:
+            continue
+        d = float(grid[best])
+        centre = P[a, :2].copy()
+        P = _segment_cost(P, a, b, d, odo, seg, ref, new_gate)[1]
+        seg_lines = {j for j in range(n_lines) if a <= rec.first_seen[j][0] < b}
+        for j in seg_lines:  # a line n . p = rho moved with the segment
+            n_old = np.array([np.cos(lines[j][1]), np.sin(lines[j][1])])
+            th = lines[j][1] + d
+            n_new = np.array([np.cos(th), np.sin(th)])
+            lines[j] = np.array([lines[j][0] - n_old @ centre + n_new @ centre, th])
+        for s in in_seg:
+            k, ids, z, R = scans[s]
+            D = _d2_to_lines(P[k], z, _scan_blocks(rec, s), ref)
+            new_ids = list(ids)
+            taken: set[int] = set()
+            for i in np.argsort(D.min(axis=1)):
+                jr = int(np.argmin(D[i]))
+                if D[i, jr] <= ic_gate and before[jr] not in taken:
+                    new_ids[i] = before[jr]
+                    taken.add(before[jr])
+                elif ids[i] not in seg_lines:
+                    new_ids[i] = -1  # its earlier line no longer fits: dropped
+            scans[s] = [k, new_ids, z, R]
+        moved += 1
+    if not moved:
+        return rec, values, 0
+    new = GraphRecord(rec.prior, rec.odometry, rec.headings, [], {}, {})
+    for s, (_, ids, _, _) in enumerate(scans):
+        keep = np.array([j >= 0 for j in ids])
+        sc = _keep_in_scan(rec, s, keep, [j for j in ids if j >= 0])
+        if sc is None:
+            continue
+        new.scans.append(sc[:4])
+        if sc[4] is not None:
+            new.scan_covs[sc[0]] = sc[4]
+    used = {j for _, ids, _, _ in new.scans for j in ids}
+    new.first_seen = {j: v for j, v in rec.first_seen.items() if j in used}
+    vals = gtsam.Values()
+    for k in range(n_poses):
+        vals.insert(X(k), gtsam.Pose2(*P[k]))
+    for j in used:
+        vals.insert(L(j), lines[j])
+    return new, vals, moved
+
+
+def renumbered(rec: GraphRecord, values: gtsam.Values, n_poses: int
+               ) -> tuple[GraphRecord, gtsam.Values]:
+    """``rec`` with its used lines numbered 0.. in id order, and ``values`` restricted to the
+    poses and those lines (renumbered alike)."""
+    used = sorted({j for _, ids, _, _ in rec.scans for j in ids})
+    new_id = {j: n for n, j in enumerate(used)}
+    out = GraphRecord(rec.prior, rec.odometry, rec.headings,
+                      [(k, [new_id[j] for j in ids], z, R) for k, ids, z, R in rec.scans],
+                      {new_id[j]: rec.first_seen[j] for j in used}, dict(rec.scan_covs))
+    vals = gtsam.Values()
+    for k in range(n_poses):
+        vals.insert(X(k), values.atPose2(X(k)))
+    for j in used:
+        vals.insert(L(new_id[j]), values.atVector(L(j)))
+    return out, vals
 
 
 def _body_to_map(psi: float) -> NDArray:
@@ -488,6 +769,43 @@ class BatchSmoother(_LineSmoother):
         r.diagnostics.update({f"batch_{k}": v for k, v in info.items()})
         r.diagnostics["batch_init"] = best
         r.diagnostics["batch_time_s"] = sum(i["time_s"] for _, i in solves.values())
+        rec = self.rec
+        dropped = merged = moved = 0
+        # one pass (a second one changed the mean ATE on nonlinear seeds 0-19 by +0.005 m)
+        for _ in range(1 if self.config.realign_heading_std_deg > 0 else 0):
+            new_rec, init, n_moved = realign_segments(rec, values, self.n_poses, self.config)
+            if not n_moved:
+                break
+            new_rec, init = renumbered(new_rec, init, self.n_poses)
+            new_graph = build_graph(new_rec, self.config.robust, self.config.robust_k)
+            try:
+                new_values, new_info = optimize(new_graph, init, self.config)
+            except RuntimeError as exc:
+                r.diagnostics["realign_warning"] = f"re-solve failed ({exc})"
+                break
+            rec, graph, values = new_rec, new_graph, new_values
+            moved += n_moved
+            r.diagnostics["batch_time_s"] += new_info["time_s"]
+        r.diagnostics["batch_realigned_segments"] = moved
+        for _ in range(self.config.reassociation_rounds):
+            new_rec, counts = reassociate(rec, graph, values, self.config)
+            if not (counts["dropped"] or counts["merged"]):
+                break
+            new_rec, init = renumbered(new_rec, values, self.n_poses)
+            new_graph = build_graph(new_rec, self.config.robust, self.config.robust_k)
+            try:
+                new_values, new_info = optimize(new_graph, init, self.config)
+            except RuntimeError as exc:
+                r.diagnostics["reassociation_warning"] = f"re-solve failed ({exc})"
+                break
+            rec, graph, values = new_rec, new_graph, new_values
+            dropped += counts["dropped"]
+            merged += counts["merged"]
+            r.diagnostics["batch_time_s"] += new_info["time_s"]
+            r.diagnostics["batch_reassociated_final_error"] = new_info["final_error"]
+        r.diagnostics["batch_reassociation_dropped"] = dropped
+        r.diagnostics["batch_reassociation_merged"] = merged
+        self.final_record = rec
         r.smoothed_trajectory = poses_of(values, self.n_poses)
         try:  # the exact marginal of each pose at the batch optimum
             marg = gtsam.Marginals(graph, values)
@@ -497,7 +815,9 @@ class BatchSmoother(_LineSmoother):
         except RuntimeError as exc:
             r.diagnostics["batch_marginals_warning"] = f"marginals failed ({exc})"
         self.final_values = values
-        r.exports["graph.txt"] = self.graph_text(r.smoothed_trajectory)
+        r.exports["graph.txt"] = self.graph_text(r.smoothed_trajectory) if rec is self.rec \
+            else graph_io.graph_text(rec, r.smoothed_trajectory,
+                                     lines_of(values, len(rec.first_seen)))
         return r
 
 
