@@ -329,7 +329,16 @@ def slam_findings(results: list[dict[str, Any]]) -> list[str]:
             for f_name in filters:
                 out.append(f"- `{c}`: {s_name} final (smoothed) ATE below {f_name}'s "
                            f"trajectory ATE in {int(np.sum(fin < ate[f_name]))}/{n} seeds "
-                           f"(means {np.mean(fin):.3f} vs {np.mean(ate[f_name]):.3f} m).")
+                           f"(means {np.mean(fin):.3f} vs {np.mean(ate[f_name]):.3f} m, ratio "
+                           f"{np.mean(fin) / np.mean(ate[f_name]):.3f}).")
+        keys = ("diag_batch_final_error", "diag_isam2_final_error")
+        if "batch" in pose_b and all(k in cdata["backends"]["batch"]["summary"] for k in keys):
+            e_b, e_i = (summ("batch", k) for k in keys)
+            rel = (e_b - e_i) / np.maximum(np.abs(e_i), 1e-300)
+            out.append(f"- `{c}`: batch final error (LM on the online graph, before any "
+                       f"re-association) <= iSAM2's on the same graph in "
+                       f"{int(np.sum(e_b <= e_i))}/{n} seeds (largest relative difference "
+                       f"batch - iSAM2 {np.max(rel):+.2e}).")
         diffs = [r["conditions"][c].get("final_trajectory_max_diff_m", {}).get("batch-isam2")
                  for r in results]
         diffs = np.array([d for d in diffs if d is not None])
