@@ -132,24 +132,19 @@ def test_heavy_noise_clutter_does_not_represent_the_arc_before_it_is_measured():
 
 
 
-@pytest.mark.xfail(strict=True, reason="known arena bug: an arc piece is measured as the tangent "
-                   "at the middle of the piece's angular range, not of its own hits; when the "
-                   "visible arc is two clusters (both ends) the tangent lies far from the "
-                   "points (seed 2, step 24: tangent at -0.71 rad, points at -0.95..-0.87). "
-                   "The one-line fix makes the 2000-step sub-map run diverge (join matching), "
-                   "so it waits for that")
 def test_simulated_arc_lines_are_tangent_where_their_points_are():
     # a measured arc piece's tangent point lies on its observed segment (the visible arc can be
     # two clusters, both ends of the arc: the piece's tangent must follow its own points)
-    from linesam.datasets.arena import ArenaConfig, make_arena
+    from linesam.datasets.arena import ArenaConfig, SonarConfig, make_arena
     from linesam.geometry.lines import project_to_line
     from linesam.geometry.segments import segment_lines
     from linesam.geometry.transforms import transform_point_to_map
 
     c = np.asarray(TRUTH.landmarks[4].arc.centre)
     checked = 0
-    for seed in (0, 2):
-        for st in make_arena(ArenaConfig(), seed).steps:
+    # seed 2, step 24 sees both ends of the arc (the old bug put that tangent 0.2 rad away)
+    for seed, mode in ((0, "visible"), (2, "visible"), (2, "facets")):
+        for st in make_arena(ArenaConfig(sonar=SonarConfig(arc_lines=mode)), seed).steps:
             m = st.measurements
             for i in np.where(m.truth_id == 5)[0]:
                 seg = transform_point_to_map(st.true_pose, m.segments_vehicle[i])
@@ -158,6 +153,31 @@ def test_simulated_arc_lines_are_tangent_where_their_points_are():
                 tangent_point = c + (true[0] - n @ c) * n
                 s_seg = project_to_line(true, seg)
                 s_tp = project_to_line(true, tangent_point)
-                assert s_seg.min() - 1e-6 <= s_tp <= s_seg.max() + 1e-6, (seed, st.index)
+                assert s_seg.min() - 1e-6 <= s_tp <= s_seg.max() + 1e-6, (seed, mode, st.index)
                 checked += 1
-    assert checked > 20
+    assert checked > 30
+
+
+def test_arc_facets_are_a_few_fixed_lines():
+    # "facets": every measured arc line is the middle tangent of one of ceil(109 / 30) = 4 fixed
+    # facets; "visible": the tangent moves with what is seen (many distinct lines)
+    from linesam.datasets.arena import ArenaConfig, SonarConfig, make_arena
+    from linesam.geometry.segments import segment_lines
+    from linesam.geometry.transforms import transform_point_to_map
+
+    arc = TRUTH.landmarks[4].arc
+    facet_thetas = arc.start + arc.span * (np.arange(4) + 0.5) / 4
+    distinct = {}
+    for mode in ("visible", "facets"):
+        thetas = []
+        for st in make_arena(ArenaConfig(sonar=SonarConfig(arc_lines=mode)), 6).steps:
+            m = st.measurements
+            for i in np.where(m.truth_id == 5)[0]:
+                seg = transform_point_to_map(st.true_pose, m.segments_vehicle[i])
+                thetas.append(segment_lines(seg)[1])
+        thetas = np.array(thetas)
+        distinct[mode] = len(np.unique(np.round(thetas, 6)))
+        if mode == "facets":
+            gap = np.abs(np.angle(np.exp(1j * (thetas[:, None] - facet_thetas[None])))).min(1)
+            assert gap.max() < 1e-6
+    assert distinct["facets"] <= 4 < 10 < distinct["visible"]

@@ -329,3 +329,29 @@ def test_extent_aware_association_splits_a_curved_wall(backend):
             est.step(st)
         n = len(est.estimate().map)
         assert n == expected, (backend, jump, tol, n)
+
+
+def test_map_joining_rejects_individually_compatible_but_jointly_incompatible_pairs():
+    # global map: two perpendicular walls, base heading std 0.05 rad; the local map holds two
+    # other lines, each 0.14 rad off one wall in opposite directions: each pair is within the
+    # IC gate (a base rotation explains it), both together are not (no rotation explains both)
+    from types import SimpleNamespace
+
+    from linesam.backends.submap_slam import GlobalMap, join
+
+    walls = np.array([[4.0, 0.0], [4.0, np.pi / 2]])
+    P = np.diag([1e-8, 1e-8, 0.05**2, 1e-6, 1e-6, 1e-6, 1e-6])
+    glob = GlobalMap(np.r_[0.0, 0.0, 0.0, walls.ravel()], P, np.arange(2))
+    local_lines = walls + [[0.0, 0.14], [0.0, -0.14]]
+    local = SimpleNamespace(x=np.r_[0.0, 0.0, 0.0, local_lines.ravel()],
+                            P=np.diag([0.0, 0.0, 0.0, 1e-6, 1e-6, 1e-6, 1e-6]))
+    gnn, _ = join(glob, local, 0.99, 2, "gnn")
+    jc, _ = join(glob, local, 0.99, 2, "jcbb")
+    assert len(gnn.ids) == 2  # both local lines forced onto the walls
+    assert len(jc.ids) == 3  # one pair kept, the other local line is a new line
+    assert abs(jc.x[2]) > 0.1  # the kept pair rotated the base to explain it
+    # one consistent pair: the two maps agree, nothing new
+    same = SimpleNamespace(x=np.r_[0.0, 0.0, 0.0, (walls + [[0.0, 0.05], [0.0, 0.05]]).ravel()],
+                           P=local.P)
+    jc2, _ = join(glob, same, 0.99, 2, "jcbb")
+    assert len(jc2.ids) == 2 and abs(jc2.x[2] + 0.05) < 1e-3

@@ -10,9 +10,12 @@ into the global map, whose state is ``(base pose in the map frame, global lines)
 2. take the local lines to the map frame through ``g`` at the base pose and the vehicle pose
    through ``base (+) local pose`` (first-order covariance transform);
 3. match the transformed local lines to global lines (individual compatibility of their
-   difference, on the manifold, gated at ``join_gate_probability``; global nearest neighbour)
-   and impose each match as an exact constraint (EKF update with zero-noise innovation), then
-   drop the local copy.
+   difference, on the manifold, gated at ``join_gate_probability``; then ``join_method``:
+   joint compatibility branch and bound over the stacked differences, the default, or global
+   nearest neighbour) and impose each match as an exact constraint (EKF update with zero-noise
+   innovation), then drop the local copy. Individual compatibility alone lets the several
+   near-parallel tangent lines of a curved wall pair with the wrong neighbour, each pair
+   plausible but not all together; the joint test rejects such sets.
 
 A compass heading, where the data has one, updates the local map as ``psi - base heading``
 with the base's heading variance added to the observation's (an approximation: the
@@ -25,7 +28,7 @@ local map (computed on a copy, not stored), so per-step evaluation sees the glob
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Annotated
+from typing import Annotated, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -35,7 +38,7 @@ from linesam.backends.association import inv2, nearest_neighbour
 from linesam.backends.base import Context, Estimate, Estimator, register
 from linesam.backends.line_ekf import LineEKF
 from linesam.backends.motion import motion
-from linesam.backends.slam_association import Extents
+from linesam.backends.slam_association import Extents, jcbb
 from linesam.backends.slam_common import (
     SLAMConfig,
     odometry_of,
@@ -55,11 +58,14 @@ CONSTRAINT_VARIANCE = 1e-10  # numerical stand-in for an exact equality constrai
 @dataclass(frozen=True)
 class SubmapConfig(SLAMConfig):
     """``max_lines``, ``max_distance`` [m]: when to close a local map; ``join_gate_probability``:
-    chi-square gate for matching lines shared by the global and a local map."""
+    chi-square gate for matching lines shared by the global and a local map; ``join_method``:
+    "jcbb" (joint compatibility branch and bound) or "gnn" (individual compatibility, global
+    nearest neighbour)."""
 
     max_lines: Annotated[int, Range(1, 100_000)] = 10
     max_distance: Annotated[float, Range(1e-3, 1e6)] = 15.0
     join_gate_probability: Annotated[float, Range(0.5, 1 - 1e-12)] = 0.99
+    join_method: Literal["jcbb", "gnn"] = "jcbb"
 
 
 @dataclass
@@ -71,9 +77,10 @@ class GlobalMap:
     ids: NDArray[np.int64]
 
 
-def join(glob: GlobalMap, local: LineEKF, gate_probability: float, next_id: int
-         ) -> tuple[GlobalMap, int]:
-    """Sequential map joining of ``local`` (base = ``glob``'s pose) into ``glob``.
+def join(glob: GlobalMap, local: LineEKF, gate_probability: float, next_id: int,
+         method: str = "jcbb") -> tuple[GlobalMap, int]:
+    """Sequential map joining of ``local`` (base = ``glob``'s pose) into ``glob``; ``method``
+    "jcbb" or "gnn" matches the lines (see the module docstring).
 
     Cost O(n_global^2) plus the constraint update: the first-order transform exploits that only
     the pose and the local lines change, and the two maps are independent before joining.
@@ -118,7 +125,26 @@ def join(glob: GlobalMap, local: LineEKF, gate_probability: float, next_id: int
         C = (T @ Paa[:, None] @ T + Pbb[None] - T @ Pab - np.swapaxes(Pab, -1, -2) @ T)
         C_inv, det = inv2(C)
         d2 = np.where(det > 0, np.einsum("abi,abij,abj->ab", diff, C_inv, diff), np.inf)
-        matched = nearest_neighbour(d2, chi2.ppf(gate_probability, 2), "gnn")
+        ic_gate = chi2.ppf(gate_probability, 2)
+        if method == "jcbb":
+            def joint_d2(cand: list[tuple[int, int]]) -> float:
+                # stacked differences of the pairs and their covariance H P H^T, H being
+                # (T_ab on local line a, -I on global line b) per pair
+                cols = np.concatenate([np.r_[nG + 2 * a:nG + 2 * a + 2, 3 + 2 * b:5 + 2 * b]
+                                       for a, b in cand])
+                Hs = np.zeros((2 * len(cand), len(cols)))
+                for r, (a, b) in enumerate(cand):
+                    Hs[2 * r:2 * r + 2, 4 * r:4 * r + 2] = T[a, b]
+                    Hs[2 * r:2 * r + 2, 4 * r + 2:4 * r + 4] = -np.eye(2)
+                S = Hs @ P[np.ix_(cols, cols)] @ Hs.T
+                v = np.concatenate([diff[a, b] for a, b in cand])
+                try:
+                    return float(v @ np.linalg.solve(S, v))
+                except np.linalg.LinAlgError:
+                    return np.inf
+            matched = jcbb(d2 <= ic_gate, d2, joint_d2, gate_probability)
+        else:
+            matched = nearest_neighbour(d2, ic_gate, "gnn")
         pairs = [(a, int(b)) for a, b in enumerate(matched) if b >= 0]
         if pairs:
             H = np.zeros((2 * len(pairs), ny))
@@ -193,7 +219,7 @@ class SubmapSLAM(Estimator):
         c = self.config
         if self.local.n_lines >= c.max_lines or self.travelled >= c.max_distance:
             self.glob, self._next_id = join(self.glob, self.local, c.join_gate_probability,
-                                            self._next_id)
+                                            self._next_id, c.join_method)
             self.n_joins += 1
             self._new_local()
         self._trajectory.append(self._global_pose()[0])
@@ -202,7 +228,9 @@ class SubmapSLAM(Estimator):
         """The global map joined with the open local map (the current global result)."""
         if self.local.n_lines == 0 and not np.any(self.local.x[:3]):
             return self.glob
-        gm, _ = join(self.glob, self.local, self.config.join_gate_probability, self._next_id)
+        c = self.config
+        gm, _ = join(self.glob, self.local, c.join_gate_probability, self._next_id,
+                     c.join_method)
         return gm
 
     def estimate(self) -> Estimate:

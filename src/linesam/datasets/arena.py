@@ -85,6 +85,14 @@ class SonarConfig(ConfigSection):
     transform to the map frame with the true pose (the thesis's set-up), "vehicle" before it.
     ``clutter_rate`` is the Poisson mean of random clutter lines per step, drawn uniformly in
     ``rho in [0, clutter_rho_max]``, ``theta in (-pi, pi]`` of the noise frame.
+
+    ``arc_lines`` chooses how the arc is measured. "visible": its visible part is split into
+    equal pieces of at most ``arc_max_span_deg``, each measured as the tangent at the middle of
+    its own hits, so the measured line moves along the curve with what is seen (a model error
+    for every line map: tangents a few degrees apart are one landmark). "facets": the whole arc
+    is split once into ``ceil(span / arc_max_span_deg)`` equal facets, and a facet is measured
+    as the tangent at its fixed middle when that tangent point is among its hits (a polygonal
+    curved wall: every arc line is one of a few fixed lines).
     """
 
     fov_deg: Annotated[float, Range(1.0, 360.0)] = 90.0
@@ -100,6 +108,7 @@ class SonarConfig(ConfigSection):
     clutter_rho_max: Annotated[float, Range(0.1, 1000.0)] = 15.0
     arc_max_span_deg: Annotated[float, Range(1.0, 360.0)] = 30.0
     pan_deg: Annotated[float, Range(-180.0, 180.0)] = 0.0
+    arc_lines: Literal["visible", "facets"] = "visible"
 
     @property
     def noise_cov(self) -> NDArray[np.float64]:
@@ -211,15 +220,26 @@ def observe(
             d = hit - np.asarray(lm.arc.centre)
             phi = np.arctan2(d[:, 1], d[:, 0])
             rel = np.mod(phi - lm.arc.start, 2 * np.pi)
-            mids = arc_tangent_angles(lm.arc, phi, np.deg2rad(cfg.arc_max_span_deg))
-            n = len(mids)
-            edges = np.linspace(rel.min(), rel.max(), n + 1)
+            max_span = np.deg2rad(cfg.arc_max_span_deg)
+            facets = cfg.arc_lines == "facets"
+            if facets:  # fixed pieces of the whole arc
+                n = max(1, int(np.ceil(lm.arc.span / max_span - 1e-9)))
+                edges = np.linspace(0.0, lm.arc.span, n + 1)
+            else:  # pieces of the visible range
+                n = len(arc_tangent_angles(lm.arc, phi, max_span))
+                edges = np.linspace(rel.min(), rel.max(), n + 1)
             piece = np.clip(np.searchsorted(edges, rel, side="right") - 1, 0, n - 1)
-            pieces = [
-                (lm.arc.tangent(mids[j]), hit[piece == j])
-                for j in range(n)
-                if (piece == j).sum() >= cfg.min_hits
-            ]
+            pieces = []
+            for j in range(n):
+                own = piece == j
+                if own.sum() < cfg.min_hits:
+                    continue
+                lo, hi = rel[own].min(), rel[own].max()
+                # "visible": the tangent at the middle of the piece's own hits (not of its share
+                # of the visible range: the visible arc can be two clusters, its two ends)
+                mid = 0.5 * (edges[j] + edges[j + 1]) if facets else 0.5 * (lo + hi)
+                if lo <= mid <= hi:
+                    pieces.append((lm.arc.tangent(lm.arc.start + mid), hit[own]))
         for line, hp in pieces:
             if rng.random() >= cfg.p_detect:
                 continue
