@@ -286,7 +286,8 @@ def _noisy_measurements(pose, true_map, seg_map, ids, n_clutter, cfg: SonarConfi
 @dataclass(frozen=True)
 class ArenaConfig(ConfigSection):
     """The arena dataset: path and sonar sections; ``include_arc = false`` removes landmark 5
-    (every wall is then a true line, the setting in which SLAM filters can be consistent)."""
+    (every wall is then a true line, the setting in which SLAM filters can be consistent; with
+    ``sonar.arc_lines = "facets"`` the arc's measured lines are fixed lines too)."""
 
     path: PathConfig = PathConfig()
     sonar: SonarConfig = SonarConfig()
