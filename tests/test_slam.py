@@ -355,3 +355,22 @@ def test_map_joining_rejects_individually_compatible_but_jointly_incompatible_pa
                            P=local.P)
     jc2, _ = join(glob, same, 0.99, 2, "jcbb")
     assert len(jc2.ids) == 2 and abs(jc2.x[2] + 0.05) < 1e-3
+
+
+def test_submap_close_on_move_keeps_the_pose_and_its_covariance():
+    # without measurements, joining before a long move and moving the global base gives the
+    # same pose and covariance as moving inside the local map (the chain rule, both first order)
+    def run(close_on_move):
+        sub = create("submap", {"close_on_move": close_on_move},
+                     Context(initial_pose=np.array([1.0, -2.0, 0.3])))
+        moves = [np.array([0.5, 0.1, 0.2]), np.array([4.0, -1.0, 2.5]), np.array([0.5, 0.0, -0.1])]
+        for k, u in enumerate(moves):
+            Q = np.diag([0.05, 0.04, 0.03]) ** 2 * (1 + k)
+            meas = LineMeasurements(np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros((0, 2, 2)))
+            sub.step(Step(k + 1, float(k + 1), Odometry(u, Q), meas, VIEW))
+        return sub
+    a, b = run(0.0), run(2.0)
+    assert a.n_joins == 0 and b.n_joins == 1
+    (pa, Pa), (pb, Pb) = a._global_pose(), b._global_pose()
+    np.testing.assert_allclose(pb, pa, atol=1e-12)
+    np.testing.assert_allclose(Pb, Pa, atol=1e-12)

@@ -17,6 +17,9 @@ into the global map, whose state is ``(base pose in the map frame, global lines)
    near-parallel tangent lines of a curved wall pair with the wrong neighbour, each pair
    plausible but not all together; the joint test rejects such sets.
 
+A single odometry step longer than ``close_on_move`` (a relocation) first closes the local map
+and applies the step to the global map's base pose, so the next local map starts there.
+
 A compass heading, where the data has one, updates the local map as ``psi - base heading``
 with the base's heading variance added to the observation's (an approximation: the
 correlation of the base with the global map is ignored).
@@ -60,12 +63,22 @@ class SubmapConfig(SLAMConfig):
     """``max_lines``, ``max_distance`` [m]: when to close a local map; ``join_gate_probability``:
     chi-square gate for matching lines shared by the global and a local map; ``join_method``:
     "jcbb" (joint compatibility branch and bound) or "gnn" (individual compatibility, global
-    nearest neighbour)."""
+    nearest neighbour); ``close_on_move`` [m]: a single odometry step longer than this (a
+    relocation, e.g. the arena's return to the origin) first closes the local map and moves the
+    global map's base pose, so the new local map starts at the relocated pose: a young local
+    map with a few lines cannot resolve the relocation's heading uncertainty itself (in the
+    arena a curved wall's facet lines then alias under a rotation about the wall's centre),
+    the join matches all of its lines jointly instead (0: never). Measured on the arena: with
+    0 the 2000-step seed-0 ``slam`` run diverges (a young local map mis-associates the arc's
+    facets after a return to the origin), with 2 m it does not; the 50-seed mean NEES of the
+    ``slam_no_arc`` condition rises from 3.40 to 3.55 (the joint test at the relocated base
+    now and then rejects a true pairing, just beyond its gate, and the line is duplicated)."""
 
     max_lines: Annotated[int, Range(1, 100_000)] = 10
     max_distance: Annotated[float, Range(1e-3, 1e6)] = 15.0
     join_gate_probability: Annotated[float, Range(0.5, 1 - 1e-12)] = 0.99
     join_method: Literal["jcbb", "gnn"] = "jcbb"
+    close_on_move: Annotated[float, Range(0.0, 1e6)] = 2.0  # m; 0: never
 
 
 @dataclass
@@ -196,6 +209,18 @@ class SubmapSLAM(Estimator):
         self.extents = Extents()  # of the local map's lines, in its base frame
         self.travelled = 0.0
 
+    def _predict_base(self, u: NDArray, Q: NDArray) -> None:
+        """Odometry ``u`` (vehicle frame) of covariance ``Q`` applied to the global map's base
+        pose (the vehicle, once the local map is joined): ``P <- A P A^T + G Q G^T`` with
+        ``A = diag(F, I)``."""
+        x, P = self.glob.x.copy(), self.glob.P.copy()
+        x[:3], F, G = motion(x[:3], u)
+        x[2] = wrap_angle(x[2])
+        P[:3] = F @ P[:3]
+        P[:, :3] = P[:, :3] @ F.T
+        P[:3, :3] += G @ Q @ G.T
+        self.glob = GlobalMap(x, 0.5 * (P + P.T), self.glob.ids)
+
     def _global_pose(self) -> tuple[NDArray, NDArray]:
         pose, F, G = motion(self.glob.x[:3], self.local.x[:3])
         P = F @ self.glob.P[:3, :3] @ F.T + G @ self.local.P[:3, :3] @ G.T
@@ -204,9 +229,20 @@ class SubmapSLAM(Estimator):
     def step(self, step: Step) -> None:
         self._step = step.index
         odo = odometry_of(step)
+        c = self.config
         if odo is not None:
-            self.local.predict(*odo)
-            self.travelled += float(np.hypot(*odo[0][:2]))
+            move = float(np.hypot(*odo[0][:2]))
+            if 0 < c.close_on_move < move:
+                if self.local.n_lines or np.any(self.local.x[:3]):
+                    self.glob, self._next_id = join(self.glob, self.local,
+                                                    c.join_gate_probability, self._next_id,
+                                                    c.join_method)
+                    self.n_joins += 1
+                    self._new_local()
+                self._predict_base(*odo)
+            else:
+                self.local.predict(*odo)
+                self.travelled += move
         if step.heading is not None and self.config.use_heading:
             # compass in the local frame: psi - base heading; the base's heading variance is
             # added as independent noise (its correlation with the global map is ignored)
@@ -216,7 +252,6 @@ class SubmapSLAM(Estimator):
         vehicle_measurements(step)  # checked finite
         self._nis = process_with_extents(self.local, self.extents, step,
                                          self.config.association)
-        c = self.config
         if self.local.n_lines >= c.max_lines or self.travelled >= c.max_distance:
             self.glob, self._next_id = join(self.glob, self.local, c.join_gate_probability,
                                             self._next_id, c.join_method)
