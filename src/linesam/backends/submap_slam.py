@@ -10,9 +10,15 @@ into the global map, whose state is ``(base pose in the map frame, global lines)
 2. take the local lines to the map frame through ``g`` at the base pose and the vehicle pose
    through ``base (+) local pose`` (first-order covariance transform);
 3. match the transformed local lines to global lines (individual compatibility of their
-   difference, on the manifold, gated at ``join_gate_probability``; global nearest neighbour)
-   and impose each match as an exact constraint (EKF update with zero-noise innovation), then
-   drop the local copy.
+   difference, on the manifold, gated at ``join_gate_probability``; then ``join_method``:
+   joint compatibility branch and bound over the stacked differences, the default, or global
+   nearest neighbour) and impose each match as an exact constraint (EKF update with zero-noise
+   innovation), then drop the local copy. Individual compatibility alone lets the several
+   near-parallel tangent lines of a curved wall pair with the wrong neighbour, each pair
+   plausible but not all together; the joint test rejects such sets.
+
+A single odometry step longer than ``close_on_move`` (a relocation) first closes the local map
+and applies the step to the global map's base pose, so the next local map starts there.
 
 A compass heading, where the data has one, updates the local map as ``psi - base heading``
 with the base's heading variance added to the observation's (an approximation: the
@@ -25,7 +31,7 @@ local map (computed on a copy, not stored), so per-step evaluation sees the glob
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Annotated
+from typing import Annotated, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -35,7 +41,7 @@ from linesam.backends.association import inv2, nearest_neighbour
 from linesam.backends.base import Context, Estimate, Estimator, register
 from linesam.backends.line_ekf import LineEKF
 from linesam.backends.motion import motion
-from linesam.backends.slam_association import Extents
+from linesam.backends.slam_association import Extents, jcbb
 from linesam.backends.slam_common import (
     SLAMConfig,
     odometry_of,
@@ -55,11 +61,24 @@ CONSTRAINT_VARIANCE = 1e-10  # numerical stand-in for an exact equality constrai
 @dataclass(frozen=True)
 class SubmapConfig(SLAMConfig):
     """``max_lines``, ``max_distance`` [m]: when to close a local map; ``join_gate_probability``:
-    chi-square gate for matching lines shared by the global and a local map."""
+    chi-square gate for matching lines shared by the global and a local map; ``join_method``:
+    "jcbb" (joint compatibility branch and bound) or "gnn" (individual compatibility, global
+    nearest neighbour); ``close_on_move`` [m]: a single odometry step longer than this (a
+    relocation, e.g. the arena's return to the origin) first closes the local map and moves the
+    global map's base pose, so the new local map starts at the relocated pose: a young local
+    map with a few lines cannot resolve the relocation's heading uncertainty itself (in the
+    arena a curved wall's facet lines then alias under a rotation about the wall's centre),
+    the join matches all of its lines jointly instead (0: never). Measured on the arena: with
+    0 the 2000-step seed-0 ``slam`` run diverges (a young local map mis-associates the arc's
+    facets after a return to the origin), with 2 m it does not; the 50-seed mean NEES of the
+    ``slam_no_arc`` condition rises from 3.40 to 3.55 (the joint test at the relocated base
+    now and then rejects a true pairing, just beyond its gate, and the line is duplicated)."""
 
     max_lines: Annotated[int, Range(1, 100_000)] = 10
     max_distance: Annotated[float, Range(1e-3, 1e6)] = 15.0
     join_gate_probability: Annotated[float, Range(0.5, 1 - 1e-12)] = 0.99
+    join_method: Literal["jcbb", "gnn"] = "jcbb"
+    close_on_move: Annotated[float, Range(0.0, 1e6)] = 2.0  # m; 0: never
 
 
 @dataclass
@@ -71,9 +90,10 @@ class GlobalMap:
     ids: NDArray[np.int64]
 
 
-def join(glob: GlobalMap, local: LineEKF, gate_probability: float, next_id: int
-         ) -> tuple[GlobalMap, int]:
-    """Sequential map joining of ``local`` (base = ``glob``'s pose) into ``glob``.
+def join(glob: GlobalMap, local: LineEKF, gate_probability: float, next_id: int,
+         method: str = "jcbb") -> tuple[GlobalMap, int]:
+    """Sequential map joining of ``local`` (base = ``glob``'s pose) into ``glob``; ``method``
+    "jcbb" or "gnn" matches the lines (see the module docstring).
 
     Cost O(n_global^2) plus the constraint update: the first-order transform exploits that only
     the pose and the local lines change, and the two maps are independent before joining.
@@ -118,7 +138,26 @@ def join(glob: GlobalMap, local: LineEKF, gate_probability: float, next_id: int
         C = (T @ Paa[:, None] @ T + Pbb[None] - T @ Pab - np.swapaxes(Pab, -1, -2) @ T)
         C_inv, det = inv2(C)
         d2 = np.where(det > 0, np.einsum("abi,abij,abj->ab", diff, C_inv, diff), np.inf)
-        matched = nearest_neighbour(d2, chi2.ppf(gate_probability, 2), "gnn")
+        ic_gate = chi2.ppf(gate_probability, 2)
+        if method == "jcbb":
+            def joint_d2(cand: list[tuple[int, int]]) -> float:
+                # stacked differences of the pairs and their covariance H P H^T, H being
+                # (T_ab on local line a, -I on global line b) per pair
+                cols = np.concatenate([np.r_[nG + 2 * a:nG + 2 * a + 2, 3 + 2 * b:5 + 2 * b]
+                                       for a, b in cand])
+                Hs = np.zeros((2 * len(cand), len(cols)))
+                for r, (a, b) in enumerate(cand):
+                    Hs[2 * r:2 * r + 2, 4 * r:4 * r + 2] = T[a, b]
+                    Hs[2 * r:2 * r + 2, 4 * r + 2:4 * r + 4] = -np.eye(2)
+                S = Hs @ P[np.ix_(cols, cols)] @ Hs.T
+                v = np.concatenate([diff[a, b] for a, b in cand])
+                try:
+                    return float(v @ np.linalg.solve(S, v))
+                except np.linalg.LinAlgError:
+                    return np.inf
+            matched = jcbb(d2 <= ic_gate, d2, joint_d2, gate_probability)
+        else:
+            matched = nearest_neighbour(d2, ic_gate, "gnn")
         pairs = [(a, int(b)) for a, b in enumerate(matched) if b >= 0]
         if pairs:
             H = np.zeros((2 * len(pairs), ny))
@@ -170,6 +209,18 @@ class SubmapSLAM(Estimator):
         self.extents = Extents()  # of the local map's lines, in its base frame
         self.travelled = 0.0
 
+    def _predict_base(self, u: NDArray, Q: NDArray) -> None:
+        """Odometry ``u`` (vehicle frame) of covariance ``Q`` applied to the global map's base
+        pose (the vehicle, once the local map is joined): ``P <- A P A^T + G Q G^T`` with
+        ``A = diag(F, I)``."""
+        x, P = self.glob.x.copy(), self.glob.P.copy()
+        x[:3], F, G = motion(x[:3], u)
+        x[2] = wrap_angle(x[2])
+        P[:3] = F @ P[:3]
+        P[:, :3] = P[:, :3] @ F.T
+        P[:3, :3] += G @ Q @ G.T
+        self.glob = GlobalMap(x, 0.5 * (P + P.T), self.glob.ids)
+
     def _global_pose(self) -> tuple[NDArray, NDArray]:
         pose, F, G = motion(self.glob.x[:3], self.local.x[:3])
         P = F @ self.glob.P[:3, :3] @ F.T + G @ self.local.P[:3, :3] @ G.T
@@ -178,9 +229,20 @@ class SubmapSLAM(Estimator):
     def step(self, step: Step) -> None:
         self._step = step.index
         odo = odometry_of(step)
+        c = self.config
         if odo is not None:
-            self.local.predict(*odo)
-            self.travelled += float(np.hypot(*odo[0][:2]))
+            move = float(np.hypot(*odo[0][:2]))
+            if 0 < c.close_on_move < move:
+                if self.local.n_lines or np.any(self.local.x[:3]):
+                    self.glob, self._next_id = join(self.glob, self.local,
+                                                    c.join_gate_probability, self._next_id,
+                                                    c.join_method)
+                    self.n_joins += 1
+                    self._new_local()
+                self._predict_base(*odo)
+            else:
+                self.local.predict(*odo)
+                self.travelled += move
         if step.heading is not None and self.config.use_heading:
             # compass in the local frame: psi - base heading; the base's heading variance is
             # added as independent noise (its correlation with the global map is ignored)
@@ -190,10 +252,9 @@ class SubmapSLAM(Estimator):
         vehicle_measurements(step)  # checked finite
         self._nis = process_with_extents(self.local, self.extents, step,
                                          self.config.association)
-        c = self.config
         if self.local.n_lines >= c.max_lines or self.travelled >= c.max_distance:
             self.glob, self._next_id = join(self.glob, self.local, c.join_gate_probability,
-                                            self._next_id)
+                                            self._next_id, c.join_method)
             self.n_joins += 1
             self._new_local()
         self._trajectory.append(self._global_pose()[0])
@@ -202,7 +263,9 @@ class SubmapSLAM(Estimator):
         """The global map joined with the open local map (the current global result)."""
         if self.local.n_lines == 0 and not np.any(self.local.x[:3]):
             return self.glob
-        gm, _ = join(self.glob, self.local, self.config.join_gate_probability, self._next_id)
+        c = self.config
+        gm, _ = join(self.glob, self.local, c.join_gate_probability, self._next_id,
+                     c.join_method)
         return gm
 
     def estimate(self) -> Estimate:
