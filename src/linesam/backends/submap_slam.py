@@ -68,17 +68,18 @@ class SubmapConfig(SLAMConfig):
     global map's base pose, so the new local map starts at the relocated pose: a young local
     map with a few lines cannot resolve the relocation's heading uncertainty itself (in the
     arena a curved wall's facet lines then alias under a rotation about the wall's centre),
-    the join matches all of its lines jointly instead (0: never). Measured on the arena: with
-    0 the 2000-step seed-0 ``slam`` run diverges (a young local map mis-associates the arc's
-    facets after a return to the origin), with 2 m it does not; the 50-seed mean NEES of the
-    ``slam_no_arc`` condition rises from 3.40 to 3.55 (the joint test at the relocated base
-    now and then rejects a true pairing, just beyond its gate, and the line is duplicated)."""
+    the join matches all of its lines jointly instead (0: never, the default). Measured on the
+    arena (``--steps 2000 --seed 0``): with the arc's lines following what is seen (the
+    ``slam`` condition) 0 keeps the sub-map filter at 0.33 m ATE and 2 m makes it diverge
+    (join 28, heading +35 deg); with ``arc_lines = "facets"`` it is the other way round (0:
+    diverges at join 40, a young local map mis-associates facets after a return to the origin;
+    2 m: 0.21 m). On ``slam_no_arc`` 2 m raises the 50-seed mean NEES from 3.40 to 3.55."""
 
     max_lines: Annotated[int, Range(1, 100_000)] = 10
     max_distance: Annotated[float, Range(1e-3, 1e6)] = 15.0
     join_gate_probability: Annotated[float, Range(0.5, 1 - 1e-12)] = 0.99
     join_method: Literal["jcbb", "gnn"] = "jcbb"
-    close_on_move: Annotated[float, Range(0.0, 1e6)] = 2.0  # m; 0: never
+    close_on_move: Annotated[float, Range(0.0, 1e6)] = 0.0  # m; 0: never
 
 
 @dataclass

@@ -48,13 +48,10 @@ DEFAULT_CONDITIONS: dict[str, dict[str, Any]] = {
     "heavy_noise": {"noise_std": [0.5, 5.0], "clutter_rate": 5.0},
 }
 #: SLAM conditions: vehicle-frame measurement noise and odometry that drifts visibly; the
-#: non-linear variant has large heading noise and turn rates. ``slam`` measures the curved
-#: wall as a few fixed facet lines (``arc_lines = "facets"``): with lines that follow what is
-#: seen ("visible") one landmark absorbs tangents up to ~17 deg apart, a model error that no
-#: line-map estimator can remove (mean NEES ~3.6 on 20 seeds against ~2.9 without it).
+#: non-linear variant has large heading noise and turn rates.
 SLAM_CONDITIONS: dict[str, dict[str, Any]] = {
     "slam": {"noise_frame": "vehicle", "noise_std": [0.15, 2.0], "clutter_rate": 0.0,
-             "arc_lines": "facets", "path": {"odometry_std": [0.05, 0.05, 2.0]}},
+             "path": {"odometry_std": [0.05, 0.05, 2.0]}},
     "slam_no_arc": {"noise_frame": "vehicle", "noise_std": [0.15, 2.0], "clutter_rate": 0.0,
                     "include_arc": False, "path": {"odometry_std": [0.05, 0.05, 2.0]}},
     "nonlinear": {"noise_frame": "vehicle", "noise_std": [0.15, 2.0], "clutter_rate": 0.0,

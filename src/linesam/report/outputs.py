@@ -344,7 +344,8 @@ def slam_findings(results: list[dict[str, Any]]) -> list[str]:
         diffs = np.array([d for d in diffs if d is not None])
         if len(diffs):
             out.append(f"- `{c}`: largest position difference between the final isam2 and batch "
-                       f"trajectories: median {np.median(diffs):.2e} m, max {diffs.max():.2e} m "
+                       f"trajectories (batch after its hindsight re-association): median "
+                       f"{np.median(diffs):.2e} m, max {diffs.max():.2e} m "
                        f"over {len(diffs)} seeds.")
         if {"ekf", "submap"} <= set(ate):
             te, ts = summ("ekf", "mean_time_per_step_ms"), summ("submap", "mean_time_per_step_ms")
