@@ -374,3 +374,60 @@ def test_submap_close_on_move_keeps_the_pose_and_its_covariance():
     (pa, Pa), (pb, Pb) = a._global_pose(), b._global_pose()
     np.testing.assert_allclose(pb, pa, atol=1e-12)
     np.testing.assert_allclose(Pb, Pa, atol=1e-12)
+
+
+def _brute_force_jc(ic_ok, joint, gate_probability):
+    """Every assignment (landmark or none per measurement): the most jointly compatible pairs,
+    then the smallest joint distance."""
+    import itertools
+
+    from scipy.stats import chi2
+
+    m, n = ic_ok.shape
+    best, best_d2 = [], np.inf
+    for combo in itertools.product(range(-1, n), repeat=m):
+        pairs = [(i, j) for i, j in enumerate(combo) if j >= 0]
+        if len({j for _, j in pairs}) < len(pairs) or not all(ic_ok[i, j] for i, j in pairs):
+            continue
+        d2 = joint(pairs) if pairs else 0.0
+        if pairs and d2 > chi2.ppf(gate_probability, 2 * len(pairs)):
+            continue
+        if len(pairs) > len(best) or (len(pairs) == len(best) and d2 < best_d2):
+            best, best_d2 = pairs, d2
+    out = np.full(m, -1)
+    for i, j in best:
+        out[i] = j
+    return out
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_jcbb_pruned_search_equals_brute_force(seed):
+    rng = np.random.default_rng(seed)
+    m, n = rng.integers(1, 5), rng.integers(1, 5)
+    d2 = rng.chisquare(2, (m, n)) * rng.choice([0.3, 1.0, 3.0])
+    coupling = rng.uniform(0, 2)
+
+    def joint(pairs):  # grows with every pair added, plus a penalty on pairs used together
+        return sum(d2[i, j] for i, j in pairs) + coupling * (len(pairs) - 1) ** 2
+
+    ic_ok = d2 <= 9.21
+    got = jcbb(ic_ok, d2, joint, 0.99)
+    assert np.array_equal(got, _brute_force_jc(ic_ok, joint, 0.99))
+
+
+def test_jcbb_is_bounded_on_mutually_compatible_lines():
+    """Ten measurements each compatible with ten lines: without pruning JCBB visited every
+    jointly compatible hypothesis (11.5 s at eight); with it the search stays small."""
+    import linesam.backends.slam_association as sa
+
+    m = 10
+    d2 = np.full((m, m), 1.0) + np.eye(m) * -0.9  # the diagonal is the best pairing
+    calls = [0]
+
+    def joint(pairs):
+        calls[0] += 1
+        return sum(d2[i, j] for i, j in pairs)
+
+    got = jcbb(np.ones((m, m), bool), d2, joint, 0.99)
+    assert np.array_equal(got, np.arange(m))
+    assert calls[0] < sa.MAX_EVALUATIONS

@@ -53,6 +53,12 @@ class AssociationConfig(ConfigSection):
 JointDistance = Callable[[list[tuple[int, int]]], float]
 
 
+#: joint-distance evaluations after which JCBB keeps the best hypothesis found so far (the search
+#: visits the individually nearest pairings first; without pruning, n mutually compatible
+#: lines took 11.5 s at n = 8, growing ~9x per line)
+MAX_EVALUATIONS = 20_000
+
+
 def jcbb(ic_ok: NDArray[np.bool_], d2_ic: NDArray, joint_d2: JointDistance,
          gate_probability: float) -> NDArray[np.int64]:
     """Joint compatibility branch and bound.
@@ -63,6 +69,12 @@ def jcbb(ic_ok: NDArray[np.bool_], d2_ic: NDArray, joint_d2: JointDistance,
     m, _ = ic_ok.shape
     best: list = [[], np.inf]
     limits = {k: chi2.ppf(gate_probability, 2 * k) for k in range(1, m + 1)}
+    evaluations = [0]
+
+    def beaten(n_max: int, d2: float) -> bool:
+        """No completion of a branch with at most ``n_max`` pairs and joint distance >= ``d2``
+        beats the best (the joint distance never decreases as pairs are added)."""
+        return n_max < len(best[0]) or (n_max == len(best[0]) and d2 >= best[1])
 
     def recurse(i: int, pairs: list[tuple[int, int]], d2: float) -> None:
         if i == m:
@@ -73,11 +85,14 @@ def jcbb(ic_ok: NDArray[np.bool_], d2_ic: NDArray, joint_d2: JointDistance,
         for j in np.argsort(d2_ic[i]):
             if not ic_ok[i, j] or j in used:
                 continue
+            if beaten(len(pairs) + 1 + (m - i - 1), d2) or evaluations[0] >= MAX_EVALUATIONS:
+                break
             cand = [*pairs, (i, int(j))]
+            evaluations[0] += 1
             dj = joint_d2(cand)
             if dj <= limits[len(cand)]:
                 recurse(i + 1, cand, dj)
-        if len(pairs) + (m - i - 1) >= len(best[0]):  # can the star branch still win?
+        if not beaten(len(pairs) + (m - i - 1), d2):  # can the star branch still win?
             recurse(i + 1, pairs, d2)
 
     recurse(0, [], 0.0)
