@@ -351,3 +351,35 @@ def test_slam_report_counts_batch_below_isam2(tmp_path):
         ratio = next(x for x in report.splitlines()
                      if x.startswith(f"- `{cond}`: batch final (smoothed) ATE below ekf"))
         assert 0.0 < float(ratio.split("ratio ")[1].rstrip(").")) < 2.0
+
+
+def test_realignment_cost_counts_the_compass():
+    """Rotating a segment away from its compass readings costs (d / sigma)^2 per reading."""
+    from linesam.backends.smoothers import _segment_cost
+
+    P = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [2.0, 0.0, 0.0], [3.0, 0.0, 0.0]])
+    u, Q = np.array([1.0, 0.0, 0.0]), np.diag([0.01, 0.01, 0.3 ** 2])
+    odo = {1: (u, Q), 2: (u, Q), 3: (u, Q)}
+    heads = np.array([[1, 0.0, 0.02], [2, 0.0, 0.02], [3, 0.0, 0.02]])
+    d = np.deg2rad(5.0)
+    c_off = _segment_cost(P, 1, 4, d, odo, [], np.zeros((0, 2)), 9.0)[0]
+    c_on = _segment_cost(P, 1, 4, d, odo, [], np.zeros((0, 2)), 9.0, heads)[0]
+    assert c_on - c_off == pytest.approx(3 * (d / 0.02) ** 2, rel=1e-9)
+    assert _segment_cost(P, 1, 4, 0.0, odo, [], np.zeros((0, 2)), 9.0, heads)[0] == \
+        pytest.approx(0.0, abs=1e-12)
+
+
+def test_the_last_batch_solve_is_reported():
+    """When re-alignment or re-association changes the graph, the diagnostics describe the
+    solve whose values are reported, and a non-converged re-solve is a warning."""
+    from linesam.evaluation.experiment import ExperimentConfig
+
+    cfg = ExperimentConfig.load(None, "slam").arena_for("nonlinear")
+    sc = make_arena(cfg, np.random.SeedSequence(1))
+    r = _run("batch", sc, max_iterations=1).result()
+    d = r.diagnostics
+    assert d["batch_realigned_segments"] >= 1
+    assert d["batch_last_converged"] is False and d["batch_last_stop_reason"] == "max_iterations"
+    assert "re-solve" in d["batch_warning"]
+    ok = _run("batch", sc).result().diagnostics
+    assert ok["batch_last_converged"] is True and "batch_warning" not in ok

@@ -401,13 +401,17 @@ def _d2_to_lines(pose: NDArray, z: NDArray, R: NDArray, lines: NDArray) -> NDArr
 
 
 def _segment_cost(P: NDArray, a: int, b: int, d: float, odo: dict, seg: list, ref: NDArray,
-                  new_gate: float) -> tuple[float, NDArray]:
+                  new_gate: float, headings: NDArray | None = None) -> tuple[float, NDArray]:
     """Cost of rotating poses ``a..b-1`` by ``d`` about pose ``a`` (see
     :func:`realign_segments`) and the rotated poses. ``seg``: the segment's scans as
-    ``(pose index, z, R blocks)``; ``ref``: the lines first seen before it."""
+    ``(pose index, z, R blocks)``; ``ref``: the lines first seen before it; ``headings``:
+    (n, 3) compass readings (pose index, psi, sigma) [rad], whose squared errors count too."""
     Pn = P.copy()
     Pn[a:b] = _rotate_about(P[a:b], P[a, :2], d)
     c = _odometry_d2(Pn, a, *odo[a]) + (_odometry_d2(Pn, b, *odo[b]) if b in odo else 0.0)
+    if headings is not None and len(headings):
+        h = headings[(headings[:, 0] >= a) & (headings[:, 0] < b)]
+        c += float(np.sum((wrap_angle(Pn[h[:, 0].astype(int), 2] - h[:, 1]) / h[:, 2]) ** 2))
     for k, z, R in seg:
         c += float(np.minimum(_d2_to_lines(Pn[k], z, R, ref).min(axis=1), new_gate).sum())
     return c, Pn
@@ -441,6 +445,7 @@ def realign_segments(rec: GraphRecord, values: gtsam.Values, n_poses: int,
     ic_gate = chi2.ppf(cfg.association.gate_probability, 2)
     new_gate = chi2.ppf(cfg.association.new_landmark_probability, 2)
     margin = cfg.realign_margin
+    hd = np.array([(k, psi, sigma) for k, psi, sigma in rec.headings], float).reshape(-1, 3)
     scans = [list(sc) for sc in rec.scans]
     moved = 0
     for a, b in zip(weak, [*weak[1:], n_poses], strict=True):
@@ -454,14 +459,14 @@ def realign_segments(rec: GraphRecord, values: gtsam.Values, n_poses: int,
                                            np.floor(span / np.deg2rad(2.5)) + 1)
 
         seg = [(scans[s][0], scans[s][2], _scan_blocks(rec, s)) for s in in_seg]
-        costs = [_segment_cost(P, a, b, d, odo, seg, ref, new_gate)[0] for d in grid]
+        costs = [_segment_cost(P, a, b, d, odo, seg, ref, new_gate, hd)[0] for d in grid]
         best = int(np.argmin(costs))
-        c0 = _segment_cost(P, a, b, 0.0, odo, seg, ref, new_gate)[0]
+        c0 = _segment_cost(P, a, b, 0.0, odo, seg, ref, new_gate, hd)[0]
         if not c0 - costs[best] > margin:
             continue
         d = float(grid[best])
         centre = P[a, :2].copy()
-        P = _segment_cost(P, a, b, d, odo, seg, ref, new_gate)[1]
+        P = _segment_cost(P, a, b, d, odo, seg, ref, new_gate, hd)[1]
         seg_lines = {j for j in range(n_lines) if a <= rec.first_seen[j][0] < b}
         for j in seg_lines:  # a line n . p = rho moved with the segment
             n_old = np.array([np.cos(lines[j][1]), np.sin(lines[j][1])])
@@ -771,6 +776,7 @@ class BatchSmoother(_LineSmoother):
         r.diagnostics["batch_time_s"] = sum(i["time_s"] for _, i in solves.values())
         rec = self.rec
         dropped = merged = moved = 0
+        last = info  # the solve whose values are reported
         # one pass (a second one changed the mean ATE on nonlinear seeds 0-19 by +0.005 m)
         for _ in range(1 if self.config.realign_heading_std_deg > 0 else 0):
             new_rec, init, n_moved = realign_segments(rec, values, self.n_poses, self.config)
@@ -783,7 +789,7 @@ class BatchSmoother(_LineSmoother):
             except RuntimeError as exc:
                 r.diagnostics["realign_warning"] = f"re-solve failed ({exc})"
                 break
-            rec, graph, values = new_rec, new_graph, new_values
+            rec, graph, values, last = new_rec, new_graph, new_values, new_info
             moved += n_moved
             r.diagnostics["batch_time_s"] += new_info["time_s"]
         r.diagnostics["batch_realigned_segments"] = moved
@@ -798,13 +804,22 @@ class BatchSmoother(_LineSmoother):
             except RuntimeError as exc:
                 r.diagnostics["reassociation_warning"] = f"re-solve failed ({exc})"
                 break
-            rec, graph, values = new_rec, new_graph, new_values
+            rec, graph, values, last = new_rec, new_graph, new_values, new_info
             dropped += counts["dropped"]
             merged += counts["merged"]
             r.diagnostics["batch_time_s"] += new_info["time_s"]
             r.diagnostics["batch_reassociated_final_error"] = new_info["final_error"]
         r.diagnostics["batch_reassociation_dropped"] = dropped
         r.diagnostics["batch_reassociation_merged"] = merged
+        # the solve of the reported trajectory (the first one unless the graph was changed)
+        for key in ("final_error", "converged", "stop_reason", "iterations"):
+            r.diagnostics[f"batch_last_{key}"] = last[key]
+        if last is not info and not last["converged"]:
+            r.diagnostics["batch_warning"] = (
+                r.diagnostics.get("batch_warning", "") + ("; " if "batch_warning" in
+                                                          r.diagnostics else "")
+                + f"the re-solve after re-association did not converge in "
+                  f"{last['iterations']} iterations")
         self.final_record = rec
         r.smoothed_trajectory = poses_of(values, self.n_poses)
         try:  # the exact marginal of each pose at the batch optimum
