@@ -73,6 +73,16 @@ def test_graph_round_trip_reproduces_the_optimum(tmp_path):
          "g.txt:3: SCAN field rho_1 is not finite"),
         ("ODOM 1 1 0 0 1 0 0 1 0 1\n", "no PRIOR record"),
         ("PRIOR 0 0 0 0 1 0 0 1 0 1\nFOO 1\n", "g.txt:3: unknown record type 'FOO'"),
+        ("PRIOR 0 0 0 0 1 0 0 1 0 1\nSCAN 0 1 0 3.0 0.1 0.01 0 0.001\n"
+         "SCAN_COV 0 1 0.01 0\n", "g.txt:4: SCAN_COV record is missing field c_2_2"),
+        ("PRIOR 0 0 0 0 1 0 0 1 0 1\nSCAN 0 1 0 3.0 0.1 0.01 0 0.001\n"
+         "SCAN_COV 0 1 0.01 0.5 0.001\n", "g.txt:4: SCAN_COV fields c_1_1..c_2_2: the "
+         "covariance is not positive definite"),
+        ("PRIOR 0 0 0 0 1 0 0 1 0 1\nSCAN 0 1 0 3.0 0.1 0.01 0 0.001\n"
+         "SCAN_COV 0 2 0.01 0 0 0 0.001 0 0 0.01 0 0.001\n",
+         "g.txt:4: SCAN_COV field n = 2: the SCAN at pose 0 has 1 lines"),
+        ("PRIOR 0 0 0 0 1 0 0 1 0 1\nSCAN 0 1 0 3.0 0.1 0.01 0 0.001\n"
+         "SCAN_COV 3 1 0.01 0 0.001\n", "g.txt:4: SCAN_COV field k: pose 3 has no SCAN"),
     ],
 )
 def test_malformed_graph_files(tmp_path, body, message):
@@ -383,3 +393,44 @@ def test_the_last_batch_solve_is_reported():
     assert "re-solve" in d["batch_warning"]
     ok = _run("batch", sc).result().diagnostics
     assert ok["batch_last_converged"] is True and "batch_warning" not in ok
+
+
+def test_graph_file_keeps_the_joint_scan_covariance(tmp_path):
+    """A scan's joint covariance (the marina's motion correction) is written as SCAN_COV and read
+    back exactly, so re-solving the file reaches the run's optimum."""
+    from linesam.backends.smoothers import SmootherConfig, optimize
+    from linesam.factors.graph import build_graph
+
+    sc = _scenario(20, 3)
+    batch = _run("batch", sc, reassociation_rounds=0)
+    batch.result()
+    rec = batch.final_record
+    rng = np.random.default_rng(0)
+    for k, ids, _, R in rec.scans:  # a correlated joint covariance around the per-line blocks
+        A = rng.normal(size=(2 * len(ids), 2 * len(ids))) * 0.02
+        rec.scan_covs[k] = _blockdiag_of(R) + A @ A.T
+    path = tmp_path / "g.txt"
+    path.write_text(graph_text(rec))
+    assert "SCAN_COV" in path.read_text()
+    back, n, _, _ = read_graph(path)
+    assert set(back.scan_covs) == set(rec.scan_covs)
+    for k, C in rec.scan_covs.items():
+        np.testing.assert_array_equal(back.scan_covs[k], C)
+    values, _ = optimize(build_graph(rec, "none", 1.0), batch.final_values, SmootherConfig())
+    from linesam.factors.graph import poses_of
+
+    want = poses_of(values, n)[:, :2]
+    poses, _, _ = solve_graph_file(path)
+    np.testing.assert_allclose(poses[:, :2], want, atol=1e-4)
+    rec.scan_covs.clear()  # without the joint covariances the file describes another optimum
+    path.write_text(graph_text(rec))
+    poses, _, _ = solve_graph_file(path)
+    assert np.abs(poses[:, :2] - want).max() > 1e-3
+
+
+def _blockdiag_of(R):
+    n = len(R)
+    out = np.zeros((2 * n, 2 * n))
+    for i, Ri in enumerate(R):
+        out[2 * i:2 * i + 2, 2 * i:2 * i + 2] = Ri
+    return out

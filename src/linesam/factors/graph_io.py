@@ -12,6 +12,9 @@ triangle, row by row. Units: metres and radians, map frame; measurements in the 
     ODOM k dx dy dpsi  c_xx c_xy c_xpsi c_yy c_ypsi c_psipsi     # from pose k-1 to pose k
     HEADING k psi sigma
     SCAN k n  j_1 rho_1 theta_1 r_rr r_rt r_tt  ...  j_n rho_n theta_n r_rr r_rt r_tt
+    SCAN_COV k n  c_1_1 c_1_2 ... c_1_2n c_2_2 ... c_2n_2n   # optional: the joint covariance
+                            # of the SCAN at pose k (its 2n values (rho_1, theta_1, ...) in the
+                            # SCAN's order), which then replaces the SCAN's per-line blocks
     POSE k x y psi          # an estimate (optional)
     LINE j rho theta        # an estimate (optional)
 """
@@ -54,6 +57,9 @@ def graph_text(rec: GraphRecord, poses: np.ndarray | None = None,
         obs = " ".join(f"{j} {_fmt([*zi, Ri[0, 0], Ri[0, 1], Ri[1, 1]])}"
                        for j, zi, Ri in zip(ids, z, R, strict=True))
         out.append(f"SCAN {k} {len(ids)} {obs}")
+        if k in rec.scan_covs:
+            C = rec.scan_covs[k]
+            out.append(f"SCAN_COV {k} {len(ids)} {_fmt(C[np.triu_indices(len(C))])}")
     if poses is not None:
         out += [f"POSE {k} {_fmt(p)}" for k, p in enumerate(poses)]
     if lines is not None:
@@ -161,6 +167,7 @@ def read_graph(path: str | Path) -> tuple[GraphRecord, int, dict[int, np.ndarray
     seen_at: dict[str, dict[int, _Fields]] = {"POSE": {}, "LINE": {}}
     line_seen_at: dict[int, _Fields] = {}
     prior_at: _Fields | None = None
+    scan_cov_at: dict[int, tuple[_Fields, int]] = {}
     rows = text.splitlines()
     if not rows or rows[0].strip() != HEADER:
         raise InputError(f"{p}:1: expected the header {HEADER!r}")
@@ -209,6 +216,22 @@ def read_graph(path: str | Path) -> tuple[GraphRecord, int, dict[int, np.ndarray
             refs.append((rd, k))
             for j, zi in zip(ids, z, strict=True):
                 first_seen.setdefault(j, (k, np.array(zi)))
+        elif kind == "SCAN_COV":
+            k, m = rd.ident(0, "k"), rd.ident(1, "n", lo=1)
+            if m > 10_000:
+                raise rd.error(f"field n = {m}: more lines than a scan can hold (10000)")
+            if k in scan_cov_at:
+                raise rd.error(f"pose {k} already has a SCAN_COV record (line "
+                               f"{scan_cov_at[k][0].lineno})")
+            d = 2 * m
+            rd.count(2 + d * (d + 1) // 2)
+            iu = np.triu_indices(d)
+            C = np.zeros((d, d))
+            C[iu] = [rd.num(2 + i, f"c_{a + 1}_{b + 1}")
+                     for i, (a, b) in enumerate(zip(*iu, strict=True))]
+            C = C + np.triu(C, 1).T
+            rec.scan_covs[k] = rd._pd(C, f"c_1_1..c_{d}_{d}")
+            scan_cov_at[k] = (rd, m)
         elif kind in ("POSE", "LINE"):
             idx = rd.ident(0, "k" if kind == "POSE" else "j")
             names = ["x", "y", "psi"] if kind == "POSE" else ["rho", "theta"]
@@ -223,6 +246,18 @@ def read_graph(path: str | Path) -> tuple[GraphRecord, int, dict[int, np.ndarray
             raise InputError(f"{p}:{n}: unknown record type {kind!r}")
     if rec.prior is None:
         raise InputError(f"{p}: no PRIOR record (the graph needs an anchored first pose)")
+    scan_sizes = {k: len(ids) for k, ids, _, _ in rec.scans}
+    n_scans = {k: 0 for k in scan_sizes}
+    for k, _, _, _ in rec.scans:
+        n_scans[k] += 1
+    for k, (rd, m) in scan_cov_at.items():
+        if n_scans.get(k, 0) > 1:
+            raise rd.error(f"field k: pose {k} has {n_scans[k]} SCAN records; a joint "
+                           "covariance needs exactly one")
+        if k not in scan_sizes:
+            raise rd.error(f"field k: pose {k} has no SCAN record for this joint covariance")
+        if m != scan_sizes[k]:
+            raise rd.error(f"field n = {m}: the SCAN at pose {k} has {scan_sizes[k]} lines")
     n_poses = len(odom_at) + 1
     for k in range(1, n_poses):
         if k not in odom_at:
