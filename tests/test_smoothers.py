@@ -434,3 +434,38 @@ def _blockdiag_of(R):
     for i, Ri in enumerate(R):
         out[2 * i:2 * i + 2, 2 * i:2 * i + 2] = Ri
     return out
+
+
+def test_one_gross_outlier_drops_only_itself():
+    """A 30-sigma error on one measurement pulls its pose and line, so neighbouring measurements
+    fail the outlier gate too at that optimum; one round drops only the worst of them, and
+    after the re-solve the neighbours are inside the gate again."""
+    import copy
+
+    from scipy.stats import chi2
+
+    from linesam.backends.smoothers import (
+        SmootherConfig,
+        measurement_d2,
+        optimize,
+        reassociate,
+    )
+    from linesam.factors.graph import build_graph
+
+    est = _run("batch", _scenario(30, 1), reassociation_rounds=0)
+    est.result()
+    rec = copy.deepcopy(est.rec)
+    s_out = next(s for s, (_, ids, _, _) in enumerate(rec.scans) if len(ids) >= 3 and 5 in ids)
+    k, ids, z, R = rec.scans[s_out]
+    z = z.copy()
+    z[ids.index(5), 0] += 30 * np.sqrt(R[ids.index(5)][0, 0])
+    rec.scans[s_out] = (k, ids, z, R)
+    cfg = SmootherConfig()
+    graph = build_graph(rec)
+    values, _ = optimize(graph, est.final_values, cfg)
+    gate = chi2.ppf(cfg.outlier_probability, 2)
+    failing = sum(int((d > gate).sum()) for d in measurement_d2(rec, values))
+    new, counts = reassociate(rec, graph, values, cfg)
+    assert failing >= 2 and counts["dropped"] == 1, (failing, counts)
+    kept = next(sc for sc in new.scans if sc[0] == k)
+    assert 5 not in kept[1] and len(kept[1]) == len(ids) - 1

@@ -110,14 +110,16 @@ class SmootherConfig(SLAMConfig):
     reckoning too only if that solve fails or does not converge; the lower final error wins),
     "both" (always both), "isam2" or "dead_reckoning"; ``reassociation_rounds``: rounds of
     hindsight re-association after the batch solve (:func:`reassociate`: measurements whose
-    residual at the optimum is beyond the ``outlier_probability`` gate are dropped, lines that
+    residual at the optimum is beyond the ``outlier_probability`` gate are dropped, only the
+    worst of those sharing a line or within ``outlier_window`` poses per round, lines that
     are the same line within the ``merge_probability`` gate are merged, then the graph is
     solved again), 0: none; ``realign_heading_std_deg`` > 0: before that, the pieces of the
     trajectory after each odometry step of heading std above it are re-aligned
     (:func:`realign_segments`), 0: off (15 deg: above the per-step heading std of the arena's
     ``nonlinear`` condition, 10 deg, below its returns to the origin, 18-31 deg);
-    ``realign_margin``: how much lower a rotation's cost must be than none's to be taken (0:
-    the least cost wins). Chosen on ``nonlinear`` seeds 50-99 (mean batch / EKF ATE): off 0.941,
+    ``realign_margin``: how much lower a rotation's cost (a sum of squared Mahalanobis
+    distances, dimensionless) must be than none's to be taken (0: the least cost wins).
+    Chosen on ``nonlinear`` seeds 50-99 (mean batch / EKF ATE): off 0.941,
     margin 30 0.876, 13.8 0.817, 6 0.754, 0 0.738."""
 
     optimizer: Literal["lm", "gn", "dogleg"] = "lm"
@@ -132,6 +134,7 @@ class SmootherConfig(SLAMConfig):
     batch_init: Literal["ladder", "both", "isam2", "dead_reckoning"] = "ladder"
     reassociation_rounds: Annotated[int, Range(0, 100)] = 3
     outlier_probability: Annotated[float, Range(0.5, 1 - 1e-12)] = 0.999
+    outlier_window: Annotated[int, Range(0, 10_000_000)] = 10
     merge_probability: Annotated[float, Range(0.5, 1 - 1e-12)] = 0.99
     realign_heading_std_deg: Annotated[float, Range(0.0, 180.0)] = 15.0
     realign_margin: Annotated[float, Range(0.0, 1e6)] = 0.0
@@ -357,10 +360,22 @@ def reassociate(rec: GraphRecord, graph, values: gtsam.Values, cfg: SmootherConf
         if a not in into and b not in into and a not in into.values() \
                 and b not in into.values():
             into[b] = a
+    # One gross outlier pulls its pose and line, so measurements near it fail the gate too: drop
+    # only the worst of the failing measurements that share a line or lie within
+    # ``outlier_window`` poses of each other (the others are judged again after the re-solve).
+    failing = sorted(((float(d2[s][i]), s, i) for s in range(len(rec.scans))
+                      for i in np.flatnonzero(d2[s] > gate)), reverse=True)
+    drop: set[tuple[int, int]] = set()
+    taken: list[tuple[int, int]] = []  # (pose, line) of this round's drops
+    for _, s, i in failing:
+        k, j = rec.scans[s][0], rec.scans[s][1][i]
+        if all(j != jt and abs(k - kt) > cfg.outlier_window for kt, jt in taken):
+            drop.add((s, i))
+            taken.append((k, j))
     new = GraphRecord(rec.prior, rec.odometry, rec.headings, [], {}, {})
     dropped = 0
     for s, (_, ids, _, _) in enumerate(rec.scans):
-        keep = d2[s] <= gate
+        keep = np.array([(s, i) not in drop for i in range(len(ids))], dtype=bool)
         dropped += int((~keep).sum())
         scan = _keep_in_scan(rec, s, keep, [into.get(j, j) for j, kp in zip(ids, keep,
                                                                             strict=True) if kp])
