@@ -111,7 +111,9 @@ class SmootherConfig(SLAMConfig):
     "both" (always both), "isam2" or "dead_reckoning"; ``reassociation_rounds``: rounds of
     hindsight re-association after the batch solve (:func:`reassociate`: measurements whose
     residual at the optimum is beyond the ``outlier_probability`` gate are dropped, only the
-    worst of those sharing a line or within ``outlier_window`` poses per round, lines that
+    worst of those sharing a line or within ``outlier_window`` poses per round (dropping every
+    failing one at once also dropped good neighbours of a gross outlier; on ``nonlinear`` seeds
+    0-19 batch / EKF ATE 0.763 that way, 0.771 with a window of 10, 0.770 with 6 rounds), lines that
     are the same line within the ``merge_probability`` gate are merged, then the graph is
     solved again), 0: none; ``realign_heading_std_deg`` > 0: before that, the pieces of the
     trajectory after each odometry step of heading std above it are re-aligned
