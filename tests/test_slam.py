@@ -431,3 +431,28 @@ def test_jcbb_is_bounded_on_mutually_compatible_lines():
     got = jcbb(np.ones((m, m), bool), d2, joint, 0.99)
     assert np.array_equal(got, np.arange(m))
     assert calls[0] < sa.MAX_EVALUATIONS
+
+
+def test_submap_relocation_with_a_compass_keeps_the_compass():
+    """close_on_move must not move a relocation's heading uncertainty into the base pose when
+    the step has a compass reading: the compass then still corrects it."""
+    from linesam.steps import LineMeasurements, Odometry, SensorView, Step
+
+    view = SensorView(0.0, 2 * np.pi, 50.0, np.pi / 2)
+    meas = LineMeasurements(np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros((0, 2, 2)))
+    small = np.diag([0.01, 0.01, 1e-4])
+    out = {}
+    for com in (0.0, 2.0):
+        sub = create("submap", {"close_on_move": com}, Context(initial_pose=np.zeros(3)))
+        sub.step(Step(1, 1.0, Odometry(np.array([0.5, 0, 0]), small), meas, view,
+                      heading=(0.0, np.deg2rad(1.0))))
+        sub.step(Step(2, 2.0, Odometry(np.array([5.0, 0, 0.0]),
+                                       np.diag([0.01, 0.01, np.deg2rad(25) ** 2])), meas, view,
+                      heading=(0.4, np.deg2rad(1.0))))
+        for k in range(3, 6):
+            sub.step(Step(k, float(k), Odometry(np.array([0.5, 0, 0]), small), meas, view,
+                          heading=(0.4, np.deg2rad(1.0))))
+        e = sub.estimate()
+        out[com] = (e.pose[2], np.sqrt(e.pose_cov[2, 2]))
+    for psi, std in out.values():
+        assert abs(psi - 0.4) < np.deg2rad(2.0) and std < np.deg2rad(2.0)

@@ -18,7 +18,9 @@ into the global map, whose state is ``(base pose in the map frame, global lines)
    plausible but not all together; the joint test rejects such sets.
 
 A single odometry step longer than ``close_on_move`` (a relocation) first closes the local map
-and applies the step to the global map's base pose, so the next local map starts there.
+and applies the step to the global map's base pose, so the next local map starts there; not
+at a step with a compass reading, which then corrects the relocation's heading in the local map
+(the base's heading is never updated by the compass).
 
 A compass heading, where the data has one, updates the local map as ``psi - base heading``
 with the base's heading variance added to the observation's (an approximation: the
@@ -233,7 +235,8 @@ class SubmapSLAM(Estimator):
         c = self.config
         if odo is not None:
             move = float(np.hypot(*odo[0][:2]))
-            if 0 < c.close_on_move < move:
+            compass = step.heading is not None and c.use_heading
+            if 0 < c.close_on_move < move and not compass:  # a compass fixes it locally
                 if self.local.n_lines or np.any(self.local.x[:3]):
                     self.glob, self._next_id = join(self.glob, self.local,
                                                     c.join_gate_probability, self._next_id,
