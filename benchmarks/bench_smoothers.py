@@ -11,6 +11,10 @@ Run: ``python benchmarks/bench_smoothers.py [--poses 20000] [--batch-poses 1000,
    one arena run of ``--poses`` poses, per band of pose count.
 3. Batch solve time (linesam's LM from dead reckoning and from the iSAM2 estimate) of that
    run's graph as it stood after each of ``--batch-poses`` steps.
+4. (``--sections N``) CPU time of the ``isam2`` step by section on one arena run of N poses,
+   for the back-end's path (one joint marginal Bayes net of the current pose and the lines)
+   and the previous one (per-key ``calculateEstimate``, whose first call runs iSAM2's
+   back-substitution, then ``jointMarginalCovariance``).
 """
 
 from __future__ import annotations
@@ -183,11 +187,86 @@ def arena_scaling(poses: int, batch_marks: set[int]) -> None:
                   f"{1e3 * info['time_s'] / m:.2f} |", flush=True)
 
 
+def _per_key_current(solver, timing: dict[str, float]):
+    """The previous ``_FullISAM2.current``: per-key estimates (the first one after an update
+    runs the back-substitution of the whole Bayes tree) and ``jointMarginalCovariance``."""
+    isam = solver.isam
+
+    def current(pose_key, line_keys):
+        t0 = time.process_time()
+        p = isam.calculateEstimatePose2(pose_key)
+        t1 = time.process_time()
+        P = isam.jointMarginalCovariance(gtsam.KeyVector([pose_key, *line_keys])).fullMatrix()
+        lines = (np.stack([isam.calculateEstimateVector(k) for k in line_keys]) if line_keys
+                 else np.zeros((0, 2)))
+        timing["back-substitution"] += t1 - t0
+        timing["joint query"] += time.process_time() - t1
+        return np.array([p.x(), p.y(), p.theta()]), lines, P
+
+    return current
+
+
+def isam2_sections(poses: int, marks: list[int]) -> None:
+    """CPU time (``time.process_time``, less sensitive to other processes than wall time) of
+    the isam2 step by section, mean over the 100 steps before each mark."""
+    sc = _arena(poses)
+    ctx = Context(initial_pose=sc.steps[0].true_pose)
+    cols = ("step", "update", "update (relinearisation steps)", "back-substitution",
+            "joint query", "rest")
+    print(f"\n## isam2 step by section (CPU ms), one arena run of {poses} poses\n")
+    print("`update` is the mean over the steps without relinearisation check, the next column "
+          "over the others (every `relinearize_skip` = 10th update: iSAM2 back-substitutes "
+          "the whole tree there to check the deltas).\n")
+    print("| path | poses | " + " | ".join(cols) + " |")
+    print("|---" * (len(cols) + 2) + "|")
+    timing: dict[str, float] = {}
+    for path in ("joint Bayes net", "per-key estimates"):
+        est = create("isam2", {}, ctx)
+        solver = est.solver
+        update, current = solver.update, solver.current
+        if path != "joint Bayes net":
+            current = _per_key_current(solver, timing)
+
+        def timed_update(*a, _u=update):
+            t0 = time.process_time()
+            _u(*a)
+            timing["update"] += time.process_time() - t0
+
+        def timed_current(*a, _c=current, _path=path):
+            t0 = time.process_time()
+            out = _c(*a)
+            if _path == "joint Bayes net":
+                timing["joint query"] += time.process_time() - t0
+            return out
+
+        solver.update, solver.current = timed_update, timed_current
+        rows = np.zeros((poses, 4))
+        for s in sc.steps:
+            timing.update({"update": 0.0, "back-substitution": 0.0, "joint query": 0.0})
+            t0 = time.process_time()
+            est.step(s)
+            est.estimate()
+            rows[s.index] = (time.process_time() - t0, timing["update"],
+                             timing["back-substitution"], timing["joint query"])
+        relin = (np.arange(poses) + 1) % est.config.relinearize_skip == 0
+        for m in marks:
+            sl = np.zeros(poses, bool)
+            sl[max(0, m - 100):m] = True
+            step, upd, back, joint = 1e3 * rows[sl].mean(axis=0)
+            cells = (step, 1e3 * rows[sl & ~relin, 1].mean(), 1e3 * rows[sl & relin, 1].mean(),
+                     back, joint, step - upd - back - joint)
+            print(f"| {path} | {m} | " + " | ".join(f"{c:.2f}" for c in cells) + " |",
+                  flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--poses", type=int, default=20000)
     ap.add_argument("--batch-poses", default="1000,5000,20000")
     ap.add_argument("--skip", default="", help="comma-separated: callbacks,arena")
+    ap.add_argument("--sections", type=int, default=0,
+                    help="poses of the isam2 section profile (0: none)")
+    ap.add_argument("--section-marks", default="1000,5000")
     a = ap.parse_args()
     skip = set(a.skip.split(","))
     print("# linesam smoother benchmarks", flush=True)
@@ -195,6 +274,8 @@ def main() -> None:
         callback_costs()
     if "arena" not in skip:
         arena_scaling(a.poses, {int(n) for n in a.batch_poses.split(",")})
+    if a.sections:
+        isam2_sections(a.sections, [int(m) for m in a.section_marks.split(",")])
 
 
 if __name__ == "__main__":

@@ -258,3 +258,46 @@ def test_smoother_pose_covariance_is_map_frame_like_the_ekf():
         covs[name] = est.estimate().pose_cov
     np.testing.assert_allclose(covs["isam2"], covs["ekf"], rtol=0.05, atol=1e-6)
     assert covs["isam2"][1, 1] > 2 * covs["isam2"][0, 0]  # along-track (y) is the larger
+
+
+class _Recorder:
+    """Wraps an ``ISAM2`` and records the names of the methods called on it."""
+
+    def __init__(self, isam) -> None:
+        self.isam, self.calls = isam, []
+
+    def __getattr__(self, name):
+        self.calls.append(name)
+        return getattr(self.isam, name)
+
+
+def test_isam2_step_reads_the_top_of_the_bayes_tree_only():
+    """A step must not trigger iSAM2's back-substitution of the whole tree (``getDelta`` /
+    per-key ``calculateEstimate``: every arena pose's clique hangs below the lines', so it
+    re-solves every pose each step) nor compute an older pose's marginal: it makes one update
+    and one joint query on (current pose, lines), whose mean is the exact Gauss-Newton step."""
+    import gtsam
+
+    from linesam.factors.graph import L, X
+
+    sc = _scenario(80, 3)
+    est = create("isam2", {}, Context(initial_pose=sc.steps[0].true_pose))
+    rec = est.solver.isam = _Recorder(est.solver.isam)
+    for s in sc.steps:
+        rec.calls.clear()
+        est.step(s)
+        est.estimate()
+        assert sorted(set(rec.calls)) in (["jointBayesNet", "update"],
+                                          ["getLinearizationPoint", "jointBayesNet", "update"])
+        assert rec.calls.count("jointBayesNet") == 1
+    # the estimate and joint covariance equal a full back-substitution's and the Bayes tree's
+    isam = rec.isam
+    k, n = est.n_poses - 1, est.n_lines
+    pose, lines, P = est.solver.current(X(k), [L(j) for j in range(n)])
+    best = isam.calculateBestEstimate()
+    p = best.atPose2(X(k))
+    np.testing.assert_allclose(pose, [p.x(), p.y(), p.theta()], atol=1e-9)
+    np.testing.assert_allclose(lines, [best.atVector(L(j)) for j in range(n)], atol=1e-9)
+    keys = gtsam.KeyVector([X(k)] + [L(j) for j in range(n)])
+    np.testing.assert_allclose(P, isam.jointMarginalCovariance(keys).fullMatrix(),
+                               rtol=1e-8, atol=1e-14)

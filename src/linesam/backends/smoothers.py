@@ -167,6 +167,21 @@ class _FullISAM2:
         """Joint marginal covariance of ``keys`` (in that order), from the Bayes tree."""
         return self.isam.jointMarginalCovariance(gtsam.KeyVector(keys)).fullMatrix()
 
+    def current(self, pose_key: int, line_keys: list[int]) -> tuple[NDArray, NDArray, NDArray]:
+        """Estimate of the pose (x, y, psi), of the lines ((n, 2) rho, theta) and their joint
+        marginal covariance (Pose2 tangent first, then the lines), from one joint marginal
+        Bayes net of these keys: its mean is their Gauss-Newton step, so iSAM2's whole-tree
+        back-substitution (``getDelta``) is not run (see the module docstring)."""
+        keys = [pose_key, *line_keys]
+        bn = self.isam.jointBayesNet(keys)  # conditionals in the order of ``keys``
+        R, d = bn.matrix()
+        Ri = np.linalg.inv(R)  # small upper-triangular: (3 + 2n) square
+        step = Ri @ d.ravel()
+        p = self.lp.atPose2(pose_key).retract(step[:3])
+        lines = np.stack([self.lp.atVector(k) for k in line_keys]) + step[3:].reshape(-1, 2) \
+            if line_keys else np.zeros((0, 2))
+        return np.array([p.x(), p.y(), p.theta()]), lines, Ri @ Ri.T
+
     def all_poses(self, n: int) -> NDArray:
         return poses_of(self.isam.calculateEstimate(), n)
 
@@ -221,6 +236,11 @@ class _FixedLag:
     def joint(self, keys: list[int]) -> NDArray:
         """Block-diagonal: the window's marginals and the frozen ones of marginalised keys."""
         return _blockdiag_any([self.cov(k) for k in keys])
+
+    def current(self, pose_key: int, line_keys: list[int]) -> tuple[NDArray, NDArray, NDArray]:
+        """Pose, lines ((n, 2)) and their (block-diagonal) joint covariance."""
+        lines = np.stack([self.vector(k) for k in line_keys]) if line_keys else np.zeros((0, 2))
+        return self.pose(pose_key), lines, self.joint([pose_key, *line_keys])
 
     def all_poses(self, n: int) -> NDArray:
         return np.array([self.pose(X(k)) for k in range(n)])
@@ -396,10 +416,7 @@ class _LineSmoother(Estimator):
         query per step; no marginal of any older pose). Per-key estimates: calculateEstimate()
         of every variable would be O(poses) per step."""
         k = self.n_poses - 1
-        s = self.solver
-        self.pose = s.pose(X(k))
-        keys = [X(k)] + [L(j) for j in range(self.n_lines)]
-        P = s.joint(keys)
+        self.pose, lines, P = self.solver.current(X(k), [L(j) for j in range(self.n_lines)])
         # GTSAM's Pose2 marginal is in the body-frame tangent (retract applies (dx, dy) in the
         # vehicle frame); the estimate's convention (and the association's) is map-frame
         # (x, y, psi): rotate the pose rows and columns by the heading.
@@ -409,7 +426,7 @@ class _LineSmoother(Estimator):
         self.joint_cov = 0.5 * (P + P.T)
         self.pose_cov = self.joint_cov[:3, :3].copy()
         if self.n_lines:
-            self.lines = np.stack([s.vector(L(j)) for j in range(self.n_lines)])
+            self.lines = lines
             self.line_covs = line_blocks(self.joint_cov)
         if self._pending and self.config.association.extent_tolerance >= 0:
             self.extents.extend(self.lines, self.pose, self._segments, self._pending)
