@@ -20,6 +20,7 @@ Run: ``python benchmarks/bench_smoothers.py [--poses 20000] [--batch-poses 1000,
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import gtsam
@@ -151,27 +152,32 @@ def arena_scaling(poses: int, batch_marks: set[int]) -> None:
     res, snapshots = {}, {}
     for name in ("ekf", "isam2"):
         est = create(name, {}, ctx)
-        times = np.zeros(poses)
-        t_all = time.perf_counter()
+        times, cpu = np.zeros(poses), np.zeros(poses)
+        t_all, c_all = time.perf_counter(), time.process_time()
         for s in sc.steps:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             est.step(s)
             est.estimate()
             times[s.index] = time.perf_counter() - t0
+            cpu[s.index] = time.process_time() - c0
             if name == "isam2" and s.index + 1 in batch_marks:
                 snapshots[s.index + 1] = est.solver.values()  # outside the step timing
         res[name] = (times, time.perf_counter() - t_all)
+        res[f"{name} (CPU)"] = (cpu, time.process_time() - c_all)
     print(f"\n## isam2 (full) vs EKF time per step on one arena run of {poses} poses\n")
-    print("Step = `step()` + `estimate()`, mean ms over the 100 steps before each mark.\n")
+    print("Step = `step()` + `estimate()`, mean ms over the 100 steps before each mark; wall "
+          "time (`perf_counter`) and this process's CPU time (`process_time`, less sensitive "
+          f"to other processes). Load average at the end: {os.getloadavg()[0]:.2f}.\n")
     print("| back-end | " + " | ".join(f"ms/step at {m}" for m in marks) + " | total s |")
     print("|---" * (len(marks) + 2) + "|")
     for name, (times, total) in res.items():
         cells = [f"{1e3 * np.mean(times[max(0, m - 100):m]):.2f}" for m in marks]
         print(f"| {name} | " + " | ".join(cells) + f" | {total:.1f} |")
-    t = res["isam2"][0]
-    if poses >= 1000:
-        r = np.mean(t[-100:]) / np.mean(t[900:1000])
-        print(f"\nisam2: mean step time at {poses} / at 1000 poses: {r:.2f}x", flush=True)
+    for name in ("isam2", "isam2 (CPU)"):
+        t = res[name][0]
+        if poses >= 1000:
+            r = np.mean(t[-100:]) / np.mean(t[900:1000])
+            print(f"\n{name}: mean step time at {poses} / at 1000 poses: {r:.2f}x", flush=True)
     print("\n## Batch solve (linesam LM) vs number of poses, same arena run\n")
     print("| poses | factors | from | iterations | stop reason | final error | solve s | "
           "ms per pose |")
