@@ -16,6 +16,22 @@ mean pose NEES 10.2 with block-diagonal marginals in the association, 4.4 with t
 5.1 -> 3.4 with the rotation (extent check on). iSAM2's factor callbacks receive a held
 reference to its linearisation point, not a copy (see :mod:`linesam.factors`).
 
+Step cost of full iSAM2: the current pose, the lines and their joint marginal come from one
+joint marginal Bayes net of those keys (``ISAM2.jointBayesNet``), whose mean is their exact
+Gauss-Newton step (equal to a full back-substitution's to 1e-9, tested). The per-key
+``calculateEstimate`` used before runs iSAM2's back-substitution of the *whole* tree after
+every update: every arena pose's clique has lines in its separator and a re-eliminated clique
+always marks its frontals changed, so the wildfire threshold never stops it (1.1 ms CPU per
+step at 1,000 poses, 7.2 ms at 5,000). iSAM2 still does it inside every ``relinearize_skip``-th
+update, to check the deltas. CPU ms per step, ``benchmarks/bench_smoothers.py --sections
+5000``: 2.25 at 1,000 poses -> 4.89 at 5,000 (2.2x), per-key estimates 3.36 -> 12.01 (3.6x).
+What still grows is inside ``ISAM2.update`` (it gathers every factor of every re-eliminated
+line: 0.39 -> 1.52 ms; the relinearisation check's whole-tree back-substitution: 3.1 -> 16.6 ms
+on every 10th step) and the joint query's shortcuts for lines deep in the tree (0.5 -> 0.7 ms).
+Estimates: ``linesam run --preset slam --backends isam2 --seeds 0-4``: largest relative change
+of ATE, final error and NEES 6e-7 (50 steps) and 7e-5 (``--steps 1000``), with the same lines
+found and measurements dropped (the wildfire delta is no longer in the per-step estimate).
+
 ``isam2``'s final trajectory is its last estimate of all poses. ``batch`` re-solves the whole
 graph at the end with Levenberg-Marquardt (:mod:`linesam.factors.solve`; or GTSAM's
 Gauss-Newton / Dogleg) from the iSAM2 estimate and, if that does not converge (or with
@@ -413,8 +429,8 @@ class _LineSmoother(Estimator):
 
     def _refresh(self) -> None:
         """The current pose and the lines with their joint marginal covariance (one Bayes-tree
-        query per step; no marginal of any older pose). Per-key estimates: calculateEstimate()
-        of every variable would be O(poses) per step."""
+        query per step; no marginal and no estimate of any older pose: see the module
+        docstring)."""
         k = self.n_poses - 1
         self.pose, lines, P = self.solver.current(X(k), [L(j) for j in range(self.n_lines)])
         # GTSAM's Pose2 marginal is in the body-frame tangent (retract applies (dx, dy) in the
