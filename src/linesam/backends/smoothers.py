@@ -29,9 +29,10 @@ What still grows is inside ``ISAM2.update`` (it gathers every factor of every re
 line: 0.39 -> 1.52 ms; the relinearisation check's whole-tree back-substitution: 3.1 -> 16.6 ms
 on every 10th step) and the joint query's separator marginals, recomputed from the root down
 to lines deep in the tree (lines not seen for long; iSAM2 deletes those caches below every
-re-eliminated clique): 0.5 -> 0.7 ms, but at 20,000 poses (50 lines) the step is 100 ms CPU,
-33 ms in ``update`` and 63 ms in the joint query (benchmarks/RESULTS.md). Full iSAM2 stays
-O(poses) per step when every pose sees the same lines; ``fixed_lag_steps`` bounds it.
+re-eliminated clique): 0.5 -> 0.7 ms. At 20,000 poses (50 lines) the step was still 100 ms
+CPU, 33 ms in ``update`` and 63 ms in the joint query, against 3 ms for the per-key path's
+``jointMarginalCovariance`` in its run (not explained; benchmarks/RESULTS.md). Full iSAM2
+stays O(poses) per step when every pose sees the same lines; ``fixed_lag_steps`` bounds it.
 Estimates: ``linesam run --preset slam --backends isam2 --seeds 0-4``: largest relative change
 of ATE, final error and NEES 6e-7 (50 steps) and 7e-5 (``--steps 1000``), with the same lines
 found and measurements dropped (the wildfire delta is no longer in the per-step estimate).
