@@ -469,3 +469,44 @@ def test_one_gross_outlier_drops_only_itself():
     assert failing >= 2 and counts["dropped"] == 1, (failing, counts)
     kept = next(sc for sc in new.scans if sc[0] == k)
     assert 5 not in kept[1] and len(kept[1]) == len(ids) - 1
+class _Recorder:
+    """Wraps an ``ISAM2`` and records the names of the methods called on it."""
+
+    def __init__(self, isam) -> None:
+        self.isam, self.calls = isam, []
+
+    def __getattr__(self, name):
+        self.calls.append(name)
+        return getattr(self.isam, name)
+
+
+def test_isam2_step_reads_the_top_of_the_bayes_tree_only():
+    """A step must not trigger iSAM2's back-substitution of the whole tree (``getDelta`` /
+    per-key ``calculateEstimate``: every arena pose's clique hangs below the lines', so it
+    re-solves every pose each step) nor compute an older pose's marginal: it makes one update
+    and one joint query on (current pose, lines), whose mean is the exact Gauss-Newton step."""
+    import gtsam
+
+    from linesam.factors.graph import L, X
+
+    sc = _scenario(80, 3)
+    est = create("isam2", {}, Context(initial_pose=sc.steps[0].true_pose))
+    rec = est.solver.isam = _Recorder(est.solver.isam)
+    for s in sc.steps:
+        rec.calls.clear()
+        est.step(s)
+        est.estimate()
+        assert sorted(set(rec.calls)) in (["jointBayesNet", "update"],
+                                          ["getLinearizationPoint", "jointBayesNet", "update"])
+        assert rec.calls.count("jointBayesNet") == 1
+    # the estimate and joint covariance equal a full back-substitution's and the Bayes tree's
+    isam = rec.isam
+    k, n = est.n_poses - 1, est.n_lines
+    pose, lines, P = est.solver.current(X(k), [L(j) for j in range(n)])
+    best = isam.calculateBestEstimate()
+    p = best.atPose2(X(k))
+    np.testing.assert_allclose(pose, [p.x(), p.y(), p.theta()], atol=1e-9)
+    np.testing.assert_allclose(lines, [best.atVector(L(j)) for j in range(n)], atol=1e-9)
+    keys = gtsam.KeyVector([X(k)] + [L(j) for j in range(n)])
+    np.testing.assert_allclose(P, isam.jointMarginalCovariance(keys).fullMatrix(),
+                               rtol=1e-8, atol=1e-14)

@@ -16,6 +16,27 @@ mean pose NEES 10.2 with block-diagonal marginals in the association, 4.4 with t
 5.1 -> 3.4 with the rotation (extent check on). iSAM2's factor callbacks receive a held
 reference to its linearisation point, not a copy (see :mod:`linesam.factors`).
 
+Step cost of full iSAM2: the current pose, the lines and their joint marginal come from one
+joint marginal Bayes net of those keys (``ISAM2.jointBayesNet``), whose mean is their exact
+Gauss-Newton step (equal to a full back-substitution's to 1e-9, tested). The per-key
+``calculateEstimate`` used before runs iSAM2's back-substitution of the *whole* tree after
+every update: every arena pose's clique has lines in its separator and a re-eliminated clique
+always marks its frontals changed, so the wildfire threshold never stops it (1.1 ms CPU per
+step at 1,000 poses, 7.2 ms at 5,000). iSAM2 still does it inside every ``relinearize_skip``-th
+update, to check the deltas. CPU ms per step, ``benchmarks/bench_smoothers.py --sections
+5000``: 2.25 at 1,000 poses -> 4.89 at 5,000 (2.2x), per-key estimates 3.36 -> 12.01 (3.6x).
+What still grows is inside ``ISAM2.update`` (it gathers every factor of every re-eliminated
+line: 0.39 -> 1.52 ms; the relinearisation check's whole-tree back-substitution: 3.1 -> 16.6 ms
+on every 10th step) and the joint query's separator marginals, recomputed from the root down
+to lines deep in the tree (lines not seen for long; iSAM2 deletes those caches below every
+re-eliminated clique): 0.5 -> 0.7 ms. At 20,000 poses (50 lines) the step was still 100 ms
+CPU, 33 ms in ``update`` and 63 ms in the joint query, against 3 ms for the per-key path's
+``jointMarginalCovariance`` in its run (not explained; benchmarks/RESULTS.md). Full iSAM2
+stays O(poses) per step when every pose sees the same lines; ``fixed_lag_steps`` bounds it.
+Estimates: ``linesam run --preset slam --backends isam2 --seeds 0-4``: largest relative change
+of ATE, final error and NEES 6e-7 (50 steps) and 7e-5 (``--steps 1000``), with the same lines
+found and measurements dropped (the wildfire delta is no longer in the per-step estimate).
+
 ``isam2``'s final trajectory is its last estimate of all poses. ``batch`` re-solves the whole
 graph at the end with Levenberg-Marquardt (:mod:`linesam.factors.solve`; or GTSAM's
 Gauss-Newton / Dogleg) from the iSAM2 estimate and, if that does not converge (or with
@@ -207,6 +228,21 @@ class _FullISAM2:
         """Joint marginal covariance of ``keys`` (in that order), from the Bayes tree."""
         return self.isam.jointMarginalCovariance(gtsam.KeyVector(keys)).fullMatrix()
 
+    def current(self, pose_key: int, line_keys: list[int]) -> tuple[NDArray, NDArray, NDArray]:
+        """Estimate of the pose (x, y, psi), of the lines ((n, 2) rho, theta) and their joint
+        marginal covariance (Pose2 tangent first, then the lines), from one joint marginal
+        Bayes net of these keys: its mean is their Gauss-Newton step, so iSAM2's whole-tree
+        back-substitution (``getDelta``) is not run (see the module docstring)."""
+        keys = [pose_key, *line_keys]
+        bn = self.isam.jointBayesNet(keys)  # conditionals in the order of ``keys``
+        R, d = bn.matrix()
+        Ri = np.linalg.inv(R)  # small upper-triangular: (3 + 2n) square
+        step = Ri @ d.ravel()
+        p = self.lp.atPose2(pose_key).retract(step[:3])
+        lines = np.stack([self.lp.atVector(k) for k in line_keys]) + step[3:].reshape(-1, 2) \
+            if line_keys else np.zeros((0, 2))
+        return np.array([p.x(), p.y(), p.theta()]), lines, Ri @ Ri.T
+
     def all_poses(self, n: int) -> NDArray:
         return poses_of(self.isam.calculateEstimate(), n)
 
@@ -261,6 +297,11 @@ class _FixedLag:
     def joint(self, keys: list[int]) -> NDArray:
         """Block-diagonal: the window's marginals and the frozen ones of marginalised keys."""
         return _blockdiag_any([self.cov(k) for k in keys])
+
+    def current(self, pose_key: int, line_keys: list[int]) -> tuple[NDArray, NDArray, NDArray]:
+        """Pose, lines ((n, 2)) and their (block-diagonal) joint covariance."""
+        lines = np.stack([self.vector(k) for k in line_keys]) if line_keys else np.zeros((0, 2))
+        return self.pose(pose_key), lines, self.joint([pose_key, *line_keys])
 
     def all_poses(self, n: int) -> NDArray:
         return np.array([self.pose(X(k)) for k in range(n)])
@@ -696,13 +737,10 @@ class _LineSmoother(Estimator):
 
     def _refresh(self) -> None:
         """The current pose and the lines with their joint marginal covariance (one Bayes-tree
-        query per step; no marginal of any older pose). Per-key estimates: calculateEstimate()
-        of every variable would be O(poses) per step."""
+        query per step; no marginal and no estimate of any older pose: see the module
+        docstring)."""
         k = self.n_poses - 1
-        s = self.solver
-        self.pose = s.pose(X(k))
-        keys = [X(k)] + [L(j) for j in range(self.n_lines)]
-        P = s.joint(keys)
+        self.pose, lines, P = self.solver.current(X(k), [L(j) for j in range(self.n_lines)])
         # GTSAM's Pose2 marginal is in the body-frame tangent (retract applies (dx, dy) in the
         # vehicle frame); the estimate's convention (and the association's) is map-frame
         # (x, y, psi): rotate the pose rows and columns by the heading.
@@ -712,7 +750,7 @@ class _LineSmoother(Estimator):
         self.joint_cov = 0.5 * (P + P.T)
         self.pose_cov = self.joint_cov[:3, :3].copy()
         if self.n_lines:
-            self.lines = np.stack([s.vector(L(j)) for j in range(self.n_lines)])
+            self.lines = lines
             self.line_covs = line_blocks(self.joint_cov)
         if self._pending and self.config.association.extent_tolerance >= 0:
             self.extents.extend(self.lines, self.pose, self._segments, self._pending)
