@@ -351,13 +351,16 @@ def test_slam_report_counts_batch_below_isam2(tmp_path):
     """The many-seed SLAM report prints, per condition, how often batch's final error on the
     online graph is <= iSAM2's (issue #9 asks for the count) and the smoothed/filter ratio."""
     out = tmp_path / "run"
-    assert main(["run", "--preset", "slam", "--backends", "ekf,isam2,batch", "--seeds", "0-1",
+    assert main(["run", "--preset", "slam", "--backends", "dr,ekf,isam2,batch", "--seeds", "0-1",
                  "--steps", "25", "--jobs", "1", "--out", str(out), "--quiet"]) == 0
     report = (out / "report.md").read_text()
     for cond in ("slam", "slam_no_arc", "nonlinear"):
         line = next(x for x in report.splitlines()
                     if x.startswith(f"- `{cond}`: batch final error"))
         assert "<= iSAM2's on the same graph in 2/2 seeds" in line, line
+        div = next(x for x in report.splitlines()
+                   if x.startswith(f"- `{cond}`: seeds diverged"))
+        assert all(f"{b} " in div for b in ("ekf", "isam2", "batch")) and " dr " not in div
         ratio = next(x for x in report.splitlines()
                      if x.startswith(f"- `{cond}`: batch final (smoothed) ATE below ekf"))
         assert 0.0 < float(ratio.split("ratio ")[1].rstrip(").")) < 2.0

@@ -309,6 +309,13 @@ def slam_findings(results: list[dict[str, Any]]) -> list[str]:
             if better:
                 out.append(f"- `{c}`: seeds in which the ATE is below dead reckoning's: "
                            + ", ".join(better) + ".")
+        if "dr" in pose_b and all("final_pos_err_m" in cdata["backends"][b]["summary"]
+                                  for b in pose_b):
+            dr_end = summ("dr", "final_pos_err_m")
+            div = [f"{b} {int(np.sum(summ(b, 'final_pos_err_m') > 3 * dr_end))}/{n}"
+                   for b in pose_b if b != "dr"]
+            out.append(f"- `{c}`: seeds diverged (final position error > 3 x dead "
+                       "reckoning's): " + ", ".join(div) + ".")
         lo, hi = T.chi2_bounds(3, n)
         for b in pose_b:
             nees = np.array([[st["nees"] for st in r["conditions"][c]["backends"][b]["steps"]]
