@@ -71,6 +71,9 @@ def make(name: str, linesam: str, out_root: Path, extra: list[str]) -> Path:
         sub = name if len(DOCS[name]) == 1 else f"{name}-{i + 1}"
         out = out_root / sub
         run_extra = extra if "marina" in args or args[0] == "marina" else []
+        # a fresh run: seed files left in ``out`` by an earlier run of the same configuration
+        # (same digest, possibly older code) would be reused by the resume logic
+        shutil.rmtree(out, ignore_errors=True)
         cmd = [linesam, *args, *run_extra, "--out", str(out)]
         print("$ " + " ".join(cmd), flush=True)
         subprocess.run(cmd, cwd=ROOT, check=True)
