@@ -211,3 +211,27 @@ def test_config_digest_names_the_code_version(monkeypatch):
     assert cfg.digest(["kf"]) == before and cfg.digest(["phd"]) != before
     monkeypatch.setattr(linesam, "__version__", linesam.__version__ + ".post1")
     assert cfg.digest(["kf"]) != before
+
+
+def test_config_digests_name_the_code_itself(monkeypatch, tmp_path):
+    """The version number does not change with every commit: the digests of arena and attention
+    runs also hold a hash of the package's sources, so a resumed run never reuses seed files
+    computed by other code; the hash follows every source file."""
+    import shutil
+    from pathlib import Path
+
+    import linesam
+    import linesam.evaluation.attention as att
+
+    cfg, exp = ExperimentConfig(), att.AttentionExperiment.load(None)
+    before, a_before = cfg.digest(["kf"]), exp.digest(["fixed"])
+    monkeypatch.setattr(linesam, "source_digest", lambda: "0" * 16)
+    monkeypatch.setattr(att, "source_digest", lambda: "0" * 16)
+    assert cfg.digest(["kf"]) != before and exp.digest(["fixed"]) != a_before
+    monkeypatch.undo()
+    root = Path(linesam.__file__).resolve().parent
+    copy = tmp_path / "linesam"
+    shutil.copytree(root, copy, ignore=shutil.ignore_patterns("__pycache__"))
+    assert linesam.sources_digest_of(copy) == linesam.source_digest()
+    (copy / "steps.py").write_text((copy / "steps.py").read_text() + "\n# changed\n")
+    assert linesam.sources_digest_of(copy) != linesam.source_digest()

@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
+from linesam import source_digest
 from linesam.attention import (
     AttentionConfig,
     LoopRun,
@@ -131,6 +132,7 @@ class AttentionExperiment:
         d = self.to_dict()
         d.pop("seed")
         d["policies"] = policies
+        d["linesam_sources"] = source_digest()  # seed files of other code are never reused
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
 
     def limits(self) -> SensorLimits:
@@ -356,7 +358,7 @@ class MarinaAttention:
                                AttentionConfig.from_mapping(d["attention"], "attention"))
 
     def digest(self, policies: list[str]) -> str:
-        d = self.to_dict() | {"policies": policies}
+        d = self.to_dict() | {"policies": policies, "linesam_sources": source_digest()}
         d.pop("nav")
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
 

@@ -168,13 +168,15 @@ class ExperimentConfig:
 
     def digest(self, backends: list[str]) -> str:
         """Hash of everything that determines a run's numbers (seed excluded): the config, the
-        back-ends run and the linesam version (results of other code are never reused)."""
-        from linesam import __version__
+        back-ends run, the linesam version and a digest of its sources (results of other code
+        are never reused)."""
+        from linesam import __version__, source_digest
 
         d = self.to_dict()
         d.pop("seed")
         d["run_backends"] = backends
         d["linesam_version"] = __version__
+        d["linesam_sources"] = source_digest()
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
 
 

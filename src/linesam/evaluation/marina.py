@@ -28,6 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 from tqdm import tqdm
 
+from linesam import source_digest
 from linesam.backends import backend_class, create, pose_backends
 from linesam.config import ConfigSection, load_toml
 from linesam.datasets.marina.logs import PREFIX, load_logs
@@ -170,7 +171,8 @@ def evaluate_marina(data: Path | None, nav: Path, simulate: bool, backends: list
                       "real_time_factor": mission_s / max(fe.seconds, 1e-9)},
         "config": config,
         "config_digest": hashlib.sha256(json.dumps(
-            {"config": config, "backends": backends}, sort_keys=True,
+            {"config": config, "backends": backends, "linesam_sources": source_digest()},
+            sort_keys=True,
             default=str).encode()).hexdigest()[:16],
         "backends": {},
     }
