@@ -1,0 +1,56 @@
+"""Per-step CPU trace of the ``isam2`` back-end on one arena run (the arena of
+``bench_smoothers.py``): step (``step`` + ``estimate``), ``ISAM2.update`` and joint-query times
+[ms] and the number of map lines, printed per 1,000 steps and saved as an (N, 5) array.
+
+Run: ``python benchmarks/trace_isam2.py 20000 [out.npy]``
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_smoothers import _arena
+from linesam.backends import Context, create
+
+
+def main() -> None:
+    n = int(sys.argv[1])
+    out = sys.argv[2] if len(sys.argv) > 2 else "isam2_trace.npy"
+    sc = _arena(n)
+    est = create("isam2", {}, Context(initial_pose=sc.steps[0].true_pose))
+    solver, last = est.solver, {"update": 0.0, "joint": 0.0}
+    current, update = solver.current, solver.update
+
+    def timed_current(pose_key, line_keys):
+        t0 = time.process_time()
+        res = current(pose_key, line_keys)
+        last["joint"] = time.process_time() - t0
+        return res
+
+    def timed_update(graph, values, stamps):
+        t0 = time.process_time()
+        update(graph, values, stamps)
+        last["update"] = time.process_time() - t0
+
+    solver.current, solver.update = timed_current, timed_update
+    rows = []
+    for k, step in enumerate(sc.steps):
+        t0 = time.process_time()
+        est.step(step)
+        est.estimate()
+        rows.append((k, 1e3 * (time.process_time() - t0), 1e3 * last["update"],
+                     1e3 * last["joint"], est.n_lines))
+        if (k + 1) % 1000 == 0:
+            a = np.array(rows[-1000:])
+            print(f"{k + 1} step {a[:, 1].mean():.2f} update {a[:, 2].mean():.2f} joint "
+                  f"{a[:, 3].mean():.2f} ms, lines {int(a[-1, 4])}", flush=True)
+    np.save(out, np.array(rows))
+
+
+if __name__ == "__main__":
+    main()
