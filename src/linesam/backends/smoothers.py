@@ -832,49 +832,48 @@ class BatchSmoother(_LineSmoother):
         rec = self.rec
         dropped = merged = moved = 0
         last = info  # the solve whose values are reported
-        # one pass (a second one changed the mean ATE on nonlinear seeds 0-19 by +0.005 m)
-        for _ in range(1 if self.config.realign_heading_std_deg > 0 else 0):
-            new_rec, init, n_moved = realign_segments(rec, values, self.n_poses, self.config)
-            if not n_moved:
-                break
+
+        def resolve(new_rec, init, what):
+            """Solve the changed record from ``init``; the new state, or None if it failed."""
             new_rec, init = renumbered(new_rec, init, self.n_poses)
             new_graph = build_graph(new_rec, self.config.robust, self.config.robust_k)
             try:
                 new_values, new_info = optimize(new_graph, init, self.config)
             except RuntimeError as exc:
-                r.diagnostics["realign_warning"] = f"re-solve failed ({exc})"
-                break
-            rec, graph, values, last = new_rec, new_graph, new_values, new_info
-            moved += n_moved
+                r.diagnostics[f"{what}_warning"] = f"re-solve failed ({exc})"
+                return None
             r.diagnostics["batch_time_s"] += new_info["time_s"]
+            return new_rec, new_graph, new_values, new_info
+
+        # one pass (a second one changed the mean ATE on nonlinear seeds 0-19 by +0.005 m)
+        if self.config.realign_heading_std_deg > 0:
+            new_rec, init, n_moved = realign_segments(rec, values, self.n_poses, self.config)
+            state = resolve(new_rec, init, "realign") if n_moved else None
+            if state is not None:
+                rec, graph, values, last = state
+                moved = n_moved
         r.diagnostics["batch_realigned_segments"] = moved
         for _ in range(self.config.reassociation_rounds):
             new_rec, counts = reassociate(rec, graph, values, self.config)
             if not (counts["dropped"] or counts["merged"]):
                 break
-            new_rec, init = renumbered(new_rec, values, self.n_poses)
-            new_graph = build_graph(new_rec, self.config.robust, self.config.robust_k)
-            try:
-                new_values, new_info = optimize(new_graph, init, self.config)
-            except RuntimeError as exc:
-                r.diagnostics["reassociation_warning"] = f"re-solve failed ({exc})"
+            state = resolve(new_rec, values, "reassociation")
+            if state is None:
                 break
-            rec, graph, values, last = new_rec, new_graph, new_values, new_info
+            rec, graph, values, last = state
             dropped += counts["dropped"]
             merged += counts["merged"]
-            r.diagnostics["batch_time_s"] += new_info["time_s"]
-            r.diagnostics["batch_reassociated_final_error"] = new_info["final_error"]
+            r.diagnostics["batch_reassociated_final_error"] = last["final_error"]
         r.diagnostics["batch_reassociation_dropped"] = dropped
         r.diagnostics["batch_reassociation_merged"] = merged
         # the solve of the reported trajectory (the first one unless the graph was changed)
         for key in ("final_error", "converged", "stop_reason", "iterations"):
             r.diagnostics[f"batch_last_{key}"] = last[key]
         if last is not info and not last["converged"]:
-            r.diagnostics["batch_warning"] = (
-                r.diagnostics.get("batch_warning", "") + ("; " if "batch_warning" in
-                                                          r.diagnostics else "")
-                + f"the re-solve after re-association did not converge in "
-                  f"{last['iterations']} iterations")
+            note = (f"the re-solve after re-association did not converge in "
+                    f"{last['iterations']} iterations")
+            old = r.diagnostics.get("batch_warning")
+            r.diagnostics["batch_warning"] = f"{old}; {note}" if old else note
         self.final_record = rec
         r.smoothed_trajectory = poses_of(values, self.n_poses)
         try:  # the exact marginal of each pose at the batch optimum
