@@ -23,11 +23,20 @@ from linesam.datasets.arena import make_arena
 from linesam.evaluation.experiment import ExperimentConfig, context_of
 from linesam.factors.graph import GraphRecord, L, X, build_graph, poses_of
 from linesam.metrics import trajectory as T
+from linesam.report.outputs import parse_seeds
 
 
-def seeds_of(text: str) -> list[int]:
-    a, _, b = text.partition("-")
-    return list(range(int(a), int(b or a) + 1))
+def _initial_values(sm, rec: GraphRecord) -> gtsam.Values:
+    """The smoother's online estimate of every pose and of the lines ``rec`` still observes
+    (a line that lost all its measurements is left out)."""
+    init = sm.solver.values()
+    used = {j for _, ids, _, _ in rec.scans for j in ids}
+    vals = gtsam.Values()
+    for k in range(sm.n_poses):
+        vals.insert(X(k), init.atPose2(X(k)))
+    for j in used:
+        vals.insert(L(j), init.atVector(L(j)))
+    return vals
 
 
 def rigid_split(est: np.ndarray, true: np.ndarray) -> tuple[float, float]:
@@ -175,15 +184,7 @@ def run(seed: int, cond: str, cfg: ExperimentConfig) -> dict:
                                 Rk[ok]))
     if removed:
         graph = build_graph(clean)
-        init = sm.solver.values()
-        # lines that lost all their measurements: drop them from the initial values
-        used = {j for _, ids, _, _ in clean.scans for j in ids}
-        vals = gtsam.Values()
-        for k in range(sm.n_poses):
-            vals.insert(X(k), init.atPose2(X(k)))
-        for j in used:
-            vals.insert(L(j), init.atVector(L(j)))
-        v, _ = optimize(graph, vals, sm.config)
+        v, _ = optimize(graph, _initial_values(sm, clean), sm.config)
         tr = poses_of(v, sm.n_poses)
         full, aligned = rigid_split(tr, true)
         out["batch_clean"] = {"ate": full, "ate_aligned": aligned, "removed": removed}
@@ -213,14 +214,7 @@ def run(seed: int, cond: str, cfg: ExperimentConfig) -> dict:
         merged.scans.append((k, ids2, zk, Rk))
     out["n_merged"] = int(sum(canon[j] != j for j in canon))
     graph = build_graph(merged)
-    init = sm.solver.values()
-    used = {j for _, ids, _, _ in merged.scans for j in ids}
-    vals = gtsam.Values()
-    for k in range(sm.n_poses):
-        vals.insert(X(k), init.atPose2(X(k)))
-    for j in used:
-        vals.insert(L(j), init.atVector(L(j)))
-    v, _ = optimize(graph, vals, sm.config)
+    v, _ = optimize(graph, _initial_values(sm, merged), sm.config)
     tr = poses_of(v, sm.n_poses)
     out["batch_merged"] = {"ate": T.position_rmse(tr, true)}
     # per-step errors for later plots
@@ -240,7 +234,7 @@ def main() -> None:
     a = ap.parse_args()
     cfg = ExperimentConfig.load(a.config, "slam")
     rows = []
-    for seed in seeds_of(a.seeds):
+    for seed in parse_seeds(a.seeds):
         for cond in a.conditions.split(","):
             r = run(seed, cond, cfg)
             rows.append(r)
