@@ -517,14 +517,15 @@ def realign_segments(rec: GraphRecord, values: gtsam.Values, n_poses: int,
                                            np.floor(span / np.deg2rad(2.5)) + 1)
 
         seg = [(scans[s][0], scans[s][2], _scan_blocks(rec, s)) for s in in_seg]
-        costs = [_segment_cost(P, a, b, d, odo, seg, ref, new_gate, hd)[0] for d in grid]
+        tried = [_segment_cost(P, a, b, d, odo, seg, ref, new_gate, hd) for d in grid]
+        costs = [c for c, _ in tried]
         best = int(np.argmin(costs))
-        c0 = _segment_cost(P, a, b, 0.0, odo, seg, ref, new_gate, hd)[0]
+        c0 = costs[len(grid) // 2]  # the grid is symmetric: its middle is no rotation
         if not c0 - costs[best] > margin:
             continue
         d = float(grid[best])
         centre = P[a, :2].copy()
-        P = _segment_cost(P, a, b, d, odo, seg, ref, new_gate, hd)[1]
+        P = tried[best][1]
         seg_lines = {j for j in range(n_lines) if a <= rec.first_seen[j][0] < b}
         for j in seg_lines:  # a line n . p = rho moved with the segment
             n_old = np.array([np.cos(lines[j][1]), np.sin(lines[j][1])])

@@ -21,6 +21,7 @@ triangle, row by row. Units: metres and radians, map frame; measurements in the 
 
 from __future__ import annotations
 
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -247,9 +248,7 @@ def read_graph(path: str | Path) -> tuple[GraphRecord, int, dict[int, np.ndarray
     if rec.prior is None:
         raise InputError(f"{p}: no PRIOR record (the graph needs an anchored first pose)")
     scan_sizes = {k: len(ids) for k, ids, _, _ in rec.scans}
-    n_scans = {k: 0 for k in scan_sizes}
-    for k, _, _, _ in rec.scans:
-        n_scans[k] += 1
+    n_scans = Counter(k for k, _, _, _ in rec.scans)
     for k, (rd, m) in scan_cov_at.items():
         if n_scans.get(k, 0) > 1:
             raise rd.error(f"field k: pose {k} has {n_scans[k]} SCAN records; a joint "
