@@ -433,6 +433,35 @@ def test_jcbb_is_bounded_on_mutually_compatible_lines():
     assert calls[0] < sa.MAX_EVALUATIONS
 
 
+def test_jcbb_search_ignores_measurements_without_candidates():
+    """Measurements compatible with no landmark (new lines: most of a young local map at a
+    join) are a star in every hypothesis: they must not loosen the bound. Interleaving twelve
+    of them with six mutually compatible ones leaves the answer and the number of joint
+    evaluations as for the six alone (before, a 200-step sub-map corridor spent 82 s in JCBB)."""
+    m = 6
+    d2 = np.full((m, m), 1.0) + np.eye(m) * -0.9
+
+    def run(rows):
+        calls = [0]
+        full = np.full((len(rows), m), 50.0)
+        for r, i in enumerate(rows):
+            if i >= 0:
+                full[r] = d2[i]
+
+        def joint(pairs):
+            calls[0] += 1
+            return sum(full[i, j] for i, j in pairs)
+
+        return jcbb(full <= 9.21, full, joint, 0.99), calls[0]
+
+    alone, n_alone = run(list(range(m)))
+    rows = [-1, 0, -1, -1, 1, 2, -1, -1, 3, -1, -1, 4, -1, -1, 5, -1, -1, -1]
+    mixed, n_mixed = run(rows)
+    assert np.array_equal(alone, np.arange(m))
+    assert np.array_equal(mixed, rows)
+    assert n_mixed == n_alone
+
+
 def test_submap_relocation_with_a_compass_keeps_the_compass():
     """close_on_move must not move a relocation's heading uncertainty into the base pose when
     the step has a compass reading: the compass then still corrects it."""

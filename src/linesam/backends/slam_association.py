@@ -70,30 +70,36 @@ def jcbb(ic_ok: NDArray[np.bool_], d2_ic: NDArray, joint_d2: JointDistance,
     best: list = [[], np.inf]
     limits = {k: chi2.ppf(gate_probability, 2 * k) for k in range(1, m + 1)}
     evaluations = [0]
+    # only measurements with an individually compatible landmark can pair; the others are a
+    # star in every hypothesis, so the search runs over the candidates' rows alone and the bound
+    # counts how many of them are left (exact: the same best hypothesis as over all rows)
+    rows = [i for i in range(m) if ic_ok[i].any()]
+    cands = [[int(j) for j in np.argsort(d2_ic[i]) if ic_ok[i, j]] for i in rows]
+    n = len(rows)
 
     def beaten(n_max: int, d2: float) -> bool:
         """No completion of a branch with at most ``n_max`` pairs and joint distance >= ``d2``
         beats the best (the joint distance never decreases as pairs are added)."""
         return n_max < len(best[0]) or (n_max == len(best[0]) and d2 >= best[1])
 
-    def recurse(i: int, pairs: list[tuple[int, int]], d2: float) -> None:
-        if i == m:
+    def recurse(k: int, pairs: list[tuple[int, int]], d2: float) -> None:
+        if k == n:
             if len(pairs) > len(best[0]) or (len(pairs) == len(best[0]) and d2 < best[1]):
                 best[0], best[1] = list(pairs), d2
             return
         used = {j for _, j in pairs}
-        for j in np.argsort(d2_ic[i]):
-            if not ic_ok[i, j] or j in used:
+        for j in cands[k]:
+            if j in used:
                 continue
-            if beaten(len(pairs) + 1 + (m - i - 1), d2) or evaluations[0] >= MAX_EVALUATIONS:
+            if beaten(len(pairs) + n - k, d2) or evaluations[0] >= MAX_EVALUATIONS:
                 break
-            cand = [*pairs, (i, int(j))]
+            cand = [*pairs, (rows[k], j)]
             evaluations[0] += 1
             dj = joint_d2(cand)
             if dj <= limits[len(cand)]:
-                recurse(i + 1, cand, dj)
-        if not beaten(len(pairs) + (m - i - 1), d2):  # can the star branch still win?
-            recurse(i + 1, pairs, d2)
+                recurse(k + 1, cand, dj)
+        if not beaten(len(pairs) + n - k - 1, d2):  # can the star branch still win?
+            recurse(k + 1, pairs, d2)
 
     recurse(0, [], 0.0)
     out = np.full(m, -1, dtype=np.int64)
