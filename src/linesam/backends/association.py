@@ -7,6 +7,8 @@ each landmark (:func:`linesam.geometry.lines.align_to`), so a measurement writte
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import linear_sum_assignment
@@ -40,8 +42,10 @@ def aligned_innovations(means: NDArray, covs: NDArray, z: NDArray, R: NDArray):
     return nu, S, S_inv, det, d2, R_al
 
 
+@functools.lru_cache(maxsize=4096)
 def gate(probability: float, dof: int = 2) -> float:
-    """Chi-square gate on the squared Mahalanobis distance."""
+    """Chi-square gate on the squared Mahalanobis distance (cached: JCBB asks for it per
+    hypothesis size on every call)."""
     return float(chi2.ppf(probability, dof))
 
 

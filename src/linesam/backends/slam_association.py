@@ -24,9 +24,8 @@ from typing import Annotated, Literal
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.stats import chi2
 
-from linesam.backends.association import nearest_neighbour
+from linesam.backends.association import gate, nearest_neighbour
 from linesam.config import ConfigSection, Range, check_range
 
 
@@ -68,7 +67,7 @@ def jcbb(ic_ok: NDArray[np.bool_], d2_ic: NDArray, joint_d2: JointDistance,
     """
     m, _ = ic_ok.shape
     best: list = [[], np.inf]
-    limits = {k: chi2.ppf(gate_probability, 2 * k) for k in range(1, m + 1)}
+    limits = {k: gate(gate_probability, 2 * k) for k in range(1, m + 1)}
     evaluations = [0]
     # only measurements with an individually compatible landmark can pair; the others are a
     # star in every hypothesis, so the search runs over the candidates' rows alone and the bound
@@ -119,16 +118,16 @@ def associate(d2: NDArray, joint_d2: JointDistance, cfg: AssociationConfig,
     m, n = d2.shape
     if allowed is not None and n:
         d2 = np.where(allowed, d2, np.inf)
-    gate = chi2.ppf(cfg.gate_probability, 2)
+    ic_gate = gate(cfg.gate_probability, 2)
     if n == 0:
         return np.full(m, -1, dtype=np.int64), np.ones(m, dtype=bool)
     if cfg.method == "jcbb":
-        assigned = jcbb(d2 <= gate, d2, joint_d2, cfg.gate_probability)
+        assigned = jcbb(d2 <= ic_gate, d2, joint_d2, cfg.gate_probability)
     else:
-        assigned = nearest_neighbour(d2, gate, cfg.method)
-    new = (assigned < 0) & (d2.min(axis=1) > chi2.ppf(cfg.new_landmark_probability, 2))
+        assigned = nearest_neighbour(d2, ic_gate, cfg.method)
+    new = (assigned < 0) & (d2.min(axis=1) > gate(cfg.new_landmark_probability, 2))
     if cfg.reject_ambiguous:
-        assigned = np.where((d2 <= gate).sum(axis=1) > 1, -1, assigned)
+        assigned = np.where((d2 <= ic_gate).sum(axis=1) > 1, -1, assigned)
     return assigned, new
 
 

@@ -37,9 +37,8 @@ from typing import Annotated, Literal
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.stats import chi2
 
-from linesam.backends.association import inv2, nearest_neighbour
+from linesam.backends.association import gate, inv2, nearest_neighbour
 from linesam.backends.base import Context, Estimate, Estimator, register
 from linesam.backends.line_ekf import LineEKF
 from linesam.backends.motion import motion
@@ -141,19 +140,23 @@ def join(glob: GlobalMap, local: LineEKF, gate_probability: float, next_id: int,
         C = (T @ Paa[:, None] @ T + Pbb[None] - T @ Pab - np.swapaxes(Pab, -1, -2) @ T)
         C_inv, det = inv2(C)
         d2 = np.where(det > 0, np.einsum("abi,abij,abj->ab", diff, C_inv, diff), np.inf)
-        ic_gate = chi2.ppf(gate_probability, 2)
+        ic_gate = gate(gate_probability, 2)
         if method == "jcbb":
+            # per pair (a, b): the difference's rows of H, (T_ab on local line a, -I on global
+            # line b), and the four state indices they act on
+            Hab = np.concatenate([T, np.broadcast_to(-np.eye(2), T.shape)], axis=-1)
+            two = np.arange(2)
+
             def joint_d2(cand: list[tuple[int, int]]) -> float:
-                # stacked differences of the pairs and their covariance H P H^T, H being
-                # (T_ab on local line a, -I on global line b) per pair
-                cols = np.concatenate([np.r_[nG + 2 * a:nG + 2 * a + 2, 3 + 2 * b:5 + 2 * b]
-                                       for a, b in cand])
-                Hs = np.zeros((2 * len(cand), len(cols)))
-                for r, (a, b) in enumerate(cand):
-                    Hs[2 * r:2 * r + 2, 4 * r:4 * r + 2] = T[a, b]
-                    Hs[2 * r:2 * r + 2, 4 * r + 2:4 * r + 4] = -np.eye(2)
-                S = Hs @ P[np.ix_(cols, cols)] @ Hs.T
-                v = np.concatenate([diff[a, b] for a, b in cand])
+                a, b = np.array(cand).T
+                cols = np.concatenate([nG + 2 * a[:, None] + two, 3 + 2 * b[:, None] + two],
+                                      axis=1).ravel()
+                k = len(a)
+                Pc = P[np.ix_(cols, cols)].reshape(k, 4, k, 4)
+                H = Hab[a, b]  # (k, 2, 4)
+                X = (H @ Pc.reshape(k, 4, 4 * k)).reshape(2 * k, k, 4).transpose(1, 0, 2)
+                S = (X @ H.transpose(0, 2, 1)).transpose(1, 0, 2).reshape(2 * k, 2 * k)
+                v = diff[a, b].ravel()
                 try:
                     return float(v @ np.linalg.solve(S, v))
                 except np.linalg.LinAlgError:
