@@ -6,7 +6,8 @@ while the vehicle is within 8 m of it. The map grows by about one line per step,
 quadratic cost per step shows, and the sub-map filter's local maps keep it bounded (except the
 steps that join a local map into the global one, reported separately). A step is timed as a
 user runs it: ``step()`` and then ``estimate()`` (for the sub-map filter the estimate joins the
-open local map into a copy of the global one).
+open local map into a copy of the global one). Times are CPU times (``time.process_time``), so
+that a loaded machine inflates them less than wall-clock times.
 """
 
 from __future__ import annotations
@@ -73,11 +74,11 @@ def main() -> None:
         t_estimate = 0.0
         for s in steps:
             j0 = getattr(est, "n_joins", 0)
-            t0 = time.perf_counter()  # what a user runs per step: step() and estimate()
+            t0 = time.process_time()  # CPU time of what a user runs per step: step(), estimate()
             est.step(s)
-            t1 = time.perf_counter()
+            t1 = time.process_time()
             est.estimate()
-            dt = time.perf_counter() - t0
+            dt = time.process_time() - t0
             t_estimate += dt - (t1 - t0)
             if getattr(est, "n_joins", 0) > j0:
                 joins.append(dt)
@@ -96,7 +97,7 @@ def main() -> None:
         jtxt = f"{len(joins)}, {1e3 * max(joins):.1f}" if joins else "0, -"
         print(f"| {name} | {n_final} | " + " | ".join(cells) +
               f" | {jtxt} | {times.sum() + sum(joins):.2f} |")
-    print("\nMedian ms per (non-join) step in each band of global map size.")
+    print("\nMedian CPU ms per (non-join) step in each band of global map size.")
     print("Share of estimate() in the whole run's time: "
           + ", ".join(f"{b} {100 * v:.0f} %" for b, v in share.items()))
     r = np.median(base["ekf"][-100:]) / np.median(base["submap"][-100:])
