@@ -130,9 +130,9 @@ def callback_costs(sizes=(0, 5000, 20000), n_factors: int = 100) -> None:
               + f" | {cells[-1] / cells[0]:.2f} |")
 
 
-def _arena(poses: int, seed: int = 0):
+def _arena(poses: int, seed: int = 0, include_arc: bool = True):
     cfg = ArenaConfig(path=PathConfig(steps=poses, odometry_std=(0.05, 0.05, 2.0)),
-                      sonar=SonarConfig(noise_frame="vehicle"))
+                      sonar=SonarConfig(noise_frame="vehicle"), include_arc=include_arc)
     return make_arena(cfg, seed)
 
 

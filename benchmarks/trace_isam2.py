@@ -2,7 +2,8 @@
 ``bench_smoothers.py``): step (``step`` + ``estimate``), ``ISAM2.update`` and joint-query times
 [ms] and the number of map lines, printed per 1,000 steps and saved as an (N, 5) array.
 
-Run: ``python benchmarks/trace_isam2.py 20000 [out.npy]``
+Run: ``python benchmarks/trace_isam2.py 20000 [out.npy] [--no-arc]`` (``--no-arc``: the same
+arena without its curved wall).
 """
 
 from __future__ import annotations
@@ -19,9 +20,10 @@ from linesam.backends import Context, create
 
 
 def main() -> None:
-    n = int(sys.argv[1])
-    out = sys.argv[2] if len(sys.argv) > 2 else "isam2_trace.npy"
-    sc = _arena(n)
+    args = [a for a in sys.argv[1:] if a != "--no-arc"]
+    n = int(args[0])
+    out = args[1] if len(args) > 1 else "isam2_trace.npy"
+    sc = _arena(n, include_arc="--no-arc" not in sys.argv)
     est = create("isam2", {}, Context(initial_pose=sc.steps[0].true_pose))
     solver, last = est.solver, {"update": 0.0, "joint": 0.0}
     current, update = solver.current, solver.update

@@ -53,7 +53,15 @@ from linesam.metrics.maps import EvaluationConfig
 #: nominal detection probability is the voting front-end's: a wall seen over a whole head turn
 #: is extracted in 50-85 % of the turns (measured against the synthetic walls), and the PHD
 #: needs p_D below that rate (found: 37 of 48 walls at 0.3, 34 at 0.4, 33 at 0.5, 14 at 0.8).
-MARINA_BACKEND_DEFAULTS: dict[str, dict] = {"phd": {"p_detect": 0.3, "p_survival": 1.0}}
+#: submap: map joining by individual compatibility (GNN), not the arena's JCBB. Simulated sonar
+#: seeds 0-3, aligned ATE with JCBB 2.67 / 3.58 / 4.71 / 2.35 m against GNN 2.07 / 2.83 / 2.48 /
+#: 2.31 m (dead reckoning 3.06 m). Why is not known. Measured on seed 0, with the other method
+#: applied to the same states at each join: JCBB's pose after a join is as close to DGPS as
+#: GNN's (mean 3.05 against 3.08 m). Of the pairings whose lines could be labelled with a
+#: synthetic wall, 96 of 97 are right with JCBB and 95 of 97 with GNN. Most joins where the two
+#: differ choose between two duplicates of one wall. JCBB never hit its evaluation budget.
+MARINA_BACKEND_DEFAULTS: dict[str, dict] = {"phd": {"p_detect": 0.3, "p_survival": 1.0},
+                                            "submap": {"join_method": "gnn"}}
 #: the thesis's constant-p_D GM-PHD, run beside ``phd`` for comparison (same settings)
 PHD_CONSTANT = "phd_const_pd"
 
