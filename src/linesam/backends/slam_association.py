@@ -14,20 +14,38 @@ predicted pose, does not overlap a landmark's interval widened by ``extent_toler
 is not compatible with that landmark; if no other landmark takes it, it starts a landmark. So a
 curved wall, whose tangents drift along it as the vehicle moves, becomes a few lines instead of
 one line dragged along the curve; collinear walls far apart stay apart.
+
+Curvature test (``curvature_probability`` > 0.5, with the extent check on): a curved wall is also
+absorbed by a line whose extent overlaps its tangents' segments (a tangent's segment hardly
+leaves the curve), but the map-frame theta of its measurements then changes systematically
+with their tangent points' position ``s`` along the line (slope ``1 / radius``), which a
+straight wall's does not beyond heading drift. Every landmark keeps the weighted least-squares
+sufficient statistics of ``(s, theta)`` of its measurements (theta and the segment midpoint
+taken to the map frame with the pose the association used, i.e. the predicted pose; weight
+``1 / (R_theta + curvature_jitter^2)``: the measurement's own theta variance plus a heading
+error that differs between the measurements' times; a heading error common to them shifts
+every theta alike and does not change the slope). A pair whose measurement would make the slope
+significantly steeper than ``min_curvature`` (one-sided test at ``curvature_probability``,
+``(|b| - b0) / se(b) > z``) is not compatible when its tangent point lies more than
+``curvature_margin`` beyond the landmark's own tangent points: the landmark is kept to the part
+of the curve already seen and the measurement starts a new landmark. No ground truth and no
+geometry of any map is used; a straight wall passes unless its measured theta drifts with ``s``
+faster than ``min_curvature``.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Annotated, Literal
+from typing import Annotated, Literal, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.stats import chi2
+from scipy.stats import chi2, norm
 
 from linesam.backends.association import nearest_neighbour
 from linesam.config import ConfigSection, Range, check_range
+from linesam.geometry.angles import wrap_angle
 
 
 @dataclass(frozen=True)
@@ -37,17 +55,42 @@ class AssociationConfig(ConfigSection):
     ``extent_tolerance`` [m]: how far beyond a landmark's observed extent along its line a
     measured segment may lie and still be associated with it (negative: no extent check);
     ``reject_ambiguous``: a measurement individually compatible with more than one landmark is
-    neither associated nor a new landmark (dropped)."""
+    neither associated nor a new landmark (dropped); ``curvature_probability`` (<= 0.5: off),
+    ``min_curvature`` [deg/m], ``curvature_jitter`` [deg] and ``curvature_margin`` [m]: the
+    curvature test of the module docstring (needs the extent check; a negative margin: a
+    landmark found curved takes no measurement that keeps it curved, wherever it lies)."""
 
     gate_probability: Annotated[float, Range(0.5, 1 - 1e-12)] = 0.99
     new_landmark_probability: Annotated[float, Range(0.5, 1 - 1e-12)] = 0.9999
     method: Literal["gnn", "nn", "jcbb"] = "gnn"
     extent_tolerance: Annotated[float, Range(-1.0, 1e6)] = 3.0  # m; negative: no extent check
     reject_ambiguous: bool = False
+    curvature_probability: Annotated[float, Range(0.0, 1 - 1e-12)] = 0.99  # <= 0.5: no test
+    min_curvature: Annotated[float, Range(0.0, 1e3)] = 2.0  # deg/m
+    curvature_jitter: Annotated[float, Range(0.0, 90.0)] = 1.5  # deg
+    curvature_margin: Annotated[float, Range(-1.0, 1e6)] = 0.0  # m
+
+    def curvature_test(self) -> CurvatureTest | None:
+        """The curvature test's parameters (SI units), ``None`` when it is off."""
+        if self.curvature_probability <= 0.5 or self.extent_tolerance < 0:
+            return None
+        return CurvatureTest(float(norm.ppf(self.curvature_probability)),
+                             float(np.deg2rad(self.min_curvature)), self.curvature_margin,
+                             float(np.deg2rad(self.curvature_jitter)) ** 2)
 
     def validate(self, where: str) -> None:
         check_range(where, "new_landmark_probability", self.new_landmark_probability,
                     self.gate_probability, 1 - 1e-12)
+
+
+class CurvatureTest(NamedTuple):
+    """``z``: one-sided normal quantile; ``min_slope`` [rad/m]; ``margin`` [m]; ``jitter``
+    [rad^2] added to each measurement's theta variance (module docstring)."""
+
+    z: float
+    min_slope: float
+    margin: float
+    jitter: float = 0.0
 
 
 JointDistance = Callable[[list[tuple[int, int]]], float]
@@ -140,6 +183,17 @@ def segments_to_map(pose: NDArray, segments_vehicle: NDArray) -> NDArray:
     return segments_vehicle @ Rm.T + np.asarray(pose[:2])
 
 
+def _half_wrap(a: NDArray) -> NDArray:
+    """Angles between line directions, wrapped into ``(-pi/2, pi/2]`` (a line and its twin
+    are the same direction)."""
+    return 0.5 * wrap_angle(2.0 * np.asarray(a, float))
+
+
+#: columns of :attr:`Extents.curv`: weight sum, weighted sums of the tangent point ``p`` (map
+#: frame), of ``p p^T`` (xx, xy, yy), of theta ``u`` and of ``u p``; then the reference theta
+_W, _PX, _PY, _XX, _XY, _YY, _U, _UX, _UY, _REF = range(10)
+
+
 class Extents:
     """Observed extent of each landmark along its line (see the module docstring).
 
@@ -147,10 +201,20 @@ class Extents:
     not known yet). They are projected onto the landmark's current line whenever used, so the
     extent follows the estimate (and a wrapped theta changes nothing). Landmarks are indexed as
     in the estimator's state and only ever appended.
+
+    For the curvature test: ``curv`` (L, 10) the sufficient statistics of the weighted
+    regression of a landmark's measured map-frame theta on its tangent points (columns
+    ``_W`` ... ``_REF``; ``s = p . t`` is formed with the current line's direction ``t`` when
+    used, so the statistics follow the estimate), ``tangent_ends`` (L, 2, 2) its two extreme
+    tangent points (segment midpoints). Both are filled by :meth:`extend` from what the last
+    :meth:`allowed` call was given (the measurements with the pose of the association).
     """
 
     def __init__(self) -> None:
         self.ends = np.zeros((0, 2, 2))
+        self.curv = np.zeros((0, 10))
+        self.tangent_ends = np.zeros((0, 2, 2))
+        self._observed: tuple[NDArray, NDArray, NDArray] | None = None
 
     def __len__(self) -> int:
         return len(self.ends)
@@ -161,11 +225,21 @@ class Extents:
         return d.min(axis=1), d.max(axis=1)
 
     def allowed(self, lines: NDArray, pose: NDArray, segments_vehicle: NDArray,
-                tolerance: float) -> NDArray[np.bool_] | None:
+                tolerance: float, z: NDArray | None = None, R: NDArray | None = None,
+                curvature: CurvatureTest | None = None) -> NDArray[np.bool_] | None:
         """(M, L): the measured segment overlaps the landmark's extent widened by
-        ``tolerance``; ``None`` when the check is off (``tolerance < 0``)."""
+        ``tolerance`` (and, with ``curvature`` and the step's vehicle-frame lines ``z`` (M, 2)
+        and covariances ``R`` (M, 2, 2), passes the curvature test); ``None`` when the check
+        is off (``tolerance < 0``). ``pose``: the pose the association uses (predicted)."""
         lines = np.asarray(lines, float).reshape(-1, 2)
-        if tolerance < 0 or len(lines) == 0 or len(segments_vehicle) == 0:
+        self._observed = None
+        if tolerance < 0 or len(segments_vehicle) == 0:
+            return None
+        if curvature is not None and z is not None and R is not None and len(z):
+            mid = segments_to_map(pose, segments_vehicle).mean(axis=1)  # (M, 2) tangent points
+            theta = wrap_angle(np.asarray(z, float)[:, 1] + pose[2])  # map-frame normal angle
+            self._observed = (theta, 1.0 / (np.asarray(R, float)[:, 1, 1] + curvature.jitter), mid)
+        if len(lines) == 0:
             return None
         k = min(len(lines), len(self.ends))
         out = np.ones((len(segments_vehicle), len(lines)), dtype=bool)
@@ -178,26 +252,77 @@ class Extents:
             ok = (smax >= lo[None] - tolerance) & (smin <= hi[None] + tolerance)
         unknown = ~np.isfinite(smin) | ~np.isfinite(lo)[None]
         out[:, :k] = ok | unknown
+        if self._observed is not None and curvature is not None:
+            out[:, :k] &= ~self.curved(lines[:k], *self._observed, curvature)
         return out
+
+    def curved(self, lines: NDArray, theta: NDArray, w: NDArray, mid: NDArray,
+               test: CurvatureTest) -> NDArray[np.bool_]:
+        """(M, k): adding measurement ``i`` (map-frame normal angle ``theta``, weight ``w``
+        [1/rad^2], tangent point ``mid``) to landmark ``j``'s regression makes its theta-vs-s
+        slope significantly steeper than ``test.min_slope``, and the tangent point lies beyond
+        the landmark's own by more than ``test.margin`` (see the module docstring)."""
+        c = self.curv[: len(lines)]
+        t = np.stack([-np.sin(lines[:, 1]), np.cos(lines[:, 1])], axis=-1)  # (k, 2)
+        u = c[None, :, _REF] + _half_wrap(theta[:, None] - c[None, :, _REF])  # (M, k)
+        s_i = mid @ t.T  # (M, k)
+        wi = w[:, None]
+        W = c[None, :, _W] + wi
+        Sp = (c[:, _PX] * t[:, 0] + c[:, _PY] * t[:, 1])[None] + wi * s_i
+        Spp = (c[:, _XX] * t[:, 0] ** 2 + 2 * c[:, _XY] * t[:, 0] * t[:, 1]
+               + c[:, _YY] * t[:, 1] ** 2)[None] + wi * s_i**2
+        Su = c[None, :, _U] + wi * u
+        Sup = (c[:, _UX] * t[:, 0] + c[:, _UY] * t[:, 1])[None] + wi * u * s_i
+        with np.errstate(invalid="ignore", divide="ignore"):
+            Sxx = Spp - Sp**2 / W
+            b = (Sup - Sp * Su / W) / Sxx
+            zstat = (np.abs(b) - test.min_slope) * np.sqrt(Sxx)
+            significant = (c[None, :, _W] > 0) & (Sxx > 0) & (zstat > test.z)
+            if test.margin < 0:
+                return significant & np.isfinite(s_i)
+            te = np.einsum("lpi,li->lp", self.tangent_ends[: len(lines)], t)  # (k, 2)
+            beyond = ((s_i < te.min(axis=1)[None] - test.margin)
+                      | (s_i > te.max(axis=1)[None] + test.margin))
+        return significant & beyond
 
     def add(self, n: int = 1) -> None:
         self.ends = np.concatenate([self.ends, np.full((n, 2, 2), np.nan)])
+        c = np.zeros((n, 10))
+        c[:, _REF] = np.nan
+        self.curv = np.concatenate([self.curv, c])
+        self.tangent_ends = np.concatenate([self.tangent_ends, np.full((n, 2, 2), np.nan)])
 
     def extend(self, lines: NDArray, pose: NDArray, segments_vehicle: NDArray,
                pairs: list[tuple[int, int]]) -> None:
-        """Widen landmark ``j``'s extent by measurement ``i``'s segment for each pair."""
+        """Widen landmark ``j``'s extent by measurement ``i``'s segment for each pair (and add
+        it to the curvature statistics, from the last :meth:`allowed` call's measurements)."""
+        obs, self._observed = self._observed, None
         if not pairs:
             return
         lines = np.asarray(lines, float).reshape(-1, 2)
         pts = segments_to_map(pose, segments_vehicle)
         for i, j in pairs:
+            t = np.array([-np.sin(lines[j, 1]), np.cos(lines[j, 1])])
+            if obs is not None and i < len(obs[0]) and np.all(np.isfinite(obs[2][i])):
+                self._add_curvature(j, obs[0][i], obs[1][i], obs[2][i], t)
             cand = np.concatenate([self.ends[j], pts[i]])
             cand = cand[np.all(np.isfinite(cand), axis=1)]
             if len(cand) == 0:
                 continue
-            t = np.array([-np.sin(lines[j, 1]), np.cos(lines[j, 1])])
             s = cand @ t
             self.ends[j] = cand[[int(np.argmin(s)), int(np.argmax(s))]]
+
+    def _add_curvature(self, j: int, theta: float, w: float, p: NDArray, t: NDArray) -> None:
+        c = self.curv[j]
+        if not np.isfinite(c[_REF]):
+            c[_REF] = theta
+        u = c[_REF] + float(_half_wrap(theta - c[_REF]))
+        c[[_W, _PX, _PY, _XX, _XY, _YY, _U, _UX, _UY]] += w * np.array(
+            [1.0, p[0], p[1], p[0] ** 2, p[0] * p[1], p[1] ** 2, u, u * p[0], u * p[1]])
+        cand = np.concatenate([self.tangent_ends[j], p[None]])
+        cand = cand[np.all(np.isfinite(cand), axis=1)]
+        s = cand @ t
+        self.tangent_ends[j] = cand[[int(np.argmin(s)), int(np.argmax(s))]]
 
     def endpoints(self, lines: NDArray) -> NDArray:
         """(L, 2, 2) map-frame end points of each landmark's observed part on its current

@@ -73,13 +73,15 @@ def process_with_extents(filt, extents: Extents, step: Step, cfg: AssociationCon
     """``filt.process`` (a :class:`~linesam.backends.line_ekf.LineEKF`) with extent-aware
     association: pairs whose segments do not overlap a landmark's observed extent are removed
     before association, then the extents of the associated and new landmarks are widened by
-    their measured segments (taken to the filter's frame with the updated pose). Returns what
+    their measured segments (taken to the filter's frame with the updated pose); with the
+    curvature test on, pairs that would make a landmark curved are removed too. Returns what
     ``process`` returns, ``(nis, dof)``. The step's joint line covariance (if any) goes to the
     update with them."""
     z, R = vehicle_measurements(step)
     seg = step.measurements.segments_vehicle
     n_before = filt.n_lines
-    filt.association_mask = extents.allowed(filt.x[3:], filt.x[:3], seg, cfg.extent_tolerance)
+    filt.association_mask = extents.allowed(filt.x[3:], filt.x[:3], seg, cfg.extent_tolerance,
+                                            z, R, cfg.curvature_test())
     filt.last_assignment = None
     try:
         out = filt.process(z, R, cfg, step.index, scan_covariance(step))

@@ -705,7 +705,8 @@ class _LineSmoother(Estimator):
             ekf.P = 0.5 * (P_pred + P_pred.T)
             inactive = [j for j in range(n) if not self.solver.active(L(j))]
         tol = self.config.association.extent_tolerance
-        allowed = self.extents.allowed(self.lines, pred, self._segments, tol)
+        allowed = self.extents.allowed(self.lines, pred, self._segments, tol, z, R,
+                                       self.config.association.curvature_test())
         d2, parts = ekf.individual_compatibility(z, R)
         if n and inactive:
             d2[:, inactive] = np.inf  # marginalised lines can no longer take measurements
