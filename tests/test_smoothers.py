@@ -9,6 +9,7 @@ from linesam.cli import main
 from linesam.datasets.arena import ArenaConfig, PathConfig, SonarConfig, make_arena
 from linesam.errors import InputError
 from linesam.factors.graph_io import graph_text, read_graph
+from linesam.geometry.angles import wrap_angle
 from linesam.metrics.trajectory import ate
 
 
@@ -347,6 +348,26 @@ def test_realignment_undoes_a_rotated_association_after_a_weak_heading_step():
     assert r.diagnostics["batch_realigned_segments"] == 0
 
 
+def test_realignment_hypotheses_recover_a_segment_the_batch_optimum_had_absorbed():
+    """Arena ``nonlinear``, seed 16: after the returns to the origin at steps 33 and 44
+    (heading std 21 and 27 deg) every estimator locks onto the arena rotated by about 60 deg,
+    and the rigid rotations scored against the whole-graph optimum (the former realignment)
+    kept it (final ATE 1.03 m). Rotation hypotheses scored against the map built before each
+    segment, each re-associated, find the truth's rotation."""
+    from linesam.evaluation.experiment import ExperimentConfig
+
+    cfg = ExperimentConfig.load(None, "slam").arena_for("nonlinear")
+    sc = make_arena(cfg, np.random.SeedSequence(16))
+    truth = np.array([s.true_pose for s in sc.steps])
+    off = _run("batch", sc, realign_heading_std_deg=0.0).result()
+    on = _run("batch", sc).result()
+    assert ate(off.smoothed_trajectory, truth)[0] > 0.8
+    assert on.diagnostics["batch_realigned_segments"] >= 1
+    assert ate(on.smoothed_trajectory, truth)[0] < 0.3
+    err = np.rad2deg(np.abs(wrap_angle(on.smoothed_trajectory[:, 2] - truth[:, 2])))
+    assert err.max() < 20.0
+
+
 def test_slam_report_counts_batch_below_isam2(tmp_path):
     """The many-seed SLAM report prints, per condition, how often batch's final error on the
     online graph is <= iSAM2's (issue #9 asks for the count) and the smoothed/filter ratio."""
@@ -382,20 +403,37 @@ def test_realignment_cost_counts_the_compass():
         pytest.approx(0.0, abs=1e-12)
 
 
-def test_the_last_batch_solve_is_reported():
+def test_the_last_batch_solve_is_reported(monkeypatch):
     """When re-alignment or re-association changes the graph, the diagnostics describe the
-    solve whose values are reported, and a non-converged re-solve is a warning."""
+    solve whose values are reported, and a non-converged re-solve is a warning. (The
+    realignment's own solves leave its re-solve at an optimum, so a realignment that moves
+    every pose by 0.5 m stands in for one the re-solve cannot finish in one iteration.)"""
+    import gtsam
+
+    from linesam.backends import smoothers
     from linesam.evaluation.experiment import ExperimentConfig
+    from linesam.factors.graph import X
+
+    real = smoothers.realign_segments
+
+    def shifted(rec, values, n_poses, cfg):
+        rec, values, moved = real(rec, values, n_poses, cfg)
+        out = gtsam.Values(values)
+        for k in range(n_poses):
+            p = values.atPose2(X(k))
+            out.update(X(k), gtsam.Pose2(p.x() + 0.5, p.y(), p.theta()))
+        return rec, out, max(moved, 1)
 
     cfg = ExperimentConfig.load(None, "slam").arena_for("nonlinear")
     sc = make_arena(cfg, np.random.SeedSequence(1))
-    r = _run("batch", sc, max_iterations=1).result()
-    d = r.diagnostics
+    ok = _run("batch", sc).result().diagnostics
+    assert ok["batch_realigned_segments"] >= 1
+    assert ok["batch_last_converged"] is True and "batch_warning" not in ok
+    monkeypatch.setattr(smoothers, "realign_segments", shifted)
+    d = _run("batch", sc, max_iterations=1).result().diagnostics
     assert d["batch_realigned_segments"] >= 1
     assert d["batch_last_converged"] is False and d["batch_last_stop_reason"] == "max_iterations"
     assert "re-solve" in d["batch_warning"]
-    ok = _run("batch", sc).result().diagnostics
-    assert ok["batch_last_converged"] is True and "batch_warning" not in ok
 
 
 def test_graph_file_keeps_the_joint_scan_covariance(tmp_path):

@@ -61,10 +61,18 @@ ATE, the same graph without re-association, i.e. iSAM2's final, -> batch with it
 4.79 -> 4.59, 3.15 -> 3.11, 160 -> 153. Residual tests cannot see a *consistent* wrong
 association: on ``nonlinear`` the EKF and the online smoothers lock onto the arena's near
 60-degree rotational alias in 15 of 50 seeds, mostly right after a return to the origin (heading
-std 18-31 deg). Before the re-association, :func:`realign_segments` scores rotations of the
-trajectory after each such weak heading step against the earlier map; with it, ``nonlinear``
-0.948 -> 0.859 on seeds 0-49 (0.941 -> 0.738 on 50-99), NEES 153 -> 123
-(``scripts/diag_smoothing_gain.py``).
+std 18-31 deg). Before the re-association, :func:`realign_segments` tries rotation
+hypotheses of the trajectory after each such weak heading step, each re-associated and scored
+against the map built before it (not the whole-graph optimum, which has absorbed the wrong
+association). ``scripts/diag_alias.py`` measured whether the graph can tell the two apart: in
+35 aliased segments of 16 of seeds 0-49 (each judged with the truth's past), the truth's
+rotation cost less than the nearer alias (+-60 deg) by more than 5 in 29 with the truth's
+association (in 16 with nearest-neighbour association), within 5 in 4 and more in 2 (seed 14
+at step 33, seed 22 at step 11: information limits of these costs); with the truth's
+rotations the batch's mean ATE would be 0.345 m instead of 0.656. Batch / EKF ATE on
+``nonlinear`` seeds 0-49: 0.869 (rigid rotations against the optimum) -> 0.783 (batch only,
+``/tmp`` runs of the hypotheses; 9 seeds better by > 0.1 m, 7 worse), seeds 50-99: 0.735 ->
+0.616 (11 better, 2 worse).
 """
 
 from __future__ import annotations
@@ -141,9 +149,13 @@ class SmootherConfig(SLAMConfig):
     (:func:`realign_segments`), 0: off (15 deg: above the per-step heading std of the arena's
     ``nonlinear`` condition, 10 deg, below its returns to the origin, 18-31 deg);
     ``realign_margin``: how much lower a rotation's cost (a sum of squared Mahalanobis
-    distances, dimensionless) must be than none's to be taken (0: the least cost wins).
-    Chosen on ``nonlinear`` seeds 50-99 (mean batch / EKF ATE): off 0.941,
-    margin 30 0.876, 13.8 0.817, 6 0.754, 0 0.738."""
+    distances, dimensionless) must be than none's to be taken (0: the least cost wins);
+    ``realign_candidates``: rotation hypotheses tried per segment besides none;
+    ``realign_rounds``: association + solve rounds per hypothesis. On ``nonlinear`` seeds
+    50-99 (mean batch / EKF ATE): off 0.941; rigid rotations within three heading stds scored
+    against the whole-graph optimum (the former method) 0.735; the hypotheses against the
+    prefix map 0.616 (margin 0, 3 candidates, 3 rounds; margins 10 and 20 were worse with an
+    earlier variant of the hypotheses: 0.820, 0.969)."""
 
     optimizer: Literal["lm", "gn", "dogleg"] = "lm"
     max_iterations: Annotated[int, Range(1, 100_000)] = 100
@@ -161,6 +173,8 @@ class SmootherConfig(SLAMConfig):
     merge_probability: Annotated[float, Range(0.5, 1 - 1e-12)] = 0.99
     realign_heading_std_deg: Annotated[float, Range(0.0, 180.0)] = 15.0
     realign_margin: Annotated[float, Range(0.0, 1e6)] = 0.0
+    realign_candidates: Annotated[int, Range(1, 144)] = 3
+    realign_rounds: Annotated[int, Range(1, 100)] = 3
 
 
 def optimize(graph, initial, cfg: SmootherConfig) -> tuple[gtsam.Values, dict[str, Any]]:
@@ -475,96 +489,185 @@ def _segment_cost(P: NDArray, a: int, b: int, d: float, odo: dict, seg: list, re
     return c, Pn
 
 
+def _record_until(rec: GraphRecord, stop: int) -> GraphRecord:
+    """The factors of ``rec`` on poses ``< stop`` (lines first seen as its kept scans say)."""
+    scans = [sc for sc in rec.scans if sc[0] < stop]
+    return _with_first_seen(GraphRecord(
+        rec.prior, [o for o in rec.odometry if o[0] < stop],
+        [h for h in rec.headings if h[0] < stop], scans, {},
+        {k: c for k, c in rec.scan_covs.items() if k < stop}))
+
+
+def _with_first_seen(rec: GraphRecord) -> GraphRecord:
+    """``rec`` with ``first_seen`` rebuilt from its scans (each line's first measurement)."""
+    first: dict[int, tuple[int, NDArray]] = {}
+    for k, ids, z, _ in sorted(rec.scans, key=lambda sc: sc[0]):
+        for j, zz in zip(ids, z, strict=True):
+            first.setdefault(j, (k, zz.copy()))
+    rec.first_seen = {j: first[j] for j in sorted(first)}
+    return rec
+
+
+def _values_of(P: NDArray, lines: dict[int, NDArray], line_ids) -> gtsam.Values:
+    vals = gtsam.Values()
+    for k in range(len(P)):
+        vals.insert(X(k), gtsam.Pose2(*P[k]))
+    for j in line_ids:
+        vals.insert(L(j), np.asarray(lines[j], float))
+    return vals
+
+
+def _nearest_lines(seg: list, blocks: list[NDArray], P: NDArray, lines: dict[int, NDArray],
+                   gate: float, next_id: int) -> tuple[list, dict[int, NDArray], int]:
+    """Nearest-neighbour association of a segment's scans, in time order, at the poses ``P``:
+    each measurement (the closest first) takes the nearest line within ``gate`` (squared
+    Mahalanobis distance under its own covariance) not yet taken in its scan, among ``lines``
+    and the lines started earlier in the segment; the others start new lines (ids from
+    ``next_id``, initialised through ``g``). Returns the scans, all lines and the next id."""
+    lines = dict(lines)
+    out = []
+    for (k, _, z, R), Rb in zip(seg, blocks, strict=True):
+        ids_l = list(lines)
+        D = _d2_to_lines(P[k], z, Rb, np.array([lines[j] for j in ids_l]).reshape(-1, 2))
+        new_ids = [-1] * len(z)
+        taken: set[int] = set()
+        for i in np.argsort(D.min(axis=1) if len(ids_l) else np.zeros(len(z))):
+            for jj in (np.argsort(D[i]) if len(ids_l) else []):
+                if D[i, jj] > gate:
+                    break
+                if ids_l[jj] not in taken:
+                    new_ids[i] = ids_l[jj]
+                    taken.add(ids_l[jj])
+                    break
+        for i in np.flatnonzero(np.array(new_ids) < 0):
+            new_ids[i] = next_id
+            lines[next_id] = g(P[k], z[i]).line
+            next_id += 1
+        out.append((k, new_ids, z, R))
+    return out, lines, next_id
+
+
+def _solved(r: GraphRecord, P0: NDArray, lines0: dict[int, NDArray], a: int, new_gate: float,
+            cfg: SmootherConfig) -> tuple[float, NDArray, dict[int, NDArray]]:
+    """Cost, poses and lines of the optimum of the record ``r`` (poses ``0..len(P0)-1``) from
+    ``P0`` and ``lines0``: its chi-square (twice GTSAM's error) plus ``new_gate`` per line first
+    seen at pose ``a`` or later (see :func:`realign_segments`)."""
+    r = _with_first_seen(r)
+    v, info = optimize(build_graph(r), _values_of(P0, lines0, r.first_seen), cfg)
+    n_new = sum(1 for k, _ in r.first_seen.values() if k >= a)
+    return (2.0 * info["final_error"] + new_gate * n_new, poses_of(v, len(P0)),
+            {j: v.atVector(L(j)) for j in r.first_seen})
+
+
 def realign_segments(rec: GraphRecord, values: gtsam.Values, n_poses: int,
                      cfg: SmootherConfig) -> tuple[GraphRecord, gtsam.Values, int]:
-    """Re-align the trajectory pieces that follow a weak heading link, against the map before.
+    """Re-align the trajectory pieces that follow a weak heading link: several rotation
+    hypotheses, each re-associated and scored against the map built before the piece.
 
     An odometry step whose heading std exceeds ``realign_heading_std_deg`` barely fixes the
     heading of what follows; in a scene with a near rotational symmetry (the arena seen from
     its centre) the association can then lock onto a rotated copy of the map, consistently, so
-    no residual test sees it. Segments (poses from one weak step to the next) are taken in time
-    order; for each, rigid rotations ``d`` about its first pose (a grid of 2.5 deg within three
-    heading stds) are scored by the odometry distances of its two weak steps plus, per
-    measurement of the segment, its smallest distance to a line first seen *before* the
-    segment, capped at the new-landmark gate. If the best rotation beats none by more than
-    ``realign_margin`` (same units), the segment's poses and the lines first seen in it are
-    rotated, and each of its measurements within the association gate of an earlier line is
-    re-associated with it (one per line per scan; the others keep a line of the
-    segment or are dropped). Returns the record, the values and the number of segments moved.
-    """
-    n_lines = len(rec.first_seen)
+    no residual test sees it, and a whole-graph optimum has absorbed it. Segments (poses from
+    one weak step ``a`` to the next ``b``) are taken in time order. The *prefix* (every factor
+    on poses before ``a``, with the decisions taken for earlier segments) is solved alone.
+    Candidate rotations ``d`` of the segment about its first pose: the ``realign_candidates``
+    lowest local minima, beyond two grid steps from none, of a rigid score on a 2.5 deg grid
+    round the whole circle (:func:`_segment_cost` against the prefix's lines: no bound on
+    ``d``; the odometry term is its prior). Each candidate and no rotation is a hypothesis:
+    the segment's measurements are associated by nearest neighbour (:func:`_nearest_lines`)
+    against the prefix's lines (or start new lines) at the rotated poses, the prefix + segment
+    graph is solved, and the association is redone at the optimum (``realign_rounds`` solves;
+    the first at the new-landmark gate, since the rotated guess is rough, the others at the
+    association gate: on ``nonlinear`` seeds 50-99 mean batch ATE 0.504 m with the
+    association gate throughout, 0.415 so). A hypothesis's cost is the chi-square of its
+    optimum (twice GTSAM's error) plus the new-landmark gate per line first seen in the
+    segment (the price at which the online association starts a line). The current
+    association, solved alone from the prefix's optimum, is the other cost of no rotation;
+    the least-cost rotation is taken if it beats both costs of no rotation by more than
+    ``realign_margin``. The segment's poses and association then become that hypothesis's
+    (later segments keep theirs until judged). Returns the record, the values and the number
+    of segments moved. No symmetry of the scene is assumed: the candidates come from the
+    prefix's own lines."""
+    limit = np.deg2rad(cfg.realign_heading_std_deg)
+    weak = [k for k, _, Q in rec.odometry if np.sqrt(Q[2, 2]) > limit]
+    if not weak or not rec.first_seen:
+        return rec, values, 0
+    gate = chi2.ppf(cfg.association.gate_probability, 2)
+    new_gate = chi2.ppf(cfg.association.new_landmark_probability, 2)
     P = poses_of(values, n_poses)
     lines = {j: values.atVector(L(j)) for j in rec.first_seen}
     odo = {k: (u, Q) for k, u, Q in rec.odometry}
-    limit = np.deg2rad(cfg.realign_heading_std_deg)
-    weak = [k for k, _, Q in rec.odometry if np.sqrt(Q[2, 2]) > limit]
-    if not weak:
-        return rec, values, 0
-    ic_gate = chi2.ppf(cfg.association.gate_probability, 2)
-    new_gate = chi2.ppf(cfg.association.new_landmark_probability, 2)
-    margin = cfg.realign_margin
     hd = np.array([(k, psi, sigma) for k, psi, sigma in rec.headings], float).reshape(-1, 3)
-    scans = [list(sc) for sc in rec.scans]
+    step = np.deg2rad(2.5)
+    grid = step * np.arange(-71, 73)  # (-177.5, 180] deg
+    NONE = 71  # no rotation
+    next_id = max(rec.first_seen) + 1
+    cur = _with_first_seen(GraphRecord(rec.prior, list(rec.odometry), list(rec.headings),
+                                       list(rec.scans), {}, dict(rec.scan_covs)))
     moved = 0
     for a, b in zip(weak, [*weak[1:], n_poses], strict=True):
-        before = [j for j in range(n_lines) if rec.first_seen[j][0] < a]
-        in_seg = [s for s, sc in enumerate(scans) if a <= sc[0] < b]
-        if not before or not in_seg:
+        pre = _record_until(cur, a)
+        seg = [sc for sc in cur.scans if a <= sc[0] < b]
+        if not pre.first_seen or not seg:
             continue
-        ref = np.array([lines[j] for j in before])
-        span = min(3.0 * np.sqrt(odo[a][1][2, 2]), np.pi)
-        grid = np.deg2rad(2.5) * np.arange(-np.floor(span / np.deg2rad(2.5)),
-                                           np.floor(span / np.deg2rad(2.5)) + 1)
+        try:
+            pv, _ = optimize(build_graph(pre), _values_of(P[:a], lines, pre.first_seen), cfg)
+        except RuntimeError:
+            continue
+        P_pre = poses_of(pv, a)
+        L_pre = {j: pv.atVector(L(j)) for j in pre.first_seen}
+        blocks = [_scan_blocks(cur, cur.scans.index(sc)) for sc in seg]
 
-        seg = [(scans[s][0], scans[s][2], _scan_blocks(rec, s)) for s in in_seg]
-        tried = [_segment_cost(P, a, b, d, odo, seg, ref, new_gate, hd) for d in grid]
-        costs = [c for c, _ in tried]
-        best = int(np.argmin(costs))
-        c0 = costs[len(grid) // 2]  # the grid is symmetric: its middle is no rotation
-        if not c0 - costs[best] > margin:
+        head = _record_until(cur, b)
+        P0 = P[:b].copy()
+        P0[:a] = P_pre
+        # candidates: local minima of the rigid score against the prefix's lines
+        ref_ids = list(L_pre)
+        ref = np.array([L_pre[j] for j in ref_ids])
+        seg_rigid = [(sc[0], sc[2], bl) for sc, bl in zip(seg, blocks, strict=True)]
+        rigid = np.array([_segment_cost(P0 if b == n_poses else np.vstack([P0, P[b:]]), a, b,
+                                        d, odo, seg_rigid, ref, new_gate, hd)[0]
+                          for d in grid])
+        is_min = (rigid <= np.roll(rigid, 1)) & (rigid <= np.roll(rigid, -1))
+        is_min[np.abs(np.arange(len(grid)) - NONE) <= 2] = False
+        cands = sorted(np.flatnonzero(is_min), key=lambda i: rigid[i])[:cfg.realign_candidates]
+        hyps = {}
+        for i in [NONE, *cands]:
+            Pc = _rotate_about(P0, P0[a, :2], float(grid[i]))
+            Pc[:a] = P0[:a]
+            lines_c = dict(L_pre)
+            try:
+                for rnd in range(cfg.realign_rounds):
+                    # the rotated guess is rough: the first round gates at the new-landmark
+                    # gate, the later ones (at an optimum) at the association gate
+                    g_r = new_gate if rnd == 0 else gate
+                    scans_c, lines_c, nid = _nearest_lines(
+                        seg, blocks, Pc, {j: lines_c[j] for j in ref_ids}, g_r, next_id)
+                    r = GraphRecord(pre.prior, head.odometry, head.headings,
+                                    pre.scans + scans_c, {}, dict(head.scan_covs))
+                    cost, Pc, lines_c = _solved(r, Pc, lines_c, a, new_gate, cfg)
+            except RuntimeError:
+                continue
+            hyps[i] = (cost, Pc, lines_c, r, nid)
+        try:  # the current association, kept unless a rotation beats it and NONE
+            c_keep = _solved(head, P0, {**lines, **L_pre}, a, new_gate, cfg)[0]
+        except RuntimeError:
             continue
-        d = float(grid[best])
-        centre = P[a, :2].copy()
-        P = tried[best][1]
-        seg_lines = {j for j in range(n_lines) if a <= rec.first_seen[j][0] < b}
-        for j in seg_lines:  # a line n . p = rho moved with the segment
-            n_old = np.array([np.cos(lines[j][1]), np.sin(lines[j][1])])
-            th = lines[j][1] + d
-            n_new = np.array([np.cos(th), np.sin(th)])
-            lines[j] = np.array([lines[j][0] - n_old @ centre + n_new @ centre, th])
-        for s in in_seg:
-            k, ids, z, R = scans[s]
-            D = _d2_to_lines(P[k], z, _scan_blocks(rec, s), ref)
-            new_ids = list(ids)
-            taken: set[int] = set()
-            for i in np.argsort(D.min(axis=1)):
-                jr = int(np.argmin(D[i]))
-                if D[i, jr] <= ic_gate and before[jr] not in taken:
-                    new_ids[i] = before[jr]
-                    taken.add(before[jr])
-                elif ids[i] not in seg_lines:
-                    new_ids[i] = -1  # its earlier line no longer fits: dropped
-            scans[s] = [k, new_ids, z, R]
+        c_none = min(c_keep, hyps[NONE][0]) if NONE in hyps else c_keep
+        best = min(hyps, key=lambda i: hyps[i][0], default=NONE)
+        if best == NONE or not c_none - hyps[best][0] > cfg.realign_margin:
+            continue
+        _, best_P, best_lines, best_rec, best_next = hyps[best]
+        next_id = best_next
+        cur = _with_first_seen(GraphRecord(
+            cur.prior, cur.odometry, cur.headings,
+            best_rec.scans + [sc for sc in cur.scans if sc[0] >= b], {}, dict(cur.scan_covs)))
+        P[:b] = best_P
+        lines.update(best_lines)
         moved += 1
     if not moved:
         return rec, values, 0
-    new = GraphRecord(rec.prior, rec.odometry, rec.headings, [], {}, {})
-    for s, (_, ids, _, _) in enumerate(scans):
-        keep = np.array([j >= 0 for j in ids])
-        sc = _keep_in_scan(rec, s, keep, [j for j in ids if j >= 0])
-        if sc is None:
-            continue
-        new.scans.append(sc[:4])
-        if sc[4] is not None:
-            new.scan_covs[sc[0]] = sc[4]
-    used = {j for _, ids, _, _ in new.scans for j in ids}
-    new.first_seen = {j: v for j, v in rec.first_seen.items() if j in used}
-    vals = gtsam.Values()
-    for k in range(n_poses):
-        vals.insert(X(k), gtsam.Pose2(*P[k]))
-    for j in used:
-        vals.insert(L(j), lines[j])
-    return new, vals, moved
+    return cur, _values_of(P, lines, cur.first_seen), moved
 
 
 def renumbered(rec: GraphRecord, values: gtsam.Values, n_poses: int
