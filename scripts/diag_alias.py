@@ -2,21 +2,23 @@
 the truth after a weak heading step?
 
 Per seed of a condition (default ``nonlinear``): the batch back-end is run; the trajectory is cut
-into segments at the odometry steps whose heading std exceeds the batch's
-``realign_heading_std_deg``; a segment is *aliased* when the batch's final heading over it, relative
-to its error at the pose before the weak step, is off by more than ``--alias-deg``. For each
-segment the prefix graph (prior, odometry, scans before the segment's first pose, with the
-batch's final association) is solved alone; then the segment is added under two
-association hypotheses and the prefix + segment graph is solved from each:
+into segments at the odometry steps whose heading std exceeds ``realign_heading_std_deg``; a
+segment is *aliased* when the batch's final heading over it is off the truth's by more than
+``--alias-deg``. Segments are judged in time order with the truth's past: the prefix (every
+factor before the segment, earlier segments with the association found at the truth's rotation)
+is solved alone, then the segment is added at three rotations relative to the truth's (-60, 0,
++60 deg: the arena's near symmetry about the origin, known here, not in the estimator), each
+associated by nearest neighbour against the prefix's lines and the segment's new lines and
+solved (``--rounds`` times), and once more at the truth's rotation with the truth's association
+("oracle": a wall's measurement goes to its wall's prefix line). Cost of a hypothesis: the
+chi-square at its optimum (twice GTSAM's error) plus the new-landmark gate per line first seen
+in the segment. "alias - truth" > 0: the graph prefers the truth.
 
-* ``est``: the batch's association (its final record) from the batch's final values;
-* ``truth``: each measurement goes to the prefix line whose majority truth id is its truth id (the
-  nearest such line for the arc, within the gate at the truth pose), else to one new line per truth
-  id, from the batch's segment rotated about its first pose onto the truth's heading.
-
-Cost of a hypothesis: twice GTSAM's error at the solve's optimum (a sum of squared Mahalanobis
-distances) plus ``new_gate`` per line first seen in the segment and per dropped measurement. The
-costs are printed per segment with their parts (odometry of the weak step, the segment's scans).
+Measured at 096d0e6 on ``nonlinear`` seeds 0-49: 35 aliased segments in 16 seeds; the truth
+cheaper than the nearer alias by > 5 in 16 with nearest-neighbour association and in 29 with
+the better of that and the oracle's, within 5 in 4, the alias cheaper by > 5 in 2 (seed 14 from
+step 33, seed 22 from step 11); the batch's mean ATE 0.656 m, with the truth's rotations (and
+nearest-neighbour association) 0.345 m.
 
     .venv/bin/python scripts/diag_alias.py --seeds 0-49 --out /tmp/diag_alias.json
 """

@@ -69,10 +69,12 @@ association). ``scripts/diag_alias.py`` measured whether the graph can tell the 
 rotation cost less than the nearer alias (+-60 deg) by more than 5 in 29 with the truth's
 association (in 16 with nearest-neighbour association), within 5 in 4 and more in 2 (seed 14
 at step 33, seed 22 at step 11: information limits of these costs); with the truth's
-rotations the batch's mean ATE would be 0.345 m instead of 0.656. Batch / EKF ATE on
-``nonlinear`` seeds 0-49: 0.869 (rigid rotations against the optimum) -> 0.783 (batch only,
-``/tmp`` runs of the hypotheses; 9 seeds better by > 0.1 m, 7 worse), seeds 50-99: 0.735 ->
-0.616 (11 better, 2 worse).
+rotations the batch's mean ATE would be 0.345 m instead of 0.656. Mean batch final ATE / EKF
+ATE on ``nonlinear`` (``linesam run --preset slam --backends ekf,batch,isam2 --seeds 0-49``):
+0.869 with rigid rotations within three heading stds scored against the optimum -> 0.783
+with the hypotheses (9 seeds better by > 0.1 m, 7 worse; mean NEES of the smoothed poses 131
+-> 137); seeds 50-99: 0.735 -> 0.616 (11 better, 2 worse). ``slam`` and ``slam_no_arc`` have
+no step above the threshold (0.749, 0.776, unchanged).
 """
 
 from __future__ import annotations
