@@ -43,6 +43,9 @@ def test_run_end_to_end_short(tmp_path, capsys):
         for t in cond.values():
             assert len(t["step_time_s"]) == 15 and min(t["step_time_s"]) > 0
             assert t["summary"]["max_time_per_step_ms"] >= t["summary"]["mean_time_per_step_ms"]
+            assert t["summary"]["diag_result_time_s"] >= 0  # the back-end's result(), timed
+    assert not any("diag_result_time_s" in b["summary"] for cond in res["conditions"].values()
+                   for b in cond["backends"].values())
     low = res["conditions"]["low_noise"]["backends"]["kf"]["steps"][-1]
     assert low["rmse_dh"] < 0.5 and low["found"] >= 2
     for name in ("fig_low_noise_parameter_space.png", "fig_low_noise_visibility.png",

@@ -347,8 +347,10 @@ def run_condition(
             times.append(time.perf_counter() - t0)
             if progress is not None:
                 progress.update(1)
-        runs[name] = score_backend(name, scenario, snaps, times, est.result(), cfg,
-                                   seen_per_step)
+        t0 = time.perf_counter()
+        result = est.result()  # the batch smoother solves (and realigns) here
+        result.diagnostics["result_time_s"] = time.perf_counter() - t0
+        runs[name] = score_backend(name, scenario, snaps, times, result, cfg, seen_per_step)
     return ConditionRun(scenario.name, scenario, runs)
 
 

@@ -354,6 +354,12 @@ def slam_findings(results: list[dict[str, Any]]) -> list[str]:
                        f"trajectories (batch after its hindsight re-association): median "
                        f"{np.median(diffs):.2e} m, max {diffs.max():.2e} m "
                        f"over {len(diffs)} seeds.")
+        for b in pose_b:
+            if "diag_result_time_s" in cdata["backends"][b]["summary"] and b in finals:
+                t = summ(b, "diag_result_time_s")
+                out.append(f"- `{c}`: {b}'s `result()` at the end of the run (batch: the final "
+                           f"solve, realignment and re-association; both: the final marginals) "
+                           f"took {np.mean(t):.2f} s on average, at most {np.max(t):.2f} s.")
         if {"ekf", "submap"} <= set(ate):
             te, ts = summ("ekf", "mean_time_per_step_ms"), summ("submap", "mean_time_per_step_ms")
             out.append(f"- `{c}`: sub-maps vs EKF: mean ATE {np.mean(ate['submap']):.3f} vs "
