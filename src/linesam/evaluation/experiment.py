@@ -326,6 +326,8 @@ def score_backend(name: str, scenario: Scenario, estimates: list[Estimate],
                                             result.smoothed_trajectory,
                                             result.smoothed_covariances))
         summary.update({f"diag_{k}": v for k, v in result.diagnostics.items()})
+    if "result_time_s" in result.diagnostics:  # every back-end's, mapping ones too
+        summary["diag_result_time_s"] = result.diagnostics["result_time_s"]
     return BackendRun(name, rows, estimates, summary, result)
 
 
