@@ -548,3 +548,33 @@ def test_submap_relocation_with_a_compass_keeps_the_compass():
         out[com] = (e.pose[2], np.sqrt(e.pose_cov[2, 2]))
     for psi, std in out.values():
         assert abs(psi - 0.4) < np.deg2rad(2.0) and std < np.deg2rad(2.0)
+
+
+@pytest.mark.parametrize("method", ["jcbb", "gnn"])
+def test_submap_estimate_equals_the_full_join(method):
+    """The per-step estimate forms only a few columns of the stacked covariance; its pose, pose
+    covariance, lines and line covariances must equal those of the full join (the global map
+    the filter keeps at a real join), on a corridor where lines are matched at every join."""
+    import sys
+    from pathlib import Path
+
+    from linesam.backends import Context, create
+    from linesam.backends.slam_common import line_blocks, map_estimate
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from bench_slam import corridor
+
+    est = create("submap", {"max_lines": 20, "max_distance": 10.0, "join_method": method},
+                 Context())
+    n_matched = 0
+    for s in corridor(120):
+        est.step(s)
+        e, gm = est.estimate(), est.joined()
+        m = map_estimate(gm.x[3:], line_blocks(gm.P), gm.ids)
+        n_matched += len(est.glob.ids) + est.local.n_lines - len(gm.ids)
+        np.testing.assert_allclose(e.pose, gm.x[:3], atol=1e-9)
+        np.testing.assert_allclose(e.pose_cov, gm.P[:3, :3], atol=1e-9)
+        assert np.array_equal(e.map.ids, m.ids)
+        np.testing.assert_allclose(e.map.lines, m.lines, atol=1e-9)
+        np.testing.assert_allclose(e.map.covs, m.covs, atol=1e-9)
+    assert est.n_joins >= 3 and n_matched > 50  # the joins matched lines, not only appended

@@ -27,7 +27,12 @@ with the base's heading variance added to the observation's (an approximation: t
 correlation of the base with the global map is ignored).
 
 After every step :meth:`SubmapSLAM.estimate` returns the join of the global map and the open
-local map (computed on a copy, not stored), so per-step evaluation sees the global result.
+local map (computed on a copy, not stored), so per-step evaluation sees the global result. It
+needs only the joined state, the pose block and the lines' diagonal blocks, so it forms a few
+columns of the stacked covariance (:class:`_Stacked`) and never the whole joined covariance:
+O(global lines) per step plus the matching, the same numbers as the full join to 1e-11
+(tested). ``benchmarks/bench_slam.py`` corridor, 800 steps, 390 lines at the end (CPU, loaded
+machine): 36 s -> 15 s with JCBB, 20 s -> 6.6 s with GNN.
 """
 
 from __future__ import annotations
@@ -45,6 +50,7 @@ from linesam.backends.motion import motion
 from linesam.backends.slam_association import Extents, jcbb
 from linesam.backends.slam_common import (
     SLAMConfig,
+    map_estimate,
     odometry_of,
     pose_estimate,
     process_with_extents,
@@ -92,105 +98,196 @@ class GlobalMap:
     ids: NDArray[np.int64]
 
 
+class _Stacked:
+    """The stacked state ``y = (vehicle pose, global lines, local lines in the map frame)`` of a
+    join and its covariance ``P = A P_G A^T + E P_L' E^T``, kept implicit: ``A`` (ny, nG) takes
+    the global state (base pose, lines) to ``y`` (pose through ``F``, global lines unchanged,
+    local lines through ``J_x`` of ``g``), ``P_L'`` is the local map's covariance taken through
+    ``G`` and ``g``'s line Jacobians, ``E`` places it on the pose and local-line rows. Columns
+    of ``P`` cost O(ny) each, so a join that needs only a few of them and the diagonal blocks
+    (the per-step estimate) is O(ny), not O(ny^2)."""
+
+    def __init__(self, glob: GlobalMap, local: LineEKF) -> None:
+        self.nG, nL = len(glob.x), len(local.x)
+        self.LG, self.LL = (self.nG - 3) // 2, (nL - 3) // 2
+        base = glob.x[:3]
+        pose, self.F, G = motion(base, local.x[:3])
+        tr = g(base, local.x[3:].reshape(-1, 2), signed=True) if self.LL else None
+        self.ny = self.nG + 2 * self.LL
+        self.y = np.concatenate([pose, glob.x[3:], tr.line.ravel() if self.LL else []])
+        self.Jx = tr.J_pose.reshape(-1, 3) if self.LL else np.zeros((0, 3))
+        self.PG = glob.P
+        # P_L' = B P_L B^T: the pose depends on the local pose (G), local lines on themselves
+        B = np.zeros((3 + 2 * self.LL, nL))
+        B[:3, :3] = G
+        for k in range(self.LL):
+            B[3 + 2 * k:5 + 2 * k, 3 + 2 * k:5 + 2 * k] = tr.J_line[k]
+        self.PL = B @ local.P @ B.T
+        self.idx = np.r_[0:3, self.nG:self.ny]  # rows of y that P_L' lives on
+        self._at = np.full(self.ny, -1)
+        self._at[self.idx] = np.arange(len(self.idx))
+
+    def rows(self, M: NDArray) -> NDArray:
+        """``A M`` for ``M`` (nG, k)."""
+        out = np.empty((self.ny, M.shape[1]))
+        out[:3] = self.F @ M[:3]
+        out[3:self.nG] = M[3:self.nG]
+        out[self.nG:] = self.Jx @ M[:3]
+        return out
+
+    def full(self) -> NDArray:
+        P = self.rows(self.rows(self.PG).T).T
+        P[np.ix_(self.idx, self.idx)] += self.PL
+        return P
+
+    def cols(self, C: NDArray) -> NDArray:
+        """``P[:, C]`` (ny, len(C))."""
+        C = np.asarray(C, dtype=np.int64)
+        # P_G A[C]^T column by column: rows C of A touch the base pose (F, J_x) or one line
+        M = np.empty((self.nG, len(C)))
+        pose, glob, loc = C < 3, (C >= 3) & (C < self.nG), C >= self.nG
+        M[:, pose] = self.PG[:, :3] @ self.F[C[pose]].T
+        M[:, glob] = self.PG[:, C[glob]]
+        M[:, loc] = self.PG[:, :3] @ self.Jx[C[loc] - self.nG].T
+        out = self.rows(M)
+        k = self._at[C]
+        has = k >= 0
+        if has.any():
+            out[np.ix_(self.idx, np.flatnonzero(has))] += self.PL[:, k[has]]
+        return out
+
+    def diag_blocks(self) -> tuple[NDArray, NDArray]:
+        """The pose block (3, 3) and every line's (L, 2, 2) diagonal block of ``P``."""
+        PG, F = self.PG, self.F
+        Ppose = F @ PG[:3, :3] @ F.T + self.PL[:3, :3]
+        gl = np.stack([PG[3 + 2 * b:5 + 2 * b, 3 + 2 * b:5 + 2 * b] for b in range(self.LG)]) \
+            if self.LG else np.zeros((0, 2, 2))
+        if self.LL:
+            J = self.Jx.reshape(-1, 2, 3)
+            lo = J @ PG[:3, :3] @ np.swapaxes(J, -1, -2)
+            lo = lo + np.stack([self.PL[3 + 2 * a:5 + 2 * a, 3 + 2 * a:5 + 2 * a]
+                                for a in range(self.LL)])
+        else:
+            lo = np.zeros((0, 2, 2))
+        return Ppose, np.concatenate([gl, lo])
+
+
+def _match(st: _Stacked, gate_probability: float, method: str):
+    """Matches of the local lines to global lines: ``(matched (LL,), diff, T)`` with
+    ``diff`` (LL, LG, 2) the differences on the manifold and ``T`` (LL, LG, 2, 2) the chart
+    flips of the local lines."""
+    nG, LG, LL = st.nG, st.LG, st.LL
+    matched = np.full(LL, -1)
+    if not (LG and LL):
+        return matched, None, None
+    y = st.y
+    gl = y[3:nG].reshape(-1, 2)
+    ll = y[nG:].reshape(-1, 2)
+    al, flip = align_to(gl[None, :, :], ll[:, None, :])  # (LL, LG, 2)
+    diff = np.stack([al[..., 0] - gl[None, :, 0], angle_diff(al[..., 1], gl[None, :, 1])], -1)
+    _, blocks = st.diag_blocks()
+    Pbb, Paa = blocks[:LG], blocks[LG:]
+    # cross blocks local line a - global line b: only through the base pose
+    Pab = (st.Jx @ st.PG[:3, 3:nG]).reshape(LL, 2, LG, 2).transpose(0, 2, 1, 3)
+    T = np.where(flip[..., None, None], np.diag([-1.0, 1.0]), np.eye(2))
+    C = (T @ Paa[:, None] @ T + Pbb[None] - T @ Pab - np.swapaxes(Pab, -1, -2) @ T)
+    C_inv, det = inv2(C)
+    d2 = np.where(det > 0, np.einsum("abi,abij,abj->ab", diff, C_inv, diff), np.inf)
+    ic_gate = gate(gate_probability, 2)
+    if method != "jcbb":
+        return nearest_neighbour(d2, ic_gate, "gnn"), diff, T
+    # the covariance among the lines that can pair at all (local lines with an IC candidate
+    # and their candidates), formed once: JCBB reads its blocks per hypothesis
+    ok = d2 <= ic_gate
+    la, gb = np.flatnonzero(ok.any(axis=1)), np.flatnonzero(ok.any(axis=0))
+    U = np.concatenate([(nG + 2 * la[:, None] + np.arange(2)).ravel(),
+                        (3 + 2 * gb[:, None] + np.arange(2)).ravel()])
+    PU = st.cols(U)[U]
+    pos = np.full(st.ny, -1)
+    pos[U] = np.arange(len(U))
+    # covariance of the differences of every candidate pair (a, b), formed once: its rows of
+    # H are T_ab on local line a and -I on global line b; a hypothesis reads its blocks
+    pa, pb = np.nonzero(ok)
+    row = {(int(a), int(b)): r for r, (a, b) in enumerate(zip(pa, pb, strict=True))}
+    two = np.arange(2)
+    H = np.zeros((2 * len(pa), len(U)))
+    r2 = 2 * np.arange(len(pa))[:, None] + two  # (Np, 2) rows of each pair
+    ca, cb = pos[nG + 2 * pa[:, None] + two], pos[3 + 2 * pb[:, None] + two]  # (Np, 2)
+    for i in range(2):
+        for j in range(2):
+            H[r2[:, i], ca[:, j]] = T[pa, pb, i, j]
+        H[r2[:, i], cb[:, i]] = -1.0
+    S_all = H @ PU @ H.T
+    v_all = diff[pa, pb].ravel()
+
+    def joint_d2(cand: list[tuple[int, int]]) -> float:
+        rr = np.array([row[c] for c in cand])
+        ix = (2 * rr[:, None] + two).ravel()
+        v = v_all[ix]
+        try:
+            return float(v @ np.linalg.solve(S_all[np.ix_(ix, ix)], v))
+        except np.linalg.LinAlgError:
+            return np.inf
+
+    return jcbb(ok, d2, joint_d2, gate_probability), diff, T
+
+
 def join(glob: GlobalMap, local: LineEKF, gate_probability: float, next_id: int,
-         method: str = "jcbb") -> tuple[GlobalMap, int]:
+         method: str = "jcbb", full: bool = True):
     """Sequential map joining of ``local`` (base = ``glob``'s pose) into ``glob``; ``method``
     "jcbb" or "gnn" matches the lines (see the module docstring).
 
-    Cost O(n_global^2) plus the constraint update: the first-order transform exploits that only
-    the pose and the local lines change, and the two maps are independent before joining.
+    ``full``: returns ``(GlobalMap, next_id)``, the joined state with its whole covariance
+    (O(n_global^2)). Otherwise ``(x, pose block, line blocks, ids)`` of the joined state, all
+    equal to the full join's, from a few columns of the stacked covariance (O(n_global) plus
+    the matching): what the per-step estimate needs.
     """
-    nG, nL = len(glob.x), len(local.x)
-    LG, LL = (nG - 3) // 2, (nL - 3) // 2
-    base = glob.x[:3]
-    pose, F, G = motion(base, local.x[:3])
-    tr = g(base, local.x[3:].reshape(-1, 2), signed=True) if LL else None
-    ny = nG + 2 * LL
-    y = np.concatenate([pose, glob.x[3:], tr.line.ravel() if LL else []])
-    Jx = tr.J_pose.reshape(-1, 3) if LL else np.zeros((0, 3))  # (2LL, 3) d local lines / base
-
-    def rows(M: NDArray) -> NDArray:  # apply d y / d (global state) on the left
-        out = np.empty((ny, M.shape[1]))
-        out[:3] = F @ M[:3]
-        out[3:nG] = M[3:nG]
-        out[nG:] = Jx @ M[:3]
-        return out
-
-    P = rows(rows(glob.P).T).T  # A P_G A^T
-    # B P_L B^T: the pose depends on the local pose (G), local lines on themselves (J_line)
-    B = np.zeros((3 + 2 * LL, nL))
-    B[:3, :3] = G
-    for k in range(LL):
-        B[3 + 2 * k:5 + 2 * k, 3 + 2 * k:5 + 2 * k] = tr.J_line[k]
-    PL = B @ local.P @ B.T
-    idx = np.r_[0:3, nG:ny]
-    P[np.ix_(idx, idx)] += PL
-    matched = np.full(LL, -1)
-    if LG and LL:
-        gl = y[3:nG].reshape(-1, 2)
-        ll = y[nG:].reshape(-1, 2)
-        al, flip = align_to(gl[None, :, :], ll[:, None, :])  # (LL, LG, 2)
-        diff = np.stack([al[..., 0] - gl[None, :, 0], angle_diff(al[..., 1], gl[None, :, 1])],
-                        -1)
-        Paa = np.stack([P[nG + 2 * a:nG + 2 * a + 2, nG + 2 * a:nG + 2 * a + 2]
-                        for a in range(LL)])
-        Pbb = np.stack([P[3 + 2 * b:5 + 2 * b, 3 + 2 * b:5 + 2 * b] for b in range(LG)])
-        Pab = P[nG:, 3:nG].reshape(LL, 2, LG, 2).transpose(0, 2, 1, 3)  # (LL, LG, 2, 2)
-        T = np.where(flip[..., None, None], np.diag([-1.0, 1.0]), np.eye(2))
-        C = (T @ Paa[:, None] @ T + Pbb[None] - T @ Pab - np.swapaxes(Pab, -1, -2) @ T)
-        C_inv, det = inv2(C)
-        d2 = np.where(det > 0, np.einsum("abi,abij,abj->ab", diff, C_inv, diff), np.inf)
-        ic_gate = gate(gate_probability, 2)
-        if method == "jcbb":
-            # per pair (a, b): the difference's rows of H, (T_ab on local line a, -I on global
-            # line b), and the four state indices they act on
-            Hab = np.concatenate([T, np.broadcast_to(-np.eye(2), T.shape)], axis=-1)
-            two = np.arange(2)
-
-            def joint_d2(cand: list[tuple[int, int]]) -> float:
-                a, b = np.array(cand).T
-                cols = np.concatenate([nG + 2 * a[:, None] + two, 3 + 2 * b[:, None] + two],
-                                      axis=1).ravel()
-                k = len(a)
-                Pc = P[np.ix_(cols, cols)].reshape(k, 4, k, 4)
-                H = Hab[a, b]  # (k, 2, 4)
-                X = (H @ Pc.reshape(k, 4, 4 * k)).reshape(2 * k, k, 4).transpose(1, 0, 2)
-                S = (X @ H.transpose(0, 2, 1)).transpose(1, 0, 2).reshape(2 * k, 2 * k)
-                v = diff[a, b].ravel()
-                try:
-                    return float(v @ np.linalg.solve(S, v))
-                except np.linalg.LinAlgError:
-                    return np.inf
-            matched = jcbb(d2 <= ic_gate, d2, joint_d2, gate_probability)
-        else:
-            matched = nearest_neighbour(d2, ic_gate, "gnn")
-        pairs = [(a, int(b)) for a, b in enumerate(matched) if b >= 0]
-        if pairs:
-            H = np.zeros((2 * len(pairs), ny))
-            v = np.zeros(2 * len(pairs))
-            for r, (a, b) in enumerate(pairs):
-                H[2 * r:2 * r + 2, nG + 2 * a:nG + 2 * a + 2] = T[a, b]
-                H[2 * r:2 * r + 2, 3 + 2 * b:5 + 2 * b] = -np.eye(2)
-                v[2 * r:2 * r + 2] = -diff[a, b]
-            PHt = P @ H.T
-            S = H @ PHt + CONSTRAINT_VARIANCE * np.eye(len(v))
-            K = np.linalg.solve(S, PHt.T).T
-            y = y + K @ v
+    st = _Stacked(glob, local)
+    nG, ny = st.nG, st.ny
+    matched, diff, T = _match(st, gate_probability, method)
+    pairs = [(a, int(b)) for a, b in enumerate(matched) if b >= 0]
+    y = st.y
+    P = st.full() if full else None
+    Ppose, blocks = (None, None) if full else st.diag_blocks()
+    if pairs:
+        Hc = np.zeros((2 * len(pairs), 4 * len(pairs)))  # H on its own columns Cp
+        Cp = np.zeros(4 * len(pairs), dtype=np.int64)
+        v = np.zeros(2 * len(pairs))
+        for r, (a, b) in enumerate(pairs):
+            Cp[4 * r:4 * r + 4] = [nG + 2 * a, nG + 2 * a + 1, 3 + 2 * b, 4 + 2 * b]
+            Hc[2 * r:2 * r + 2, 4 * r:4 * r + 2] = T[a, b]
+            Hc[2 * r:2 * r + 2, 4 * r + 2:4 * r + 4] = -np.eye(2)
+            v[2 * r:2 * r + 2] = -diff[a, b]
+        PC = P[:, Cp] if full else st.cols(Cp)
+        PHt = PC @ Hc.T
+        S = Hc @ PHt[Cp] + CONSTRAINT_VARIANCE * np.eye(len(v))
+        K = np.linalg.solve(S, PHt.T).T
+        y = y + K @ v
+        if full:
             P = P - K @ PHt.T
             P = 0.5 * (P + P.T)
+        else:
+            Kp, Hp = K[:3], PHt[:3]
+            Ppose = Ppose - Kp @ Hp.T
+            Kl, Hl = K[3:].reshape(-1, 2, K.shape[1]), PHt[3:].reshape(-1, 2, K.shape[1])
+            blocks = blocks - Kl @ np.swapaxes(Hl, -1, -2)
     keep = np.ones(ny, dtype=bool)
     for a, b in enumerate(matched):
         if b >= 0:
             keep[nG + 2 * a:nG + 2 * a + 2] = False
     n_new = int((matched < 0).sum())
     new_ids = np.arange(next_id, next_id + n_new, dtype=np.int64)
-    next_id += n_new
     y = y[keep]
     y[2] = wrap_angle(y[2])
     y[4::2] = wrap_angle(y[4::2])
-    P = P[np.ix_(keep, keep)]
     out_ids = np.concatenate([glob.ids, new_ids])
-    return GlobalMap(y, 0.5 * (P + P.T), out_ids), next_id
+    if not full:
+        keep_lines = keep[3::2]
+        blocks = blocks[keep_lines]
+        return (y, 0.5 * (Ppose + Ppose.T), 0.5 * (blocks + np.swapaxes(blocks, -1, -2)),
+                out_ids)
+    P = P[np.ix_(keep, keep)]
+    return GlobalMap(y, 0.5 * (P + P.T), out_ids), next_id + n_new
 
 
 @register
@@ -276,8 +373,15 @@ class SubmapSLAM(Estimator):
         return gm
 
     def estimate(self) -> Estimate:
-        gm = self.joined()
-        return pose_estimate(self._step, gm.x, gm.P, gm.ids, *self._nis)
+        """The join of the global map and the open local map, formed from a few columns of the
+        stacked covariance (O(global map), the same numbers as :meth:`joined`)."""
+        if self.local.n_lines == 0 and not np.any(self.local.x[:3]):
+            return pose_estimate(self._step, self.glob.x, self.glob.P, self.glob.ids, *self._nis)
+        c = self.config
+        x, Ppose, blocks, ids = join(self.glob, self.local, c.join_gate_probability,
+                                     self._next_id, c.join_method, full=False)
+        return Estimate(self._step, map_estimate(x[3:], blocks, ids), x[:3].copy(), Ppose,
+                        *self._nis)
 
     def result(self):
         r = super().result()
