@@ -64,6 +64,10 @@ class LineEKF:
         # and what the last process() decided: (assigned (M,), new (M,))
         self.association_mask: NDArray | None = None
         self.last_assignment: tuple[NDArray, NDArray] | None = None
+        self.last_d2 = np.zeros((0, 0))  # its IC distances (M, L)
+        # (M, L, 2, 2) model error added to measurement i's covariance against landmark j in the
+        # next process() (None: none; see slam_association.Extents.model_error)
+        self.model_error: NDArray | None = None
 
     @property
     def n_lines(self) -> int:
@@ -104,6 +108,8 @@ class LineEKF:
              + Jl @ np.swapaxes(Pxl, -1, -2)[None] @ np.swapaxes(Jp, -1, -2)
              + Jl @ Pll[None] @ np.swapaxes(Jl, -1, -2)
              + R[:, None])
+        if self.model_error is not None:
+            S = S + self.model_error[:, :L]
         S_inv, det = inv2(S)
         d2 = np.einsum("mli,mlij,mlj->ml", nu, S_inv, nu)
         d2 = np.where(det > 0, d2, np.inf)
@@ -183,11 +189,16 @@ class LineEKF:
 
     def pairs_cov(self, pairs, R: NDArray) -> NDArray:
         """Stacked covariance of the measurements of ``pairs``: the block of the step's joint
-        covariance (:meth:`process`'s ``R_joint``) when there is one, else block-diagonal."""
+        covariance (:meth:`process`'s ``R_joint``) when there is one, else block-diagonal;
+        plus each pair's :attr:`model_error` block."""
         if getattr(self, "_R_joint", None) is None:
-            return _blockdiag([R[i] for i, _ in pairs])
-        rows = np.ravel([[2 * i, 2 * i + 1] for i, _ in pairs])
-        return self._R_joint[np.ix_(rows, rows)]
+            out = _blockdiag([R[i] for i, _ in pairs])
+        else:
+            rows = np.ravel([[2 * i, 2 * i + 1] for i, _ in pairs])
+            out = self._R_joint[np.ix_(rows, rows)]
+        if self.model_error is not None:
+            out = out + _blockdiag([self.model_error[i, j] for i, j in pairs])
+        return out
 
     def process(self, z: NDArray, R: NDArray, cfg: AssociationConfig, step_index: int,
                 R_joint: NDArray | None = None):
@@ -204,6 +215,7 @@ class LineEKF:
 
     def _process(self, z: NDArray, R: NDArray, cfg: AssociationConfig, step_index: int):
         d2, parts = self.individual_compatibility(z, R)
+        self.last_d2 = d2
         assigned, new = associate(
             d2, (lambda pairs: self.joint_d2(pairs, parts, R)) if parts else (lambda p: 0.0),
             cfg, self.association_mask)

@@ -31,6 +31,17 @@ significantly steeper than ``min_curvature`` (one-sided test at ``curvature_prob
 of the curve already seen and the measurement starts a new landmark. No ground truth and no
 geometry of any map is used; a straight wall passes unless its measured theta drifts with ``s``
 faster than ``min_curvature``.
+
+Curvature as model error (``curvature_inflation`` >= 0, with the curvature test on): what the
+test lets through still bends inside a landmark's span, so a measurement's tangent differs from
+the landmark's line by about ``kappa (s - s_bar)`` (``s_bar``: the weighted mean ``s`` of the
+landmark's tangent points, where its fitted line is tangent). With the landmark's own slope
+``b`` (standard error ``se``) significant (``|b| / se > z``), the pair's measurement covariance
+gets ``sigma^2 J J^T`` with ``sigma = (|b| + curvature_inflation * se) |s - s_bar|`` and
+``J = (t_v . m_v, 1)``: a rotation of the measured line about its segment's midpoint ``m_v``
+(vehicle frame, ``t_v`` the line's direction) moves theta by one and rho by the lever arm
+(:meth:`Extents.model_error`). A landmark without significant slope (a straight wall) is
+untouched.
 """
 
 from __future__ import annotations
@@ -58,7 +69,9 @@ class AssociationConfig(ConfigSection):
     neither associated nor a new landmark (dropped); ``curvature_probability`` (<= 0.5: off),
     ``min_curvature`` [deg/m], ``curvature_jitter`` [deg] and ``curvature_margin`` [m]: the
     curvature test of the module docstring (needs the extent check; a negative margin: a
-    landmark found curved takes no measurement that keeps it curved, wherever it lies)."""
+    landmark found curved takes no measurement that keeps it curved, wherever it lies);
+    ``curvature_inflation`` [standard errors of the slope]: the curvature model error of the
+    module docstring (negative: off)."""
 
     gate_probability: Annotated[float, Range(0.5, 1 - 1e-12)] = 0.99
     new_landmark_probability: Annotated[float, Range(0.5, 1 - 1e-12)] = 0.9999
@@ -69,6 +82,8 @@ class AssociationConfig(ConfigSection):
     min_curvature: Annotated[float, Range(0.0, 1e3)] = 2.0  # deg/m
     curvature_jitter: Annotated[float, Range(0.0, 90.0)] = 1.5  # deg
     curvature_margin: Annotated[float, Range(-1.0, 1e6)] = 0.0  # m
+    curvature_inflation: Annotated[float, Range(-1.0, 100.0)] = 1.0  # se; negative: off
+    inflation_probability: Annotated[float, Range(0.5 + 1e-6, 1 - 1e-12)] = 0.7
 
     def curvature_test(self) -> CurvatureTest | None:
         """The curvature test's parameters (SI units), ``None`` when it is off."""
@@ -76,7 +91,9 @@ class AssociationConfig(ConfigSection):
             return None
         return CurvatureTest(float(norm.ppf(self.curvature_probability)),
                              float(np.deg2rad(self.min_curvature)), self.curvature_margin,
-                             float(np.deg2rad(self.curvature_jitter)) ** 2)
+                             float(np.deg2rad(self.curvature_jitter)) ** 2,
+                             self.curvature_inflation,
+                             float(norm.ppf(self.inflation_probability)))
 
     def validate(self, where: str) -> None:
         check_range(where, "new_landmark_probability", self.new_landmark_probability,
@@ -85,12 +102,15 @@ class AssociationConfig(ConfigSection):
 
 class CurvatureTest(NamedTuple):
     """``z``: one-sided normal quantile; ``min_slope`` [rad/m]; ``margin`` [m]; ``jitter``
-    [rad^2] added to each measurement's theta variance (module docstring)."""
+    [rad^2] added to each measurement's theta variance; ``inflation``: standard errors of the
+    slope added to it in the model error (negative: none) (module docstring)."""
 
     z: float
     min_slope: float
     margin: float
     jitter: float = 0.0
+    inflation: float = -1.0
+    inflation_z: float = 0.5
 
 
 JointDistance = Callable[[list[tuple[int, int]]], float]
@@ -221,6 +241,8 @@ class Extents:
         self.curv = np.zeros((0, 10))
         self.tangent_ends = np.zeros((0, 2, 2))
         self._observed: tuple[NDArray, NDArray, NDArray] | None = None
+        self.kappa = np.zeros(0)  # (L,) rad/m: curvature found when the landmark split
+        self._blocked: tuple[NDArray, NDArray] | None = None  # last allowed(): mask, |slope|
 
     def __len__(self) -> int:
         return len(self.ends)
@@ -238,7 +260,7 @@ class Extents:
         and covariances ``R`` (M, 2, 2), passes the curvature test); ``None`` when the check
         is off (``tolerance < 0``). ``pose``: the pose the association uses (predicted)."""
         lines = np.asarray(lines, float).reshape(-1, 2)
-        self._observed = None
+        self._observed = self._blocked = None
         if tolerance < 0 or len(segments_vehicle) == 0:
             return None
         if curvature is not None and z is not None and R is not None and len(z):
@@ -259,7 +281,9 @@ class Extents:
         unknown = ~np.isfinite(smin) | ~np.isfinite(lo)[None]
         out[:, :k] = ok | unknown
         if self._observed is not None and curvature is not None:
-            out[:, :k] &= ~self.curved(lines[:k], *self._observed, curvature)
+            curved = self.curved(lines[:k], *self._observed, curvature)
+            self._blocked = (curved & out[:, :k], np.abs(self._slope))
+            out[:, :k] &= ~curved
         return out
 
     def curved(self, lines: NDArray, theta: NDArray, w: NDArray, mid: NDArray,
@@ -282,6 +306,7 @@ class Extents:
         with np.errstate(invalid="ignore", divide="ignore"):
             Sxx = Spp - Sp**2 / W
             b = (Sup - Sp * Su / W) / Sxx
+            self._slope = b
             zstat = (np.abs(b) - test.min_slope) * np.sqrt(Sxx)
             significant = (c[None, :, _W] > 0) & (Sxx > 0) & (zstat > test.z)
             if test.margin < 0:
@@ -291,8 +316,66 @@ class Extents:
                       | (s_i > te.max(axis=1)[None] + test.margin))
         return significant & beyond
 
+    def model_error(self, lines: NDArray, pose: NDArray, z: NDArray, segments_vehicle: NDArray,
+                    test: CurvatureTest | None) -> NDArray | None:
+        """(M, L, 2, 2) covariance of the curvature model error of measurement ``i`` (vehicle
+        frame line ``z[i]``, segment ``segments_vehicle[i]``) against landmark ``j`` (module
+        docstring), zero where the landmark's slope is not significant or not known; ``None``
+        when it is off. ``pose``: the pose of the association (map frame)."""
+        lines = np.asarray(lines, float).reshape(-1, 2)
+        if test is None or test.inflation < 0 or len(lines) == 0 or len(z) == 0:
+            return None
+        z = np.asarray(z, float)
+        out = np.zeros((len(z), len(lines), 2, 2))
+        k = min(len(lines), len(self.curv))
+        if k == 0:
+            return out
+        c = self.curv[:k]
+        t = np.stack([-np.sin(lines[:k, 1]), np.cos(lines[:k, 1])], axis=-1)  # (k, 2)
+        W = c[:, _W]
+        Sp = c[:, _PX] * t[:, 0] + c[:, _PY] * t[:, 1]
+        Spp = (c[:, _XX] * t[:, 0] ** 2 + 2 * c[:, _XY] * t[:, 0] * t[:, 1]
+               + c[:, _YY] * t[:, 1] ** 2)
+        Sup = c[:, _UX] * t[:, 0] + c[:, _UY] * t[:, 1]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            Sxx = Spp - Sp**2 / W
+            b = (Sup - Sp * c[:, _U] / W) / Sxx
+            se = 1.0 / np.sqrt(Sxx)
+            significant = ((W > 0) & (Sxx > 1e-9 * Spp)
+                           & (np.abs(b) - test.min_slope > test.inflation_z * se))
+            kappa = np.maximum(np.where(significant, np.abs(b) + test.inflation * se, 0.0),
+                               self.kappa[:k])  # (k,) rad/m
+            s_bar = np.where(W > 0, Sp / W, 0.0)
+        mid_v = np.asarray(segments_vehicle, float).mean(axis=1)  # (M, 2)
+        mid = segments_to_map(pose, segments_vehicle).mean(axis=1)
+        d = mid @ t.T - s_bar[None]  # (M, k) m
+        sigma2 = np.where(np.isfinite(d), (kappa[None] * d) ** 2, 0.0)
+        lever = -np.sin(z[:, 1]) * mid_v[:, 0] + np.cos(z[:, 1]) * mid_v[:, 1]  # (M,) m
+        J = np.stack([np.where(np.isfinite(lever), lever, 0.0), np.ones(len(z))], axis=-1)
+        out[:, :k] = sigma2[..., None, None] * (J[:, :, None] * J[:, None, :])[:, None]
+        return out
+
+    def note_splits(self, new_pairs: list[tuple[int, int]], compatible: NDArray) -> None:
+        """After :meth:`add`: measurement ``i`` started landmark ``j`` for each of
+        ``new_pairs``; where the last :meth:`allowed` call blocked ``i`` from an individually
+        ``compatible`` (M, L) landmark by the curvature test, both that landmark and ``j`` keep
+        the slope the test found (:attr:`kappa`, the model error's curvature when their own
+        slope is not significant)."""
+        blocked, self._blocked = self._blocked, None
+        if blocked is None or not new_pairs:
+            return
+        mask, slope = blocked
+        k = min(mask.shape[1], compatible.shape[1])
+        for i, j in new_pairs:
+            parents = np.flatnonzero(mask[i, :k] & compatible[i, :k])
+            if len(parents):
+                b = slope[i, parents]
+                self.kappa[parents] = np.maximum(self.kappa[parents], b)
+                self.kappa[j] = max(self.kappa[j], float(b.max()))
+
     def add(self, n: int = 1) -> None:
         self.ends = np.concatenate([self.ends, np.full((n, 2, 2), np.nan)])
+        self.kappa = np.concatenate([self.kappa, np.zeros(n)])
         c = np.zeros((n, 10))
         c[:, _REF] = np.nan
         self.curv = np.concatenate([self.curv, c])

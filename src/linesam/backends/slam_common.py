@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from linesam.backends.association import gate
 from linesam.backends.base import Estimate, MapEstimate
 from linesam.backends.slam_association import AssociationConfig, Extents
 from linesam.config import ConfigSection
@@ -74,23 +75,29 @@ def process_with_extents(filt, extents: Extents, step: Step, cfg: AssociationCon
     association: pairs whose segments do not overlap a landmark's observed extent are removed
     before association, then the extents of the associated and new landmarks are widened by
     their measured segments (taken to the filter's frame with the updated pose); with the
-    curvature test on, pairs that would make a landmark curved are removed too. Returns what
+    curvature test on, pairs that would make a landmark curved are removed too, and the pairs'
+    covariances get the curvature model error (:meth:`Extents.model_error`). Returns what
     ``process`` returns, ``(nis, dof)``. The step's joint line covariance (if any) goes to the
     update with them."""
     z, R = vehicle_measurements(step)
     seg = step.measurements.segments_vehicle
     n_before = filt.n_lines
+    test = cfg.curvature_test()
     filt.association_mask = extents.allowed(filt.x[3:], filt.x[:3], seg, cfg.extent_tolerance,
-                                            z, R, cfg.curvature_test())
+                                            z, R, test)
+    filt.model_error = extents.model_error(filt.x[3:], filt.x[:3], z, seg, test)
     filt.last_assignment = None
     try:
         out = filt.process(z, R, cfg, step.index, scan_covariance(step))
     finally:
         filt.association_mask = None
+        filt.model_error = None
     extents.add(filt.n_lines - len(extents))
     if filt.last_assignment is not None and cfg.extent_tolerance >= 0:
         assigned, new = filt.last_assignment
         pairs = [(i, int(j)) for i, j in enumerate(assigned) if j >= 0]
-        pairs += [(int(i), n_before + k) for k, i in enumerate(np.flatnonzero(new))]
+        born = [(int(i), n_before + k) for k, i in enumerate(np.flatnonzero(new))]
+        extents.note_splits(born, filt.last_d2 <= gate(cfg.gate_probability, 2))
+        pairs += born
         extents.extend(filt.x[3:], filt.x[:3], seg, pairs)
     return out

@@ -79,6 +79,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.stats import chi2
 
+from linesam.backends.association import gate as chi2_gate
 from linesam.backends.base import Context, Estimate, Estimator, Result, register
 from linesam.backends.line_ekf import LineEKF, _blockdiag
 from linesam.backends.motion import motion
@@ -676,12 +677,13 @@ class _LineSmoother(Estimator):
             self._segments = step.measurements.segments_vehicle
             ids, keep = self._associate(pred, P_pred, z, R, vals)
             if ids:
-                zk, Rk = z[keep].copy(), R[keep].copy()
+                zk, Rk = z[keep].copy(), (R + self._model_error)[keep]  # + curvature error
                 self.rec.scans.append((k, ids, zk, Rk))
                 Rj = scan_covariance(step)
                 if Rj is not None:  # the kept lines' joint covariance
                     rows = np.ravel([[2 * i, 2 * i + 1] for i in np.flatnonzero(keep)])
-                    Rk = self.rec.scan_covs[k] = Rj[np.ix_(rows, rows)]
+                    Rk = self.rec.scan_covs[k] = (Rj[np.ix_(rows, rows)]
+                                                  + _blockdiag(self._model_error[keep]))
                 rb = None if self.config.robust == "none" else self.config.robust
                 graph.add(scan_factor(X(k), [L(j) for j in ids], zk, Rk, rb,
                                       self.config.robust_k))
@@ -707,6 +709,8 @@ class _LineSmoother(Estimator):
         tol = self.config.association.extent_tolerance
         allowed = self.extents.allowed(self.lines, pred, self._segments, tol, z, R,
                                        self.config.association.curvature_test())
+        ekf.model_error = self.extents.model_error(self.lines, pred, z, self._segments,
+                                                   self.config.association.curvature_test())
         d2, parts = ekf.individual_compatibility(z, R)
         if n and inactive:
             d2[:, inactive] = np.inf  # marginalised lines can no longer take measurements
@@ -717,9 +721,9 @@ class _LineSmoother(Estimator):
         if pairs:
             nu = np.concatenate([parts[0][i, j] for i, j in pairs])
             H = ekf._H(pairs, parts[1], parts[2])
-            S = H @ ekf.P @ H.T + _blockdiag([R[i] for i, _ in pairs])
+            S = H @ ekf.P @ H.T + ekf.pairs_cov(pairs, R)
             self._nis = (float(nu @ np.linalg.solve(S, nu)), 2 * len(pairs))
-        ids, keep = [], np.zeros(len(z), dtype=bool)
+        ids, keep, born = [], np.zeros(len(z), dtype=bool), []
         for i in range(len(z)):
             if assigned[i] >= 0:
                 ids.append(int(assigned[i]))
@@ -729,12 +733,18 @@ class _LineSmoother(Estimator):
                 self.rec.first_seen[j] = (self.n_poses, z[i].copy())
                 self.n_lines += 1
                 self.extents.add()
+                born.append((i, j))
                 ids.append(j)
             else:
                 continue
             keep[i] = True
             self._pending.append((i, ids[-1]))
         self.dropped += int((~keep).sum())
+        self.extents.note_splits(born, d2 <= chi2_gate(self.config.association.gate_probability, 2))
+        self._model_error = np.zeros((len(z), 2, 2))  # of each pair, fixed in its factor
+        if ekf.model_error is not None and pairs:
+            i_, j_ = np.array(pairs).T
+            self._model_error[i_] = ekf.model_error[i_, j_]
         return ids, keep
 
     def _refresh(self) -> None:
