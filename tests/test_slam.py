@@ -394,6 +394,101 @@ def test_curvature_statistics_follow_either_chart_of_a_line():
                            np.array([[5.0, np.deg2rad(7.0)]]), R, test)[0, 0]
 
 
+def _wall_extents(slope_deg_per_m: float, inflation: float = 1.0):
+    """A landmark on the line x = 5 fed noise-free tangents at y = 0, 0.5, 1 (vehicle at
+    (0, y), heading 0) whose theta changes by ``slope_deg_per_m`` along the wall; returns the
+    extents, the line, the test and the measured segment (vehicle frame)."""
+    from linesam.backends.slam_association import AssociationConfig, Extents
+
+    test = AssociationConfig(curvature_jitter=0.0,
+                             curvature_inflation=inflation).curvature_test()
+    R = np.diag([0.01, np.deg2rad(1.0) ** 2])[None]
+    seg = np.array([[[5.0, -1.0], [5.0, 1.0]]])
+    line = np.array([[5.0, 0.0]])
+    ext = Extents()
+    ext.add()
+    for y in (0.0, 0.5, 1.0):
+        pose = np.array([0.0, y, 0.0])
+        ext.allowed(line, pose, seg, 3.0, np.array([[5.0, np.deg2rad(slope_deg_per_m * y)]]), R,
+                    test)
+        ext.extend(line, pose, seg, [(0, 0)])
+    return ext, line, test, seg
+
+
+def test_curvature_model_error_is_zero_on_a_straight_wall_and_grows_along_a_curved_one():
+    z = np.array([[5.0, 0.0]])
+    ext, line, test, seg = _wall_extents(0.0)
+    for y in (1.5, 2.5):
+        assert np.all(ext.model_error(line, np.array([0.0, y, 0.0]), z, seg, test) == 0.0)
+    ext, line, test, seg = _wall_extents(6.0)  # 6 deg/m, beyond min_curvature (2 deg/m)
+    # slope 6 deg/m, its standard error 1 deg / sqrt(sum (s - s_bar)^2 = 0.5 m^2); s_bar 0.5
+    kappa = np.deg2rad(6.0) + 1.0 * np.deg2rad(1.0) / np.sqrt(0.5)
+    sig = []
+    for y in (1.5, 2.5, 0.5):  # 1 m, 2 m and 0 m from the landmark's mean tangent point
+        E = ext.model_error(line, np.array([0.0, y, 0.0]), z, seg, test)[0, 0]
+        sig.append(np.sqrt(E[1, 1]))
+        assert E[0, 0] == pytest.approx(0.0, abs=1e-12)  # midpoint on the foot: no lever arm
+    assert sig[0] == pytest.approx(kappa * 1.0, rel=1e-6)
+    assert sig[1] == pytest.approx(kappa * 2.0, rel=1e-6)
+    assert sig[2] == pytest.approx(0.0, abs=1e-9)
+    ext, line, test, seg = _wall_extents(6.0, inflation=-1.0)
+    assert ext.model_error(line, np.array([0.0, 1.5, 0.0]), z, seg, test) is None
+
+
+def test_curvature_model_error_lever_arm_matches_a_rotation_about_the_segment_midpoint():
+    """J = (t_v . m_v, 1) against the line through the end points of the measured segment
+    rotated by delta about its midpoint (numerically)."""
+    from conftest import numerical_jacobian
+
+    ext, line, test, _ = _wall_extents(6.0)
+    rho, th = 4.0, 0.3
+    n, t = np.array([np.cos(th), np.sin(th)]), np.array([-np.sin(th), np.cos(th)])
+    seg = np.array([[rho * n + 0.5 * t, rho * n + 2.5 * t]])  # midpoint 1.5 m from the foot
+    pose = np.array([0.0, 1.5, -th])  # the line in the map: x = 5 - ..., near the landmark
+    E = ext.model_error(line, pose, np.array([[rho, th]]), seg, test)[0, 0]
+    assert E[1, 1] > 0
+    J = E[:, 1] / E[1, 1]
+    mid = seg[0].mean(axis=0)
+
+    def rotated(d):
+        c, s = np.cos(d[0]), np.sin(d[0])
+        p = (seg[0] - mid) @ np.array([[c, -s], [s, c]]).T + mid
+        direction = p[1] - p[0]
+        theta = np.arctan2(direction[1], direction[0]) - np.pi / 2
+        return np.array([np.array([np.cos(theta), np.sin(theta)]) @ p[0], theta])
+
+    assert J == pytest.approx(numerical_jacobian(rotated, [0.0])[:, 0], abs=1e-6)
+    assert J[0] == pytest.approx(1.5)
+
+
+@pytest.mark.parametrize("backend", ["ekf", "isam2"])
+def test_a_landmark_split_by_the_curvature_test_keeps_its_curvature(backend):
+    from linesam.backends import Context, create
+
+    for curved in (True, False):
+        est = create(backend, {}, Context())
+        for st in _sweep_steps(curved):
+            est.step(st)
+        kappa = est.extents.kappa
+        if curved:  # the split landmarks carry the slope the test found (14.3 deg/m)
+            assert len(kappa) >= 2 and np.all(kappa[:2] > np.deg2rad(5.0)), kappa
+        else:
+            assert np.all(kappa == 0.0)
+
+
+def test_model_error_enters_the_ekf_pairs_covariance():
+    ekf = LineEKF(np.zeros(3), np.eye(3) * 1e-4)
+    ekf.add_lines(np.array([[5.0, 0.0]]), np.diag([0.01, 0.001])[None])
+    R = np.diag([0.01, 0.001])[None]
+    base = ekf.pairs_cov([(0, 0)], R)
+    ekf.model_error = np.diag([0.5, 0.2])[None, None]
+    assert ekf.pairs_cov([(0, 0)], R) == pytest.approx(base + np.diag([0.5, 0.2]))
+    d_with, _ = ekf.individual_compatibility(np.array([[5.3, 0.05]]), R)
+    ekf.model_error = None
+    d_without, _ = ekf.individual_compatibility(np.array([[5.3, 0.05]]), R)
+    assert d_with[0, 0] < d_without[0, 0]
+
+
 def test_map_joining_rejects_individually_compatible_but_jointly_incompatible_pairs():
     # global map: two perpendicular walls, base heading std 0.05 rad; the local map holds two
     # other lines, each 0.14 rad off one wall in opposite directions: each pair is within the

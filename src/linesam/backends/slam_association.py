@@ -35,13 +35,21 @@ faster than ``min_curvature``.
 Curvature as model error (``curvature_inflation`` >= 0, with the curvature test on): what the
 test lets through still bends inside a landmark's span, so a measurement's tangent differs from
 the landmark's line by about ``kappa (s - s_bar)`` (``s_bar``: the weighted mean ``s`` of the
-landmark's tangent points, where its fitted line is tangent). With the landmark's own slope
-``b`` (standard error ``se``) significant (``|b| / se > z``), the pair's measurement covariance
-gets ``sigma^2 J J^T`` with ``sigma = (|b| + curvature_inflation * se) |s - s_bar|`` and
+landmark's tangent points, where its fitted line is tangent). The pair's measurement covariance
+(in association and update) gets ``sigma^2 J J^T`` with ``sigma = kappa |s - s_bar|`` and
 ``J = (t_v . m_v, 1)``: a rotation of the measured line about its segment's midpoint ``m_v``
 (vehicle frame, ``t_v`` the line's direction) moves theta by one and rho by the lever arm
-(:meth:`Extents.model_error`). A landmark without significant slope (a straight wall) is
-untouched.
+(:meth:`Extents.model_error`). ``kappa`` is the larger of
+
+* the landmark's own slope ``|b| + curvature_inflation * se`` (``se`` its standard error) when
+  ``|b|`` exceeds ``min_curvature`` at ``inflation_probability`` (one-sided,
+  ``(|b| - b0) / se > z'``), and
+* the slope the curvature test found when it kept a measurement from this landmark (which was
+  individually compatible with it) and the measurement started a landmark: both keep it
+  (:meth:`Extents.note_splits`). A short piece of a curve shows no significant slope of its own,
+  but its neighbour's split did.
+
+A landmark with neither (a straight wall) is untouched.
 """
 
 from __future__ import annotations
