@@ -515,6 +515,36 @@ def test_map_joining_rejects_individually_compatible_but_jointly_incompatible_pa
     assert len(jc2.ids) == 2 and abs(jc2.x[2] + 0.05) < 1e-3
 
 
+@pytest.mark.parametrize("method", ["gnn", "jcbb"])
+def test_map_joining_keeps_curved_lines_apart(method):
+    """A curved local line joins as a new line and stays curved in the global map, which then
+    takes no other local line; straight ones match as before."""
+    from dataclasses import replace
+    from types import SimpleNamespace
+
+    from linesam.backends.submap_slam import GlobalMap, join
+
+    walls = np.array([[4.0, 0.0], [4.0, np.pi / 2]])
+    P = np.diag([1e-8, 1e-8, 1e-6, 1e-6, 1e-6, 1e-6, 1e-6])
+    glob = GlobalMap(np.r_[0.0, 0.0, 0.0, walls.ravel()], P, np.arange(2))
+    local = SimpleNamespace(x=np.r_[0.0, 0.0, 0.0, (walls + [[0.0, 0.001]]).ravel()],
+                            P=np.diag([0.0, 0.0, 0.0, 1e-6, 1e-6, 1e-6, 1e-6]))
+    plain, _ = join(glob, local, 0.99, 2, method)
+    assert len(plain.ids) == 2 and plain.curved is None
+    apart, _ = join(glob, local, 0.99, 2, method, np.array([True, False]))
+    assert len(apart.ids) == 3 and apart.curved.tolist() == [False, False, True]
+    # a straight local line on a curved global line: it joins as a new line
+    three = GlobalMap(np.r_[0.0, 0.0, 0.0, walls.ravel(), 6.0, 0.3],
+                      np.diag([1e-8] * 2 + [1e-6] * 7), np.arange(3),
+                      np.array([False, False, True]))
+    on_curved = SimpleNamespace(x=np.r_[0.0, 0.0, 0.0, 6.0, 0.3],
+                                P=np.diag([0.0, 0.0, 0.0, 1e-6, 1e-6]))
+    kept, _ = join(three, on_curved, 0.99, 3, method, np.array([False]))
+    assert len(kept.ids) == 4 and kept.curved.tolist() == [False, False, True, False]
+    merged, _ = join(replace(three, curved=None), on_curved, 0.99, 3, method)
+    assert len(merged.ids) == 3
+
+
 def test_submap_close_on_move_keeps_the_pose_and_its_covariance():
     # without measurements, joining before a long move and moving the global base gives the
     # same pose and covariance as moving inside the local map (the chain rule, both first order)

@@ -324,20 +324,11 @@ class Extents:
                       | (s_i > te.max(axis=1)[None] + test.margin))
         return significant & beyond
 
-    def model_error(self, lines: NDArray, pose: NDArray, z: NDArray, segments_vehicle: NDArray,
-                    test: CurvatureTest | None) -> NDArray | None:
-        """(M, L, 2, 2) covariance of the curvature model error of measurement ``i`` (vehicle
-        frame line ``z[i]``, segment ``segments_vehicle[i]``) against landmark ``j`` (module
-        docstring), zero where the landmark's slope is not significant or not known; ``None``
-        when it is off. ``pose``: the pose of the association (map frame)."""
-        lines = np.asarray(lines, float).reshape(-1, 2)
-        if test is None or test.inflation < 0 or len(lines) == 0 or len(z) == 0:
-            return None
-        z = np.asarray(z, float)
-        out = np.zeros((len(z), len(lines), 2, 2))
-        k = min(len(lines), len(self.curv))
-        if k == 0:
-            return out
+    def curvature(self, lines: NDArray, test: CurvatureTest) -> tuple[NDArray, NDArray]:
+        """Per landmark (``lines`` (k, 2), the current estimates): the curvature ``kappa``
+        [rad/m] of the model error (0: none; module docstring) and ``s_bar`` [m], the weighted
+        mean tangential position of its tangent points along its line."""
+        k = len(lines)
         c = self.curv[:k]
         t = np.stack([-np.sin(lines[:k, 1]), np.cos(lines[:k, 1])], axis=-1)  # (k, 2)
         W = c[:, _W]
@@ -354,6 +345,24 @@ class Extents:
             kappa = np.maximum(np.where(significant, np.abs(b) + test.inflation * se, 0.0),
                                self.kappa[:k])  # (k,) rad/m
             s_bar = np.where(W > 0, Sp / W, 0.0)
+        return kappa, s_bar
+
+    def model_error(self, lines: NDArray, pose: NDArray, z: NDArray, segments_vehicle: NDArray,
+                    test: CurvatureTest | None) -> NDArray | None:
+        """(M, L, 2, 2) covariance of the curvature model error of measurement ``i`` (vehicle
+        frame line ``z[i]``, segment ``segments_vehicle[i]``) against landmark ``j`` (module
+        docstring), zero where the landmark's slope is not significant or not known; ``None``
+        when it is off. ``pose``: the pose of the association (map frame)."""
+        lines = np.asarray(lines, float).reshape(-1, 2)
+        if test is None or test.inflation < 0 or len(lines) == 0 or len(z) == 0:
+            return None
+        z = np.asarray(z, float)
+        out = np.zeros((len(z), len(lines), 2, 2))
+        k = min(len(lines), len(self.curv))
+        if k == 0:
+            return out
+        kappa, s_bar = self.curvature(lines[:k], test)
+        t = np.stack([-np.sin(lines[:k, 1]), np.cos(lines[:k, 1])], axis=-1)  # (k, 2)
         mid_v = np.asarray(segments_vehicle, float).mean(axis=1)  # (M, 2)
         mid = segments_to_map(pose, segments_vehicle).mean(axis=1)
         d = mid @ t.T - s_bar[None]  # (M, k) m
