@@ -262,11 +262,14 @@ class Extents:
 
     def allowed(self, lines: NDArray, pose: NDArray, segments_vehicle: NDArray,
                 tolerance: float, z: NDArray | None = None, R: NDArray | None = None,
-                curvature: CurvatureTest | None = None) -> NDArray[np.bool_] | None:
+                curvature: CurvatureTest | None = None, heading_var: float = 0.0
+                ) -> NDArray[np.bool_] | None:
         """(M, L): the measured segment overlaps the landmark's extent widened by
         ``tolerance`` (and, with ``curvature`` and the step's vehicle-frame lines ``z`` (M, 2)
         and covariances ``R`` (M, 2, 2), passes the curvature test); ``None`` when the check
-        is off (``tolerance < 0``). ``pose``: the pose the association uses (predicted)."""
+        is off (``tolerance < 0``). ``pose``: the pose the association uses (predicted);
+        ``heading_var`` [rad^2]: its heading variance, the heading error that differs between
+        the landmark's measurements where it exceeds ``curvature_jitter^2``."""
         lines = np.asarray(lines, float).reshape(-1, 2)
         self._observed = self._blocked = None
         if tolerance < 0 or len(segments_vehicle) == 0:
@@ -274,7 +277,8 @@ class Extents:
         if curvature is not None and z is not None and R is not None and len(z):
             mid = segments_to_map(pose, segments_vehicle).mean(axis=1)  # (M, 2) tangent points
             theta = wrap_angle(np.asarray(z, float)[:, 1] + pose[2])  # map-frame normal angle
-            self._observed = (theta, 1.0 / (np.asarray(R, float)[:, 1, 1] + curvature.jitter), mid)
+            jitter = max(curvature.jitter, float(heading_var))
+            self._observed = (theta, 1.0 / (np.asarray(R, float)[:, 1, 1] + jitter), mid)
         if len(lines) == 0:
             return None
         k = min(len(lines), len(self.ends))

@@ -84,7 +84,7 @@ def process_with_extents(filt, extents: Extents, step: Step, cfg: AssociationCon
     n_before = filt.n_lines
     test = cfg.curvature_test()
     filt.association_mask = extents.allowed(filt.x[3:], filt.x[:3], seg, cfg.extent_tolerance,
-                                            z, R, test)
+                                            z, R, test, float(filt.P[2, 2]))
     filt.model_error = extents.model_error(filt.x[3:], filt.x[:3], z, seg, test)
     filt.last_assignment = None
     try:

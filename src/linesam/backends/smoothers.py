@@ -562,6 +562,24 @@ def _solved(r: GraphRecord, P0: NDArray, lines0: dict[int, NDArray], a: int, new
             {j: v.atVector(L(j)) for j in r.first_seen})
 
 
+def _without_model_error(seg: list, errors: dict[int, NDArray], scan_covs: dict[int, NDArray]
+                         ) -> tuple[list, dict[int, NDArray]]:
+    """The scans ``seg`` and their joint covariances with each measurement's curvature model
+    error (:attr:`GraphRecord.model_errors`, the error of its online pairing) taken out."""
+    out, covs = [], {}
+    for k, ids, z, R in seg:
+        e = errors.get(k)
+        if e is None:
+            out.append((k, ids, z, R))
+            if k in scan_covs:
+                covs[k] = scan_covs[k]
+            continue
+        out.append((k, ids, z, R - e))
+        if k in scan_covs:
+            covs[k] = scan_covs[k] - _blockdiag(list(e))
+    return out, covs
+
+
 def realign_segments(rec: GraphRecord, values: gtsam.Values, n_poses: int,
                      cfg: SmootherConfig) -> tuple[GraphRecord, gtsam.Values, int]:
     """Re-align the trajectory pieces that follow a weak heading link: several rotation
@@ -619,7 +637,10 @@ def realign_segments(rec: GraphRecord, values: gtsam.Values, n_poses: int,
             continue
         P_pre = poses_of(pv, a)
         L_pre = {j: pv.atVector(L(j)) for j in pre.first_seen}
-        blocks = [_scan_blocks(cur, cur.scans.index(sc)) for sc in seg]
+        # the hypotheses re-pair the segment's measurements: without the model error of
+        # their online pairing
+        seg, plain_covs = _without_model_error(seg, rec.model_errors, cur.scan_covs)
+        blocks = [_scan_blocks(GraphRecord(scans=[sc], scan_covs=plain_covs), 0) for sc in seg]
 
         head = _record_until(cur, b)
         P0 = P[:b].copy()
@@ -647,13 +668,16 @@ def realign_segments(rec: GraphRecord, values: gtsam.Values, n_poses: int,
                     scans_c, lines_c, nid = _nearest_lines(
                         seg, blocks, Pc, {j: lines_c[j] for j in ref_ids}, g_r, next_id)
                     r = GraphRecord(pre.prior, head.odometry, head.headings,
-                                    pre.scans + scans_c, {}, dict(head.scan_covs))
+                                    pre.scans + scans_c, {}, {**head.scan_covs, **plain_covs})
                     cost, Pc, lines_c = _solved(r, Pc, lines_c, a, new_gate, cfg)
             except RuntimeError:
                 continue
             hyps[i] = (cost, Pc, lines_c, r, nid)
         try:  # the current association, kept unless a rotation beats it and NONE
-            c_keep = _solved(head, P0, {**lines, **L_pre}, a, new_gate, cfg)[0]
+            keep_rec = GraphRecord(head.prior, head.odometry, head.headings,
+                                   [sc for sc in head.scans if sc[0] < a] + seg, {},
+                                   {**head.scan_covs, **plain_covs})  # costed like the others
+            c_keep = _solved(keep_rec, P0, {**lines, **L_pre}, a, new_gate, cfg)[0]
         except RuntimeError:
             continue
         c_none = min(c_keep, hyps[NONE][0]) if NONE in hyps else c_keep
@@ -664,7 +688,8 @@ def realign_segments(rec: GraphRecord, values: gtsam.Values, n_poses: int,
         next_id = best_next
         cur = _with_first_seen(GraphRecord(
             cur.prior, cur.odometry, cur.headings,
-            best_rec.scans + [sc for sc in cur.scans if sc[0] >= b], {}, dict(cur.scan_covs)))
+            best_rec.scans + [sc for sc in cur.scans if sc[0] >= b], {},
+            {**cur.scan_covs, **plain_covs}))
         P[:b] = best_P
         lines.update(best_lines)
         moved += 1
@@ -784,6 +809,8 @@ class _LineSmoother(Estimator):
             if ids:
                 zk, Rk = z[keep].copy(), (R + self._model_error)[keep]  # + curvature error
                 self.rec.scans.append((k, ids, zk, Rk))
+                if np.any(self._model_error[keep]):
+                    self.rec.model_errors[k] = self._model_error[keep].copy()
                 Rj = scan_covariance(step)
                 if Rj is not None:  # the kept lines' joint covariance
                     rows = np.ravel([[2 * i, 2 * i + 1] for i in np.flatnonzero(keep)])
@@ -813,7 +840,8 @@ class _LineSmoother(Estimator):
             inactive = [j for j in range(n) if not self.solver.active(L(j))]
         tol = self.config.association.extent_tolerance
         allowed = self.extents.allowed(self.lines, pred, self._segments, tol, z, R,
-                                       self.config.association.curvature_test())
+                                       self.config.association.curvature_test(),
+                                       float(P_pred[2, 2]))
         ekf.model_error = self.extents.model_error(self.lines, pred, z, self._segments,
                                                    self.config.association.curvature_test())
         d2, parts = ekf.individual_compatibility(z, R)

@@ -37,6 +37,9 @@ class GraphRecord:
     # pose k -> the joint (2m, 2m) covariance of its scan's lines, where they are correlated
     # (the scan's entry in ``scans`` keeps the diagonal blocks)
     scan_covs: dict[int, NDArray] = field(default_factory=dict)
+    # pose k -> (m, 2, 2) the curvature model error of each kept measurement's online pairing,
+    # already inside its R and joint covariance (a re-pairing removes it); not exported
+    model_errors: dict[int, NDArray] = field(default_factory=dict)
 
 
 def build_graph(rec: GraphRecord, robust: str = "none", robust_k: float = 1.345
