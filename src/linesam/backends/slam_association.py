@@ -16,21 +16,24 @@ curved wall, whose tangents drift along it as the vehicle moves, becomes a few l
 one line dragged along the curve; collinear walls far apart stay apart.
 
 Curvature test (``curvature_probability`` > 0.5, with the extent check on): a curved wall is also
-absorbed by a line whose extent overlaps its tangents' segments (a tangent's segment hardly
-leaves the curve), but the map-frame theta of its measurements then changes systematically
-with their tangent points' position ``s`` along the line (slope ``1 / radius``), which a
-straight wall's does not beyond heading drift. Every landmark keeps the weighted least-squares
-sufficient statistics of ``(s, theta)`` of its measurements (theta and the segment midpoint
-taken to the map frame with the pose the association used, i.e. the predicted pose; weight
-``1 / (R_theta + curvature_jitter^2)``: the measurement's own theta variance plus a heading
-error that differs between the measurements' times; a heading error common to them shifts
-every theta alike and does not change the slope). A pair whose measurement would make the slope
-significantly steeper than ``min_curvature`` (one-sided test at ``curvature_probability``,
-``(|b| - b0) / se(b) > z``) is not compatible when its tangent point lies more than
-``curvature_margin`` beyond the landmark's own tangent points: the landmark is kept to the part
-of the curve already seen and the measurement starts a new landmark. No ground truth and no
-geometry of any map is used; a straight wall passes unless its measured theta drifts with ``s``
-faster than ``min_curvature``.
+absorbed by a line whose extent overlaps its tangents' segments (a tangent's segment hardly leaves
+the curve), but the map-frame theta of its measurements then changes systematically with their
+tangent points' position ``s`` along the line (slope ``1 / radius``), which a straight wall's does
+not beyond heading drift. Every landmark keeps the weighted least-squares sufficient statistics of
+``(s, theta)`` of its measurements (theta and the segment midpoint taken to the map frame with the
+pose the association used, i.e. the predicted pose; weight ``1 / (R_theta + max(curvature_jitter^2,
+heading variance of the predicted pose))``: the measurement's own theta variance plus a heading
+error that differs between the measurements' times; a heading error common to them shifts every
+theta alike and does not change the slope. Without the predicted heading variance the test split
+straight walls on ``nonlinear`` (10 deg odometry heading noise per step): EKF seeds 0-19, mean /
+median ATE 0.873 / 0.346 m with the test off, 0.986 / 0.814 with it, 0.906 / 0.468 with the
+variance). A pair whose measurement would make the slope significantly steeper than
+``min_curvature`` (one-sided test at ``curvature_probability``, ``(|b| - b0) / se(b) > z``) is not
+compatible when its tangent point lies more than ``curvature_margin`` beyond the landmark's own
+tangent points: the landmark is kept to the part of the curve already seen and the measurement
+starts a new landmark. No ground truth and no geometry of any map is used; a straight wall passes
+unless its measured theta drifts with ``s`` faster than ``min_curvature`` beyond the heading noise
+above (on ``nonlinear`` it still splits some straight walls: see the numbers above).
 
 Curvature as model error (``curvature_inflation`` >= 0, with the curvature test on): what the
 test lets through still bends inside a landmark's span, so a measurement's tangent differs from

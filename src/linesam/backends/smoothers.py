@@ -74,7 +74,16 @@ ATE on ``nonlinear`` (``linesam run --preset slam --backends ekf,batch,isam2 --s
 0.869 with rigid rotations within three heading stds scored against the optimum -> 0.783
 with the hypotheses (9 seeds better by > 0.1 m, 7 worse; mean NEES of the smoothed poses 131
 -> 137); seeds 50-99: 0.735 -> 0.616 (11 better, 2 worse). ``slam`` and ``slam_no_arc`` have
-no step above the threshold (0.749, 0.776, unchanged).
+no step above the threshold (0.749, 0.776, unchanged). These numbers were measured without the
+curvature test and model error of :mod:`linesam.backends.slam_association` (merged later; they
+change the online association, so the EKF's ATE too): ``docs/results-slam.md`` has the
+current ones; read the batch's ATE on its own there, not only the ratio. Cost: each weak
+segment runs about 14 solves of the graph up to it (the prefix, 1 + ``realign_candidates``
+hypotheses times ``realign_rounds``, the kept association), so ``result()`` grows about
+quadratically with the run (review, ``nonlinear`` seed 3: 0.8 / 2.5 / 7.1 / 19.4 s at 50 /
+100 / 200 / 400 poses; ``--steps 2000 --seed 0``: 13.5 min for the batch back-end alone).
+A moved segment does not carry the later poses along: each later segment has to find the
+same rotation itself.
 """
 
 from __future__ import annotations
