@@ -562,10 +562,12 @@ def _nearest_lines(seg: list, blocks: list[NDArray], P: NDArray, lines: dict[int
 def _solved(r: GraphRecord, P0: NDArray, lines0: dict[int, NDArray], a: int, new_gate: float,
             cfg: SmootherConfig) -> tuple[float, NDArray, dict[int, NDArray]]:
     """Cost, poses and lines of the optimum of the record ``r`` (poses ``0..len(P0)-1``) from
-    ``P0`` and ``lines0``: its chi-square (twice GTSAM's error) plus ``new_gate`` per line first
-    seen at pose ``a`` or later (see :func:`realign_segments`)."""
+    ``P0`` and ``lines0``: its chi-square (twice GTSAM's error; with a robust kernel, twice its
+    robust cost) plus ``new_gate`` per line first seen at pose ``a`` or later (see
+    :func:`realign_segments`). The graph has the back-end's robust kernel, as the final solve."""
     r = _with_first_seen(r)
-    v, info = optimize(build_graph(r), _values_of(P0, lines0, r.first_seen), cfg)
+    v, info = optimize(build_graph(r, cfg.robust, cfg.robust_k),
+                       _values_of(P0, lines0, r.first_seen), cfg)
     n_new = sum(1 for k, _ in r.first_seen.values() if k >= a)
     return (2.0 * info["final_error"] + new_gate * n_new, poses_of(v, len(P0)),
             {j: v.atVector(L(j)) for j in r.first_seen})
@@ -641,7 +643,8 @@ def realign_segments(rec: GraphRecord, values: gtsam.Values, n_poses: int,
         if not pre.first_seen or not seg:
             continue
         try:
-            pv, _ = optimize(build_graph(pre), _values_of(P[:a], lines, pre.first_seen), cfg)
+            pv, _ = optimize(build_graph(pre, cfg.robust, cfg.robust_k),
+                             _values_of(P[:a], lines, pre.first_seen), cfg)
         except RuntimeError:
             continue
         P_pre = poses_of(pv, a)
