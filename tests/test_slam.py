@@ -703,3 +703,30 @@ def test_submap_estimate_equals_the_full_join(method):
         np.testing.assert_allclose(e.map.lines, m.lines, atol=1e-9)
         np.testing.assert_allclose(e.map.covs, m.covs, atol=1e-9)
     assert est.n_joins >= 3 and n_matched > 50  # the joins matched lines, not only appended
+
+
+def test_curvature_test_is_off_at_an_uncertain_heading():
+    """Tangents of a curve (theta +3 deg per 0.21 m along the line, 14 deg/m) measured from
+    poses of predicted heading std 9 deg: with no heading limit the test still finds the
+    curvature and blocks a tangent; with ``curvature_max_heading_std`` 8 deg it never runs."""
+    from linesam.backends.slam_association import AssociationConfig, Extents
+
+    def blocked(max_std: float) -> bool:
+        test = AssociationConfig(curvature_probability=0.99, min_curvature=2.0,
+                                 curvature_jitter=0.0,
+                                 curvature_max_heading_std=max_std).curvature_test()
+        R = np.diag([0.01, np.deg2rad(1.0) ** 2])[None]
+        seg = np.array([[[5.0, -0.5], [5.0, 0.5]]])
+        line = np.array([[5.0, 0.0]])
+        ext = Extents()
+        ext.add()
+        for k in range(30):
+            pose = np.array([0.0, 0.21 * k, 0.0])
+            z = np.array([[5.0, np.deg2rad(3.0 * k)]])
+            if not ext.allowed(line, pose, seg, 3.0, z, R, test, np.deg2rad(9.0) ** 2)[0, 0]:
+                return True
+            ext.extend(line, pose, seg, [(0, 0)])
+        return False
+
+    assert blocked(180.0)
+    assert not blocked(8.0)

@@ -81,6 +81,12 @@ class AssociationConfig(ConfigSection):
     ``min_curvature`` [deg/m], ``curvature_jitter`` [deg] and ``curvature_margin`` [m]: the
     curvature test of the module docstring (needs the extent check; a negative margin: a
     landmark found curved takes no measurement that keeps it curved, wherever it lies);
+    ``curvature_max_heading_std`` [deg]: no test at a step whose predicted heading std is
+    larger (measured, ``--preset slam --seeds 0-49``, EKF: with no limit the test split
+    straight walls on ``nonlinear``, whose predicted heading std is >= 10 deg, and the EKF
+    diverged in 4 seeds instead of 1, mean ATE 0.808 against 0.755 m without the test; at 8
+    deg ``nonlinear`` equals no test and ``slam`` keeps the test's gain, NEES 3.51, ATE 0.269 m;
+    at 5 deg ``slam`` loses it, NEES 4.85, ATE 0.302 m);
     ``curvature_inflation`` [standard errors of the slope]: the curvature model error of the
     module docstring (negative: off)."""
 
@@ -95,6 +101,7 @@ class AssociationConfig(ConfigSection):
     curvature_margin: Annotated[float, Range(-1.0, 1e6)] = 0.0  # m
     curvature_inflation: Annotated[float, Range(-1.0, 100.0)] = 1.0  # se; negative: off
     inflation_probability: Annotated[float, Range(0.5 + 1e-6, 1 - 1e-12)] = 0.7
+    curvature_max_heading_std: Annotated[float, Range(0.0, 180.0)] = 8.0  # deg
 
     def curvature_test(self) -> CurvatureTest | None:
         """The curvature test's parameters (SI units), ``None`` when it is off."""
@@ -104,7 +111,8 @@ class AssociationConfig(ConfigSection):
                              float(np.deg2rad(self.min_curvature)), self.curvature_margin,
                              float(np.deg2rad(self.curvature_jitter)) ** 2,
                              self.curvature_inflation,
-                             float(norm.ppf(self.inflation_probability)))
+                             float(norm.ppf(self.inflation_probability)),
+                             float(np.deg2rad(self.curvature_max_heading_std)) ** 2)
 
     def validate(self, where: str) -> None:
         check_range(where, "new_landmark_probability", self.new_landmark_probability,
@@ -122,6 +130,7 @@ class CurvatureTest(NamedTuple):
     jitter: float = 0.0
     inflation: float = -1.0
     inflation_z: float = 0.5
+    max_heading_var: float = np.inf  # [rad^2]: no test at a step whose heading is less sure
 
 
 JointDistance = Callable[[list[tuple[int, int]]], float]
@@ -277,7 +286,8 @@ class Extents:
         self._observed = self._blocked = None
         if tolerance < 0 or len(segments_vehicle) == 0:
             return None
-        if curvature is not None and z is not None and R is not None and len(z):
+        if (curvature is not None and z is not None and R is not None and len(z)
+                and heading_var <= curvature.max_heading_var):
             mid = segments_to_map(pose, segments_vehicle).mean(axis=1)  # (M, 2) tangent points
             theta = wrap_angle(np.asarray(z, float)[:, 1] + pose[2])  # map-frame normal angle
             jitter = max(curvature.jitter, float(heading_var))
