@@ -432,3 +432,18 @@ def test_odometry_covariance_matches_the_dead_reckoning_error(logs):
         ce, cv = np.cumsum(e_map, axis=0), np.cumsum(var)
         ratio = np.mean((ce[n:] - ce[:-n]) ** 2) / np.mean(cv[n:] - cv[:-n])
         assert 0.7 < ratio < 1.4, (n, ratio)
+
+
+def test_marina_backend_defaults_merge_per_table(tmp_path):
+    """A run's ``[backends.submap.association]`` keys go over the marina's defaults for that
+    table; they do not drop the defaults' other keys (the curvature model error stays off)."""
+    from linesam.evaluation.marina import MarinaRunConfig
+
+    cfg = tmp_path / "run.toml"
+    cfg.write_text("[backends.submap.association]\ngate_probability = 0.95\n"
+                   "[backends.submap]\nmax_lines = 12\n")
+    sub = MarinaRunConfig.load(str(cfg)).backends["submap"]
+    assert sub["join_method"] == "gnn" and sub["max_lines"] == 12
+    assert sub["association"] == {"curvature_inflation": -1.0, "gate_probability": 0.95}
+    assert MarinaRunConfig.load(None).backends["submap"]["association"] == {
+        "curvature_inflation": -1.0}

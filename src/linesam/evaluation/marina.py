@@ -60,8 +60,15 @@ from linesam.metrics.maps import EvaluationConfig
 #: GNN's (mean 3.05 against 3.08 m). Of the pairings whose lines could be labelled with a
 #: synthetic wall, 96 of 97 are right with JCBB and 95 of 97 with GNN. Most joins where the two
 #: differ choose between two duplicates of one wall. JCBB never hit its evaluation budget.
-MARINA_BACKEND_DEFAULTS: dict[str, dict] = {"phd": {"p_detect": 0.3, "p_survival": 1.0},
-                                            "submap": {"join_method": "gnn"}}
+#: Also without the curvature model error (``curvature_inflation`` -1; the curvature test
+#: stays on): with it the sub-map filter's aligned ATE was 3.06 m (raw 5.11 m, 15 walls found),
+#: without it 2.07 m (raw 2.65 m), the same as with the curvature test off; the other
+#: back-ends gain from it here (aligned ATE ekf 1.60 -> 1.47, isam2 / batch 1.58 -> 1.44 m).
+#: Its keep-apart rule in the joins is the likely cause (curved local lines never match), not
+#: separated by measurement.
+MARINA_BACKEND_DEFAULTS: dict[str, dict] = {
+    "phd": {"p_detect": 0.3, "p_survival": 1.0},
+    "submap": {"join_method": "gnn", "association": {"curvature_inflation": -1.0}}}
 #: the thesis's constant-p_D GM-PHD, run beside ``phd`` for comparison (same settings)
 PHD_CONSTANT = "phd_const_pd"
 
@@ -83,8 +90,10 @@ class MarinaRunConfig(ConfigSection):
             raise ConfigError("backends must be a table of back-end tables")
         backends = {**{k: dict(v) for k, v in MARINA_BACKEND_DEFAULTS.items()}, **backends}
         for name, sec in MARINA_BACKEND_DEFAULTS.items():
-            if isinstance(backends[name], dict):
-                backends[name] = {**sec, **backends[name]}
+            if isinstance(backends[name], dict):  # the run's keys over the defaults, per table
+                backends[name] = {**sec, **{
+                    k: {**sec[k], **v} if isinstance(v, dict) and isinstance(sec.get(k), dict)
+                    else v for k, v in backends[name].items()}}
         for name, sec in backends.items():
             backend_class(name).Config.from_mapping(sec, f"backends.{name}")
         if isinstance(data.setdefault("evaluation", {}), dict):  # else from_mapping says so
