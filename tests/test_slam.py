@@ -730,3 +730,29 @@ def test_curvature_test_is_off_at_an_uncertain_heading():
 
     assert blocked(180.0)
     assert not blocked(8.0)
+
+
+def test_negative_curvature_margin_blocks_a_curved_landmark_everywhere():
+    """A landmark whose tangents bend 15 deg/m: with margin 0 a tangent inside its own span,
+    on the curve, is still taken (only the part beyond is cut off); with a negative margin
+    the curved landmark takes it nowhere; beyond the span both block it."""
+    from linesam.backends.slam_association import AssociationConfig, Extents
+
+    def allowed(margin: float, y: float, deg: float) -> bool:
+        test = AssociationConfig(curvature_probability=0.99, min_curvature=2.0,
+                                 curvature_jitter=0.0, curvature_margin=margin).curvature_test()
+        R = np.diag([0.01, np.deg2rad(1.0) ** 2])[None]
+        seg = np.array([[[5.0, -0.2], [5.0, 0.2]]])
+        line = np.array([[5.0, 0.0]])
+        ext = Extents()
+        ext.add()
+        for k in range(6):  # tangent points 0.2 m apart, theta +3 deg each
+            pose = np.array([0.0, 0.2 * k, 0.0])
+            ext.allowed(line, pose, seg, 3.0, np.array([[5.0, np.deg2rad(3.0 * k)]]), R, test)
+            ext.extend(line, pose, seg, [(0, 0)])
+        z = np.array([[5.0, np.deg2rad(deg)]])
+        return bool(ext.allowed(line, np.array([0.0, y, 0.0]), seg, 3.0, z, R, test)[0, 0])
+
+    assert allowed(0.0, 0.5, 7.5)
+    assert not allowed(-1.0, 0.5, 7.5)
+    assert not allowed(0.0, 1.6, 24.0) and not allowed(-1.0, 1.6, 24.0)
