@@ -64,8 +64,8 @@ from linesam.metrics.maps import EvaluationConfig
 #: stays on): with it the sub-map filter's aligned ATE was 3.06 m (raw 5.11 m, 15 walls found),
 #: without it 2.07 m (raw 2.65 m), the same as with the curvature test off; the other
 #: back-ends gain from it here (aligned ATE ekf 1.60 -> 1.47, isam2 / batch 1.58 -> 1.44 m).
-#: Its keep-apart rule in the joins is the likely cause (curved local lines never match), not
-#: separated by measurement.
+#: Not its keep-apart rule in the joins: with that rule off and the model error on, still
+#: 3.06 m; so the model error inside the local maps' EKF updates is what hurts here.
 MARINA_BACKEND_DEFAULTS: dict[str, dict] = {
     "phd": {"p_detect": 0.3, "p_survival": 1.0},
     "submap": {"join_method": "gnn", "association": {"curvature_inflation": -1.0}}}
