@@ -34,11 +34,10 @@ import numpy as np
 from scipy.stats import chi2
 
 from linesam.backends import create
-from linesam.backends.smoothers import _LineSmoother, optimize
+from linesam.backends.smoothers import _d2_to_lines, _LineSmoother, greedy_by_row, optimize
 from linesam.datasets.arena import make_arena
 from linesam.evaluation.experiment import ExperimentConfig, context_of
 from linesam.factors.graph import GraphRecord, L, X, build_graph, poses_of
-from linesam.factors.line_factor import line_error
 from linesam.geometry.angles import wrap_angle
 from linesam.geometry.transforms import g
 from linesam.metrics import trajectory as T
@@ -106,26 +105,15 @@ def _associate_segment(pre_lines: dict, seg: list, P: np.ndarray, ic_gate: float
     scans = []
     for s_i, (k, _, z, R) in enumerate(seg):
         ids_l = list(lines)
-        arr = np.array([lines[j] for j in ids_l])
-        m, nl = len(z), len(arr)
-        e, _, _ = line_error(P[k], np.tile(arr, (m, 1)), np.repeat(z, nl, 0))
-        D = np.einsum("mi,mij,mj->m", e, np.repeat(np.linalg.inv(R), nl, 0), e).reshape(m, nl)
+        m = len(z)
+        D = _d2_to_lines(P[k], z, R, np.array([lines[j] for j in ids_l]).reshape(-1, 2))
         if tids is not None:
             lab = np.array([labels.get(j, -1) for j in ids_l])
             t = np.asarray(tids[s_i])
             same = lab[None, :] == t[:, None]
             D = np.where(same, D, np.inf)
             D = np.where(same & (t[:, None] != 5), np.minimum(D, 0.0), D)
-        out = [-1] * m
-        taken = set()
-        for i in np.argsort(D.min(axis=1)):
-            for jj in np.argsort(D[i]):
-                if D[i, jj] > ic_gate:
-                    break
-                if ids_l[jj] not in taken:
-                    out[i] = ids_l[jj]
-                    taken.add(ids_l[jj])
-                    break
+        out = [ids_l[c] if c >= 0 else -1 for c in greedy_by_row(D, ic_gate)]
         for i in range(m):
             if out[i] < 0:
                 out[i] = next_id

@@ -529,6 +529,25 @@ def _values_of(P: NDArray, lines: dict[int, NDArray], line_ids) -> gtsam.Values:
     return vals
 
 
+def greedy_by_row(D: NDArray, gate: float) -> NDArray[np.int64]:
+    """Per row of ``D`` (m, L), the column it takes or -1: rows in order of their smallest
+    distance, each taking its nearest column within ``gate`` not taken by an earlier row (unlike
+    ``nearest_neighbour(..., "nn")``, which orders all pairs)."""
+    out = np.full(len(D), -1, dtype=np.int64)
+    if D.size == 0:
+        return out
+    taken: set[int] = set()
+    for i in np.argsort(D.min(axis=1)):
+        for jj in np.argsort(D[i]):
+            if D[i, jj] > gate:
+                break
+            if int(jj) not in taken:
+                out[i] = jj
+                taken.add(int(jj))
+                break
+    return out
+
+
 def _nearest_lines(seg: list, blocks: list[NDArray], P: NDArray, lines: dict[int, NDArray],
                    gate: float, next_id: int) -> tuple[list, dict[int, NDArray], int]:
     """Nearest-neighbour association of a segment's scans, in time order, at the poses ``P``:
@@ -541,17 +560,9 @@ def _nearest_lines(seg: list, blocks: list[NDArray], P: NDArray, lines: dict[int
     for (k, _, z, R), Rb in zip(seg, blocks, strict=True):
         ids_l = list(lines)
         D = _d2_to_lines(P[k], z, Rb, np.array([lines[j] for j in ids_l]).reshape(-1, 2))
-        new_ids = [-1] * len(z)
-        taken: set[int] = set()
-        for i in np.argsort(D.min(axis=1) if len(ids_l) else np.zeros(len(z))):
-            for jj in (np.argsort(D[i]) if len(ids_l) else []):
-                if D[i, jj] > gate:
-                    break
-                if ids_l[jj] not in taken:
-                    new_ids[i] = ids_l[jj]
-                    taken.add(ids_l[jj])
-                    break
-        for i in np.flatnonzero(np.array(new_ids) < 0):
+        col = greedy_by_row(D, gate)
+        new_ids = [ids_l[c] if c >= 0 else -1 for c in col]
+        for i in np.flatnonzero(col < 0):
             new_ids[i] = next_id
             lines[next_id] = g(P[k], z[i]).line
             next_id += 1
