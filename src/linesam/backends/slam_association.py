@@ -57,6 +57,7 @@ A landmark with neither (a straight wall) is untouched.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Annotated, Literal, NamedTuple
@@ -103,6 +104,7 @@ class AssociationConfig(ConfigSection):
     inflation_probability: Annotated[float, Range(0.5 + 1e-6, 1 - 1e-12)] = 0.7
     curvature_max_heading_std: Annotated[float, Range(0.0, 180.0)] = 8.0  # deg
 
+    @functools.lru_cache(maxsize=64)  # noqa: B019 (frozen, hashable; asked for every step)
     def curvature_test(self) -> CurvatureTest | None:
         """The curvature test's parameters (SI units), ``None`` when it is off."""
         if self.curvature_probability <= 0.5 or self.extent_tolerance < 0:

@@ -862,11 +862,10 @@ class _LineSmoother(Estimator):
             ekf.P = 0.5 * (P_pred + P_pred.T)
             inactive = [j for j in range(n) if not self.solver.active(L(j))]
         tol = self.config.association.extent_tolerance
-        allowed = self.extents.allowed(self.lines, pred, self._segments, tol, z, R,
-                                       self.config.association.curvature_test(),
+        test = self.config.association.curvature_test()
+        allowed = self.extents.allowed(self.lines, pred, self._segments, tol, z, R, test,
                                        float(P_pred[2, 2]))
-        ekf.model_error = self.extents.model_error(self.lines, pred, z, self._segments,
-                                                   self.config.association.curvature_test())
+        ekf.model_error = self.extents.model_error(self.lines, pred, z, self._segments, test)
         d2, parts = ekf.individual_compatibility(z, R)
         if n and inactive:
             d2[:, inactive] = np.inf  # marginalised lines can no longer take measurements
