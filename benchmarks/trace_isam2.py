@@ -2,12 +2,14 @@
 ``bench_smoothers.py``): step (``step`` + ``estimate``), ``ISAM2.update`` and joint-query times
 [ms] and the number of map lines, printed per 1,000 steps and saved as an (N, 5) array.
 
-Run: ``python benchmarks/trace_isam2.py 20000 [out.npy] [--no-arc]`` (``--no-arc``: the same
-arena without its curved wall).
+Run: ``python benchmarks/trace_isam2.py 20000 [out.npy] [--no-arc] [name=value ...]``
+(``--no-arc``: the same arena without its curved wall; ``name=value``: an ``isam2`` setting,
+e.g. ``line_copy_factors=0``).
 """
 
 from __future__ import annotations
 
+import json
 import sys
 import time
 from pathlib import Path
@@ -19,12 +21,21 @@ from bench_smoothers import _arena
 from linesam.backends import Context, create
 
 
+def _value(text: str):
+    """A setting's value: a JSON number, boolean or list, else the text itself."""
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
 def main() -> None:
-    args = [a for a in sys.argv[1:] if a != "--no-arc"]
+    args = [a for a in sys.argv[1:] if a != "--no-arc" and "=" not in a]
+    settings = {k: _value(v) for k, v in (a.split("=", 1) for a in sys.argv[1:] if "=" in a)}
     n = int(args[0])
     out = args[1] if len(args) > 1 else "isam2_trace.npy"
     sc = _arena(n, include_arc="--no-arc" not in sys.argv)
-    est = create("isam2", {}, Context(initial_pose=sc.steps[0].true_pose))
+    est = create("isam2", settings, Context(initial_pose=sc.steps[0].true_pose))
     solver, last = est.solver, {"update": 0.0, "joint": 0.0}
     current, update = solver.current, solver.update
 

@@ -25,14 +25,14 @@ always marks its frontals changed, so the wildfire threshold never stops it (1.1
 step at 1,000 poses, 7.2 ms at 5,000). iSAM2 still does it inside every ``relinearize_skip``-th
 update, to check the deltas. CPU ms per step, ``benchmarks/bench_smoothers.py --sections
 5000``: 2.25 at 1,000 poses -> 4.89 at 5,000 (2.2x), per-key estimates 3.36 -> 12.01 (3.6x).
-What still grows is inside ``ISAM2.update`` (it gathers every factor of every re-eliminated
-line: 0.39 -> 1.52 ms; the relinearisation check's whole-tree back-substitution: 3.1 -> 16.6 ms
-on every 10th step) and the joint query's separator marginals, recomputed from the root down
-to lines deep in the tree (lines not seen for long; iSAM2 deletes those caches below every
-re-eliminated clique): 0.5 -> 0.7 ms. At 20,000 poses (50 lines) the step was still 100 ms
-CPU, 33 ms in ``update`` and 63 ms in the joint query, against 3 ms for the per-key path's
-``jointMarginalCovariance`` in its run (not explained; benchmarks/RESULTS.md). Full iSAM2
-stays O(poses) per step when every pose sees the same lines; ``fixed_lag_steps`` bounds it.
+With one variable per line, what still grew was inside ``ISAM2.update``: it gathers every
+factor of every re-eliminated variable (``ISAM2::relinearizeAffectedFactors``), the lines are
+re-eliminated at every step and every pose that saw a line holds a factor on it, so each step
+walks O(poses) factors (arena without the arc: 1.61 ms CPU per step at 1,000 poses, 14.1 ms
+at 20,000). Full iSAM2 therefore splits each line into a chain of copies, a new one every
+``line_copy_steps`` poses, tied by exact equalities (:class:`_FullISAM2`): the graph's optimum
+is the same, every variable's factors are bounded, and the step is near flat (1.8x from 1,000
+to 20,000 poses; benchmarks/RESULTS.md). ``fixed_lag_steps`` bounds it by marginalising.
 Estimates: ``linesam run --preset slam --backends isam2 --seeds 0-4``: largest relative change
 of ATE, final error and NEES 6e-7 (50 steps) and 7e-5 (``--steps 1000``), with the same lines
 found and measurements dropped (the wildfire delta is no longer in the per-step estimate).
@@ -167,7 +167,17 @@ class SmootherConfig(SLAMConfig):
     50-99 (mean batch / EKF ATE): off 0.941; rigid rotations within three heading stds scored
     against the whole-graph optimum (the former method) 0.735; the hypotheses against the
     prefix map 0.616 (margin 0, 3 candidates, 3 rounds; margins 10 and 20 were worse with an
-    earlier variant of the hypotheses: 0.820, 0.969)."""
+    earlier variant of the hypotheses: 0.820, 0.969).
+
+    Full iSAM2's step cost: ``line_copy_steps`` > 0 starts a new variable for every line every
+    that many poses, tied to the last one by ``line_copy_sigma`` (0: an exact equality, which
+    needs ``factorization = "qr"``; see :class:`_FullISAM2`), 0: one variable per line;
+    ``partial_relinearization_check``: iSAM2 checks the deltas for relinearisation only in the
+    cliques its update touched (GTSAM's ``enablePartialRelinearizationCheck``);
+    ``factorization``: iSAM2's elimination, "qr" or "cholesky". CPU ms per step on the arena
+    without its arc, ``benchmarks/trace_isam2.py 20000 --no-arc`` (see benchmarks/RESULTS.md):
+    one variable per line 1.61 at 1,000 poses -> 14.12 at 20,000 (8.8x); copies every 200
+    poses, exact, QR, partial check: 1.74 -> 3.14 (1.8x)."""
 
     optimizer: Literal["lm", "gn", "dogleg"] = "lm"
     max_iterations: Annotated[int, Range(1, 100_000)] = 100
@@ -187,6 +197,10 @@ class SmootherConfig(SLAMConfig):
     realign_margin: Annotated[float, Range(0.0, 1e6)] = 0.0
     realign_candidates: Annotated[int, Range(1, 144)] = 3
     realign_rounds: Annotated[int, Range(1, 100)] = 3
+    partial_relinearization_check: bool = True
+    factorization: Literal["cholesky", "qr"] = "cholesky"
+    line_copy_steps: Annotated[int, Range(0, 10_000_000)] = 200
+    line_copy_sigma: Annotated[float, Range(1e-6, 1.0)] = 1e-4
 
 
 def optimize(graph, initial, cfg: SmootherConfig) -> tuple[gtsam.Values, dict[str, Any]]:
@@ -214,12 +228,54 @@ def optimize(graph, initial, cfg: SmootherConfig) -> tuple[gtsam.Values, dict[st
     return result, info
 
 
-class _FullISAM2:
-    """The exact iSAM2 solver (every variable kept)."""
+def _copy_key(j: int, c: int) -> int:
+    """Key of copy ``c`` >= 1 of line ``j`` (copy 0 is ``L(j)``)."""
+    return gtsam.symbol("m", (j << 24) | c)
 
-    def __init__(self, params: gtsam.ISAM2Params) -> None:
+
+class _FullISAM2:
+    """The exact iSAM2 solver (every variable kept).
+
+    Line copies (:meth:`renew`, every ``line_copy_steps`` poses): every line starts a new
+    variable, tied to its previous one by a ``BetweenFactorVector`` of zero mean: an exact
+    equality (``gtsam.noiseModel.Constrained``, which needs iSAM2's QR factorisation) with
+    ``copy_sigma`` 0, else a Gaussian of that standard deviation. New scan factors take the
+    current copies. Equal copies give back the unsplit graph, so the optimum is the same; but
+    no variable holds more than ``line_copy_steps`` scan factors and two equalities, and no
+    line's current variable is older than ``line_copy_steps`` poses. Without copies every pose
+    that saw a line holds a factor on it: iSAM2 gathers every factor of every re-eliminated
+    variable (``ISAM2::relinearizeAffectedFactors``) and the lines are re-eliminated at every
+    step, so its update is O(poses) (see the module docstring). Every query by ``L(j)``
+    answers for line ``j``'s current copy, and :meth:`values` holds ``L(j)`` = the current
+    copy and no other copy: callers see the unsplit graph's variables only.
+    """
+
+    def __init__(self, params: gtsam.ISAM2Params, copy_sigma: float = 1e-4) -> None:
         self.isam = gtsam.ISAM2(params)
         self.lp: gtsam.Values | None = None
+        self.copy_sigma = copy_sigma
+        self._current: dict[int, int] = {}  # L(j) -> key of its current copy (if not L(j))
+        self._copies: dict[int, int] = {}  # line j -> number of copies after L(j)
+
+    def renew(self, lines: NDArray, graph, vals) -> None:
+        """Start a new copy of every line (initialised at ``lines[j]``, the current estimate,
+        and tied to its last copy in ``graph``)."""
+        noise = gtsam.noiseModel.Isotropic.Sigma(2, self.copy_sigma)
+        for j, line in enumerate(lines):
+            c = self._copies[j] = self._copies.get(j, 0) + 1
+            if c >= 1 << 24:
+                raise EstimationError(f"line {j}: more than 2^24 copies")
+            new = _copy_key(j, c)
+            vals.insert(new, np.asarray(line, float))
+            graph.add(gtsam.BetweenFactorVector(self._key(L(j)), new, np.zeros(2), noise))
+            self._current[L(j)] = new
+
+    def line_keys(self, ids: list[int]) -> list[int]:
+        """The current variable of each line in ``ids``."""
+        return [self._key(L(j)) for j in ids]
+
+    def _key(self, key: int) -> int:
+        return self._current.get(key, key)
 
     def update(self, graph, vals, stamps: dict[int, float]) -> None:
         self.isam.update(graph, vals)
@@ -230,7 +286,14 @@ class _FullISAM2:
             self.lp = self.isam.getLinearizationPoint()
 
     def values(self) -> gtsam.Values:
-        return self.isam.calculateEstimate()
+        """The estimate of every pose and line (a line's is its current copy's)."""
+        est = self.isam.calculateEstimate()
+        for key, cur in self._current.items():
+            est.update(key, est.atVector(cur))
+        for j, n in self._copies.items():
+            for c in range(1, n + 1):
+                est.erase(_copy_key(j, c))
+        return est
 
     def pose_marginals(self, n: int, poses: NDArray) -> NDArray:
         """Map-frame marginal covariance of every pose (one Bayes-tree query each)."""
@@ -245,20 +308,22 @@ class _FullISAM2:
         return np.array([p.x(), p.y(), p.theta()])
 
     def vector(self, key: int) -> NDArray:
-        return self.isam.calculateEstimateVector(key)
+        return self.isam.calculateEstimateVector(self._key(key))
 
     def cov(self, key: int) -> NDArray:
-        return self.isam.marginalCovariance(key)
+        return self.isam.marginalCovariance(self._key(key))
 
     def joint(self, keys: list[int]) -> NDArray:
         """Joint marginal covariance of ``keys`` (in that order), from the Bayes tree."""
-        return self.isam.jointMarginalCovariance(gtsam.KeyVector(keys)).fullMatrix()
+        return self.isam.jointMarginalCovariance(
+            gtsam.KeyVector([self._key(k) for k in keys])).fullMatrix()
 
     def current(self, pose_key: int, line_keys: list[int]) -> tuple[NDArray, NDArray, NDArray]:
         """Estimate of the pose (x, y, psi), of the lines ((n, 2) rho, theta) and their joint
         marginal covariance (Pose2 tangent first, then the lines), from one joint marginal
         Bayes net of these keys: its mean is their Gauss-Newton step, so iSAM2's whole-tree
         back-substitution (``getDelta``) is not run (see the module docstring)."""
+        line_keys = [self._key(k) for k in line_keys]
         keys = [pose_key, *line_keys]
         bn = self.isam.jointBayesNet(keys)  # conditionals in the order of ``keys``
         R, d = bn.matrix()
@@ -283,6 +348,10 @@ class _FixedLag:
         self.frozen: dict[int, tuple[NDArray, NDArray | None]] = {}
         self.window: set[int] = set()
         self._last: dict[int, tuple[NDArray, NDArray | None]] = {}
+
+    def line_keys(self, ids: list[int]) -> list[int]:
+        """One variable per line (no copies in the fixed-lag smoother)."""
+        return [L(j) for j in ids]
 
     def update(self, graph, vals, stamps: dict[int, float]) -> None:
         before = self.window | set(stamps)
@@ -770,11 +839,13 @@ class _LineSmoother(Estimator):
         p = gtsam.ISAM2Params()
         p.setRelinearizeThreshold(config.relinearize_threshold)
         p.relinearizeSkip = config.relinearize_skip
+        p.enablePartialRelinearizationCheck = config.partial_relinearization_check
+        p.setFactorization(config.factorization.upper())
         gn = gtsam.ISAM2GaussNewtonParams()
         gn.setWildfireThreshold(config.wildfire_threshold)
         p.setOptimizationParams(gn)
         self.solver = (_FixedLag(p, float(config.fixed_lag_steps)) if config.fixed_lag_steps
-                       else _FullISAM2(p))
+                       else _FullISAM2(p, config.line_copy_sigma))
         self.rec = GraphRecord()
         self.n_poses = 0
         self.n_lines = 0
@@ -819,6 +890,9 @@ class _LineSmoother(Estimator):
             P_pred[:, :3] = P_pred[:, :3] @ F.T
             P_pred[:3, :3] += G @ Q @ G.T
         vals.insert(X(k), gtsam.Pose2(*pred))
+        every = self.config.line_copy_steps
+        if every and k % every == 0 and self.n_lines and not self.config.fixed_lag_steps:
+            self.solver.renew(self.lines, graph, vals)
         if step.heading is not None and self.config.use_heading:
             psi, sigma = step.heading
             self.rec.headings.append((k, float(psi), float(sigma)))
@@ -840,7 +914,7 @@ class _LineSmoother(Estimator):
                     Rk = self.rec.scan_covs[k] = (Rj[np.ix_(rows, rows)]
                                                   + _blockdiag(self._model_error[keep]))
                 rb = None if self.config.robust == "none" else self.config.robust
-                graph.add(scan_factor(X(k), [L(j) for j in ids], zk, Rk, rb,
+                graph.add(scan_factor(X(k), self.solver.line_keys(ids), zk, Rk, rb,
                                       self.config.robust_k))
         stamps = {X(k): float(k), **{L(j): float(k) for j in ids}}
         try:

@@ -1,0 +1,114 @@
+"""Full iSAM2 with each line split into a chain of copies (``line_copy_steps``)."""
+
+from collections import Counter
+
+import gtsam
+import numpy as np
+import pytest
+
+from linesam.backends import Context, create
+from linesam.datasets.arena import ArenaConfig, PathConfig, SonarConfig, make_arena
+from linesam.factors.graph import L, X, build_graph
+
+STEPS, EVERY = 240, 40
+
+
+@pytest.fixture(scope="module")
+def scenario():
+    cfg = ArenaConfig(path=PathConfig(steps=STEPS, odometry_std=(0.05, 0.05, 2.0)),
+                      sonar=SonarConfig(noise_frame="vehicle"))
+    return make_arena(cfg, 3)
+
+
+def _run(sc, name="isam2", **cfg):
+    est = create(name, cfg, Context(initial_pose=sc.steps[0].true_pose))
+    for s in sc.steps:
+        est.step(s)
+    return est
+
+
+@pytest.fixture(scope="module")
+def runs(scenario):
+    return {"copies": _run(scenario, line_copy_steps=EVERY),
+            "single": _run(scenario, line_copy_steps=0)}
+
+
+def _factors_per_key(isam) -> tuple[Counter, Counter]:
+    """Scan factors and equality factors per variable of iSAM2's own graph."""
+    scans, ties = Counter(), Counter()
+    graph = isam.getFactorsUnsafe()
+    for i in range(graph.size()):
+        f = graph.at(i)
+        if f is None:
+            continue
+        keys = list(f.keys())
+        if isinstance(f, gtsam.BetweenFactorVector):
+            ties.update(keys)
+        elif len(keys) > 1 and all(gtsam.Symbol(k).chr() != ord("x") for k in keys[1:]):
+            scans.update(keys[1:])  # a scan factor: the pose, then its lines
+    return scans, ties
+
+
+def test_no_line_variable_holds_more_than_its_window(runs):
+    scans, ties = _factors_per_key(runs["copies"].solver.isam)
+    assert max(scans.values()) <= EVERY
+    assert max(ties.values()) <= 2 and len(ties) > 0
+    # one variable per line: the walls seen all along hold (nearly) every pose's factor
+    single, none = _factors_per_key(runs["single"].solver.isam)
+    assert max(single.values()) > 2 * EVERY and not none
+
+
+def _decode(key: int) -> int | None:
+    """Line index of a copy key (``m``), else None."""
+    sym = gtsam.Symbol(key)
+    return sym.index() >> 24 if sym.chr() == ord("m") else None
+
+
+def test_copies_are_hidden_from_callers(runs):
+    solver = runs["copies"].solver
+    est = solver.isam.calculateEstimate()
+    vals = solver.values()
+    assert {chr(gtsam.Symbol(k).chr()) for k in vals.keys()} == {"x", "l"}
+    n = runs["copies"].n_lines
+    cur = [solver._key(L(j)) for j in range(n)]
+    assert sum(c != L(j) for j, c in enumerate(cur)) >= 3
+    for j in range(n):  # a query by L(j) answers for the current copy
+        np.testing.assert_allclose(solver.vector(L(j)), est.atVector(cur[j]), atol=1e-12)
+        np.testing.assert_allclose(vals.atVector(L(j)), est.atVector(cur[j]), atol=1e-12)
+        np.testing.assert_allclose(solver.cov(L(j)), solver.isam.marginalCovariance(cur[j]))
+    assert est.atPose2(X(STEPS - 1)) is not None
+
+
+def test_the_split_graph_has_the_unsplit_optimum(runs):
+    """Solved to convergence, iSAM2's own (split) graph has every copy of a line equal (to far
+    below the measurement noise) and its solution is the optimum of the unsplit graph."""
+    a = runs["copies"]
+    split = a.solver.isam.getFactorsUnsafe()
+    params = gtsam.LevenbergMarquardtParams()
+    params.setRelativeErrorTol(1e-12)
+    params.setAbsoluteErrorTol(1e-12)
+    sol = gtsam.LevenbergMarquardtOptimizer(split, a.solver.isam.calculateEstimate(),
+                                            params).optimize()
+    worst = 0.0
+    for key in sol.keys():
+        j = _decode(key)
+        if j is not None:
+            worst = max(worst, np.abs(sol.atVector(key) - sol.atVector(L(j))).max())
+    assert 0 < worst < 1e-5
+    unsplit = build_graph(a.rec)
+    opt = gtsam.LevenbergMarquardtOptimizer(unsplit, a.solver.values(), params).optimize()
+    e_opt = unsplit.error(opt)
+    at_split = gtsam.Values()
+    for key in opt.keys():
+        if gtsam.Symbol(key).chr() == ord("l"):
+            at_split.insert(key, sol.atVector(a.solver._key(key)))
+        else:
+            at_split.insert(key, sol.atPose2(key))
+    assert abs(unsplit.error(at_split) - e_opt) <= 1e-6 * e_opt
+    # iSAM2 with copies stays as close to that optimum as without them (seed 3: 0.06 %)
+    assert a.result().diagnostics["final_error"] <= (1 + 2e-3) * e_opt
+
+
+def test_copies_are_off_in_the_fixed_lag_smoother(scenario):
+    lag = _run(scenario, line_copy_steps=EVERY, fixed_lag_steps=30)
+    assert lag.solver.line_keys([0, 1]) == [L(0), L(1)]
