@@ -30,9 +30,10 @@ factor of every re-eliminated variable (``ISAM2::relinearizeAffectedFactors``), 
 re-eliminated at every step and every pose that saw a line holds a factor on it, so each step
 walks O(poses) factors (arena without the arc: 1.61 ms CPU per step at 1,000 poses, 14.1 ms
 at 20,000). Full iSAM2 therefore splits each line into a chain of copies, a new one every
-``line_copy_steps`` poses, tied by exact equalities (:class:`_FullISAM2`): the graph's optimum
-is the same, every variable's factors are bounded, and the step is near flat (1.8x from 1,000
-to 20,000 poses; benchmarks/RESULTS.md). ``fixed_lag_steps`` bounds it by marginalising.
+``line_copy_steps`` poses, tied by near-equalities (:class:`_FullISAM2`; solved to
+convergence, the split graph's solution is the unsplit graph's optimum to 1e-6, tested): every
+variable's factors are bounded, and the step is near flat (1.9x from 1,000 to 20,000 poses;
+benchmarks/RESULTS.md). ``fixed_lag_steps`` bounds it by marginalising.
 Estimates: ``linesam run --preset slam --backends isam2 --seeds 0-4``: largest relative change
 of ATE, final error and NEES 6e-7 (50 steps) and 7e-5 (``--steps 1000``), with the same lines
 found and measurements dropped (the wildfire delta is no longer in the per-step estimate).
@@ -170,14 +171,14 @@ class SmootherConfig(SLAMConfig):
     earlier variant of the hypotheses: 0.820, 0.969).
 
     Full iSAM2's step cost: ``line_copy_steps`` > 0 starts a new variable for every line every
-    that many poses, tied to the last one by ``line_copy_sigma`` (0: an exact equality, which
-    needs ``factorization = "qr"``; see :class:`_FullISAM2`), 0: one variable per line;
+    that many poses, tied to the last one with standard deviation ``line_copy_sigma`` [m, rad]
+    (see :class:`_FullISAM2`), 0: one variable per line;
     ``partial_relinearization_check``: iSAM2 checks the deltas for relinearisation only in the
     cliques its update touched (GTSAM's ``enablePartialRelinearizationCheck``);
     ``factorization``: iSAM2's elimination, "qr" or "cholesky". CPU ms per step on the arena
     without its arc, ``benchmarks/trace_isam2.py 20000 --no-arc`` (see benchmarks/RESULTS.md):
     one variable per line 1.61 at 1,000 poses -> 14.12 at 20,000 (8.8x); copies every 200
-    poses, exact, QR, partial check: 1.74 -> 3.14 (1.8x)."""
+    poses and the partial check (the defaults): 1.52 -> 2.87 (1.9x)."""
 
     optimizer: Literal["lm", "gn", "dogleg"] = "lm"
     max_iterations: Annotated[int, Range(1, 100_000)] = 100
@@ -237,17 +238,18 @@ class _FullISAM2:
     """The exact iSAM2 solver (every variable kept).
 
     Line copies (:meth:`renew`, every ``line_copy_steps`` poses): every line starts a new
-    variable, tied to its previous one by a ``BetweenFactorVector`` of zero mean: an exact
-    equality (``gtsam.noiseModel.Constrained``, which needs iSAM2's QR factorisation) with
-    ``copy_sigma`` 0, else a Gaussian of that standard deviation. New scan factors take the
-    current copies. Equal copies give back the unsplit graph, so the optimum is the same; but
-    no variable holds more than ``line_copy_steps`` scan factors and two equalities, and no
-    line's current variable is older than ``line_copy_steps`` poses. Without copies every pose
-    that saw a line holds a factor on it: iSAM2 gathers every factor of every re-eliminated
-    variable (``ISAM2::relinearizeAffectedFactors``) and the lines are re-eliminated at every
-    step, so its update is O(poses) (see the module docstring). Every query by ``L(j)``
-    answers for line ``j``'s current copy, and :meth:`values` holds ``L(j)`` = the current
-    copy and no other copy: callers see the unsplit graph's variables only.
+    variable, tied to its previous one by a ``BetweenFactorVector`` of zero mean and standard
+    deviation ``copy_sigma`` (1e-4 m and rad: a near-equality, far below any line's own
+    uncertainty. Measured: an exact ``gtsam.noiseModel.Constrained`` needs QR, and then the
+    joint marginal query failed as indeterminate on one of eight 240-step arena seeds; 1e-5
+    with Cholesky made the update fail the same way). New scan factors take the current
+    copies. So no variable holds more than ``line_copy_steps`` scan factors and two ties, and
+    no line's current variable is older than ``line_copy_steps`` poses. Without copies every
+    pose that saw a line holds a factor on it: iSAM2 gathers every factor of every
+    re-eliminated variable (``ISAM2::relinearizeAffectedFactors``) and the lines are
+    re-eliminated at every step, so its update is O(poses) (see the module docstring). Every
+    query by ``L(j)`` answers for line ``j``'s current copy, and :meth:`values` holds ``L(j)``
+    = the current copy and no other copy: callers see the unsplit graph's variables only.
     """
 
     def __init__(self, params: gtsam.ISAM2Params, copy_sigma: float = 1e-4) -> None:
