@@ -4,7 +4,7 @@
 
 Run: ``python benchmarks/trace_isam2.py 20000 [out.npy] [--no-arc] [name=value ...]``
 (``--no-arc``: the same arena without its curved wall; ``name=value``: an ``isam2`` setting,
-e.g. ``line_copy_factors=0``).
+e.g. ``line_copy_steps=0``).
 """
 
 from __future__ import annotations

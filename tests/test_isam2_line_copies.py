@@ -75,8 +75,32 @@ def test_copies_are_hidden_from_callers(runs):
     for j in range(n):  # a query by L(j) answers for the current copy
         np.testing.assert_allclose(solver.vector(L(j)), est.atVector(cur[j]), atol=1e-12)
         np.testing.assert_allclose(vals.atVector(L(j)), est.atVector(cur[j]), atol=1e-12)
-        np.testing.assert_allclose(solver.cov(L(j)), solver.isam.marginalCovariance(cur[j]))
-    assert est.atPose2(X(STEPS - 1)) is not None
+    # the per-step query (association, estimate, NEES) reads the current copies
+    k = STEPS - 1
+    pose, lines, P = solver.current(X(k), [L(j) for j in range(n)])
+    best = solver.isam.calculateBestEstimate()
+    np.testing.assert_allclose(lines, np.stack([best.atVector(c) for c in cur]), atol=1e-9)
+    p = best.atPose2(X(k))
+    np.testing.assert_allclose(pose, [p.x(), p.y(), p.theta()], atol=1e-9)
+    joint = solver.isam.jointMarginalCovariance(gtsam.KeyVector([X(k), *cur])).fullMatrix()
+    np.testing.assert_allclose(P, joint, rtol=1e-8, atol=1e-14)
+
+
+def test_the_ties_barely_widen_the_marginals(runs):
+    """At one estimate, the joint marginal of the current pose and the lines' current copies
+    in the split graph is that of the pose and the lines in the unsplit graph, to 1 %."""
+    a = runs["copies"]
+    k, n = STEPS - 1, a.n_lines
+    est = a.solver.isam.calculateEstimate()
+    cur = [a.solver._key(L(j)) for j in range(n)]
+    split = gtsam.Marginals(a.solver.isam.getFactorsUnsafe(), est).jointMarginalCovariance(
+        gtsam.KeyVector([X(k), *cur])).fullMatrix()
+    unsplit = gtsam.Marginals(build_graph(a.rec), a.solver.values()).jointMarginalCovariance(
+        gtsam.KeyVector([X(k), *[L(j) for j in range(n)]])).fullMatrix()
+    # generalised eigenvalues of (split, unsplit): 1 where they agree
+    ratio = np.linalg.eigvals(np.linalg.solve(unsplit, split)).real
+    assert 0.99 < ratio.min() and ratio.max() < 1.01
+    assert ratio.max() > 1 + 1e-6  # the ties do add (a little) uncertainty
 
 
 def test_the_split_graph_has_the_unsplit_optimum(runs):
@@ -105,7 +129,14 @@ def test_the_split_graph_has_the_unsplit_optimum(runs):
         else:
             at_split.insert(key, sol.atPose2(key))
     assert abs(unsplit.error(at_split) - e_opt) <= 1e-6 * e_opt
-    # iSAM2 with copies stays as close to that optimum as without them (seed 3: 0.06 %)
+    for key in opt.keys():  # the two optima, variable by variable
+        if gtsam.Symbol(key).chr() == ord("l"):
+            assert np.abs(opt.atVector(key) - at_split.atVector(key)).max() < 1e-4
+        else:
+            d = opt.atPose2(key).localCoordinates(at_split.atPose2(key))
+            assert np.abs(d).max() < 1e-4
+    # online iSAM2 with copies ends near that optimum (seed 3: 0.06 % above it; 0.02 % for
+    # one variable per line, whose graph differs: it found 14 lines, not 15)
     assert a.result().diagnostics["final_error"] <= (1 + 2e-3) * e_opt
 
 

@@ -19,12 +19,14 @@ reference to its linearisation point, not a copy (see :mod:`linesam.factors`).
 Step cost of full iSAM2: the current pose, the lines and their joint marginal come from one
 joint marginal Bayes net of those keys (``ISAM2.jointBayesNet``), whose mean is their exact
 Gauss-Newton step (equal to a full back-substitution's to 1e-9, tested). The per-key
-``calculateEstimate`` used before runs iSAM2's back-substitution of the *whole* tree after
-every update: every arena pose's clique has lines in its separator and a re-eliminated clique
-always marks its frontals changed, so the wildfire threshold never stops it (1.1 ms CPU per
-step at 1,000 poses, 7.2 ms at 5,000). iSAM2 still does it inside every ``relinearize_skip``-th
-update, to check the deltas. CPU ms per step, ``benchmarks/bench_smoothers.py --sections
-5000``: 2.25 at 1,000 poses -> 4.89 at 5,000 (2.2x), per-key estimates 3.36 -> 12.01 (3.6x).
+``calculateEstimate`` used before runs iSAM2's back-substitution of the *whole* tree after every
+update: every arena pose's clique has lines in its separator and a re-eliminated clique always
+marks its frontals changed, so the wildfire threshold never stops it (1.1 ms CPU per step at
+1,000 poses, 7.2 ms at 5,000). iSAM2 still updates the deltas inside every
+``relinearize_skip``-th update, to check them (with ``partial_relinearization_check``, the
+default, only in the cliques the update touched). CPU ms per step,
+``benchmarks/bench_smoothers.py --sections 5000``: 2.25 at 1,000 poses -> 4.89 at 5,000 (2.2x),
+per-key estimates 3.36 -> 12.01 (3.6x).
 With one variable per line, what still grew was inside ``ISAM2.update``: it gathers every
 factor of every re-eliminated variable (``ISAM2::relinearizeAffectedFactors``), the lines are
 re-eliminated at every step and every pose that saw a line holds a factor on it, so each step
@@ -32,11 +34,14 @@ walks O(poses) factors (arena without the arc: 1.61 ms CPU per step at 1,000 pos
 at 20,000). Full iSAM2 therefore splits each line into a chain of copies, a new one every
 ``line_copy_steps`` poses, tied by near-equalities (:class:`_FullISAM2`; solved to
 convergence, the split graph's solution is the unsplit graph's optimum to 1e-6, tested): every
-variable's factors are bounded, and the step is near flat (1.9x from 1,000 to 20,000 poses;
-benchmarks/RESULTS.md). ``fixed_lag_steps`` bounds it by marginalising.
-Estimates: ``linesam run --preset slam --backends isam2 --seeds 0-4``: largest relative change
-of ATE, final error and NEES 6e-7 (50 steps) and 7e-5 (``--steps 1000``), with the same lines
-found and measurements dropped (the wildfire delta is no longer in the per-step estimate).
+variable's factors are bounded, and the step grows much less: 1.9x from 1,000 to 20,000
+poses, though ``ISAM2.update`` alone still grows 0.24 -> 1.33 ms (benchmarks/RESULTS.md).
+``fixed_lag_steps`` bounds it by marginalising. The online estimate follows another path with
+copies (another linearisation point per copy): on 8 seeds of 1,500 steps, no systematic change
+of ATE or map size, single seeds up to 0.31 m apart (RESULTS.md). Estimates of the joint Bayes
+net query against the per-key one: ``linesam run --preset slam --backends isam2 --seeds 0-4``:
+largest relative change of ATE, final error and NEES 6e-7 (50 steps) and 7e-5 (``--steps
+1000``), with the same lines found and measurements dropped (before the copies).
 
 ``isam2``'s final trajectory is its last estimate of all poses. ``batch`` re-solves the whole
 graph at the end with Levenberg-Marquardt (:mod:`linesam.factors.solve`; or GTSAM's
@@ -171,8 +176,8 @@ class SmootherConfig(SLAMConfig):
     earlier variant of the hypotheses: 0.820, 0.969).
 
     Full iSAM2's step cost: ``line_copy_steps`` > 0 starts a new variable for every line every
-    that many poses, tied to the last one with standard deviation ``line_copy_sigma`` [m, rad]
-    (see :class:`_FullISAM2`), 0: one variable per line;
+    that many poses, tied to the last one with standard deviation :data:`COPY_SIGMA` (see
+    :class:`_FullISAM2`), 0: one variable per line; no copies in the fixed-lag smoother;
     ``partial_relinearization_check``: iSAM2 checks the deltas for relinearisation only in the
     cliques its update touched (GTSAM's ``enablePartialRelinearizationCheck``);
     ``factorization``: iSAM2's elimination, "qr" or "cholesky". CPU ms per step on the arena
@@ -201,7 +206,6 @@ class SmootherConfig(SLAMConfig):
     partial_relinearization_check: bool = True
     factorization: Literal["cholesky", "qr"] = "cholesky"
     line_copy_steps: Annotated[int, Range(0, 10_000_000)] = 200
-    line_copy_sigma: Annotated[float, Range(1e-6, 1.0)] = 1e-4
 
 
 def optimize(graph, initial, cfg: SmootherConfig) -> tuple[gtsam.Values, dict[str, Any]]:
@@ -229,6 +233,12 @@ def optimize(graph, initial, cfg: SmootherConfig) -> tuple[gtsam.Values, dict[st
     return result, info
 
 
+#: Standard deviation [m, rad] of the tie between consecutive copies of a line (not a
+#: setting: 1e-5 made iSAM2's Cholesky update fail as indeterminate, and the tie variances
+#: widen the lines' marginals with the number of copies: 2.8x at 1e-3 with 79 copies).
+COPY_SIGMA = 1e-4
+
+
 def _copy_key(j: int, c: int) -> int:
     """Key of copy ``c`` >= 1 of line ``j`` (copy 0 is ``L(j)``)."""
     return gtsam.symbol("m", (j << 24) | c)
@@ -239,20 +249,23 @@ class _FullISAM2:
 
     Line copies (:meth:`renew`, every ``line_copy_steps`` poses): every line starts a new
     variable, tied to its previous one by a ``BetweenFactorVector`` of zero mean and standard
-    deviation ``copy_sigma`` (1e-4 m and rad: a near-equality, far below any line's own
-    uncertainty. Measured: an exact ``gtsam.noiseModel.Constrained`` needs QR, and then the
-    joint marginal query failed as indeterminate on one of eight 240-step arena seeds; 1e-5
-    with Cholesky made the update fail the same way). New scan factors take the current
-    copies. So no variable holds more than ``line_copy_steps`` scan factors and two ties, and
-    no line's current variable is older than ``line_copy_steps`` poses. Without copies every
-    pose that saw a line holds a factor on it: iSAM2 gathers every factor of every
-    re-eliminated variable (``ISAM2::relinearizeAffectedFactors``) and the lines are
-    re-eliminated at every step, so its update is O(poses) (see the module docstring). Every
-    query by ``L(j)`` answers for line ``j``'s current copy, and :meth:`values` holds ``L(j)``
-    = the current copy and no other copy: callers see the unsplit graph's variables only.
+    deviation ``copy_sigma`` (:data:`COPY_SIGMA`, 1e-4 m and rad: a near-equality; the tie
+    variances add up along a chain, and on a 240-step test arena with 5 copies per line the
+    joint marginal of pose and lines is within 0.2 % of the unsplit graph's (a reviewer measured
+    up to 2 % with 79 copies and 6 % with 239, at 1e-4; 2.8x with 79 copies at 1e-3). Measured:
+    an exact ``gtsam.noiseModel.Constrained`` needs QR, and then the joint marginal query failed
+    as indeterminate on one of eight 240-step arena seeds; 1e-5 with Cholesky made the update
+    fail the same way). New scan factors take the current copies. So no variable holds more than
+    ``line_copy_steps`` scan factors and two ties, and no line's current variable is older than
+    ``line_copy_steps`` poses. Without copies every pose that saw a line holds a factor on it:
+    iSAM2 gathers every factor of every re-eliminated variable
+    (``ISAM2::relinearizeAffectedFactors``) and the lines are re-eliminated at every step, so
+    its update is O(poses) (see the module docstring). Every query by ``L(j)`` answers for line
+    ``j``'s current copy, and :meth:`values` holds ``L(j)`` = the current copy and no other
+    copy: callers see the unsplit graph's variables only.
     """
 
-    def __init__(self, params: gtsam.ISAM2Params, copy_sigma: float = 1e-4) -> None:
+    def __init__(self, params: gtsam.ISAM2Params, copy_sigma: float = COPY_SIGMA) -> None:
         self.isam = gtsam.ISAM2(params)
         self.lp: gtsam.Values | None = None
         self.copy_sigma = copy_sigma
@@ -847,7 +860,7 @@ class _LineSmoother(Estimator):
         gn.setWildfireThreshold(config.wildfire_threshold)
         p.setOptimizationParams(gn)
         self.solver = (_FixedLag(p, float(config.fixed_lag_steps)) if config.fixed_lag_steps
-                       else _FullISAM2(p, config.line_copy_sigma))
+                       else _FullISAM2(p))
         self.rec = GraphRecord()
         self.n_poses = 0
         self.n_lines = 0
