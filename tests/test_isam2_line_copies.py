@@ -83,7 +83,7 @@ def test_copies_are_hidden_from_callers(runs):
     p = best.atPose2(X(k))
     np.testing.assert_allclose(pose, [p.x(), p.y(), p.theta()], atol=1e-9)
     joint = solver.isam.jointMarginalCovariance(gtsam.KeyVector([X(k), *cur])).fullMatrix()
-    np.testing.assert_allclose(P, joint, rtol=1e-8, atol=1e-14)
+    np.testing.assert_allclose(P, joint, rtol=1e-6, atol=1e-10)
 
 
 def test_the_ties_barely_widen_the_marginals(runs):

@@ -204,7 +204,7 @@ class SmootherConfig(SLAMConfig):
     realign_candidates: Annotated[int, Range(1, 144)] = 3
     realign_rounds: Annotated[int, Range(1, 100)] = 3
     partial_relinearization_check: bool = True
-    factorization: Literal["cholesky", "qr"] = "cholesky"
+    factorization: Literal["cholesky", "qr"] = "qr"
     line_copy_steps: Annotated[int, Range(0, 10_000_000)] = 200
 
 
@@ -235,7 +235,9 @@ def optimize(graph, initial, cfg: SmootherConfig) -> tuple[gtsam.Values, dict[st
 
 #: Standard deviation [m, rad] of the tie between consecutive copies of a line (not a
 #: setting: 1e-5 made iSAM2's Cholesky update fail as indeterminate, and the tie variances
-#: widen the lines' marginals with the number of copies: 2.8x at 1e-3 with 79 copies).
+#: widen the lines' marginals with the number of copies: 2.8x at 1e-3 with 79 copies). With
+#: Cholesky even 1e-4 failed as indeterminate at the marina's second renewal (step 400), hence
+#: QR by default (``factorization``), which ran the marina and arena seeds 3-10 without fault.
 COPY_SIGMA = 1e-4
 
 
@@ -937,7 +939,10 @@ class _LineSmoother(Estimator):
         except RuntimeError as exc:  # e.g. an indeterminant linear system
             raise EstimationError(f"step {step.index}: iSAM2 update failed: {exc}") from None
         self.n_poses += 1
-        self._refresh()
+        try:
+            self._refresh()
+        except RuntimeError as exc:  # the joint query of an indeterminate system (QR)
+            raise EstimationError(f"step {step.index}: iSAM2 update failed: {exc}") from None
         self._trajectory.append(self.pose.copy())
 
     def _associate(self, pred, P_pred, z, R, vals) -> tuple[list[int], NDArray]:
