@@ -34,8 +34,9 @@ walks O(poses) factors (arena without the arc: 1.61 ms CPU per step at 1,000 pos
 at 20,000). Full iSAM2 therefore splits each line into a chain of copies, a new one every
 ``line_copy_steps`` poses, tied by near-equalities (:class:`_FullISAM2`; solved to
 convergence, the split graph's solution is the unsplit graph's optimum to 1e-6, tested): every
-variable's factors are bounded, and the step grows much less: 1.9x from 1,000 to 20,000
-poses, though ``ISAM2.update`` alone still grows 0.24 -> 1.33 ms (benchmarks/RESULTS.md).
+variable's factors are bounded, and the step grows much less: 2.4x from 1,000 to 20,000
+poses with the default QR (1.9x with Cholesky), though ``ISAM2.update`` alone still grows
+(0.29 -> 1.93 ms; benchmarks/RESULTS.md).
 ``fixed_lag_steps`` bounds it by marginalising. The online estimate follows another path with
 copies (another linearisation point per copy): on 8 seeds of 1,500 steps, no systematic change
 of ATE or map size, single seeds up to 0.31 m apart (RESULTS.md). Estimates of the joint Bayes
@@ -183,7 +184,8 @@ class SmootherConfig(SLAMConfig):
     ``factorization``: iSAM2's elimination, "qr" or "cholesky". CPU ms per step on the arena
     without its arc, ``benchmarks/trace_isam2.py 20000 --no-arc`` (see benchmarks/RESULTS.md):
     one variable per line 1.61 at 1,000 poses -> 14.12 at 20,000 (8.8x); copies every 200
-    poses and the partial check (the defaults): 1.52 -> 2.87 (1.9x)."""
+    poses and the partial check: 1.52 -> 2.87 (1.9x) with Cholesky, 1.57 -> 3.76 (2.4x,
+    loaded) with QR, the default (Cholesky failed at the marina's second renewal)."""
 
     optimizer: Literal["lm", "gn", "dogleg"] = "lm"
     max_iterations: Annotated[int, Range(1, 100_000)] = 100
