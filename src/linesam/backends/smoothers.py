@@ -34,9 +34,10 @@ walks O(poses) factors (arena without the arc: 1.61 ms CPU per step at 1,000 pos
 at 20,000). Full iSAM2 therefore splits each line into a chain of copies, a new one every
 ``line_copy_steps`` poses, tied by near-equalities (:class:`_FullISAM2`; solved to
 convergence, the split graph's solution is the unsplit graph's optimum to 1e-6, tested): every
-variable's factors are bounded, and the step grows much less: 2.4x from 1,000 to 20,000
-poses with the default QR (1.9x with Cholesky), though ``ISAM2.update`` alone still grows
-(0.29 -> 1.93 ms; benchmarks/RESULTS.md).
+variable's factors are bounded, and the step grows much less: about 2x from 1,000 to 20,000
+poses. ``ISAM2.update`` alone still grows, mostly in the destructor of the Bayes tree that
+``recalculateIncremental`` builds (GTSAM's breadth-first destructor walks every clique below
+it, O(poses) per update; benchmarks/RESULTS.md).
 ``fixed_lag_steps`` bounds it by marginalising. The online estimate follows another path with
 copies (another linearisation point per copy): on 8 seeds of 1,500 steps, no systematic change
 of ATE or map size, single seeds up to 0.31 m apart (RESULTS.md). Estimates of the joint Bayes
@@ -177,15 +178,14 @@ class SmootherConfig(SLAMConfig):
     earlier variant of the hypotheses: 0.820, 0.969).
 
     Full iSAM2's step cost: ``line_copy_steps`` > 0 starts a new variable for every line every
-    that many poses, tied to the last one with standard deviation :data:`COPY_SIGMA` (see
-    :class:`_FullISAM2`), 0: one variable per line; no copies in the fixed-lag smoother;
-    ``partial_relinearization_check``: iSAM2 checks the deltas for relinearisation only in the
-    cliques its update touched (GTSAM's ``enablePartialRelinearizationCheck``);
-    ``factorization``: iSAM2's elimination, "qr" or "cholesky". CPU ms per step on the arena
-    without its arc, ``benchmarks/trace_isam2.py 20000 --no-arc`` (see benchmarks/RESULTS.md):
-    one variable per line 1.61 at 1,000 poses -> 14.12 at 20,000 (8.8x); copies every 200
-    poses and the partial check: 1.52 -> 2.87 (1.9x) with Cholesky, 1.57 -> 3.76 (2.4x,
-    loaded) with QR, the default (Cholesky failed at the marina's second renewal)."""
+    that many poses, tied to the last one with :data:`COPY_FRACTION` of the line's marginal
+    covariance (see :class:`_FullISAM2`), 0: one variable per line; no copies in the fixed-lag
+    smoother; ``partial_relinearization_check``: iSAM2 checks the deltas for relinearisation
+    only in the cliques its update touched (GTSAM's ``enablePartialRelinearizationCheck``);
+    ``factorization``: iSAM2's elimination, "cholesky" or "qr". CPU ms per step on the arena
+    without its arc, ``benchmarks/trace_isam2.py 20000 --no-arc`` (benchmarks/RESULTS.md): one
+    variable per line 1.61 at 1,000 poses -> 14.12 at 20,000 (8.8x); with the defaults about
+    2x, the rest being GTSAM's O(poses) work inside ``ISAM2.update``."""
 
     optimizer: Literal["lm", "gn", "dogleg"] = "lm"
     max_iterations: Annotated[int, Range(1, 100_000)] = 100
@@ -206,7 +206,7 @@ class SmootherConfig(SLAMConfig):
     realign_candidates: Annotated[int, Range(1, 144)] = 3
     realign_rounds: Annotated[int, Range(1, 100)] = 3
     partial_relinearization_check: bool = True
-    factorization: Literal["cholesky", "qr"] = "qr"
+    factorization: Literal["cholesky", "qr"] = "cholesky"
     line_copy_steps: Annotated[int, Range(0, 10_000_000)] = 200
 
 
@@ -235,12 +235,15 @@ def optimize(graph, initial, cfg: SmootherConfig) -> tuple[gtsam.Values, dict[st
     return result, info
 
 
-#: Standard deviation [m, rad] of the tie between consecutive copies of a line (not a
-#: setting: 1e-5 made iSAM2's Cholesky update fail as indeterminate, and the tie variances
-#: widen the lines' marginals with the number of copies: 2.8x at 1e-3 with 79 copies). With
-#: Cholesky even 1e-4 failed as indeterminate at the marina's second renewal (step 400), hence
-#: QR by default (``factorization``), which ran the marina and arena seeds 3-10 without fault.
-COPY_SIGMA = 1e-4
+#: A tie's covariance between consecutive copies of a line, as a fraction of the line's
+#: marginal covariance at the renewal (not a setting). Ties scaled to each line keep the
+#: conditioning of every tie against its line's own information at 1e5. A fixed tie of 1e-4 m
+#: and rad failed as indeterminate with Cholesky at the marina's second renewal (step 400; its
+#: far lines have rho variances up to 18 m^2), and 1e-5 on the arena; exact
+#: ``noiseModel.Constrained`` ties (QR only) failed in the joint marginal query. The tie
+#: variances add up along a chain: with n copies a line's marginal widens by about n times
+#: this fraction (fixed ties of 1e-4 widened it by 2 % at 79 copies, 6 % at 239).
+COPY_FRACTION = 1e-5
 
 
 def _copy_key(j: int, c: int) -> int:
@@ -252,41 +255,39 @@ class _FullISAM2:
     """The exact iSAM2 solver (every variable kept).
 
     Line copies (:meth:`renew`, every ``line_copy_steps`` poses): every line starts a new
-    variable, tied to its previous one by a ``BetweenFactorVector`` of zero mean and standard
-    deviation ``copy_sigma`` (:data:`COPY_SIGMA`, 1e-4 m and rad: a near-equality; the tie
-    variances add up along a chain, and on a 240-step test arena with 5 copies per line the
-    joint marginal of pose and lines is within 0.2 % of the unsplit graph's (a reviewer measured
-    up to 2 % with 79 copies and 6 % with 239, at 1e-4; 2.8x with 79 copies at 1e-3). Measured:
-    an exact ``gtsam.noiseModel.Constrained`` needs QR, and then the joint marginal query failed
-    as indeterminate on one of eight 240-step arena seeds; 1e-5 with Cholesky made the update
-    fail the same way). New scan factors take the current copies. So no variable holds more than
-    ``line_copy_steps`` scan factors and two ties, and no line's current variable is older than
-    ``line_copy_steps`` poses. Without copies every pose that saw a line holds a factor on it:
-    iSAM2 gathers every factor of every re-eliminated variable
+    variable, tied to its previous one by a ``BetweenFactorVector`` of zero mean whose
+    covariance is :data:`COPY_FRACTION` times the line's marginal covariance (a near-equality
+    scaled to each line; see there for what failed). New scan factors take the current copies.
+    So no variable holds more than ``line_copy_steps`` scan factors and two ties, and no line's
+    current variable is older than ``line_copy_steps`` poses. Without copies every pose that
+    saw a line holds a factor on it: iSAM2 gathers every factor of every re-eliminated variable
     (``ISAM2::relinearizeAffectedFactors``) and the lines are re-eliminated at every step, so
     its update is O(poses) (see the module docstring). Every query by ``L(j)`` answers for line
     ``j``'s current copy, and :meth:`values` holds ``L(j)`` = the current copy and no other
     copy: callers see the unsplit graph's variables only.
     """
 
-    def __init__(self, params: gtsam.ISAM2Params, copy_sigma: float = COPY_SIGMA) -> None:
+    def __init__(self, params: gtsam.ISAM2Params, copy_fraction: float = COPY_FRACTION
+                 ) -> None:
         self.isam = gtsam.ISAM2(params)
         self.lp: gtsam.Values | None = None
-        self.copy_sigma = copy_sigma
+        self.copy_fraction = copy_fraction
         self._current: dict[int, int] = {}  # L(j) -> key of its current copy (if not L(j))
         self._copies: dict[int, int] = {}  # line j -> number of copies after L(j)
 
-    def renew(self, lines: NDArray, graph, vals) -> None:
+    def renew(self, lines: NDArray, covs: NDArray, graph, vals) -> None:
         """Start a new copy of every line (initialised at ``lines[j]``, the current estimate,
-        and tied to its last copy in ``graph``)."""
-        noise = gtsam.noiseModel.Isotropic.Sigma(2, self.copy_sigma)
+        and tied to its last copy in ``graph`` with ``copy_fraction`` times ``covs[j]``, the
+        line's current (2, 2) marginal covariance)."""
         for j, line in enumerate(lines):
             c = self._copies[j] = self._copies.get(j, 0) + 1
             if c >= 1 << 24:
                 raise EstimationError(f"line {j}: more than 2^24 copies")
             new = _copy_key(j, c)
             vals.insert(new, np.asarray(line, float))
-            graph.add(gtsam.BetweenFactorVector(self._key(L(j)), new, np.zeros(2), noise))
+            C = 0.5 * (covs[j] + covs[j].T) * self.copy_fraction + np.eye(2) * 1e-15
+            graph.add(gtsam.BetweenFactorVector(self._key(L(j)), new, np.zeros(2),
+                                                gtsam.noiseModel.Gaussian.Covariance(C)))
             self._current[L(j)] = new
 
     def line_keys(self, ids: list[int]) -> list[int]:
@@ -911,7 +912,7 @@ class _LineSmoother(Estimator):
         vals.insert(X(k), gtsam.Pose2(*pred))
         every = self.config.line_copy_steps
         if every and k % every == 0 and self.n_lines and not self.config.fixed_lag_steps:
-            self.solver.renew(self.lines, graph, vals)
+            self.solver.renew(self.lines, self.line_covs, graph, vals)
         if step.heading is not None and self.config.use_heading:
             psi, sigma = step.heading
             self.rec.headings.append((k, float(psi), float(sigma)))
