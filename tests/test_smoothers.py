@@ -405,6 +405,37 @@ def test_realignment_cost_counts_the_compass():
         pytest.approx(0.0, abs=1e-12)
 
 
+@pytest.mark.parametrize("b_inside", [True, False])
+def test_vectorised_rigid_score_equals_the_per_rotation_one(b_inside):
+    """The realignment's rigid score over the whole grid (one vectorised call) equals the
+    per-rotation cost, with measurements, lines through the origin, compass readings and an
+    odometry step after the segment (or none)."""
+    from linesam.backends.smoothers import _segment_cost, _segment_costs
+
+    rng = np.random.default_rng(5)
+    n, a, b = 12, 4, 9 if b_inside else 12
+    P = np.cumsum(rng.normal(0.0, 0.6, (n, 3)), axis=0)
+    odo = {k: (rng.normal(0.0, 0.5, 3), np.diag(rng.uniform(0.01, 0.2, 3)))
+           for k in range(1, n)}
+    ref = np.column_stack([rng.uniform(-4.0, 9.0, 7), rng.uniform(-np.pi, np.pi, 7)])
+    ref[0, 0] = 0.0  # through the origin
+    seg = []
+    for k in range(a, b, 2):
+        m = int(rng.integers(1, 4))
+        z = np.column_stack([rng.uniform(0.5, 8.0, m), rng.uniform(-np.pi, np.pi, m)])
+        A = rng.normal(0.0, 0.2, (m, 2, 2))
+        seg.append((k, z, A @ np.swapaxes(A, 1, 2) + 0.01 * np.eye(2)))
+    heads = np.array([[a + 1, 0.3, 0.05], [b - 1, -1.0, 0.1], [1, 0.0, 0.1]])
+    grid = np.deg2rad(2.5) * np.arange(-71, 73)
+    loop = np.array([_segment_cost(P, a, b, d, odo, seg, ref, 18.4, heads)[0] for d in grid])
+    np.testing.assert_allclose(_segment_costs(P, a, b, grid, odo, seg, ref, 18.4, heads),
+                               loop, rtol=1e-10, atol=1e-9)
+    assert np.ptp(loop) > 1.0  # the score does depend on the rotation
+    np.testing.assert_allclose(_segment_costs(P, a, b, grid, odo, [], ref, 18.4),
+                               [_segment_cost(P, a, b, d, odo, [], ref, 18.4)[0] for d in grid],
+                               rtol=1e-10, atol=1e-9)
+
+
 def test_the_last_batch_solve_is_reported(monkeypatch):
     """When re-alignment or re-association changes the graph, the diagnostics describe the
     solve whose values are reported, and a non-converged re-solve is a warning. (The

@@ -140,8 +140,8 @@ from linesam.factors.line_factor import (
 )
 from linesam.factors.solve import LMSettings, levenberg_marquardt
 from linesam.geometry.angles import wrap_angle
-from linesam.geometry.lines import TWIN_JACOBIAN, align_to
-from linesam.geometry.transforms import between, g
+from linesam.geometry.lines import TWIN_JACOBIAN, align_to, line_residual
+from linesam.geometry.transforms import between, g, h
 from linesam.steps import Step
 
 
@@ -590,6 +590,40 @@ def _segment_cost(P: NDArray, a: int, b: int, d: float, odo: dict, seg: list, re
     return c, Pn
 
 
+def _odometry_d2s(P: NDArray, k: int, u: NDArray, Q: NDArray) -> NDArray:
+    """:func:`_odometry_d2` for a stack of trajectories ``P`` (G, N, 3): (G,)."""
+    r = between(P[:, k - 1], P[:, k]) - u
+    r[:, 2] = wrap_angle(r[:, 2])
+    return np.einsum("gi,ij,gj->g", r, np.linalg.inv(Q), r)
+
+
+def _segment_costs(P: NDArray, a: int, b: int, ds: NDArray, odo: dict, seg: list,
+                   ref: NDArray, new_gate: float, headings: NDArray | None = None) -> NDArray:
+    """:func:`_segment_cost` of every rotation in ``ds`` (G,) [rad] at once, vectorised over
+    the rotations, the segment's measurements and ``ref``'s lines: (G,) costs."""
+    ds = np.asarray(ds, float)
+    c, s_ = np.cos(ds), np.sin(ds)
+    Rm = np.stack([np.stack([c, -s_], -1), np.stack([s_, c], -1)], -2)  # (G, 2, 2)
+    Pn = np.repeat(P[None], len(ds), axis=0)
+    c0 = P[a, :2]
+    Pn[:, a:b, :2] = np.einsum("gij,sj->gsi", Rm, P[a:b, :2] - c0) + c0
+    Pn[:, a:b, 2] = wrap_angle(P[a:b, 2][None] + ds[:, None])
+    cost = _odometry_d2s(Pn, a, *odo[a]) + (_odometry_d2s(Pn, b, *odo[b]) if b in odo else 0.0)
+    if headings is not None and len(headings):
+        hd = headings[(headings[:, 0] >= a) & (headings[:, 0] < b)]
+        dpsi = wrap_angle(Pn[:, hd[:, 0].astype(int), 2] - hd[:, 1])
+        cost = cost + np.sum((dpsi / hd[:, 2]) ** 2, axis=1)
+    if seg and len(ref):
+        k = np.concatenate([np.full(len(z), kk) for kk, z, _ in seg])
+        z = np.concatenate([zz for _, zz, _ in seg]).reshape(-1, 2)
+        Ri = np.linalg.inv(np.concatenate([R for _, _, R in seg]).reshape(-1, 2, 2))
+        pred = h(Pn[:, k][:, :, None, :], ref[None, None], signed=True).line  # (G, M, L, 2)
+        res, _ = line_residual(z[None, :, None, :], pred)
+        d2 = np.einsum("gmli,mij,gmlj->gml", res, Ri, res)
+        cost = cost + np.minimum(d2.min(axis=2), new_gate).sum(axis=1)
+    return cost
+
+
 def _record_until(rec: GraphRecord, stop: int) -> GraphRecord:
     """The factors of ``rec`` on poses ``< stop`` (lines first seen as its kept scans say)."""
     scans = [sc for sc in rec.scans if sc[0] < stop]
@@ -761,9 +795,8 @@ def realign_segments(rec: GraphRecord, values: gtsam.Values, n_poses: int,
         ref_ids = list(L_pre)
         ref = np.array([L_pre[j] for j in ref_ids])
         seg_rigid = [(sc[0], sc[2], bl) for sc, bl in zip(seg, blocks, strict=True)]
-        rigid = np.array([_segment_cost(P0 if b == n_poses else np.vstack([P0, P[b:]]), a, b,
-                                        d, odo, seg_rigid, ref, new_gate, hd)[0]
-                          for d in grid])
+        rigid = _segment_costs(P0 if b == n_poses else np.vstack([P0, P[b:]]), a, b, grid,
+                               odo, seg_rigid, ref, new_gate, hd)
         is_min = (rigid <= np.roll(rigid, 1)) & (rigid <= np.roll(rigid, -1))
         is_min[np.abs(np.arange(len(grid)) - NONE) <= 2] = False
         cands = sorted(np.flatnonzero(is_min), key=lambda i: rigid[i])[:cfg.realign_candidates]
