@@ -436,6 +436,46 @@ def test_vectorised_rigid_score_equals_the_per_rotation_one(b_inside):
                                rtol=1e-10, atol=1e-9)
 
 
+def test_the_prefix_prior_reproduces_the_whole_graph_solve():
+    """A segment solved with the prefix replaced by its marginal at the prefix optimum
+    (the realignment's screening solve) lands where the whole-graph solve lands, at the same
+    cost to within a small fraction."""
+    from linesam.backends.smoothers import (
+        _prefix_prior,
+        _record_until,
+        _solved,
+        _solved_window,
+        _values_of,
+        _with_first_seen,
+        optimize,
+    )
+    from linesam.factors.graph import L, build_graph, poses_of
+
+    sc = _preset_scenario("slam", 2, 60)
+    est = _run("batch", sc)
+    rec, cfg, n = est.rec, est.config, est.n_poses
+    vals = est.solver.values()
+    P = poses_of(vals, n)
+    lines = {j: vals.atVector(L(j)) for j in rec.first_seen}
+    a, b = 30, 45
+    pre = _record_until(_with_first_seen(rec), a)
+    pre_graph = build_graph(pre, cfg.robust, cfg.robust_k)
+    pv, info = optimize(pre_graph, _values_of(P[:a], lines, pre.first_seen), cfg)
+    prior = _prefix_prior(pre_graph, pv, a, list(pre.first_seen))
+    head = _record_until(_with_first_seen(rec), b)
+    seg = [sc_ for sc_ in head.scans if sc_[0] >= a]
+    P0 = P[:b].copy()
+    P0[:a] = poses_of(pv, a)
+    L_pre = {j: pv.atVector(L(j)) for j in pre.first_seen}
+    c_full, P_full, _ = _solved(head, P0, {**lines, **L_pre}, a, 18.4, cfg)
+    c_win, P_win, _ = _solved_window(seg, head, prior, info["final_error"], P0,
+                                     {**lines, **L_pre}, a, b, set(L_pre), 18.4, cfg)
+    assert c_win == pytest.approx(c_full, rel=2e-3)
+    assert np.abs(P_win[a:b, :2] - P_full[a:b, :2]).max() < 0.02
+    # without the prior the window would be unanchored: its cost is far from the whole one
+    assert len(seg) > 5 and abs(c_full - 2.0 * info["final_error"]) > 1.0
+
+
 def test_the_last_batch_solve_is_reported(monkeypatch):
     """When re-alignment or re-association changes the graph, the diagnostics describe the
     solve whose values are reported, and a non-converged re-solve is a warning. (The

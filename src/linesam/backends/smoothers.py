@@ -171,11 +171,16 @@ class SmootherConfig(SLAMConfig):
     ``realign_margin``: how much lower a rotation's cost (a sum of squared Mahalanobis
     distances, dimensionless) must be than none's to be taken (0: the least cost wins);
     ``realign_candidates``: rotation hypotheses tried per segment besides none;
-    ``realign_rounds``: association + solve rounds per hypothesis. On ``nonlinear`` seeds
-    50-99 (mean batch / EKF ATE): off 0.941; rigid rotations within three heading stds scored
-    against the whole-graph optimum (the former method) 0.735; the hypotheses against the
-    prefix map 0.616 (margin 0, 3 candidates, 3 rounds; margins 10 and 20 were worse with an
-    earlier variant of the hypotheses: 0.820, 0.969).
+    ``realign_rounds``: association + solve rounds per hypothesis; ``realign_window``: the
+    hypotheses are screened with the prefix replaced by its marginal at its optimum
+    (:func:`_prefix_prior`, a solve the size of the segment), and the whole graph is solved only
+    for the best rotation, no rotation and the kept association, which decide (on ``nonlinear``
+    seeds 0-49 the same final trajectories to 6e-7 m; seed 3 at 400 poses ``result()`` 16.8 ->
+    7.7 s CPU); false: every hypothesis solves the whole graph. On ``nonlinear`` seeds 50-99
+    (mean batch / EKF ATE): off 0.941; rigid rotations within three heading stds scored against
+    the whole-graph optimum (the former method) 0.735; the hypotheses against the prefix map
+    0.616 (margin 0, 3 candidates, 3 rounds; margins 10 and 20 were worse with an earlier
+    variant of the hypotheses: 0.820, 0.969).
 
     Full iSAM2's step cost: ``line_copy_steps`` > 0 starts a new variable for every line every
     that many poses, tied to the last one with :data:`COPY_FRACTION` of the line's marginal
@@ -205,6 +210,7 @@ class SmootherConfig(SLAMConfig):
     realign_margin: Annotated[float, Range(0.0, 1e6)] = 0.0
     realign_candidates: Annotated[int, Range(1, 144)] = 3
     realign_rounds: Annotated[int, Range(1, 100)] = 3
+    realign_window: bool = True
     partial_relinearization_check: bool = True
     factorization: Literal["cholesky", "qr"] = "cholesky"
     line_copy_steps: Annotated[int, Range(0, 10_000_000)] = 200
@@ -707,6 +713,60 @@ def _solved(r: GraphRecord, P0: NDArray, lines0: dict[int, NDArray], a: int, new
             {j: v.atVector(L(j)) for j in r.first_seen})
 
 
+def _prefix_prior(graph, values: gtsam.Values, a: int, line_ids: list[int]
+                  ) -> gtsam.CustomFactor:
+    """The prefix (poses ``0..a-1`` and its lines, solved: ``values``) as one Gaussian factor
+    on its last pose and its lines: their joint marginal information at the prefix optimum
+    (the Schur complement of the other prefix poses), as a whitened error ``U d`` with
+    ``U^T U`` that information and ``d`` the Pose2 tangent of ``x{a-1}`` and the lines'
+    differences from their optimum (the pose Jacobian taken as the identity: a second-order
+    error in the small moves of a solved prefix)."""
+    keys = [X(a - 1), *[L(j) for j in line_ids]]
+    info = gtsam.Marginals(graph, values).jointMarginalInformation(
+        gtsam.KeyVector(keys)).fullMatrix()
+    U = np.linalg.cholesky(0.5 * (info + info.T)).T
+    x0 = values.atPose2(X(a - 1))
+    l0 = np.array([values.atVector(L(j)) for j in line_ids]).reshape(-1, 2)
+    blocks = [U[:, :3], *[U[:, 3 + 2 * i:5 + 2 * i] for i in range(len(line_ids))]]
+
+    def error(this: gtsam.CustomFactor, v: gtsam.Values, H: list | None) -> NDArray:
+        d = np.concatenate([x0.localCoordinates(v.atPose2(keys[0])),
+                            *[v.atVector(k) - l0[i] for i, k in enumerate(keys[1:])]])
+        if H is not None:
+            for i, B in enumerate(blocks):
+                H[i] = B
+        return U @ d
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(len(U)), keys, error)
+
+
+def _solved_window(scans: list, rec: GraphRecord, prior: gtsam.CustomFactor, prior_error: float,
+                   P0: NDArray, lines0: dict[int, NDArray], a: int, b: int,
+                   prefix_ids: set[int], new_gate: float, cfg: SmootherConfig
+                   ) -> tuple[float, NDArray, dict[int, NDArray]]:
+    """:func:`_solved` of the prefix + segment graph with the prefix replaced by ``prior``
+    (:func:`_prefix_prior`; ``prior_error``: the prefix's own error at its optimum): only the
+    segment's poses ``a-1..b-1``, ``scans`` and the lines are variables, so a solve costs the
+    segment's size, not the whole graph's. ``rec``: odometry, compass and scan covariances."""
+    win = GraphRecord(None, [o for o in rec.odometry if a <= o[0] < b],
+                      [hd for hd in rec.headings if a <= hd[0] < b], scans, {}, rec.scan_covs)
+    graph = build_graph(win, cfg.robust, cfg.robust_k)
+    graph.add(prior)
+    ids = sorted(prefix_ids | {j for _, js, _, _ in scans for j in js})
+    init = gtsam.Values()
+    for k in range(a - 1, b):
+        init.insert(X(k), gtsam.Pose2(*P0[k]))
+    for j in ids:
+        init.insert(L(j), np.asarray(lines0[j], float))
+    v, info = optimize(graph, init, cfg)
+    P = P0.copy()
+    P[a - 1:b] = [[v.atPose2(X(k)).x(), v.atPose2(X(k)).y(), v.atPose2(X(k)).theta()]
+                  for k in range(a - 1, b)]
+    n_new = sum(1 for j in ids if j not in prefix_ids)
+    return (2.0 * (info["final_error"] + prior_error) + new_gate * n_new, P,
+            {j: v.atVector(L(j)) for j in ids})
+
+
 def _without_model_error(seg: list, errors: dict[int, NDArray], scan_covs: dict[int, NDArray]
                          ) -> tuple[list, dict[int, NDArray]]:
     """The scans ``seg`` and their joint covariances with each measurement's curvature model
@@ -753,7 +813,10 @@ def realign_segments(rec: GraphRecord, values: gtsam.Values, n_poses: int,
     ``realign_margin``. The segment's poses and association then become that hypothesis's
     (later segments keep theirs until judged). Returns the record, the values and the number
     of segments moved. No symmetry of the scene is assumed: the candidates come from the
-    prefix's own lines."""
+    prefix's own lines. With ``realign_window`` the hypotheses' rounds (and the first costs)
+    are solved against the prefix's marginal (:func:`_solved_window`); if a rotation is best
+    there, it, no rotation and the kept association are costed again on the whole graph, and
+    those costs decide."""
     limit = np.deg2rad(cfg.realign_heading_std_deg)
     weak = [k for k, _, Q in rec.odometry if np.sqrt(Q[2, 2]) > limit]
     if not weak or not rec.first_seen:
@@ -776,13 +839,19 @@ def realign_segments(rec: GraphRecord, values: gtsam.Values, n_poses: int,
         seg = [sc for sc in cur.scans if a <= sc[0] < b]
         if not pre.first_seen or not seg:
             continue
+        pre_graph = build_graph(pre, cfg.robust, cfg.robust_k)
         try:
-            pv, _ = optimize(build_graph(pre, cfg.robust, cfg.robust_k),
-                             _values_of(P[:a], lines, pre.first_seen), cfg)
+            pv, pre_info = optimize(pre_graph, _values_of(P[:a], lines, pre.first_seen), cfg)
         except RuntimeError:
             continue
         P_pre = poses_of(pv, a)
         L_pre = {j: pv.atVector(L(j)) for j in pre.first_seen}
+        prior = None
+        if cfg.realign_window:
+            try:
+                prior = _prefix_prior(pre_graph, pv, a, list(pre.first_seen))
+            except (RuntimeError, np.linalg.LinAlgError):
+                prior = None  # no marginal: the whole prefix is solved with each hypothesis
         # the hypotheses re-pair the segment's measurements: without the model error of
         # their online pairing
         seg, plain_covs = _without_model_error(seg, rec.model_errors, cur.scan_covs)
@@ -814,7 +883,12 @@ def realign_segments(rec: GraphRecord, values: gtsam.Values, n_poses: int,
                         seg, blocks, Pc, {j: lines_c[j] for j in ref_ids}, g_r, next_id)
                     r = GraphRecord(pre.prior, head.odometry, head.headings,
                                     pre.scans + scans_c, {}, {**head.scan_covs, **plain_covs})
-                    cost, Pc, lines_c = _solved(r, Pc, lines_c, a, new_gate, cfg)
+                    if prior is None:
+                        cost, Pc, lines_c = _solved(r, Pc, lines_c, a, new_gate, cfg)
+                    else:
+                        cost, Pc, lines_c = _solved_window(
+                            scans_c, r, prior, pre_info["final_error"], Pc, lines_c, a, b,
+                            set(L_pre), new_gate, cfg)
             except RuntimeError:
                 continue
             hyps[i] = (cost, Pc, lines_c, r, nid)
@@ -822,12 +896,26 @@ def realign_segments(rec: GraphRecord, values: gtsam.Values, n_poses: int,
             keep_rec = GraphRecord(head.prior, head.odometry, head.headings,
                                    [sc for sc in head.scans if sc[0] < a] + seg, {},
                                    {**head.scan_covs, **plain_covs})  # costed like the others
-            c_keep = _solved(keep_rec, P0, {**lines, **L_pre}, a, new_gate, cfg)[0]
+            c_keep = (_solved(keep_rec, P0, {**lines, **L_pre}, a, new_gate, cfg)[0]
+                      if prior is None else
+                      _solved_window(seg, keep_rec, prior, pre_info["final_error"], P0,
+                                     {**lines, **L_pre}, a, b, set(L_pre), new_gate, cfg)[0])
         except RuntimeError:
             continue
         c_none = min(c_keep, hyps[NONE][0]) if NONE in hyps else c_keep
         best = min(hyps, key=lambda i: hyps[i][0], default=NONE)
-        if best == NONE or not c_none - hyps[best][0] > cfg.realign_margin:
+        if best == NONE:
+            continue
+        if prior is not None:  # the window screened; the whole graph decides
+            try:
+                c_keep = _solved(keep_rec, P0, {**lines, **L_pre}, a, new_gate, cfg)[0]
+                full = {i: _solved(hyps[i][3], hyps[i][1], hyps[i][2], a, new_gate, cfg)
+                        for i in {best, NONE} & set(hyps)}
+            except RuntimeError:
+                continue
+            hyps.update({i: (c, Pi, li, *hyps[i][3:]) for i, (c, Pi, li) in full.items()})
+            c_none = min(c_keep, hyps[NONE][0]) if NONE in hyps else c_keep
+        if not c_none - hyps[best][0] > cfg.realign_margin:
             continue
         _, best_P, best_lines, best_rec, best_next = hyps[best]
         next_id = best_next
