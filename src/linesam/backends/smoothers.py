@@ -176,11 +176,12 @@ class SmootherConfig(SLAMConfig):
     (:func:`_prefix_prior`, a solve the size of the segment), and the whole graph is solved only
     for the best rotation, no rotation and the kept association, which decide (on ``nonlinear``
     seeds 0-49 the same final trajectories to 6e-7 m; seed 3 at 400 poses ``result()`` 16.8 ->
-    7.7 s CPU); false: every hypothesis solves the whole graph. On ``nonlinear`` seeds 50-99
-    (mean batch / EKF ATE): off 0.941; rigid rotations within three heading stds scored against
-    the whole-graph optimum (the former method) 0.735; the hypotheses against the prefix map
-    0.616 (margin 0, 3 candidates, 3 rounds; margins 10 and 20 were worse with an earlier
-    variant of the hypotheses: 0.820, 0.969).
+    7.7 s CPU; seed 0 at 2,000 poses 336 -> 176 s, final ATE 3.19 -> 2.89 m); false: every
+    hypothesis solves the whole graph. On ``nonlinear`` seeds 50-99 (mean batch / EKF ATE): off
+    0.941; rigid rotations within three heading stds scored against the whole-graph optimum (the
+    former method) 0.735; the hypotheses against the prefix map 0.616 (margin 0, 3 candidates, 3
+    rounds; margins 10 and 20 were worse with an earlier variant of the hypotheses: 0.820,
+    0.969).
 
     Full iSAM2's step cost: ``line_copy_steps`` > 0 starts a new variable for every line every
     that many poses, tied to the last one with :data:`COPY_FRACTION` of the line's marginal
