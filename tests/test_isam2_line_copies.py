@@ -143,3 +143,20 @@ def test_the_split_graph_has_the_unsplit_optimum(runs):
 def test_copies_are_off_in_the_fixed_lag_smoother(scenario):
     lag = _run(scenario, line_copy_steps=EVERY, fixed_lag_steps=30)
     assert lag.solver.line_keys([0, 1]) == [L(0), L(1)]
+
+
+def test_a_tie_is_a_fraction_of_its_line_covariance():
+    from linesam.backends.smoothers import COPY_FRACTION, _FullISAM2
+
+    solver = _FullISAM2(gtsam.ISAM2Params())
+    lines = np.array([[5.0, 0.3], [80.0, -1.2]])
+    covs = np.array([[[0.01, 0.002], [0.002, 0.001]], [[18.0, 0.2], [0.2, 0.003]]])
+    graph, vals = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    solver.renew(lines, covs, graph, vals)
+    assert graph.size() == 2 and vals.size() == 2
+    for j in range(2):
+        f = graph.at(j)
+        assert list(f.keys()) == [L(j), solver._key(L(j))]
+        np.testing.assert_allclose(f.noiseModel().covariance(), COPY_FRACTION * covs[j],
+                                   rtol=1e-6, atol=1e-14)
+        np.testing.assert_allclose(vals.atVector(solver._key(L(j))), lines[j])

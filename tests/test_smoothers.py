@@ -348,6 +348,23 @@ def test_realignment_undoes_a_rotated_association_after_a_weak_heading_step():
     assert r.diagnostics["batch_realigned_segments"] == 0
 
 
+def test_screened_realignment_takes_the_whole_graph_decisions():
+    """``realign_window`` (hypotheses screened against the prefix's marginal, the whole graph
+    deciding) moves the same segments to the same trajectory as solving every hypothesis on
+    the whole graph (nonlinear seed 1)."""
+    from linesam.evaluation.experiment import ExperimentConfig
+
+    cfg = ExperimentConfig.load(None, "slam").arena_for("nonlinear")
+    sc = make_arena(cfg, np.random.SeedSequence(1))
+    on = _run("batch", sc).result()
+    off = _run("batch", sc, realign_window=False).result()
+    assert on.diagnostics["batch_realigned_segments"] >= 1
+    assert on.diagnostics["batch_realigned_segments"] == \
+        off.diagnostics["batch_realigned_segments"]
+    np.testing.assert_allclose(on.smoothed_trajectory[:, :2], off.smoothed_trajectory[:, :2],
+                               atol=1e-6)
+
+
 def test_realignment_hypotheses_recover_a_segment_the_batch_optimum_had_absorbed():
     """Arena ``nonlinear``, seed 16: after the returns to the origin at steps 33 and 44
     (heading std 21 and 27 deg) every estimator locks onto the arena rotated by about 60 deg,
@@ -406,10 +423,11 @@ def test_realignment_cost_counts_the_compass():
 
 
 @pytest.mark.parametrize("b_inside", [True, False])
-def test_vectorised_rigid_score_equals_the_per_rotation_one(b_inside):
+def test_vectorised_rigid_score_equals_the_per_rotation_one(b_inside, monkeypatch):
     """The realignment's rigid score over the whole grid (one vectorised call) equals the
     per-rotation cost, with measurements, lines through the origin, compass readings and an
     odometry step after the segment (or none)."""
+    from linesam.backends import smoothers
     from linesam.backends.smoothers import _segment_cost, _segment_costs
 
     rng = np.random.default_rng(5)
@@ -425,9 +443,13 @@ def test_vectorised_rigid_score_equals_the_per_rotation_one(b_inside):
         z = np.column_stack([rng.uniform(0.5, 8.0, m), rng.uniform(-np.pi, np.pi, m)])
         A = rng.normal(0.0, 0.2, (m, 2, 2))
         seg.append((k, z, A @ np.swapaxes(A, 1, 2) + 0.01 * np.eye(2)))
-    heads = np.array([[a + 1, 0.3, 0.05], [b - 1, -1.0, 0.1], [1, 0.0, 0.1]])
+    heads = np.array([[a, 0.2, 0.1], [a + 1, 0.3, 0.05], [b - 1, -1.0, 0.1], [b, 0.4, 0.1],
+                      [a - 1, 0.0, 0.1]])  # readings at a and b - 1 count, at a - 1 and b not
     grid = np.deg2rad(2.5) * np.arange(-71, 73)
     loop = np.array([_segment_cost(P, a, b, d, odo, seg, ref, 18.4, heads)[0] for d in grid])
+    np.testing.assert_allclose(_segment_costs(P, a, b, grid, odo, seg, ref, 18.4, heads),
+                               loop, rtol=1e-10, atol=1e-9)
+    monkeypatch.setattr(smoothers, "_SCORE_CHUNK", 300)  # a few measurements per chunk
     np.testing.assert_allclose(_segment_costs(P, a, b, grid, odo, seg, ref, 18.4, heads),
                                loop, rtol=1e-10, atol=1e-9)
     assert np.ptp(loop) > 1.0  # the score does depend on the rotation
@@ -454,6 +476,8 @@ def test_the_prefix_prior_reproduces_the_whole_graph_solve():
     sc = _preset_scenario("slam", 2, 60)
     est = _run("batch", sc)
     rec, cfg, n = est.rec, est.config, est.n_poses
+    # compass readings (the truth's heading) around the window's boundary and inside it
+    rec.headings = [(k, float(sc.steps[k].true_pose[2]), 0.02) for k in (28, 29, 30, 31, 40)]
     vals = est.solver.values()
     P = poses_of(vals, n)
     lines = {j: vals.atVector(L(j)) for j in rec.first_seen}
@@ -471,9 +495,9 @@ def test_the_prefix_prior_reproduces_the_whole_graph_solve():
     c_win, P_win, _ = _solved_window(seg, head, prior, info["final_error"], P0,
                                      {**lines, **L_pre}, a, b, set(L_pre), 18.4, cfg)
     assert c_win == pytest.approx(c_full, rel=2e-3)
-    assert np.abs(P_win[a:b, :2] - P_full[a:b, :2]).max() < 0.02
-    # without the prior the window would be unanchored: its cost is far from the whole one
-    assert len(seg) > 5 and abs(c_full - 2.0 * info["final_error"]) > 1.0
+    assert np.abs(P_win[a:b, :2] - P_full[a:b, :2]).max() < 0.01
+    # the segment's own terms are a real part of the cost (not only the prefix's constant)
+    assert len(seg) > 5 and c_full - 2.0 * info["final_error"] > 10.0
 
 
 def test_the_last_batch_solve_is_reported(monkeypatch):

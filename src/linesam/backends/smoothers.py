@@ -141,7 +141,7 @@ from linesam.factors.line_factor import (
 from linesam.factors.solve import LMSettings, levenberg_marquardt
 from linesam.geometry.angles import wrap_angle
 from linesam.geometry.lines import TWIN_JACOBIAN, align_to, line_residual
-from linesam.geometry.transforms import between, g, h
+from linesam.geometry.transforms import between, g
 from linesam.steps import Step
 
 
@@ -173,13 +173,14 @@ class SmootherConfig(SLAMConfig):
     ``realign_candidates``: rotation hypotheses tried per segment besides none;
     ``realign_rounds``: association + solve rounds per hypothesis; ``realign_window``: the
     hypotheses are screened with the prefix replaced by its marginal at its optimum
-    (:func:`_prefix_prior`, a solve the size of the segment), and the whole graph is solved only
-    for the best rotation, no rotation and the kept association, which decide (on ``nonlinear``
-    seeds 0-49 the same final trajectories to 6e-7 m; seed 3 at 400 poses ``result()`` 16.8 ->
-    7.7 s CPU; seed 0 at 2,000 poses 336 -> 176 s, final ATE 3.19 -> 2.89 m); false: every
-    hypothesis solves the whole graph. On ``nonlinear`` seeds 50-99 (mean batch / EKF ATE): off
-    0.941; rigid rotations within three heading stds scored against the whole-graph optimum (the
-    former method) 0.735; the hypotheses against the prefix map 0.616 (margin 0, 3 candidates, 3
+    (:func:`_prefix_prior`: a solve of the segment and the prefix's lines, not of the prefix's
+    poses), and the whole graph is solved only for the best rotation, no rotation and the kept
+    association, which decide (50-step ``nonlinear`` seeds 0-49: the same final trajectories to
+    6e-7 m; seed 3 at 400 poses ``result()`` 16.8 -> 7.7 s CPU; seed 0 at 2,000 poses, where
+    some decisions differ: 336 -> 176 s, final ATE 3.19 -> 2.89 m); false: every hypothesis
+    solves the whole graph. On ``nonlinear`` seeds 50-99 (mean batch / EKF ATE): off 0.941;
+    rigid rotations within three heading stds scored against the whole-graph optimum (the former
+    method) 0.735; the hypotheses against the prefix map 0.616 (margin 0, 3 candidates, 3
     rounds; margins 10 and 20 were worse with an earlier variant of the hypotheses: 0.820,
     0.969).
 
@@ -597,6 +598,10 @@ def _segment_cost(P: NDArray, a: int, b: int, d: float, odo: dict, seg: list, re
     return c, Pn
 
 
+#: (rotation, measurement, line) triples per chunk of :func:`_segment_costs` (about 50 MB).
+_SCORE_CHUNK = 200_000
+
+
 def _odometry_d2s(P: NDArray, k: int, u: NDArray, Q: NDArray) -> NDArray:
     """:func:`_odometry_d2` for a stack of trajectories ``P`` (G, N, 3): (G,)."""
     r = between(P[:, k - 1], P[:, k]) - u
@@ -624,10 +629,17 @@ def _segment_costs(P: NDArray, a: int, b: int, ds: NDArray, odo: dict, seg: list
         k = np.concatenate([np.full(len(z), kk) for kk, z, _ in seg])
         z = np.concatenate([zz for _, zz, _ in seg]).reshape(-1, 2)
         Ri = np.linalg.inv(np.concatenate([R for _, _, R in seg]).reshape(-1, 2, 2))
-        pred = h(Pn[:, k][:, :, None, :], ref[None, None], signed=True).line  # (G, M, L, 2)
-        res, _ = line_residual(z[None, :, None, :], pred)
-        d2 = np.einsum("gmli,mij,gmlj->gml", res, Ri, res)
-        cost = cost + np.minimum(d2.min(axis=2), new_gate).sum(axis=1)
+        cr, sr = np.cos(ref[:, 1]), np.sin(ref[:, 1])
+        chunk = max(1, _SCORE_CHUNK // (len(ds) * len(ref)))  # bounded memory (G, chunk, L)
+        for i in range(0, len(k), chunk):
+            sl = slice(i, i + chunk)
+            p = Pn[:, k[sl]]  # (G, m, 3)
+            # h(pose, ref) in the signed chart (the vehicle-frame line of each ref line)
+            pred = np.stack([ref[:, 0] - (p[..., 0, None] * cr + p[..., 1, None] * sr),
+                             ref[:, 1] - p[..., 2, None]], axis=-1)  # (G, m, L, 2)
+            res, _ = line_residual(z[None, sl, None, :], pred)
+            d2 = np.einsum("gmli,mij,gmlj->gml", res, Ri[sl], res)
+            cost = cost + np.minimum(d2.min(axis=2), new_gate).sum(axis=1)
     return cost
 
 
@@ -719,9 +731,9 @@ def _prefix_prior(graph, values: gtsam.Values, a: int, line_ids: list[int]
     """The prefix (poses ``0..a-1`` and its lines, solved: ``values``) as one Gaussian factor
     on its last pose and its lines: their joint marginal information at the prefix optimum
     (the Schur complement of the other prefix poses), as a whitened error ``U d`` with
-    ``U^T U`` that information and ``d`` the Pose2 tangent of ``x{a-1}`` and the lines'
-    differences from their optimum (the pose Jacobian taken as the identity: a second-order
-    error in the small moves of a solved prefix)."""
+    ``U^T U`` that information and ``d`` the Pose2 tangent of ``x{a-1}`` (local coordinates
+    at the optimum, Jacobian ``Pose2.LogmapDerivative``) and the lines' differences from their
+    optimum."""
     keys = [X(a - 1), *[L(j) for j in line_ids]]
     info = gtsam.Marginals(graph, values).jointMarginalInformation(
         gtsam.KeyVector(keys)).fullMatrix()
@@ -734,7 +746,8 @@ def _prefix_prior(graph, values: gtsam.Values, a: int, line_ids: list[int]
         d = np.concatenate([x0.localCoordinates(v.atPose2(keys[0])),
                             *[v.atVector(k) - l0[i] for i, k in enumerate(keys[1:])]])
         if H is not None:
-            for i, B in enumerate(blocks):
+            H[0] = blocks[0] @ gtsam.Pose2.LogmapDerivative(d[:3])
+            for i, B in enumerate(blocks[1:], start=1):
                 H[i] = B
         return U @ d
 
