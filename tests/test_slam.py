@@ -394,19 +394,29 @@ def test_curvature_statistics_follow_either_chart_of_a_line():
                            np.array([[5.0, np.deg2rad(7.0)]]), R, test)[0, 0]
 
 
+def _one_wall_landmark(half_length: float):
+    """One landmark on the line x = 5 (map frame), a vehicle-frame segment of it of
+    ``half_length`` either side of the x axis, a measurement covariance and fresh extents:
+    ``(ext, line, seg, R)``."""
+    from linesam.backends.slam_association import Extents
+
+    R = np.diag([0.01, np.deg2rad(1.0) ** 2])[None]
+    seg = np.array([[[5.0, -half_length], [5.0, half_length]]])
+    line = np.array([[5.0, 0.0]])
+    ext = Extents()
+    ext.add()
+    return ext, line, seg, R
+
+
 def _wall_extents(slope_deg_per_m: float, inflation: float = 1.0):
     """A landmark on the line x = 5 fed noise-free tangents at y = 0, 0.5, 1 (vehicle at
     (0, y), heading 0) whose theta changes by ``slope_deg_per_m`` along the wall; returns the
     extents, the line, the test and the measured segment (vehicle frame)."""
-    from linesam.backends.slam_association import AssociationConfig, Extents
+    from linesam.backends.slam_association import AssociationConfig
 
     test = AssociationConfig(curvature_jitter=0.0,
                              curvature_inflation=inflation).curvature_test()
-    R = np.diag([0.01, np.deg2rad(1.0) ** 2])[None]
-    seg = np.array([[[5.0, -1.0], [5.0, 1.0]]])
-    line = np.array([[5.0, 0.0]])
-    ext = Extents()
-    ext.add()
+    ext, line, seg, R = _one_wall_landmark(1.0)
     for y in (0.0, 0.5, 1.0):
         pose = np.array([0.0, y, 0.0])
         ext.allowed(line, pose, seg, 3.0, np.array([[5.0, np.deg2rad(slope_deg_per_m * y)]]), R,
@@ -709,17 +719,13 @@ def test_curvature_test_is_off_at_an_uncertain_heading():
     """Tangents of a curve (theta +3 deg per 0.21 m along the line, 14 deg/m) measured from
     poses of predicted heading std 9 deg: with no heading limit the test still finds the
     curvature and blocks a tangent; with ``curvature_max_heading_std`` 8 deg it never runs."""
-    from linesam.backends.slam_association import AssociationConfig, Extents
+    from linesam.backends.slam_association import AssociationConfig
 
     def blocked(max_std: float) -> bool:
         test = AssociationConfig(curvature_probability=0.99, min_curvature=2.0,
                                  curvature_jitter=0.0,
                                  curvature_max_heading_std=max_std).curvature_test()
-        R = np.diag([0.01, np.deg2rad(1.0) ** 2])[None]
-        seg = np.array([[[5.0, -0.5], [5.0, 0.5]]])
-        line = np.array([[5.0, 0.0]])
-        ext = Extents()
-        ext.add()
+        ext, line, seg, R = _one_wall_landmark(0.5)
         for k in range(30):
             pose = np.array([0.0, 0.21 * k, 0.0])
             z = np.array([[5.0, np.deg2rad(3.0 * k)]])

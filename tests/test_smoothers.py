@@ -406,19 +406,47 @@ def test_slam_report_counts_batch_below_isam2(tmp_path):
         assert 0.0 < float(ratio.split("ratio ")[1].rstrip(").")) < 2.0
 
 
+def _segment_cost(P, a, b, d, odo, seg, ref, new_gate, headings=None):
+    """Per-rotation reference for :func:`linesam.backends.smoothers._segment_costs`, written
+    out term by term: the odometry into and out of the rotated poses ``a..b-1``, the compass
+    readings inside them and each measurement's capped distance to its nearest ``ref`` line.
+    Returns ``(cost, rotated poses)``."""
+    from linesam.backends.smoothers import _d2_to_lines, _rotate_about
+    from linesam.geometry.transforms import between
+
+    Pn = P.copy()
+    Pn[a:b] = _rotate_about(P[a:b], P[a, :2], d)
+    c = 0.0
+    for k in (a, b):
+        if k in odo:
+            u, Q = odo[k]
+            r = between(Pn[k - 1], Pn[k]) - u
+            r[2] = wrap_angle(r[2])
+            c += float(r @ np.linalg.solve(Q, r))
+    if headings is not None and len(headings):
+        hd = headings[(headings[:, 0] >= a) & (headings[:, 0] < b)]
+        c += float(np.sum((wrap_angle(Pn[hd[:, 0].astype(int), 2] - hd[:, 1]) / hd[:, 2]) ** 2))
+    for k, z, R in seg:
+        c += float(np.minimum(_d2_to_lines(Pn[k], z, R, ref).min(axis=1), new_gate).sum())
+    return c, Pn
+
+
 def test_realignment_cost_counts_the_compass():
     """Rotating a segment away from its compass readings costs (d / sigma)^2 per reading."""
-    from linesam.backends.smoothers import _segment_cost
+    from linesam.backends.smoothers import _segment_costs
+
+    def one(P, a, b, d, *args):  # the production (vectorised) cost of one rotation
+        return float(_segment_costs(P, a, b, [d], *args)[0])
 
     P = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [2.0, 0.0, 0.0], [3.0, 0.0, 0.0]])
     u, Q = np.array([1.0, 0.0, 0.0]), np.diag([0.01, 0.01, 0.3 ** 2])
     odo = {1: (u, Q), 2: (u, Q), 3: (u, Q)}
     heads = np.array([[1, 0.0, 0.02], [2, 0.0, 0.02], [3, 0.0, 0.02]])
     d = np.deg2rad(5.0)
-    c_off = _segment_cost(P, 1, 4, d, odo, [], np.zeros((0, 2)), 9.0)[0]
-    c_on = _segment_cost(P, 1, 4, d, odo, [], np.zeros((0, 2)), 9.0, heads)[0]
+    c_off = one(P, 1, 4, d, odo, [], np.zeros((0, 2)), 9.0)
+    c_on = one(P, 1, 4, d, odo, [], np.zeros((0, 2)), 9.0, heads)
     assert c_on - c_off == pytest.approx(3 * (d / 0.02) ** 2, rel=1e-9)
-    assert _segment_cost(P, 1, 4, 0.0, odo, [], np.zeros((0, 2)), 9.0, heads)[0] == \
+    assert one(P, 1, 4, 0.0, odo, [], np.zeros((0, 2)), 9.0, heads) == \
         pytest.approx(0.0, abs=1e-12)
 
 
@@ -428,7 +456,7 @@ def test_vectorised_rigid_score_equals_the_per_rotation_one(b_inside, monkeypatc
     per-rotation cost, with measurements, lines through the origin, compass readings and an
     odometry step after the segment (or none)."""
     from linesam.backends import smoothers
-    from linesam.backends.smoothers import _segment_cost, _segment_costs
+    from linesam.backends.smoothers import _segment_costs
 
     rng = np.random.default_rng(5)
     n, a, b = 12, 4, 9 if b_inside else 12

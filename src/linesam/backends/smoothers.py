@@ -141,7 +141,7 @@ from linesam.factors.line_factor import (
 from linesam.factors.solve import LMSettings, levenberg_marquardt
 from linesam.geometry.angles import wrap_angle
 from linesam.geometry.lines import TWIN_JACOBIAN, align_to, line_residual
-from linesam.geometry.transforms import between, g
+from linesam.geometry.transforms import between, g, h
 from linesam.steps import Step
 
 
@@ -259,6 +259,11 @@ def _copy_key(j: int, c: int) -> int:
     return gtsam.symbol("m", (j << 24) | c)
 
 
+def _copy_index(key: int | None) -> int:
+    """``c`` of a copy's key (:func:`_copy_key`); 0 for None (the line's own ``L(j)``)."""
+    return 0 if key is None else gtsam.Symbol(key).index() & ((1 << 24) - 1)
+
+
 class _FullISAM2:
     """The exact iSAM2 solver (every variable kept).
 
@@ -281,14 +286,13 @@ class _FullISAM2:
         self.lp: gtsam.Values | None = None
         self.copy_fraction = copy_fraction
         self._current: dict[int, int] = {}  # L(j) -> key of its current copy (if not L(j))
-        self._copies: dict[int, int] = {}  # line j -> number of copies after L(j)
 
     def renew(self, lines: NDArray, covs: NDArray, graph, vals) -> None:
         """Start a new copy of every line (initialised at ``lines[j]``, the current estimate,
         and tied to its last copy in ``graph`` with ``copy_fraction`` times ``covs[j]``, the
         line's current (2, 2) marginal covariance)."""
         for j, line in enumerate(lines):
-            c = self._copies[j] = self._copies.get(j, 0) + 1
+            c = _copy_index(self._current.get(L(j))) + 1
             if c >= 1 << 24:
                 raise EstimationError(f"line {j}: more than 2^24 copies")
             new = _copy_key(j, c)
@@ -318,8 +322,8 @@ class _FullISAM2:
         est = self.isam.calculateEstimate()
         for key, cur in self._current.items():
             est.update(key, est.atVector(cur))
-        for j, n in self._copies.items():
-            for c in range(1, n + 1):
+            j = gtsam.Symbol(key).index()
+            for c in range(1, _copy_index(cur) + 1):
                 est.erase(_copy_key(j, c))
         return est
 
@@ -556,13 +560,6 @@ def reassociate(rec: GraphRecord, graph, values: gtsam.Values, cfg: SmootherConf
     return new, {"dropped": dropped, "merged": len(into)}
 
 
-def _odometry_d2(P: NDArray, k: int, u: NDArray, Q: NDArray) -> float:
-    """Squared Mahalanobis distance of odometry step ``k`` (pose k-1 to k) at poses ``P``."""
-    r = between(P[k - 1], P[k]) - u
-    r[2] = wrap_angle(r[2])
-    return float(r @ np.linalg.solve(Q, r))
-
-
 def _rotate_about(P: NDArray, c: NDArray, d: float) -> NDArray:
     """Poses (N, 3) rotated by ``d`` [rad] about the map point ``c``."""
     Rm = np.array([[np.cos(d), -np.sin(d)], [np.sin(d), np.cos(d)]])
@@ -581,29 +578,14 @@ def _d2_to_lines(pose: NDArray, z: NDArray, R: NDArray, lines: NDArray) -> NDArr
     return np.einsum("mi,mij,mj->m", e, Ri, e).reshape(m, n)
 
 
-def _segment_cost(P: NDArray, a: int, b: int, d: float, odo: dict, seg: list, ref: NDArray,
-                  new_gate: float, headings: NDArray | None = None) -> tuple[float, NDArray]:
-    """Cost of rotating poses ``a..b-1`` by ``d`` about pose ``a`` (see
-    :func:`realign_segments`) and the rotated poses. ``seg``: the segment's scans as
-    ``(pose index, z, R blocks)``; ``ref``: the lines first seen before it; ``headings``:
-    (n, 3) compass readings (pose index, psi, sigma) [rad], whose squared errors count too."""
-    Pn = P.copy()
-    Pn[a:b] = _rotate_about(P[a:b], P[a, :2], d)
-    c = _odometry_d2(Pn, a, *odo[a]) + (_odometry_d2(Pn, b, *odo[b]) if b in odo else 0.0)
-    if headings is not None and len(headings):
-        h = headings[(headings[:, 0] >= a) & (headings[:, 0] < b)]
-        c += float(np.sum((wrap_angle(Pn[h[:, 0].astype(int), 2] - h[:, 1]) / h[:, 2]) ** 2))
-    for k, z, R in seg:
-        c += float(np.minimum(_d2_to_lines(Pn[k], z, R, ref).min(axis=1), new_gate).sum())
-    return c, Pn
-
-
-#: (rotation, measurement, line) triples per chunk of :func:`_segment_costs` (about 50 MB).
+#: (rotation, measurement, line) triples per chunk of :func:`_segment_costs` (about 150 MB
+#: with the observation model's Jacobians).
 _SCORE_CHUNK = 200_000
 
 
 def _odometry_d2s(P: NDArray, k: int, u: NDArray, Q: NDArray) -> NDArray:
-    """:func:`_odometry_d2` for a stack of trajectories ``P`` (G, N, 3): (G,)."""
+    """Squared Mahalanobis distance of odometry step ``k`` (pose k-1 to k) in each of a stack
+    of trajectories ``P`` (G, N, 3): (G,)."""
     r = between(P[:, k - 1], P[:, k]) - u
     r[:, 2] = wrap_angle(r[:, 2])
     return np.einsum("gi,ij,gj->g", r, np.linalg.inv(Q), r)
@@ -611,8 +593,13 @@ def _odometry_d2s(P: NDArray, k: int, u: NDArray, Q: NDArray) -> NDArray:
 
 def _segment_costs(P: NDArray, a: int, b: int, ds: NDArray, odo: dict, seg: list,
                    ref: NDArray, new_gate: float, headings: NDArray | None = None) -> NDArray:
-    """:func:`_segment_cost` of every rotation in ``ds`` (G,) [rad] at once, vectorised over
-    the rotations, the segment's measurements and ``ref``'s lines: (G,) costs."""
+    """Cost of rotating poses ``a..b-1`` by each angle in ``ds`` (G,) [rad] about pose ``a``
+    (see :func:`realign_segments`): (G,) costs, vectorised over the rotations, the segment's
+    measurements and ``ref``'s lines. The odometry steps into and out of the segment, the
+    compass readings ``headings`` ((n, 3) pose index, psi, sigma [rad]) inside it, and per
+    measurement the squared Mahalanobis distance to its nearest ``ref`` line (the lines first
+    seen before it), capped at ``new_gate``. ``seg``: the segment's scans as ``(pose index, z,
+    R blocks)``."""
     ds = np.asarray(ds, float)
     c, s_ = np.cos(ds), np.sin(ds)
     Rm = np.stack([np.stack([c, -s_], -1), np.stack([s_, c], -1)], -2)  # (G, 2, 2)
@@ -629,15 +616,11 @@ def _segment_costs(P: NDArray, a: int, b: int, ds: NDArray, odo: dict, seg: list
         k = np.concatenate([np.full(len(z), kk) for kk, z, _ in seg])
         z = np.concatenate([zz for _, zz, _ in seg]).reshape(-1, 2)
         Ri = np.linalg.inv(np.concatenate([R for _, _, R in seg]).reshape(-1, 2, 2))
-        cr, sr = np.cos(ref[:, 1]), np.sin(ref[:, 1])
         chunk = max(1, _SCORE_CHUNK // (len(ds) * len(ref)))  # bounded memory (G, chunk, L)
         for i in range(0, len(k), chunk):
             sl = slice(i, i + chunk)
-            p = Pn[:, k[sl]]  # (G, m, 3)
-            # h(pose, ref) in the signed chart (the vehicle-frame line of each ref line)
-            pred = np.stack([ref[:, 0] - (p[..., 0, None] * cr + p[..., 1, None] * sr),
-                             ref[:, 1] - p[..., 2, None]], axis=-1)  # (G, m, L, 2)
-            res, _ = line_residual(z[None, sl, None, :], pred)
+            pred = h(Pn[:, k[sl]][:, :, None, :], ref[None, None], signed=True).line
+            res, _ = line_residual(z[None, sl, None, :], pred)  # (G, m, L, 2)
             d2 = np.einsum("gmli,mij,gmlj->gml", res, Ri[sl], res)
             cost = cost + np.minimum(d2.min(axis=2), new_gate).sum(axis=1)
     return cost
@@ -812,7 +795,7 @@ def realign_segments(rec: GraphRecord, values: gtsam.Values, n_poses: int,
     on poses before ``a``, with the decisions taken for earlier segments) is solved alone.
     Candidate rotations ``d`` of the segment about its first pose: the ``realign_candidates``
     lowest local minima, beyond two grid steps from none, of a rigid score on a 2.5 deg grid
-    round the whole circle (:func:`_segment_cost` against the prefix's lines: no bound on
+    round the whole circle (:func:`_segment_costs` against the prefix's lines: no bound on
     ``d``; the odometry term is its prior). Each candidate and no rotation is a hypothesis:
     the segment's measurements are associated by nearest neighbour (:func:`_nearest_lines`)
     against the prefix's lines (or start new lines) at the rotated poses, the prefix + segment
@@ -906,29 +889,21 @@ def realign_segments(rec: GraphRecord, values: gtsam.Values, n_poses: int,
             except RuntimeError:
                 continue
             hyps[i] = (cost, Pc, lines_c, r, nid)
-        try:  # the current association, kept unless a rotation beats it and NONE
-            keep_rec = GraphRecord(head.prior, head.odometry, head.headings,
-                                   [sc for sc in head.scans if sc[0] < a] + seg, {},
-                                   {**head.scan_covs, **plain_covs})  # costed like the others
-            c_keep = (_solved(keep_rec, P0, {**lines, **L_pre}, a, new_gate, cfg)[0]
-                      if prior is None else
-                      _solved_window(seg, keep_rec, prior, pre_info["final_error"], P0,
-                                     {**lines, **L_pre}, a, b, set(L_pre), new_gate, cfg)[0])
-        except RuntimeError:
-            continue
-        c_none = min(c_keep, hyps[NONE][0]) if NONE in hyps else c_keep
         best = min(hyps, key=lambda i: hyps[i][0], default=NONE)
         if best == NONE:
             continue
-        if prior is not None:  # the window screened; the whole graph decides
-            try:
-                c_keep = _solved(keep_rec, P0, {**lines, **L_pre}, a, new_gate, cfg)[0]
+        keep_rec = GraphRecord(head.prior, head.odometry, head.headings,
+                               [sc for sc in head.scans if sc[0] < a] + seg, {},
+                               {**head.scan_covs, **plain_covs})  # costed like the others
+        try:  # the current association, kept unless a rotation beats it and NONE
+            c_keep = _solved(keep_rec, P0, {**lines, **L_pre}, a, new_gate, cfg)[0]
+            if prior is not None:  # the window screened; the whole graph decides
                 full = {i: _solved(hyps[i][3], hyps[i][1], hyps[i][2], a, new_gate, cfg)
                         for i in {best, NONE} & set(hyps)}
-            except RuntimeError:
-                continue
-            hyps.update({i: (c, Pi, li, *hyps[i][3:]) for i, (c, Pi, li) in full.items()})
-            c_none = min(c_keep, hyps[NONE][0]) if NONE in hyps else c_keep
+                hyps.update({i: (c, Pi, li, *hyps[i][3:]) for i, (c, Pi, li) in full.items()})
+        except RuntimeError:
+            continue
+        c_none = min(c_keep, hyps[NONE][0]) if NONE in hyps else c_keep
         if not c_none - hyps[best][0] > cfg.realign_margin:
             continue
         _, best_P, best_lines, best_rec, best_next = hyps[best]
