@@ -74,7 +74,10 @@ def make(name: str, linesam: str, out_root: Path, extra: list[str]) -> Path:
         # a fresh run: seed files left in ``out`` by an earlier run of the same configuration
         # (same digest, possibly older code) would be reused by the resume logic
         shutil.rmtree(out, ignore_errors=True)
-        cmd = [linesam, *args, *run_extra, "--out", str(out)]
+        # inside the repository the run gets a relative --out (it runs from ROOT), so the
+        # reports that print their command show no machine-specific path
+        shown = out.relative_to(ROOT) if out.is_relative_to(ROOT) else out
+        cmd = [linesam, *args, *run_extra, "--out", str(shown)]
         print("$ " + " ".join(cmd), flush=True)
         subprocess.run(cmd, cwd=ROOT, check=True)
         report = (out / "report.md").read_text()
