@@ -1,6 +1,7 @@
 """Per-step CPU trace of the ``isam2`` back-end on one arena run (the arena of
 ``bench_smoothers.py``): step (``step`` + ``estimate``), ``ISAM2.update`` and joint-query times
-[ms] and the number of map lines, printed per 1,000 steps and saved as an (N, 5) array.
+[ms] and the number of map lines (merged ones not counted), printed per 1,000 steps and saved
+as an (N, 5) array.
 
 Run: ``python benchmarks/trace_isam2.py 20000 [out.npy] [--no-arc] [name=value ...]``
 (``--no-arc``: the same arena without its curved wall; ``name=value``: an ``isam2`` setting,
@@ -57,7 +58,7 @@ def main() -> None:
         est.step(step)
         est.estimate()
         rows.append((k, 1e3 * (time.process_time() - t0), 1e3 * last["update"],
-                     1e3 * last["joint"], est.n_lines))
+                     1e3 * last["joint"], int(est.alive.sum())))
         if (k + 1) % 1000 == 0:
             a = np.array(rows[-1000:])
             print(f"{k + 1} step {a[:, 1].mean():.2f} update {a[:, 2].mean():.2f} joint "

@@ -152,7 +152,7 @@ def test_a_tie_is_a_fraction_of_its_line_covariance():
     lines = np.array([[5.0, 0.3], [80.0, -1.2]])
     covs = np.array([[[0.01, 0.002], [0.002, 0.001]], [[18.0, 0.2], [0.2, 0.003]]])
     graph, vals = gtsam.NonlinearFactorGraph(), gtsam.Values()
-    solver.renew(lines, covs, graph, vals)
+    solver.renew(np.arange(2), lines, covs, graph, vals)
     assert graph.size() == 2 and vals.size() == 2
     for j in range(2):
         f = graph.at(j)

@@ -286,7 +286,7 @@ def test_reassociation_merges_a_split_line_and_drops_an_outlier():
     sc = _scenario(30, 1)
     batch = _run("batch", sc, reassociation_rounds=0)
     batch.result()
-    rec = copy.deepcopy(batch.rec)
+    rec = copy.deepcopy(batch.final_record)  # the ids of final_values (online merges renumbered)
     counts = {}
     for _, ids, _, _ in rec.scans:
         for j in ids:
@@ -310,8 +310,8 @@ def test_reassociation_merges_a_split_line_and_drops_an_outlier():
     values, _ = optimize(graph, init, SmootherConfig())
     new, stats = reassociate(rec, graph, values, SmootherConfig())
     # the unmodified graph's own merges (a wall the extent check split), if any, plus ours
-    _, base = reassociate(batch.rec, build_graph(batch.rec), batch.final_values,
-                          SmootherConfig())
+    _, base = reassociate(batch.final_record, build_graph(batch.final_record),
+                          batch.final_values, SmootherConfig())
     assert stats == {"dropped": base["dropped"] + 1, "merged": base["merged"] + 1}
     used = {j for _, ids, _, _ in new.scans for j in ids}
     assert n not in used and a in used and n not in new.first_seen
@@ -620,7 +620,7 @@ def test_one_gross_outlier_drops_only_itself():
 
     est = _run("batch", _scenario(30, 1), reassociation_rounds=0)
     est.result()
-    rec = copy.deepcopy(est.rec)
+    rec = copy.deepcopy(est.final_record)  # the ids of final_values
     s_out = next(s for s, (_, ids, _, _) in enumerate(rec.scans) if len(ids) >= 3 and 5 in ids)
     k, ids, z, R = rec.scans[s_out]
     z = z.copy()

@@ -409,6 +409,31 @@ class Extents:
                 self.kappa[parents] = np.maximum(self.kappa[parents], b)
                 self.kappa[j] = max(self.kappa[j], float(b.max()))
 
+    def absorb(self, a: int, b: int, lines: NDArray) -> None:
+        """Landmark ``b`` was merged into ``a`` (the same line in ``a``'s chart,
+        :func:`merge_pairs`): ``a``'s extent and tangent points take ``b``'s extremes along
+        ``a``'s current line, its curvature statistics add ``b``'s (``b``'s thetas moved to
+        ``a``'s reference) and its split curvature is the larger one. ``b``'s are left as they
+        were (a merged landmark takes no more measurements)."""
+        lines = np.asarray(lines, float).reshape(-1, 2)
+        t = np.array([-np.sin(lines[a, 1]), np.cos(lines[a, 1])])
+        for arr in (self.ends, self.tangent_ends):
+            cand = np.concatenate([arr[a], arr[b]])
+            cand = cand[np.all(np.isfinite(cand), axis=1)]
+            if len(cand):
+                s = cand @ t
+                arr[a] = cand[[int(np.argmin(s)), int(np.argmax(s))]]
+        ca, cb = self.curv[a], self.curv[b]
+        if np.isfinite(cb[_REF]):
+            if not np.isfinite(ca[_REF]):
+                ca[:] = cb
+            else:  # b's thetas u = ref_b + half_wrap(theta - ref_b), written about ref_a
+                shift = ca[_REF] + float(_half_wrap(cb[_REF] - ca[_REF])) - cb[_REF]
+                add = cb[[_W, _PX, _PY, _XX, _XY, _YY, _U, _UX, _UY]].copy()
+                add[6:] += shift * cb[[_W, _PX, _PY]]
+                ca[[_W, _PX, _PY, _XX, _XY, _YY, _U, _UX, _UY]] += add
+        self.kappa[a] = max(self.kappa[a], self.kappa[b])
+
     def add(self, n: int = 1) -> None:
         self.ends = np.concatenate([self.ends, np.full((n, 2, 2), np.nan)])
         self.kappa = np.concatenate([self.kappa, np.zeros(n)])
@@ -466,3 +491,60 @@ class Extents:
             ends[:m] = np.stack([foot[:m] + lo[:, None] * t[:m],
                                  foot[:m] + hi[:, None] * t[:m]], axis=1)
         return ends
+
+
+def merge_pairs(lines: NDArray, cov: NDArray, alive: NDArray, together: NDArray,
+                extents: Extents | None, tolerance: float, probability: float
+                ) -> list[tuple[int, int, NDArray]]:
+    """Pairs of live landmarks that are the same line, for an online merge: ``(a, b, S)``,
+    ``a < b``, ``S`` the (2, 2) covariance of ``b - a``.
+
+    ``lines`` (L, 2) signed-chart estimates, ``cov`` (2L, 2L) their joint covariance, ``alive``
+    (L,) which may merge, ``together`` (L, L) which were measured in one scan (never the same
+    line: a scan yields one line per landmark). A pair qualifies when ``b`` is not twinned in
+    ``a``'s chart, neither landmark was split off a curve (``extents.kappa``; the curvature test
+    made them two), their observed extents along ``a``'s line overlap or lie within
+    ``tolerance`` metres of each other (negative tolerance or no ``extents``: no extent
+    condition; an unknown extent qualifies) and ``(b - a)^T S^-1 (b - a)`` is within the
+    chi-square gate of ``probability`` (2 dof). Greedy by that distance; each landmark in at
+    most one pair."""
+    lines = np.asarray(lines, float).reshape(-1, 2)
+    n = len(lines)
+    ids = np.flatnonzero(np.asarray(alive, bool)[:n])
+    if len(ids) < 2:
+        return []
+    a_, b_ = np.triu_indices(len(ids), 1)
+    a_, b_ = ids[a_], ids[b_]
+    d = lines[b_] - lines[a_]
+    d[:, 1] = wrap_angle(d[:, 1])
+    # b twinned in a's chart: not merged here
+    keep = ~np.asarray(together, bool)[a_, b_] & (np.abs(d[:, 1]) < np.pi / 2)
+    if not keep.any():
+        return []
+    a_, b_, d = a_[keep], b_[keep], d[keep]
+    C = np.asarray(cov, float)[: 2 * n, : 2 * n].reshape(n, 2, n, 2).transpose(0, 2, 1, 3)
+    S = C[a_, a_] + C[b_, b_] - C[a_, b_] - C[b_, a_]
+    S = 0.5 * (S + np.swapaxes(S, 1, 2))
+    det = S[:, 0, 0] * S[:, 1, 1] - S[:, 0, 1] ** 2
+    ok = det > 0
+    d2 = np.full(len(d), np.inf)
+    # (2, 2) inverse in closed form: d^T adj(S) d / det(S)
+    d2[ok] = (S[ok, 1, 1] * d[ok, 0] ** 2 - 2 * S[ok, 0, 1] * d[ok, 0] * d[ok, 1]
+              + S[ok, 0, 0] * d[ok, 1] ** 2) / det[ok]
+    keep = d2 <= gate(probability, 2)
+    if extents is not None and len(extents) >= n and keep.any():
+        keep &= (extents.kappa[a_] == 0) & (extents.kappa[b_] == 0)
+        if tolerance >= 0:
+            t = np.stack([-np.sin(lines[a_, 1]), np.cos(lines[a_, 1])], axis=-1)  # (P, 2)
+            sa = np.einsum("kpi,ki->kp", extents.ends[a_], t)
+            sb = np.einsum("kpi,ki->kp", extents.ends[b_], t)
+            gap = np.maximum(sb.min(axis=1) - sa.max(axis=1), sa.min(axis=1) - sb.max(axis=1))
+            keep &= ~(gap > tolerance)  # NaN (unknown extent) qualifies
+    taken: set[int] = set()
+    pairs = []
+    for r in np.flatnonzero(keep)[np.argsort(d2[keep], kind="stable")]:
+        a, b = int(a_[r]), int(b_[r])
+        if a not in taken and b not in taken:
+            taken |= {a, b}
+            pairs.append((a, b, S[r]))
+    return pairs

@@ -110,7 +110,7 @@ from linesam.backends.association import gate as chi2_gate
 from linesam.backends.base import Context, Estimate, Estimator, Result, register
 from linesam.backends.line_ekf import LineEKF, _blockdiag
 from linesam.backends.motion import motion
-from linesam.backends.slam_association import Extents, associate
+from linesam.backends.slam_association import Extents, associate, merge_pairs
 from linesam.backends.slam_common import (
     SLAMConfig,
     line_blocks,
@@ -192,7 +192,23 @@ class SmootherConfig(SLAMConfig):
     ``factorization``: iSAM2's elimination, "cholesky" or "qr". CPU ms per step on the arena
     without its arc, ``benchmarks/trace_isam2.py 20000 --no-arc`` (benchmarks/RESULTS.md): one
     variable per line 1.61 at 1,000 poses -> 14.12 at 20,000 (8.8x); with the defaults about
-    2x, the rest being GTSAM's O(poses) work inside ``ISAM2.update``."""
+    2x, the rest being GTSAM's O(poses) work inside ``ISAM2.update``.
+
+    ``online_merge_probability`` (<= 0.5: off; full iSAM2 only): before each step whose
+    predicted heading std is at most ``online_merge_max_heading_std`` [deg], two live lines
+    that are the same line within this chi-square gate of their joint marginal, never measured
+    in one scan, with overlapping observed extents and neither split off a curve, are merged:
+    the later one is tied to the earlier one (a near-equality of :data:`COPY_FRACTION` times
+    the covariance of their difference), its measurements become the earlier one's in the
+    record (so ``batch`` solves the graph iSAM2 solved) and it takes no more measurements
+    (:func:`~linesam.backends.slam_association.merge_pairs`). The gate is the new-landmark
+    gate's default: a measurement beyond it starts a line, two lines within it are one. The
+    extent check splits a straight wall whose two ends are first seen apart; once both pieces
+    cover the wall, nearest-neighbour association shares its measurements between them like
+    two k-means centres, which drives them apart and makes both overconfident (arena without
+    the arc, seed 0: the two pieces of the bottom wall 0.17 m apart with d2 1.7 when their
+    extents first met at step 23, 0.25 m and d2 37 at step 300, 0.27 m and d2 3,374 at step
+    19,750; four walls held by six lines from step 37, ten by step 17,598)."""
 
     optimizer: Literal["lm", "gn", "dogleg"] = "lm"
     max_iterations: Annotated[int, Range(1, 100_000)] = 100
@@ -216,6 +232,8 @@ class SmootherConfig(SLAMConfig):
     partial_relinearization_check: bool = True
     factorization: Literal["cholesky", "qr"] = "cholesky"
     line_copy_steps: Annotated[int, Range(0, 10_000_000)] = 200
+    online_merge_probability: Annotated[float, Range(0.0, 1 - 1e-12)] = 0.9999
+    online_merge_max_heading_std: Annotated[float, Range(0.0, 180.0)] = 8.0  # deg
 
 
 def optimize(graph, initial, cfg: SmootherConfig) -> tuple[gtsam.Values, dict[str, Any]]:
@@ -287,20 +305,30 @@ class _FullISAM2:
         self.copy_fraction = copy_fraction
         self._current: dict[int, int] = {}  # L(j) -> key of its current copy (if not L(j))
 
-    def renew(self, lines: NDArray, covs: NDArray, graph, vals) -> None:
-        """Start a new copy of every line (initialised at ``lines[j]``, the current estimate,
-        and tied to its last copy in ``graph`` with ``copy_fraction`` times ``covs[j]``, the
-        line's current (2, 2) marginal covariance)."""
-        for j, line in enumerate(lines):
+    def renew(self, ids: NDArray, lines: NDArray, covs: NDArray, graph, vals) -> None:
+        """Start a new copy of line ``ids[i]`` (initialised at ``lines[i]``, its current
+        estimate, and tied to its last copy in ``graph`` with ``copy_fraction`` times
+        ``covs[i]``, the line's current (2, 2) marginal covariance) for each ``i``."""
+        for i, line in enumerate(lines):
+            j = int(ids[i])
             c = _copy_index(self._current.get(L(j))) + 1
             if c >= 1 << 24:
                 raise EstimationError(f"line {j}: more than 2^24 copies")
             new = _copy_key(j, c)
             vals.insert(new, np.asarray(line, float))
-            C = 0.5 * (covs[j] + covs[j].T) * self.copy_fraction + np.eye(2) * 1e-15
-            graph.add(gtsam.BetweenFactorVector(self._key(L(j)), new, np.zeros(2),
-                                                gtsam.noiseModel.Gaussian.Covariance(C)))
+            graph.add(self._tie(self._key(L(j)), new, covs[i]))
             self._current[L(j)] = new
+
+    def _tie(self, k1: int, k2: int, cov: NDArray) -> gtsam.BetweenFactorVector:
+        """``v2 - v1 = 0`` with ``copy_fraction`` times ``cov`` (2, 2)."""
+        C = 0.5 * (cov + cov.T) * self.copy_fraction + np.eye(2) * 1e-15
+        return gtsam.BetweenFactorVector(k1, k2, np.zeros(2),
+                                         gtsam.noiseModel.Gaussian.Covariance(C))
+
+    def merge(self, a: int, b: int, cov: NDArray, graph) -> None:
+        """Tie line ``b``'s current variable to line ``a``'s in ``graph`` (``cov``: the (2, 2)
+        covariance of ``b - a``): the online merge of :class:`SmootherConfig`."""
+        graph.add(self._tie(self._key(L(a)), self._key(L(b)), cov))
 
     def line_keys(self, ids: list[int]) -> list[int]:
         """The current variable of each line in ``ids``."""
@@ -920,15 +948,18 @@ def realign_segments(rec: GraphRecord, values: gtsam.Values, n_poses: int,
     return cur, _values_of(P, lines, cur.first_seen), moved
 
 
-def renumbered(rec: GraphRecord, values: gtsam.Values, n_poses: int
-               ) -> tuple[GraphRecord, gtsam.Values]:
+def renumbered(rec: GraphRecord, values: gtsam.Values | None, n_poses: int
+               ) -> tuple[GraphRecord, gtsam.Values | None]:
     """``rec`` with its used lines numbered 0.. in id order, and ``values`` restricted to the
-    poses and those lines (renumbered alike)."""
+    poses and those lines (renumbered alike; ``None`` stays ``None``)."""
     used = sorted({j for _, ids, _, _ in rec.scans for j in ids})
     new_id = {j: n for n, j in enumerate(used)}
     out = GraphRecord(rec.prior, rec.odometry, rec.headings,
                       [(k, [new_id[j] for j in ids], z, R) for k, ids, z, R in rec.scans],
-                      {new_id[j]: rec.first_seen[j] for j in used}, dict(rec.scan_covs))
+                      {new_id[j]: rec.first_seen[j] for j in used}, dict(rec.scan_covs),
+                      dict(rec.model_errors))
+    if values is None:
+        return out, None
     vals = gtsam.Values()
     for k in range(n_poses):
         vals.insert(X(k), values.atPose2(X(k)))
@@ -990,6 +1021,11 @@ class _LineSmoother(Estimator):
         self._nis: tuple[float | None, int] = (None, 0)
         self._step = -1
         self.dropped = 0
+        self.alive = np.zeros(0, dtype=bool)  # lines not merged into another
+        self._together = np.zeros((0, 0), dtype=bool)  # measured in one scan
+        self.merged: list[tuple[int, int, int, float]] = []  # (step, kept, merged, d2)
+        self._online_merge = (config.online_merge_probability > 0.5
+                              and not config.fixed_lag_steps)
 
     # -- one step ---------------------------------------------------------------------------
     def step(self, step: Step) -> None:
@@ -1020,9 +1056,13 @@ class _LineSmoother(Estimator):
             P_pred[:, :3] = P_pred[:, :3] @ F.T
             P_pred[:3, :3] += G @ Q @ G.T
         vals.insert(X(k), gtsam.Pose2(*pred))
+        if (self._online_merge and self.alive.sum() > 1
+                and P_pred[2, 2] <= np.deg2rad(self.config.online_merge_max_heading_std) ** 2):
+            self._merge(graph)
         every = self.config.line_copy_steps
         if every and k % every == 0 and self.n_lines and not self.config.fixed_lag_steps:
-            self.solver.renew(self.lines, self.line_covs, graph, vals)
+            live = np.flatnonzero(self.alive)
+            self.solver.renew(live, self.lines[live], self.line_covs[live], graph, vals)
         if step.heading is not None and self.config.use_heading:
             psi, sigma = step.heading
             self.rec.headings.append((k, float(psi), float(sigma)))
@@ -1043,6 +1083,7 @@ class _LineSmoother(Estimator):
                     rows = np.ravel([[2 * i, 2 * i + 1] for i in np.flatnonzero(keep)])
                     Rk = self.rec.scan_covs[k] = (Rj[np.ix_(rows, rows)]
                                                   + _blockdiag(self._model_error[keep]))
+                self._together[np.ix_(ids, ids)] = True
                 rb = None if self.config.robust == "none" else self.config.robust
                 graph.add(scan_factor(X(k), self.solver.line_keys(ids), zk, Rk, rb,
                                       self.config.robust_k))
@@ -1067,7 +1108,7 @@ class _LineSmoother(Estimator):
         if n:
             ekf.x = np.concatenate([pred, self.lines.ravel()])
             ekf.P = 0.5 * (P_pred + P_pred.T)
-            inactive = [j for j in range(n) if not self.solver.active(L(j))]
+            inactive = [j for j in range(n) if not (self.alive[j] and self.solver.active(L(j)))]
         tol = self.config.association.extent_tolerance
         test = self.config.association.curvature_test()
         allowed = self.extents.allowed(self.lines, pred, self._segments, tol, z, R, test,
@@ -1095,6 +1136,10 @@ class _LineSmoother(Estimator):
                 self.rec.first_seen[j] = (self.n_poses, z[i].copy())
                 self.n_lines += 1
                 self.extents.add()
+                self.alive = np.append(self.alive, True)
+                t = np.zeros((self.n_lines, self.n_lines), dtype=bool)
+                t[:-1, :-1] = self._together
+                self._together = t
                 born.append((i, j))
                 ids.append(j)
             else:
@@ -1109,12 +1154,45 @@ class _LineSmoother(Estimator):
             self._model_error[i_] = ekf.model_error[i_, j_]
         return ids, keep
 
+    def _merge(self, graph) -> None:
+        """The online merge (:class:`SmootherConfig`) at the last refreshed estimate: ties in
+        ``graph``, the merged lines' extents absorbed and the lines marked merged."""
+        a_cfg = self.config.association
+        pairs = merge_pairs(self.lines, self.joint_cov[3:, 3:], self.alive, self._together,
+                            self.extents if a_cfg.extent_tolerance >= 0 else None,
+                            0.0, self.config.online_merge_probability)
+        for a, b, S in pairs:
+            d = self.lines[b] - self.lines[a]
+            d[1] = wrap_angle(d[1])
+            self.solver.merge(a, b, S, graph)
+            self.extents.absorb(a, b, self.lines)
+            # the record holds the merged graph: b's measurements are a's
+            for _, ids, _, _ in self.rec.scans:
+                ids[:] = [a if j == b else j for j in ids]
+            self.rec.first_seen.pop(b, None)
+            self.alive[b] = False
+            self.merged.append((self._step, a, b, float(d @ np.linalg.solve(S, d))))
+
     def _refresh(self) -> None:
-        """The current pose and the lines with their joint marginal covariance (one Bayes-tree
-        query per step; no marginal and no estimate of any older pose: see the module
-        docstring)."""
+        """The current pose and the live lines with their joint marginal covariance (one
+        Bayes-tree query per step; no marginal and no estimate of any older pose: see the
+        module docstring). A merged line keeps its last estimate and covariance, uncorrelated
+        (it takes no measurement)."""
         k = self.n_poses - 1
-        self.pose, lines, P = self.solver.current(X(k), [L(j) for j in range(self.n_lines)])
+        live = np.flatnonzero(self.alive)
+        self.pose, lines, Pl = self.solver.current(X(k), [L(int(j)) for j in live])
+        if len(live) < self.n_lines:
+            rows = np.concatenate([[0, 1, 2], (3 + 2 * live[:, None] + np.arange(2)).ravel()])
+            P = np.zeros((3 + 2 * self.n_lines,) * 2)
+            for j in np.flatnonzero(~self.alive):
+                P[3 + 2 * j:5 + 2 * j, 3 + 2 * j:5 + 2 * j] = self.line_covs[j]
+            P[np.ix_(rows, rows)] = Pl
+            full = np.zeros((self.n_lines, 2))
+            full[:len(self.lines)] = self.lines  # lines born this step are live
+            full[live] = lines
+            lines = full
+        else:
+            P = Pl
         # GTSAM's Pose2 marginal is in the body-frame tangent (retract applies (dx, dy) in the
         # vehicle frame); the estimate's convention (and the association's) is map-frame
         # (x, y, psi): rotate the pose rows and columns by the heading.
@@ -1131,11 +1209,16 @@ class _LineSmoother(Estimator):
         self._pending = []
 
     def estimate(self) -> Estimate:
-        m = map_estimate(self.lines, self.line_covs, np.arange(self.n_lines))
+        live = np.flatnonzero(self.alive)
+        m = map_estimate(self.lines[live], self.line_covs[live], live)
         return Estimate(self._step, m, self.pose.copy(), self.pose_cov.copy(), *self._nis)
 
     def graph_text(self, poses: NDArray | None) -> str:
-        return graph_io.graph_text(self.rec, poses, self.lines if self.n_lines else None)
+        if not self.merged:
+            return graph_io.graph_text(self.rec, poses, self.lines if self.n_lines else None)
+        rec, _ = renumbered(self.rec, None, self.n_poses)  # merged lines leave gaps
+        used = sorted({j for _, ids, _, _ in self.rec.scans for j in ids})
+        return graph_io.graph_text(rec, poses, self.lines[used] if used else None)
 
     def smoothed_isam2(self) -> NDArray:
         return self.solver.all_poses(self.n_poses)
@@ -1151,6 +1234,7 @@ class ISAM2Smoother(_LineSmoother):
         r.smoothed_trajectory = self.smoothed_isam2()
         r.smoothed_covariances = self.solver.pose_marginals(self.n_poses, r.smoothed_trajectory)
         r.diagnostics["dropped_measurements"] = self.dropped
+        r.diagnostics["online_merges"] = len(self.merged)
         graph = build_graph(self.rec, self.config.robust, self.config.robust_k)
         r.diagnostics["final_error"] = float(graph.error(self.solver.values()))
         r.exports["graph.txt"] = self.graph_text(r.smoothed_trajectory)
@@ -1164,17 +1248,19 @@ class BatchSmoother(_LineSmoother):
 
     def result(self) -> Result:
         r = super().result()
-        graph = build_graph(self.rec, self.config.robust, self.config.robust_k)
-        online = self.solver.values()
+        # the record's graph with its line ids made contiguous (online merges leave gaps)
+        rec, online = renumbered(self.rec, self.solver.values(), self.n_poses)
+        graph = build_graph(rec, self.config.robust, self.config.robust_k)
         e_isam = float(graph.error(online))
         r.diagnostics["isam2_final_error"] = e_isam
+        r.diagnostics["online_merges"] = len(self.merged)
         # The ladder: LM from the incremental estimate, then (if that did not converge, or
         # always with "both") from dead reckoning; the lower final error wins (LM never
         # increases the error, so batch <= iSAM2 on this graph).
         solves: dict[str, tuple[gtsam.Values, dict[str, Any]]] = {}
         failures = []
         inits = {"isam2": lambda: online,
-                 "dead_reckoning": lambda: dead_reckoning_values(self.rec, self.n_poses)}
+                 "dead_reckoning": lambda: dead_reckoning_values(rec, self.n_poses)}
         mode = self.config.batch_init
         chosen = list(inits) if mode in ("both", "ladder") else [mode]
         for init_name in chosen:
@@ -1203,7 +1289,7 @@ class BatchSmoother(_LineSmoother):
         r.diagnostics.update({f"batch_{k}": v for k, v in info.items()})
         r.diagnostics["batch_init"] = best
         r.diagnostics["batch_time_s"] = sum(i["time_s"] for _, i in solves.values())
-        rec = self.rec
+        first_rec = rec
         dropped = merged = moved = 0
         last = info  # the solve whose values are reported
 
@@ -1258,7 +1344,7 @@ class BatchSmoother(_LineSmoother):
         except RuntimeError as exc:
             r.diagnostics["batch_marginals_warning"] = f"marginals failed ({exc})"
         self.final_values = values
-        r.exports["graph.txt"] = self.graph_text(r.smoothed_trajectory) if rec is self.rec \
+        r.exports["graph.txt"] = self.graph_text(r.smoothed_trajectory) if rec is first_rec \
             else graph_io.graph_text(rec, r.smoothed_trajectory,
                                      lines_of(values, len(rec.first_seen)))
         return r

@@ -1,0 +1,168 @@
+"""Online merge of duplicate lines in full iSAM2 (``online_merge_probability``) and its parts
+(:func:`merge_pairs`, :meth:`Extents.absorb`)."""
+
+import numpy as np
+import pytest
+
+from linesam.backends import Context, create
+from linesam.backends.slam_association import Extents, merge_pairs
+from linesam.datasets.arena import ArenaConfig, PathConfig, SonarConfig, make_arena
+from linesam.factors.graph import L, build_graph
+from linesam.factors.graph_io import read_graph
+
+P99 = 0.99  # gate 9.21
+
+
+def _extents(ends):
+    e = Extents()
+    e.add(len(ends))
+    e.ends[:] = np.asarray(ends, float)
+    return e
+
+
+def _cov(blocks, cross=None):
+    n = len(blocks)
+    C = np.zeros((2 * n, 2 * n))
+    for j, b in enumerate(blocks):
+        C[2 * j:2 * j + 2, 2 * j:2 * j + 2] = b
+    for (a, b), X in (cross or {}).items():
+        C[2 * a:2 * a + 2, 2 * b:2 * b + 2] = X
+        C[2 * b:2 * b + 2, 2 * a:2 * a + 2] = X.T
+    return C
+
+
+WALL = [[[-4.0, 7.0], [0.0, 7.0]], [[1.0, 7.0], [8.0, 7.0]]]  # two pieces of y = 7
+
+
+def test_two_pieces_of_one_wall_merge_with_the_covariance_of_their_difference():
+    lines = np.array([[7.0, np.pi / 2], [7.2, np.pi / 2 + 0.01]])
+    V = np.diag([0.01, 1e-4])
+    pairs = merge_pairs(lines, _cov([V, V]), np.ones(2, bool), np.zeros((2, 2), bool),
+                        _extents(WALL), 3.0, P99)
+    assert [(a, b) for a, b, _ in pairs] == [(0, 1)]
+    np.testing.assert_allclose(pairs[0][2], 2 * V)
+    # d2 = 0.04 / 0.02 + 1e-4 / 2e-4 = 2.5; correlated (the same pose error) the difference is
+    # sure enough to tell them apart
+    corr = {(0, 1): 0.9 * V}
+    assert merge_pairs(lines, _cov([V, V], corr), np.ones(2, bool), np.zeros((2, 2), bool),
+                       _extents(WALL), 3.0, P99) == []
+
+
+@pytest.mark.parametrize("case", ["together", "far", "extent gap", "curved", "twin", "dead"])
+def test_what_never_merges(case):
+    lines = np.array([[7.0, np.pi / 2], [7.05, np.pi / 2]])
+    V = np.diag([0.01, 1e-4])
+    alive, together, ends, tol = np.ones(2, bool), np.zeros((2, 2), bool), WALL, 3.0
+    if case == "together":
+        together[:] = True
+    elif case == "far":
+        lines[1, 0] = 7.5  # d2 25
+    elif case == "extent gap":
+        ends = [WALL[0], [[4.0, 7.0], [8.0, 7.0]]]  # 4 m apart
+    elif case == "twin":
+        lines[1] = [-7.05, -np.pi / 2]  # the same line, written as the twin
+    elif case == "dead":
+        alive[1] = False
+    ext = _extents(ends)
+    if case == "curved":
+        ext.kappa[1] = 0.02
+    assert merge_pairs(lines, _cov([V, V]), alive, together, ext, tol, P99) == []
+    if case == "extent gap":  # within a tolerance of 5 m they do merge
+        assert len(merge_pairs(lines, _cov([V, V]), alive, together, ext, 5.0, P99)) == 1
+
+
+def test_each_line_is_in_at_most_one_merge_the_closest_first():
+    lines = np.array([[7.0, np.pi / 2], [7.1, np.pi / 2], [7.02, np.pi / 2]])
+    V = np.diag([0.01, 1e-4])
+    pairs = merge_pairs(lines, _cov([V, V, V]), np.ones(3, bool), np.zeros((3, 3), bool),
+                        _extents([WALL[0]] * 3), 3.0, P99)
+    assert [(a, b) for a, b, _ in pairs] == [(0, 2)]
+
+
+def test_absorb_equals_one_landmark_that_took_both_measurement_sets():
+    rng = np.random.default_rng(1)
+    lines = np.array([[7.0, np.pi / 2], [7.0, np.pi / 2]])
+    t = np.array([-1.0, 0.0])  # direction of y = 7 for theta = pi / 2
+    obs = [(rng.uniform(-4, 8), np.pi / 2 + rng.normal(0, 0.02), rng.uniform(50, 100))
+           for _ in range(12)]
+    one, two = Extents(), Extents()
+    one.add(1)
+    two.add(2)
+    for n, (x, theta, w) in enumerate(obs):
+        p = np.array([x, 7.0])
+        one._add_curvature(0, theta, w, p, t)
+        two._add_curvature(0 if n < 5 else 1, theta + (2 * np.pi if n == 7 else 0), w, p, t)
+        seg = np.array([p - [0.5, 0], p + [0.5, 0]])
+        for e, j in ((one, 0), (two, 0 if n < 5 else 1)):
+            cand = np.concatenate([e.ends[j], seg])
+            cand = cand[np.all(np.isfinite(cand), axis=1)]
+            s = cand @ t
+            e.ends[j] = cand[[int(np.argmin(s)), int(np.argmax(s))]]
+    two.kappa[1] = 0.01
+    two.absorb(0, 1, lines)
+    np.testing.assert_allclose(two.curv[0], one.curv[0], rtol=1e-12, atol=1e-9)
+    np.testing.assert_allclose(np.sort(two.ends[0] @ t), np.sort(one.ends[0] @ t))
+    np.testing.assert_allclose(np.sort(two.tangent_ends[0] @ t), np.sort(one.tangent_ends[0] @ t))
+    assert two.kappa[0] == 0.01
+
+
+# -- full iSAM2 on the arena without its arc (four straight walls) -----------------------------
+
+@pytest.fixture(scope="module")
+def arena():
+    cfg = ArenaConfig(path=PathConfig(steps=120, odometry_std=(0.05, 0.05, 2.0)),
+                      sonar=SonarConfig(noise_frame="vehicle"), include_arc=False)
+    return make_arena(cfg, 0)
+
+
+def _run(sc, name="isam2", **cfg):
+    est = create(name, cfg, Context(initial_pose=sc.steps[0].true_pose))
+    for s in sc.steps:
+        est.step(s)
+    return est
+
+
+def test_the_split_walls_are_merged_online_and_the_map_has_one_line_per_wall(arena):
+    on, off = _run(arena), _run(arena, online_merge_probability=0.0)
+    # the extent check splits two of the four walls (their ends first seen apart)
+    assert off.n_lines == 6 and not off.merged
+    assert on.n_lines == 6 and len(on.merged) == 2 and on.alive.sum() == 4
+    assert len(on.estimate().map.lines) == 4
+    np.testing.assert_array_equal(on.estimate().map.ids, np.flatnonzero(on.alive))
+    gone = {b for _, _, b, _ in on.merged}
+    # the record is the merged graph (a merged line's measurements are renumbered) and a merged
+    # line takes no measurement after its merge: none of it is left in the record
+    assert not gone & {j for _, ids, _, _ in on.rec.scans for j in ids}
+    assert not gone & set(on.rec.first_seen)
+    # iSAM2 solved that graph: its tie makes the merged line equal to the one it joined
+    vals = on.solver.values()
+    for _, a, b, _ in on.merged:
+        np.testing.assert_allclose(vals.atVector(L(b)), vals.atVector(L(a)), atol=1e-3)
+
+
+def test_merged_record_is_what_batch_solves_and_exports(arena, tmp_path):
+    isam = _run(arena)
+    batch = _run(arena, "batch", reassociation_rounds=0)
+    ri, rb = isam.result(), batch.result()
+    assert ri.diagnostics["online_merges"] == rb.diagnostics["online_merges"] == 2
+    # the same graph: batch starts at iSAM2's estimate and ends at or below its error
+    assert rb.diagnostics["batch_final_error"] <= rb.diagnostics["isam2_final_error"] + 1e-9
+    assert rb.diagnostics["isam2_final_error"] == pytest.approx(ri.diagnostics["final_error"])
+    diff = np.hypot(*(ri.smoothed_trajectory[:, :2] - rb.smoothed_trajectory[:, :2]).T)
+    assert diff.max() < 0.02
+    # the exports number the lines 0.. (merges leave gaps online) and parse
+    for name, r in (("isam2", ri), ("batch", rb)):
+        path = tmp_path / f"{name}.txt"
+        path.write_text(r.exports["graph.txt"])
+        rec = read_graph(path)[0]
+        assert sorted(rec.first_seen) == list(range(4))
+        assert build_graph(rec).size() == build_graph(isam.rec).size()
+
+
+def test_no_merge_while_the_heading_is_unsure(arena):
+    """The arena's odometry adds 2 deg of heading std per step: with a 1-deg limit nothing is
+    merged, and the run is the run without merges."""
+    unsure = _run(arena, online_merge_max_heading_std=1.0)
+    off = _run(arena, online_merge_probability=0.0)
+    assert not unsure.merged and unsure.alive.all()
+    np.testing.assert_array_equal(unsure.result().trajectory, off.result().trajectory)
