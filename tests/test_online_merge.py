@@ -166,3 +166,59 @@ def test_no_merge_while_the_heading_is_unsure(arena):
     off = _run(arena, online_merge_probability=0.0)
     assert not unsure.merged and unsure.alive.all()
     np.testing.assert_array_equal(unsure.result().trajectory, off.result().trajectory)
+
+
+# -- the filters: LineEKF.merge and OnlineMerge -----------------------------------------------
+
+def _ekf_state(theta_a=np.pi / 2, theta_b=np.pi / 2 + 0.02):
+    from linesam.backends.line_ekf import LineEKF
+
+    f = LineEKF(np.zeros(3), np.diag([0.01, 0.02, 1e-3]))
+    f.x = np.array([0.1, -0.2, 0.05, 7.0, theta_a, 3.0, 0.4, 7.1, theta_b])
+    rng = np.random.default_rng(4)
+    A = rng.normal(size=(9, 9)) * 0.05
+    f.P = A @ A.T + np.diag([0.01, 0.02, 1e-3, 0.02, 1e-3, 0.03, 2e-3, 0.04, 2e-3])
+    f.ids = np.array([10, 11, 12])
+    return f
+
+
+@pytest.mark.parametrize("thetas", [(np.pi / 2, np.pi / 2 + 0.02),
+                                    (np.pi - 0.01, -np.pi + 0.01)])  # across the wrap
+def test_ekf_merge_is_the_exact_conditional_on_equality(thetas):
+    from linesam.geometry.angles import wrap_angle
+
+    f = _ekf_state(*thetas)
+    x, P = f.x.copy(), f.P.copy()
+    f.merge(0, 2)
+    assert f.x.shape == (7,) and f.P.shape == (7, 7)
+    np.testing.assert_array_equal(f.ids, [10, 11])
+    # the conditional of a Gaussian on x_b - x_a = 0, by the information form: the mean
+    # minimises the Mahalanobis distance to x on that subspace
+    T = np.zeros((9, 7))  # x = T y: b's rows copy a's
+    T[:7, :7] = np.eye(7)
+    T[7:9, 3:5] = np.eye(2)
+    xb = x.copy()
+    xb[8] = x[4] + wrap_angle(x[8] - x[4])  # b in a's chart
+    W = np.linalg.inv(P)
+    Py = np.linalg.inv(T.T @ W @ T)
+    y = Py @ T.T @ W @ xb
+    np.testing.assert_allclose(f.P, Py, rtol=1e-8, atol=1e-12)
+    np.testing.assert_allclose(f.x[[0, 1, 2, 3, 5, 6]], y[[0, 1, 2, 3, 5, 6]], atol=1e-10)
+    np.testing.assert_allclose(wrap_angle(f.x[4] - y[4]), 0.0, atol=1e-10)
+    assert -np.pi < f.x[4] <= np.pi
+    assert np.linalg.eigvalsh(f.P).min() > 0 and np.allclose(f.P, f.P.T)
+
+
+def test_filters_merge_the_split_walls_like_the_smoother(arena):
+    for name in ("ekf", "ukf"):
+        on, off = _run(arena, name), _run(arena, name, online_merge_probability=0.0)
+        assert len(off.estimate().map.lines) == 6 and not off.merge.merged
+        assert len(on.estimate().map.lines) == 4
+        assert [(a, b) for _, a, b, _ in on.merge.merged] == [(3, 4), (0, 5)]
+        np.testing.assert_array_equal(on.estimate().map.ids, [0, 1, 2, 3])
+        # extents and the measured-together matrix follow the state
+        assert len(on.extents) == on.filter.n_lines == len(on.merge.together)
+        # the merged ones are those the smoother merges
+        isam = _run(arena)
+        assert [(a, b) for _, a, b, _ in isam.merged] == [(a, b) for _, a, b, _ in
+                                                          on.merge.merged]

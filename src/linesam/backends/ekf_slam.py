@@ -4,7 +4,7 @@ Prediction with the step's odometry (``x (+) u``, covariance ``Q``); update with
 vehicle-frame line measurements through the piecewise ``h`` (see
 :mod:`linesam.backends.line_ekf`); association by :mod:`linesam.backends.slam_association`
 (extent-aware: a measured segment that does not overlap a line's observed extent starts a new
-line).
+line); duplicate lines are merged online (:class:`~linesam.backends.slam_common.OnlineMerge`).
 """
 
 from __future__ import annotations
@@ -13,6 +13,7 @@ from linesam.backends.base import Context, Estimate, Estimator, register
 from linesam.backends.line_ekf import LineEKF
 from linesam.backends.slam_association import Extents
 from linesam.backends.slam_common import (
+    OnlineMerge,
     SLAMConfig,
     odometry_of,
     pose_estimate,
@@ -23,12 +24,14 @@ from linesam.steps import Step
 
 class FilterSLAM(Estimator):
     """A SLAM filter over one :class:`LineEKF`-shaped state (``self.filter``): predict with the
-    odometry, update with the compass heading where there is one, then with the lines."""
+    odometry, merge duplicate lines (:class:`OnlineMerge`, at the predicted heading variance),
+    update with the compass heading where there is one, then with the lines."""
 
     def __init__(self, config: SLAMConfig, context: Context, filt: LineEKF) -> None:
         super().__init__(config, context)
         self.filter = filt
         self.extents = Extents()
+        self.merge = OnlineMerge(config)
         self._step = -1
         self._nis: tuple[float | None, int] = (None, 0)
 
@@ -37,10 +40,13 @@ class FilterSLAM(Estimator):
         odo = odometry_of(step)
         if odo is not None:
             self.filter.predict(*odo, step.index)
+        self.merge.apply(self.filter, self.extents, float(self.filter.P[2, 2]), step.index)
         if step.heading is not None and self.config.use_heading:
             self.filter.update_heading(*step.heading, step.index)
+        n_before = self.filter.n_lines
         self._nis = process_with_extents(self.filter, self.extents, step,
                                          self.config.association)
+        self.merge.observe(self.filter, n_before)
         self._trajectory.append(self.filter.x[:3].copy())
 
     def estimate(self) -> Estimate:

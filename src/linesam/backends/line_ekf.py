@@ -167,6 +167,25 @@ class LineEKF:
         H[0, 2] = 1.0
         self.P = joseph(self.P, K, H, PHt, np.array([[sigma**2]]))
 
+    def merge(self, a: int, b: int) -> None:
+        """Landmark ``b`` is landmark ``a`` (the same line, ``b`` written in ``a``'s chart):
+        condition the state on ``x_b - x_a = 0`` (an exact linear constraint, Joseph form with
+        no noise), then remove ``b`` from the state and from :attr:`ids`."""
+        n = len(self.x)
+        ia, ib = 3 + 2 * a, 3 + 2 * b
+        d = self.x[ib:ib + 2] - self.x[ia:ia + 2]
+        d[1] = wrap_angle(d[1])
+        H = np.zeros((2, n))
+        H[:, ia:ia + 2], H[:, ib:ib + 2] = -np.eye(2), np.eye(2)
+        PHt = self.P[:, ib:ib + 2] - self.P[:, ia:ia + 2]
+        K = PHt @ np.linalg.inv(PHt[ib:ib + 2] - PHt[ia:ia + 2])
+        self.x = self.x - K @ d
+        self.x[ia + 1] = wrap_angle(self.x[ia + 1])
+        self.P = joseph(self.P, K, H, PHt, np.zeros((2, 2)))
+        keep = np.r_[0:ib, ib + 2:n]
+        self.x, self.P = self.x[keep], self.P[np.ix_(keep, keep)]
+        self.ids = np.delete(self.ids, b)
+
     def add_lines(self, z: NDArray, R: NDArray, step_index: int | None = None) -> None:
         """Initialise landmarks from vehicle-frame measurements through ``g`` (``step_index``:
         as in :meth:`predict`)."""

@@ -434,6 +434,13 @@ class Extents:
                 ca[[_W, _PX, _PY, _XX, _XY, _YY, _U, _UX, _UY]] += add
         self.kappa[a] = max(self.kappa[a], self.kappa[b])
 
+    def remove(self, j: int) -> None:
+        """Drop landmark ``j`` (a filter removed it from its state; later ones move down)."""
+        self.ends = np.delete(self.ends, j, axis=0)
+        self.curv = np.delete(self.curv, j, axis=0)
+        self.tangent_ends = np.delete(self.tangent_ends, j, axis=0)
+        self.kappa = np.delete(self.kappa, j)
+
     def add(self, n: int = 1) -> None:
         self.ends = np.concatenate([self.ends, np.full((n, 2, 2), np.nan)])
         self.kappa = np.concatenate([self.kappa, np.zeros(n)])

@@ -3,25 +3,99 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Annotated
 
 import numpy as np
 from numpy.typing import NDArray
 
 from linesam.backends.association import gate
 from linesam.backends.base import Estimate, MapEstimate
-from linesam.backends.slam_association import AssociationConfig, Extents
-from linesam.config import ConfigSection
+from linesam.backends.slam_association import AssociationConfig, Extents, merge_pairs
+from linesam.config import ConfigSection, Range
 from linesam.errors import InputError
+from linesam.geometry.angles import wrap_angle
 from linesam.geometry.lines import flip_covariance, normalise
 from linesam.steps import Step
 
 
 @dataclass(frozen=True)
 class SLAMConfig(ConfigSection):
-    """Association settings (``[backends.NAME.association]``)."""
+    """Association settings (``[backends.NAME.association]``); ``use_heading``: use a step's
+    compass heading where the dataset has one; the online merge of duplicate lines
+    (:class:`OnlineMerge`; the smoothers tie them instead): ``online_merge_probability`` (<=
+    0.5: off), ``online_merge_max_heading_std`` [deg]."""
 
     association: AssociationConfig = field(default_factory=AssociationConfig)
-    use_heading: bool = True  # use a step's compass heading where the dataset has one
+    use_heading: bool = True
+    online_merge_probability: Annotated[float, Range(0.0, 1 - 1e-12)] = 0.9999
+    online_merge_max_heading_std: Annotated[float, Range(0.0, 180.0)] = 8.0  # deg
+
+
+class OnlineMerge:
+    """Online merge of duplicate lines in a :class:`~linesam.backends.line_ekf.LineEKF`-shaped
+    filter and its :class:`Extents` (both indexed as the filter's state).
+
+    Before a step's lines are processed (:meth:`apply`), when the predicted heading std is at
+    most ``online_merge_max_heading_std``: two lines that are the same line within the
+    ``online_merge_probability`` gate of their joint covariance, never measured in one scan,
+    with overlapping observed extents and neither split off a curve
+    (:func:`~linesam.backends.slam_association.merge_pairs`) are merged: the filter conditions
+    on their equality and drops the later one (:meth:`LineEKF.merge`), the earlier one's
+    extent absorbs it. The extent check splits a straight wall whose two ends are first seen
+    apart; once both pieces cover the wall, nearest-neighbour association shares its
+    measurements between them like two k-means centres, which drives them apart and makes both
+    overconfident (see :class:`~linesam.backends.smoothers.SmootherConfig`). The default gate is
+    the new-landmark gate's: a measurement beyond it starts a line, two lines within it are one.
+    :meth:`observe` after each processed scan records which lines it measured together.
+    """
+
+    def __init__(self, cfg: SLAMConfig) -> None:
+        self.probability = cfg.online_merge_probability
+        self.max_heading_var = float(np.deg2rad(cfg.online_merge_max_heading_std)) ** 2
+        self.tolerance = 0.0 if cfg.association.extent_tolerance >= 0 else -1.0
+        self.together = np.zeros((0, 0), dtype=bool)
+        self.merged: list[tuple[int, int, int, float]] = []  # (step, kept id, merged id, d2)
+
+    def apply(self, filt, extents: Extents, heading_var: float, step_index: int) -> None:
+        """Merge the filter's duplicate lines (``heading_var`` [rad^2]: the predicted
+        heading variance)."""
+        n = filt.n_lines
+        self._grow(n)
+        if self.probability <= 0.5 or n < 2 or heading_var > self.max_heading_var:
+            return
+        lines = filt.x[3:].reshape(-1, 2)
+        pairs = merge_pairs(lines, filt.P[3:, 3:], np.ones(n, dtype=bool), self.together,
+                            extents if self.tolerance >= 0 else None, self.tolerance,
+                            self.probability)
+        for a, b, S in sorted(pairs, key=lambda p: -p[1]):  # later indices first
+            d = lines[b] - lines[a]
+            d[1] = wrap_angle(d[1])
+            self.merged.append((step_index, int(filt.ids[a]), int(filt.ids[b]),
+                                float(d @ np.linalg.solve(S, d))))
+            extents.absorb(a, b, filt.x[3:])
+            extents.remove(b)
+            filt.merge(a, b)
+            t = self.together  # what was measured with b was measured with a
+            t[a] |= t[b]
+            t[:, a] |= t[:, b]
+            self.together = np.delete(np.delete(t, b, axis=0), b, axis=1)
+            lines = filt.x[3:].reshape(-1, 2)
+
+    def observe(self, filt, n_before: int) -> None:
+        """After ``filt.process``: the lines its last scan measured (associated or new) were
+        measured together."""
+        self._grow(filt.n_lines)
+        if filt.last_assignment is None:
+            return
+        assigned, _ = filt.last_assignment
+        seen = np.concatenate([assigned[assigned >= 0], np.arange(n_before, filt.n_lines)])
+        self.together[np.ix_(seen, seen)] = True
+
+    def _grow(self, n: int) -> None:
+        if len(self.together) < n:
+            t = np.zeros((n, n), dtype=bool)
+            t[:len(self.together), :len(self.together)] = self.together
+            self.together = t
 
 
 def odometry_of(step: Step) -> tuple[NDArray, NDArray] | None:

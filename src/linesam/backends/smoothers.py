@@ -194,7 +194,9 @@ class SmootherConfig(SLAMConfig):
     variable per line 1.61 at 1,000 poses -> 14.12 at 20,000 (8.8x); with the defaults about
     2x, the rest being GTSAM's O(poses) work inside ``ISAM2.update``.
 
-    ``online_merge_probability`` (<= 0.5: off; full iSAM2 only): before each step whose
+    ``online_merge_probability`` (<= 0.5: off; of :class:`SLAMConfig`, which the filters
+    apply by conditioning, :class:`~linesam.backends.slam_common.OnlineMerge`; here full
+    iSAM2 only, not the fixed-lag smoother): before each step whose
     predicted heading std is at most ``online_merge_max_heading_std`` [deg], two live lines
     that are the same line within this chi-square gate of their joint marginal, never measured
     in one scan, with overlapping observed extents and neither split off a curve, are merged:
@@ -232,8 +234,6 @@ class SmootherConfig(SLAMConfig):
     partial_relinearization_check: bool = True
     factorization: Literal["cholesky", "qr"] = "cholesky"
     line_copy_steps: Annotated[int, Range(0, 10_000_000)] = 200
-    online_merge_probability: Annotated[float, Range(0.0, 1 - 1e-12)] = 0.9999
-    online_merge_max_heading_std: Annotated[float, Range(0.0, 180.0)] = 8.0  # deg
 
 
 def optimize(graph, initial, cfg: SmootherConfig) -> tuple[gtsam.Values, dict[str, Any]]:
@@ -1166,6 +1166,8 @@ class _LineSmoother(Estimator):
             d[1] = wrap_angle(d[1])
             self.solver.merge(a, b, S, graph)
             self.extents.absorb(a, b, self.lines)
+            self._together[a] |= self._together[b]  # what was measured with b was with a
+            self._together[:, a] |= self._together[:, b]
             # the record holds the merged graph: b's measurements are a's
             for _, ids, _, _ in self.rec.scans:
                 ids[:] = [a if j == b else j for j in ids]

@@ -53,6 +53,7 @@ from linesam.backends.line_ekf import LineEKF
 from linesam.backends.motion import motion
 from linesam.backends.slam_association import Extents, jcbb
 from linesam.backends.slam_common import (
+    OnlineMerge,
     SLAMConfig,
     map_estimate,
     odometry_of,
@@ -333,6 +334,9 @@ class SubmapSLAM(Estimator):
     def _new_local(self) -> None:
         self.local = LineEKF(np.zeros(3), np.zeros((3, 3)))
         self.extents = Extents()  # of the local map's lines, in its base frame
+        merged = self.merge.merged if hasattr(self, "merge") else []
+        self.merge = OnlineMerge(self.config)  # inside the local map
+        self.merge.merged = merged
         self.travelled = 0.0
 
     def _predict_base(self, u: NDArray, Q: NDArray) -> None:
@@ -377,8 +381,11 @@ class SubmapSLAM(Estimator):
             self.local.update_heading(float(psi - self.glob.x[2]),
                                       float(np.sqrt(sigma**2 + self.glob.P[2, 2])), step.index)
         vehicle_measurements(step)  # checked finite
+        self.merge.apply(self.local, self.extents, float(self.local.P[2, 2]), step.index)
+        n_before = self.local.n_lines
         self._nis = process_with_extents(self.local, self.extents, step,
                                          self.config.association)
+        self.merge.observe(self.local, n_before)
         if self.local.n_lines >= c.max_lines or self.travelled >= c.max_distance:
             self.glob, self._next_id = join(self.glob, self.local, c.join_gate_probability,
                                             self._next_id, c.join_method, self._curved())
