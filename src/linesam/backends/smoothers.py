@@ -34,10 +34,13 @@ walks O(poses) factors (arena without the arc: 1.61 ms CPU per step at 1,000 pos
 at 20,000). Full iSAM2 therefore splits each line into a chain of copies, a new one every
 ``line_copy_steps`` poses, tied by near-equalities (:class:`_FullISAM2`; solved to
 convergence, the split graph's solution is the unsplit graph's optimum to 1e-6, tested): every
-variable's factors are bounded, and the step grows much less: about 2x from 1,000 to 20,000
-poses. ``ISAM2.update`` alone still grows, mostly in the destructor of the Bayes tree that
-``recalculateIncremental`` builds (GTSAM's breadth-first destructor walks every clique below
-it, O(poses) per update; benchmarks/RESULTS.md).
+variable's factors are bounded, and the step grows much less: 2.0-2.3x from 1,000 to 20,000
+poses, and 1.85-1.93x with the online merge of duplicate lines (:class:`SmootherConfig`; the
+map then stays at 5 lines instead of growing to 10, and ``ISAM2.update`` grows with the number
+of lines). ``ISAM2.update`` alone still grows, 0.23 -> 1.28 ms (5.5x), mostly in the destructor
+of the Bayes tree that ``recalculateIncremental`` builds (GTSAM's breadth-first destructor
+walks every clique below it, O(poses) per update); the rest of the step (association, the
+joint query) hardly grows (benchmarks/RESULTS.md).
 ``fixed_lag_steps`` bounds it by marginalising. The online estimate follows another path with
 copies (another linearisation point per copy): on 8 seeds of 1,500 steps, no systematic change
 of ATE or map size, single seeds up to 0.31 m apart (RESULTS.md). Estimates of the joint Bayes
@@ -191,8 +194,9 @@ class SmootherConfig(SLAMConfig):
     only in the cliques its update touched (GTSAM's ``enablePartialRelinearizationCheck``);
     ``factorization``: iSAM2's elimination, "cholesky" or "qr". CPU ms per step on the arena
     without its arc, ``benchmarks/trace_isam2.py 20000 --no-arc`` (benchmarks/RESULTS.md): one
-    variable per line 1.61 at 1,000 poses -> 14.12 at 20,000 (8.8x); with the defaults about
-    2x, the rest being GTSAM's O(poses) work inside ``ISAM2.update``.
+    variable per line 1.61 at 1,000 poses -> 14.12 at 20,000 (8.8x); with copies 2.0-2.3x;
+    with copies and the online merge 1.71 -> 3.30 and 1.76 -> 3.26 (1.93x, 1.85x, two runs),
+    the rest being GTSAM's O(poses) work inside ``ISAM2.update``.
 
     ``online_merge_probability`` (<= 0.5: off; of :class:`SLAMConfig`, which the filters
     apply by conditioning, :class:`~linesam.backends.slam_common.OnlineMerge`; here full
@@ -204,7 +208,21 @@ class SmootherConfig(SLAMConfig):
     the covariance of their difference), its measurements become the earlier one's in the
     record (so ``batch`` solves the graph iSAM2 solved) and it takes no more measurements
     (:func:`~linesam.backends.slam_association.merge_pairs`). The gate is the new-landmark
-    gate's default: a measurement beyond it starts a line, two lines within it are one. The
+    gate's default: a measurement beyond it starts a line, two lines within it are one.
+    ``linesam run --preset slam --seeds 0-49``, merge on (defaults) vs off (probability 0) for
+    every back-end: ``slam_no_arc`` mean final lines (4 walls) 4.38 -> 4.08, ATE isam2 0.310 ->
+    0.304 m, final-trajectory ATE batch 0.240 -> 0.233, isam2 0.254 -> 0.238, NEES 3.20 ->
+    3.14; ``slam`` lines 9.66 -> 9.36, ATE 0.270 -> 0.271, NEES 3.43 -> 3.42; ``nonlinear``
+    unchanged (its predicted heading std is >= 10 deg). Why the heading limit and overlapping
+    extents: an earlier variant (extents within ``extent_tolerance``, no heading limit) made
+    ``nonlinear`` worse, isam2 ATE 0.761 -> 0.795 m, NEES 130 -> 143: with the pose that
+    uncertain the extent check and the merge alternate (a line born beyond a line's extent at
+    the predicted pose, merged into it at the updated one; seed 75: 5 merges and 19 lines in
+    19 steps, then an indeterminate system). On the 20,000-pose arena without the arc (seed 0)
+    merges at steps 24 and 56 leave one line per wall, and one at step 4,480 takes back the
+    line a tail odometry error started at step 4,479 (d2 14.9); the gate floor still adds one
+    duplicate (step 6,851: d2 19.4 from its wall at birth, beyond the gate, then driven apart
+    as above). The
     extent check splits a straight wall whose two ends are first seen apart; once both pieces
     cover the wall, nearest-neighbour association shares its measurements between them like
     two k-means centres, which drives them apart and makes both overconfident (arena without
