@@ -29,8 +29,9 @@ def _run(sc, name="isam2", **cfg):
 
 @pytest.fixture(scope="module")
 def runs(scenario):
-    return {"copies": _run(scenario, line_copy_steps=EVERY),
-            "single": _run(scenario, line_copy_steps=0)}
+    # no online merge: the tests index the record's lines 0.. against the solver's
+    return {"copies": _run(scenario, line_copy_steps=EVERY, online_merge_probability=0.0),
+            "single": _run(scenario, line_copy_steps=0, online_merge_probability=0.0)}
 
 
 def _factors_per_key(isam) -> tuple[Counter, Counter]:

@@ -1,6 +1,7 @@
 """Online merge of duplicate lines in full iSAM2 (``online_merge_probability``) and its parts
 (:func:`merge_pairs`, :meth:`Extents.absorb`)."""
 
+import gtsam
 import numpy as np
 import pytest
 
@@ -48,7 +49,8 @@ def test_two_pieces_of_one_wall_merge_with_the_covariance_of_their_difference():
                        _extents(WALL), 3.0, P99) == []
 
 
-@pytest.mark.parametrize("case", ["together", "far", "extent gap", "curved", "twin", "dead"])
+@pytest.mark.parametrize("case", ["together", "far", "extent gap", "curved", "curved a",
+                                  "twin", "dead", "no overlap"])
 def test_what_never_merges(case):
     lines = np.array([[7.0, np.pi / 2], [7.05, np.pi / 2]])
     V = np.diag([0.01, 1e-4])
@@ -63,9 +65,11 @@ def test_what_never_merges(case):
         lines[1] = [-7.05, -np.pi / 2]  # the same line, written as the twin
     elif case == "dead":
         alive[1] = False
+    elif case == "no overlap":  # WALL's pieces are 1 m apart: merged within 3 m, not at 0
+        tol = 0.0
     ext = _extents(ends)
-    if case == "curved":
-        ext.kappa[1] = 0.02
+    if case.startswith("curved"):
+        ext.kappa[0 if case == "curved a" else 1] = 0.02
     assert merge_pairs(lines, _cov([V, V]), alive, together, ext, tol, P99) == []
     if case == "extent gap":  # within a tolerance of 5 m they do merge
         assert len(merge_pairs(lines, _cov([V, V]), alive, together, ext, 5.0, P99)) == 1
@@ -91,7 +95,7 @@ def test_absorb_equals_one_landmark_that_took_both_measurement_sets():
     for n, (x, theta, w) in enumerate(obs):
         p = np.array([x, 7.0])
         one._add_curvature(0, theta, w, p, t)
-        two._add_curvature(0 if n < 5 else 1, theta + (2 * np.pi if n == 7 else 0), w, p, t)
+        two._add_curvature(0 if n < 5 else 1, theta + (2 * np.pi if n == 5 else 0), w, p, t)
         seg = np.array([p - [0.5, 0], p + [0.5, 0]])
         for e, j in ((one, 0), (two, 0 if n < 5 else 1)):
             cand = np.concatenate([e.ends[j], seg])
@@ -99,6 +103,7 @@ def test_absorb_equals_one_landmark_that_took_both_measurement_sets():
             s = cand @ t
             e.ends[j] = cand[[int(np.argmin(s)), int(np.argmax(s))]]
     two.kappa[1] = 0.01
+    assert abs(two.curv[1, -1] - two.curv[0, -1]) > 6  # references 2 pi apart: shifted
     two.absorb(0, 1, lines)
     np.testing.assert_allclose(two.curv[0], one.curv[0], rtol=1e-12, atol=1e-9)
     np.testing.assert_allclose(np.sort(two.ends[0] @ t), np.sort(one.ends[0] @ t))
@@ -145,8 +150,12 @@ def test_merged_record_is_what_batch_solves_and_exports(arena, tmp_path):
     batch = _run(arena, "batch", reassociation_rounds=0)
     ri, rb = isam.result(), batch.result()
     assert ri.diagnostics["online_merges"] == rb.diagnostics["online_merges"] == 2
-    # the same graph: batch starts at iSAM2's estimate and ends at or below its error
-    assert rb.diagnostics["batch_final_error"] <= rb.diagnostics["isam2_final_error"] + 1e-9
+    # the same graph: batch starts at iSAM2's estimate and ends below its error (it solves:
+    # with the merged line left in its values it would stop at once, no decrease)
+    assert rb.diagnostics["batch_final_error"] < rb.diagnostics["isam2_final_error"]
+    assert rb.diagnostics["batch_stop_reason"] != "no_decrease_at_max_damping"
+    assert len(batch.final_record.first_seen) == 4
+    assert sum(gtsam.Symbol(k).chr() == ord("l") for k in batch.final_values.keys()) == 4
     assert rb.diagnostics["isam2_final_error"] == pytest.approx(ri.diagnostics["final_error"])
     diff = np.hypot(*(ri.smoothed_trajectory[:, :2] - rb.smoothed_trajectory[:, :2]).T)
     assert diff.max() < 0.02
@@ -222,3 +231,58 @@ def test_filters_merge_the_split_walls_like_the_smoother(arena):
         isam = _run(arena)
         assert [(a, b) for _, a, b, _ in isam.merged] == [(a, b) for _, a, b, _ in
                                                           on.merge.merged]
+
+
+def test_merges_with_line_copies_keep_the_tie_through_renewals(arena):
+    """Copies every 20 poses: the merged line is not renewed, the kept one is, and the tie
+    still holds them together; batch on the merged record stays below iSAM2."""
+    isam = _run(arena, line_copy_steps=20)
+    assert len(isam.merged) == 2
+    vals = isam.solver.values()
+    for _, a, b, _ in isam.merged:
+        np.testing.assert_allclose(vals.atVector(L(b)), vals.atVector(L(a)), atol=1e-3)
+    cur = isam.solver._current
+    for _, a, b, _ in isam.merged:  # b stopped at its copy of the merge step, a went on
+        assert cur.get(L(a), L(a)) != L(a) and _copy(cur.get(L(b), L(b))) < _copy(cur[L(a)])
+    rb = _run(arena, "batch", line_copy_steps=20, reassociation_rounds=0).result()
+    assert rb.diagnostics["batch_final_error"] < rb.diagnostics["isam2_final_error"]
+
+
+def _copy(key):
+    from linesam.backends.smoothers import _copy_index
+
+    return _copy_index(key)
+
+
+def test_two_merges_in_one_step_are_the_joint_conditional():
+    """Lines (0, 2) and (1, 3) merged in one :meth:`OnlineMerge.apply`: the state is the
+    Gaussian conditioned on both equalities, and ids, extents and the measured-together matrix
+    follow."""
+    from linesam.backends.line_ekf import LineEKF
+    from linesam.backends.slam_common import OnlineMerge, SLAMConfig
+
+    f = LineEKF(np.zeros(3), np.eye(3) * 1e-3)
+    f.x = np.array([0.0, 0.0, 0.0, 7.0, 1.57, 5.0, 0.0, 7.05, 1.575, 5.1, 0.01])
+    rng = np.random.default_rng(2)
+    A = rng.normal(size=(11, 11)) * 0.02
+    f.P = A @ A.T + np.diag([1e-3] * 3 + [0.02, 1e-3] * 4)
+    f.ids = np.array([0, 1, 2, 3])
+    x, P = f.x.copy(), f.P.copy()
+    ends = [WALL[0], [[5.0, -2.0], [5.0, 2.0]], WALL[0], [[5.1, -1.0], [5.1, 3.0]]]
+    ext = _extents(ends)
+    m = OnlineMerge(SLAMConfig())
+    m.together = np.zeros((4, 4), dtype=bool)
+    m.together[3, 0] = m.together[0, 3] = True  # line 3 was seen with line 0 once
+    m.apply(f, ext, 0.0, 7)
+    assert sorted((a, b) for _, a, b, _ in m.merged) == [(0, 2), (1, 3)]
+    np.testing.assert_array_equal(f.ids, [0, 1])
+    assert len(ext) == 2 and m.together.shape == (2, 2)
+    assert m.together[1, 0] and m.together[0, 1]  # 3's companion is now 1's
+    T = np.zeros((11, 7))
+    T[:7, :7] = np.eye(7)
+    T[7:9, 3:5] = np.eye(2)
+    T[9:11, 5:7] = np.eye(2)
+    W = np.linalg.inv(P)
+    Py = np.linalg.inv(T.T @ W @ T)
+    np.testing.assert_allclose(f.P, Py, rtol=1e-7, atol=1e-12)
+    np.testing.assert_allclose(f.x, Py @ T.T @ W @ x, atol=1e-9)

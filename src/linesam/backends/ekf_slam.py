@@ -9,7 +9,7 @@ line); duplicate lines are merged online (:class:`~linesam.backends.slam_common.
 
 from __future__ import annotations
 
-from linesam.backends.base import Context, Estimate, Estimator, register
+from linesam.backends.base import Context, Estimate, Estimator, Result, register
 from linesam.backends.line_ekf import LineEKF
 from linesam.backends.slam_association import Extents
 from linesam.backends.slam_common import (
@@ -48,6 +48,11 @@ class FilterSLAM(Estimator):
                                          self.config.association)
         self.merge.observe(self.filter, n_before)
         self._trajectory.append(self.filter.x[:3].copy())
+
+    def result(self) -> Result:
+        r = super().result()
+        r.diagnostics["online_merges"] = len(self.merge.merged)
+        return r
 
     def estimate(self) -> Estimate:
         f = self.filter

@@ -248,7 +248,8 @@ class Extents:
     ``ends`` (L, 2, 2): the two extreme measured end points of each landmark, map frame (NaN:
     not known yet). They are projected onto the landmark's current line whenever used, so the
     extent follows the estimate (and a wrapped theta changes nothing). Landmarks are indexed as
-    in the estimator's state and only ever appended.
+    in the estimator's state: appended, and removed only when a filter merges one into
+    another (:meth:`absorb`, :meth:`remove`).
 
     For the curvature test: ``curv`` (L, 10) the sufficient statistics of the weighted
     regression of a landmark's measured map-frame theta on its tangent points (columns

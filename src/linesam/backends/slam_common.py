@@ -20,10 +20,11 @@ from linesam.steps import Step
 
 @dataclass(frozen=True)
 class SLAMConfig(ConfigSection):
-    """Association settings (``[backends.NAME.association]``); ``use_heading``: use a step's
-    compass heading where the dataset has one; the online merge of duplicate lines
-    (:class:`OnlineMerge`; the smoothers tie them instead): ``online_merge_probability`` (<=
-    0.5: off), ``online_merge_max_heading_std`` [deg]."""
+    """``association``: the association settings (``[backends.NAME.association]``); in
+    ``[backends.NAME]``: ``use_heading``, use a step's compass heading where the dataset has
+    one; the online merge of duplicate lines (:class:`OnlineMerge`; the smoothers tie them
+    instead): ``online_merge_probability`` (<= 0.5: off; its own setting, by default the
+    new-landmark gate's default), ``online_merge_max_heading_std`` [deg]."""
 
     association: AssociationConfig = field(default_factory=AssociationConfig)
     use_heading: bool = True
@@ -45,7 +46,9 @@ class OnlineMerge:
     apart; once both pieces cover the wall, nearest-neighbour association shares its
     measurements between them like two k-means centres, which drives them apart and makes both
     overconfident (see :class:`~linesam.backends.smoothers.SmootherConfig`). The default gate is
-    the new-landmark gate's: a measurement beyond it starts a line, two lines within it are one.
+    the new-landmark gate's default: a measurement beyond it starts a line, two lines within it
+    are one. The d2 logged for a second pair merged in one step uses the difference after the
+    first merge and its covariance before it.
     :meth:`observe` after each processed scan records which lines it measured together.
     """
 

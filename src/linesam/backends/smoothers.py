@@ -206,9 +206,10 @@ class SmootherConfig(SLAMConfig):
     in one scan, with overlapping observed extents and neither split off a curve, are merged:
     the later one is tied to the earlier one (a near-equality of :data:`COPY_FRACTION` times
     the covariance of their difference), its measurements become the earlier one's in the
-    record (so ``batch`` solves the graph iSAM2 solved) and it takes no more measurements
-    (:func:`~linesam.backends.slam_association.merge_pairs`). The gate is the new-landmark
-    gate's default: a measurement beyond it starts a line, two lines within it are one.
+    record (so ``batch`` solves the merged graph, which iSAM2's tie approximates to that
+    slack) and it takes no more measurements
+    (:func:`~linesam.backends.slam_association.merge_pairs`). The default gate is the
+    new-landmark gate's default: a measurement beyond it starts a line, two lines within it are one.
     ``linesam run --preset slam --seeds 0-49``, merge on (defaults) vs off (probability 0) for
     every back-end: ``slam_no_arc`` mean final lines (4 walls) 4.38 -> 4.08, ATE isam2 0.310 ->
     0.304 m, final-trajectory ATE batch 0.240 -> 0.233, isam2 0.254 -> 0.238, NEES 3.20 ->

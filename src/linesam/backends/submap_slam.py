@@ -374,6 +374,8 @@ class SubmapSLAM(Estimator):
             else:
                 self.local.predict(*odo)
                 self.travelled += move
+        # the predicted heading variance (local frame), before the compass
+        self.merge.apply(self.local, self.extents, float(self.local.P[2, 2]), step.index)
         if step.heading is not None and self.config.use_heading:
             # compass in the local frame: psi - base heading; the base's heading variance is
             # added as independent noise (its correlation with the global map is ignored)
@@ -381,7 +383,6 @@ class SubmapSLAM(Estimator):
             self.local.update_heading(float(psi - self.glob.x[2]),
                                       float(np.sqrt(sigma**2 + self.glob.P[2, 2])), step.index)
         vehicle_measurements(step)  # checked finite
-        self.merge.apply(self.local, self.extents, float(self.local.P[2, 2]), step.index)
         n_before = self.local.n_lines
         self._nis = process_with_extents(self.local, self.extents, step,
                                          self.config.association)
@@ -427,4 +428,5 @@ class SubmapSLAM(Estimator):
     def result(self):
         r = super().result()
         r.diagnostics["local_maps_joined"] = self.n_joins
+        r.diagnostics["online_merges"] = len(self.merge.merged)  # inside local maps
         return r
