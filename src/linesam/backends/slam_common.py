@@ -23,12 +23,12 @@ class SLAMConfig(ConfigSection):
     """``association``: the association settings (``[backends.NAME.association]``); in
     ``[backends.NAME]``: ``use_heading``, use a step's compass heading where the dataset has
     one; the online merge of duplicate lines (:class:`OnlineMerge`; the smoothers tie them
-    instead): ``online_merge_probability`` (<= 0.5: off; its own setting, by default the
-    new-landmark gate's default), ``online_merge_max_heading_std`` [deg]."""
+    instead): ``online_merge_probability`` (<= 0.5: off), ``online_merge_max_heading_std``
+    [deg]."""
 
     association: AssociationConfig = field(default_factory=AssociationConfig)
     use_heading: bool = True
-    online_merge_probability: Annotated[float, Range(0.0, 1 - 1e-12)] = 0.9999
+    online_merge_probability: Annotated[float, Range(0.0, 1 - 1e-12)] = 0.99
     online_merge_max_heading_std: Annotated[float, Range(0.0, 180.0)] = 8.0  # deg
 
 
@@ -45,9 +45,13 @@ class OnlineMerge:
     extent absorbs it. The extent check splits a straight wall whose two ends are first seen
     apart; once both pieces cover the wall, nearest-neighbour association shares its
     measurements between them like two k-means centres, which drives them apart and makes both
-    overconfident (see :class:`~linesam.backends.smoothers.SmootherConfig`). The default gate is
-    the new-landmark gate's default: a measurement beyond it starts a line, two lines within it
-    are one. The d2 logged for a second pair merged in one step uses the difference after the
+    overconfident (see :class:`~linesam.backends.smoothers.SmootherConfig`). The default gate,
+    0.99, is the batch's hindsight merge gate: with the new-landmark gate's 0.9999 the
+    simulated marina (``linesam marina --simulate-sonar``, ekf) merged three pairs of distinct
+    walls (adjacent walls 15 deg apart, far from the origin, the later line's rho std 2-15 m,
+    d2 15-17) and its aligned ATE went from 1.47 to 3.14 m; at 0.99 it merges none there.
+    Every pair of lines is tested at every step, so an irreversible merge needs a strict gate.
+    The d2 logged for a second pair merged in one step uses the difference after the
     first merge and its covariance before it.
     :meth:`observe` after each processed scan records which lines it measured together.
     """

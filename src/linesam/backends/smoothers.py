@@ -35,9 +35,10 @@ at 20,000). Full iSAM2 therefore splits each line into a chain of copies, a new 
 ``line_copy_steps`` poses, tied by near-equalities (:class:`_FullISAM2`; solved to
 convergence, the split graph's solution is the unsplit graph's optimum to 1e-6, tested): every
 variable's factors are bounded, and the step grows much less: 2.0-2.3x from 1,000 to 20,000
-poses, and 1.85-1.93x with the online merge of duplicate lines (:class:`SmootherConfig`; the
-map then stays at 5 lines instead of growing to 10, and ``ISAM2.update`` grows with the number
-of lines). ``ISAM2.update`` alone still grows, 0.23 -> 1.28 ms (5.5x), mostly in the destructor
+poses, 2.07x with the online merge of duplicate lines at its default gate
+(:class:`SmootherConfig`; 10 lines at the end) and 1.85-1.93x with the merge gate at 0.9999
+(5 lines), which merges distinct walls on the marina. ``ISAM2.update`` grows with the number
+of lines, and alone still grows 0.23 -> 1.28 ms (5.5x, 5 lines), mostly in the destructor
 of the Bayes tree that ``recalculateIncremental`` builds (GTSAM's breadth-first destructor
 walks every clique below it, O(poses) per update); the rest of the step (association, the
 joint query) hardly grows (benchmarks/RESULTS.md).
@@ -195,41 +196,36 @@ class SmootherConfig(SLAMConfig):
     ``factorization``: iSAM2's elimination, "cholesky" or "qr". CPU ms per step on the arena
     without its arc, ``benchmarks/trace_isam2.py 20000 --no-arc`` (benchmarks/RESULTS.md): one
     variable per line 1.61 at 1,000 poses -> 14.12 at 20,000 (8.8x); with copies 2.0-2.3x;
-    with copies and the online merge 1.71 -> 3.30 and 1.76 -> 3.26 (1.93x, 1.85x, two runs),
-    the rest being GTSAM's O(poses) work inside ``ISAM2.update``.
+    with copies and the online merge 1.65 -> 3.41 (2.07x; 10 lines), with the merge gate at
+    0.9999 1.71 -> 3.30 and 1.76 -> 3.26 (1.93x, 1.85x; 5 lines), the rest being GTSAM's
+    O(poses) work inside ``ISAM2.update``.
 
-    ``online_merge_probability`` (<= 0.5: off; of :class:`SLAMConfig`, which the filters
-    apply by conditioning, :class:`~linesam.backends.slam_common.OnlineMerge`; here full
-    iSAM2 only, not the fixed-lag smoother): before each step whose
-    predicted heading std is at most ``online_merge_max_heading_std`` [deg], two live lines
-    that are the same line within this chi-square gate of their joint marginal, never measured
-    in one scan, with overlapping observed extents and neither split off a curve, are merged:
-    the later one is tied to the earlier one (a near-equality of :data:`COPY_FRACTION` times
-    the covariance of their difference), its measurements become the earlier one's in the
-    record (so ``batch`` solves the merged graph, which iSAM2's tie approximates to that
-    slack) and it takes no more measurements
-    (:func:`~linesam.backends.slam_association.merge_pairs`). The default gate is the
-    new-landmark gate's default: a measurement beyond it starts a line, two lines within it are one.
-    ``linesam run --preset slam --seeds 0-49``, merge on (defaults) vs off (probability 0) for
-    every back-end: ``slam_no_arc`` mean final lines (4 walls) 4.38 -> 4.08, ATE isam2 0.310 ->
-    0.304 m, final-trajectory ATE batch 0.240 -> 0.233, isam2 0.254 -> 0.238, NEES 3.20 ->
-    3.14; ``slam`` lines 9.66 -> 9.36, ATE 0.270 -> 0.271, NEES 3.43 -> 3.42; ``nonlinear``
-    unchanged (its predicted heading std is >= 10 deg). Why the heading limit and overlapping
-    extents: an earlier variant (extents within ``extent_tolerance``, no heading limit) made
-    ``nonlinear`` worse, isam2 ATE 0.761 -> 0.795 m, NEES 130 -> 143: with the pose that
-    uncertain the extent check and the merge alternate (a line born beyond a line's extent at
-    the predicted pose, merged into it at the updated one; seed 75: 5 merges and 19 lines in
-    19 steps, then an indeterminate system). On the 20,000-pose arena without the arc (seed 0)
-    merges at steps 24 and 56 leave one line per wall, and one at step 4,480 takes back the
-    line a tail odometry error started at step 4,479 (d2 14.9); the gate floor still adds one
-    duplicate (step 6,851: d2 19.4 from its wall at birth, beyond the gate, then driven apart
-    as above). The
-    extent check splits a straight wall whose two ends are first seen apart; once both pieces
-    cover the wall, nearest-neighbour association shares its measurements between them like
-    two k-means centres, which drives them apart and makes both overconfident (arena without
-    the arc, seed 0: the two pieces of the bottom wall 0.17 m apart with d2 1.7 when their
-    extents first met at step 23, 0.25 m and d2 37 at step 300, 0.27 m and d2 3,374 at step
-    19,750; four walls held by six lines from step 37, ten by step 17,598)."""
+    ``online_merge_probability`` (<= 0.5: off; of :class:`SLAMConfig`, which the filters apply
+    by conditioning, :class:`~linesam.backends.slam_common.OnlineMerge`; here full iSAM2 only,
+    not the fixed-lag smoother): before each step whose predicted heading std is at most
+    ``online_merge_max_heading_std`` [deg], two live lines that are the same line within this
+    chi-square gate of their joint marginal, never measured in one scan, with overlapping
+    observed extents and neither split off a curve, are merged: the later one is tied to the
+    earlier one (a near-equality of :data:`COPY_FRACTION` times the covariance of their
+    difference), its measurements become the earlier one's in the record (so ``batch`` solves
+    the merged graph, which iSAM2's tie approximates to that slack) and it takes no more
+    measurements (:func:`~linesam.backends.slam_association.merge_pairs`). The default gate
+    (0.99) and its effect on the 50 seeds of ``--preset slam``: see
+    :class:`~linesam.backends.slam_common.OnlineMerge` and benchmarks/RESULTS.md. Why the
+    heading limit and overlapping extents: an earlier variant (extents within
+    ``extent_tolerance``, no heading limit) made ``nonlinear`` worse, isam2 ATE 0.761 -> 0.795
+    m, NEES 130 -> 143: with the pose that uncertain the extent check and the merge alternate (a
+    line born beyond a line's extent at the predicted pose, merged into it at the updated one;
+    seed 75: 5 merges and 19 lines in 19 steps, then an indeterminate system). On the
+    20,000-pose arena without the arc (seed 0) merges at steps 24 and 56 leave one line per
+    wall; the lines that tail odometry errors start later (d2 14.9 at step 4,479, 19.4 at step
+    6,851 from their walls) are beyond the gate and are then driven apart as below, so the map
+    still grows to 10 lines. The extent check splits a straight wall whose two ends are first
+    seen apart; once both pieces cover the wall, nearest-neighbour association shares its
+    measurements between them like two k-means centres, which drives them apart and makes both
+    overconfident (arena without the arc, seed 0: the two pieces of the bottom wall 0.17 m apart
+    with d2 1.7 when their extents first met at step 23, 0.25 m and d2 37 at step 300, 0.27 m
+    and d2 3,374 at step 19,750; four walls held by six lines from step 37, ten by step 17,598)."""
 
     optimizer: Literal["lm", "gn", "dogleg"] = "lm"
     max_iterations: Annotated[int, Range(1, 100_000)] = 100
