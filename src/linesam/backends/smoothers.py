@@ -35,8 +35,8 @@ at 20,000). Full iSAM2 therefore splits each line into a chain of copies, a new 
 ``line_copy_steps`` poses, tied by near-equalities (:class:`_FullISAM2`; solved to
 convergence, the split graph's solution is the unsplit graph's optimum to 1e-6, tested): every
 variable's factors are bounded, and the step grows much less: 2.0-2.3x from 1,000 to 20,000
-poses, 2.07x with the online merge of duplicate lines at its default gate
-(:class:`SmootherConfig`; 10 lines at the end) and 1.85-1.93x with the merge gate at 0.9999
+poses, 2.07x and 2.22x (two runs) with the online merge of duplicate lines at its default
+gate (:class:`SmootherConfig`; 10 lines at the end) and 1.85-1.93x with the merge gate at 0.9999
 (5 lines), which merges distinct walls on the marina. ``ISAM2.update`` grows with the number
 of lines, and alone still grows 0.23 -> 1.28 ms (5.5x, 5 lines), mostly in the destructor
 of the Bayes tree that ``recalculateIncremental`` builds (GTSAM's breadth-first destructor
@@ -196,7 +196,8 @@ class SmootherConfig(SLAMConfig):
     ``factorization``: iSAM2's elimination, "cholesky" or "qr". CPU ms per step on the arena
     without its arc, ``benchmarks/trace_isam2.py 20000 --no-arc`` (benchmarks/RESULTS.md): one
     variable per line 1.61 at 1,000 poses -> 14.12 at 20,000 (8.8x); with copies 2.0-2.3x;
-    with copies and the online merge 1.65 -> 3.41 (2.07x; 10 lines), with the merge gate at
+    with copies and the online merge 1.65 -> 3.41 and 1.78 -> 3.95 (2.07x, 2.22x; 10 lines),
+    with the merge gate at
     0.9999 1.71 -> 3.30 and 1.76 -> 3.26 (1.93x, 1.85x; 5 lines), the rest being GTSAM's
     O(poses) work inside ``ISAM2.update``.
 
