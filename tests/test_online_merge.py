@@ -120,7 +120,11 @@ def arena():
     return make_arena(cfg, 0)
 
 
+ON = 0.99  # the merge is off by default; the gate to use when on
+
+
 def _run(sc, name="isam2", **cfg):
+    cfg.setdefault("online_merge_probability", ON)
     est = create(name, cfg, Context(initial_pose=sc.steps[0].true_pose))
     for s in sc.steps:
         est.step(s)
@@ -129,6 +133,8 @@ def _run(sc, name="isam2", **cfg):
 
 def test_the_split_walls_are_merged_online_and_the_map_has_one_line_per_wall(arena):
     on, off = _run(arena), _run(arena, online_merge_probability=0.0)
+    default = create("isam2", {}, Context(initial_pose=arena.steps[0].true_pose))
+    assert default.config.online_merge_probability <= 0.5  # off by default
     # the extent check splits two of the four walls (their ends first seen apart)
     assert off.n_lines == 6 and not off.merged
     assert on.n_lines == 6 and len(on.merged) == 2 and on.alive.sum() == 4
@@ -270,7 +276,7 @@ def test_two_merges_in_one_step_are_the_joint_conditional():
     x, P = f.x.copy(), f.P.copy()
     ends = [WALL[0], [[5.0, -2.0], [5.0, 2.0]], WALL[0], [[5.1, -1.0], [5.1, 3.0]]]
     ext = _extents(ends)
-    m = OnlineMerge(SLAMConfig())
+    m = OnlineMerge(SLAMConfig(online_merge_probability=ON))
     m.together = np.zeros((4, 4), dtype=bool)
     m.together[3, 0] = m.together[0, 3] = True  # line 3 was seen with line 0 once
     m.apply(f, ext, 0.0, 7)

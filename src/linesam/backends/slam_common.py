@@ -23,12 +23,13 @@ class SLAMConfig(ConfigSection):
     """``association``: the association settings (``[backends.NAME.association]``); in
     ``[backends.NAME]``: ``use_heading``, use a step's compass heading where the dataset has
     one; the online merge of duplicate lines (:class:`OnlineMerge`; the smoothers tie them
-    instead): ``online_merge_probability`` (<= 0.5: off), ``online_merge_max_heading_std``
+    instead): ``online_merge_probability`` (<= 0.5, the default: off; 0.99 is the measured
+    choice when on), ``online_merge_max_heading_std``
     [deg]."""
 
     association: AssociationConfig = field(default_factory=AssociationConfig)
     use_heading: bool = True
-    online_merge_probability: Annotated[float, Range(0.0, 1 - 1e-12)] = 0.99
+    online_merge_probability: Annotated[float, Range(0.0, 1 - 1e-12)] = 0.0  # off
     online_merge_max_heading_std: Annotated[float, Range(0.0, 180.0)] = 8.0  # deg
 
 
@@ -45,8 +46,18 @@ class OnlineMerge:
     extent absorbs it. The extent check splits a straight wall whose two ends are first seen
     apart; once both pieces cover the wall, nearest-neighbour association shares its
     measurements between them like two k-means centres, which drives them apart and makes both
-    overconfident (see :class:`~linesam.backends.smoothers.SmootherConfig`). The default gate,
-    0.99, is the batch's hindsight merge gate: with the new-landmark gate's 0.9999 the
+    overconfident (see :class:`~linesam.backends.smoothers.SmootherConfig`).
+
+    **Off by default.** On 2,000-step runs with the arc it changed which tail events a run
+    survives: ``linesam run --preset slam --backends ekf,isam2 --steps 2000 --seeds 0-7``, gate
+    0.99 against off, isam2 mean ATE on ``slam`` 0.525 -> 0.932 m (seed 0 0.26 -> 4.1: at step
+    594 a measurement of the merged bottom wall was 10.4 from it, beyond the 9.21 gate, where
+    one of the two unmerged pieces took it; two steps without an update, a 6.5-deg heading
+    std and new wrong lines, which the EKF survived and iSAM2 did not; seed 4 0.26 -> 0.57,
+    seed 7 2.57 -> 1.70), on ``slam_no_arc`` 0.489 -> 0.469 m (lines 5.2 -> 4.2); ekf 0.536 ->
+    0.532 and 0.492 -> 0.470. On the 50 seeds of ``--preset slam`` (short runs) it helps a
+    little everywhere (benchmarks/RESULTS.md). Gate 0.99, the batch's hindsight merge gate,
+    is the one to use: with the new-landmark gate's 0.9999 the
     simulated marina (``linesam marina --simulate-sonar``, ekf) merged three pairs of distinct
     walls (adjacent walls 15 deg apart, far from the origin, the later line's rho std 2-15 m,
     d2 15-17) and its aligned ATE went from 1.47 to 3.14 m; at 0.99 it merges none there.

@@ -35,9 +35,9 @@ at 20,000). Full iSAM2 therefore splits each line into a chain of copies, a new 
 ``line_copy_steps`` poses, tied by near-equalities (:class:`_FullISAM2`; solved to
 convergence, the split graph's solution is the unsplit graph's optimum to 1e-6, tested): every
 variable's factors are bounded, and the step grows much less: 2.0-2.3x from 1,000 to 20,000
-poses, 2.07x and 2.22x (two runs) with the online merge of duplicate lines at its default
-gate (:class:`SmootherConfig`; 10 lines at the end) and 1.85-1.93x with the merge gate at 0.9999
-(5 lines), which merges distinct walls on the marina. ``ISAM2.update`` grows with the number
+poses, 2.07x and 2.22x (two runs) with the online merge of duplicate lines on at gate
+0.99 (:class:`SmootherConfig`, off by default; 10 lines at the end) and 1.85-1.93x with
+the merge gate at 0.9999 (5 lines), which merges distinct walls on the marina. ``ISAM2.update`` grows with the number
 of lines, and alone still grows 0.23 -> 1.28 ms (5.5x, 5 lines), mostly in the destructor
 of the Bayes tree that ``recalculateIncremental`` builds (GTSAM's breadth-first destructor
 walks every clique below it, O(poses) per update); the rest of the step (association, the
@@ -201,11 +201,11 @@ class SmootherConfig(SLAMConfig):
     0.9999 1.71 -> 3.30 and 1.76 -> 3.26 (1.93x, 1.85x; 5 lines), the rest being GTSAM's
     O(poses) work inside ``ISAM2.update``.
 
-    ``online_merge_probability`` (<= 0.5: off; of :class:`SLAMConfig`, which the filters apply
-    by conditioning, :class:`~linesam.backends.slam_common.OnlineMerge`; here full iSAM2 only,
-    not the fixed-lag smoother): before each step whose predicted heading std is at most
-    ``online_merge_max_heading_std`` [deg], two live lines that are the same line within this
-    chi-square gate of their joint marginal, never measured in one scan, with overlapping
+    ``online_merge_probability`` (<= 0.5: off, the default; of :class:`SLAMConfig`, which the
+    filters apply by conditioning, :class:`~linesam.backends.slam_common.OnlineMerge`; here full
+    iSAM2 only, not the fixed-lag smoother): before each step whose predicted heading std is at
+    most ``online_merge_max_heading_std`` [deg], two live lines that are the same line within
+    this chi-square gate of their joint marginal, never measured in one scan, with overlapping
     observed extents and neither split off a curve, are merged: the later one is tied to the
     earlier one (a near-equality of :data:`COPY_FRACTION` times the covariance of their
     difference), its measurements become the earlier one's in the record (so ``batch`` solves
