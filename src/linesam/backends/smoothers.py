@@ -32,16 +32,16 @@ factor of every re-eliminated variable (``ISAM2::relinearizeAffectedFactors``), 
 re-eliminated at every step and every pose that saw a line holds a factor on it, so each step
 walks O(poses) factors (arena without the arc: 1.61 ms CPU per step at 1,000 poses, 14.1 ms
 at 20,000). Full iSAM2 therefore splits each line into a chain of copies, a new one every
-``line_copy_steps`` poses, tied by near-equalities (:class:`_FullISAM2`; solved to
-convergence, the split graph's solution is the unsplit graph's optimum to 1e-6, tested): every
-variable's factors are bounded, and the step grows much less: 2.0-2.3x from 1,000 to 20,000
-poses, 2.07x and 2.22x (two runs) with the online merge of duplicate lines on at gate
-0.99 (:class:`SmootherConfig`, off by default; 10 lines at the end) and 1.85-1.93x with
-the merge gate at 0.9999 (5 lines), which merges distinct walls on the marina. ``ISAM2.update`` grows with the number
-of lines, and alone still grows 0.23 -> 1.28 ms (5.5x, 5 lines), mostly in the destructor
-of the Bayes tree that ``recalculateIncremental`` builds (GTSAM's breadth-first destructor
-walks every clique below it, O(poses) per update); the rest of the step (association, the
-joint query) hardly grows (benchmarks/RESULTS.md).
+``line_copy_steps`` poses, tied by near-equalities (:class:`_FullISAM2`; solved to convergence,
+the split graph's solution is the unsplit graph's optimum to 1e-6, tested): every variable's
+factors are bounded, and the step grows much less: 2.0-2.3x from 1,000 to 20,000 poses, 2.07x
+and 2.22x (two runs) with the online merge of duplicate lines on at gate 0.99
+(:class:`SmootherConfig`, off by default; 10 lines at the end) and 1.85-1.93x with the merge
+gate at 0.9999 (5 lines), which merges distinct walls on the marina. ``ISAM2.update`` grows with
+the number of lines, and alone still grows 0.23 -> 1.28 ms (5.5x, 5 lines), mostly in the
+destructor of the Bayes tree that ``recalculateIncremental`` builds (GTSAM's breadth-first
+destructor walks every clique below it, O(poses) per update); the rest of the step (association,
+the joint query) hardly grows (benchmarks/RESULTS.md).
 ``fixed_lag_steps`` bounds it by marginalising. The online estimate follows another path with
 copies (another linearisation point per copy): on 8 seeds of 1,500 steps, no systematic change
 of ATE or map size, single seeds up to 0.31 m apart (RESULTS.md). Estimates of the joint Bayes
