@@ -292,3 +292,16 @@ def test_two_merges_in_one_step_are_the_joint_conditional():
     Py = np.linalg.inv(T.T @ W @ T)
     np.testing.assert_allclose(f.P, Py, rtol=1e-7, atol=1e-12)
     np.testing.assert_allclose(f.x, Py @ T.T @ W @ x, atol=1e-9)
+
+
+def test_submap_merges_inside_its_local_map(arena):
+    """One local map for the whole run (never closed): the submap's local EKF merges the two
+    split walls as the EKF does, and the result reports it."""
+    one = dict(max_lines=1000, max_distance=1e6, close_on_move=0.0)
+    est = _run(arena, "submap", **one)
+    assert est.n_joins == 0
+    assert [(a, b) for _, a, b, _ in est.merge.merged] == [(3, 4), (0, 5)]
+    assert est.local.n_lines == 4 and len(est.extents) == 4
+    assert est.result().diagnostics["online_merges"] == 2
+    off = _run(arena, "submap", online_merge_probability=0.0, **one)
+    assert off.local.n_lines == 6 and not off.merge.merged
