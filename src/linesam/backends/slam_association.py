@@ -237,6 +237,25 @@ def _half_wrap(a: NDArray) -> NDArray:
     return 0.5 * wrap_angle(2.0 * np.asarray(a, float))
 
 
+def _extremes(points: NDArray, t: NDArray) -> NDArray | None:
+    """The two of ``points`` (k, 2) with the least and the greatest ``s = p . t`` (rows with a
+    NaN skipped); ``None`` when no row is finite."""
+    p = points[np.all(np.isfinite(points), axis=1)]
+    if len(p) == 0:
+        return None
+    s = p @ t
+    return p[[int(np.argmin(s)), int(np.argmax(s))]]
+
+
+def grown(M: NDArray, n: int) -> NDArray:
+    """Square matrix ``M`` padded with zeros (False) to at least (n, n)."""
+    if len(M) >= n:
+        return M
+    out = np.zeros((n, n), dtype=M.dtype)
+    out[:len(M), :len(M)] = M
+    return out
+
+
 #: columns of :attr:`Extents.curv`: weight sum, weighted sums of the tangent point ``p`` (map
 #: frame), of ``p p^T`` (xx, xy, yy), of theta ``u`` and of ``u p``; then the reference theta
 _W, _PX, _PY, _XX, _XY, _YY, _U, _UX, _UY, _REF = range(10)
@@ -419,11 +438,9 @@ class Extents:
         lines = np.asarray(lines, float).reshape(-1, 2)
         t = np.array([-np.sin(lines[a, 1]), np.cos(lines[a, 1])])
         for arr in (self.ends, self.tangent_ends):
-            cand = np.concatenate([arr[a], arr[b]])
-            cand = cand[np.all(np.isfinite(cand), axis=1)]
-            if len(cand):
-                s = cand @ t
-                arr[a] = cand[[int(np.argmin(s)), int(np.argmax(s))]]
+            ext = _extremes(np.concatenate([arr[a], arr[b]]), t)
+            if ext is not None:
+                arr[a] = ext
         ca, cb = self.curv[a], self.curv[b]
         if np.isfinite(cb[_REF]):
             if not np.isfinite(ca[_REF]):
@@ -463,12 +480,9 @@ class Extents:
             t = np.array([-np.sin(lines[j, 1]), np.cos(lines[j, 1])])
             if obs is not None and i < len(obs[0]) and np.all(np.isfinite(obs[2][i])):
                 self._add_curvature(j, obs[0][i], obs[1][i], obs[2][i], t)
-            cand = np.concatenate([self.ends[j], pts[i]])
-            cand = cand[np.all(np.isfinite(cand), axis=1)]
-            if len(cand) == 0:
-                continue
-            s = cand @ t
-            self.ends[j] = cand[[int(np.argmin(s)), int(np.argmax(s))]]
+            ext = _extremes(np.concatenate([self.ends[j], pts[i]]), t)
+            if ext is not None:
+                self.ends[j] = ext
 
     def _add_curvature(self, j: int, theta: float, w: float, p: NDArray, t: NDArray) -> None:
         c = self.curv[j]
@@ -477,10 +491,7 @@ class Extents:
         u = c[_REF] + float(_half_wrap(theta - c[_REF]))
         c[[_W, _PX, _PY, _XX, _XY, _YY, _U, _UX, _UY]] += w * np.array(
             [1.0, p[0], p[1], p[0] ** 2, p[0] * p[1], p[1] ** 2, u, u * p[0], u * p[1]])
-        cand = np.concatenate([self.tangent_ends[j], p[None]])
-        cand = cand[np.all(np.isfinite(cand), axis=1)]
-        s = cand @ t
-        self.tangent_ends[j] = cand[[int(np.argmin(s)), int(np.argmax(s))]]
+        self.tangent_ends[j] = _extremes(np.concatenate([self.tangent_ends[j], p[None]]), t)
 
     def endpoints(self, lines: NDArray) -> NDArray:
         """(L, 2, 2) map-frame end points of each landmark's observed part on its current

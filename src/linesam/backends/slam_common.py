@@ -10,7 +10,7 @@ from numpy.typing import NDArray
 
 from linesam.backends.association import gate
 from linesam.backends.base import Estimate, MapEstimate
-from linesam.backends.slam_association import AssociationConfig, Extents, merge_pairs
+from linesam.backends.slam_association import AssociationConfig, Extents, grown, merge_pairs
 from linesam.config import ConfigSection, Range
 from linesam.errors import InputError
 from linesam.geometry.angles import wrap_angle
@@ -70,21 +70,24 @@ class OnlineMerge:
     def __init__(self, cfg: SLAMConfig) -> None:
         self.probability = cfg.online_merge_probability
         self.max_heading_var = float(np.deg2rad(cfg.online_merge_max_heading_std)) ** 2
-        self.tolerance = 0.0 if cfg.association.extent_tolerance >= 0 else -1.0
+        self.extent_check = cfg.association.extent_tolerance >= 0
         self.together = np.zeros((0, 0), dtype=bool)
         self.merged: list[tuple[int, int, int, float]] = []  # (step, kept id, merged id, d2)
+
+    def reset(self) -> None:
+        """A new (empty) map: nothing measured together; the log of merges is kept."""
+        self.together = np.zeros((0, 0), dtype=bool)
 
     def apply(self, filt, extents: Extents, heading_var: float, step_index: int) -> None:
         """Merge the filter's duplicate lines (``heading_var`` [rad^2]: the predicted
         heading variance)."""
         n = filt.n_lines
-        self._grow(n)
         if self.probability <= 0.5 or n < 2 or heading_var > self.max_heading_var:
             return
+        self.together = grown(self.together, n)
         lines = filt.x[3:].reshape(-1, 2)
         pairs = merge_pairs(lines, filt.P[3:, 3:], np.ones(n, dtype=bool), self.together,
-                            extents if self.tolerance >= 0 else None, self.tolerance,
-                            self.probability)
+                            extents if self.extent_check else None, 0.0, self.probability)
         for a, b, S in sorted(pairs, key=lambda p: -p[1]):  # later indices first
             d = lines[b] - lines[a]
             d[1] = wrap_angle(d[1])
@@ -101,19 +104,13 @@ class OnlineMerge:
 
     def observe(self, filt, n_before: int) -> None:
         """After ``filt.process``: the lines its last scan measured (associated or new) were
-        measured together."""
-        self._grow(filt.n_lines)
-        if filt.last_assignment is None:
+        measured together (kept only while the merge is on)."""
+        if self.probability <= 0.5 or filt.last_assignment is None:
             return
+        self.together = grown(self.together, filt.n_lines)
         assigned, _ = filt.last_assignment
         seen = np.concatenate([assigned[assigned >= 0], np.arange(n_before, filt.n_lines)])
         self.together[np.ix_(seen, seen)] = True
-
-    def _grow(self, n: int) -> None:
-        if len(self.together) < n:
-            t = np.zeros((n, n), dtype=bool)
-            t[:len(self.together), :len(self.together)] = self.together
-            self.together = t
 
 
 def odometry_of(step: Step) -> tuple[NDArray, NDArray] | None:

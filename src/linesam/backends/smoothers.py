@@ -114,7 +114,7 @@ from linesam.backends.association import gate as chi2_gate
 from linesam.backends.base import Context, Estimate, Estimator, Result, register
 from linesam.backends.line_ekf import LineEKF, _blockdiag
 from linesam.backends.motion import motion
-from linesam.backends.slam_association import Extents, associate, merge_pairs
+from linesam.backends.slam_association import Extents, associate, grown, merge_pairs
 from linesam.backends.slam_common import (
     SLAMConfig,
     line_blocks,
@@ -1099,7 +1099,9 @@ class _LineSmoother(Estimator):
                     rows = np.ravel([[2 * i, 2 * i + 1] for i in np.flatnonzero(keep)])
                     Rk = self.rec.scan_covs[k] = (Rj[np.ix_(rows, rows)]
                                                   + _blockdiag(self._model_error[keep]))
-                self._together[np.ix_(ids, ids)] = True
+                if self._online_merge:  # what the merge test needs, only when it is on
+                    self._together = grown(self._together, self.n_lines)
+                    self._together[np.ix_(ids, ids)] = True
                 rb = None if self.config.robust == "none" else self.config.robust
                 graph.add(scan_factor(X(k), self.solver.line_keys(ids), zk, Rk, rb,
                                       self.config.robust_k))
@@ -1153,9 +1155,6 @@ class _LineSmoother(Estimator):
                 self.n_lines += 1
                 self.extents.add()
                 self.alive = np.append(self.alive, True)
-                t = np.zeros((self.n_lines, self.n_lines), dtype=bool)
-                t[:-1, :-1] = self._together
-                self._together = t
                 born.append((i, j))
                 ids.append(j)
             else:
@@ -1174,6 +1173,7 @@ class _LineSmoother(Estimator):
         """The online merge (:class:`SmootherConfig`) at the last refreshed estimate: ties in
         ``graph``, the merged lines' extents absorbed and the lines marked merged."""
         a_cfg = self.config.association
+        self._together = grown(self._together, self.n_lines)
         pairs = merge_pairs(self.lines, self.joint_cov[3:, 3:], self.alive, self._together,
                             self.extents if a_cfg.extent_tolerance >= 0 else None,
                             0.0, self.config.online_merge_probability)
@@ -1232,8 +1232,6 @@ class _LineSmoother(Estimator):
         return Estimate(self._step, m, self.pose.copy(), self.pose_cov.copy(), *self._nis)
 
     def graph_text(self, poses: NDArray | None) -> str:
-        if not self.merged:
-            return graph_io.graph_text(self.rec, poses, self.lines if self.n_lines else None)
         rec, _ = renumbered(self.rec, None, self.n_poses)  # merged lines leave gaps
         used = sorted({j for _, ids, _, _ in self.rec.scans for j in ids})
         return graph_io.graph_text(rec, poses, self.lines[used] if used else None)

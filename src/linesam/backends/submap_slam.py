@@ -325,6 +325,7 @@ class SubmapSLAM(Estimator):
         self.glob = GlobalMap(np.asarray(context.initial_pose, float).copy(),
                               np.asarray(context.initial_pose_cov, float).copy(),
                               np.zeros(0, dtype=np.int64))
+        self.merge = OnlineMerge(config)
         self._new_local()
         self._next_id = 0
         self._step = -1
@@ -334,9 +335,7 @@ class SubmapSLAM(Estimator):
     def _new_local(self) -> None:
         self.local = LineEKF(np.zeros(3), np.zeros((3, 3)))
         self.extents = Extents()  # of the local map's lines, in its base frame
-        merged = self.merge.merged if hasattr(self, "merge") else []
-        self.merge = OnlineMerge(self.config)  # inside the local map
-        self.merge.merged = merged
+        self.merge.reset()  # merges happen inside the local map
         self.travelled = 0.0
 
     def _predict_base(self, u: NDArray, Q: NDArray) -> None:
