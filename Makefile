@@ -4,17 +4,18 @@ PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
-DEBIAN_PKGS := libusb-1.0-0 libgomp1
+DEBIAN_PKGS := libusb-1.0-0 libgomp1 g++
 OUT ?= out/arena
 
 .PHONY: demo test lint bench results system-deps clean
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml setup.py src/linesam/_native/bayes_tree_destructor.cpp
 	@$(MAKE) --no-print-directory system-deps
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q -e '.[dev]'
-	$(BIN)/python -c "import gtsam, open3d, numpy, scipy, matplotlib"
+	$(BIN)/python -c "import linesam, gtsam, open3d, numpy, scipy, matplotlib"
+	$(BIN)/python -c "import linesam.bayes_tree_patch as p; print('Bayes-tree destructor:', p.status())"
 	touch $(STAMP)
 	@echo "linesam is installed in $(BIN); put it on PATH with:  . $(BIN)/activate"
 
@@ -44,4 +45,4 @@ results: $(STAMP)
 	$(BIN)/python scripts/make_results.py
 
 clean:
-	rm -rf $(VENV) out
+	rm -rf $(VENV) out build src/linesam/_native/*.so

@@ -23,6 +23,8 @@ import argparse
 import os
 import time
 
+import linesam.bayes_tree_patch  # noqa: F401 (before gtsam: see there)
+
 import gtsam
 import numpy as np
 

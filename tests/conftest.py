@@ -2,6 +2,8 @@ import numpy as np
 import pytest
 from hypothesis import settings
 
+import linesam  # noqa: F401 (before any test imports gtsam: linesam.bayes_tree_patch)
+
 settings.register_profile("default", max_examples=200, deadline=None)
 settings.load_profile("default")
 

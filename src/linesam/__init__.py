@@ -8,6 +8,10 @@ import functools
 import hashlib
 from pathlib import Path
 
+from linesam import bayes_tree_patch
+
+bayes_tree_patch.load()  # before anything imports gtsam (see there)
+
 __version__ = "0.1.0"
 
 

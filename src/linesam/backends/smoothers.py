@@ -110,6 +110,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.stats import chi2
 
+from linesam import bayes_tree_patch
 from linesam.backends.association import gate as chi2_gate
 from linesam.backends.base import Context, Estimate, Estimator, Result, register
 from linesam.backends.line_ekf import LineEKF, _blockdiag
@@ -1251,6 +1252,7 @@ class ISAM2Smoother(_LineSmoother):
         r.smoothed_covariances = self.solver.pose_marginals(self.n_poses, r.smoothed_trajectory)
         r.diagnostics["dropped_measurements"] = self.dropped
         r.diagnostics["online_merges"] = len(self.merged)
+        r.diagnostics["bayes_tree_destructor"] = bayes_tree_patch.status()
         graph = build_graph(self.rec, self.config.robust, self.config.robust_k)
         r.diagnostics["final_error"] = float(graph.error(self.solver.values()))
         r.exports["graph.txt"] = self.graph_text(r.smoothed_trajectory)
@@ -1270,6 +1272,7 @@ class BatchSmoother(_LineSmoother):
         e_isam = float(graph.error(online))
         r.diagnostics["isam2_final_error"] = e_isam
         r.diagnostics["online_merges"] = len(self.merged)
+        r.diagnostics["bayes_tree_destructor"] = bayes_tree_patch.status()
         # The ladder: LM from the incremental estimate, then (if that did not converge, or
         # always with "both") from dead reckoning; the lower final error wins (LM never
         # increases the error, so batch <= iSAM2 on this graph).
