@@ -23,7 +23,7 @@ import argparse
 import os
 import time
 
-import linesam.bayes_tree_patch  # noqa: F401 (before gtsam: see there)
+import linesam.bayes_tree_patch as bayes_tree_patch  # before gtsam: see there
 
 import gtsam
 import numpy as np
@@ -279,6 +279,8 @@ def main() -> None:
     a = ap.parse_args()
     skip = set(a.skip.split(","))
     print("# linesam smoother benchmarks", flush=True)
+    print(f"\nBayes-tree destructor: {bayes_tree_patch.status()} (linesam.bayes_tree_patch)",
+          flush=True)
     if "callbacks" not in skip:
         callback_costs()
     if "arena" not in skip:

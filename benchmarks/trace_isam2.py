@@ -19,6 +19,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_smoothers import _arena
+from linesam import bayes_tree_patch
 from linesam.backends import Context, create
 
 
@@ -35,6 +36,7 @@ def main() -> None:
     settings = {k: _value(v) for k, v in (a.split("=", 1) for a in sys.argv[1:] if "=" in a)}
     n = int(args[0])
     out = args[1] if len(args) > 1 else "isam2_trace.npy"
+    print(f"Bayes-tree destructor: {bayes_tree_patch.status()}", flush=True)
     sc = _arena(n, include_arc="--no-arc" not in sys.argv)
     est = create("isam2", settings, Context(initial_pose=sc.steps[0].true_pose))
     solver, last = est.solver, {"update": 0.0, "joint": 0.0}
