@@ -17,7 +17,12 @@ that libgtsam's calls of the destructor (through its PLT) bind to it. It does so
 * gtsam is not imported yet (its symbols are bound when it is loaded),
 * libgtsam is the exact file whose layout the replacement was written for (:data:`KNOWN_LIBGTSAM`:
   its SHA-256; the gtsam 4.3.0 wheel for CPython 3.11 on x86_64), and
-* ``LINESAM_BAYES_TREE_PATCH`` is not ``0``.
+* ``LINESAM_BAYES_TREE_PATCH`` is not ``0`` (or ``off``, ``false``, ``no``).
+
+Loaded with ``RTLD_GLOBAL``, the symbol also binds for any other library loaded later in the
+process that calls it (another gtsam build would not be checked by the hash). A worker process
+that imports gtsam before linesam (say, by unpickling a gtsam object first) keeps GTSAM's
+destructor and warns; linesam's own executors import linesam first.
 
 Otherwise GTSAM's own destructor runs, which gives the same results, only slower in long runs.
 :func:`status` says which one is in use (and checks it on a small iSAM2 problem); the smoothers
@@ -44,6 +49,7 @@ KNOWN_LIBGTSAM = frozenset({
 })
 ENV = "LINESAM_BAYES_TREE_PATCH"
 _COUNTERS = ("calls", "visits", "frees")
+_OFF = {"0", "off", "false", "no"}
 
 _library: ctypes.CDLL | None = None
 _reason = "not loaded yet"
@@ -84,14 +90,14 @@ def load() -> None:
     global _library, _reason
     if _library is not None:
         return
-    if os.environ.get(ENV, "1") == "0":
-        _reason = f"off ({ENV}=0)"
+    if os.environ.get(ENV, "1").strip().lower() in _OFF:
+        _reason = f"off ({ENV}={os.environ[ENV]})"
         return
     if _gtsam_imported():
         _reason = "gtsam was imported before linesam"
         warnings.warn("gtsam was imported before linesam, so full iSAM2 keeps GTSAM's Bayes-tree "
                       "destructor (same results, slower in long runs): import linesam first "
-                      "(see linesam.bayes_tree_patch)", RuntimeWarning, stacklevel=3)
+                      "(see linesam.bayes_tree_patch)", RuntimeWarning, stacklevel=2)
         return
     built = _built_library()
     if built is None:
@@ -104,9 +110,13 @@ def load() -> None:
     if sha256_of(lib) not in KNOWN_LIBGTSAM:
         _reason = f"unknown libgtsam build ({lib.name}); GTSAM's destructor is used"
         return
-    library = ctypes.CDLL(str(built), mode=ctypes.RTLD_GLOBAL)
-    for name in _COUNTERS:
-        getattr(library, f"linesam_bayes_tree_{name}").restype = ctypes.c_ulong
+    try:
+        library = ctypes.CDLL(str(built), mode=ctypes.RTLD_GLOBAL)
+        for name in _COUNTERS:
+            getattr(library, f"linesam_bayes_tree_{name}").restype = ctypes.c_ulong
+    except (OSError, AttributeError) as exc:  # e.g. built against a newer glibc, noexec mount
+        _reason = f"{built.name} did not load ({exc})"
+        return
     _library, _reason = library, "loaded"
 
 

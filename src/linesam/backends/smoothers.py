@@ -38,10 +38,14 @@ factors are bounded, and the step grows much less: 2.0-2.3x from 1,000 to 20,000
 and 2.22x (two runs) with the online merge of duplicate lines on at gate 0.99
 (:class:`SmootherConfig`, off by default; 10 lines at the end) and 1.85-1.93x with the merge
 gate at 0.9999 (5 lines), which merges distinct walls on the marina. ``ISAM2.update`` grows with
-the number of lines, and alone still grows 0.23 -> 1.28 ms (5.5x, 5 lines), mostly in the
+the number of lines, and alone still grew 0.23 -> 1.28 ms (5.5x, 5 lines), mostly in the
 destructor of the Bayes tree that ``recalculateIncremental`` builds (GTSAM's breadth-first
-destructor walks every clique below it, O(poses) per update); the rest of the step (association,
-the joint query) hardly grows (benchmarks/RESULTS.md).
+destructor walks every clique below it, O(poses) per update: 39 % of the samples at 18,000
+poses on a machine with slower memory, where the step grew 3.1x). :mod:`linesam.bayes_tree_patch`
+replaces that destructor on the gtsam 4.3.0 wheel (same frees, no walk; estimates bit-identical):
+``trace_isam2.py 20000 --no-arc`` 2.06 -> 3.13 ms per step (1.52x) against 2.42 -> 7.47 ms
+(3.09x) with GTSAM's, the same run and machine (benchmarks/RESULTS.md, session 7); the rest of
+the step (association, the joint query) hardly grows.
 ``fixed_lag_steps`` bounds it by marginalising. The online estimate follows another path with
 copies (another linearisation point per copy): on 8 seeds of 1,500 steps, no systematic change
 of ATE or map size, single seeds up to 0.31 m apart (RESULTS.md). Estimates of the joint Bayes
@@ -200,7 +204,8 @@ class SmootherConfig(SLAMConfig):
     with copies and the online merge 1.65 -> 3.41 and 1.78 -> 3.95 (2.07x, 2.22x; 10 lines),
     with the merge gate at
     0.9999 1.71 -> 3.30 and 1.76 -> 3.26 (1.93x, 1.85x; 5 lines), the rest being GTSAM's
-    O(poses) work inside ``ISAM2.update``.
+    O(poses) destructor walk inside ``ISAM2.update``, which :mod:`linesam.bayes_tree_patch`
+    removes (1.52x without the merge, session 7).
 
     ``online_merge_probability`` (<= 0.5: off, the default; of :class:`SLAMConfig`, which the
     filters apply by conditioning, :class:`~linesam.backends.slam_common.OnlineMerge`; here full
