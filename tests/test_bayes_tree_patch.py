@@ -126,15 +126,21 @@ def test_isam2_memory_is_returned():
     assert _heap_in_use() - base < 0.1 * footprint, (_heap_in_use() - base, footprint)
 
 
-def test_library_that_fails_to_load_is_reported(tmp_path, monkeypatch):
-    """A built library that cannot be loaded (wrong glibc, noexec mount) leaves linesam usable."""
-    junk = tmp_path / "bayes_tree_destructor.so"
-    junk.write_bytes(b"not an ELF file")
+@pytest.fixture
+def fresh_loader(monkeypatch):
+    """The loader as before its first call (restored afterwards), gtsam not yet imported."""
     monkeypatch.delenv(patch.ENV, raising=False)
     monkeypatch.setattr(patch, "_library", None)
     monkeypatch.setattr(patch, "_reason", patch._reason)
     monkeypatch.setattr(patch, "_gtsam_imported", lambda: False)
-    monkeypatch.setattr(patch, "_built_library", lambda: junk)
+    return monkeypatch
+
+
+def test_library_that_fails_to_load_is_reported(tmp_path, fresh_loader):
+    """A built library that cannot be loaded (wrong glibc, noexec mount) leaves linesam usable."""
+    junk = tmp_path / "bayes_tree_destructor.so"
+    junk.write_bytes(b"not an ELF file")
+    fresh_loader.setattr(patch, "_built_library", lambda: junk)
     if lib is not None and known:
         patch.load()
         assert patch._library is None
@@ -196,16 +202,12 @@ def test_gtsam_imported_first_is_reported():
     assert "import linesam first" in out.stderr
 
 
-def test_unknown_libgtsam_is_not_patched(tmp_path, monkeypatch):
+def test_unknown_libgtsam_is_not_patched(tmp_path, fresh_loader):
     """The gate: a libgtsam whose SHA-256 is not known keeps GTSAM's destructor."""
     fake = tmp_path / "libgtsam-0.so.4.3.0"
     fake.write_bytes(b"not the wheel")
-    monkeypatch.setattr(patch, "_library", None)
-    monkeypatch.setattr(patch, "_libgtsam", lambda: fake)
-    monkeypatch.delenv(patch.ENV, raising=False)
-    monkeypatch.setattr(patch, "_reason", patch._reason)
-    monkeypatch.setattr(patch, "_gtsam_imported", lambda: False)
-    monkeypatch.setattr(patch, "_built_library", lambda: tmp_path / "built.so")
+    fresh_loader.setattr(patch, "_libgtsam", lambda: fake)
+    fresh_loader.setattr(patch, "_built_library", lambda: tmp_path / "built.so")
     patch.load()
     assert patch._library is None
     assert patch._reason.startswith("unknown libgtsam build")

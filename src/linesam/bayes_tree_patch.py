@@ -19,15 +19,15 @@ that libgtsam's calls of the destructor (through its PLT) bind to it. It does so
   its SHA-256; the gtsam 4.3.0 wheel for CPython 3.11 on x86_64), and
 * ``LINESAM_BAYES_TREE_PATCH`` is not ``0`` (or ``off``, ``false``, ``no``).
 
-Loaded with ``RTLD_GLOBAL``, the symbol also binds for any other library loaded later in the
-process that calls it (another gtsam build would not be checked by the hash). A worker process
-that imports gtsam before linesam (say, by unpickling a gtsam object first) keeps GTSAM's
-destructor and warns; linesam's own executors import linesam first.
-
 Otherwise GTSAM's own destructor runs, which gives the same results, only slower in long runs.
 :func:`status` says which one is in use (and checks it on a small iSAM2 problem); the smoothers
 report it in their diagnostics. Estimates are bit-identical either way
 (tests/test_bayes_tree_patch.py).
+
+Loaded with ``RTLD_GLOBAL``, the symbol also binds for any other library loaded later in the
+process that calls it (another gtsam build would not be checked by the hash). A worker process
+that imports gtsam before linesam (say, by unpickling a gtsam object first) keeps GTSAM's
+destructor and warns; linesam's own executors import linesam first.
 """
 
 from __future__ import annotations

@@ -1245,6 +1245,13 @@ class _LineSmoother(Estimator):
     def smoothed_isam2(self) -> NDArray:
         return self.solver.all_poses(self.n_poses)
 
+    def result(self) -> Result:
+        """The diagnostics both smoothers report; each adds its own."""
+        r = super().result()
+        r.diagnostics["online_merges"] = len(self.merged)
+        r.diagnostics["bayes_tree_destructor"] = bayes_tree_patch.status()
+        return r
+
 
 @register
 class ISAM2Smoother(_LineSmoother):
@@ -1256,8 +1263,6 @@ class ISAM2Smoother(_LineSmoother):
         r.smoothed_trajectory = self.smoothed_isam2()
         r.smoothed_covariances = self.solver.pose_marginals(self.n_poses, r.smoothed_trajectory)
         r.diagnostics["dropped_measurements"] = self.dropped
-        r.diagnostics["online_merges"] = len(self.merged)
-        r.diagnostics["bayes_tree_destructor"] = bayes_tree_patch.status()
         graph = build_graph(self.rec, self.config.robust, self.config.robust_k)
         r.diagnostics["final_error"] = float(graph.error(self.solver.values()))
         r.exports["graph.txt"] = self.graph_text(r.smoothed_trajectory)
@@ -1276,8 +1281,6 @@ class BatchSmoother(_LineSmoother):
         graph = build_graph(rec, self.config.robust, self.config.robust_k)
         e_isam = float(graph.error(online))
         r.diagnostics["isam2_final_error"] = e_isam
-        r.diagnostics["online_merges"] = len(self.merged)
-        r.diagnostics["bayes_tree_destructor"] = bayes_tree_patch.status()
         # The ladder: LM from the incremental estimate, then (if that did not converge, or
         # always with "both") from dead reckoning; the lower final error wins (LM never
         # increases the error, so batch <= iSAM2 on this graph).
