@@ -1,5 +1,6 @@
 """Full iSAM2 with each line split into a chain of copies (``line_copy_steps``)."""
 
+import re
 from collections import Counter
 
 import gtsam
@@ -161,3 +162,57 @@ def test_a_tie_is_a_fraction_of_its_line_covariance():
         np.testing.assert_allclose(f.noiseModel().covariance(), COPY_FRACTION * covs[j],
                                    rtol=1e-6, atol=1e-14)
         np.testing.assert_allclose(vals.atVector(solver._key(L(j))), lines[j])
+
+
+def _root_frontals(isam, tmp_path) -> set[int]:
+    """The frontal keys of the Bayes tree's root clique(s), read off ``ISAM2.saveGraph``."""
+    dot = tmp_path / "bayes_tree.dot"
+    isam.saveGraph(str(dot), str)  # keys as integers
+    text = dot.read_text()
+    labels = dict(re.findall(r'^(\d+)\[label="([^"]*)"\];$', text, re.M))
+    children = set(re.findall(r"^\d+->(\d+)$", text, re.M))
+    keys = set()
+    for node, label in labels.items():
+        if node not in children:
+            keys.update(int(k) for k in label.split(" : ")[0].split(", "))
+    return keys
+
+
+def _current_line_vars(est) -> set[int]:
+    return set(est.solver.line_keys(list(range(est.n_lines))))
+
+
+def _copy_names(keys: set[int]) -> set[str]:
+    """Readable names (a copy ``m`` key as ``m<line>.<copy>``)."""
+    out = set()
+    for k in keys:
+        s = gtsam.Symbol(k)
+        out.add(f"m{s.index() >> 24}.{s.index() & 0xFFFFFF}" if s.chr() == ord("m") else
+                f"{chr(s.chr())}{s.index()}")
+    return out
+
+
+def test_every_line_and_the_newest_pose_stay_in_the_root_clique(scenario, runs, tmp_path):
+    # lines_last (the default): the one joint query of each step (pose and every line) is the
+    # root clique's marginal, however long ago a line was last measured
+    est = runs["copies"]
+    wanted = _current_line_vars(est) | {X(STEPS - 1)}
+    missing = wanted - _root_frontals(est.solver.isam, tmp_path)
+    assert not missing, _copy_names(missing)
+    # GTSAM's own ordering (only the update's keys constrained last) lets lines sink
+    free = _run(scenario, line_copy_steps=EVERY, online_merge_probability=0.0,
+                lines_last=False)
+    assert _current_line_vars(free) - _root_frontals(free.solver.isam, tmp_path)
+
+
+def test_lines_last_changes_the_ordering_not_the_estimate(scenario, runs):
+    # iSAM2's estimate depends on what each update re-eliminates and relinearises, so the two
+    # orderings give two approximations of one graph's optimum: equal final error to 0.1 %
+    # (measured: 503.52 against 503.45), the same lines, poses within 5 cm (measured 2.5 cm)
+    a = runs["copies"]
+    b = _run(scenario, line_copy_steps=EVERY, online_merge_probability=0.0, lines_last=False)
+    ra, rb = a.result(), b.result()
+    assert a.n_lines == b.n_lines
+    ea, eb = ra.diagnostics["final_error"], rb.diagnostics["final_error"]
+    assert abs(ea - eb) <= 1e-3 * eb
+    np.testing.assert_allclose(np.array(ra.trajectory), np.array(rb.trajectory), atol=0.05)

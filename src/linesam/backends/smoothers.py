@@ -45,7 +45,10 @@ poses on a machine with slower memory, where the step grew 3.1x). :mod:`linesam.
 replaces that destructor on the gtsam 4.3.0 wheel (same frees, no walk; estimates bit-identical):
 ``trace_isam2.py 20000 --no-arc`` 2.06 -> 3.13 ms per step (1.52x) against 2.42 -> 7.47 ms
 (3.09x) with GTSAM's, the same run and machine (benchmarks/RESULTS.md, session 7); the rest of
-the step (association, the joint query) hardly grows.
+the step (association, the joint query) hardly grows. Every line's current variable and the
+newest pose are kept in the root clique (``lines_last``), so that query is the root clique's
+marginal: with GTSAM's ordering a line not measured for a while sinks, and with the arc (more
+lines, some seen rarely) the query grew 1.18 -> 19.4 ms from 1,000 to 10,000 poses.
 ``fixed_lag_steps`` bounds it by marginalising. The online estimate follows another path with
 copies (another linearisation point per copy): on 8 seeds of 1,500 steps, no systematic change
 of ATE or map size, single seeds up to 0.31 m apart (RESULTS.md). Estimates of the joint Bayes
@@ -205,7 +208,18 @@ class SmootherConfig(SLAMConfig):
     with the merge gate at
     0.9999 1.71 -> 3.30 and 1.76 -> 3.26 (1.93x, 1.85x; 5 lines), the rest being GTSAM's
     O(poses) destructor walk inside ``ISAM2.update``, which :mod:`linesam.bayes_tree_patch`
-    removes (1.52x without the merge, session 7).
+    removes (1.52x without the merge, session 7). ``lines_last``: full iSAM2 orders the current
+    variable of every line and the new pose last in every update (``constrainedKeys``), so they
+    stay in the root clique and the step's joint query (the pose and every line) is the root's
+    marginal; false: GTSAM's default (only the update's own keys last), where a line that is not
+    measured for a while sinks into the tree and every query of it walks the path to the root.
+    Measured with the arc (``trace_isam2.py``, CPU ms): the joint query 1.18 at 1,000 poses ->
+    19.4 at 10,000 without, 0.40 -> 0.69 with it; at 8,000 poses a query of the pose and one
+    line took 0.2 ms for the lines in the root clique and about 25 ms for most others. Without
+    the arc, 20,000 poses: step 1.90 -> 2.58 ms with it, 2.04 -> 2.73 without (two runs side by
+    side). The estimate is another iSAM2 approximation of the same graph (what each update
+    re-eliminates changes): on 240 arena steps the final error 503.52 against 503.45, poses
+    within 2.5 cm.
 
     ``online_merge_probability`` (<= 0.5: off, the default; of :class:`SLAMConfig`, which the
     filters apply by conditioning, :class:`~linesam.backends.slam_common.OnlineMerge`; here full
@@ -256,6 +270,7 @@ class SmootherConfig(SLAMConfig):
     partial_relinearization_check: bool = True
     factorization: Literal["cholesky", "qr"] = "cholesky"
     line_copy_steps: Annotated[int, Range(0, 10_000_000)] = 200
+    lines_last: bool = True
 
 
 def optimize(graph, initial, cfg: SmootherConfig) -> tuple[gtsam.Values, dict[str, Any]]:
@@ -299,6 +314,9 @@ def _copy_key(j: int, c: int) -> int:
     return gtsam.symbol("m", (j << 24) | c)
 
 
+_X_CHR, _L_CHR, _COPY_CHR = (ord(c) for c in "xlm")  # symbol characters of X, L, _copy_key
+
+
 def _copy_index(key: int | None) -> int:
     """``c`` of a copy's key (:func:`_copy_key`); 0 for None (the line's own ``L(j)``)."""
     return 0 if key is None else gtsam.Symbol(key).index() & ((1 << 24) - 1)
@@ -320,12 +338,14 @@ class _FullISAM2:
     copy: callers see the unsplit graph's variables only.
     """
 
-    def __init__(self, params: gtsam.ISAM2Params, copy_fraction: float = COPY_FRACTION
-                 ) -> None:
+    def __init__(self, params: gtsam.ISAM2Params, copy_fraction: float = COPY_FRACTION,
+                 lines_last: bool = True) -> None:
         self.isam = gtsam.ISAM2(params)
         self.lp: gtsam.Values | None = None
         self.copy_fraction = copy_fraction
         self._current: dict[int, int] = {}  # L(j) -> key of its current copy (if not L(j))
+        self.lines_last = lines_last
+        self._line_vars: dict[int, int] = {}  # line j -> its current variable (L(j) or a copy)
 
     def renew(self, ids: NDArray, lines: NDArray, covs: NDArray, graph, vals) -> None:
         """Start a new copy of line ``ids[i]`` (initialised at ``lines[i]``, its current
@@ -360,7 +380,24 @@ class _FullISAM2:
         return self._current.get(key, key)
 
     def update(self, graph, vals, stamps: dict[int, float]) -> None:
-        self.isam.update(graph, vals)
+        """One ``ISAM2.update``; with :attr:`lines_last` the current variable of every line and
+        the new pose are ordered last (``constrainedKeys``), so they stay in the root clique
+        (see :class:`SmootherConfig`)."""
+        if not self.lines_last:
+            self.isam.update(graph, vals)
+        else:
+            last = gtsam.KeyGroupMap()
+            for key in vals.keys():
+                sym = gtsam.Symbol(key)
+                if sym.chr() == _L_CHR:
+                    self._line_vars[sym.index()] = key
+                elif sym.chr() == _COPY_CHR:
+                    self._line_vars[sym.index() >> 24] = key
+                elif sym.chr() == _X_CHR:
+                    last.insert2(key, 1)
+            for key in self._line_vars.values():
+                last.insert2(key, 1)
+            self.isam.update(graph, vals, [], last)
         if self.lp is None:
             # A Python reference to iSAM2's own linearisation point (theta_, returned by
             # reference): pybind11 then hands the factor callbacks this object instead of a
@@ -1028,7 +1065,7 @@ class _LineSmoother(Estimator):
         gn.setWildfireThreshold(config.wildfire_threshold)
         p.setOptimizationParams(gn)
         self.solver = (_FixedLag(p, float(config.fixed_lag_steps)) if config.fixed_lag_steps
-                       else _FullISAM2(p))
+                       else _FullISAM2(p, lines_last=config.lines_last))
         self.rec = GraphRecord()
         self.n_poses = 0
         self.n_lines = 0
