@@ -132,9 +132,10 @@ def callback_costs(sizes=(0, 5000, 20000), n_factors: int = 100) -> None:
               + f" | {cells[-1] / cells[0]:.2f} |")
 
 
-def _arena(poses: int, seed: int = 0, include_arc: bool = True):
+def _arena(poses: int, seed: int = 0, include_arc: bool = True, arc_lines: str = "visible"):
     cfg = ArenaConfig(path=PathConfig(steps=poses, odometry_std=(0.05, 0.05, 2.0)),
-                      sonar=SonarConfig(noise_frame="vehicle"), include_arc=include_arc)
+                      sonar=SonarConfig(noise_frame="vehicle", arc_lines=arc_lines),
+                      include_arc=include_arc)
     return make_arena(cfg, seed)
 
 

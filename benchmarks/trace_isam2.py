@@ -3,9 +3,10 @@
 [ms] and the number of map lines (merged ones not counted), printed per 1,000 steps and saved
 as an (N, 5) array.
 
-Run: ``python benchmarks/trace_isam2.py 20000 [out.npy] [--no-arc] [name=value ...]``
-(``--no-arc``: the same arena without its curved wall; ``name=value``: an ``isam2`` setting,
-e.g. ``line_copy_steps=0``).
+Run: ``python benchmarks/trace_isam2.py 20000 [out.npy] [--no-arc | --facets] [name=value ...]``
+(``--no-arc``: the same arena without its curved wall; ``--facets``: its curved wall measured
+as fixed facets, ``sonar.arc_lines = "facets"``, a polygonal wall; ``name=value``: an
+``isam2`` setting, e.g. ``line_copy_steps=0``).
 """
 
 from __future__ import annotations
@@ -32,12 +33,14 @@ def _value(text: str):
 
 
 def main() -> None:
-    args = [a for a in sys.argv[1:] if a != "--no-arc" and "=" not in a]
+    flags = {"--no-arc", "--facets"}
+    args = [a for a in sys.argv[1:] if a not in flags and "=" not in a]
     settings = {k: _value(v) for k, v in (a.split("=", 1) for a in sys.argv[1:] if "=" in a)}
     n = int(args[0])
     out = args[1] if len(args) > 1 else "isam2_trace.npy"
     print(f"Bayes-tree destructor: {bayes_tree_patch.status()}", flush=True)
-    sc = _arena(n, include_arc="--no-arc" not in sys.argv)
+    sc = _arena(n, include_arc="--no-arc" not in sys.argv,
+                arc_lines="facets" if "--facets" in sys.argv else "visible")
     est = create("isam2", settings, Context(initial_pose=sc.steps[0].true_pose))
     solver, last = est.solver, {"update": 0.0, "joint": 0.0}
     current, update = solver.current, solver.update

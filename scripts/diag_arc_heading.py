@@ -7,6 +7,11 @@ the map size. Prints them by stretch of the run and by the share of arc lines in
 
     .venv/bin/python scripts/diag_arc_heading.py --steps 10000 --backend ekf
     .venv/bin/python scripts/diag_arc_heading.py --steps 10000 --backend ekf --no-arc
+    .venv/bin/python scripts/diag_arc_heading.py --steps 10000 --backend ekf --seed 1 --facets
+
+``--facets`` measures the arc as fixed facets (``sonar.arc_lines = "facets"``: a polygonal wall,
+every arc line one of a few fixed lines) instead of tangents that move along the curve with
+what is seen: the same path and noise, without the curved wall's model error.
 """
 
 from __future__ import annotations
@@ -26,9 +31,10 @@ from linesam.geometry.angles import wrap_angle
 ARC_ID = 5
 
 
-def trace(steps: int, backend: str, arc: bool) -> np.ndarray:
+def trace(steps: int, backend: str, arc: bool, seed: int = 0, facets: bool = False
+          ) -> np.ndarray:
     """(steps, 7): heading error [rad], its sd [rad], NIS, NIS dof, arc lines, lines, map size."""
-    sc = _arena(steps, include_arc=arc)
+    sc = _arena(steps, seed=seed, include_arc=arc, arc_lines="facets" if facets else "visible")
     est = create(backend, {}, Context(initial_pose=sc.steps[0].true_pose))
     rows = []
     for st in sc.steps:
@@ -49,15 +55,19 @@ def main() -> None:
     ap.add_argument("--backend", default="ekf")
     ap.add_argument("--no-arc", action="store_true")
     ap.add_argument("--window", type=int, default=20)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--facets", action="store_true")
     a = ap.parse_args()
-    t = trace(a.steps, a.backend, not a.no_arc)
+    t = trace(a.steps, a.backend, not a.no_arc, a.seed, a.facets)
     err, sd, nis, dof, n_arc, n_all, lines = t.T
     z2 = (err / sd) ** 2
     k = np.arange(len(t))
     beyond = np.nonzero([(z2[i:i + 20] > 25).all() for i in range(len(t) - 20)])[0]
     end = int(beyond[0]) if beyond.size else len(t)
-    print(f"{a.backend}, {'no arc' if a.no_arc else 'arc'}, {a.steps} steps: map {int(lines[-1])}"
-          f" lines; heading beyond 5 sd for 20 steps from step {end if beyond.size else 'never'}")
+    kind = "no arc" if a.no_arc else "arc as facets" if a.facets else "arc"
+    print(f"{a.backend}, {kind}, seed {a.seed}, {a.steps} steps: map {int(lines[-1])} lines; "
+          f"heading beyond 5 sd for 20 steps from step {end if beyond.size else 'never'}; "
+          f"median (err/sd)^2 {np.median(z2[40:]):.2f}, beyond 9 {np.mean(z2[40:] > 9):.3f}")
     bounds = [40, 1000, 3000, 6000, end, len(t)]
     for lo, hi in itertools.pairwise(bounds):
         s = (k >= lo) & (k < hi)
