@@ -164,45 +164,46 @@ def test_a_tie_is_a_fraction_of_its_line_covariance():
         np.testing.assert_allclose(vals.atVector(solver._key(L(j))), lines[j])
 
 
-def _root_frontals(isam, tmp_path) -> set[int]:
-    """The frontal keys of the Bayes tree's root clique(s), read off ``ISAM2.saveGraph``."""
-    dot = tmp_path / "bayes_tree.dot"
-    isam.saveGraph(str(dot), str)  # keys as integers
-    text = dot.read_text()
+def _depths(isam) -> dict[int, int]:
+    """Depth of each variable's clique in iSAM2's Bayes tree (0: a root), from ``ISAM2.dot``
+    with the keys written as integers."""
+    text = isam.dot(str)
     labels = dict(re.findall(r'^(\d+)\[label="([^"]*)"\];$', text, re.M))
-    children = set(re.findall(r"^\d+->(\d+)$", text, re.M))
-    keys = set()
+    assert labels, "no clique in the Bayes tree's dot text"
+    parent = {c: p for p, c in re.findall(r"^(\d+)->(\d+)$", text, re.M)}
+    out = {}
     for node, label in labels.items():
-        if node not in children:
-            keys.update(int(k) for k in label.split(" : ")[0].split(", "))
-    return keys
-
-
-def _current_line_vars(est) -> set[int]:
-    return set(est.solver.line_keys(list(range(est.n_lines))))
-
-
-def _copy_names(keys: set[int]) -> set[str]:
-    """Readable names (a copy ``m`` key as ``m<line>.<copy>``)."""
-    out = set()
-    for k in keys:
-        s = gtsam.Symbol(k)
-        out.add(f"m{s.index() >> 24}.{s.index() & 0xFFFFFF}" if s.chr() == ord("m") else
-                f"{chr(s.chr())}{s.index()}")
+        depth, n = 0, node
+        while n in parent:
+            n, depth = parent[n], depth + 1
+        out.update((int(k), depth) for k in label.split(" : ")[0].split(", "))
     return out
 
 
-def test_every_line_and_the_newest_pose_stay_in_the_root_clique(scenario, runs, tmp_path):
-    # lines_last (the default): the one joint query of each step (pose and every line) is the
-    # root clique's marginal, however long ago a line was last measured
-    est = runs["copies"]
-    wanted = _current_line_vars(est) | {X(STEPS - 1)}
-    missing = wanted - _root_frontals(est.solver.isam, tmp_path)
-    assert not missing, _copy_names(missing)
-    # GTSAM's own ordering (only the update's keys constrained last) lets lines sink
-    free = _run(scenario, line_copy_steps=EVERY, online_merge_probability=0.0,
-                lines_last=False)
-    assert _current_line_vars(free) - _root_frontals(free.solver.isam, tmp_path)
+def _deepest_line_per_step(sc, **cfg) -> np.ndarray:
+    """After each step: the depth of the deepest current line variable or newest pose."""
+    est = create("isam2", {"line_copy_steps": EVERY, "online_merge_probability": 0.0, **cfg},
+                 Context(initial_pose=sc.steps[0].true_pose))
+    worst = []
+    for s in sc.steps:
+        est.step(s)
+        d = _depths(est.solver.isam)
+        keys = est.solver.line_keys(list(range(est.n_lines))) + [X(est.n_poses - 1)]
+        worst.append(max(d[k] for k in keys))
+    return np.array(worst)
+
+
+def test_every_line_and_the_newest_pose_stay_at_the_root(scenario):
+    # lines_last (the default): the step's joint query (the pose and every line) stays at the
+    # root, at every step; measured on this scenario: all of them in the root clique after
+    # 95.8 % of the steps, one clique below it after the others (GTSAM orders the last group
+    # by sparsity, which can split it)
+    worst = _deepest_line_per_step(scenario)
+    assert worst.max() <= 1 and np.mean(worst == 0) >= 0.9
+    # GTSAM's own ordering (only the update's keys last) lets the lines sink (measured: 22
+    # cliques deep, deeper than 1 after 237 of the 240 steps)
+    free = _deepest_line_per_step(scenario, lines_last=False)
+    assert free.max() > 5
 
 
 def test_lines_last_changes_the_ordering_not_the_estimate(scenario, runs):

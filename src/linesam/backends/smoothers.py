@@ -371,6 +371,7 @@ class _FullISAM2:
         """Tie line ``b``'s current variable to line ``a``'s in ``graph`` (``cov``: the (2, 2)
         covariance of ``b - a``): the online merge of :class:`SmootherConfig`."""
         graph.add(self._tie(self._key(L(a)), self._key(L(b)), cov))
+        self._line_vars.pop(b, None)  # b takes no more measurements: no longer kept at the root
 
     def line_keys(self, ids: list[int]) -> list[int]:
         """The current variable of each line in ``ids``."""
@@ -386,6 +387,12 @@ class _FullISAM2:
         if not self.lines_last:
             self.isam.update(graph, vals)
         else:
+            # the lines already in the system are re-eliminated too: constrained keys outside
+            # the update's affected cliques are dropped by GTSAM, so a line below the root
+            # would otherwise stay there until it is measured again
+            again = gtsam.KeyList()
+            for key in self._line_vars.values():
+                again.push_back(key)
             last = gtsam.KeyGroupMap()
             for key in vals.keys():
                 sym = gtsam.Symbol(key)
@@ -397,7 +404,7 @@ class _FullISAM2:
                     last.insert2(key, 1)
             for key in self._line_vars.values():
                 last.insert2(key, 1)
-            self.isam.update(graph, vals, [], last)
+            self.isam.update(graph, vals, [], last, None, again)
         if self.lp is None:
             # A Python reference to iSAM2's own linearisation point (theta_, returned by
             # reference): pybind11 then hands the factor callbacks this object instead of a
