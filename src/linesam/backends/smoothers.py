@@ -46,9 +46,10 @@ replaces that destructor on the gtsam 4.3.0 wheel (same frees, no walk; estimate
 ``trace_isam2.py 20000 --no-arc`` 2.06 -> 3.13 ms per step (1.52x) against 2.42 -> 7.47 ms
 (3.09x) with GTSAM's, the same run and machine (benchmarks/RESULTS.md, session 7); the rest of
 the step (association, the joint query) hardly grows. Every line's current variable and the
-newest pose are kept in the root clique (``lines_last``), so that query is the root clique's
-marginal: with GTSAM's ordering a line not measured for a while sinks, and with the arc (more
-lines, some seen rarely) the query grew 1.18 -> 19.4 ms from 1,000 to 10,000 poses.
+newest pose are ordered last in every update (``lines_last``), so that query is (nearly) the
+root clique's marginal: with GTSAM's ordering a line not measured for a while sinks, and with
+the arc (more lines, some seen rarely) the query grew 1.18 -> 19.4 ms from 1,000 to 10,000
+poses.
 ``fixed_lag_steps`` bounds it by marginalising. The online estimate follows another path with
 copies (another linearisation point per copy): on 8 seeds of 1,500 steps, no systematic change
 of ATE or map size, single seeds up to 0.31 m apart (RESULTS.md). Estimates of the joint Bayes
@@ -209,17 +210,21 @@ class SmootherConfig(SLAMConfig):
     0.9999 1.71 -> 3.30 and 1.76 -> 3.26 (1.93x, 1.85x; 5 lines), the rest being GTSAM's
     O(poses) destructor walk inside ``ISAM2.update``, which :mod:`linesam.bayes_tree_patch`
     removes (1.52x without the merge, session 7). ``lines_last``: full iSAM2 orders the current
-    variable of every line and the new pose last in every update (``constrainedKeys``), so they
-    stay in the root clique and the step's joint query (the pose and every line) is the root's
-    marginal; false: GTSAM's default (only the update's own keys last), where a line that is not
-    measured for a while sinks into the tree and every query of it walks the path to the root.
-    Measured with the arc (``trace_isam2.py``, CPU ms): the joint query 1.18 at 1,000 poses ->
-    19.4 at 10,000 without, 0.40 -> 0.69 with it; at 8,000 poses a query of the pose and one
-    line took 0.2 ms for the lines in the root clique and about 25 ms for most others. Without
-    the arc, 20,000 poses: step 1.90 -> 2.58 ms with it, 2.04 -> 2.73 without (two runs side by
-    side). The estimate is another iSAM2 approximation of the same graph (what each update
-    re-eliminates changes): on 240 arena steps the final error 503.52 against 503.45, poses
-    within 2.5 cm.
+    variable of every line and the new pose last in every update (``constrainedKeys``) and
+    re-eliminates the lines already there (``extraReelimKeys``: GTSAM drops constrained keys
+    outside the update's affected cliques), so the step's joint query (the pose and every
+    line) stays at the root: on 240 arena steps all of them in the root clique after 95.8 % of
+    the steps and one clique below it after the others (tested). The root is then a dense block
+    of 2 x lines + 3 dimensions, re-eliminated at every update. false: GTSAM's default (only
+    the update's own keys last), where a line not measured for a while sinks into the tree (22
+    cliques deep on those 240 steps) and every query of it walks the path to the root. Measured
+    with the arc (``trace_isam2.py``, CPU ms; benchmarks/RESULTS.md, session 8): the joint query
+    0.41 at 1,000 poses -> 0.70 at 10,000 (20 -> 29 lines) against 1.18 -> 19.4 (21 -> 37
+    lines) without; at 8,000 poses of a run without, a query of the pose and one line took
+    0.16-0.22 ms for the three lines in the root clique and 24.7-33.1 ms for 25 of the 31.
+    The estimate is another iSAM2 approximation of the same graph (what each update
+    re-eliminates changes): on those 240 steps the final error 503.52 against 503.45, poses
+    within 2.5 cm (tested).
 
     ``online_merge_probability`` (<= 0.5: off, the default; of :class:`SLAMConfig`, which the
     filters apply by conditioning, :class:`~linesam.backends.slam_common.OnlineMerge`; here full
@@ -382,8 +387,9 @@ class _FullISAM2:
 
     def update(self, graph, vals, stamps: dict[int, float]) -> None:
         """One ``ISAM2.update``; with :attr:`lines_last` the current variable of every line and
-        the new pose are ordered last (``constrainedKeys``), so they stay in the root clique
-        (see :class:`SmootherConfig`)."""
+        the new pose are ordered last (``constrainedKeys``) and the lines already in the system
+        re-eliminated (``extraReelimKeys``), so they stay at the root (see
+        :class:`SmootherConfig`)."""
         if not self.lines_last:
             self.isam.update(graph, vals)
         else:
