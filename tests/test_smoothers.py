@@ -676,3 +676,15 @@ def test_isam2_step_reads_the_top_of_the_bayes_tree_only():
     keys = gtsam.KeyVector([X(k)] + [L(j) for j in range(n)])
     np.testing.assert_allclose(P, isam.jointMarginalCovariance(keys).fullMatrix(),
                                rtol=1e-8, atol=1e-14)
+
+
+def test_realignment_ties_do_not_follow_rounding_noise():
+    # nonlinear seed 47 (preset slam): at the segment of poses 11-22 a rotation hypothesis
+    # converges back to no rotation (the same cost to 1e-13). With lines_last on and off
+    # (iSAM2 estimates 1e-13 apart) the tie once went either way, and the runs ended 2.03 m
+    # and 0.94 m apart in final ATE; a tie within the solves' resolution now keeps no rotation
+    sc = _preset_scenario("nonlinear", 47)
+    a = _run("batch", sc).result()
+    b = _run("batch", sc, lines_last=False).result()
+    assert a.diagnostics["batch_realigned_segments"] == b.diagnostics["batch_realigned_segments"]
+    np.testing.assert_allclose(a.smoothed_trajectory, b.smoothed_trajectory, atol=1e-6)

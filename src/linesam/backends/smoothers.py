@@ -182,7 +182,8 @@ class SmootherConfig(SLAMConfig):
     (:func:`realign_segments`), 0: off (15 deg: above the per-step heading std of the arena's
     ``nonlinear`` condition, 10 deg, below its returns to the origin, 18-31 deg);
     ``realign_margin``: how much lower a rotation's cost (a sum of squared Mahalanobis
-    distances, dimensionless) must be than none's to be taken (0: the least cost wins);
+    distances, dimensionless) must be than none's to be taken, beyond :data:`REALIGN_TIE`
+    times that cost (0: the least cost wins unless it ties with none);
     ``realign_candidates``: rotation hypotheses tried per segment besides none;
     ``realign_rounds``: association + solve rounds per hypothesis; ``realign_window``: the
     hypotheses are screened with the prefix replaced by its marginal at its optimum
@@ -312,6 +313,10 @@ def optimize(graph, initial, cfg: SmootherConfig) -> tuple[gtsam.Values, dict[st
 #: variances add up along a chain: with n copies a line's marginal widens by about n times
 #: this fraction (fixed ties of 1e-4 widened it by 2 % at 79 copies, 6 % at 239).
 COPY_FRACTION = 1e-5
+
+#: Relative cost difference below which a realignment hypothesis ties with no rotation
+#: (:func:`realign_segments`; not a setting): the batch LM's relative decrease tolerance.
+REALIGN_TIE = LMSettings().relative_tol
 
 
 def _copy_key(j: int, c: int) -> int:
@@ -1004,7 +1009,10 @@ def realign_segments(rec: GraphRecord, values: gtsam.Values, n_poses: int,
         except RuntimeError:
             continue
         c_none = min(c_keep, hyps[NONE][0]) if NONE in hyps else c_keep
-        if not c_none - hyps[best][0] > cfg.realign_margin:
+        # costs closer than the solves' own resolution (LM stops at a relative decrease of
+        # relative_tol) are one optimum: a candidate that converged back to no rotation ties
+        # with it, and noise of 1e-13 once decided such ties (nonlinear seed 47)
+        if not c_none - hyps[best][0] > cfg.realign_margin + REALIGN_TIE * abs(c_none):
             continue
         _, best_P, best_lines, best_rec, best_next = hyps[best]
         next_id = best_next
