@@ -681,10 +681,23 @@ def test_isam2_step_reads_the_top_of_the_bayes_tree_only():
 def test_realignment_ties_do_not_follow_rounding_noise():
     # nonlinear seed 47 (preset slam): at the segment of poses 11-22 a rotation hypothesis
     # converges back to no rotation (the same cost to 1e-13). With lines_last on and off
-    # (iSAM2 estimates 1e-13 apart) the tie once went either way, and the runs ended 2.03 m
-    # and 0.94 m apart in final ATE; a tie within the solves' resolution now keeps no rotation
+    # (iSAM2 estimates 1e-13 apart) the tie once went either way, and the runs ended at 2.03 m
+    # and at 0.94 m final ATE; a tie within the solves' resolution now keeps no rotation (both
+    # 0.94 m on the machine of session 8). Whether the noise lands on both sides of a tie
+    # depends on the platform, so the decision rule is tested directly as well (below).
     sc = _preset_scenario("nonlinear", 47)
     a = _run("batch", sc).result()
     b = _run("batch", sc, lines_last=False).result()
     assert a.diagnostics["batch_realigned_segments"] == b.diagnostics["batch_realigned_segments"]
     np.testing.assert_allclose(a.smoothed_trajectory, b.smoothed_trajectory, atol=1e-6)
+
+
+def test_a_rotation_must_beat_no_rotation_beyond_the_solves_resolution():
+    from linesam.backends.smoothers import REALIGN_TIE, _rotation_wins
+
+    assert REALIGN_TIE == pytest.approx(1e-5)
+    c = 182.328871  # the tie of seed 47 (segment 11-22)
+    assert not _rotation_wins(c, c - 1e-10, 0.0)  # rounding noise: no rotation kept
+    assert not _rotation_wins(c, c * (1 - 0.5e-5), 0.0)  # within LM's resolution
+    assert _rotation_wins(200.52469, c, 0.0)  # a real alternative (seed 47's next candidate)
+    assert not _rotation_wins(200.52469, c, 20.0)  # unless the margin asks for more

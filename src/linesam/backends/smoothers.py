@@ -887,6 +887,16 @@ def _without_model_error(seg: list, errors: dict[int, NDArray], scan_covs: dict[
     return out, covs
 
 
+def _rotation_wins(c_none: float, c_best: float, margin: float) -> bool:
+    """Whether a rotation hypothesis of cost ``c_best`` is taken against no rotation's
+    ``c_none`` (chi-square costs of :func:`realign_segments`): it must be lower by more than
+    ``margin`` plus :data:`REALIGN_TIE` times ``c_none``. Costs closer than the solves' own
+    resolution (LM stops at a relative decrease of ``relative_tol``) are one optimum: a
+    candidate that converged back to no rotation ties with it, and rounding noise of 1e-13
+    once decided such a tie (``nonlinear`` seed 47, benchmarks/RESULTS.md)."""
+    return c_none - c_best > margin + REALIGN_TIE * abs(c_none)
+
+
 def realign_segments(rec: GraphRecord, values: gtsam.Values, n_poses: int,
                      cfg: SmootherConfig) -> tuple[GraphRecord, gtsam.Values, int]:
     """Re-align the trajectory pieces that follow a weak heading link: several rotation
@@ -912,7 +922,8 @@ def realign_segments(rec: GraphRecord, values: gtsam.Values, n_poses: int,
     segment (the price at which the online association starts a line). The current
     association, solved alone from the prefix's optimum, is the other cost of no rotation;
     the least-cost rotation is taken if it beats both costs of no rotation by more than
-    ``realign_margin``. The segment's poses and association then become that hypothesis's
+    ``realign_margin`` plus :data:`REALIGN_TIE` times that cost (a tie within the solves'
+    resolution keeps no rotation). The segment's poses and association then become that hypothesis's
     (later segments keep theirs until judged). Returns the record, the values and the number
     of segments moved. No symmetry of the scene is assumed: the candidates come from the
     prefix's own lines. With ``realign_window`` the hypotheses' rounds (and the first costs)
@@ -1009,10 +1020,7 @@ def realign_segments(rec: GraphRecord, values: gtsam.Values, n_poses: int,
         except RuntimeError:
             continue
         c_none = min(c_keep, hyps[NONE][0]) if NONE in hyps else c_keep
-        # costs closer than the solves' own resolution (LM stops at a relative decrease of
-        # relative_tol) are one optimum: a candidate that converged back to no rotation ties
-        # with it, and noise of 1e-13 once decided such ties (nonlinear seed 47)
-        if not c_none - hyps[best][0] > cfg.realign_margin + REALIGN_TIE * abs(c_none):
+        if not _rotation_wins(c_none, hyps[best][0], cfg.realign_margin):
             continue
         _, best_P, best_lines, best_rec, best_next = hyps[best]
         next_id = best_next
