@@ -1,0 +1,147 @@
+"""Diagnostics (read-only, an oracle experiment): is a *circle* landmark for the arena's curved
+wall consistent over a long run where line landmarks are not?
+
+A minimal EKF-SLAM on the arena of ``benchmarks/bench_smoothers.py`` with the association taken
+from the simulation's truth ids (one landmark per wall; no gates, extents or curvature test),
+so that only the landmark model differs:
+
+* ``circle``: the arc is one landmark, its centre ``(cx, cy)`` in the state and its radius known
+  (sqrt(74) m); a measurement's predicted line is the circle's tangent at the bearing, from the
+  centre, of the measured segment's midpoint (taken to the map frame with the pose), i.e. the
+  tangent point moves with what is seen, as the sonar's tangents do;
+* ``line``: the arc is one line landmark (every tangent of it associated with one line);
+* ``none``: the arc's measurements are not used (four straight walls).
+
+Measurements beyond a 0.999 chi-square gate of their own landmark are skipped (not a
+re-association). Jacobians are forward differences (a diagnostic, not a back-end). Prints per
+seed: the first step from which the heading stays beyond 5 sd for 20 steps, the median and the
+share beyond 9 of (err/sd)^2 (ideal 0.45 and 0.27 %), and its mean per 2,000 steps.
+
+    .venv/bin/python scripts/diag_circle_landmark.py circle --steps 10000 --seeds 0,1,2,3,4
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+from bench_smoothers import _arena
+from linesam.backends.motion import motion
+from linesam.geometry.angles import wrap_angle
+from linesam.geometry.lines import line_residual
+from linesam.geometry.transforms import g, h
+
+ARC_ID, RADIUS = 5, float(np.sqrt(74.0))
+GATE = 13.8  # chi-square 0.999, 2 dof
+
+
+def _to_map(pose: NDArray, v: NDArray) -> NDArray:
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    return pose[:2] + np.array([c * v[0] - s * v[1], s * v[0] + c * v[1]])
+
+
+def circle_tangent(pose: NDArray, centre: NDArray, mid_v: NDArray) -> NDArray:
+    """Map-frame ``(rho, theta)`` of the circle's tangent at the bearing of ``mid_v`` (vehicle
+    frame point) from the centre."""
+    d = _to_map(pose, mid_v) - centre
+    phi = np.arctan2(d[1], d[0])
+    return np.array([centre @ np.array([np.cos(phi), np.sin(phi)]) + RADIUS, phi])
+
+
+def _residual(kind: str, x: NDArray, i: int, z: NDArray, mid_v: NDArray) -> NDArray:
+    line = circle_tangent(x[:3], x[i:i + 2], mid_v) if kind == "circle" else x[i:i + 2]
+    return line_residual(z, h(x[:3], line, signed=True).line)[0]
+
+
+def _initial(kind: str, v: NDArray, mid_v: NDArray) -> NDArray:
+    """New landmark from ``v = (pose, z)``: a line through ``g``; a circle's centre one radius
+    behind the measured tangent point along the measured normal."""
+    if kind == "line":
+        return g(v[:3], v[3:5]).line
+    th = v[4] + v[2]
+    return _to_map(v[:3], mid_v) - RADIUS * np.array([np.cos(th), np.sin(th)])
+
+
+def run(mode: str, steps: int, seed: int) -> NDArray:
+    """(steps,) normalised squared heading errors of one run."""
+    sc = _arena(steps, seed=seed, include_arc=True)
+    x = np.array(sc.steps[0].true_pose, float)
+    P = np.eye(3) * 1e-9
+    slot: dict[int, int] = {}
+    out = []
+    for st in sc.steps:
+        if st.odometry is not None:
+            x[:3], F, G = motion(x[:3], st.odometry.delta)
+            P[:3, :] = F @ P[:3, :]
+            P[:, :3] = P[:, :3] @ F.T
+            P[:3, :3] += G @ st.odometry.cov @ G.T
+        m = st.measurements
+        for i in range(0 if m is None else len(m.z_vehicle)):
+            tid, z, R = int(m.truth_id[i]), m.z_vehicle[i], m.R_vehicle[i]
+            if tid < 0 or (tid == ARC_ID and mode == "none"):
+                continue
+            kind = "circle" if tid == ARC_ID and mode == "circle" else "line"
+            mid_v = m.segments_vehicle[i].mean(axis=0)
+            if tid not in slot:
+                v0 = np.concatenate([x[:3], z])
+                l0 = _initial(kind, v0, mid_v)
+                J = np.zeros((2, 5))
+                for k in range(5):
+                    vp = v0.copy()
+                    vp[k] += 1e-6
+                    d = _initial(kind, vp, mid_v) - l0
+                    if kind == "line":
+                        d[1] = wrap_angle(d[1])
+                    J[:, k] = d / 1e-6
+                n = len(x)
+                Pn = np.zeros((n + 2, n + 2))
+                Pn[:n, :n] = P
+                Pn[n:, :n] = J[:, :3] @ P[:3, :]
+                Pn[:n, n:] = Pn[n:, :n].T
+                Pn[n:, n:] = J[:, :3] @ P[:3, :3] @ J[:, :3].T + J[:, 3:] @ R @ J[:, 3:].T
+                x, P, slot[tid] = np.concatenate([x, l0]), Pn, n
+                continue
+            j = slot[tid]
+            cols = [0, 1, 2, j, j + 1]
+            nu = _residual(kind, x, j, z, mid_v)
+            H = np.zeros((2, len(x)))
+            for c in cols:  # d prediction / dx = -d residual / dx
+                xp = x.copy()
+                xp[c] += 1e-6
+                H[:, c] = (nu - _residual(kind, xp, j, z, mid_v)) / 1e-6
+            S = H @ P @ H.T + R
+            if nu @ np.linalg.solve(S, nu) > GATE:
+                continue
+            K = P @ H.T @ np.linalg.inv(S)
+            x = x + K @ nu
+            x[2] = wrap_angle(x[2])
+            A = np.eye(len(x)) - K @ H
+            P = A @ P @ A.T + K @ R @ K.T
+            P = 0.5 * (P + P.T)
+        out.append(wrap_angle(x[2] - st.true_pose[2]) ** 2 / P[2, 2])
+    return np.array(out)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("mode", choices=["circle", "line", "none"])
+    ap.add_argument("--steps", type=int, default=10000)
+    ap.add_argument("--seeds", default="0,1,2,3,4")
+    a = ap.parse_args()
+    for seed in (int(s) for s in a.seeds.split(",")):
+        z2 = run(a.mode, a.steps, seed)
+        bad = np.nonzero([(z2[i:i + 20] > 25).all() for i in range(len(z2) - 20)])[0]
+        w = " ".join(f"{z2[k:k + 2000].mean():.2f}" for k in range(40, len(z2), 2000))
+        print(f"{a.mode}, seed {seed}, {a.steps} steps: fails at "
+              f"{int(bad[0]) if bad.size else 'never'}; median (err/sd)^2 "
+              f"{np.median(z2[40:]):.2f}, beyond 9 {np.mean(z2[40:] > 9):.4f}; mean per 2,000 "
+              f"steps {w}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
