@@ -324,7 +324,7 @@ def _copy_key(j: int, c: int) -> int:
     return gtsam.symbol("m", (j << 24) | c)
 
 
-_X_CHR, _L_CHR, _COPY_CHR = (ord(c) for c in "xlm")  # symbol characters of X, L, _copy_key
+_X_CHR, _L_CHR = ord("x"), ord("l")  # symbol characters of X and L
 
 
 def _copy_index(key: int | None) -> int:
@@ -355,7 +355,7 @@ class _FullISAM2:
         self.copy_fraction = copy_fraction
         self._current: dict[int, int] = {}  # L(j) -> key of its current copy (if not L(j))
         self.lines_last = lines_last
-        self._line_vars: dict[int, int] = {}  # line j -> its current variable (L(j) or a copy)
+        self._at_root: set[int] = set()  # lines j whose current variable is kept at the root
 
     def renew(self, ids: NDArray, lines: NDArray, covs: NDArray, graph, vals) -> None:
         """Start a new copy of line ``ids[i]`` (initialised at ``lines[i]``, its current
@@ -381,7 +381,7 @@ class _FullISAM2:
         """Tie line ``b``'s current variable to line ``a``'s in ``graph`` (``cov``: the (2, 2)
         covariance of ``b - a``): the online merge of :class:`SmootherConfig`."""
         graph.add(self._tie(self._key(L(a)), self._key(L(b)), cov))
-        self._line_vars.pop(b, None)  # b takes no more measurements: no longer kept at the root
+        self._at_root.discard(b)  # b takes no more measurements: no longer kept at the root
 
     def line_keys(self, ids: list[int]) -> list[int]:
         """The current variable of each line in ``ids``."""
@@ -400,21 +400,20 @@ class _FullISAM2:
         else:
             # the lines already in the system are re-eliminated too: constrained keys outside
             # the update's affected cliques are dropped by GTSAM, so a line below the root
-            # would otherwise stay there until it is measured again
-            again = gtsam.KeyList()
-            for key in self._line_vars.values():
-                again.push_back(key)
-            last = gtsam.KeyGroupMap()
+            # would otherwise stay there until it is measured again (a copy new in ``vals`` is
+            # tied to its previous one, which the tie's factor re-eliminates)
+            last, again = gtsam.KeyGroupMap(), gtsam.KeyList()
             for key in vals.keys():
                 sym = gtsam.Symbol(key)
                 if sym.chr() == _L_CHR:
-                    self._line_vars[sym.index()] = key
-                elif sym.chr() == _COPY_CHR:
-                    self._line_vars[sym.index() >> 24] = key
+                    self._at_root.add(sym.index())
                 elif sym.chr() == _X_CHR:
                     last.insert2(key, 1)
-            for key in self._line_vars.values():
+            for j in self._at_root:
+                key = self._key(L(j))
                 last.insert2(key, 1)
+                if not vals.exists(key):
+                    again.push_back(key)
             self.isam.update(graph, vals, [], last, None, again)
         if self.lp is None:
             # A Python reference to iSAM2's own linearisation point (theta_, returned by
