@@ -31,6 +31,7 @@ from numpy.typing import NDArray
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 from bench_smoothers import _arena
+from linesam.backends.line_ekf import joseph
 from linesam.backends.motion import motion
 from linesam.geometry.angles import wrap_angle
 from linesam.geometry.lines import line_residual
@@ -67,6 +68,22 @@ def _initial(kind: str, v: NDArray, mid_v: NDArray) -> NDArray:
     return _to_map(v[:3], mid_v) - RADIUS * np.array([np.cos(th), np.sin(th)])
 
 
+def _forward_diff(f, kind: str, v: NDArray, rest: tuple, cols, wrap_theta: bool = False,
+                  eps: float = 1e-6) -> NDArray:
+    """(2, len(cols)) forward-difference Jacobian in ``v`` of the 2-vector ``f(kind, v, *rest)``
+    (its angle difference wrapped with ``wrap_theta``)."""
+    f0 = f(kind, v, *rest)
+    J = np.zeros((2, len(cols)))
+    for k, c in enumerate(cols):
+        vp = v.copy()
+        vp[c] += eps
+        d = f(kind, vp, *rest) - f0
+        if wrap_theta:
+            d[1] = wrap_angle(d[1])
+        J[:, k] = d / eps
+    return J
+
+
 def run(mode: str, steps: int, seed: int) -> NDArray:
     """(steps,) normalised squared heading errors of one run."""
     sc = _arena(steps, seed=seed, include_arc=True)
@@ -90,14 +107,8 @@ def run(mode: str, steps: int, seed: int) -> NDArray:
             if tid not in slot:
                 v0 = np.concatenate([x[:3], z])
                 l0 = _initial(kind, v0, mid_v)
-                J = np.zeros((2, 5))
-                for k in range(5):
-                    vp = v0.copy()
-                    vp[k] += 1e-6
-                    d = _initial(kind, vp, mid_v) - l0
-                    if kind == "line":
-                        d[1] = wrap_angle(d[1])
-                    J[:, k] = d / 1e-6
+                J = _forward_diff(_initial, kind, v0, (mid_v,), range(5),
+                                  wrap_theta=kind == "line")
                 n = len(x)
                 Pn = np.zeros((n + 2, n + 2))
                 Pn[:n, :n] = P
@@ -109,20 +120,16 @@ def run(mode: str, steps: int, seed: int) -> NDArray:
             j = slot[tid]
             cols = [0, 1, 2, j, j + 1]
             nu = _residual(kind, x, j, z, mid_v)
-            H = np.zeros((2, len(x)))
-            for c in cols:  # d prediction / dx = -d residual / dx
-                xp = x.copy()
-                xp[c] += 1e-6
-                H[:, c] = (nu - _residual(kind, xp, j, z, mid_v)) / 1e-6
+            H = np.zeros((2, len(x)))  # d prediction / dx = -d residual / dx
+            H[:, cols] = -_forward_diff(_residual, kind, x, (j, z, mid_v), cols)
             S = H @ P @ H.T + R
             if nu @ np.linalg.solve(S, nu) > GATE:
                 continue
-            K = P @ H.T @ np.linalg.inv(S)
+            PHt = P @ H.T
+            K = PHt @ np.linalg.inv(S)
             x = x + K @ nu
             x[2] = wrap_angle(x[2])
-            A = np.eye(len(x)) - K @ H
-            P = A @ P @ A.T + K @ R @ K.T
-            P = 0.5 * (P + P.T)
+            P = joseph(P, K, H, PHt, R)
         out.append(wrap_angle(x[2] - st.true_pose[2]) ** 2 / P[2, 2])
     return np.array(out)
 
