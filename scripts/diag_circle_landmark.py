@@ -13,7 +13,8 @@ so that only the landmark model differs:
 * ``none``: the arc's measurements are not used (four straight walls).
 
 Measurements beyond a 0.999 chi-square gate of their own landmark are skipped (not a
-re-association). Jacobians are forward differences (a diagnostic, not a back-end). Prints per
+re-association). The update's Jacobians are analytic (:mod:`linesam.geometry.circles` for the
+circle, ``h`` for lines); a new landmark's are forward differences. Prints per
 seed: the first step from which the heading stays beyond 5 sd for 20 steps, the median and the
 share beyond 9 of (err/sd)^2 (ideal 0.45 and 0.27 %), and its mean per 2,000 steps.
 
@@ -34,6 +35,7 @@ from bench_smoothers import _arena
 from linesam.backends.line_ekf import joseph
 from linesam.backends.motion import motion
 from linesam.geometry.angles import wrap_angle
+from linesam.geometry.circles import observe_circle
 from linesam.geometry.lines import line_residual
 from linesam.geometry.transforms import g, h
 
@@ -46,17 +48,20 @@ def _to_map(pose: NDArray, v: NDArray) -> NDArray:
     return pose[:2] + np.array([c * v[0] - s * v[1], s * v[0] + c * v[1]])
 
 
-def circle_tangent(pose: NDArray, centre: NDArray, mid_v: NDArray) -> NDArray:
-    """Map-frame ``(rho, theta)`` of the circle's tangent at the bearing of ``mid_v`` (vehicle
-    frame point) from the centre."""
-    d = _to_map(pose, mid_v) - centre
-    phi = np.arctan2(d[1], d[0])
-    return np.array([centre @ np.array([np.cos(phi), np.sin(phi)]) + RADIUS, phi])
-
-
-def _residual(kind: str, x: NDArray, i: int, z: NDArray, mid_v: NDArray) -> NDArray:
-    line = circle_tangent(x[:3], x[i:i + 2], mid_v) if kind == "circle" else x[i:i + 2]
-    return line_residual(z, h(x[:3], line, signed=True).line)[0]
+def _innovation(kind: str, x: NDArray, i: int, z: NDArray, mid_v: NDArray
+                ) -> tuple[NDArray, NDArray, NDArray]:
+    """Innovation ``z - h`` of a measurement against the landmark at ``x[i:i + 2]`` (a line,
+    or a circle's centre with the known radius) and the Jacobians of the prediction in the pose
+    and in the landmark, the branch aligned to the measurement."""
+    if kind == "circle":
+        pred = observe_circle(x[:3], np.r_[x[i:i + 2], RADIUS], mid_v)
+        Jp, Jl = pred.J_pose, pred.J_circle[:, :2]
+    else:
+        pred = h(x[:3], x[i:i + 2], signed=True)
+        Jp, Jl = pred.J_pose, pred.J_line
+    nu, flip = line_residual(z, pred.line)
+    sign = np.array([-1.0 if flip else 1.0, 1.0])[:, None]
+    return nu, sign * Jp, sign * Jl
 
 
 def _initial(kind: str, v: NDArray, mid_v: NDArray) -> NDArray:
@@ -118,10 +123,9 @@ def run(mode: str, steps: int, seed: int) -> NDArray:
                 x, P, slot[tid] = np.concatenate([x, l0]), Pn, n
                 continue
             j = slot[tid]
-            cols = [0, 1, 2, j, j + 1]
-            nu = _residual(kind, x, j, z, mid_v)
-            H = np.zeros((2, len(x)))  # d prediction / dx = -d residual / dx
-            H[:, cols] = -_forward_diff(_residual, kind, x, (j, z, mid_v), cols)
+            nu, Jp, Jl = _innovation(kind, x, j, z, mid_v)
+            H = np.zeros((2, len(x)))
+            H[:, :3], H[:, j:j + 2] = Jp, Jl
             S = H @ P @ H.T + R
             if nu @ np.linalg.solve(S, nu) > GATE:
                 continue
