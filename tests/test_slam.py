@@ -499,6 +499,93 @@ def test_model_error_enters_the_ekf_pairs_covariance():
     assert d_with[0, 0] < d_without[0, 0]
 
 
+def test_rotation_error_tops_up_a_curved_landmarks_rotation_variance_only():
+    """``Extents.rotation_error``: on a curved landmark, model error + rotation error has the
+    variance ``rotation_var`` along J = (t_v . m_v, 1) (the rotation about the segment's
+    midpoint), wherever the measurement lies; nothing on a straight one; off at 0."""
+    z = np.array([[5.0, 0.0]])
+    var = np.deg2rad(20.0) ** 2
+    for y in (0.5, 1.5, 2.5):
+        pose = np.array([0.0, y, 0.0])
+        ext, line, test, seg = _wall_extents(6.0)
+        E = ext.model_error(line, pose, z, seg, test)[0, 0]
+        X = ext.rotation_error(line, pose, z, seg, test, var)[0, 0]
+        assert (E + X)[1, 1] == pytest.approx(max(var, E[1, 1]), rel=1e-9)
+        assert np.linalg.matrix_rank(E + X, tol=1e-12) == 1  # one direction only
+        assert ext.rotation_error(line, pose, z, seg, test, 0.0) is None
+        ext, line, test, seg = _wall_extents(0.0)
+        assert np.all(ext.rotation_error(line, pose, z, seg, test, var) == 0.0)
+
+
+def test_curvature_max_error_caps_the_model_error():
+    from linesam.backends.slam_association import AssociationConfig
+
+    z = np.array([[5.0, 0.0]])
+    ext, line, _, seg = _wall_extents(6.0)
+    pose = np.array([0.0, 2.5, 0.0])  # 2 m from the mean tangent point: sd about 14.8 deg
+    sd = {}
+    for cap in (180.0, 10.0):
+        test = AssociationConfig(curvature_jitter=0.0,
+                                 curvature_max_error=cap).curvature_test()
+        sd[cap] = np.degrees(np.sqrt(ext.model_error(line, pose, z, seg, test)[0, 0, 1, 1]))
+    assert sd[180.0] > 14.0 and sd[10.0] == pytest.approx(10.0)
+
+
+def test_an_unanchored_scan_starts_no_landmark_while_the_heading_is_unsure():
+    from linesam.backends.slam_association import AssociationConfig, associate
+
+    cfg = AssociationConfig(unanchored_birth_max_heading_std=4.0)
+    far = np.array([[50.0, 60.0], [70.0, 80.0]])  # both beyond every gate: new landmarks
+    sure, unsure = np.deg2rad(3.0) ** 2, np.deg2rad(5.0) ** 2
+    assert associate(far, lambda p: 0.0, cfg, None, sure)[1].tolist() == [True, True]
+    assert associate(far, lambda p: 0.0, cfg, None, unsure)[1].tolist() == [False, False]
+    anchored = np.array([[1.0, 60.0], [70.0, 80.0]])  # the first is associated
+    assigned, new = associate(anchored, lambda p: 0.0, cfg, None, unsure)
+    assert assigned.tolist() == [0, -1] and new.tolist() == [False, True]
+    off = AssociationConfig()
+    assert associate(far, lambda p: 0.0, off, None, unsure)[1].tolist() == [True, True]
+
+
+def test_update_error_enters_the_update_not_the_gate():
+    """``LineEKF.update_error``: the gates (individual and joint) are those without it; the
+    update takes the measurement as less sure (larger posterior heading variance) and its NIS
+    with it."""
+    z, R = np.array([[5.3, 0.05]]), np.diag([0.01, 0.001])[None]
+    out = {}
+    for extra in (None, np.diag([0.0, 0.3])[None, None]):
+        ekf = LineEKF(np.zeros(3), np.diag([1e-2, 1e-2, 1e-2]))
+        ekf.add_lines(np.array([[5.0, 0.0]]), np.diag([0.01, 0.001])[None])
+        ekf.P[:3, :3] += np.diag([1e-2, 1e-2, 1e-2])  # the pose less sure than the line
+        ekf.update_error = extra
+        d2, parts = ekf.individual_compatibility(z, R)
+        jd2 = ekf.joint_d2([(0, 0)], parts, R)
+        nis = ekf.update([(0, 0)], parts, R, 0)
+        out[extra is None] = (d2[0, 0], jd2, nis, ekf.P[2, 2])
+    (d_off, j_off, n_off, p_off), (d_on, j_on, n_on, p_on) = out[True], out[False]
+    assert d_on == pytest.approx(d_off) and j_on == pytest.approx(j_off)
+    assert n_on < n_off and p_on > 1.5 * p_off
+
+
+@pytest.mark.parametrize("backend", ["ekf", "ukf", "submap", "isam2"])
+def test_curvature_rotation_std_reaches_every_pose_estimating_backend(backend):
+    """On the arena with its curved wall, 150 steps: the setting changes the heading estimate
+    of every back-end that estimates the pose (it is used in each update), not its gates'
+    inputs only."""
+    from linesam.backends import Context, create
+    from linesam.datasets.arena import ArenaConfig, PathConfig, SonarConfig, make_arena
+
+    sc = make_arena(ArenaConfig(path=PathConfig(steps=150, odometry_std=(0.05, 0.05, 2.0)),
+                                sonar=SonarConfig(noise_frame="vehicle")), 0)
+    heading = {}
+    for std in (0.0, 30.0):
+        est = create(backend, {"association": {"curvature_rotation_std": std}},
+                     Context(initial_pose=sc.steps[0].true_pose))
+        for st in sc.steps:
+            est.step(st)
+        heading[std] = est.estimate().pose_cov[2, 2]
+    assert heading[30.0] != pytest.approx(heading[0.0], rel=1e-6)
+
+
 def test_map_joining_rejects_individually_compatible_but_jointly_incompatible_pairs():
     # global map: two perpendicular walls, base heading std 0.05 rad; the local map holds two
     # other lines, each 0.14 rad off one wall in opposite directions: each pair is within the

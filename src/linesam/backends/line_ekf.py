@@ -68,6 +68,9 @@ class LineEKF:
         # (M, L, 2, 2) model error added to measurement i's covariance against landmark j in the
         # next process() (None: none; see slam_association.Extents.model_error)
         self.model_error: NDArray | None = None
+        # (M, L, 2, 2) added in the update only, not in the gates (None: none; see
+        # slam_association.Extents.rotation_error)
+        self.update_error: NDArray | None = None
 
     @property
     def n_lines(self) -> int:
@@ -131,7 +134,7 @@ class LineEKF:
         nu, Jp, Jl = parts.nu, parts.Jp, parts.Jl
         H = self._H(pairs, Jp, Jl)
         v = np.concatenate([nu[i, j] for i, j in pairs])
-        Rs = self.pairs_cov(pairs, R)
+        Rs = self.update_cov(pairs, R)
         S = H @ self.P @ H.T + Rs
         S = 0.5 * (S + S.T)
         try:
@@ -219,6 +222,14 @@ class LineEKF:
             out = out + _blockdiag([self.model_error[i, j] for i, j in pairs])
         return out
 
+    def update_cov(self, pairs, R: NDArray) -> NDArray:
+        """:meth:`pairs_cov` plus each pair's :attr:`update_error` block: the measurement
+        covariance of the update (the gates use :meth:`pairs_cov`)."""
+        out = self.pairs_cov(pairs, R)
+        if self.update_error is not None:
+            out = out + _blockdiag([self.update_error[i, j] for i, j in pairs])
+        return out
+
     def process(self, z: NDArray, R: NDArray, cfg: AssociationConfig, step_index: int,
                 R_joint: NDArray | None = None):
         """Associate, update, initialise new lines. Returns ``(nis, dof)``. ``R_joint``
@@ -237,7 +248,7 @@ class LineEKF:
         self.last_d2 = d2
         assigned, new = associate(
             d2, (lambda pairs: self.joint_d2(pairs, parts, R)) if parts else (lambda p: 0.0),
-            cfg, self.association_mask)
+            cfg, self.association_mask, float(self.P[2, 2]))
         self.last_assignment = (assigned, new)
         pairs = [(i, int(j)) for i, j in enumerate(assigned) if j >= 0]
         nis = None

@@ -89,7 +89,28 @@ class AssociationConfig(ConfigSection):
     deg ``nonlinear`` equals no test and ``slam`` keeps the test's gain, NEES 3.51, ATE 0.269 m;
     at 5 deg ``slam`` loses it, NEES 4.85, ATE 0.302 m);
     ``curvature_inflation`` [standard errors of the slope]: the curvature model error of the
-    module docstring (negative: off)."""
+    module docstring (negative: off); ``curvature_rotation_std`` [deg]: in the update only (not
+    the gate), a measurement of a landmark found curved gets at least this sd along the
+    rotation about its segment's midpoint, i.e. about the curved wall's centre, which it does
+    not observe (:meth:`Extents.rotation_error`; 0: off). Off by default: measured on 20,000-step
+    isam2 arena runs (``scripts/diag_isam2_failure.py --seed N
+    'association={"curvature_rotation_std": 28.65}'``, 0.5 rad), seed 0 then holds (fails at
+    15,048 without) and seed 4 fails later (5,017 against 2,798), but seeds 1, 2 and 3 fail at
+    13,144, 11,089 and 6,245 (16,051, never, never without): 4 of 5 runs fail against 3 of 5
+    (benchmarks/RESULTS.md, session 9). Applied in the gate as well it made arc lines take
+    straight walls' measurements (seed 0 failed at 6,425). ``curvature_max_error`` [deg]: cap
+    of the curvature model error's theta sd (180: none). Far from a curved landmark's mean
+    tangent point ``kappa |s - s_bar|`` grows without bound: on seed 1 at step 16,049 a
+    straight wall's measurement was paired with an arc line (d2 5.9) through a model error of
+    39.5 deg (7.7 deg/m at 5.15 m; the arc line's extent had grown to 14.2 m), and the run
+    failed from there. A cap of 10 deg on the same five runs: seeds 2, 3, 4 hold, seed 0 fails
+    at 15,114 and seed 1 at 6,131 (an odometry tail at a return move, -28.8 deg at sd 7 deg,
+    then new lines): 2 of 5, not a clear gain, so it is off by default.
+    ``unanchored_birth_max_heading_std`` [deg]: a scan none of whose measurements is associated
+    starts no landmark while the predicted heading sd exceeds it (0: off; :func:`associate`).
+    At 4 deg seeds 0 and 4 fail later (18,669 and 5,018 against 15,048 and 2,798) and seed 1
+    at the same step (16,051); with the cap above (10 deg) seeds 0 and 1 failed at 2,431 and 161
+    (benchmarks/RESULTS.md, session 9); off by default."""
 
     gate_probability: Annotated[float, Range(0.5, 1 - 1e-12)] = 0.99
     new_landmark_probability: Annotated[float, Range(0.5, 1 - 1e-12)] = 0.9999
@@ -103,6 +124,9 @@ class AssociationConfig(ConfigSection):
     curvature_inflation: Annotated[float, Range(-1.0, 100.0)] = 1.0  # se; negative: off
     inflation_probability: Annotated[float, Range(0.5 + 1e-6, 1 - 1e-12)] = 0.7
     curvature_max_heading_std: Annotated[float, Range(0.0, 180.0)] = 8.0  # deg
+    curvature_rotation_std: Annotated[float, Range(0.0, 180.0)] = 0.0  # deg; 0: off
+    curvature_max_error: Annotated[float, Range(0.0, 180.0)] = 180.0  # deg
+    unanchored_birth_max_heading_std: Annotated[float, Range(0.0, 180.0)] = 0.0  # deg; 0: off
 
     @functools.lru_cache(maxsize=64)  # noqa: B019 (frozen, hashable; asked for every step)
     def curvature_test(self) -> CurvatureTest | None:
@@ -114,7 +138,8 @@ class AssociationConfig(ConfigSection):
                              float(np.deg2rad(self.curvature_jitter)) ** 2,
                              self.curvature_inflation,
                              float(norm.ppf(self.inflation_probability)),
-                             float(np.deg2rad(self.curvature_max_heading_std)) ** 2)
+                             float(np.deg2rad(self.curvature_max_heading_std)) ** 2,
+                             float(np.deg2rad(self.curvature_max_error)) ** 2)
 
     def validate(self, where: str) -> None:
         check_range(where, "new_landmark_probability", self.new_landmark_probability,
@@ -133,6 +158,7 @@ class CurvatureTest(NamedTuple):
     inflation: float = -1.0
     inflation_z: float = 0.5
     max_heading_var: float = np.inf  # [rad^2]: no test at a step whose heading is less sure
+    max_error_var: float = np.inf  # [rad^2]: cap of the model error's theta variance
 
 
 JointDistance = Callable[[list[tuple[int, int]]], float]
@@ -194,9 +220,11 @@ def jcbb(ic_ok: NDArray[np.bool_], d2_ic: NDArray, joint_d2: JointDistance,
 
 
 def associate(d2: NDArray, joint_d2: JointDistance, cfg: AssociationConfig,
-              allowed: NDArray[np.bool_] | None = None):
+              allowed: NDArray[np.bool_] | None = None, heading_var: float = 0.0):
     """Pairs and new-landmark flags from the IC matrix ``d2`` (M, L); ``allowed`` (M, L), if
-    given, removes pairs (e.g. :meth:`Extents.allowed`) before anything else.
+    given, removes pairs (e.g. :meth:`Extents.allowed`) before anything else. ``heading_var``
+    [rad^2]: the predicted heading variance; with ``unanchored_birth_max_heading_std`` on, a
+    scan none of whose measurements is associated starts no landmark while it is larger.
 
     Returns ``(assigned (M,), new (M,) bool)``: assigned landmark or -1, and whether an
     unassigned measurement is far enough from every landmark to start one.
@@ -212,6 +240,9 @@ def associate(d2: NDArray, joint_d2: JointDistance, cfg: AssociationConfig,
     else:
         assigned = nearest_neighbour(d2, ic_gate, cfg.method)
     new = (assigned < 0) & (d2.min(axis=1) > gate(cfg.new_landmark_probability, 2))
+    limit = cfg.unanchored_birth_max_heading_std
+    if limit > 0 and heading_var > np.deg2rad(limit) ** 2 and not np.any(assigned >= 0):
+        new[:] = False
     if cfg.reject_ambiguous:
         assigned = np.where((d2 <= ic_gate).sum(axis=1) > 1, -1, assigned)
     return assigned, new
@@ -392,24 +423,57 @@ class Extents:
         frame line ``z[i]``, segment ``segments_vehicle[i]``) against landmark ``j`` (module
         docstring), zero where the landmark's slope is not significant or not known; ``None``
         when it is off. ``pose``: the pose of the association (map frame)."""
+        parts = self._rotation_parts(lines, pose, z, segments_vehicle, test)
+        if parts is None:
+            return None
+        sigma2, _, JJ, out = parts
+        k = sigma2.shape[1]
+        out[:, :k] = sigma2[..., None, None] * JJ[:, None]
+        return out
+
+    def rotation_error(self, lines: NDArray, pose: NDArray, z: NDArray,
+                       segments_vehicle: NDArray, test: CurvatureTest | None,
+                       rotation_var: float) -> NDArray | None:
+        """(M, L, 2, 2): what the update (not the association gate) adds to :meth:`model_error`
+        for a landmark found curved (``kappa > 0``), so that the pair's error along a rotation
+        of the measured line about its segment's midpoint has a variance of at least
+        ``rotation_var`` [rad^2] (``AssociationConfig.curvature_rotation_std``). To first order
+        that is the vehicle's rotation about the curved wall's centre (the midpoint lies on
+        the wall, where the measured line is tangent), which a measurement of a circle does not
+        observe (:mod:`linesam.geometry.circles`) while a line landmark for a piece of it
+        would: the landmark then keeps what the measurement says about the distance to the
+        wall and drops what it would wrongly say about the heading. ``None`` when off."""
+        if not rotation_var > 0:
+            return None
+        parts = self._rotation_parts(lines, pose, z, segments_vehicle, test)
+        if parts is None:
+            return None
+        sigma2, curved, JJ, out = parts
+        k = sigma2.shape[1]
+        extra = np.where(curved[None], np.maximum(rotation_var - sigma2, 0.0), 0.0)
+        out[:, :k] = extra[..., None, None] * JJ[:, None]
+        return out
+
+    def _rotation_parts(self, lines, pose, z, segments_vehicle, test):
+        """The pieces of :meth:`model_error`: ``sigma2`` (M, k) [rad^2], ``curved`` (k,)
+        (``kappa > 0``), ``J J^T`` (M, 2, 2) of the rotation about each segment's midpoint
+        and a zero (M, L, 2, 2) array; ``None`` when the model error is off."""
         lines = np.asarray(lines, float).reshape(-1, 2)
         if test is None or test.inflation < 0 or len(lines) == 0 or len(z) == 0:
             return None
         z = np.asarray(z, float)
         out = np.zeros((len(z), len(lines), 2, 2))
         k = min(len(lines), len(self.curv))
-        if k == 0:
-            return out
-        kappa, s_bar = self.curvature(lines[:k], test)
+        kappa, s_bar = self.curvature(lines[:k], test) if k else (np.zeros(0), np.zeros(0))
         t = np.stack([-np.sin(lines[:k, 1]), np.cos(lines[:k, 1])], axis=-1)  # (k, 2)
         mid_v = np.asarray(segments_vehicle, float).mean(axis=1)  # (M, 2)
         mid = segments_to_map(pose, segments_vehicle).mean(axis=1)
         d = mid @ t.T - s_bar[None]  # (M, k) m
-        sigma2 = np.where(np.isfinite(d), (kappa[None] * d) ** 2, 0.0)
+        sigma2 = np.minimum(np.where(np.isfinite(d), (kappa[None] * d) ** 2, 0.0),
+                            test.max_error_var)
         lever = -np.sin(z[:, 1]) * mid_v[:, 0] + np.cos(z[:, 1]) * mid_v[:, 1]  # (M,) m
         J = np.stack([np.where(np.isfinite(lever), lever, 0.0), np.ones(len(z))], axis=-1)
-        out[:, :k] = sigma2[..., None, None] * (J[:, :, None] * J[:, None, :])[:, None]
-        return out
+        return sigma2, kappa > 0, J[:, :, None] * J[:, None, :], out
 
     def note_splits(self, new_pairs: list[tuple[int, int]], compatible: NDArray) -> None:
         """After :meth:`add`: measurement ``i`` started landmark ``j`` for each of

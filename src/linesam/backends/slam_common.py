@@ -165,7 +165,8 @@ def process_with_extents(filt, extents: Extents, step: Step, cfg: AssociationCon
     before association, then the extents of the associated and new landmarks are widened by
     their measured segments (taken to the filter's frame with the updated pose); with the
     curvature test on, pairs that would make a landmark curved are removed too, and the pairs'
-    covariances get the curvature model error (:meth:`Extents.model_error`). Returns what
+    covariances get the curvature model error (:meth:`Extents.model_error`; in the update also
+    :meth:`Extents.rotation_error`). Returns what
     ``process`` returns, ``(nis, dof)``. The step's joint line covariance (if any) goes to the
     update with them."""
     z, R = vehicle_measurements(step)
@@ -175,12 +176,14 @@ def process_with_extents(filt, extents: Extents, step: Step, cfg: AssociationCon
     filt.association_mask = extents.allowed(filt.x[3:], filt.x[:3], seg, cfg.extent_tolerance,
                                             z, R, test, float(filt.P[2, 2]))
     filt.model_error = extents.model_error(filt.x[3:], filt.x[:3], z, seg, test)
+    filt.update_error = extents.rotation_error(filt.x[3:], filt.x[:3], z, seg, test,
+                                               np.deg2rad(cfg.curvature_rotation_std) ** 2)
     filt.last_assignment = None
     try:
         out = filt.process(z, R, cfg, step.index, scan_covariance(step))
     finally:
         filt.association_mask = None
-        filt.model_error = None
+        filt.model_error = filt.update_error = None
     extents.add(filt.n_lines - len(extents))
     if filt.last_assignment is not None and cfg.extent_tolerance >= 0:
         assigned, new = filt.last_assignment

@@ -1203,17 +1203,20 @@ class _LineSmoother(Estimator):
         allowed = self.extents.allowed(self.lines, pred, self._segments, tol, z, R, test,
                                        float(P_pred[2, 2]))
         ekf.model_error = self.extents.model_error(self.lines, pred, z, self._segments, test)
+        ekf.update_error = self.extents.rotation_error(
+            self.lines, pred, z, self._segments, test,
+            np.deg2rad(self.config.association.curvature_rotation_std) ** 2)
         d2, parts = ekf.individual_compatibility(z, R)
         if n and inactive:
             d2[:, inactive] = np.inf  # marginalised lines can no longer take measurements
         assigned, new = associate(
             d2, (lambda pairs: ekf.joint_d2(pairs, parts, R)) if parts else (lambda p: 0.0),
-            self.config.association, allowed)
+            self.config.association, allowed, float(P_pred[2, 2]))
         pairs = [(i, int(j)) for i, j in enumerate(assigned) if j >= 0]
         if pairs:
             nu = np.concatenate([parts[0][i, j] for i, j in pairs])
             H = ekf._H(pairs, parts[1], parts[2])
-            S = H @ ekf.P @ H.T + ekf.pairs_cov(pairs, R)
+            S = H @ ekf.P @ H.T + ekf.update_cov(pairs, R)
             self._nis = (float(nu @ np.linalg.solve(S, nu)), 2 * len(pairs))
         ids, keep, born = [], np.zeros(len(z), dtype=bool), []
         for i in range(len(z)):
@@ -1238,6 +1241,8 @@ class _LineSmoother(Estimator):
         if ekf.model_error is not None and pairs:
             i_, j_ = np.array(pairs).T
             self._model_error[i_] = ekf.model_error[i_, j_]
+            if ekf.update_error is not None:  # the factor's noise; not the gate's
+                self._model_error[i_] += ekf.update_error[i_, j_]
         return ids, keep
 
     def _merge(self, graph) -> None:

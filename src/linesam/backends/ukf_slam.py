@@ -149,7 +149,7 @@ class LineUKF(LineEKF):
         ang = [2, *[pos[j] + 1 for j in lines]]
         dX[:, ang] = angle_diff(X[:, ang], X[0, ang])
         dX = dX - wm @ dX
-        S = (wc[:, None] * dZ).T @ dZ + self.pairs_cov(pairs, R)
+        S = (wc[:, None] * dZ).T @ dZ + self.update_cov(pairs, R)
         S = 0.5 * (S + S.T)
         Csub = (wc[:, None] * dX).T @ dZ  # (n_sub, 2k)
         try:
