@@ -139,7 +139,8 @@ class AssociationConfig(ConfigSection):
                              self.curvature_inflation,
                              float(norm.ppf(self.inflation_probability)),
                              float(np.deg2rad(self.curvature_max_heading_std)) ** 2,
-                             float(np.deg2rad(self.curvature_max_error)) ** 2)
+                             float(np.deg2rad(self.curvature_max_error)) ** 2
+                             if self.curvature_max_error < 180.0 else np.inf)
 
     def validate(self, where: str) -> None:
         check_range(where, "new_landmark_probability", self.new_landmark_probability,
