@@ -19,7 +19,6 @@ No ground truth reaches the estimator. ``name=value`` are ``isam2`` settings (JS
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from collections import Counter
 from pathlib import Path
@@ -30,6 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 from bench_smoothers import _arena
 from linesam.backends import Context, create
 from linesam.geometry.angles import wrap_angle
+from trace_isam2 import _value
 
 
 def _relative(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -37,13 +37,6 @@ def _relative(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     c, s = np.cos(a[2]), np.sin(a[2])
     d = b[:2] - a[:2]
     return np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1], wrap_angle(b[2] - a[2])])
-
-
-def _value(text: str):
-    try:
-        return json.loads(text)
-    except json.JSONDecodeError:
-        return text
 
 
 def main() -> None:
