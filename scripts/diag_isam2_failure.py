@@ -7,9 +7,9 @@ for 20 steps (the failure, as in ``diag_arc_heading.py``) or ``--steps``, then p
   kept measurement as ``wall -> line`` with the line's home wall (the wall most of its
   measurements came from, truth ids; 5 is the arc) and, for a line born at that step, ``new``;
 * the map at the failure by home wall: each line's ``(rho, theta)``, theta sd, measurement
-  count, the step it was born and the heading sd then, and how many of its birth step's other
-  measurements were associated with existing lines (0: nothing anchored the pose it was born
-  from).
+  count, the step it was born and the heading sd after that step's update, and how many of
+  its birth step's other measurements were associated with existing lines (0: nothing
+  anchored the pose it was born from).
 
 No ground truth reaches the estimator. ``name=value`` are ``isam2`` settings (JSON values).
 

@@ -6,7 +6,7 @@ from hypothesis import strategies as st
 from conftest import numerical_jacobian
 from linesam.geometry.angles import angle_diff
 from linesam.geometry.circles import circle_tangent, fit_circle, observe_circle
-from linesam.geometry.lines import normalise
+from linesam.geometry.lines import align_to
 from linesam.geometry.segments import Arc
 from linesam.geometry.transforms import transform_point_to_vehicle
 
@@ -33,16 +33,26 @@ def _check(fun, pose, circle, mid, tol=1e-6):
 
 @given(coord, coord, radius, ang, st.floats(0.5, 30.0))
 def test_the_tangent_at_a_point_of_the_arc_is_the_arcs_tangent(cx, cy, r, phi, rng_m):
+    """In the chart of the module docstring (normal away from the centre: theta = phi), the
+    same line as ``Arc.tangent``; a fit of such tangents gives the circle back."""
     circle = np.array([cx, cy, r])
     point = np.array([cx, cy]) + r * np.array([np.cos(phi), np.sin(phi)])
     # any pose that sees that point: the prediction does not depend on where it is seen from
     pose = np.array([point[0] - rng_m * np.cos(phi), point[1] - rng_m * np.sin(phi), 0.3])
     mid = transform_point_to_vehicle(pose, point)
     t = circle_tangent(pose, circle, mid)
+    assert angle_diff(t.line[1], phi) == pytest.approx(0.0, abs=1e-9)
+    assert t.line[0] == pytest.approx(cx * np.cos(phi) + cy * np.sin(phi) + r, abs=1e-9)
     arc = Arc((cx, cy), r, start=phi - 0.1, span=0.2)
-    np.testing.assert_allclose(normalise(t.line), arc.tangent(phi), atol=1e-9)
+    aligned, _ = align_to(arc.tangent(phi), t.line)  # the same line, whatever its sign
+    np.testing.assert_allclose(_diff(aligned, arc.tangent(phi)), 0.0, atol=1e-9)
     n = np.array([np.cos(t.line[1]), np.sin(t.line[1])])
     assert n @ point == pytest.approx(t.line[0], abs=1e-9)  # the line passes through the point
+    # round trip: tangents predicted at three points of the circle fit the circle
+    phis = phi + np.array([0.0, 0.7, -0.9])
+    pts = np.array([cx, cy]) + r * np.c_[np.cos(phis), np.sin(phis)]
+    lines = np.array([circle_tangent([0.0, 0.0, 0.0], circle, p).line for p in pts])
+    np.testing.assert_allclose(fit_circle(lines).circle, circle, atol=1e-7)
 
 
 @given(coord, coord, ang, coord, coord, radius, coord, coord)
@@ -57,12 +67,13 @@ def test_jacobians_match_numerical_ones(x, y, psi, cx, cy, r, mx, my):
 
 @pytest.mark.parametrize("case", ["tangent through the map origin", "vehicle on the tangent"])
 def test_jacobians_at_the_edge_cases(case):
-    r = 5.0
-    if case == "tangent through the map origin":  # phi = pi: rho = -r + r = 0
-        circle, pose = np.array([r, 0.0, r]), np.array([2.0, 1.0, 0.4])
-        point = np.array([0.0, 0.0])
+    if case == "tangent through the map origin":  # origin outside the circle (5, 0, 3): the
+        # tangent at (3.2, 2.4) passes through it (rho = 5 cos(phi) + 3 = 0), with a slope
+        circle, pose = np.array([5.0, 0.0, 3.0]), np.array([0.5, 1.0, 0.4])
+        point = np.array([3.2, 2.4])
     else:  # the vehicle at the tangent point: rho_v = 0 in the vehicle frame
-        circle, point = np.array([1.0, -2.0, r]), np.array([1.0, -2.0]) + r * np.array([0.6, 0.8])
+        circle = np.array([1.0, -2.0, 5.0])
+        point = circle[:2] + 5.0 * np.array([0.6, 0.8])
         pose = np.array([point[0], point[1], -0.7])
     mid = transform_point_to_vehicle(pose, point)
     t = circle_tangent(pose, circle, mid)
@@ -74,9 +85,14 @@ def test_jacobians_at_the_edge_cases(case):
     for fun in (circle_tangent, observe_circle):
         _check(fun, pose, circle, mid)
         # and either side of the edge: no jump, no explosion
+        signs = set()
         for eps in (1e-6, -1e-6):
             shifted = fun(pose + [eps, eps, 0.0], circle, mid)
             assert np.all(np.abs(_diff(shifted.line, fun(pose, circle, mid).line)) < 1e-4)
+            signs.add(bool(shifted.line[0] > 0))
+        if fun is (circle_tangent if case == "tangent through the map origin"
+                   else observe_circle):
+            assert signs == {True, False}  # the edge is crossed, in the signed chart
 
 
 @given(coord, coord, ang, coord, coord, radius, ang, st.floats(-np.pi, np.pi))

@@ -544,6 +544,12 @@ def test_an_unanchored_scan_starts_no_landmark_while_the_heading_is_unsure():
     assert assigned.tolist() == [0, -1] and new.tolist() == [False, True]
     off = AssociationConfig()
     assert associate(far, lambda p: 0.0, off, None, unsure)[1].tolist() == [True, True]
+    # a pair dropped as ambiguous does not anchor the scan
+    strict = AssociationConfig(unanchored_birth_max_heading_std=4.0, reject_ambiguous=True)
+    ambiguous = np.array([[1.0, 1.5], [70.0, 80.0]])  # the first fits both landmarks
+    assigned, new = associate(ambiguous, lambda p: 0.0, strict, None, unsure)
+    assert assigned.tolist() == [-1, -1] and new.tolist() == [False, False]
+    assert associate(ambiguous, lambda p: 0.0, strict, None, sure)[1].tolist() == [False, True]
 
 
 def test_update_error_enters_the_update_not_the_gate():

@@ -92,8 +92,9 @@ class AssociationConfig(ConfigSection):
     module docstring (negative: off); ``curvature_rotation_std`` [deg]: in the update only (not
     the gate), a measurement of a landmark found curved gets at least this sd along the
     rotation about its segment's midpoint, i.e. about the curved wall's centre, which it does
-    not observe (:meth:`Extents.rotation_error`; 0: off). Off by default: measured on 20,000-step
-    isam2 arena runs (``scripts/diag_isam2_failure.py --seed N
+    not observe (:meth:`Extents.rotation_error`; 0: off; it needs the curvature test and
+    ``curvature_inflation >= 0``, which find the landmarks curved). Off by default: measured
+    on 20,000-step isam2 arena runs (``scripts/diag_isam2_failure.py --seed N
     'association={"curvature_rotation_std": 28.65}'``, 0.5 rad), seed 0 then holds (fails at
     15,048 without) and seed 4 fails later (5,017 against 2,798), but seeds 1, 2 and 3 fail at
     13,144, 11,089 and 6,245 (16,051, never, never without): 4 of 5 runs fail against 3 of 5
@@ -107,7 +108,8 @@ class AssociationConfig(ConfigSection):
     at 15,114 and seed 1 at 6,131 (an odometry tail at a return move, -28.8 deg at sd 7 deg,
     then new lines): 2 of 5, not a clear gain, so it is off by default.
     ``unanchored_birth_max_heading_std`` [deg]: a scan none of whose measurements is associated
-    starts no landmark while the predicted heading sd exceeds it (0: off; :func:`associate`).
+    starts no landmark while the heading sd of the pose the association uses exceeds it (0:
+    off; :func:`associate`).
     At 4 deg seeds 0 and 4 fail later (18,669 and 5,018 against 15,048 and 2,798) and seed 1
     at the same step (16,051); with the cap above (10 deg) seeds 0 and 1 failed at 2,431 and 161
     (benchmarks/RESULTS.md, session 9); off by default."""
@@ -224,8 +226,11 @@ def associate(d2: NDArray, joint_d2: JointDistance, cfg: AssociationConfig,
               allowed: NDArray[np.bool_] | None = None, heading_var: float = 0.0):
     """Pairs and new-landmark flags from the IC matrix ``d2`` (M, L); ``allowed`` (M, L), if
     given, removes pairs (e.g. :meth:`Extents.allowed`) before anything else. ``heading_var``
-    [rad^2]: the predicted heading variance; with ``unanchored_birth_max_heading_std`` on, a
-    scan none of whose measurements is associated starts no landmark while it is larger.
+    [rad^2]: the heading variance of the pose the association uses (the predicted pose, after
+    a compass update where the step has one; in sub-maps the local map's, which starts at 0
+    with each local map); with ``unanchored_birth_max_heading_std`` on, a scan none of whose
+    measurements is associated (after ``reject_ambiguous``) starts no landmark while it is
+    larger.
 
     Returns ``(assigned (M,), new (M,) bool)``: assigned landmark or -1, and whether an
     unassigned measurement is far enough from every landmark to start one.
@@ -241,11 +246,11 @@ def associate(d2: NDArray, joint_d2: JointDistance, cfg: AssociationConfig,
     else:
         assigned = nearest_neighbour(d2, ic_gate, cfg.method)
     new = (assigned < 0) & (d2.min(axis=1) > gate(cfg.new_landmark_probability, 2))
+    if cfg.reject_ambiguous:
+        assigned = np.where((d2 <= ic_gate).sum(axis=1) > 1, -1, assigned)
     limit = cfg.unanchored_birth_max_heading_std
     if limit > 0 and heading_var > np.deg2rad(limit) ** 2 and not np.any(assigned >= 0):
         new[:] = False
-    if cfg.reject_ambiguous:
-        assigned = np.where((d2 <= ic_gate).sum(axis=1) > 1, -1, assigned)
     return assigned, new
 
 

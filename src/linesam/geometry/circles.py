@@ -112,9 +112,11 @@ def fit_circle(lines: ArrayLike, covs: ArrayLike | None = None, iterations: int 
     ``d rho - (t . c) d theta`` (``t = (-sin theta, cos theta)``), at the current fit
     (``iterations`` passes), since theta enters the design matrix. A tangent whose error is a
     rotation about its tangent point (``d rho = (t . c) d theta``) leaves the residual
-    unchanged to first order: it is still tangent to the circle. Without
-    ``covs`` every tangent has unit weight. Raises ValueError with fewer than three tangents
-    or when their normals do not span the plane (parallel tangents) or ``r <= 0``.
+    unchanged to first order: it is still tangent to the circle. Without ``covs`` every
+    tangent has unit weight and the covariance is scaled by the residual variance (with
+    exactly three tangents there is none: it is then ``(A^T A)^-1``, i.e. unit rho variance).
+    Raises ValueError with fewer than three tangents, when their normals do not span the
+    plane (parallel tangents) or when ``r <= 0``.
     """
     ln = _as(lines, 2, "lines").reshape(-1, 2)
     k = len(ln)
@@ -126,12 +128,15 @@ def fit_circle(lines: ArrayLike, covs: ArrayLike | None = None, iterations: int 
     if np.linalg.matrix_rank(A, tol=1e-9) < 3:
         raise ValueError("fit_circle: the tangents do not determine a circle (parallel normals)")
     w = np.ones(k)
-    for _ in range(max(1, iterations) if C is not None else 1):
-        sol = np.linalg.lstsq(A * np.sqrt(w)[:, None], b * np.sqrt(w), rcond=None)[0]
-        if C is None:
-            break
+
+    def solve(w: NDArray) -> NDArray:
+        return np.linalg.lstsq(A * np.sqrt(w)[:, None], b * np.sqrt(w), rcond=None)[0]
+
+    sol = solve(w)
+    for _ in range(max(1, iterations) if C is not None else 0):
         lever = -np.sin(ln[:, 1]) * sol[0] + np.cos(ln[:, 1]) * sol[1]
         w = 1.0 / (C[:, 0, 0] - 2 * lever * C[:, 0, 1] + lever**2 * C[:, 1, 1])
+        sol = solve(w)  # the returned circle, cov and chi2 all use these weights
     if not sol[2] > 0:
         raise ValueError(f"fit_circle: radius {sol[2]:.3g} m <= 0 (normals towards the centre?)")
     res = b - A @ sol
