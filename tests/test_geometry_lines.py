@@ -31,6 +31,13 @@ def test_wrap_angle_edges():
     assert wrap_angle(-np.pi) == np.pi
     assert wrap_angle(3 * np.pi) == np.pi
     np.testing.assert_allclose(wrap_angle([0.0, 2 * np.pi, -0.5]), [0.0, 0.0, -0.5], atol=1e-15)
+    # just above pi: np.mod rounds up to 2 pi there; the result must stay in (-pi, pi]
+    just_above = np.pi + 4.669697461688542e-16
+    assert -np.pi < wrap_angle(just_above) <= np.pi
+    assert -np.pi < normalise([-1.0, 4.669697461688542e-16])[1] <= np.pi  # found by hypothesis
+    for k in range(1, 60):
+        a = np.nextafter(-np.pi, -4.0) - k * 1e-16
+        assert -np.pi < wrap_angle(a) <= np.pi
 
 
 @given(rhos, angles)

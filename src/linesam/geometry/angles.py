@@ -14,10 +14,13 @@ TWO_PI = 2.0 * np.pi
 def wrap_angle(angle: ArrayLike) -> NDArray[np.float64]:
     """Wrap angles (radians) into ``(-pi, pi]``; vectorised, returns a float array.
 
-    ``pi`` maps to ``pi`` and ``-pi`` maps to ``pi``.
+    ``pi`` maps to ``pi`` and ``-pi`` maps to ``pi``. ``np.mod`` can round up to the divisor
+    itself (``pi + 4.7e-16``: ``mod(-4.4e-16, 2 pi)`` is ``2 pi`` in floats), which would give
+    ``-pi``; such results are moved to ``pi``, the same angle.
     """
     a = np.asarray(angle, dtype=float)
-    return np.pi - np.mod(np.pi - a, TWO_PI)
+    out = np.pi - np.mod(np.pi - a, TWO_PI)
+    return np.where(out <= -np.pi, out + TWO_PI, out)
 
 
 def angle_diff(a: ArrayLike, b: ArrayLike) -> NDArray[np.float64]:
