@@ -37,15 +37,10 @@ from linesam.backends.motion import motion
 from linesam.geometry.angles import wrap_angle
 from linesam.geometry.circles import observe_circle
 from linesam.geometry.lines import line_residual
-from linesam.geometry.transforms import g, h
+from linesam.geometry.transforms import g, h, transform_point_to_map
 
 ARC_ID, RADIUS = 5, float(np.sqrt(74.0))
 GATE = 13.8  # chi-square 0.999, 2 dof
-
-
-def _to_map(pose: NDArray, v: NDArray) -> NDArray:
-    c, s = np.cos(pose[2]), np.sin(pose[2])
-    return pose[:2] + np.array([c * v[0] - s * v[1], s * v[0] + c * v[1]])
 
 
 def _innovation(kind: str, x: NDArray, i: int, z: NDArray, mid_v: NDArray
@@ -70,7 +65,7 @@ def _initial(kind: str, v: NDArray, mid_v: NDArray) -> NDArray:
     if kind == "line":
         return g(v[:3], v[3:5]).line
     th = v[4] + v[2]
-    return _to_map(v[:3], mid_v) - RADIUS * np.array([np.cos(th), np.sin(th)])
+    return transform_point_to_map(v[:3], mid_v) - RADIUS * np.array([np.cos(th), np.sin(th)])
 
 
 def _forward_diff(f, kind: str, v: NDArray, rest: tuple, cols, wrap_theta: bool = False,

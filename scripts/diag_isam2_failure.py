@@ -29,14 +29,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 from bench_smoothers import _arena
 from linesam.backends import Context, create
 from linesam.geometry.angles import wrap_angle
+from linesam.geometry.transforms import between
 from trace_isam2 import _value
-
-
-def _relative(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """The motion from pose ``a`` to pose ``b`` in the frame of ``a``."""
-    c, s = np.cos(a[2]), np.sin(a[2])
-    d = b[:2] - a[:2]
-    return np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1], wrap_angle(b[2] - a[2])])
 
 
 def main() -> None:
@@ -60,7 +54,7 @@ def main() -> None:
         err, sd = wrap_angle(e.pose[2] - st.true_pose[2]), np.sqrt(e.pose_cov[2, 2])
         odo = np.nan
         if st.odometry is not None:
-            t = _relative(np.asarray(sc.steps[k - 1].true_pose), np.asarray(st.true_pose))
+            t = between(sc.steps[k - 1].true_pose, st.true_pose)
             odo = wrap_angle(st.odometry.delta[2] - t[2]) / np.sqrt(st.odometry.cov[2, 2])
         pairs = []
         if len(est.rec.scans) > n_scans:

@@ -509,12 +509,13 @@ def test_rotation_error_tops_up_a_curved_landmarks_rotation_variance_only():
         pose = np.array([0.0, y, 0.0])
         ext, line, test, seg = _wall_extents(6.0)
         E = ext.model_error(line, pose, z, seg, test)[0, 0]
-        X = ext.rotation_error(line, pose, z, seg, test, var)[0, 0]
+        X = ext.rotation_error(line, pose, z, seg, test._replace(rotation_var=var))[0, 0]
         assert (E + X)[1, 1] == pytest.approx(max(var, E[1, 1]), rel=1e-9)
         assert np.linalg.matrix_rank(E + X, tol=1e-12) == 1  # one direction only
-        assert ext.rotation_error(line, pose, z, seg, test, 0.0) is None
+        assert ext.rotation_error(line, pose, z, seg, test) is None  # rotation_var 0: off
         ext, line, test, seg = _wall_extents(0.0)
-        assert np.all(ext.rotation_error(line, pose, z, seg, test, var) == 0.0)
+        assert np.all(ext.rotation_error(line, pose, z, seg, test._replace(rotation_var=var))
+                      == 0.0)
 
 
 def test_curvature_max_error_caps_the_model_error():

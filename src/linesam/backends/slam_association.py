@@ -142,7 +142,8 @@ class AssociationConfig(ConfigSection):
                              float(norm.ppf(self.inflation_probability)),
                              float(np.deg2rad(self.curvature_max_heading_std)) ** 2,
                              float(np.deg2rad(self.curvature_max_error)) ** 2
-                             if self.curvature_max_error < 180.0 else np.inf)
+                             if self.curvature_max_error < 180.0 else np.inf,
+                             float(np.deg2rad(self.curvature_rotation_std)) ** 2)
 
     def validate(self, where: str) -> None:
         check_range(where, "new_landmark_probability", self.new_landmark_probability,
@@ -162,6 +163,7 @@ class CurvatureTest(NamedTuple):
     inflation_z: float = 0.5
     max_heading_var: float = np.inf  # [rad^2]: no test at a step whose heading is less sure
     max_error_var: float = np.inf  # [rad^2]: cap of the model error's theta variance
+    rotation_var: float = 0.0  # [rad^2]: the update-only rotation error (0: off)
 
 
 JointDistance = Callable[[list[tuple[int, int]]], float]
@@ -252,6 +254,14 @@ def associate(d2: NDArray, joint_d2: JointDistance, cfg: AssociationConfig,
     if limit > 0 and heading_var > np.deg2rad(limit) ** 2 and not np.any(assigned >= 0):
         new[:] = False
     return assigned, new
+
+
+def _pair_blocks(var: NDArray, JJ: NDArray, n_lines: int) -> NDArray:
+    """(M, L, 2, 2) covariances ``var[i, j] J_i J_i^T`` for the first ``k`` landmarks of
+    ``var`` (M, k), zero for the others."""
+    out = np.zeros((len(JJ), n_lines, 2, 2))
+    out[:, :var.shape[1]] = var[..., None, None] * JJ[:, None]
+    return out
 
 
 def _tangential(lines: NDArray, points: NDArray) -> NDArray:
@@ -432,43 +442,38 @@ class Extents:
         parts = self._rotation_parts(lines, pose, z, segments_vehicle, test)
         if parts is None:
             return None
-        sigma2, _, JJ, out = parts
-        k = sigma2.shape[1]
-        out[:, :k] = sigma2[..., None, None] * JJ[:, None]
-        return out
+        sigma2, _, JJ, n = parts
+        return _pair_blocks(sigma2, JJ, n)
 
     def rotation_error(self, lines: NDArray, pose: NDArray, z: NDArray,
-                       segments_vehicle: NDArray, test: CurvatureTest | None,
-                       rotation_var: float) -> NDArray | None:
+                       segments_vehicle: NDArray, test: CurvatureTest | None) -> NDArray | None:
         """(M, L, 2, 2): what the update (not the association gate) adds to :meth:`model_error`
         for a landmark found curved (``kappa > 0``), so that the pair's error along a rotation
         of the measured line about its segment's midpoint has a variance of at least
-        ``rotation_var`` [rad^2] (``AssociationConfig.curvature_rotation_std``). To first order
-        that is the vehicle's rotation about the curved wall's centre (the midpoint lies on
-        the wall, where the measured line is tangent), which a measurement of a circle does not
-        observe (:mod:`linesam.geometry.circles`) while a line landmark for a piece of it
+        ``test.rotation_var`` [rad^2] (``AssociationConfig.curvature_rotation_std``). To first
+        order that is the vehicle's rotation about the curved wall's centre (the midpoint lies
+        on the wall, where the measured line is tangent), which a measurement of a circle does
+        not observe (:mod:`linesam.geometry.circles`) while a line landmark for a piece of it
         would: the landmark then keeps what the measurement says about the distance to the
         wall and drops what it would wrongly say about the heading. ``None`` when off."""
-        if not rotation_var > 0:
+        if test is None or not test.rotation_var > 0:
             return None
         parts = self._rotation_parts(lines, pose, z, segments_vehicle, test)
         if parts is None:
             return None
-        sigma2, curved, JJ, out = parts
-        k = sigma2.shape[1]
-        extra = np.where(curved[None], np.maximum(rotation_var - sigma2, 0.0), 0.0)
-        out[:, :k] = extra[..., None, None] * JJ[:, None]
-        return out
+        sigma2, curved, JJ, n = parts
+        extra = np.where(curved[None], np.maximum(test.rotation_var - sigma2, 0.0), 0.0)
+        return _pair_blocks(extra, JJ, n)
 
     def _rotation_parts(self, lines, pose, z, segments_vehicle, test):
-        """The pieces of :meth:`model_error`: ``sigma2`` (M, k) [rad^2], ``curved`` (k,)
-        (``kappa > 0``), ``J J^T`` (M, 2, 2) of the rotation about each segment's midpoint
-        and a zero (M, L, 2, 2) array; ``None`` when the model error is off."""
+        """The pieces of :meth:`model_error`: ``sigma2`` (M, k) [rad^2] for the first ``k``
+        landmarks (those with statistics), ``curved`` (k,) (``kappa > 0``), ``J J^T`` (M, 2, 2)
+        of the rotation about each segment's midpoint and the number of landmarks ``L``;
+        ``None`` when the model error is off."""
         lines = np.asarray(lines, float).reshape(-1, 2)
         if test is None or test.inflation < 0 or len(lines) == 0 or len(z) == 0:
             return None
         z = np.asarray(z, float)
-        out = np.zeros((len(z), len(lines), 2, 2))
         k = min(len(lines), len(self.curv))
         kappa, s_bar = self.curvature(lines[:k], test) if k else (np.zeros(0), np.zeros(0))
         t = np.stack([-np.sin(lines[:k, 1]), np.cos(lines[:k, 1])], axis=-1)  # (k, 2)
@@ -479,7 +484,7 @@ class Extents:
                             test.max_error_var)
         lever = -np.sin(z[:, 1]) * mid_v[:, 0] + np.cos(z[:, 1]) * mid_v[:, 1]  # (M,) m
         J = np.stack([np.where(np.isfinite(lever), lever, 0.0), np.ones(len(z))], axis=-1)
-        return sigma2, kappa > 0, J[:, :, None] * J[:, None, :], out
+        return sigma2, kappa > 0, J[:, :, None] * J[:, None, :], len(lines)
 
     def note_splits(self, new_pairs: list[tuple[int, int]], compatible: NDArray) -> None:
         """After :meth:`add`: measurement ``i`` started landmark ``j`` for each of

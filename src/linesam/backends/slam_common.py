@@ -176,8 +176,7 @@ def process_with_extents(filt, extents: Extents, step: Step, cfg: AssociationCon
     filt.association_mask = extents.allowed(filt.x[3:], filt.x[:3], seg, cfg.extent_tolerance,
                                             z, R, test, float(filt.P[2, 2]))
     filt.model_error = extents.model_error(filt.x[3:], filt.x[:3], z, seg, test)
-    filt.update_error = extents.rotation_error(filt.x[3:], filt.x[:3], z, seg, test,
-                                               np.deg2rad(cfg.curvature_rotation_std) ** 2)
+    filt.update_error = extents.rotation_error(filt.x[3:], filt.x[:3], z, seg, test)
     filt.last_assignment = None
     try:
         out = filt.process(z, R, cfg, step.index, scan_covariance(step))

@@ -1203,9 +1203,7 @@ class _LineSmoother(Estimator):
         allowed = self.extents.allowed(self.lines, pred, self._segments, tol, z, R, test,
                                        float(P_pred[2, 2]))
         ekf.model_error = self.extents.model_error(self.lines, pred, z, self._segments, test)
-        ekf.update_error = self.extents.rotation_error(
-            self.lines, pred, z, self._segments, test,
-            np.deg2rad(self.config.association.curvature_rotation_std) ** 2)
+        ekf.update_error = self.extents.rotation_error(self.lines, pred, z, self._segments, test)
         d2, parts = ekf.individual_compatibility(z, R)
         if n and inactive:
             d2[:, inactive] = np.inf  # marginalised lines can no longer take measurements

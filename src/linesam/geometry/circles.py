@@ -26,7 +26,8 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from linesam.geometry.transforms import h
+from linesam.geometry.lines import as_lines
+from linesam.geometry.transforms import h, transform_point_to_map
 
 #: Below this distance [m] between the midpoint and the centre the bearing is undefined.
 MIN_CENTRE_DISTANCE = 1e-9
@@ -52,10 +53,10 @@ def _as(a: ArrayLike, n: int, what: str) -> NDArray[np.float64]:
 def circle_tangent(pose: ArrayLike, circle: ArrayLike, mid_vehicle: ArrayLike) -> CircleTangent:
     """The map-frame tangent of ``circle`` at the bearing of ``mid_vehicle`` (see the module
     docstring), with its Jacobians. Broadcasts over leading axes."""
-    p, c, mv = _as(pose, 3, "poses"), _as(circle, 3, "circles"), _as(mid_vehicle, 2, "midpoints")
-    cs, sn = np.cos(p[..., 2]), np.sin(p[..., 2])
-    rx, ry = cs * mv[..., 0] - sn * mv[..., 1], sn * mv[..., 0] + cs * mv[..., 1]  # R(psi) m_v
-    dx, dy = p[..., 0] + rx - c[..., 0], p[..., 1] + ry - c[..., 1]
+    p, c = _as(pose, 3, "poses"), _as(circle, 3, "circles")
+    m = transform_point_to_map(p, _as(mid_vehicle, 2, "midpoints"))
+    rx, ry = m[..., 0] - p[..., 0], m[..., 1] - p[..., 1]  # R(psi) m_v
+    dx, dy = m[..., 0] - c[..., 0], m[..., 1] - c[..., 1]
     dist = np.hypot(dx, dy)
     if np.any(~(dist > MIN_CENTRE_DISTANCE)):
         raise ValueError("circle_tangent: a segment midpoint is at the circle's centre "
@@ -118,7 +119,7 @@ def fit_circle(lines: ArrayLike, covs: ArrayLike | None = None, iterations: int 
     Raises ValueError with fewer than three tangents, when their normals do not span the
     plane (parallel tangents) or when ``r <= 0``.
     """
-    ln = _as(lines, 2, "lines").reshape(-1, 2)
+    ln = as_lines(lines).reshape(-1, 2)
     k = len(ln)
     if k < 3:
         raise ValueError(f"fit_circle needs at least 3 tangents; got {k}")
