@@ -1,7 +1,8 @@
 """Per-step CPU trace of the ``isam2`` back-end on one arena run (the arena of
 ``bench_smoothers.py``): step (``step`` + ``estimate``), ``ISAM2.update`` and joint-query times
-[ms] and the number of map lines (merged ones not counted), printed per 1,000 steps and saved
-as an (N, 5) array.
+[ms] and the number of map lines taking measurements (not those merged into another or taken
+over by a circle landmark), printed per 1,000 steps with the number of circles, and saved as an
+(N, 5) array.
 
 Run: ``python benchmarks/trace_isam2.py 20000 [out.npy] [--no-arc | --facets] [name=value ...]``
 (``--no-arc``: the same arena without its curved wall; ``--facets``: its curved wall measured
@@ -63,11 +64,12 @@ def main() -> None:
         est.step(step)
         est.estimate()
         rows.append((k, 1e3 * (time.process_time() - t0), 1e3 * last["update"],
-                     1e3 * last["joint"], int(est.alive.sum())))
+                     1e3 * last["joint"], int((est.alive & ~est.retired).sum())))
         if (k + 1) % 1000 == 0:
             a = np.array(rows[-1000:])
             print(f"{k + 1} step {a[:, 1].mean():.2f} update {a[:, 2].mean():.2f} joint "
-                  f"{a[:, 3].mean():.2f} ms, lines {int(a[-1, 4])}", flush=True)
+                  f"{a[:, 3].mean():.2f} ms, lines {int(a[-1, 4])}, circles {len(est.circles)}",
+                  flush=True)
     np.save(out, np.array(rows))
 
 

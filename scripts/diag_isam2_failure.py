@@ -11,7 +11,9 @@ for 20 steps (the failure, as in ``diag_arc_heading.py``) or ``--steps``, then p
   its birth step's other measurements were associated with existing lines (0: nothing
   anchored the pose it was born from).
 
-No ground truth reaches the estimator. ``name=value`` are ``isam2`` settings (JSON values).
+Also prints the median and the share beyond 9 of the heading's ``(err/sd)^2`` up to the failure
+and any circle landmark found (``circle_landmarks=true``). No ground truth reaches the
+estimator. ``name=value`` are ``isam2`` settings (JSON values).
 
     .venv/bin/python scripts/diag_isam2_failure.py --steps 16000 --seed 0
 """
@@ -48,7 +50,7 @@ def main() -> None:
     rows, birth = [], {}  # birth: line -> (step, heading sd [deg], anchored measurements)
     fail, run = None, 0
     for k, st in enumerate(sc.steps):
-        n_scans, n_lines = len(est.rec.scans), est.n_lines
+        n_scans, n_lines, n_obs = len(est.rec.scans), est.n_lines, len(est.circle_obs)
         est.step(st)
         e = est.estimate()
         err, sd = wrap_angle(e.pose[2] - st.true_pose[2]), np.sqrt(e.pose_cov[2, 2])
@@ -66,7 +68,9 @@ def main() -> None:
                 pairs.append((wall, j, j >= n_lines))
             for j in range(n_lines, est.n_lines):
                 birth[j] = (k, float(np.degrees(sd)), sum(not b for *_, b in pairs))
-        rows.append((k, np.degrees(err), np.degrees(sd), odo, e.nis, e.nis_dof, pairs))
+        on_circle = sum(len(o[2]) for o in est.circle_obs[n_obs:])
+        rows.append((k, np.degrees(err), np.degrees(sd), odo, e.nis, e.nis_dof, pairs,
+                     on_circle))
         run = run + 1 if (err / sd) ** 2 > 25 else 0
         if fail is None and run == 20:
             fail = k - 19
@@ -76,12 +80,19 @@ def main() -> None:
           f"heading beyond 5 sd for 20 steps from step {fail if fail is not None else 'never'} "
           f"({len(rows)} steps run)")
     end = fail if fail is not None else len(rows)
-    for k, err, sd, odo, nis, dof, pairs in rows[max(0, end - a.before):end + 10]:
+    for k, err, sd, odo, nis, dof, pairs, on_circle in rows[max(0, end - a.before):end + 10]:
         seen = "; ".join(f"{w}->L{j}{' new' if b else ''} (home {home[j].most_common(1)[0][0]})"
                          for w, j, b in pairs)
         nis_s = "-" if nis is None else f"{nis:.1f}/{dof}"
         print(f"  {k}: heading err {err:6.1f} sd {sd:4.1f} deg, odometry {odo:5.2f} sd, "
-              f"NIS {nis_s}; {seen}")
+              f"NIS {nis_s}; {seen}{f'; {on_circle} on circles' if on_circle else ''}")
+    r2 = np.array([(err / sd) ** 2 for _, err, sd, *_ in rows[:end]])
+    print(f"heading (err/sd)^2 up to there: median {np.median(r2):.2f}, beyond 9 "
+          f"{100 * np.mean(r2 > 9):.2f} % (ideal 0.45, 0.27 %)")
+    for c in range(len(getattr(est, "circles", ()))):
+        print(f"circle {c}: found at step {est.circle_found[c]}, (cx, cy, r) "
+              f"{np.round(est.circles[c], 3).tolist()} m, took over lines "
+              f"{est.circle_members[c]}")
     print("map at that step, by home wall (theta and its sd in deg):")
     by_wall: dict[int, list[int]] = {}
     for j in np.flatnonzero(est.alive):
@@ -96,7 +107,8 @@ def main() -> None:
                   f"sd {np.degrees(np.sqrt(est.line_covs[j][1, 1])):4.1f}, "
                   f"{sum(home[j].values())} measurements (other walls "
                   f"{sum(home[j].values()) - home[j][wall]}); born at step {b[0]}, heading sd "
-                  f"{b[1]:.1f}, {b[2]} anchored")
+                  f"{b[1]:.1f}, {b[2]} anchored"
+                  f"{'; taken over by a circle' if est.retired[j] else ''}")
 
 
 if __name__ == "__main__":

@@ -121,9 +121,22 @@ from scipy.stats import chi2
 from linesam import bayes_tree_patch
 from linesam.backends.association import gate as chi2_gate
 from linesam.backends.base import Context, Estimate, Estimator, Result, register
+from linesam.backends.circle_map import (
+    BearingExtent,
+    C,
+    circle_compatibility,
+    find_circle,
+    tangent_to,
+)
 from linesam.backends.line_ekf import LineEKF, _blockdiag
 from linesam.backends.motion import motion
-from linesam.backends.slam_association import Extents, associate, grown, merge_pairs
+from linesam.backends.slam_association import (
+    Extents,
+    associate,
+    grown,
+    merge_pairs,
+    segments_to_map,
+)
 from linesam.backends.slam_common import (
     SLAMConfig,
     line_blocks,
@@ -133,8 +146,9 @@ from linesam.backends.slam_common import (
     vehicle_measurements,
 )
 from linesam.config import Range
-from linesam.errors import EstimationError
+from linesam.errors import ConfigError, EstimationError
 from linesam.factors import graph_io
+from linesam.factors.circle_factor import circle_factor
 from linesam.factors.graph import (
     GraphRecord,
     L,
@@ -277,6 +291,11 @@ class SmootherConfig(SLAMConfig):
     factorization: Literal["cholesky", "qr"] = "cholesky"
     line_copy_steps: Annotated[int, Range(0, 10_000_000)] = 200
     lines_last: bool = True
+    circle_landmarks: bool = False
+    circle_min_lines: Annotated[int, Range(4, 1000)] = 4
+    circle_min_measurements: Annotated[int, Range(1, 10_000_000)] = 10
+    circle_check_steps: Annotated[int, Range(1, 10_000_000)] = 25
+    circle_prior_inflation: Annotated[float, Range(1.0, 1e12)] = 4.0
 
 
 def optimize(graph, initial, cfg: SmootherConfig) -> tuple[gtsam.Values, dict[str, Any]]:
@@ -314,17 +333,21 @@ def optimize(graph, initial, cfg: SmootherConfig) -> tuple[gtsam.Values, dict[st
 #: this fraction (fixed ties of 1e-4 widened it by 2 % at 79 copies, 6 % at 239).
 COPY_FRACTION = 1e-5
 
+#: Measurements a line needs before a known circle may take it over (not a setting)
+CIRCLE_ABSORB_MEASUREMENTS = 3
+
 #: Relative cost difference below which a realignment hypothesis ties with no rotation
 #: (:func:`realign_segments`; not a setting): the batch LM's relative decrease tolerance.
 REALIGN_TIE = LMSettings().relative_tol
 
 
-def _copy_key(j: int, c: int) -> int:
-    """Key of copy ``c`` >= 1 of line ``j`` (copy 0 is ``L(j)``)."""
-    return gtsam.symbol("m", (j << 24) | c)
+def _copy_key(j: int, c: int, base: str = "l") -> int:
+    """Key of copy ``c`` >= 1 of line ``j`` (copy 0 is ``L(j)``); with ``base`` "c", of circle
+    ``j`` (copy 0 is ``C(j)``)."""
+    return gtsam.symbol("m" if base == "l" else "n", (j << 24) | c)
 
 
-_X_CHR, _L_CHR = ord("x"), ord("l")  # symbol characters of X and L
+_X_CHR, _L_CHR, _C_CHR = ord("x"), ord("l"), ord("c")  # symbol characters of X, L and C
 
 
 def _copy_index(key: int | None) -> int:
@@ -355,33 +378,41 @@ class _FullISAM2:
         self.copy_fraction = copy_fraction
         self._current: dict[int, int] = {}  # L(j) -> key of its current copy (if not L(j))
         self.lines_last = lines_last
-        self._at_root: set[int] = set()  # lines j whose current variable is kept at the root
+        self._at_root: set[int] = set()  # L(j) / C(j) whose current variable is kept at the root
 
-    def renew(self, ids: NDArray, lines: NDArray, covs: NDArray, graph, vals) -> None:
+    def renew(self, ids: NDArray, lines: NDArray, covs: NDArray, graph, vals,
+              base: str = "l") -> None:
         """Start a new copy of line ``ids[i]`` (initialised at ``lines[i]``, its current
         estimate, and tied to its last copy in ``graph`` with ``copy_fraction`` times
-        ``covs[i]``, the line's current (2, 2) marginal covariance) for each ``i``."""
+        ``covs[i]``, the line's current (2, 2) marginal covariance) for each ``i``; with
+        ``base`` "c", of circles (``lines`` (n, 3), ``covs`` (n, 3, 3))."""
         for i, line in enumerate(lines):
             j = int(ids[i])
-            c = _copy_index(self._current.get(L(j))) + 1
+            key = L(j) if base == "l" else C(j)
+            c = _copy_index(self._current.get(key)) + 1
             if c >= 1 << 24:
-                raise EstimationError(f"line {j}: more than 2^24 copies")
-            new = _copy_key(j, c)
+                raise EstimationError(f"landmark {j}: more than 2^24 copies")
+            new = _copy_key(j, c, base)
             vals.insert(new, np.asarray(line, float))
-            graph.add(self._tie(self._key(L(j)), new, covs[i]))
-            self._current[L(j)] = new
+            graph.add(self._tie(self._key(key), new, covs[i]))
+            self._current[key] = new
 
     def _tie(self, k1: int, k2: int, cov: NDArray) -> gtsam.BetweenFactorVector:
-        """``v2 - v1 = 0`` with ``copy_fraction`` times ``cov`` (2, 2)."""
-        C = 0.5 * (cov + cov.T) * self.copy_fraction + np.eye(2) * 1e-15
-        return gtsam.BetweenFactorVector(k1, k2, np.zeros(2),
-                                         gtsam.noiseModel.Gaussian.Covariance(C))
+        """``v2 - v1 = 0`` with ``copy_fraction`` times ``cov`` (d, d)."""
+        d = len(cov)
+        Ct = 0.5 * (cov + cov.T) * self.copy_fraction + np.eye(d) * 1e-15
+        return gtsam.BetweenFactorVector(k1, k2, np.zeros(d),
+                                         gtsam.noiseModel.Gaussian.Covariance(Ct))
+
+    def retire(self, key: int) -> None:
+        """``key`` (``L(j)``) takes no more measurements: no longer kept at the root."""
+        self._at_root.discard(key)
 
     def merge(self, a: int, b: int, cov: NDArray, graph) -> None:
         """Tie line ``b``'s current variable to line ``a``'s in ``graph`` (``cov``: the (2, 2)
         covariance of ``b - a``): the online merge of :class:`SmootherConfig`."""
         graph.add(self._tie(self._key(L(a)), self._key(L(b)), cov))
-        self._at_root.discard(b)  # b takes no more measurements: no longer kept at the root
+        self._at_root.discard(L(b))  # b takes no more measurements: no longer kept at the root
 
     def line_keys(self, ids: list[int]) -> list[int]:
         """The current variable of each line in ``ids``."""
@@ -405,12 +436,12 @@ class _FullISAM2:
             last, again = gtsam.KeyGroupMap(), gtsam.KeyList()
             for key in vals.keys():
                 sym = gtsam.Symbol(key)
-                if sym.chr() == _L_CHR:
-                    self._at_root.add(sym.index())
+                if sym.chr() in (_L_CHR, _C_CHR):
+                    self._at_root.add(key)
                 elif sym.chr() == _X_CHR:
                     last.insert2(key, 1)
-            for j in self._at_root:
-                key = self._key(L(j))
+            for base in self._at_root:
+                key = self._key(base)
                 last.insert2(key, 1)
                 if not vals.exists(key):
                     again.push_back(key)
@@ -426,9 +457,9 @@ class _FullISAM2:
         est = self.isam.calculateEstimate()
         for key, cur in self._current.items():
             est.update(key, est.atVector(cur))
-            j = gtsam.Symbol(key).index()
+            sym = gtsam.Symbol(key)
             for c in range(1, _copy_index(cur) + 1):
-                est.erase(_copy_key(j, c))
+                est.erase(_copy_key(sym.index(), c, "l" if sym.chr() == _L_CHR else "c"))
         return est
 
     def pose_marginals(self, n: int, poses: NDArray) -> NDArray:
@@ -466,8 +497,10 @@ class _FullISAM2:
         Ri = np.linalg.inv(R)  # small upper-triangular: (3 + 2n) square
         step = Ri @ d.ravel()
         p = self.lp.atPose2(pose_key).retract(step[:3])
-        lines = np.stack([self.lp.atVector(k) for k in line_keys]) + step[3:].reshape(-1, 2) \
-            if line_keys else np.zeros((0, 2))
+        lines = np.concatenate([self.lp.atVector(k) for k in line_keys]) + step[3:] \
+            if line_keys else np.zeros(0)
+        if all(gtsam.Symbol(k).chr() in (_L_CHR, ord("m")) for k in line_keys):
+            lines = lines.reshape(-1, 2)  # lines only: (n, 2); with circles the flat vector
         return np.array([p.x(), p.y(), p.theta()]), lines, Ri @ Ri.T
 
     def all_poses(self, n: int) -> NDArray:
@@ -1113,6 +1146,23 @@ class _LineSmoother(Estimator):
         self.merged: list[tuple[int, int, int, float]] = []  # (step, kept, merged, d2)
         self._online_merge = (config.online_merge_probability > 0.5
                               and not config.fixed_lag_steps)
+        # circle landmarks (SmootherConfig.circle_landmarks; full iSAM2 only)
+        if config.circle_landmarks and config.fixed_lag_steps:
+            raise ConfigError("isam2: circle_landmarks needs full iSAM2 (fixed_lag_steps = 0)")
+        self.retired = np.zeros(0, dtype=bool)  # lines a circle replaced (kept in the map)
+        self._viewpoints = np.zeros((0, 2))  # predicted vehicle position at each line's birth
+        self._n_measured = np.zeros(0, dtype=np.int64)  # measurements of each line
+        self.circles = np.zeros((0, 3))
+        self.circle_covs = np.zeros((0, 3, 3))
+        self.circle_extent = BearingExtent()
+        self.circle_members: list[list[int]] = []
+        self.circle_inside: list[bool] = []
+        self.circle_found: list[int] = []  # the step each circle was found
+        self.circle_priors: list[tuple[int, NDArray, NDArray]] = []  # (circle, mean, cov)
+        self.circle_obs: list[tuple[int, int, NDArray, NDArray, NDArray]] = []  # k, c, z, R, mid
+        self._full_cov: NDArray | None = None  # (pose, lines, circles) of the last refresh
+        self._n_joint_circles = 0  # circles in _full_cov
+        self._circle_pending: list[tuple[int, int]] = []
 
     # -- one step ---------------------------------------------------------------------------
     def step(self, step: Step) -> None:
@@ -1137,8 +1187,9 @@ class _LineSmoother(Estimator):
             self.rec.odometry.append((k, u.copy(), Q.copy()))
             graph.add(odometry_factor(X(k - 1), X(k), u, Q))
             pred, F, G = motion(self.pose, u)
-            # the joint (pose, lines) marginal propagated like an EKF prediction
-            P_pred = self.joint_cov.copy()
+            # the joint (pose, lines) marginal propagated like an EKF prediction (with circles,
+            # the joint (pose, lines, circles) one)
+            P_pred = (self._full_cov if self._n_joint_circles else self.joint_cov).copy()
             P_pred[:3, :] = F @ P_pred[:3, :]
             P_pred[:, :3] = P_pred[:, :3] @ F.T
             P_pred[:3, :3] += G @ Q @ G.T
@@ -1148,18 +1199,31 @@ class _LineSmoother(Estimator):
             self._merge(graph)
         every = self.config.line_copy_steps
         if every and k % every == 0 and self.n_lines and not self.config.fixed_lag_steps:
-            live = np.flatnonzero(self.alive)
+            live = np.flatnonzero(self.alive & ~self.retired)
             self.solver.renew(live, self.lines[live], self.line_covs[live], graph, vals)
+            if self._n_joint_circles:
+                c = np.arange(self._n_joint_circles)
+                self.solver.renew(c, self.circles[c], self.circle_covs[c], graph, vals, "c")
+        if (self.config.circle_landmarks and k and k % self.config.circle_check_steps == 0
+                and len(self.circles) == self._n_joint_circles):
+            self._find_circle(graph, vals, float(P_pred[2, 2]))
         if step.heading is not None and self.config.use_heading:
             psi, sigma = step.heading
             self.rec.headings.append((k, float(psi), float(sigma)))
             graph.add(heading_factor(X(k), psi, sigma))
         z, R = vehicle_measurements(step)
         self._nis = (None, 0)
+        self._circle_pending = []
         ids: list[int] = []
         if len(z):
             self._segments = step.measurements.segments_vehicle
-            ids, keep = self._associate(pred, P_pred, z, R, vals)
+            ids, keep, on_circles = self._associate(pred, P_pred, z, R, vals)
+            for c in sorted({c for _, c in on_circles}):
+                rows = [i for i, cc in on_circles if cc == c]
+                mids = self._segments[rows].mean(axis=1)
+                self.circle_obs.append((k, c, z[rows].copy(), R[rows].copy(), mids))
+                graph.add(circle_factor(X(k), self.solver._key(C(c)), z[rows], R[rows], mids))
+            self._circle_pending = on_circles
             if ids:
                 zk, Rk = z[keep].copy(), (R + self._model_error)[keep]  # + curvature error
                 self.rec.scans.append((k, ids, zk, Rk))
@@ -1177,6 +1241,8 @@ class _LineSmoother(Estimator):
                 graph.add(scan_factor(X(k), self.solver.line_keys(ids), zk, Rk, rb,
                                       self.config.robust_k))
         stamps = {X(k): float(k), **{L(j): float(k) for j in ids}}
+        if self._circle_pending:
+            stamps.update({C(c): float(k) for _, c in self._circle_pending})
         try:
             self.solver.update(graph, vals, stamps)
         except RuntimeError as exc:  # e.g. an indeterminant linear system
@@ -1188,16 +1254,22 @@ class _LineSmoother(Estimator):
             raise EstimationError(f"step {step.index}: iSAM2 update failed: {exc}") from None
         self._trajectory.append(self.pose.copy())
 
-    def _associate(self, pred, P_pred, z, R, vals) -> tuple[list[int], NDArray]:
-        """Line index per kept measurement and the mask of kept measurements (associated or
-        new; the others are ambiguous and dropped). Inserts new lines into ``vals``.
-        ``P_pred``: joint covariance of the predicted pose and the lines."""
+    def _associate(self, pred, P_pred, z, R, vals
+                   ) -> tuple[list[int], NDArray, list[tuple[int, int]]]:
+        """Line index per kept measurement, the mask of measurements kept for lines (associated
+        or new; the others are ambiguous and dropped, or associated with a circle) and the
+        ``(measurement, circle)`` pairs. Inserts new lines into ``vals``. ``P_pred``: joint
+        covariance of the predicted pose and the lines (and the circles, after them, when
+        there are any)."""
         n = self.n_lines
+        nc = self._n_joint_circles
         ekf = LineEKF(pred, P_pred[:3, :3])
         if n:
             ekf.x = np.concatenate([pred, self.lines.ravel()])
-            ekf.P = 0.5 * (P_pred + P_pred.T)
-            inactive = [j for j in range(n) if not (self.alive[j] and self.solver.active(L(j)))]
+            Pl = P_pred[:3 + 2 * n, :3 + 2 * n]
+            ekf.P = 0.5 * (Pl + Pl.T)
+            inactive = [j for j in range(n) if not (self.alive[j] and not self.retired[j]
+                                                    and self.solver.active(L(j)))]
         tol = self.config.association.extent_tolerance
         test = self.config.association.curvature_test()
         allowed = self.extents.allowed(self.lines, pred, self._segments, tol, z, R, test,
@@ -1207,48 +1279,162 @@ class _LineSmoother(Estimator):
         d2, parts = ekf.individual_compatibility(z, R)
         if n and inactive:
             d2[:, inactive] = np.inf  # marginalised lines can no longer take measurements
-        assigned, new = associate(
-            d2, (lambda pairs: ekf.joint_d2(pairs, parts, R)) if parts else (lambda p: 0.0),
-            self.config.association, allowed, float(P_pred[2, 2]))
+        if nc:
+            cp = circle_compatibility(pred, P_pred, 3 + 2 * n, self.circles[:nc], z, R,
+                                      self._segments.mean(axis=1))
+            ok = self.circle_extent.allowed(
+                self.circles[:nc], segments_to_map(pred, self._segments).mean(axis=1), tol)
+            d2 = np.hstack([d2, np.where(ok, cp.d2, np.inf)])
+            if allowed is not None:
+                allowed = np.hstack([allowed, np.ones((len(z), nc), dtype=bool)])
+            P_all = 0.5 * (P_pred + P_pred.T)
+
+            def rows(pairs, with_update: bool):
+                """Stacked innovation, Jacobian in (pose, lines, circles) and measurement
+                covariance of mixed line / circle pairs."""
+                H = np.zeros((2 * len(pairs), len(P_all)))
+                nu, blocks = [], []
+                for r, (i, j) in enumerate(pairs):
+                    if j < n:
+                        nu.append(parts[0][i, j])
+                        H[2 * r:2 * r + 2, :3] = parts[1][i, j]
+                        H[2 * r:2 * r + 2, 3 + 2 * j:5 + 2 * j] = parts[2][i, j]
+                        cov = (ekf.update_cov if with_update else ekf.pairs_cov)([(i, j)], R)
+                        blocks.append(cov)
+                    else:
+                        c = j - n
+                        nu.append(cp.nu[i, c])
+                        H[2 * r:2 * r + 2, :3] = cp.Jp[i, c]
+                        o = 3 + 2 * n + 3 * c
+                        H[2 * r:2 * r + 2, o:o + 3] = cp.Jc[i, c]
+                        blocks.append(R[i])
+                return np.concatenate(nu), H, _blockdiag(blocks)
+
+            def joint(pairs) -> float:
+                v, H, Rp = rows(pairs, False)
+                try:
+                    return float(v @ np.linalg.solve(H @ P_all @ H.T + Rp, v))
+                except np.linalg.LinAlgError:
+                    return np.inf
+        else:
+            def joint(pairs) -> float:
+                return ekf.joint_d2(pairs, parts, R) if parts else 0.0
+        assigned, new = associate(d2, joint, self.config.association, allowed,
+                                  float(P_pred[2, 2]))
         pairs = [(i, int(j)) for i, j in enumerate(assigned) if j >= 0]
-        if pairs:
+        if pairs and nc:
+            nu, H, Rp = rows(pairs, True)
+            self._nis = (float(nu @ np.linalg.solve(H @ P_all @ H.T + Rp, nu)), 2 * len(pairs))
+        elif pairs:
             nu = np.concatenate([parts[0][i, j] for i, j in pairs])
             H = ekf._H(pairs, parts[1], parts[2])
             S = H @ ekf.P @ H.T + ekf.update_cov(pairs, R)
             self._nis = (float(nu @ np.linalg.solve(S, nu)), 2 * len(pairs))
+        on_circles = [(i, j - n) for i, j in pairs if j >= n]
+        pairs = [(i, j) for i, j in pairs if j < n]
         ids, keep, born = [], np.zeros(len(z), dtype=bool), []
         for i in range(len(z)):
-            if assigned[i] >= 0:
+            if 0 <= assigned[i] < n:
                 ids.append(int(assigned[i]))
-            elif new[i]:
+            elif assigned[i] < 0 and new[i]:
                 j = self.n_lines
                 vals.insert(L(j), g(pred, z[i]).line)
                 self.rec.first_seen[j] = (self.n_poses, z[i].copy())
                 self.n_lines += 1
                 self.extents.add()
                 self.alive = np.append(self.alive, True)
+                self.retired = np.append(self.retired, False)
+                self._viewpoints = np.vstack([self._viewpoints, pred[:2]])
+                self._n_measured = np.append(self._n_measured, 0)
                 born.append((i, j))
                 ids.append(j)
             else:
                 continue
             keep[i] = True
             self._pending.append((i, ids[-1]))
-        self.dropped += int((~keep).sum())
-        self.extents.note_splits(born, d2 <= chi2_gate(self.config.association.gate_probability, 2))
+            self._n_measured[ids[-1]] += 1
+        self.dropped += int((~keep).sum()) - len(on_circles)
+        gated = d2[:, :n] <= chi2_gate(self.config.association.gate_probability, 2)
+        self.extents.note_splits(born, gated)
         self._model_error = np.zeros((len(z), 2, 2))  # of each pair, fixed in its factor
         if ekf.model_error is not None and pairs:
             i_, j_ = np.array(pairs).T
             self._model_error[i_] = ekf.model_error[i_, j_]
             if ekf.update_error is not None:  # the factor's noise; not the gate's
                 self._model_error[i_] += ekf.update_error[i_, j_]
-        return ids, keep
+        return ids, keep, on_circles
+
+    def _find_circle(self, graph, vals, heading_var: float) -> None:
+        """Look for a circle among the lines the curvature test found curved
+        (:func:`~linesam.backends.circle_map.find_circle`) at the last refreshed estimate; a
+        found circle enters ``graph`` with a prior of its fit (covariance times
+        ``circle_prior_inflation``) and replaces its lines, which keep their measurements and
+        stay in the map but take no more (:class:`SmootherConfig`)."""
+        test = self.config.association.curvature_test()
+        if test is None or heading_var > test.max_heading_var or not self.n_lines:
+            return
+        taking = np.flatnonzero(self.alive & ~self.retired
+                                & (self._n_measured >= CIRCLE_ABSORB_MEASUREMENTS))
+        for c in range(len(self.circles)):  # lines of a known circle's wall born since
+            ok = tangent_to(self.circles[c], self.circle_covs[c], self.circle_inside[c],
+                            self.lines[taking], self.line_covs[taking],
+                            self.extents.tangent_ends[taking], self._viewpoints[taking])
+            for j in taking[ok]:
+                self._retire(int(j), c)
+            taking = taking[~ok]
+        kappa, _ = self.extents.curvature(self.lines, test)
+        kappa = np.maximum(kappa, self.extents.kappa[:len(kappa)])
+        cand = taking[(kappa[taking] > 0)
+                      & (self._n_measured[taking] >= self.config.circle_min_measurements)]
+        if len(cand) < self.config.circle_min_lines:
+            return
+        found = find_circle(self.lines[cand], self.line_covs[cand],
+                            self.extents.tangent_ends[cand], self._viewpoints[cand],
+                            self.config.circle_min_lines)
+        if found is None:
+            return
+        members = cand[found.members]
+        c = len(self.circles)
+        cov = found.cov * self.config.circle_prior_inflation
+        vals.insert(C(c), found.circle)
+        graph.add(gtsam.PriorFactorVector(C(c), found.circle,
+                                          gtsam.noiseModel.Gaussian.Covariance(cov)))
+        self.circle_priors.append((c, found.circle.copy(), cov))
+        self.circles = np.vstack([self.circles, found.circle])
+        self.circle_covs = np.concatenate([self.circle_covs, cov[None]])
+        self.circle_extent.add(found.circle,
+                               self.extents.tangent_ends[members].reshape(-1, 2))
+        self.circle_members.append([])
+        self.circle_inside.append(found.inside)
+        self.circle_found.append(self._step)
+        for j in members:
+            self._retire(int(j), c)
+
+    def _retire(self, j: int, c: int) -> None:
+        """Circle ``c`` takes over line ``j``: its extent widens by the line's, and the line
+        takes no more measurements."""
+        self.circle_extent.extend(c, self.circles[c], self.extents.tangent_ends[j])
+        self.circle_members[c].append(j)
+        self.retired[j] = True
+        self.solver.retire(L(j))
+
+    def circle_graph(self) -> gtsam.NonlinearFactorGraph:
+        """The circle landmarks' priors and observation factors (keys ``C(c)``)."""
+        graph = gtsam.NonlinearFactorGraph()
+        for c, mean, cov in self.circle_priors:
+            graph.add(gtsam.PriorFactorVector(C(c), mean,
+                                              gtsam.noiseModel.Gaussian.Covariance(cov)))
+        for k, c, z, R, mid in self.circle_obs:
+            graph.add(circle_factor(X(k), C(c), z, R, mid))
+        return graph
 
     def _merge(self, graph) -> None:
         """The online merge (:class:`SmootherConfig`) at the last refreshed estimate: ties in
         ``graph``, the merged lines' extents absorbed and the lines marked merged."""
         a_cfg = self.config.association
         self._together = grown(self._together, self.n_lines)
-        pairs = merge_pairs(self.lines, self.joint_cov[3:, 3:], self.alive, self._together,
+        pairs = merge_pairs(self.lines, self.joint_cov[3:, 3:], self.alive & ~self.retired,
+                            self._together,
                             self.extents if a_cfg.extent_tolerance >= 0 else None,
                             0.0, self.config.online_merge_probability)
         for a, b, S in pairs:
@@ -1271,12 +1457,20 @@ class _LineSmoother(Estimator):
         module docstring). A merged line keeps its last estimate and covariance, uncorrelated
         (it takes no measurement)."""
         k = self.n_poses - 1
-        live = np.flatnonzero(self.alive)
-        self.pose, lines, Pl = self.solver.current(X(k), [L(int(j)) for j in live])
-        if len(live) < self.n_lines:
-            rows = np.concatenate([[0, 1, 2], (3 + 2 * live[:, None] + np.arange(2)).ravel()])
-            P = np.zeros((3 + 2 * self.n_lines,) * 2)
-            for j in np.flatnonzero(~self.alive):
+        taking = self.alive & ~self.retired
+        live = np.flatnonzero(taking)
+        nc = len(self.circles)
+        keys = [L(int(j)) for j in live] + [C(c) for c in range(nc)]
+        self.pose, lines, Pl = self.solver.current(X(k), keys)
+        if nc:  # the flat vector of the lines, then the circles
+            self.circles = lines[2 * len(live):].reshape(nc, 3)
+            lines = lines[:2 * len(live)].reshape(-1, 2)
+        if len(live) < self.n_lines or nc:
+            n2 = 3 + 2 * self.n_lines
+            rows = np.concatenate([[0, 1, 2], (3 + 2 * live[:, None] + np.arange(2)).ravel(),
+                                   n2 + np.arange(3 * nc)])
+            P = np.zeros((n2 + 3 * nc,) * 2)
+            for j in np.flatnonzero(~taking):
                 P[3 + 2 * j:5 + 2 * j, 3 + 2 * j:5 + 2 * j] = self.line_covs[j]
             P[np.ix_(rows, rows)] = Pl
             full = np.zeros((self.n_lines, 2))
@@ -1291,7 +1485,18 @@ class _LineSmoother(Estimator):
         T = _body_to_map(self.pose[2])
         P[:3, :] = T @ P[:3, :]
         P[:, :3] = P[:, :3] @ T.T
-        self.joint_cov = 0.5 * (P + P.T)
+        P = 0.5 * (P + P.T)
+        if nc:
+            n2 = 3 + 2 * self.n_lines
+            self._full_cov, self._n_joint_circles = P, nc
+            self.circle_covs = np.stack([P[n2 + 3 * c:n2 + 3 * c + 3, n2 + 3 * c:n2 + 3 * c + 3]
+                                         for c in range(nc)])
+            P = P[:n2, :n2].copy()
+            for i, c in self._circle_pending:
+                pts = segments_to_map(self.pose, self._segments[i:i + 1]).mean(axis=1)
+                self.circle_extent.extend(c, self.circles[c], pts)
+        self._circle_pending = []
+        self.joint_cov = P
         self.pose_cov = self.joint_cov[:3, :3].copy()
         if self.n_lines:
             self.lines = lines
@@ -1332,6 +1537,14 @@ class ISAM2Smoother(_LineSmoother):
         r.smoothed_covariances = self.solver.pose_marginals(self.n_poses, r.smoothed_trajectory)
         r.diagnostics["dropped_measurements"] = self.dropped
         graph = build_graph(self.rec, self.config.robust, self.config.robust_k)
+        if self.circle_priors:
+            graph.push_back(self.circle_graph())
+            r.diagnostics["circles"] = [
+                {"found_at_step": int(f), "circle": [float(v) for v in c],
+                 "replaced_lines": m}
+                for f, c, m in zip(self.circle_found, self.circles, self.circle_members,
+                                   strict=True)]
+            r.diagnostics["circle_measurements"] = int(sum(len(o[2]) for o in self.circle_obs))
         r.diagnostics["final_error"] = float(graph.error(self.solver.values()))
         r.exports["graph.txt"] = self.graph_text(r.smoothed_trajectory)
         return r
@@ -1341,6 +1554,12 @@ class ISAM2Smoother(_LineSmoother):
 class BatchSmoother(_LineSmoother):
     name = "batch"
     description = "batch smoothing (LM / GN / Dogleg) of the whole graph, custom line factors"
+
+    def __init__(self, config: SmootherConfig, context: Context) -> None:
+        if config.circle_landmarks:
+            raise ConfigError("batch: circle_landmarks is an isam2 setting (the batch solve, "
+                              "re-association and graph.txt hold line landmarks only)")
+        super().__init__(config, context)
 
     def result(self) -> Result:
         r = super().result()

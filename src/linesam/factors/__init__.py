@@ -1,15 +1,16 @@
-"""GTSAM factors for infinite-line landmarks (:mod:`linesam.factors.line_factor`), graphs as
+"""GTSAM factors for infinite-line landmarks (:mod:`linesam.factors.line_factor`) and for
+curved walls as circle landmarks (:mod:`linesam.factors.circle_factor`), graphs as
 plain numbers (:mod:`linesam.factors.graph`), their text format
 (:mod:`linesam.factors.graph_io`) and the batch solver (:mod:`linesam.factors.solve`). This
 layer uses only :mod:`linesam.geometry` and GTSAM.
 
-The line factor is a ``gtsam.CustomFactor`` (a Python callback). pybind11 hands a callback the
-``Values`` it is evaluated at by *copying* it unless a Python object already wraps that very
-C++ object, so inside GTSAM's optimisers (their ``Values`` are internal) every callback copies
-the whole problem: measured per callback with gtsam 4.3.0 (``benchmarks/bench_smoothers.py``)
-7 us with no other variables, 528 us with 5,000 and 12,000 us with 20,000 inside
-``LevenbergMarquardtOptimizer``; 8 / 548 / 15,000 us inside ``ISAM2.update``. Measured
-alternatives, and what linesam keeps:
+The line and circle factors are Python callbacks (``gtsam.CustomFactor``). pybind11 hands a
+callback the ``Values`` it is evaluated at by *copying* it unless a Python object already wraps
+that very C++ object, so inside GTSAM's optimisers (their ``Values`` are internal) every
+callback copies the whole problem: measured per callback with gtsam 4.3.0
+(``benchmarks/bench_smoothers.py``) 7 us with no other variables, 528 us with 5,000 and 12,000
+us with 20,000 inside ``LevenbergMarquardtOptimizer``; 8 / 548 / 15,000 us inside
+``ISAM2.update``. Measured alternatives, and what linesam keeps:
 
 * batch: :func:`linesam.factors.solve.levenberg_marquardt`, linesam's own LM around
   ``graph.linearize`` on a Python-owned ``Values`` with GTSAM's sparse solve (4 / 7 / 6 us:
@@ -25,6 +26,7 @@ alternatives, and what linesam keeps:
   priors).
 """
 
+from linesam.factors.circle_factor import circle_error, circle_factor
 from linesam.factors.line_factor import (
     heading_factor,
     line_error,
@@ -35,5 +37,5 @@ from linesam.factors.line_factor import (
     scan_factor,
 )
 
-__all__ = ["heading_factor", "line_error", "line_factor", "line_prior", "odometry_factor",
-           "pose_prior", "scan_factor"]
+__all__ = ["circle_error", "circle_factor", "heading_factor", "line_error", "line_factor",
+           "line_prior", "odometry_factor", "pose_prior", "scan_factor"]

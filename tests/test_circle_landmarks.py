@@ -1,0 +1,282 @@
+"""Circle landmarks: the GTSAM factor, finding a circle among line landmarks, the bearing
+extent, and ``isam2`` with ``circle_landmarks`` on the arena's curved wall."""
+
+import gtsam
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from linesam.backends import Context, create
+from linesam.backends.circle_map import (
+    BearingExtent,
+    C,
+    circle_compatibility,
+    find_circle,
+    orient,
+    tangent_to,
+)
+from linesam.datasets.arena import ARC_CENTRE, ARC_RADIUS
+from linesam.errors import ConfigError
+from linesam.factors.circle_factor import circle_error, circle_factor
+from linesam.factors.line_factor import odometry_factor, pose_prior
+from linesam.factors.solve import levenberg_marquardt
+from linesam.geometry import normalise
+from linesam.geometry.circles import observe_circle
+from linesam.geometry.transforms import between, transform_point_to_vehicle
+
+X = lambda i: gtsam.symbol("x", i)  # noqa: E731
+CIRCLE = np.array([3.0, 0.0, np.sqrt(74.0)])
+
+
+def _numeric(factor, values, keys, eps=1e-6):
+    """Central differences of the unwhitened error in each variable's tangent space."""
+    out = []
+    for key in keys:
+        is_pose = gtsam.Symbol(key).chr() == ord("x")
+        dim = 3 if is_pose else len(values.atVector(key))
+        J = np.zeros((len(factor.unwhitenedError(values)), dim))
+        for i in range(dim):
+            d = np.zeros(dim)
+            d[i] = eps
+            vp, vm = gtsam.Values(values), gtsam.Values(values)
+            if is_pose:
+                vp.update(key, values.atPose2(key).retract(d))
+                vm.update(key, values.atPose2(key).retract(-d))
+            else:
+                vp.update(key, values.atVector(key) + d)
+                vm.update(key, values.atVector(key) - d)
+            J[:, i] = (factor.unwhitenedError(vp) - factor.unwhitenedError(vm)) / (2 * eps)
+        out.append(J)
+    return np.hstack(out)
+
+
+def _analytic(factor, values):
+    A, _ = factor.linearize(values).jacobian()
+    return np.linalg.solve(factor.noiseModel().R(), A)
+
+
+def _seen(pose, circle, bearings):
+    """Measured vehicle-frame lines (normal form) and segment midpoints of the circle's
+    tangents at ``bearings`` seen from ``pose``."""
+    pts = circle[:2] + circle[2] * np.stack([np.cos(bearings), np.sin(bearings)], axis=-1)
+    mid_v = transform_point_to_vehicle(pose, pts)
+    z = normalise(observe_circle(pose, circle, mid_v).line)
+    return z, mid_v
+
+
+def _values(pose, circle):
+    v = gtsam.Values()
+    v.insert(X(0), gtsam.Pose2(*pose))
+    v.insert(C(0), np.asarray(circle, float))
+    return v
+
+
+@settings(max_examples=40, deadline=None)
+@given(x=st.floats(-4, 8), y=st.floats(-6, 6), psi=st.floats(-3.1, 3.1),
+       b=st.floats(-1.0, 1.0), dc=st.floats(-0.3, 0.3))
+def test_factor_jacobians_match_numerical_ones(x, y, psi, b, dc):
+    pose = np.array([x, y, psi])
+    z, mid = _seen(pose, CIRCLE, np.array([b, b + 0.3]))
+    f = circle_factor(X(0), C(0), z, np.stack([np.diag([0.01, 0.001])] * 2), mid)
+    v = _values(pose, CIRCLE + [dc, -dc, 0.5 * dc])
+    np.testing.assert_allclose(_analytic(f, v), _numeric(f, v, [X(0), C(0)]),
+                               atol=2e-5, rtol=1e-4)
+
+
+@pytest.mark.parametrize("offset", [1e-4, -1e-4])
+def test_factor_at_a_vehicle_on_the_tangent_and_a_tangent_through_the_origin(offset):
+    # a vehicle (almost) on the tangent line at bearing 0.4: the branch changes between the
+    # two offsets; the error stays continuous and the Jacobians match numerical ones
+    b = 0.4
+    n = np.array([np.cos(b), np.sin(b)])
+    p = CIRCLE[:2] + (CIRCLE[2] + offset) * n + 3.0 * np.array([-n[1], n[0]])
+    pose = np.r_[p, 0.7]
+    z, mid = _seen(pose, CIRCLE, np.array([b]))
+    f = circle_factor(X(0), C(0), z, np.diag([0.01, 0.001])[None], mid)
+    v = _values(pose, CIRCLE + [0.01, -0.01, 0.0])
+    assert np.all(np.abs(f.unwhitenedError(v)) < 0.05)
+    np.testing.assert_allclose(_analytic(f, v), _numeric(f, v, [X(0), C(0)]), atol=2e-5)
+    # the circle (5, 0, 3): its tangent at (3.2, 2.4) passes through the map origin
+    circle = np.array([5.0, 0.0, 3.0])
+    bt = np.arctan2(2.4, -1.8)
+    pose = np.array([1.0, -2.0, 0.3])
+    z, mid = _seen(pose, circle, np.array([bt]))
+    f = circle_factor(X(0), C(0), z, np.diag([0.01, 0.001])[None], mid)
+    v = _values(pose, circle + [1e-3, 0.0, 0.0])
+    np.testing.assert_allclose(_analytic(f, v), _numeric(f, v, [X(0), C(0)]), atol=2e-5)
+
+
+def test_a_rotation_about_the_centre_is_not_observed_by_the_factor():
+    pose = np.array([2.0, 1.0, 0.3])
+    z, mid = _seen(pose, CIRCLE, np.array([0.1, 0.5]))
+    e0, Jp, _ = circle_error(pose, CIRCLE, z, mid)
+    d = 0.2  # rotate the vehicle (and so its view) about the centre
+    Rd = np.array([[np.cos(d), -np.sin(d)], [np.sin(d), np.cos(d)]])
+    moved = np.r_[CIRCLE[:2] + Rd @ (pose[:2] - CIRCLE[:2]), pose[2] + d]
+    e1, _, _ = circle_error(moved, CIRCLE, z, mid)
+    np.testing.assert_allclose(e0, 0.0, atol=1e-12)
+    np.testing.assert_allclose(e1, 0.0, atol=1e-9)
+    # the body-frame generator of that rotation is in the pose Jacobian's null space
+    r = pose[:2] - CIRCLE[:2]
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    gen_map = np.array([-r[1], r[0], 1.0])
+    gen_body = np.r_[np.array([[c, s], [-s, c]]) @ gen_map[:2], 1.0]
+    np.testing.assert_allclose(Jp @ gen_body, 0.0, atol=1e-9)
+
+
+def test_bad_circle_factor_input():
+    with pytest.raises(ValueError, match="non-finite"):
+        circle_factor(X(0), C(0), [[np.nan, 0.0]], np.eye(2)[None], [[1.0, 0.0]])
+    with pytest.raises(ValueError, match="one midpoint"):
+        circle_factor(X(0), C(0), np.zeros((2, 2)), np.eye(2)[None], [[1.0, 0.0]])
+
+
+def test_a_small_graph_recovers_the_circle(rng):
+    """Poses on a path inside the circle, odometry and noisy tangents: linesam's LM from a
+    perturbed start finds the circle within a few of its standard errors."""
+    poses = np.array([[0.5 * k, 0.3 * np.sin(k), 0.1 * k] for k in range(8)])
+    graph = gtsam.NonlinearFactorGraph()
+    graph.add(pose_prior(X(0), poses[0], np.diag([1e-6] * 3)))
+    Q = np.diag([1e-4, 1e-4, 1e-5])
+    R = np.diag([0.02**2, np.deg2rad(0.5) ** 2])
+    for k in range(1, len(poses)):
+        graph.add(odometry_factor(X(k - 1), X(k), between(poses[k - 1], poses[k]), Q))
+    for k, p in enumerate(poses):
+        z, mid = _seen(p, CIRCLE, np.array([-0.6, 0.0, 0.6]) + 0.05 * k)
+        z = normalise(z + rng.normal(0, [0.02, np.deg2rad(0.5)], z.shape))
+        graph.add(circle_factor(X(k), C(0), z, np.stack([R] * 3), mid))
+    init = gtsam.Values()
+    for k, p in enumerate(poses):
+        init.insert(X(k), gtsam.Pose2(*(p + [0.1, -0.1, 0.02])))
+    init.insert(C(0), CIRCLE + [0.5, -0.4, 0.3])
+    values, info = levenberg_marquardt(graph, init)
+    assert info["converged"]
+    cov = gtsam.Marginals(graph, values).marginalCovariance(C(0))
+    err = values.atVector(C(0)) - CIRCLE
+    assert float(err @ np.linalg.solve(cov, err)) < 16.3  # chi-square 0.999, 3 dof
+
+
+def _tangent_lines(circle, bearings):
+    """Map-frame normal-form tangents and their tangent points."""
+    pts = circle[:2] + circle[2] * np.stack([np.cos(bearings), np.sin(bearings)], axis=-1)
+    lines = normalise(np.column_stack([circle[:2] @ np.stack([np.cos(bearings),
+                                                               np.sin(bearings)]) + circle[2],
+                                       bearings]))
+    return lines, pts
+
+
+def test_find_circle_on_the_arena_arc_and_not_on_straight_walls(rng):
+    b = np.linspace(-0.8, 0.8, 6)
+    lines, pts = _tangent_lines(CIRCLE, b)
+    covs = np.stack([np.diag([0.05**2, np.deg2rad(1.0) ** 2])] * len(b))
+    noisy = lines + rng.normal(0, [0.05, np.deg2rad(1.0)], lines.shape)
+    views = np.tile(np.array(ARC_CENTRE) + [1.0, 0.5], (len(b), 1))  # inside the circle
+    found = find_circle(noisy, covs, np.stack([pts, pts], axis=1), views)
+    assert found is not None and found.inside
+    assert len(found.members) == 6
+    np.testing.assert_allclose(found.circle, CIRCLE, atol=0.3)
+    # a line of another wall among them is dropped, the circle still found
+    wall = np.array([[7.0, np.pi / 2]])
+    wall_pts = np.array([[[2.0, 7.0], [6.0, 7.0]]])
+    found = find_circle(np.vstack([noisy, wall]), np.vstack([covs, covs[:1]]),
+                        np.vstack([np.stack([pts, pts], axis=1), wall_pts]),
+                        np.vstack([views, views[:1]]))
+    assert found is not None and 6 not in found.members and len(found.members) == 6
+    # the four walls of a room: no circle (every circle tangent to them misses the points)
+    room = np.array([[4.0, 0.0], [3.0, np.pi / 2], [4.0, np.pi], [3.0, -np.pi / 2]])
+    room_pts = np.array([[[4, -1], [4, 1]], [[-1, 3], [1, 3]], [[-4, -1], [-4, 1]],
+                         [[-1, -3], [1, -3]]], float)
+    assert find_circle(room, covs[:4], room_pts, np.zeros((4, 2))) is None
+
+
+def test_orient_and_tangent_to():
+    b = np.array([-0.5, 0.0, 0.5])
+    lines, pts = _tangent_lines(CIRCLE, b)
+    twins = normalise(np.column_stack([-lines[:, 0], lines[:, 1] + np.pi]))
+    view = np.tile([3.5, 0.2], (3, 1))
+    np.testing.assert_allclose(orient(twins, view, inside=True)[:, 1], b, atol=1e-12)
+    covs = np.stack([np.diag([0.01, 1e-4])] * 3)
+    ok = tangent_to(CIRCLE, np.eye(3) * 1e-4, True, lines, covs,
+                    np.stack([pts, pts], axis=1), view)
+    assert ok.all()
+    shifted = lines + [0.5, 0.0]  # 0.5 m off the circle: 5 sd
+    assert not tangent_to(CIRCLE, np.eye(3) * 1e-4, True, shifted, covs,
+                          np.stack([pts, pts], axis=1), view).any()
+
+
+def test_bearing_extent_allows_only_tangent_points_inside_it():
+    def on_circle(*b):
+        b = np.asarray(b, float)
+        return CIRCLE[:2] + CIRCLE[2] * np.stack([np.cos(b), np.sin(b)], axis=-1)
+
+    ext = BearingExtent()
+    ext.add(CIRCLE, on_circle(-0.3, 0.3))
+    pts = on_circle(0.2, 0.5, -0.6, 3.0)
+    assert ext.allowed(CIRCLE[None], pts, 0.0)[:, 0].tolist() == [True, False, False, False]
+    # a tolerance of 2 m of arc (0.23 rad at r = 8.6 m) reaches the second, not the third
+    assert ext.allowed(CIRCLE[None], pts, 2.0)[:, 0].tolist() == [True, True, False, False]
+    assert ext.allowed(CIRCLE[None], pts, -1.0).all()  # negative tolerance: no check
+    ext.extend(0, CIRCLE, on_circle(0.5))
+    assert ext.allowed(CIRCLE[None], pts, 0.0)[:, 0].tolist() == [True, True, False, False]
+    # the extent is the interval of the tangent points' bearings
+    np.testing.assert_allclose(np.degrees([ext.lo[0], ext.hi[0]]) + np.degrees(ext.ref[0]),
+                               [-0.3 * 180 / np.pi, 0.5 * 180 / np.pi], atol=1e-9)
+
+
+def test_circle_compatibility_is_blind_to_a_rotation_about_the_centre_only():
+    pose = np.array([2.0, 1.0, 0.3])
+    z, mid = _seen(pose, CIRCLE, np.array([0.0, 0.4]))
+    R = np.stack([np.diag([0.02**2, np.deg2rad(1.0) ** 2])] * 2)
+    P = np.zeros((6, 6))
+    P[:3, :3] = np.diag([1e-4, 1e-4, np.deg2rad(0.1) ** 2])
+    P[3:, 3:] = np.eye(3) * 1e-4
+    cp = circle_compatibility(pose, P, 3, CIRCLE[None], z, R, mid)
+    np.testing.assert_allclose(cp.d2, 0.0, atol=1e-12)
+    # rotated about the centre by 10 deg: the same view (not observed); moved 0.3 m towards
+    # the wall: far outside the gate
+    d = np.deg2rad(10.0)
+    Rd = np.array([[np.cos(d), -np.sin(d)], [np.sin(d), np.cos(d)]])
+    rotated = np.r_[CIRCLE[:2] + Rd @ (pose[:2] - CIRCLE[:2]), pose[2] + d]
+    np.testing.assert_allclose(
+        circle_compatibility(rotated, P, 3, CIRCLE[None], z, R, mid).d2, 0.0, atol=1e-9)
+    moved = np.r_[pose[:2] + 0.3 * np.array([np.cos(0.2), np.sin(0.2)]), pose[2]]
+    assert np.all(circle_compatibility(moved, P, 3, CIRCLE[None], z, R, mid).d2 > 20)
+
+
+def _arena(steps, seed=0):
+    """The arena of ``benchmarks/bench_smoothers.py`` (its arc measured as tangents)."""
+    from linesam.datasets.arena import ArenaConfig, PathConfig, SonarConfig, make_arena
+
+    cfg = ArenaConfig(path=PathConfig(steps=steps, odometry_std=(0.05, 0.05, 2.0)),
+                      sonar=SonarConfig(noise_frame="vehicle"))
+    return make_arena(cfg, seed)
+
+
+def test_isam2_with_circle_landmarks_finds_the_arc_and_keeps_its_lines_in_the_map():
+    sc = _arena(300)
+    est = create("isam2", {"circle_landmarks": True},
+                 Context(initial_pose=sc.steps[0].true_pose))
+    for st_ in sc.steps:
+        est.step(st_)
+    assert len(est.circles) == 1
+    np.testing.assert_allclose(est.circles[0], [*ARC_CENTRE, ARC_RADIUS], atol=0.3)
+    members = est.circle_members[0]
+    assert len(members) >= 4 and est.retired[members].all()
+    e = est.estimate()
+    assert set(members) <= set(e.map.ids.tolist())  # the replaced lines stay in the map
+    r = est.result()
+    assert r.diagnostics["circle_measurements"] > 50
+    assert r.diagnostics["circles"][0]["replaced_lines"] == members
+    # the final error holds the circle factors: more than the line graph's alone
+    assert r.diagnostics["final_error"] > 0
+    np.testing.assert_allclose(est.pose_cov, est.pose_cov.T)
+    assert np.all(np.linalg.eigvalsh(est.pose_cov) > 0)
+
+
+def test_circle_landmarks_only_in_full_isam2():
+    ctx = Context(initial_pose=np.zeros(3))
+    with pytest.raises(ConfigError, match="batch"):
+        create("batch", {"circle_landmarks": True}, ctx)
+    with pytest.raises(ConfigError, match="fixed_lag"):
+        create("isam2", {"circle_landmarks": True, "fixed_lag_steps": 50}, ctx)
