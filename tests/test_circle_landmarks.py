@@ -203,6 +203,20 @@ def test_orient_and_tangent_to():
     shifted = lines + [0.5, 0.0]  # 0.5 m off the circle: 5 sd
     assert not tangent_to(CIRCLE, np.eye(3) * 1e-4, True, shifted, covs,
                           np.stack([pts, pts], axis=1), view).any()
+    # tangent points recorded 30 deg off (a line born while the heading was off): only the
+    # alternative of the circle's observed extent takes the line, and only inside the extent
+    d = np.deg2rad(30.0)
+    Rd = np.array([[np.cos(d), -np.sin(d)], [np.sin(d), np.cos(d)]])
+    off_pts = CIRCLE[:2] + (pts - CIRCLE[:2]) @ Rd.T
+    tp = np.stack([off_pts, off_pts], axis=1)
+    assert not tangent_to(CIRCLE, np.eye(3) * 1e-4, True, lines, covs, tp, view).any()
+    ext = BearingExtent()
+    ext.add(CIRCLE, pts[:2])  # seen from bearing -0.5 to 0
+    taken = tangent_to(CIRCLE, np.eye(3) * 1e-4, True, lines, covs, tp, view,
+                       extent=(ext, 0, 0.5))
+    assert taken.tolist() == [True, True, False]
+    assert not tangent_to(CIRCLE, np.eye(3) * 1e-4, True, lines, covs, tp, view,
+                          extent=(ext, 0, -1.0)).any()  # extent checks off: no alternative
 
 
 def test_bearing_extent_allows_only_tangent_points_inside_it():
@@ -268,8 +282,15 @@ def test_isam2_with_circle_landmarks_finds_the_arc_and_keeps_its_lines_in_the_ma
     r = est.result()
     assert r.diagnostics["circle_measurements"] > 50
     assert r.diagnostics["circles"][0]["replaced_lines"] == members
-    # the final error holds the circle factors: more than the line graph's alone
-    assert r.diagnostics["final_error"] > 0
+    # the final error holds the circle factors: more than the line graph's alone, by their error
+    from linesam.factors.graph import build_graph
+
+    values = est.solver.values()
+    lines_only = build_graph(est.rec).error(values)
+    np.testing.assert_allclose(r.diagnostics["final_error"],
+                               lines_only + est.circle_graph().error(values), rtol=1e-9)
+    assert est.circle_graph().error(values) > 0
+    assert "graph_txt_warning" in r.diagnostics
     np.testing.assert_allclose(est.pose_cov, est.pose_cov.T)
     assert np.all(np.linalg.eigvalsh(est.pose_cov) > 0)
 

@@ -266,7 +266,31 @@ class SmootherConfig(SLAMConfig):
     measurements between them like two k-means centres, which drives them apart and makes both
     overconfident (arena without the arc, seed 0: the two pieces of the bottom wall 0.17 m apart
     with d2 1.7 when their extents first met at step 23, 0.25 m and d2 37 at step 300, 0.27 m
-    and d2 3,374 at step 19,750; four walls held by six lines from step 37, ten by step 17,598)."""
+    and d2 3,374 at step 19,750; four walls held by six lines from step 37, ten by step 17,598).
+
+    ``circle_landmarks`` (full iSAM2 only; ``batch`` and the fixed-lag smoother refuse it; off
+    by default): a curved wall becomes one circle landmark (:mod:`linesam.backends.circle_map`,
+    :mod:`linesam.factors.circle_factor`). Every ``circle_check_steps`` poses, at a step whose
+    predicted heading std is within ``curvature_max_heading_std``, the lines the curvature test
+    found curved that have at least ``circle_min_measurements`` measurements are searched for a
+    circle tangent to at least ``circle_min_lines`` of them
+    (:func:`~linesam.backends.circle_map.find_circle`). A circle found enters the graph as a
+    ``Vector3`` ``C(c)`` with a prior of its fit, covariance times ``circle_prior_inflation``
+    (the fit reuses measurements of lines that stay in the graph; with 100 the prior let the
+    first measurement, of the straight wall next to the arc, into the circle, which turned
+    tangent to that wall: seed 1, step 151). It takes those lines over: they keep their
+    factors and stay in the map, but take no more measurements; a line born later that is a
+    tangent of the circle at its own tangent points is taken over too. Measurements are then
+    associated with lines and circles together (the same gates and GNN), a circle within its
+    observed extent of tangent-point bearings (:class:`~linesam.backends.circle_map.
+    BearingExtent`, widened by ``extent_tolerance``); circles get copies like lines. Measured
+    (``scripts/diag_isam2_failure.py --steps 20000 --seed N circle_landmarks=true``, the
+    arena of ``benchmarks/bench_smoothers.py`` with its arc as tangents): all of seeds 0-4
+    hold 20,000 steps, which seeds 0, 1 and 4 do not without (benchmarks/RESULTS.md, session
+    10). It is off by default because ``batch`` cannot solve that graph yet (so "batch on
+    iSAM2's graph" would not hold); the 50-step runs of ``--preset slam`` never reach a
+    circle (0 of 150 runs, seeds 0-49), and ``graph.txt`` holds only the line factors (a
+    diagnostic says so)."""
 
     optimizer: Literal["lm", "gn", "dogleg"] = "lm"
     max_iterations: Annotated[int, Range(1, 100_000)] = 100
@@ -1378,7 +1402,9 @@ class _LineSmoother(Estimator):
         for c in range(len(self.circles)):  # lines of a known circle's wall born since
             ok = tangent_to(self.circles[c], self.circle_covs[c], self.circle_inside[c],
                             self.lines[taking], self.line_covs[taking],
-                            self.extents.tangent_ends[taking], self._viewpoints[taking])
+                            self.extents.tangent_ends[taking], self._viewpoints[taking],
+                            extent=(self.circle_extent, c,
+                                    self.config.association.extent_tolerance))
             for j in taking[ok]:
                 self._retire(int(j), c)
             taking = taking[~ok]
@@ -1545,6 +1571,8 @@ class ISAM2Smoother(_LineSmoother):
                 for f, c, m in zip(self.circle_found, self.circles, self.circle_members,
                                    strict=True)]
             r.diagnostics["circle_measurements"] = int(sum(len(o[2]) for o in self.circle_obs))
+            r.diagnostics["graph_txt_warning"] = ("graph.txt holds the line landmarks' factors "
+                                                  "only, not the circles'")
         r.diagnostics["final_error"] = float(graph.error(self.solver.values()))
         r.exports["graph.txt"] = self.graph_text(r.smoothed_trajectory)
         return r
