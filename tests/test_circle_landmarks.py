@@ -195,7 +195,7 @@ def test_orient_and_tangent_to():
     lines, pts = _tangent_lines(CIRCLE, b)
     twins = normalise(np.column_stack([-lines[:, 0], lines[:, 1] + np.pi]))
     view = np.tile([3.5, 0.2], (3, 1))
-    np.testing.assert_allclose(orient(twins, view, inside=True)[:, 1], b, atol=1e-12)
+    np.testing.assert_allclose(orient(twins, view, inside=True)[0][:, 1], b, atol=1e-12)
     covs = np.stack([np.diag([0.01, 1e-4])] * 3)
     ok = tangent_to(CIRCLE, np.eye(3) * 1e-4, True, lines, covs,
                     np.stack([pts, pts], axis=1), view)
@@ -217,6 +217,31 @@ def test_orient_and_tangent_to():
     assert taken.tolist() == [True, True, False]
     assert not tangent_to(CIRCLE, np.eye(3) * 1e-4, True, lines, covs, tp, view,
                           extent=(ext, 0, -1.0)).any()  # extent checks off: no alternative
+
+
+def test_a_twinned_line_keeps_its_covariance_in_the_circle_chart():
+    """A pillar seen from outside, the map origin beyond its tangent: the normal form of the
+    tangent is the twin of the circle's chart, and its rho-theta covariance changes sign with
+    it. A line 5 cm off the circle with strongly correlated errors (rho sd 9 mm along the
+    circle's residual) is not a tangent, whichever chart it comes in."""
+    pillar = np.array([20.0, 0.0, 3.0])
+    bt = np.deg2rad(150.0)
+    n = np.array([np.cos(bt), np.sin(bt)])
+    oriented = np.array([[pillar[:2] @ n + pillar[2] + 0.05, bt]])  # rho < 0: twinned form
+    sr, st_, rho = 0.02, 0.002, -0.9
+    cov_o = np.array([[[sr**2, rho * sr * st_], [rho * sr * st_, st_**2]]])
+    normal = normalise(oriented)
+    cov_n = cov_o * np.array([[1.0, -1.0], [-1.0, 1.0]])
+    view = np.array([[12.0, 0.0]])
+    touch = (pillar[:2] + pillar[2] * n)[None, None]
+    ln, cv = orient(normal, view, inside=False, covs=cov_n)
+    np.testing.assert_allclose(ln, oriented, atol=1e-12)
+    np.testing.assert_allclose(cv, cov_o, atol=1e-18)
+    for line, cov in ((oriented, cov_o), (normal, cov_n)):
+        assert not tangent_to(pillar, np.eye(3) * 1e-8, False, line, cov, touch, view)[0]
+    # on the circle it is one
+    on = normalise(oriented - [[0.05, 0.0]])
+    assert tangent_to(pillar, np.eye(3) * 1e-8, False, on, cov_n, touch, view)[0]
 
 
 def test_bearing_extent_allows_only_tangent_points_inside_it():
@@ -282,17 +307,34 @@ def test_isam2_with_circle_landmarks_finds_the_arc_and_keeps_its_lines_in_the_ma
     r = est.result()
     assert r.diagnostics["circle_measurements"] > 50
     assert r.diagnostics["circles"][0]["replaced_lines"] == members
-    # the final error holds the circle factors: more than the line graph's alone, by their error
-    from linesam.factors.graph import build_graph
-
+    # the circle's factors fit their measurements as their noise says: twice their error per
+    # residual dimension (chi-square / dof; the arc's tangents have no model error here) near 1
     values = est.solver.values()
-    lines_only = build_graph(est.rec).error(values)
-    np.testing.assert_allclose(r.diagnostics["final_error"],
-                               lines_only + est.circle_graph().error(values), rtol=1e-9)
-    assert est.circle_graph().error(values) > 0
+    dims = sum(2 * len(o[2]) for o in est.circle_obs)
+    assert 0.3 < 2 * est.circle_graph().error(values) / dims < 3.0
     assert "graph_txt_warning" in r.diagnostics
+    # several pieces of the arc in one scan all go to the circle
+    assert max(len(o[2]) for o in est.circle_obs) >= 2
+    # the circle got a copy at pose 200 (line_copy_steps); values() answers for C(0) only
+    assert gtsam.Symbol(est.solver._current[C(0)]).chr() == ord("n")
+    keys = [gtsam.Symbol(key) for key in values.keys()]
+    assert not any(sym.chr() in (ord("m"), ord("n")) for sym in keys)
+    np.testing.assert_allclose(values.atVector(C(0)), est.circles[0], atol=0.05)
     np.testing.assert_allclose(est.pose_cov, est.pose_cov.T)
     assert np.all(np.linalg.eigvalsh(est.pose_cov) > 0)
+
+
+def test_circle_landmarks_with_jcbb():
+    sc = _arena(200)
+    est = create("isam2", {"circle_landmarks": True, "association": {"method": "jcbb"}},
+                 Context(initial_pose=sc.steps[0].true_pose))
+    for st_ in sc.steps:
+        est.step(st_)
+        e = est.estimate()
+        if e.nis is not None:
+            assert np.isfinite(e.nis)
+    assert len(est.circles) == 1 and len(est.circle_obs) > 10
+    assert np.linalg.norm(est.pose[:2] - sc.steps[-1].true_pose[:2]) < 1.0
 
 
 def test_circle_landmarks_only_in_full_isam2():

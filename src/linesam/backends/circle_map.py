@@ -68,17 +68,25 @@ class FoundCircle(NamedTuple):
     inside: bool
 
 
-def orient(lines: NDArray, viewpoints: NDArray, inside: bool) -> NDArray:
+def orient(lines: NDArray, viewpoints: NDArray, inside: bool, covs: NDArray | None = None
+           ) -> tuple[NDArray, NDArray | None]:
     """Each map-frame line (k, 2) in the chart whose normal points away from a circle's centre,
     given a point it was seen from (k, 2): with the viewpoint inside the circle the viewpoint
-    is on the centre's side of the tangent (``n . v < rho``), outside on the other side."""
+    is on the centre's side of the tangent (``n . v < rho``), outside on the other side. Returns
+    the lines and their covariances ``covs`` (k, 2, 2) in that chart (a twinned line's
+    rho-theta covariance changes sign), ``None`` without ``covs``."""
     ln = np.array(lines, float).reshape(-1, 2)
     n = np.stack([np.cos(ln[:, 1]), np.sin(ln[:, 1])], axis=-1)
     side = ln[:, 0] - np.einsum("ki,ki->k", n, viewpoints)
     flip = (side < 0) if inside else (side > 0)
     ln[flip, 0] *= -1.0
     ln[flip, 1] = wrap_angle(ln[flip, 1] + np.pi)
-    return ln
+    if covs is None:
+        return ln, None
+    C_ = np.array(covs, float).reshape(-1, 2, 2)
+    C_[flip, 0, 1] *= -1.0
+    C_[flip, 1, 0] *= -1.0
+    return ln, C_
 
 
 def _tangent_points_ok(circle: NDArray, lines: NDArray, points: NDArray) -> NDArray:
@@ -98,16 +106,16 @@ def find_circle(lines: NDArray, covs: NDArray, tangent_points: NDArray, viewpoin
     into ``lines``."""
     best: FoundCircle | None = None
     for inside in (True, False):
-        ln = orient(lines, viewpoints, inside)
+        ln, cv = orient(lines, viewpoints, inside, covs)
         idx = np.arange(len(ln))
         while len(idx) >= max(min_lines, 3):
             try:
-                fit = fit_circle(ln[idx], covs[idx])
+                fit = fit_circle(ln[idx], cv[idx])
             except ValueError:
                 break
             c = fit.circle
             lever = -np.sin(ln[idx, 1]) * c[0] + np.cos(ln[idx, 1]) * c[1]
-            C_ = covs[idx]
+            C_ = cv[idx]
             var = C_[:, 0, 0] - 2 * lever * C_[:, 0, 1] + lever**2 * C_[:, 1, 1]
             res = ln[idx, 0] - (np.cos(ln[idx, 1]) * c[0] + np.sin(ln[idx, 1]) * c[1] + c[2])
             z2 = res**2 / var
@@ -138,7 +146,7 @@ def tangent_to(circle: NDArray, cov: NDArray, inside: bool, lines: NDArray, covs
     was off has tangent points recorded at that heading; measured on seed 0, two such arc lines
     born at 29.9 and -21.6 deg heading errors took 152 and 91 arc measurements). Used to let a
     circle take over lines of its wall born later."""
-    ln = orient(lines, viewpoints, inside)
+    ln, covs = orient(lines, viewpoints, inside, covs)
     if len(ln) == 0:
         return np.zeros(0, dtype=bool)
     n = np.stack([np.cos(ln[:, 1]), np.sin(ln[:, 1])], axis=-1)

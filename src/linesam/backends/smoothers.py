@@ -126,6 +126,7 @@ from linesam.backends.circle_map import (
     C,
     circle_compatibility,
     find_circle,
+    orient,
     tangent_to,
 )
 from linesam.backends.line_ekf import LineEKF, _blockdiag
@@ -1228,9 +1229,11 @@ class _LineSmoother(Estimator):
             if self._n_joint_circles:
                 c = np.arange(self._n_joint_circles)
                 self.solver.renew(c, self.circles[c], self.circle_covs[c], graph, vals, "c")
-        if (self.config.circle_landmarks and k and k % self.config.circle_check_steps == 0
-                and len(self.circles) == self._n_joint_circles):
-            self._find_circle(graph, vals, float(P_pred[2, 2]))
+            for j in np.flatnonzero(self.retired & self.alive):
+                # lines a circle took over are not in the step's joint query; their estimates
+                # (still moved by their old factors) are refreshed here, one query each
+                self.lines[j] = self.solver.vector(L(int(j)))
+                self.line_covs[j] = self.solver.cov(L(int(j)))
         if step.heading is not None and self.config.use_heading:
             psi, sigma = step.heading
             self.rec.headings.append((k, float(psi), float(sigma)))
@@ -1264,6 +1267,10 @@ class _LineSmoother(Estimator):
                 rb = None if self.config.robust == "none" else self.config.robust
                 graph.add(scan_factor(X(k), self.solver.line_keys(ids), zk, Rk, rb,
                                       self.config.robust_k))
+        if self.config.circle_landmarks and k and k % self.config.circle_check_steps == 0:
+            # after the association: the lines a circle takes over take this step's
+            # measurements, and the circle (in ``graph`` with its prior) takes the next ones
+            self._find_circle(graph, vals, float(P_pred[2, 2]))
         stamps = {X(k): float(k), **{L(j): float(k) for j in ids}}
         if self._circle_pending:
             stamps.update({C(c): float(k) for _, c in self._circle_pending})
@@ -1308,9 +1315,13 @@ class _LineSmoother(Estimator):
                                       self._segments.mean(axis=1))
             ok = self.circle_extent.allowed(
                 self.circles[:nc], segments_to_map(pred, self._segments).mean(axis=1), tol)
-            d2 = np.hstack([d2, np.where(ok, cp.d2, np.inf)])
+            # a circle may take several measurements of one scan (the tangents of several
+            # pieces of its wall) and the assignment one per column: each circle's column is
+            # repeated once per measurement (column n + c m + r is circle c)
+            m = len(z)
+            d2 = np.hstack([d2, np.repeat(np.where(ok, cp.d2, np.inf), m, axis=1)])
             if allowed is not None:
-                allowed = np.hstack([allowed, np.ones((len(z), nc), dtype=bool)])
+                allowed = np.hstack([allowed, np.ones((m, nc * m), dtype=bool)])
             P_all = 0.5 * (P_pred + P_pred.T)
 
             def rows(pairs, with_update: bool):
@@ -1326,7 +1337,7 @@ class _LineSmoother(Estimator):
                         cov = (ekf.update_cov if with_update else ekf.pairs_cov)([(i, j)], R)
                         blocks.append(cov)
                     else:
-                        c = j - n
+                        c = (j - n) // m
                         nu.append(cp.nu[i, c])
                         H[2 * r:2 * r + 2, :3] = cp.Jp[i, c]
                         o = 3 + 2 * n + 3 * c
@@ -1354,7 +1365,7 @@ class _LineSmoother(Estimator):
             H = ekf._H(pairs, parts[1], parts[2])
             S = H @ ekf.P @ H.T + ekf.update_cov(pairs, R)
             self._nis = (float(nu @ np.linalg.solve(S, nu)), 2 * len(pairs))
-        on_circles = [(i, j - n) for i, j in pairs if j >= n]
+        on_circles = [(i, (j - n) // len(z)) for i, j in pairs if j >= n]
         pairs = [(i, j) for i, j in pairs if j < n]
         ids, keep, born = [], np.zeros(len(z), dtype=bool), []
         for i in range(len(z)):
@@ -1428,8 +1439,11 @@ class _LineSmoother(Estimator):
         self.circle_priors.append((c, found.circle.copy(), cov))
         self.circles = np.vstack([self.circles, found.circle])
         self.circle_covs = np.concatenate([self.circle_covs, cov[None]])
-        self.circle_extent.add(found.circle,
-                               self.extents.tangent_ends[members].reshape(-1, 2))
+        ln, _ = orient(self.lines[members], self._viewpoints[members], found.inside)
+        touch = found.circle[:2] + found.circle[2] * np.stack([np.cos(ln[:, 1]),
+                                                               np.sin(ln[:, 1])], axis=-1)
+        self.circle_extent.add(found.circle, np.concatenate(
+            [self.extents.tangent_ends[members].reshape(-1, 2), touch]))
         self.circle_members.append([])
         self.circle_inside.append(found.inside)
         self.circle_found.append(self._step)
