@@ -279,19 +279,22 @@ class SmootherConfig(SLAMConfig):
     ``Vector3`` ``C(c)`` with a prior of its fit, covariance times ``circle_prior_inflation``
     (the fit reuses measurements of lines that stay in the graph; with 100 the prior let the
     first measurement, of the straight wall next to the arc, into the circle, which turned
-    tangent to that wall: seed 1, step 151). It takes those lines over: they keep their
-    factors and stay in the map, but take no more measurements; a line born later that is a
-    tangent of the circle at its own tangent points is taken over too. Measurements are then
-    associated with lines and circles together (the same gates and GNN), a circle within its
-    observed extent of tangent-point bearings (:class:`~linesam.backends.circle_map.
-    BearingExtent`, widened by ``extent_tolerance``); circles get copies like lines. Measured
-    (``scripts/diag_isam2_failure.py --steps 20000 --seed N circle_landmarks=true``, the
-    arena of ``benchmarks/bench_smoothers.py`` with its arc as tangents): all of seeds 0-4
-    hold 20,000 steps, which seeds 0, 1 and 4 do not without (benchmarks/RESULTS.md, session
-    10). It is off by default because ``batch`` cannot solve that graph yet (so "batch on
-    iSAM2's graph" would not hold); the 50-step runs of ``--preset slam`` never reach a
-    circle (0 of 150 runs, seeds 0-49), and ``graph.txt`` holds only the line factors (a
-    diagnostic says so)."""
+    tangent to that wall: seed 1, step 151). It takes those lines over: they keep their factors
+    and stay in the map, but take no more measurements; a line born later that is a tangent of
+    the circle, at its own tangent points or where it touches the circle inside the circle's
+    observed extent, is taken over too. Measurements are then associated with lines and circles
+    together (the same gates and GNN; a circle may take several measurements of one scan), a
+    circle within its observed extent of tangent-point bearings
+    (:class:`~linesam.backends.circle_map.BearingExtent`, widened by ``extent_tolerance``);
+    circles get copies like lines. Measured (``scripts/diag_isam2_failure.py --steps 20000
+    --seed N circle_landmarks=true``, the arena of ``benchmarks/bench_smoothers.py`` with its
+    arc as tangents): seeds 0-3 hold 20,000 steps and seed 4 fails at 3,784 (a -2.66 sd heading
+    error at a return move, then a rotated copy of a straight wall); without, seeds 0, 1 and 4
+    fail (at 15,048, 16,051 and 2,798); the step time at 20,000 poses is 0.94-1.65x that at
+    1,000 (seed 0, four runs; benchmarks/RESULTS.md, session 10). It is off by default because
+    ``batch`` cannot solve that graph yet (so "batch on iSAM2's graph" would not hold); the
+    50-step runs of ``--preset slam`` never reach a circle (0 of 150 runs, seeds 0-49), and
+    ``graph.txt`` holds only the line factors (a diagnostic says so)."""
 
     optimizer: Literal["lm", "gn", "dogleg"] = "lm"
     max_iterations: Annotated[int, Range(1, 100_000)] = 100
