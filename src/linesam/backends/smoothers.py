@@ -291,10 +291,12 @@ class SmootherConfig(SLAMConfig):
     arc as tangents): seeds 0-3 hold 20,000 steps and seed 4 fails at 3,784 (a -2.66 sd heading
     error at a return move, then a rotated copy of a straight wall); without, seeds 0, 1 and 4
     fail (at 15,048, 16,051 and 2,798); the step time at 20,000 poses is 0.94-1.65x that at
-    1,000 (seed 0, four runs; benchmarks/RESULTS.md, session 10). It is off by default because
-    ``batch`` cannot solve that graph yet (so "batch on iSAM2's graph" would not hold); the
-    50-step runs of ``--preset slam`` never reach a circle (0 of 150 runs, seeds 0-49), and
-    ``graph.txt`` holds only the line factors (a diagnostic says so)."""
+    1,000 (seed 0, four runs; benchmarks/RESULTS.md, session 10); with
+    ``association.new_landmark_probability = 0.999999999`` as well all five seeds hold (1.53x
+    and 1.56x). It is off by default because ``batch`` cannot solve that graph yet (so "batch on
+    iSAM2's graph" would not hold); the 50-step runs of ``--preset slam`` never reach a circle
+    (0 of 150 runs, seeds 0-49), and ``graph.txt`` holds only the line factors (a diagnostic
+    says so)."""
 
     optimizer: Literal["lm", "gn", "dogleg"] = "lm"
     max_iterations: Annotated[int, Range(1, 100_000)] = 100
