@@ -343,3 +343,29 @@ def test_circle_landmarks_only_in_full_isam2():
         create("batch", {"circle_landmarks": True}, ctx)
     with pytest.raises(ConfigError, match="fixed_lag"):
         create("isam2", {"circle_landmarks": True, "fixed_lag_steps": 50}, ctx)
+
+
+@settings(max_examples=60, deadline=None)
+@given(cx=st.floats(-30, 30), cy=st.floats(-30, 30), r=st.floats(4.0, 40.0),
+       start=st.floats(-3.1, 3.1), span=st.floats(0.8, 2.5), k=st.integers(4, 8),
+       inside=st.booleans(), frac=st.floats(0.1, 0.8))
+def test_find_circle_recovers_any_circle_from_exact_tangents(cx, cy, r, start, span, k, inside,
+                                                              frac):
+    """Exact tangents of any circle, wherever the map origin lies (some tangents then come in
+    normal form as the twin of the circle's chart), seen from inside (concave wall) or from
+    outside (a pillar): found exactly, with the right orientation. (Radius >= 4 m, an arc
+    >= 0.8 rad and 1 mm tangents, so that the radius is known to 5 %, find_circle's
+    condition: a 2 m circle seen over 50 deg with 1 cm tangents has a radius se of 0.11 m and
+    is refused.)"""
+    circle = np.array([cx, cy, r])
+    b = start + np.linspace(0.0, span, k)
+    n = np.stack([np.cos(b), np.sin(b)], axis=-1)
+    pts = circle[:2] + r * n
+    lines = normalise(np.column_stack([n @ circle[:2] + r, b]))
+    # a viewpoint per tangent: towards the centre (inside) or away from it (outside)
+    views = circle[:2] + (1.0 - frac if inside else 1.0 + frac) * r * n
+    covs = np.stack([np.diag([1e-6, 1e-10])] * k)
+    found = find_circle(lines, covs, np.stack([pts, pts], axis=1), views)
+    assert found is not None and found.inside == inside
+    assert len(found.members) == k
+    np.testing.assert_allclose(found.circle, circle, atol=1e-6 * max(1.0, abs(cx), abs(cy), r))
