@@ -337,12 +337,32 @@ def test_circle_landmarks_with_jcbb():
     assert np.linalg.norm(est.pose[:2] - sc.steps[-1].true_pose[:2]) < 1.0
 
 
+def test_batch_solves_the_graph_with_its_circles_at_no_more_than_isam2s_error():
+    sc = _arena(300)
+    est = create("batch", {"circle_landmarks": True},
+                 Context(initial_pose=sc.steps[0].true_pose))
+    for st_ in sc.steps:
+        est.step(st_)
+    r = est.result()
+    d = r.diagnostics
+    assert len(d["circles"]) == 1 and "batch_circle_note" in d
+    assert d["batch_reassociation_dropped"] == 0 and d["batch_realigned_segments"] == 0
+    # the same graph as iSAM2's (with the circle factors): LM from its estimate never worse
+    assert d["batch_final_error"] <= d["isam2_final_error"] * (1 + 1e-9)
+    assert C(0) in est.final_values.keys()
+    np.testing.assert_allclose(est.final_values.atVector(C(0)), [*ARC_CENTRE, ARC_RADIUS],
+                               atol=0.3)
+    assert r.smoothed_covariances is not None and np.all(np.isfinite(r.smoothed_covariances))
+    ate = np.linalg.norm(r.smoothed_trajectory[:, :2]
+                         - np.array([s.true_pose[:2] for s in sc.steps]), axis=1)
+    assert np.sqrt(np.mean(ate**2)) < 0.5
+
+
 def test_circle_landmarks_only_in_full_isam2():
     ctx = Context(initial_pose=np.zeros(3))
-    with pytest.raises(ConfigError, match="batch"):
-        create("batch", {"circle_landmarks": True}, ctx)
-    with pytest.raises(ConfigError, match="fixed_lag"):
-        create("isam2", {"circle_landmarks": True, "fixed_lag_steps": 50}, ctx)
+    for name in ("isam2", "batch"):
+        with pytest.raises(ConfigError, match="fixed_lag"):
+            create(name, {"circle_landmarks": True, "fixed_lag_steps": 50}, ctx)
 
 
 @settings(max_examples=60, deadline=None)

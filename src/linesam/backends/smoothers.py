@@ -269,8 +269,8 @@ class SmootherConfig(SLAMConfig):
     with d2 1.7 when their extents first met at step 23, 0.25 m and d2 37 at step 300, 0.27 m
     and d2 3,374 at step 19,750; four walls held by six lines from step 37, ten by step 17,598).
 
-    ``circle_landmarks`` (full iSAM2 only; ``batch`` and the fixed-lag smoother refuse it; off
-    by default): a curved wall becomes one circle landmark (:mod:`linesam.backends.circle_map`,
+    ``circle_landmarks`` (full iSAM2 online: the fixed-lag smoother refuses it; off by default):
+    a curved wall becomes one circle landmark (:mod:`linesam.backends.circle_map`,
     :mod:`linesam.factors.circle_factor`). Every ``circle_check_steps`` poses, at a step whose
     predicted heading std is within ``curvature_max_heading_std``, the lines the curvature test
     found curved that have at least ``circle_min_measurements`` measurements are searched for a
@@ -293,10 +293,12 @@ class SmootherConfig(SLAMConfig):
     fail (at 15,048, 16,051 and 2,798); the step time at 20,000 poses is 0.94-1.65x that at
     1,000 (seed 0, four runs; benchmarks/RESULTS.md, session 10); with
     ``association.new_landmark_probability = 0.999999999`` as well all five seeds hold (1.53x
-    and 1.56x). It is off by default because ``batch`` cannot solve that graph yet (so "batch on
-    iSAM2's graph" would not hold); the 50-step runs of ``--preset slam`` never reach a circle
-    (0 of 150 runs, seeds 0-49), and ``graph.txt`` holds only the line factors (a diagnostic
-    says so)."""
+    and 1.56x). ``batch`` solves the graph with its circles (from the iSAM2 estimate first, so
+    its final error never exceeds iSAM2's) but skips the realignment and the re-association in a
+    run with a circle (both build their graphs from the record of line measurements). It is off
+    by default: the 50-step runs of ``--preset slam`` never reach a circle (0 of 150 runs, seeds
+    0-49), the longer runs of ``docs/results-slam.md`` were not re-measured with it, and
+    ``graph.txt`` holds only the line factors (a diagnostic says so)."""
 
     optimizer: Literal["lm", "gn", "dogleg"] = "lm"
     max_iterations: Annotated[int, Range(1, 100_000)] = 100
@@ -1178,7 +1180,8 @@ class _LineSmoother(Estimator):
                               and not config.fixed_lag_steps)
         # circle landmarks (SmootherConfig.circle_landmarks; full iSAM2 only)
         if config.circle_landmarks and config.fixed_lag_steps:
-            raise ConfigError("isam2: circle_landmarks needs full iSAM2 (fixed_lag_steps = 0)")
+            raise ConfigError(f"{self.name}: circle_landmarks needs full iSAM2 "
+                              "(fixed_lag_steps = 0)")
         self.retired = np.zeros(0, dtype=bool)  # lines a circle replaced (kept in the map)
         self._viewpoints = np.zeros((0, 2))  # predicted vehicle position at each line's birth
         self._n_measured = np.zeros(0, dtype=np.int64)  # measurements of each line
@@ -1567,6 +1570,15 @@ class _LineSmoother(Estimator):
         """The diagnostics both smoothers report; each adds its own."""
         r = super().result()
         r.diagnostics["online_merges"] = len(self.merged)
+        if self.circle_priors:
+            r.diagnostics["circles"] = [
+                {"found_at_step": int(f), "circle": [float(v) for v in c],
+                 "replaced_lines": m}
+                for f, c, m in zip(self.circle_found, self.circles, self.circle_members,
+                                   strict=True)]
+            r.diagnostics["circle_measurements"] = int(sum(len(o[2]) for o in self.circle_obs))
+            r.diagnostics["graph_txt_warning"] = ("graph.txt holds the line landmarks' factors "
+                                                  "only, not the circles'")
         r.diagnostics["bayes_tree_destructor"] = bayes_tree_patch.status()
         return r
 
@@ -1584,14 +1596,6 @@ class ISAM2Smoother(_LineSmoother):
         graph = build_graph(self.rec, self.config.robust, self.config.robust_k)
         if self.circle_priors:
             graph.push_back(self.circle_graph())
-            r.diagnostics["circles"] = [
-                {"found_at_step": int(f), "circle": [float(v) for v in c],
-                 "replaced_lines": m}
-                for f, c, m in zip(self.circle_found, self.circles, self.circle_members,
-                                   strict=True)]
-            r.diagnostics["circle_measurements"] = int(sum(len(o[2]) for o in self.circle_obs))
-            r.diagnostics["graph_txt_warning"] = ("graph.txt holds the line landmarks' factors "
-                                                  "only, not the circles'")
         r.diagnostics["final_error"] = float(graph.error(self.solver.values()))
         r.exports["graph.txt"] = self.graph_text(r.smoothed_trajectory)
         return r
@@ -1602,17 +1606,17 @@ class BatchSmoother(_LineSmoother):
     name = "batch"
     description = "batch smoothing (LM / GN / Dogleg) of the whole graph, custom line factors"
 
-    def __init__(self, config: SmootherConfig, context: Context) -> None:
-        if config.circle_landmarks:
-            raise ConfigError("batch: circle_landmarks is an isam2 setting (the batch solve, "
-                              "re-association and graph.txt hold line landmarks only)")
-        super().__init__(config, context)
-
     def result(self) -> Result:
         r = super().result()
         # the record's graph with its line ids made contiguous (online merges leave gaps)
         rec, online = renumbered(self.rec, self.solver.values(), self.n_poses)
         graph = build_graph(rec, self.config.robust, self.config.robust_k)
+        circles = bool(self.circle_priors)
+        if circles:  # the circles' factors and current estimates (keys C(c), not renumbered)
+            graph.push_back(self.circle_graph())
+            current = self.solver.values()
+            for c in range(len(self.circles)):
+                online.insert(C(c), current.atVector(C(c)))
         e_isam = float(graph.error(online))
         r.diagnostics["isam2_final_error"] = e_isam
         # The ladder: LM from the incremental estimate, then (if that did not converge, or
@@ -1620,8 +1624,13 @@ class BatchSmoother(_LineSmoother):
         # increases the error, so batch <= iSAM2 on this graph).
         solves: dict[str, tuple[gtsam.Values, dict[str, Any]]] = {}
         failures = []
-        inits = {"isam2": lambda: online,
-                 "dead_reckoning": lambda: dead_reckoning_values(rec, self.n_poses)}
+        def from_dead_reckoning() -> gtsam.Values:
+            init = dead_reckoning_values(rec, self.n_poses)
+            for c, mean, _ in self.circle_priors:  # a circle starts at its prior
+                init.insert(C(c), mean)
+            return init
+
+        inits = {"isam2": lambda: online, "dead_reckoning": from_dead_reckoning}
         mode = self.config.batch_init
         chosen = list(inits) if mode in ("both", "ladder") else [mode]
         for init_name in chosen:
@@ -1666,15 +1675,18 @@ class BatchSmoother(_LineSmoother):
             r.diagnostics["batch_time_s"] += new_info["time_s"]
             return new_rec, new_graph, new_values, new_info
 
+        if circles:  # their graphs are built from the record, which holds lines only
+            r.diagnostics["batch_circle_note"] = ("realignment and re-association skipped: "
+                                                  "the graph has circle landmarks")
         # one pass (a second one changed the mean ATE on nonlinear seeds 0-19 by +0.005 m)
-        if self.config.realign_heading_std_deg > 0:
+        if self.config.realign_heading_std_deg > 0 and not circles:
             new_rec, init, n_moved = realign_segments(rec, values, self.n_poses, self.config)
             state = resolve(new_rec, init, "realign") if n_moved else None
             if state is not None:
                 rec, graph, values, last = state
                 moved = n_moved
         r.diagnostics["batch_realigned_segments"] = moved
-        for _ in range(self.config.reassociation_rounds):
+        for _ in range(0 if circles else self.config.reassociation_rounds):
             new_rec, counts = reassociate(rec, graph, values, self.config)
             if not (counts["dropped"] or counts["merged"]):
                 break
