@@ -292,7 +292,7 @@ def _arena(steps, seed=0):
     return make_arena(cfg, seed)
 
 
-def test_isam2_with_circle_landmarks_finds_the_arc_and_keeps_its_lines_in_the_map():
+def test_isam2_with_circle_landmarks_finds_the_arc_and_keeps_its_lines_in_the_map(tmp_path):
     sc = _arena(300)
     est = create("isam2", {"circle_landmarks": True},
                  Context(initial_pose=sc.steps[0].true_pose))
@@ -312,7 +312,18 @@ def test_isam2_with_circle_landmarks_finds_the_arc_and_keeps_its_lines_in_the_ma
     values = est.solver.values()
     dims = sum(2 * len(o[2]) for o in est.circle_obs)
     assert 0.3 < 2 * est.circle_graph().error(values) / dims < 3.0
-    assert "graph_txt_warning" in r.diagnostics
+    # graph.txt holds the circles: read back, the same measurements; solved, the same optimum
+    from linesam.backends.smoothers import solve_graph_file
+    from linesam.factors.graph_io import read_graph
+
+    path = tmp_path / "graph.txt"
+    path.write_text(r.exports["graph.txt"])
+    back, n_poses, _, _ = read_graph(path)
+    assert n_poses == len(sc.steps) and len(back.circle_priors) == 1
+    assert sum(len(o[2]) for o in back.circle_obs) == r.diagnostics["circle_measurements"]
+    np.testing.assert_allclose(back.circle_estimates[0], est.circles[0])
+    _, _, info = solve_graph_file(path)
+    assert info["final_error"] <= r.diagnostics["final_error"] * (1 + 1e-6)
     # several pieces of the arc in one scan all go to the circle
     assert max(len(o[2]) for o in est.circle_obs) >= 2
     # the circle got a copy at pose 200 (line_copy_steps); values() answers for C(0) only
@@ -356,6 +367,35 @@ def test_batch_solves_the_graph_with_its_circles_at_no_more_than_isam2s_error():
     ate = np.linalg.norm(r.smoothed_trajectory[:, :2]
                          - np.array([s.true_pose[:2] for s in sc.steps]), axis=1)
     assert np.sqrt(np.mean(ate**2)) < 0.5
+
+
+def test_graph_file_circle_records_are_validated(tmp_path):
+    from linesam.errors import InputError
+    from linesam.factors.graph_io import read_graph
+
+    head = ("LINESAM_GRAPH 1\nPRIOR 0 0 0 0 1e-6 0 0 1e-6 0 1e-6\n"
+            "ODOM 1 1 0 0 0.01 0 0 0.01 0 0.001\n")
+    prior = "CIRCLE_PRIOR 0 3 0 8.6 0.01 0 0 0.01 0 0.01\n"
+    obs = "CIRCLE_SCAN 1 0 1 8 1 10 0.1 0.01 0 0.001\n"
+    good = tmp_path / "good.txt"
+    good.write_text(head + prior + obs)
+    rec, n, _, _ = read_graph(good)
+    assert n == 2 and len(rec.circle_obs) == 1
+    np.testing.assert_allclose(rec.circle_obs[0][4], [[8.0, 1.0]])
+    cases = {
+        "CIRCLE_PRIOR 0 3 0 -1 0.01 0 0 0.01 0 0.01\n" + obs: ":4: CIRCLE_PRIOR field r must be",
+        prior + "CIRCLE_SCAN 1 1 1 8 1 10 0.1 0.01 0 0.001\n": ":5: CIRCLE_SCAN field c: circle 1",
+        prior + "CIRCLE_SCAN 5 0 1 8 1 10 0.1 0.01 0 0.001\n": ":5: CIRCLE_SCAN references pose 5",
+        prior + "CIRCLE_SCAN 1 0 2 8 1 10 0.1 0.01 0 0.001\n": "missing field mx_2",
+        "CIRCLE_PRIOR 1 3 0 8 0.01 0 0 0.01 0 0.01\n": "circles must be numbered 0..0",
+        "CIRCLE_PRIOR 0 3 0 8 0.01 0 0 -0.01 0 0.01\n": "not positive definite",
+        prior + prior: "circle 0 already has a prior",
+    }
+    for i, (body, message) in enumerate(cases.items()):
+        bad = tmp_path / f"bad{i}.txt"
+        bad.write_text(head + body)
+        with pytest.raises(InputError, match=message.replace("(", r"\(").replace(".", r"\.")):
+            read_graph(bad)
 
 
 def test_circle_landmarks_only_in_full_isam2():

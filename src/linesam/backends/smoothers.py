@@ -297,8 +297,9 @@ class SmootherConfig(SLAMConfig):
     its final error never exceeds iSAM2's) but skips the realignment and the re-association in a
     run with a circle (both build their graphs from the record of line measurements). It is off
     by default: the 50-step runs of ``--preset slam`` never reach a circle (0 of 150 runs, seeds
-    0-49), the longer runs of ``docs/results-slam.md`` were not re-measured with it, and
-    ``graph.txt`` holds only the line factors (a diagnostic says so)."""
+    0-49), the longer runs of ``docs/results-slam.md`` were not re-measured with it. The record
+    (so ``graph.txt`` and ``linesam.backends.smoothers.solve_graph_file``) holds the circles'
+    priors, measurements and estimates (:mod:`linesam.factors.graph_io`)."""
 
     optimizer: Literal["lm", "gn", "dogleg"] = "lm"
     max_iterations: Annotated[int, Range(1, 100_000)] = 100
@@ -1109,7 +1110,8 @@ def renumbered(rec: GraphRecord, values: gtsam.Values | None, n_poses: int
     out = GraphRecord(rec.prior, rec.odometry, rec.headings,
                       [(k, [new_id[j] for j in ids], z, R) for k, ids, z, R in rec.scans],
                       {new_id[j]: rec.first_seen[j] for j in used}, dict(rec.scan_covs),
-                      dict(rec.model_errors))
+                      dict(rec.model_errors), rec.circle_priors, rec.circle_obs,
+                      dict(rec.circle_estimates))
     if values is None:
         return out, None
     vals = gtsam.Values()
@@ -1117,6 +1119,8 @@ def renumbered(rec: GraphRecord, values: gtsam.Values | None, n_poses: int
         vals.insert(X(k), values.atPose2(X(k)))
     for j in used:
         vals.insert(L(new_id[j]), values.atVector(L(j)))
+    for c, _, _ in rec.circle_priors:  # circles keep their ids
+        vals.insert(C(c), values.atVector(C(c)))
     return out, vals
 
 
@@ -1191,8 +1195,10 @@ class _LineSmoother(Estimator):
         self.circle_members: list[list[int]] = []
         self.circle_inside: list[bool] = []
         self.circle_found: list[int] = []  # the step each circle was found
-        self.circle_priors: list[tuple[int, NDArray, NDArray]] = []  # (circle, mean, cov)
-        self.circle_obs: list[tuple[int, int, NDArray, NDArray, NDArray]] = []  # k, c, z, R, mid
+        # the record holds the circles' priors (circle, mean, cov) and observations (k, c, z,
+        # R, mid), so that build_graph and graph.txt have them
+        self.circle_priors = self.rec.circle_priors
+        self.circle_obs = self.rec.circle_obs
         self._full_cov: NDArray | None = None  # (pose, lines, circles) of the last refresh
         self._n_joint_circles = 0  # circles in _full_cov
         self._circle_pending: list[tuple[int, int]] = []
@@ -1560,6 +1566,7 @@ class _LineSmoother(Estimator):
 
     def graph_text(self, poses: NDArray | None) -> str:
         rec, _ = renumbered(self.rec, None, self.n_poses)  # merged lines leave gaps
+        rec.circle_estimates = {c: self.circles[c].copy() for c in range(len(self.circles))}
         used = sorted({j for _, ids, _, _ in self.rec.scans for j in ids})
         return graph_io.graph_text(rec, poses, self.lines[used] if used else None)
 
@@ -1577,8 +1584,6 @@ class _LineSmoother(Estimator):
                 for f, c, m in zip(self.circle_found, self.circles, self.circle_members,
                                    strict=True)]
             r.diagnostics["circle_measurements"] = int(sum(len(o[2]) for o in self.circle_obs))
-            r.diagnostics["graph_txt_warning"] = ("graph.txt holds the line landmarks' factors "
-                                                  "only, not the circles'")
         r.diagnostics["bayes_tree_destructor"] = bayes_tree_patch.status()
         return r
 
@@ -1593,9 +1598,7 @@ class ISAM2Smoother(_LineSmoother):
         r.smoothed_trajectory = self.smoothed_isam2()
         r.smoothed_covariances = self.solver.pose_marginals(self.n_poses, r.smoothed_trajectory)
         r.diagnostics["dropped_measurements"] = self.dropped
-        graph = build_graph(self.rec, self.config.robust, self.config.robust_k)
-        if self.circle_priors:
-            graph.push_back(self.circle_graph())
+        graph = build_graph(self.rec, self.config.robust, self.config.robust_k)  # with circles
         r.diagnostics["final_error"] = float(graph.error(self.solver.values()))
         r.exports["graph.txt"] = self.graph_text(r.smoothed_trajectory)
         return r
@@ -1610,13 +1613,8 @@ class BatchSmoother(_LineSmoother):
         r = super().result()
         # the record's graph with its line ids made contiguous (online merges leave gaps)
         rec, online = renumbered(self.rec, self.solver.values(), self.n_poses)
-        graph = build_graph(rec, self.config.robust, self.config.robust_k)
+        graph = build_graph(rec, self.config.robust, self.config.robust_k)  # with circles
         circles = bool(self.circle_priors)
-        if circles:  # the circles' factors and current estimates (keys C(c), not renumbered)
-            graph.push_back(self.circle_graph())
-            current = self.solver.values()
-            for c in range(len(self.circles)):
-                online.insert(C(c), current.atVector(C(c)))
         e_isam = float(graph.error(online))
         r.diagnostics["isam2_final_error"] = e_isam
         # The ladder: LM from the incremental estimate, then (if that did not converge, or
@@ -1624,13 +1622,8 @@ class BatchSmoother(_LineSmoother):
         # increases the error, so batch <= iSAM2 on this graph).
         solves: dict[str, tuple[gtsam.Values, dict[str, Any]]] = {}
         failures = []
-        def from_dead_reckoning() -> gtsam.Values:
-            init = dead_reckoning_values(rec, self.n_poses)
-            for c, mean, _ in self.circle_priors:  # a circle starts at its prior
-                init.insert(C(c), mean)
-            return init
-
-        inits = {"isam2": lambda: online, "dead_reckoning": from_dead_reckoning}
+        inits = {"isam2": lambda: online,
+                 "dead_reckoning": lambda: dead_reckoning_values(rec, self.n_poses)}
         mode = self.config.batch_init
         chosen = list(inits) if mode in ("both", "ladder") else [mode]
         for init_name in chosen:
@@ -1737,6 +1730,8 @@ def solve_graph_file(path: str | Path, optimizer: str = "lm", max_iterations: in
             init.insert(X(k), gtsam.Pose2(*pk))
         for j in rec.first_seen:
             init.insert(L(j), lines[j])
+        for c, mean, _ in rec.circle_priors:  # at its estimate, else at its prior
+            init.insert(C(c), rec.circle_estimates.get(c, mean))
     else:
         init = dead_reckoning_values(rec, n_poses)
     cfg = SmootherConfig(optimizer=optimizer, max_iterations=max_iterations)

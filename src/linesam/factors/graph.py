@@ -1,8 +1,9 @@
 """Line-landmark factor graphs as plain numbers (:class:`GraphRecord`) and their GTSAM form.
 
-Keys: pose ``k`` is ``x{k}``, line ``j`` is ``l{j}``. Poses are ``(x, y, psi)`` in the map frame
-[m, rad]; lines ``(rho, theta)`` in the map frame; measurements in the vehicle frame. A record is
-rebuilt into a graph whenever one is needed, since CustomFactors cannot be pickled.
+Keys: pose ``k`` is ``x{k}``, line ``j`` is ``l{j}``, circle ``c`` is ``c{c}``. Poses are
+``(x, y, psi)`` in the map frame [m, rad]; lines ``(rho, theta)`` in the map frame; circles
+``(cx, cy, r)`` [m] in the map frame; measurements in the vehicle frame. A record is rebuilt
+into a graph whenever one is needed, since CustomFactors cannot be pickled.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import gtsam
 import numpy as np
 from numpy.typing import NDArray
 
+from linesam.factors.circle_factor import circle_factor
 from linesam.factors.line_factor import heading_factor, odometry_factor, pose_prior, scan_factor
 from linesam.geometry.transforms import compose, g
 
@@ -23,6 +25,10 @@ def X(i: int) -> int:
 
 def L(i: int) -> int:
     return gtsam.symbol("l", i)
+
+
+def C(i: int) -> int:
+    return gtsam.symbol("c", i)
 
 
 @dataclass
@@ -40,6 +46,11 @@ class GraphRecord:
     # pose k -> (m, 2, 2) the curvature model error of each kept measurement's online pairing,
     # already inside its R and joint covariance (a re-pairing removes it); not exported
     model_errors: dict[int, NDArray] = field(default_factory=dict)
+    # circle landmarks (linesam.factors.circle_factor): (c, mean (3,), cov (3, 3)) priors and
+    # (k, c, z (n, 2), R (n, 2, 2), vehicle-frame segment midpoints (n, 2)) observations
+    circle_priors: list[tuple[int, NDArray, NDArray]] = field(default_factory=list)
+    circle_obs: list[tuple[int, int, NDArray, NDArray, NDArray]] = field(default_factory=list)
+    circle_estimates: dict[int, NDArray] = field(default_factory=dict)  # c -> (3,), optional
 
 
 def build_graph(rec: GraphRecord, robust: str = "none", robust_k: float = 1.345
@@ -56,12 +67,17 @@ def build_graph(rec: GraphRecord, robust: str = "none", robust_k: float = 1.345
     for k, lines, z, R in rec.scans:
         graph.add(scan_factor(X(k), [L(j) for j in lines], z, rec.scan_covs.get(k, R), rb,
                               robust_k))
+    for c, mean, cov in rec.circle_priors:
+        graph.add(gtsam.PriorFactorVector(C(c), np.asarray(mean, float),
+                                          gtsam.noiseModel.Gaussian.Covariance(cov)))
+    for k, c, z, R, mid in rec.circle_obs:
+        graph.add(circle_factor(X(k), C(c), z, R, mid))
     return graph
 
 
 def dead_reckoning_values(rec: GraphRecord, n_poses: int) -> gtsam.Values:
     """Initial values: poses by composing odometry from the prior, lines through ``g`` from
-    their first observation at the dead-reckoned pose."""
+    their first observation at the dead-reckoned pose, circles at their priors."""
     vals = gtsam.Values()
     poses = np.zeros((n_poses, 3))
     poses[0] = rec.prior[0]
@@ -72,6 +88,8 @@ def dead_reckoning_values(rec: GraphRecord, n_poses: int) -> gtsam.Values:
         vals.insert(X(k), gtsam.Pose2(*poses[k]))
     for j, (k, z) in rec.first_seen.items():
         vals.insert(L(j), g(poses[k], z).line)
+    for c, mean, _ in rec.circle_priors:
+        vals.insert(C(c), np.asarray(mean, float))
     return vals
 
 

@@ -17,6 +17,14 @@ triangle, row by row. Units: metres and radians, map frame; measurements in the 
                             # SCAN's order), which then replaces the SCAN's per-line blocks
     POSE k x y psi          # an estimate (optional)
     LINE j rho theta        # an estimate (optional)
+    CIRCLE_PRIOR c cx cy r  c_cxcx c_cxcy c_cxr c_cycy c_cyr c_rr   # circle landmark c (key
+                            # c{c}, linesam.factors.circle_factor): its prior; circles are
+                            # numbered 0..C-1, each with one prior, r > 0
+    CIRCLE_SCAN k c n  mx_1 my_1 rho_1 theta_1 r_rr r_rt r_tt  ...  # n lines measured on
+                            # circle c from pose k, each with its segment's midpoint (mx, my)
+                            # in the vehicle frame
+    CIRCLE c cx cy r        # an estimate (optional; a solve starts a circle without one at
+                            # its prior)
 """
 
 from __future__ import annotations
@@ -61,16 +69,25 @@ def graph_text(rec: GraphRecord, poses: np.ndarray | None = None,
         if k in rec.scan_covs:
             C = rec.scan_covs[k]
             out.append(f"SCAN_COV {k} {len(ids)} {_fmt(C[np.triu_indices(len(C))])}")
+    for c, mean, cov in rec.circle_priors:
+        out.append(f"CIRCLE_PRIOR {c} {_fmt(mean)} {_fmt(_tri3(cov))}")
+    for k, c, z, R, mid in rec.circle_obs:
+        obs = " ".join(_fmt([*m, *zi, Ri[0, 0], Ri[0, 1], Ri[1, 1]])
+                       for m, zi, Ri in zip(mid, z, R, strict=True))
+        out.append(f"CIRCLE_SCAN {k} {c} {len(z)} {obs}")
     if poses is not None:
         out += [f"POSE {k} {_fmt(p)}" for k, p in enumerate(poses)]
     if lines is not None:
         out += [f"LINE {j} {_fmt(ln)}" for j, ln in enumerate(lines)]
+    if poses is not None:
+        out += [f"CIRCLE {c} {_fmt(v)}" for c, v in sorted(rec.circle_estimates.items())]
     return "\n".join(out) + "\n"
 
 
 #: largest pose or line id (GTSAM keys hold 56-bit indices; far more than any graph needs)
 MAX_ID = 2**31 - 1
 _TRI3 = ["c_xx", "c_xy", "c_xpsi", "c_yy", "c_ypsi", "c_psipsi"]
+_TRI3_CIRCLE = ["c_cxcx", "c_cxcy", "c_cxr", "c_cycy", "c_cyr", "c_rr"]
 
 
 class _Fields:
@@ -110,9 +127,9 @@ class _Fields:
             raise self.error(f"field {name} must be positive, got {v!r}")
         return v
 
-    def cov3(self, start: int) -> np.ndarray:
-        return self._pd(_from_tri3([self.num(start + i, nm) for i, nm in enumerate(_TRI3)]),
-                        "c_xx..c_psipsi")
+    def cov3(self, start: int, names: list[str] = _TRI3) -> np.ndarray:
+        return self._pd(_from_tri3([self.num(start + i, nm) for i, nm in enumerate(names)]),
+                        f"{names[0]}..{names[-1]}")
 
     def cov2(self, start: int, suffix: str) -> np.ndarray:
         rr, rt, tt = (self.num(start + i, f"{nm}{suffix}")
@@ -169,6 +186,8 @@ def read_graph(path: str | Path) -> tuple[GraphRecord, int, dict[int, np.ndarray
     line_seen_at: dict[int, _Fields] = {}
     prior_at: _Fields | None = None
     scan_cov_at: dict[int, tuple[_Fields, int]] = {}
+    circle_prior_at: dict[int, _Fields] = {}
+    circle_refs: list[tuple[_Fields, int]] = []  # (record, circle id) to check at the end
     rows = text.splitlines()
     if not rows or rows[0].strip() != HEADER:
         raise InputError(f"{p}:1: expected the header {HEADER!r}")
@@ -243,6 +262,35 @@ def read_graph(path: str | Path) -> tuple[GraphRecord, int, dict[int, np.ndarray
             seen_at[kind][idx] = rd
             (poses if kind == "POSE" else lines)[idx] = np.array(
                 [rd.num(i, nm) for i, nm in enumerate(names, 1)])
+        elif kind == "CIRCLE_PRIOR":
+            c = rd.ident(0, "c")
+            if c in circle_prior_at:
+                raise rd.error(f"circle {c} already has a prior (line "
+                               f"{circle_prior_at[c].lineno})")
+            rd.count(10)
+            mean = np.array([rd.num(1, "cx"), rd.num(2, "cy"), rd.positive(3, "r")])
+            rec.circle_priors.append((c, mean, rd.cov3(4, _TRI3_CIRCLE)))
+            circle_prior_at[c] = rd
+        elif kind == "CIRCLE_SCAN":
+            k, c, m = rd.ident(0, "k"), rd.ident(1, "c"), rd.ident(2, "n", lo=1)
+            rd.count(3 + 7 * m)
+            mid, z, R = [], [], []
+            for o in range(m):
+                b = 3 + 7 * o
+                mid.append([rd.num(b, f"mx_{o + 1}"), rd.num(b + 1, f"my_{o + 1}")])
+                z.append([rd.num(b + 2, f"rho_{o + 1}"), rd.num(b + 3, f"theta_{o + 1}")])
+                R.append(rd.cov2(b + 4, f"_{o + 1}"))
+            rec.circle_obs.append((k, c, np.array(z), np.array(R), np.array(mid)))
+            refs.append((rd, k))
+            circle_refs.append((rd, c))
+        elif kind == "CIRCLE":
+            c = rd.ident(0, "c")
+            rd.count(4)
+            if c in rec.circle_estimates:
+                raise rd.error(f"{c} is given twice")
+            rec.circle_estimates[c] = np.array([rd.num(1, "cx"), rd.num(2, "cy"),
+                                                rd.positive(3, "r")])
+            circle_refs.append((rd, c))
         else:
             raise InputError(f"{p}:{n}: unknown record type {kind!r}")
     if rec.prior is None:
@@ -285,5 +333,12 @@ def read_graph(path: str | Path) -> tuple[GraphRecord, int, dict[int, np.ndarray
             j = min(set(first_seen) - set(lines))
             raise line_seen_at[j].error(f"observes line {j}, which has no LINE estimate (give "
                                         "POSE and LINE records for every pose and line, or none)")
+    for c, rd in circle_prior_at.items():
+        if c >= len(circle_prior_at):
+            raise rd.error(f"field c: circle {c}, but circles must be numbered "
+                           f"0..{len(circle_prior_at) - 1}")
+    for rd, c in circle_refs:
+        if c not in circle_prior_at:
+            raise rd.error(f"field c: circle {c} has no CIRCLE_PRIOR record")
     rec.first_seen = first_seen
     return rec, n_poses, poses, lines
