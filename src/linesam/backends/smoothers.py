@@ -295,8 +295,8 @@ class SmootherConfig(SLAMConfig):
     ``association.new_landmark_probability = 0.999999999`` as well all five seeds hold (1.53x
     and 1.56x). ``batch`` solves the graph with its circles (from the iSAM2 estimate first, so
     its final error never exceeds iSAM2's) but skips the realignment and the re-association in a
-    run with a circle (both build their graphs from the record of line measurements). It is off
-    by default: the 50-step runs of ``--preset slam`` never reach a circle (0 of 150 runs, seeds
+    run with a circle (their prefix and window graphs do not handle circles yet). It is off by
+    default: the 50-step runs of ``--preset slam`` never reach a circle (0 of 150 runs, seeds
     0-49), the longer runs of ``docs/results-slam.md`` were not re-measured with it. The record
     (so ``graph.txt`` and ``linesam.backends.smoothers.solve_graph_file``) holds the circles'
     priors, measurements and estimates (:mod:`linesam.factors.graph_io`)."""
@@ -1668,7 +1668,7 @@ class BatchSmoother(_LineSmoother):
             r.diagnostics["batch_time_s"] += new_info["time_s"]
             return new_rec, new_graph, new_values, new_info
 
-        if circles:  # their graphs are built from the record, which holds lines only
+        if circles:  # their prefix and window graphs do not handle circles yet
             r.diagnostics["batch_circle_note"] = ("realignment and re-association skipped: "
                                                   "the graph has circle landmarks")
         # one pass (a second one changed the mean ATE on nonlinear seeds 0-19 by +0.005 m)
