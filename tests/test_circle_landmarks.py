@@ -357,7 +357,10 @@ def test_batch_solves_the_graph_with_its_circles_at_no_more_than_isam2s_error():
     r = est.result()
     d = r.diagnostics
     assert len(d["circles"]) == 1 and "batch_circle_note" in d
-    assert d["batch_reassociation_dropped"] == 0 and d["batch_realigned_segments"] == 0
+    assert d["batch_realigned_segments"] == 0
+    # the re-association keeps the circle's measurements and factors in the final graph
+    assert est.final_record.circle_obs == est.rec.circle_obs
+    assert sum(len(o[2]) for o in est.final_record.circle_obs) == d["circle_measurements"]
     # the same graph as iSAM2's (with the circle factors): LM from its estimate never worse
     assert d["batch_final_error"] <= d["isam2_final_error"] * (1 + 1e-9)
     assert C(0) in est.final_values.keys()

@@ -712,7 +712,10 @@ def reassociate(rec: GraphRecord, graph, values: gtsam.Values, cfg: SmootherConf
         if all(j != jt and abs(k - kt) > cfg.outlier_window for kt, jt in taken):
             drop.add((s, i))
             taken.append((k, j))
-    new = GraphRecord(rec.prior, rec.odometry, rec.headings, [], {}, {})
+    # circle measurements are neither judged nor moved (their circles' ids stay)
+    new = GraphRecord(rec.prior, rec.odometry, rec.headings, [], {}, {},
+                      circle_priors=rec.circle_priors, circle_obs=rec.circle_obs,
+                      circle_estimates=dict(rec.circle_estimates))
     dropped = 0
     for s, (_, ids, _, _) in enumerate(rec.scans):
         keep = np.array([(s, i) not in drop for i in range(len(ids))], dtype=bool)
@@ -1668,9 +1671,9 @@ class BatchSmoother(_LineSmoother):
             r.diagnostics["batch_time_s"] += new_info["time_s"]
             return new_rec, new_graph, new_values, new_info
 
-        if circles:  # their prefix and window graphs do not handle circles yet
-            r.diagnostics["batch_circle_note"] = ("realignment and re-association skipped: "
-                                                  "the graph has circle landmarks")
+        if circles:  # its prefix and window graphs do not handle circles yet
+            r.diagnostics["batch_circle_note"] = ("realignment skipped: the graph has circle "
+                                                  "landmarks")
         # one pass (a second one changed the mean ATE on nonlinear seeds 0-19 by +0.005 m)
         if self.config.realign_heading_std_deg > 0 and not circles:
             new_rec, init, n_moved = realign_segments(rec, values, self.n_poses, self.config)
@@ -1679,7 +1682,7 @@ class BatchSmoother(_LineSmoother):
                 rec, graph, values, last = state
                 moved = n_moved
         r.diagnostics["batch_realigned_segments"] = moved
-        for _ in range(0 if circles else self.config.reassociation_rounds):
+        for _ in range(self.config.reassociation_rounds):
             new_rec, counts = reassociate(rec, graph, values, self.config)
             if not (counts["dropped"] or counts["merged"]):
                 break
