@@ -294,12 +294,13 @@ class SmootherConfig(SLAMConfig):
     1,000 (seed 0, four runs; benchmarks/RESULTS.md, session 10); with
     ``association.new_landmark_probability = 0.999999999`` as well all five seeds hold (1.53x
     and 1.56x). ``batch`` solves the graph with its circles (from the iSAM2 estimate first, so
-    its final error never exceeds iSAM2's) but skips the realignment and the re-association in a
-    run with a circle (their prefix and window graphs do not handle circles yet). It is off by
-    default: the 50-step runs of ``--preset slam`` never reach a circle (0 of 150 runs, seeds
-    0-49), the longer runs of ``docs/results-slam.md`` were not re-measured with it. The record
-    (so ``graph.txt`` and ``linesam.backends.smoothers.solve_graph_file``) holds the circles'
-    priors, measurements and estimates (:mod:`linesam.factors.graph_io`)."""
+    its final error never exceeds iSAM2's) and re-associates its lines (the circles'
+    measurements are kept as they are), but skips the realignment in a run with a circle (its
+    prefix and window graphs do not handle circles yet). It is off by default: the 50-step runs
+    of ``--preset slam`` never reach a circle (0 of 150 runs, seeds 0-49), the longer runs of
+    ``docs/results-slam.md`` were not re-measured with it. The record (so ``graph.txt`` and
+    ``linesam.backends.smoothers.solve_graph_file``) holds the circles' priors, measurements and
+    estimates (:mod:`linesam.factors.graph_io`)."""
 
     optimizer: Literal["lm", "gn", "dogleg"] = "lm"
     max_iterations: Annotated[int, Range(1, 100_000)] = 100
