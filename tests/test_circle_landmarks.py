@@ -432,3 +432,30 @@ def test_find_circle_recovers_any_circle_from_exact_tangents(cx, cy, r, start, s
     assert found is not None and found.inside == inside
     assert len(found.members) == k
     np.testing.assert_allclose(found.circle, circle, atol=1e-6 * max(1.0, abs(cx), abs(cy), r))
+
+
+def test_circle_factor_callbacks_in_isam2_get_its_held_values(monkeypatch):
+    """Structural (not timing): every circle-factor callback inside the back-end's iSAM2 is
+    handed iSAM2's held linearisation point itself, not a copy of the whole Values."""
+    import importlib
+    import types
+
+    cf = importlib.import_module("linesam.factors.circle_factor")  # the module, not the function
+
+    seen: list = []
+
+    def spying(noise, keys, error):
+        def wrapped(this, values, H):
+            seen.append(values)
+            return error(this, values, H)
+        return gtsam.CustomFactor(noise, keys, wrapped)
+
+    proxy = types.SimpleNamespace(CustomFactor=spying, noiseModel=gtsam.noiseModel)
+    monkeypatch.setattr(cf, "gtsam", proxy)
+    sc = _arena(200)
+    est = create("isam2", {"circle_landmarks": True},
+                 Context(initial_pose=sc.steps[0].true_pose))
+    for st_ in sc.steps:
+        est.step(st_)
+    assert len(est.circle_obs) > 10 and len(seen) > 10
+    assert all(v is est.solver.lp for v in seen)
