@@ -36,8 +36,8 @@ from numpy.typing import NDArray
 from scipy.stats import chi2
 
 from linesam.geometry.angles import wrap_angle
-from linesam.geometry.circles import fit_circle, observe_circle
-from linesam.geometry.lines import line_residual
+from linesam.geometry.circles import circle_residual, fit_circle
+from linesam.geometry.lines import as_lines, flip_covariance, normal, twin
 
 #: admissible radii [m] of a circle found among line landmarks
 RADIUS_RANGE = (1.0, 200.0)
@@ -75,18 +75,11 @@ def orient(lines: NDArray, viewpoints: NDArray, inside: bool, covs: NDArray | No
     is on the centre's side of the tangent (``n . v < rho``), outside on the other side. Returns
     the lines and their covariances ``covs`` (k, 2, 2) in that chart (a twinned line's
     rho-theta covariance changes sign), ``None`` without ``covs``."""
-    ln = np.array(lines, float).reshape(-1, 2)
-    n = np.stack([np.cos(ln[:, 1]), np.sin(ln[:, 1])], axis=-1)
-    side = ln[:, 0] - np.einsum("ki,ki->k", n, viewpoints)
+    ln = as_lines(lines).reshape(-1, 2)
+    side = ln[:, 0] - np.einsum("ki,ki->k", normal(ln[:, 1]), viewpoints)
     flip = (side < 0) if inside else (side > 0)
-    ln[flip, 0] *= -1.0
-    ln[flip, 1] = wrap_angle(ln[flip, 1] + np.pi)
-    if covs is None:
-        return ln, None
-    C_ = np.array(covs, float).reshape(-1, 2, 2)
-    C_[flip, 0, 1] *= -1.0
-    C_[flip, 1, 0] *= -1.0
-    return ln, C_
+    ln = np.where(flip[:, None], twin(ln), ln)
+    return ln, None if covs is None else flip_covariance(np.reshape(covs, (-1, 2, 2)), flip)
 
 
 def _tangent_points_ok(circle: NDArray, lines: NDArray, points: NDArray) -> NDArray:
@@ -239,12 +232,7 @@ def circle_compatibility(pose: NDArray, P: NDArray, offset: int, circles: NDArra
     Jc = np.zeros((m, c, 2, 3))
     d2 = np.full((m, c), np.inf)
     for j in range(c):
-        pred = observe_circle(pose, circles[j], mid_vehicle)
-        res, flip = line_residual(z, pred.line)
-        sign = np.where(flip, -1.0, 1.0)[:, None]
-        jp, jc = pred.J_pose.copy(), pred.J_circle.copy()
-        jp[:, 0, :] *= sign
-        jc[:, 0, :] *= sign
+        res, jp, jc = circle_residual(pose, circles[j], z, mid_vehicle)
         o = offset + 3 * j
         Ppp, Ppc, Pcc = P[:3, :3], P[:3, o:o + 3], P[o:o + 3, o:o + 3]
         cross = jp @ Ppc @ np.swapaxes(jc, -1, -2)

@@ -20,8 +20,7 @@ import gtsam
 import numpy as np
 from numpy.typing import NDArray
 
-from linesam.geometry.circles import observe_circle
-from linesam.geometry.lines import line_residual
+from linesam.geometry.circles import circle_residual
 
 
 def circle_error(pose: NDArray, circle: NDArray, z: NDArray, mid_vehicle: NDArray
@@ -33,12 +32,7 @@ def circle_error(pose: NDArray, circle: NDArray, z: NDArray, mid_vehicle: NDArra
     and ``J_circle`` (k, 2, 3).
     """
     pose = np.asarray(pose, float)
-    pred = observe_circle(pose, np.asarray(circle, float), np.asarray(mid_vehicle, float))
-    res, flip = line_residual(np.asarray(z, float), pred.line)
-    sign = np.where(flip, -1.0, 1.0)[..., None]
-    Jp, Jc = pred.J_pose.copy(), pred.J_circle.copy()
-    Jp[..., 0, :] *= sign
-    Jc[..., 0, :] *= sign
+    res, Jp, Jc = circle_residual(pose, circle, z, mid_vehicle)
     c, s = np.cos(pose[2]), np.sin(pose[2])
     Rb = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
     return -res, Jp @ Rb, Jc

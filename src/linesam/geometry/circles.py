@@ -26,7 +26,7 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from linesam.geometry.lines import as_lines
+from linesam.geometry.lines import as_lines, line_residual
 from linesam.geometry.transforms import h, transform_point_to_map
 
 #: Below this distance [m] between the midpoint and the centre the bearing is undefined.
@@ -90,6 +90,21 @@ def observe_circle(pose: ArrayLike, circle: ArrayLike, mid_vehicle: ArrayLike) -
     t = circle_tangent(pose, circle, mid_vehicle)
     v = h(pose, t.line, signed=True)
     return CircleTangent(v.line, v.J_pose + v.J_line @ t.J_pose, v.J_line @ t.J_circle)
+
+
+def circle_residual(pose: ArrayLike, circle: ArrayLike, z: ArrayLike, mid_vehicle: ArrayLike
+                    ) -> tuple[NDArray, NDArray, NDArray]:
+    """Residuals ``z - h`` (..., 2) of measured vehicle-frame lines ``z`` against
+    :func:`observe_circle`, the prediction written in the branch closest to each measurement
+    (:func:`linesam.geometry.lines.line_residual`), with the Jacobians of that prediction in
+    the map-frame pose and in the circle (the twin negates their rho rows)."""
+    pred = observe_circle(pose, circle, mid_vehicle)
+    res, flip = line_residual(z, pred.line)
+    sign = np.where(flip, -1.0, 1.0)[..., None]
+    Jp, Jc = pred.J_pose.copy(), pred.J_circle.copy()
+    Jp[..., 0, :] *= sign
+    Jc[..., 0, :] *= sign
+    return res, Jp, Jc
 
 
 class CircleFit(NamedTuple):
