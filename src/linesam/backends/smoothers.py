@@ -155,6 +155,7 @@ from linesam.factors.graph import (
     L,
     X,
     build_graph,
+    circle_graph,
     dead_reckoning_values,
     lines_of,
     poses_of,
@@ -1204,7 +1205,6 @@ class _LineSmoother(Estimator):
         self.circle_priors = self.rec.circle_priors
         self.circle_obs = self.rec.circle_obs
         self._full_cov: NDArray | None = None  # (pose, lines, circles) of the last refresh
-        self._n_joint_circles = 0  # circles in _full_cov
         self._circle_pending: list[tuple[int, int]] = []
 
     # -- one step ---------------------------------------------------------------------------
@@ -1232,7 +1232,7 @@ class _LineSmoother(Estimator):
             pred, F, G = motion(self.pose, u)
             # the joint (pose, lines) marginal propagated like an EKF prediction (with circles,
             # the joint (pose, lines, circles) one)
-            P_pred = (self._full_cov if self._n_joint_circles else self.joint_cov).copy()
+            P_pred = (self._full_cov if len(self.circles) else self.joint_cov).copy()
             P_pred[:3, :] = F @ P_pred[:3, :]
             P_pred[:, :3] = P_pred[:, :3] @ F.T
             P_pred[:3, :3] += G @ Q @ G.T
@@ -1244,8 +1244,8 @@ class _LineSmoother(Estimator):
         if every and k % every == 0 and self.n_lines and not self.config.fixed_lag_steps:
             live = np.flatnonzero(self.alive & ~self.retired)
             self.solver.renew(live, self.lines[live], self.line_covs[live], graph, vals)
-            if self._n_joint_circles:
-                c = np.arange(self._n_joint_circles)
+            if len(self.circles):  # (a circle found at a step joins the joint at its refresh)
+                c = np.arange(len(self.circles))
                 self.solver.renew(c, self.circles[c], self.circle_covs[c], graph, vals, "c")
             for j in np.flatnonzero(self.retired & self.alive):
                 # lines a circle took over are not in the step's joint query; their estimates
@@ -1311,7 +1311,7 @@ class _LineSmoother(Estimator):
         covariance of the predicted pose and the lines (and the circles, after them, when
         there are any)."""
         n = self.n_lines
-        nc = self._n_joint_circles
+        nc = len(self.circles)  # circles are found after the association
         ekf = LineEKF(pred, P_pred[:3, :3])
         if n:
             ekf.x = np.concatenate([pred, self.lines.ravel()])
@@ -1478,13 +1478,7 @@ class _LineSmoother(Estimator):
 
     def circle_graph(self) -> gtsam.NonlinearFactorGraph:
         """The circle landmarks' priors and observation factors (keys ``C(c)``)."""
-        graph = gtsam.NonlinearFactorGraph()
-        for c, mean, cov in self.circle_priors:
-            graph.add(gtsam.PriorFactorVector(C(c), mean,
-                                              gtsam.noiseModel.Gaussian.Covariance(cov)))
-        for k, c, z, R, mid in self.circle_obs:
-            graph.add(circle_factor(X(k), C(c), z, R, mid))
-        return graph
+        return circle_graph(self.rec)
 
     def _merge(self, graph) -> None:
         """The online merge (:class:`SmootherConfig`) at the last refreshed estimate: ties in
@@ -1546,7 +1540,7 @@ class _LineSmoother(Estimator):
         P = 0.5 * (P + P.T)
         if nc:
             n2 = 3 + 2 * self.n_lines
-            self._full_cov, self._n_joint_circles = P, nc
+            self._full_cov = P
             self.circle_covs = np.stack([P[n2 + 3 * c:n2 + 3 * c + 3, n2 + 3 * c:n2 + 3 * c + 3]
                                          for c in range(nc)])
             P = P[:n2, :n2].copy()

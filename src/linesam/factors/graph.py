@@ -67,6 +67,13 @@ def build_graph(rec: GraphRecord, robust: str = "none", robust_k: float = 1.345
     for k, lines, z, R in rec.scans:
         graph.add(scan_factor(X(k), [L(j) for j in lines], z, rec.scan_covs.get(k, R), rb,
                               robust_k))
+    graph.push_back(circle_graph(rec))
+    return graph
+
+
+def circle_graph(rec: GraphRecord) -> gtsam.NonlinearFactorGraph:
+    """The record's circle landmarks: their priors and observation factors (keys ``C(c)``)."""
+    graph = gtsam.NonlinearFactorGraph()
     for c, mean, cov in rec.circle_priors:
         graph.add(gtsam.PriorFactorVector(C(c), np.asarray(mean, float),
                                           gtsam.noiseModel.Gaussian.Covariance(cov)))
