@@ -356,8 +356,8 @@ def test_batch_solves_the_graph_with_its_circles_at_no_more_than_isam2s_error():
         est.step(st_)
     r = est.result()
     d = r.diagnostics
-    assert len(d["circles"]) == 1 and "batch_circle_note" in d
-    assert d["batch_realigned_segments"] == 0
+    assert len(d["circles"]) == 1
+    assert d["batch_realigned_segments"] == 0  # no odometry step is weak on this arena
     # the re-association keeps the circle's measurements and factors in the final graph
     assert est.final_record.circle_obs == est.rec.circle_obs
     assert sum(len(o[2]) for o in est.final_record.circle_obs) == d["circle_measurements"]
@@ -370,6 +370,129 @@ def test_batch_solves_the_graph_with_its_circles_at_no_more_than_isam2s_error():
     ate = np.linalg.norm(r.smoothed_trajectory[:, :2]
                          - np.array([s.true_pose[:2] for s in sc.steps]), axis=1)
     assert np.sqrt(np.mean(ate**2)) < 0.5
+
+
+def test_batch_realigns_segments_of_a_graph_with_circles():
+    """With weak steps (the long returns to the origin, heading std > 5 deg) the realignment
+    runs on the graph with its circle: the prefix, window and hypothesis graphs hold the
+    circle's prior and measurements, and the reported graph keeps them."""
+    sc = _arena(300)
+    est = create("batch", {"circle_landmarks": True, "realign_heading_std_deg": 5.0},
+                 Context(initial_pose=sc.steps[0].true_pose))
+    for st_ in sc.steps:
+        est.step(st_)
+    r = est.result()
+    d = r.diagnostics
+    assert len(d["circles"]) == 1 and d["batch_realigned_segments"] >= 1
+    assert est.final_record.circle_obs == est.rec.circle_obs
+    np.testing.assert_allclose(est.final_values.atVector(C(0)), [*ARC_CENTRE, ARC_RADIUS],
+                               atol=0.3)
+    ate = np.linalg.norm(r.smoothed_trajectory[:, :2]
+                         - np.array([s.true_pose[:2] for s in sc.steps]), axis=1)
+    assert np.sqrt(np.mean(ate**2)) < 0.5
+    assert "CIRCLE 0 " in r.exports["graph.txt"]
+    circle_line = next(x for x in r.exports["graph.txt"].splitlines()
+                       if x.startswith("CIRCLE 0 "))
+    np.testing.assert_allclose([float(v) for v in circle_line.split()[2:5]],
+                               est.final_values.atVector(C(0)), atol=1e-6)
+
+
+def test_the_prefix_prior_with_circles_reproduces_the_whole_graph_solve():
+    """The realignment's window solve with a circle measured before and inside the segment:
+    the prefix's marginal (its last pose, its lines and the circle) stands in for the prefix,
+    and the segment lands where the whole-graph solve lands."""
+    from linesam.backends.smoothers import (
+        _circles_of,
+        _prefix_prior,
+        _record_until,
+        _solved,
+        _solved_window,
+        _values_of,
+        _with_first_seen,
+        optimize,
+    )
+    from linesam.factors.graph import L, build_graph, poses_of
+
+    sc = _arena(260)
+    est = create("isam2", {"circle_landmarks": True},
+                 Context(initial_pose=sc.steps[0].true_pose))
+    for st_ in sc.steps:
+        est.step(st_)
+    rec, cfg, n = est.rec, est.config, est.n_poses
+    rec.circle_estimates = {}
+    vals = est.solver.values()
+    P = poses_of(vals, n)
+    lines = {j: vals.atVector(L(j)) for j in rec.first_seen}
+    circles = _circles_of(vals, rec)
+    a, b = 220, 250
+    ks = [o[0] for o in rec.circle_obs]
+    assert sum(k < a for k in ks) >= 5 and sum(a <= k < b for k in ks) >= 3
+    pre = _record_until(_with_first_seen(rec), a)
+    pre_graph = build_graph(pre, cfg.robust, cfg.robust_k)
+    pv, info = optimize(pre_graph, _values_of(P[:a], lines, pre.first_seen, circles), cfg)
+    C_pre = _circles_of(pv, pre)
+    prior = _prefix_prior(pre_graph, pv, a, list(pre.first_seen), list(C_pre))
+    head = _record_until(_with_first_seen(rec), b)
+    seg = [sc_ for sc_ in head.scans if sc_[0] >= a]
+    P0 = P[:b].copy()
+    P0[:a] = poses_of(pv, a)
+    L_pre = {j: pv.atVector(L(j)) for j in pre.first_seen}
+    c_full, P_full, _, C_full = _solved(head, P0, {**lines, **L_pre}, a, 18.4, cfg, C_pre)
+    c_win, P_win, _, C_win = _solved_window(seg, head, prior, info["final_error"], P0,
+                                            {**lines, **L_pre}, a, b, set(L_pre), 18.4, cfg,
+                                            C_pre)
+    assert c_win == pytest.approx(c_full, rel=1e-4)  # measured 2.6e-6
+    assert np.abs(P_win[a:b, :2] - P_full[a:b, :2]).max() < 0.01
+    np.testing.assert_allclose(C_win[0], C_full[0], atol=0.01)
+    # without the circle's measurements in the window the cost is not the whole graph's
+    head_nc = _record_until(_with_first_seen(rec), b)
+    head_nc.circle_obs = [o for o in head_nc.circle_obs if o[0] < a]
+    c_nc = _solved_window(seg, head_nc, prior, info["final_error"], P0, {**lines, **L_pre},
+                          a, b, set(L_pre), 18.4, cfg, C_pre)[0]
+    assert c_full - c_nc > 20.0  # measured 83
+
+
+def test_reassociation_drops_a_gross_circle_measurement():
+    """The hindsight re-association judges circle measurements as it judges line ones: one
+    circle measurement moved by 20 sd is dropped, and nothing else of the circle is."""
+    import copy
+
+    from linesam.backends.smoothers import (
+        SmootherConfig,
+        circle_measurement_d2,
+        optimize,
+        reassociate,
+        renumbered,
+    )
+    from linesam.factors.graph import build_graph
+
+    sc = _arena(300)
+    est = create("isam2", {"circle_landmarks": True},
+                 Context(initial_pose=sc.steps[0].true_pose))
+    for st_ in sc.steps:
+        est.step(st_)
+    rec, init = renumbered(est.rec, est.solver.values(), est.n_poses)
+    cfg = SmootherConfig()
+    base_values, _ = optimize(build_graph(rec), init, cfg)
+    base_rec, base = reassociate(rec, build_graph(rec), base_values, cfg)
+    bad = copy.deepcopy(rec)
+    o = len(bad.circle_obs) // 2
+    k, c, z, R, mid = bad.circle_obs[o]
+    z = z.copy()
+    z[0, 0] += 20.0 * np.sqrt(R[0][0, 0])
+    bad.circle_obs[o] = (k, c, z, R, mid)
+    graph = build_graph(bad)
+    values, _ = optimize(graph, base_values, cfg)
+    assert circle_measurement_d2(bad, values)[o][0] > 100.0
+    new, stats = reassociate(bad, graph, values, cfg)
+    assert stats["dropped"] == base["dropped"] + 1
+    kept = [obs for obs in new.circle_obs if obs[0] == k]
+    def n_circle(r):
+        return sum(len(obs[2]) for obs in r.circle_obs)
+
+    assert n_circle(new) == n_circle(bad) - 1 - (n_circle(rec) - n_circle(base_rec))
+    assert all(not np.any(np.all(obs[2] == z[0], axis=1)) for obs in kept)
+    assert new.circle_priors == bad.circle_priors
 
 
 def test_graph_file_circle_records_are_validated(tmp_path):

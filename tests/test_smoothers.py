@@ -519,9 +519,9 @@ def test_the_prefix_prior_reproduces_the_whole_graph_solve():
     P0 = P[:b].copy()
     P0[:a] = poses_of(pv, a)
     L_pre = {j: pv.atVector(L(j)) for j in pre.first_seen}
-    c_full, P_full, _ = _solved(head, P0, {**lines, **L_pre}, a, 18.4, cfg)
-    c_win, P_win, _ = _solved_window(seg, head, prior, info["final_error"], P0,
-                                     {**lines, **L_pre}, a, b, set(L_pre), 18.4, cfg)
+    c_full, P_full, _, _ = _solved(head, P0, {**lines, **L_pre}, a, 18.4, cfg)
+    c_win, P_win, _, _ = _solved_window(seg, head, prior, info["final_error"], P0,
+                                        {**lines, **L_pre}, a, b, set(L_pre), 18.4, cfg)
     assert c_win == pytest.approx(c_full, rel=2e-3)
     assert np.abs(P_win[a:b, :2] - P_full[a:b, :2]).max() < 0.01
     # the segment's own terms are a real part of the cost (not only the prefix's constant)

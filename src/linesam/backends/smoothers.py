@@ -169,6 +169,7 @@ from linesam.factors.line_factor import (
 )
 from linesam.factors.solve import LMSettings, levenberg_marquardt
 from linesam.geometry.angles import wrap_angle
+from linesam.geometry.circles import circle_residual
 from linesam.geometry.lines import TWIN_JACOBIAN, align_to, line_residual
 from linesam.geometry.transforms import between, g, h
 from linesam.steps import Step
@@ -652,6 +653,19 @@ def measurement_d2(rec: GraphRecord, values: gtsam.Values) -> list[NDArray]:
     return out
 
 
+def circle_measurement_d2(rec: GraphRecord, values: gtsam.Values) -> list[NDArray]:
+    """Per circle observation of ``rec``, the squared Mahalanobis distance (2 dof) of each
+    measured line's residual against its circle's tangent at ``values``
+    (:func:`linesam.geometry.circles.circle_residual`)."""
+    out = []
+    for k, c, z, R, mid in rec.circle_obs:
+        p = values.atPose2(X(k))
+        res, _, _ = circle_residual(np.array([p.x(), p.y(), p.theta()]),
+                                    values.atVector(C(c)), z, mid)
+        out.append(np.einsum("mi,mij,mj->m", res, np.linalg.inv(R), res))
+    return out
+
+
 def merge_candidates(rec: GraphRecord, graph, values: gtsam.Values, probability: float
                      ) -> list[tuple[float, int, int]]:
     """Pairs of lines ``(d2, a, b)`` that are the same line within the chi-square gate (2 dof)
@@ -686,8 +700,8 @@ def merge_candidates(rec: GraphRecord, graph, values: gtsam.Values, probability:
 def reassociate(rec: GraphRecord, graph, values: gtsam.Values, cfg: SmootherConfig
                 ) -> tuple[GraphRecord, dict[str, int]]:
     """One round of hindsight re-association at the batch optimum ``values`` of ``graph``
-    (built from ``rec``): drop each measurement whose residual is beyond the
-    ``outlier_probability`` gate, and merge line pairs that are the same line within the
+    (built from ``rec``): drop each measurement (of a line or of a circle) whose residual is
+    beyond the ``outlier_probability`` gate, and merge line pairs that are the same line within the
     ``merge_probability`` gate (:func:`merge_candidates`; each line in at most one merge per
     round, the most compatible pairs first; the merged line keeps the lower id). Returns the
     new record (line ids unchanged, merged ones no longer used) and the counts."""
@@ -705,20 +719,30 @@ def reassociate(rec: GraphRecord, graph, values: gtsam.Values, cfg: SmootherConf
     # One gross outlier pulls its pose and line, so measurements near it fail the gate too: drop
     # only the worst of the failing measurements that share a line or lie within
     # ``outlier_window`` poses of each other (the others are judged again after the re-solve).
-    failing = sorted(((float(d2[s][i]), s, i) for s in range(len(rec.scans))
-                      for i in np.flatnonzero(d2[s] > gate)), reverse=True)
-    drop: set[tuple[int, int]] = set()
-    taken: list[tuple[int, int]] = []  # (pose, line) of this round's drops
-    for _, s, i in failing:
-        k, j = rec.scans[s][0], rec.scans[s][1][i]
+    # a circle's measurements are judged alike (the landmark "c" + id: one per round)
+    d2c = circle_measurement_d2(rec, values)
+    where = [(s, i, rec.scans[s][0], rec.scans[s][1][i], float(d2[s][i]))
+             for s in range(len(rec.scans)) for i in np.flatnonzero(d2[s] > gate)]
+    where += [(("c", o), i, rec.circle_obs[o][0], ("c", rec.circle_obs[o][1]),
+               float(d2c[o][i])) for o in range(len(rec.circle_obs))
+              for i in np.flatnonzero(d2c[o] > gate)]
+    drop: set[tuple[Any, int]] = set()
+    taken: list[tuple[int, Any]] = []  # (pose, landmark) of this round's drops
+    for s, i, k, j, _ in sorted(where, key=lambda w: w[4], reverse=True):
         if all(j != jt and abs(k - kt) > cfg.outlier_window for kt, jt in taken):
             drop.add((s, i))
             taken.append((k, j))
-    # circle measurements are neither judged nor moved (their circles' ids stay)
+    circle_obs = []  # a circle's ids stay; only dropped measurements go
+    for o, (k, c, z, R, mid) in enumerate(rec.circle_obs):
+        keep = np.array([(("c", o), i) not in drop for i in range(len(z))], dtype=bool)
+        if keep.all():
+            circle_obs.append(rec.circle_obs[o])
+        elif keep.any():
+            circle_obs.append((k, c, z[keep], R[keep], mid[keep]))
     new = GraphRecord(rec.prior, rec.odometry, rec.headings, [], {}, {},
-                      circle_priors=rec.circle_priors, circle_obs=rec.circle_obs,
+                      circle_priors=rec.circle_priors, circle_obs=circle_obs,
                       circle_estimates=dict(rec.circle_estimates))
-    dropped = 0
+    dropped = sum(len(o[2]) for o in rec.circle_obs) - sum(len(o[2]) for o in circle_obs)
     for s, (_, ids, _, _) in enumerate(rec.scans):
         keep = np.array([(s, i) not in drop for i in range(len(ids))], dtype=bool)
         dropped += int((~keep).sum())
@@ -802,12 +826,15 @@ def _segment_costs(P: NDArray, a: int, b: int, ds: NDArray, odo: dict, seg: list
 
 
 def _record_until(rec: GraphRecord, stop: int) -> GraphRecord:
-    """The factors of ``rec`` on poses ``< stop`` (lines first seen as its kept scans say)."""
+    """The factors of ``rec`` on poses ``< stop`` (lines first seen as its kept scans say), and
+    every circle's prior (a circle not yet measured is a variable its prior alone fixes)."""
     scans = [sc for sc in rec.scans if sc[0] < stop]
     return _with_first_seen(GraphRecord(
         rec.prior, [o for o in rec.odometry if o[0] < stop],
         [h for h in rec.headings if h[0] < stop], scans, {},
-        {k: c for k, c in rec.scan_covs.items() if k < stop}))
+        {k: c for k, c in rec.scan_covs.items() if k < stop},
+        circle_priors=rec.circle_priors,
+        circle_obs=[o for o in rec.circle_obs if o[0] < stop]))
 
 
 def _with_first_seen(rec: GraphRecord) -> GraphRecord:
@@ -820,13 +847,23 @@ def _with_first_seen(rec: GraphRecord) -> GraphRecord:
     return rec
 
 
-def _values_of(P: NDArray, lines: dict[int, NDArray], line_ids) -> gtsam.Values:
+def _values_of(P: NDArray, lines: dict[int, NDArray], line_ids,
+               circles: dict[int, NDArray] | None = None) -> gtsam.Values:
+    """Values of the poses ``P`` (N, 3), the lines ``line_ids`` of ``lines`` and the circles
+    ``circles`` (c -> (cx, cy, r))."""
     vals = gtsam.Values()
     for k in range(len(P)):
         vals.insert(X(k), gtsam.Pose2(*P[k]))
     for j in line_ids:
         vals.insert(L(j), np.asarray(lines[j], float))
+    for c, v in (circles or {}).items():
+        vals.insert(C(c), np.asarray(v, float))
     return vals
+
+
+def _circles_of(values: gtsam.Values, rec: GraphRecord) -> dict[int, NDArray]:
+    """The record's circles at ``values``: c -> (cx, cy, r)."""
+    return {c: values.atVector(C(c)) for c, _, _ in rec.circle_priors}
 
 
 def greedy_by_row(D: NDArray, gate: float) -> NDArray[np.int64]:
@@ -871,38 +908,43 @@ def _nearest_lines(seg: list, blocks: list[NDArray], P: NDArray, lines: dict[int
 
 
 def _solved(r: GraphRecord, P0: NDArray, lines0: dict[int, NDArray], a: int, new_gate: float,
-            cfg: SmootherConfig) -> tuple[float, NDArray, dict[int, NDArray]]:
-    """Cost, poses and lines of the optimum of the record ``r`` (poses ``0..len(P0)-1``) from
-    ``P0`` and ``lines0``: its chi-square (twice GTSAM's error; with a robust kernel, twice its
-    robust cost) plus ``new_gate`` per line first seen at pose ``a`` or later (see
-    :func:`realign_segments`). The graph has the back-end's robust kernel, as the final solve."""
+            cfg: SmootherConfig, circles0: dict[int, NDArray] | None = None
+            ) -> tuple[float, NDArray, dict[int, NDArray], dict[int, NDArray]]:
+    """Cost, poses, lines and circles of the optimum of the record ``r`` (poses
+    ``0..len(P0)-1``) from ``P0``, ``lines0`` and ``circles0`` (the record's circles): its
+    chi-square (twice GTSAM's error; with a robust kernel, twice its robust cost) plus
+    ``new_gate`` per line first seen at pose ``a`` or later (see :func:`realign_segments`).
+    The graph has the back-end's robust kernel, as the final solve."""
     r = _with_first_seen(r)
     v, info = optimize(build_graph(r, cfg.robust, cfg.robust_k),
-                       _values_of(P0, lines0, r.first_seen), cfg)
+                       _values_of(P0, lines0, r.first_seen, circles0), cfg)
     n_new = sum(1 for k, _ in r.first_seen.values() if k >= a)
     return (2.0 * info["final_error"] + new_gate * n_new, poses_of(v, len(P0)),
-            {j: v.atVector(L(j)) for j in r.first_seen})
+            {j: v.atVector(L(j)) for j in r.first_seen}, _circles_of(v, r))
 
 
-def _prefix_prior(graph, values: gtsam.Values, a: int, line_ids: list[int]
-                  ) -> gtsam.CustomFactor:
-    """The prefix (poses ``0..a-1`` and its lines, solved: ``values``) as one Gaussian factor
-    on its last pose and its lines: their joint marginal information at the prefix optimum
-    (the Schur complement of the other prefix poses), as a whitened error ``U d`` with
-    ``U^T U`` that information and ``d`` the Pose2 tangent of ``x{a-1}`` (local coordinates
-    at the optimum, Jacobian ``Pose2.LogmapDerivative``) and the lines' differences from their
-    optimum."""
-    keys = [X(a - 1), *[L(j) for j in line_ids]]
+def _prefix_prior(graph, values: gtsam.Values, a: int, line_ids: list[int],
+                  circle_ids: list[int] = ()) -> gtsam.CustomFactor:
+    """The prefix (poses ``0..a-1``, its lines and the circles, solved: ``values``) as one
+    Gaussian factor on its last pose, its lines and the circles ``circle_ids``: their joint
+    marginal information at the prefix optimum (the Schur complement of the other prefix
+    poses), as a whitened error ``U d`` with ``U^T U`` that information and ``d`` the Pose2
+    tangent of ``x{a-1}`` (local coordinates at the optimum, Jacobian
+    ``Pose2.LogmapDerivative``) and the lines' and circles' differences from their optimum."""
+    keys = [X(a - 1), *[L(j) for j in line_ids], *[C(c) for c in circle_ids]]
     info = gtsam.Marginals(graph, values).jointMarginalInformation(
         gtsam.KeyVector(keys)).fullMatrix()
     U = np.linalg.cholesky(0.5 * (info + info.T)).T
     x0 = values.atPose2(X(a - 1))
-    l0 = np.array([values.atVector(L(j)) for j in line_ids]).reshape(-1, 2)
-    blocks = [U[:, :3], *[U[:, 3 + 2 * i:5 + 2 * i] for i in range(len(line_ids))]]
+    v0 = [values.atVector(k) for k in keys[1:]]
+    blocks, o = [U[:, :3]], 3
+    for v_ in v0:
+        blocks.append(U[:, o:o + len(v_)])
+        o += len(v_)
 
     def error(this: gtsam.CustomFactor, v: gtsam.Values, H: list | None) -> NDArray:
         d = np.concatenate([x0.localCoordinates(v.atPose2(keys[0])),
-                            *[v.atVector(k) - l0[i] for i, k in enumerate(keys[1:])]])
+                            *[v.atVector(k) - v0[i] for i, k in enumerate(keys[1:])]])
         if H is not None:
             H[0] = blocks[0] @ gtsam.Pose2.LogmapDerivative(d[:3])
             for i, B in enumerate(blocks[1:], start=1):
@@ -914,14 +956,17 @@ def _prefix_prior(graph, values: gtsam.Values, a: int, line_ids: list[int]
 
 def _solved_window(scans: list, rec: GraphRecord, prior: gtsam.CustomFactor, prior_error: float,
                    P0: NDArray, lines0: dict[int, NDArray], a: int, b: int,
-                   prefix_ids: set[int], new_gate: float, cfg: SmootherConfig
-                   ) -> tuple[float, NDArray, dict[int, NDArray]]:
+                   prefix_ids: set[int], new_gate: float, cfg: SmootherConfig,
+                   circles0: dict[int, NDArray] | None = None
+                   ) -> tuple[float, NDArray, dict[int, NDArray], dict[int, NDArray]]:
     """:func:`_solved` of the prefix + segment graph with the prefix replaced by ``prior``
-    (:func:`_prefix_prior`; ``prior_error``: the prefix's own error at its optimum): only the
-    segment's poses ``a-1..b-1``, ``scans`` and the lines are variables, so a solve costs the
-    segment's size, not the whole graph's. ``rec``: odometry, compass and scan covariances."""
+    (:func:`_prefix_prior`, which holds the circles' priors; ``prior_error``: the prefix's own
+    error at its optimum): only the segment's poses ``a-1..b-1``, ``scans``, the lines and the
+    circles ``circles0`` are variables, so a solve costs the segment's size, not the whole
+    graph's. ``rec``: odometry, compass, scan covariances and circle observations."""
     win = GraphRecord(None, [o for o in rec.odometry if a <= o[0] < b],
-                      [hd for hd in rec.headings if a <= hd[0] < b], scans, {}, rec.scan_covs)
+                      [hd for hd in rec.headings if a <= hd[0] < b], scans, {}, rec.scan_covs,
+                      circle_obs=[o for o in rec.circle_obs if a <= o[0] < b])
     graph = build_graph(win, cfg.robust, cfg.robust_k)
     graph.add(prior)
     ids = sorted(prefix_ids | {j for _, js, _, _ in scans for j in js})
@@ -930,13 +975,16 @@ def _solved_window(scans: list, rec: GraphRecord, prior: gtsam.CustomFactor, pri
         init.insert(X(k), gtsam.Pose2(*P0[k]))
     for j in ids:
         init.insert(L(j), np.asarray(lines0[j], float))
+    circles0 = circles0 or {}
+    for c, v_ in circles0.items():
+        init.insert(C(c), np.asarray(v_, float))
     v, info = optimize(graph, init, cfg)
     P = P0.copy()
     P[a - 1:b] = [[v.atPose2(X(k)).x(), v.atPose2(X(k)).y(), v.atPose2(X(k)).theta()]
                   for k in range(a - 1, b)]
     n_new = sum(1 for j in ids if j not in prefix_ids)
     return (2.0 * (info["final_error"] + prior_error) + new_gate * n_new, P,
-            {j: v.atVector(L(j)) for j in ids})
+            {j: v.atVector(L(j)) for j in ids}, {c: v.atVector(C(c)) for c in circles0})
 
 
 def _without_model_error(seg: list, errors: dict[int, NDArray], scan_covs: dict[int, NDArray]
@@ -1008,6 +1056,7 @@ def realign_segments(rec: GraphRecord, values: gtsam.Values, n_poses: int,
     new_gate = chi2.ppf(cfg.association.new_landmark_probability, 2)
     P = poses_of(values, n_poses)
     lines = {j: values.atVector(L(j)) for j in rec.first_seen}
+    circles = _circles_of(values, rec)
     odo = {k: (u, Q) for k, u, Q in rec.odometry}
     hd = np.array([(k, psi, sigma) for k, psi, sigma in rec.headings], float).reshape(-1, 3)
     step = np.deg2rad(2.5)
@@ -1015,7 +1064,9 @@ def realign_segments(rec: GraphRecord, values: gtsam.Values, n_poses: int,
     NONE = 71  # no rotation
     next_id = max(rec.first_seen) + 1
     cur = _with_first_seen(GraphRecord(rec.prior, list(rec.odometry), list(rec.headings),
-                                       list(rec.scans), {}, dict(rec.scan_covs)))
+                                       list(rec.scans), {}, dict(rec.scan_covs),
+                                       circle_priors=rec.circle_priors,
+                                       circle_obs=rec.circle_obs))
     moved = 0
     for a, b in zip(weak, [*weak[1:], n_poses], strict=True):
         pre = _record_until(cur, a)
@@ -1024,15 +1075,17 @@ def realign_segments(rec: GraphRecord, values: gtsam.Values, n_poses: int,
             continue
         pre_graph = build_graph(pre, cfg.robust, cfg.robust_k)
         try:
-            pv, pre_info = optimize(pre_graph, _values_of(P[:a], lines, pre.first_seen), cfg)
+            pv, pre_info = optimize(pre_graph, _values_of(P[:a], lines, pre.first_seen,
+                                                          circles), cfg)
         except RuntimeError:
             continue
         P_pre = poses_of(pv, a)
         L_pre = {j: pv.atVector(L(j)) for j in pre.first_seen}
+        C_pre = _circles_of(pv, pre)
         prior = None
         if cfg.realign_window:
             try:
-                prior = _prefix_prior(pre_graph, pv, a, list(pre.first_seen))
+                prior = _prefix_prior(pre_graph, pv, a, list(pre.first_seen), list(C_pre))
             except (RuntimeError, np.linalg.LinAlgError):
                 prior = None  # no marginal: the whole prefix is solved with each hypothesis
         # the hypotheses re-pair the segment's measurements: without the model error of
@@ -1056,7 +1109,7 @@ def realign_segments(rec: GraphRecord, values: gtsam.Values, n_poses: int,
         for i in [NONE, *cands]:
             Pc = _rotate_about(P0, P0[a, :2], float(grid[i]))
             Pc[:a] = P0[:a]
-            lines_c = dict(L_pre)
+            lines_c, circles_c = dict(L_pre), dict(C_pre)
             try:
                 for rnd in range(cfg.realign_rounds):
                     # the rotated guess is rough: the first round gates at the new-landmark
@@ -1064,46 +1117,55 @@ def realign_segments(rec: GraphRecord, values: gtsam.Values, n_poses: int,
                     g_r = new_gate if rnd == 0 else gate
                     scans_c, lines_c, nid = _nearest_lines(
                         seg, blocks, Pc, {j: lines_c[j] for j in ref_ids}, g_r, next_id)
+                    # circle measurements keep their circles (not re-paired)
                     r = GraphRecord(pre.prior, head.odometry, head.headings,
-                                    pre.scans + scans_c, {}, {**head.scan_covs, **plain_covs})
+                                    pre.scans + scans_c, {}, {**head.scan_covs, **plain_covs},
+                                    circle_priors=head.circle_priors,
+                                    circle_obs=head.circle_obs)
                     if prior is None:
-                        cost, Pc, lines_c = _solved(r, Pc, lines_c, a, new_gate, cfg)
+                        cost, Pc, lines_c, circles_c = _solved(r, Pc, lines_c, a, new_gate,
+                                                               cfg, circles_c)
                     else:
-                        cost, Pc, lines_c = _solved_window(
+                        cost, Pc, lines_c, circles_c = _solved_window(
                             scans_c, r, prior, pre_info["final_error"], Pc, lines_c, a, b,
-                            set(L_pre), new_gate, cfg)
+                            set(L_pre), new_gate, cfg, circles_c)
             except RuntimeError:
                 continue
-            hyps[i] = (cost, Pc, lines_c, r, nid)
+            hyps[i] = (cost, Pc, lines_c, circles_c, r, nid)
         best = min(hyps, key=lambda i: hyps[i][0], default=NONE)
         if best == NONE:
             continue
         keep_rec = GraphRecord(head.prior, head.odometry, head.headings,
                                [sc for sc in head.scans if sc[0] < a] + seg, {},
-                               {**head.scan_covs, **plain_covs})  # costed like the others
+                               {**head.scan_covs, **plain_covs},  # costed like the others
+                               circle_priors=head.circle_priors, circle_obs=head.circle_obs)
         try:  # the current association, kept unless a rotation beats it and NONE
-            c_keep = _solved(keep_rec, P0, {**lines, **L_pre}, a, new_gate, cfg)[0]
+            c_keep = _solved(keep_rec, P0, {**lines, **L_pre}, a, new_gate, cfg,
+                             {**circles, **C_pre})[0]
             if prior is not None:  # the window screened; the whole graph decides
-                full = {i: _solved(hyps[i][3], hyps[i][1], hyps[i][2], a, new_gate, cfg)
+                full = {i: _solved(hyps[i][4], hyps[i][1], hyps[i][2], a, new_gate, cfg,
+                                   hyps[i][3])
                         for i in {best, NONE} & set(hyps)}
-                hyps.update({i: (c, Pi, li, *hyps[i][3:]) for i, (c, Pi, li) in full.items()})
+                hyps.update({i: (*sol, *hyps[i][4:]) for i, sol in full.items()})
         except RuntimeError:
             continue
         c_none = min(c_keep, hyps[NONE][0]) if NONE in hyps else c_keep
         if not _rotation_wins(c_none, hyps[best][0], cfg.realign_margin):
             continue
-        _, best_P, best_lines, best_rec, best_next = hyps[best]
+        _, best_P, best_lines, best_circles, best_rec, best_next = hyps[best]
         next_id = best_next
         cur = _with_first_seen(GraphRecord(
             cur.prior, cur.odometry, cur.headings,
             best_rec.scans + [sc for sc in cur.scans if sc[0] >= b], {},
-            {**cur.scan_covs, **plain_covs}))
+            {**cur.scan_covs, **plain_covs}, circle_priors=cur.circle_priors,
+            circle_obs=cur.circle_obs))
         P[:b] = best_P
         lines.update(best_lines)
+        circles.update(best_circles)
         moved += 1
     if not moved:
         return rec, values, 0
-    return cur, _values_of(P, lines, cur.first_seen), moved
+    return cur, _values_of(P, lines, cur.first_seen, circles), moved
 
 
 def renumbered(rec: GraphRecord, values: gtsam.Values | None, n_poses: int
@@ -1612,7 +1674,6 @@ class BatchSmoother(_LineSmoother):
         # the record's graph with its line ids made contiguous (online merges leave gaps)
         rec, online = renumbered(self.rec, self.solver.values(), self.n_poses)
         graph = build_graph(rec, self.config.robust, self.config.robust_k)  # with circles
-        circles = bool(self.circle_priors)
         e_isam = float(graph.error(online))
         r.diagnostics["isam2_final_error"] = e_isam
         # The ladder: LM from the incremental estimate, then (if that did not converge, or
@@ -1650,7 +1711,6 @@ class BatchSmoother(_LineSmoother):
         r.diagnostics.update({f"batch_{k}": v for k, v in info.items()})
         r.diagnostics["batch_init"] = best
         r.diagnostics["batch_time_s"] = sum(i["time_s"] for _, i in solves.values())
-        first_rec = rec
         dropped = merged = moved = 0
         last = info  # the solve whose values are reported
 
@@ -1666,11 +1726,8 @@ class BatchSmoother(_LineSmoother):
             r.diagnostics["batch_time_s"] += new_info["time_s"]
             return new_rec, new_graph, new_values, new_info
 
-        if circles:  # its prefix and window graphs do not handle circles yet
-            r.diagnostics["batch_circle_note"] = ("realignment skipped: the graph has circle "
-                                                  "landmarks")
         # one pass (a second one changed the mean ATE on nonlinear seeds 0-19 by +0.005 m)
-        if self.config.realign_heading_std_deg > 0 and not circles:
+        if self.config.realign_heading_std_deg > 0:
             new_rec, init, n_moved = realign_segments(rec, values, self.n_poses, self.config)
             state = resolve(new_rec, init, "realign") if n_moved else None
             if state is not None:
@@ -1708,9 +1765,11 @@ class BatchSmoother(_LineSmoother):
         except RuntimeError as exc:
             r.diagnostics["batch_marginals_warning"] = f"marginals failed ({exc})"
         self.final_values = values
-        r.exports["graph.txt"] = self.graph_text(r.smoothed_trajectory) if rec is first_rec \
-            else graph_io.graph_text(rec, r.smoothed_trajectory,
-                                     lines_of(values, len(rec.first_seen)))
+        # the batch optimum's poses, lines and circles (not the incremental estimate's)
+        rec.circle_estimates = _circles_of(values, rec)
+        r.exports["graph.txt"] = graph_io.graph_text(
+            rec, r.smoothed_trajectory,
+            lines_of(values, len(rec.first_seen)) if rec.first_seen else None)
         return r
 
 
