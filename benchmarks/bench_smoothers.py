@@ -140,10 +140,31 @@ def _arena(poses: int, seed: int = 0, include_arc: bool = True, arc_lines: str =
 
 
 def _prefix(rec: GraphRecord, m: int) -> GraphRecord:
-    """The record of the first ``m`` poses (what the graph held after ``m`` steps)."""
+    """The record of the first ``m`` poses (what the graph held after ``m`` steps): the scans'
+    joint covariances, and the circles measured by then with their priors."""
+    obs = [o for o in rec.circle_obs if o[0] < m]
+    seen = {o[1] for o in obs}
     return GraphRecord(rec.prior, rec.odometry[: m - 1], [h for h in rec.headings if h[0] < m],
                        [sc for sc in rec.scans if sc[0] < m],
-                       {j: v for j, v in rec.first_seen.items() if v[0] < m})
+                       {j: v for j, v in rec.first_seen.items() if v[0] < m},
+                       {k: c for k, c in rec.scan_covs.items() if k < m},
+                       circle_priors=[p for p in rec.circle_priors if p[0] in seen],
+                       circle_obs=obs)
+
+
+def _restricted(values, graph):
+    """``values`` of the variables of ``graph`` only (a circle found but not yet measured has
+    no factor in the prefix)."""
+    out = gtsam.Values()
+    keys = set(graph.keyVector())
+    for key in values.keys():
+        if key in keys:
+            sym = gtsam.Symbol(key)
+            if sym.chr() == ord("x"):
+                out.insert(key, values.atPose2(key))
+            else:
+                out.insert(key, values.atVector(key))
+    return out
 
 
 def arena_scaling(poses: int, batch_marks: set[int]) -> None:
@@ -189,7 +210,7 @@ def arena_scaling(poses: int, batch_marks: set[int]) -> None:
         rec = _prefix(est.rec, m)
         graph = build_graph(rec)
         for name, init in (("dead reckoning", dead_reckoning_values(rec, m)),
-                           ("iSAM2", snapshots[m])):
+                           ("iSAM2", _restricted(snapshots[m], graph))):
             _, info = batch_optimize(graph, init, SmootherConfig())
             print(f"| {m} | {graph.size()} | {name} | {info['iterations']} | "
                   f"{info['stop_reason']} | {info['final_error']:.1f} | {info['time_s']:.2f} | "

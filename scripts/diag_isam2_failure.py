@@ -12,8 +12,8 @@ for 20 steps (the failure, as in ``diag_arc_heading.py``) or ``--steps``, then p
   anchored the pose it was born from).
 
 Also prints the median and the share beyond 9 of the heading's ``(err/sd)^2`` up to the failure
-and any circle landmark found (``circle_landmarks=true``). No ground truth reaches the
-estimator. ``name=value`` are ``isam2`` settings (JSON values).
+and any circle landmark found (on by default; ``circle_landmarks=false``: lines only). No
+ground truth reaches the estimator. ``name=value`` are ``isam2`` settings (JSON values).
 
     .venv/bin/python scripts/diag_isam2_failure.py --steps 16000 --seed 0
 """

@@ -17,13 +17,16 @@ from linesam.backends.circle_map import (
     tangent_to,
 )
 from linesam.datasets.arena import ARC_CENTRE, ARC_RADIUS
-from linesam.errors import ConfigError
 from linesam.factors.circle_factor import circle_error, circle_factor
 from linesam.factors.line_factor import odometry_factor, pose_prior
 from linesam.factors.solve import levenberg_marquardt
 from linesam.geometry import normalise
 from linesam.geometry.circles import observe_circle
-from linesam.geometry.transforms import between, transform_point_to_vehicle
+from linesam.geometry.transforms import (
+    between,
+    transform_point_to_map,
+    transform_point_to_vehicle,
+)
 
 X = lambda i: gtsam.symbol("x", i)  # noqa: E731
 CIRCLE = np.array([3.0, 0.0, np.sqrt(74.0)])
@@ -105,6 +108,29 @@ def test_factor_at_a_vehicle_on_the_tangent_and_a_tangent_through_the_origin(off
     f = circle_factor(X(0), C(0), z, np.diag([0.01, 0.001])[None], mid)
     v = _values(pose, circle + [1e-3, 0.0, 0.0])
     np.testing.assert_allclose(_analytic(f, v), _numeric(f, v, [X(0), C(0)]), atol=2e-5)
+
+
+@settings(max_examples=200, deadline=None)
+@given(x=st.floats(-20, 20), y=st.floats(-20, 20), psi=st.floats(-3.2, 3.2),
+       cx=st.floats(-20, 20), cy=st.floats(-20, 20), r=st.floats(0.5, 30),
+       mx=st.floats(-15, 15), my=st.floats(-15, 15), zr=st.floats(-30, 30),
+       zt=st.floats(-3.2, 3.2))
+def test_the_factors_scalar_path_is_circle_error(x, y, psi, cx, cy, r, mx, my, zr, zt):
+    """The callback's scalar fast path gives circle_error's errors and Jacobians, on both
+    branches (any measured normal) and for any pose, circle and midpoint."""
+    from linesam.factors.circle_factor import _circle_scan_error
+
+    pose, circle = np.array([x, y, psi]), np.array([cx, cy, r])
+    mid = np.array([[mx, my], [0.5 * mx + 1.0, -my]])
+    z = np.array([[zr, zt], [-zr, zt + 2.0]])
+    if np.min(np.hypot(*(transform_point_to_map(pose, mid) - circle[:2]).T)) < 1e-3:
+        return  # no bearing at the centre (both raise: tested elsewhere)
+    e, Jp, Jc = circle_error(pose, circle, z, mid)
+    e2, Jp2, Jc2 = _circle_scan_error(x, y, psi, cx, cy, r, z, mid, 2, True)
+    np.testing.assert_allclose(e2, e.ravel(), atol=1e-9)
+    np.testing.assert_allclose(Jp2, Jp.reshape(4, 3), atol=1e-9)
+    np.testing.assert_allclose(Jc2, Jc.reshape(4, 3), atol=1e-9)
+    assert _circle_scan_error(x, y, psi, cx, cy, r, z, mid, 2, False)[1] is None
 
 
 def test_a_rotation_about_the_centre_is_not_observed_by_the_factor():
@@ -524,11 +550,21 @@ def test_graph_file_circle_records_are_validated(tmp_path):
             read_graph(bad)
 
 
-def test_circle_landmarks_only_in_full_isam2():
-    ctx = Context(initial_pose=np.zeros(3))
-    for name in ("isam2", "batch"):
-        with pytest.raises(ConfigError, match="fixed_lag"):
-            create(name, {"circle_landmarks": True, "fixed_lag_steps": 50}, ctx)
+def test_circle_landmarks_by_default_in_full_isam2_only():
+    """Full iSAM2 finds the arc's circle with the default settings; the fixed-lag smoother
+    (which cannot hold circles) runs without them and says so."""
+    sc = _arena(200)
+    ctx = Context(initial_pose=sc.steps[0].true_pose)
+    full, lag = create("isam2", {}, ctx), create("isam2", {"fixed_lag_steps": 50}, ctx)
+    for st_ in sc.steps:
+        full.step(st_)
+        lag.step(st_)
+    d_full, d_lag = full.result().diagnostics, lag.result().diagnostics
+    assert len(d_full["circles"]) == 1 and "circle_note" not in d_full
+    assert "circles" not in d_lag and "fixed-lag" in d_lag["circle_note"]
+    off = create("isam2", {"circle_landmarks": False, "fixed_lag_steps": 50}, ctx)
+    off.step(sc.steps[0])
+    assert "circle_note" not in off.result().diagnostics
 
 
 @settings(max_examples=60, deadline=None)

@@ -9,7 +9,7 @@ import pytest
 
 from linesam.backends import Context, create
 from linesam.datasets.arena import ArenaConfig, PathConfig, SonarConfig, make_arena
-from linesam.factors.graph import L, X, build_graph
+from linesam.factors.graph import C, L, X, build_graph
 
 STEPS, EVERY = 240, 40
 
@@ -66,11 +66,17 @@ def _decode(key: int) -> int | None:
     return sym.index() >> 24 if sym.chr() == ord("m") else None
 
 
+def _is_vector(key: int) -> bool:
+    """A line ``l`` or a circle ``c`` (the arc's, circle_landmarks by default)."""
+    return gtsam.Symbol(key).chr() in (ord("l"), ord("c"))
+
+
 def test_copies_are_hidden_from_callers(runs):
     solver = runs["copies"].solver
     est = solver.isam.calculateEstimate()
     vals = solver.values()
-    assert {chr(gtsam.Symbol(k).chr()) for k in vals.keys()} == {"x", "l"}
+    circles = {"c"} if runs["copies"].circle_priors else set()
+    assert {chr(gtsam.Symbol(k).chr()) for k in vals.keys()} == {"x", "l"} | circles
     n = runs["copies"].n_lines
     cur = [solver._key(L(j)) for j in range(n)]
     assert sum(c != L(j) for j, c in enumerate(cur)) >= 3
@@ -126,13 +132,13 @@ def test_the_split_graph_has_the_unsplit_optimum(runs):
     e_opt = unsplit.error(opt)
     at_split = gtsam.Values()
     for key in opt.keys():
-        if gtsam.Symbol(key).chr() == ord("l"):
+        if _is_vector(key):
             at_split.insert(key, sol.atVector(a.solver._key(key)))
         else:
             at_split.insert(key, sol.atPose2(key))
     assert abs(unsplit.error(at_split) - e_opt) <= 1e-6 * e_opt
     for key in opt.keys():  # the two optima, variable by variable
-        if gtsam.Symbol(key).chr() == ord("l"):
+        if _is_vector(key):
             assert np.abs(opt.atVector(key) - at_split.atVector(key)).max() < 1e-4
         else:
             d = opt.atPose2(key).localCoordinates(at_split.atPose2(key))
@@ -181,14 +187,17 @@ def _depths(isam) -> dict[int, int]:
 
 
 def _deepest_line_per_step(sc, **cfg) -> np.ndarray:
-    """After each step: the depth of the deepest current line variable or newest pose."""
+    """After each step: the depth of the deepest current variable of a line that takes
+    measurements (not one a circle took over), of a circle, or of the newest pose."""
     est = create("isam2", {"line_copy_steps": EVERY, "online_merge_probability": 0.0, **cfg},
                  Context(initial_pose=sc.steps[0].true_pose))
     worst = []
     for s in sc.steps:
         est.step(s)
         d = _depths(est.solver.isam)
-        keys = est.solver.line_keys(list(range(est.n_lines))) + [X(est.n_poses - 1)]
+        live = [j for j in range(est.n_lines) if not est.retired[j]]
+        keys = (est.solver.line_keys(live) + [X(est.n_poses - 1)]
+                + [est.solver._key(C(c)) for c in range(len(est.circles))])
         worst.append(max(d[k] for k in keys))
     return np.array(worst)
 

@@ -147,7 +147,7 @@ from linesam.backends.slam_common import (
     vehicle_measurements,
 )
 from linesam.config import Range
-from linesam.errors import ConfigError, EstimationError
+from linesam.errors import EstimationError
 from linesam.factors import graph_io
 from linesam.factors.circle_factor import circle_factor
 from linesam.factors.graph import (
@@ -271,7 +271,8 @@ class SmootherConfig(SLAMConfig):
     with d2 1.7 when their extents first met at step 23, 0.25 m and d2 37 at step 300, 0.27 m
     and d2 3,374 at step 19,750; four walls held by six lines from step 37, ten by step 17,598).
 
-    ``circle_landmarks`` (full iSAM2 online: the fixed-lag smoother refuses it; off by default):
+    ``circle_landmarks`` (full iSAM2 only: the fixed-lag smoother runs without circles and says
+    so in its ``circle_note`` diagnostic):
     a curved wall becomes one circle landmark (:mod:`linesam.backends.circle_map`,
     :mod:`linesam.factors.circle_factor`). Every ``circle_check_steps`` poses, at a step whose
     predicted heading std is within ``curvature_max_heading_std``, the lines the curvature test
@@ -296,11 +297,14 @@ class SmootherConfig(SLAMConfig):
     1,000 (seed 0, four runs; benchmarks/RESULTS.md, session 10); with
     ``association.new_landmark_probability = 0.999999999`` as well all five seeds hold (1.53x
     and 1.56x). ``batch`` solves the graph with its circles (from the iSAM2 estimate first, so
-    its final error never exceeds iSAM2's) and re-associates its lines (the circles'
-    measurements are kept as they are), but skips the realignment in a run with a circle (its
-    prefix and window graphs do not handle circles yet). It is off by default: the 50-step runs
-    of ``--preset slam`` never reach a circle (0 of 150 runs, seeds 0-49), the longer runs of
-    ``docs/results-slam.md`` were not re-measured with it. The record (so ``graph.txt`` and
+    its final error never exceeds iSAM2's), realigns (the prefix, window and hypothesis
+    graphs hold the circles; a circle's measurements keep their circle in every hypothesis)
+    and re-associates (a circle measurement beyond the outlier gate is dropped like a line's;
+    circles are never merged). On by default: over 50 seeds of ``--preset slam --steps 1000``
+    (condition ``slam``; benchmarks/RESULTS.md, session 11) circles were found in 49 runs, the
+    mean final-trajectory ATE fell from 0.279 to 0.238 m (isam2; batch 0.281 to 0.238 m) and
+    the mean pose NEES from 29.0 to 24.9; the 50-step runs of the preset never reach a circle.
+    The record (so ``graph.txt`` and
     ``linesam.backends.smoothers.solve_graph_file``) holds the circles' priors, measurements and
     estimates (:mod:`linesam.factors.graph_io`)."""
 
@@ -327,7 +331,7 @@ class SmootherConfig(SLAMConfig):
     factorization: Literal["cholesky", "qr"] = "cholesky"
     line_copy_steps: Annotated[int, Range(0, 10_000_000)] = 200
     lines_last: bool = True
-    circle_landmarks: bool = False
+    circle_landmarks: bool = True
     circle_min_lines: Annotated[int, Range(4, 1000)] = 4
     circle_min_measurements: Annotated[int, Range(1, 10_000_000)] = 10
     circle_check_steps: Annotated[int, Range(1, 10_000_000)] = 25
@@ -1250,9 +1254,7 @@ class _LineSmoother(Estimator):
         self._online_merge = (config.online_merge_probability > 0.5
                               and not config.fixed_lag_steps)
         # circle landmarks (SmootherConfig.circle_landmarks; full iSAM2 only)
-        if config.circle_landmarks and config.fixed_lag_steps:
-            raise ConfigError(f"{self.name}: circle_landmarks needs full iSAM2 "
-                              "(fixed_lag_steps = 0)")
+        self._circles_on = config.circle_landmarks and not config.fixed_lag_steps
         self.retired = np.zeros(0, dtype=bool)  # lines a circle replaced (kept in the map)
         self._viewpoints = np.zeros((0, 2))  # predicted vehicle position at each line's birth
         self._n_measured = np.zeros(0, dtype=np.int64)  # measurements of each line
@@ -1347,7 +1349,7 @@ class _LineSmoother(Estimator):
                 rb = None if self.config.robust == "none" else self.config.robust
                 graph.add(scan_factor(X(k), self.solver.line_keys(ids), zk, Rk, rb,
                                       self.config.robust_k))
-        if self.config.circle_landmarks and k and k % self.config.circle_check_steps == 0:
+        if self._circles_on and k and k % self.config.circle_check_steps == 0:
             # after the association: the lines a circle takes over take this step's
             # measurements, and the circle (in ``graph`` with its prior) takes the next ones
             self._find_circle(graph, vals, float(P_pred[2, 2]))
@@ -1637,6 +1639,9 @@ class _LineSmoother(Estimator):
         """The diagnostics both smoothers report; each adds its own."""
         r = super().result()
         r.diagnostics["online_merges"] = len(self.merged)
+        if self.config.circle_landmarks and not self._circles_on:
+            r.diagnostics["circle_note"] = ("no circle landmarks: the fixed-lag smoother "
+                                            "cannot hold them (full iSAM2 can)")
         if self.circle_priors:
             r.diagnostics["circles"] = [
                 {"found_at_step": int(f), "circle": [float(v) for v in c],

@@ -16,11 +16,13 @@ the centre lies; not where on the circle it is.
 
 from __future__ import annotations
 
+import math
+
 import gtsam
 import numpy as np
 from numpy.typing import NDArray
 
-from linesam.geometry.circles import circle_residual
+from linesam.geometry.circles import MIN_CENTRE_DISTANCE, circle_residual
 
 
 def circle_error(pose: NDArray, circle: NDArray, z: NDArray, mid_vehicle: NDArray
@@ -36,6 +38,61 @@ def circle_error(pose: NDArray, circle: NDArray, z: NDArray, mid_vehicle: NDArra
     c, s = np.cos(pose[2]), np.sin(pose[2])
     Rb = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
     return -res, Jp @ Rb, Jc
+
+
+def _circle_scan_error(x: float, y: float, psi: float, cx: float, cy: float, r: float,
+                       z: NDArray, mid: NDArray, k: int, want_jac: bool):
+    """Scalar fast path of :func:`circle_error` (the factor callback's hot path: plain floats
+    avoid numpy's per-call overhead on 2-vectors, about 10x here). Same conventions; returns
+    ``e`` (2k,), ``J_pose`` (2k, 3) in the Pose2 tangent and ``J_circle`` (2k, 3), or None
+    for the Jacobians."""
+    e = np.empty(2 * k)
+    Jp = np.zeros((2 * k, 3)) if want_jac else None
+    Jc = np.zeros((2 * k, 3)) if want_jac else None
+    cp, sp = math.cos(psi), math.sin(psi)
+    two_pi = 2.0 * math.pi
+    for i in range(k):
+        mx, my = float(mid[i, 0]), float(mid[i, 1])
+        rx, ry = cp * mx - sp * my, sp * mx + cp * my  # R(psi) m_v
+        dx, dy = x + rx - cx, y + ry - cy
+        dist = math.hypot(dx, dy)
+        if not dist > MIN_CENTRE_DISTANCE:
+            raise ValueError("circle_tangent: a segment midpoint is at the circle's centre "
+                             "(no bearing)")
+        nx, ny = dx / dist, dy / dist
+        phi = math.atan2(dy, dx)
+        rho_m = cx * nx + cy * ny + r  # the map-frame tangent (rho_m, phi)
+        rho_v = rho_m - (x * nx + y * ny)  # h(pose, tangent), signed
+        th_v = phi - psi
+        zr, zt = float(z[i, 0]), float(z[i, 1])
+        dth = (zt - th_v + math.pi) % two_pi - math.pi
+        sign = 1.0
+        if abs(dth) > math.pi / 2:  # the twin's normal is closer to the measured normal
+            sign = -1.0
+            rho_v, th_v = -rho_v, th_v + math.pi
+            dth = (zt - th_v + math.pi) % two_pi - math.pi
+        e[2 * i] = rho_v - zr
+        e[2 * i + 1] = -dth
+        if want_jac:
+            tx, ty = -ny, nx
+            # d phi in the map-frame pose and in the circle
+            fx, fy, fpsi = tx / dist, ty / dist, (-tx * ry + ty * rx) / dist
+            # rho_v = (c - p) . n + r: d rho_v = (c - p) . t d phi - n . d p + n . d c + d r
+            lever = (cx - x) * tx + (cy - y) * ty
+            jr = (lever * fx - nx, lever * fy - ny, lever * fpsi)
+            # map-frame pose Jacobian rotated into the Pose2 tangent
+            Jp[2 * i, 0] = sign * (jr[0] * cp + jr[1] * sp)
+            Jp[2 * i, 1] = sign * (-jr[0] * sp + jr[1] * cp)
+            Jp[2 * i, 2] = sign * jr[2]
+            Jp[2 * i + 1, 0] = fx * cp + fy * sp
+            Jp[2 * i + 1, 1] = -fx * sp + fy * cp
+            Jp[2 * i + 1, 2] = fpsi - 1.0
+            Jc[2 * i, 0] = sign * (-lever * fx + nx)
+            Jc[2 * i, 1] = sign * (-lever * fy + ny)
+            Jc[2 * i, 2] = sign
+            Jc[2 * i + 1, 0] = -fx
+            Jc[2 * i + 1, 1] = -fy
+    return e, Jp, Jc
 
 
 def circle_factor(pose_key: int, circle_key: int, z: NDArray, R: NDArray,
@@ -59,11 +116,12 @@ def circle_factor(pose_key: int, circle_key: int, z: NDArray, R: NDArray,
 
     def error(this: gtsam.CustomFactor, values: gtsam.Values, H: list | None) -> NDArray:
         p = values.atPose2(keys[0])
-        e, Jp, Jc = circle_error(np.array([p.x(), p.y(), p.theta()]),
-                                 values.atVector(keys[1]), z, mid)
+        cx, cy, r = values.atVector(keys[1])
+        e, Jp, Jc = _circle_scan_error(p.x(), p.y(), p.theta(), float(cx), float(cy),
+                                       float(r), z, mid, k, H is not None)
         if H is not None:
-            H[0] = Jp.reshape(2 * k, 3)
-            H[1] = Jc.reshape(2 * k, 3)
-        return e.ravel()
+            H[0] = Jp
+            H[1] = Jc
+        return e
 
     return gtsam.CustomFactor(noise, keys, error)
