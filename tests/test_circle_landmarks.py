@@ -361,6 +361,28 @@ def test_isam2_with_circle_landmarks_finds_the_arc_and_keeps_its_lines_in_the_ma
     assert np.all(np.linalg.eigvalsh(est.pose_cov) > 0)
 
 
+def test_lines_a_circle_took_over_cost_no_marginal_query():
+    """A line a circle took over sinks in the Bayes tree (it takes no measurements), where a
+    marginal costs in proportion to its depth; the copy steps refresh its estimate only (its
+    covariance stays that of the step it was taken over), so no step queries one."""
+    sc = _arena(260)
+    est = create("isam2", {}, Context(initial_pose=sc.steps[0].true_pose))
+    asked: list[int] = []
+    cov = est.solver.cov
+    est.solver.cov = lambda key: (asked.append(key), cov(key))[1]
+    frozen = {}
+    for st_ in sc.steps:
+        est.step(st_)
+        for j in np.flatnonzero(est.retired):
+            frozen.setdefault(int(j), (est.lines[j].copy(), est.line_covs[j].copy()))
+    retired = np.flatnonzero(est.retired)
+    assert len(retired) >= 4 and not asked
+    # the copy step at pose 200 moved their estimates, not their covariances
+    assert any(np.abs(est.lines[j] - frozen[j][0]).max() > 1e-9 for j in retired)
+    for j in retired:
+        np.testing.assert_array_equal(est.line_covs[j], frozen[j][1])
+
+
 def test_circle_landmarks_with_jcbb():
     sc = _arena(200)
     est = create("isam2", {"circle_landmarks": True, "association": {"method": "jcbb"}},

@@ -1313,9 +1313,11 @@ class _LineSmoother(Estimator):
                 self.solver.renew(c, self.circles[c], self.circle_covs[c], graph, vals, "c")
             for j in np.flatnonzero(self.retired & self.alive):
                 # lines a circle took over are not in the step's joint query; their estimates
-                # (still moved by their old factors) are refreshed here, one query each
+                # (still moved by their old factors) are refreshed here. Their covariances stay
+                # those of the step they were taken over, an upper bound (a marginal only
+                # shrinks as the graph grows): a marginal of a variable this deep in the Bayes
+                # tree cost 25 ms at 20,000 poses, 1.9 ms per step (benchmarks/RESULTS.md)
                 self.lines[j] = self.solver.vector(L(int(j)))
-                self.line_covs[j] = self.solver.cov(L(int(j)))
         if step.heading is not None and self.config.use_heading:
             psi, sigma = step.heading
             self.rec.headings.append((k, float(psi), float(sigma)))
