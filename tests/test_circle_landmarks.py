@@ -318,12 +318,17 @@ def _arena(steps, seed=0):
     return make_arena(cfg, seed)
 
 
-def test_isam2_with_circle_landmarks_finds_the_arc_and_keeps_its_lines_in_the_map(tmp_path):
-    sc = _arena(300)
-    est = create("isam2", {"circle_landmarks": True},
-                 Context(initial_pose=sc.steps[0].true_pose))
+def _ran(name, steps, **cfg):
+    """The arena of :func:`_arena` and back-end ``name`` (settings ``cfg``) after its steps."""
+    sc = _arena(steps)
+    est = create(name, cfg, Context(initial_pose=sc.steps[0].true_pose))
     for st_ in sc.steps:
         est.step(st_)
+    return sc, est
+
+
+def test_isam2_with_circle_landmarks_finds_the_arc_and_keeps_its_lines_in_the_map(tmp_path):
+    sc, est = _ran("isam2", 300, circle_landmarks=True)
     assert len(est.circles) == 1
     np.testing.assert_allclose(est.circles[0], [*ARC_CENTRE, ARC_RADIUS], atol=0.3)
     members = est.circle_members[0]
@@ -397,11 +402,7 @@ def test_circle_landmarks_with_jcbb():
 
 
 def test_batch_solves_the_graph_with_its_circles_at_no_more_than_isam2s_error():
-    sc = _arena(300)
-    est = create("batch", {"circle_landmarks": True},
-                 Context(initial_pose=sc.steps[0].true_pose))
-    for st_ in sc.steps:
-        est.step(st_)
+    sc, est = _ran("batch", 300, circle_landmarks=True)
     r = est.result()
     d = r.diagnostics
     assert len(d["circles"]) == 1
@@ -424,11 +425,7 @@ def test_batch_realigns_segments_of_a_graph_with_circles():
     """With weak steps (the long returns to the origin, heading std > 5 deg) the realignment
     runs on the graph with its circle: the prefix, window and hypothesis graphs hold the
     circle's prior and measurements, and the reported graph keeps them."""
-    sc = _arena(300)
-    est = create("batch", {"circle_landmarks": True, "realign_heading_std_deg": 5.0},
-                 Context(initial_pose=sc.steps[0].true_pose))
-    for st_ in sc.steps:
-        est.step(st_)
+    sc, est = _ran("batch", 300, circle_landmarks=True, realign_heading_std_deg=5.0)
     r = est.result()
     d = r.diagnostics
     assert len(d["circles"]) == 1 and d["batch_realigned_segments"] >= 1
@@ -461,11 +458,7 @@ def test_the_prefix_prior_with_circles_reproduces_the_whole_graph_solve():
     )
     from linesam.factors.graph import L, build_graph, poses_of
 
-    sc = _arena(260)
-    est = create("isam2", {"circle_landmarks": True},
-                 Context(initial_pose=sc.steps[0].true_pose))
-    for st_ in sc.steps:
-        est.step(st_)
+    _, est = _ran("isam2", 260, circle_landmarks=True)
     rec, cfg, n = est.rec, est.config, est.n_poses
     rec.circle_estimates = {}
     vals = est.solver.values()
@@ -514,11 +507,7 @@ def test_reassociation_drops_a_gross_circle_measurement():
     )
     from linesam.factors.graph import build_graph
 
-    sc = _arena(300)
-    est = create("isam2", {"circle_landmarks": True},
-                 Context(initial_pose=sc.steps[0].true_pose))
-    for st_ in sc.steps:
-        est.step(st_)
+    _, est = _ran("isam2", 300, circle_landmarks=True)
     rec, init = renumbered(est.rec, est.solver.values(), est.n_poses)
     cfg = SmootherConfig()
     base_values, _ = optimize(build_graph(rec), init, cfg)
@@ -633,10 +622,6 @@ def test_circle_factor_callbacks_in_isam2_get_its_held_values(monkeypatch):
 
     proxy = types.SimpleNamespace(CustomFactor=spying, noiseModel=gtsam.noiseModel)
     monkeypatch.setattr(cf, "gtsam", proxy)
-    sc = _arena(200)
-    est = create("isam2", {"circle_landmarks": True},
-                 Context(initial_pose=sc.steps[0].true_pose))
-    for st_ in sc.steps:
-        est.step(st_)
+    _, est = _ran("isam2", 200, circle_landmarks=True)
     assert len(est.circle_obs) > 10 and len(seen) > 10
     assert all(v is est.solver.lp for v in seen)

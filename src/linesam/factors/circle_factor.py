@@ -22,6 +22,7 @@ import gtsam
 import numpy as np
 from numpy.typing import NDArray
 
+from linesam.factors.line_factor import aligned_error
 from linesam.geometry.circles import MIN_CENTRE_DISTANCE, circle_residual
 
 
@@ -50,7 +51,6 @@ def _circle_scan_error(x: float, y: float, psi: float, cx: float, cy: float, r: 
     Jp = np.zeros((2 * k, 3)) if want_jac else None
     Jc = np.zeros((2 * k, 3)) if want_jac else None
     cp, sp = math.cos(psi), math.sin(psi)
-    two_pi = 2.0 * math.pi
     for i in range(k):
         mx, my = float(mid[i, 0]), float(mid[i, 1])
         rx, ry = cp * mx - sp * my, sp * mx + cp * my  # R(psi) m_v
@@ -62,17 +62,9 @@ def _circle_scan_error(x: float, y: float, psi: float, cx: float, cy: float, r: 
         nx, ny = dx / dist, dy / dist
         phi = math.atan2(dy, dx)
         rho_m = cx * nx + cy * ny + r  # the map-frame tangent (rho_m, phi)
-        rho_v = rho_m - (x * nx + y * ny)  # h(pose, tangent), signed
-        th_v = phi - psi
-        zr, zt = float(z[i, 0]), float(z[i, 1])
-        dth = (zt - th_v + math.pi) % two_pi - math.pi
-        sign = 1.0
-        if abs(dth) > math.pi / 2:  # the twin's normal is closer to the measured normal
-            sign = -1.0
-            rho_v, th_v = -rho_v, th_v + math.pi
-            dth = (zt - th_v + math.pi) % two_pi - math.pi
-        e[2 * i] = rho_v - zr
-        e[2 * i + 1] = -dth
+        # h(pose, tangent) in the signed chart, the branch aligned to the measurement
+        e[2 * i], e[2 * i + 1], sign = aligned_error(rho_m - (x * nx + y * ny), phi - psi,
+                                                     float(z[i, 0]), float(z[i, 1]))
         if want_jac:
             tx, ty = -ny, nx
             # d phi in the map-frame pose and in the circle

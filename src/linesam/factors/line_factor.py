@@ -53,6 +53,20 @@ def line_error(pose: NDArray, lines: NDArray, z: NDArray) -> tuple[NDArray, NDAr
     return -res, Jp @ Rb, Jl
 
 
+def aligned_error(rho_v: float, th_v: float, zr: float, zt: float) -> tuple[float, float, float]:
+    """The piecewise model's error ``h_aligned - z`` of one predicted vehicle-frame line
+    ``(rho_v, th_v)`` (signed chart) against the measured ``(zr, zt)``, in plain floats for the
+    factor callbacks' scalar paths: ``(e_rho, e_theta, sign)``, ``sign`` -1 where the twin's
+    normal is the closer one (its Jacobian's rho row is then negated)."""
+    two_pi = 2.0 * math.pi
+    dth = (zt - th_v + math.pi) % two_pi - math.pi
+    if abs(dth) <= math.pi / 2:
+        return rho_v - zr, -dth, 1.0
+    th_v = th_v + math.pi  # the twin (-rho_v, th_v + pi)
+    dth = (zt - th_v + math.pi) % two_pi - math.pi
+    return -rho_v - zr, -dth, -1.0
+
+
 def _scan_error(x: float, y: float, psi: float, lines: NDArray, z: NDArray, k: int,
                 want_jac: bool):
     """Scalar fast path of :func:`line_error` for one scan (the factor callback's hot path):
@@ -61,21 +75,11 @@ def _scan_error(x: float, y: float, psi: float, lines: NDArray, z: NDArray, k: i
     Jp = np.zeros((2 * k, 3)) if want_jac else None
     Jl = np.zeros((k, 2, 2)) if want_jac else None
     cp, sp = math.cos(psi), math.sin(psi)
-    two_pi = 2.0 * math.pi
     for i in range(k):
         rho_m, th_m = float(lines[i, 0]), float(lines[i, 1])
         c, s = math.cos(th_m), math.sin(th_m)
-        rho_v = rho_m - (x * c + y * s)
-        th_v = th_m - psi
-        zr, zt = float(z[i, 0]), float(z[i, 1])
-        dth = (zt - th_v + math.pi) % two_pi - math.pi
-        sign = 1.0
-        if abs(dth) > math.pi / 2:  # the twin's normal is closer to the measured normal
-            sign = -1.0
-            rho_v, th_v = -rho_v, th_v + math.pi
-            dth = (zt - th_v + math.pi) % two_pi - math.pi
-        e[2 * i] = rho_v - zr
-        e[2 * i + 1] = -dth
+        e[2 * i], e[2 * i + 1], sign = aligned_error(rho_m - (x * c + y * s), th_m - psi,
+                                                     float(z[i, 0]), float(z[i, 1]))
         if want_jac:
             # map-frame pose Jacobian (-c, -s, 0) rotated into the Pose2 tangent
             jx, jy = -c * sign, -s * sign
