@@ -442,6 +442,34 @@ def test_batch_realigns_segments_of_a_graph_with_circles():
                                est.final_values.atVector(C(0)), atol=1e-6)
 
 
+def test_realignment_hypotheses_do_not_pair_with_lines_a_circle_took_over(monkeypatch):
+    """Online, a line a circle took over takes no more measurements (the circle measures its
+    wall); the realignment's hypotheses keep that rule (review of session 11: 24 pairings of
+    a segment's measurement with such a line in this run before the fix)."""
+    from linesam.backends import smoothers
+
+    real, hits = smoothers._nearest_lines, []
+
+    def spy(seg, blocks, P, lines, gate, next_id):
+        out = real(seg, blocks, P, lines, gate, next_id)
+        hits.extend((seg[0][0], j) for _, ids, _, _ in out[0] for j in ids)
+        return out
+
+    monkeypatch.setattr(smoothers, "_nearest_lines", spy)
+    _, est = _ran("batch", 300, circle_landmarks=True, realign_heading_std_deg=5.0)
+    used = sorted({j for _, ids, _, _ in est.rec.scans for j in ids})
+    new_id = {j: n for n, j in enumerate(used)}
+    retired = {new_id[j]: k for j, k in est.retired_at.items() if j in new_id}
+    assert len(retired) >= 4
+    est.result()
+    assert hits  # the hypotheses ran
+    weak = [k for k, _, Q in est.rec.odometry if np.sqrt(Q[2, 2]) > np.deg2rad(5.0)]
+    starts = [max(w for w in weak if w <= k0) for k0, _ in hits]  # each segment's first pose
+    late = [(a, j) for a, (_, j) in zip(starts, hits, strict=True)
+            if j in retired and retired[j] < a]
+    assert not late, late[:5]
+
+
 def test_the_prefix_prior_with_circles_reproduces_the_whole_graph_solve():
     """The realignment's window solve with a circle measured before and inside the segment:
     the prefix's marginal (its last pose, its lines and the circle) stands in for the prefix,

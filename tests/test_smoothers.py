@@ -541,8 +541,8 @@ def test_the_last_batch_solve_is_reported(monkeypatch):
 
     real = smoothers.realign_segments
 
-    def shifted(rec, values, n_poses, cfg):
-        rec, values, moved = real(rec, values, n_poses, cfg)
+    def shifted(rec, values, n_poses, cfg, retired_at=None):
+        rec, values, moved = real(rec, values, n_poses, cfg, retired_at)
         out = gtsam.Values(values)
         for k in range(n_poses):
             p = values.atPose2(X(k))

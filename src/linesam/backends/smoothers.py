@@ -918,8 +918,11 @@ def _solved(r: GraphRecord, P0: NDArray, lines0: dict[int, NDArray], a: int, new
     ``0..len(P0)-1``) from ``P0``, ``lines0`` and ``circles0`` (the record's circles): its
     chi-square (twice GTSAM's error; with a robust kernel, twice its robust cost) plus
     ``new_gate`` per line first seen at pose ``a`` or later (see :func:`realign_segments`).
-    The graph has the back-end's robust kernel, as the final solve."""
+    The graph has the back-end's robust kernel, as the final solve. Without ``circles0`` the
+    circles start at their priors."""
     r = _with_first_seen(r)
+    if circles0 is None:
+        circles0 = {c: mean for c, mean, _ in r.circle_priors}
     v, info = optimize(build_graph(r, cfg.robust, cfg.robust_k),
                        _values_of(P0, lines0, r.first_seen, circles0), cfg)
     n_new = sum(1 for k, _ in r.first_seen.values() if k >= a)
@@ -979,7 +982,8 @@ def _solved_window(scans: list, rec: GraphRecord, prior: gtsam.CustomFactor, pri
         init.insert(X(k), gtsam.Pose2(*P0[k]))
     for j in ids:
         init.insert(L(j), np.asarray(lines0[j], float))
-    circles0 = circles0 or {}
+    if circles0 is None:  # at their priors
+        circles0 = {c: mean for c, mean, _ in rec.circle_priors}
     for c, v_ in circles0.items():
         init.insert(C(c), np.asarray(v_, float))
     v, info = optimize(graph, init, cfg)
@@ -1020,7 +1024,8 @@ def _rotation_wins(c_none: float, c_best: float, margin: float) -> bool:
 
 
 def realign_segments(rec: GraphRecord, values: gtsam.Values, n_poses: int,
-                     cfg: SmootherConfig) -> tuple[GraphRecord, gtsam.Values, int]:
+                     cfg: SmootherConfig, retired_at: dict[int, int] | None = None
+                     ) -> tuple[GraphRecord, gtsam.Values, int]:
     """Re-align the trajectory pieces that follow a weak heading link: several rotation
     hypotheses, each re-associated and scored against the map built before the piece.
 
@@ -1051,7 +1056,15 @@ def realign_segments(rec: GraphRecord, values: gtsam.Values, n_poses: int,
     prefix's own lines. With ``realign_window`` the hypotheses' rounds (and the first costs)
     are solved against the prefix's marginal (:func:`_solved_window`); if a rotation is best
     there, it, no rotation and the kept association are costed again on the whole graph, and
-    those costs decide."""
+    those costs decide.
+
+    Circle landmarks: every circle's prior is in every prefix, and a segment's circle
+    measurements keep their circle in every hypothesis (only line measurements are re-paired);
+    a line a circle took over (``retired_at``: line -> the pose it was taken at) is no
+    candidate after that pose, as online. The priors were fitted online, so a circle fitted
+    from a misaligned estimate weighs against rotating a segment that sees its wall (not
+    measured: no segment with a circle was found misaligned in the runs of
+    benchmarks/RESULTS.md, session 11)."""
     limit = np.deg2rad(cfg.realign_heading_std_deg)
     weak = [k for k, _, Q in rec.odometry if np.sqrt(Q[2, 2]) > limit]
     if not weak or not rec.first_seen:
@@ -1101,7 +1114,9 @@ def realign_segments(rec: GraphRecord, values: gtsam.Values, n_poses: int,
         P0 = P[:b].copy()
         P0[:a] = P_pre
         # candidates: local minima of the rigid score against the prefix's lines
-        ref_ids = list(L_pre)
+        # a line a circle took over (at pose ``retired_at[j]``) takes no measurement after
+        # it, in the hypotheses as online: the circle measures that wall
+        ref_ids = [j for j in L_pre if (retired_at or {}).get(j, a) >= a]
         ref = np.array([L_pre[j] for j in ref_ids])
         seg_rigid = [(sc[0], sc[2], bl) for sc, bl in zip(seg, blocks, strict=True)]
         rigid = _segment_costs(P0 if b == n_poses else np.vstack([P0, P[b:]]), a, b, grid,
@@ -1119,8 +1134,9 @@ def realign_segments(rec: GraphRecord, values: gtsam.Values, n_poses: int,
                     # the rotated guess is rough: the first round gates at the new-landmark
                     # gate, the later ones (at an optimum) at the association gate
                     g_r = new_gate if rnd == 0 else gate
-                    scans_c, lines_c, nid = _nearest_lines(
+                    scans_c, paired, nid = _nearest_lines(
                         seg, blocks, Pc, {j: lines_c[j] for j in ref_ids}, g_r, next_id)
+                    lines_c = {**lines_c, **paired}  # with the prefix lines left out
                     # circle measurements keep their circles (not re-paired)
                     r = GraphRecord(pre.prior, head.odometry, head.headings,
                                     pre.scans + scans_c, {}, {**head.scan_covs, **plain_covs},
@@ -1256,6 +1272,7 @@ class _LineSmoother(Estimator):
         # circle landmarks (SmootherConfig.circle_landmarks; full iSAM2 only)
         self._circles_on = config.circle_landmarks and not config.fixed_lag_steps
         self.retired = np.zeros(0, dtype=bool)  # lines a circle replaced (kept in the map)
+        self.retired_at: dict[int, int] = {}  # line -> the pose at which a circle took it
         self._viewpoints = np.zeros((0, 2))  # predicted vehicle position at each line's birth
         self._n_measured = np.zeros(0, dtype=np.int64)  # measurements of each line
         self.circles = np.zeros((0, 3))
@@ -1540,6 +1557,7 @@ class _LineSmoother(Estimator):
         self.circle_extent.extend(c, self.circles[c], self.extents.tangent_ends[j])
         self.circle_members[c].append(j)
         self.retired[j] = True
+        self.retired_at[j] = self.n_poses  # the step's pose (before its update)
         self.solver.retire(L(j))
 
     def circle_graph(self) -> gtsam.NonlinearFactorGraph:
@@ -1735,7 +1753,11 @@ class BatchSmoother(_LineSmoother):
 
         # one pass (a second one changed the mean ATE on nonlinear seeds 0-19 by +0.005 m)
         if self.config.realign_heading_std_deg > 0:
-            new_rec, init, n_moved = realign_segments(rec, values, self.n_poses, self.config)
+            used = sorted({j for _, ids, _, _ in self.rec.scans for j in ids})  # renumbered
+            new_id = {j: n for n, j in enumerate(used)}
+            retired_at = {new_id[j]: k for j, k in self.retired_at.items() if j in new_id}
+            new_rec, init, n_moved = realign_segments(rec, values, self.n_poses, self.config,
+                                                      retired_at)
             state = resolve(new_rec, init, "realign") if n_moved else None
             if state is not None:
                 rec, graph, values, last = state
