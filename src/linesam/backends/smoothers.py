@@ -1188,12 +1188,17 @@ def realign_segments(rec: GraphRecord, values: gtsam.Values, n_poses: int,
     return cur, _values_of(P, lines, cur.first_seen, circles), moved
 
 
+def line_numbering(rec: GraphRecord) -> dict[int, int]:
+    """The new id (0.., in id order) of each line ``rec``'s scans use (see :func:`renumbered`)."""
+    return {j: n for n, j in enumerate(sorted({j for _, ids, _, _ in rec.scans for j in ids}))}
+
+
 def renumbered(rec: GraphRecord, values: gtsam.Values | None, n_poses: int
                ) -> tuple[GraphRecord, gtsam.Values | None]:
     """``rec`` with its used lines numbered 0.. in id order, and ``values`` restricted to the
     poses and those lines (renumbered alike; ``None`` stays ``None``)."""
-    used = sorted({j for _, ids, _, _ in rec.scans for j in ids})
-    new_id = {j: n for n, j in enumerate(used)}
+    new_id = line_numbering(rec)
+    used = list(new_id)
     out = GraphRecord(rec.prior, rec.odometry, rec.headings,
                       [(k, [new_id[j] for j in ids], z, R) for k, ids, z, R in rec.scans],
                       {new_id[j]: rec.first_seen[j] for j in used}, dict(rec.scan_covs),
@@ -1753,8 +1758,7 @@ class BatchSmoother(_LineSmoother):
 
         # one pass (a second one changed the mean ATE on nonlinear seeds 0-19 by +0.005 m)
         if self.config.realign_heading_std_deg > 0:
-            used = sorted({j for _, ids, _, _ in self.rec.scans for j in ids})  # renumbered
-            new_id = {j: n for n, j in enumerate(used)}
+            new_id = line_numbering(self.rec)  # rec's ids are renumbered
             retired_at = {new_id[j]: k for j, k in self.retired_at.items() if j in new_id}
             new_rec, init, n_moved = realign_segments(rec, values, self.n_poses, self.config,
                                                       retired_at)
