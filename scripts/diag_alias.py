@@ -37,13 +37,13 @@ from scipy.stats import chi2
 
 from linesam.backends import create
 from linesam.backends.smoothers import _d2_to_lines, _LineSmoother, greedy_by_row, optimize
+from linesam.config import parse_seeds
 from linesam.datasets.arena import make_arena
 from linesam.evaluation.experiment import ExperimentConfig, context_of
 from linesam.factors.graph import GraphRecord, L, X, build_graph, poses_of
 from linesam.geometry.angles import wrap_angle
 from linesam.geometry.transforms import g
 from linesam.metrics import trajectory as T
-from linesam.report.outputs import parse_seeds
 
 
 def _restrict(rec: GraphRecord, stop: int) -> GraphRecord:

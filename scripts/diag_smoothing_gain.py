@@ -21,11 +21,11 @@ import numpy as np
 
 from linesam.backends import create
 from linesam.backends.smoothers import _LineSmoother, optimize, pose_marginals_map_frame
+from linesam.config import parse_seeds
 from linesam.datasets.arena import make_arena
 from linesam.evaluation.experiment import ExperimentConfig, context_of
 from linesam.factors.graph import GraphRecord, L, X, build_graph, poses_of
 from linesam.metrics import trajectory as T
-from linesam.report.outputs import parse_seeds
 
 
 def _initial_values(sm, rec: GraphRecord) -> gtsam.Values:

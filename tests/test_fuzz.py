@@ -331,7 +331,7 @@ def test_fuzz_graph_files(tmp_path, n):
 
 @pytest.mark.parametrize("n", EXAMPLES)
 def test_fuzz_seeds(n):
-    from linesam.report.outputs import MAX_SEEDS, parse_seeds
+    from linesam.config import MAX_SEEDS, parse_seeds
 
     @fuzz(n)
     @given(st.one_of(st.text("0123456789-, ", max_size=20),
@@ -382,10 +382,9 @@ sweep_table = st.dictionaries(
 @pytest.mark.parametrize("n", EXAMPLES)
 def test_fuzz_sweep_configs(tmp_path, n):
     from linesam.cli.sweep import cmd_sweep  # noqa: F401  (the command's own loading path)
-    from linesam.config import config_file
+    from linesam.config import config_file, parse_seeds
     from linesam.evaluation.experiment import preset_backends
     from linesam.evaluation.sweep import parse_sweep
-    from linesam.report.outputs import parse_seeds
 
     path = tmp_path / "s.toml"
 

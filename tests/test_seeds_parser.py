@@ -2,8 +2,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from linesam.config import parse_seeds
 from linesam.errors import ConfigError
-from linesam.report.outputs import parse_seeds
 
 
 @given(st.lists(st.tuples(st.integers(0, 500), st.integers(0, 30)), min_size=1, max_size=6))
@@ -28,7 +28,7 @@ def test_parse_seeds_rejects_open_ranges_and_odd_numbers(bad):
 def test_parse_seeds_counts_before_building_the_list():
     import time
 
-    from linesam.report.outputs import MAX_SEEDS
+    from linesam.config import MAX_SEEDS
 
     t = time.perf_counter()
     with pytest.raises(ConfigError, match=r"names 100000001 seeds; at most 100000"):

@@ -182,10 +182,9 @@ def test_sweep_errors_are_one_line(tmp_path, capsys):
 
 
 def test_documented_example_sweep_parses():
-    from linesam.config import load_toml
+    from linesam.config import load_toml, parse_seeds
     from linesam.evaluation.experiment import preset_backends
     from linesam.evaluation.sweep import parse_sweep
-    from linesam.report.outputs import parse_seeds
 
     doc = Path(__file__).resolve().parents[1] / "docs" / "sweep-example.toml"
     sw = parse_sweep(load_toml(doc), None, lambda c: preset_backends(c.preset), parse_seeds)

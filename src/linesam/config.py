@@ -17,6 +17,7 @@ non-finite numbers (TOML has ``nan`` and ``inf``), numbers outside their :class:
 strings outside their ``Literal`` with a :class:`~linesam.errors.ConfigError` naming the dotted
 key (``exc.key``), fills the rest with the defaults, then calls ``validate`` for the few checks
 that relate two fields. :func:`config_file` adds the file and the key's line to such a message.
+:func:`parse_seeds` reads the seed lists of ``--seeds`` and of a sweep's ``seeds``.
 """
 
 from __future__ import annotations
@@ -230,3 +231,33 @@ def config_file(path: str | Path | None) -> Iterator[None]:
             with contextlib.suppress(OSError, UnicodeDecodeError):
                 line = key_line(Path(path).read_text(encoding="utf-8"), key)
         raise ConfigError(f"{path}:{'' if line is None else f'{line}:'} {msg}") from None
+
+
+#: most seeds one ``--seeds`` may name (each is a full run; more is a typo, not a plan)
+MAX_SEEDS = 100_000
+
+
+def parse_seeds(text: str) -> list[int]:
+    """``"0-19"``, ``"3"`` or ``"0,2,5-7"`` to a sorted list of distinct seeds (at most
+    :data:`MAX_SEEDS`, counted before any list is built)."""
+    spans: list[tuple[int, int]] = []
+    for part in text.split(","):
+        m = re.fullmatch(r"\s*(\d+)\s*(?:-\s*(\d+)\s*)?", part, flags=re.ASCII)
+        lo = int(m.group(1)) if m else 0
+        hi = int(m.group(2)) if m and m.group(2) is not None else lo
+        if not m:
+            raise ConfigError(f"--seeds {text!r}: {part.strip()!r} is not a seed or a range "
+                              "(expected e.g. 0-19 or 0,3,5-7)")
+        if hi < lo:
+            raise ConfigError(f"--seeds {text!r}: the range {lo}-{hi} ends before it starts")
+        if hi >= 2**32:
+            raise ConfigError(f"--seeds {text!r}: seed {hi} is beyond 2^32 - 1")
+        spans.append((lo, hi))
+    count, end = 0, -1  # distinct seeds of the union of the spans
+    for lo, hi in sorted(spans):
+        if hi > end:
+            count += hi - max(lo, end + 1) + 1
+            end = hi
+    if count > MAX_SEEDS:
+        raise ConfigError(f"--seeds {text!r} names {count} seeds; at most {MAX_SEEDS} per run")
+    return sorted({s for lo, hi in spans for s in range(lo, hi + 1)})

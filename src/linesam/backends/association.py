@@ -11,8 +11,6 @@ import functools
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.optimize import linear_sum_assignment
-from scipy.stats import chi2
 
 from linesam.geometry.lines import align_to, flip_covariance
 
@@ -46,6 +44,9 @@ def aligned_innovations(means: NDArray, covs: NDArray, z: NDArray, R: NDArray):
 def gate(probability: float, dof: int = 2) -> float:
     """Chi-square gate on the squared Mahalanobis distance (cached: JCBB asks for it per
     hypothesis size on every call)."""
+    # imported here: scipy.stats takes ~0.5 s, too long for every CLI start
+    from scipy.stats import chi2
+
     return float(chi2.ppf(probability, dof))
 
 
@@ -60,6 +61,9 @@ def nearest_neighbour(d2: NDArray, threshold: float, method: str = "gnn") -> NDA
     if m == 0 or k == 0:
         return out
     if method == "gnn":
+        # imported here: scipy.optimize takes ~0.5 s, too long for every CLI start
+        from scipy.optimize import linear_sum_assignment
+
         big = threshold * 1e3 + 1.0
         cost = np.where(d2 <= threshold, d2, big)
         rows, cols = linear_sum_assignment(cost)

@@ -1,9 +1,10 @@
-"""The one estimator interface that every back-end implements, and the back-end registry.
+"""The one estimator interface that every back-end implements, and its ``@register`` decorator.
 
 A back-end is created from a validated config section and a :class:`Context` (what the dataset
 says about its sensors), consumes :class:`~linesam.steps.Step` objects one at a time,
 and reports an :class:`Estimate` after each step and a :class:`Result` at the end. The CLI and
-the evaluation only ever talk to this interface, so adding a back-end is registering a class.
+the evaluation only ever talk to this interface, so adding a back-end is registering a class
+(and declaring it in :data:`linesam.backends.BUILTIN`).
 """
 
 from __future__ import annotations
@@ -17,7 +18,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from linesam.config import ConfigSection
-from linesam.errors import ConfigError
 from linesam.steps import Step
 
 
@@ -146,40 +146,9 @@ _REGISTRY: dict[str, type[Estimator]] = {}
 
 
 def register(cls: type[Estimator]) -> type[Estimator]:
-    """Class decorator: make a back-end available by its ``name``."""
+    """Class decorator: make a back-end available by its ``name`` (the built-ins are also
+    declared in :data:`linesam.backends.BUILTIN`, so that their names need no import)."""
     if cls.name in _REGISTRY and _REGISTRY[cls.name] is not cls:
         raise ValueError(f"back-end name {cls.name!r} registered twice")
     _REGISTRY[cls.name] = cls
     return cls
-
-
-def available() -> dict[str, type[Estimator]]:
-    """Registered back-ends by name (importing :mod:`linesam.backends` registers the built-ins)."""
-    return dict(sorted(_REGISTRY.items()))
-
-
-def mapping_backends() -> list[str]:
-    """Registered mapping-only back-ends (they use the true pose), in name order."""
-    return [n for n, c in available().items() if c.uses_true_pose]
-
-
-def pose_backends(include_baseline: bool = False) -> list[str]:
-    """Registered back-ends that estimate the pose from the sonar (and the baseline if asked)."""
-    return [n for n, c in available().items()
-            if not c.uses_true_pose and (include_baseline or not c.baseline)]
-
-
-def backend_class(name: str) -> type[Estimator]:
-    try:
-        return _REGISTRY[name]
-    except (KeyError, TypeError):  # TypeError: a name that is not a string (e.g. a TOML list)
-        raise ConfigError(
-            f"unknown back-end {name!r} (available: {', '.join(available())})"
-        ) from None
-
-
-def create(name: str, config: dict[str, Any] | None, context: Context) -> Estimator:
-    """Instantiate back-end ``name`` from a (partial) config mapping, validated."""
-    cls = backend_class(name)
-    return cls(cls.Config.from_mapping(config or {}, f"backends.{name}"), context)
-

@@ -64,7 +64,6 @@ from typing import Annotated, Literal, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.stats import norm
 
 from linesam.backends.association import gate, nearest_neighbour
 from linesam.config import ConfigSection, Range, check_range
@@ -135,6 +134,9 @@ class AssociationConfig(ConfigSection):
         """The curvature test's parameters (SI units), ``None`` when it is off."""
         if self.curvature_probability <= 0.5 or self.extent_tolerance < 0:
             return None
+        # imported here: scipy.stats takes ~0.5 s, too long for every CLI start
+        from scipy.stats import norm
+
         return CurvatureTest(float(norm.ppf(self.curvature_probability)),
                              float(np.deg2rad(self.min_curvature)), self.curvature_margin,
                              float(np.deg2rad(self.curvature_jitter)) ** 2,

@@ -2,7 +2,9 @@
 
 Each sub-command is one module of this package with ``register(subparsers)``; it calls the
 evaluation and report layers only. A new command is one module plus its name in
-:data:`COMMANDS`.
+:data:`COMMANDS`. The command modules import numpy, scipy, gtsam, matplotlib or open3d only
+inside their command functions, once the arguments are checked, so ``--help``, ``--version``
+and a mistyped argument come back at once (``tests/test_cli_start.py``).
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import os
 import sys
 from pathlib import Path
 
+from linesam import __version__
 from linesam.errors import LinesamError
 
 #: sub-command modules, in the order ``linesam --help`` lists them
@@ -40,6 +43,8 @@ class _Parser(argparse.ArgumentParser):
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="linesam", description="Underwater SLAM with sonar line "
                 "features: run estimators on datasets and score them.")
+    p.add_argument("--version", action="version", version=f"linesam {__version__}",
+                   help="print the version (linesam X.Y.Z) and exit")
     sub = p.add_subparsers(dest="command", required=True)
     for name in COMMANDS:
         importlib.import_module(f"{__name__}.{name.replace('-', '_')}").register(sub)

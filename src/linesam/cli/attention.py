@@ -12,15 +12,16 @@ from linesam.errors import LinesamError
 
 
 def cmd_attention(args: argparse.Namespace) -> int:
-    from linesam.evaluation.attention import AttentionExperiment, policy_names
-    from linesam.report.attention import run_attention
-    from linesam.report.outputs import parse_seeds
+    from linesam.config import parse_seeds
 
     positive_int("--jobs", args.jobs)
     positive_int("--steps", args.steps)
     seeds = parse_seeds(args.seeds)
     if len(seeds) < 2:
         raise LinesamError("--seeds needs at least two seeds for the paired comparisons")
+    # imported once the arguments above are checked: it imports scipy.stats (~1 s)
+    from linesam.evaluation.attention import AttentionExperiment, policy_names
+
     if args.dataset == "marina":
         return _marina(args, seeds)
     if args.dataset != "arena":
@@ -38,6 +39,9 @@ def cmd_attention(args: argparse.Namespace) -> int:
             cond["path"] = dict(cond["path"], steps=args.steps)
         cfg["condition"] = cond
         exp = dataclasses.replace(AttentionExperiment.from_mapping(cfg), backend=exp.backend)
+    # imported once the arguments are checked: the report imports matplotlib (~1 s)
+    from linesam.report.attention import run_attention
+
     out = Path(args.out)
     command = "linesam attention " + " ".join(shlex.quote(a) for a in sys.argv[2:]) \
         if len(sys.argv) > 1 and sys.argv[1] == "attention" else "linesam attention"
@@ -60,7 +64,6 @@ def _marina(args: argparse.Namespace, seeds: list[int]) -> int:
     from linesam.backends import backend_class
     from linesam.cli.common import default_nav, require_nav
     from linesam.evaluation.attention import MARINA_BASELINE, MarinaAttention, policy_names
-    from linesam.report.attention import run_marina_attention
 
     if args.config:
         raise LinesamError("--config is for the arena; the marina takes --steps, "
@@ -85,6 +88,9 @@ def _marina(args: argparse.Namespace, seeds: list[int]) -> int:
     from linesam.datasets.marina.logs import load_logs
 
     load_logs(cfg.nav)  # validate the logs before the runs
+    # imported once the arguments are checked: the report imports matplotlib (~1 s)
+    from linesam.report.attention import run_marina_attention
+
     out = Path(args.out)
     command = "linesam attention " + " ".join(shlex.quote(a) for a in sys.argv[2:]) \
         if len(sys.argv) > 1 and sys.argv[1] == "attention" else "linesam attention"

@@ -6,10 +6,10 @@ import argparse
 
 
 def cmd_backends(args: argparse.Namespace) -> int:
-    from linesam.backends import available
+    from linesam.backends import description, names
 
-    for name, cls in available().items():
-        print(f"{name:8s} {cls.description}")
+    for name in names():
+        print(f"{name:8s} {description(name)}")
     return 0
 
 

@@ -20,7 +20,6 @@ from linesam.errors import LinesamError
 def cmd_marina(args: argparse.Namespace) -> int:
     from linesam.backends import available
     from linesam.evaluation.marina import MarinaRunConfig
-    from linesam.report.marina import run_marina
 
     if args.data is not None and args.simulate_sonar:
         raise LinesamError("give either --data DIR (with the real _IS.log) or --simulate-sonar")
@@ -32,6 +31,9 @@ def cmd_marina(args: argparse.Namespace) -> int:
     with config_file(args.config):
         cfg = MarinaRunConfig.load(args.config)
     backends = backends_arg(args.backends, list(available()))
+    # imported once the arguments are checked: the report imports matplotlib (~1 s)
+    from linesam.report.marina import run_marina
+
     res = run_marina(Path(args.data) if args.data else None, Path(args.nav), args.simulate_sonar,
                      backends, Path(args.out), cfg, args.quiet, args.max_steps)
     if not args.quiet:

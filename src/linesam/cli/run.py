@@ -7,13 +7,12 @@ import dataclasses
 from pathlib import Path
 
 from linesam.cli.common import add_executor_args, backends_arg, positive_int
-from linesam.config import config_file
+from linesam.config import config_file, parse_seeds
 from linesam.errors import LinesamError
 
 
 def cmd_run(args: argparse.Namespace) -> int:
     from linesam.evaluation.experiment import ExperimentConfig
-    from linesam.report.outputs import parse_seeds, run_many, run_single
 
     if args.dataset.startswith("steps:"):
         return _run_steps(args)
@@ -39,6 +38,9 @@ def cmd_run(args: argparse.Namespace) -> int:
                                f"(configured: {', '.join(cfg.conditions)})")
         cfg = dataclasses.replace(cfg, conditions={c: cfg.conditions[c] for c in names})
     backends = backends_arg(args.backends, cfg.default_backends)
+    # imported once the arguments are checked: the report imports matplotlib (~1 s)
+    from linesam.report.outputs import run_many, run_single
+
     out = Path(args.out)
     if seeds is not None:
         agg = run_many(cfg, backends, seeds, out, args.jobs, args.quiet, args.seeds,
@@ -68,12 +70,14 @@ def _run_steps(args: argparse.Namespace) -> int:
     """``--dataset steps:FILE``: the back-ends on a step-stream file."""
     from linesam.backends import available
     from linesam.evaluation.experiment import ExperimentConfig
-    from linesam.report.outputs import run_steps_file
 
     if args.seeds is not None or args.conditions is not None or args.steps is not None:
         raise LinesamError("--seeds, --conditions and --steps do not apply to steps:FILE")
     cfg = ExperimentConfig.load(args.config, args.preset)
     backends = None if args.backends is None else backends_arg(args.backends, list(available()))
+    # imported once the arguments are checked: the report imports matplotlib (~1 s)
+    from linesam.report.outputs import run_steps_file
+
     res = run_steps_file(Path(args.dataset[len("steps:"):]), cfg, backends, Path(args.out),
                          args.quiet)
     if not args.quiet:

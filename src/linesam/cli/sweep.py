@@ -10,10 +10,9 @@ from linesam.cli.common import add_executor_args, positive_int
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
-    from linesam.config import config_file, load_toml
+    from linesam.config import config_file, load_toml, parse_seeds
     from linesam.evaluation.experiment import preset_backends
     from linesam.evaluation.sweep import parse_sweep
-    from linesam.report.outputs import parse_seeds, run_sweep
 
     positive_int("--jobs", args.jobs)
     with config_file(args.config):
@@ -22,6 +21,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             data["sweep"]["seeds"] = args.seeds
         sweep = parse_sweep(data, args.preset, lambda cfg: preset_backends(cfg.preset),
                             parse_seeds, where="sweep")
+    # imported once the arguments are checked: the report imports matplotlib (~1 s)
+    from linesam.report.outputs import run_sweep
+
     out = Path(args.out)
     res = run_sweep(sweep, out, args.executor, args.jobs, args.scheduler, args.quiet)
     if not args.quiet:

@@ -7,6 +7,7 @@ from importlib import resources
 from pathlib import Path
 
 from linesam.cli.common import default_nav
+from linesam.data import WALLS_FILE
 
 
 def cmd_walls(args: argparse.Namespace) -> int:
@@ -20,8 +21,6 @@ def cmd_walls(args: argparse.Namespace) -> int:
 
 
 def register(sub) -> None:
-    from linesam.datasets.marina.walls import WALLS_FILE
-
     shipped = str(resources.files("linesam.data").joinpath(WALLS_FILE))
     p = sub.add_parser("marina-walls", help="regenerate the synthetic marina wall map",
                        description="Build the SYNTHETIC marina wall map from the recorded DGPS "

@@ -28,7 +28,6 @@ from typing import Annotated
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.optimize import linear_sum_assignment
 
 from linesam.config import ConfigSection, Range
 from linesam.geometry.lines import normal, project_to_line
@@ -106,6 +105,9 @@ def ospa(D: NDArray, cutoff: float, order: float) -> float:
         return 0.0
     if m == 0 or n == 0:
         return float(cutoff)
+    # imported here: scipy.optimize takes ~0.5 s, too long for every CLI start
+    from scipy.optimize import linear_sum_assignment
+
     Dc = np.minimum(D, cutoff) ** order
     r, c = linear_sum_assignment(Dc)
     total = Dc[r, c].sum() + cutoff**order * abs(m - n)

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.stats import chi2
 
 from linesam.geometry.angles import angle_diff, wrap_angle
 from linesam.geometry.transforms import between
@@ -38,6 +37,9 @@ def nees(est: NDArray, cov: NDArray, true: NDArray) -> float:
 
 def chi2_bounds(dof: int, runs: int = 1, p: float = 0.95) -> tuple[float, float]:
     """Two-sided ``p`` interval of the average of ``runs`` chi-square(dof) values."""
+    # imported here: scipy.stats takes ~0.5 s, too long for every CLI start
+    from scipy.stats import chi2
+
     a = (1 - p) / 2
     return (float(chi2.ppf(a, dof * runs) / runs), float(chi2.ppf(1 - a, dof * runs) / runs))
 

@@ -149,40 +149,6 @@ def run_single(cfg: ExperimentConfig, backends: list[str], seed: int, out: Path,
     return timed
 
 
-#: most seeds one ``--seeds`` may name (each is a full run; more is a typo, not a plan)
-MAX_SEEDS = 100_000
-
-
-def parse_seeds(text: str) -> list[int]:
-    """``"0-19"``, ``"3"`` or ``"0,2,5-7"`` to a sorted list of distinct seeds (at most
-    :data:`MAX_SEEDS`, counted before any list is built)."""
-    import re
-
-    from linesam.errors import ConfigError
-
-    spans: list[tuple[int, int]] = []
-    for part in text.split(","):
-        m = re.fullmatch(r"\s*(\d+)\s*(?:-\s*(\d+)\s*)?", part, flags=re.ASCII)
-        lo = int(m.group(1)) if m else 0
-        hi = int(m.group(2)) if m and m.group(2) is not None else lo
-        if not m:
-            raise ConfigError(f"--seeds {text!r}: {part.strip()!r} is not a seed or a range "
-                              "(expected e.g. 0-19 or 0,3,5-7)")
-        if hi < lo:
-            raise ConfigError(f"--seeds {text!r}: the range {lo}-{hi} ends before it starts")
-        if hi >= 2**32:
-            raise ConfigError(f"--seeds {text!r}: seed {hi} is beyond 2^32 - 1")
-        spans.append((lo, hi))
-    count, end = 0, -1  # distinct seeds of the union of the spans
-    for lo, hi in sorted(spans):
-        if hi > end:
-            count += hi - max(lo, end + 1) + 1
-            end = hi
-    if count > MAX_SEEDS:
-        raise ConfigError(f"--seeds {text!r} names {count} seeds; at most {MAX_SEEDS} per run")
-    return sorted({s for lo, hi in spans for s in range(lo, hi + 1)})
-
-
 def _stats(vals: list[Any]) -> dict[str, Any] | None:
     v = np.array([np.nan if x is None else x for x in vals], dtype=float)
     if not np.any(np.isfinite(v)):

@@ -29,7 +29,7 @@ from importlib import resources
 import numpy as np
 from numpy.typing import NDArray
 
-WALLS_FILE = "marina_walls_synthetic.json"
+from linesam.data import WALLS_FILE
 
 
 @dataclass(frozen=True)
