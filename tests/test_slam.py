@@ -156,6 +156,24 @@ def test_ukf_sigma_points_across_the_branch_do_not_corrupt_the_mean():
     assert np.linalg.eigvalsh(ukf.P).min() > -1e-12
 
 
+def test_ukf_update_keeps_the_covariance_psd_when_the_sigma_points_wrap():
+    # a line whose direction is known to 2 rad (correlated with its distance): its sigma points
+    # wrap the angle, so their sample covariance is not P, and P - K S K^T (the former update)
+    # had an eigenvalue of -0.3 times the largest here; the Joseph form stays PSD (if large:
+    # the unscented transform does not hold at such a spread)
+    line, x0 = np.array([3.0, 0.2]), np.zeros(3)
+    P = np.diag([1.0, 1.0, 0.01, 1.0, 4.0])
+    P[3, 4] = P[4, 3] = 0.9 * 2.0
+    ukf = LineUKF(x0, P[:3, :3], UKFConfig())
+    ukf.x, ukf.P = np.r_[x0, line], P.copy()
+    ukf.ids, ukf.next_id = np.arange(1), 1
+    R = np.diag([1e-4, 1e-6])[None]
+    _d2, parts = ukf.individual_compatibility(h(x0, line).line[None], R)
+    ukf.update([(0, 0)], parts, R, 0)
+    w = np.linalg.eigvalsh(ukf.P)
+    assert np.allclose(ukf.P, ukf.P.T, rtol=0, atol=1e-15) and w.min() > 1e-6 * w.max()
+
+
 def test_ukf_prediction_captures_the_nonlinearity_the_ekf_linearises_away():
     # 30 deg heading std, 5 m forward: the true predicted mean falls short of 5 m (E[cos] < 1);
     # the EKF puts it at 5 m, the unscented transform close to the Monte Carlo mean

@@ -13,9 +13,16 @@ jointly Gaussian with that part, which it is under the filter's own assumptions)
   sigma point before averaging.
 
 Angles are averaged as wrapped differences from the central sigma point. Scaled sigma points
-(alpha, beta, kappa); the defaults (1, 0, 0) give positive weights, so every covariance is a
-positively weighted sum of outer products (PSD by construction). Individual compatibility for
-association uses the EKF linearisation (shared with ``ekf``).
+(alpha, beta, kappa); the defaults (1, 0, 0) give positive weights, so every sigma-point
+covariance is a positively weighted sum of outer products, PSD by construction. The update is
+not the difference ``P - K S K^T`` but its Joseph form ``(I - K H) P (I - K H)^T + K R' K^T``,
+a sum of PSD terms as in the EKF (:func:`~linesam.backends.line_ekf.joseph`): ``H`` is the
+statistical linearisation (the regression of the sigma points' predicted measurements on the
+updated block) and ``R'`` the measurement noise plus the weighted outer products of the
+regression's residuals (what ``H`` does not explain). The two are equal when the sigma points'
+sample covariance is the block's covariance (to rounding on the arena's conditions); when the
+spread of an angle wraps it is not, and the difference can be indefinite. Individual
+compatibility for association uses the EKF linearisation (shared with ``ekf``).
 """
 
 from __future__ import annotations
@@ -28,7 +35,7 @@ from numpy.typing import NDArray
 
 from linesam.backends.base import Context, register
 from linesam.backends.ekf_slam import FilterSLAM
-from linesam.backends.line_ekf import Linearisation, LineEKF
+from linesam.backends.line_ekf import Linearisation, LineEKF, joseph
 from linesam.backends.slam_common import SLAMConfig
 from linesam.config import Range
 from linesam.errors import EstimationError
@@ -157,15 +164,19 @@ class LineUKF(LineEKF):
         except np.linalg.LinAlgError:
             raise EstimationError(f"step {step_index}: innovation covariance is not positive "
                                   "definite; not inverting it") from None
-        # cross-covariance of the whole state with the predicted measurements, by regression
-        # of the rest of the state on the sigma-point block
-        C = self.P[:, sub] @ _regression(Csub.T, Psub, "updated block", step_index).T
+        # statistical linearisation: the predicted measurements regressed on the block, and
+        # the cross-covariance of the whole state with them (the rest of the state regressed
+        # on the block)
+        Hsub = _regression(Csub.T, Psub, "updated block", step_index)  # (2k, n_sub)
+        C = self.P[:, sub] @ Hsub.T
         K = np.linalg.solve(cho.T, np.linalg.solve(cho, C.T)).T
         self.x += K @ nu
         self.x[2] = wrap_angle(self.x[2])
         self.x[4::2] = wrap_angle(self.x[4::2])
-        self.P = self.P - K @ S @ K.T
-        self._symmetrise()
+        E = dZ - dX @ Hsub.T  # what the linearisation leaves of each sigma point's prediction
+        H = np.zeros((len(nu), len(self.x)))
+        H[:, sub] = Hsub
+        self.P = joseph(self.P, K, H, C, self.update_cov(pairs, R) + (wc[:, None] * E).T @ E)
         y = np.linalg.solve(cho, nu)
         return float(y @ y)
 
