@@ -6,7 +6,15 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from linesam.cli import main
-from linesam.metrics.trajectory import ate, chi2_bounds, nees, pose_error, rpe, tum_text
+from linesam.metrics.trajectory import (
+    ate,
+    chi2_bounds,
+    nees,
+    nees_consistency,
+    pose_error,
+    rpe,
+    tum_text,
+)
 
 
 def test_ate_rpe_known_values():
@@ -25,6 +33,17 @@ def test_ate_rpe_known_values():
 def test_pose_error_wraps_heading():
     e = pose_error([0, 0, np.pi - 0.01], [0, 0, -np.pi + 0.01])
     assert np.isclose(e[2], -0.02)
+
+
+def test_nees_summaries_leave_out_the_exactly_known_start():
+    lo, hi = chi2_bounds(3)
+    assert nees_consistency([0.0, 3.0, 3.0]) == (3.0, 1.0)  # was (2.0, 2/3) with the start
+    mean, inside = nees_consistency([0.0, 0.1, 3.0, 20.0])
+    assert mean == pytest.approx(23.1 / 3) and inside == pytest.approx(1 / 3)
+    assert 0.1 < lo and 3.0 < hi < 20.0
+    assert nees_consistency([0.0, 0.0]) == (None, None)  # nothing estimated: nothing to test
+    assert nees_consistency([0.0, np.inf, 3.0])[0] == np.inf  # a singular covariance counts
+    assert nees_consistency([0.0, 1.0, 7.0], dof=2)[0] == 4.0
 
 
 def test_nees_and_bounds():
@@ -70,7 +89,11 @@ def test_slam_run_end_to_end(tmp_path, capsys):
                                                      abs=1e-6)
         nees_steps = [r["nees"] for r in b[name]["steps"]]
         assert len(nees_steps) == 20 and min(nees_steps[1:]) > 0  # step 0: the known start
-        assert s["mean_nees"] == pytest.approx(np.mean(nees_steps))
+        assert nees_steps[0] == 0.0  # the known start: no error to test, left out
+        assert s["mean_nees"] == pytest.approx(np.mean(nees_steps[1:]))
+        lo, hi = chi2_bounds(3)
+        inside = [lo <= v <= hi for v in nees_steps[1:]]
+        assert s["nees_in_bounds"] == pytest.approx(np.mean(inside))
         assert 0 < s["rpe_trans_m"] < 1.0  # 0.5 m steps: per-step drift is a fraction of it
     assert b["ekf"]["summary"]["ate_pos_m"] < b["dr"]["summary"]["ate_pos_m"]
     assert "ate_pos_m" not in b["kf"]["summary"]

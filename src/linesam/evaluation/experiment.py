@@ -253,8 +253,7 @@ def summarise_trajectory(
     """Trajectory scores of a pose-estimating back-end (see linesam.metrics.trajectory)."""
     pos, head = T.ate(est, true)
     rpe_t, rpe_r = T.rpe(est, true, 1)
-    nees = np.array([r["nees"] for r in steps], dtype=float)
-    lo, hi = T.chi2_bounds(3)
+    mean_nees, nees_in_bounds = T.nees_consistency([r["nees"] for r in steps])
     nis = [(r["nis"], r["nis_dof"]) for r in steps if r.get("nis") is not None]
     nis_sum, dof_sum = sum(n for n, _ in nis), sum(d for _, d in nis)
     out = {
@@ -263,8 +262,8 @@ def summarise_trajectory(
         "final_pos_err_m": float(steps[-1]["pos_err"]),
         "rpe_trans_m": rpe_t,
         "rpe_rot_deg": float(np.rad2deg(rpe_r)),
-        "mean_nees": float(np.mean(nees)),
-        "nees_in_bounds": float(np.mean((nees >= lo) & (nees <= hi))),
+        "mean_nees": mean_nees,
+        "nees_in_bounds": nees_in_bounds,
         "mean_nis_per_dof": float(nis_sum / dof_sum) if dof_sum else None,
     }
     if final is not None:
@@ -272,8 +271,8 @@ def summarise_trajectory(
         out["ate_final_trajectory_m"] = fpos
         out["ate_final_trajectory_heading_deg"] = float(np.rad2deg(fhead))
         if final_covs is not None:  # NEES of each smoothed pose from its own marginal
-            out["mean_nees_final_trajectory"] = float(np.mean(
-                [T.nees(p, c, t) for p, c, t in zip(final, final_covs, true, strict=True)]))
+            out["mean_nees_final_trajectory"] = T.nees_consistency(
+                [T.nees(p, c, t) for p, c, t in zip(final, final_covs, true, strict=True)])[0]
     return out
 
 

@@ -8,13 +8,15 @@ Definitions (map frame, no alignment: every back-end starts from the known initi
   estimate and the truth, translation [m] and rotation [rad], RMSE over ``k``;
 * NEES: ``e^T P^-1 e`` with ``e = (dx, dy, wrap(dpsi))`` (3 dof); NIS: the update's normalised
   innovation squared (2 dof per associated line). Bounds: the two-sided 95 % chi-square interval,
-  for an average over ``N`` runs ``chi2(0.025 / 0.975, N dof) / N``.
+  for an average over ``N`` runs ``chi2(0.025 / 0.975, N dof) / N``. A step whose estimate is
+  exactly the truth (NEES 0: the known start pose every back-end is given) tests no
+  uncertainty and is left out of the NEES summaries (:func:`nees_consistency`).
 """
 
 from __future__ import annotations
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from linesam.geometry.angles import angle_diff, wrap_angle
 from linesam.geometry.transforms import between
@@ -33,6 +35,20 @@ def nees(est: NDArray, cov: NDArray, true: NDArray) -> float:
         return float(e @ np.linalg.solve(cov, e))
     except np.linalg.LinAlgError:
         return float("inf")
+
+
+def nees_consistency(nees: ArrayLike, dof: int = 3,
+                     p: float = 0.95) -> tuple[float | None, float | None]:
+    """``(mean NEES, fraction inside the two-sided p chi-square(dof) bounds)`` over the steps
+    with an error to test: a NEES of exactly 0 is an estimate that is exactly the truth (the
+    known start pose, given, not estimated), no sample of the chi-square, so it is left out.
+    ``(None, None)`` when no step is left."""
+    v = np.asarray(nees, dtype=float)
+    tested = v[v != 0.0]
+    if tested.size == 0:
+        return None, None
+    lo, hi = chi2_bounds(dof, 1, p)
+    return float(tested.mean()), float(np.mean((tested >= lo) & (tested <= hi)))
 
 
 def chi2_bounds(dof: int, runs: int = 1, p: float = 0.95) -> tuple[float, float]:
