@@ -291,8 +291,18 @@ def test_marina_command_end_to_end(tmp_path, capsys):
 
 
 def test_marina_command_errors(tmp_path, capsys):
-    code = main(["marina", "--out", str(tmp_path / "o")])
-    assert code == 2 and "--data DIR" in capsys.readouterr().err
+    nowhere = tmp_path / "nowhere"
+    nowhere.mkdir()
+    code = main(["marina", "--nav", str(nowhere), "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert code == 2 and "linesam data fetch stpere" in err and "--nav DIR" in err
+    nav_only = tmp_path / "nav"  # navigation logs, no recorded sonar log
+    nav_only.mkdir()
+    (nav_only / "_040825_1735_DGPS.log").write_text("% header\n")
+    code = main(["marina", "--nav", str(nav_only), "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert code == 2 and "no recorded sonar log" in err and "--data DIR" in err
+    assert not (tmp_path / "o").exists()
     empty = tmp_path / "nodata"
     empty.mkdir()
     code = main(["marina", "--data", str(empty), "--out", str(tmp_path / "o2")])

@@ -24,13 +24,13 @@ def cmd_marina(args: argparse.Namespace) -> int:
 
     if args.data is not None and args.simulate_sonar:
         raise LinesamError("give either --data DIR (with the real _IS.log) or --simulate-sonar")
+    positive_int("--max-steps", args.max_steps)
+    with config_file(args.config):  # a bad configuration is reported before missing data
+        cfg = MarinaRunConfig.load(args.config)
     if args.data is None:
         require_nav(args.nav)
     if args.data is None and not args.simulate_sonar:
         args.data = real_sonar_folder(args.nav)  # the cache's recorded sonar log
-    positive_int("--max-steps", args.max_steps)
-    with config_file(args.config):
-        cfg = MarinaRunConfig.load(args.config)
     backends = backends_arg(args.backends, list(available()))
     res = run_marina(Path(args.data) if args.data else None, Path(args.nav), args.simulate_sonar,
                      backends, Path(args.out), cfg, args.quiet, args.max_steps)
