@@ -69,7 +69,7 @@ def test_kinds_from_the_table():
 
 @pytest.mark.parametrize("bad", ["nope", ["kf"], 3])
 def test_unknown_name_lists_the_names(bad):
-    for ask in (B.backend_class, B.config_class, B.description):
+    for ask in (B.check_name, B.backend_class, B.config_class, B.description):
         with pytest.raises(ConfigError, match=r"unknown back-end .* \(available: batch, dr, "):
             ask(bad)
     assert B.available().get(bad) is None

@@ -84,14 +84,16 @@ def _known(name: Any) -> bool:
         return False
 
 
-def _check_name(name: Any) -> None:
+def check_name(name: Any) -> None:
+    """A :class:`ConfigError` listing the names unless back-end ``name`` exists (imports no
+    back-end)."""
     if not _known(name):
         raise ConfigError(f"unknown back-end {name!r} (available: {', '.join(names())})")
 
 
 def backend_class(name: str) -> type[Estimator]:
     """The class of back-end ``name`` (importing its module if it is not imported yet)."""
-    _check_name(name)
+    check_name(name)
     if name not in _REGISTRY:
         _attribute(BUILTIN[name].target)
     return _REGISTRY[name]
@@ -100,7 +102,7 @@ def backend_class(name: str) -> type[Estimator]:
 def config_class(name: str) -> type[ConfigSection]:
     """The config section of back-end ``name``, imported without the back-end's module when
     :data:`BUILTIN` names a lighter one."""
-    _check_name(name)
+    check_name(name)
     declared = BUILTIN.get(name)
     if name in _REGISTRY or declared is None or declared.config is None:
         return backend_class(name).Config
@@ -109,7 +111,7 @@ def config_class(name: str) -> type[ConfigSection]:
 
 def description(name: str) -> str:
     """The one-line description of back-end ``name`` (imports no built-in back-end)."""
-    _check_name(name)
+    check_name(name)
     return BUILTIN[name].description if name in BUILTIN else _REGISTRY[name].description
 
 
@@ -166,6 +168,7 @@ __all__ = [
     "Result",
     "available",
     "backend_class",
+    "check_name",
     "config_class",
     "create",
     "description",

@@ -31,7 +31,7 @@ from linesam.backends import (
     Estimate,
     Result,
     available,
-    backend_class,
+    config_class,
     create,
     mapping_backends,
 )
@@ -121,7 +121,7 @@ class ExperimentConfig:
         if not isinstance(backends, dict):
             raise ConfigError("backends must be a table of back-end tables")
         for name, section in backends.items():
-            backend_class(name).Config.from_mapping(section, f"backends.{name}")
+            config_class(name).from_mapping(section, f"backends.{name}")
         conditions = data.get("conditions", {})
         if isinstance(conditions, dict) and merge_preset:
             conditions = _merge(PRESETS[preset], conditions)

@@ -29,7 +29,7 @@ from numpy.typing import NDArray
 from tqdm import tqdm
 
 from linesam import source_digest
-from linesam.backends import backend_class, create, pose_backends
+from linesam.backends import config_class, create, pose_backends
 from linesam.config import ConfigSection, load_toml
 from linesam.datasets.marina.logs import PREFIX, load_logs
 from linesam.datasets.marina.scenario import FrontEndStats, MarinaConfig, build_scenario
@@ -95,7 +95,7 @@ class MarinaRunConfig(ConfigSection):
                     k: {**sec[k], **v} if isinstance(v, dict) and isinstance(sec.get(k), dict)
                     else v for k, v in backends[name].items()}}
         for name, sec in backends.items():
-            backend_class(name).Config.from_mapping(sec, f"backends.{name}")
+            config_class(name).from_mapping(sec, f"backends.{name}")
         if isinstance(data.setdefault("evaluation", {}), dict):  # else from_mapping says so
             data["evaluation"].setdefault("local_dh", True)
         base = cls.from_mapping(data, "")

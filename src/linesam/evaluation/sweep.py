@@ -231,10 +231,10 @@ def parse_sweep(data: dict[str, Any], preset: str | None, default_backends: Call
                 isinstance(b, str) for b in backends):
             raise keyed_error("sweep.backends",
                               f"{where}.backends must be a non-empty list of back-end names")
-        from linesam.backends import backend_class
+        from linesam.backends import check_name
 
         for b in backends:
-            backend_class(b)
+            check_name(b)
         points.append(SweepPoint(over, cfg, list(backends)))
     digests = [p.digest for p in points]
     if len(set(digests)) != len(digests):
