@@ -44,7 +44,7 @@ def aligned_innovations(means: NDArray, covs: NDArray, z: NDArray, R: NDArray):
 def gate(probability: float, dof: int = 2) -> float:
     """Chi-square gate on the squared Mahalanobis distance (cached: JCBB asks for it per
     hypothesis size on every call)."""
-    # imported here: scipy.stats takes ~0.5 s, too long for every CLI start
+    # imported here: scipy.stats takes ~1 s to load, too long for every CLI start
     from scipy.stats import chi2
 
     return float(chi2.ppf(probability, dof))
@@ -61,7 +61,7 @@ def nearest_neighbour(d2: NDArray, threshold: float, method: str = "gnn") -> NDA
     if m == 0 or k == 0:
         return out
     if method == "gnn":
-        # imported here: scipy.optimize takes ~0.5 s, too long for every CLI start
+        # imported here: scipy.optimize takes ~1 s to load, too long for every CLI start
         from scipy.optimize import linear_sum_assignment
 
         big = threshold * 1e3 + 1.0

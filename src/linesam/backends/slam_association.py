@@ -134,7 +134,7 @@ class AssociationConfig(ConfigSection):
         """The curvature test's parameters (SI units), ``None`` when it is off."""
         if self.curvature_probability <= 0.5 or self.extent_tolerance < 0:
             return None
-        # imported here: scipy.stats takes ~0.5 s, too long for every CLI start
+        # imported here: scipy.stats takes ~1 s to load, too long for every CLI start
         from scipy.stats import norm
 
         return CurvatureTest(float(norm.ppf(self.curvature_probability)),

@@ -105,7 +105,7 @@ def ospa(D: NDArray, cutoff: float, order: float) -> float:
         return 0.0
     if m == 0 or n == 0:
         return float(cutoff)
-    # imported here: scipy.optimize takes ~0.5 s, too long for every CLI start
+    # imported here: scipy.optimize takes ~1 s to load, too long for every CLI start
     from scipy.optimize import linear_sum_assignment
 
     Dc = np.minimum(D, cutoff) ** order

@@ -53,7 +53,7 @@ def nees_consistency(nees: ArrayLike, dof: int = 3,
 
 def chi2_bounds(dof: int, runs: int = 1, p: float = 0.95) -> tuple[float, float]:
     """Two-sided ``p`` interval of the average of ``runs`` chi-square(dof) values."""
-    # imported here: scipy.stats takes ~0.5 s, too long for every CLI start
+    # imported here: scipy.stats takes ~1 s to load, too long for every CLI start
     from scipy.stats import chi2
 
     a = (1 - p) / 2
