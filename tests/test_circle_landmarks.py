@@ -446,16 +446,16 @@ def test_realignment_hypotheses_do_not_pair_with_lines_a_circle_took_over(monkey
     """Online, a line a circle took over takes no more measurements (the circle measures its
     wall); the realignment's hypotheses keep that rule (review of session 11: 24 pairings of
     a segment's measurement with such a line in this run before the fix)."""
-    from linesam.backends import smoothers
+    from linesam.backends.smoothers import realign
 
-    real, hits = smoothers._nearest_lines, []
+    real, hits = realign._nearest_lines, []
 
     def spy(seg, blocks, P, lines, gate, next_id):
         out = real(seg, blocks, P, lines, gate, next_id)
         hits.extend((seg[0][0], j) for _, ids, _, _ in out[0] for j in ids)
         return out
 
-    monkeypatch.setattr(smoothers, "_nearest_lines", spy)
+    monkeypatch.setattr(realign, "_nearest_lines", spy)
     _, est = _ran("batch", 300, circle_landmarks=True, realign_heading_std_deg=5.0)
     used = sorted({j for _, ids, _, _ in est.rec.scans for j in ids})
     new_id = {j: n for n, j in enumerate(used)}

@@ -455,8 +455,8 @@ def test_vectorised_rigid_score_equals_the_per_rotation_one(b_inside, monkeypatc
     """The realignment's rigid score over the whole grid (one vectorised call) equals the
     per-rotation cost, with measurements, lines through the origin, compass readings and an
     odometry step after the segment (or none)."""
-    from linesam.backends import smoothers
-    from linesam.backends.smoothers import _segment_costs
+    from linesam.backends.smoothers import realign
+    from linesam.backends.smoothers.realign import _segment_costs
 
     rng = np.random.default_rng(5)
     n, a, b = 12, 4, 9 if b_inside else 12
@@ -477,7 +477,7 @@ def test_vectorised_rigid_score_equals_the_per_rotation_one(b_inside, monkeypatc
     loop = np.array([_segment_cost(P, a, b, d, odo, seg, ref, 18.4, heads)[0] for d in grid])
     np.testing.assert_allclose(_segment_costs(P, a, b, grid, odo, seg, ref, 18.4, heads),
                                loop, rtol=1e-10, atol=1e-9)
-    monkeypatch.setattr(smoothers, "_SCORE_CHUNK", 300)  # a few measurements per chunk
+    monkeypatch.setattr(realign, "_SCORE_CHUNK", 300)  # a few measurements per chunk
     np.testing.assert_allclose(_segment_costs(P, a, b, grid, odo, seg, ref, 18.4, heads),
                                loop, rtol=1e-10, atol=1e-9)
     assert np.ptp(loop) > 1.0  # the score does depend on the rotation
@@ -535,11 +535,11 @@ def test_the_last_batch_solve_is_reported(monkeypatch):
     every pose by 0.5 m stands in for one the re-solve cannot finish in one iteration.)"""
     import gtsam
 
-    from linesam.backends import smoothers
+    from linesam.backends.smoothers import batch
     from linesam.evaluation.experiment import ExperimentConfig
     from linesam.factors.graph import X
 
-    real = smoothers.realign_segments
+    real = batch.realign_segments
 
     def shifted(rec, values, n_poses, cfg, retired_at=None):
         rec, values, moved = real(rec, values, n_poses, cfg, retired_at)
@@ -554,7 +554,7 @@ def test_the_last_batch_solve_is_reported(monkeypatch):
     ok = _run("batch", sc).result().diagnostics
     assert ok["batch_realigned_segments"] >= 1
     assert ok["batch_last_converged"] is True and "batch_warning" not in ok
-    monkeypatch.setattr(smoothers, "realign_segments", shifted)
+    monkeypatch.setattr(batch, "realign_segments", shifted)
     d = _run("batch", sc, max_iterations=1).result().diagnostics
     assert d["batch_realigned_segments"] >= 1
     assert d["batch_last_converged"] is False and d["batch_last_stop_reason"] == "max_iterations"

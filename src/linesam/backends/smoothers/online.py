@@ -1,0 +1,515 @@
+"""The online smoother back-end."""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+from numpy.typing import NDArray
+
+from linesam import bayes_tree_patch
+from linesam.backends.association import gate as chi2_gate
+from linesam.backends.base import Context, Estimate, Estimator, Result, register
+from linesam.backends.circle_map import (
+    BearingExtent,
+    C,
+    circle_compatibility,
+    find_circle,
+    orient,
+    tangent_to,
+)
+from linesam.backends.line_ekf import LineEKF, _blockdiag
+from linesam.backends.motion import motion
+from linesam.backends.slam_association import (
+    Extents,
+    associate,
+    grown,
+    merge_pairs,
+    segments_to_map,
+)
+from linesam.backends.slam_common import (
+    line_blocks,
+    map_estimate,
+    odometry_of,
+    scan_covariance,
+    vehicle_measurements,
+)
+from linesam.backends.smoothers.config import SmootherConfig
+from linesam.backends.smoothers.frames import _body_to_map
+from linesam.backends.smoothers.records import renumbered
+from linesam.backends.smoothers.solvers import _FixedLag, _FullISAM2
+from linesam.errors import EstimationError
+from linesam.factors import graph_io
+from linesam.factors.circle_factor import circle_factor
+from linesam.factors.graph import (
+    GraphRecord,
+    L,
+    X,
+    build_graph,
+    circle_graph,
+)
+from linesam.factors.line_factor import (
+    heading_factor,
+    odometry_factor,
+    pose_prior,
+    scan_factor,
+)
+from linesam.geometry.angles import wrap_angle
+from linesam.geometry.transforms import g
+from linesam.steps import Step
+
+#: Measurements a line needs before a known circle may take it over (not a setting)
+CIRCLE_ABSORB_MEASUREMENTS = 3
+
+
+class _LineSmoother(Estimator):
+    Config = SmootherConfig
+
+    def __init__(self, config: SmootherConfig, context: Context) -> None:
+        super().__init__(config, context)
+        p = gtsam.ISAM2Params()
+        p.setRelinearizeThreshold(config.relinearize_threshold)
+        p.relinearizeSkip = config.relinearize_skip
+        p.enablePartialRelinearizationCheck = config.partial_relinearization_check
+        p.setFactorization(config.factorization.upper())
+        gn = gtsam.ISAM2GaussNewtonParams()
+        gn.setWildfireThreshold(config.wildfire_threshold)
+        p.setOptimizationParams(gn)
+        self.solver = (_FixedLag(p, float(config.fixed_lag_steps)) if config.fixed_lag_steps
+                       else _FullISAM2(p, lines_last=config.lines_last))
+        self.rec = GraphRecord()
+        self.n_poses = 0
+        self.n_lines = 0
+        self.pose = np.asarray(context.initial_pose, float).copy()
+        self.pose_cov = np.asarray(context.initial_pose_cov, float).copy()
+        self.lines = np.zeros((0, 2))
+        self.line_covs = np.zeros((0, 2, 2))
+        self.joint_cov = self.pose_cov.copy()  # (pose, lines) of the last refresh
+        self.extents = Extents()
+        self._pending: list[tuple[int, int]] = []
+        self._segments = np.zeros((0, 2, 2))
+        self._nis: tuple[float | None, int] = (None, 0)
+        self._step = -1
+        self.dropped = 0
+        self.alive = np.zeros(0, dtype=bool)  # lines not merged into another
+        self._together = np.zeros((0, 0), dtype=bool)  # measured in one scan
+        self.merged: list[tuple[int, int, int, float]] = []  # (step, kept, merged, d2)
+        self._online_merge = (config.online_merge_probability > 0.5
+                              and not config.fixed_lag_steps)
+        # circle landmarks (SmootherConfig.circle_landmarks; full iSAM2 only)
+        self._circles_on = config.circle_landmarks and not config.fixed_lag_steps
+        self.retired = np.zeros(0, dtype=bool)  # lines a circle replaced (kept in the map)
+        self.retired_at: dict[int, int] = {}  # line -> the pose at which a circle took it
+        self._viewpoints = np.zeros((0, 2))  # predicted vehicle position at each line's birth
+        self._n_measured = np.zeros(0, dtype=np.int64)  # measurements of each line
+        self.circles = np.zeros((0, 3))
+        self.circle_covs = np.zeros((0, 3, 3))
+        self.circle_extent = BearingExtent()
+        self.circle_members: list[list[int]] = []
+        self.circle_inside: list[bool] = []
+        self.circle_found: list[int] = []  # the step each circle was found
+        # the record holds the circles' priors (circle, mean, cov) and observations (k, c, z,
+        # R, mid), so that build_graph and graph.txt have them
+        self.circle_priors = self.rec.circle_priors
+        self.circle_obs = self.rec.circle_obs
+        self._full_cov: NDArray | None = None  # (pose, lines, circles) of the last refresh
+        self._circle_pending: list[tuple[int, int]] = []
+
+    # -- one step ---------------------------------------------------------------------------
+    def step(self, step: Step) -> None:
+        k = self.n_poses
+        self._step = step.index
+        graph, vals = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        odo = odometry_of(step)
+        if k == 0:
+            cov = np.maximum(self.pose_cov, np.diag([self.config.min_prior_variance] * 3)) \
+                if np.all(np.diag(self.pose_cov) < self.config.min_prior_variance) else \
+                self.pose_cov + np.eye(3) * self.config.min_prior_variance
+            T = _body_to_map(self.pose[2])
+            cov = T.T @ cov @ T  # map-frame prior covariance into the Pose2 tangent
+            self.rec.prior = (self.pose.copy(), cov)
+            graph.add(pose_prior(X(0), self.pose, cov))
+            pred, P_pred = self.pose.copy(), cov
+        else:
+            if odo is None:
+                raise EstimationError(f"step {step.index}: the smoothers need odometry between "
+                                      "consecutive steps")
+            u, Q = odo
+            self.rec.odometry.append((k, u.copy(), Q.copy()))
+            graph.add(odometry_factor(X(k - 1), X(k), u, Q))
+            pred, F, G = motion(self.pose, u)
+            # the joint (pose, lines) marginal propagated like an EKF prediction (with circles,
+            # the joint (pose, lines, circles) one)
+            P_pred = (self._full_cov if len(self.circles) else self.joint_cov).copy()
+            P_pred[:3, :] = F @ P_pred[:3, :]
+            P_pred[:, :3] = P_pred[:, :3] @ F.T
+            P_pred[:3, :3] += G @ Q @ G.T
+        vals.insert(X(k), gtsam.Pose2(*pred))
+        if (self._online_merge and self.alive.sum() > 1
+                and P_pred[2, 2] <= np.deg2rad(self.config.online_merge_max_heading_std) ** 2):
+            self._merge(graph)
+        every = self.config.line_copy_steps
+        if every and k % every == 0 and self.n_lines and not self.config.fixed_lag_steps:
+            live = np.flatnonzero(self.alive & ~self.retired)
+            self.solver.renew(live, self.lines[live], self.line_covs[live], graph, vals)
+            if len(self.circles):  # (a circle found at a step joins the joint at its refresh)
+                c = np.arange(len(self.circles))
+                self.solver.renew(c, self.circles[c], self.circle_covs[c], graph, vals, "c")
+            for j in np.flatnonzero(self.retired & self.alive):
+                # lines a circle took over are not in the step's joint query; their estimates
+                # (still moved by their old factors) are refreshed here. Their covariances stay
+                # those of the step they were taken over, an upper bound (a marginal only
+                # shrinks as the graph grows): a marginal of a variable this deep in the Bayes
+                # tree cost 25 ms at 20,000 poses, 1.9 ms per step (benchmarks/RESULTS.md)
+                self.lines[j] = self.solver.vector(L(int(j)))
+        if step.heading is not None and self.config.use_heading:
+            psi, sigma = step.heading
+            self.rec.headings.append((k, float(psi), float(sigma)))
+            graph.add(heading_factor(X(k), psi, sigma))
+        z, R = vehicle_measurements(step)
+        self._nis = (None, 0)
+        self._circle_pending = []
+        ids: list[int] = []
+        if len(z):
+            self._segments = step.measurements.segments_vehicle
+            ids, keep, on_circles = self._associate(pred, P_pred, z, R, vals)
+            for c in sorted({c for _, c in on_circles}):
+                rows = [i for i, cc in on_circles if cc == c]
+                mids = self._segments[rows].mean(axis=1)
+                self.circle_obs.append((k, c, z[rows].copy(), R[rows].copy(), mids))
+                graph.add(circle_factor(X(k), self.solver._key(C(c)), z[rows], R[rows], mids))
+            self._circle_pending = on_circles
+            if ids:
+                zk, Rk = z[keep].copy(), (R + self._model_error)[keep]  # + curvature error
+                self.rec.scans.append((k, ids, zk, Rk))
+                if np.any(self._model_error[keep]):
+                    self.rec.model_errors[k] = self._model_error[keep].copy()
+                Rj = scan_covariance(step)
+                if Rj is not None:  # the kept lines' joint covariance
+                    rows = np.ravel([[2 * i, 2 * i + 1] for i in np.flatnonzero(keep)])
+                    Rk = self.rec.scan_covs[k] = (Rj[np.ix_(rows, rows)]
+                                                  + _blockdiag(self._model_error[keep]))
+                if self._online_merge:  # what the merge test needs, only when it is on
+                    self._together = grown(self._together, self.n_lines)
+                    self._together[np.ix_(ids, ids)] = True
+                rb = None if self.config.robust == "none" else self.config.robust
+                graph.add(scan_factor(X(k), self.solver.line_keys(ids), zk, Rk, rb,
+                                      self.config.robust_k))
+        if self._circles_on and k and k % self.config.circle_check_steps == 0:
+            # after the association: the lines a circle takes over take this step's
+            # measurements, and the circle (in ``graph`` with its prior) takes the next ones
+            self._find_circle(graph, vals, float(P_pred[2, 2]))
+        stamps = {X(k): float(k), **{L(j): float(k) for j in ids}}
+        if self._circle_pending:
+            stamps.update({C(c): float(k) for _, c in self._circle_pending})
+        try:
+            self.solver.update(graph, vals, stamps)
+        except RuntimeError as exc:  # e.g. an indeterminant linear system
+            raise EstimationError(f"step {step.index}: iSAM2 update failed: {exc}") from None
+        self.n_poses += 1
+        try:
+            self._refresh()
+        except RuntimeError as exc:  # the joint query of an indeterminate system (QR)
+            raise EstimationError(f"step {step.index}: iSAM2 update failed: {exc}") from None
+        self._trajectory.append(self.pose.copy())
+
+    def _associate(self, pred, P_pred, z, R, vals
+                   ) -> tuple[list[int], NDArray, list[tuple[int, int]]]:
+        """Line index per kept measurement, the mask of measurements kept for lines (associated
+        or new; the others are ambiguous and dropped, or associated with a circle) and the
+        ``(measurement, circle)`` pairs. Inserts new lines into ``vals``. ``P_pred``: joint
+        covariance of the predicted pose and the lines (and the circles, after them, when
+        there are any)."""
+        n = self.n_lines
+        nc = len(self.circles)  # circles are found after the association
+        ekf = LineEKF(pred, P_pred[:3, :3])
+        if n:
+            ekf.x = np.concatenate([pred, self.lines.ravel()])
+            Pl = P_pred[:3 + 2 * n, :3 + 2 * n]
+            ekf.P = 0.5 * (Pl + Pl.T)
+            inactive = [j for j in range(n) if not (self.alive[j] and not self.retired[j]
+                                                    and self.solver.active(L(j)))]
+        tol = self.config.association.extent_tolerance
+        test = self.config.association.curvature_test()
+        allowed = self.extents.allowed(self.lines, pred, self._segments, tol, z, R, test,
+                                       float(P_pred[2, 2]))
+        ekf.model_error = self.extents.model_error(self.lines, pred, z, self._segments, test)
+        ekf.update_error = self.extents.rotation_error(self.lines, pred, z, self._segments, test)
+        d2, parts = ekf.individual_compatibility(z, R)
+        if n and inactive:
+            d2[:, inactive] = np.inf  # marginalised lines can no longer take measurements
+        if nc:
+            cp = circle_compatibility(pred, P_pred, 3 + 2 * n, self.circles[:nc], z, R,
+                                      self._segments.mean(axis=1))
+            ok = self.circle_extent.allowed(
+                self.circles[:nc], segments_to_map(pred, self._segments).mean(axis=1), tol)
+            # a circle may take several measurements of one scan (the tangents of several
+            # pieces of its wall) and the assignment one per column: each circle's column is
+            # repeated once per measurement (column n + c m + r is circle c)
+            m = len(z)
+            d2 = np.hstack([d2, np.repeat(np.where(ok, cp.d2, np.inf), m, axis=1)])
+            if allowed is not None:
+                allowed = np.hstack([allowed, np.ones((m, nc * m), dtype=bool)])
+            P_all = 0.5 * (P_pred + P_pred.T)
+
+            def rows(pairs, with_update: bool):
+                """Stacked innovation, Jacobian in (pose, lines, circles) and measurement
+                covariance of mixed line / circle pairs."""
+                H = np.zeros((2 * len(pairs), len(P_all)))
+                nu, blocks = [], []
+                for r, (i, j) in enumerate(pairs):
+                    if j < n:
+                        nu.append(parts[0][i, j])
+                        H[2 * r:2 * r + 2, :3] = parts[1][i, j]
+                        H[2 * r:2 * r + 2, 3 + 2 * j:5 + 2 * j] = parts[2][i, j]
+                        cov = (ekf.update_cov if with_update else ekf.pairs_cov)([(i, j)], R)
+                        blocks.append(cov)
+                    else:
+                        c = (j - n) // m
+                        nu.append(cp.nu[i, c])
+                        H[2 * r:2 * r + 2, :3] = cp.Jp[i, c]
+                        o = 3 + 2 * n + 3 * c
+                        H[2 * r:2 * r + 2, o:o + 3] = cp.Jc[i, c]
+                        blocks.append(R[i])
+                return np.concatenate(nu), H, _blockdiag(blocks)
+
+            def joint(pairs) -> float:
+                v, H, Rp = rows(pairs, False)
+                try:
+                    return float(v @ np.linalg.solve(H @ P_all @ H.T + Rp, v))
+                except np.linalg.LinAlgError:
+                    return np.inf
+        else:
+            def joint(pairs) -> float:
+                return ekf.joint_d2(pairs, parts, R) if parts else 0.0
+        assigned, new = associate(d2, joint, self.config.association, allowed,
+                                  float(P_pred[2, 2]))
+        pairs = [(i, int(j)) for i, j in enumerate(assigned) if j >= 0]
+        if pairs and nc:
+            nu, H, Rp = rows(pairs, True)
+            self._nis = (float(nu @ np.linalg.solve(H @ P_all @ H.T + Rp, nu)), 2 * len(pairs))
+        elif pairs:
+            nu = np.concatenate([parts[0][i, j] for i, j in pairs])
+            H = ekf._H(pairs, parts[1], parts[2])
+            S = H @ ekf.P @ H.T + ekf.update_cov(pairs, R)
+            self._nis = (float(nu @ np.linalg.solve(S, nu)), 2 * len(pairs))
+        on_circles = [(i, (j - n) // len(z)) for i, j in pairs if j >= n]
+        pairs = [(i, j) for i, j in pairs if j < n]
+        ids, keep, born = [], np.zeros(len(z), dtype=bool), []
+        for i in range(len(z)):
+            if 0 <= assigned[i] < n:
+                ids.append(int(assigned[i]))
+            elif assigned[i] < 0 and new[i]:
+                j = self.n_lines
+                vals.insert(L(j), g(pred, z[i]).line)
+                self.rec.first_seen[j] = (self.n_poses, z[i].copy())
+                self.n_lines += 1
+                self.extents.add()
+                self.alive = np.append(self.alive, True)
+                self.retired = np.append(self.retired, False)
+                self._viewpoints = np.vstack([self._viewpoints, pred[:2]])
+                self._n_measured = np.append(self._n_measured, 0)
+                born.append((i, j))
+                ids.append(j)
+            else:
+                continue
+            keep[i] = True
+            self._pending.append((i, ids[-1]))
+            self._n_measured[ids[-1]] += 1
+        self.dropped += int((~keep).sum()) - len(on_circles)
+        gated = d2[:, :n] <= chi2_gate(self.config.association.gate_probability, 2)
+        self.extents.note_splits(born, gated)
+        self._model_error = np.zeros((len(z), 2, 2))  # of each pair, fixed in its factor
+        if ekf.model_error is not None and pairs:
+            i_, j_ = np.array(pairs).T
+            self._model_error[i_] = ekf.model_error[i_, j_]
+            if ekf.update_error is not None:  # the factor's noise; not the gate's
+                self._model_error[i_] += ekf.update_error[i_, j_]
+        return ids, keep, on_circles
+
+    def _find_circle(self, graph, vals, heading_var: float) -> None:
+        """Look for a circle among the lines the curvature test found curved
+        (:func:`~linesam.backends.circle_map.find_circle`) at the last refreshed estimate; a
+        found circle enters ``graph`` with a prior of its fit (covariance times
+        ``circle_prior_inflation``) and replaces its lines, which keep their measurements and
+        stay in the map but take no more (:class:`SmootherConfig`)."""
+        test = self.config.association.curvature_test()
+        if test is None or heading_var > test.max_heading_var or not self.n_lines:
+            return
+        taking = np.flatnonzero(self.alive & ~self.retired
+                                & (self._n_measured >= CIRCLE_ABSORB_MEASUREMENTS))
+        for c in range(len(self.circles)):  # lines of a known circle's wall born since
+            ok = tangent_to(self.circles[c], self.circle_covs[c], self.circle_inside[c],
+                            self.lines[taking], self.line_covs[taking],
+                            self.extents.tangent_ends[taking], self._viewpoints[taking],
+                            extent=(self.circle_extent, c,
+                                    self.config.association.extent_tolerance))
+            for j in taking[ok]:
+                self._retire(int(j), c)
+            taking = taking[~ok]
+        kappa, _ = self.extents.curvature(self.lines, test)
+        kappa = np.maximum(kappa, self.extents.kappa[:len(kappa)])
+        cand = taking[(kappa[taking] > 0)
+                      & (self._n_measured[taking] >= self.config.circle_min_measurements)]
+        if len(cand) < self.config.circle_min_lines:
+            return
+        found = find_circle(self.lines[cand], self.line_covs[cand],
+                            self.extents.tangent_ends[cand], self._viewpoints[cand],
+                            self.config.circle_min_lines)
+        if found is None:
+            return
+        members = cand[found.members]
+        c = len(self.circles)
+        cov = found.cov * self.config.circle_prior_inflation
+        vals.insert(C(c), found.circle)
+        graph.add(gtsam.PriorFactorVector(C(c), found.circle,
+                                          gtsam.noiseModel.Gaussian.Covariance(cov)))
+        self.circle_priors.append((c, found.circle.copy(), cov))
+        self.circles = np.vstack([self.circles, found.circle])
+        self.circle_covs = np.concatenate([self.circle_covs, cov[None]])
+        ln, _ = orient(self.lines[members], self._viewpoints[members], found.inside)
+        touch = found.circle[:2] + found.circle[2] * np.stack([np.cos(ln[:, 1]),
+                                                               np.sin(ln[:, 1])], axis=-1)
+        self.circle_extent.add(found.circle, np.concatenate(
+            [self.extents.tangent_ends[members].reshape(-1, 2), touch]))
+        self.circle_members.append([])
+        self.circle_inside.append(found.inside)
+        self.circle_found.append(self._step)
+        for j in members:
+            self._retire(int(j), c)
+
+    def _retire(self, j: int, c: int) -> None:
+        """Circle ``c`` takes over line ``j``: its extent widens by the line's, and the line
+        takes no more measurements."""
+        self.circle_extent.extend(c, self.circles[c], self.extents.tangent_ends[j])
+        self.circle_members[c].append(j)
+        self.retired[j] = True
+        self.retired_at[j] = self.n_poses  # the step's pose (before its update)
+        self.solver.retire(L(j))
+
+    def circle_graph(self) -> gtsam.NonlinearFactorGraph:
+        """The circle landmarks' priors and observation factors (keys ``C(c)``)."""
+        return circle_graph(self.rec)
+
+    def _merge(self, graph) -> None:
+        """The online merge (:class:`SmootherConfig`) at the last refreshed estimate: ties in
+        ``graph``, the merged lines' extents absorbed and the lines marked merged."""
+        a_cfg = self.config.association
+        self._together = grown(self._together, self.n_lines)
+        pairs = merge_pairs(self.lines, self.joint_cov[3:, 3:], self.alive & ~self.retired,
+                            self._together,
+                            self.extents if a_cfg.extent_tolerance >= 0 else None,
+                            0.0, self.config.online_merge_probability)
+        for a, b, S in pairs:
+            d = self.lines[b] - self.lines[a]
+            d[1] = wrap_angle(d[1])
+            self.solver.merge(a, b, S, graph)
+            self.extents.absorb(a, b, self.lines)
+            self._together[a] |= self._together[b]  # what was measured with b was with a
+            self._together[:, a] |= self._together[:, b]
+            # the record holds the merged graph: b's measurements are a's
+            for _, ids, _, _ in self.rec.scans:
+                ids[:] = [a if j == b else j for j in ids]
+            self.rec.first_seen.pop(b, None)
+            self.alive[b] = False
+            self.merged.append((self._step, a, b, float(d @ np.linalg.solve(S, d))))
+
+    def _refresh(self) -> None:
+        """The current pose and the live lines with their joint marginal covariance (one
+        Bayes-tree query per step; no marginal and no estimate of any older pose: see the
+        module docstring). A merged line keeps its last estimate and covariance, uncorrelated
+        (it takes no measurement)."""
+        k = self.n_poses - 1
+        taking = self.alive & ~self.retired
+        live = np.flatnonzero(taking)
+        nc = len(self.circles)
+        keys = [L(int(j)) for j in live] + [C(c) for c in range(nc)]
+        self.pose, lines, Pl = self.solver.current(X(k), keys)
+        if nc:  # the flat vector of the lines, then the circles
+            self.circles = lines[2 * len(live):].reshape(nc, 3)
+            lines = lines[:2 * len(live)].reshape(-1, 2)
+        if len(live) < self.n_lines or nc:
+            n2 = 3 + 2 * self.n_lines
+            rows = np.concatenate([[0, 1, 2], (3 + 2 * live[:, None] + np.arange(2)).ravel(),
+                                   n2 + np.arange(3 * nc)])
+            P = np.zeros((n2 + 3 * nc,) * 2)
+            for j in np.flatnonzero(~taking):
+                P[3 + 2 * j:5 + 2 * j, 3 + 2 * j:5 + 2 * j] = self.line_covs[j]
+            P[np.ix_(rows, rows)] = Pl
+            full = np.zeros((self.n_lines, 2))
+            full[:len(self.lines)] = self.lines  # lines born this step are live
+            full[live] = lines
+            lines = full
+        else:
+            P = Pl
+        # GTSAM's Pose2 marginal is in the body-frame tangent (retract applies (dx, dy) in the
+        # vehicle frame); the estimate's convention (and the association's) is map-frame
+        # (x, y, psi): rotate the pose rows and columns by the heading.
+        T = _body_to_map(self.pose[2])
+        P[:3, :] = T @ P[:3, :]
+        P[:, :3] = P[:, :3] @ T.T
+        P = 0.5 * (P + P.T)
+        if nc:
+            n2 = 3 + 2 * self.n_lines
+            self._full_cov = P
+            self.circle_covs = np.stack([P[n2 + 3 * c:n2 + 3 * c + 3, n2 + 3 * c:n2 + 3 * c + 3]
+                                         for c in range(nc)])
+            P = P[:n2, :n2].copy()
+            for i, c in self._circle_pending:
+                pts = segments_to_map(self.pose, self._segments[i:i + 1]).mean(axis=1)
+                self.circle_extent.extend(c, self.circles[c], pts)
+        self._circle_pending = []
+        self.joint_cov = P
+        self.pose_cov = self.joint_cov[:3, :3].copy()
+        if self.n_lines:
+            self.lines = lines
+            self.line_covs = line_blocks(self.joint_cov)
+        if self._pending and self.config.association.extent_tolerance >= 0:
+            self.extents.extend(self.lines, self.pose, self._segments, self._pending)
+        self._pending = []
+
+    def estimate(self) -> Estimate:
+        live = np.flatnonzero(self.alive)
+        m = map_estimate(self.lines[live], self.line_covs[live], live)
+        return Estimate(self._step, m, self.pose.copy(), self.pose_cov.copy(), *self._nis)
+
+    def graph_text(self, poses: NDArray | None) -> str:
+        rec, _ = renumbered(self.rec, None, self.n_poses)  # merged lines leave gaps
+        rec.circle_estimates = {c: self.circles[c].copy() for c in range(len(self.circles))}
+        used = sorted({j for _, ids, _, _ in self.rec.scans for j in ids})
+        return graph_io.graph_text(rec, poses, self.lines[used] if used else None)
+
+    def smoothed_isam2(self) -> NDArray:
+        return self.solver.all_poses(self.n_poses)
+
+    def result(self) -> Result:
+        """The diagnostics both smoothers report; each adds its own."""
+        r = super().result()
+        r.diagnostics["online_merges"] = len(self.merged)
+        if self.config.circle_landmarks and not self._circles_on:
+            r.diagnostics["circle_note"] = ("no circle landmarks: the fixed-lag smoother "
+                                            "cannot hold them (full iSAM2 can)")
+        if self.circle_priors:
+            r.diagnostics["circles"] = [
+                {"found_at_step": int(f), "circle": [float(v) for v in c],
+                 "replaced_lines": m}
+                for f, c, m in zip(self.circle_found, self.circles, self.circle_members,
+                                   strict=True)]
+            r.diagnostics["circle_measurements"] = int(sum(len(o[2]) for o in self.circle_obs))
+        r.diagnostics["bayes_tree_destructor"] = bayes_tree_patch.status()
+        return r
+
+
+@register
+class ISAM2Smoother(_LineSmoother):
+    name = "isam2"
+    description = "iSAM2 incremental smoothing with custom line factors"
+
+    def result(self) -> Result:
+        r = super().result()
+        r.smoothed_trajectory = self.smoothed_isam2()
+        r.smoothed_covariances = self.solver.pose_marginals(self.n_poses, r.smoothed_trajectory)
+        r.diagnostics["dropped_measurements"] = self.dropped
+        graph = build_graph(self.rec, self.config.robust, self.config.robust_k)  # with circles
+        r.diagnostics["final_error"] = float(graph.error(self.solver.values()))
+        r.exports["graph.txt"] = self.graph_text(r.smoothed_trajectory)
+        return r

@@ -1,0 +1,280 @@
+"""The incremental solvers."""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+from numpy.typing import NDArray
+
+from linesam.backends.circle_map import C
+from linesam.backends.smoothers.frames import pose_marginals_map_frame
+from linesam.errors import EstimationError
+from linesam.factors.graph import (
+    L,
+    X,
+    poses_of,
+)
+
+#: A tie's covariance between consecutive copies of a line, as a fraction of the line's
+#: marginal covariance at the renewal (not a setting). Ties scaled to each line keep the
+#: conditioning of every tie against its line's own information at 1e5. A fixed tie of 1e-4 m
+#: and rad failed as indeterminate with Cholesky at the marina's second renewal (step 400; its
+#: far lines have rho variances up to 18 m^2), and 1e-5 on the arena; exact
+#: ``noiseModel.Constrained`` ties (QR only) failed in the joint marginal query. The tie
+#: variances add up along a chain: with n copies a line's marginal widens by about n times
+#: this fraction (fixed ties of 1e-4 widened it by 2 % at 79 copies, 6 % at 239).
+COPY_FRACTION = 1e-5
+
+
+def _copy_key(j: int, c: int, base: str = "l") -> int:
+    """Key of copy ``c`` >= 1 of line ``j`` (copy 0 is ``L(j)``); with ``base`` "c", of circle
+    ``j`` (copy 0 is ``C(j)``)."""
+    return gtsam.symbol("m" if base == "l" else "n", (j << 24) | c)
+
+
+_X_CHR, _L_CHR, _C_CHR = ord("x"), ord("l"), ord("c")  # symbol characters of X, L and C
+
+
+def _copy_index(key: int | None) -> int:
+    """``c`` of a copy's key (:func:`_copy_key`); 0 for None (the line's own ``L(j)``)."""
+    return 0 if key is None else gtsam.Symbol(key).index() & ((1 << 24) - 1)
+
+
+class _FullISAM2:
+    """The exact iSAM2 solver (every variable kept).
+
+    Line copies (:meth:`renew`, every ``line_copy_steps`` poses): every line starts a new
+    variable, tied to its previous one by a ``BetweenFactorVector`` of zero mean whose
+    covariance is :data:`COPY_FRACTION` times the line's marginal covariance (a near-equality
+    scaled to each line; see there for what failed). New scan factors take the current copies.
+    So no variable holds more than ``line_copy_steps`` scan factors and two ties, and no line's
+    current variable is older than ``line_copy_steps`` poses. Without copies every pose that
+    saw a line holds a factor on it: iSAM2 gathers every factor of every re-eliminated variable
+    (``ISAM2::relinearizeAffectedFactors``) and the lines are re-eliminated at every step, so
+    its update is O(poses) (see the module docstring). Every query by ``L(j)`` answers for line
+    ``j``'s current copy, and :meth:`values` holds ``L(j)`` = the current copy and no other
+    copy: callers see the unsplit graph's variables only.
+    """
+
+    def __init__(self, params: gtsam.ISAM2Params, copy_fraction: float = COPY_FRACTION,
+                 lines_last: bool = True) -> None:
+        self.isam = gtsam.ISAM2(params)
+        self.lp: gtsam.Values | None = None
+        self.copy_fraction = copy_fraction
+        self._current: dict[int, int] = {}  # L(j) -> key of its current copy (if not L(j))
+        self.lines_last = lines_last
+        self._at_root: set[int] = set()  # L(j) / C(j) whose current variable is kept at the root
+
+    def renew(self, ids: NDArray, lines: NDArray, covs: NDArray, graph, vals,
+              base: str = "l") -> None:
+        """Start a new copy of line ``ids[i]`` (initialised at ``lines[i]``, its current
+        estimate, and tied to its last copy in ``graph`` with ``copy_fraction`` times
+        ``covs[i]``, the line's current (2, 2) marginal covariance) for each ``i``; with
+        ``base`` "c", of circles (``lines`` (n, 3), ``covs`` (n, 3, 3))."""
+        for i, line in enumerate(lines):
+            j = int(ids[i])
+            key = L(j) if base == "l" else C(j)
+            c = _copy_index(self._current.get(key)) + 1
+            if c >= 1 << 24:
+                raise EstimationError(f"landmark {j}: more than 2^24 copies")
+            new = _copy_key(j, c, base)
+            vals.insert(new, np.asarray(line, float))
+            graph.add(self._tie(self._key(key), new, covs[i]))
+            self._current[key] = new
+
+    def _tie(self, k1: int, k2: int, cov: NDArray) -> gtsam.BetweenFactorVector:
+        """``v2 - v1 = 0`` with ``copy_fraction`` times ``cov`` (d, d)."""
+        d = len(cov)
+        Ct = 0.5 * (cov + cov.T) * self.copy_fraction + np.eye(d) * 1e-15
+        return gtsam.BetweenFactorVector(k1, k2, np.zeros(d),
+                                         gtsam.noiseModel.Gaussian.Covariance(Ct))
+
+    def retire(self, key: int) -> None:
+        """``key`` (``L(j)``) takes no more measurements: no longer kept at the root."""
+        self._at_root.discard(key)
+
+    def merge(self, a: int, b: int, cov: NDArray, graph) -> None:
+        """Tie line ``b``'s current variable to line ``a``'s in ``graph`` (``cov``: the (2, 2)
+        covariance of ``b - a``): the online merge of :class:`SmootherConfig`."""
+        graph.add(self._tie(self._key(L(a)), self._key(L(b)), cov))
+        self._at_root.discard(L(b))  # b takes no more measurements: no longer kept at the root
+
+    def line_keys(self, ids: list[int]) -> list[int]:
+        """The current variable of each line in ``ids``."""
+        return [self._key(L(j)) for j in ids]
+
+    def _key(self, key: int) -> int:
+        return self._current.get(key, key)
+
+    def update(self, graph, vals, stamps: dict[int, float]) -> None:
+        """One ``ISAM2.update``; with :attr:`lines_last` the current variable of every line and
+        the new pose are ordered last (``constrainedKeys``) and the lines already in the system
+        re-eliminated (``extraReelimKeys``), so they stay at the root (see
+        :class:`SmootherConfig`)."""
+        if not self.lines_last:
+            self.isam.update(graph, vals)
+        else:
+            # the lines already in the system are re-eliminated too: constrained keys outside
+            # the update's affected cliques are dropped by GTSAM, so a line below the root
+            # would otherwise stay there until it is measured again (a copy new in ``vals`` is
+            # tied to its previous one, which the tie's factor re-eliminates)
+            last, again = gtsam.KeyGroupMap(), gtsam.KeyList()
+            for key in vals.keys():
+                sym = gtsam.Symbol(key)
+                if sym.chr() in (_L_CHR, _C_CHR):
+                    self._at_root.add(key)
+                elif sym.chr() == _X_CHR:
+                    last.insert2(key, 1)
+            for base in self._at_root:
+                key = self._key(base)
+                last.insert2(key, 1)
+                if not vals.exists(key):
+                    again.push_back(key)
+            self.isam.update(graph, vals, [], last, None, again)
+        if self.lp is None:
+            # A Python reference to iSAM2's own linearisation point (theta_, returned by
+            # reference): pybind11 then hands the factor callbacks this object instead of a
+            # copy of the whole Values (see linesam.factors.solve).
+            self.lp = self.isam.getLinearizationPoint()
+
+    def values(self) -> gtsam.Values:
+        """The estimate of every pose and line (a line's is its current copy's)."""
+        est = self.isam.calculateEstimate()
+        for key, cur in self._current.items():
+            est.update(key, est.atVector(cur))
+            sym = gtsam.Symbol(key)
+            for c in range(1, _copy_index(cur) + 1):
+                est.erase(_copy_key(sym.index(), c, "l" if sym.chr() == _L_CHR else "c"))
+        return est
+
+    def pose_marginals(self, n: int, poses: NDArray) -> NDArray:
+        """Map-frame marginal covariance of every pose (one Bayes-tree query each)."""
+        return pose_marginals_map_frame(
+            np.stack([self.isam.marginalCovariance(X(k)) for k in range(n)]), poses)
+
+    def active(self, key: int) -> bool:
+        return True
+
+    def pose(self, key: int) -> NDArray:
+        p = self.isam.calculateEstimatePose2(key)
+        return np.array([p.x(), p.y(), p.theta()])
+
+    def vector(self, key: int) -> NDArray:
+        return self.isam.calculateEstimateVector(self._key(key))
+
+    def cov(self, key: int) -> NDArray:
+        return self.isam.marginalCovariance(self._key(key))
+
+    def joint(self, keys: list[int]) -> NDArray:
+        """Joint marginal covariance of ``keys`` (in that order), from the Bayes tree."""
+        return self.isam.jointMarginalCovariance(
+            gtsam.KeyVector([self._key(k) for k in keys])).fullMatrix()
+
+    def current(self, pose_key: int, line_keys: list[int]) -> tuple[NDArray, NDArray, NDArray]:
+        """Estimate of the pose (x, y, psi), of the lines ((n, 2) rho, theta) and their joint
+        marginal covariance (Pose2 tangent first, then the lines), from one joint marginal
+        Bayes net of these keys: its mean is their Gauss-Newton step, so iSAM2's whole-tree
+        back-substitution (``getDelta``) is not run (see the module docstring)."""
+        line_keys = [self._key(k) for k in line_keys]
+        keys = [pose_key, *line_keys]
+        bn = self.isam.jointBayesNet(keys)  # conditionals in the order of ``keys``
+        R, d = bn.matrix()
+        Ri = np.linalg.inv(R)  # small upper-triangular: (3 + 2n) square
+        step = Ri @ d.ravel()
+        p = self.lp.atPose2(pose_key).retract(step[:3])
+        lines = np.concatenate([self.lp.atVector(k) for k in line_keys]) + step[3:] \
+            if line_keys else np.zeros(0)
+        if all(gtsam.Symbol(k).chr() in (_L_CHR, ord("m")) for k in line_keys):
+            lines = lines.reshape(-1, 2)  # lines only: (n, 2); with circles the flat vector
+        return np.array([p.x(), p.y(), p.theta()]), lines, Ri @ Ri.T
+
+    def all_poses(self, n: int) -> NDArray:
+        return poses_of(self.isam.calculateEstimate(), n)
+
+
+class _FixedLag:
+    """Fixed-lag iSAM2: variables older than the lag are marginalised; their last estimates and
+    covariances are kept for reporting."""
+
+    def __init__(self, params: gtsam.ISAM2Params, lag: float) -> None:
+        self.s = gtsam.IncrementalFixedLagSmoother(lag, params)
+        self.lp: gtsam.Values | None = None
+        self.frozen: dict[int, tuple[NDArray, NDArray | None]] = {}
+        self.window: set[int] = set()
+        self._last: dict[int, tuple[NDArray, NDArray | None]] = {}
+
+    def line_keys(self, ids: list[int]) -> list[int]:
+        """One variable per line (no copies in the fixed-lag smoother)."""
+        return [L(j) for j in ids]
+
+    def update(self, graph, vals, stamps: dict[int, float]) -> None:
+        before = self.window | set(stamps)
+        self.s.update(graph, vals, stamps)
+        if self.lp is None:  # held reference: no Values copy per callback (see _FullISAM2)
+            self.lp = self.s.getLinearizationPoint()
+        est = self.s.calculateEstimate()
+        now = set(est.keys())
+        for key in before - now:  # just marginalised: keep their last values
+            if key in self._last:
+                self.frozen[key] = self._last[key]
+        self.window = now
+        self._last = {}
+        for key in now:
+            sym = gtsam.Symbol(key)
+            val = (np.array([est.atPose2(key).x(), est.atPose2(key).y(), est.atPose2(key)
+                             .theta()]) if sym.chr() == ord("x") else est.atVector(key))
+            self._last[key] = (val, None)
+
+    def active(self, key: int) -> bool:
+        return key in self.window
+
+    def pose(self, key: int) -> NDArray:
+        return self._last[key][0] if key in self._last else self.frozen[key][0]
+
+    def vector(self, key: int) -> NDArray:
+        return self.pose(key)
+
+    def cov(self, key: int) -> NDArray:
+        if key in self.window:
+            c = self.s.marginalCovariance(key)
+            if key in self._last:
+                self._last[key] = (self._last[key][0], c)
+            return c
+        c = self.frozen[key][1]
+        return c if c is not None else np.eye(2) * 1e6
+
+    def joint(self, keys: list[int]) -> NDArray:
+        """Block-diagonal: the window's marginals and the frozen ones of marginalised keys."""
+        return _blockdiag_any([self.cov(k) for k in keys])
+
+    def current(self, pose_key: int, line_keys: list[int]) -> tuple[NDArray, NDArray, NDArray]:
+        """Pose, lines ((n, 2)) and their (block-diagonal) joint covariance."""
+        lines = np.stack([self.vector(k) for k in line_keys]) if line_keys else np.zeros((0, 2))
+        return self.pose(pose_key), lines, self.joint([pose_key, *line_keys])
+
+    def all_poses(self, n: int) -> NDArray:
+        return np.array([self.pose(X(k)) for k in range(n)])
+
+    def pose_marginals(self, n: int, poses: NDArray) -> NDArray | None:
+        """Marginals of marginalised poses are not kept: none."""
+        return None
+
+    def values(self) -> gtsam.Values:
+        out = gtsam.Values()
+        for key, (val, _) in {**self.frozen, **self._last}.items():
+            if gtsam.Symbol(key).chr() == ord("x"):
+                out.insert(key, gtsam.Pose2(*val))
+            else:
+                out.insert(key, np.asarray(val, float))
+        return out
+
+
+def _blockdiag_any(blocks: list[NDArray]) -> NDArray:
+    n = sum(b.shape[0] for b in blocks)
+    out = np.zeros((n, n))
+    o = 0
+    for b in blocks:
+        d = b.shape[0]
+        out[o:o + d, o:o + d] = b
+        o += d
+    return out
