@@ -223,7 +223,7 @@ def _per_key_current(solver, timing: dict[str, float]):
     isam = solver.isam
 
     def current(pose_key, line_keys):
-        line_keys = [solver._key(k) for k in line_keys]  # the lines' current copies
+        line_keys = [solver.key(k) for k in line_keys]  # the lines' current copies
         t0 = time.process_time()
         p = isam.calculateEstimatePose2(pose_key)
         t1 = time.process_time()

@@ -36,7 +36,9 @@ import numpy as np
 from scipy.stats import chi2
 
 from linesam.backends import create
-from linesam.backends.smoothers import _d2_to_lines, _LineSmoother, greedy_by_row, optimize
+from linesam.backends.smoothers import greedy_by_row, optimize
+from linesam.backends.smoothers.online import _LineSmoother
+from linesam.backends.smoothers.realign import _d2_to_lines
 from linesam.datasets.arena import make_arena
 from linesam.evaluation.experiment import ExperimentConfig, context_of
 from linesam.factors.graph import GraphRecord, L, X, build_graph, poses_of

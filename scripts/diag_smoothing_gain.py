@@ -20,7 +20,8 @@ import gtsam
 import numpy as np
 
 from linesam.backends import create
-from linesam.backends.smoothers import _LineSmoother, optimize, pose_marginals_map_frame
+from linesam.backends.smoothers import optimize, pose_marginals_map_frame
+from linesam.backends.smoothers.online import _LineSmoother
 from linesam.datasets.arena import make_arena
 from linesam.evaluation.experiment import ExperimentConfig, context_of
 from linesam.factors.graph import GraphRecord, L, X, build_graph, poses_of

@@ -474,15 +474,13 @@ def test_the_prefix_prior_with_circles_reproduces_the_whole_graph_solve():
     """The realignment's window solve with a circle measured before and inside the segment:
     the prefix's marginal (its last pose, its lines and the circle) stands in for the prefix,
     and the segment lands where the whole-graph solve lands."""
-    from linesam.backends.smoothers import (
+    from linesam.backends.smoothers import optimize
+    from linesam.backends.smoothers.realign import _prefix_prior, _solved, _solved_window
+    from linesam.backends.smoothers.records import (
         _circles_of,
-        _prefix_prior,
         _record_until,
-        _solved,
-        _solved_window,
         _values_of,
         _with_first_seen,
-        optimize,
     )
     from linesam.factors.graph import L, build_graph, poses_of
 

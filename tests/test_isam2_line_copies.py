@@ -78,7 +78,7 @@ def test_copies_are_hidden_from_callers(runs):
     circles = {"c"} if runs["copies"].circle_priors else set()
     assert {chr(gtsam.Symbol(k).chr()) for k in vals.keys()} == {"x", "l"} | circles
     n = runs["copies"].n_lines
-    cur = [solver._key(L(j)) for j in range(n)]
+    cur = [solver.key(L(j)) for j in range(n)]
     assert sum(c != L(j) for j, c in enumerate(cur)) >= 3
     for j in range(n):  # a query by L(j) answers for the current copy
         np.testing.assert_allclose(solver.vector(L(j)), est.atVector(cur[j]), atol=1e-12)
@@ -100,7 +100,7 @@ def test_the_ties_barely_widen_the_marginals(runs):
     a = runs["copies"]
     k, n = STEPS - 1, a.n_lines
     est = a.solver.isam.calculateEstimate()
-    cur = [a.solver._key(L(j)) for j in range(n)]
+    cur = [a.solver.key(L(j)) for j in range(n)]
     split = gtsam.Marginals(a.solver.isam.getFactorsUnsafe(), est).jointMarginalCovariance(
         gtsam.KeyVector([X(k), *cur])).fullMatrix()
     unsplit = gtsam.Marginals(build_graph(a.rec), a.solver.values()).jointMarginalCovariance(
@@ -133,7 +133,7 @@ def test_the_split_graph_has_the_unsplit_optimum(runs):
     at_split = gtsam.Values()
     for key in opt.keys():
         if _is_vector(key):
-            at_split.insert(key, sol.atVector(a.solver._key(key)))
+            at_split.insert(key, sol.atVector(a.solver.key(key)))
         else:
             at_split.insert(key, sol.atPose2(key))
     assert abs(unsplit.error(at_split) - e_opt) <= 1e-6 * e_opt
@@ -154,7 +154,8 @@ def test_copies_are_off_in_the_fixed_lag_smoother(scenario):
 
 
 def test_a_tie_is_a_fraction_of_its_line_covariance():
-    from linesam.backends.smoothers import COPY_FRACTION, _FullISAM2
+    from linesam.backends.smoothers import COPY_FRACTION
+    from linesam.backends.smoothers.solvers import _FullISAM2
 
     solver = _FullISAM2(gtsam.ISAM2Params())
     lines = np.array([[5.0, 0.3], [80.0, -1.2]])
@@ -164,10 +165,10 @@ def test_a_tie_is_a_fraction_of_its_line_covariance():
     assert graph.size() == 2 and vals.size() == 2
     for j in range(2):
         f = graph.at(j)
-        assert list(f.keys()) == [L(j), solver._key(L(j))]
+        assert list(f.keys()) == [L(j), solver.key(L(j))]
         np.testing.assert_allclose(f.noiseModel().covariance(), COPY_FRACTION * covs[j],
                                    rtol=1e-6, atol=1e-14)
-        np.testing.assert_allclose(vals.atVector(solver._key(L(j))), lines[j])
+        np.testing.assert_allclose(vals.atVector(solver.key(L(j))), lines[j])
 
 
 def _depths(isam) -> dict[int, int]:
@@ -197,7 +198,7 @@ def _deepest_line_per_step(sc, **cfg) -> np.ndarray:
         d = _depths(est.solver.isam)
         live = [j for j in range(est.n_lines) if not est.retired[j]]
         keys = (est.solver.line_keys(live) + [X(est.n_poses - 1)]
-                + [est.solver._key(C(c)) for c in range(len(est.circles))])
+                + [est.solver.key(C(c)) for c in range(len(est.circles))])
         worst.append(max(d[k] for k in keys))
     return np.array(worst)
 

@@ -255,7 +255,7 @@ def test_merges_with_line_copies_keep_the_tie_through_renewals(arena):
 
 
 def _copy(key):
-    from linesam.backends.smoothers import _copy_index
+    from linesam.backends.smoothers.solvers import _copy_index
 
     return _copy_index(key)
 

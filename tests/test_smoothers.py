@@ -411,7 +411,7 @@ def _segment_cost(P, a, b, d, odo, seg, ref, new_gate, headings=None):
     out term by term: the odometry into and out of the rotated poses ``a..b-1``, the compass
     readings inside them and each measurement's capped distance to its nearest ``ref`` line.
     Returns ``(cost, rotated poses)``."""
-    from linesam.backends.smoothers import _d2_to_lines, _rotate_about
+    from linesam.backends.smoothers.realign import _d2_to_lines, _rotate_about
     from linesam.geometry.transforms import between
 
     Pn = P.copy()
@@ -433,7 +433,7 @@ def _segment_cost(P, a, b, d, odo, seg, ref, new_gate, headings=None):
 
 def test_realignment_cost_counts_the_compass():
     """Rotating a segment away from its compass readings costs (d / sigma)^2 per reading."""
-    from linesam.backends.smoothers import _segment_costs
+    from linesam.backends.smoothers.realign import _segment_costs
 
     def one(P, a, b, d, *args):  # the production (vectorised) cost of one rotation
         return float(_segment_costs(P, a, b, [d], *args)[0])
@@ -490,15 +490,9 @@ def test_the_prefix_prior_reproduces_the_whole_graph_solve():
     """A segment solved with the prefix replaced by its marginal at the prefix optimum
     (the realignment's screening solve) lands where the whole-graph solve lands, at the same
     cost to within a small fraction."""
-    from linesam.backends.smoothers import (
-        _prefix_prior,
-        _record_until,
-        _solved,
-        _solved_window,
-        _values_of,
-        _with_first_seen,
-        optimize,
-    )
+    from linesam.backends.smoothers import optimize
+    from linesam.backends.smoothers.realign import _prefix_prior, _solved, _solved_window
+    from linesam.backends.smoothers.records import _record_until, _values_of, _with_first_seen
     from linesam.factors.graph import L, build_graph, poses_of
 
     sc = _preset_scenario("slam", 2, 60)
@@ -526,6 +520,50 @@ def test_the_prefix_prior_reproduces_the_whole_graph_solve():
     assert np.abs(P_win[a:b, :2] - P_full[a:b, :2]).max() < 0.01
     # the segment's own terms are a real part of the cost (not only the prefix's constant)
     assert len(seg) > 5 and c_full - 2.0 * info["final_error"] > 10.0
+
+
+def test_lm_from_the_isam2_estimate_never_ends_above_it():
+    """LM only accepts steps that lower the error: the batch from iSAM2's estimate ends at or
+    below iSAM2's error on the same graph (what the batch's docstring claims for LM)."""
+    for seed in (0, 1):
+        d = _run("batch", _scenario(30, seed), reassociation_rounds=0,
+                 realign_heading_std_deg=0.0).result().diagnostics
+        assert d["batch_init"] == "isam2"
+        assert d["batch_final_error"] <= d["isam2_final_error"]
+
+
+@pytest.mark.parametrize("optimizer", ["gn", "dogleg"])
+def test_a_batch_solve_ending_above_isam2_keeps_the_isam2_estimate(optimizer, monkeypatch):
+    """Gauss-Newton can end above its start (GTSAM's stops after an increase, keeping it): with
+    an optimizer other than LM, a batch solve whose error ends above iSAM2's on the same graph
+    is not taken, and iSAM2's estimate is the batch's (a solve that lands 0.5 m off stands in
+    for a diverging one)."""
+    import gtsam
+
+    from linesam.backends.smoothers import batch
+
+    real = batch.optimize
+
+    def worse(graph, initial, cfg):
+        values, info = real(graph, initial, cfg)
+        out = gtsam.Values(values)
+        for key in values.keys():
+            if gtsam.Symbol(key).chr() == ord("x"):
+                p = values.atPose2(key)
+                out.update(key, gtsam.Pose2(p.x() + 0.5, p.y(), p.theta()))
+        return out, {**info, "final_error": float(graph.error(out))}
+
+    monkeypatch.setattr(batch, "optimize", worse)
+    est = _run("batch", _scenario(30, 1), optimizer=optimizer, reassociation_rounds=0,
+               realign_heading_std_deg=0.0)
+    isam = est.smoothed_isam2()
+    r = est.result()
+    d = r.diagnostics
+    assert d["batch_from_isam2_final_error"] > d["isam2_final_error"]  # the solve went up
+    assert d["batch_init"] == "isam2_estimate"
+    assert d["batch_final_error"] == d["batch_last_final_error"] == d["isam2_final_error"]
+    assert "iSAM2's estimate kept" in d["batch_warning"]
+    np.testing.assert_allclose(r.smoothed_trajectory, isam, rtol=0, atol=1e-12)
 
 
 def test_the_last_batch_solve_is_reported(monkeypatch):
@@ -610,12 +648,7 @@ def test_one_gross_outlier_drops_only_itself():
 
     from scipy.stats import chi2
 
-    from linesam.backends.smoothers import (
-        SmootherConfig,
-        measurement_d2,
-        optimize,
-        reassociate,
-    )
+    from linesam.backends.smoothers import SmootherConfig, measurement_d2, optimize, reassociate
     from linesam.factors.graph import build_graph
 
     est = _run("batch", _scenario(30, 1), reassociation_rounds=0)
@@ -693,7 +726,8 @@ def test_realignment_ties_do_not_follow_rounding_noise():
 
 
 def test_a_rotation_must_beat_no_rotation_beyond_the_solves_resolution():
-    from linesam.backends.smoothers import REALIGN_TIE, _rotation_wins
+    from linesam.backends.smoothers import REALIGN_TIE
+    from linesam.backends.smoothers.realign import _rotation_wins
 
     assert REALIGN_TIE == pytest.approx(1e-5)
     c = 182.328871  # the tie of seed 47 (segment 11-22)

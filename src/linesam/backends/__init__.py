@@ -1,8 +1,9 @@
 """Estimator back-ends behind one interface (:mod:`linesam.backends.base`).
 
-Importing this package imports every module in it, so each back-end registers itself with
-``@register``: a new back-end is one module plus that decorator. ``linesam backends`` lists
-them; every default list (presets, the marina run, figure styles) is derived from the registry.
+Importing this package imports every module in it and in its sub-packages (the smoothers are
+one, :mod:`linesam.backends.smoothers`), so each back-end registers itself with ``@register``:
+a new back-end is one module plus that decorator. ``linesam backends`` lists them; every
+default list (presets, the marina run, figure styles) is derived from the registry.
 """
 
 import importlib
@@ -22,8 +23,8 @@ from linesam.backends.base import (
     register,
 )
 
-for _mod in pkgutil.iter_modules(__path__):
-    importlib.import_module(f"{__name__}.{_mod.name}")
+for _mod in pkgutil.walk_packages(__path__, f"{__name__}."):
+    importlib.import_module(_mod.name)
 
 __all__ = [
     "Context",

@@ -7,21 +7,18 @@ import numpy as np
 from numpy.typing import NDArray
 
 from linesam import bayes_tree_patch
-from linesam.backends.association import gate as chi2_gate
 from linesam.backends.base import Context, Estimate, Estimator, Result, register
 from linesam.backends.circle_map import (
     BearingExtent,
     C,
-    circle_compatibility,
     find_circle,
     orient,
     tangent_to,
 )
-from linesam.backends.line_ekf import LineEKF, _blockdiag
+from linesam.backends.line_ekf import _blockdiag
 from linesam.backends.motion import motion
 from linesam.backends.slam_association import (
     Extents,
-    associate,
     grown,
     merge_pairs,
     segments_to_map,
@@ -35,8 +32,9 @@ from linesam.backends.slam_common import (
 )
 from linesam.backends.smoothers.config import SmootherConfig
 from linesam.backends.smoothers.frames import _body_to_map
+from linesam.backends.smoothers.online_association import associate_scan
 from linesam.backends.smoothers.records import renumbered
-from linesam.backends.smoothers.solvers import _FixedLag, _FullISAM2
+from linesam.backends.smoothers.solvers import IncrementalSolver, make_solver
 from linesam.errors import EstimationError
 from linesam.factors import graph_io
 from linesam.factors.circle_factor import circle_factor
@@ -66,16 +64,7 @@ class _LineSmoother(Estimator):
 
     def __init__(self, config: SmootherConfig, context: Context) -> None:
         super().__init__(config, context)
-        p = gtsam.ISAM2Params()
-        p.setRelinearizeThreshold(config.relinearize_threshold)
-        p.relinearizeSkip = config.relinearize_skip
-        p.enablePartialRelinearizationCheck = config.partial_relinearization_check
-        p.setFactorization(config.factorization.upper())
-        gn = gtsam.ISAM2GaussNewtonParams()
-        gn.setWildfireThreshold(config.wildfire_threshold)
-        p.setOptimizationParams(gn)
-        self.solver = (_FixedLag(p, float(config.fixed_lag_steps)) if config.fixed_lag_steps
-                       else _FullISAM2(p, lines_last=config.lines_last))
+        self.solver: IncrementalSolver = make_solver(config)
         self.rec = GraphRecord()
         self.n_poses = 0
         self.n_lines = 0
@@ -176,7 +165,7 @@ class _LineSmoother(Estimator):
                 rows = [i for i, cc in on_circles if cc == c]
                 mids = self._segments[rows].mean(axis=1)
                 self.circle_obs.append((k, c, z[rows].copy(), R[rows].copy(), mids))
-                graph.add(circle_factor(X(k), self.solver._key(C(c)), z[rows], R[rows], mids))
+                graph.add(circle_factor(X(k), self.solver.key(C(c)), z[rows], R[rows], mids))
             self._circle_pending = on_circles
             if ids:
                 zk, Rk = z[keep].copy(), (R + self._model_error)[keep]  # + curvature error
@@ -214,100 +203,26 @@ class _LineSmoother(Estimator):
 
     def _associate(self, pred, P_pred, z, R, vals
                    ) -> tuple[list[int], NDArray, list[tuple[int, int]]]:
-        """Line index per kept measurement, the mask of measurements kept for lines (associated
-        or new; the others are ambiguous and dropped, or associated with a circle) and the
-        ``(measurement, circle)`` pairs. Inserts new lines into ``vals``. ``P_pred``: joint
-        covariance of the predicted pose and the lines (and the circles, after them, when
-        there are any)."""
+        """Associate the scan (:func:`~linesam.backends.smoothers.online_association.
+        associate_scan`) and keep the books: line index per kept measurement, the mask of
+        measurements kept for lines (associated or new; the others are ambiguous and dropped,
+        or associated with a circle) and the ``(measurement, circle)`` pairs. Starts the new
+        lines (inserted into ``vals``). ``P_pred``: joint covariance of the predicted pose and
+        the lines (and the circles, after them, when there are any)."""
         n = self.n_lines
-        nc = len(self.circles)  # circles are found after the association
-        ekf = LineEKF(pred, P_pred[:3, :3])
-        if n:
-            ekf.x = np.concatenate([pred, self.lines.ravel()])
-            Pl = P_pred[:3 + 2 * n, :3 + 2 * n]
-            ekf.P = 0.5 * (Pl + Pl.T)
-            inactive = [j for j in range(n) if not (self.alive[j] and not self.retired[j]
-                                                    and self.solver.active(L(j)))]
-        tol = self.config.association.extent_tolerance
-        test = self.config.association.curvature_test()
-        allowed = self.extents.allowed(self.lines, pred, self._segments, tol, z, R, test,
-                                       float(P_pred[2, 2]))
-        ekf.model_error = self.extents.model_error(self.lines, pred, z, self._segments, test)
-        ekf.update_error = self.extents.rotation_error(self.lines, pred, z, self._segments, test)
-        d2, parts = ekf.individual_compatibility(z, R)
-        if n and inactive:
-            d2[:, inactive] = np.inf  # marginalised lines can no longer take measurements
-        if nc:
-            cp = circle_compatibility(pred, P_pred, 3 + 2 * n, self.circles[:nc], z, R,
-                                      self._segments.mean(axis=1))
-            ok = self.circle_extent.allowed(
-                self.circles[:nc], segments_to_map(pred, self._segments).mean(axis=1), tol)
-            # a circle may take several measurements of one scan (the tangents of several
-            # pieces of its wall) and the assignment one per column: each circle's column is
-            # repeated once per measurement (column n + c m + r is circle c)
-            m = len(z)
-            d2 = np.hstack([d2, np.repeat(np.where(ok, cp.d2, np.inf), m, axis=1)])
-            if allowed is not None:
-                allowed = np.hstack([allowed, np.ones((m, nc * m), dtype=bool)])
-            P_all = 0.5 * (P_pred + P_pred.T)
-
-            def rows(pairs, with_update: bool):
-                """Stacked innovation, Jacobian in (pose, lines, circles) and measurement
-                covariance of mixed line / circle pairs."""
-                H = np.zeros((2 * len(pairs), len(P_all)))
-                nu, blocks = [], []
-                for r, (i, j) in enumerate(pairs):
-                    if j < n:
-                        nu.append(parts[0][i, j])
-                        H[2 * r:2 * r + 2, :3] = parts[1][i, j]
-                        H[2 * r:2 * r + 2, 3 + 2 * j:5 + 2 * j] = parts[2][i, j]
-                        cov = (ekf.update_cov if with_update else ekf.pairs_cov)([(i, j)], R)
-                        blocks.append(cov)
-                    else:
-                        c = (j - n) // m
-                        nu.append(cp.nu[i, c])
-                        H[2 * r:2 * r + 2, :3] = cp.Jp[i, c]
-                        o = 3 + 2 * n + 3 * c
-                        H[2 * r:2 * r + 2, o:o + 3] = cp.Jc[i, c]
-                        blocks.append(R[i])
-                return np.concatenate(nu), H, _blockdiag(blocks)
-
-            def joint(pairs) -> float:
-                v, H, Rp = rows(pairs, False)
-                try:
-                    return float(v @ np.linalg.solve(H @ P_all @ H.T + Rp, v))
-                except np.linalg.LinAlgError:
-                    return np.inf
-        else:
-            def joint(pairs) -> float:
-                return ekf.joint_d2(pairs, parts, R) if parts else 0.0
-        assigned, new = associate(d2, joint, self.config.association, allowed,
-                                  float(P_pred[2, 2]))
-        pairs = [(i, int(j)) for i, j in enumerate(assigned) if j >= 0]
-        if pairs and nc:
-            nu, H, Rp = rows(pairs, True)
-            self._nis = (float(nu @ np.linalg.solve(H @ P_all @ H.T + Rp, nu)), 2 * len(pairs))
-        elif pairs:
-            nu = np.concatenate([parts[0][i, j] for i, j in pairs])
-            H = ekf._H(pairs, parts[1], parts[2])
-            S = H @ ekf.P @ H.T + ekf.update_cov(pairs, R)
-            self._nis = (float(nu @ np.linalg.solve(S, nu)), 2 * len(pairs))
-        on_circles = [(i, (j - n) // len(z)) for i, j in pairs if j >= n]
-        pairs = [(i, j) for i, j in pairs if j < n]
+        usable = np.array([bool(self.alive[j] and not self.retired[j]
+                                and self.solver.active(L(j))) for j in range(n)], dtype=bool)
+        a = associate_scan(pred, P_pred, z, R, self._segments, self.lines, usable,
+                           self.circles, self.circle_extent, self.extents,
+                           self.config.association)
+        self._nis = a.nis
+        on_circles = [(int(i), int(a.circle[i])) for i in np.flatnonzero(a.circle >= 0)]
         ids, keep, born = [], np.zeros(len(z), dtype=bool), []
         for i in range(len(z)):
-            if 0 <= assigned[i] < n:
-                ids.append(int(assigned[i]))
-            elif assigned[i] < 0 and new[i]:
-                j = self.n_lines
-                vals.insert(L(j), g(pred, z[i]).line)
-                self.rec.first_seen[j] = (self.n_poses, z[i].copy())
-                self.n_lines += 1
-                self.extents.add()
-                self.alive = np.append(self.alive, True)
-                self.retired = np.append(self.retired, False)
-                self._viewpoints = np.vstack([self._viewpoints, pred[:2]])
-                self._n_measured = np.append(self._n_measured, 0)
+            if a.line[i] >= 0:
+                ids.append(int(a.line[i]))
+            elif a.new[i]:
+                j = self._new_line(pred, z[i], vals)
                 born.append((i, j))
                 ids.append(j)
             else:
@@ -316,15 +231,23 @@ class _LineSmoother(Estimator):
             self._pending.append((i, ids[-1]))
             self._n_measured[ids[-1]] += 1
         self.dropped += int((~keep).sum()) - len(on_circles)
-        gated = d2[:, :n] <= chi2_gate(self.config.association.gate_probability, 2)
-        self.extents.note_splits(born, gated)
-        self._model_error = np.zeros((len(z), 2, 2))  # of each pair, fixed in its factor
-        if ekf.model_error is not None and pairs:
-            i_, j_ = np.array(pairs).T
-            self._model_error[i_] = ekf.model_error[i_, j_]
-            if ekf.update_error is not None:  # the factor's noise; not the gate's
-                self._model_error[i_] += ekf.update_error[i_, j_]
+        self.extents.note_splits(born, a.gated)
+        self._model_error = a.model_error
         return ids, keep, on_circles
+
+    def _new_line(self, pred: NDArray, z: NDArray, vals) -> int:
+        """Start line ``n_lines`` from measurement ``z`` at the predicted pose (through ``g``,
+        inserted into ``vals``); returns its index."""
+        j = self.n_lines
+        vals.insert(L(j), g(pred, z).line)
+        self.rec.first_seen[j] = (self.n_poses, z.copy())
+        self.n_lines += 1
+        self.extents.add()
+        self.alive = np.append(self.alive, True)
+        self.retired = np.append(self.retired, False)
+        self._viewpoints = np.vstack([self._viewpoints, pred[:2]])
+        self._n_measured = np.append(self._n_measured, 0)
+        return j
 
     def _find_circle(self, graph, vals, heading_var: float) -> None:
         """Look for a circle among the lines the curvature test found curved

@@ -1,19 +1,29 @@
-"""The incremental solvers."""
+"""The incremental solvers behind the online smoother: full iSAM2 (:class:`_FullISAM2`) and the
+fixed-lag smoother (:class:`_FixedLag`), both behind :class:`IncrementalSolver`.
+
+Keys (``linesam.factors.graph``): ``X(k)`` is pose ``k`` (a ``Pose2``: x, y [m] and psi [rad] in
+the map frame; its tangent, and so every GTSAM marginal of it, is in the body frame, see
+:mod:`linesam.backends.smoothers.frames`), ``L(j)`` line ``j`` (a ``Vector2`` in normal form:
+rho [m], theta [rad], the map frame), ``C(c)`` circle ``c`` (a ``Vector3``: centre x, y and
+radius [m]). Full iSAM2 splits each line and circle into a chain of copies
+(``m``/``n``-symbols, :func:`_copy_key`); callers only ever see ``L(j)`` and ``C(j)``, which
+:meth:`IncrementalSolver.key` maps to the current copy. Why the copies, the tie's covariance and
+the ordering with the lines last: docs/design-smoothers.md.
+"""
 
 from __future__ import annotations
+
+from typing import Protocol
 
 import gtsam
 import numpy as np
 from numpy.typing import NDArray
 
 from linesam.backends.circle_map import C
+from linesam.backends.smoothers.config import SmootherConfig
 from linesam.backends.smoothers.frames import pose_marginals_map_frame
 from linesam.errors import EstimationError
-from linesam.factors.graph import (
-    L,
-    X,
-    poses_of,
-)
+from linesam.factors.graph import L, X, poses_of
 
 #: A tie's covariance between consecutive copies of a line, as a fraction of the line's
 #: marginal covariance at the renewal (not a setting). Ties scaled to each line keep the
@@ -40,6 +50,73 @@ def _copy_index(key: int | None) -> int:
     return 0 if key is None else gtsam.Symbol(key).index() & ((1 << 24) - 1)
 
 
+class IncrementalSolver(Protocol):
+    """What the online smoother (:class:`~linesam.backends.smoothers.online._LineSmoother`)
+    calls on its incremental solver, and nothing else. Keys are ``X(k)``, ``L(j)`` and ``C(c)``
+    (a solver with copies answers for the current copy); estimates are in the map frame, the
+    covariances of :meth:`current` in the Pose2 (body-frame) tangent first.
+
+    Line copies, circles and the online merge exist only in full iSAM2: the back-end never calls
+    :meth:`renew` or :meth:`merge` on a fixed-lag solver (which raises) and :meth:`retire` is a
+    no-op there.
+    """
+
+    def update(self, graph: gtsam.NonlinearFactorGraph, vals: gtsam.Values,
+               stamps: dict[int, float]) -> None:
+        """Add the step's factors ``graph`` and new variables ``vals`` (``stamps``: the step
+        index of each key the step touched, for the fixed lag) and update."""
+
+    def current(self, pose_key: int, keys: list[int]) -> tuple[NDArray, NDArray, NDArray]:
+        """The pose (x, y, psi), the landmarks ``keys`` (lines only: (n, 2); with circles the
+        flat vector, lines then circles) and their joint marginal covariance."""
+
+    def key(self, key: int) -> int:
+        """The variable that currently holds ``key`` (``L(j)``, ``C(c)``; itself if no copy)."""
+
+    def line_keys(self, ids: list[int]) -> list[int]:
+        """The current variable of each line in ``ids`` (for a new scan factor)."""
+
+    def active(self, key: int) -> bool:
+        """Whether ``key`` is still a variable (false once marginalised by the fixed lag)."""
+
+    def vector(self, key: int) -> NDArray:
+        """The current estimate of a line or circle."""
+
+    def renew(self, ids: NDArray, lines: NDArray, covs: NDArray, graph: gtsam.NonlinearFactorGraph,
+              vals: gtsam.Values, base: str = "l") -> None:
+        """Start a new copy of each landmark ``ids`` (``base`` "l": lines, "c": circles)."""
+
+    def retire(self, key: int) -> None:
+        """``key`` takes no more measurements."""
+
+    def merge(self, a: int, b: int, cov: NDArray, graph: gtsam.NonlinearFactorGraph) -> None:
+        """Tie line ``b`` to line ``a`` (the online merge)."""
+
+    def all_poses(self, n: int) -> NDArray:
+        """(n, 3) the last estimate of every pose."""
+
+    def pose_marginals(self, n: int, poses: NDArray) -> NDArray | None:
+        """(n, 3, 3) map-frame marginal of every pose, or None where the solver has none."""
+
+    def values(self) -> gtsam.Values:
+        """The estimate of every variable of the unsplit graph (``X``, ``L``, ``C`` keys)."""
+
+
+def make_solver(config: SmootherConfig) -> _FullISAM2 | _FixedLag:
+    """The solver ``config`` asks for: full iSAM2, or the fixed-lag smoother if
+    ``fixed_lag_steps`` > 0, with the configured iSAM2 parameters."""
+    p = gtsam.ISAM2Params()
+    p.setRelinearizeThreshold(config.relinearize_threshold)
+    p.relinearizeSkip = config.relinearize_skip
+    p.enablePartialRelinearizationCheck = config.partial_relinearization_check
+    p.setFactorization(config.factorization.upper())
+    gn = gtsam.ISAM2GaussNewtonParams()
+    gn.setWildfireThreshold(config.wildfire_threshold)
+    p.setOptimizationParams(gn)
+    return (_FixedLag(p, float(config.fixed_lag_steps)) if config.fixed_lag_steps
+            else _FullISAM2(p, lines_last=config.lines_last))
+
+
 class _FullISAM2:
     """The exact iSAM2 solver (every variable kept).
 
@@ -51,7 +128,7 @@ class _FullISAM2:
     current variable is older than ``line_copy_steps`` poses. Without copies every pose that
     saw a line holds a factor on it: iSAM2 gathers every factor of every re-eliminated variable
     (``ISAM2::relinearizeAffectedFactors``) and the lines are re-eliminated at every step, so
-    its update is O(poses) (see the module docstring). Every query by ``L(j)`` answers for line
+    its update is O(poses) (docs/design-smoothers.md). Every query by ``L(j)`` answers for line
     ``j``'s current copy, and :meth:`values` holds ``L(j)`` = the current copy and no other
     copy: callers see the unsplit graph's variables only.
     """
@@ -79,7 +156,7 @@ class _FullISAM2:
                 raise EstimationError(f"landmark {j}: more than 2^24 copies")
             new = _copy_key(j, c, base)
             vals.insert(new, np.asarray(line, float))
-            graph.add(self._tie(self._key(key), new, covs[i]))
+            graph.add(self._tie(self.key(key), new, covs[i]))
             self._current[key] = new
 
     def _tie(self, k1: int, k2: int, cov: NDArray) -> gtsam.BetweenFactorVector:
@@ -96,14 +173,16 @@ class _FullISAM2:
     def merge(self, a: int, b: int, cov: NDArray, graph) -> None:
         """Tie line ``b``'s current variable to line ``a``'s in ``graph`` (``cov``: the (2, 2)
         covariance of ``b - a``): the online merge of :class:`SmootherConfig`."""
-        graph.add(self._tie(self._key(L(a)), self._key(L(b)), cov))
+        graph.add(self._tie(self.key(L(a)), self.key(L(b)), cov))
         self._at_root.discard(L(b))  # b takes no more measurements: no longer kept at the root
 
     def line_keys(self, ids: list[int]) -> list[int]:
         """The current variable of each line in ``ids``."""
-        return [self._key(L(j)) for j in ids]
+        return [self.key(L(j)) for j in ids]
 
-    def _key(self, key: int) -> int:
+    def key(self, key: int) -> int:
+        """The current copy of ``key`` (``L(j)`` or ``C(j)``; ``key`` itself before the first
+        renewal)."""
         return self._current.get(key, key)
 
     def update(self, graph, vals, stamps: dict[int, float]) -> None:
@@ -126,7 +205,7 @@ class _FullISAM2:
                 elif sym.chr() == _X_CHR:
                     last.insert2(key, 1)
             for base in self._at_root:
-                key = self._key(base)
+                key = self.key(base)
                 last.insert2(key, 1)
                 if not vals.exists(key):
                     again.push_back(key)
@@ -160,22 +239,22 @@ class _FullISAM2:
         return np.array([p.x(), p.y(), p.theta()])
 
     def vector(self, key: int) -> NDArray:
-        return self.isam.calculateEstimateVector(self._key(key))
+        return self.isam.calculateEstimateVector(self.key(key))
 
     def cov(self, key: int) -> NDArray:
-        return self.isam.marginalCovariance(self._key(key))
+        return self.isam.marginalCovariance(self.key(key))
 
     def joint(self, keys: list[int]) -> NDArray:
         """Joint marginal covariance of ``keys`` (in that order), from the Bayes tree."""
         return self.isam.jointMarginalCovariance(
-            gtsam.KeyVector([self._key(k) for k in keys])).fullMatrix()
+            gtsam.KeyVector([self.key(k) for k in keys])).fullMatrix()
 
     def current(self, pose_key: int, line_keys: list[int]) -> tuple[NDArray, NDArray, NDArray]:
         """Estimate of the pose (x, y, psi), of the lines ((n, 2) rho, theta) and their joint
         marginal covariance (Pose2 tangent first, then the lines), from one joint marginal
         Bayes net of these keys: its mean is their Gauss-Newton step, so iSAM2's whole-tree
-        back-substitution (``getDelta``) is not run (see the module docstring)."""
-        line_keys = [self._key(k) for k in line_keys]
+        back-substitution (``getDelta``) is not run (docs/design-smoothers.md)."""
+        line_keys = [self.key(k) for k in line_keys]
         keys = [pose_key, *line_keys]
         bn = self.isam.jointBayesNet(keys)  # conditionals in the order of ``keys``
         R, d = bn.matrix()
@@ -206,6 +285,19 @@ class _FixedLag:
     def line_keys(self, ids: list[int]) -> list[int]:
         """One variable per line (no copies in the fixed-lag smoother)."""
         return [L(j) for j in ids]
+
+    def key(self, key: int) -> int:
+        """No copies: every variable is its own."""
+        return key
+
+    def renew(self, ids, lines, covs, graph, vals, base: str = "l") -> None:
+        raise NotImplementedError("no line copies in the fixed-lag smoother")
+
+    def retire(self, key: int) -> None:
+        """Nothing kept at the root: nothing to do."""
+
+    def merge(self, a: int, b: int, cov: NDArray, graph) -> None:
+        raise NotImplementedError("no online merge in the fixed-lag smoother")
 
     def update(self, graph, vals, stamps: dict[int, float]) -> None:
         before = self.window | set(stamps)
