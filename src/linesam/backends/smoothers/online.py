@@ -1,4 +1,26 @@
-"""The online smoother back-end."""
+"""The online smoother (:class:`_LineSmoother`) and the ``isam2`` back-end
+(:class:`ISAM2Smoother`).
+
+One step adds the pose ``X(k)`` with its odometry factor (the first pose a prior), the compass
+factor, and the scan: its measurements are associated
+(:func:`~linesam.backends.smoothers.online_association.associate_scan`) at the predicted pose
+with the joint marginal of the last refresh propagated through the odometry, and the associated
+ones enter as one scan factor on the lines' current variables (with each pairing's curvature
+model error added to its noise); new lines are initialised through ``g``. Then the incremental
+solver updates (:class:`~linesam.backends.smoothers.solvers.IncrementalSolver`) and one joint
+query gives the new pose, the live lines and circles and their joint marginal: the step's
+estimate, rotated into the map frame (:mod:`~linesam.backends.smoothers.frames`). No marginal of
+an older pose is computed until the end. Every factor added is also kept in the record
+(:attr:`_LineSmoother.rec`), from which ``batch`` and graph files rebuild the graph.
+
+Full iSAM2 also: renews the lines' and circles' variables every ``line_copy_steps`` poses,
+merges duplicate lines online (``online_merge_probability``) and finds circle landmarks every
+``circle_check_steps`` poses (a circle takes its lines over: they keep their factors and stay in
+the map but take no more measurements). Indices: line ``j`` is row ``j`` of :attr:`lines`
+(rho, theta) and rows ``3 + 2j, 4 + 2j`` of :attr:`joint_cov` (the pose's three rows first);
+circle ``c`` is row ``c`` of :attr:`circles` (cx, cy, r). ``isam2``'s final trajectory is its last
+estimate of all poses, with iSAM2's marginals.
+"""
 
 from __future__ import annotations
 
@@ -105,84 +127,25 @@ class _LineSmoother(Estimator):
 
     # -- one step ---------------------------------------------------------------------------
     def step(self, step: Step) -> None:
+        """Add the step's pose, odometry (or the first pose's prior), compass reading and scan
+        to the graph, update the solver and refresh the estimate; order: predict, online merge,
+        copies, heading, scan, circle search, update."""
         k = self.n_poses
         self._step = step.index
         graph, vals = gtsam.NonlinearFactorGraph(), gtsam.Values()
-        odo = odometry_of(step)
-        if k == 0:
-            cov = np.maximum(self.pose_cov, np.diag([self.config.min_prior_variance] * 3)) \
-                if np.all(np.diag(self.pose_cov) < self.config.min_prior_variance) else \
-                self.pose_cov + np.eye(3) * self.config.min_prior_variance
-            T = _body_to_map(self.pose[2])
-            cov = T.T @ cov @ T  # map-frame prior covariance into the Pose2 tangent
-            self.rec.prior = (self.pose.copy(), cov)
-            graph.add(pose_prior(X(0), self.pose, cov))
-            pred, P_pred = self.pose.copy(), cov
-        else:
-            if odo is None:
-                raise EstimationError(f"step {step.index}: the smoothers need odometry between "
-                                      "consecutive steps")
-            u, Q = odo
-            self.rec.odometry.append((k, u.copy(), Q.copy()))
-            graph.add(odometry_factor(X(k - 1), X(k), u, Q))
-            pred, F, G = motion(self.pose, u)
-            # the joint (pose, lines) marginal propagated like an EKF prediction (with circles,
-            # the joint (pose, lines, circles) one)
-            P_pred = (self._full_cov if len(self.circles) else self.joint_cov).copy()
-            P_pred[:3, :] = F @ P_pred[:3, :]
-            P_pred[:, :3] = P_pred[:, :3] @ F.T
-            P_pred[:3, :3] += G @ Q @ G.T
+        pred, P_pred = self._predict(step, k, graph)
         vals.insert(X(k), gtsam.Pose2(*pred))
         if (self._online_merge and self.alive.sum() > 1
                 and P_pred[2, 2] <= np.deg2rad(self.config.online_merge_max_heading_std) ** 2):
             self._merge(graph)
         every = self.config.line_copy_steps
         if every and k % every == 0 and self.n_lines and not self.config.fixed_lag_steps:
-            live = np.flatnonzero(self.alive & ~self.retired)
-            self.solver.renew(live, self.lines[live], self.line_covs[live], graph, vals)
-            if len(self.circles):  # (a circle found at a step joins the joint at its refresh)
-                c = np.arange(len(self.circles))
-                self.solver.renew(c, self.circles[c], self.circle_covs[c], graph, vals, "c")
-            for j in np.flatnonzero(self.retired & self.alive):
-                # lines a circle took over are not in the step's joint query; their estimates
-                # (still moved by their old factors) are refreshed here. Their covariances stay
-                # those of the step they were taken over, an upper bound (a marginal only
-                # shrinks as the graph grows): a marginal of a variable this deep in the Bayes
-                # tree cost 25 ms at 20,000 poses, 1.9 ms per step (benchmarks/RESULTS.md)
-                self.lines[j] = self.solver.vector(L(int(j)))
+            self._renew(graph, vals)
         if step.heading is not None and self.config.use_heading:
             psi, sigma = step.heading
             self.rec.headings.append((k, float(psi), float(sigma)))
             graph.add(heading_factor(X(k), psi, sigma))
-        z, R = vehicle_measurements(step)
-        self._nis = (None, 0)
-        self._circle_pending = []
-        ids: list[int] = []
-        if len(z):
-            self._segments = step.measurements.segments_vehicle
-            ids, keep, on_circles = self._associate(pred, P_pred, z, R, vals)
-            for c in sorted({c for _, c in on_circles}):
-                rows = [i for i, cc in on_circles if cc == c]
-                mids = self._segments[rows].mean(axis=1)
-                self.circle_obs.append((k, c, z[rows].copy(), R[rows].copy(), mids))
-                graph.add(circle_factor(X(k), self.solver.key(C(c)), z[rows], R[rows], mids))
-            self._circle_pending = on_circles
-            if ids:
-                zk, Rk = z[keep].copy(), (R + self._model_error)[keep]  # + curvature error
-                self.rec.scans.append((k, ids, zk, Rk))
-                if np.any(self._model_error[keep]):
-                    self.rec.model_errors[k] = self._model_error[keep].copy()
-                Rj = scan_covariance(step)
-                if Rj is not None:  # the kept lines' joint covariance
-                    rows = np.ravel([[2 * i, 2 * i + 1] for i in np.flatnonzero(keep)])
-                    Rk = self.rec.scan_covs[k] = (Rj[np.ix_(rows, rows)]
-                                                  + _blockdiag(self._model_error[keep]))
-                if self._online_merge:  # what the merge test needs, only when it is on
-                    self._together = grown(self._together, self.n_lines)
-                    self._together[np.ix_(ids, ids)] = True
-                rb = None if self.config.robust == "none" else self.config.robust
-                graph.add(scan_factor(X(k), self.solver.line_keys(ids), zk, Rk, rb,
-                                      self.config.robust_k))
+        ids = self._add_scan(step, k, pred, P_pred, graph, vals)
         if self._circles_on and k and k % self.config.circle_check_steps == 0:
             # after the association: the lines a circle takes over take this step's
             # measurements, and the circle (in ``graph`` with its prior) takes the next ones
@@ -201,13 +164,95 @@ class _LineSmoother(Estimator):
             raise EstimationError(f"step {step.index}: iSAM2 update failed: {exc}") from None
         self._trajectory.append(self.pose.copy())
 
+    def _predict(self, step: Step, k: int, graph) -> tuple[NDArray, NDArray]:
+        """Pose ``k``'s prediction and the predicted joint covariance (pose, lines, circles; map
+        frame). The first pose gets a prior (``min_prior_variance`` floors its variances), every
+        other one the step's odometry factor, and the last joint marginal is propagated through
+        the odometry like an EKF prediction."""
+        odo = odometry_of(step)
+        if k == 0:
+            cov = np.maximum(self.pose_cov, np.diag([self.config.min_prior_variance] * 3)) \
+                if np.all(np.diag(self.pose_cov) < self.config.min_prior_variance) else \
+                self.pose_cov + np.eye(3) * self.config.min_prior_variance
+            T = _body_to_map(self.pose[2])
+            cov = T.T @ cov @ T  # map-frame prior covariance into the Pose2 tangent
+            self.rec.prior = (self.pose.copy(), cov)
+            graph.add(pose_prior(X(0), self.pose, cov))
+            return self.pose.copy(), cov
+        if odo is None:
+            raise EstimationError(f"step {step.index}: the smoothers need odometry between "
+                                  "consecutive steps")
+        u, Q = odo
+        self.rec.odometry.append((k, u.copy(), Q.copy()))
+        graph.add(odometry_factor(X(k - 1), X(k), u, Q))
+        pred, F, G = motion(self.pose, u)
+        # the joint (pose, lines) marginal propagated like an EKF prediction (with circles,
+        # the joint (pose, lines, circles) one)
+        P_pred = (self._full_cov if len(self.circles) else self.joint_cov).copy()
+        P_pred[:3, :] = F @ P_pred[:3, :]
+        P_pred[:, :3] = P_pred[:, :3] @ F.T
+        P_pred[:3, :3] += G @ Q @ G.T
+        return pred, P_pred
+
+    def _renew(self, graph, vals) -> None:
+        """New copies of the live lines and of the circles (full iSAM2, every
+        ``line_copy_steps`` poses)."""
+        live = np.flatnonzero(self.alive & ~self.retired)
+        self.solver.renew(live, self.lines[live], self.line_covs[live], graph, vals)
+        if len(self.circles):  # (a circle found at a step joins the joint at its refresh)
+            c = np.arange(len(self.circles))
+            self.solver.renew(c, self.circles[c], self.circle_covs[c], graph, vals, "c")
+        for j in np.flatnonzero(self.retired & self.alive):
+            # lines a circle took over are not in the step's joint query; their estimates
+            # (still moved by their old factors) are refreshed here; their covariances stay
+            # those of the step they were taken over, an upper bound (docs/design-smoothers.md)
+            self.lines[j] = self.solver.vector(L(int(j)))
+
+    def _add_scan(self, step: Step, k: int, pred: NDArray, P_pred: NDArray, graph, vals
+                  ) -> list[int]:
+        """Associate the step's scan and add its factors: one scan factor for the lines'
+        measurements (with their curvature model error), a circle factor per circle measured.
+        Returns the lines the scan measured."""
+        z, R = vehicle_measurements(step)
+        self._nis = (None, 0)
+        self._circle_pending = []
+        if not len(z):
+            return []
+        self._segments = step.measurements.segments_vehicle
+        ids, keep, on_circles, model_error = self._associate(pred, P_pred, z, R, vals)
+        for c in sorted({c for _, c in on_circles}):
+            rows = [i for i, cc in on_circles if cc == c]
+            mids = self._segments[rows].mean(axis=1)
+            self.circle_obs.append((k, c, z[rows].copy(), R[rows].copy(), mids))
+            graph.add(circle_factor(X(k), self.solver.key(C(c)), z[rows], R[rows], mids))
+        self._circle_pending = on_circles
+        if not ids:
+            return ids
+        zk, Rk = z[keep].copy(), (R + model_error)[keep]  # + curvature error
+        self.rec.scans.append((k, ids, zk, Rk))
+        if np.any(model_error[keep]):
+            self.rec.model_errors[k] = model_error[keep].copy()
+        Rj = scan_covariance(step)
+        if Rj is not None:  # the kept lines' joint covariance
+            rows = np.ravel([[2 * i, 2 * i + 1] for i in np.flatnonzero(keep)])
+            Rk = self.rec.scan_covs[k] = (Rj[np.ix_(rows, rows)]
+                                          + _blockdiag(model_error[keep]))
+        if self._online_merge:  # what the merge test needs, only when it is on
+            self._together = grown(self._together, self.n_lines)
+            self._together[np.ix_(ids, ids)] = True
+        rb = None if self.config.robust == "none" else self.config.robust
+        graph.add(scan_factor(X(k), self.solver.line_keys(ids), zk, Rk, rb,
+                              self.config.robust_k))
+        return ids
+
     def _associate(self, pred, P_pred, z, R, vals
-                   ) -> tuple[list[int], NDArray, list[tuple[int, int]]]:
+                   ) -> tuple[list[int], NDArray, list[tuple[int, int]], NDArray]:
         """Associate the scan (:func:`~linesam.backends.smoothers.online_association.
         associate_scan`) and keep the books: line index per kept measurement, the mask of
         measurements kept for lines (associated or new; the others are ambiguous and dropped,
-        or associated with a circle) and the ``(measurement, circle)`` pairs. Starts the new
-        lines (inserted into ``vals``). ``P_pred``: joint covariance of the predicted pose and
+        or associated with a circle), the ``(measurement, circle)`` pairs and each
+        measurement's curvature model error (m, 2, 2). Starts the new lines (inserted into
+        ``vals``). ``P_pred``: joint covariance of the predicted pose and
         the lines (and the circles, after them, when there are any)."""
         n = self.n_lines
         usable = np.array([bool(self.alive[j] and not self.retired[j]
@@ -232,8 +277,7 @@ class _LineSmoother(Estimator):
             self._n_measured[ids[-1]] += 1
         self.dropped += int((~keep).sum()) - len(on_circles)
         self.extents.note_splits(born, a.gated)
-        self._model_error = a.model_error
-        return ids, keep, on_circles
+        return ids, keep, on_circles, a.model_error
 
     def _new_line(self, pred: NDArray, z: NDArray, vals) -> int:
         """Start line ``n_lines`` from measurement ``z`` at the predicted pose (through ``g``,

@@ -1,6 +1,27 @@
-"""Hindsight realignment."""
+"""Hindsight realignment of the trajectory pieces that follow a weak heading link
+(:func:`realign_segments`, run by the ``batch`` back-end before the re-association).
+
+An odometry step whose heading std exceeds ``realign_heading_std_deg`` barely fixes the heading
+of what follows; in a scene with a near rotational symmetry the online association can lock onto
+a rotated copy of the map, consistently, so that no residual test sees it. A *segment* is the
+poses from one weak step ``a`` to the next ``b`` (``a..b-1``); its *prefix* is every factor on
+the poses before ``a``. Each segment is tried rotated about its first pose by a few angles
+``d`` [rad] (counter-clockwise, map frame), each hypothesis re-associated by nearest neighbour
+and solved; the costs are chi-square values (twice GTSAM's error, dimensionless) plus the
+new-landmark gate per line first seen in the segment.
+
+Pieces: the rigid score over a 2.5 deg grid (:func:`_segment_costs`, vectorised; its minima are
+the candidates), the nearest-neighbour association of a segment (:func:`_nearest_lines`), the
+solves of a hypothesis on the whole prefix + segment graph (:func:`_solved`) or on the segment
+with the prefix as one Gaussian factor (:func:`_prefix_prior`, :func:`_solved_window`), and the
+decision (:func:`_rotation_wins`). Poses are (N, 3) arrays (x, y [m], psi [rad]); lines are
+dicts id -> (rho, theta); circles dicts id -> (cx, cy, r). Measurements behind the design:
+docs/design-smoothers.md, section 5.
+"""
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import gtsam
 import numpy as np
@@ -250,9 +271,76 @@ def _rotation_wins(c_none: float, c_best: float, margin: float) -> bool:
     ``c_none`` (chi-square costs of :func:`realign_segments`): it must be lower by more than
     ``margin`` plus :data:`REALIGN_TIE` times ``c_none``. Costs closer than the solves' own
     resolution (LM stops at a relative decrease of ``relative_tol``) are one optimum: a
-    candidate that converged back to no rotation ties with it, and rounding noise of 1e-13
-    once decided such a tie (``nonlinear`` seed 47, benchmarks/RESULTS.md)."""
+    candidate that converged back to no rotation ties with it, and rounding noise must not
+    decide the tie (docs/design-smoothers.md, section 5)."""
     return c_none - c_best > margin + REALIGN_TIE * abs(c_none)
+
+
+def _candidate_rotations(P: NDArray, a: int, b: int, grid: NDArray, none: int, odo: dict,
+                         seg: list, blocks: list[NDArray], ref: NDArray, new_gate: float,
+                         headings: NDArray, n: int) -> list[int]:
+    """Indices into ``grid`` of the ``n`` lowest local minima, beyond two grid steps from no
+    rotation (index ``none``), of the rigid score of segment ``a..b-1`` of ``P``
+    (:func:`_segment_costs` against the prefix's lines ``ref``)."""
+    seg_rigid = [(sc[0], sc[2], bl) for sc, bl in zip(seg, blocks, strict=True)]
+    rigid = _segment_costs(P, a, b, grid, odo, seg_rigid, ref, new_gate, headings)
+    is_min = (rigid <= np.roll(rigid, 1)) & (rigid <= np.roll(rigid, -1))
+    is_min[np.abs(np.arange(len(grid)) - none) <= 2] = False
+    return sorted(np.flatnonzero(is_min), key=lambda i: rigid[i])[:n]
+
+
+@dataclass(frozen=True)
+class _Segment:
+    """What every hypothesis of segment ``a..b-1`` shares: its scans ``seg`` (without their
+    online model error) and their covariance ``blocks``, the prefix record ``pre`` and the
+    record up to ``b`` (``head``), the scans' covariances ``plain_covs``, the prefix's marginal
+    ``prior`` (None: the whole prefix is solved) and its error ``prior_error``, the prefix's
+    optimum lines ``L_pre`` and circles ``C_pre``, the lines a measurement may pair with
+    (``ref_ids``) and the id of the next new line."""
+
+    a: int
+    b: int
+    seg: list
+    blocks: list[NDArray]
+    pre: GraphRecord
+    head: GraphRecord
+    plain_covs: dict[int, NDArray]
+    prior: gtsam.CustomFactor | None
+    prior_error: float
+    L_pre: dict[int, NDArray]
+    C_pre: dict[int, NDArray]
+    ref_ids: list[int]
+    next_id: int
+
+
+def _hypothesis(s: _Segment, P0: NDArray, d: float, gate: float, new_gate: float,
+                cfg: SmootherConfig) -> tuple:
+    """The segment's poses of ``P0`` rotated by ``d`` [rad] about its first pose, then
+    ``realign_rounds`` rounds of nearest-neighbour association and solve. Returns its cost,
+    poses, lines, circles, record and next line id (raises GTSAM's RuntimeError if a solve
+    fails)."""
+    a = s.a
+    Pc = _rotate_about(P0, P0[a, :2], d)
+    Pc[:a] = P0[:a]
+    lines_c, circles_c = dict(s.L_pre), dict(s.C_pre)
+    for rnd in range(cfg.realign_rounds):
+        # the rotated guess is rough: the first round gates at the new-landmark gate, the
+        # later ones (at an optimum) at the association gate
+        g_r = new_gate if rnd == 0 else gate
+        scans_c, paired, nid = _nearest_lines(
+            s.seg, s.blocks, Pc, {j: lines_c[j] for j in s.ref_ids}, g_r, s.next_id)
+        lines_c = {**lines_c, **paired}  # with the prefix lines left out
+        # circle measurements keep their circles (not re-paired)
+        r = GraphRecord(s.pre.prior, s.head.odometry, s.head.headings, s.pre.scans + scans_c,
+                        {}, {**s.head.scan_covs, **s.plain_covs},
+                        circle_priors=s.head.circle_priors, circle_obs=s.head.circle_obs)
+        if s.prior is None:
+            cost, Pc, lines_c, circles_c = _solved(r, Pc, lines_c, a, new_gate, cfg, circles_c)
+        else:
+            cost, Pc, lines_c, circles_c = _solved_window(
+                scans_c, r, s.prior, s.prior_error, Pc, lines_c, a, s.b, set(s.L_pre),
+                new_gate, cfg, circles_c)
+    return cost, Pc, lines_c, circles_c, r, nid
 
 
 def realign_segments(rec: GraphRecord, values: gtsam.Values, n_poses: int,
@@ -275,17 +363,16 @@ def realign_segments(rec: GraphRecord, values: gtsam.Values, n_poses: int,
     against the prefix's lines (or start new lines) at the rotated poses, the prefix + segment
     graph is solved, and the association is redone at the optimum (``realign_rounds`` solves;
     the first at the new-landmark gate, since the rotated guess is rough, the others at the
-    association gate: on ``nonlinear`` seeds 50-99 mean batch ATE 0.504 m with the
-    association gate throughout, 0.415 so). A hypothesis's cost is the chi-square of its
+    association gate). A hypothesis's cost is the chi-square of its
     optimum (twice GTSAM's error) plus the new-landmark gate per line first seen in the
     segment (the price at which the online association starts a line). The current
     association, solved alone from the prefix's optimum, is the other cost of no rotation;
     the least-cost rotation is taken if it beats both costs of no rotation by more than
     ``realign_margin`` plus :data:`REALIGN_TIE` times that cost (a tie within the solves'
-    resolution keeps no rotation). The segment's poses and association then become that hypothesis's
-    (later segments keep theirs until judged). Returns the record, the values and the number
-    of segments moved. No symmetry of the scene is assumed: the candidates come from the
-    prefix's own lines. With ``realign_window`` the hypotheses' rounds (and the first costs)
+    resolution keeps no rotation). The segment's poses and association then become that
+    hypothesis's (later segments keep theirs until judged). Returns the record, the values and
+    the number of segments moved. No symmetry of the scene is assumed: the candidates come from
+    the prefix's own lines. With ``realign_window`` the hypotheses' rounds (and the first costs)
     are solved against the prefix's marginal (:func:`_solved_window`); if a rotation is best
     there, it, no rotation and the kept association are costed again on the whole graph, and
     those costs decide.
@@ -295,8 +382,7 @@ def realign_segments(rec: GraphRecord, values: gtsam.Values, n_poses: int,
     a line a circle took over (``retired_at``: line -> the pose it was taken at) is no
     candidate after that pose, as online. The priors were fitted online, so a circle fitted
     from a misaligned estimate weighs against rotating a segment that sees its wall (not
-    measured: no segment with a circle was found misaligned in the runs of
-    benchmarks/RESULTS.md, session 11)."""
+    measured; docs/design-smoothers.md, section 5)."""
     limit = np.deg2rad(cfg.realign_heading_std_deg)
     weak = [k for k, _, Q in rec.odometry if np.sqrt(Q[2, 2]) > limit]
     if not weak or not rec.first_seen:
@@ -345,45 +431,21 @@ def realign_segments(rec: GraphRecord, values: gtsam.Values, n_poses: int,
         head = _record_until(cur, b)
         P0 = P[:b].copy()
         P0[:a] = P_pre
-        # candidates: local minima of the rigid score against the prefix's lines
         # a line a circle took over (at pose ``retired_at[j]``) takes no measurement after
         # it, in the hypotheses as online: the circle measures that wall
         ref_ids = [j for j in L_pre if (retired_at or {}).get(j, a) >= a]
-        ref = np.array([L_pre[j] for j in ref_ids])
-        seg_rigid = [(sc[0], sc[2], bl) for sc, bl in zip(seg, blocks, strict=True)]
-        rigid = _segment_costs(P0 if b == n_poses else np.vstack([P0, P[b:]]), a, b, grid,
-                               odo, seg_rigid, ref, new_gate, hd)
-        is_min = (rigid <= np.roll(rigid, 1)) & (rigid <= np.roll(rigid, -1))
-        is_min[np.abs(np.arange(len(grid)) - NONE) <= 2] = False
-        cands = sorted(np.flatnonzero(is_min), key=lambda i: rigid[i])[:cfg.realign_candidates]
+        cands = _candidate_rotations(P0 if b == n_poses else np.vstack([P0, P[b:]]), a, b,
+                                     grid, NONE, odo, seg, blocks,
+                                     np.array([L_pre[j] for j in ref_ids]), new_gate, hd,
+                                     cfg.realign_candidates)
+        shared = _Segment(a, b, seg, blocks, pre, head, plain_covs, prior,
+                          pre_info["final_error"], L_pre, C_pre, ref_ids, next_id)
         hyps = {}
         for i in [NONE, *cands]:
-            Pc = _rotate_about(P0, P0[a, :2], float(grid[i]))
-            Pc[:a] = P0[:a]
-            lines_c, circles_c = dict(L_pre), dict(C_pre)
             try:
-                for rnd in range(cfg.realign_rounds):
-                    # the rotated guess is rough: the first round gates at the new-landmark
-                    # gate, the later ones (at an optimum) at the association gate
-                    g_r = new_gate if rnd == 0 else gate
-                    scans_c, paired, nid = _nearest_lines(
-                        seg, blocks, Pc, {j: lines_c[j] for j in ref_ids}, g_r, next_id)
-                    lines_c = {**lines_c, **paired}  # with the prefix lines left out
-                    # circle measurements keep their circles (not re-paired)
-                    r = GraphRecord(pre.prior, head.odometry, head.headings,
-                                    pre.scans + scans_c, {}, {**head.scan_covs, **plain_covs},
-                                    circle_priors=head.circle_priors,
-                                    circle_obs=head.circle_obs)
-                    if prior is None:
-                        cost, Pc, lines_c, circles_c = _solved(r, Pc, lines_c, a, new_gate,
-                                                               cfg, circles_c)
-                    else:
-                        cost, Pc, lines_c, circles_c = _solved_window(
-                            scans_c, r, prior, pre_info["final_error"], Pc, lines_c, a, b,
-                            set(L_pre), new_gate, cfg, circles_c)
+                hyps[i] = _hypothesis(shared, P0, float(grid[i]), gate, new_gate, cfg)
             except RuntimeError:
                 continue
-            hyps[i] = (cost, Pc, lines_c, circles_c, r, nid)
         best = min(hyps, key=lambda i: hyps[i][0], default=NONE)
         if best == NONE:
             continue
