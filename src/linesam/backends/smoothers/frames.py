@@ -1,4 +1,10 @@
-"""Pose2 tangent and map frame."""
+"""The Pose2 tangent and the map frame.
+
+GTSAM's ``Pose2`` retracts (dx, dy) in the vehicle (body) frame, so its marginals are in the
+body-frame tangent (dx, dy, dpsi); every other back-end, and every covariance the smoothers hand
+out, is in the map frame (x, y, psi) [m, m, rad]. The two differ by the rotation of (dx, dy) by
+the heading psi.
+"""
 
 from __future__ import annotations
 

@@ -1,4 +1,9 @@
-"""Solving a graph file."""
+"""Solving a graph file again (:func:`solve_graph_file`, ``linesam solve-graph``).
+
+A graph file (``graph_*.txt``, :mod:`linesam.factors.graph_io`) holds the Gaussian graph a
+smoother built (its record) and its estimates; the back-ends' robust kernel is a solver setting,
+not in the file.
+"""
 
 from __future__ import annotations
 

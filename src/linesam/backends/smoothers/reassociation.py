@@ -1,4 +1,16 @@
-"""Hindsight re-association."""
+"""Hindsight re-association at the batch optimum (:func:`reassociate`, run by the ``batch``
+back-end after the realignment, up to ``reassociation_rounds`` times).
+
+A round judges every measurement by its residual at the optimum: the squared Mahalanobis distance
+(2 dof) of its line residual under its measurement covariance (:func:`measurement_d2`; a circle
+measurement's against its circle's tangent, :func:`circle_measurement_d2`), and drops the worst
+of those beyond the ``outlier_probability`` chi-square gate that share a landmark or lie within
+``outlier_window`` poses; it merges pairs of lines never measured in one scan that are the same
+line within the ``merge_probability`` gate of their joint marginal (:func:`merge_candidates`;
+the merged line keeps the lower id). Line ids of the returned record are unchanged (merged ones
+are no longer used: renumber it before a solve). Circles are never merged. Measurements:
+docs/design-smoothers.md, section 4.
+"""
 
 from __future__ import annotations
 

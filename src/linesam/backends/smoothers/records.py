@@ -1,4 +1,13 @@
-"""Graph-record helpers."""
+"""Helpers on a :class:`~linesam.factors.graph.GraphRecord`, the smoothers' record of every factor
+they added (prior, odometry, compass, scans with their covariances, circle priors and
+observations), from which ``build_graph`` rebuilds the graph.
+
+A scan is ``(k, ids, z, R)``: pose index, line id per measurement, measurements (m, 2) (rho [m],
+theta [rad], vehicle frame) and their (m, 2, 2) covariances; ``scan_covs[k]`` its joint
+(2m, 2m) covariance where it has one. ``first_seen[j]`` is line ``j``'s first measurement
+``(k, z)``. Line ids are the online smoother's (merges leave gaps) until :func:`renumbered`
+numbers the used lines 0.. in id order (:func:`line_numbering`); circles keep their ids.
+"""
 
 from __future__ import annotations
 

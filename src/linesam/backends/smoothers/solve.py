@@ -1,4 +1,11 @@
-"""The batch solve."""
+"""The batch solve of a smoother's graph (:func:`optimize`): linesam's Levenberg-Marquardt, or
+GTSAM's Gauss-Newton or Dogleg (``SmootherConfig.optimizer``).
+
+LM accepts only steps that lower the error, so its final error never exceeds its initial one;
+GTSAM's Gauss-Newton may end above it (the ``batch`` back-end then keeps iSAM2's estimate,
+:func:`~linesam.backends.smoothers.batch.best_solve`). Errors are GTSAM's
+(``0.5 * sum of squared whitened residuals``).
+"""
 
 from __future__ import annotations
 

@@ -26,13 +26,10 @@ from linesam.errors import EstimationError
 from linesam.factors.graph import L, X, poses_of
 
 #: A tie's covariance between consecutive copies of a line, as a fraction of the line's
-#: marginal covariance at the renewal (not a setting). Ties scaled to each line keep the
-#: conditioning of every tie against its line's own information at 1e5. A fixed tie of 1e-4 m
-#: and rad failed as indeterminate with Cholesky at the marina's second renewal (step 400; its
-#: far lines have rho variances up to 18 m^2), and 1e-5 on the arena; exact
-#: ``noiseModel.Constrained`` ties (QR only) failed in the joint marginal query. The tie
-#: variances add up along a chain: with n copies a line's marginal widens by about n times
-#: this fraction (fixed ties of 1e-4 widened it by 2 % at 79 copies, 6 % at 239).
+#: marginal covariance at the renewal (not a setting): ties scaled to each line keep every tie's
+#: conditioning against its line's own information at 1e5 (fixed and exact ties failed:
+#: docs/design-smoothers.md, section 2.3). With n copies a line's marginal widens by about n
+#: times this fraction.
 COPY_FRACTION = 1e-5
 
 
