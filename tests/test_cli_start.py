@@ -61,6 +61,7 @@ _TOML = {
     "badvalue.toml": "[arena.path]\nsteps = \"x\"\n",
     "badbackend.toml": "[backends.nope]\n",
     "badpreset.toml": "preset = \"nope\"\n",
+    "badsmoother.toml": "[backends.batch]\nmax_iterations = -3\n",
 }
 
 
@@ -71,6 +72,8 @@ _TOML = {
     (["run", "--config", "badvalue.toml"],
      "badvalue.toml:2: arena.path.steps must be an integer, got 'x'"),
     (["run", "--config", "badbackend.toml"], "unknown back-end 'nope'"),
+    (["run", "--config", "badsmoother.toml"],
+     "badsmoother.toml:2: backends.batch.max_iterations = -3 is out of range [1, 100000]"),
     (["run", "--config", "badpreset.toml"], "unknown preset 'nope' (available: mapping, slam)"),
     (["run", "--preset", "nope"], "argument --preset: invalid choice: 'nope'"),
     (["run", "--seeds", "5-2"], "--seeds '5-2': the range 5-2 ends before it starts"),

@@ -7,6 +7,8 @@ from __future__ import annotations
 import importlib
 import json
 import pkgutil
+import subprocess
+import sys
 
 import pytest
 
@@ -16,6 +18,7 @@ from linesam.backends.dead_reckoning import DeadReckoning
 from linesam.errors import ConfigError
 
 TABLE = "BUILTIN in src/linesam/backends/__init__.py"
+HEAVY = ("gtsam", "open3d", "matplotlib", "scipy.stats")
 
 
 def _registered() -> dict[str, type[Estimator]]:
@@ -86,3 +89,16 @@ def test_a_backend_registered_outside_the_table_is_available(monkeypatch):
     assert B.config_class("dr_renamed") is DeadReckoning.Config
     assert "dr_renamed" in B.pose_backends(include_baseline=True)
     assert "dr_renamed" not in B.pose_backends()
+
+
+def test_config_classes_import_no_heavy_library():
+    # a config is validated before anything runs: for a back-end whose module imports a heavy
+    # library, BUILTIN names a config module that does not
+    probe = ("import json, sys\nfrom linesam.backends import config_class, names\n"
+             "out = {}\nfor n in names():\n    config_class(n)\n"
+             f"    out[n] = [m for m in {HEAVY!r} if m in sys.modules]\n"
+             "print(json.dumps(out))")
+    r = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True)
+    loaded = {n: m for n, m in json.loads(r.stdout).items() if m}
+    assert not loaded, (f"the config classes of {sorted(loaded)} import {loaded}: in {TABLE}, "
+                        "give config='module:Class' of a module that does not")

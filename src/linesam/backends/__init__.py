@@ -47,14 +47,15 @@ class Declared:
 
 #: every built-in back-end by name (tests/test_registry.py: exactly the ``@register`` classes)
 BUILTIN: dict[str, Declared] = {
-    "batch": Declared("smoothers:BatchSmoother", "batch smoothing (LM / GN / Dogleg) of the "
-                      "whole graph, custom line factors"),
+    "batch": Declared("smoothers.batch:BatchSmoother", "batch smoothing (LM / GN / Dogleg) of "
+                      "the whole graph, custom line factors",
+                      config="smoothers.config:SmootherConfig"),
     "dr": Declared("dead_reckoning:DeadReckoning", "dead reckoning from odometry (baseline)",
                    baseline=True),
     "ekf": Declared("ekf_slam:EKFSLAM", "EKF-SLAM, pose + line map, piecewise observation "
                     "model"),
-    "isam2": Declared("smoothers:ISAM2Smoother", "iSAM2 incremental smoothing with custom "
-                      "line factors"),
+    "isam2": Declared("smoothers.online:ISAM2Smoother", "iSAM2 incremental smoothing with "
+                      "custom line factors", config="smoothers.config:SmootherConfig"),
     "kf": Declared("kf_map:KFMap", "Kalman-filter line mapping with the true pose (thesis "
                    "Sec. 4.5)", uses_true_pose=True),
     "phd": Declared("gmphd_map:GMPHDMap", "GM-PHD line mapping with the true pose (thesis "

@@ -1,0 +1,118 @@
+"""The settings of ``[backends.isam2]`` and ``[backends.batch]``: :class:`SmootherConfig`.
+
+Plain data, so that a config file is validated (and ``linesam --help`` runs) without GTSAM:
+this module imports neither gtsam nor scipy.stats itself (its base :class:`SLAMConfig` comes
+from :mod:`linesam.backends.slam_common`). Which module each group of fields configures is
+named in the class docstring; why each default is what it is: docs/design-smoothers.md.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Annotated, Literal
+
+from linesam.backends.slam_common import SLAMConfig
+from linesam.config import Range
+
+
+@dataclass(frozen=True)
+class SmootherConfig(SLAMConfig):
+    """The smoothers' settings (both back-ends read all of them; ``isam2`` ignores the batch
+    ones). Section numbers (§) refer to docs/design-smoothers.md.
+
+    The incremental solver (:mod:`~linesam.backends.smoothers.solvers`):
+
+    * ``relinearize_threshold``, ``relinearize_skip``, ``wildfire_threshold`` (how small a change
+      stops the partial back-substitution), ``partial_relinearization_check`` (check the deltas
+      for relinearisation only in the cliques the update touched, GTSAM's
+      ``enablePartialRelinearizationCheck``), ``factorization`` ("cholesky" or "qr"): iSAM2's.
+    * ``fixed_lag_steps`` > 0: ``isam2`` is a fixed-lag smoother
+      (``gtsam.IncrementalFixedLagSmoother``): poses older than the lag and lines unseen for that
+      long are marginalised, which bounds the step time; a marginalised line is no longer
+      associated (a re-observation starts a new line); no copies, online merge or circles (§2.7).
+    * ``line_copy_steps`` > 0: full iSAM2 starts a new variable for every line and circle every
+      that many poses, tied to the last one with :data:`~linesam.backends.smoothers.solvers.
+      COPY_FRACTION` of its marginal covariance; 0: one variable per line. Keeps the step time
+      nearly flat with the run's length (§2.2, §2.3).
+    * ``lines_last``: full iSAM2 orders every line's current variable and the new pose last in
+      every update and re-eliminates the lines already there, so the step's joint query stays at
+      the root clique; false: GTSAM's ordering (§2.5).
+
+    The online smoother (:mod:`~linesam.backends.smoothers.online`):
+
+    * ``robust``: "none", "huber" or "cauchy" on the line factors, parameter ``robust_k`` (also
+      in every batch solve).
+    * ``min_prior_variance``: floor of the first pose's prior variances.
+    * ``online_merge_probability``, ``online_merge_max_heading_std`` (of :class:`SLAMConfig`;
+      off by default): two live lines that are the same line within this gate are tied; full
+      iSAM2 only (§6).
+    * ``circle_landmarks`` (full iSAM2 only): a curved wall becomes one circle landmark: every
+      ``circle_check_steps`` poses the lines the curvature test found curved with at least
+      ``circle_min_measurements`` measurements are searched for a circle tangent to at least
+      ``circle_min_lines`` of them (:func:`~linesam.backends.circle_map.find_circle`); a circle
+      found enters the graph with a prior of its fit, covariance times
+      ``circle_prior_inflation`` (why 4, not 100: §7), and takes those lines over.
+
+    The batch solve (:mod:`~linesam.backends.smoothers.batch`,
+    :mod:`~linesam.backends.smoothers.solve`):
+
+    * ``optimizer``: "lm" (linesam's Levenberg-Marquardt), "gn" or "dogleg" (GTSAM's);
+      ``max_iterations``.
+    * ``batch_init``: where the batch solve starts: "ladder" (from the iSAM2 estimate; from dead
+      reckoning too only if that solve fails or does not converge; the lower final error wins),
+      "both" (always both), "isam2" or "dead_reckoning" (§3).
+
+    Hindsight re-association (:mod:`~linesam.backends.smoothers.reassociation`):
+
+    * ``reassociation_rounds`` (0: none): after the batch solve, measurements whose residual at
+      the optimum is beyond the ``outlier_probability`` gate are dropped, only the worst of
+      those sharing a line or within ``outlier_window`` poses per round (dropping all at once
+      also dropped good neighbours of a gross outlier, §4), lines that are the same line within
+      the ``merge_probability`` gate are merged, and the graph is solved again.
+
+    Hindsight realignment (:mod:`~linesam.backends.smoothers.realign`; before the
+    re-association):
+
+    * ``realign_heading_std_deg`` > 0 (0: off): the pieces of the trajectory after each odometry
+      step of heading std above it are re-aligned (15 deg: between the ``nonlinear`` arena's
+      per-step heading std and its returns to the origin, §5).
+    * ``realign_margin``: how much lower a rotation's cost (a sum of squared Mahalanobis
+      distances, dimensionless) must be than none's to be taken, beyond
+      :data:`~linesam.backends.smoothers.realign.REALIGN_TIE` times that cost (0: the least
+      cost wins unless it ties with none).
+    * ``realign_candidates``: rotation hypotheses tried per segment besides none;
+      ``realign_rounds``: association + solve rounds per hypothesis.
+    * ``realign_window``: the hypotheses are screened with the prefix replaced by its marginal
+      at its optimum, and the whole graph is solved only for the best rotation, no rotation and
+      the kept association, which decide (about half the time, §5); false: every hypothesis
+      solves the whole graph.
+    """
+
+    optimizer: Literal["lm", "gn", "dogleg"] = "lm"
+    max_iterations: Annotated[int, Range(1, 100_000)] = 100
+    relinearize_threshold: Annotated[float, Range(0.0, 10.0)] = 0.1
+    relinearize_skip: Annotated[int, Range(1, 1000)] = 10
+    robust: Literal["none", "huber", "cauchy"] = "none"
+    robust_k: Annotated[float, Range(1e-6, 1e6)] = 1.345
+    min_prior_variance: Annotated[float, Range(1e-15, 1.0)] = 1e-9
+    wildfire_threshold: Annotated[float, Range(0.0, 10.0)] = 0.001
+    fixed_lag_steps: Annotated[int, Range(0, 10_000_000)] = 0
+    batch_init: Literal["ladder", "both", "isam2", "dead_reckoning"] = "ladder"
+    reassociation_rounds: Annotated[int, Range(0, 100)] = 3
+    outlier_probability: Annotated[float, Range(0.5, 1 - 1e-12)] = 0.999
+    outlier_window: Annotated[int, Range(0, 10_000_000)] = 10
+    merge_probability: Annotated[float, Range(0.5, 1 - 1e-12)] = 0.99
+    realign_heading_std_deg: Annotated[float, Range(0.0, 180.0)] = 15.0
+    realign_margin: Annotated[float, Range(0.0, 1e6)] = 0.0
+    realign_candidates: Annotated[int, Range(1, 144)] = 3
+    realign_rounds: Annotated[int, Range(1, 100)] = 3
+    realign_window: bool = True
+    partial_relinearization_check: bool = True
+    factorization: Literal["cholesky", "qr"] = "cholesky"
+    line_copy_steps: Annotated[int, Range(0, 10_000_000)] = 200
+    lines_last: bool = True
+    circle_landmarks: bool = True
+    circle_min_lines: Annotated[int, Range(4, 1000)] = 4
+    circle_min_measurements: Annotated[int, Range(1, 10_000_000)] = 10
+    circle_check_steps: Annotated[int, Range(1, 10_000_000)] = 25
+    circle_prior_inflation: Annotated[float, Range(1.0, 1e12)] = 4.0
