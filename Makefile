@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml setup.py src/linesam/_native/bayes_tree_destructor.cpp
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q -e '.[dev]'
 	$(BIN)/python -c "import linesam, gtsam, open3d, numpy, scipy, matplotlib"
-	$(BIN)/python -c "import linesam.bayes_tree_patch as p; print('Bayes-tree destructor:', p.status())"
+	$(BIN)/python -c "import linesam.bayes_tree_patch as p; print('Bayes-tree destructor:', p.enable('the install check')); print('in use:', p.status())"
 	touch $(STAMP)
 	@echo "linesam is installed in $(BIN); put it on PATH with:  . $(BIN)/activate"
 

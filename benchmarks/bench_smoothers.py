@@ -23,7 +23,9 @@ import argparse
 import os
 import time
 
-import linesam.bayes_tree_patch as bayes_tree_patch  # before gtsam: see there
+from linesam import bayes_tree_patch
+
+bayes_tree_patch.enable("benchmarks/bench_smoothers.py")  # the path `linesam run` takes
 
 import gtsam
 import numpy as np

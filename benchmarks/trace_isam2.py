@@ -17,11 +17,14 @@ import sys
 import time
 from pathlib import Path
 
+from linesam import bayes_tree_patch
+
+bayes_tree_patch.enable("benchmarks/trace_isam2.py")  # the path `linesam run` takes
+
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_smoothers import _arena
-from linesam import bayes_tree_patch
 from linesam.backends import Context, create
 
 

@@ -29,8 +29,6 @@ import argparse
 import json
 from collections import Counter
 
-import linesam.bayes_tree_patch  # noqa: F401 (before gtsam: see there)
-
 import gtsam
 import numpy as np
 from scipy.stats import chi2

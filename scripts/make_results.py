@@ -47,13 +47,14 @@ DOCS: dict[str, list[tuple[list[str], str]]] = {
 
 def environment() -> str:
     """The packages and CPU features the numbers can depend on, and which Bayes-tree destructor
-    iSAM2 ran (``linesam.bayes_tree_patch``; it changes no number)."""
+    iSAM2 ran (``linesam.bayes_tree_patch``, enabled as the ``linesam`` runs do; it changes no
+    number)."""
     import platform
     from importlib.metadata import version
 
-    import linesam.bayes_tree_patch as patch
-
     from numpy._core._multiarray_umath import __cpu_features__ as cpu
+
+    import linesam.bayes_tree_patch as patch
 
     info = Path("/proc/cpuinfo")
     lines = info.read_text().splitlines() if info.exists() else []
@@ -61,6 +62,7 @@ def environment() -> str:
                  platform.machine())
     simd = ", ".join(f"{name} {'yes' if cpu.get(name) else 'no'}" for name in ("AVX2", "AVX512F"))
     pkgs = ", ".join(f"{p} {version(p)}" for p in ("numpy", "scipy", "gtsam", "open3d"))
+    patch.enable("scripts/make_results.py")
     return (f"CPython {platform.python_version()}, {pkgs}; CPU {model} ({simd}); Bayes-tree "
             f"destructor {patch.status()}")
 

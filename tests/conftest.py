@@ -2,7 +2,10 @@ import numpy as np
 import pytest
 from hypothesis import settings
 
-import linesam  # noqa: F401 (before any test imports gtsam: linesam.bayes_tree_patch)
+from linesam import bayes_tree_patch
+
+# the suite runs as `linesam` does: the patch on (after its self-test) before a test imports gtsam
+bayes_tree_patch.enable("the test suite")
 
 settings.register_profile("default", max_examples=200, deadline=None)
 settings.load_profile("default")

@@ -6,11 +6,13 @@ conventions every module follows.
 
 import functools
 import hashlib
+import os
 from pathlib import Path
 
-from linesam import bayes_tree_patch
+if os.environ.get("LINESAM_BAYES_TREE_PATCH", "").strip().lower() in {"1", "on", "true", "yes"}:
+    from linesam import bayes_tree_patch  # asked for: on before anything imports gtsam
 
-bayes_tree_patch.load()  # before anything imports gtsam (see there)
+    bayes_tree_patch.enable("LINESAM_BAYES_TREE_PATCH at import linesam")
 
 __version__ = "0.1.0"
 

@@ -13,6 +13,7 @@ import os
 import sys
 from pathlib import Path
 
+from linesam import bayes_tree_patch
 from linesam.errors import LinesamError
 
 #: sub-command modules, in the order ``linesam --help`` lists them
@@ -62,6 +63,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     created = _new_folder(args)
     try:
+        bayes_tree_patch.enable(f"linesam {args.command}")  # before the command imports gtsam
         return int(args.func(args))
     except LinesamError as exc:  # one line, even when a library's message has several
         _remove_if_empty(created)

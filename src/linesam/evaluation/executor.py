@@ -6,6 +6,9 @@ order; :meth:`~Executor.abort` stops every queued and running task at once (Ctrl
 travel back to the caller, which writes them (so workers need no shared file system). Because a
 run's numbers depend only on its configuration and seed, every executor gives the same results.
 
+Worker processes enable the Bayes-tree destructor patch when they start, as the ``linesam``
+command does in its own (:func:`linesam.bayes_tree_patch.enable`).
+
 * ``serial``: in this process, one after another (``--jobs 1``).
 * ``local`` (default): worker processes on this machine (joblib's loky back-end).
 * ``dask``: a Dask cluster (``--scheduler tcp://HOST:8786``; a ``distributed.Client`` or an
@@ -16,11 +19,13 @@ A new executor is one class here with ``@register``.
 
 from __future__ import annotations
 
+import functools
 import os
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterator
 from typing import Any
 
+from linesam import bayes_tree_patch
 from linesam.errors import ConfigError
 
 Task = tuple[Any, tuple]
@@ -87,7 +92,10 @@ class LocalExecutor(Executor):
         from joblib import Parallel, delayed
 
         self._parallel = Parallel(n_jobs=min(self.jobs, len(tasks)), backend="loky",
-                                  return_as="generator_unordered", pre_dispatch="n_jobs")
+                                  return_as="generator_unordered", pre_dispatch="n_jobs",
+                                  # at worker start, before a task can import gtsam
+                                  initializer=bayes_tree_patch.enable,
+                                  initargs=("a local worker",))
         yield from self._parallel(delayed(_keyed)(fn, k, a) for k, a in tasks)
 
     def abort(self) -> None:
@@ -128,6 +136,9 @@ class DaskExecutor(Executor):
             except (OSError, TimeoutError) as exc:
                 raise ConfigError(f"--scheduler {scheduler}: cannot connect ({exc})") from None
         self._futures: list = []
+        # on every worker, now and joining later (one that imported gtsam already keeps GTSAM's)
+        self.client.register_worker_callbacks(
+            functools.partial(bayes_tree_patch.enable, "a dask worker"))
 
     def map_unordered(self, fn, tasks):
         from distributed import as_completed
