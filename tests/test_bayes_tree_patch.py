@@ -174,6 +174,24 @@ def test_command_and_its_workers_report_it_active(tmp_path):
         assert b["summary"]["diag_bayes_tree_destructor"] == "active"
 
 
+@needs_patch
+def test_dask_workers_enable_it():
+    """A Dask cluster's worker processes enable it when the executor connects (and the
+    status of each is read there, where gtsam is then imported)."""
+    distributed = pytest.importorskip("distributed")
+    from linesam.evaluation.executor import DaskExecutor
+
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                  dashboard_address=None) as cluster, \
+            distributed.Client(cluster) as client:
+        ex = DaskExecutor(scheduler=client)
+        got = dict(ex.map_unordered(patch.status, [(0, ()), (1, ())]))
+        enabled = client.run(patch.enable)
+    assert got == {0: "active", 1: "active"}
+    assert len(enabled) == 2 and all(v.startswith("active (enabled for a dask worker")
+                                     for v in enabled.values()), enabled
+
+
 def _chain(n: int, landmarks: int = 3) -> gtsam.ISAM2:
     """iSAM2 on a Pose2 chain of ``n`` poses, each seeing ``landmarks`` points (one update per
     pose)."""

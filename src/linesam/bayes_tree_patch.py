@@ -42,15 +42,19 @@ Once enabled, the symbol also binds for any other library loaded later that call
 
 from __future__ import annotations
 
+import importlib.machinery
+import importlib.util
 import os
 import sys
 from pathlib import Path
+
+# ctypes, json, subprocess, hashlib and platformdirs are imported where they are used: every
+# `linesam` start imports this module, and only enable() (or the self-test) needs them
 
 ENV = "LINESAM_BAYES_TREE_PATCH"
 OFFSET_ENV = "LINESAM_BAYES_TREE_CHILDREN_OFFSET"
 _CHILD_ENV = "LINESAM_BAYES_TREE_SELF_TEST"  # the self-test's child: what to test (JSON)
 _OFF = {"0", "off", "false", "no"}
-ON = {"1", "on", "true", "yes"}
 COUNTERS = ("calls", "visits", "frees", "probe_failures", "probed_cliques", "probed_nodes")
 SELF_TEST_TIMEOUT_S = 120.0
 _SELF_TEST_VERSION = 1  # part of the cache key: a changed self-test does not reuse old verdicts
@@ -66,8 +70,6 @@ _confirmed: str | None = None  # status() once checked in this process
 
 
 def _built_library() -> Path | None:
-    import importlib.machinery
-
     # not a package (no __init__.py), so that module walks do not try to import the library
     here = Path(__file__).resolve().parent / "_native"
     for suffix in importlib.machinery.EXTENSION_SUFFIXES:
@@ -79,8 +81,6 @@ def _built_library() -> Path | None:
 
 def _libgtsam() -> Path | None:
     """The wheel's libgtsam, found without importing gtsam."""
-    import importlib.util
-
     spec = importlib.util.find_spec("gtsam")
     if spec is None or not spec.submodule_search_locations:
         return None
