@@ -24,7 +24,8 @@ Nothing happens at ``import linesam``. :func:`enable` switches it on for the who
   GTSAM's own count (``ISAM2.size()``), ``nodes_`` holds every variable and glibc's heap in
   use returns to (within a quarter of the iSAM2's footprint) where it was;
 * the verdict is cached per (library build, libgtsam file: path, size, mtime, inode, and the
-  children offset) in the user cache directory, so later starts only ``stat`` two files.
+  children offset) in the user cache directory, so later starts only ``stat`` two files and
+  read it back.
 
 Where it is on: the ``linesam`` command (after its arguments parsed), linesam's own worker
 processes (:mod:`linesam.evaluation.executor`), the test suite, and any process that calls
