@@ -23,8 +23,8 @@ from linesam.datasets.marina.logs import load_logs
 from linesam.datasets.marina.navigation import MountingConfig
 from linesam.datasets.marina.sonar_sim import SonarSimConfig, write_is_log
 from linesam.datasets.marina.walls import load_walls
-from linesam.evaluation.marina import MarinaRunConfig
-from linesam.report.marina import run_marina
+from linesam.evaluation.marina import MarinaRunConfig, evaluate_marina
+from linesam.report.marina import write_marina
 
 STREAM = """
 import resource, sys
@@ -61,8 +61,9 @@ def main() -> None:
             if not (Path(tmp) / f.name).exists():
                 (Path(tmp) / f.name).symlink_to(f.resolve())
         t0 = time.perf_counter()
-        res = run_marina(Path(tmp), Path(a.nav), False, list(available()), Path(tmp) / "out",
-                         MarinaRunConfig(), quiet=True)
+        out = Path(tmp) / "out"
+        res = write_marina(evaluate_marina(Path(tmp), Path(a.nav), False, list(available()),
+                                           out, MarinaRunConfig(), quiet=True), out)
         total = time.perf_counter() - t0
     fe = res["front_end"]
     print(f"Front-end: {fe['beams']} beams in {fe['seconds']:.1f} s = {fe['beams_per_s']:.0f} "

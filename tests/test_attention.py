@@ -245,8 +245,8 @@ class _PoisonedSim:
 
 @pytest.mark.parametrize("policy", ["salience", "information"])
 def test_policy_never_reads_the_truth(policy):
-    from linesam.attention import run_closed_loop
     from linesam.backends import Context, create
+    from linesam.evaluation.attention import run_closed_loop
 
     exp = _exp()
     outs = []

@@ -26,7 +26,12 @@ from linesam.datasets.marina.navigation import (
     dr_rmse,
     estimate_mounting,
 )
-from linesam.datasets.marina.scenario import MarinaConfig, build_scenario
+from linesam.datasets.marina.scenario import (
+    FrontEndStats,
+    MarinaConfig,
+    build_scenario,
+    marina_steps,
+)
 from linesam.datasets.marina.sonar_sim import SonarSimConfig, beam_poses, write_is_log
 from linesam.datasets.marina.walls import (
     generate_walls,
@@ -35,6 +40,7 @@ from linesam.datasets.marina.walls import (
 )
 from linesam.errors import InputError
 from linesam.evaluation.marina import with_marina_timing
+from linesam.evaluation.runner import run_backend
 from linesam.geometry import d_h
 from linesam.geometry.segments import segment_lines
 from linesam.geometry.transforms import between
@@ -346,11 +352,11 @@ def test_motion_correction_from_a_backend_estimate(logs, tmp_path):
     cfg = dataclasses.replace(MarinaConfig(), step_beams=50)  # buffer spans two steps
     scen_dr, _ = build_scenario(short, path, cfg, box)
     est = create("ekf", {}, Context(initial_pose=scen_dr.steps[0].true_pose))
-    scen_ekf, _ = build_scenario(short, path, cfg, box, estimator=est)
-    assert len(scen_ekf.steps) == len(scen_dr.steps)
+    trace = run_backend(est, marina_steps(short, path, cfg, FrontEndStats()))
+    assert len(trace.steps) == len(scen_dr.steps)
     assert est.estimate().step == len(scen_dr.steps) - 1
     za = np.concatenate([s.measurements.z_vehicle for s in scen_dr.steps])
-    zb = np.concatenate([s.measurements.z_vehicle for s in scen_ekf.steps])
+    zb = np.concatenate([s.measurements.z_vehicle for s in trace.steps])
     assert len(zb) > 0
     assert len(za) != len(zb) or not np.allclose(za, zb)  # the placement really changed
 

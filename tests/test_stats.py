@@ -7,7 +7,8 @@ import pytest
 
 from linesam.evaluation import stats as S
 from linesam.evaluation.experiment import ExperimentConfig
-from linesam.report.outputs import run_many
+from linesam.evaluation.runs import many_runs
+from linesam.report.outputs import aggregate_runs
 
 
 def test_bootstrap_ci_brackets_the_mean_and_shrinks_with_n():
@@ -37,7 +38,9 @@ def test_paired_wilcoxon_and_effect_size():
 
 def test_aggregate_carries_cis_and_paired_comparisons(tmp_path):
     cfg = ExperimentConfig.from_mapping({"arena": {"path": {"steps": 8}}})
-    run_many(cfg, ["kf", "phd"], list(range(6)), tmp_path, jobs=1, quiet=True)
+    seeds = list(range(6))
+    results = many_runs(cfg, ["kf", "phd"], seeds, tmp_path, jobs=1, quiet=True)
+    aggregate_runs(cfg, ["kf", "phd"], seeds, results, tmp_path)
     agg = json.loads((tmp_path / "aggregate.json").read_text())
     st = agg["conditions"]["heavy_noise"]["kf"]["final_spurious"]
     assert st["ci95"][0] <= st["mean"] <= st["ci95"][1]

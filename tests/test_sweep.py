@@ -14,7 +14,8 @@ from linesam.cli import main
 from linesam.errors import ConfigError
 from linesam.evaluation.executor import EXECUTORS, make_executor
 from linesam.evaluation.experiment import ExperimentConfig
-from linesam.report.outputs import run_many
+from linesam.evaluation.runs import many_runs
+from linesam.report.outputs import aggregate_runs
 
 
 def strip_timing(obj):
@@ -55,12 +56,14 @@ def test_twenty_seeds_identical_under_local_and_dask(tmp_path):
     from distributed import Client, LocalCluster
 
     cfg, seeds = _cfg(4), list(range(20))
-    run_many(cfg, ["kf", "phd"], seeds, tmp_path / "local", jobs=2, quiet=True,
-             executor="local")
+    local = many_runs(cfg, ["kf", "phd"], seeds, tmp_path / "local", jobs=2, quiet=True,
+                      executor="local")
+    aggregate_runs(cfg, ["kf", "phd"], seeds, local, tmp_path / "local")
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=False,
                       dashboard_address=None) as cluster, Client(cluster) as client:
-        run_many(cfg, ["kf", "phd"], seeds, tmp_path / "dask", quiet=True, executor="dask",
-                 scheduler=client)
+        dask = many_runs(cfg, ["kf", "phd"], seeds, tmp_path / "dask", quiet=True,
+                         executor="dask", scheduler=client)
+    aggregate_runs(cfg, ["kf", "phd"], seeds, dask, tmp_path / "dask")
     for s in seeds:
         a, b = (tmp_path / d / "runs" / f"seed-{s:04d}.json" for d in ("local", "dask"))
         assert _canon(a) == _canon(b), s

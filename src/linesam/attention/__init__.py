@@ -6,11 +6,12 @@ evaluation; imports back-ends, steps and geometry only, and never sees the truth
 * :mod:`~linesam.attention.local_map`: the estimate's segments in the predicted vehicle frame;
 * :mod:`~linesam.attention.salience`: the salience map and the information weight;
 * :mod:`~linesam.attention.policies`: fixed, sweep, random, salience, information (a registry);
-* :mod:`~linesam.attention.loop`: the closed loop policy -> simulator -> back-end -> policy.
+* :mod:`~linesam.attention.loop`: the policy's half of the closed loop, a step stream pinged
+  where the policy points (the evaluation's run loop runs the back-end on it).
 """
 
 from linesam.attention.local_map import ExtentTracker, LocalMap, keep_in_range, local_map
-from linesam.attention.loop import LoopRun, run_closed_loop
+from linesam.attention.loop import Pointing, pointed_steps
 from linesam.attention.policies import (
     AttentionConfig,
     Decision,
@@ -33,7 +34,7 @@ __all__ = [
     "Decision",
     "ExtentTracker",
     "LocalMap",
-    "LoopRun",
+    "Pointing",
     "Policy",
     "SalienceMap",
     "SensorLimits",
@@ -42,9 +43,9 @@ __all__ = [
     "grid_points",
     "keep_in_range",
     "local_map",
+    "pointed_steps",
     "pose_information",
     "register_policy",
-    "run_closed_loop",
     "salience_map",
     "strip_truth",
 ]

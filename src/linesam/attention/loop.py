@@ -1,9 +1,12 @@
-"""The closed loop: a policy reads the estimate, the simulator pings where the policy says.
+"""The policy's half of the closed loop: a step stream whose pings point where a policy says.
 
 Per step ``k``: the policy predicts the pose of ping ``k`` from the estimate after step
 ``k - 1`` and step ``k``'s odometry and chooses the pan; the simulator pings with that pan and
-returns the step; the back-end consumes the step; the policy observes the step *with the truth
-removed* (:func:`~linesam.attention.policies.strip_truth`) and the back-end's estimate.
+the stream yields the step; the back-end's estimate after it is sent back into the stream
+(``generator.send``, as :func:`linesam.evaluation.runner.run_backend` does), and the policy
+observes the step *with the truth removed* (:func:`~linesam.attention.policies.strip_truth`)
+and that estimate before it chooses the next pan. The back-end itself is run (and timed) by
+the evaluation's run loop, not here.
 The simulator is any object with ``done``, ``odometry`` (of the next step) and ``step(pan)``
 (e.g. :class:`linesam.datasets.arena.ArenaSimulator`); this module imports no dataset.
 """
@@ -11,14 +14,12 @@ The simulator is any object with ``done``, ``odometry`` (of the next step) and `
 from __future__ import annotations
 
 import time
+from collections.abc import Generator
 from dataclasses import dataclass, field
 from typing import Protocol
 
-import numpy as np
-from numpy.typing import NDArray
-
 from linesam.attention.policies import Decision, Policy, strip_truth
-from linesam.backends.base import Estimate, Estimator, Result
+from linesam.backends.base import Estimate
 from linesam.steps import Odometry, Step
 
 
@@ -33,48 +34,34 @@ class SteppedSimulator(Protocol):
 
 
 @dataclass
-class LoopRun:
-    """What a closed-loop run leaves: the steps (with truth, for scoring only), the estimate
-    after each step, the step times of the back-end and of the policy [s], the pans [rad], the
-    policy's mode per step, the decisions kept at ``keep_decisions`` steps and the
-    back-end's final result."""
+class Pointing:
+    """What the policy did in a closed-loop run: its time per step [s], the pan of each ping
+    [rad, vehicle frame], its mode per step and the decisions kept at the requested steps."""
 
-    steps: list[Step]
-    estimates: list[Estimate]
-    times: list[float]
-    policy_times: list[float]
-    pans: NDArray[np.float64]
-    modes: list[str]
+    policy_times: list[float] = field(default_factory=list)
+    pans: list[float] = field(default_factory=list)
+    modes: list[str] = field(default_factory=list)
     decisions: dict[int, Decision] = field(default_factory=dict)
-    result: Result | None = None
 
 
-def run_closed_loop(sim: SteppedSimulator, estimator: Estimator, policy: Policy,
-                    keep_decisions: tuple[int, ...] = (), progress=None) -> LoopRun:
-    """Run the loop to the simulator's end (see the module docstring)."""
-    steps, estimates, times, ptimes, pans, modes = [], [], [], [], [], []
-    decisions: dict[int, Decision] = {}
+def pointed_steps(sim: SteppedSimulator, policy: Policy, record: Pointing,
+                  keep_decisions: tuple[int, ...] = ()) -> Generator[Step, Estimate, None]:
+    """The simulator's steps to its end, each pinged where ``policy`` chooses (see the module
+    docstring); every step's estimate must be sent back. ``record`` is filled on the way."""
     while not sim.done:
         t0 = time.perf_counter()
         pan = policy.choose(sim.odometry)
-        ptimes.append(time.perf_counter() - t0)
+        record.policy_times.append(time.perf_counter() - t0)
         step = sim.step(pan)
         step.validate()
-        t0 = time.perf_counter()
-        estimator.step(step)
-        est = estimator.estimate()
-        times.append(time.perf_counter() - t0)
+        est = yield step
+        if est is None:
+            raise ValueError("pointed_steps: send each step's estimate back (generator.send)")
         policy.observe(strip_truth(step), est)
-        steps.append(step)
-        estimates.append(est)
-        pans.append(pan)
-        modes.append(policy.last.mode if policy.last is not None else "")
+        record.pans.append(pan)
+        record.modes.append(policy.last.mode if policy.last is not None else "")
         if step.index in keep_decisions and policy.last is not None:
-            decisions[step.index] = policy.last
-        if progress is not None:
-            progress.update(1)
-    return LoopRun(steps, estimates, times, ptimes, np.array(pans), modes, decisions,
-                   estimator.result())
+            record.decisions[step.index] = policy.last
 
 
-__all__ = ["LoopRun", "SteppedSimulator", "run_closed_loop"]
+__all__ = ["Pointing", "SteppedSimulator", "pointed_steps"]

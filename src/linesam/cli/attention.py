@@ -12,8 +12,14 @@ from linesam.errors import LinesamError
 
 
 def cmd_attention(args: argparse.Namespace) -> int:
-    from linesam.evaluation.attention import AttentionExperiment, policy_names
-    from linesam.report.attention import run_attention
+    from linesam.datasets.registry import dataset_info
+    from linesam.evaluation.attention import (
+        AttentionExperiment,
+        policy_names,
+        run_seeds,
+        salience_runs,
+    )
+    from linesam.report.attention import write_attention
     from linesam.report.outputs import parse_seeds
 
     positive_int("--jobs", args.jobs)
@@ -21,10 +27,9 @@ def cmd_attention(args: argparse.Namespace) -> int:
     seeds = parse_seeds(args.seeds)
     if len(seeds) < 2:
         raise LinesamError("--seeds needs at least two seeds for the paired comparisons")
-    if args.dataset == "marina":
-        return _marina(args, seeds)
-    if args.dataset != "arena":
-        raise LinesamError(f"unknown dataset {args.dataset!r} (available: arena, marina)")
+    info, source = dataset_info(args.dataset, steerable=True)
+    if info.name == "marina":  # each steerable dataset has its own attention experiment
+        return _marina(args, seeds, source)
     policies = policy_names(args.policies)
     exp = AttentionExperiment.load(args.config, args.backend)
     if args.steps is not None:
@@ -41,7 +46,9 @@ def cmd_attention(args: argparse.Namespace) -> int:
     out = Path(args.out)
     command = "linesam attention " + " ".join(shlex.quote(a) for a in sys.argv[2:]) \
         if len(sys.argv) > 1 and sys.argv[1] == "attention" else "linesam attention"
-    data = run_attention(exp, policies, seeds, out, args.jobs, args.quiet, args.seeds, command)
+    results = run_seeds(exp, policies, seeds, out, args.jobs, args.quiet)
+    data = write_attention(exp, policies, seeds, results, salience_runs(exp, policies, seeds[0]),
+                           out, args.seeds, command)
     if not args.quiet:
         print(f"{data['n_seeds']} seeds, back-end {data['backend']} -> {out / 'report.md'}")
         for p, st in data["per_policy"].items():
@@ -54,13 +61,19 @@ def cmd_attention(args: argparse.Namespace) -> int:
     return 0
 
 
-def _marina(args: argparse.Namespace, seeds: list[int]) -> int:
+def _marina(args: argparse.Namespace, seeds: list[int], source: str | None) -> int:
+    """``--dataset marina[:DIR]``: the logs from DIR, else ``--nav``, else the cache."""
     import dataclasses
 
     from linesam.backends import backend_class
     from linesam.cli.common import default_nav, require_nav
-    from linesam.evaluation.attention import MARINA_BASELINE, MarinaAttention, policy_names
-    from linesam.report.attention import run_marina_attention
+    from linesam.evaluation.attention import (
+        MARINA_BASELINE,
+        MarinaAttention,
+        marina_seeds,
+        policy_names,
+    )
+    from linesam.report.attention import write_marina_attention
 
     if args.config:
         raise LinesamError("--config is for the arena; the marina takes --steps, "
@@ -70,7 +83,7 @@ def _marina(args: argparse.Namespace, seeds: list[int]) -> int:
     names = [p for p in policy_names(asked)
              if p != "fixed" or "fixed" in [a.strip() for a in asked.split(",")]]
     policies = [MARINA_BASELINE, *names]
-    cfg = MarinaAttention(require_nav(str(args.nav or default_nav())))
+    cfg = MarinaAttention(require_nav(str(source or args.nav or default_nav())))
     if args.backend:
         cls = backend_class(args.backend)
         if cls.uses_true_pose or cls.baseline:
@@ -88,8 +101,8 @@ def _marina(args: argparse.Namespace, seeds: list[int]) -> int:
     out = Path(args.out)
     command = "linesam attention " + " ".join(shlex.quote(a) for a in sys.argv[2:]) \
         if len(sys.argv) > 1 and sys.argv[1] == "attention" else "linesam attention"
-    data = run_marina_attention(cfg, policies, seeds, out, args.jobs, args.quiet, args.seeds,
-                                command)
+    results = marina_seeds(cfg, policies, seeds, out, args.jobs, args.quiet)
+    data = write_marina_attention(cfg, policies, seeds, results, out, args.seeds, command)
     if not args.quiet:
         print(f"marina, {data['n_seeds']} seeds, back-end {data['backend']} -> "
               f"{out / 'report.md'}")
@@ -108,8 +121,9 @@ def register(sub) -> None:
         "pan of each ping from the back-end's estimate), on the same seeds, and write "
         "attention.json, runs/, figures and report.md into --out. Equal ping budget: one ping "
         "per step for every policy.")
-    r.add_argument("--dataset", default="arena", help="arena (default) or marina (sector "
-                   "scanning re-simulated along the recorded track vs the continuous scan)")
+    r.add_argument("--dataset", default="arena", help="a registered dataset with a steerable "
+                   "sonar: arena (default) or marina (sector scanning re-simulated along the "
+                   "recorded track vs the continuous scan)")
     r.add_argument("--nav", help="marina navigation logs (default: the dataset cache, "
                    "`linesam data path stpere`, filled by `linesam data fetch stpere`)")
     r.add_argument("--sector-deg", type=float, help="marina: sector width [deg] (default 90)")

@@ -19,8 +19,8 @@ from linesam.errors import LinesamError
 
 def cmd_marina(args: argparse.Namespace) -> int:
     from linesam.backends import available
-    from linesam.evaluation.marina import MarinaRunConfig
-    from linesam.report.marina import run_marina
+    from linesam.evaluation.marina import MarinaRunConfig, evaluate_marina
+    from linesam.report.marina import write_marina
 
     if args.data is not None and args.simulate_sonar:
         raise LinesamError("give either --data DIR (with the real _IS.log) or --simulate-sonar")
@@ -32,8 +32,10 @@ def cmd_marina(args: argparse.Namespace) -> int:
     with config_file(args.config):
         cfg = MarinaRunConfig.load(args.config)
     backends = backends_arg(args.backends, list(available()))
-    res = run_marina(Path(args.data) if args.data else None, Path(args.nav), args.simulate_sonar,
-                     backends, Path(args.out), cfg, args.quiet, args.max_steps)
+    ev = evaluate_marina(Path(args.data) if args.data else None, Path(args.nav),
+                         args.simulate_sonar, backends, Path(args.out), cfg, args.quiet,
+                         args.max_steps)
+    res = write_marina(ev, Path(args.out))
     if not args.quiet:
         print(f"{res['steps']} steps -> {Path(args.out) / 'report.md'}")
         for b, d in res["backends"].items():

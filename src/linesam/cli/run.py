@@ -12,13 +12,15 @@ from linesam.errors import LinesamError
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    from linesam.datasets.registry import dataset_info
     from linesam.evaluation.experiment import ExperimentConfig
-    from linesam.report.outputs import parse_seeds, run_many, run_single
+    from linesam.evaluation.runs import many_runs, single_run
+    from linesam.io import ensure_writable_dir
+    from linesam.report.outputs import aggregate_runs, parse_seeds, write_single
 
-    if args.dataset.startswith("steps:"):
-        return _run_steps(args)
-    if args.dataset != "arena":
-        raise LinesamError(f"unknown dataset {args.dataset!r} (available: arena, steps:FILE)")
+    info, source = dataset_info(args.dataset)
+    if info.name != "arena":
+        return _run_stream(args, info, source)
     positive_int("--steps", args.steps)
     positive_int("--jobs", args.jobs)
     if args.seed is not None and args.seed < 0:
@@ -41,15 +43,17 @@ def cmd_run(args: argparse.Namespace) -> int:
     backends = backends_arg(args.backends, cfg.default_backends)
     out = Path(args.out)
     if seeds is not None:
-        agg = run_many(cfg, backends, seeds, out, args.jobs, args.quiet, args.seeds,
-                       args.executor, args.scheduler)
+        results = many_runs(cfg, backends, seeds, out, args.jobs, args.quiet, args.executor,
+                            args.scheduler)
+        agg = aggregate_runs(cfg, backends, seeds, results, out, args.seeds)
         if not args.quiet:
             print(f"{agg['n_seeds']} seeds -> {out / 'report.md'}")
             for line in agg["findings"]:
                 print(line)
         return 0
     seed = cfg.seed if args.seed is None else args.seed
-    res = run_single(cfg, backends, seed, out, args.quiet)
+    ensure_writable_dir(out)
+    res = write_single(*single_run(cfg, backends, seed, args.quiet), out)
     if not args.quiet:
         print(f"seed {seed} -> {out / 'report.md'}")
         for cond, data in res["conditions"].items():
@@ -64,18 +68,28 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _run_steps(args: argparse.Namespace) -> int:
-    """``--dataset steps:FILE``: the back-ends on a step-stream file."""
+def _run_stream(args: argparse.Namespace, info, source: str | None) -> int:
+    """Any registered dataset but the arena (e.g. ``steps:FILE``): the back-ends on its one
+    stream (``--seed``: the seed of whatever the dataset simulates, ``--steps``: at most that
+    many steps); a source that is a file is recorded by its sha256."""
     from linesam.backends import available
     from linesam.evaluation.experiment import ExperimentConfig
-    from linesam.report.outputs import run_steps_file
+    from linesam.evaluation.runs import stream_backends, stream_run
+    from linesam.io import ensure_writable_dir
+    from linesam.report.outputs import write_stream
 
-    if args.seeds is not None or args.conditions is not None or args.steps is not None:
-        raise LinesamError("--seeds, --conditions and --steps do not apply to steps:FILE")
+    if args.seeds is not None or args.conditions is not None:
+        raise LinesamError(f"--seeds and --conditions do not apply to {info.usage} (one "
+                           "stream; they are the arena's)")
+    positive_int("--steps", args.steps)
     cfg = ExperimentConfig.load(args.config, args.preset)
     backends = None if args.backends is None else backends_arg(args.backends, list(available()))
-    res = run_steps_file(Path(args.dataset[len("steps:"):]), cfg, backends, Path(args.out),
-                         args.quiet)
+    scen = info.load(source, args.seed or 0, args.steps)
+    backends = stream_backends(scen, backends, args.dataset)
+    file = Path(source) if info.source == "FILE" else None
+    ensure_writable_dir(Path(args.out))
+    res = write_stream(*stream_run(scen, cfg, backends, args.dataset, file, args.quiet),
+                       Path(args.out), file.name if file is not None else args.dataset)
     if not args.quiet:
         print(f"{res['n_steps']} steps -> {Path(args.out) / 'report.md'}")
         for b, d in res["conditions"]["steps"]["backends"].items():
@@ -92,8 +106,9 @@ def register(sub) -> None:
                        " stream of each condition and write results.json, steps.csv, figures "
                        "and report.md into --out (many seeds: runs/, aggregate.json, "
                        "summary.csv).")
-    r.add_argument("--dataset", default="arena", help="arena (default) or steps:FILE, a "
-                   "step-stream file (docs/steps-format.md)")
+    r.add_argument("--dataset", default="arena", help="a registered dataset: arena (the "
+                   "default; presets, conditions, seeds), steps:FILE (a step-stream file, "
+                   "docs/steps-format.md) or marina[:DIR] (see linesam.datasets.registry)")
     r.add_argument("--preset", choices=["mapping", "slam"],
                    help="default conditions and back-ends: 'mapping' (the thesis's KF vs GM-PHD "
                    "mapping: every mapping-only back-end on low_noise and heavy_noise; the "

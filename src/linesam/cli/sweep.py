@@ -12,8 +12,9 @@ from linesam.cli.common import add_executor_args, positive_int
 def cmd_sweep(args: argparse.Namespace) -> int:
     from linesam.config import config_file, load_toml
     from linesam.evaluation.experiment import preset_backends
+    from linesam.evaluation.runs import sweep_runs
     from linesam.evaluation.sweep import parse_sweep
-    from linesam.report.outputs import parse_seeds, run_sweep
+    from linesam.report.outputs import parse_seeds, write_sweep
 
     positive_int("--jobs", args.jobs)
     with config_file(args.config):
@@ -23,7 +24,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         sweep = parse_sweep(data, args.preset, lambda cfg: preset_backends(cfg.preset),
                             parse_seeds, where="sweep")
     out = Path(args.out)
-    res = run_sweep(sweep, out, args.executor, args.jobs, args.scheduler, args.quiet)
+    counts, results = sweep_runs(sweep, out, args.executor, args.jobs, args.scheduler,
+                                 args.quiet)
+    res = write_sweep(sweep, counts, results, out)
     if not args.quiet:
         print(f"{len(res['points'])} points x {len(res['seeds'])} seeds: "
               f"{res['runs_computed']} computed, {res['runs_skipped']} already complete "

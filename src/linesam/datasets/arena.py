@@ -19,6 +19,7 @@ per visible piece of the arc.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Annotated, Literal
 
@@ -368,12 +369,22 @@ def make_arena(
     return Scenario("arena", steps, sim.truth, sim.metadata())
 
 
+def load(source: str | None = None, seed: int = 0, max_steps: int | None = None) -> Scenario:
+    """The dataset registry's loader (:mod:`linesam.datasets.registry`): the arena of the
+    default :class:`ArenaConfig` on ``seed``, ``max_steps`` steps if given; no source."""
+    cfg = ArenaConfig()
+    if max_steps is not None:
+        cfg = dataclasses.replace(cfg, path=dataclasses.replace(cfg.path, steps=max_steps))
+    return make_arena(cfg, np.random.SeedSequence(seed))
+
+
 __all__ = [
     "ArenaConfig",
     "ArenaSimulator",
     "PathConfig",
     "SonarConfig",
     "arena_truth",
+    "load",
     "make_arena",
     "observe",
     "simulate_path",

@@ -322,3 +322,14 @@ def steps_text(scenario: Scenario) -> str:
     head = header_record(scenario.name, scenario.truth,
                          scenario.metadata.get("clutter_density", 0.0))
     return "\n".join(json.dumps(r) for r in [head, *map(step_record, scenario.steps)]) + "\n"
+
+
+def load(source: str | None, seed: int = 0, max_steps: int | None = None) -> Scenario:
+    """The dataset registry's loader (:mod:`linesam.datasets.registry`): the step-stream file
+    ``source`` (``seed`` unused: nothing is simulated), its first ``max_steps`` steps if given."""
+    if not source:
+        raise InputError("steps: needs a file (steps:FILE)")
+    scen = read_steps(source)
+    if max_steps is not None:
+        scen.steps = scen.steps[:max_steps]
+    return scen

@@ -36,21 +36,28 @@ from scipy import stats
 from linesam import source_digest
 from linesam.attention import (
     AttentionConfig,
-    LoopRun,
+    Decision,
+    Pointing,
+    Policy,
     SensorLimits,
     available_policies,
     create_policy,
-    run_closed_loop,
+    pointed_steps,
 )
-from linesam.backends import Context, backend_class, create, pose_backends
+from linesam.attention.loop import SteppedSimulator
+from linesam.backends import Context, Estimator, backend_class, create, pose_backends
 from linesam.config import load_toml
 from linesam.datasets.arena import ArenaConfig, ArenaSimulator
 from linesam.errors import ConfigError
+from linesam.evaluation.executor import make_executor
 from linesam.evaluation.experiment import (
     SLAM_CONDITIONS,
     ExperimentConfig,
     score_backend,
 )
+from linesam.evaluation.runner import BackendTrace, progress_observer, run_backend
+from linesam.evaluation.sweep import RunTask, execute, run_path
+from linesam.io import ensure_writable_dir
 from linesam.steps import Scenario
 
 DEFAULT_BACKEND = "ekf"
@@ -158,6 +165,31 @@ def policy_names(text: str | None) -> list[str]:
     return ["fixed", *[n for n in names if n != "fixed"]]
 
 
+@dataclass
+class LoopRun(BackendTrace):
+    """A closed-loop run: the back-end's trace (steps with truth, for scoring only; estimates;
+    step times [s]; result) and the policy's: its time per step [s], the pans [rad], its mode
+    per step and the decisions kept at ``keep_decisions`` steps."""
+
+    policy_times: list[float] = field(default_factory=list)
+    pans: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    modes: list[str] = field(default_factory=list)
+    decisions: dict[int, Decision] = field(default_factory=dict)
+
+
+def run_closed_loop(sim: SteppedSimulator, estimator: Estimator, policy: Policy,
+                    keep_decisions: tuple[int, ...] = (), progress=None) -> LoopRun:
+    """The closed loop to the simulator's end: the run loop
+    (:func:`~linesam.evaluation.runner.run_backend`) on the stream
+    :func:`~linesam.attention.loop.pointed_steps`, which receives each estimate."""
+    pointing = Pointing()
+    trace = run_backend(estimator, pointed_steps(sim, policy, pointing, keep_decisions),
+                        progress_observer(progress))
+    return LoopRun(trace.steps, trace.estimates, trace.times, trace.result,
+                   pointing.policy_times, np.array(pointing.pans), pointing.modes,
+                   pointing.decisions)
+
+
 def closed_loop(exp: AttentionExperiment, policy: str, seed: int,
                 keep_decisions: tuple[int, ...] = ()) -> tuple[LoopRun, Scenario]:
     """One closed-loop run of ``policy`` with the experiment's back-end on seed ``seed``."""
@@ -190,7 +222,7 @@ def score_run(exp: AttentionExperiment | ExperimentConfig, run: LoopRun, scen: S
     """The per-seed scores of one closed-loop run (see :data:`METRICS`)."""
     ecfg = exp.experiment if isinstance(exp, AttentionExperiment) else exp
     name = backend or exp.backend
-    br = score_backend(name, scen, run.estimates, run.times, run.result, ecfg)
+    br = score_backend(name, scen, run, ecfg)
     s = br.summary
     final = run.estimates[-1]
     P = final.pose_cov
@@ -418,19 +450,81 @@ def marina_seed(cfg: MarinaAttention, policies: list[str], seed: int) -> dict[st
     return out
 
 
+# ----------------------------------------------------------------------------- seeds
+
+
+def _arena_seed(cfg: dict, policies: list[str], seed: int) -> dict[str, Any]:
+    """One arena seed in a worker: every policy's closed loop, with the run's digest."""
+    exp = AttentionExperiment.from_mapping(cfg)
+    return {"seed": seed, "config_digest": exp.digest(policies),
+            "policies": run_seed(exp, policies, seed)}
+
+
+def _marina_seed(cfg: dict, policies: list[str], seed: int) -> dict[str, Any]:
+    """One marina noise seed in a worker: every policy's re-simulated scan, with the digest."""
+    m = MarinaAttention.from_dict(cfg)
+    return {"seed": seed, "config_digest": m.digest(policies),
+            "policies": marina_seed(m, policies, seed)}
+
+
+def _run_all(fn, cfg: dict, digest: str, policies: list[str], seeds: list[int], folder: Path,
+             jobs: int | None, quiet: bool, desc: str) -> list[dict[str, Any]]:
+    """Every seed through the sweep executor (one atomic ``runs/seed-NNNN.json`` each, complete
+    ones reused by digest, Ctrl-C stops at once); the per-seed results in seed order."""
+    ensure_writable_dir(folder)
+    tasks = [RunTask(run_path(folder, s), digest, cfg, tuple(policies), s) for s in seeds]
+    ex = make_executor(None, jobs)
+    try:
+        execute(tasks, ex, quiet, desc=desc, fn=fn)
+    finally:
+        ex.close()
+    return [json.loads(t.path.read_text()) for t in tasks]
+
+
+def run_seeds(exp: AttentionExperiment, policies: list[str], seeds: list[int], out: Path,
+              jobs: int | None = None, quiet: bool = False) -> list[dict[str, Any]]:
+    """Run (or reuse) every arena seed into ``out/runs/``; the per-seed results in seed
+    order."""
+    return _run_all(_arena_seed, exp.to_dict(), exp.digest(policies), policies, seeds,
+                    out / "runs", jobs, quiet, "seeds")
+
+
+def marina_seeds(cfg: MarinaAttention, policies: list[str], seeds: list[int], out: Path,
+                 jobs: int | None = None, quiet: bool = False) -> list[dict[str, Any]]:
+    """Run (or reuse) every marina noise seed into ``out/runs/``; the per-seed results in
+    seed order."""
+    return _run_all(_marina_seed, cfg.to_dict(), cfg.digest(policies), policies, seeds,
+                    out / "runs", jobs, quiet, "marina seeds")
+
+
+def salience_runs(exp: AttentionExperiment, policies: list[str], seed: int
+                  ) -> dict[str, tuple[LoopRun, Scenario]]:
+    """The attentive policies among ``policies`` re-run on ``seed`` with every decision kept
+    (for the salience-map figures): ``{policy: (run, scenario)}``, empty if none."""
+    shown = [p for p in ("salience", "information") if p in policies]
+    if not shown:
+        return {}
+    return run_seed(exp, shown, seed, keep_decisions=tuple(range(exp.arena.path.steps)))["_runs"]
+
+
 __all__ = [
     "DEFAULT_BACKEND",
     "MARINA_BASELINE",
     "METRICS",
     "AttentionExperiment",
+    "LoopRun",
     "MarinaAttention",
     "closed_loop",
     "comparisons",
     "goal_check",
     "marina_seed",
+    "marina_seeds",
     "paired",
     "policy_names",
     "rank_biserial",
+    "run_closed_loop",
     "run_seed",
+    "run_seeds",
+    "salience_runs",
     "score_run",
 ]

@@ -20,7 +20,6 @@ import copy
 import dataclasses
 import hashlib
 import json
-import time
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -38,6 +37,7 @@ from linesam.backends import (
 from linesam.config import load_toml
 from linesam.datasets.arena import ArenaConfig, PathConfig, SonarConfig, make_arena
 from linesam.errors import ConfigError
+from linesam.evaluation.runner import BackendTrace, progress_observer, run_backend
 from linesam.metrics import trajectory as T
 from linesam.metrics.maps import EvaluationConfig, score_map
 from linesam.steps import Scenario
@@ -297,16 +297,17 @@ def context_of(scenario: Scenario) -> Context:
     )
 
 
-def score_backend(name: str, scenario: Scenario, estimates: list[Estimate],
-                  times: list[float], result: Result, cfg: ExperimentConfig,
+def score_backend(name: str, scenario: Scenario, trace: BackendTrace, cfg: ExperimentConfig,
                   seen_per_step: list[set[int]] | None = None) -> BackendRun:
     """Score one back-end's per-step estimates (and step times) on a scenario."""
     truth = scenario.truth
+    estimates, result = trace.estimates, trace.result
     seen_per_step = seen_per_step or seen_landmarks(scenario)
     cls = available().get(name)
     check_extent = bool(cls is not None and cls.keeps_extents)
     rows = []
-    for st, e, dt, seen_k in zip(scenario.steps, estimates, times, seen_per_step, strict=True):
+    for st, e, dt, seen_k in zip(scenario.steps, estimates, trace.times, seen_per_step,
+                                 strict=True):
         row = {"step": st.index, "time_s": dt,
                **score_map(e.map.lines, truth, seen_k, cfg.evaluation, e.map.extents,
                            check_extent).to_dict()}
@@ -334,25 +335,16 @@ def score_backend(name: str, scenario: Scenario, estimates: list[Estimate],
 def run_condition(
     scenario: Scenario, backends: list[str], cfg: ExperimentConfig, progress=None
 ) -> ConditionRun:
-    """Run each back-end on the same scenario and score every step."""
+    """Run each back-end on the same scenario (:func:`~linesam.evaluation.runner.run_backend`)
+    and score every step."""
     scenario.validate()
     context = context_of(scenario)
     seen_per_step = seen_landmarks(scenario)
     runs: dict[str, BackendRun] = {}
     for name in backends:
         est = create(name, cfg.backends.get(name, {}), context)
-        snaps, times = [], []
-        for st in scenario.steps:
-            t0 = time.perf_counter()  # a step is what a user runs: step() and estimate()
-            est.step(st)
-            snaps.append(est.estimate())
-            times.append(time.perf_counter() - t0)
-            if progress is not None:
-                progress.update(1)
-        t0 = time.perf_counter()
-        result = est.result()  # the batch smoother solves (and realigns) here
-        result.diagnostics["result_time_s"] = time.perf_counter() - t0
-        runs[name] = score_backend(name, scenario, snaps, times, result, cfg, seen_per_step)
+        trace = run_backend(est, scenario.steps, progress_observer(progress))
+        runs[name] = score_backend(name, scenario, trace, cfg, seen_per_step)
     return ConditionRun(scenario.name, scenario, runs)
 
 

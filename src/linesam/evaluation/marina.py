@@ -19,7 +19,6 @@ import copy
 import dataclasses
 import hashlib
 import json
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -32,7 +31,13 @@ from linesam import source_digest
 from linesam.backends import backend_class, create, pose_backends
 from linesam.config import ConfigSection, load_toml
 from linesam.datasets.marina.logs import PREFIX, load_logs
-from linesam.datasets.marina.scenario import FrontEndStats, MarinaConfig, build_scenario
+from linesam.datasets.marina.scenario import (
+    FrontEndStats,
+    MarinaConfig,
+    build_scenario,
+    marina_scenario,
+    marina_steps,
+)
 from linesam.datasets.marina.sonar_sim import SonarSimConfig, write_is_log
 from linesam.datasets.marina.walls import load_walls
 from linesam.errors import ConfigError, InputError
@@ -44,6 +49,7 @@ from linesam.evaluation.experiment import (
     run_condition,
     score_backend,
 )
+from linesam.evaluation.runner import progress_observer, run_backend
 from linesam.io import ensure_writable_dir
 from linesam.metrics import trajectory as T
 from linesam.metrics.maps import EvaluationConfig
@@ -154,26 +160,21 @@ def evaluate_marina(data: Path | None, nav: Path, simulate: bool, backends: list
     in_loop = []
     if mcfg.motion_correction == "estimate":  # pose back-ends get their own measurement stream
         in_loop = [b for b in backends if b in pose_backends()]
-    with tqdm(total=len(backends) * len(scen.steps), desc="back-ends", unit="step",
+    runs = len(backends) + ("phd" in backends)  # the constant-p_D GM-PHD beside phd
+    with tqdm(total=runs * len(scen.steps), desc="back-ends", unit="step",
               disable=quiet) as bar:
         run = run_condition(scen, [b for b in backends if b not in in_loop], exp, bar)
         for b in in_loop:  # scored on the stream it produced, from its in-loop estimates
             est = create(b, cfg.backends.get(b, {}), context_of(scen))
-            scen_b, fe_b = build_scenario(logs, is_path, mcfg, walls, estimator=est)
-            run.backends[b] = score_backend(b, scen_b, fe_b.estimates, fe_b.estimator_times,
-                                            est.result(), exp)
-            bar.update(len(scen_b.steps))
+            trace = run_backend(est, marina_steps(logs, is_path, mcfg, FrontEndStats()),
+                                progress_observer(bar))
+            scen_b = marina_scenario(logs, mcfg, trace.steps, walls)
+            run.backends[b] = score_backend(b, scen_b, trace, exp)
         if "phd" in backends:  # the thesis's constant p_D beside the field-of-view-aware one
             est = create("phd", {**cfg.backends.get("phd", {}), "fov_aware": False},
                          context_of(scen))
-            snaps, times = [], []
-            for st in scen.steps:
-                t0 = time.perf_counter()
-                est.step(st)
-                times.append(time.perf_counter() - t0)
-                snaps.append(est.estimate())
-            run.backends[PHD_CONSTANT] = score_backend(PHD_CONSTANT, scen, snaps, times,
-                                                       est.result(), exp)
+            trace = run_backend(est, scen.steps, progress_observer(bar))
+            run.backends[PHD_CONSTANT] = score_backend(PHD_CONSTANT, scen, trace, exp)
     ref = np.array([s.true_pose[:2] for s in scen.steps])
     config = {"marina": mcfg.to_dict(), "sonar_sim": cfg.sonar_sim.to_dict(),
               "evaluation": cfg.evaluation.to_dict(), "backends": cfg.backends}

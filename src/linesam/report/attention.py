@@ -1,11 +1,12 @@
-"""``linesam attention`` outputs: per-seed results, ``attention.json``, figures, ``report.md``.
+"""``linesam attention`` outputs from the per-seed results: ``attention.json``, figures,
+``report.md``.
 
-Seeds run through the sweep executor (:mod:`linesam.evaluation.executor`; one JSON file per
-seed under ``runs/``, reused when its config digest matches); the first seed is re-run in the
-main process to draw the salience maps. Figures (PNG): the salience map over the arena at a
-few steps, the pan per step, and the ATE and walls-found distributions per policy. Every number
-in the report is computed from the saved per-seed results; the paired comparisons list every
-policy and every metric.
+The seeds are run by :mod:`linesam.evaluation.attention` (one JSON file per seed under
+``runs/``, reused when its config digest matches; the first seed re-run in the main process
+with its decisions kept, for the salience maps); nothing here runs a back-end. Figures (PNG):
+the salience map over the arena at a few steps, the pan per step, and the ATE and walls-found
+distributions per policy. Every number in the report is computed from the saved per-seed
+results; the paired comparisons list every policy and every metric.
 """
 
 from __future__ import annotations
@@ -25,17 +26,15 @@ from linesam.evaluation.attention import (
     MARINA_BASELINE,
     METRICS,
     AttentionExperiment,
+    LoopRun,
     MarinaAttention,
     comparisons,
     goal_check,
-    marina_seed,
-    run_seed,
 )
-from linesam.evaluation.executor import make_executor
-from linesam.evaluation.sweep import RunTask, execute, run_path
 from linesam.geometry.transforms import transform_point_to_map
-from linesam.io import ensure_writable_dir, save_figure, write_json
+from linesam.io import save_figure, write_json
 from linesam.report.html import write_report
+from linesam.steps import Scenario
 
 _POLICY_COLOURS = {"fixed": "0.35", "sweep": "tab:blue", "random": "tab:orange",
                    "salience": "tab:red", "information": "tab:green"}
@@ -43,41 +42,6 @@ _POLICY_COLOURS = {"fixed": "0.35", "sweep": "tab:blue", "random": "tab:orange",
 
 def colour(p: str, i: int = 0) -> str:
     return _POLICY_COLOURS.get(p, f"C{(i + 5) % 10}")
-
-
-def _arena_seed(cfg: dict, policies: list[str], seed: int) -> dict[str, Any]:
-    """One arena seed in a worker: every policy's closed loop, with the run's digest."""
-    exp = AttentionExperiment.from_mapping(cfg)
-    return {"seed": seed, "config_digest": exp.digest(policies),
-            "policies": run_seed(exp, policies, seed)}
-
-
-def _marina_seed(cfg: dict, policies: list[str], seed: int) -> dict[str, Any]:
-    """One marina noise seed in a worker: every policy's re-simulated scan, with the digest."""
-    m = MarinaAttention.from_dict(cfg)
-    return {"seed": seed, "config_digest": m.digest(policies),
-            "policies": marina_seed(m, policies, seed)}
-
-
-def _run_all(fn, cfg: dict, digest: str, policies: list[str], seeds: list[int], folder: Path,
-             jobs: int | None, quiet: bool, desc: str) -> list[dict[str, Any]]:
-    """Every seed through the sweep executor (one atomic ``runs/seed-NNNN.json`` each, complete
-    ones reused by digest, Ctrl-C stops at once); the per-seed results in seed order."""
-    tasks = [RunTask(run_path(folder, s), digest, cfg, tuple(policies), s) for s in seeds]
-    ex = make_executor(None, jobs)
-    try:
-        execute(tasks, ex, quiet, desc=desc, fn=fn)
-    finally:
-        ex.close()
-    return [json.loads(t.path.read_text()) for t in tasks]
-
-
-def run_seeds(exp: AttentionExperiment, policies: list[str], seeds: list[int], out: Path,
-              jobs: int | None = None, quiet: bool = False) -> list[dict[str, Any]]:
-    """Run (or reuse) every seed; returns the per-seed results in seed order."""
-    ensure_writable_dir(out / "runs")
-    return _run_all(_arena_seed, exp.to_dict(), exp.digest(policies), policies, seeds,
-                    out / "runs", jobs, quiet, "seeds")
 
 
 # ----------------------------------------------------------------------------- figures
@@ -315,14 +279,16 @@ def _pct(v: np.ndarray) -> dict[str, float | None]:
             "p90": float(np.percentile(v, 90)), "mean": float(np.mean(v))}
 
 
-def run_attention(exp: AttentionExperiment, policies: list[str], seeds: list[int], out: Path,
-                  jobs: int | None = None, quiet: bool = False, seeds_label: str = "",
-                  command: str = "linesam attention") -> dict[str, Any]:
-    """The whole command: runs, attention.json, figures, report.md; returns attention.json."""
+def write_attention(exp: AttentionExperiment, policies: list[str], seeds: list[int],
+                    results: list[dict[str, Any]],
+                    salience: dict[str, tuple[LoopRun, Scenario]], out: Path,
+                    seeds_label: str = "", command: str = "linesam attention"
+                    ) -> dict[str, Any]:
+    """attention.json, figures and report.md from the per-seed ``results``
+    (:func:`linesam.evaluation.attention.run_seeds`) and the first seed's runs with their
+    decisions (:func:`~linesam.evaluation.attention.salience_runs`); returns attention.json."""
     from linesam import __version__
 
-    out = ensure_writable_dir(out)
-    results = run_seeds(exp, policies, seeds, out, jobs, quiet)
     per_seed = {p: [r["policies"][p] for r in results] for p in policies}
     comp = comparisons(per_seed)
     goal = goal_check(comp, per_seed)
@@ -367,22 +333,18 @@ def run_attention(exp: AttentionExperiment, policies: list[str], seeds: list[int
     s0 = seeds[0]
     snap = [k for k in (5, exp.arena.path.steps // 2, exp.arena.path.steps - 1)
             if k < exp.arena.path.steps]
-    shown = [p for p in ("salience", "information") if p in policies]
-    if shown:
-        res0 = run_seed(exp, shown, s0, keep_decisions=tuple(range(exp.arena.path.steps)))
-        for p in shown:
-            run, scen = res0["_runs"][p]
-            cand = [k for k in range(exp.arena.path.steps)
-                    if k in run.decisions and run.decisions[k].salience is not None]
-            pick = sorted({min(cand, key=lambda c, t=t: abs(c - t)) for t in snap}) if cand \
-                else []
-            name = f"attention_salience_{p}.png"
-            drawn = fig_salience(run, scen, pick, out / name, p)
-            if drawn:
-                figs.append((name, f"Salience map of `{p}` over the arena (seed {s0}) at steps "
-                             f"{', '.join(map(str, drawn))}: grid points coloured by salience, "
-                             "the local map (red), the predicted pose and the chosen "
-                             "direction."))
+    for p, (run, scen) in salience.items():
+        cand = [k for k in range(exp.arena.path.steps)
+                if k in run.decisions and run.decisions[k].salience is not None]
+        pick = sorted({min(cand, key=lambda c, t=t: abs(c - t)) for t in snap}) if cand \
+            else []
+        name = f"attention_salience_{p}.png"
+        drawn = fig_salience(run, scen, pick, out / name, p)
+        if drawn:
+            figs.append((name, f"Salience map of `{p}` over the arena (seed {s0}) at steps "
+                         f"{', '.join(map(str, drawn))}: grid points coloured by salience, "
+                         "the local map (red), the predicted pose and the chosen "
+                         "direction."))
     r0 = results[0]["policies"]
     fig_pans(r0, policies, out / "attention_pans.png", s0)
     figs.append(("attention_pans.png", f"Pan angle per step of every policy (seed {s0})."))
@@ -397,17 +359,13 @@ def run_attention(exp: AttentionExperiment, policies: list[str], seeds: list[int
     return data
 
 
-def run_marina_attention(cfg: MarinaAttention, policies: list[str], seeds: list[int],
-                         out: Path, jobs: int | None = None, quiet: bool = False,
-                         seeds_label: str = "", command: str = "linesam attention"
-                         ) -> dict[str, Any]:
-    """Sector scanning vs the continuous scan on the marina; same outputs as the arena's."""
+def write_marina_attention(cfg: MarinaAttention, policies: list[str], seeds: list[int],
+                           results: list[dict[str, Any]], out: Path, seeds_label: str = "",
+                           command: str = "linesam attention") -> dict[str, Any]:
+    """Sector scanning vs the continuous scan on the marina, from the per-seed ``results``
+    (:func:`linesam.evaluation.attention.marina_seeds`); same outputs as the arena's."""
     from linesam import __version__
 
-    out = ensure_writable_dir(out)
-    ensure_writable_dir(out / "runs")
-    results = _run_all(_marina_seed, cfg.to_dict(), cfg.digest(policies), policies, seeds,
-                       out / "runs", jobs, quiet, "marina seeds")
     base = MARINA_BASELINE
     per_seed = {p: [r["policies"][p] for r in results] for p in policies}
     comp = comparisons(per_seed, base)
@@ -459,4 +417,4 @@ def run_marina_attention(cfg: MarinaAttention, policies: list[str], seeds: list[
     return data
 
 
-__all__ = ["run_attention", "run_marina_attention", "run_seeds"]
+__all__ = ["write_attention", "write_marina_attention"]

@@ -11,7 +11,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from linesam.evaluation.marina import MarinaRunConfig, evaluate_marina, results_document
+from linesam.evaluation.marina import MarinaEvaluation, results_document
 from linesam.geometry.lines import direction, foot_point
 from linesam.io import save_figure, write_json
 from linesam.report import figures as F
@@ -250,12 +250,10 @@ def report(res: dict[str, Any], figs) -> str:
     return "\n".join(lines)
 
 
-def run_marina(data: Path | None, nav: Path, simulate: bool, backends: list[str], out: Path,
-               cfg: MarinaRunConfig, quiet: bool = False, max_steps: int | None = None
-               ) -> dict[str, Any]:
-    """The marina pipeline (:func:`linesam.evaluation.marina.evaluate_marina`) and its outputs:
-    figures, exported estimates, ``report.md`` and ``results.json`` (last) in ``out``."""
-    ev = evaluate_marina(data, nav, simulate, backends, out, cfg, quiet, max_steps)
+def write_marina(ev: MarinaEvaluation, out: Path) -> dict[str, Any]:
+    """A marina run's outputs (:func:`linesam.evaluation.marina.evaluate_marina`): figures,
+    exported estimates, ``report.md`` and ``results.json`` (last) in ``out``; returns the
+    results with their timings."""
     figs = figures(ev.run, ev.front_end, ev.walls, out)
     export_estimates({"marina": ev.run}, out)
     write_report(out, report(ev.result, figs))

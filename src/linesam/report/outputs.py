@@ -1,37 +1,37 @@
-"""Writing an experiment's outputs: results JSON/CSV, figures and the Markdown report.
+"""Writing an experiment's outputs from its results: results JSON/CSV, figures, the report.
 
 Single seed: ``results.json``, ``steps.csv``, ``fig_*.png``, ``report.md``.
-Many seeds: ``runs/seed-NNNN.json`` (one per seed; a re-run skips seeds whose file exists
-with the same configuration digest), ``aggregate.json``, ``summary.csv``, figures, ``report.md``.
-Every file is written atomically; ``results.json``/``aggregate.json`` last.
+Many seeds (their ``runs/seed-NNNN.json`` written by :mod:`linesam.evaluation.runs`):
+``aggregate.json``, ``summary.csv``, figures, ``report.md``.
+Every file is written atomically; ``results.json``/``aggregate.json`` last. Nothing here runs a
+back-end: the runs and result documents come from :mod:`linesam.evaluation.runs`.
 """
 
 from __future__ import annotations
 
 import csv
 import io
-import json
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
 from linesam.evaluation import stats as S
-from linesam.evaluation.executor import Executor, make_executor
-from linesam.evaluation.experiment import (
-    ConditionRun,
-    ExperimentConfig,
-    results_dict,
-    run_experiment,
-    with_timing,
-)
-from linesam.evaluation.sweep import RunTask, Sweep, execute, run_path, sweep_tasks
-from linesam.io import ensure_writable_dir, write_json, write_text
+from linesam.evaluation.experiment import ConditionRun, ExperimentConfig, with_timing
+from linesam.evaluation.sweep import Sweep
+from linesam.io import write_json, write_text
 from linesam.metrics import trajectory as T
 from linesam.report import figures as F
 from linesam.report.html import write_report
-from linesam.report.tables import ALL_COLUMNS, aggregate_report, single_report
+from linesam.report.tables import (
+    ALL_COLUMNS,
+    COLUMNS,
+    TRAJ_COLUMNS,
+    TRAJ_NOTE,
+    aggregate_report,
+    single_report,
+    table,
+)
 
 STEP_FIELDS = ["condition", "backend", "step", "rmse_dh", "n_lines", "found", "spurious",
                "duplicates", "missed_seen", "ospa", "time_s", "pos_err", "heading_err_deg",
@@ -132,14 +132,11 @@ def export_estimates(runs: dict[str, ConditionRun], out: Path) -> None:
                            T.tum_text(times, br.result.smoothed_trajectory))
 
 
-def run_single(cfg: ExperimentConfig, backends: list[str], seed: int, out: Path,
-               quiet: bool = False) -> dict[str, Any]:
-    ensure_writable_dir(out)
-    total = len(cfg.conditions) * len(backends) * cfg.arena.path.steps
-    with tqdm(total=total, desc=f"seed {seed}", unit="step", disable=quiet,
-              leave=False) as bar:
-        runs = run_experiment(cfg, backends, seed, bar)
-    res = results_dict(runs, cfg, backends, seed)
+def write_single(runs: dict[str, ConditionRun], res: dict[str, Any], out: Path
+                 ) -> dict[str, Any]:
+    """A single seed's outputs from its runs and its ``results.json`` document ``res``
+    (:func:`linesam.evaluation.runs.single_run`); returns ``res`` with its step times merged
+    back (:func:`~linesam.evaluation.experiment.with_timing`)."""
     timed = with_timing(res)  # scores with their step times, for the CSV and the report
     figs = figures_for(runs, out)
     export_estimates(runs, out)
@@ -368,25 +365,6 @@ def slam_findings(results: list[dict[str, Any]]) -> list[str]:
     return out
 
 
-def run_many(cfg: ExperimentConfig, backends: list[str], seeds: list[int], out: Path,
-             jobs: int | None = None, quiet: bool = False, seeds_label: str = "",
-             executor: str | Executor | None = None, scheduler: Any = None) -> dict:
-    """Many seeds through an executor (one atomic ``runs/seed-NNNN.json`` each, complete ones
-    skipped), then the aggregate, figures and report."""
-    ensure_writable_dir(out / "runs")
-    digest = cfg.digest(backends)
-    tasks = [RunTask(run_path(out / "runs", s), digest, cfg.to_dict(), tuple(backends), s)
-             for s in seeds]
-    ex = executor if isinstance(executor, Executor) else make_executor(executor, jobs, scheduler)
-    try:
-        execute(tasks, ex, quiet, desc="seeds")
-    finally:
-        if not isinstance(executor, Executor):
-            ex.close()
-    results = [with_timing(json.loads(t.path.read_text())) for t in tasks]
-    return aggregate_runs(cfg, backends, seeds, results, out, seeds_label)
-
-
 def aggregate_runs(cfg: ExperimentConfig, backends: list[str], seeds: list[int],
                    results: list[dict[str, Any]], out: Path, seeds_label: str = "") -> dict:
     """``aggregate.json``, ``summary.csv``, figures and ``report.md`` from the per-seed
@@ -453,29 +431,19 @@ def aggregate_runs(cfg: ExperimentConfig, backends: list[str], seeds: list[int],
     return agg
 
 
-def run_sweep(sweep: Sweep, out: Path, executor: str | Executor | None = None,
-              jobs: int | None = None, scheduler: Any = None, quiet: bool = False,
-              seeds_label: str = "") -> dict[str, Any]:
-    """Every point x seed of ``sweep`` through an executor (``points/<digest>/runs/``, complete
-    files skipped), each point aggregated in its folder, and ``sweep.json``, ``sweep.csv`` and
-    ``report.md`` over the points."""
+def write_sweep(sweep: Sweep, counts: dict[str, int], results: list[list[dict[str, Any]]],
+                out: Path, seeds_label: str = "") -> dict[str, Any]:
+    """A sweep's outputs from its per-point, per-seed results
+    (:func:`linesam.evaluation.runs.sweep_runs`): each point aggregated in its folder, and
+    ``sweep.json``, ``sweep.csv`` and ``report.md`` over the points."""
     from linesam import __version__
 
-    ensure_writable_dir(out)
-    tasks = sweep_tasks(sweep, out)
-    ex = executor if isinstance(executor, Executor) else make_executor(executor, jobs, scheduler)
-    try:
-        counts = execute(tasks, ex, quiet, desc="sweep")
-    finally:
-        if not isinstance(executor, Executor):
-            ex.close()
     label = seeds_label or f"{sweep.seeds[0]}-{sweep.seeds[-1]}"
     points, rows, cis = [], [], []
     keys = ["mean_rmse_dh", "final_found", "final_spurious", "ate_pos_m"]
-    for p in sweep.points:
+    for p, point_results in zip(sweep.points, results, strict=True):
         folder = out / "points" / p.digest
-        results = [json.loads(run_path(folder / "runs", s).read_text()) for s in sweep.seeds]
-        agg = aggregate_runs(p.cfg, p.backends, sweep.seeds, results, folder, label)
+        agg = aggregate_runs(p.cfg, p.backends, sweep.seeds, point_results, folder, label)
         points.append({"digest": p.digest, "label": p.label, "overrides": p.overrides,
                        "backends": p.backends, "folder": f"points/{p.digest}"})
         for c, per_b in agg["conditions"].items():
@@ -510,52 +478,21 @@ def run_sweep(sweep: Sweep, out: Path, executor: str | Executor | None = None,
     return res
 
 
-def run_steps_file(path: Path, cfg: ExperimentConfig, backends: list[str] | None, out: Path,
-                   quiet: bool = False) -> dict[str, Any]:
-    """Back-ends on a step-stream file (``docs/steps-format.md``): results, figures, report.
-
-    Default back-ends: every registered one if the file has true poses, else the
-    pose-estimating ones (mapping-only back-ends need the true pose)."""
-    import dataclasses
-    import hashlib
-
-    from linesam.backends import available, pose_backends
-    from linesam.datasets.steps_file import read_steps
-    from linesam.errors import InputError
-    from linesam.evaluation.experiment import run_condition
-    from linesam.report.tables import COLUMNS, TRAJ_COLUMNS, TRAJ_NOTE, table
-
-    scen = read_steps(path)
+def write_stream(runs: dict[str, ConditionRun], res: dict[str, Any], out: Path,
+                 title: str) -> dict[str, Any]:
+    """The outputs of back-ends on one stream (a step-stream file or another dataset) from
+    its runs and ``results.json`` document (:func:`linesam.evaluation.runs.stream_run`);
+    ``title`` names the input in the report. Returns ``res`` with its step times merged."""
+    scen = runs["steps"].scenario
     has_truth = scen.steps[0].true_pose is not None
-    if backends is None:
-        backends = list(available()) if has_truth else list(pose_backends())
-    if not has_truth:
-        need = [b for b in backends if b not in pose_backends()]
-        if need:
-            raise InputError(f"{path}: back-end {need[0]} needs the true pose ('truth' on every "
-                             "step); this file has none")
-    ensure_writable_dir(out)
-    cfg = dataclasses.replace(cfg, conditions={"steps": {}})
-    with tqdm(total=len(backends) * len(scen.steps), desc=Path(path).name, unit="step",
-              disable=quiet) as bar:
-        run = run_condition(scen, backends, cfg, bar)
-    runs = {"steps": run}
-    res = results_dict(runs, cfg, backends, 0)
-    res.pop("seed")
-    res["config"].pop("seed")
-    timing = res.pop("timing", None)
-    res.update(dataset=f"steps:{path}", input_sha256=hashlib.sha256(
-        Path(path).read_bytes()).hexdigest(), name=scen.name, n_steps=len(scen.steps),
-        n_landmarks=len(scen.truth.landmarks))
-    if timing is not None:
-        res["timing"] = timing  # wall-clock times stay apart, last
     timed = with_timing(res)
     figs = figures_for(runs, out)
     export_estimates(runs, out)
     data = timed["conditions"]["steps"]
     sums = {b: d["summary"] for b, d in data["backends"].items()}
-    lines = [f"# linesam on `{Path(path).name}` ({scen.name})", "",
-             f"linesam {res['linesam_version']}; input sha256 `{res['input_sha256'][:16]}`; "
+    digest = f"input sha256 `{res['input_sha256'][:16]}`; " if "input_sha256" in res else ""
+    lines = [f"# linesam on `{title}` ({scen.name})", "",
+             f"linesam {res['linesam_version']}; {digest}"
              f"{len(scen.steps)} steps, {sum(data['measurements_per_step'])} line measurements, "
              f"{len(scen.truth.landmarks)} ground-truth landmarks"
              f"{'' if has_truth else ', no true poses (trajectory errors not scored)'}.", ""]

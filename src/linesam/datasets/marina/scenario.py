@@ -12,9 +12,10 @@ heading (DGPS has no heading). The sonar log is streamed; only the half-turn buf
 from __future__ import annotations
 
 import time
+from collections.abc import Generator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Literal, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -73,6 +74,14 @@ class MarinaConfig(ConfigSection):
     scan_path_scale: Annotated[float, Range(0.0, 1e4)] = 1.0
 
 
+class PoseEstimate(Protocol):
+    """What the closed loop sends back into :func:`marina_steps`: anything with a ``pose``
+    (x, y, psi) in the map frame, or ``None`` (e.g. a back-end's ``Estimate``)."""
+
+    @property
+    def pose(self) -> NDArray | None: ...
+
+
 def sonar_pose(vehicle: NDArray, m: MountingConfig) -> NDArray:
     """Sonar head pose(s) (map frame) from vehicle pose(s) ``(..., 3)``."""
     xy = transform_point_to_map(vehicle, np.broadcast_to([m.sonar_x, m.sonar_y],
@@ -88,8 +97,6 @@ class FrontEndStats:
     seconds: float = 0.0
     counts: LineCounts = field(default_factory=LineCounts)
     scans: list = field(default_factory=list)  # (step index, returns xy in vehicle frame, lines)
-    estimates: list = field(default_factory=list)  # an in-loop estimator's estimate per step
-    estimator_times: list = field(default_factory=list)  # and its step times [s]
 
 
 def swept_view(angles: NDArray, step: float, m: MountingConfig, cfg: MarinaConfig
@@ -156,25 +163,33 @@ class PoseSource:
         return compose(est, between(self.dr.at(np.array([t0]))[0], p))
 
 
-def build_scenario(logs: MarinaLogs, is_path: str | Path, cfg: MarinaConfig,
-                   walls: NDArray | None = None, keep_scans: tuple[int, ...] = (),
-                   progress=None, estimator=None) -> tuple[Scenario, FrontEndStats]:
-    """Stream the sonar log through the front-end and build the marina scenario.
-
-    With an ``estimator`` (a back-end) it runs in the loop: each step is handed to it as soon
-    as it is built, and the next beams are placed from its estimate (motion correction from the
-    SLAM estimate instead of dead reckoning)."""
-    m = cfg.mounting
+def _navigation_span(logs: MarinaLogs, m: MountingConfig):
+    """The DGPS reference, the heading, the time span [s] all navigation logs cover and the
+    reference pose at its start (map frame)."""
     gt = dgps_ground_truth(logs)
     head = Heading(logs, m)
     t_nav0 = max(logs.dvl["time"][0], logs.mti["time"][0], gt.time[0])
     t_nav1 = min(logs.dvl["time"][-1], logs.mti["time"][-1], gt.time[-1])
     start = np.r_[gt.at(np.array([t_nav0]))[0], head.at(np.array([t_nav0]))[0]]
+    return gt, head, t_nav0, t_nav1, start
+
+
+def marina_steps(logs: MarinaLogs, is_path: str | Path, cfg: MarinaConfig,
+                 stats: FrontEndStats, keep_scans: tuple[int, ...] = (),
+                 progress=None) -> Generator[Step, PoseEstimate | None, None]:
+    """Stream the sonar log through the front-end, yielding each step as soon as it is built;
+    ``stats`` is filled on the way (``seconds``: the front-end's own time, not the time the
+    consumer holds a step).
+
+    Closed loop: an estimate with a pose (:class:`PoseEstimate`) sent back after a step
+    (``generator.send``, as :func:`linesam.evaluation.runner.run_backend` does) re-anchors the
+    motion correction of the following beams on that pose instead of dead reckoning."""
+    m = cfg.mounting
+    gt, head, t_nav0, t_nav1, start = _navigation_span(logs, m)
     dr = dead_reckoning(logs, m, start[:2], t_nav0)
     source = PoseSource(dr)
     extractor = VotingExtractor(cfg.voting)
-    stats = FrontEndStats()
-    steps: list[Step] = []
+    n_steps = 0
     step_angles: list[NDArray] = []
     sd = np.array([cfg.extra_line_std[0], np.deg2rad(cfg.extra_line_std[1])])
     beams_since = 0
@@ -182,6 +197,7 @@ def build_scenario(logs: MarinaLogs, is_path: str | Path, cfg: MarinaConfig,
     hstd = np.deg2rad(m.heading_std_deg)
     for chunk in stream_is(is_path, logs.setup.n_bins, counts=stats.counts):
         t0 = time.perf_counter()
+        held = 0.0  # seconds the consumer held this chunk's steps
         inside = (chunk.time >= t_nav0) & (chunk.time <= t_nav1)
         stats.beams += len(chunk)
         if not np.any(inside):
@@ -210,7 +226,7 @@ def build_scenario(logs: MarinaLogs, is_path: str | Path, cfg: MarinaConfig,
             view = swept_view(new, logs.setup.step, m, cfg)
             ts = float(t[-1])
             vpose = source.at(np.array([ts]))[0]
-            keep_scan = len(steps) in keep_scans
+            keep_scan = n_steps in keep_scans
             buf_before = extractor.buffer if keep_scan else None
             t_oldest = float(extractor.buffer.t.min()) if len(extractor.buffer) else ts
             if cfg.extractor == "voting":
@@ -236,29 +252,44 @@ def build_scenario(logs: MarinaLogs, is_path: str | Path, cfg: MarinaConfig,
             if last_t is not None:
                 u, Q = dr.odometry(last_t, ts, m)
                 odo = Odometry(u, Q)
-            steps.append(Step(len(steps), ts, odo, meas, view, true_pose,
-                              heading=(float(head.at(np.array([ts]))[0]), float(hstd))))
+            step = Step(n_steps, ts, odo, meas, view, true_pose,
+                        heading=(float(head.at(np.array([ts]))[0]), float(hstd)))
             if keep_scan:
-                stats.scans.append((len(steps) - 1, buffer_points(buf_before, vpose),
+                stats.scans.append((n_steps, buffer_points(buf_before, vpose),
                                     buf_before.w, lines))
+            n_steps += 1
             last_t = ts
-            if estimator is not None:
-                t_est = time.perf_counter()  # step() and estimate(), as users run them
-                estimator.step(steps[-1])
-                est = estimator.estimate()
-                stats.estimator_times.append(time.perf_counter() - t_est)
-                stats.estimates.append(est)
-                if est.pose is not None:
-                    source.anchor = (ts, est.pose.copy())
-            if cfg.max_steps and len(steps) >= cfg.max_steps:
+            t_out = time.perf_counter()
+            est = yield step
+            held += time.perf_counter() - t_out
+            if est is not None and est.pose is not None:
+                source.anchor = (ts, est.pose.copy())
+            if cfg.max_steps and n_steps >= cfg.max_steps:
                 break
-        stats.seconds += time.perf_counter() - t0
+        stats.seconds += time.perf_counter() - t0 - held
         if progress is not None:
             progress.update(len(chunk))
-        if cfg.max_steps and len(steps) >= cfg.max_steps:
+        if cfg.max_steps and n_steps >= cfg.max_steps:
             break
+
+
+def marina_scenario(logs: MarinaLogs, cfg: MarinaConfig, steps: list[Step],
+                    walls: NDArray | None = None) -> Scenario:
+    """The marina :class:`Scenario` of ``steps`` (from :func:`marina_steps`); its truth is the
+    wall map ``walls`` of a simulated sonar (none for recorded data)."""
+    gt, _, t_nav0, _, start = _navigation_span(logs, cfg.mounting)
     truth = wall_truth(walls) if walls is not None else GroundTruth(())
     meta = {"dataset": "marina", "clutter_density": 0.0, "t_start": t_nav0,
             "dgps_time": gt.time, "dgps_xy": gt.xy,
             "initial_pose": steps[0].true_pose if steps else start}
-    return Scenario("marina", steps, truth, meta), stats
+    return Scenario("marina", steps, truth, meta)
+
+
+def build_scenario(logs: MarinaLogs, is_path: str | Path, cfg: MarinaConfig,
+                   walls: NDArray | None = None, keep_scans: tuple[int, ...] = (),
+                   progress=None) -> tuple[Scenario, FrontEndStats]:
+    """The open-loop marina scenario (beams placed by dead reckoning) and the front-end's
+    statistics: :func:`marina_steps` run to its end."""
+    stats = FrontEndStats()
+    steps = list(marina_steps(logs, is_path, cfg, stats, keep_scans, progress))
+    return marina_scenario(logs, cfg, steps, walls), stats
