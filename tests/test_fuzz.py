@@ -297,8 +297,9 @@ def graph_file(draw) -> str | bytes:
 
 @pytest.mark.parametrize("n", EXAMPLES)
 def test_fuzz_graph_files(tmp_path, n):
+    from linesam.evaluation.graph import solve_graph
     from linesam.factors.graph_io import read_graph
-    from linesam.report.graph import solve_graph_to
+    from linesam.report.graph import write_graph_solution
 
     path = tmp_path / "g.txt"
 
@@ -319,7 +320,7 @@ def test_fuzz_graph_files(tmp_path, n):
         assert not poses or len(poses) == n_poses
         if solve == 0:  # solving too: only a LinesamError may come out
             try:
-                info = solve_graph_to(path, tmp_path / "out", "lm", 20)
+                info = write_graph_solution(solve_graph(path, "lm", 20), tmp_path / "out")
                 assert info["poses"] == n_poses
             except LinesamError as exc:
                 assert "\n" not in str(exc)

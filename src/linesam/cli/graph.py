@@ -8,10 +8,12 @@ from linesam.cli.common import positive_int
 
 
 def cmd_solve_graph(args: argparse.Namespace) -> int:
-    from linesam.report.graph import solve_graph_to
+    from linesam.evaluation.graph import solve_graph
+    from linesam.report.graph import write_graph_solution
 
     positive_int("--max-iterations", args.max_iterations)
-    info = solve_graph_to(args.graph, args.out, args.optimizer, args.max_iterations)
+    info = write_graph_solution(solve_graph(args.graph, args.optimizer, args.max_iterations),
+                                args.out)
     print(f"{info['poses']} poses, {info['lines']} lines, {info['iterations']} iterations, "
           f"error {info['initial_error']:.4g} -> {info['final_error']:.4g}"
           + ("" if info["converged"] else " (did not converge)"))

@@ -1,4 +1,5 @@
-"""Outputs of re-solving an exported factor graph (``linesam solve-graph``)."""
+"""Outputs of re-solving an exported factor graph (``linesam solve-graph``), from the solution
+(:func:`linesam.evaluation.graph.solve_graph`)."""
 
 from __future__ import annotations
 
@@ -7,25 +8,19 @@ from typing import Any
 
 import numpy as np
 
-from linesam.backends.smoothers import solve_graph_file
-from linesam.errors import LinesamError
+from linesam.evaluation.graph import GraphSolution
 from linesam.io import ensure_writable_dir, write_json, write_text
 from linesam.metrics.trajectory import tum_text
 
 
-def solve_graph_to(graph: str | Path, out: str | Path, optimizer: str = "lm",
-                   max_iterations: int = 100) -> dict[str, Any]:
-    """Solve ``graph`` in batch and write ``trajectory.tum``, ``map.csv`` and ``solve.json``
-    (last) into ``out``; returns the solve's diagnostics."""
+def write_graph_solution(sol: GraphSolution, out: str | Path) -> dict[str, Any]:
+    """``trajectory.tum``, ``map.csv`` and ``solve.json`` (last) into ``out``; returns the
+    solve's diagnostics."""
     out = ensure_writable_dir(out)
-    try:
-        poses, lines, info = solve_graph_file(graph, optimizer, max_iterations)
-    except RuntimeError as exc:  # GTSAM's failures (e.g. an indeterminant system)
-        raise LinesamError(f"{graph}: optimisation failed: {exc}") from None
+    poses, lines = sol.poses, sol.lines
     write_text(out / "trajectory.tum", tum_text(np.arange(len(poses), dtype=float), poses))
     rows = ["id,rho_m,theta_rad"] + [f"{j},{ln[0]:.6f},{ln[1]:.6f}" for j, ln in
                                      enumerate(lines)]
     write_text(out / "map.csv", "\n".join(rows) + "\n")
-    info = {"graph": str(graph), **info, "poses": len(poses), "lines": len(lines)}
-    write_json(out / "solve.json", info)
-    return info
+    write_json(out / "solve.json", sol.info)
+    return sol.info
