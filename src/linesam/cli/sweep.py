@@ -12,6 +12,7 @@ from linesam.cli.common import add_executor_args, positive_int
 def cmd_sweep(args: argparse.Namespace) -> int:
     from linesam.config import config_file, load_toml, parse_seeds
     from linesam.evaluation.experiment import preset_backends
+    from linesam.evaluation.runs import sweep_runs
     from linesam.evaluation.sweep import parse_sweep
 
     positive_int("--jobs", args.jobs)
@@ -22,10 +23,12 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         sweep = parse_sweep(data, args.preset, lambda cfg: preset_backends(cfg.preset),
                             parse_seeds, where="sweep")
     # imported once the arguments are checked: the report imports matplotlib (~1 s)
-    from linesam.report.outputs import run_sweep
+    from linesam.report.outputs import write_sweep
 
     out = Path(args.out)
-    res = run_sweep(sweep, out, args.executor, args.jobs, args.scheduler, args.quiet)
+    counts, results = sweep_runs(sweep, out, args.executor, args.jobs, args.scheduler,
+                                 args.quiet)
+    res = write_sweep(sweep, counts, results, out)
     if not args.quiet:
         print(f"{len(res['points'])} points x {len(res['seeds'])} seeds: "
               f"{res['runs_computed']} computed, {res['runs_skipped']} already complete "
