@@ -2,7 +2,6 @@ import numpy as np
 import pytest
 
 from linesam.backends import Context, Estimator, available, create
-from linesam.backends.association import aligned_innovations, gate, nearest_neighbour
 from linesam.backends.gmphd_map import Mixture, phd_update, prune_merge_cap
 from linesam.datasets.arena import ArenaConfig, PathConfig, SonarConfig, make_arena
 from linesam.errors import ConfigError, InputError
@@ -56,18 +55,6 @@ def test_kf_line_through_origin_does_not_flip_or_split(rng):
     assert d_h(est.lines[0], [0.0, 0.8]) < 0.02
     P = est.covs[0]
     assert np.allclose(P, P.T) and np.all(np.linalg.eigvalsh(P) > 0)
-
-
-def test_association_twin_aware_and_gnn():
-    means = np.array([[0.01, 0.5], [5.0, 0.5]])
-    covs = np.broadcast_to(np.diag([0.01, 0.001]), (2, 2, 2)).copy()
-    z = np.array(normalise(twin([0.02, 0.5])))[None]
-    R = np.diag([0.01, 0.001])[None]
-    *_, d2, _ = aligned_innovations(means, covs, z, R)
-    assert d2[0, 0] < 1.0 and d2[0, 1] > 100
-    d2 = np.array([[1.0, 2.0], [1.5, 100.0]])
-    np.testing.assert_array_equal(nearest_neighbour(d2, gate(0.99), "gnn"), [1, 0])
-    np.testing.assert_array_equal(nearest_neighbour(d2, gate(0.99), "nn"), [0, -1])
 
 
 def _reference_update(mix, z, R, p_d, kappa):

@@ -66,7 +66,7 @@ def test_compare_side_by_side_with_paired_tests(tmp_path, capsys):
     assert main(["run", "--seeds", "0-5", "--steps", "10", "--jobs", "1", "--out", str(a),
                  "--quiet"]) == 0
     cfg = tmp_path / "c.toml"
-    cfg.write_text("[backends.kf]\ngate_probability = 0.5\n")  # a narrower gate: more ghosts
+    cfg.write_text("[backends.kf.association]\ngate_probability = 0.5\n")  # more ghosts
     assert main(["run", "--seeds", "0-5", "--steps", "10", "--jobs", "1", "--config",
                  str(cfg), "--out", str(b), "--quiet"]) == 0
     out = tmp_path / "cmp"

@@ -4,8 +4,9 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from linesam.association import LineHypothesiser
 from linesam.backends.line_ekf import LineEKF
-from linesam.backends.slam_association import AssociationConfig
+from linesam.backends.slam_association import SLAMAssociationConfig, assign
 from linesam.datasets.marina.scenario import scan_joint_covariance
 from linesam.geometry.lines import normalise
 from linesam.geometry.transforms import between, g
@@ -54,7 +55,7 @@ def test_jacobian_is_that_of_g_at_the_identity(rho, theta, dx, dy, dpsi):
 def test_filter_uses_the_joint_covariance():
     """Correlated lines carry less information about the pose than independent ones."""
     pose_cov = np.diag([0.5, 0.5, np.deg2rad(5.0) ** 2])
-    cfg = AssociationConfig()
+    cfg = SLAMAssociationConfig()
 
     def posterior(R_joint):
         f = LineEKF(np.zeros(3), pose_cov)
@@ -62,10 +63,12 @@ def test_filter_uses_the_joint_covariance():
         f.P[3:, 3:] = np.kron(np.eye(3), np.diag([1e-4, 1e-6]))
         f.P[:3, 3:] = f.P[3:, :3] = 0.0
         f.P[:3, :3] = pose_cov
-        _nis, dof = f.process(Z + [[0.02, 0.01], [0.03, 0.01], [-0.01, 0.01]],
-                             R if R_joint is None else np.stack(
-                                 [R_joint[2 * i:2 * i + 2, 2 * i:2 * i + 2] for i in range(3)]),
-                             cfg, 0, R_joint)
+        z = Z + [[0.02, 0.01], [0.03, 0.01], [-0.01, 0.01]]
+        Rz = R if R_joint is None else np.stack(
+            [R_joint[2 * i:2 * i + 2, 2 * i:2 * i + 2] for i in range(3)])
+        hyp = LineHypothesiser(cfg.gate_probability, cfg.new_landmark_probability).hypothesise(
+            f.x, f.P, z, Rz, R_joint)
+        _nis, dof = f.process(hyp, assign(hyp, cfg), z, Rz, 0)
         assert dof == 6
         return f.P[:3, :3]
 

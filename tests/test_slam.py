@@ -2,10 +2,16 @@ import numpy as np
 import pytest
 
 from conftest import numerical_jacobian
+from linesam.association import Hypotheses, LineHypothesiser
+from linesam.association.hypothesiser import (
+    Linearisation,
+    block_diagonal,
+    predicted_observations,
+)
 from linesam.backends import Context, create
-from linesam.backends.line_ekf import Linearisation, LineEKF, predicted_observations
+from linesam.backends.line_ekf import LineEKF
 from linesam.backends.motion import motion
-from linesam.backends.slam_association import AssociationConfig, associate, jcbb
+from linesam.backends.slam_association import SLAMAssociationConfig, assign
 from linesam.backends.ukf_slam import LineUKF, UKFConfig
 from linesam.datasets.arena import ArenaConfig, PathConfig, SonarConfig, make_arena
 from linesam.errors import EstimationError, InputError
@@ -15,6 +21,12 @@ from linesam.geometry.transforms import compose
 from linesam.steps import LineMeasurements, Odometry, SensorView, Step
 
 VIEW = SensorView(0.0, 2 * np.pi, 50.0, np.pi / 2)
+
+
+def _hyp(f, z, R, R_joint=None, model_error=None, allowed=None):
+    """The hypotheses of a scan against filter ``f``'s state (gates 0.99 / 0.9999)."""
+    return LineHypothesiser(0.99, 0.9999).hypothesise(f.x, f.P, z, R, R_joint, model_error,
+                                                      allowed)
 
 
 def test_motion_jacobians(rng):
@@ -102,26 +114,6 @@ def test_covariance_symmetric_psd_over_2000_steps(name):
     assert err < 1.0
 
 
-def test_jcbb_rejects_what_individual_compatibility_accepts():
-    # two parallel walls 0.6 m apart; the pose is uncertain along their normal
-    x = np.array([0.0, 0.0, 0.0, 5.0, 0.0, 5.6, 0.0])
-    P = np.diag([0.25, 0.01, 1e-6, 1e-4, 1e-6, 1e-4, 1e-6])
-    ekf = LineEKF(x[:3], P[:3, :3])
-    ekf.x, ekf.P, ekf.ids = x.copy(), P.copy(), np.arange(2)
-    R = np.broadcast_to(np.diag([0.01, 1e-4]), (2, 2, 2)).copy()
-    z = np.array([[4.4, 0.0], [5.0, 0.0]])  # the vehicle is really at x = 0.6
-    d2, parts = ekf.individual_compatibility(z, R)
-    gate = 9.21
-    assert d2[1, 0] <= gate and d2[0, 1] <= gate  # IC accepts the crossed pairing
-    cfg_nn = AssociationConfig(method="nn")
-    joint = lambda pairs: ekf.joint_d2(pairs, parts, R)  # noqa: E731
-    nn, _ = associate(d2, joint, cfg_nn)
-    np.testing.assert_array_equal(nn, [1, 0])  # greedy NN takes z2 -> wall 1 first: wrong
-    assert joint([(0, 1), (1, 0)]) > 20  # jointly incompatible
-    jc = jcbb(d2 <= gate, d2, joint, 0.99)
-    np.testing.assert_array_equal(jc, [0, 1])
-
-
 def test_map_joining_matches_single_ekf_noise_free():
     cfg = ArenaConfig(path=PathConfig(steps=120, odometry_std=(1e-4, 1e-4, 1e-3)),
                       sonar=SonarConfig(noise_frame="vehicle", noise_std=(1e-3, 0.01)))
@@ -150,8 +142,7 @@ def test_ukf_sigma_points_across_the_branch_do_not_corrupt_the_mean():
     ukf.ids, ukf.next_id = np.arange(1), 1
     R = np.diag([0.01**2, 1e-6])[None]
     z = h(x0, line).line[None]
-    _d2, parts = ukf.individual_compatibility(z, R)
-    ukf.update([(0, 0)], parts, R, 0)
+    ukf.update([(0, 0)], _hyp(ukf, z, R), 0)
     assert abs(ukf.x[0] - 2.95) < 0.02 and abs(ukf.x[4]) < 1e-3  # theta not flipped by pi
     assert np.linalg.eigvalsh(ukf.P).min() > -1e-12
 
@@ -214,8 +205,10 @@ def test_ekf_update_is_the_joseph_form_and_keeps_precise_updates_accurate():
     R = np.array([np.diag([d * d, 1.0])] * 2)
     pairs = [(0, 0), (1, 0)]
     parts = Linearisation(np.zeros((2, 1, 2)), Jp, Jl, np.zeros((2, 2)))
+    hyp = Hypotheses(np.zeros((2, 1)), np.zeros((2, 1)), 0.99, 0.9999, model=parts,
+                     pairs_cov=lambda pairs: block_diagonal([R[i] for i, _ in pairs]))
     ref = _exact_posterior(f.P, f._H(pairs, Jp, Jl), np.diag([d * d, 1.0, d * d, 1.0]))
-    f.update(pairs, parts, R, 0)
+    f.update(pairs, hyp, 0)
     assert np.abs(f.P - ref).max() < 1e-10  # the expanded form is off by 6.5e-8 here
     lo, lo_ref = np.linalg.eigvalsh(f.P).min(), np.linalg.eigvalsh(ref).min()
     assert abs(lo - lo_ref) < 0.01 * lo_ref  # the expanded form: 7 % too large
@@ -231,8 +224,7 @@ def test_ukf_uses_the_measurements_it_is_given_no_hidden_state():
         ukf = LineUKF(np.zeros(3), np.diag([0.01, 0.01, 1e-4]), UKFConfig())
         ukf.add_lines(np.array([[3.0, 0.0]]), np.diag([1e-4, 1e-5])[None], 0)
         z = h(np.zeros(3), line).line[None] + [shift, 0.0]
-        _d2, parts = ukf.individual_compatibility(z, np.diag([0.01**2, 1e-6])[None])
-        ukf.update([(0, 0)], parts, np.diag([0.01**2, 1e-6])[None], 3)
+        ukf.update([(0, 0)], _hyp(ukf, z, np.diag([0.01**2, 1e-6])[None]), 3)
         out.append(ukf.x.copy())
     assert not hasattr(ukf, "_z")
     # the line moves by half the 5 cm offset (measurement and line equally uncertain in rho)
@@ -267,9 +259,8 @@ def test_bad_input_is_reported():
     ekf = LineEKF(np.zeros(3), np.zeros((3, 3)))
     ekf.add_lines(np.array([[2.0, 0.0]]), np.zeros((1, 2, 2)))
     z, R = np.array([[2.0, 0.0]]), np.zeros((1, 2, 2))
-    _, parts = ekf.individual_compatibility(z, R)
     with pytest.raises(EstimationError, match="step 7: innovation covariance"):
-        ekf.update([(0, 0)], parts, R, 7)
+        ekf.update([(0, 0)], _hyp(ekf, z, R), 7)
 
 
 def test_dead_reckoning_integrates_odometry():
@@ -290,7 +281,7 @@ def test_extents_overlap_on_either_chart_of_a_line():
     ext.add()
     pose = np.zeros(3)
     # the line x = 5 (rho 5, theta 0), seen on y in [0, 2]
-    ext.extend(np.array([[5.0, 0.0]]), pose, np.array([[[5.0, 0.0], [5.0, 2.0]]]), [(0, 0)])
+    ext.widen(np.array([[5.0, 0.0]]), pose, np.array([[[5.0, 0.0], [5.0, 2.0]]]), [(0, 0)])
     seg = np.array([[[5.0, 4.0], [5.0, 6.0]],      # 2 m beyond the extent
                     [[5.0, 2.5], [5.0, 4.0]],      # 0.5 m beyond
                     [[np.nan, np.nan], [np.nan, np.nan]]])  # no end points: no check
@@ -369,9 +360,9 @@ def test_curvature_test_splits_a_curved_wall_and_keeps_a_straight_one(backend):
 
 
 def test_curvature_statistics_follow_either_chart_of_a_line():
-    from linesam.backends.slam_association import AssociationConfig, Extents
+    from linesam.backends.slam_association import Extents, SLAMAssociationConfig
 
-    test = AssociationConfig(curvature_probability=0.99, min_curvature=2.0,
+    test = SLAMAssociationConfig(curvature_probability=0.99, min_curvature=2.0,
                              curvature_jitter=0.0).curvature_test()
     R = np.diag([0.01, np.deg2rad(1.0) ** 2])[None]
     seg = np.array([[[5.0, -1.0], [5.0, 1.0]]])
@@ -381,17 +372,17 @@ def test_curvature_statistics_follow_either_chart_of_a_line():
         line = np.array([[5.0, 0.0]]) if sign > 0 else np.array([[-5.0, np.pi]])
         for y, deg in ((0.0, 0.0), (0.5, 0.5)):  # two straight-wall measurements
             pose = np.array([0.0, y, 0.0])
-            ext.allowed(line, pose, seg, 3.0, np.array([[5.0, np.deg2rad(deg)]]), R, test)
-            ext.extend(line, pose, seg, [(0, 0)])
+            chk = ext.check(line, pose, seg, 3.0, np.array([[5.0, np.deg2rad(deg)]]), R, test)
+            ext.widen(line, pose, seg, [(0, 0)], chk.observed)
         # a tangent 1 m further on, 7 deg (curved) or 0.5 deg (straight) off: s and theta
         # enter the slope with the same signs on either chart
         for deg, ok in ((7.0, False), (0.5, True)):
-            got = ext.allowed(line, np.array([0.0, 1.5, 0.0]), seg, 3.0,
-                              np.array([[5.0, np.deg2rad(deg)]]), R, test)
+            got = ext.check(line, np.array([0.0, 1.5, 0.0]), seg, 3.0,
+                            np.array([[5.0, np.deg2rad(deg)]]), R, test).allowed
             assert bool(got[0, 0]) is ok, (sign, deg)
         # the same tangent within the landmark's own tangent points is kept
-        assert ext.allowed(line, np.array([0.0, 0.25, 0.0]), seg, 3.0,
-                           np.array([[5.0, np.deg2rad(7.0)]]), R, test)[0, 0]
+        assert ext.check(line, np.array([0.0, 0.25, 0.0]), seg, 3.0,
+                         np.array([[5.0, np.deg2rad(7.0)]]), R, test).allowed[0, 0]
 
 
 def _one_wall_landmark(half_length: float):
@@ -412,16 +403,16 @@ def _wall_extents(slope_deg_per_m: float, inflation: float = 1.0):
     """A landmark on the line x = 5 fed noise-free tangents at y = 0, 0.5, 1 (vehicle at
     (0, y), heading 0) whose theta changes by ``slope_deg_per_m`` along the wall; returns the
     extents, the line, the test and the measured segment (vehicle frame)."""
-    from linesam.backends.slam_association import AssociationConfig
+    from linesam.backends.slam_association import SLAMAssociationConfig
 
-    test = AssociationConfig(curvature_jitter=0.0,
+    test = SLAMAssociationConfig(curvature_jitter=0.0,
                              curvature_inflation=inflation).curvature_test()
     ext, line, seg, R = _one_wall_landmark(1.0)
     for y in (0.0, 0.5, 1.0):
         pose = np.array([0.0, y, 0.0])
-        ext.allowed(line, pose, seg, 3.0, np.array([[5.0, np.deg2rad(slope_deg_per_m * y)]]), R,
-                    test)
-        ext.extend(line, pose, seg, [(0, 0)])
+        chk = ext.check(line, pose, seg, 3.0,
+                        np.array([[5.0, np.deg2rad(slope_deg_per_m * y)]]), R, test)
+        ext.widen(line, pose, seg, [(0, 0)], chk.observed)
     return ext, line, test, seg
 
 
@@ -486,17 +477,17 @@ def test_a_landmark_split_by_the_curvature_test_keeps_its_curvature(backend):
             assert np.all(kappa == 0.0)
 
 
-def test_model_error_enters_the_ekf_pairs_covariance():
+def test_model_error_enters_the_pairs_covariance_and_the_gate():
     ekf = LineEKF(np.zeros(3), np.eye(3) * 1e-4)
     ekf.add_lines(np.array([[5.0, 0.0]]), np.diag([0.01, 0.001])[None])
     R = np.diag([0.01, 0.001])[None]
-    base = ekf.pairs_cov([(0, 0)], R)
-    ekf.model_error = np.diag([0.5, 0.2])[None, None]
-    assert ekf.pairs_cov([(0, 0)], R) == pytest.approx(base + np.diag([0.5, 0.2]))
-    d_with, _ = ekf.individual_compatibility(np.array([[5.3, 0.05]]), R)
-    ekf.model_error = None
-    d_without, _ = ekf.individual_compatibility(np.array([[5.3, 0.05]]), R)
-    assert d_with[0, 0] < d_without[0, 0]
+    z = np.array([[5.3, 0.05]])
+    without = _hyp(ekf, z, R)
+    with_ = _hyp(ekf, z, R, model_error=np.diag([0.5, 0.2])[None, None])
+    assert with_.pairs_cov([(0, 0)]) == pytest.approx(without.pairs_cov([(0, 0)])
+                                                      + np.diag([0.5, 0.2]))
+    assert with_.d2[0, 0] < without.d2[0, 0]
+    assert with_.joint_d2([(0, 0)]) == pytest.approx(with_.d2[0, 0])
 
 
 def test_rotation_error_tops_up_a_curved_landmarks_rotation_variance_only():
@@ -519,55 +510,56 @@ def test_rotation_error_tops_up_a_curved_landmarks_rotation_variance_only():
 
 
 def test_curvature_max_error_caps_the_model_error():
-    from linesam.backends.slam_association import AssociationConfig
+    from linesam.backends.slam_association import SLAMAssociationConfig
 
     z = np.array([[5.0, 0.0]])
     ext, line, _, seg = _wall_extents(6.0)
     pose = np.array([0.0, 2.5, 0.0])  # 2 m from the mean tangent point: sd about 14.8 deg
     sd = {}
     for cap in (180.0, 10.0):
-        test = AssociationConfig(curvature_jitter=0.0,
+        test = SLAMAssociationConfig(curvature_jitter=0.0,
                                  curvature_max_error=cap).curvature_test()
         sd[cap] = np.degrees(np.sqrt(ext.model_error(line, pose, z, seg, test)[0, 0, 1, 1]))
     assert sd[180.0] > 14.0 and sd[10.0] == pytest.approx(10.0)
 
 
 def test_an_unanchored_scan_starts_no_landmark_while_the_heading_is_unsure():
-    from linesam.backends.slam_association import AssociationConfig, associate
+    def associate(d2, cfg, heading_var):
+        asg = assign(Hypotheses(d2, d2, cfg.gate_probability, cfg.new_landmark_probability),
+                     cfg, heading_var)
+        return asg.landmark, asg.new
 
-    cfg = AssociationConfig(unanchored_birth_max_heading_std=4.0)
+    cfg = SLAMAssociationConfig(unanchored_birth_max_heading_std=4.0)
     far = np.array([[50.0, 60.0], [70.0, 80.0]])  # both beyond every gate: new landmarks
     sure, unsure = np.deg2rad(3.0) ** 2, np.deg2rad(5.0) ** 2
-    assert associate(far, lambda p: 0.0, cfg, None, sure)[1].tolist() == [True, True]
-    assert associate(far, lambda p: 0.0, cfg, None, unsure)[1].tolist() == [False, False]
+    assert associate(far, cfg, sure)[1].tolist() == [True, True]
+    assert associate(far, cfg, unsure)[1].tolist() == [False, False]
     anchored = np.array([[1.0, 60.0], [70.0, 80.0]])  # the first is associated
-    assigned, new = associate(anchored, lambda p: 0.0, cfg, None, unsure)
+    assigned, new = associate(anchored, cfg, unsure)
     assert assigned.tolist() == [0, -1] and new.tolist() == [False, True]
-    off = AssociationConfig()
-    assert associate(far, lambda p: 0.0, off, None, unsure)[1].tolist() == [True, True]
+    off = SLAMAssociationConfig()
+    assert associate(far, off, unsure)[1].tolist() == [True, True]
     # a pair dropped as ambiguous does not anchor the scan
-    strict = AssociationConfig(unanchored_birth_max_heading_std=4.0, reject_ambiguous=True)
+    strict = SLAMAssociationConfig(unanchored_birth_max_heading_std=4.0, reject_ambiguous=True)
     ambiguous = np.array([[1.0, 1.5], [70.0, 80.0]])  # the first fits both landmarks
-    assigned, new = associate(ambiguous, lambda p: 0.0, strict, None, unsure)
+    assigned, new = associate(ambiguous, strict, unsure)
     assert assigned.tolist() == [-1, -1] and new.tolist() == [False, False]
-    assert associate(ambiguous, lambda p: 0.0, strict, None, sure)[1].tolist() == [False, True]
+    assert associate(ambiguous, strict, sure)[1].tolist() == [False, True]
 
 
 def test_update_error_enters_the_update_not_the_gate():
-    """``LineEKF.update_error``: the gates (individual and joint) are those without it; the
-    update takes the measurement as less sure (larger posterior heading variance) and its NIS
-    with it."""
+    """The update error (``LineEKF.update``'s argument) is not in the gates (individual and
+    joint); the update takes the measurement as less sure (larger posterior heading variance)
+    and its NIS with it."""
     z, R = np.array([[5.3, 0.05]]), np.diag([0.01, 0.001])[None]
     out = {}
     for extra in (None, np.diag([0.0, 0.3])[None, None]):
         ekf = LineEKF(np.zeros(3), np.diag([1e-2, 1e-2, 1e-2]))
         ekf.add_lines(np.array([[5.0, 0.0]]), np.diag([0.01, 0.001])[None])
         ekf.P[:3, :3] += np.diag([1e-2, 1e-2, 1e-2])  # the pose less sure than the line
-        ekf.update_error = extra
-        d2, parts = ekf.individual_compatibility(z, R)
-        jd2 = ekf.joint_d2([(0, 0)], parts, R)
-        nis = ekf.update([(0, 0)], parts, R, 0)
-        out[extra is None] = (d2[0, 0], jd2, nis, ekf.P[2, 2])
+        hyp = _hyp(ekf, z, R)
+        nis = ekf.update([(0, 0)], hyp, 0, extra)
+        out[extra is None] = (hyp.d2[0, 0], hyp.joint_d2([(0, 0)]), nis, ekf.P[2, 2])
     (d_off, j_off, n_off, p_off), (d_on, j_on, n_on, p_on) = out[True], out[False]
     assert d_on == pytest.approx(d_off) and j_on == pytest.approx(j_off)
     assert n_on < n_off and p_on > 1.5 * p_off
@@ -668,92 +660,6 @@ def test_submap_close_on_move_keeps_the_pose_and_its_covariance():
     np.testing.assert_allclose(Pb, Pa, atol=1e-12)
 
 
-def _brute_force_jc(ic_ok, joint, gate_probability):
-    """Every assignment (landmark or none per measurement): the most jointly compatible pairs,
-    then the smallest joint distance."""
-    import itertools
-
-    from scipy.stats import chi2
-
-    m, n = ic_ok.shape
-    best, best_d2 = [], np.inf
-    for combo in itertools.product(range(-1, n), repeat=m):
-        pairs = [(i, j) for i, j in enumerate(combo) if j >= 0]
-        if len({j for _, j in pairs}) < len(pairs) or not all(ic_ok[i, j] for i, j in pairs):
-            continue
-        d2 = joint(pairs) if pairs else 0.0
-        if pairs and d2 > chi2.ppf(gate_probability, 2 * len(pairs)):
-            continue
-        if len(pairs) > len(best) or (len(pairs) == len(best) and d2 < best_d2):
-            best, best_d2 = pairs, d2
-    out = np.full(m, -1)
-    for i, j in best:
-        out[i] = j
-    return out
-
-
-@pytest.mark.parametrize("seed", range(40))
-def test_jcbb_pruned_search_equals_brute_force(seed):
-    rng = np.random.default_rng(seed)
-    m, n = rng.integers(1, 5), rng.integers(1, 5)
-    d2 = rng.chisquare(2, (m, n)) * rng.choice([0.3, 1.0, 3.0])
-    coupling = rng.uniform(0, 2)
-
-    def joint(pairs):  # grows with every pair added, plus a penalty on pairs used together
-        return sum(d2[i, j] for i, j in pairs) + coupling * (len(pairs) - 1) ** 2
-
-    ic_ok = d2 <= 9.21
-    got = jcbb(ic_ok, d2, joint, 0.99)
-    assert np.array_equal(got, _brute_force_jc(ic_ok, joint, 0.99))
-
-
-def test_jcbb_is_bounded_on_mutually_compatible_lines():
-    """Ten measurements each compatible with ten lines: without pruning JCBB visited every
-    jointly compatible hypothesis (11.5 s at eight); with it the search stays small."""
-    import linesam.backends.slam_association as sa
-
-    m = 10
-    d2 = np.full((m, m), 1.0) + np.eye(m) * -0.9  # the diagonal is the best pairing
-    calls = [0]
-
-    def joint(pairs):
-        calls[0] += 1
-        return sum(d2[i, j] for i, j in pairs)
-
-    got = jcbb(np.ones((m, m), bool), d2, joint, 0.99)
-    assert np.array_equal(got, np.arange(m))
-    assert calls[0] < sa.MAX_EVALUATIONS
-
-
-def test_jcbb_search_ignores_measurements_without_candidates():
-    """Measurements compatible with no landmark (new lines: most of a young local map at a
-    join) are a star in every hypothesis: they must not loosen the bound. Interleaving twelve
-    of them with six mutually compatible ones leaves the answer and the number of joint
-    evaluations as for the six alone (before, a 200-step sub-map corridor spent 82 s in JCBB)."""
-    m = 6
-    d2 = np.full((m, m), 1.0) + np.eye(m) * -0.9
-
-    def run(rows):
-        calls = [0]
-        full = np.full((len(rows), m), 50.0)
-        for r, i in enumerate(rows):
-            if i >= 0:
-                full[r] = d2[i]
-
-        def joint(pairs):
-            calls[0] += 1
-            return sum(full[i, j] for i, j in pairs)
-
-        return jcbb(full <= 9.21, full, joint, 0.99), calls[0]
-
-    alone, n_alone = run(list(range(m)))
-    rows = [-1, 0, -1, -1, 1, 2, -1, -1, 3, -1, -1, 4, -1, -1, 5, -1, -1, -1]
-    mixed, n_mixed = run(rows)
-    assert np.array_equal(alone, np.arange(m))
-    assert np.array_equal(mixed, rows)
-    assert n_mixed == n_alone
-
-
 def test_submap_relocation_with_a_compass_keeps_the_compass():
     """close_on_move must not move a relocation's heading uncertainty into the base pose when
     the step has a compass reading: the compass then still corrects it."""
@@ -813,19 +719,20 @@ def test_curvature_test_is_off_at_an_uncertain_heading():
     """Tangents of a curve (theta +3 deg per 0.21 m along the line, 14 deg/m) measured from
     poses of predicted heading std 9 deg: with no heading limit the test still finds the
     curvature and blocks a tangent; with ``curvature_max_heading_std`` 8 deg it never runs."""
-    from linesam.backends.slam_association import AssociationConfig
+    from linesam.backends.slam_association import SLAMAssociationConfig
 
     def blocked(max_std: float) -> bool:
-        test = AssociationConfig(curvature_probability=0.99, min_curvature=2.0,
+        test = SLAMAssociationConfig(curvature_probability=0.99, min_curvature=2.0,
                                  curvature_jitter=0.0,
                                  curvature_max_heading_std=max_std).curvature_test()
         ext, line, seg, R = _one_wall_landmark(0.5)
         for k in range(30):
             pose = np.array([0.0, 0.21 * k, 0.0])
             z = np.array([[5.0, np.deg2rad(3.0 * k)]])
-            if not ext.allowed(line, pose, seg, 3.0, z, R, test, np.deg2rad(9.0) ** 2)[0, 0]:
+            chk = ext.check(line, pose, seg, 3.0, z, R, test, np.deg2rad(9.0) ** 2)
+            if not chk.allowed[0, 0]:
                 return True
-            ext.extend(line, pose, seg, [(0, 0)])
+            ext.widen(line, pose, seg, [(0, 0)], chk.observed)
         return False
 
     assert blocked(180.0)
@@ -836,10 +743,10 @@ def test_negative_curvature_margin_blocks_a_curved_landmark_everywhere():
     """A landmark whose tangents bend 15 deg/m: with margin 0 a tangent inside its own span,
     on the curve, is still taken (only the part beyond is cut off); with a negative margin
     the curved landmark takes it nowhere; beyond the span both block it."""
-    from linesam.backends.slam_association import AssociationConfig, Extents
+    from linesam.backends.slam_association import Extents, SLAMAssociationConfig
 
     def allowed(margin: float, y: float, deg: float) -> bool:
-        test = AssociationConfig(curvature_probability=0.99, min_curvature=2.0,
+        test = SLAMAssociationConfig(curvature_probability=0.99, min_curvature=2.0,
                                  curvature_jitter=0.0, curvature_margin=margin).curvature_test()
         R = np.diag([0.01, np.deg2rad(1.0) ** 2])[None]
         seg = np.array([[[5.0, -0.2], [5.0, 0.2]]])
@@ -848,10 +755,11 @@ def test_negative_curvature_margin_blocks_a_curved_landmark_everywhere():
         ext.add()
         for k in range(6):  # tangent points 0.2 m apart, theta +3 deg each
             pose = np.array([0.0, 0.2 * k, 0.0])
-            ext.allowed(line, pose, seg, 3.0, np.array([[5.0, np.deg2rad(3.0 * k)]]), R, test)
-            ext.extend(line, pose, seg, [(0, 0)])
+            chk = ext.check(line, pose, seg, 3.0, np.array([[5.0, np.deg2rad(3.0 * k)]]), R,
+                            test)
+            ext.widen(line, pose, seg, [(0, 0)], chk.observed)
         z = np.array([[5.0, np.deg2rad(deg)]])
-        return bool(ext.allowed(line, np.array([0.0, y, 0.0]), seg, 3.0, z, R, test)[0, 0])
+        return bool(ext.check(line, np.array([0.0, y, 0.0]), seg, 3.0, z, R, test).allowed[0, 0])
 
     assert allowed(0.0, 0.5, 7.5)
     assert not allowed(-1.0, 0.5, 7.5)

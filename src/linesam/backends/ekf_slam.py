@@ -2,9 +2,10 @@
 
 Prediction with the step's odometry (``x (+) u``, covariance ``Q``); update with the
 vehicle-frame line measurements through the piecewise ``h`` (see
-:mod:`linesam.backends.line_ekf`); association by :mod:`linesam.backends.slam_association`
-(extent-aware: a measured segment that does not overlap a line's observed extent starts a new
-line); duplicate lines are merged online (:class:`~linesam.backends.slam_common.OnlineMerge`).
+:mod:`linesam.backends.line_ekf`); association by :mod:`linesam.association` with the masks of
+:mod:`linesam.backends.slam_association` (extent-aware: a measured segment that does not
+overlap a line's observed extent starts a new line); duplicate lines are merged online
+(:class:`~linesam.backends.slam_common.OnlineMerge`).
 """
 
 from __future__ import annotations
@@ -44,9 +45,10 @@ class FilterSLAM(Estimator):
         if step.heading is not None and self.config.use_heading:
             self.filter.update_heading(*step.heading, step.index)
         n_before = self.filter.n_lines
-        self._nis = process_with_extents(self.filter, self.extents, step,
-                                         self.config.association)
-        self.merge.observe(self.filter, n_before)
+        nis, dof, asg = process_with_extents(self.filter, self.extents, step,
+                                             self.config.association)
+        self._nis = (nis, dof)
+        self.merge.observe(asg, n_before, self.filter.n_lines)
         self._trajectory.append(self.filter.x[:3].copy())
 
     def result(self) -> Result:

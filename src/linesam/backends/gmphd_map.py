@@ -39,7 +39,8 @@ from typing import Annotated
 import numpy as np
 from numpy.typing import NDArray
 
-from linesam.backends.association import aligned_innovations, gate, inv2
+from linesam.association import gate, inv2
+from linesam.association.hypothesiser import aligned_innovations, map_d2
 from linesam.backends.base import Context, Estimate, Estimator, MapEstimate, register
 from linesam.backends.kf_map import joseph_update
 from linesam.backends.mapping import map_frame_measurements
@@ -232,7 +233,8 @@ def phd_update(
     missed.w = (1.0 - p_d) * mix.w
     if len(z) == 0 or len(mix) == 0:
         return missed, np.zeros(len(z))
-    nu, _S, S_inv, det, d2, R_al = aligned_innovations(mix.m, mix.P, z, R)
+    inn = aligned_innovations(mix.m, mix.P, z, R)
+    nu, S_inv, det, d2, R_al = inn.nu, inn.S_inv, inn.det, map_d2(inn), inn.R_aligned
     q = np.exp(-0.5 * d2) / (2.0 * np.pi * np.sqrt(det))
     q = np.where(d2 <= gate2, q, 0.0)
     num = p_d[None, :] * mix.w[None, :] * q  # (M, J)

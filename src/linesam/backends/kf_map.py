@@ -4,40 +4,55 @@ The state is the map: one independent 2-D Gaussian per line landmark in the map 
 measurement is taken to the map frame with the true pose (``z_map``, ``R_map`` of the step), so
 the observation Jacobian is the identity. Each landmark is kept in a signed chart (rho may turn
 negative) so that a line through the map origin does not flip; innovations use measurements
-aligned to that chart. Association: chi-square gate, global (or greedy) nearest neighbour;
-a measurement outside the new-landmark gate of every landmark starts a new landmark; one inside
-some gate but unassigned is discarded as ambiguous. Landmarks are never deleted.
+aligned to that chart. Association (:mod:`linesam.association`): chi-square gate, then the
+configured associator (global nearest neighbour by default); a measurement outside the
+new-landmark gate of every landmark starts a new landmark; one inside some gate but unassigned
+is discarded as ambiguous. Landmarks are never deleted.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Annotated, Literal
+from dataclasses import dataclass, field
+from typing import Any, Self
 
 import numpy as np
 
-from linesam.backends.association import aligned_innovations, gate, nearest_neighbour
+from linesam.association import AssociationConfig, MapHypothesiser, associator
 from linesam.backends.base import Context, Estimate, Estimator, MapEstimate, register
 from linesam.backends.mapping import map_frame_measurements
-from linesam.config import ConfigSection, Range, check_range
+from linesam.config import ConfigSection, keyed_error
 from linesam.geometry.footprint import merge_extent
 from linesam.geometry.lines import flip_covariance, normalise
 from linesam.steps import Step
 
+#: keys of ``[backends.kf]`` that moved into its association table, and their new spelling
+MOVED = {"association": "method", "gate_probability": "gate_probability",
+         "new_landmark_probability": "new_landmark_probability"}
+
 
 @dataclass(frozen=True)
 class KFMapConfig(ConfigSection):
-    """``gate_probability``: chi-square (2 dof) gate for association; ``new_landmark_probability``:
-    a measurement outside this gate of every landmark starts a landmark; ``association``: "gnn"
-    or "nn"."""
+    """``association``: the association table (``[backends.kf.association]``, the SLAM
+    back-ends' table without their extent and curvature checks): ``gate_probability``, the
+    chi-square (2 dof) gate; ``new_landmark_probability``, beyond this gate of every landmark a
+    measurement starts a landmark; ``method``, the associator ("gnn", "nn", "jcbb": any
+    registered one)."""
 
-    gate_probability: Annotated[float, Range(0.5, 1 - 1e-12)] = 0.99
-    new_landmark_probability: Annotated[float, Range(0.5, 1 - 1e-12)] = 0.9999
-    association: Literal["gnn", "nn"] = "gnn"
+    association: AssociationConfig = field(default_factory=AssociationConfig)
 
-    def validate(self, where: str) -> None:
-        check_range(where, "new_landmark_probability", self.new_landmark_probability,
-                    self.gate_probability, 1 - 1e-12)
+    @classmethod
+    def from_mapping(cls, data: Any = None, where: str = "") -> Self:
+        """As :meth:`ConfigSection.from_mapping`; a key that moved into the association table
+        is an error that says the new spelling."""
+        prefix = f"{where}." if where else ""
+        for old, new in MOVED.items():
+            if isinstance(data, dict) and old in data and not (
+                    old == "association" and isinstance(data[old], dict)):
+                value = data[old]
+                shown = f'"{value}"' if isinstance(value, str) else repr(value)
+                raise keyed_error(f"{prefix}{old}", f"{prefix}{old} moved: write "
+                                  f"[{prefix}association] {new} = {shown}")
+        return super().from_mapping(data, where)
 
 
 def joseph_update(P, K, R):
@@ -63,8 +78,9 @@ class KFMap(Estimator):
         self.extents = np.zeros((0, 2, 2))
         self.updates = np.zeros(0, dtype=np.int64)
         self._next_id = 0
-        self._gate = gate(config.gate_probability)
-        self._new_gate = gate(config.new_landmark_probability)
+        a = config.association
+        self._hypothesiser = MapHypothesiser(a.gate_probability, a.new_landmark_probability)
+        self._associator = associator(a.method)
         self._step = -1
 
     def step(self, step: Step) -> None:
@@ -72,25 +88,21 @@ class KFMap(Estimator):
         z, R, seg = map_frame_measurements(step)
         if len(z) == 0:
             return
-        k = len(self.means)
-        assigned = np.full(len(z), -1)
-        if k:
-            nu, _S, S_inv, _det, d2, R_al = aligned_innovations(self.means, self.covs, z, R)
-            assigned = nearest_neighbour(d2, self._gate, self.config.association)
-            rows = np.flatnonzero(assigned >= 0)
-            cols = assigned[rows]
-            if len(rows):
-                P = self.covs[cols]
-                K = P @ S_inv[rows, cols]
-                self.means[cols] += np.einsum("kij,kj->ki", K, nu[rows, cols])
-                self.covs[cols] = joseph_update(P, K, R_al[rows, cols])
-                self.updates[cols] += 1
-                self.extents[cols] = merge_extent(
-                    self.means[cols], np.concatenate([self.extents[cols], seg[rows]], axis=1)
-                )
-            new = (assigned < 0) & (d2.min(axis=1) > self._new_gate)
-        else:
-            new = np.ones(len(z), dtype=bool)
+        hyp = self._hypothesiser.hypothesise(self.means, self.covs, z, R)
+        asg = self._associator.associate(hyp)
+        rows = np.flatnonzero(asg.landmark >= 0)
+        cols = asg.landmark[rows]
+        if len(rows):
+            inn = hyp.model
+            P = self.covs[cols]
+            K = P @ inn.S_inv[rows, cols]
+            self.means[cols] += np.einsum("kij,kj->ki", K, inn.nu[rows, cols])
+            self.covs[cols] = joseph_update(P, K, inn.R_aligned[rows, cols])
+            self.updates[cols] += 1
+            self.extents[cols] = merge_extent(
+                self.means[cols], np.concatenate([self.extents[cols], seg[rows]], axis=1)
+            )
+        new = asg.new
         if np.any(new):
             n = int(new.sum())
             self.means = np.concatenate([self.means, z[new]])

@@ -12,44 +12,19 @@ cross-covariances.
 
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import numpy as np
 from numpy.typing import NDArray
 
-from linesam.backends.association import inv2
+from linesam.association import Assignment, Hypotheses, inv2
+from linesam.association.hypothesiser import (
+    Linearisation,
+    block_diagonal,
+    predicted_observations,
+)
 from linesam.backends.motion import motion
-from linesam.backends.slam_association import AssociationConfig, associate
 from linesam.errors import EstimationError
 from linesam.geometry.angles import wrap_angle
-from linesam.geometry.lines import line_residual
-from linesam.geometry.transforms import g, h
-
-
-class Linearisation(NamedTuple):
-    """Every measurement against every landmark at the current state: innovations ``nu``
-    (M, L, 2), Jacobian blocks ``Jp`` (M, L, 2, 3) and ``Jl`` (M, L, 2, 2) (branch chosen per
-    pair by alignment to the measured line) and the measurements ``z`` (M, 2) themselves."""
-
-    nu: NDArray
-    Jp: NDArray
-    Jl: NDArray
-    z: NDArray
-
-
-def predicted_observations(x: NDArray, z: NDArray) -> tuple[NDArray, NDArray, NDArray]:
-    """Innovations and Jacobian blocks of every measurement against every landmark: ``nu``,
-    ``Jp``, ``Jl`` of :class:`Linearisation`, the branch chosen per pair by alignment to the
-    measured line."""
-    lines = x[3:].reshape(-1, 2)
-    pred = h(x[:3], lines, signed=True)  # (L, ...)
-    nu, flip = line_residual(z[:, None, :], pred.line[None, :, :])
-    sign = np.where(flip, -1.0, 1.0)[..., None]
-    Jp = np.broadcast_to(pred.J_pose, (*flip.shape, 2, 3)).copy()
-    Jl = np.broadcast_to(pred.J_line, (*flip.shape, 2, 2)).copy()
-    Jp[..., 0, :] *= sign
-    Jl[..., 0, :] *= sign
-    return nu, Jp, Jl
+from linesam.geometry.transforms import g
 
 
 class LineEKF:
@@ -60,16 +35,9 @@ class LineEKF:
         self.P = np.asarray(pose_cov, dtype=float).copy()
         self.ids = np.zeros(0, dtype=np.int64)
         self.next_id = 0
-        # (M, L) pairs the next process() may associate (None: all; see slam_association.Extents)
-        # and what the last process() decided: (assigned (M,), new (M,))
-        self.association_mask: NDArray | None = None
-        self.last_assignment: tuple[NDArray, NDArray] | None = None
-        self.last_d2 = np.zeros((0, 0))  # its IC distances (M, L)
-        # (M, L, 2, 2) model error added to measurement i's covariance against landmark j in the
-        # next process() (None: none; see slam_association.Extents.model_error)
+        # legacy (the smoother's _associate, removed when it uses linesam.association): model
+        # errors of individual_compatibility / pairs_cov / update_cov
         self.model_error: NDArray | None = None
-        # (M, L, 2, 2) added in the update only, not in the gates (None: none; see
-        # slam_association.Extents.rotation_error)
         self.update_error: NDArray | None = None
 
     @property
@@ -95,8 +63,11 @@ class LineEKF:
             H[2 * r:2 * r + 2, 3 + 2 * j:5 + 2 * j] = Jl[i, j]
         return H
 
+    # -- legacy: the smoother's _associate (removed when it uses linesam.association) --
+
     def individual_compatibility(self, z: NDArray, R: NDArray):
-        """IC distances (M, L) and the pieces needed for joint tests and the update."""
+        """IC distances (M, L) and the pieces needed for joint tests and the update (legacy:
+        the filters use :class:`~linesam.association.hypothesiser.LineHypothesiser`)."""
         L = self.n_lines
         if L == 0 or len(z) == 0:
             return np.zeros((len(z), L)), None
@@ -128,13 +99,17 @@ class LineEKF:
         except np.linalg.LinAlgError:
             return np.inf
 
-    def update(self, pairs, parts: Linearisation, R, step_index: int) -> float:
-        """EKF update with the stacked associated measurements (Joseph form); returns the
+    def update(self, pairs, hyp: Hypotheses, step_index: int,
+               update_error: NDArray | None = None) -> float:
+        """EKF update with the stacked measurements of ``pairs`` (Joseph form), linearised as
+        in ``hyp`` (:class:`~linesam.association.hypothesiser.LineHypothesiser` at this
+        state), measurement covariance ``hyp.pairs_cov(pairs)`` plus each pair's
+        ``update_error`` block (M, L, 2, 2; in the update only, not the gates); returns the
         NIS."""
-        nu, Jp, Jl = parts.nu, parts.Jp, parts.Jl
+        nu, Jp, Jl = hyp.model.nu, hyp.model.Jp, hyp.model.Jl
         H = self._H(pairs, Jp, Jl)
         v = np.concatenate([nu[i, j] for i, j in pairs])
-        Rs = self.update_cov(pairs, R)
+        Rs = update_cov(hyp, pairs, update_error)
         S = H @ self.P @ H.T + Rs
         S = 0.5 * (S + S.T)
         try:
@@ -210,53 +185,45 @@ class LineEKF:
             self.next_id += 1
 
     def pairs_cov(self, pairs, R: NDArray) -> NDArray:
-        """Stacked covariance of the measurements of ``pairs``: the block of the step's joint
-        covariance (:meth:`process`'s ``R_joint``) when there is one, else block-diagonal;
-        plus each pair's :attr:`model_error` block."""
-        if getattr(self, "_R_joint", None) is None:
-            out = _blockdiag([R[i] for i, _ in pairs])
-        else:
-            rows = np.ravel([[2 * i, 2 * i + 1] for i, _ in pairs])
-            out = self._R_joint[np.ix_(rows, rows)]
+        """Legacy (the smoother's): block-diagonal ``R`` of ``pairs`` plus each pair's
+        :attr:`model_error` block."""
+        out = block_diagonal([R[i] for i, _ in pairs])
         if self.model_error is not None:
-            out = out + _blockdiag([self.model_error[i, j] for i, j in pairs])
+            out = out + block_diagonal([self.model_error[i, j] for i, j in pairs])
         return out
 
     def update_cov(self, pairs, R: NDArray) -> NDArray:
-        """:meth:`pairs_cov` plus each pair's :attr:`update_error` block: the measurement
-        covariance of the update (the gates use :meth:`pairs_cov`)."""
+        """Legacy (the smoother's): :meth:`pairs_cov` plus each pair's :attr:`update_error`
+        block."""
         out = self.pairs_cov(pairs, R)
         if self.update_error is not None:
-            out = out + _blockdiag([self.update_error[i, j] for i, j in pairs])
+            out = out + block_diagonal([self.update_error[i, j] for i, j in pairs])
         return out
 
-    def process(self, z: NDArray, R: NDArray, cfg: AssociationConfig, step_index: int,
-                R_joint: NDArray | None = None):
-        """Associate, update, initialise new lines. Returns ``(nis, dof)``. ``R_joint``
-        (2M, 2M): the lines' joint covariance (``R`` its diagonal blocks), used in the joint
-        compatibility test and the stacked update; new lines enter with their own block."""
-        if len(z) == 0:
-            return None, 0
-        self._R_joint = R_joint
-        try:
-            return self._process(z, R, cfg, step_index)
-        finally:
-            self._R_joint = None
+    # -- the filters' --
 
-    def _process(self, z: NDArray, R: NDArray, cfg: AssociationConfig, step_index: int):
-        d2, parts = self.individual_compatibility(z, R)
-        self.last_d2 = d2
-        assigned, new = associate(
-            d2, (lambda pairs: self.joint_d2(pairs, parts, R)) if parts else (lambda p: 0.0),
-            cfg, self.association_mask, float(self.P[2, 2]))
-        self.last_assignment = (assigned, new)
-        pairs = [(i, int(j)) for i, j in enumerate(assigned) if j >= 0]
+    def process(self, hyp: Hypotheses, asg: Assignment, z: NDArray, R: NDArray,
+                step_index: int, update_error: NDArray | None = None):
+        """Apply a scan's association: update with ``asg``'s pairs (:meth:`update`), then
+        initialise its new landmarks from ``z`` (M, 2), ``R`` (M, 2, 2) (each with its own
+        covariance block). Returns ``(nis, dof)``."""
+        pairs = asg.pairs
         nis = None
         if pairs:
-            nis = self.update(pairs, parts, R, step_index)
-        if np.any(new):
-            self.add_lines(z[new], R[new], step_index)
+            nis = self.update(pairs, hyp, step_index, update_error)
+        if np.any(asg.new):
+            self.add_lines(z[asg.new], R[asg.new], step_index)
         return nis, 2 * len(pairs)
+
+
+def update_cov(hyp: Hypotheses, pairs, update_error: NDArray | None) -> NDArray:
+    """The measurement covariance of an update with ``pairs``: ``hyp.pairs_cov`` (the scan's
+    joint covariance block and the model error, as in the gates) plus each pair's
+    ``update_error`` block."""
+    out = hyp.pairs_cov(pairs)
+    if update_error is not None:
+        out = out + block_diagonal([update_error[i, j] for i, j in pairs])
+    return out
 
 
 def joseph(P: NDArray, K: NDArray, H: NDArray, PHt: NDArray, R: NDArray) -> NDArray:
@@ -280,9 +247,4 @@ def joseph(P: NDArray, K: NDArray, H: NDArray, PHt: NDArray, R: NDArray) -> NDAr
     return M
 
 
-def _blockdiag(blocks) -> NDArray:
-    n = 2 * len(blocks)
-    out = np.zeros((n, n))
-    for k, b in enumerate(blocks):
-        out[2 * k:2 * k + 2, 2 * k:2 * k + 2] = b
-    return out
+_blockdiag = block_diagonal  # legacy name (the smoother imports it)

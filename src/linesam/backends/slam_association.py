@@ -1,11 +1,10 @@
-"""Data association for the SLAM back-ends (EKF, UKF, sub-maps; the smoothers reuse it).
+"""The SLAM back-ends' association table and their masks on it (EKF, UKF, sub-maps, smoothers).
 
-Individual compatibility (IC): squared Mahalanobis distance of each measurement-landmark
-innovation against a chi-square gate (2 dof). Then either nearest neighbour (``"gnn"``: global,
-Hungarian; ``"nn"``: greedy) or joint compatibility branch and bound (``"jcbb"``, Neira and
-Tardós 2001): the hypothesis with the most pairings whose stacked innovation is jointly
-compatible (chi-square gate with 2k dof), ties broken by the smaller joint distance.
-A measurement whose distance to every landmark exceeds the *new-landmark* gate starts a landmark.
+The association itself is :mod:`linesam.association`: a hypothesiser's individual distances and
+gates, then the configured associator (``method``: any registered name, e.g. ``"gnn"``,
+``"nn"``, ``"jcbb"``) returns an :class:`~linesam.association.base.Assignment`
+(:func:`assign`). This module adds what the SLAM back-ends put around it: the masks and the
+model error below, computed per call from :class:`Extents` and handed to the hypothesiser.
 
 Extent-aware association (:class:`Extents`): every landmark keeps the interval it has been seen
 on along its line (the tangential coordinate ``s = p . (-sin theta, cos theta)`` of the measured
@@ -49,7 +48,7 @@ landmark's tangent points, where its fitted line is tangent). The pair's measure
   ``(|b| - b0) / se > z'``), and
 * the slope the curvature test found when it kept a measurement from this landmark (which was
   individually compatible with it) and the measurement started a landmark: both keep it
-  (:meth:`Extents.note_splits`). A short piece of a curve shows no significant slope of its own,
+  (:meth:`Extents.record_splits`). A short piece of a curve shows no significant slope of its own,
   but its neighbour's split did.
 
 A landmark with neither (a straight wall) is untouched.
@@ -60,21 +59,20 @@ from __future__ import annotations
 import functools
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Annotated, Literal, NamedTuple
+from typing import Annotated, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.stats import norm
 
-from linesam.backends.association import gate, nearest_neighbour
-from linesam.config import ConfigSection, Range, check_range
+from linesam.association import AssociationConfig, Hypotheses, associator, gate
+from linesam.config import Range
 from linesam.geometry.angles import wrap_angle
 
 
 @dataclass(frozen=True)
-class AssociationConfig(ConfigSection):
-    """``gate_probability``: IC/JC gate; ``new_landmark_probability``: beyond this gate of every
-    landmark a measurement starts a landmark; ``method``: "gnn", "nn" or "jcbb";
+class SLAMAssociationConfig(AssociationConfig):
+    """The association table of the SLAM back-ends: :class:`~linesam.association.config.
+    AssociationConfig` (``gate_probability``, ``new_landmark_probability``, ``method``) and
     ``extent_tolerance`` [m]: how far beyond a landmark's observed extent along its line a
     measured segment may lie and still be associated with it (negative: no extent check);
     ``reject_ambiguous``: a measurement individually compatible with more than one landmark is
@@ -114,9 +112,6 @@ class AssociationConfig(ConfigSection):
     at the same step (16,051); with the cap above (10 deg) seeds 0 and 1 failed at 2,431 and 161
     (benchmarks/RESULTS.md, session 9); off by default."""
 
-    gate_probability: Annotated[float, Range(0.5, 1 - 1e-12)] = 0.99
-    new_landmark_probability: Annotated[float, Range(0.5, 1 - 1e-12)] = 0.9999
-    method: Literal["gnn", "nn", "jcbb"] = "gnn"
     extent_tolerance: Annotated[float, Range(-1.0, 1e6)] = 3.0  # m; negative: no extent check
     reject_ambiguous: bool = False
     curvature_probability: Annotated[float, Range(0.0, 1 - 1e-12)] = 0.99  # <= 0.5: no test
@@ -135,6 +130,9 @@ class AssociationConfig(ConfigSection):
         """The curvature test's parameters (SI units), ``None`` when it is off."""
         if self.curvature_probability <= 0.5 or self.extent_tolerance < 0:
             return None
+        # imported here: scipy.stats takes ~0.5 s, too long for every CLI start
+        from scipy.stats import norm
+
         return CurvatureTest(float(norm.ppf(self.curvature_probability)),
                              float(np.deg2rad(self.min_curvature)), self.curvature_margin,
                              float(np.deg2rad(self.curvature_jitter)) ** 2,
@@ -144,11 +142,6 @@ class AssociationConfig(ConfigSection):
                              float(np.deg2rad(self.curvature_max_error)) ** 2
                              if self.curvature_max_error < 180.0 else np.inf,
                              float(np.deg2rad(self.curvature_rotation_std)) ** 2)
-
-    def validate(self, where: str) -> None:
-        check_range(where, "new_landmark_probability", self.new_landmark_probability,
-                    self.gate_probability, 1 - 1e-12)
-
 
 class CurvatureTest(NamedTuple):
     """``z``: one-sided normal quantile; ``min_slope`` [rad/m]; ``margin`` [m]; ``jitter``
@@ -166,36 +159,39 @@ class CurvatureTest(NamedTuple):
     rotation_var: float = 0.0  # [rad^2]: the update-only rotation error (0: off)
 
 
+def assign(hyp: Hypotheses, cfg: SLAMAssociationConfig, heading_var: float = 0.0):
+    """The :class:`~linesam.association.base.Assignment` of ``hyp`` by the configured
+    associator (``cfg.method``), with ``reject_ambiguous``; ``heading_var`` [rad^2]: the
+    heading variance of the pose the association uses (the predicted pose, after a compass
+    update where the step has one; in sub-maps the local map's, which starts at 0 with each
+    local map): with ``unanchored_birth_max_heading_std`` on, a scan none of whose
+    measurements is paired starts no landmark while it is larger."""
+    limit = cfg.unanchored_birth_max_heading_std
+    births = not (limit > 0 and heading_var > np.deg2rad(limit) ** 2)
+    return associator(cfg.method).associate(hyp, cfg.reject_ambiguous, births)
+
+
+# -- legacy: the smoother's online association (a joint-distance callable; removed once it
+# -- hands linesam.association its predicted marginals and the scan's joint covariance)
+
 JointDistance = Callable[[list[tuple[int, int]]], float]
 
-
-#: joint-distance evaluations after which JCBB keeps the best hypothesis found so far (the search
-#: visits the individually nearest pairings first; without pruning, n mutually compatible
-#: lines took 11.5 s at n = 8, growing ~9x per line)
+#: joint-distance evaluations after which the legacy JCBB keeps the best hypothesis so far
 MAX_EVALUATIONS = 20_000
 
 
-def jcbb(ic_ok: NDArray[np.bool_], d2_ic: NDArray, joint_d2: JointDistance,
-         gate_probability: float) -> NDArray[np.int64]:
-    """Joint compatibility branch and bound.
-
-    ``ic_ok`` (M, L) individually compatible pairs; ``joint_d2(pairs)`` the squared Mahalanobis
-    distance of the stacked innovation of ``pairs``. Returns, per measurement, the landmark or -1.
-    """
+def _legacy_jcbb(ic_ok: NDArray[np.bool_], d2_ic: NDArray, joint_d2: JointDistance,
+                 gate_probability: float) -> NDArray[np.int64]:
+    """JCBB over a joint-distance callable (:func:`associate`)."""
     m, _ = ic_ok.shape
     best: list = [[], np.inf]
     limits = {k: gate(gate_probability, 2 * k) for k in range(1, m + 1)}
     evaluations = [0]
-    # only measurements with an individually compatible landmark can pair; the others are a
-    # star in every hypothesis, so the search runs over the candidates' rows alone and the bound
-    # counts how many of them are left (exact: the same best hypothesis as over all rows)
     rows = [i for i in range(m) if ic_ok[i].any()]
     cands = [[int(j) for j in np.argsort(d2_ic[i]) if ic_ok[i, j]] for i in rows]
     n = len(rows)
 
     def beaten(n_max: int, d2: float) -> bool:
-        """No completion of a branch with at most ``n_max`` pairs and joint distance >= ``d2``
-        beats the best (the joint distance never decreases as pairs are added)."""
         return n_max < len(best[0]) or (n_max == len(best[0]) and d2 >= best[1])
 
     def recurse(k: int, pairs: list[tuple[int, int]], d2: float) -> None:
@@ -214,7 +210,7 @@ def jcbb(ic_ok: NDArray[np.bool_], d2_ic: NDArray, joint_d2: JointDistance,
             dj = joint_d2(cand)
             if dj <= limits[len(cand)]:
                 recurse(k + 1, cand, dj)
-        if not beaten(len(pairs) + n - k - 1, d2):  # can the star branch still win?
+        if not beaten(len(pairs) + n - k - 1, d2):
             recurse(k + 1, pairs, d2)
 
     recurse(0, [], 0.0)
@@ -224,30 +220,21 @@ def jcbb(ic_ok: NDArray[np.bool_], d2_ic: NDArray, joint_d2: JointDistance,
     return out
 
 
-def associate(d2: NDArray, joint_d2: JointDistance, cfg: AssociationConfig,
+def associate(d2: NDArray, joint_d2: JointDistance, cfg: SLAMAssociationConfig,
               allowed: NDArray[np.bool_] | None = None, heading_var: float = 0.0):
-    """Pairs and new-landmark flags from the IC matrix ``d2`` (M, L); ``allowed`` (M, L), if
-    given, removes pairs (e.g. :meth:`Extents.allowed`) before anything else. ``heading_var``
-    [rad^2]: the heading variance of the pose the association uses (the predicted pose, after
-    a compass update where the step has one; in sub-maps the local map's, which starts at 0
-    with each local map); with ``unanchored_birth_max_heading_std`` on, a scan none of whose
-    measurements is associated (after ``reject_ambiguous``) starts no landmark while it is
-    larger.
-
-    Returns ``(assigned (M,), new (M,) bool)``: assigned landmark or -1, and whether an
-    unassigned measurement is far enough from every landmark to start one.
-    """
-    m, n = d2.shape
-    if allowed is not None and n:
-        d2 = np.where(allowed, d2, np.inf)
-    ic_gate = gate(cfg.gate_probability, 2)
-    if n == 0:
-        return np.full(m, -1, dtype=np.int64), np.ones(m, dtype=bool)
-    if cfg.method == "jcbb":
-        assigned = jcbb(d2 <= ic_gate, d2, joint_d2, cfg.gate_probability)
-    else:
-        assigned = nearest_neighbour(d2, ic_gate, cfg.method)
-    new = (assigned < 0) & (d2.min(axis=1) > gate(cfg.new_landmark_probability, 2))
+    """``(assigned (M,), new (M,))`` of the IC matrix ``d2`` (M, L), ``allowed`` masking pairs
+    (the smoother's call; :func:`assign` with a hypothesiser is the component's)."""
+    hyp = Hypotheses(d2 if allowed is None or d2.shape[1] == 0 else np.where(allowed, d2, np.inf),
+                     d2, cfg.gate_probability, cfg.new_landmark_probability)
+    if cfg.method != "jcbb":
+        out = assign(hyp, cfg, heading_var)
+        return out.landmark.copy(), out.new.copy()
+    d2 = hyp.d2
+    ic_gate = hyp.ic_gate
+    if d2.shape[1] == 0:
+        return np.full(len(d2), -1, dtype=np.int64), np.ones(len(d2), dtype=bool)
+    assigned = _legacy_jcbb(d2 <= ic_gate, d2, joint_d2, cfg.gate_probability)
+    new = (assigned < 0) & (d2.min(axis=1) > hyp.new_gate)
     if cfg.reject_ambiguous:
         assigned = np.where((d2 <= ic_gate).sum(axis=1) > 1, -1, assigned)
     limit = cfg.unanchored_birth_max_heading_std
@@ -303,6 +290,27 @@ def grown(M: NDArray, n: int) -> NDArray:
     return out
 
 
+class Observed(NamedTuple):
+    """A scan's measurements as the curvature statistics take them: ``theta`` (M,) the
+    map-frame normal angle [rad], ``w`` (M,) the weight [1/rad^2], ``mid`` (M, 2) the tangent
+    point (segment midpoint, map frame), all with the pose of the association."""
+
+    theta: NDArray
+    w: NDArray
+    mid: NDArray
+
+
+class ExtentCheck(NamedTuple):
+    """What :meth:`Extents.check` found for one scan: ``allowed`` (M, L) pairs (``None``: no
+    check), ``observed`` (``None``: no curvature statistics at this step) and ``blocked``
+    ``(mask (M, k), |slope| (M, k) [rad/m])``, the pairs the curvature test removed (``None``:
+    no test)."""
+
+    allowed: NDArray[np.bool_] | None
+    observed: Observed | None
+    blocked: tuple[NDArray[np.bool_], NDArray] | None
+
+
 #: columns of :attr:`Extents.curv`: weight sum, weighted sums of the tangent point ``p`` (map
 #: frame), of ``p p^T`` (xx, xy, yy), of theta ``u`` and of ``u p``; then the reference theta
 _W, _PX, _PY, _XX, _XY, _YY, _U, _UX, _UY, _REF = range(10)
@@ -321,17 +329,18 @@ class Extents:
     regression of a landmark's measured map-frame theta on its tangent points (columns
     ``_W`` ... ``_REF``; ``s = p . t`` is formed with the current line's direction ``t`` when
     used, so the statistics follow the estimate), ``tangent_ends`` (L, 2, 2) its two extreme
-    tangent points (segment midpoints). Both are filled by :meth:`extend` from what the last
-    :meth:`allowed` call was given (the measurements with the pose of the association).
+    tangent points (segment midpoints). Both are filled by :meth:`widen` from the scan's
+    :meth:`check` (the measurements with the pose of the association).
     """
 
     def __init__(self) -> None:
         self.ends = np.zeros((0, 2, 2))
         self.curv = np.zeros((0, 10))
         self.tangent_ends = np.zeros((0, 2, 2))
-        self._observed: tuple[NDArray, NDArray, NDArray] | None = None
         self.kappa = np.zeros(0)  # (L,) rad/m: curvature found when the landmark split
-        self._blocked: tuple[NDArray, NDArray] | None = None  # last allowed(): mask, |slope|
+        # legacy: the last allowed() call's check, read by extend() / note_splits() (the
+        # smoother's calls; the filters pass the check of check() explicitly)
+        self._legacy: ExtentCheck | None = None
 
     def __len__(self) -> int:
         return len(self.ends)
@@ -341,32 +350,35 @@ class Extents:
         d = np.einsum("lpi,li->lp", self.ends[: len(lines)], t)  # own end points, own line
         return d.min(axis=1), d.max(axis=1)
 
-    def allowed(self, lines: NDArray, pose: NDArray, segments_vehicle: NDArray,
-                tolerance: float, z: NDArray | None = None, R: NDArray | None = None,
-                curvature: CurvatureTest | None = None, heading_var: float = 0.0
-                ) -> NDArray[np.bool_] | None:
-        """(M, L): the measured segment overlaps the landmark's extent widened by
-        ``tolerance`` (and, with ``curvature`` and the step's vehicle-frame lines ``z`` (M, 2)
-        and covariances ``R`` (M, 2, 2), passes the curvature test); ``None`` when the check
-        is off (``tolerance < 0``). ``pose``: the pose the association uses (predicted);
+    def check(self, lines: NDArray, pose: NDArray, segments_vehicle: NDArray,
+              tolerance: float, z: NDArray | None = None, R: NDArray | None = None,
+              curvature: CurvatureTest | None = None, heading_var: float = 0.0
+              ) -> ExtentCheck:
+        """The extent check of a scan against the landmarks ``lines`` (L, 2): ``allowed``
+        (M, L), the measured segment overlaps the landmark's extent widened by ``tolerance``
+        (and, with ``curvature`` and the step's vehicle-frame lines ``z`` (M, 2) and
+        covariances ``R`` (M, 2, 2), passes the curvature test), ``None`` when the check is off
+        (``tolerance < 0``); with the curvature test, ``observed`` (what :meth:`widen` adds to
+        the statistics) and the pairs the test ``blocked`` with their slopes (for
+        :meth:`record_splits`). ``pose``: the pose the association uses (predicted);
         ``heading_var`` [rad^2]: its heading variance, the heading error that differs between
         the landmark's measurements where it exceeds ``curvature_jitter^2``."""
         lines = np.asarray(lines, float).reshape(-1, 2)
-        self._observed = self._blocked = None
         if tolerance < 0 or len(segments_vehicle) == 0:
-            return None
+            return ExtentCheck(None, None, None)
+        observed = None
         if (curvature is not None and z is not None and R is not None and len(z)
                 and heading_var <= curvature.max_heading_var):
             mid = segments_to_map(pose, segments_vehicle).mean(axis=1)  # (M, 2) tangent points
             theta = wrap_angle(np.asarray(z, float)[:, 1] + pose[2])  # map-frame normal angle
             jitter = max(curvature.jitter, float(heading_var))
-            self._observed = (theta, 1.0 / (np.asarray(R, float)[:, 1, 1] + jitter), mid)
+            observed = Observed(theta, 1.0 / (np.asarray(R, float)[:, 1, 1] + jitter), mid)
         if len(lines) == 0:
-            return None
+            return ExtentCheck(None, observed, None)
         k = min(len(lines), len(self.ends))
         out = np.ones((len(segments_vehicle), len(lines)), dtype=bool)
         if k == 0:
-            return out
+            return ExtentCheck(out, observed, None)
         s = _tangential(lines[:k], segments_to_map(pose, segments_vehicle))  # (M, 2, k)
         smin, smax = s.min(axis=1), s.max(axis=1)  # (M, k)
         lo, hi = self._interval(lines[:k])
@@ -374,18 +386,30 @@ class Extents:
             ok = (smax >= lo[None] - tolerance) & (smin <= hi[None] + tolerance)
         unknown = ~np.isfinite(smin) | ~np.isfinite(lo)[None]
         out[:, :k] = ok | unknown
-        if self._observed is not None and curvature is not None:
-            curved = self.curved(lines[:k], *self._observed, curvature)
-            self._blocked = (curved & out[:, :k], np.abs(self._slope))
+        blocked = None
+        if observed is not None and curvature is not None:
+            curved, slope = self.curved(lines[:k], *observed, curvature)
+            blocked = (curved & out[:, :k], np.abs(slope))
             out[:, :k] &= ~curved
-        return out
+        return ExtentCheck(out, observed, blocked)
+
+    def allowed(self, lines: NDArray, pose: NDArray, segments_vehicle: NDArray,
+                tolerance: float, z: NDArray | None = None, R: NDArray | None = None,
+                curvature: CurvatureTest | None = None, heading_var: float = 0.0
+                ) -> NDArray[np.bool_] | None:
+        """Legacy (the smoother's): :meth:`check`'s mask; the check is kept for the next
+        :meth:`extend` and :meth:`note_splits`."""
+        self._legacy = self.check(lines, pose, segments_vehicle, tolerance, z, R, curvature,
+                                  heading_var)
+        return self._legacy.allowed
 
     def curved(self, lines: NDArray, theta: NDArray, w: NDArray, mid: NDArray,
-               test: CurvatureTest) -> NDArray[np.bool_]:
-        """(M, k): adding measurement ``i`` (map-frame normal angle ``theta``, weight ``w``
-        [1/rad^2], tangent point ``mid``) to landmark ``j``'s regression makes its theta-vs-s
-        slope significantly steeper than ``test.min_slope``, and the tangent point lies beyond
-        the landmark's own by more than ``test.margin`` (see the module docstring)."""
+               test: CurvatureTest) -> tuple[NDArray[np.bool_], NDArray]:
+        """(M, k) twice: whether adding measurement ``i`` (map-frame normal angle ``theta``,
+        weight ``w`` [1/rad^2], tangent point ``mid``) to landmark ``j``'s regression makes its
+        theta-vs-s slope significantly steeper than ``test.min_slope``, and the tangent point
+        lies beyond the landmark's own by more than ``test.margin`` (see the module
+        docstring); and that slope [rad/m]."""
         c = self.curv[: len(lines)]
         t = np.stack([-np.sin(lines[:, 1]), np.cos(lines[:, 1])], axis=-1)  # (k, 2)
         u = c[None, :, _REF] + _half_wrap(theta[:, None] - c[None, :, _REF])  # (M, k)
@@ -400,15 +424,14 @@ class Extents:
         with np.errstate(invalid="ignore", divide="ignore"):
             Sxx = Spp - Sp**2 / W
             b = (Sup - Sp * Su / W) / Sxx
-            self._slope = b
             zstat = (np.abs(b) - test.min_slope) * np.sqrt(Sxx)
             significant = (c[None, :, _W] > 0) & (Sxx > 0) & (zstat > test.z)
             if test.margin < 0:
-                return significant & np.isfinite(s_i)
+                return significant & np.isfinite(s_i), b
             te = np.einsum("lpi,li->lp", self.tangent_ends[: len(lines)], t)  # (k, 2)
             beyond = ((s_i < te.min(axis=1)[None] - test.margin)
                       | (s_i > te.max(axis=1)[None] + test.margin))
-        return significant & beyond
+        return significant & beyond, b
 
     def curvature(self, lines: NDArray, test: CurvatureTest) -> tuple[NDArray, NDArray]:
         """Per landmark (``lines`` (k, 2), the current estimates): the curvature ``kappa``
@@ -486,16 +509,16 @@ class Extents:
         J = np.stack([np.where(np.isfinite(lever), lever, 0.0), np.ones(len(z))], axis=-1)
         return sigma2, kappa > 0, J[:, :, None] * J[:, None, :], len(lines)
 
-    def note_splits(self, new_pairs: list[tuple[int, int]], compatible: NDArray) -> None:
+    def record_splits(self, new_pairs: list[tuple[int, int]], compatible: NDArray,
+                      check: ExtentCheck) -> None:
         """After :meth:`add`: measurement ``i`` started landmark ``j`` for each of
-        ``new_pairs``; where the last :meth:`allowed` call blocked ``i`` from an individually
-        ``compatible`` (M, L) landmark by the curvature test, both that landmark and ``j`` keep
-        the slope the test found (:attr:`kappa`, the model error's curvature when their own
-        slope is not significant)."""
-        blocked, self._blocked = self._blocked, None
-        if blocked is None or not new_pairs:
+        ``new_pairs``; where the scan's ``check`` (:meth:`check`) blocked ``i`` from an
+        individually ``compatible`` (M, L) landmark by the curvature test, both that landmark
+        and ``j`` keep the slope the test found (:attr:`kappa`, the model error's curvature
+        when their own slope is not significant)."""
+        if check.blocked is None or not new_pairs:
             return
-        mask, slope = blocked
+        mask, slope = check.blocked
         k = min(mask.shape[1], compatible.shape[1])
         for i, j in new_pairs:
             parents = np.flatnonzero(mask[i, :k] & compatible[i, :k])
@@ -503,6 +526,13 @@ class Extents:
                 b = slope[i, parents]
                 self.kappa[parents] = np.maximum(self.kappa[parents], b)
                 self.kappa[j] = max(self.kappa[j], float(b.max()))
+
+    def note_splits(self, new_pairs: list[tuple[int, int]], compatible: NDArray) -> None:
+        """Legacy (the smoother's): :meth:`record_splits` with the last :meth:`allowed`
+        call's check (once)."""
+        if self._legacy is not None:
+            self.record_splits(new_pairs, compatible, self._legacy)
+            self._legacy = self._legacy._replace(blocked=None)
 
     def absorb(self, a: int, b: int, lines: NDArray) -> None:
         """Landmark ``b`` was merged into ``a`` (the same line in ``a``'s chart,
@@ -542,22 +572,32 @@ class Extents:
         self.curv = np.concatenate([self.curv, c])
         self.tangent_ends = np.concatenate([self.tangent_ends, np.full((n, 2, 2), np.nan)])
 
-    def extend(self, lines: NDArray, pose: NDArray, segments_vehicle: NDArray,
-               pairs: list[tuple[int, int]]) -> None:
+    def widen(self, lines: NDArray, pose: NDArray, segments_vehicle: NDArray,
+              pairs: list[tuple[int, int]], observed: Observed | None = None) -> None:
         """Widen landmark ``j``'s extent by measurement ``i``'s segment for each pair (and add
-        it to the curvature statistics, from the last :meth:`allowed` call's measurements)."""
-        obs, self._observed = self._observed, None
+        the measurement to its curvature statistics from the scan's ``observed``, the
+        :meth:`check` of its association)."""
         if not pairs:
             return
         lines = np.asarray(lines, float).reshape(-1, 2)
         pts = segments_to_map(pose, segments_vehicle)
         for i, j in pairs:
             t = np.array([-np.sin(lines[j, 1]), np.cos(lines[j, 1])])
-            if obs is not None and i < len(obs[0]) and np.all(np.isfinite(obs[2][i])):
-                self._add_curvature(j, obs[0][i], obs[1][i], obs[2][i], t)
+            if (observed is not None and i < len(observed.theta)
+                    and np.all(np.isfinite(observed.mid[i]))):
+                self._add_curvature(j, observed.theta[i], observed.w[i], observed.mid[i], t)
             ext = _extremes(np.concatenate([self.ends[j], pts[i]]), t)
             if ext is not None:
                 self.ends[j] = ext
+
+    def extend(self, lines: NDArray, pose: NDArray, segments_vehicle: NDArray,
+               pairs: list[tuple[int, int]]) -> None:
+        """Legacy (the smoother's): :meth:`widen` with the last :meth:`allowed` call's
+        measurements (once)."""
+        obs = None if self._legacy is None else self._legacy.observed
+        if self._legacy is not None:
+            self._legacy = self._legacy._replace(observed=None)
+        self.widen(lines, pose, segments_vehicle, pairs, obs)
 
     def _add_curvature(self, j: int, theta: float, w: float, p: NDArray, t: NDArray) -> None:
         c = self.curv[j]

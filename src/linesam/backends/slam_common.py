@@ -8,9 +8,15 @@ from typing import Annotated
 import numpy as np
 from numpy.typing import NDArray
 
-from linesam.backends.association import gate
+from linesam.association import Assignment, LineHypothesiser
 from linesam.backends.base import Estimate, MapEstimate
-from linesam.backends.slam_association import AssociationConfig, Extents, grown, merge_pairs
+from linesam.backends.slam_association import (
+    Extents,
+    SLAMAssociationConfig,
+    assign,
+    grown,
+    merge_pairs,
+)
 from linesam.config import ConfigSection, Range
 from linesam.errors import InputError
 from linesam.geometry.angles import wrap_angle
@@ -27,7 +33,7 @@ class SLAMConfig(ConfigSection):
     choice when on), ``online_merge_max_heading_std``
     [deg]."""
 
-    association: AssociationConfig = field(default_factory=AssociationConfig)
+    association: SLAMAssociationConfig = field(default_factory=SLAMAssociationConfig)
     use_heading: bool = True
     online_merge_probability: Annotated[float, Range(0.0, 1 - 1e-12)] = 0.0  # off
     online_merge_max_heading_std: Annotated[float, Range(0.0, 180.0)] = 8.0  # deg
@@ -64,7 +70,8 @@ class OnlineMerge:
     Every pair of lines is tested at every step, so an irreversible merge needs a strict gate.
     The d2 logged for a second pair merged in one step uses the difference after the
     first merge and its covariance before it.
-    :meth:`observe` after each processed scan records which lines it measured together.
+    :meth:`observe` after each processed scan records which lines it measured together (from
+    the scan's assignment).
     """
 
     def __init__(self, cfg: SLAMConfig) -> None:
@@ -102,14 +109,15 @@ class OnlineMerge:
             self.together = np.delete(np.delete(t, b, axis=0), b, axis=1)
             lines = filt.x[3:].reshape(-1, 2)
 
-    def observe(self, filt, n_before: int) -> None:
-        """After ``filt.process``: the lines its last scan measured (associated or new) were
-        measured together (kept only while the merge is on)."""
-        if self.probability <= 0.5 or filt.last_assignment is None:
+    def observe(self, asg: Assignment | None, n_before: int, n_lines: int) -> None:
+        """After a processed scan (its assignment ``asg``; ``n_before`` lines before it,
+        ``n_lines`` after): the lines it measured (associated or new) were measured together
+        (kept only while the merge is on)."""
+        if self.probability <= 0.5 or asg is None:
             return
-        self.together = grown(self.together, filt.n_lines)
-        assigned, _ = filt.last_assignment
-        seen = np.concatenate([assigned[assigned >= 0], np.arange(n_before, filt.n_lines)])
+        self.together = grown(self.together, n_lines)
+        assigned = asg.landmark
+        seen = np.concatenate([assigned[assigned >= 0], np.arange(n_before, n_lines)])
         self.together[np.ix_(seen, seen)] = True
 
 
@@ -159,36 +167,37 @@ def pose_estimate(step: int, x: NDArray, P: NDArray, ids: NDArray, nis=None, dof
                     P[:3, :3].copy(), nis, dof)
 
 
-def process_with_extents(filt, extents: Extents, step: Step, cfg: AssociationConfig) -> tuple:
-    """``filt.process`` (a :class:`~linesam.backends.line_ekf.LineEKF`) with extent-aware
-    association: pairs whose segments do not overlap a landmark's observed extent are removed
-    before association, then the extents of the associated and new landmarks are widened by
-    their measured segments (taken to the filter's frame with the updated pose); with the
-    curvature test on, pairs that would make a landmark curved are removed too, and the pairs'
-    covariances get the curvature model error (:meth:`Extents.model_error`; in the update also
-    :meth:`Extents.rotation_error`). Returns what
-    ``process`` returns, ``(nis, dof)``. The step's joint line covariance (if any) goes to the
-    update with them."""
+def process_with_extents(filt, extents: Extents, step: Step, cfg: SLAMAssociationConfig
+                         ) -> tuple[float | None, int, Assignment | None]:
+    """Associate a scan with the lines of ``filt`` (a :class:`~linesam.backends.line_ekf.
+    LineEKF`) and update it, with extent-aware association: pairs whose segments do not
+    overlap a landmark's observed extent are masked out of the hypotheses
+    (:meth:`Extents.check`); with the curvature test on, pairs that would make a landmark
+    curved are masked too, and the pairs' covariances get the curvature model error
+    (:meth:`Extents.model_error`; in the update also :meth:`Extents.rotation_error`). The
+    hypotheses use the step's joint line covariance (if any), as does the update. Then the
+    extents of the associated and new landmarks are widened by their measured segments (taken
+    to the filter's frame with the updated pose). Returns ``(nis, dof, assignment)``
+    (``assignment`` ``None`` for a scan with no line)."""
     z, R = vehicle_measurements(step)
     seg = step.measurements.segments_vehicle
     n_before = filt.n_lines
     test = cfg.curvature_test()
-    filt.association_mask = extents.allowed(filt.x[3:], filt.x[:3], seg, cfg.extent_tolerance,
-                                            z, R, test, float(filt.P[2, 2]))
-    filt.model_error = extents.model_error(filt.x[3:], filt.x[:3], z, seg, test)
-    filt.update_error = extents.rotation_error(filt.x[3:], filt.x[:3], z, seg, test)
-    filt.last_assignment = None
-    try:
-        out = filt.process(z, R, cfg, step.index, scan_covariance(step))
-    finally:
-        filt.association_mask = None
-        filt.model_error = filt.update_error = None
+    lines, pose, heading_var = filt.x[3:], filt.x[:3], float(filt.P[2, 2])
+    check = extents.check(lines, pose, seg, cfg.extent_tolerance, z, R, test, heading_var)
+    if len(z) == 0:
+        extents.add(filt.n_lines - len(extents))
+        return None, 0, None
+    model_error = extents.model_error(lines, pose, z, seg, test)
+    update_error = extents.rotation_error(lines, pose, z, seg, test)
+    hyp = LineHypothesiser(cfg.gate_probability, cfg.new_landmark_probability).hypothesise(
+        filt.x, filt.P, z, R, scan_covariance(step), model_error, check.allowed)
+    asg = assign(hyp, cfg, heading_var)
+    nis, dof = filt.process(hyp, asg, z, R, step.index, update_error)
     extents.add(filt.n_lines - len(extents))
-    if filt.last_assignment is not None and cfg.extent_tolerance >= 0:
-        assigned, new = filt.last_assignment
-        pairs = [(i, int(j)) for i, j in enumerate(assigned) if j >= 0]
-        born = [(int(i), n_before + k) for k, i in enumerate(np.flatnonzero(new))]
-        extents.note_splits(born, filt.last_d2 <= gate(cfg.gate_probability, 2))
-        pairs += born
-        extents.extend(filt.x[3:], filt.x[:3], seg, pairs)
-    return out
+    if cfg.extent_tolerance >= 0:
+        pairs = asg.pairs
+        born = [(int(i), n_before + k) for k, i in enumerate(np.flatnonzero(asg.new))]
+        extents.record_splits(born, hyp.individual <= hyp.ic_gate, check)
+        extents.widen(filt.x[3:], filt.x[:3], seg, pairs + born, check.observed)
+    return nis, dof, asg

@@ -12,11 +12,12 @@ into the global map, whose state is ``(base pose in the map frame, global lines)
 3. match the transformed local lines to global lines (individual compatibility of their
    difference, on the manifold, gated at ``join_gate_probability``; then ``join_method``:
    joint compatibility branch and bound over the stacked differences, the default, or global
-   nearest neighbour) and impose each match as an exact constraint (EKF update with zero-noise
-   innovation), then drop the local copy. Individual compatibility alone lets the several
-   near-parallel tangent lines of a curved wall pair with the wrong neighbour, each pair
-   plausible but not all together; the joint test rejects such sets. A local line that the
-   curvature test found curved (it split off a landmark, :meth:`Extents.note_splits`) matches
+   nearest neighbour, or any registered associator) and impose each match as an exact
+   constraint (EKF update with zero-noise innovation), then drop the local copy. Individual
+   compatibility alone lets the several near-parallel tangent lines of a curved wall pair with
+   the wrong neighbour, each pair plausible but not all together; the joint test rejects such
+   sets. A local line that the curvature test found curved (it split off a landmark,
+   :meth:`Extents.record_splits`) matches
    no global line and a global line made from one takes no local line: tangents of a curve
    are not one line, and an exact equality constraint between them biases the map and the
    pose (on the arena's ``slam`` condition, 50 seeds: mean NEES 4.12 -> 3.81).
@@ -42,16 +43,17 @@ machine): 36 s -> 15 s with JCBB, 20 s -> 6.6 s with GNN.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Annotated, Literal
+from typing import Annotated
 
 import numpy as np
 from numpy.typing import NDArray
 
-from linesam.backends.association import gate, inv2, nearest_neighbour
+from linesam.association import Hypotheses, JointModel, associator, inv2
+from linesam.association.config import check_method
 from linesam.backends.base import Context, Estimate, Estimator, register
 from linesam.backends.line_ekf import LineEKF
 from linesam.backends.motion import motion
-from linesam.backends.slam_association import Extents, jcbb
+from linesam.backends.slam_association import Extents
 from linesam.backends.slam_common import (
     OnlineMerge,
     SLAMConfig,
@@ -74,8 +76,9 @@ CONSTRAINT_VARIANCE = 1e-10  # numerical stand-in for an exact equality constrai
 class SubmapConfig(SLAMConfig):
     """``max_lines``, ``max_distance`` [m]: when to close a local map; ``join_gate_probability``:
     chi-square gate for matching lines shared by the global and a local map; ``join_method``:
-    "jcbb" (joint compatibility branch and bound) or "gnn" (individual compatibility, global
-    nearest neighbour); ``close_on_move`` [m]: a single odometry step longer than this (a
+    the associator that matches them, a registered name ("jcbb", joint compatibility branch and
+    bound, the default; "gnn", individual compatibility and global nearest neighbour; "nn");
+    ``close_on_move`` [m]: a single odometry step longer than this (a
     relocation, e.g. the arena's return to the origin) first closes the local map and moves the
     global map's base pose, so the new local map starts at the relocated pose: a young local
     map with a few lines cannot resolve the relocation's heading uncertainty itself (in the
@@ -90,8 +93,12 @@ class SubmapConfig(SLAMConfig):
     max_lines: Annotated[int, Range(1, 100_000)] = 10
     max_distance: Annotated[float, Range(1e-3, 1e6)] = 15.0
     join_gate_probability: Annotated[float, Range(0.5, 1 - 1e-12)] = 0.99
-    join_method: Literal["jcbb", "gnn"] = "jcbb"
+    join_method: str = "jcbb"
     close_on_move: Annotated[float, Range(0.0, 1e6)] = 0.0  # m; 0: never
+
+    def validate(self, where: str) -> None:
+        super().validate(where)
+        check_method(where, "join_method", self.join_method)
 
 
 @dataclass
@@ -207,43 +214,30 @@ def _match(st: _Stacked, gate_probability: float, method: str,
         d2[keep_apart] = np.inf
         if glob_curved is not None:
             d2[:, glob_curved] = np.inf
-    ic_gate = gate(gate_probability, 2)
-    if method != "jcbb":
-        return nearest_neighbour(d2, ic_gate, "gnn"), diff, T
-    # the covariance among the lines that can pair at all (local lines with an IC candidate
-    # and their candidates), formed once: JCBB reads its blocks per hypothesis
-    ok = d2 <= ic_gate
-    la, gb = np.flatnonzero(ok.any(axis=1)), np.flatnonzero(ok.any(axis=0))
-    U = np.concatenate([(nG + 2 * la[:, None] + np.arange(2)).ravel(),
-                        (3 + 2 * gb[:, None] + np.arange(2)).ravel()])
-    PU = st.cols(U)[U]
-    pos = np.full(st.ny, -1)
-    pos[U] = np.arange(len(U))
-    # covariance of the differences of every candidate pair (a, b), formed once: its rows of
-    # H are T_ab on local line a and -I on global line b; a hypothesis reads its blocks
-    pa, pb = np.nonzero(ok)
-    row = {(int(a), int(b)): r for r, (a, b) in enumerate(zip(pa, pb, strict=True))}
-    two = np.arange(2)
-    H = np.zeros((2 * len(pa), len(U)))
-    r2 = 2 * np.arange(len(pa))[:, None] + two  # (Np, 2) rows of each pair
-    ca, cb = pos[nG + 2 * pa[:, None] + two], pos[3 + 2 * pb[:, None] + two]  # (Np, 2)
-    for i in range(2):
-        for j in range(2):
-            H[r2[:, i], ca[:, j]] = T[pa, pb, i, j]
-        H[r2[:, i], cb[:, i]] = -1.0
-    S_all = H @ PU @ H.T
-    v_all = diff[pa, pb].ravel()
+    def joint_model(pairs: NDArray) -> JointModel:
+        """The differences of every candidate pair ``(a, b)`` and their covariance, from the
+        covariance among the lines that can pair at all (local lines with a candidate and
+        their candidates): the rows of ``H`` are ``T_ab`` on local line ``a`` and ``-I`` on
+        global line ``b``."""
+        pa, pb = pairs[:, 0], pairs[:, 1]
+        la, gb = np.unique(pa), np.unique(pb)
+        U = np.concatenate([(nG + 2 * la[:, None] + np.arange(2)).ravel(),
+                            (3 + 2 * gb[:, None] + np.arange(2)).ravel()])
+        PU = st.cols(U)[U]
+        pos = np.full(st.ny, -1)
+        pos[U] = np.arange(len(U))
+        two = np.arange(2)
+        H = np.zeros((2 * len(pa), len(U)))
+        r2 = 2 * np.arange(len(pa))[:, None] + two  # (Np, 2) rows of each pair
+        ca, cb = pos[nG + 2 * pa[:, None] + two], pos[3 + 2 * pb[:, None] + two]  # (Np, 2)
+        for i in range(2):
+            for j in range(2):
+                H[r2[:, i], ca[:, j]] = T[pa, pb, i, j]
+            H[r2[:, i], cb[:, i]] = -1.0
+        return JointModel(pairs, diff[pa, pb].ravel(), H @ PU @ H.T)
 
-    def joint_d2(cand: list[tuple[int, int]]) -> float:
-        rr = np.array([row[c] for c in cand])
-        ix = (2 * rr[:, None] + two).ravel()
-        v = v_all[ix]
-        try:
-            return float(v @ np.linalg.solve(S_all[np.ix_(ix, ix)], v))
-        except np.linalg.LinAlgError:
-            return np.inf
-
-    return jcbb(ok, d2, joint_d2, gate_probability), diff, T
+    hyp = Hypotheses(d2, d2, gate_probability, gate_probability, joint_model)
+    return associator(method).assign(hyp), diff, T
 
 
 def join(glob: GlobalMap, local: LineEKF, gate_probability: float, next_id: int,
@@ -383,9 +377,10 @@ class SubmapSLAM(Estimator):
                                       float(np.sqrt(sigma**2 + self.glob.P[2, 2])), step.index)
         vehicle_measurements(step)  # checked finite
         n_before = self.local.n_lines
-        self._nis = process_with_extents(self.local, self.extents, step,
-                                         self.config.association)
-        self.merge.observe(self.local, n_before)
+        nis, dof, asg = process_with_extents(self.local, self.extents, step,
+                                             self.config.association)
+        self._nis = (nis, dof)
+        self.merge.observe(asg, n_before, self.local.n_lines)
         if self.local.n_lines >= c.max_lines or self.travelled >= c.max_distance:
             self.glob, self._next_id = join(self.glob, self.local, c.join_gate_probability,
                                             self._next_id, c.join_method, self._curved())

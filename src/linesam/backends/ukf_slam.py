@@ -26,9 +26,10 @@ from typing import Annotated
 import numpy as np
 from numpy.typing import NDArray
 
+from linesam.association import Hypotheses
 from linesam.backends.base import Context, register
 from linesam.backends.ekf_slam import FilterSLAM
-from linesam.backends.line_ekf import Linearisation, LineEKF
+from linesam.backends.line_ekf import LineEKF, update_cov
 from linesam.backends.slam_common import SLAMConfig
 from linesam.config import Range
 from linesam.errors import EstimationError
@@ -130,13 +131,14 @@ class LineUKF(LineEKF):
         self.x[:3] = y
         self._symmetrise()
 
-    def update(self, pairs, parts: Linearisation, R, step_index: int) -> float:
+    def update(self, pairs, hyp: Hypotheses, step_index: int,
+               update_error: NDArray | None = None) -> float:
         lines = sorted({j for _, j in pairs})
         sub = np.r_[0, 1, 2, *[3 + 2 * j + k for j in lines for k in (0, 1)]]
         pos = {j: 3 + 2 * r for r, j in enumerate(lines)}
         Psub = self.P[np.ix_(sub, sub)]
         X, wm, wc = sigma_points(self.x[sub], Psub, *self.ut, step_index)
-        z = parts.z
+        z = hyp.model.z
         res = []
         for i, j in pairs:
             pred = h(X[:, :3], X[:, pos[j]:pos[j] + 2], signed=True).line
@@ -149,7 +151,7 @@ class LineUKF(LineEKF):
         ang = [2, *[pos[j] + 1 for j in lines]]
         dX[:, ang] = angle_diff(X[:, ang], X[0, ang])
         dX = dX - wm @ dX
-        S = (wc[:, None] * dZ).T @ dZ + self.update_cov(pairs, R)
+        S = (wc[:, None] * dZ).T @ dZ + update_cov(hyp, pairs, update_error)
         S = 0.5 * (S + S.T)
         Csub = (wc[:, None] * dX).T @ dZ  # (n_sub, 2k)
         try:

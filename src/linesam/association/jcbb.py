@@ -1,0 +1,153 @@
+"""Joint compatibility branch and bound (Neira and Tardós, 2001), with a bound on the pairs a
+branch can still reach.
+
+The hypothesis sought: the most pairs, then the least joint distance, among the hypotheses
+built measurement by measurement (in index order) whose every partial hypothesis is jointly
+compatible: the stacked innovation of its ``k`` pairs within the chi-square gate of ``2k``
+degrees of freedom at the individual gate's probability (:class:`~linesam.association.
+hypothesiser.Hypotheses`). Only individually compatible pairs are candidates; a measurement
+with none is unpaired in every hypothesis, so the search runs over the others alone.
+
+The search is depth first, a measurement's candidates in order of individual distance, then the
+branch that leaves it unpaired. A node holds the innovations of every candidate of the
+measurements still to decide conditioned on the node's pairs (mean and covariance, a Schur
+complement), so the joint distance of a child is the node's plus one 2-dof increment and a
+child's conditioning is a rank-2 update: no stacked system is solved again. At each node:
+
+* a candidate of a later measurement ``r`` steps ahead whose distance with the node's pairs
+  already exceeds the gate of ``k + 1 + r`` pairs is dead: adding pairs never lowers a joint
+  distance (a quadratic form of a sub-vector is at most the whole one's), and at most ``r``
+  pairs come between;
+* the pairs still achievable are at most a maximum matching of the live candidates between the
+  undecided measurements and the unused landmarks (augmenting paths);
+* a branch that cannot reach more pairs than the best hypothesis, or as many with a smaller
+  joint distance (at least the node's plus the least increment of a live candidate), is cut.
+
+The bounds cut only branches that cannot win, so the result is that of the exhaustive search.
+:data:`MAX_NODES` caps the nodes of one search as a last resort (never reached in the tests and
+benchmarks); past it the best hypothesis found so far is returned.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from linesam.association.base import Associator, gate, inv2, register
+from linesam.association.hypothesiser import Hypotheses
+
+#: nodes of one search after which JCBB returns the best hypothesis found so far
+MAX_NODES = 100_000
+
+
+def _max_matching(rows: NDArray, cols: NDArray) -> int:
+    """Size of a maximum matching of the bipartite graph with edges ``(rows[e], cols[e])``
+    (augmenting paths; the graphs of a scan are small)."""
+    adj: dict[int, list[int]] = {}
+    for r, c in zip(rows.tolist(), cols.tolist(), strict=True):
+        adj.setdefault(r, []).append(c)
+    owner: dict[int, int] = {}
+
+    def augment(r: int, seen: set[int]) -> bool:
+        for c in adj[r]:
+            if c not in seen:
+                seen.add(c)
+                if c not in owner or augment(owner[c], seen):
+                    owner[c] = r
+                    return True
+        return False
+
+    return sum(augment(r, set()) for r in adj)
+
+
+def jcbb(hyp: Hypotheses, max_nodes: int = MAX_NODES) -> tuple[NDArray[np.int64], int]:
+    """The JCBB hypothesis of ``hyp`` (module docstring): per measurement the landmark or -1,
+    and the number of search nodes visited."""
+    d2_ic, ok = hyp.d2, hyp.compatible
+    m = d2_ic.shape[0]
+    out = np.full(m, -1, dtype=np.int64)
+    rows = [i for i in range(m) if ok[i].any()]
+    n = len(rows)
+    if n == 0:
+        return out, 0
+    joint = hyp.joint
+    cands = [[int(j) for j in np.argsort(d2_ic[i]) if ok[i, j]] for i in rows]
+    # candidate pairs in search order: measurement by measurement, each by individual distance;
+    # the candidates of the measurements from the k-th on are a suffix, from start[k]
+    order = np.array([joint.index[(i, j)] for i, cs in zip(rows, cands, strict=True)
+                      for j in cs], dtype=np.int64)
+    start = np.concatenate([[0], np.cumsum([len(c) for c in cands])])
+    land = np.array([j for cs in cands for j in cs], dtype=np.int64)
+    rowpos = np.repeat(np.arange(n), [len(c) for c in cands])
+    ix = (2 * order[:, None] + np.arange(2)).ravel()
+    S0, v0 = joint.S[np.ix_(ix, ix)], joint.v[ix]
+    limits = np.array([0.0] + [gate(hyp.gate_probability, 2 * k) for k in range(1, n + 1)])
+    best: list = [[], np.inf]
+    nodes = [0]
+
+    def leaf(pairs: list[tuple[int, int]], d2: float) -> None:
+        if len(pairs) > len(best[0]) or (len(pairs) == len(best[0]) and d2 < best[1]):
+            best[0], best[1] = list(pairs), d2
+
+    def node(k: int, pairs: list[tuple[int, int]], used: set[int], d2: float,
+             S: NDArray, v: NDArray) -> None:
+        """Decide measurements ``k, k+1, ...`` given ``pairs`` (joint distance ``d2``); ``S``,
+        ``v``: the candidates' (from ``start[k]``) innovations conditioned on ``pairs``."""
+        nodes[0] += 1
+        h = len(pairs)
+        if k == n or nodes[0] > max_nodes:
+            leaf(pairs, d2)
+            return
+        q = len(land) - start[k]
+        blocks = S.reshape(q, 2, q, 2)[np.arange(q), :, np.arange(q), :]  # (q, 2, 2)
+        Binv, det = inv2(blocks)
+        r = v.reshape(q, 2)
+        with np.errstate(invalid="ignore"):
+            inc = np.where(det > 0, np.einsum("pi,pij,pj->p", r, Binv, r), np.inf)
+        ahead = rowpos[start[k]:] - k
+        alive = d2 + inc <= limits[np.minimum(h + 1 + ahead, n)]
+        if used:
+            alive &= ~np.isin(land[start[k]:], list(used))
+        live = np.flatnonzero(alive)
+        if len(live) == 0:
+            leaf(pairs, d2)  # every later measurement unpaired
+            return
+        reach = min(len(np.unique(ahead[live])), len(np.unique(land[start[k]:][live])))
+        if h + reach < len(best[0]):
+            return
+        reach = _max_matching(ahead[live], land[start[k]:][live])
+        # (reach >= 1 here, so a branch that only ties the best count adds a live candidate)
+        if h + reach < len(best[0]) or (h + reach == len(best[0])
+                                        and d2 + inc[live].min() >= best[1]):
+            return
+        mine = live[live < start[k + 1] - start[k]]  # row k's live candidates, in order
+        c = 2 * (start[k + 1] - start[k])
+        for a in mine:
+            if h + reach < len(best[0]):
+                break
+            if h + reach == len(best[0]) and d2 + inc[a] >= best[1]:
+                continue
+            pa = slice(2 * a, 2 * a + 2)
+            K = S[c:, pa] @ Binv[a]
+            node(k + 1, [*pairs, (rows[k], int(land[start[k] + a]))],
+                 used | {int(land[start[k] + a])}, d2 + float(inc[a]),
+                 S[c:, c:] - K @ S[pa, c:], v[c:] - K @ v[pa])
+        node(k + 1, pairs, used, d2, S[c:, c:], v[c:])
+
+    node(0, [], set(), 0.0, S0, v0)
+    for i, j in best[0]:
+        out[i] = j
+    return out, nodes[0]
+
+
+@register
+class JointCompatibility(Associator):
+    """Joint compatibility branch and bound (module docstring): the most pairs whose stacked
+    innovation is jointly compatible, with the joint covariance of the prediction and of the
+    scan's measurements."""
+
+    name = "jcbb"
+    description = "joint compatibility branch and bound (Neira and Tardós 2001)"
+
+    def assign(self, hyp: Hypotheses) -> NDArray[np.int64]:
+        return jcbb(hyp)[0]
