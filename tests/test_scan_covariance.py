@@ -6,7 +6,7 @@ from hypothesis import strategies as st
 
 from linesam.association import LineHypothesiser
 from linesam.backends.line_ekf import LineEKF
-from linesam.backends.slam_association import SLAMAssociationConfig, assign
+from linesam.backends.slam_association import SLAMAssociationConfig, associate_scan
 from linesam.datasets.marina.scenario import scan_joint_covariance
 from linesam.geometry.lines import normalise
 from linesam.geometry.transforms import between, g
@@ -68,7 +68,7 @@ def test_filter_uses_the_joint_covariance():
             [R_joint[2 * i:2 * i + 2, 2 * i:2 * i + 2] for i in range(3)])
         hyp = LineHypothesiser(cfg.gate_probability, cfg.new_landmark_probability).hypothesise(
             f.x, f.P, z, Rz, R_joint)
-        _nis, dof = f.process(hyp, assign(hyp, cfg), z, Rz, 0)
+        _nis, dof = f.process(hyp, associate_scan(hyp, cfg), z, Rz, 0)
         assert dof == 6
         return f.P[:3, :3]
 

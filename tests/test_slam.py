@@ -11,7 +11,7 @@ from linesam.association.hypothesiser import (
 from linesam.backends import Context, create
 from linesam.backends.line_ekf import LineEKF
 from linesam.backends.motion import motion
-from linesam.backends.slam_association import SLAMAssociationConfig, assign
+from linesam.backends.slam_association import SLAMAssociationConfig, associate_scan
 from linesam.backends.ukf_slam import LineUKF, UKFConfig
 from linesam.datasets.arena import ArenaConfig, PathConfig, SonarConfig, make_arena
 from linesam.errors import EstimationError, InputError
@@ -525,8 +525,8 @@ def test_curvature_max_error_caps_the_model_error():
 
 def test_an_unanchored_scan_starts_no_landmark_while_the_heading_is_unsure():
     def associate(d2, cfg, heading_var):
-        asg = assign(Hypotheses(d2, d2, cfg.gate_probability, cfg.new_landmark_probability),
-                     cfg, heading_var)
+        asg = associate_scan(Hypotheses(d2, d2, cfg.gate_probability,
+                                        cfg.new_landmark_probability), cfg, heading_var)
         return asg.landmark, asg.new
 
     cfg = SLAMAssociationConfig(unanchored_birth_max_heading_std=4.0)

@@ -176,6 +176,7 @@ class Hypotheses:
         pairs = np.argwhere(self.compatible).astype(np.int64)
         if self.joint_model is not None:
             return self.joint_model(pairs)
+        # independent pairs: each one's whitened innovation (sqrt d2, 0), unit covariance
         d2 = self.d2[pairs[:, 0], pairs[:, 1]]
         return JointModel(pairs, np.stack([np.sqrt(d2), np.zeros(len(d2))], -1).ravel(),
                           np.eye(2 * len(pairs)))

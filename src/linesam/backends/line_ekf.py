@@ -15,12 +15,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from linesam.association import Assignment, Hypotheses, inv2
-from linesam.association.hypothesiser import (
-    Linearisation,
-    block_diagonal,
-    predicted_observations,
-)
+from linesam.association import Assignment, Hypotheses, LineHypothesiser
+from linesam.association.hypothesiser import Linearisation, block_diagonal
 from linesam.backends.motion import motion
 from linesam.errors import EstimationError
 from linesam.geometry.angles import wrap_angle
@@ -66,28 +62,11 @@ class LineEKF:
     # -- legacy: the smoother's _associate (removed when it uses linesam.association) --
 
     def individual_compatibility(self, z: NDArray, R: NDArray):
-        """IC distances (M, L) and the pieces needed for joint tests and the update (legacy:
-        the filters use :class:`~linesam.association.hypothesiser.LineHypothesiser`)."""
-        L = self.n_lines
-        if L == 0 or len(z) == 0:
-            return np.zeros((len(z), L)), None
-        nu, Jp, Jl = predicted_observations(self.x, z)
-        parts = Linearisation(nu, Jp, Jl, np.asarray(z, dtype=float))
-        Pxx = self.P[:3, :3]
-        idx = 3 + 2 * np.arange(L)
-        Pxl = np.stack([self.P[:3, i:i + 2] for i in idx])  # (L, 3, 2)
-        Pll = np.stack([self.P[i:i + 2, i:i + 2] for i in idx])  # (L, 2, 2)
-        S = (Jp @ Pxx @ np.swapaxes(Jp, -1, -2)
-             + Jp @ Pxl[None] @ np.swapaxes(Jl, -1, -2)
-             + Jl @ np.swapaxes(Pxl, -1, -2)[None] @ np.swapaxes(Jp, -1, -2)
-             + Jl @ Pll[None] @ np.swapaxes(Jl, -1, -2)
-             + R[:, None])
-        if self.model_error is not None:
-            S = S + self.model_error[:, :L]
-        S_inv, det = inv2(S)
-        d2 = np.einsum("mli,mlij,mlj->ml", nu, S_inv, nu)
-        d2 = np.where(det > 0, d2, np.inf)
-        return d2, parts
+        """IC distances (M, L) with :attr:`model_error` and the linearisation (``None`` with
+        no line or no measurement); the filters use the hypothesiser directly."""
+        hyp = LineHypothesiser(0.99, 0.9999).hypothesise(self.x, self.P, z, R, None,
+                                                         self.model_error)
+        return hyp.individual, hyp.model
 
     def joint_d2(self, pairs, parts: Linearisation, R) -> float:
         nu, Jp, Jl = parts.nu, parts.Jp, parts.Jl

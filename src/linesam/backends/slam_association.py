@@ -3,7 +3,7 @@
 The association itself is :mod:`linesam.association`: a hypothesiser's individual distances and
 gates, then the configured associator (``method``: any registered name, e.g. ``"gnn"``,
 ``"nn"``, ``"jcbb"``) returns an :class:`~linesam.association.base.Assignment`
-(:func:`assign`). This module adds what the SLAM back-ends put around it: the masks and the
+(:func:`associate_scan`). This module adds what the SLAM back-ends put around it: the masks and the
 model error below, computed per call from :class:`Extents` and handed to the hypothesiser.
 
 Extent-aware association (:class:`Extents`): every landmark keeps the interval it has been seen
@@ -159,7 +159,7 @@ class CurvatureTest(NamedTuple):
     rotation_var: float = 0.0  # [rad^2]: the update-only rotation error (0: off)
 
 
-def assign(hyp: Hypotheses, cfg: SLAMAssociationConfig, heading_var: float = 0.0):
+def associate_scan(hyp: Hypotheses, cfg: SLAMAssociationConfig, heading_var: float = 0.0):
     """The :class:`~linesam.association.base.Assignment` of ``hyp`` by the configured
     associator (``cfg.method``), with ``reject_ambiguous``; ``heading_var`` [rad^2]: the
     heading variance of the pose the association uses (the predicted pose, after a compass
@@ -223,11 +223,11 @@ def _legacy_jcbb(ic_ok: NDArray[np.bool_], d2_ic: NDArray, joint_d2: JointDistan
 def associate(d2: NDArray, joint_d2: JointDistance, cfg: SLAMAssociationConfig,
               allowed: NDArray[np.bool_] | None = None, heading_var: float = 0.0):
     """``(assigned (M,), new (M,))`` of the IC matrix ``d2`` (M, L), ``allowed`` masking pairs
-    (the smoother's call; :func:`assign` with a hypothesiser is the component's)."""
+    (the smoother's call; :func:`associate_scan` with a hypothesiser is the component's)."""
     hyp = Hypotheses(d2 if allowed is None or d2.shape[1] == 0 else np.where(allowed, d2, np.inf),
                      d2, cfg.gate_probability, cfg.new_landmark_probability)
     if cfg.method != "jcbb":
-        out = assign(hyp, cfg, heading_var)
+        out = associate_scan(hyp, cfg, heading_var)
         return out.landmark.copy(), out.new.copy()
     d2 = hyp.d2
     ic_gate = hyp.ic_gate

@@ -13,7 +13,7 @@ from linesam.backends.base import Estimate, MapEstimate
 from linesam.backends.slam_association import (
     Extents,
     SLAMAssociationConfig,
-    assign,
+    associate_scan,
     grown,
     merge_pairs,
 )
@@ -192,7 +192,7 @@ def process_with_extents(filt, extents: Extents, step: Step, cfg: SLAMAssociatio
     update_error = extents.rotation_error(lines, pose, z, seg, test)
     hyp = LineHypothesiser(cfg.gate_probability, cfg.new_landmark_probability).hypothesise(
         filt.x, filt.P, z, R, scan_covariance(step), model_error, check.allowed)
-    asg = assign(hyp, cfg, heading_var)
+    asg = associate_scan(hyp, cfg, heading_var)
     nis, dof = filt.process(hyp, asg, z, R, step.index, update_error)
     extents.add(filt.n_lines - len(extents))
     if cfg.extent_tolerance >= 0:
