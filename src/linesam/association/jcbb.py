@@ -33,7 +33,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from linesam.association.base import Associator, gate, inv2, register
+from linesam.association.base import Associator, gate, register
 from linesam.association.hypothesiser import Hypotheses
 
 #: nodes of one search after which JCBB returns the best hypothesis found so far
@@ -43,28 +43,42 @@ MAX_NODES = 100_000
 def _max_matching(rows: NDArray, cols: NDArray) -> int:
     """Size of a maximum matching of the bipartite graph with edges ``(rows[e], cols[e])``
     (augmenting paths; the graphs of a scan are small)."""
-    adj: dict[int, list[int]] = {}
-    for r, c in zip(rows.tolist(), cols.tolist(), strict=True):
-        adj.setdefault(r, []).append(c)
-    owner: dict[int, int] = {}
+    return _Matching(rows, cols).grow(sorted(set(rows.tolist())))[-1]
 
-    def augment(r: int, seen: set[int]) -> bool:
-        for c in adj[r]:
+
+class _Matching:
+    """Augmenting-path (Kuhn) matching, grown one row at a time: after each row the matching
+    is a maximum one of the rows added so far."""
+
+    def __init__(self, rows: NDArray, cols: NDArray) -> None:
+        self.adj: dict[int, list[int]] = {}
+        for r, c in zip(rows.tolist(), cols.tolist(), strict=True):
+            self.adj.setdefault(r, []).append(c)
+        self.owner: dict[int, int] = {}
+
+    def _augment(self, r: int, seen: set[int]) -> bool:
+        for c in self.adj.get(r, ()):
             if c not in seen:
                 seen.add(c)
-                if c not in owner or augment(owner[c], seen):
-                    owner[c] = r
+                if c not in self.owner or self._augment(self.owner[c], seen):
+                    self.owner[c] = r
                     return True
         return False
 
-    return sum(augment(r, set()) for r in adj)
+    def grow(self, rows) -> list[int]:
+        """Add ``rows`` in turn; the matching's size after each."""
+        size, out = 0, []
+        for r in rows:
+            size += self._augment(r, set())
+            out.append(size)
+        return out
 
 
 def jcbb(hyp: Hypotheses, max_nodes: int = MAX_NODES) -> tuple[NDArray[np.int64], int]:
     """The JCBB hypothesis of ``hyp`` (module docstring): per measurement the landmark or -1,
     and the number of search nodes visited."""
     d2_ic, ok = hyp.d2, hyp.compatible
-    m = d2_ic.shape[0]
+    m, n_land = d2_ic.shape
     out = np.full(m, -1, dtype=np.int64)
     rows = [i for i in range(m) if ok[i].any()]
     n = len(rows)
@@ -82,6 +96,10 @@ def jcbb(hyp: Hypotheses, max_nodes: int = MAX_NODES) -> tuple[NDArray[np.int64]
     ix = (2 * order[:, None] + np.arange(2)).ravel()
     S0, v0 = joint.S[np.ix_(ix, ix)], joint.v[ix]
     limits = np.array([0.0] + [gate(hyp.gate_probability, 2 * k) for k in range(1, n + 1)])
+    # pairs reachable by the measurements from the k-th on, whatever the joint gate: a maximum
+    # matching of their candidates, grown from the last measurement back
+    reach0 = [*_Matching(rowpos, land).grow(range(n - 1, -1, -1))[::-1], 0]
+    free = np.ones(n_land, dtype=bool)  # landmarks the current branch has not paired
     best: list = [[], np.inf]
     nodes = [0]
 
@@ -89,52 +107,67 @@ def jcbb(hyp: Hypotheses, max_nodes: int = MAX_NODES) -> tuple[NDArray[np.int64]
         if len(pairs) > len(best[0]) or (len(pairs) == len(best[0]) and d2 < best[1]):
             best[0], best[1] = list(pairs), d2
 
-    def node(k: int, pairs: list[tuple[int, int]], used: set[int], d2: float,
-             S: NDArray, v: NDArray) -> None:
+    def cut(h: int, reach: int, d2_least: float) -> bool:
+        """No completion with at most ``reach`` more pairs, each adding at least
+        ``d2_least - d2`` beyond the node's first, beats the best."""
+        return h + reach < len(best[0]) or (h + reach == len(best[0]) and d2_least >= best[1])
+
+    def node(k: int, pairs: list[tuple[int, int]], d2: float, S: NDArray, v: NDArray) -> None:
         """Decide measurements ``k, k+1, ...`` given ``pairs`` (joint distance ``d2``); ``S``,
         ``v``: the candidates' (from ``start[k]``) innovations conditioned on ``pairs``."""
         nodes[0] += 1
         h = len(pairs)
-        if k == n or nodes[0] > max_nodes:
+        if k == n or reach0[k] == 0 or nodes[0] > max_nodes:
             leaf(pairs, d2)
             return
-        q = len(land) - start[k]
-        blocks = S.reshape(q, 2, q, 2)[np.arange(q), :, np.arange(q), :]  # (q, 2, 2)
-        Binv, det = inv2(blocks)
-        r = v.reshape(q, 2)
-        with np.errstate(invalid="ignore"):
-            inc = np.where(det > 0, np.einsum("pi,pij,pj->p", r, Binv, r), np.inf)
+        if cut(h, reach0[k], d2):  # a completion that ties the count adds a pair (>= 0)
+            return
+        # increments of the joint distance by each candidate: r^T B^-1 r, B its 2x2 block
+        dg = np.diagonal(S)
+        a, b, c_, = dg[0::2], np.diagonal(S, 1)[0::2], dg[1::2]
+        det = a * c_ - b * b
+        r0, r1 = v[0::2], v[1::2]
+        inc = (c_ * r0 * r0 - 2.0 * b * r0 * r1 + a * r1 * r1) / det
         ahead = rowpos[start[k]:] - k
-        alive = d2 + inc <= limits[np.minimum(h + 1 + ahead, n)]
-        if used:
-            alive &= ~np.isin(land[start[k]:], list(used))
+        alive = (det > 0) & (d2 + inc <= limits[np.minimum(h + 1 + ahead, n)])
+        if h:
+            alive &= free[land[start[k]:]]
         live = np.flatnonzero(alive)
         if len(live) == 0:
             leaf(pairs, d2)  # every later measurement unpaired
             return
-        reach = min(len(np.unique(ahead[live])), len(np.unique(land[start[k]:][live])))
-        if h + reach < len(best[0]):
+        least = d2 + float(inc[live].min())
+        live_rows = ahead[live]
+        if live_rows[0] > 0:  # no live candidate of measurement k: on to the next that has one
+            skip = int(live_rows[0])
+            c = 2 * (start[k + skip] - start[k])
+            node(k + skip, pairs, d2, S[c:, c:], v[c:])
             return
-        reach = _max_matching(ahead[live], land[start[k]:][live])
-        # (reach >= 1 here, so a branch that only ties the best count adds a live candidate)
-        if h + reach < len(best[0]) or (h + reach == len(best[0])
-                                        and d2 + inc[live].min() >= best[1]):
+        if cut(h, int(np.count_nonzero(np.diff(live_rows))) + 1, least):
             return
-        mine = live[live < start[k + 1] - start[k]]  # row k's live candidates, in order
-        c = 2 * (start[k + 1] - start[k])
-        for a in mine:
+        reach = _max_matching(live_rows, land[start[k]:][live])
+        if cut(h, reach, least):
+            return
+        q = start[k + 1] - start[k]  # row k's candidates
+        c = 2 * q
+        for p in live[:np.searchsorted(live, q)]:  # row k's live candidates, in order
             if h + reach < len(best[0]):
                 break
-            if h + reach == len(best[0]) and d2 + inc[a] >= best[1]:
+            if cut(h, reach, d2 + float(inc[p])) or cut(h + 1, reach0[k + 1], d2 + float(inc[p])):
                 continue
-            pa = slice(2 * a, 2 * a + 2)
-            K = S[c:, pa] @ Binv[a]
-            node(k + 1, [*pairs, (rows[k], int(land[start[k] + a]))],
-                 used | {int(land[start[k] + a])}, d2 + float(inc[a]),
+            pa = slice(2 * p, 2 * p + 2)
+            Binv = np.array([[c_[p], -b[p]], [-b[p], a[p]]]) / det[p]
+            K = S[c:, pa] @ Binv
+            j = int(land[start[k] + p])
+            free[j] = False
+            node(k + 1, [*pairs, (rows[k], j)], d2 + float(inc[p]),
                  S[c:, c:] - K @ S[pa, c:], v[c:] - K @ v[pa])
-        node(k + 1, pairs, used, d2, S[c:, c:], v[c:])
+            free[j] = True
+        if not cut(h, reach0[k + 1], d2):
+            node(k + 1, pairs, d2, S[c:, c:], v[c:])
 
-    node(0, [], set(), 0.0, S0, v0)
+    with np.errstate(divide="ignore", invalid="ignore"):  # a singular block is no candidate
+        node(0, [], 0.0, S0, v0)
     for i, j in best[0]:
         out[i] = j
     return out, nodes[0]
