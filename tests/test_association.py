@@ -163,6 +163,32 @@ def test_jcbb_search_is_bounded_on_mutually_compatible_lines():
     assert nodes < 20 * m
 
 
+def test_jcbb_search_is_bounded_when_the_best_hypothesis_leaves_measurements_unpaired():
+    """Parallel walls 1 m apart, the pose uncertain by 2 m along their normal, every other
+    measured wall not in the map (0.5 m off its neighbours): each measurement is individually
+    compatible with 7-13 walls. The best hypothesis pairs half of them; an unpaired branch's
+    bound must see that the rest cannot pair, or the search grows exponentially (the legacy
+    search took 61,315 joint evaluations at 20 measurements, 2.6x per 4 more)."""
+    rng = np.random.default_rng(0)
+    n, m = 22, 20
+    lines = np.stack([1.0 + np.arange(n) + rng.normal(0, 0.05, n), np.zeros(n)], -1)
+    x = np.concatenate([[0.0, 0.0, 0.0], lines.ravel()])
+    P = np.diag(np.r_[4.0, 0.01, 1e-5, np.tile([1e-3, 1e-5], n)])
+    seen = lines[1:m + 1].copy()
+    seen[1::2, 0] += 0.5  # not in the map
+    z = h(np.array([0.4, 0.0, 0.0]), seen).line + rng.normal(0, [0.05, 0.002], (m, 2))
+    R = np.broadcast_to(np.diag([0.05**2, 0.002**2]), (m, 2, 2)).copy()
+    hyp = LineHypothesiser(0.99, 0.9999).hypothesise(x, P, z, R)
+    assert hyp.compatible.sum(axis=1).min() >= 7
+    got, nodes = jcbb(hyp)
+    # the mapped walls, or the unmapped ones 0.5 m off theirs (the scan shifted by 0.5 m):
+    # ten pairs either way, the joint distance decides
+    k = np.arange(m)
+    assert got.tolist() in (np.where(k % 2 == 0, k + 1, -1).tolist(),
+                            np.where(k % 2 == 1, k + 1, -1).tolist())
+    assert nodes < 2000
+
+
 def test_jcbb_ignores_measurements_without_candidates():
     """Measurements with no candidate are unpaired in every hypothesis and do not widen the
     search."""
