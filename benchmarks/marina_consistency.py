@@ -30,7 +30,9 @@ from pathlib import Path
 
 import numpy as np
 
+from linesam.association import LineHypothesiser
 from linesam.backends import create
+from linesam.backends.slam_association import associate_scan
 from linesam.backends.slam_common import odometry_of, scan_covariance, vehicle_measurements
 from linesam.backends.ukf_slam import LineUKF, UKFConfig
 from linesam.datasets.marina.logs import PREFIX, load_logs
@@ -139,14 +141,13 @@ def ukf_ekf_check(scen) -> None:
             rp.append(np.sqrt(np.diag(u.P[:3, :3]) / np.diag(e.P[:3, :3])))
             z, R = vehicle_measurements(st)
             if len(z):
-                trial = copy.deepcopy(e)
-                trial.process(z, R, ekf.config.association, st.index, scan_covariance(st))
-                pairs = [(i, int(j)) for i, j in enumerate(trial.last_assignment[0]) if j >= 0]
+                cfg = ekf.config.association
+                hyp = LineHypothesiser(cfg.gate_probability, cfg.new_landmark_probability
+                                       ).hypothesise(e.x, e.P, z, R, scan_covariance(st))
+                pairs = associate_scan(hyp, cfg, float(e.P[2, 2])).pairs
                 if pairs:
-                    _, parts = e.individual_compatibility(z, R)
-                    e._R_joint = u._R_joint = scan_covariance(st)
-                    e.update(pairs, parts, R, st.index)
-                    u.update(pairs, parts, R, st.index)
+                    e.update(pairs, hyp, st.index)
+                    u.update(pairs, hyp, st.index)
                     ru.append(np.sqrt(np.diag(u.P[:3, :3]) / np.diag(e.P[:3, :3])))
         ekf.step(st)
     for what, r in (("predict", np.array(rp)), ("update", np.array(ru))):
@@ -160,8 +161,8 @@ def ukf_ekf_check(scen) -> None:
             est.step(st)
             x = est.estimate()
             nees.append(T.nees(x.pose, x.pose_cov, st.true_pose))
-            la = est.filter.last_assignment if len(st.measurements) else None
-            assign.append(None if la is None else (tuple(la[0]), tuple(la[1])))
+            la = est.assignment
+            assign.append(None if la is None else (tuple(la.landmark), tuple(la.new)))
         runs[b] = (np.array(nees), assign)
     diff = [k for k, (a, b) in enumerate(zip(runs["ekf"][1], runs["ukf"][1], strict=True))
             if a != b]

@@ -85,10 +85,10 @@ def run(seed: int, cond: str, cfg: ExperimentConfig) -> dict:
         e = ekf.estimate()
         online_ekf.append(e.pose)
         ekf_cov.append(e.pose_cov)
-        la = ekf.filter.last_assignment
+        la = ekf.assignment
         tid = st.measurements.truth_id
         if la is not None:
-            assigned, new = la
+            assigned, new = la.landmark, la.new
             lid = np.where(assigned >= 0, assigned, -1)
             newidx = n_before + np.cumsum(new) - 1
             lid = np.where(new, newidx, lid)

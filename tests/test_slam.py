@@ -286,10 +286,10 @@ def test_extents_overlap_on_either_chart_of_a_line():
                     [[5.0, 2.5], [5.0, 4.0]],      # 0.5 m beyond
                     [[np.nan, np.nan], [np.nan, np.nan]]])  # no end points: no check
     for line in (np.array([[5.0, 0.0]]), np.array([[-5.0, np.pi]])):  # the same line twice
-        np.testing.assert_array_equal(ext.allowed(line, pose, seg, 1.0)[:, 0],
+        np.testing.assert_array_equal(ext.check(line, pose, seg, 1.0).allowed[:, 0],
                                       [False, True, True])
-        assert ext.allowed(line, pose, seg, 2.5)[:, 0].all()
-        assert ext.allowed(line, pose, seg, -1.0) is None
+        assert ext.check(line, pose, seg, 2.5).allowed[:, 0].all()
+        assert ext.check(line, pose, seg, -1.0).allowed is None
     np.testing.assert_allclose(ext.endpoints(np.array([[5.0, 0.0]]))[0], [[5, 0], [5, 2]])
 
 

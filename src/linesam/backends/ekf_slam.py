@@ -10,6 +10,7 @@ overlap a line's observed extent starts a new line); duplicate lines are merged 
 
 from __future__ import annotations
 
+from linesam.association import Assignment
 from linesam.backends.base import Context, Estimate, Estimator, Result, register
 from linesam.backends.line_ekf import LineEKF
 from linesam.backends.slam_association import Extents
@@ -35,6 +36,9 @@ class FilterSLAM(Estimator):
         self.merge = OnlineMerge(config)
         self._step = -1
         self._nis: tuple[float | None, int] = (None, 0)
+        #: what the last step's association decided (``None``: no line measured); diagnostics,
+        #: read by nothing here
+        self.assignment: Assignment | None = None
 
     def step(self, step: Step) -> None:
         self._step = step.index
@@ -47,7 +51,7 @@ class FilterSLAM(Estimator):
         n_before = self.filter.n_lines
         nis, dof, asg = process_with_extents(self.filter, self.extents, step,
                                              self.config.association)
-        self._nis = (nis, dof)
+        self._nis, self.assignment = (nis, dof), asg
         self.merge.observe(asg, n_before, self.filter.n_lines)
         self._trajectory.append(self.filter.x[:3].copy())
 

@@ -15,8 +15,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from linesam.association import Assignment, Hypotheses, LineHypothesiser
-from linesam.association.hypothesiser import Linearisation, block_diagonal
+from linesam.association import Assignment, Hypotheses
+from linesam.association.hypothesiser import block_diagonal
 from linesam.backends.motion import motion
 from linesam.errors import EstimationError
 from linesam.geometry.angles import wrap_angle
@@ -31,10 +31,6 @@ class LineEKF:
         self.P = np.asarray(pose_cov, dtype=float).copy()
         self.ids = np.zeros(0, dtype=np.int64)
         self.next_id = 0
-        # legacy (the smoother's _associate, removed when it uses linesam.association): model
-        # errors of individual_compatibility / pairs_cov / update_cov
-        self.model_error: NDArray | None = None
-        self.update_error: NDArray | None = None
 
     @property
     def n_lines(self) -> int:
@@ -58,25 +54,6 @@ class LineEKF:
             H[2 * r:2 * r + 2, :3] = Jp[i, j]
             H[2 * r:2 * r + 2, 3 + 2 * j:5 + 2 * j] = Jl[i, j]
         return H
-
-    # -- legacy: the smoother's _associate (removed when it uses linesam.association) --
-
-    def individual_compatibility(self, z: NDArray, R: NDArray):
-        """IC distances (M, L) with :attr:`model_error` and the linearisation (``None`` with
-        no line or no measurement); the filters use the hypothesiser directly."""
-        hyp = LineHypothesiser(0.99, 0.9999).hypothesise(self.x, self.P, z, R, None,
-                                                         self.model_error)
-        return hyp.individual, hyp.model
-
-    def joint_d2(self, pairs, parts: Linearisation, R) -> float:
-        nu, Jp, Jl = parts.nu, parts.Jp, parts.Jl
-        H = self._H(pairs, Jp, Jl)
-        v = np.concatenate([nu[i, j] for i, j in pairs])
-        S = H @ self.P @ H.T + self.pairs_cov(pairs, R)
-        try:
-            return float(v @ np.linalg.solve(S, v))
-        except np.linalg.LinAlgError:
-            return np.inf
 
     def update(self, pairs, hyp: Hypotheses, step_index: int,
                update_error: NDArray | None = None) -> float:
@@ -163,24 +140,6 @@ class LineEKF:
             self.ids = np.append(self.ids, self.next_id)
             self.next_id += 1
 
-    def pairs_cov(self, pairs, R: NDArray) -> NDArray:
-        """Legacy (the smoother's): block-diagonal ``R`` of ``pairs`` plus each pair's
-        :attr:`model_error` block."""
-        out = block_diagonal([R[i] for i, _ in pairs])
-        if self.model_error is not None:
-            out = out + block_diagonal([self.model_error[i, j] for i, j in pairs])
-        return out
-
-    def update_cov(self, pairs, R: NDArray) -> NDArray:
-        """Legacy (the smoother's): :meth:`pairs_cov` plus each pair's :attr:`update_error`
-        block."""
-        out = self.pairs_cov(pairs, R)
-        if self.update_error is not None:
-            out = out + block_diagonal([self.update_error[i, j] for i, j in pairs])
-        return out
-
-    # -- the filters' --
-
     def process(self, hyp: Hypotheses, asg: Assignment, z: NDArray, R: NDArray,
                 step_index: int, update_error: NDArray | None = None):
         """Apply a scan's association: update with ``asg``'s pairs (:meth:`update`), then
@@ -224,6 +183,3 @@ def joseph(P: NDArray, K: NDArray, H: NDArray, PHt: NDArray, R: NDArray) -> NDAr
     M += M.T
     M *= 0.5
     return M
-
-
-_blockdiag = block_diagonal  # legacy name (the smoother imports it)

@@ -57,7 +57,6 @@ A landmark with neither (a straight wall) is untouched.
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Annotated, NamedTuple
 
@@ -171,78 +170,6 @@ def associate_scan(hyp: Hypotheses, cfg: SLAMAssociationConfig, heading_var: flo
     return associator(cfg.method).associate(hyp, cfg.reject_ambiguous, births)
 
 
-# -- legacy: the smoother's online association (a joint-distance callable; removed once it
-# -- hands linesam.association its predicted marginals and the scan's joint covariance)
-
-JointDistance = Callable[[list[tuple[int, int]]], float]
-
-#: joint-distance evaluations after which the legacy JCBB keeps the best hypothesis so far
-MAX_EVALUATIONS = 20_000
-
-
-def _legacy_jcbb(ic_ok: NDArray[np.bool_], d2_ic: NDArray, joint_d2: JointDistance,
-                 gate_probability: float) -> NDArray[np.int64]:
-    """JCBB over a joint-distance callable (:func:`associate`)."""
-    m, _ = ic_ok.shape
-    best: list = [[], np.inf]
-    limits = {k: gate(gate_probability, 2 * k) for k in range(1, m + 1)}
-    evaluations = [0]
-    rows = [i for i in range(m) if ic_ok[i].any()]
-    cands = [[int(j) for j in np.argsort(d2_ic[i]) if ic_ok[i, j]] for i in rows]
-    n = len(rows)
-
-    def beaten(n_max: int, d2: float) -> bool:
-        return n_max < len(best[0]) or (n_max == len(best[0]) and d2 >= best[1])
-
-    def recurse(k: int, pairs: list[tuple[int, int]], d2: float) -> None:
-        if k == n:
-            if len(pairs) > len(best[0]) or (len(pairs) == len(best[0]) and d2 < best[1]):
-                best[0], best[1] = list(pairs), d2
-            return
-        used = {j for _, j in pairs}
-        for j in cands[k]:
-            if j in used:
-                continue
-            if beaten(len(pairs) + n - k, d2) or evaluations[0] >= MAX_EVALUATIONS:
-                break
-            cand = [*pairs, (rows[k], j)]
-            evaluations[0] += 1
-            dj = joint_d2(cand)
-            if dj <= limits[len(cand)]:
-                recurse(k + 1, cand, dj)
-        if not beaten(len(pairs) + n - k - 1, d2):
-            recurse(k + 1, pairs, d2)
-
-    recurse(0, [], 0.0)
-    out = np.full(m, -1, dtype=np.int64)
-    for i, j in best[0]:
-        out[i] = j
-    return out
-
-
-def associate(d2: NDArray, joint_d2: JointDistance, cfg: SLAMAssociationConfig,
-              allowed: NDArray[np.bool_] | None = None, heading_var: float = 0.0):
-    """``(assigned (M,), new (M,))`` of the IC matrix ``d2`` (M, L), ``allowed`` masking pairs
-    (the smoother's call; :func:`associate_scan` with a hypothesiser is the component's)."""
-    hyp = Hypotheses(d2 if allowed is None or d2.shape[1] == 0 else np.where(allowed, d2, np.inf),
-                     d2, cfg.gate_probability, cfg.new_landmark_probability)
-    if cfg.method != "jcbb":
-        out = associate_scan(hyp, cfg, heading_var)
-        return out.landmark.copy(), out.new.copy()
-    d2 = hyp.d2
-    ic_gate = hyp.ic_gate
-    if d2.shape[1] == 0:
-        return np.full(len(d2), -1, dtype=np.int64), np.ones(len(d2), dtype=bool)
-    assigned = _legacy_jcbb(d2 <= ic_gate, d2, joint_d2, cfg.gate_probability)
-    new = (assigned < 0) & (d2.min(axis=1) > hyp.new_gate)
-    if cfg.reject_ambiguous:
-        assigned = np.where((d2 <= ic_gate).sum(axis=1) > 1, -1, assigned)
-    limit = cfg.unanchored_birth_max_heading_std
-    if limit > 0 and heading_var > np.deg2rad(limit) ** 2 and not np.any(assigned >= 0):
-        new[:] = False
-    return assigned, new
-
-
 def _pair_blocks(var: NDArray, JJ: NDArray, n_lines: int) -> NDArray:
     """(M, L, 2, 2) covariances ``var[i, j] J_i J_i^T`` for the first ``k`` landmarks of
     ``var`` (M, k), zero for the others."""
@@ -338,9 +265,6 @@ class Extents:
         self.curv = np.zeros((0, 10))
         self.tangent_ends = np.zeros((0, 2, 2))
         self.kappa = np.zeros(0)  # (L,) rad/m: curvature found when the landmark split
-        # legacy: the last allowed() call's check, read by extend() / note_splits() (the
-        # smoother's calls; the filters pass the check of check() explicitly)
-        self._legacy: ExtentCheck | None = None
 
     def __len__(self) -> int:
         return len(self.ends)
@@ -392,16 +316,6 @@ class Extents:
             blocked = (curved & out[:, :k], np.abs(slope))
             out[:, :k] &= ~curved
         return ExtentCheck(out, observed, blocked)
-
-    def allowed(self, lines: NDArray, pose: NDArray, segments_vehicle: NDArray,
-                tolerance: float, z: NDArray | None = None, R: NDArray | None = None,
-                curvature: CurvatureTest | None = None, heading_var: float = 0.0
-                ) -> NDArray[np.bool_] | None:
-        """Legacy (the smoother's): :meth:`check`'s mask; the check is kept for the next
-        :meth:`extend` and :meth:`note_splits`."""
-        self._legacy = self.check(lines, pose, segments_vehicle, tolerance, z, R, curvature,
-                                  heading_var)
-        return self._legacy.allowed
 
     def curved(self, lines: NDArray, theta: NDArray, w: NDArray, mid: NDArray,
                test: CurvatureTest) -> tuple[NDArray[np.bool_], NDArray]:
@@ -527,13 +441,6 @@ class Extents:
                 self.kappa[parents] = np.maximum(self.kappa[parents], b)
                 self.kappa[j] = max(self.kappa[j], float(b.max()))
 
-    def note_splits(self, new_pairs: list[tuple[int, int]], compatible: NDArray) -> None:
-        """Legacy (the smoother's): :meth:`record_splits` with the last :meth:`allowed`
-        call's check (once)."""
-        if self._legacy is not None:
-            self.record_splits(new_pairs, compatible, self._legacy)
-            self._legacy = self._legacy._replace(blocked=None)
-
     def absorb(self, a: int, b: int, lines: NDArray) -> None:
         """Landmark ``b`` was merged into ``a`` (the same line in ``a``'s chart,
         :func:`merge_pairs`): ``a``'s extent and tangent points take ``b``'s extremes along
@@ -589,15 +496,6 @@ class Extents:
             ext = _extremes(np.concatenate([self.ends[j], pts[i]]), t)
             if ext is not None:
                 self.ends[j] = ext
-
-    def extend(self, lines: NDArray, pose: NDArray, segments_vehicle: NDArray,
-               pairs: list[tuple[int, int]]) -> None:
-        """Legacy (the smoother's): :meth:`widen` with the last :meth:`allowed` call's
-        measurements (once)."""
-        obs = None if self._legacy is None else self._legacy.observed
-        if self._legacy is not None:
-            self._legacy = self._legacy._replace(observed=None)
-        self.widen(lines, pose, segments_vehicle, pairs, obs)
 
     def _add_curvature(self, j: int, theta: float, w: float, p: NDArray, t: NDArray) -> None:
         c = self.curv[j]

@@ -29,6 +29,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from linesam import bayes_tree_patch
+from linesam.association.hypothesiser import block_diagonal
 from linesam.backends.base import Context, Estimate, Estimator, Result, register
 from linesam.backends.circle_map import (
     BearingExtent,
@@ -37,10 +38,10 @@ from linesam.backends.circle_map import (
     orient,
     tangent_to,
 )
-from linesam.backends.line_ekf import _blockdiag
 from linesam.backends.motion import motion
 from linesam.backends.slam_association import (
     Extents,
+    Observed,
     grown,
     merge_pairs,
     segments_to_map,
@@ -96,7 +97,8 @@ class _LineSmoother(Estimator):
         self.line_covs = np.zeros((0, 2, 2))
         self.joint_cov = self.pose_cov.copy()  # (pose, lines) of the last refresh
         self.extents = Extents()
-        self._pending: list[tuple[int, int]] = []
+        self._pending: list[tuple[int, int]] = []  # (measurement, line) for the extents
+        self._observed: Observed | None = None  # their curvature observations (the check's)
         self._segments = np.zeros((0, 2, 2))
         self._nis: tuple[float | None, int] = (None, 0)
         self._step = -1
@@ -219,7 +221,8 @@ class _LineSmoother(Estimator):
         if not len(z):
             return []
         self._segments = step.measurements.segments_vehicle
-        ids, keep, on_circles, model_error = self._associate(pred, P_pred, z, R, vals)
+        Rj = scan_covariance(step)
+        ids, keep, on_circles, model_error = self._associate(pred, P_pred, z, R, Rj, vals)
         for c in sorted({c for _, c in on_circles}):
             rows = [i for i, cc in on_circles if cc == c]
             mids = self._segments[rows].mean(axis=1)
@@ -232,11 +235,10 @@ class _LineSmoother(Estimator):
         self.rec.scans.append((k, ids, zk, Rk))
         if np.any(model_error[keep]):
             self.rec.model_errors[k] = model_error[keep].copy()
-        Rj = scan_covariance(step)
         if Rj is not None:  # the kept lines' joint covariance
             rows = np.ravel([[2 * i, 2 * i + 1] for i in np.flatnonzero(keep)])
             Rk = self.rec.scan_covs[k] = (Rj[np.ix_(rows, rows)]
-                                          + _blockdiag(model_error[keep]))
+                                          + block_diagonal(model_error[keep]))
         if self._online_merge:  # what the merge test needs, only when it is on
             self._together = grown(self._together, self.n_lines)
             self._together[np.ix_(ids, ids)] = True
@@ -245,7 +247,7 @@ class _LineSmoother(Estimator):
                               self.config.robust_k))
         return ids
 
-    def _associate(self, pred, P_pred, z, R, vals
+    def _associate(self, pred, P_pred, z, R, R_joint, vals
                    ) -> tuple[list[int], NDArray, list[tuple[int, int]], NDArray]:
         """Associate the scan (:func:`~linesam.backends.smoothers.online_association.
         associate_scan`) and keep the books: line index per kept measurement, the mask of
@@ -253,13 +255,15 @@ class _LineSmoother(Estimator):
         or associated with a circle), the ``(measurement, circle)`` pairs and each
         measurement's curvature model error (m, 2, 2). Starts the new lines (inserted into
         ``vals``). ``P_pred``: joint covariance of the predicted pose and
-        the lines (and the circles, after them, when there are any)."""
+        the lines (and the circles, after them, when there are any); ``R_joint``: the scan's
+        joint covariance (``None``: none)."""
         n = self.n_lines
         usable = np.array([bool(self.alive[j] and not self.retired[j]
                                 and self.solver.active(L(j))) for j in range(n)], dtype=bool)
-        a = associate_scan(pred, P_pred, z, R, self._segments, self.lines, usable,
+        a = associate_scan(pred, P_pred, z, R, R_joint, self._segments, self.lines, usable,
                            self.circles, self.circle_extent, self.extents,
                            self.config.association)
+        self._observed = a.check.observed  # for the extents, once the lines are solved
         self._nis = a.nis
         on_circles = [(int(i), int(a.circle[i])) for i in np.flatnonzero(a.circle >= 0)]
         ids, keep, born = [], np.zeros(len(z), dtype=bool), []
@@ -276,7 +280,7 @@ class _LineSmoother(Estimator):
             self._pending.append((i, ids[-1]))
             self._n_measured[ids[-1]] += 1
         self.dropped += int((~keep).sum()) - len(on_circles)
-        self.extents.note_splits(born, a.gated)
+        self.extents.record_splits(born, a.gated, a.check)
         return ids, keep, on_circles, a.model_error
 
     def _new_line(self, pred: NDArray, z: NDArray, vals) -> int:
@@ -431,8 +435,10 @@ class _LineSmoother(Estimator):
             self.lines = lines
             self.line_covs = line_blocks(self.joint_cov)
         if self._pending and self.config.association.extent_tolerance >= 0:
-            self.extents.extend(self.lines, self.pose, self._segments, self._pending)
+            self.extents.widen(self.lines, self.pose, self._segments, self._pending,
+                               self._observed)
         self._pending = []
+        self._observed = None
 
     def estimate(self) -> Estimate:
         live = np.flatnonzero(self.alive)

@@ -8,17 +8,17 @@ that pose, the lines and the circles (rows and columns in that order: 3, 2 per l
 circle; the map frame), the lines ((n, 2) rho [m], theta [rad]), which of them may still take
 a measurement, the circles ((nc, 3) centre and radius [m]) with their observed extents, and the
 lines' observed extents (:class:`~linesam.backends.slam_association.Extents`). The scan: its
-measured lines ``z`` (m, 2) and covariances ``R`` (m, 2, 2) in the vehicle frame, and the
-segments they were fitted to (m, 2, 2), vehicle frame.
+measured lines ``z`` (m, 2) and covariances ``R`` (m, 2, 2) in the vehicle frame, their joint
+covariance ``R_joint`` (2m, 2m) where the scan has one, and the segments they were fitted to
+(m, 2, 2), vehicle frame.
 
-The gates, the extent and curvature checks and the assignment (GNN or JCBB) are the filters'
-(:func:`~linesam.backends.slam_association.associate`, through a
-:class:`~linesam.backends.line_ekf.LineEKF` on the smoother's joint marginal); with circles,
+The association is the component the filters use (:mod:`linesam.association`): a
+:class:`~linesam.association.hypothesiser.LineHypothesiser` at the predicted pose and lines
+with their joint marginal and the scan's joint covariance, with the filters' extent and
+curvature masks and model error (:class:`~linesam.backends.slam_association.Extents`), then the
+configured associator (:func:`~linesam.backends.slam_association.associate_scan`). With circles
 each circle's column is repeated once per measurement (a circle may take several tangents of
-one scan) and joint compatibility is computed over the mixed (pose, lines, circles) state.
-
-To swap in another association (``linesam.association``), replace this function: the
-smoother needs only a :class:`ScanAssociation` back.
+one scan) and the joint distances are those of the mixed (pose, lines, circles) state.
 """
 
 from __future__ import annotations
@@ -28,15 +28,16 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from linesam.backends.association import gate as chi2_gate
+from linesam.association import Hypotheses, JointModel, LineHypothesiser
+from linesam.association.hypothesiser import block_diagonal
 from linesam.backends.circle_map import BearingExtent, circle_compatibility
-from linesam.backends.line_ekf import LineEKF, _blockdiag
 from linesam.backends.slam_association import (
-    AssociationConfig,
+    ExtentCheck,
     Extents,
-    associate,
+    SLAMAssociationConfig,
     segments_to_map,
 )
+from linesam.backends.slam_association import associate_scan as assign
 
 
 @dataclass(frozen=True)
@@ -49,7 +50,8 @@ class ScanAssociation:
     of the associated pairs and its degrees of freedom (``(None, 0)`` if none); ``model_error``
     (m, 2, 2): the curvature model error of each measurement's line pairing, added to its
     factor's noise (zero where none); ``gated`` (m, n): within the association gate of each
-    existing line (for :meth:`Extents.note_splits`)."""
+    usable line; ``check``: the scan's extent check (for :meth:`Extents.record_splits` and,
+    once the lines are solved, :meth:`Extents.widen`)."""
 
     line: NDArray[np.int64]
     circle: NDArray[np.int64]
@@ -57,96 +59,104 @@ class ScanAssociation:
     nis: tuple[float | None, int]
     model_error: NDArray[np.float64]
     gated: NDArray[np.bool_]
+    check: ExtentCheck
 
 
-def associate_scan(pred: NDArray, P_pred: NDArray, z: NDArray, R: NDArray, segments: NDArray,
-                   lines: NDArray, usable: NDArray, circles: NDArray,
-                   circle_extent: BearingExtent, extents: Extents, cfg: AssociationConfig
-                   ) -> ScanAssociation:
-    """Associate the scan ``z``, ``R`` (its ``segments``) with the lines and circles at the
-    predicted pose ``pred`` (see the module docstring). ``usable`` (n,): the lines that may take
-    a measurement (not merged, not taken over by a circle, not marginalised). ``extents`` is
-    read here and keeps this scan's observations for the smoother's
-    :meth:`~Extents.note_splits` and :meth:`~Extents.extend`."""
-    n = len(lines)
-    nc = len(circles)  # circles are found after the association
-    ekf = LineEKF(pred, P_pred[:3, :3])
-    if n:
-        ekf.x = np.concatenate([pred, lines.ravel()])
-        Pl = P_pred[:3 + 2 * n, :3 + 2 * n]
-        ekf.P = 0.5 * (Pl + Pl.T)
-        inactive = [j for j in range(n) if not usable[j]]
-    tol = cfg.extent_tolerance
+def associate_scan(pred: NDArray, P_pred: NDArray, z: NDArray, R: NDArray,
+                   R_joint: NDArray | None, segments: NDArray, lines: NDArray,
+                   usable: NDArray, circles: NDArray, circle_extent: BearingExtent,
+                   extents: Extents, cfg: SLAMAssociationConfig) -> ScanAssociation:
+    """Associate the scan ``z``, ``R`` (``R_joint``, its ``segments``) with the lines and
+    circles at the predicted pose ``pred`` (see the module docstring). ``usable`` (n,): the
+    lines that may take a measurement (not merged, not taken over by a circle, not
+    marginalised)."""
+    n, nc, m = len(lines), len(circles), len(z)
+    heading_var = float(P_pred[2, 2])
     test = cfg.curvature_test()
-    allowed = extents.allowed(lines, pred, segments, tol, z, R, test, float(P_pred[2, 2]))
-    ekf.model_error = extents.model_error(lines, pred, z, segments, test)
-    ekf.update_error = extents.rotation_error(lines, pred, z, segments, test)
-    d2, parts = ekf.individual_compatibility(z, R)
-    if n and inactive:
-        d2[:, inactive] = np.inf  # marginalised lines can no longer take measurements
-    if nc:
-        cp = circle_compatibility(pred, P_pred, 3 + 2 * n, circles, z, R,
-                                  segments.mean(axis=1))
-        ok = circle_extent.allowed(circles, segments_to_map(pred, segments).mean(axis=1), tol)
-        # a circle may take several measurements of one scan (the tangents of several
-        # pieces of its wall) and the assignment one per column: each circle's column is
-        # repeated once per measurement (column n + c m + r is circle c)
-        m = len(z)
-        d2 = np.hstack([d2, np.repeat(np.where(ok, cp.d2, np.inf), m, axis=1)])
-        if allowed is not None:
-            allowed = np.hstack([allowed, np.ones((m, nc * m), dtype=bool)])
-        P_all = 0.5 * (P_pred + P_pred.T)
+    check = extents.check(lines, pred, segments, cfg.extent_tolerance, z, R, test, heading_var)
+    model_error = extents.model_error(lines, pred, z, segments, test)
+    update_error = extents.rotation_error(lines, pred, z, segments, test)
+    use = np.broadcast_to(np.asarray(usable, bool)[None, :n], (m, n))
+    x = np.concatenate([pred, np.asarray(lines, float).ravel()])
+    P_all = 0.5 * (P_pred + P_pred.T)
+    hyp = LineHypothesiser(cfg.gate_probability, cfg.new_landmark_probability).hypothesise(
+        x, P_all[:3 + 2 * n, :3 + 2 * n], z, R, R_joint, model_error,
+        use if check.allowed is None else use & check.allowed)
+    gated = (hyp.individual <= hyp.ic_gate) & use
+    stacked = _Stacked(hyp, n, m, len(P_all), R, R_joint)
+    if nc:  # one column per circle and measurement (a circle may take several of one scan)
+        cp = circle_compatibility(pred, P_all, 3 + 2 * n, circles, z, R, segments.mean(axis=1))
+        ok = circle_extent.allowed(circles, segments_to_map(pred, segments).mean(axis=1),
+                                   cfg.extent_tolerance)
+        d2c = np.repeat(np.where(ok, cp.d2, np.inf), m, axis=1)
+        stacked = _Stacked(hyp, n, m, len(P_all), R, R_joint, cp)
 
-        def rows(pairs, with_update: bool):
-            """Stacked innovation, Jacobian in (pose, lines, circles) and measurement
-            covariance of mixed line / circle pairs."""
-            H = np.zeros((2 * len(pairs), len(P_all)))
-            nu, blocks = [], []
-            for r, (i, j) in enumerate(pairs):
-                if j < n:
-                    nu.append(parts[0][i, j])
-                    H[2 * r:2 * r + 2, :3] = parts[1][i, j]
-                    H[2 * r:2 * r + 2, 3 + 2 * j:5 + 2 * j] = parts[2][i, j]
-                    cov = (ekf.update_cov if with_update else ekf.pairs_cov)([(i, j)], R)
-                    blocks.append(cov)
-                else:
-                    c = (j - n) // m
-                    nu.append(cp.nu[i, c])
-                    H[2 * r:2 * r + 2, :3] = cp.Jp[i, c]
-                    o = 3 + 2 * n + 3 * c
-                    H[2 * r:2 * r + 2, o:o + 3] = cp.Jc[i, c]
-                    blocks.append(R[i])
-            return np.concatenate(nu), H, _blockdiag(blocks)
+        def joint_model(pairs: NDArray) -> JointModel:
+            v, H = stacked.rows(pairs)
+            return JointModel(pairs, v, H @ P_all @ H.T + stacked.cov(pairs))
 
-        def joint(pairs) -> float:
-            v, H, Rp = rows(pairs, False)
-            try:
-                return float(v @ np.linalg.solve(H @ P_all @ H.T + Rp, v))
-            except np.linalg.LinAlgError:
-                return np.inf
-    else:
-        def joint(pairs) -> float:
-            return ekf.joint_d2(pairs, parts, R) if parts else 0.0
-    assigned, new = associate(d2, joint, cfg, allowed, float(P_pred[2, 2]))
-    pairs = [(i, int(j)) for i, j in enumerate(assigned) if j >= 0]
+        hyp = Hypotheses(np.hstack([hyp.d2, d2c]), np.hstack([hyp.individual, d2c]),
+                         hyp.gate_probability, hyp.new_landmark_probability, joint_model,
+                         hyp.model, stacked.cov)
+    asg = assign(hyp, cfg, heading_var)
+    pairs = asg.pairs
     nis: tuple[float | None, int] = (None, 0)
-    if pairs and nc:
-        nu, H, Rp = rows(pairs, True)
-        nis = (float(nu @ np.linalg.solve(H @ P_all @ H.T + Rp, nu)), 2 * len(pairs))
-    elif pairs:
-        nu = np.concatenate([parts[0][i, j] for i, j in pairs])
-        H = ekf._H(pairs, parts[1], parts[2])
-        S = H @ ekf.P @ H.T + ekf.update_cov(pairs, R)
-        nis = (float(nu @ np.linalg.solve(S, nu)), 2 * len(pairs))
-    assigned = np.asarray(assigned, dtype=np.int64)
-    line = np.where((assigned >= 0) & (assigned < n), assigned, -1)
-    circle = np.where(assigned >= n, (assigned - n) // max(len(z), 1), -1)
-    pairs = [(i, j) for i, j in pairs if j < n]
-    model_error = np.zeros((len(z), 2, 2))  # of each pair, fixed in its factor
-    if ekf.model_error is not None and pairs:
-        i_, j_ = np.array(pairs).T
-        model_error[i_] = ekf.model_error[i_, j_]
-        if ekf.update_error is not None:  # the factor's noise; not the gate's
-            model_error[i_] += ekf.update_error[i_, j_]
-    return ScanAssociation(line, circle, (assigned < 0) & np.asarray(new, dtype=bool), nis,
-                           model_error, d2[:, :n] <= chi2_gate(cfg.gate_probability, 2))
+    if pairs:
+        v, H = stacked.rows(np.array(pairs, dtype=np.int64))
+        Rp = stacked.cov(pairs)
+        if update_error is not None:  # the factor's noise; not the gate's
+            Rp = Rp + block_diagonal([update_error[i, j] if j < n else np.zeros((2, 2))
+                                      for i, j in pairs])
+        nis = (float(v @ np.linalg.solve(H @ P_all @ H.T + Rp, v)), 2 * len(pairs))
+    landmark = asg.landmark
+    line = np.where((landmark >= 0) & (landmark < n), landmark, -1)
+    circle = np.where(landmark >= n, (landmark - n) // max(m, 1), -1)
+    err = np.zeros((m, 2, 2))  # of each line pair, fixed in its factor
+    line_pairs = [(i, j) for i, j in pairs if j < n]
+    if model_error is not None and line_pairs:
+        i_, j_ = np.array(line_pairs).T
+        err[i_] = model_error[i_, j_]
+        if update_error is not None:
+            err[i_] += update_error[i_, j_]
+    return ScanAssociation(line, circle, asg.new.copy(), nis, err, gated, check)
+
+
+class _Stacked:
+    """Stacked innovations, Jacobians over the (pose, lines, circles) state and measurement
+    covariance of mixed line / circle pairs (column ``n + c m + r`` of a pair is circle
+    ``c``): the scan's covariance on every pair (its joint covariance where it has one), the
+    model error on line pairs."""
+
+    def __init__(self, hyp: Hypotheses, n: int, m: int, width: int, R: NDArray,
+                 R_joint: NDArray | None, cp=None) -> None:
+        self.hyp, self.n, self.m, self.width = hyp, n, m, width
+        self.R, self.R_joint, self.cp = R, R_joint, cp
+
+    def rows(self, pairs: NDArray) -> tuple[NDArray, NDArray]:
+        n, lin, cp = self.n, self.hyp.model, self.cp
+        H = np.zeros((2 * len(pairs), self.width))
+        nu = []
+        for r, (i, j) in enumerate(pairs):
+            if j < n:
+                nu.append(lin.nu[i, j])
+                H[2 * r:2 * r + 2, :3] = lin.Jp[i, j]
+                H[2 * r:2 * r + 2, 3 + 2 * j:5 + 2 * j] = lin.Jl[i, j]
+            else:
+                c = (j - n) // self.m
+                nu.append(cp.nu[i, c])
+                H[2 * r:2 * r + 2, :3] = cp.Jp[i, c]
+                o = 3 + 2 * n + 3 * c
+                H[2 * r:2 * r + 2, o:o + 3] = cp.Jc[i, c]
+        return np.concatenate(nu), H
+
+    def cov(self, pairs) -> NDArray:
+        line = [(int(i), int(j)) for i, j in pairs if j < self.n]
+        if len(line) == len(pairs):
+            return self.hyp.pairs_cov(line)
+        rows = np.ravel([[2 * i, 2 * i + 1] for i, _ in pairs])
+        out = (self.R_joint[np.ix_(rows, rows)] if self.R_joint is not None
+               else block_diagonal([self.R[i] for i, _ in pairs]))
+        at = np.ravel([[2 * r, 2 * r + 1] for r, (_, j) in enumerate(pairs) if j < self.n])
+        if len(at):
+            out[np.ix_(at, at)] = self.hyp.pairs_cov(line)
+        return out

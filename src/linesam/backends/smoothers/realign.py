@@ -28,8 +28,8 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.stats import chi2
 
+from linesam.association.hypothesiser import block_diagonal
 from linesam.backends.circle_map import C
-from linesam.backends.line_ekf import _blockdiag
 from linesam.backends.smoothers.config import SmootherConfig
 from linesam.backends.smoothers.records import (
     _circles_of,
@@ -262,7 +262,7 @@ def _without_model_error(seg: list, errors: dict[int, NDArray], scan_covs: dict[
             continue
         out.append((k, ids, z, R - e))
         if k in scan_covs:
-            covs[k] = scan_covs[k] - _blockdiag(list(e))
+            covs[k] = scan_covs[k] - block_diagonal(list(e))
     return out, covs
 
 
