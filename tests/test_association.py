@@ -315,3 +315,31 @@ def test_kf_reads_its_association_table():
     kf = create("kf", {"association": {"method": "nn", "gate_probability": 0.9}}, Context())
     assert kf.config.association.method == "nn"
     assert kf.config.association.gate_probability == 0.9
+
+
+@pytest.mark.parametrize("method", ["gnn", "jcbb"])
+def test_the_smoothers_association_uses_the_scans_joint_covariance(method):
+    """The online smoother's association (its hypotheses from its predicted pose, lines and
+    joint marginal, no filter): the pairs' NIS is that of the stacked innovation with the
+    scan's joint covariance, and the associator's choice is the filters' on the same state."""
+    from linesam.backends.circle_map import BearingExtent
+    from linesam.backends.slam_association import Extents, SLAMAssociationConfig
+    from linesam.backends.smoothers.online_association import associate_scan
+
+    x, P, z, R, Rj = _scene(11, 3, 3, spread=3.0)
+    seg = np.full((3, 2, 2), np.nan)  # no end points: no extent check
+    ext = Extents()
+    ext.add(3)
+    cfg = SLAMAssociationConfig(method=method, curvature_probability=0.0)
+    lines = x[3:].reshape(-1, 2)
+    a = associate_scan(x[:3], P, z, R, Rj, seg, lines, np.ones(3, bool), np.zeros((0, 3)),
+                       BearingExtent(), ext, cfg)
+    hyp = LineHypothesiser(0.99, 0.9999).hypothesise(x, P, z, R, Rj)
+    np.testing.assert_array_equal(a.line, associator(method).associate(hyp).landmark)
+    pairs = [(i, int(j)) for i, j in enumerate(a.line) if j >= 0]
+    assert pairs and a.nis[1] == 2 * len(pairs)
+    assert a.nis[0] == pytest.approx(hyp.joint_d2(pairs), rel=1e-9)
+    unused = associate_scan(x[:3], P, z, R, None, seg, lines, np.ones(3, bool),
+                            np.zeros((0, 3)), BearingExtent(), ext, cfg)
+    assert unused.line.tolist() == a.line.tolist()
+    assert abs(unused.nis[0] - a.nis[0]) > 1e-3 * a.nis[0]  # the cross terms count
