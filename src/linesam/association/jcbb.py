@@ -19,11 +19,14 @@ child's conditioning is a rank-2 update: no stacked system is solved again. At e
   distance (a quadratic form of a sub-vector is at most the whole one's), and at most ``r``
   pairs come between;
 * the pairs still achievable are at most a maximum matching of the live candidates between the
-  undecided measurements and the unused landmarks (augmenting paths);
+  undecided measurements and the unused landmarks (augmenting paths); before any of that, at
+  most one of all candidates of the undecided measurements (computed once per search);
 * a branch that cannot reach more pairs than the best hypothesis, or as many with a smaller
-  joint distance (at least the node's plus the least increment of a live candidate), is cut.
+  joint distance (at least the node's plus the least increment of a live candidate), is cut;
+  a measurement with no live candidate is skipped (left unpaired) without a node of its own.
 
-The bounds cut only branches that cannot win, so the result is that of the exhaustive search.
+The bounds cut only branches that cannot win, so the result is that of the exhaustive search
+(between hypotheses of equal size and joint distance, the first in search order).
 :data:`MAX_NODES` caps the nodes of one search as a last resort (never reached in the tests and
 benchmarks); past it the best hypothesis found so far is returned.
 """
