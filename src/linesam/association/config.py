@@ -8,10 +8,14 @@ registered associators (:func:`linesam.association.base.available`).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Annotated
+from typing import Annotated, Literal
 
 from linesam.association.base import available
-from linesam.config import ConfigSection, Range, check_range, keyed_error
+from linesam.config import ConfigSection, Range, check_range
+
+#: the names of the registered associators, as the configuration's choices (the package
+#: registers its associators before this module is imported)
+Method = Literal[tuple(available())]  # type: ignore[valid-type]
 
 
 @dataclass(frozen=True)
@@ -24,18 +28,8 @@ class AssociationConfig(ConfigSection):
 
     gate_probability: Annotated[float, Range(0.5, 1 - 1e-12)] = 0.99
     new_landmark_probability: Annotated[float, Range(0.5, 1 - 1e-12)] = 0.9999
-    method: str = "gnn"
+    method: Method = "gnn"
 
     def validate(self, where: str) -> None:
         check_range(where, "new_landmark_probability", self.new_landmark_probability,
                     self.gate_probability, 1 - 1e-12)
-        check_method(where, "method", self.method)
-
-
-def check_method(where: str, key: str, method: str) -> None:
-    """ConfigError naming the dotted key unless ``method`` is a registered associator."""
-    names = available()
-    if method not in names:
-        k = f"{where}.{key}" if where else key
-        raise keyed_error(k, f"{k} must be one of {', '.join(map(repr, names))} (the "
-                             f"registered associators), got {method!r}")

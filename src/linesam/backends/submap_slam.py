@@ -49,7 +49,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from linesam.association import Hypotheses, JointModel, associator, inv2
-from linesam.association.config import check_method
+from linesam.association.config import Method
 from linesam.backends.base import Context, Estimate, Estimator, register
 from linesam.backends.line_ekf import LineEKF
 from linesam.backends.motion import motion
@@ -93,12 +93,8 @@ class SubmapConfig(SLAMConfig):
     max_lines: Annotated[int, Range(1, 100_000)] = 10
     max_distance: Annotated[float, Range(1e-3, 1e6)] = 15.0
     join_gate_probability: Annotated[float, Range(0.5, 1 - 1e-12)] = 0.99
-    join_method: str = "jcbb"
+    join_method: Method = "jcbb"
     close_on_move: Annotated[float, Range(0.0, 1e6)] = 0.0  # m; 0: never
-
-    def validate(self, where: str) -> None:
-        super().validate(where)
-        check_method(where, "join_method", self.join_method)
 
 
 @dataclass
