@@ -387,7 +387,7 @@ class Extents:
         """(M, L, 2, 2): what the update (not the association gate) adds to :meth:`model_error`
         for a landmark found curved (``kappa > 0``), so that the pair's error along a rotation
         of the measured line about its segment's midpoint has a variance of at least
-        ``test.rotation_var`` [rad^2] (``AssociationConfig.curvature_rotation_std``). To first
+        ``test.rotation_var`` [rad^2] (``SLAMAssociationConfig.curvature_rotation_std``). To first
         order that is the vehicle's rotation about the curved wall's centre (the midpoint lies
         on the wall, where the measured line is tangent), which a measurement of a circle does
         not observe (:mod:`linesam.geometry.circles`) while a line landmark for a piece of it
