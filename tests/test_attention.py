@@ -10,7 +10,6 @@ from hypothesis import strategies as st
 
 from linesam.attention import (
     AttentionConfig,
-    ExtentTracker,
     LocalMap,
     SensorLimits,
     available_policies,
@@ -133,25 +132,47 @@ def test_local_map_in_predicted_frame_uses_extents():
     est = Estimate(0, MapEstimate(lines, np.eye(2)[None] * 1e-2, np.ones(1),
                                   np.array([7]), np.array([AHEAD])), np.zeros(3), np.eye(3))
     pose = np.array([1.0, 0.0, np.pi / 2])  # 1 m forward, facing +y
-    lm = local_map(est, est.map.extents, pose, 10.0)
+    lm = local_map(est, pose, 10.0)
     assert len(lm) == 1 and lm.ids[0] == 7
     # the wall x = 5 is 4 m to the vehicle's right: vehicle-frame y = -4
     np.testing.assert_allclose(lm.segments[0, :, 1], [-4.0, -4.0], atol=1e-12)
-    assert len(local_map(est, est.map.extents, np.array([20.0, 0, 0]), 10.0)) == 0
+    assert len(local_map(est, np.array([20.0, 0, 0]), 10.0)) == 0
 
 
-def test_extent_tracker_merges_measured_end_points():
-    lines = segment_lines(np.array([AHEAD]))
-    est = Estimate(0, MapEstimate(lines, np.eye(2)[None] * 1e-2, np.ones(1), np.array([3]),
-                                  np.full((1, 2, 2), np.nan)), np.zeros(3), np.eye(3) * 1e-4)
-    tr = ExtentTracker()
-    for ys in ([-1.0, 0.5], [0.0, 2.0]):
+def test_local_map_represents_a_line_of_unknown_extent_by_its_chord_in_range():
+    est = Estimate(0, MapEstimate(np.array([[5.0, 0.0]]), np.eye(2)[None] * 1e-2, np.ones(1),
+                                  np.array([1]), np.full((1, 2, 2), np.nan)), np.zeros(3),
+                   np.eye(3))
+    lm = local_map(est, np.zeros(3), 10.0)
+    # the wall x = 5 within 10 m of the origin: y from -sqrt(75) to +sqrt(75)
+    np.testing.assert_allclose(np.sort(lm.segments[0, :, 1]), [-np.sqrt(75), np.sqrt(75)])
+
+
+def test_the_policys_local_map_is_the_backends_observed_extent():
+    """Two scans of the wall x = 5 (segments y in [-1, 0.5], then [0, 2]) through the EKF: its
+    estimate reports the wall's extent [-1, 2], and the salience policy's local map is that
+    segment in the vehicle frame (the back-end's association, no second one)."""
+    from linesam.backends import Context, create
+    from linesam.steps import Odometry
+
+    ekf = create("ekf", {}, Context())
+    pol = create_policy("salience", AttentionConfig(), LIM, np.eye(2) * 1e-3, np.zeros(3),
+                        np.random.default_rng(0))
+    odo = Odometry(np.zeros(3), np.eye(3) * 1e-8)
+    for k, ys in enumerate(([-1.0, 0.5], [0.0, 2.0])):
         seg = np.array([[[5.0, ys[0]], [5.0, ys[1]]]])
-        z = segment_lines(seg)
-        st_ = Step(0, 0.0, None, LineMeasurements(z, np.eye(2)[None] * 1e-3, seg))
-        tr.update(st_, est)
-    ext = tr.extents_of(est)[0]
-    np.testing.assert_allclose(sorted(ext[:, 1]), [-1.0, 2.0], atol=1e-9)
+        st_ = Step(k, float(k), odo if k else None,
+                   LineMeasurements(segment_lines(seg), np.eye(2)[None] * 1e-3, seg))
+        ekf.step(st_)
+        est = ekf.estimate()
+        pol.observe(strip_truth(st_), est)
+    assert len(est.map) == 1
+    np.testing.assert_allclose(np.sort(est.map.extents[0, :, 1]), [-1.0, 2.0], atol=1e-6)
+    pol.choose(odo)
+    lm = pol.last.local_map
+    assert len(lm) == 1 and lm.ids[0] == est.map.ids[0]
+    np.testing.assert_allclose(np.sort(lm.segments[0, :, 1]), [-1.0, 2.0], atol=1e-6)
+    np.testing.assert_allclose(lm.segments[0, :, 0], [5.0, 5.0], atol=1e-6)
 
 
 def test_information_gain_prefers_well_known_walls():

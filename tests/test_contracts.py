@@ -115,6 +115,30 @@ def test_estimates_are_well_formed_at_every_step(name, runs, scenario):
 
 
 @pytest.mark.parametrize("name", BACKENDS)
+def test_extents_are_measured_end_points_on_the_reported_lines(name, runs, scenario):
+    """Every back-end reports its lines' observed extents: (K, 2, 2), finite for every line
+    (each was measured, and the stream's segments are all finite), both end points on the
+    reported line (within 1e-6 m), and, once a line has been measured from several poses, a
+    segment of some length."""
+    _, estimates = runs[name]
+    assert all(np.all(np.isfinite(st.measurements.segments_vehicle))
+               for st in scenario.steps)
+    assert sum(len(st.measurements) for st in scenario.steps) > 0
+    for st, e in zip(scenario.steps, estimates, strict=True):
+        m = e.map
+        k = len(m)
+        assert m.extents.shape == (k, 2, 2), (name, st.index)
+        assert np.all(np.isfinite(m.extents)), (name, st.index, "a line without extent")
+        n = np.stack([np.cos(m.lines[:, 1]), np.sin(m.lines[:, 1])], axis=-1)  # (K, 2)
+        off = np.einsum("kpi,ki->kp", m.extents, n) - m.lines[:, :1]
+        assert np.all(np.abs(off) <= 1e-6), (name, st.index, float(np.abs(off).max()))
+    final = estimates[-1].map
+    if len(final):
+        length = np.hypot(*(final.extents[:, 1] - final.extents[:, 0]).T)
+        assert np.median(length) > 0.1, (name, np.median(length))
+
+
+@pytest.mark.parametrize("name", BACKENDS)
 def test_same_seed_identical_estimates(name, runs):
     _, first = runs[name]
     _, again = _run(name, _scenario())  # a fresh scenario from the same seed, a fresh estimator

@@ -19,22 +19,41 @@ def test_ospa_known_values():
     assert np.isclose(ospa(D.T[:1], 2.0, 1.0), (0.3 + 2.0) / 2)
 
 
+def _seen_where(lines, truth=TRUTH):
+    """Extents (N, 2, 2) of ``lines`` where each one's closest landmark is: the wall segment
+    (or the arc's closest tangent point) projected on the line."""
+    from linesam.geometry.footprint import merge_extent
+    from linesam.geometry.lines import normal
+
+    j, _, _ = associate(lines, truth, CFG.h)
+    pts = []
+    for line, k in zip(lines, j, strict=True):
+        lm = truth.landmarks[k]
+        if lm.arc is None:
+            pts.append(lm.segment)
+        else:  # the tangent point: the centre's foot on the closest tangent
+            (rho, theta), = lm.arc.closest_tangent(line[None], CFG.h)[0]
+            c, n = np.asarray(lm.arc.centre, float), normal(theta)
+            pts.append(np.stack([c + (rho - n @ c) * n] * 2))
+    return merge_extent(lines, np.array(pts))
+
+
 def test_score_map_counts():
     exact = np.stack([lm.line() for lm in TRUTH.landmarks[:4]])
     arc_tangent = TRUTH.landmarks[4].arc.tangent(0.2)
     ghost = np.array([7.0, 0.0])
     dup = exact[0] + [0.05, 0.0]
     lines = np.vstack([exact, arc_tangent, ghost, dup])
-    s = score_map(lines, TRUTH, {1, 2, 3, 4, 5}, CFG)
+    s = score_map(lines, TRUTH, {1, 2, 3, 4, 5}, CFG, _seen_where(lines))
     assert s.found == 5 and s.spurious == 1 and s.duplicates == 1 and s.missed_seen == 0
     assert s.n_lines == 7 and s.represented == (1, 2, 3, 4, 5)
     j, d, _ = associate(lines, TRUTH, CFG.h)
     assert d[4] < 1e-6 and j[4] == 4  # a tangent of the arc is exact
     expected = np.sqrt(np.mean(d**2))
     assert np.isclose(s.rmse_dh, expected)
-    s2 = score_map(exact[:2], TRUTH, {1, 2, 3}, CFG)
+    s2 = score_map(exact[:2], TRUTH, {1, 2, 3}, CFG, _seen_where(exact[:2]))
     assert s2.missed_seen == 1 and s2.found == 2
-    empty = score_map(np.zeros((0, 2)), TRUTH, set(), CFG)
+    empty = score_map(np.zeros((0, 2)), TRUTH, set(), CFG, np.zeros((0, 2, 2)))
     assert np.isnan(empty.rmse_dh) and empty.ospa == 0.0
 
 
@@ -108,12 +127,12 @@ def test_a_wall_is_represented_only_by_an_overlapping_extent():
     assert score_map(line[None], TRUTH, {1}, cfg0, just[None]).found == 0
 
 
-def test_a_line_without_extent_counts_only_where_no_extents_are_kept():
+def test_a_line_without_an_observed_extent_represents_nothing():
     line = TRUTH.landmarks[0].line()
     nan = np.full((1, 2, 2), np.nan)
-    assert score_map(line[None], TRUTH, {1}, CFG, nan, check_extent=True).found == 0
-    assert score_map(line[None], TRUTH, {1}, CFG, nan, check_extent=False).found == 1
-    assert score_map(line[None], TRUTH, {1}, CFG).found == 1  # no extents given: d_h alone
+    s = score_map(line[None], TRUTH, {1}, CFG, nan)
+    assert s.found == 0 and s.spurious == 1 and s.missed_seen == 1
+    assert score_map(line[None], TRUTH, {1}, CFG, _seen_where(line[None])).found == 1
 
 
 def test_heavy_noise_clutter_does_not_represent_the_arc_before_it_is_measured():
@@ -128,7 +147,6 @@ def test_heavy_noise_clutter_does_not_represent_the_arc_before_it_is_measured():
     rows = run.backends["kf"].steps
     assert not [r["step"] for r in rows[:first] if 5 in r["represented"]]  # 21 steps before
     assert all(5 in r["represented"] for r in rows[first + 1:])
-    assert run.backends["kf"].summary["extent_checked"] is True
 
 
 

@@ -641,6 +641,35 @@ def test_map_joining_keeps_curved_lines_apart(method):
     assert len(merged.ids) == 3
 
 
+def test_map_joining_carries_the_local_extents_into_the_map_frame():
+    """A join takes the local lines' extents (base frame) to the map frame with the base pose:
+    a matched wall's extent covers both maps' end points, an unmatched local line brings its
+    own, an unmeasured one stays NaN; the per-step (partial) join agrees."""
+    from types import SimpleNamespace
+
+    from linesam.backends.submap_slam import GlobalMap, join
+
+    walls = np.array([[4.0, 0.0], [4.0, np.pi / 2]])  # x = 4 and y = 4
+    ends = np.array([[[4.0, 0.0], [4.0, 1.0]], [[0.0, 4.0], [1.0, 4.0]]])
+    P = np.diag([1e-8, 1e-8, 1e-8, 1e-6, 1e-6, 1e-6, 1e-6])
+    glob = GlobalMap(np.r_[1.0, 0.0, 0.0, walls.ravel()], P, np.arange(2), ends=ends)
+    # base frame (the base is at x = 1): the wall x = 4 is x = 3; a new wall x = 10 is x = 9
+    local = SimpleNamespace(x=np.r_[0.0, 0.0, 0.0, 3.0, 0.0, 9.0, 0.0, 2.0, np.pi / 2],
+                            P=np.diag([0.0, 0.0, 0.0] + [1e-6] * 6))
+    local_ends = np.array([[[3.0, 2.0], [3.0, 3.0]], [[9.0, -1.0], [9.0, 1.0]],
+                           [[np.nan] * 2] * 2])
+    gm, _ = join(glob, local, 0.99, 2, "jcbb", local_ends=local_ends)
+    assert len(gm.ids) == 4  # the wall x = 4 matched, two new lines
+    np.testing.assert_allclose(np.sort(gm.ends[0, :, 1]), [0.0, 3.0], atol=1e-6)
+    np.testing.assert_allclose(gm.ends[0, :, 0], [4.0, 4.0], atol=1e-6)
+    np.testing.assert_allclose(gm.ends[1][np.argsort(gm.ends[1, :, 0])], ends[1], atol=1e-6)
+    np.testing.assert_allclose(np.sort(gm.ends[2, :, 1]), [-1.0, 1.0], atol=1e-6)
+    np.testing.assert_allclose(gm.ends[2, :, 0], [10.0, 10.0], atol=1e-6)
+    assert np.all(np.isnan(gm.ends[3]))
+    *_, partial = join(glob, local, 0.99, 2, "jcbb", full=False, local_ends=local_ends)
+    np.testing.assert_allclose(partial, gm.ends, atol=1e-9)
+
+
 def test_submap_close_on_move_keeps_the_pose_and_its_covariance():
     # without measurements, joining before a long move and moving the global base gives the
     # same pose and covariance as moving inside the local map (the chain rule, both first order)
@@ -705,13 +734,14 @@ def test_submap_estimate_equals_the_full_join(method):
     for s in corridor(120):
         est.step(s)
         e, gm = est.estimate(), est.joined()
-        m = map_estimate(gm.x[3:], line_blocks(gm.P), gm.ids)
+        m = map_estimate(gm.x[3:], line_blocks(gm.P), gm.ids, gm.end_points())
         n_matched += len(est.glob.ids) + est.local.n_lines - len(gm.ids)
         np.testing.assert_allclose(e.pose, gm.x[:3], atol=1e-9)
         np.testing.assert_allclose(e.pose_cov, gm.P[:3, :3], atol=1e-9)
         assert np.array_equal(e.map.ids, m.ids)
         np.testing.assert_allclose(e.map.lines, m.lines, atol=1e-9)
         np.testing.assert_allclose(e.map.covs, m.covs, atol=1e-9)
+        np.testing.assert_allclose(e.map.extents, m.extents, atol=1e-9)  # (NaN: no segments)
     assert est.n_joins >= 3 and n_matched > 50  # the joins matched lines, not only appended
 
 

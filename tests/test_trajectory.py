@@ -76,9 +76,12 @@ def test_slam_run_end_to_end(tmp_path, capsys):
     assert "ate_pos_m" not in b["kf"]["summary"]
     csv = (out / "map_slam_ekf.csv").read_text().splitlines()
     assert csv[0].startswith("id,rho_m,theta_rad") and len(csv) > 2
+    # a pose back-end's map lines carry their observed extents (x0, y0, x1, y1 written)
+    assert all(all(v != "" for v in row.split(",")[-4:]) for row in csv[1:])
     report = (out / "report.md").read_text()
     assert "ATE position (m)" in report and "fig_slam_trajectories.png" in report
     for f in ("fig_slam_trajectories.png", "fig_slam_nees.png", "fig_slam_ate.png"):
         assert (out / f).read_bytes()[:4] == b"\x89PNG"
     assert truth.shape == (20, 8)
-    assert "Matched by d_h alone (no extents kept): " in report
+    assert "Every back-end reports its lines' observed extents" in report
+    assert "d_h alone" not in report

@@ -9,7 +9,7 @@ evaluation; imports back-ends, steps and geometry only, and never sees the truth
 * :mod:`~linesam.attention.loop`: the closed loop policy -> simulator -> back-end -> policy.
 """
 
-from linesam.attention.local_map import ExtentTracker, LocalMap, keep_in_range, local_map
+from linesam.attention.local_map import LocalMap, keep_in_range, local_map
 from linesam.attention.loop import LoopRun, run_closed_loop
 from linesam.attention.policies import (
     AttentionConfig,
@@ -31,7 +31,6 @@ from linesam.attention.salience import (
 __all__ = [
     "AttentionConfig",
     "Decision",
-    "ExtentTracker",
     "LocalMap",
     "LoopRun",
     "Policy",

@@ -1,10 +1,10 @@
 """The local map (thesis Sec. 5.1): the estimate's map segments in the predicted vehicle frame.
 
-Back-ends that estimate the pose report infinite lines (``MapEstimate.extents`` is NaN), so the
-observed extent of each map line is kept here by an :class:`ExtentTracker` from what the policy
-is allowed to see: the estimated pose and the measured segment end points of each step
-(vehicle frame), never the true pose. A measured line is attributed to the map line closest to
-it in ``d_h`` (both in the map frame, through the estimated pose), within a gate.
+A map line's segment is its observed extent as the back-end reports it
+(``MapEstimate.extents``: the measured end points the back-end's own association attributed to
+the line, map frame, on the line as estimated); a line with no observed extent is represented by
+its chord within the sonar's range. Nothing here sees the true pose: the local map is built at
+the predicted pose from the estimate alone.
 
 Pruning rule (the thesis's): a segment is dropped when the distance from the vehicle to the
 segment's line at its foot point (only when the foot lies on the segment) and the distances to
@@ -20,11 +20,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from linesam.backends.base import Estimate
-from linesam.geometry.footprint import merge_extent
-from linesam.geometry.lines import d_h, normal, point_on_line, project_to_line
+from linesam.geometry.lines import normal, point_on_line, project_to_line
 from linesam.geometry.segments import segment_lines
-from linesam.geometry.transforms import g, transform_point_to_map, transform_point_to_vehicle
-from linesam.steps import Step
+from linesam.geometry.transforms import transform_point_to_vehicle
 
 
 @dataclass(frozen=True)
@@ -42,53 +40,6 @@ class LocalMap:
 
     def __len__(self) -> int:
         return int(self.segments.shape[0])
-
-
-class ExtentTracker:
-    """Observed extents of the estimate's map lines, per map id (map frame end points).
-
-    ``gate``: largest ``d_h`` [m] (angular scale ``h`` [rad]) between a measured line taken to
-    the map frame with the *estimated* pose and the map line it is attributed to.
-    """
-
-    def __init__(self, gate: float = 1.0, h: float = np.deg2rad(10.0)) -> None:
-        self.gate = gate
-        self.h = h
-        self.extents: dict[int, NDArray[np.float64]] = {}
-
-    def update(self, step: Step, estimate: Estimate) -> None:
-        """Merge the step's measured end points into the extents of the lines they belong to."""
-        m = step.measurements
-        mp = estimate.map
-        if estimate.pose is None or len(m) == 0 or len(mp) == 0:
-            return
-        seg_v = np.asarray(m.segments_vehicle, float).reshape(-1, 2, 2)
-        ok = np.all(np.isfinite(seg_v), axis=(1, 2))
-        if not np.any(ok):
-            return
-        z_map = g(estimate.pose, m.z_vehicle[ok]).line
-        D = d_h(z_map[:, None, :], mp.lines[None, :, :], self.h)  # (M, K)
-        j = np.argmin(D, axis=1)
-        good = D[np.arange(len(j)), j] <= self.gate
-        pts = transform_point_to_map(estimate.pose, seg_v[ok][good])  # (M', 2, 2)
-        for jj, p in zip(j[good], pts, strict=True):
-            key = int(mp.ids[jj])
-            old = self.extents.get(key)
-            stack = p if old is None else np.concatenate([old, p])
-            self.extents[key] = merge_extent(mp.lines[jj:jj + 1], stack[None])[0]
-
-    def extents_of(self, estimate: Estimate) -> NDArray[np.float64]:
-        """(K, 2, 2) extents of the estimate's lines (the back-end's own where it has them,
-        else the tracked ones re-projected on the current line; NaN where none)."""
-        mp = estimate.map
-        out = np.array(mp.extents, dtype=float).reshape(-1, 2, 2)
-        for i, key in enumerate(mp.ids):
-            if np.all(np.isfinite(out[i])):
-                continue
-            e = self.extents.get(int(key))
-            if e is not None:
-                out[i] = merge_extent(mp.lines[i:i + 1], e[None])[0]
-        return out
 
 
 def segment_distances(segments: NDArray, point: NDArray | None = None
@@ -114,18 +65,18 @@ def keep_in_range(segments: NDArray, max_range: float) -> NDArray[np.bool_]:
     return ~((d_foot > max_range) & (d_a > max_range) & (d_b > max_range))
 
 
-def local_map(estimate: Estimate | None, extents: NDArray, pose: NDArray, max_range: float
-              ) -> LocalMap:
-    """The local map at the predicted ``pose`` (map frame): each map line's extent (``extents``
-    (K, 2, 2), map frame) in the vehicle frame, pruned by :func:`keep_in_range`. A line with
-    no known extent is represented by its chord within ``max_range`` of the vehicle."""
+def local_map(estimate: Estimate | None, pose: NDArray, max_range: float) -> LocalMap:
+    """The local map at the predicted ``pose`` (map frame): each map line's observed extent
+    (``estimate.map.extents``, map frame) in the vehicle frame, pruned by
+    :func:`keep_in_range` (``max_range`` [m]). A line with no known extent is represented by its
+    chord within ``max_range`` of the vehicle."""
     pose = np.asarray(pose, float)
     if estimate is None or len(estimate.map) == 0:
         z = np.zeros((0, 2))
         return LocalMap(np.zeros((0, 2, 2)), np.zeros(0, np.int64), np.zeros((0, 2, 2)), z,
                         pose)
     mp = estimate.map
-    ext = np.array(extents, dtype=float).reshape(-1, 2, 2)
+    ext = np.array(mp.extents, dtype=float).reshape(-1, 2, 2)
     unknown = ~np.all(np.isfinite(ext), axis=(1, 2))
     if np.any(unknown):
         ln = mp.lines[unknown]
@@ -159,5 +110,5 @@ def clip_to_circle(segments: NDArray, radius: float) -> tuple[NDArray, NDArray]:
     return out, ok
 
 
-__all__ = ["ExtentTracker", "LocalMap", "clip_to_circle", "keep_in_range", "local_map",
+__all__ = ["LocalMap", "clip_to_circle", "keep_in_range", "local_map",
            "segment_distances", "segment_lines"]

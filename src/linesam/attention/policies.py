@@ -31,7 +31,7 @@ from typing import Annotated, ClassVar
 import numpy as np
 from numpy.typing import NDArray
 
-from linesam.attention.local_map import ExtentTracker, LocalMap, clip_to_circle, local_map
+from linesam.attention.local_map import LocalMap, clip_to_circle, local_map
 from linesam.attention.salience import (
     SalienceMap,
     SensorLimits,
@@ -55,7 +55,7 @@ class AttentionConfig(ConfigSection):
     ``grid_spacing`` g_s; ``pan_limit_deg`` (180: continuous rotation); ``pan_rate_deg`` per
     step; ``overlap_length`` l_0 and ``sigma_d`` of the weights; ``fixed_pan_deg`` of the
     passive baseline; full-scan rule ``min_coverage`` (fraction of bearings) and
-    ``rescan_interval`` (steps); ``extent_gate`` (d_h [m], h = 10 deg) of the extent tracker.
+    ``rescan_interval`` (steps).
     The full-scan defaults (0.8, 10) were chosen on arena seeds 0-59 with the EKF: with 0.25
     and 20 the arena's arc side never entered the local map and the attentive policies found
     fewer walls than ``fixed`` (4.53 vs 4.83 of 5, seeds 0-29); with 0.8 and 10 they found
@@ -70,7 +70,6 @@ class AttentionConfig(ConfigSection):
     fixed_pan_deg: Annotated[float, Range(-180.0, 180.0)] = 0.0
     min_coverage: Annotated[float, Range(0.0, 1.0)] = 0.8
     rescan_interval: Annotated[int, Range(1, 1_000_000)] = 10
-    extent_gate: Annotated[float, Range(1e-3, 1000.0)] = 1.0
 
     def validate(self, where: str) -> None:
         if abs(self.fixed_pan_deg) > self.pan_limit_deg:
@@ -212,14 +211,9 @@ class SaliencePolicy(Policy):
     def __init__(self, *a, **kw) -> None:
         super().__init__(*a, **kw)
         self.points = grid_points(self.cfg.grid_spacing, self.limits.max_range)
-        self.tracker = ExtentTracker(self.cfg.extent_gate)
         self._scan = _Scanner()
         self._scan_left = 0
         self._last_scan = -10**9
-
-    def observe(self, step: Step, estimate: Estimate) -> None:
-        super().observe(step, estimate)
-        self.tracker.update(step, estimate)
 
     def segment_gain(self, lmap: LocalMap) -> NDArray | None:
         return None
@@ -240,9 +234,7 @@ class SaliencePolicy(Policy):
         return float(np.mean(np.any(inside, axis=1)))
 
     def _decide(self, pose):
-        ext = self.tracker.extents_of(self.estimate) if self.estimate is not None else None
-        lmap = local_map(self.estimate, ext if ext is not None else np.zeros((0, 2, 2)), pose,
-                         self.limits.max_range)
+        lmap = local_map(self.estimate, pose, self.limits.max_range)
         if self._scan_left > 0:
             self._scan_left -= 1
             return Decision(self._scan.next(self), "scan", pose, lmap)

@@ -39,8 +39,11 @@ class Context:
 class MapEstimate:
     """Map lines in the map frame: ``lines`` (K, 2) normal form, ``covs`` (K, 2, 2) in that
     parameterisation, ``weights`` (K,) (1 for methods without weights), ``ids`` (K,) stable
-    identities (-1 where a method has none), ``extents`` (K, 2, 2) end points of the observed
-    part of each line (NaN where unknown)."""
+    identities (-1 where a method has none), ``extents`` (K, 2, 2) the two end points [m, map
+    frame] of the observed part of each line, on the line as reported (row ``k`` belongs to
+    line ``k``): the extremes along it of the measured segment end points the back-end
+    attributed to it. NaN only for a line never measured with finite segment ends; the map
+    scores count such a line as representing nothing (:mod:`linesam.metrics.maps`)."""
 
     lines: NDArray[np.float64]
     covs: NDArray[np.float64]
@@ -91,9 +94,8 @@ class Estimator(abc.ABC):
     implement :meth:`step` and :meth:`estimate`; every subclass's :meth:`step` is wrapped so
     that it first calls :meth:`Step.validate` (non-finite input: an ``InputError`` naming the
     step). ``uses_true_pose`` marks mapping-only methods;
-    ``baseline`` marks a reference that estimates poses without the sonar (dead reckoning);
-    ``keeps_extents`` a method that tracks each line's observed extent (a line whose extent is
-    NaN was never supported by measured points; the map scores rely on it).
+    ``baseline`` marks a reference that estimates poses without the sonar (dead reckoning).
+    Every back-end reports the observed extents of its lines (:class:`MapEstimate`).
     """
 
     name: ClassVar[str]
@@ -101,7 +103,6 @@ class Estimator(abc.ABC):
     Config: ClassVar[type[ConfigSection]]
     uses_true_pose: ClassVar[bool] = False
     baseline: ClassVar[bool] = False
-    keeps_extents: ClassVar[bool] = False  # MapEstimate.extents are tracked (NaN: never seen)
 
     def __init_subclass__(cls, **kwargs: Any) -> None:
         # every back-end's step() first checks its input (Step.validate): a non-finite number

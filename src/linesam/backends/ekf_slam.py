@@ -26,7 +26,8 @@ from linesam.steps import Step
 class FilterSLAM(Estimator):
     """A SLAM filter over one :class:`LineEKF`-shaped state (``self.filter``): predict with the
     odometry, merge duplicate lines (:class:`OnlineMerge`, at the predicted heading variance),
-    update with the compass heading where there is one, then with the lines."""
+    update with the compass heading where there is one, then with the lines. ``self.extents``
+    is indexed as the filter's lines (a merge removes both rows); the estimate reports them."""
 
     def __init__(self, config: SLAMConfig, context: Context, filt: LineEKF) -> None:
         super().__init__(config, context)
@@ -58,7 +59,7 @@ class FilterSLAM(Estimator):
 
     def estimate(self) -> Estimate:
         f = self.filter
-        return pose_estimate(self._step, f.x, f.P, f.ids, *self._nis)
+        return pose_estimate(self._step, f.x, f.P, f.ids, self.extents.ends, *self._nis)
 
 
 @register

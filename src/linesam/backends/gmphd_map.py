@@ -368,7 +368,6 @@ class GMPHDMap(Estimator):
     description = "GM-PHD line mapping with the true pose (thesis Sec. 4.5)"
     Config = PHDConfig
     uses_true_pose = True
-    keeps_extents = True
 
     def __init__(self, config: PHDConfig, context: Context) -> None:
         super().__init__(config, context)

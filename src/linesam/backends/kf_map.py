@@ -68,7 +68,6 @@ class KFMap(Estimator):
     description = "Kalman-filter line mapping with the true pose (thesis Sec. 4.5)"
     Config = KFMapConfig
     uses_true_pose = True
-    keeps_extents = True
 
     def __init__(self, config: KFMapConfig, context: Context) -> None:
         super().__init__(config, context)
@@ -118,5 +117,6 @@ class KFMap(Estimator):
         covs = flip_covariance(self.covs, flipped)
         return Estimate(
             self._step,
-            MapEstimate(lines, covs, np.ones(len(lines)), self.ids.copy(), self.extents.copy()),
+            MapEstimate(lines, covs, np.ones(len(lines)), self.ids.copy(),
+                        merge_extent(lines, self.extents)),  # on the reported lines
         )

@@ -20,6 +20,7 @@ from linesam.backends.slam_association import (
 from linesam.config import ConfigSection, Range
 from linesam.errors import InputError
 from linesam.geometry.angles import wrap_angle
+from linesam.geometry.footprint import merge_extent
 from linesam.geometry.lines import flip_covariance, normalise
 from linesam.steps import Step
 
@@ -146,13 +147,17 @@ def scan_covariance(step: Step) -> NDArray | None:
     return Rj
 
 
-def map_estimate(lines_signed: NDArray, covs: NDArray, ids: NDArray) -> MapEstimate:
-    """Normal-form map lines from signed-chart lines and their covariances."""
+def map_estimate(lines_signed: NDArray, covs: NDArray, ids: NDArray, ends: NDArray
+                 ) -> MapEstimate:
+    """Normal-form map lines from signed-chart lines and their covariances, with their
+    observed extents: ``ends`` (K, 2, 2) measured end points of each line [m, map frame] (NaN
+    where unknown; e.g. :attr:`Extents.ends`), projected onto the reported line."""
     lines_signed = lines_signed.reshape(-1, 2)
     flipped = lines_signed[:, 0] < 0
     k = len(lines_signed)
-    return MapEstimate(normalise(lines_signed), flip_covariance(covs, flipped), np.ones(k),
-                       ids.copy(), np.full((k, 2, 2), np.nan))
+    lines = normalise(lines_signed)
+    return MapEstimate(lines, flip_covariance(covs, flipped), np.ones(k), ids.copy(),
+                       merge_extent(lines, np.asarray(ends, float).reshape(k, 2, 2)))
 
 
 def line_blocks(P: NDArray, offset: int = 3) -> NDArray:
@@ -162,8 +167,11 @@ def line_blocks(P: NDArray, offset: int = 3) -> NDArray:
     return np.stack([P[i:i + 2, i:i + 2] for i in idx]) if n else np.zeros((0, 2, 2))
 
 
-def pose_estimate(step: int, x: NDArray, P: NDArray, ids: NDArray, nis=None, dof=0) -> Estimate:
-    return Estimate(step, map_estimate(x[3:], line_blocks(P), ids), x[:3].copy(),
+def pose_estimate(step: int, x: NDArray, P: NDArray, ids: NDArray, ends: NDArray, nis=None,
+                  dof=0) -> Estimate:
+    """The estimate of a state ``x = (pose, signed-chart lines)`` with covariance ``P``, the
+    lines' ``ids`` and measured end points ``ends`` (:func:`map_estimate`)."""
+    return Estimate(step, map_estimate(x[3:], line_blocks(P), ids, ends), x[:3].copy(),
                     P[:3, :3].copy(), nis, dof)
 
 
@@ -177,8 +185,10 @@ def process_with_extents(filt, extents: Extents, step: Step, cfg: SLAMAssociatio
     (:meth:`Extents.model_error`; in the update also :meth:`Extents.rotation_error`). The
     hypotheses use the step's joint line covariance (if any), as does the update. Then the
     extents of the associated and new landmarks are widened by their measured segments (taken
-    to the filter's frame with the updated pose). Returns ``(nis, dof, assignment)``
-    (``assignment`` ``None`` for a scan with no line)."""
+    to the filter's frame with the updated pose), also with the extent check off, so that the
+    estimate reports them (the check then finds no curvature statistics and no split to
+    record, and nothing reads the extents). Returns ``(nis, dof, assignment)`` (``assignment``
+    ``None`` for a scan with no line)."""
     z, R = vehicle_measurements(step)
     seg = step.measurements.segments_vehicle
     n_before = filt.n_lines
@@ -195,9 +205,7 @@ def process_with_extents(filt, extents: Extents, step: Step, cfg: SLAMAssociatio
     asg = associate_scan(hyp, cfg, heading_var)
     nis, dof = filt.process(hyp, asg, z, R, step.index, update_error)
     extents.add(filt.n_lines - len(extents))
-    if cfg.extent_tolerance >= 0:
-        pairs = asg.pairs
-        born = [(int(i), n_before + k) for k, i in enumerate(np.flatnonzero(asg.new))]
-        extents.record_splits(born, hyp.individual <= hyp.ic_gate, check)
-        extents.widen(filt.x[3:], filt.x[:3], seg, pairs + born, check.observed)
+    born = [(int(i), n_before + k) for k, i in enumerate(np.flatnonzero(asg.new))]
+    extents.record_splits(born, hyp.individual <= hyp.ic_gate, check)
+    extents.widen(filt.x[3:], filt.x[:3], seg, asg.pairs + born, check.observed)
     return nis, dof, asg

@@ -22,6 +22,11 @@ into the global map, whose state is ``(base pose in the map frame, global lines)
    are not one line, and an exact equality constraint between them biases the map and the
    pose (on the arena's ``slam`` condition, 50 seeds: mean NEES 4.12 -> 3.81).
 
+Extents: the local map keeps its lines' observed extents in its base frame
+(:class:`~linesam.backends.slam_association.Extents`, for its extent-aware association); a join
+takes them to the map frame with the base pose's estimate, and a matched global line's extent
+takes the extremes of both, so the global map reports every line's observed extent.
+
 A single odometry step longer than ``close_on_move`` (a relocation) first closes the local map
 and applies the step to the global map's base pose, so the next local map starts there; not
 at a step with a compass reading, which then corrects the relocation's heading in the local map
@@ -53,7 +58,7 @@ from linesam.association.config import check_method
 from linesam.backends.base import Context, Estimate, Estimator, register
 from linesam.backends.line_ekf import LineEKF
 from linesam.backends.motion import motion
-from linesam.backends.slam_association import Extents
+from linesam.backends.slam_association import Extents, segments_to_map
 from linesam.backends.slam_common import (
     OnlineMerge,
     SLAMConfig,
@@ -65,6 +70,7 @@ from linesam.backends.slam_common import (
 )
 from linesam.config import Range
 from linesam.geometry.angles import angle_diff, wrap_angle
+from linesam.geometry.footprint import merge_extent
 from linesam.geometry.lines import align_to
 from linesam.geometry.transforms import g
 from linesam.steps import Step
@@ -105,12 +111,19 @@ class SubmapConfig(SLAMConfig):
 class GlobalMap:
     """``x = (base pose, lines)`` in the map frame with covariance ``P``; ``ids`` per line;
     ``curved`` per line: it came from a local line with a curvature model error (``None``:
-    none has)."""
+    none has); ``ends`` (K, 2, 2) per line the measured end points of its observed part, map
+    frame (NaN: unknown; ``None``: none known), the extremes of its local lines' extents."""
 
     x: NDArray[np.float64]
     P: NDArray[np.float64]
     ids: NDArray[np.int64]
     curved: NDArray[np.bool_] | None = None
+    ends: NDArray[np.float64] | None = None
+
+    def end_points(self) -> NDArray[np.float64]:
+        """(K, 2, 2) :attr:`ends`, NaN where unknown."""
+        k = (len(self.x) - 3) // 2
+        return np.full((k, 2, 2), np.nan) if self.ends is None else self.ends
 
 
 class _Stacked:
@@ -241,17 +254,21 @@ def _match(st: _Stacked, gate_probability: float, method: str,
 
 
 def join(glob: GlobalMap, local: LineEKF, gate_probability: float, next_id: int,
-         method: str = "jcbb", keep_apart: NDArray | None = None, full: bool = True):
+         method: str = "jcbb", keep_apart: NDArray | None = None, full: bool = True,
+         local_ends: NDArray | None = None):
     """Sequential map joining of ``local`` (base = ``glob``'s pose) into ``glob``; ``method``
     "jcbb" or "gnn" matches the lines (see the module docstring). ``keep_apart`` (LL,) bool:
     curved local lines (a curvature model error, :meth:`Extents.curvature`), matched to no
     global line (they join as new lines and stay ``curved`` in the global map, which then
-    takes no local line either).
+    takes no local line either). ``local_ends`` (LL, 2, 2): the local lines' measured end
+    points in the base frame (:attr:`Extents.ends`; ``None``: unknown), taken to the map frame
+    with the base pose's estimate; a matched global line's extent takes the extremes of both
+    (:func:`_joined_ends`).
 
     ``full``: returns ``(GlobalMap, next_id)``, the joined state with its whole covariance
-    (O(n_global^2)). Otherwise ``(x, pose block, line blocks, ids)`` of the joined state, all
-    equal to the full join's, from a few columns of the stacked covariance (O(n_global) plus
-    the matching): what the per-step estimate needs.
+    (O(n_global^2)). Otherwise ``(x, pose block, line blocks, ids, ends)`` of the joined
+    state, all equal to the full join's, from a few columns of the stacked covariance
+    (O(n_global) plus the matching): what the per-step estimate needs.
     """
     st = _Stacked(glob, local)
     nG, ny = st.nG, st.ny
@@ -295,17 +312,35 @@ def join(glob: GlobalMap, local: LineEKF, gate_probability: float, next_id: int,
     y[2] = wrap_angle(y[2])
     y[4::2] = wrap_angle(y[4::2])
     out_ids = np.concatenate([glob.ids, new_ids])
+    local_map = segments_to_map(glob.x[:3], np.full((st.LL, 2, 2), np.nan)
+                                if local_ends is None else np.asarray(local_ends, float))
+    ends = _joined_ends(y[3:].reshape(-1, 2), glob.end_points(), local_map, matched)
     if not full:
         keep_lines = keep[3::2]
         blocks = blocks[keep_lines]
         return (y, 0.5 * (Ppose + Ppose.T), 0.5 * (blocks + np.swapaxes(blocks, -1, -2)),
-                out_ids)
+                out_ids, ends)
     P = P[np.ix_(keep, keep)]
     curved = None
     if keep_apart is not None or glob.curved is not None:
         local_curved = np.zeros(st.LL, bool) if keep_apart is None else keep_apart
         curved = np.concatenate([glob_curved, local_curved[matched < 0]])
-    return GlobalMap(y, 0.5 * (P + P.T), out_ids, curved), next_id + n_new
+    return GlobalMap(y, 0.5 * (P + P.T), out_ids, curved, ends), next_id + n_new
+
+
+def _joined_ends(lines: NDArray, glob_ends: NDArray, local_ends: NDArray, matched: NDArray
+                 ) -> NDArray:
+    """(K, 2, 2) extents of the joined map's ``lines`` (K, 2; the global lines, then the
+    unmatched local ones): each global line's ``glob_ends`` (LG, 2, 2) and the ``local_ends``
+    (LL, 2, 2) of the local line ``matched`` to it, or an unmatched local line's own, all map
+    frame; the extremes of those points projected onto the line (NaN: none known)."""
+    lg = len(glob_ends)
+    pts = np.full((len(lines), 4, 2), np.nan)
+    pts[:lg, :2] = glob_ends
+    pts[lg:, :2] = local_ends[matched < 0]
+    for a in np.flatnonzero(matched >= 0):  # one local line per global line (an assignment)
+        pts[matched[a], 2:] = local_ends[a]
+    return merge_extent(lines, pts)
 
 
 @register
@@ -342,7 +377,8 @@ class SubmapSLAM(Estimator):
         P[:3] = F @ P[:3]
         P[:, :3] = P[:, :3] @ F.T
         P[:3, :3] += G @ Q @ G.T
-        self.glob = GlobalMap(x, 0.5 * (P + P.T), self.glob.ids, self.glob.curved)
+        self.glob = GlobalMap(x, 0.5 * (P + P.T), self.glob.ids, self.glob.curved,
+                              self.glob.ends)
 
     def _global_pose(self) -> tuple[NDArray, NDArray]:
         pose, F, G = motion(self.glob.x[:3], self.local.x[:3])
@@ -360,7 +396,8 @@ class SubmapSLAM(Estimator):
                 if self.local.n_lines or np.any(self.local.x[:3]):
                     self.glob, self._next_id = join(self.glob, self.local,
                                                     c.join_gate_probability, self._next_id,
-                                                    c.join_method, self._curved())
+                                                    c.join_method, self._curved(),
+                                                    local_ends=self.extents.ends)
                     self.n_joins += 1
                     self._new_local()
                 self._predict_base(*odo)
@@ -383,7 +420,8 @@ class SubmapSLAM(Estimator):
         self.merge.observe(asg, n_before, self.local.n_lines)
         if self.local.n_lines >= c.max_lines or self.travelled >= c.max_distance:
             self.glob, self._next_id = join(self.glob, self.local, c.join_gate_probability,
-                                            self._next_id, c.join_method, self._curved())
+                                            self._next_id, c.join_method, self._curved(),
+                                            local_ends=self.extents.ends)
             self.n_joins += 1
             self._new_local()
         self._trajectory.append(self._global_pose()[0])
@@ -394,7 +432,7 @@ class SubmapSLAM(Estimator):
             return self.glob
         c = self.config
         gm, _ = join(self.glob, self.local, c.join_gate_probability, self._next_id,
-                     c.join_method, self._curved())
+                     c.join_method, self._curved(), local_ends=self.extents.ends)
         return gm
 
     def _curved(self) -> NDArray | None:
@@ -412,11 +450,13 @@ class SubmapSLAM(Estimator):
         """The join of the global map and the open local map, formed from a few columns of the
         stacked covariance (O(global map), the same numbers as :meth:`joined`)."""
         if self.local.n_lines == 0 and not np.any(self.local.x[:3]):
-            return pose_estimate(self._step, self.glob.x, self.glob.P, self.glob.ids, *self._nis)
+            return pose_estimate(self._step, self.glob.x, self.glob.P, self.glob.ids,
+                                 self.glob.end_points(), *self._nis)
         c = self.config
-        x, Ppose, blocks, ids = join(self.glob, self.local, c.join_gate_probability,
-                                     self._next_id, c.join_method, self._curved(), full=False)
-        return Estimate(self._step, map_estimate(x[3:], blocks, ids), x[:3].copy(), Ppose,
+        x, Ppose, blocks, ids, ends = join(self.glob, self.local, c.join_gate_probability,
+                                           self._next_id, c.join_method, self._curved(),
+                                           full=False, local_ends=self.extents.ends)
+        return Estimate(self._step, map_estimate(x[3:], blocks, ids, ends), x[:3].copy(), Ppose,
                         *self._nis)
 
     def result(self):

@@ -303,13 +303,11 @@ def score_backend(name: str, scenario: Scenario, estimates: list[Estimate],
     """Score one back-end's per-step estimates (and step times) on a scenario."""
     truth = scenario.truth
     seen_per_step = seen_per_step or seen_landmarks(scenario)
-    cls = available().get(name)
-    check_extent = bool(cls is not None and cls.keeps_extents)
     rows = []
     for st, e, dt, seen_k in zip(scenario.steps, estimates, times, seen_per_step, strict=True):
         row = {"step": st.index, "time_s": dt,
-               **score_map(e.map.lines, truth, seen_k, cfg.evaluation, e.map.extents,
-                           check_extent).to_dict()}
+               **score_map(e.map.lines, truth, seen_k, cfg.evaluation,
+                           e.map.extents).to_dict()}
         if e.pose is not None and st.true_pose is not None:
             err = T.pose_error(e.pose, st.true_pose)
             row.update(pos_err=float(np.hypot(err[0], err[1])),
@@ -318,7 +316,6 @@ def score_backend(name: str, scenario: Scenario, estimates: list[Estimate],
                        nis=e.nis, nis_dof=e.nis_dof)
         rows.append(row)
     summary = summarise(rows, len(truth.landmarks))
-    summary["extent_checked"] = check_extent  # False: scored by d_h alone (no extents kept)
     if estimates[-1].pose is not None and scenario.steps[0].true_pose is not None:
         online = np.array([e.pose for e in estimates])
         true_poses = np.array([st.true_pose for st in scenario.steps])

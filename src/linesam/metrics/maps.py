@@ -11,9 +11,8 @@ Every estimated line is associated with the ground-truth landmark closest to it 
   the arc: the tangent point of the line's closest tangent projects inside the extent, within
   the same tolerance). So a clutter line that merely lies near the arc's family of tangents
   (or on the infinite extension of a wall) represents nothing. A line without an observed
-  extent (NaN): in a back-end that keeps extents (``check_extent``, e.g. ``kf``, ``phd``) it
-  was never supported by measured points and represents nothing; back-ends that keep no
-  extents (the pose back-ends) are scored by ``d_h`` alone, and the summary says so;
+  extent (NaN) was never supported by measured points and represents nothing (every back-end
+  reports its lines' extents, :class:`~linesam.backends.base.MapEstimate`);
 * ``found``: landmarks represented by at least one line; ``spurious`` (ghosts): lines that
   represent no landmark; ``duplicates``: representing lines beyond the first per landmark;
   ``missed_seen``: landmarks measured at least once so far but not represented now;
@@ -65,16 +64,14 @@ def associate(lines: NDArray, truth: GroundTruth, h: float, local: bool = False
     return j, D[np.arange(len(j)), j], D
 
 
-def overlaps(lines: NDArray, extents: NDArray | None, truth: GroundTruth, tol: float,
-             h: float, check_extent: bool = True) -> NDArray[np.bool_]:
+def overlaps(lines: NDArray, extents: NDArray, truth: GroundTruth, tol: float, h: float
+             ) -> NDArray[np.bool_]:
     """(N, L): whether each map line's observed extent overlaps each landmark (module
     docstring). ``lines`` (N, 2) and ``extents`` (N, 2, 2) end points in the map frame, NaN
-    where unknown; a line of unknown extent overlaps nothing when ``check_extent`` and
-    everything otherwise. ``extents=None`` (no extents given): everything overlaps."""
+    where unknown (a line of unknown extent overlaps nothing); ``tol`` [m], ``h`` [rad]: the
+    overlap tolerance and d_h's angular scale (for the arc's closest tangent)."""
     lines = np.asarray(lines, dtype=float).reshape(-1, 2)
     n = len(lines)
-    if extents is None:
-        return np.ones((n, len(truth.landmarks)), dtype=bool)
     ext = np.asarray(extents, dtype=float).reshape(n, 2, 2)
     known = np.all(np.isfinite(ext), axis=(1, 2))
     out = np.zeros((n, len(truth.landmarks)), dtype=bool)
@@ -95,7 +92,7 @@ def overlaps(lines: NDArray, extents: NDArray | None, truth: GroundTruth, tol: f
             u = (b - a) / length
             t = (ext - a) @ u  # (N, 2) extent end points along the wall, from its start
             ok = (t.max(axis=1) >= -tol) & (t.min(axis=1) <= length + tol)
-        out[:, j] = np.where(known, ok, not check_extent)
+        out[:, j] = known & ok
     return out
 
 
@@ -138,12 +135,11 @@ class MapScore:
 
 
 def score_map(
-    lines: NDArray, truth: GroundTruth, seen: set[int], cfg: EvaluationConfig,
-    extents: NDArray | None = None, check_extent: bool = True,
+    lines: NDArray, truth: GroundTruth, seen: set[int], cfg: EvaluationConfig, extents: NDArray
 ) -> MapScore:
-    """Score map ``lines`` (N, 2) with their observed ``extents`` (N, 2, 2, NaN if unknown;
-    ``None``: not given, matched by d_h alone) given the 1-based landmark numbers ``seen`` so
-    far; ``check_extent``: see :func:`overlaps` and the module docstring.
+    """Score map ``lines`` (N, 2) with their observed ``extents`` (N, 2, 2) map-frame end
+    points (NaN if unknown: the line represents nothing) given the 1-based landmark numbers
+    ``seen`` so far (module docstring).
 
     Without ground-truth landmarks (real data) only ``n_lines`` is meaningful; the scores are
     NaN / 0."""
@@ -154,7 +150,7 @@ def score_map(
     numbers = np.array([lm.index for lm in truth.landmarks])
     rmse = float(np.sqrt(np.mean(d**2))) if len(d) else float("nan")
     rep_mat = (D <= cfg.match_threshold) & overlaps(lines, extents, truth,
-                                                     cfg.overlap_tolerance, cfg.h, check_extent)
+                                                     cfg.overlap_tolerance, cfg.h)
     good = rep_mat.any(axis=1)
     # a representing line stands for the closest landmark it represents
     j_rep = np.argmin(np.where(rep_mat, D, np.inf), axis=1)

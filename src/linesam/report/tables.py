@@ -16,10 +16,10 @@ D_H_TEXT = (
     "extent projected on the wall overlaps the wall segment (within {tol} m); for the arc, the "
     "tangent point of the line's closest tangent lies on the extent (within {tol} m). A clutter "
     "line that is merely near the arc's family of tangents, or on a wall's extension, "
-    "represents nothing. In back-ends that keep extents (the mapping back-ends) a line with no "
-    "observed extent was never supported by measured points and represents nothing; back-ends "
-    "that keep no extents (the pose back-ends) are matched by d_h alone. *Ghosts* represent "
-    "none. OSPA: cut-off {c} m, order {p}, against the landmarks measured so far."
+    "represents nothing. Every back-end reports its lines' observed extents (the measured "
+    "segment end points it attributed to each line); a line with no observed extent was never "
+    "supported by measured points and represents nothing. *Ghosts* represent none. OSPA: "
+    "cut-off {c} m, order {p}, against the landmarks measured so far."
 )
 
 TRAJ_NOTE = ("ATE and NEES over the online (filtered) estimate of every step, no alignment; "
@@ -129,10 +129,6 @@ def single_report(res: dict[str, Any], figures: dict[str, list[tuple[str, str]]]
             "",
             table({b: d["summary"] for b, d in data["backends"].items()}),
             "",
-            *([f"Matched by d_h alone (no extents kept): "
-               f"{', '.join(b for b in unchecked)}.", ""]
-              if (unchecked := [b for b, d in data["backends"].items()
-                                if d["summary"].get("extent_checked") is False]) else []),
             *([f"Trajectory (pose-estimating back-ends; {TRAJ_NOTE}):", "",
                table({b: d["summary"] for b, d in data["backends"].items()
                       if "ate_pos_m" in d["summary"]}, TRAJ_COLUMNS), ""]

@@ -17,7 +17,10 @@ Full iSAM2 also: renews the lines' and circles' variables every ``line_copy_step
 merges duplicate lines online (``online_merge_probability``) and finds circle landmarks every
 ``circle_check_steps`` poses (a circle takes its lines over: they keep their factors and stay in
 the map but take no more measurements). Indices: line ``j`` is row ``j`` of :attr:`lines`
-(rho, theta) and rows ``3 + 2j, 4 + 2j`` of :attr:`joint_cov` (the pose's three rows first);
+(rho, theta), of :attr:`extents` (its measured end points, map frame: widened at each refresh
+by the step's segments at the refreshed pose, taken by the line a merge keeps, frozen once a
+circle takes the line over; renewed copies keep the row) and rows ``3 + 2j, 4 + 2j`` of
+:attr:`joint_cov` (the pose's three rows first);
 circle ``c`` is row ``c`` of :attr:`circles` (cx, cy, r). ``isam2``'s final trajectory is its last
 estimate of all poses, with iSAM2's marginals.
 """
@@ -430,13 +433,13 @@ class _LineSmoother(Estimator):
         if self.n_lines:
             self.lines = lines
             self.line_covs = line_blocks(self.joint_cov)
-        if self._pending and self.config.association.extent_tolerance >= 0:
+        if self._pending:  # (extent check off: no curvature statistics, ends only)
             self.extents.extend(self.lines, self.pose, self._segments, self._pending)
         self._pending = []
 
     def estimate(self) -> Estimate:
         live = np.flatnonzero(self.alive)
-        m = map_estimate(self.lines[live], self.line_covs[live], live)
+        m = map_estimate(self.lines[live], self.line_covs[live], live, self.extents.ends[live])
         return Estimate(self._step, m, self.pose.copy(), self.pose_cov.copy(), *self._nis)
 
     def graph_text(self, poses: NDArray | None) -> str:
