@@ -670,6 +670,24 @@ def test_map_joining_carries_the_local_extents_into_the_map_frame():
     np.testing.assert_allclose(partial, gm.ends, atol=1e-9)
 
 
+@pytest.mark.parametrize("name", ["ekf", "isam2", "submap"])
+def test_extents_are_reported_with_the_extent_check_off(name):
+    """``extent_tolerance < 0`` switches the extent check off, not the extents: the estimate
+    still reports every measured line's extent, on the line."""
+    from linesam.datasets.arena import ArenaConfig, PathConfig, make_arena
+    from linesam.evaluation.experiment import context_of
+
+    sc = make_arena(ArenaConfig(path=PathConfig(steps=15)), 0)
+    est = create(name, {"association": {"extent_tolerance": -1.0}}, context_of(sc))
+    for st in sc.steps:
+        est.step(st)
+    m = est.estimate().map
+    assert len(m) > 0 and np.all(np.isfinite(m.extents))
+    n = np.stack([np.cos(m.lines[:, 1]), np.sin(m.lines[:, 1])], axis=-1)
+    assert np.all(np.abs(np.einsum("kpi,ki->kp", m.extents, n) - m.lines[:, :1]) <= 1e-6)
+    assert np.median(np.hypot(*(m.extents[:, 1] - m.extents[:, 0]).T)) > 0.1
+
+
 def test_submap_close_on_move_keeps_the_pose_and_its_covariance():
     # without measurements, joining before a long move and moving the global base gives the
     # same pose and covariance as moving inside the local map (the chain rule, both first order)

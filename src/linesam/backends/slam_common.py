@@ -187,8 +187,8 @@ def process_with_extents(filt, extents: Extents, step: Step, cfg: SLAMAssociatio
     extents of the associated and new landmarks are widened by their measured segments (taken
     to the filter's frame with the updated pose), also with the extent check off, so that the
     estimate reports them (the check then finds no curvature statistics and no split to
-    record, and nothing reads the extents). Returns ``(nis, dof, assignment)`` (``assignment``
-    ``None`` for a scan with no line)."""
+    record, and neither the association nor the online merge reads the extents). Returns
+    ``(nis, dof, assignment)`` (``assignment`` ``None`` for a scan with no line)."""
     z, R = vehicle_measurements(step)
     seg = step.measurements.segments_vehicle
     n_before = filt.n_lines

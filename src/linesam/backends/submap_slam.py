@@ -312,9 +312,9 @@ def join(glob: GlobalMap, local: LineEKF, gate_probability: float, next_id: int,
     y[2] = wrap_angle(y[2])
     y[4::2] = wrap_angle(y[4::2])
     out_ids = np.concatenate([glob.ids, new_ids])
-    local_map = segments_to_map(glob.x[:3], np.full((st.LL, 2, 2), np.nan)
-                                if local_ends is None else np.asarray(local_ends, float))
-    ends = _joined_ends(y[3:].reshape(-1, 2), glob.end_points(), local_map, matched)
+    ends_in_map = segments_to_map(glob.x[:3], np.full((st.LL, 2, 2), np.nan)
+                                  if local_ends is None else np.asarray(local_ends, float))
+    ends = _joined_ends(y[3:].reshape(-1, 2), glob.end_points(), ends_in_map, matched)
     if not full:
         keep_lines = keep[3::2]
         blocks = blocks[keep_lines]
