@@ -723,13 +723,14 @@ def test_submap_estimate_equals_the_full_join(method):
     for s in corridor(120):
         est.step(s)
         e, gm = est.estimate(), est.joined()
-        m = map_estimate(gm.x[3:], line_blocks(gm.P), gm.ids)
+        m = map_estimate(gm.x[3:], line_blocks(gm.P), gm.ids, gm.end_points())
         n_matched += len(est.glob.ids) + est.local.n_lines - len(gm.ids)
         np.testing.assert_allclose(e.pose, gm.x[:3], atol=1e-9)
         np.testing.assert_allclose(e.pose_cov, gm.P[:3, :3], atol=1e-9)
         assert np.array_equal(e.map.ids, m.ids)
         np.testing.assert_allclose(e.map.lines, m.lines, atol=1e-9)
         np.testing.assert_allclose(e.map.covs, m.covs, atol=1e-9)
+        np.testing.assert_allclose(e.map.extents, m.extents, atol=1e-9)  # (NaN: no segments)
     assert est.n_joins >= 3 and n_matched > 50  # the joins matched lines, not only appended
 
 

@@ -10,7 +10,7 @@ evaluation; imports back-ends, steps and geometry only, and never sees the truth
   where the policy points (the evaluation's run loop runs the back-end on it).
 """
 
-from linesam.attention.local_map import ExtentTracker, LocalMap, keep_in_range, local_map
+from linesam.attention.local_map import LocalMap, keep_in_range, local_map
 from linesam.attention.loop import Pointing, pointed_steps
 from linesam.attention.policies import (
     AttentionConfig,
@@ -32,7 +32,6 @@ from linesam.attention.salience import (
 __all__ = [
     "AttentionConfig",
     "Decision",
-    "ExtentTracker",
     "LocalMap",
     "Pointing",
     "Policy",
