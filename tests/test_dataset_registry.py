@@ -35,9 +35,19 @@ def _marina(tmp_path) -> str:
     return str(folder)
 
 
+def _bag(tmp_path) -> str:
+    pytest.importorskip("rosbags", reason="the bag dataset needs linesam[ros] (rosbags)")
+    from test_rosbag import write_bag
+
+    path = tmp_path / "run.bag"
+    write_bag(path, ros1=True, cloud=False, duration=20.0)
+    return str(path)
+
+
 #: per registered dataset, how the contract test gets a source (None: it takes none); a new
 #: dataset without an entry here fails test_every_dataset_has_a_contract_source
-SOURCES = {"arena": lambda tmp_path: None, "steps": _steps_file, "marina": _marina}
+SOURCES = {"arena": lambda tmp_path: None, "steps": _steps_file, "marina": _marina,
+           "bag": _bag}
 
 
 def test_every_dataset_has_a_contract_source():
@@ -70,7 +80,7 @@ def test_every_registered_dataset_yields_valid_steps(name, tmp_path):
 
 def test_unknown_names_and_sources_are_errors_that_list_the_registered():
     with pytest.raises(ConfigError, match=r"unknown dataset 'nope' \(available: arena, "
-                                          r"marina\[:DIR\], steps:FILE\)"):
+                                          r"marina\[:DIR\], steps:FILE, bag:PATH\)"):
         dataset_info("nope")
     with pytest.raises(ConfigError, match="needs a source: steps:FILE"):
         dataset_info("steps")

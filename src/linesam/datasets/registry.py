@@ -10,8 +10,8 @@ marina's simulated sonar); ``max_steps`` truncates the stream (``None``: all of 
 ``steerable``: the dataset also has a simulator whose sonar pan is chosen step by step (the
 closed loop of ``linesam attention``).
 
-ROS bags are not a dataset of their own: ``linesam import-bag`` converts one to a step-stream
-file, which ``steps:FILE`` then runs.
+``bag:PATH`` reads a ROS bag through ``linesam import-bag``'s defaults; for other topics or a
+sonar mounting, ``linesam import-bag`` writes a step-stream file that ``steps:FILE`` runs.
 """
 
 from __future__ import annotations
@@ -111,5 +111,8 @@ register_dataset("marina", "the St. Pere Pescador marina: navigation logs (DVL, 
 register_dataset("steps", "a step-stream file (docs/steps-format.md; `linesam import-bag` "
                  "writes one from a ROS bag)", "linesam.datasets.steps_file:load",
                  source="FILE", source_required=True)
+register_dataset("bag", "a ROS 1 .bag file or ROS 2 bag folder, imported with `linesam "
+                 "import-bag`'s defaults (topics by type; needs linesam[ros])",
+                 "linesam.datasets.rosbag:load", source="PATH", source_required=True)
 
 __all__ = ["DatasetInfo", "Loader", "available_datasets", "dataset_info", "register_dataset"]

@@ -25,16 +25,20 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from linesam.datasets.steps_file import header_record
+from linesam.datasets.steps_file import load as steps_load
 from linesam.errors import InputError
 from linesam.frontend.pointcloud import PointCloudConfig, extract_lines_pointcloud
 from linesam.geometry import wrap_angle
 from linesam.geometry.transforms import between, transform_point_to_map
+
+if TYPE_CHECKING:
+    from linesam.steps import Scenario
 
 ODOM, IMU, SCAN, CLOUD = ("nav_msgs/msg/Odometry", "sensor_msgs/msg/Imu",
                           "sensor_msgs/msg/LaserScan", "sensor_msgs/msg/PointCloud2")
@@ -117,8 +121,8 @@ def _interp_cov(t: NDArray, covs: NDArray, tq: float) -> NDArray:
     return (1 - w) * covs[i - 1] + w * covs[i]
 
 
-def read_bag(bag: str | Path, cfg: BagImportConfig) -> dict[str, Any]:
-    """The bag's odometry, IMU headings, scans and truth as arrays (see the module doc)."""
+def _open(bag: str | Path):
+    """An open rosbags reader of ``bag`` (one-line errors for a missing extra or a bad bag)."""
     try:
         from rosbags.highlevel import AnyReader
         from rosbags.typesys import Stores, get_typestore
@@ -133,6 +137,13 @@ def read_bag(bag: str | Path, cfg: BagImportConfig) -> dict[str, Any]:
         reader.open()
     except Exception as exc:  # rosbags raises its own error types per format
         raise InputError(f"{path}: not a readable ROS 1 or ROS 2 bag ({exc})") from None
+    return reader
+
+
+def read_bag(bag: str | Path, cfg: BagImportConfig) -> dict[str, Any]:
+    """The bag's odometry, IMU headings, scans and truth as arrays (see the module doc)."""
+    path = Path(bag)
+    reader = _open(path)
     try:
         topics = {c.topic: c.msgtype for c in reader.connections}
         odom = _pick(topics, cfg.odom, (ODOM,), "odometry", True, exclude=cfg.truth)
@@ -238,3 +249,28 @@ def _convert(bag, out_file, cfg: BagImportConfig, d: dict[str, Any], progress) -
         f"topic_{k}": v for k, v in d["topics"].items() if v}})
     write_text(out_file, "\n".join(json.dumps(r) for r in [head, *recs]) + "\n")
     return {"steps": len(recs), "lines": n_lines, "topics": d["topics"]}
+
+
+def load(source: str | None, seed: int = 0, max_steps: int | None = None) -> Scenario:
+    """The dataset registry's loader (:mod:`linesam.datasets.registry`): the ROS 1 ``.bag`` file
+    or ROS 2 bag folder ``source``, imported as ``linesam import-bag`` would with its defaults
+    (topics found by type, the sonar at the vehicle origin; of two odometry topics, the one
+    whose name contains "truth" is the true pose) into a temporary step-stream file and read
+    back; ``seed`` unused; its first ``max_steps`` steps if given. For other topics or a
+    mounting, run ``linesam import-bag`` and use ``steps:FILE``."""
+    import tempfile
+
+    if not source:
+        raise InputError("bag: needs a bag (bag:PATH)")
+    reader = _open(source)
+    try:
+        odometry = [c.topic for c in reader.connections if c.msgtype == ODOM]
+    finally:
+        reader.close()
+    truth = [t for t in odometry if "truth" in t.lower()]
+    cfg = BagImportConfig(truth=truth[0]) if len(odometry) == 2 and len(truth) == 1 \
+        else BagImportConfig()
+    with tempfile.TemporaryDirectory(prefix="linesam-bag-") as tmp:
+        steps_file = Path(tmp) / "steps.jsonl"
+        bag_to_steps(source, steps_file, cfg)
+        return steps_load(str(steps_file), seed, max_steps)
