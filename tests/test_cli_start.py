@@ -83,6 +83,9 @@ _TOML = {
     (["run", "--dataset", "steps:x.jsonl", "--backends", "nope"], "unknown back-end 'nope'"),
     (["sweep", "--config", "badkey.toml"], "the configuration has no [sweep] table"),
     (["attention", "--seeds", "3"], "--seeds needs at least two seeds"),
+    (["attention", "--seeds", "0-1", "--policies", "nope"], "unknown policy 'nope'"),
+    (["solve-graph", "nope.txt"], "nope.txt: no such graph file"),
+    (["compare", "a", "b"], "a: no results.json or aggregate.json"),
 ])
 def test_argument_and_config_errors_import_no_heavy_library(tmp_path, args, message):
     for name, text in _TOML.items():

@@ -18,6 +18,7 @@ from linesam.attention.policies import (
     Policy,
     available_policies,
     create_policy,
+    policy_names,
     register_policy,
     strip_truth,
 )
@@ -43,6 +44,7 @@ __all__ = [
     "keep_in_range",
     "local_map",
     "pointed_steps",
+    "policy_names",
     "pose_information",
     "register_policy",
     "salience_map",

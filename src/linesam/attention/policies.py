@@ -302,3 +302,19 @@ def create_policy(name: str, cfg: AttentionConfig, limits: SensorLimits, meas_co
 
 __all__ = ["AttentionConfig", "Decision", "Policy", "available_policies", "create_policy",
            "register_policy", "strip_truth"]
+
+
+def policy_names(text: str | None) -> list[str]:
+    """``--policies``: comma-separated registered names (default: all); ``fixed`` is always
+    run (the baseline of the paired comparisons) and put first."""
+    names = available_policies() if text is None else \
+        [t.strip() for t in text.split(",") if t.strip()]
+    if not names:
+        raise ConfigError("--policies needs at least one name")
+    for n in names:
+        if n not in available_policies():
+            raise ConfigError(f"unknown policy {n!r} (available: "
+                              f"{', '.join(available_policies())})")
+    if len(set(names)) != len(names):
+        raise ConfigError(f"--policies {text!r} names a policy twice")
+    return ["fixed", *[n for n in names if n != "fixed"]]

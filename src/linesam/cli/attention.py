@@ -12,6 +12,7 @@ from linesam.errors import LinesamError
 
 
 def cmd_attention(args: argparse.Namespace) -> int:
+    from linesam.attention.policies import policy_names
     from linesam.config import parse_seeds
     from linesam.datasets.registry import dataset_info
 
@@ -20,18 +21,14 @@ def cmd_attention(args: argparse.Namespace) -> int:
     seeds = parse_seeds(args.seeds)
     if len(seeds) < 2:
         raise LinesamError("--seeds needs at least two seeds for the paired comparisons")
-    # imported once the arguments above are checked: it imports scipy.stats (~1 s)
-    from linesam.evaluation.attention import (
-        AttentionExperiment,
-        policy_names,
-        run_seeds,
-        salience_runs,
-    )
-
     info, source = dataset_info(args.dataset, steerable=True)
+    if info.name != "marina":
+        policies = policy_names(args.policies)
+    # imported once the arguments above are checked: it imports scipy.stats (~1 s)
+    from linesam.evaluation.attention import AttentionExperiment, run_seeds, salience_runs
+
     if info.name == "marina":  # each steerable dataset has its own attention experiment
         return _marina(args, seeds, source)
-    policies = policy_names(args.policies)
     exp = AttentionExperiment.load(args.config, args.backend)
     if args.steps is not None:
         import dataclasses

@@ -5,8 +5,16 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from linesam.errors import LinesamError
+
 
 def cmd_compare(args: argparse.Namespace) -> int:
+    if len(args.dirs) < 2:  # these checks before the report's libraries load (~1-2 s)
+        raise LinesamError("compare needs at least two run folders")
+    for d in args.dirs:
+        if not any((Path(d) / f).is_file() for f in ("results.json", "aggregate.json")):
+            raise LinesamError(f"{d}: no results.json or aggregate.json (not a linesam run "
+                               "folder)")
     from linesam.report.compare import compare
 
     labels = [s.strip() for s in args.labels.split(",")] if args.labels else None

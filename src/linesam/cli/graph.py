@@ -3,15 +3,19 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from linesam.cli.common import positive_int
+from linesam.errors import LinesamError
 
 
 def cmd_solve_graph(args: argparse.Namespace) -> int:
+    positive_int("--max-iterations", args.max_iterations)
+    if not Path(args.graph).is_file():  # before gtsam and matplotlib load (~1-2 s)
+        raise LinesamError(f"{args.graph}: no such graph file")
     from linesam.evaluation.graph import solve_graph
     from linesam.report.graph import write_graph_solution
 
-    positive_int("--max-iterations", args.max_iterations)
     info = write_graph_solution(solve_graph(args.graph, args.optimizer, args.max_iterations),
                                 args.out)
     print(f"{info['poses']} poses, {info['lines']} lines, {info['iterations']} iterations, "

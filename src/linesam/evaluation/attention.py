@@ -40,9 +40,9 @@ from linesam.attention import (
     Pointing,
     Policy,
     SensorLimits,
-    available_policies,
     create_policy,
     pointed_steps,
+    policy_names,
 )
 from linesam.attention.loop import SteppedSimulator
 from linesam.backends import Context, Estimator, backend_class, create, pose_backends
@@ -147,22 +147,6 @@ class AttentionExperiment:
         return SensorLimits(np.deg2rad(s.fov_deg), s.max_range, np.deg2rad(s.max_incidence_deg),
                             np.deg2rad(self.attention.pan_limit_deg),
                             np.deg2rad(self.attention.pan_rate_deg))
-
-
-def policy_names(text: str | None) -> list[str]:
-    """``--policies``: comma-separated registered names (default: all); ``fixed`` is always
-    run (the baseline of the paired comparisons) and put first."""
-    names = available_policies() if text is None else \
-        [t.strip() for t in text.split(",") if t.strip()]
-    if not names:
-        raise ConfigError("--policies needs at least one name")
-    for n in names:
-        if n not in available_policies():
-            raise ConfigError(f"unknown policy {n!r} (available: "
-                              f"{', '.join(available_policies())})")
-    if len(set(names)) != len(names):
-        raise ConfigError(f"--policies {text!r} names a policy twice")
-    return ["fixed", *[n for n in names if n != "fixed"]]
 
 
 @dataclass
