@@ -79,3 +79,17 @@ def test_an_empty_stream_still_gives_a_result():
     trace = run_backend(_Slow(), [])
     assert trace.steps == [] and trace.times == []
     assert trace.result.final.step == -1
+
+
+def test_create_loads_the_lazily_imported_numerics_before_any_timed_step():
+    # the back-ends import scipy where they use it (fast CLI start); a first step that paid the
+    # import (about 2 s) would inflate every mean time per step of short runs
+    import subprocess
+    import sys
+
+    code = ("import sys\nfrom linesam.backends import LAZY_NUMERICS, Context, create\n"
+            "create('kf', {}, Context())\n"
+            "print(all(m in sys.modules for m in LAZY_NUMERICS))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout.strip()
+    assert out == "True"

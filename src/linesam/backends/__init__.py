@@ -153,10 +153,21 @@ def pose_backends(include_baseline: bool = False) -> list[str]:
     return [n for n in names() if not _kind(n)[0] and (include_baseline or not _kind(n)[1])]
 
 
+#: scipy modules the back-ends import where they use them (so that the command line starts
+#: fast); :func:`create` loads them first, so that no timed step pays their one-off import
+#: (about 2 s on this project's machines; it made the arena's kf 4 -> 48 ms per step over 50
+#: steps)
+LAZY_NUMERICS = ("scipy.optimize", "scipy.special", "scipy.stats")
+
+
 def create(name: str, config: dict[str, Any] | None, context: Context) -> Estimator:
-    """Instantiate back-end ``name`` from a (partial) config mapping, validated."""
+    """Instantiate back-end ``name`` from a (partial) config mapping, validated, with the
+    numerical libraries it loads lazily (:data:`LAZY_NUMERICS`) already imported."""
     cls = backend_class(name)
-    return cls(cls.Config.from_mapping(config or {}, f"backends.{name}"), context)
+    est = cls(cls.Config.from_mapping(config or {}, f"backends.{name}"), context)
+    for module in LAZY_NUMERICS:
+        importlib.import_module(module)
+    return est
 
 
 __all__ = [
