@@ -47,3 +47,18 @@ def test_marina_closed_loop_reproducible_and_equal_budget():
     assert a["salience"]["ate_m"] == b["salience"]["ate_m"]
     assert a["continuous"]["beams"] == a["salience"]["beams"] == 8 * 25
     assert a["salience"]["modes"][0] == "scan"  # empty map: a full scan first
+
+
+@needs_data
+def test_sector_scan_prior_is_the_first_steps_true_pose():
+    """The first step has no odometry, so the prior must be the pose at that step's time: a
+    prior one step earlier (t0) gave a first-step NEES of ~9000 and a mean NEES of ~61."""
+    logs = load_logs(DATA)
+    sim = SectorScanSimulator(logs, load_walls(), MarinaConfig(), SonarSimConfig(), 0,
+                              np.deg2rad(90.0), max_steps=3)
+    first = sim.step(None)
+    assert first.odometry is None
+    np.testing.assert_allclose(sim.initial_pose, first.true_pose, atol=1e-12)
+    assert sim.step(None).odometry is not None
+    cfg = MarinaAttention(str(DATA), steps=20)
+    assert marina_seed(cfg, ["continuous"], 0)["continuous"]["mean_nees"] < 6.0

@@ -63,7 +63,12 @@ class SectorScanSimulator:
         if max_steps:
             n = min(n, max_steps)
         self.n_steps = n
-        self.initial_pose = start
+        # the prior is the true pose at the first step's time (its last beam), as in the marina
+        # scenario: the first step has no odometry, so a prior at t0 (one step earlier) left the
+        # first estimate ~0.1 m off with a 1 mm prior sd, a NEES of ~9000 that made the mean
+        # NEES of a 150-step run ~61 (measured on sonar seed 0; median 0.66)
+        t_first = np.array([self.times[cfg.step_beams - 1] if n else t0])
+        self.initial_pose = np.r_[self.gt.at(t_first)[0], self.head.at(t_first)[0]]
         self.rng = np.random.default_rng(np.random.SeedSequence(seed))
         self.extractor = VotingExtractor(cfg.voting)
         self.angle = float(sim.start_angle)  # transducer angle of the last beam [rad]
