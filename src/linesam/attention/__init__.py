@@ -6,12 +6,15 @@ evaluation; imports back-ends, steps and geometry only, and never sees the truth
 * :mod:`~linesam.attention.local_map`: the estimate's segments in the predicted vehicle frame;
 * :mod:`~linesam.attention.salience`: the salience map and the information weight;
 * :mod:`~linesam.attention.policies`: fixed, sweep, random, salience, information (a registry);
+* :mod:`~linesam.attention.planning`: ``plan``, a look-ahead over the pan-rate limit that
+  maximises the expected entropy reduction of the pose and of the lines;
 * :mod:`~linesam.attention.loop`: the policy's half of the closed loop, a step stream pinged
   where the policy points (the evaluation's run loop runs the back-end on it).
 """
 
 from linesam.attention.local_map import LocalMap, keep_in_range, local_map
 from linesam.attention.loop import Pointing, pointed_steps
+from linesam.attention.planning import PlanningPolicy
 from linesam.attention.policies import (
     AttentionConfig,
     Decision,
@@ -34,6 +37,7 @@ __all__ = [
     "AttentionConfig",
     "Decision",
     "LocalMap",
+    "PlanningPolicy",
     "Pointing",
     "Policy",
     "SalienceMap",

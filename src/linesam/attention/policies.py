@@ -54,8 +54,16 @@ class AttentionConfig(ConfigSection):
 
     ``grid_spacing`` g_s; ``pan_limit_deg`` (180: continuous rotation); ``pan_rate_deg`` per
     step; ``overlap_length`` l_0 and ``sigma_d`` of the weights; ``fixed_pan_deg`` of the
-    passive baseline; full-scan rule ``min_coverage`` (fraction of bearings) and
-    ``rescan_interval`` (steps).
+    passive baseline; full-scan rule ``min_coverage`` (fraction of bearings),
+    ``rescan_interval`` (steps, a minimum) and ``max_scan_fraction``: a new full scan starts at
+    least ``ceil(n_scan / max_scan_fraction)`` steps after the last one, ``n_scan`` the pings one
+    full scan takes with this sensor (4 at 90 deg fov and pan rate, 12 at 30 deg), so at most
+    that share of the pings goes to coverage rescans whatever the sensor. The default 0.4
+    reproduces the 10-step interval at the 90 deg sonar the defaults were chosen with (so results
+    there are unchanged); at 30 deg a 10-step interval had the attentive policies scanning on
+    every ping (49.8 of 50 on tuning seeds 100000-100019), identical to the sweep.
+    Planning (``plan``): ``horizon`` (steps looked ahead) and ``map_weight`` (nats of a line's
+    entropy against nats of the pose's).
     The full-scan defaults (0.8, 10) were chosen on arena seeds 0-59 with the EKF: with 0.25
     and 20 the arena's arc side never entered the local map and the attentive policies found
     fewer walls than ``fixed`` (4.53 vs 4.83 of 5, seeds 0-29); with 0.8 and 10 they found
@@ -70,6 +78,9 @@ class AttentionConfig(ConfigSection):
     fixed_pan_deg: Annotated[float, Range(-180.0, 180.0)] = 0.0
     min_coverage: Annotated[float, Range(0.0, 1.0)] = 0.8
     rescan_interval: Annotated[int, Range(1, 1_000_000)] = 10
+    max_scan_fraction: Annotated[float, Range(0.01, 1.0)] = 0.4
+    horizon: Annotated[int, Range(1, 10)] = 3
+    map_weight: Annotated[float, Range(0.0, 100.0)] = 1.0
 
     def validate(self, where: str) -> None:
         if abs(self.fixed_pan_deg) > self.pan_limit_deg:
@@ -245,16 +256,32 @@ class SaliencePolicy(Policy):
             sal = salience_map(self.points, lmap, self.limits, self.pan,
                                self.cfg.overlap_length, self.cfg.sigma_d)  # no information
             best = sal.best()
-        sparse = self.coverage(lmap) < self.cfg.min_coverage
-        if best < 0 or (sparse and self.k - self._last_scan >= self.cfg.rescan_interval):
-            n = int(np.ceil(2 * np.pi / min(self.limits.fov, self.limits.pan_rate) - 1e-9))
-            if not self.limits.continuous:
-                n = int(np.ceil(2 * self.limits.pan_limit / min(self.limits.fov,
-                                                               self.limits.pan_rate))) + 1
-            self._scan_left = n - 1
-            self._last_scan = self.k
-            return Decision(self._scan.next(self), "scan", pose, lmap, sal)
+        if self._full_scan_due(best >= 0, lmap):
+            return self._start_scan(pose, lmap, sal)
         return Decision(float(sal.bearing[best]), self.name, pose, lmap, sal)
+
+    def scan_length(self) -> int:
+        """Pings of one deliberate full scan with this sensor."""
+        lim = self.limits
+        inc = min(lim.fov, lim.pan_rate)
+        if lim.continuous:
+            return int(np.ceil(2 * np.pi / inc - 1e-9))
+        return int(np.ceil(2 * lim.pan_limit / inc)) + 1
+
+    def rescan_interval(self) -> int:
+        """Steps from one coverage-triggered full scan to the next, at least (see the config)."""
+        return max(self.cfg.rescan_interval,
+                   int(np.ceil(self.scan_length() / self.cfg.max_scan_fraction - 1e-9)))
+
+    def _full_scan_due(self, anything_salient: bool, lmap: LocalMap) -> bool:
+        sparse = self.coverage(lmap) < self.cfg.min_coverage
+        return (not anything_salient) or (
+            sparse and self.k - self._last_scan >= self.rescan_interval())
+
+    def _start_scan(self, pose: NDArray, lmap: LocalMap, sal: SalienceMap | None) -> Decision:
+        self._scan_left = self.scan_length() - 1
+        self._last_scan = self.k
+        return Decision(self._scan.next(self), "scan", pose, lmap, sal)
 
 
 class InformationPolicy(SaliencePolicy):
