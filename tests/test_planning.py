@@ -115,3 +115,20 @@ def test_full_scan_rule_scales_with_the_sensor(fov, rate, n_scan, interval):
                         np.zeros(3), np.random.default_rng(0))
     assert pol.scan_length() == n_scan
     assert pol.rescan_interval() == interval
+
+
+def test_attention_run_with_plan_labels_the_sweep_as_baseline(tmp_path):
+    import json
+
+    from linesam.cli import main
+
+    out = tmp_path / "att"
+    assert main(["attention", "--seeds", "0-1", "--steps", "8", "--policies", "sweep,plan",
+                 "--jobs", "1", "--out", str(out), "--quiet"]) == 0
+    data = json.loads((out / "attention.json").read_text())
+    assert "plan" in data["goal"] and "sweep" not in data["goal"]
+    sweep_ate = [r["ate_m"] for r in data["per_seed"]["sweep"]]
+    c = data["vs_sweep"]["plan"]["ate_m"]
+    assert c["median_baseline"] == pytest.approx(float(np.median(sweep_ate)))
+    assert "median_fixed" not in c
+    assert len(data["per_seed"]["plan"][0]["pans_deg"]) == 8

@@ -114,6 +114,8 @@ class Policy(abc.ABC):
 
     name: ClassVar[str]
     description: ClassVar[str] = ""
+    #: chooses where to look from the estimate (the goals of the reports are checked for it)
+    attentive: ClassVar[bool] = False
 
     def __init__(self, cfg: AttentionConfig, limits: SensorLimits, meas_cov: NDArray,
                  initial_pose: NDArray, rng: np.random.Generator) -> None:
@@ -218,6 +220,7 @@ class RandomPolicy(Policy):
 class SaliencePolicy(Policy):
     name = "salience"
     description = "point at the most salient grid point (thesis Sec. 5.1), within the pan rate"
+    attentive = True
 
     def __init__(self, *a, **kw) -> None:
         super().__init__(*a, **kw)
@@ -312,6 +315,12 @@ for _cls in (FixedPolicy, SweepPolicy, RandomPolicy, SaliencePolicy, Information
     register_policy(_cls)
 
 
+def is_attentive(name: str) -> bool:
+    """Whether the registered policy ``name`` chooses where to look from the estimate."""
+    cls = _POLICIES.get(name)
+    return bool(cls is not None and cls.attentive)
+
+
 def available_policies() -> list[str]:
     """Registered policy names, in registration order (``fixed`` first: the baseline)."""
     return list(_POLICIES)
@@ -328,7 +337,7 @@ def create_policy(name: str, cfg: AttentionConfig, limits: SensorLimits, meas_co
 
 
 __all__ = ["AttentionConfig", "Decision", "Policy", "available_policies", "create_policy",
-           "register_policy", "strip_truth"]
+           "is_attentive", "register_policy", "strip_truth"]
 
 
 def policy_names(text: str | None) -> list[str]:

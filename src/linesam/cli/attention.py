@@ -58,7 +58,7 @@ def cmd_attention(args: argparse.Namespace) -> int:
         for p, g in data["goal"].items():
             print(f"  goal {p}: median ATE {100 * g['ate_relative_change']:+.1f} % vs fixed "
                   f"(p = {g['ate_p_value']:.3g}), walls {g['walls_mean_policy']:.2f} vs "
-                  f"{g['walls_mean_fixed']:.2f}: {'met' if g['met'] else 'NOT met'}")
+                  f"{g['walls_mean_baseline']:.2f}: {'met' if g['met'] else 'NOT met'}")
     return 0
 
 
@@ -112,7 +112,7 @@ def _marina(args: argparse.Namespace, seeds: list[int], source: str | None) -> i
         for p, g in data["goal"].items():
             print(f"  goal {p}: median ATE {100 * g['ate_relative_change']:+.1f} % vs "
                   f"continuous (p = {g['ate_p_value']:.3g}), walls {g['walls_mean_policy']:.2f}"
-                  f" vs {g['walls_mean_fixed']:.2f}: {'met' if g['met'] else 'NOT met'}")
+                  f" vs {g['walls_mean_baseline']:.2f}: {'met' if g['met'] else 'NOT met'}")
     return 0
 
 

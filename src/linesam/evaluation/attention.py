@@ -266,9 +266,10 @@ def rank_biserial(diff: np.ndarray) -> float:
 
 def paired(policy_vals: np.ndarray, fixed_vals: np.ndarray, seed: int = 0,
            n_resamples: int = 2000) -> dict[str, Any]:
-    """Paired comparison of a policy against ``fixed`` on the same seeds: the Wilcoxon
-    signed-rank test (two-sided, zero differences dropped, scipy's default method), the
-    matched-pairs rank-biserial effect size, the median difference (policy - fixed) with a
+    """Paired comparison of a policy against a baseline (``fixed``, ``sweep`` or
+    ``continuous``) on the same seeds: the Wilcoxon signed-rank test (two-sided, zero
+    differences dropped, scipy's default method), the matched-pairs rank-biserial effect size,
+    the median difference (policy - baseline) with a
     95 % percentile bootstrap CI (scipy.stats.bootstrap over seeds) and the relative change
     of the medians."""
     a, b = np.asarray(policy_vals, float), np.asarray(fixed_vals, float)
@@ -276,7 +277,7 @@ def paired(policy_vals: np.ndarray, fixed_vals: np.ndarray, seed: int = 0,
     a, b = a[ok], b[ok]
     d = a - b
     out: dict[str, Any] = {"n": int(d.size), "median_policy": float(np.median(a)) if a.size
-                           else None, "median_fixed": float(np.median(b)) if b.size else None}
+                           else None, "median_baseline": float(np.median(b)) if b.size else None}
     if d.size == 0:
         return out
     out["median_diff"] = float(np.median(d))
@@ -322,23 +323,26 @@ GOAL = {"ate_reduction": 0.20, "p_value": 0.01}
 
 def goal_check(comp: dict[str, dict[str, Any]], per_seed: dict[str, list[dict]],
                baseline: str = "fixed") -> dict[str, dict[str, Any]]:
-    """Per attentive policy: median ATE at least 20 % below fixed's with p < 0.01, and walls
-    found at least as many (median walls found not below fixed's)."""
+    """Per attentive policy (:func:`~linesam.attention.policies.is_attentive`): median ATE at
+    least 20 % below the baseline's with p < 0.01, and walls found at least as many (median
+    walls found not below the baseline's)."""
+    from linesam.attention.policies import is_attentive
+
     out = {}
-    for p in ("salience", "information"):
-        if p not in comp:
+    for p in comp:
+        if not is_attentive(p):
             continue
         a = comp[p]["ate_m"]
         w = comp[p]["walls_found"]
         rel = a.get("relative_median_change")
         ate_ok = rel is not None and rel <= -GOAL["ate_reduction"] and \
             a.get("p_value", 1.0) < GOAL["p_value"]
-        walls_ok = w["median_policy"] >= w["median_fixed"]
+        walls_ok = w["median_policy"] >= w["median_baseline"]
         out[p] = {"ate_relative_change": rel, "ate_p_value": a.get("p_value"),
                   "ate_met": bool(ate_ok), "walls_median_policy": w["median_policy"],
-                  "walls_median_fixed": w["median_fixed"],
+                  "walls_median_baseline": w["median_baseline"],
                   "walls_mean_policy": float(np.mean([r["walls_found"] for r in per_seed[p]])),
-                  "walls_mean_fixed": float(np.mean([r["walls_found"]
+                  "walls_mean_baseline": float(np.mean([r["walls_found"]
                                                      for r in per_seed[baseline]])),
                   "walls_met": bool(walls_ok), "met": bool(ate_ok and walls_ok)}
     return out

@@ -157,7 +157,7 @@ def _fmt(x: Any, nd: int = 3) -> str:
 def _comparison_row(p: str, m: str, c: dict[str, Any]) -> str:
     """One Markdown row of a paired comparison (policy, metric, medians, CI, r, W/T/L, p)."""
     ci = c.get("median_diff_ci95", [None, None])
-    return (f"| {p} | {METRICS[m][0]} | {_fmt(c['median_fixed'])} | "
+    return (f"| {p} | {METRICS[m][0]} | {_fmt(c['median_baseline'])} | "
             f"{_fmt(c['median_policy'])} | {_fmt(c.get('median_diff'))} "
             f"[{_fmt(ci[0])}, {_fmt(ci[1])}] | {_fmt(c.get('rank_biserial'))} | "
             f"{c.get('wins')}/{c.get('ties')}/{c.get('losses')} | {_fmt(c.get('p_value'))} |")
@@ -197,8 +197,8 @@ def report_md(data: dict[str, Any], figs: list[tuple[str, str]]) -> str:
         lines.append(
             f"| {p} | {_fmt(100 * g['ate_relative_change'], 1)} % | {_fmt(g['ate_p_value'])} | "
             f"{'yes' if g['ate_met'] else 'no'} | {_fmt(g['walls_median_policy'], 1)} "
-            f"({_fmt(g['walls_mean_policy'], 2)}) vs {_fmt(g['walls_median_fixed'], 1)} "
-            f"({_fmt(g['walls_mean_fixed'], 2)}) | {'yes' if g['walls_met'] else 'no'} | "
+            f"({_fmt(g['walls_mean_policy'], 2)}) vs {_fmt(g['walls_median_baseline'], 1)} "
+            f"({_fmt(g['walls_mean_baseline'], 2)}) | {'yes' if g['walls_met'] else 'no'} | "
             f"**{'met' if g['met'] else 'NOT met'}** |")
     lines += ["", "## Per policy (median [10 %, 90 %] over seeds)", ""]
     keys = list(METRICS) + ["measurements", "scan_steps", "mean_policy_ms"]
@@ -292,7 +292,9 @@ def write_attention(exp: AttentionExperiment, policies: list[str], seeds: list[i
     per_seed = {p: [r["policies"][p] for r in results] for p in policies}
     comp = comparisons(per_seed)
     goal = goal_check(comp, per_seed)
-    att = [p for p in ("salience", "information") if p in per_seed]
+    from linesam.attention.policies import is_attentive
+
+    att = [p for p in per_seed if is_attentive(p)]
     vs_sweep = comparisons({"sweep": per_seed["sweep"], **{p: per_seed[p] for p in att}},
                            "sweep") if "sweep" in per_seed and att else None
     keys = list(METRICS) + ["measurements", "scan_steps", "mean_policy_ms", "mean_backend_ms"]
