@@ -74,6 +74,18 @@ def reach_steps(limits: SensorLimits) -> int:
     return int(np.ceil(turn / limits.pan_rate - 1e-9)) + 1
 
 
+def _inv2(A: NDArray) -> NDArray:
+    """Inverses of (..., 2, 2) matrices in closed form (numpy's inv costs 10x more here)."""
+    a, b, c, d = A[..., 0, 0], A[..., 0, 1], A[..., 1, 0], A[..., 1, 1]
+    det = a * d - b * c
+    return np.stack([np.stack([d, -b], -1), np.stack([-c, a], -1)], -2) / det[..., None, None]
+
+
+def _logdet2(A: NDArray) -> NDArray:
+    det = A[..., 0, 0] * A[..., 1, 1] - A[..., 0, 1] * A[..., 1, 0]
+    return np.log(np.where(det > 0, det, np.nan))
+
+
 def _logdet(A: NDArray) -> NDArray:
     sign, ld = np.linalg.slogdet(A)
     return np.where(sign > 0, ld, -np.inf)
@@ -125,16 +137,16 @@ def plan_gains(lmap: LocalMap, pose_cov: NDArray, odometry: Odometry | None,
         Jt, Jlt = np.swapaxes(J, -1, -2), np.swapaxes(Jl, -1, -2)
         # pose update (information form), each line's uncertainty as extra noise
         S_pose = R + Jl @ S_l @ Jlt  # (T, N, 2, 2)
-        info = np.einsum("tn,nij,tnjk,nkl->til", v, Jt, np.linalg.inv(S_pose), J)
+        info = np.einsum("tn,nij,tnjk,nkl->til", v, Jt, _inv2(S_pose), J, optimize=True)
         P_new = np.linalg.inv(np.linalg.inv(P) + info)
         P_new = 0.5 * (P_new + np.swapaxes(P_new, -1, -2))
         # each line's update, the pose's uncertainty as extra noise
-        S_line = R + np.einsum("nij,tjk,nkl->tnil", J, P, Jt)
-        line_info = v[..., None, None] * (Jlt @ np.linalg.inv(S_line) @ Jl)
-        S_l_new = np.linalg.inv(np.linalg.inv(S_l) + line_info)
+        S_line = R + np.einsum("nij,tjk,nkl->tnil", J, P, Jt, optimize=True)
+        line_info = v[..., None, None] * (Jlt @ _inv2(S_line) @ Jl)
+        S_l_new = _inv2(_inv2(S_l) + line_info)
         S_l_new = 0.5 * (S_l_new + np.swapaxes(S_l_new, -1, -2))
         g_pose = 0.5 * (_logdet(P) - _logdet(P_new))
-        g_line = 0.5 * (_logdet(S_l) - _logdet(S_l_new)).sum(axis=1)
+        g_line = 0.5 * np.nan_to_num(_logdet2(S_l) - _logdet2(S_l_new), nan=0.0).sum(axis=1)
         gain += np.nan_to_num(g_pose, nan=0.0, posinf=0.0, neginf=0.0) + map_weight * \
             np.nan_to_num(g_line, nan=0.0, posinf=0.0, neginf=0.0)
         P, S_l = P_new, S_l_new
