@@ -11,6 +11,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import linesam.report.attention as A
 import linesam.report.figures as F
@@ -70,16 +72,38 @@ def slam_run():
     cfg = ExperimentConfig.from_mapping({"arena": {"path": {"steps": 25}}}, "slam")
     cond = next(iter(cfg.conditions))
     sc = make_arena(cfg.arena_for(cond), np.random.SeedSequence(0))
-    return run_condition(sc, ["kf", "phd", "ekf", "ukf", "isam2", "batch"], cfg)
+    return run_condition(sc, ["kf", "phd", "dr", "ekf", "ukf", "isam2", "batch"], cfg)
+
+
+@pytest.fixture(scope="module")
+def cluttered_run():
+    """The mapping preset's heavy noise and clutter: maps with ghosts and duplicates."""
+    from linesam.datasets.arena import make_arena
+    from linesam.evaluation.experiment import ExperimentConfig, run_condition
+
+    cfg = ExperimentConfig.from_mapping({"arena": {"path": {"steps": 30}}}, "mapping")
+    sc = make_arena(cfg.arena_for("heavy_noise"), np.random.SeedSequence(3))
+    return run_condition(sc, ["kf", "phd"], cfg)
+
+
+def visible_axes(fig) -> list:
+    return [ax for ax in fig.axes if ax.get_visible()]
+
+
+def legend_labels(fig) -> list[str]:
+    legends = [ax.get_legend() for ax in fig.axes if ax.get_legend() is not None] + fig.legends
+    return [t.get_text() for leg in legends for t in leg.get_texts()]
 
 
 def test_run_figures_keep_the_rules(slam_run, captured):
+    from matplotlib.patches import Polygon, Rectangle
+
     from linesam.metrics.trajectory import chi2_bounds
 
     F.parameter_space(slam_run, "p.png", "Parameter space")
     F.visibility_map(slam_run, "v.png")
     F.rmse_per_step(slam_run, "r.png")
-    F.arena_map(slam_run, "a.png")
+    F.final_maps(slam_run, "a.png", "Final maps")
     F.trajectories(slam_run, "t.png")
     F.error_over_time(slam_run, "e.png")
     F.nees_over_time(slam_run, "n.png", chi2_bounds(3))
@@ -90,13 +114,106 @@ def test_run_figures_keep_the_rules(slam_run, captured):
     err = captured[5].axes[0]
     y = {ln.get_label(): ln.get_ydata() for ln in err.get_lines()}
     np.testing.assert_allclose(y["batch"], y["isam2"], rtol=1e-6, atol=1e-9)
-    for ax in (err, *captured[6].axes[:1], captured[4].axes[0]):
+    for ax in (err, *captured[6].axes[:1]):
         c = curves(ax)
         assert c["batch"] != c["isam2"] and c["ekf"] != c["ukf"]
         assert c["batch"][0] != c["isam2"][0]  # line style differs, not only the markers
-    # the parameter space draws both final maps, batch's smaller inside iSAM2's
+    # the parameter space compares final maps with final maps, and says what PHD's area is
     coll = {c.get_label(): c for c in captured[0].axes[0].collections}
     assert coll["BATCH (final)"].get_sizes()[0] != coll["ISAM2 (final)"].get_sizes()[0]
+    assert "PHD (final; marker area ∝ weight)" in coll and "DR (final)" not in coll
+    phd = slam_run.backends["phd"].estimates[-1].map
+    assert len(coll["PHD (final; marker area ∝ weight)"].get_offsets()) == len(phd)
+    assert not any("all steps" in k and "Measurement" not in k for k in coll)
+    # trajectories: one panel per pose back-end but dr, each with truth and dead reckoning
+    traj = captured[4]
+    panels = visible_axes(traj)
+    assert [ax.get_title() for ax in panels] == ["ekf", "ukf", "isam2", "batch"]
+    dr = np.array([e.pose for e in slam_run.backends["dr"].estimates])
+    for ax, name in zip(panels, ("ekf", "ukf", "isam2", "batch"), strict=True):
+        by = {ln.get_label(): ln for ln in ax.get_lines()}
+        assert {"truth", "dead reckoning (dr)", "online estimate"} <= set(by)
+        np.testing.assert_allclose(by["dead reckoning (dr)"].get_xdata(), dr[:, 0])
+        est = np.array([e.pose for e in slam_run.backends[name].estimates])
+        np.testing.assert_allclose(by["online estimate"].get_ydata(), est[:, 1])
+        assert ("final (smoothed) trajectory" in by) == (name in ("isam2", "batch"))
+    # the NEES and NIS bounds are labelled bands, not lines a back-end's curve could have
+    nees_ax, nis_ax = captured[6].axes[:2]
+    labels = legend_labels(captured[6])
+    assert "95 % bounds, χ²(3)" in labels
+    assert {"95 % bounds, χ²(2) / 2", "95 % bounds, χ²(6) / 6"} <= set(labels)
+    for ax, n_bands in ((nees_ax, 1), (nis_ax, 2)):
+        bands = [p for p in ax.patches if isinstance(p, Polygon | Rectangle)
+                 and not p.get_label().startswith("_")]
+        assert len(bands) == n_bands
+        assert all(ln.get_color() != "k" for ln in ax.get_lines())
+    lo, hi = chi2_bounds(3)
+    ext = nees_ax.patches[0].get_extents().transformed(nees_ax.transData.inverted())
+    assert ext.y0 == pytest.approx(lo, rel=1e-6) and ext.y1 == pytest.approx(hi, rel=1e-6)
+
+
+def test_final_maps_draw_observed_segments_and_mark_ghosts(cluttered_run, captured):
+    from linesam.metrics.maps import DUPLICATE, GHOST, LANDMARK
+
+    F.final_maps(cluttered_run, "m.png", "Final maps")
+    fig = captured[0]
+    check_rules(fig)
+    panels = visible_axes(fig)
+    assert len(panels) == 2  # kf and phd, one panel each
+    ghosts_drawn = 0
+    for ax, name in zip(panels, ("kf", "phd"), strict=True):
+        br = cluttered_run.backends[name]
+        m, status = br.estimates[-1].map, br.final_status
+        assert len(status) == len(m)
+        s = br.summary
+        assert status.count(GHOST) == s["final_spurious"]
+        assert status.count(DUPLICATE) == s["final_duplicates"]
+        assert status.count(LANDMARK) == s["final_found"]
+        assert ax.get_title().startswith(f"{name}: {len(m)} lines")
+        assert f"{s['final_duplicates']} duplicates, {s['final_spurious']} ghosts" in \
+            ax.get_title()
+        drawn = {kind: [ln.get_xydata() for ln in ax.get_lines()
+                        if ln.get_color() == F.STATUS_STYLE[kind]["color"]]
+                 for kind in F.STATUS_STYLE}
+        for kind in F.STATUS_STYLE:
+            ext = [e for e, k in zip(m.extents, status, strict=True)
+                   if k == kind and np.all(np.isfinite(e))]
+            assert len(drawn[kind]) == len(ext), (name, kind)
+            for seg, e in zip(drawn[kind], ext, strict=True):  # the observed segment itself
+                np.testing.assert_allclose(seg, e)
+        ghosts_drawn += len(drawn[GHOST])
+        # lines without an observed extent are ghosts, drawn whole in their own faint style
+        whole = [ln for ln in ax.get_lines() if ln.get_color() == F.NO_EXTENT_STYLE["color"]]
+        no_ext = [k for e, k in zip(m.extents, status, strict=True)
+                  if not np.all(np.isfinite(e))]
+        assert len(whole) == len(no_ext) and set(no_ext) <= {GHOST}
+    assert ghosts_drawn > 0  # the case shows ghosts
+    labels = legend_labels(fig)
+    assert "ghost (represents no landmark)" in labels and "true walls" in labels
+    styles = {(v["color"], str(v["ls"])) for v in F.STATUS_STYLE.values()}
+    assert len(styles) == 3  # three statuses, three looks
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.integers(0, 7), st.integers(1, 5), st.data())
+def test_line_status_partitions_the_map(n, n_lm, data):
+    from linesam.metrics.maps import DUPLICATE, GHOST, LANDMARK, line_status
+
+    rep = np.array(data.draw(st.lists(st.lists(st.booleans(), min_size=n_lm, max_size=n_lm),
+                                      min_size=n, max_size=n)), dtype=bool).reshape(n, n_lm)
+    D = np.array(data.draw(st.lists(st.floats(0, 5), min_size=n * n_lm,
+                                    max_size=n * n_lm))).reshape(n, n_lm)
+    status, j = line_status(rep, D)
+    assert len(status) == n
+    represented = {int(k) for k in j[j >= 0]}
+    assert status.count(LANDMARK) == len(represented)  # found
+    assert status.count(GHOST) == int((~rep.any(axis=1)).sum())
+    assert status.count(LANDMARK) + status.count(DUPLICATE) + status.count(GHOST) == n
+    for k in represented:  # the closest representing line stands for it, once
+        idx = np.flatnonzero(j == k)
+        best = [i for i in idx if status[i] == LANDMARK]
+        assert len(best) == 1 and D[best[0], k] == D[idx, k].min()
+        assert all(rep[i, k] and D[i, k] == D[i][rep[i]].min() for i in idx)
 
 
 def test_seed_figures_keep_the_rules(captured):
@@ -113,6 +230,10 @@ def test_seed_figures_keep_the_rules(captured):
                            strict=True):
         c = curves(fig.axes[0])
         assert c[a][0] != c[b][0], (a, c)
+    # each band of seeds has its legend entry, in its back-end's colour
+    bands = {c.get_label(): c for c in captured[0].axes[0].collections}
+    assert set(bands) == {"KF 10-90 % of seeds", "PHD 10-90 % of seeds"}
+    assert set(bands) <= set(legend_labels(captured[0]))
     found_ax = captured[2].axes[0]
     for ticks in (found_ax.get_xticks(), found_ax.get_yticks()):
         assert np.all(ticks == np.round(ticks)), ticks

@@ -17,7 +17,7 @@ def cmd_solve_graph(args: argparse.Namespace) -> int:
     from linesam.report.graph import write_graph_solution
 
     info = write_graph_solution(solve_graph(args.graph, args.optimizer, args.max_iterations),
-                                args.out)
+                                args.out, report=True)
     print(f"{info['poses']} poses, {info['lines']} lines, {info['iterations']} iterations, "
           f"error {info['initial_error']:.4g} -> {info['final_error']:.4g}"
           + ("" if info["converged"] else " (did not converge)"))

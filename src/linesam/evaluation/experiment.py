@@ -189,6 +189,8 @@ class BackendRun:
     estimates: list[Estimate]
     summary: dict[str, Any]
     result: Result | None = None
+    #: per line of the final map: landmark, duplicate or ghost (:func:`metrics.maps.line_status`)
+    final_status: tuple[str, ...] = ()
 
 
 @dataclass
@@ -232,6 +234,7 @@ def summarise(steps: list[dict[str, Any]], n_landmarks: int) -> dict[str, Any]:
         "final_found": last["found"],
         "final_spurious": last["spurious"],
         "mean_spurious": float(np.mean([s["spurious"] for s in steps])),
+        "final_duplicates": last["duplicates"],
         "final_lines": last["n_lines"],
         "final_ospa": last["ospa"],
         "mean_ospa": float(np.mean([s["ospa"] for s in steps])) if last["ospa"] is not None
@@ -303,11 +306,12 @@ def score_backend(name: str, scenario: Scenario, trace: BackendTrace, cfg: Exper
     estimates, result = trace.estimates, trace.result
     seen_per_step = seen_per_step or seen_landmarks(scenario)
     rows = []
+    status: tuple[str, ...] = ()
     for st, e, dt, seen_k in zip(scenario.steps, estimates, trace.times, seen_per_step,
                                  strict=True):
-        row = {"step": st.index, "time_s": dt,
-               **score_map(e.map.lines, truth, seen_k, cfg.evaluation,
-                           e.map.extents).to_dict()}
+        score = score_map(e.map.lines, truth, seen_k, cfg.evaluation, e.map.extents)
+        status = score.status
+        row = {"step": st.index, "time_s": dt, **score.to_dict()}
         if e.pose is not None and st.true_pose is not None:
             err = T.pose_error(e.pose, st.true_pose)
             row.update(pos_err=float(np.hypot(err[0], err[1])),
@@ -325,7 +329,7 @@ def score_backend(name: str, scenario: Scenario, trace: BackendTrace, cfg: Exper
         summary.update({f"diag_{k}": v for k, v in result.diagnostics.items()})
     if "result_time_s" in result.diagnostics:  # every back-end's, mapping ones too
         summary["diag_result_time_s"] = result.diagnostics["result_time_s"]
-    return BackendRun(name, rows, estimates, summary, result)
+    return BackendRun(name, rows, estimates, summary, result, status)
 
 
 def run_condition(

@@ -14,7 +14,9 @@ Every estimated line is associated with the ground-truth landmark closest to it 
   extent (NaN) was never supported by measured points and represents nothing (every back-end
   reports its lines' extents, :class:`~linesam.backends.base.MapEstimate`);
 * ``found``: landmarks represented by at least one line; ``spurious`` (ghosts): lines that
-  represent no landmark; ``duplicates``: representing lines beyond the first per landmark;
+  represent no landmark; ``duplicates``: representing lines beyond the first per landmark (the
+  closest in d_h represents it, the others are its duplicates), so ``n_lines = found +
+  duplicates + spurious``; :func:`line_status` labels each line with one of the three;
   ``missed_seen``: landmarks measured at least once so far but not represented now;
 * ``ospa``: OSPA distance (Schuhmacher et al., 2008) of order ``p`` with cut-off ``c`` between the
   estimated lines and the landmarks seen so far, base distance ``d_h`` to the landmark.
@@ -111,6 +113,27 @@ def ospa(D: NDArray, cutoff: float, order: float) -> float:
     return float((total / max(m, n)) ** (1.0 / order))
 
 
+#: :func:`line_status` labels: the line represents a landmark (the closest such line), another
+#: line represents the same landmark more closely, or the line represents none
+LANDMARK, DUPLICATE, GHOST = "landmark", "duplicate", "ghost"
+
+
+def line_status(rep_mat: NDArray[np.bool_], D: NDArray) -> tuple[tuple[str, ...], NDArray]:
+    """Per line, :data:`LANDMARK`, :data:`DUPLICATE` or :data:`GHOST` from the (N, L)
+    representation matrix ``rep_mat`` and the d_h matrix ``D`` [m]; plus, per line, the index
+    of the landmark it stands for (the closest it represents; -1 for a ghost)."""
+    n = rep_mat.shape[0]
+    good = rep_mat.any(axis=1)
+    j_rep = np.where(good, np.argmin(np.where(rep_mat, D, np.inf), axis=1), -1)
+    status = [GHOST] * n
+    for k in np.unique(j_rep[good]):
+        idx = np.flatnonzero(j_rep == k)
+        best = idx[np.argmin(D[idx, k])]
+        for i in idx:
+            status[i] = LANDMARK if i == best else DUPLICATE
+    return tuple(status), j_rep
+
+
 @dataclass(frozen=True)
 class MapScore:
     """Scores of one map estimate at one step (see the module docstring)."""
@@ -124,6 +147,7 @@ class MapScore:
     ospa: float
     represented: tuple[int, ...]  # 1-based landmark numbers represented in the map
     rmse_by_landmark: dict[int, float]  # RMSE d_h of the lines associated with each landmark
+    status: tuple[str, ...] = ()  # per line: LANDMARK, DUPLICATE or GHOST (not in to_dict)
 
     def to_dict(self) -> dict:
         return {
@@ -153,9 +177,9 @@ def score_map(
     rmse = float(np.sqrt(np.mean(d**2))) if len(d) else float("nan")
     rep_mat = (D <= cfg.match_threshold) & overlaps(lines, extents, truth,
                                                      cfg.overlap_tolerance, cfg.h)
-    good = rep_mat.any(axis=1)
     # a representing line stands for the closest landmark it represents
-    j_rep = np.argmin(np.where(rep_mat, D, np.inf), axis=1)
+    status, j_rep = line_status(rep_mat, D)
+    good = j_rep >= 0
     rep = sorted({int(numbers[k]) for k in j_rep[good]})
     seen_cols = [i for i, num in enumerate(numbers) if int(num) in seen]
     return MapScore(
@@ -169,4 +193,5 @@ def score_map(
         represented=tuple(rep),
         rmse_by_landmark={int(numbers[k]): float(np.sqrt(np.mean(d[j == k] ** 2)))
                           for k in np.unique(j)},
+        status=status,
     )

@@ -19,6 +19,7 @@ from matplotlib.ticker import MaxNLocator
 from linesam.evaluation.experiment import ConditionRun
 from linesam.geometry.lines import direction, foot_point
 from linesam.io import save_figure
+from linesam.metrics.maps import DUPLICATE, GHOST, LANDMARK
 from linesam.steps import GroundTruth
 
 _COLOURS = ["tab:blue", "tab:red", "0.45", "tab:green", "tab:purple", "tab:orange",
@@ -81,33 +82,29 @@ def _truth_param(ax, truth: GroundTruth) -> None:
 
 
 def parameter_space(run: ConditionRun, path: Path, title: str) -> None:
-    """Measurements, truth and every back-end's lines in (rho [m], theta [deg]).
-
-    Back-ends whose lines carry weights other than 1 (PHD) are drawn at every step with marker
-    area proportional to the weight; the others show their final map.
-    """
+    """Measurements (all steps), truth and every back-end's final map in (rho [m], theta
+    [deg]): like is compared with like. Back-ends whose lines carry weights other than 1 (PHD)
+    are drawn with marker area proportional to the weight (said in their legend entry)."""
     fig, ax = plt.subplots(figsize=(8, 6))
     z = np.concatenate([s.measurements.z_map for s in run.scenario.steps])
-    ax.scatter(z[:, 0], np.rad2deg(z[:, 1]), s=6, c="0.6", label="Measurement", zorder=1)
+    ax.scatter(z[:, 0], np.rad2deg(z[:, 1]), s=6, c="0.6", label="Measurement (all steps)",
+               zorder=1)
     _truth_param(ax, run.scenario.truth)
     for i, (name, br) in enumerate(run.backends.items()):
         color, marker = style(name, i)
+        final = br.estimates[-1].map
+        if not len(final):  # an empty map (dr) gets no legend entry without points
+            continue
         weighted = any(np.any(np.abs(e.map.weights - 1.0) > 1e-9) for e in br.estimates)
+        # hollow, larger the earlier drawn: equal final maps (batch, iSAM2) both show
+        size = 140.0 - 20 * (i % 5)
+        paint = {"c": color} if marker == "x" else {"facecolors": "none", "edgecolors": color}
+        label = f"{name.upper()} (final)"
         if weighted:
-            pts = [(e.map.lines, e.map.weights) for e in br.estimates if len(e.map)]
-            if pts:
-                ln = np.concatenate([p[0] for p in pts])
-                w = np.concatenate([p[1] for p in pts])
-                ax.scatter(ln[:, 0], np.rad2deg(ln[:, 1]), s=25 * w, facecolors="none",
-                           edgecolors=color, marker=marker, label=f"{name.upper()} (all steps)",
-                           zorder=3)
-        else:
-            # hollow, larger the earlier drawn: equal final maps (batch, iSAM2) both show
-            ln = br.estimates[-1].map.lines
-            paint = {"c": color} if marker == "x" else {"facecolors": "none",
-                                                        "edgecolors": color}
-            ax.scatter(ln[:, 0], np.rad2deg(ln[:, 1]), s=140 - 20 * (i % 5), marker=marker,
-                       linewidths=1.5, label=f"{name.upper()} (final)", zorder=4 + i, **paint)
+            size = size * final.weights
+            label = f"{name.upper()} (final; marker area ∝ weight)"
+        ax.scatter(final.lines[:, 0], np.rad2deg(final.lines[:, 1]), s=size, marker=marker,
+                   linewidths=1.5, label=label, zorder=4 + i, **paint)
     ax.set_xlabel("ρ (m)")
     ax.set_ylabel("θ (°)")
     ax.set_ylim(-200, 200)
@@ -156,34 +153,121 @@ def rmse_per_step(run: ConditionRun, path: Path) -> None:
     save_figure(fig, path)
 
 
-def arena_map(run: ConditionRun, path: Path) -> None:
-    """Map view: walls, the vehicle path and each back-end's final lines (clipped)."""
-    fig, ax = plt.subplots(figsize=(7, 6))
-    truth = run.scenario.truth
-    for lm in truth.landmarks:
-        pts = lm.arc.polyline() if lm.arc is not None else lm.segment
-        ax.plot(pts[:, 0], pts[:, 1], "k-", lw=3)
-        c = pts[len(pts) // 2] if lm.arc is not None else pts.mean(0)
-        ax.annotate(str(lm.index), c, xytext=(6, 6), textcoords="offset points", weight="bold")
-    poses = np.array([s.true_pose for s in run.scenario.steps])
-    ax.plot(poses[:, 0], poses[:, 1], "-", color="0.4", lw=1, marker=".", label="AUV path")
-    for i, (name, br) in enumerate(run.backends.items()):
-        color, _ = style(name, i)
-        ls = _LINESTYLES[_index(name, i) % len(_LINESTYLES)]
-        lw = 1.0 + 1.2 * (len(run.backends) - 1 - i)  # wider the earlier drawn
-        for j, ln in enumerate(br.estimates[-1].map.lines):
-            p0 = foot_point(ln)
-            d = direction(ln[1])
-            seg = np.array([p0 - 30 * d, p0 + 30 * d])
-            ax.plot(seg[:, 0], seg[:, 1], ls=ls, color=color, lw=lw, alpha=0.8,
-                    label=f"{name.upper()} final lines" if j == 0 else None)
-    ax.set_xlim(-10, 13)
-    ax.set_ylim(-9, 9)
-    ax.set_aspect("equal")
-    ax.set_xlabel("X (m)")
-    ax.set_ylabel("Y (m)")
-    ax.set_title(f"Arena, path and final maps ({run.name})")
-    legend_outside(ax)
+#: how :func:`final_maps` draws a map line of each status (:mod:`linesam.metrics.maps`)
+STATUS_STYLE = {
+    LANDMARK: {"color": "tab:blue", "ls": "-", "lw": 2.2, "label": "line representing a landmark"},
+    DUPLICATE: {"color": "tab:purple", "ls": "-.", "lw": 2.0,
+                "label": "duplicate (landmark already represented)"},
+    GHOST: {"color": "tab:red", "ls": (0, (3, 1.5)), "lw": 1.6,
+            "label": "ghost (represents no landmark)"},
+}
+
+
+#: a line with no observed extent (it represents nothing): the whole line, thin and faint
+NO_EXTENT_STYLE = {"color": "lightcoral", "ls": ":", "lw": 0.9,
+                   "label": "ghost without observed extent (whole line)"}
+#: the margin around the walls, the path and the drawn segments in :func:`final_maps`
+_MAP_MARGIN = 0.08
+
+
+def _map_box(run: ConditionRun, walls: np.ndarray | None, maps: dict) -> np.ndarray:
+    """(2, 2) lower and upper corner [m] of what :func:`final_maps` must show: the true walls,
+    the path and every observed segment, with a margin of ``_MAP_MARGIN`` of the span."""
+    pts = [lm.arc.polyline() if lm.arc is not None else lm.segment
+           for lm in run.scenario.truth.landmarks]
+    if walls is not None:
+        pts.append(np.asarray(walls, dtype=float).reshape(-1, 2))
+    pts += [np.array([s.true_pose[:2]]) for s in run.scenario.steps if s.true_pose is not None]
+    for br in maps.values():
+        e = br.estimates[-1].map.extents.reshape(-1, 2)
+        pts.append(e[np.all(np.isfinite(e), axis=1)])
+    allp = np.concatenate([np.zeros((0, 2)), *pts])
+    if not len(allp):
+        return np.array([[-1.0, -1.0], [1.0, 1.0]])
+    lo, hi = allp.min(axis=0), allp.max(axis=0)
+    pad = _MAP_MARGIN * max(float(np.max(hi - lo)), 1.0)
+    return np.array([lo - pad, hi + pad])
+
+
+def _truth_walls(ax, truth: GroundTruth, walls: np.ndarray | None, label: str) -> None:
+    """The true walls (and arcs), wide and light, below everything else."""
+    shapes = [lm.arc.polyline() if lm.arc is not None else lm.segment for lm in truth.landmarks]
+    if not shapes and walls is not None:
+        shapes = list(walls)
+    for k, pts in enumerate(shapes):
+        ax.plot(pts[:, 0], pts[:, 1], "-", color="0.72", lw=4.5, zorder=1,
+                solid_capstyle="butt", label=label if k == 0 else None)
+
+
+def final_maps(run: ConditionRun, path: Path, title: str, walls: np.ndarray | None = None,
+               axis_labels: tuple[str, str] = ("X (m)", "Y (m)"), cols: int = 4,
+               noun: str = "landmarks", panel: tuple[float, float] = (3.9, 3.5),
+               path_label: str = "true path") -> None:
+    """Each back-end's final map in its own panel (map frame, metres): every line drawn as its
+    observed segment (``MapEstimate.extents``) over the true walls and the true path, coloured
+    by what it represents (a wall, a duplicate of one, or a ghost: ``BackendRun.final_status``).
+    A line with no observed extent (it represents nothing: a ghost) is drawn whole, thin and
+    faint; each panel's title counts the lines of each kind and those. ``walls``
+    (W, 2, 2): the walls to draw when the scenario's truth has no landmarks; ``noun`` names
+    the landmarks in the panel titles; ``panel``: one panel's size (inches); ``path_label``:
+    the legend's name of the reference path."""
+    maps = {n: b for n, b in run.backends.items() if len(b.estimates[-1].map)}
+    empty = [n for n in run.backends if n not in maps]
+    n = max(1, len(maps))
+    cols = min(cols, n)
+    rows = int(np.ceil(n / cols))
+    fig, axes = plt.subplots(rows, cols, figsize=(panel[0] * cols, panel[1] * rows + 0.6),
+                             squeeze=False, sharex=True, sharey=True)
+    for ax in axes.ravel()[n:]:
+        ax.remove()
+    poses = [s.true_pose for s in run.scenario.steps if s.true_pose is not None]
+    box = _map_box(run, walls, maps)
+    reach = 2.0 * float(np.hypot(*(box[1] - box[0]))) + float(np.abs(box).max())
+    for ax, (name, br) in zip(axes.ravel(), maps.items(), strict=False):
+        _truth_walls(ax, run.scenario.truth, walls, "true walls")
+        if poses:
+            p = np.array(poses)
+            ax.plot(p[:, 0], p[:, 1], "-", color="0.35", lw=0.7, zorder=2, label=path_label)
+        m = br.estimates[-1].map
+        status = br.final_status if len(br.final_status) == len(m) else (None,) * len(m)
+        unknown = 0
+        for ln, ext, kind in zip(m.lines, m.extents, status, strict=True):
+            if not np.all(np.isfinite(ext)):  # no segment to draw: the whole line, faint
+                unknown += 1
+                p0, d = foot_point(ln), direction(ln[1])
+                ext = np.array([p0 - reach * d, p0 + reach * d])
+                ax.plot(ext[:, 0], ext[:, 1], zorder=2.5, **NO_EXTENT_STYLE)
+                continue
+            sty = STATUS_STYLE.get(kind, {"color": "k", "ls": "-", "lw": 1.5,
+                                          "label": "map line (not scored)"})
+            ax.plot(ext[:, 0], ext[:, 1], zorder=4 if kind == GHOST else 3,
+                    solid_capstyle="round", **sty)
+        head = f"{name}: {len(m)} lines"
+        if len(status) and status[0] is not None:
+            head += (f"\n{status.count(LANDMARK)} {noun}, {status.count(DUPLICATE)} "
+                     f"duplicates, {status.count(GHOST)} ghosts")
+        if unknown:
+            head += f"\n({unknown} without observed extent, drawn whole)"
+        ax.set_title(head, fontsize=9)
+        ax.set_aspect("equal", adjustable="box")
+        ax.set_xlabel(axis_labels[0])
+        ax.set_ylabel(axis_labels[1])
+        ax.tick_params(labelbottom=True, labelleft=True, labelsize=7)
+        ax.grid(alpha=0.25)
+    handles: dict[str, object] = {}
+    for ax in axes.ravel()[:n]:
+        for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
+            handles.setdefault(lab, h)
+    order = (["true walls", path_label] + [v["label"] for v in STATUS_STYLE.values()]
+             + [NO_EXTENT_STYLE["label"]])
+    labels = sorted(handles, key=lambda k: order.index(k) if k in order else len(order))
+    if labels:
+        fig.legend([handles[k] for k in labels], labels, loc="upper center",
+                   bbox_to_anchor=(0.5, 0.0), ncol=min(5, len(labels)), fontsize=8)
+    axes[0, 0].set_xlim(box[0, 0], box[1, 0])
+    axes[0, 0].set_ylim(box[0, 1], box[1, 1])
+    fig.suptitle(title + (f" (empty maps: {', '.join(empty)})" if empty else ""))
+    fig.tight_layout()
     save_figure(fig, path)
 
 
@@ -198,7 +282,7 @@ def seeds_rmse(series: dict[str, np.ndarray], path: Path, title: str) -> None:
             ax.plot(steps, np.nanmean(arr, 0), label=f"{name.upper()} mean",
                     **line_style(name, i, len(steps)))
             ax.fill_between(steps, np.nanpercentile(arr, 10, 0), np.nanpercentile(arr, 90, 0),
-                            color=color, alpha=0.2)
+                            color=color, alpha=0.2, label=f"{name.upper()} 10-90 % of seeds")
     ax.set_xlabel("Steps")
     ax.set_ylabel("RMSE of $d_h$ (m)")
     ax.set_title(title)
@@ -238,33 +322,58 @@ def pose_backends(run: ConditionRun) -> dict:
             is not None}
 
 
-def trajectories(run: ConditionRun, path: Path, every: int = 5) -> None:
-    """Truth and each pose-estimating back-end's trajectory over the arena walls, with 95 %
-    position ellipses every ``every`` steps."""
-    fig, ax = plt.subplots(figsize=(7.5, 6.5))
-    for lm in run.scenario.truth.landmarks:
-        pts = lm.arc.polyline() if lm.arc is not None else lm.segment
-        ax.plot(pts[:, 0], pts[:, 1], "k-", lw=3)
+#: the fixed styles of the trajectory panels (one back-end per panel, named in its title)
+_TRUTH = {"color": "k", "ls": "--", "lw": 1.2, "label": "truth"}
+_DR = {"color": "0.5", "ls": ":", "lw": 1.6, "label": "dead reckoning (dr)"}
+_ONLINE = {"color": "tab:blue", "ls": "-", "lw": 1.4, "label": "online estimate"}
+_SMOOTHED = {"color": "tab:red", "ls": (0, (1, 1)), "lw": 2.2,
+             "label": "final (smoothed) trajectory"}
+
+
+def trajectories(run: ConditionRun, path: Path, every: int = 5, cols: int = 3) -> None:
+    """One panel per pose-estimating back-end (map frame, metres) over the arena walls: the
+    truth, dead reckoning (when ``dr`` ran) and the back-end's online trajectory with its 95 %
+    position ellipses every ``every`` steps, plus a smoother's final trajectory."""
+    poses = pose_backends(run)
+    dr = poses.pop("dr", None)
+    n = max(1, len(poses))
+    cols = min(cols, n)
+    rows = int(np.ceil(n / cols))
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.6 * rows + 0.6),
+                             squeeze=False, sharex=True, sharey=True)
+    for ax in axes.ravel()[n:]:
+        ax.remove()
     truth = np.array([s.true_pose for s in run.scenario.steps])
-    ax.plot(truth[:, 0], truth[:, 1], "k--", lw=1.2, label="truth")
-    for i, (name, br) in enumerate(pose_backends(run).items()):
-        color, _ = style(name, i + 2)
+    for ax, (name, br) in zip(axes.ravel(), poses.items(), strict=False):
+        _truth_walls(ax, run.scenario.truth, None, "walls")
+        ax.plot(truth[:, 0], truth[:, 1], zorder=3, **_TRUTH)
+        if dr is not None:
+            q = np.array([e.pose for e in dr.estimates])
+            ax.plot(q[:, 0], q[:, 1], zorder=2, **_DR)
         p = np.array([e.pose for e in br.estimates])
-        ax.plot(p[:, 0], p[:, 1], label=name, **line_style(name, i + 2, len(p)))
-        for e in br.estimates[::every]:
+        ax.plot(p[:, 0], p[:, 1], zorder=4, **_ONLINE)
+        for k, e in enumerate(br.estimates[::every]):
             el = _ellipse(e.pose[:2], e.pose_cov[:2, :2])
-            ax.plot(el[:, 0], el[:, 1], "-", color=color, lw=0.6, alpha=0.7)
+            ax.plot(el[:, 0], el[:, 1], "-", color=_ONLINE["color"], lw=0.6, alpha=0.7,
+                    zorder=4, label=f"95 % ellipse every {every} steps" if k == 0 else None)
         if br.result is not None and br.result.smoothed_trajectory is not None:
-            s = br.result.smoothed_trajectory
-            ax.plot(s[:, 0], s[:, 1], ls=(0, (1, 1)), color=color, lw=2.5, alpha=0.6,
-                    label=f"{name} (smoothed)")
-    ax.set_aspect("equal")
-    ax.set_xlim(-10, 13)
-    ax.set_ylim(-9, 9)
-    ax.set_xlabel("X (m)")
-    ax.set_ylabel("Y (m)")
-    ax.set_title(f"Trajectories with 95 % ellipses every {every} steps ({run.name})")
-    legend_outside(ax)
+            sm = br.result.smoothed_trajectory
+            ax.plot(sm[:, 0], sm[:, 1], alpha=0.8, zorder=5, **_SMOOTHED)
+        ax.set_title(name)
+        ax.set_aspect("equal", adjustable="box")
+        ax.set_xlabel("X (m)")
+        ax.set_ylabel("Y (m)")
+        ax.tick_params(labelbottom=True, labelleft=True, labelsize=7)
+        ax.grid(alpha=0.25)
+    handles: dict[str, object] = {}
+    for ax in axes.ravel()[:n]:
+        for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
+            handles.setdefault(lab, h)
+    if handles:
+        fig.legend(list(handles.values()), list(handles), loc="upper center",
+                   bbox_to_anchor=(0.5, 0.0), ncol=min(3, len(handles)), fontsize=8)
+    fig.suptitle(f"Trajectories, one panel per back-end ({run.name})")
+    fig.tight_layout()
     save_figure(fig, path)
 
 
@@ -282,6 +391,17 @@ def error_over_time(run: ConditionRun, path: Path) -> None:
     save_figure(fig, path)
 
 
+def bound_band(ax, bounds: tuple[float, float], label: str, hatch: str | None = None) -> None:
+    """Consistency bounds as a labelled band (grey fill, or an unfilled hatch for a second
+    band), below the curves: no line style a back-end's curve uses."""
+    lo, hi = sorted(bounds)
+    if hatch is None:
+        ax.axhspan(lo, hi, facecolor="0.6", alpha=0.22, lw=0, zorder=0.5, label=label)
+    else:
+        ax.axhspan(lo, hi, facecolor="none", edgecolor="0.6", hatch=hatch, lw=0.5,
+                   zorder=0.6, label=label)
+
+
 def nees_over_time(run: ConditionRun, path: Path, bounds: tuple[float, float]) -> None:
     """Pose NEES per step with the 95 % chi-square bounds (3 dof), and the update's NIS per
     degree of freedom with the 95 % bounds of chi-square(dof) / dof (log scales)."""
@@ -296,16 +416,16 @@ def nees_over_time(run: ConditionRun, path: Path, bounds: tuple[float, float]) -
         if rows:
             ax2.semilogy([r["step"] for r in rows], [r["nis"] / r["nis_dof"] for r in rows],
                          label=name, **line_style(name, i + 2, len(rows)))
-    for b in bounds:
-        ax.axhline(b, color="k", ls="--", lw=0.8)
-    for dof, ls in ((2, "--"), (6, ":")):
-        for q in (0.025, 0.975):
-            ax2.axhline(chi2.ppf(q, dof) / dof, color="k", ls=ls, lw=0.8)
+    bound_band(ax, bounds, "95 % bounds, χ²(3)")
+    for dof, hatch in ((2, None), (6, "//")):
+        bound_band(ax2, (chi2.ppf(0.025, dof) / dof, chi2.ppf(0.975, dof) / dof),
+                   f"95 % bounds, χ²({dof}) / {dof}", hatch)
     ax.set_ylabel("pose NEES")
-    ax.set_title(f"Pose NEES (95 % bounds, 3 dof) and NIS per dof ({run.name})")
+    ax.set_title(f"Pose NEES with its 95 % bounds (3 dof) and NIS per dof ({run.name})")
     ax2.set_ylabel("NIS / dof")
     ax2.set_xlabel("Steps")
-    ax2.set_title("NIS per dof; bounds for 2 dof (--) and 6 dof (:)", fontsize=9)
+    ax2.set_title("NIS per dof; 95 % bounds for 2 dof (grey band) and 6 dof (hatched)",
+                  fontsize=9)
     for a in (ax, ax2):
         a.grid(alpha=0.3, which="both")
         legend_outside(a)
@@ -314,7 +434,7 @@ def nees_over_time(run: ConditionRun, path: Path, bounds: tuple[float, float]) -
 
 def seeds_series(series: dict[str, np.ndarray], path: Path, title: str, ylabel: str,
                  bounds: tuple[float, float] | None = None, log: bool = False,
-                 first_step: int = 0) -> None:
+                 first_step: int = 0, bounds_label: str = "95 % bounds") -> None:
     """Mean over seeds per step of a per-step quantity, per back-end (optional bounds), from
     step ``first_step`` on (e.g. 1 for NEES: step 0 is the exactly known start, whose near-zero
     NEES would squash a log axis)."""
@@ -326,8 +446,7 @@ def seeds_series(series: dict[str, np.ndarray], path: Path, title: str, ylabel: 
             ax.plot(steps, np.nanmean(arr[:, first_step:], 0), label=name,
                     **line_style(name, i + 2, len(steps)))
     if bounds:
-        for b in bounds:
-            ax.axhline(b, color="k", ls="--", lw=0.8)
+        bound_band(ax, bounds, bounds_label)
     if log:
         ax.set_yscale("log")
     ax.set_xlabel("Steps")

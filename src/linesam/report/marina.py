@@ -17,6 +17,7 @@ from linesam.io import save_figure, write_json
 from linesam.report import figures as F
 from linesam.report.html import write_report
 from linesam.report.outputs import export_estimates
+from linesam.report.tables import COUNTS_NOTE, with_values
 
 
 def _draw_line(ax, line, centre, half, **kw):
@@ -35,7 +36,31 @@ def _walls(ax, walls, label=True) -> None:
                 label="walls (SYNTHETIC)" if k == 0 and label else None)
 
 
+def scan_figure(k: int, pts: np.ndarray, w: np.ndarray, lines: np.ndarray, path: Path) -> None:
+    """One scan in the vehicle frame [m]: the returns ``pts`` (P, 2) coloured by echo
+    intensity ``w`` (P,), the extracted ``lines`` (L, 2; rho [m], theta [rad]) and the
+    vehicle; the title is the figure's, over the axes and the colour bar together."""
+    fig, ax = plt.subplots(figsize=(6.5, 6))
+    sc = ax.scatter(pts[:, 0], pts[:, 1], c=w, s=4, cmap="viridis")
+    fig.colorbar(sc, ax=ax, label="echo intensity (counts, 0-255)")
+    for j, z in enumerate(lines):
+        _draw_line(ax, z, (0.0, 0.0), 25.0, color="r", lw=1.5,
+                   label="extracted lines" if j == 0 else None)
+    ax.plot(0, 0, "k^", ms=8, ls="none", label="vehicle")
+    ax.set_aspect("equal")
+    lim = max(10.0, float(np.abs(pts).max()) if len(pts) else 10.0)
+    ax.set_xlim(-lim, lim)
+    ax.set_ylim(-lim, lim)
+    ax.set_xlabel("x vehicle (m)")
+    ax.set_ylabel("y vehicle (m)")
+    ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=2)
+    fig.suptitle(f"Returns of the half-turn buffer at step {k}\nand the lines extracted")
+    save_figure(fig, path)
+
+
 def figures(run, fe, walls, out: Path) -> list[tuple[str, str]]:
+    """Every marina figure into ``out`` (the run, the front-end's statistics with its kept
+    scans, the synthetic walls or ``None``); returns (file, caption) for the report."""
     figs = []
     steps = run.scenario.steps
     ref = np.array([s.true_pose for s in steps])
@@ -48,7 +73,7 @@ def figures(run, fe, walls, out: Path) -> list[tuple[str, str]]:
     fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 6.4 * rows), squeeze=False,
                              sharex=True, sharey=True)
     for ax in axes.ravel()[n:]:
-        ax.set_visible(False)
+        ax.remove()
     for i, (ax, (name, br)) in enumerate(zip(axes.ravel(), poses.items(), strict=False)):
         color, _ = F.style(name, i + 2)
         _walls(ax, walls)
@@ -103,26 +128,23 @@ def figures(run, fe, walls, out: Path) -> list[tuple[str, str]]:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
         ax.set_title("Mapping with the DGPS poses: walls in the map over time")
-        save_figure(fig, out / "fig_marina_maps.png")
-        figs.append(("fig_marina_maps.png", "Walls found over time by the mapping back-ends "
-                     "(DGPS poses): kf, the field-of-view-aware GM-PHD and the constant-p_D "
-                     "GM-PHD."))
+        save_figure(fig, out / "fig_marina_walls_found.png")
+        figs.append(("fig_marina_walls_found.png", "Walls found over time by the mapping "
+                     "back-ends (DGPS poses): kf, the field-of-view-aware GM-PHD and the "
+                     "constant-p_D GM-PHD."))
+    F.final_maps(run, out / "fig_marina_final_maps.png",
+                 "Final maps over the (synthetic) walls, one panel per back-end" if walls
+                 is not None else "Final maps, one panel per back-end", walls,
+                 ("East (m)", "North (m)"), cols=4, noun="walls", panel=(3.3, 5.0),
+                 path_label="DGPS track")
+    figs.append(("fig_marina_final_maps.png", "Each back-end's final map, one panel per "
+                 "back-end: every line drawn as its observed segment over the true walls and "
+                 "the DGPS track; lines representing a wall solid blue, duplicates "
+                 "dash-dotted purple, ghosts dashed red (pose back-ends map in their own "
+                 "estimated frame)."))
     if fe.scans:
         k, pts, w, lines = fe.scans[0]
-        fig, ax = plt.subplots(figsize=(6.5, 6))
-        sc = ax.scatter(pts[:, 0], pts[:, 1], c=w, s=4, cmap="viridis")
-        plt.colorbar(sc, ax=ax, label="echo intensity (counts, 0-255)")
-        for z in lines.z:
-            _draw_line(ax, z, (0.0, 0.0), 25.0, color="r", lw=1.5)
-        ax.plot(0, 0, "k^", ms=8)
-        ax.set_aspect("equal")
-        lim = max(10.0, float(np.abs(pts).max()) if len(pts) else 10.0)
-        ax.set_xlim(-lim, lim)
-        ax.set_ylim(-lim, lim)
-        ax.set_xlabel("x vehicle (m)")
-        ax.set_ylabel("y vehicle (m)")
-        ax.set_title(f"Returns of the half-turn buffer at step {k} and the lines extracted")
-        save_figure(fig, out / "fig_marina_scan.png")
+        scan_figure(k, pts, w, lines.z, out / "fig_marina_scan.png")
         figs.append(("fig_marina_scan.png", f"Accumulated sonar returns of one scan (step {k}, "
                      "vehicle frame, motion-corrected) with the extracted lines in red."))
     return figs
@@ -180,6 +202,8 @@ COLS = [
     ("mean_nees", "mean NEES", "{:.1f}"),
     ("final_rmse_dh", "map RMSE d_h (m)", "{:.2f}"),
     ("final_found", "walls found", "{}"),
+    ("final_duplicates", "duplicates", "{}"),
+    ("final_spurious", "ghosts", "{}"),
     ("final_lines", "map lines", "{}"),
     ("mean_time_per_step_ms", "time/step (ms)", "{:.2f}"),
     ("real_time_factor", "real-time factor", "{:.0f}"),
@@ -190,8 +214,18 @@ def _f(v, fmt):
     return "n/a" if v is None or (isinstance(v, float) and not np.isfinite(v)) else fmt.format(v)
 
 
+#: the columns that score a map against the walls (meaningless without a wall map)
+_MAP_SCORES = ("final_rmse_dh", "final_found", "final_duplicates", "final_spurious")
+
+
 def report(res: dict[str, Any], figs) -> str:
+    """The marina ``report.md`` from the results ``res`` and the figures ``figs`` (file,
+    caption). Map scores (walls found, duplicates, ghosts) are shown only against a wall map
+    (a simulated sonar); columns without a value are dropped."""
     fe = res["front_end"]
+    scored = "SYNTHETIC" in res["sonar"]
+    cols = with_values([c for c in COLS if scored or c[0] not in _MAP_SCORES],
+                       [d["summary"] for d in res["backends"].values()])
     lines = [
         "# linesam: St. Pere Pescador marina",
         "",
@@ -205,12 +239,14 @@ def report(res: dict[str, Any], figs) -> str:
         f"{fe['seconds']:.1f} s ({fe['beams_per_s']:.0f} beams/s, real-time factor "
         f"{fe['real_time_factor']:.0f}).",
         "",
-        "| back-end | " + " | ".join(c[1] for c in COLS) + " |",
-        "|---" * (len(COLS) + 1) + "|",
+        "| back-end | " + " | ".join(c[1] for c in cols) + " |",
+        "|---" * (len(cols) + 1) + "|",
     ]
     for b, d in res["backends"].items():
         s = d["summary"]
-        lines.append(f"| {b} | " + " | ".join(_f(s.get(k), f) for k, _, f in COLS) + " |")
+        lines.append(f"| {b} | " + " | ".join(_f(s.get(k), f) for k, _, f in cols) + " |")
+    if scored:
+        lines += ["", COUNTS_NOTE.replace("landmark", "wall")]
     drs = res["backends"].get("dr", {}).get("summary", {})
     for key, what in (("online_ate_raw_m", "raw ATE"), ("online_ate_aligned_m", "aligned ATE")):
         if drs.get(key) is None:

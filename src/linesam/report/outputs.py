@@ -26,12 +26,19 @@ from linesam.report.html import write_report
 from linesam.report.tables import (
     ALL_COLUMNS,
     COLUMNS,
+    COUNTS_NOTE,
+    LABELS,
     TRAJ_COLUMNS,
     TRAJ_NOTE,
     aggregate_report,
     single_report,
     table,
 )
+
+#: the confidence-interval table's metrics: the paired ones, with the duplicates beside the
+#: ghosts (a table that counts ghosts counts duplicates too)
+CI_METRICS = tuple(m for p in S.PAIRED_METRICS
+                   for m in ((p, "final_duplicates") if p == "final_spurious" else (p,)))
 
 STEP_FIELDS = ["condition", "backend", "step", "rmse_dh", "n_lines", "found", "spurious",
                "duplicates", "missed_seen", "ospa", "time_s", "pos_err", "heading_err_deg",
@@ -76,22 +83,27 @@ def figures_for(runs: dict[str, ConditionRun], out: Path) -> dict[str, list[tupl
     Without true poses only the estimated trajectories are drawn."""
     map_figs = [
         ("parameter_space", lambda r, p, c: F.parameter_space(r, p, f"Parameter space ({c})"),
-         "Measurements, truth and map lines in parameter space ({c}); PHD marker area = weight "
-         "(thesis Fig. 4.9 / 4.12)."),
+         "Measurements of all steps, truth and every back-end's final map in parameter space "
+         "({c}); a weighted map's (PHD) marker area is proportional to the weight (thesis "
+         "Fig. 4.9 / 4.12)."),
         ("visibility", lambda r, p, c: F.visibility_map(r, p),
          "Landmarks represented per step ({c}; thesis Fig. 4.10)."),
         ("rmse", lambda r, p, c: F.rmse_per_step(r, p),
          "Landmark RMSE of d_h per step ({c}; thesis Fig. 4.11)."),
-        ("map", lambda r, p, c: F.arena_map(r, p),
-         "Arena, vehicle path and final map lines ({c})."),
+        ("map", lambda r, p, c: F.final_maps(r, p, f"Final maps over the arena ({c})"),
+         "Each back-end's final map ({c}), one panel per back-end: every line drawn as its "
+         "observed segment over the true walls and path; lines representing a wall solid blue, "
+         "duplicates dash-dotted purple, ghosts dashed red."),
     ]
     pose_figs = [
         ("trajectories", lambda r, p, c: F.trajectories(r, p),
-         "Trajectories with 95 % position ellipses ({c})."),
+         "Trajectories, one panel per back-end ({c}): truth, dead reckoning (when run) and the "
+         "online estimate with 95 % position ellipses; smoothers also their final trajectory."),
         ("ate", lambda r, p, c: F.error_over_time(r, p),
          "Absolute position error per step ({c})."),
         ("nees", lambda r, p, c: F.nees_over_time(r, p, T.chi2_bounds(3)),
-         "Pose NEES per step with 95 % chi-square bounds ({c})."),
+         "Pose NEES per step with its 95 % chi-square bounds (grey band), and the NIS per "
+         "degree of freedom ({c})."),
     ]
     figs: dict[str, list[tuple[str, str]]] = {}
     for cond, run in runs.items():
@@ -188,11 +200,14 @@ def stats_report(agg: dict[str, Any]) -> str:
              "per-seed differences a - b (zero differences dropped), effect size the "
              "matched-pairs rank-biserial correlation r in [-1, 1] (negative: a smaller).", ""]
     for c, per_b in agg["conditions"].items():
-        lines += [f"### `{c}`", "", "| back-end | " + " | ".join(S.PAIRED_METRICS) + " |",
-                  "|---" * (len(S.PAIRED_METRICS) + 1) + "|"]
+        shown = [m for m in CI_METRICS if any(
+            isinstance(st.get(m), dict) and st[m].get("mean") is not None
+            for st in per_b.values())]
+        lines += [f"### `{c}`", "", "| back-end | " + " | ".join(LABELS[m] for m in shown)
+                  + " |", "|---" * (len(shown) + 1) + "|"]
         for b, st in per_b.items():
             cells = []
-            for m in S.PAIRED_METRICS:
+            for m in shown:
                 x = st.get(m)
                 if x is None:
                     cells.append("n/a")
@@ -202,6 +217,8 @@ def stats_report(agg: dict[str, Any]) -> str:
                     cells.append(f"{x['mean']:.3f} [{x['ci95'][0]:.3f}, {x['ci95'][1]:.3f}]")
             lines.append(f"| {b} | " + " | ".join(cells) + " |")
         lines.append("")
+        if "final_spurious" in shown:
+            lines += [COUNTS_NOTE, ""]
         pairs = agg.get("paired", {}).get(c, {})
         if pairs:
             lines += ["| pair | metric | median a - b | a smaller / b smaller / ties | W | p | "
@@ -211,7 +228,8 @@ def stats_report(agg: dict[str, Any]) -> str:
                     p_txt = "n/a" if x["p_value"] is None else f"{x['p_value']:.3g}"
                     r_txt = "n/a" if x["rank_biserial"] is None else f"{x['rank_biserial']:+.2f}"
                     w_txt = "n/a" if x["wilcoxon_W"] is None else f"{x['wilcoxon_W']:g}"
-                    lines.append(f"| {pair} | {m} | {x['median_diff']:+.3f} | {x['a_smaller']} / "
+                    lines.append(f"| {pair} | {LABELS.get(m, m)} | {x['median_diff']:+.3f} | "
+                                 f"{x['a_smaller']} / "
                                  f"{x['b_smaller']} / {x['ties']} | {w_txt} | {p_txt} | "
                                  f"{r_txt} |")
             lines.append("")
@@ -366,7 +384,8 @@ def aggregate_runs(cfg: ExperimentConfig, backends: list[str], seeds: list[int],
         F.seeds_rmse(series, out / f1, f"RMSE of d_h per step over {len(seeds)} seeds ({c})")
         n_lm = results[0]["conditions"][c]["backends"][backends[0]]["summary"]["n_landmarks"]
         F.seeds_found(found, n_lm, out / f2, f"Landmarks found at the final step ({c})")
-        figs[c] = [(f1, f"Mean and 10-90 % band of the per-step RMSE ({c})."),
+        figs[c] = [(f1, f"Mean over seeds (line) and 10-90 % band of the seeds (shaded) of the "
+                        f"per-step RMSE ({c})."),
                    (f2, f"Landmarks found at the final step, histogram over seeds ({c}).")]
         pose_b = [b for b in backends
                   if "nees" in results[0]["conditions"][c]["backends"][b]["steps"][0]]
@@ -380,7 +399,8 @@ def aggregate_runs(cfg: ExperimentConfig, backends: list[str], seeds: list[int],
                            "position error (m)")
             F.seeds_series(series("nees"), out / f4,
                            f"Average pose NEES over {len(seeds)} seeds ({c})", "average NEES",
-                           T.chi2_bounds(3, len(seeds)), log=True, first_step=1)
+                           T.chi2_bounds(3, len(seeds)), log=True, first_step=1,
+                           bounds_label=f"95 % bounds, mean of {len(seeds)} χ²(3)")
             figs[c] += [(f3, f"Mean position error per step over seeds ({c})."),
                         (f4, f"Average NEES per step over seeds, from step 1 (step 0 is the "
                              f"exactly known start), with the 95 % bounds of an average of "
@@ -406,7 +426,7 @@ def write_sweep(sweep: Sweep, counts: dict[str, int], results: list[list[dict[st
 
     label = seeds_label or f"{sweep.seeds[0]}-{sweep.seeds[-1]}"
     points, rows, cis = [], [], []
-    keys = ["mean_rmse_dh", "final_found", "final_spurious", "ate_pos_m"]
+    keys = ["mean_rmse_dh", "final_found", "final_spurious", "final_duplicates", "ate_pos_m"]
     for p, point_results in zip(sweep.points, results, strict=True):
         folder = out / "points" / p.digest
         agg = aggregate_runs(p.cfg, p.backends, sweep.seeds, point_results, folder, label)
@@ -425,12 +445,13 @@ def write_sweep(sweep: Sweep, counts: dict[str, int], results: list[list[dict[st
     w.writerow(["point", "label", "condition", "backend", *(f"{k}_mean" for k in keys)])
     w.writerows([["" if v is None else v for v in row] for row in rows])
     write_text(out / "sweep.csv", buf.getvalue())
+    shown = [i for i in range(len(keys)) if any(row[4 + i] is not None for row in rows)]
     lines = [f"# linesam sweep: {len(points)} grid points x {len(sweep.seeds)} seeds ({label})",
              "", f"linesam {__version__}. Each point's runs, aggregate and report are in "
              "`points/<digest>/`; `sweep.csv` has the means below (here with their 95 % bootstrap "
              "confidence intervals over seeds).", "",
-             "| point | condition | back-end | " + " | ".join(keys) + " |",
-             "|---" * (len(keys) + 3) + "|"]
+             "| point | condition | back-end | " + " | ".join(LABELS[keys[i]] for i in shown)
+             + " |", "|---" * (len(shown) + 3) + "|"]
     def cell(v, ci):
         if v is None:
             return "n/a"
@@ -438,7 +459,8 @@ def write_sweep(sweep: Sweep, counts: dict[str, int], results: list[list[dict[st
 
     for row, ci in zip(rows, cis, strict=True):
         lines.append(f"| [{row[1]}](points/{row[0]}/report.md) | {row[2]} | {row[3]} | "
-                     + " | ".join(cell(v, c) for v, c in zip(row[4:], ci, strict=True)) + " |")
+                     + " | ".join(cell(row[4 + i], ci[i]) for i in shown) + " |")
+    lines += ["", COUNTS_NOTE]
     write_report(out, "\n".join(lines) + "\n")
     write_json(out / "sweep.json", res)
     return res
@@ -463,7 +485,7 @@ def write_stream(runs: dict[str, ConditionRun], res: dict[str, Any], out: Path,
              f"{len(scen.truth.landmarks)} ground-truth landmarks"
              f"{'' if has_truth else ', no true poses (trajectory errors not scored)'}.", ""]
     if scen.truth.landmarks:
-        lines += ["Map:", "", table(sums, COLUMNS), ""]
+        lines += ["Map:", "", table(sums, COLUMNS), "", COUNTS_NOTE, ""]
     traj = {b: s for b, s in sums.items() if "ate_pos_m" in s}
     if traj:
         lines += [f"Trajectory ({TRAJ_NOTE}):", "", table(traj, TRAJ_COLUMNS), ""]

@@ -31,6 +31,7 @@ COLUMNS = [
     ("mean_rmse_dh", "mean RMSE d_h (m)", "{:.3f}"),
     ("final_found", "landmarks found", "{}"),
     ("final_spurious", "ghosts (final)", "{}"),
+    ("final_duplicates", "duplicates (final)", "{}"),
     ("mean_spurious", "ghosts (mean)", "{:.2f}"),
     ("final_lines", "map lines (final)", "{}"),
     ("final_ospa", "OSPA final (m)", "{:.3f}"),
@@ -56,6 +57,13 @@ TRAJ_COLUMNS = [
     ("mean_time_per_step_ms", "time/step (ms)", "{:.2f}"),
 ]
 ALL_COLUMNS = COLUMNS + [c for c in TRAJ_COLUMNS if c[0] not in {k for k, _, _ in COLUMNS}]
+#: the human label (with its unit) of every summary key a table shows
+LABELS = {k: label for k, label, _ in ALL_COLUMNS}
+
+#: a sentence under every table that counts ghosts: what the three line counts are
+COUNTS_NOTE = ("Map lines = landmarks found + duplicates + ghosts: a *duplicate* represents a "
+               "landmark another line already represents more closely, a *ghost* represents "
+               "none.")
 
 
 def _fmt(v: Any, fmt: str) -> str:
@@ -69,7 +77,18 @@ def d_h_text(ev: dict[str, Any]) -> str:
             .replace("{tol}", f"{ev.get('overlap_tolerance', 0.5):g}"))
 
 
+def with_values(columns, summaries: list[dict[str, Any]]) -> list:
+    """The ``columns`` (key, label, format) that hold a value in at least one summary (a
+    column of n/a says nothing; aggregated summaries hold ``None`` or a ``{"mean": ...}``)."""
+    def has(v):
+        return v is not None and not (isinstance(v, dict) and v.get("mean") is None) and not (
+            isinstance(v, float) and not np.isfinite(v))
+    return [c for c in columns if any(has(s.get(c[0])) for s in summaries)]
+
+
 def table(summaries: dict[str, dict[str, Any]], columns=COLUMNS) -> str:
+    """A Markdown table, one row per back-end, of the ``columns`` that hold a value."""
+    columns = with_values(columns, list(summaries.values()))
     head = "| back-end | " + " | ".join(c[1] for c in columns) + " |"
     sep = "|---" * (len(columns) + 1) + "|"
     rows = [f"| {b} | " + " | ".join(_fmt(s.get(k), f) for k, _, f in columns) + " |"
@@ -98,7 +117,8 @@ def single_findings(res: dict[str, Any]) -> list[str]:
         out.append(f"- Heavy noise and clutter: GM-PHD finds {p['final_found']} of "
                    f"{p['n_landmarks']} walls with "
                    f"{p['final_spurious']} ghosts at the end; the KF map holds "
-                   f"{k['final_lines']} lines of which {k['final_spurious']} are spurious.")
+                   f"{k['final_lines']} lines of which {k['final_spurious']} are ghosts and "
+                   f"{k.get('final_duplicates', 'n/a')} duplicates.")
     return out
 
 
@@ -128,6 +148,8 @@ def single_report(res: dict[str, Any], figures: dict[str, list[tuple[str, str]]]
             "Map:",
             "",
             table({b: d["summary"] for b, d in data["backends"].items()}),
+            "",
+            COUNTS_NOTE,
             "",
             *([f"Trajectory (pose-estimating back-ends; {TRAJ_NOTE}):", "",
                table({b: d["summary"] for b, d in data["backends"].items()
@@ -180,6 +202,7 @@ def aggregate_report(agg: dict[str, Any], figures: dict[str, list[tuple[str, str
 
 
 def _agg_table(title, columns, per_backend) -> list[str]:
+    columns = with_values(columns, list(per_backend.values()))
     lines = [f"{title}:", "", "| back-end | " + " | ".join(c[1] for c in columns) + " |",
              "|---" * (len(columns) + 1) + "|"]
     for b, stats in per_backend.items():
@@ -193,4 +216,6 @@ def _agg_table(title, columns, per_backend) -> list[str]:
             cells.append(f"{mean} ± {s['std']:.2f} [{s['min']:.3g}, {s['max']:.3g}]")
         lines.append(f"| {b} | " + " | ".join(cells) + " |")
     lines.append("")
+    if any(k == "final_spurious" for k, _, _ in columns):
+        lines += [COUNTS_NOTE, ""]
     return lines
