@@ -4,7 +4,7 @@ PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
-DEBIAN_PKGS := libusb-1.0-0 libgomp1 g++
+DEBIAN_PKGS := libusb-1.0-0 libgomp1 g++ chromium chromium-driver
 OUT ?= out/arena
 
 .PHONY: demo test lint bench results system-deps clean
