@@ -254,3 +254,39 @@ def test_attention_figures_keep_the_rules(captured):
     assert len(dots) == 3 and all(d.get_markersize() >= 5 for d in dots)
     walls = captured[1].axes[0].get_yticks()
     assert np.all(walls == np.round(walls))
+
+
+def test_tables_show_duplicates_and_drop_columns_without_values():
+    from linesam.report.outputs import stats_report
+    from linesam.report.tables import COLUMNS, table
+
+    sums = {"kf": {"final_found": 5, "final_spurious": 0, "final_duplicates": 6,
+                   "final_lines": 11, "final_ospa": None},
+            "phd": {"final_found": 4, "final_spurious": 1, "final_duplicates": 0,
+                    "final_lines": 5, "final_ospa": None}}
+    md = table(sums, COLUMNS)
+    head = [c.strip() for c in md.splitlines()[0].strip("|").split("|")]
+    assert head == ["back-end", "landmarks found", "ghosts (final)", "duplicates (final)",
+                    "map lines (final)"]  # OSPA has no value: dropped
+    assert "| kf | 5 | 0 | 6 | 11 |" in md  # 11 lines = 5 found + 6 duplicates + 0 ghosts
+
+    def stat(m, ci=True):
+        return {"mean": m, "std": 0.1, "min": m, "max": m, "n": 3,
+                "ci95": [m - 0.5, m + 0.5] if ci else None}
+
+    agg = {"n_seeds": 3, "conditions": {"low_noise": {
+        b: {"mean_rmse_dh": stat(0.2), "final_found": stat(5.0), "final_spurious": stat(0.0),
+            "final_duplicates": stat(6.0 - k, ci=False), "final_ospa": stat(0.4),
+            "ate_pos_m": None} for k, b in enumerate(("kf", "phd"))}},
+        "paired": {"low_noise": {"kf vs phd": {"final_spurious": {
+            "median_diff": -1.0, "a_smaller": 2, "b_smaller": 0, "ties": 1, "wilcoxon_W": 0.0,
+            "p_value": 0.5, "rank_biserial": -1.0}}}}}
+    text = stats_report(agg)
+    head = next(ln for ln in text.splitlines() if ln.startswith("| back-end"))
+    cols = [c.strip() for c in head.strip("|").split("|")]
+    assert cols == ["back-end", "mean RMSE d_h (m)", "landmarks found", "ghosts (final)",
+                    "duplicates (final)", "OSPA final (m)"]  # no ATE: nothing had one
+    assert "mean_rmse_dh" not in text and "ate_pos_m" not in text and "n/a" not in text
+    assert "| kf | 0.200 [-0.300, 0.700] | 5.000 [4.500, 5.500] | 0.000 [-0.500, 0.500] | " \
+           "6.000 | 0.400 [-0.100, 0.900] |" in text
+    assert "| kf vs phd | ghosts (final) | -1.000 |" in text

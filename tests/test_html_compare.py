@@ -101,3 +101,21 @@ def test_attention_report_has_a_self_contained_html_twin(tmp_path):
     md, html = (out / "report.md").read_text(), (out / "report.html").read_text()
     assert_self_contained(html)
     assert html.count("data:image/png;base64,") == md.count("![") > 0
+
+
+def test_solve_graph_writes_a_self_contained_report(tmp_path):
+    run = tmp_path / "run"
+    assert main(["run", "--preset", "slam", "--conditions", "slam", "--backends", "batch",
+                 "--steps", "8", "--out", str(run), "--quiet"]) == 0
+    out = tmp_path / "solved"
+    assert main(["solve-graph", str(next(run.glob("graph_*.txt"))), "--out", str(out)]) == 0
+    solve = json.loads((out / "solve.json").read_text())
+    md, html = (out / "report.md").read_text(), (out / "report.html").read_text()
+    assert_self_contained(html)
+    assert html.count("data:image/png;base64,") == md.count("![") == 1
+    assert (out / "fig_graph.png").stat().st_size > 0
+    assert f"| poses | {solve['poses']} |" in md and f"| lines | {solve['lines']} |" in md
+    assert f"| iterations | {solve['iterations']} |" in md
+    assert ("| converged | yes |" if solve["converged"] else "| converged | no |") in md
+    # solve.json last: a folder with it is complete
+    assert (out / "solve.json").stat().st_mtime_ns >= (out / "report.html").stat().st_mtime_ns

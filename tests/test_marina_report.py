@@ -41,3 +41,56 @@ def test_empty_and_failed_maps_are_explained():
     assert "Empty or failed maps:" in md and "90 % of the 10 that kf finds" in md
     assert "Not better than dead reckoning (aligned ATE 2.00 m): ekf." in md
     assert "Every SLAM back-end beats dead reckoning (raw ATE, 3.00 m)." in md
+
+
+def test_report_counts_ghosts_and_duplicates_and_drops_empty_columns():
+    res = {"sonar": "simulated (SYNTHETIC walls)", "steps": 3, "mission_s": 3.0,
+           "front_end": {"beams": 1, "returns": 1, "lines": 1, "seconds": 1.0,
+                         "beams_per_s": 1.0, "real_time_factor": 1.0},
+           "log_lines": {}, "backends": {
+               "ekf": {"summary": {"online_ate_raw_m": 2.0, "final_found": 30,
+                                   "final_duplicates": 2, "final_spurious": 23,
+                                   "final_lines": 55}, "steps": _rows([30], [55])},
+               "kf": {"summary": {"final_found": 10, "final_duplicates": 1,
+                                  "final_spurious": 0, "final_lines": 11},
+                      "steps": _rows([10], [11])}}}
+    md = report(res, [])
+    head = next(ln for ln in md.splitlines() if ln.startswith("| back-end"))
+    cols = [c.strip() for c in head.strip("|").split("|")]
+    assert cols == ["back-end", "ATE raw (m)", "walls found", "duplicates", "ghosts",
+                    "map lines"]  # no column without a value (NEES, aligned ATE, ...)
+    assert "| ekf | 2.00 | 30 | 2 | 23 | 55 |" in md
+    assert "| kf | n/a | 10 | 1 | 0 | 11 |" in md
+    assert "Map lines = walls found + duplicates + ghosts" in md
+    # without a wall map (recorded sonar) nothing is scored against walls
+    res["sonar"] = "recorded"
+    head = next(ln for ln in report(res, []).splitlines() if ln.startswith("| back-end"))
+    assert "ghosts" not in head and "walls found" not in head and "map lines" in head
+
+
+def test_scan_figure_title_clear_of_the_colour_bar(monkeypatch):
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    import linesam.report.marina as M
+
+    figs = []
+    monkeypatch.setattr(M, "save_figure", lambda fig, path: figs.append(fig))
+    rng = np.random.default_rng(0)
+    M.scan_figure(40, rng.uniform(-20, 20, (200, 2)), rng.uniform(0, 255, 200),
+                  np.array([[8.0, 0.3], [5.0, -1.2]]), "s.png")
+    fig = figs[0]
+    fig.canvas.draw()
+    r = fig.canvas.get_renderer()
+    title = fig._suptitle
+    assert title is not None and "step 40" in title.get_text()
+    ax, cbar = fig.axes
+    assert ax.get_title() == "" and cbar.get_ylabel() == "echo intensity (counts, 0-255)"
+    tb = title.get_window_extent(r)
+    for a in (ax, cbar):
+        assert not tb.overlaps(a.get_window_extent(r))
+    assert tb.x0 >= 0 and tb.x1 <= fig.bbox.width  # not cut at the figure's edges
+    labels = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert labels == ["extracted lines", "vehicle"]
+    assert not ax.get_legend().get_window_extent(r).overlaps(ax.get_window_extent(r))
+    plt.close(fig)
