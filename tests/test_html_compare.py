@@ -82,6 +82,9 @@ def test_compare_side_by_side_with_paired_tests(tmp_path, capsys):
     rows = list(csv.reader((out / "compare.csv").open()))
     assert rows[0] == ["condition", "backend", "metric", "base", "changed"]
     assert len(rows) == 1 + len(res["rows"])
+    md = (out / "report.md").read_text()  # human labels in the report, keys in the files
+    assert "| kf | ghosts (final) |" in md and "| kf | duplicates (final) |" in md
+    assert "final_spurious" not in md and "mean_rmse_dh" not in md
     assert_self_contained((out / "report.html").read_text())
     assert main(["compare", str(a), str(tmp_path), "--out", str(tmp_path / "x")]) == 2
     err = capsys.readouterr().err

@@ -23,10 +23,14 @@ from linesam.evaluation.experiment import with_timing
 from linesam.evaluation.marina import with_marina_timing
 from linesam.io import ensure_writable_dir, write_json, write_text
 from linesam.report.html import write_report
-from linesam.report.tables import ALL_COLUMNS
+from linesam.report.tables import ALL_COLUMNS, LABELS
 
 METRICS = [k for k, _, _ in ALL_COLUMNS] + ["online_ate_raw_m", "online_ate_aligned_m",
                                              "ate_per_10m_m", "real_time_factor"]
+#: the report's human label (with its unit) of every metric; the CSV and JSON keep the keys
+METRIC_LABELS = {**LABELS, "online_ate_raw_m": "online ATE raw (m)",
+                 "online_ate_aligned_m": "online ATE SE(2)-aligned (m)",
+                 "ate_per_10m_m": "ATE per 10 m (m)", "real_time_factor": "real-time factor"}
 
 
 def load_run(folder: Path) -> dict[str, Any]:
@@ -133,7 +137,8 @@ def compare(folders: list[Path], out: Path, labels: list[str] | None = None) -> 
     for cond in dict.fromkeys(r[0] for r in rows):
         lines += [f"## `{cond}`", "", "| back-end | metric | " + " | ".join(labels) + " |",
                   "|---" * (len(labels) + 2) + "|"]
-        lines += [f"| {b} | {m} | " + " | ".join(_cell(*v) for v in vals) + " |"
+        lines += [f"| {b} | {METRIC_LABELS.get(m, m)} | " + " | ".join(_cell(*v) for v in vals)
+                  + " |"
                   for c, b, m, *vals in rows if c == cond]
         lines.append("")
     if pairs:
@@ -142,7 +147,8 @@ def compare(folders: list[Path], out: Path, labels: list[str] | None = None) -> 
                   "per-seed differences a - b, rank-biserial r (negative: a smaller).", "",
                   "| a | b | condition | back-end | metric | n | median a - b | p | r |",
                   "|---|---|---|---|---|---|---|---|---|"]
-        lines += [f"| {p['a']} | {p['b']} | {p['condition']} | {p['backend']} | {p['metric']} "
+        lines += [f"| {p['a']} | {p['b']} | {p['condition']} | {p['backend']} | "
+                  f"{METRIC_LABELS.get(p['metric'], p['metric'])} "
                   f"| {p['n']} | {p['median_diff']:+.4g} | "
                   f"{'n/a' if p['p_value'] is None else format(p['p_value'], '.3g')} | "
                   f"{p['rank_biserial']:+.2f} |" for p in pairs]
