@@ -221,6 +221,7 @@ def final_maps(run: ConditionRun, path: Path, title: str, walls: np.ndarray | No
     for ax in axes.ravel()[n:]:
         ax.remove()
     poses = [s.true_pose for s in run.scenario.steps if s.true_pose is not None]
+    one = noun[:-1] if noun.endswith("s") else noun  # "walls" -> "wall" in the legend
     box = _map_box(run, walls, maps)
     reach = 2.0 * float(np.hypot(*(box[1] - box[0]))) + float(np.abs(box).max())
     for ax, (name, br) in zip(axes.ravel(), maps.items(), strict=False):
@@ -238,8 +239,9 @@ def final_maps(run: ConditionRun, path: Path, title: str, walls: np.ndarray | No
                 ext = np.array([p0 - reach * d, p0 + reach * d])
                 ax.plot(ext[:, 0], ext[:, 1], zorder=2.5, **NO_EXTENT_STYLE)
                 continue
-            sty = STATUS_STYLE.get(kind, {"color": "k", "ls": "-", "lw": 1.5,
-                                          "label": "map line (not scored)"})
+            sty = dict(STATUS_STYLE.get(kind, {"color": "k", "ls": "-", "lw": 1.5,
+                                               "label": "map line (not scored)"}))
+            sty["label"] = sty["label"].replace("landmark", one)
             ax.plot(ext[:, 0], ext[:, 1], zorder=4 if kind == GHOST else 3,
                     solid_capstyle="round", **sty)
         head = f"{name}: {len(m)} lines"
@@ -258,7 +260,8 @@ def final_maps(run: ConditionRun, path: Path, title: str, walls: np.ndarray | No
     for ax in axes.ravel()[:n]:
         for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
             handles.setdefault(lab, h)
-    order = (["true walls", path_label] + [v["label"] for v in STATUS_STYLE.values()]
+    order = (["true walls", path_label]
+             + [v["label"].replace("landmark", one) for v in STATUS_STYLE.values()]
              + [NO_EXTENT_STYLE["label"]])
     labels = sorted(handles, key=lambda k: order.index(k) if k in order else len(order))
     if labels:

@@ -92,8 +92,8 @@ def figures_for(runs: dict[str, ConditionRun], out: Path) -> dict[str, list[tupl
          "Landmark RMSE of d_h per step ({c}; thesis Fig. 4.11)."),
         ("map", lambda r, p, c: F.final_maps(r, p, f"Final maps over the arena ({c})"),
          "Each back-end's final map ({c}), one panel per back-end: every line drawn as its "
-         "observed segment over the true walls and path; lines representing a wall solid blue, "
-         "duplicates dash-dotted purple, ghosts dashed red."),
+         "observed segment over the true walls and path; lines representing a landmark solid "
+         "blue, duplicates dash-dotted purple, ghosts dashed red."),
     ]
     pose_figs = [
         ("trajectories", lambda r, p, c: F.trajectories(r, p),
