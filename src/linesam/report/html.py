@@ -20,8 +20,8 @@ body{font-family:system-ui,-apple-system,Segoe UI,Helvetica,Arial,sans-serif;max
 margin:2em auto;padding:0 1em;color:#1a1a1a;line-height:1.45}
 h1{font-size:1.6em}h2{margin-top:1.6em;border-bottom:1px solid #ddd}
 table{border-collapse:collapse;margin:.8em 0;font-size:.88em;display:block;overflow-x:auto}
-th,td{border:1px solid #ccc;padding:.25em .5em;text-align:left;white-space:nowrap}
-th{white-space:normal;min-width:5em}
+th,td{border:1px solid #ccc;padding:.25em .4em;text-align:left;white-space:nowrap}
+th{white-space:normal;min-width:4em}
 th{background:#f0f3f7;cursor:pointer;user-select:none}th:hover{background:#dde5ef}
 th.asc::after{content:" \\25B2"}th.desc::after{content:" \\25BC"}
 tr:nth-child(even) td{background:#fafafa}img{max-width:100%;height:auto}
