@@ -1,5 +1,9 @@
-"""The marina report explains empty and failed maps in words."""
+"""The marina report: empty and failed maps explained in words, ghosts and duplicates in the
+table, and the figures (final maps, trajectories, the scan) readable on their own."""
 
+import pytest
+
+from conftest import marina_logs_folder
 from linesam.report.marina import map_explanations, report
 
 
@@ -94,3 +98,55 @@ def test_scan_figure_title_clear_of_the_colour_bar(monkeypatch):
     assert labels == ["extracted lines", "vehicle"]
     assert not ax.get_legend().get_window_extent(r).overlaps(ax.get_window_extent(r))
     plt.close(fig)
+
+
+_DATA = marina_logs_folder()
+
+
+@pytest.mark.skipif(not (_DATA / "_040825_1735_DGPS.log").exists(),
+                                  reason=f"the marina navigation logs are not at {_DATA}")
+def test_marina_figures_show_every_final_map_and_dead_reckoning_in_each_panel(
+        tmp_path, monkeypatch):
+    from pathlib import Path
+
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    import linesam.report.figures as F
+    import linesam.report.marina as M
+    from linesam.evaluation.marina import MarinaRunConfig, evaluate_marina
+
+    figs: dict[str, object] = {}
+
+    def keep(fig, path, dpi=120):
+        fig.canvas.draw()
+        figs[Path(path).name] = fig
+
+    monkeypatch.setattr(M, "save_figure", keep)
+    monkeypatch.setattr(F, "save_figure", keep)
+    ev = evaluate_marina(None, _DATA, True, ["dr", "ekf", "kf"], tmp_path,
+                         MarinaRunConfig.load(None), quiet=True, max_steps=25)
+    listed = [f for f, _ in M.figures(ev.run, ev.front_end, ev.walls, tmp_path)]
+    assert set(listed) == set(figs)
+    assert {"fig_marina_final_maps.png", "fig_marina_walls_found.png"} <= set(listed)
+    assert "fig_marina_maps.png" not in listed  # walls over time is named for what it is
+    # final maps: one panel per back-end with a map, its lines' segments over the walls
+    maps = figs["fig_marina_final_maps.png"]
+    with_map = [b for b, br in ev.run.backends.items() if len(br.estimates[-1].map)]
+    assert [ax.get_title().split(":")[0] for ax in maps.axes] == with_map
+    assert "dr" not in with_map and "kf" in with_map
+    for ax, name in zip(maps.axes, with_map, strict=True):
+        m = ev.run.backends[name].estimates[-1].map
+        segs = [ln for ln in ax.get_lines() if ln.get_color() in
+                {v["color"] for v in F.STATUS_STYLE.values()}]
+        assert len(segs) == int(np.all(np.isfinite(m.extents), axis=(1, 2)).sum())
+        walls = [ln for ln in ax.get_lines() if ln.get_label() == "true walls"
+                 or ln.get_color() == "0.72"]
+        assert len(walls) == len(ev.walls)
+    # trajectories: dead reckoning is in every panel, not a panel of its own
+    traj = figs["fig_marina_trajectories.png"]
+    assert [ax.get_title() for ax in traj.axes] == ["ekf"]
+    labels = {ln.get_label() for ln in traj.axes[0].get_lines()}
+    assert {"DGPS", "dead reckoning (dr)", "online estimate"} <= labels
+    for f in figs.values():
+        plt.close(f)

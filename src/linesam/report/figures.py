@@ -326,11 +326,22 @@ def pose_backends(run: ConditionRun) -> dict:
 
 
 #: the fixed styles of the trajectory panels (one back-end per panel, named in its title)
-_TRUTH = {"color": "k", "ls": "--", "lw": 1.2, "label": "truth"}
-_DR = {"color": "0.5", "ls": ":", "lw": 1.6, "label": "dead reckoning (dr)"}
-_ONLINE = {"color": "tab:blue", "ls": "-", "lw": 1.4, "label": "online estimate"}
-_SMOOTHED = {"color": "tab:red", "ls": (0, (1, 1)), "lw": 2.2,
-             "label": "final (smoothed) trajectory"}
+TRUTH_STYLE = {"color": "k", "ls": "--", "lw": 1.2, "label": "truth"}
+DR_STYLE = {"color": "0.5", "ls": ":", "lw": 1.6, "label": "dead reckoning (dr)"}
+ONLINE_STYLE = {"color": "tab:blue", "ls": "-", "lw": 1.4, "label": "online estimate"}
+SMOOTHED_STYLE = {"color": "tab:red", "ls": (0, (1, 1)), "lw": 2.2,
+                  "label": "final (smoothed) trajectory"}
+
+
+def figure_legend(fig, axes, ncol: int = 3) -> None:
+    """One legend for all panels, below them (off the data): each label once."""
+    handles: dict[str, object] = {}
+    for ax in axes:
+        for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
+            handles.setdefault(lab, h)
+    if handles:
+        fig.legend(list(handles.values()), list(handles), loc="upper center",
+                   bbox_to_anchor=(0.5, 0.0), ncol=min(ncol, len(handles)), fontsize=8)
 
 
 def trajectories(run: ConditionRun, path: Path, every: int = 5, cols: int = 3) -> None:
@@ -349,32 +360,26 @@ def trajectories(run: ConditionRun, path: Path, every: int = 5, cols: int = 3) -
     truth = np.array([s.true_pose for s in run.scenario.steps])
     for ax, (name, br) in zip(axes.ravel(), poses.items(), strict=False):
         _truth_walls(ax, run.scenario.truth, None, "walls")
-        ax.plot(truth[:, 0], truth[:, 1], zorder=3, **_TRUTH)
+        ax.plot(truth[:, 0], truth[:, 1], zorder=3, **TRUTH_STYLE)
         if dr is not None:
             q = np.array([e.pose for e in dr.estimates])
-            ax.plot(q[:, 0], q[:, 1], zorder=2, **_DR)
+            ax.plot(q[:, 0], q[:, 1], zorder=2, **DR_STYLE)
         p = np.array([e.pose for e in br.estimates])
-        ax.plot(p[:, 0], p[:, 1], zorder=4, **_ONLINE)
+        ax.plot(p[:, 0], p[:, 1], zorder=4, **ONLINE_STYLE)
         for k, e in enumerate(br.estimates[::every]):
             el = _ellipse(e.pose[:2], e.pose_cov[:2, :2])
-            ax.plot(el[:, 0], el[:, 1], "-", color=_ONLINE["color"], lw=0.6, alpha=0.7,
+            ax.plot(el[:, 0], el[:, 1], "-", color=ONLINE_STYLE["color"], lw=0.6, alpha=0.7,
                     zorder=4, label=f"95 % ellipse every {every} steps" if k == 0 else None)
         if br.result is not None and br.result.smoothed_trajectory is not None:
             sm = br.result.smoothed_trajectory
-            ax.plot(sm[:, 0], sm[:, 1], alpha=0.8, zorder=5, **_SMOOTHED)
+            ax.plot(sm[:, 0], sm[:, 1], alpha=0.8, zorder=5, **SMOOTHED_STYLE)
         ax.set_title(name)
         ax.set_aspect("equal", adjustable="box")
         ax.set_xlabel("X (m)")
         ax.set_ylabel("Y (m)")
         ax.tick_params(labelbottom=True, labelleft=True, labelsize=7)
         ax.grid(alpha=0.25)
-    handles: dict[str, object] = {}
-    for ax in axes.ravel()[:n]:
-        for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
-            handles.setdefault(lab, h)
-    if handles:
-        fig.legend(list(handles.values()), list(handles), loc="upper center",
-                   bbox_to_anchor=(0.5, 0.0), ncol=min(3, len(handles)), fontsize=8)
+    figure_legend(fig, axes.ravel()[:n])
     fig.suptitle(f"Trajectories, one panel per back-end ({run.name})")
     fig.tight_layout()
     save_figure(fig, path)

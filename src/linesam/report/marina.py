@@ -66,38 +66,44 @@ def figures(run, fe, walls, out: Path) -> list[tuple[str, str]]:
     ref = np.array([s.true_pose for s in steps])
     t = np.array([s.time for s in steps]) - steps[0].time
     poses = F.pose_backends(run)
-    # one panel per pose back-end: nothing drawn under another back-end's series
-    n = max(1, len(poses))
-    cols = min(3, n)
+    # one panel per pose back-end (dead reckoning in each, not a panel of its own, unless it
+    # is the only one): nothing drawn under another back-end's series
+    panels = {k: v for k, v in poses.items() if k != "dr"} or poses
+    dr = poses.get("dr") if "dr" not in panels else None
+    n = max(1, len(panels))
+    cols = min(4, n)
     rows = int(np.ceil(n / cols))
-    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 6.4 * rows), squeeze=False,
-                             sharex=True, sharey=True)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.4 * cols, 5.6 * rows + 0.6),
+                             squeeze=False, sharex=True, sharey=True)
     for ax in axes.ravel()[n:]:
         ax.remove()
-    for i, (ax, (name, br)) in enumerate(zip(axes.ravel(), poses.items(), strict=False)):
-        color, _ = F.style(name, i + 2)
+    for ax, (name, br) in zip(axes.ravel(), panels.items(), strict=False):
         _walls(ax, walls)
-        ax.plot(ref[:, 0], ref[:, 1], "--", color="k", lw=1.0, label="DGPS")
+        ax.plot(ref[:, 0], ref[:, 1], zorder=3, **{**F.TRUTH_STYLE, "label": "DGPS"})
+        if dr is not None:
+            q = np.array([e.pose for e in dr.estimates])
+            ax.plot(q[:, 0], q[:, 1], zorder=2, **F.DR_STYLE)
         p = np.array([e.pose for e in br.estimates])
-        ax.plot(p[:, 0], p[:, 1], "-", color=color, lw=1.1, label=f"{name} online")
+        ax.plot(p[:, 0], p[:, 1], zorder=4, **{**F.ONLINE_STYLE, "lw": 1.1})
         sm = br.result.smoothed_trajectory if br.result is not None else None
         if sm is not None:
-            ax.plot(sm[:, 0], sm[:, 1], ":", color="tab:red", lw=1.6,
-                    label=f"{name} smoothed (final)")
+            ax.plot(sm[:, 0], sm[:, 1], zorder=5, **{**F.SMOOTHED_STYLE, "lw": 1.6})
         ax.set_aspect("equal")
         ax.set_title(name)
         ax.set_xlabel("East (m)")
         ax.set_ylabel("North (m)")
-        ax.tick_params(labelbottom=True)
-        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=2)
-    fig.subplots_adjust(hspace=0.45)
-    fig.suptitle("Trajectories against DGPS over the (synthetic) wall map: online estimates, "
-                 "and smoothers' final trajectories")
+        ax.tick_params(labelbottom=True, labelleft=True, labelsize=7)
+    F.figure_legend(fig, axes.ravel()[:n], ncol=5)
+    fig.suptitle("Trajectories against DGPS over the (synthetic) wall map, one panel per "
+                 "back-end")
+    fig.tight_layout()
     save_figure(fig, out / "fig_marina_trajectories.png")
-    figs.append(("fig_marina_trajectories.png", "Trajectories against DGPS, one panel per "
-                 "back-end: the online estimate (solid) and, for the smoothers, the final "
-                 "smoothed trajectory (red dotted)."))
-    fig, axes = plt.subplots(n, 1, figsize=(8, 1.6 * n + 0.8), sharex=True, squeeze=False)
+    figs.append(("fig_marina_trajectories.png", "Trajectories against DGPS (black dashed), "
+                 "one panel per back-end: dead reckoning (grey dotted), the online estimate "
+                 "(blue) and, for the smoothers, the final smoothed trajectory (red dotted)."))
+    n_err = max(1, len(poses))  # every pose back-end, dead reckoning too
+    fig, axes = plt.subplots(n_err, 1, figsize=(8, 1.6 * n_err + 0.8), sharex=True,
+                             squeeze=False)
     for i, (ax, (name, br)) in enumerate(zip(axes[:, 0], poses.items(), strict=False)):
         color, _ = F.style(name, i + 2)
         ax.plot(t, [r["pos_err"] for r in br.steps], "-", color=color, lw=1,
