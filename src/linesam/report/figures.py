@@ -256,17 +256,10 @@ def final_maps(run: ConditionRun, path: Path, title: str, walls: np.ndarray | No
         ax.set_ylabel(axis_labels[1])
         ax.tick_params(labelbottom=True, labelleft=True, labelsize=7)
         ax.grid(alpha=0.25)
-    handles: dict[str, object] = {}
-    for ax in axes.ravel()[:n]:
-        for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
-            handles.setdefault(lab, h)
-    order = (["true walls", path_label]
-             + [v["label"].replace("landmark", one) for v in STATUS_STYLE.values()]
-             + [NO_EXTENT_STYLE["label"]])
-    labels = sorted(handles, key=lambda k: order.index(k) if k in order else len(order))
-    if labels:
-        fig.legend([handles[k] for k in labels], labels, loc="upper center",
-                   bbox_to_anchor=(0.5, 0.0), ncol=min(5, len(labels)), fontsize=8)
+    figure_legend(fig, axes.ravel()[:n], ncol=5, order=(
+        ["true walls", path_label]
+        + [v["label"].replace("landmark", one) for v in STATUS_STYLE.values()]
+        + [NO_EXTENT_STYLE["label"]]))
     axes[0, 0].set_xlim(box[0, 0], box[1, 0])
     axes[0, 0].set_ylim(box[0, 1], box[1, 1])
     fig.suptitle(title + (f" (empty maps: {', '.join(empty)})" if empty else ""))
@@ -333,15 +326,18 @@ SMOOTHED_STYLE = {"color": "tab:red", "ls": (0, (1, 1)), "lw": 2.2,
                   "label": "final (smoothed) trajectory"}
 
 
-def figure_legend(fig, axes, ncol: int = 3) -> None:
-    """One legend for all panels, below them (off the data): each label once."""
+def figure_legend(fig, axes, ncol: int = 3, order: list[str] | None = None) -> None:
+    """One legend for all panels, below them (off the data): each label once, those in
+    ``order`` first and in that order."""
     handles: dict[str, object] = {}
     for ax in axes:
         for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
             handles.setdefault(lab, h)
-    if handles:
-        fig.legend(list(handles.values()), list(handles), loc="upper center",
-                   bbox_to_anchor=(0.5, 0.0), ncol=min(ncol, len(handles)), fontsize=8)
+    first = [k for k in order or [] if k in handles]
+    labels = first + [k for k in handles if k not in first]
+    if labels:
+        fig.legend([handles[k] for k in labels], labels, loc="upper center",
+                   bbox_to_anchor=(0.5, 0.0), ncol=min(ncol, len(labels)), fontsize=8)
 
 
 def trajectories(run: ConditionRun, path: Path, every: int = 5, cols: int = 3) -> None:
