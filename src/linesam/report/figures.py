@@ -189,20 +189,28 @@ def _map_box(run: ConditionRun, walls: np.ndarray | None, maps: dict) -> np.ndar
     return np.array([lo - pad, hi + pad])
 
 
-def _truth_walls(ax, truth: GroundTruth, walls: np.ndarray | None, label: str) -> None:
-    """The true walls (and arcs), wide and light, below everything else."""
+def _truth_walls(ax, truth: GroundTruth, walls: np.ndarray | None, label: str,
+                 numbers: bool = False) -> None:
+    """The true walls (and arcs), wide and light, below everything else; ``numbers``: each
+    landmark's number (as in the visibility figure) beside its middle."""
     shapes = [lm.arc.polyline() if lm.arc is not None else lm.segment for lm in truth.landmarks]
     if not shapes and walls is not None:
         shapes = list(walls)
     for k, pts in enumerate(shapes):
         ax.plot(pts[:, 0], pts[:, 1], "-", color="0.72", lw=4.5, zorder=1,
                 solid_capstyle="butt", label=label if k == 0 else None)
+    if numbers:
+        for lm in truth.landmarks:
+            pts = lm.arc.polyline() if lm.arc is not None else lm.segment
+            mid = pts[len(pts) // 2] if lm.arc is not None else pts.mean(axis=0)
+            ax.annotate(str(lm.index), mid, xytext=(4, 4), textcoords="offset points",
+                        fontsize=8, weight="bold", color="0.3")
 
 
 def final_maps(run: ConditionRun, path: Path, title: str, walls: np.ndarray | None = None,
                axis_labels: tuple[str, str] = ("X (m)", "Y (m)"), cols: int = 4,
                noun: str = "landmarks", panel: tuple[float, float] = (3.9, 3.5),
-               path_label: str = "true path") -> None:
+               path_label: str = "true path", numbers: bool = True) -> None:
     """Each back-end's final map in its own panel (map frame, metres): every line drawn as its
     observed segment (``MapEstimate.extents``) over the true walls and the true path, coloured
     by what it represents (a wall, a duplicate of one, or a ghost: ``BackendRun.final_status``).
@@ -210,7 +218,8 @@ def final_maps(run: ConditionRun, path: Path, title: str, walls: np.ndarray | No
     faint; each panel's title counts the lines of each kind and those. ``walls``
     (W, 2, 2): the walls to draw when the scenario's truth has no landmarks; ``noun`` names
     the landmarks in the panel titles; ``panel``: one panel's size (inches); ``path_label``:
-    the legend's name of the reference path."""
+    the legend's name of the reference path; ``numbers``: label each landmark with its
+    number."""
     maps = {n: b for n, b in run.backends.items() if len(b.estimates[-1].map)}
     empty = [n for n in run.backends if n not in maps]
     n = max(1, len(maps))
@@ -225,7 +234,7 @@ def final_maps(run: ConditionRun, path: Path, title: str, walls: np.ndarray | No
     box = _map_box(run, walls, maps)
     reach = 2.0 * float(np.hypot(*(box[1] - box[0]))) + float(np.abs(box).max())
     for ax, (name, br) in zip(axes.ravel(), maps.items(), strict=False):
-        _truth_walls(ax, run.scenario.truth, walls, "true walls")
+        _truth_walls(ax, run.scenario.truth, walls, "true walls", numbers)
         if poses:
             p = np.array(poses)
             ax.plot(p[:, 0], p[:, 1], "-", color="0.35", lw=0.7, zorder=2, label=path_label)

@@ -142,7 +142,7 @@ def figures(run, fe, walls, out: Path) -> list[tuple[str, str]]:
                  "Final maps over the (synthetic) walls, one panel per back-end" if walls
                  is not None else "Final maps, one panel per back-end", walls,
                  ("East (m)", "North (m)"), cols=4, noun="walls", panel=(3.3, 5.0),
-                 path_label="DGPS track")
+                 path_label="DGPS track", numbers=False)
     figs.append(("fig_marina_final_maps.png", "Each back-end's final map, one panel per "
                  "back-end: every line drawn as its observed segment over the true walls and "
                  "the DGPS track; lines representing a wall solid blue, duplicates "
