@@ -82,6 +82,9 @@ def test_compare_side_by_side_with_paired_tests(tmp_path, capsys):
     rows = list(csv.reader((out / "compare.csv").open()))
     assert rows[0] == ["condition", "backend", "metric", "base", "changed"]
     assert len(rows) == 1 + len(res["rows"])
+    md = (out / "report.md").read_text()  # human labels in the report, keys in the files
+    assert "| kf | ghosts (final) |" in md and "| kf | duplicates (final) |" in md
+    assert "final_spurious" not in md and "mean_rmse_dh" not in md
     assert_self_contained((out / "report.html").read_text())
     assert main(["compare", str(a), str(tmp_path), "--out", str(tmp_path / "x")]) == 2
     err = capsys.readouterr().err
@@ -101,3 +104,21 @@ def test_attention_report_has_a_self_contained_html_twin(tmp_path):
     md, html = (out / "report.md").read_text(), (out / "report.html").read_text()
     assert_self_contained(html)
     assert html.count("data:image/png;base64,") == md.count("![") > 0
+
+
+def test_solve_graph_writes_a_self_contained_report(tmp_path):
+    run = tmp_path / "run"
+    assert main(["run", "--preset", "slam", "--conditions", "slam", "--backends", "batch",
+                 "--steps", "8", "--out", str(run), "--quiet"]) == 0
+    out = tmp_path / "solved"
+    assert main(["solve-graph", str(next(run.glob("graph_*.txt"))), "--out", str(out)]) == 0
+    solve = json.loads((out / "solve.json").read_text())
+    md, html = (out / "report.md").read_text(), (out / "report.html").read_text()
+    assert_self_contained(html)
+    assert html.count("data:image/png;base64,") == md.count("![") == 1
+    assert (out / "fig_graph.png").stat().st_size > 0
+    assert f"| poses | {solve['poses']} |" in md and f"| lines | {solve['lines']} |" in md
+    assert f"| iterations | {solve['iterations']} |" in md
+    assert ("| converged | yes |" if solve["converged"] else "| converged | no |") in md
+    # solve.json last: a folder with it is complete
+    assert (out / "solve.json").stat().st_mtime_ns >= (out / "report.html").stat().st_mtime_ns
