@@ -63,6 +63,31 @@ def test_voting_waits_until_the_sector_is_scanned():
     assert len(ex.extract(pose).z) == 0
 
 
+def test_voting_drops_fragments_shorter_than_min_length():
+    """A 2 m wall piece and a 12 m wall: with min_length 3 m only the long wall is a line, the
+    fragment's returns make no other line; with min_length 0 both are lines."""
+    walls = np.array([[[4.0, -6.0], [4.0, 6.0]], [[-6.0, 3.0], [-4.0, 3.0]]])
+    pose = np.zeros(3)
+    angles, hit, r = _synthetic_scan(walls, pose, n_beams=300, noise=0.02)
+    idx = np.flatnonzero(hit)
+
+    def lines(min_length):
+        ex = VotingExtractor(VotingConfig(buffer_angle_deg=360.0, min_votes=5,
+                                          min_length=min_length))
+        ex.add_beams(np.tile(pose, (len(angles), 1)), angles, np.arange(len(angles)) * 0.07,
+                     idx, r[idx], np.full(len(idx), 200.0))
+        out = ex.extract(pose)
+        return out, np.linalg.norm(out.segments[:, 1] - out.segments[:, 0], axis=1)
+
+    every, len_every = lines(0.0)
+    assert np.sum(len_every < 3.0) >= 1  # the fragment
+    assert np.any(np.abs(every.z[:, 1] - np.pi / 2) < 0.3)
+    kept, length = lines(3.0)
+    assert len(kept.z) >= 1 and np.all(length >= 3.0)
+    np.testing.assert_allclose(kept.z[:, 0], 4.0, atol=0.2)  # only the long wall's lines
+    np.testing.assert_allclose(kept.z[:, 1], 0.0, atol=0.05)
+
+
 @settings(max_examples=30, deadline=None)
 @given(st.floats(0.5, 10.0), st.floats(-np.pi, np.pi), st.integers(0, 1000))
 def test_tls_fit_and_covariance(rho, theta, seed):

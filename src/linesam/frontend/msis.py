@@ -16,7 +16,8 @@ resolution (``theta_step`` x ``rho_step``). The best cell is accepted when it ha
 inside the buffered sweep with ``edge_beams`` beams of margin at both ends (the head has swept
 past the line, and the line was not cut off by the start of the buffer); the line's Gaussian
 comes from the spread of the cells its voters voted for near the peak (plus the cell's
-quantisation variance); its voters are removed from the buffer, and the search repeats (at most
+quantisation variance); a line whose voters span less than ``min_length`` is dropped as a
+fragment; its voters are removed from the buffer, and the search repeats (at most
 ``max_lines`` per extraction).
 """
 
@@ -61,6 +62,13 @@ class VotingConfig(ConfigSection):
     max_lines: Annotated[int, Range(1, 1000)] = 10
     window_cells: Annotated[int, Range(0, 100)] = 3
     edge_beams: Annotated[int, Range(0, 10_000)] = 3
+    #: shortest segment [m] a line is accepted from (0: any). A sector edge cuts walls short:
+    #: on the marina sector re-simulation (true poses, 150 steps, sonar seeds 0-3 and
+    #: 100000-100003) lines under 3 m had RMS angle errors of 7.8-8.4 deg against a modelled
+    #: 4.1 deg (their vote spread is confined to the peak window), 50-70 % lay over 1 m d_h from
+    #: their wall; a sweeping 90 deg sector made 10 of ~345 lines that short per 4 seeds, the
+    #: continuous scan none of ~480. Their voters are consumed, so they make no other line.
+    min_length: Annotated[float, Range(0.0, 1000.0)] = 3.0
 
 
 def beam_returns(bins: NDArray, bin_size: float, cfg: BeamConfig) -> tuple[NDArray, NDArray,
@@ -220,11 +228,14 @@ class VotingExtractor:
                 deferred |= support
                 blocked[best] = True
                 continue
-            found += 1
             line, R = self._gaussian(voters, ret_u, cell_u, alive, t_best, r_best, n_rho)
             pts = np.stack([o[voters, 0] + buf.r[voters] * np.cos(b[voters]),
                             o[voters, 1] + buf.r[voters] * np.sin(b[voters])], axis=1)
             s = project_to_line(line, pts)
+            if s.max() - s.min() < c.min_length:  # a fragment (see VotingConfig.min_length)
+                alive[voters] = False
+                continue
+            found += 1
             foot = line[0] * np.array([np.cos(line[1]), np.sin(line[1])])
             dirv = np.array([-np.sin(line[1]), np.cos(line[1])])
             out_z.append(line)
