@@ -119,6 +119,13 @@ def load_walls() -> NDArray:
     return np.array(data["walls"], dtype=float).reshape(-1, 2, 2)
 
 
+def wall_origin() -> tuple[float, float]:
+    """The shipped wall map's map-frame origin: (latitude, longitude) [deg] of its first fix."""
+    data = json.loads(resources.files("linesam.data").joinpath(WALLS_FILE).read_text())
+    lat, lon = data["origin_lat_lon"]
+    return float(lat), float(lon)
+
+
 def walls_document(walls: NDArray, origin: tuple[float, float],
                    cfg: WallMapConfig = WallMapConfig()) -> dict:
     return {
