@@ -1,3 +1,5 @@
+import functools
+
 import numpy as np
 import pytest
 from hypothesis import settings
@@ -29,18 +31,64 @@ def rng():
     return np.random.default_rng(12345)
 
 
-def marina_logs_folder():
-    """Where the tests find the marina navigation logs: ``$LINESAM_TEST_MARINA`` (a folder of
-    logs), the dataset cache (``linesam data path stpere``, after ``linesam data fetch
-    stpere``), else ``shared/datasets/stpere-marina`` beside the checkout."""
+REAL_LOGS_REASON = ("the real St. Pere marina logs are not at hand ($LINESAM_TEST_MARINA, the "
+                    "dataset cache after `linesam data fetch stpere`, or "
+                    "../shared/datasets/stpere-marina); the format tests run on the synthetic "
+                    "mission instead")
+
+
+def real_marina_folder():
+    """The folder of the real marina navigation logs, or ``None``: ``$LINESAM_TEST_MARINA`` (a
+    folder of logs), the dataset cache (``linesam data path stpere``, after ``linesam data
+    fetch stpere``), else ``shared/datasets/stpere-marina`` beside the checkout. A synthetic
+    mission (its manifest) is never taken for the real logs."""
     import os
     from pathlib import Path
 
     from linesam.datasets.fetch import data_path
+    from linesam.datasets.marina.synthetic import is_synthetic
 
-    if os.environ.get("LINESAM_TEST_MARINA"):
-        return Path(os.environ["LINESAM_TEST_MARINA"])
-    cache = data_path("stpere")
-    if (cache / "_040825_1735_DVL.log").exists():
-        return cache
-    return Path(__file__).resolve().parents[1].parent / "shared" / "datasets" / "stpere-marina"
+    env = os.environ.get("LINESAM_TEST_MARINA")
+    candidates = [Path(env)] if env else [
+        data_path("stpere"),
+        Path(__file__).resolve().parents[1].parent / "shared" / "datasets" / "stpere-marina"]
+    for c in candidates:
+        if (c / "_040825_1735_DVL.log").exists() and not is_synthetic(c):
+            return c
+    return None
+
+
+#: steps of the tests' synthetic mission: enough for every format test (1200 beams after 5 s)
+SYNTHETIC_STEPS = 60
+
+
+@functools.cache
+def synthetic_marina_folder():
+    """A SYNTHETIC mission (``linesam data synth stpere``, seed 0, :data:`SYNTHETIC_STEPS`
+    steps) written once per test session into a temporary folder removed at exit."""
+    import atexit
+    import shutil
+    import tempfile
+    from pathlib import Path
+
+    from linesam.datasets.marina.synthetic import SyntheticMissionConfig, write_mission
+
+    folder = Path(tempfile.mkdtemp(prefix="linesam-synthetic-marina-"))
+    atexit.register(shutil.rmtree, folder, True)
+    write_mission(folder, 0, SyntheticMissionConfig(steps=SYNTHETIC_STEPS))
+    return folder
+
+
+def marina_logs_folder():
+    """Marina navigation logs for the tests that need only their format: the real logs
+    (:func:`real_marina_folder`) when at hand, else the synthetic mission."""
+    return real_marina_folder() or synthetic_marina_folder()
+
+
+@pytest.fixture
+def real_marina():
+    """The real logs' folder; the test is skipped (with the reason) without them."""
+    folder = real_marina_folder()
+    if folder is None:
+        pytest.skip(REAL_LOGS_REASON)
+    return folder

@@ -12,14 +12,15 @@ from linesam.datasets.marina.sonar_sim import SonarSimConfig
 from linesam.datasets.marina.walls import load_walls
 from linesam.evaluation.attention import MarinaAttention, marina_seed
 
-DATA = marina_logs_folder()
-needs_data = pytest.mark.skipif(not (DATA / "_040825_1735_DVL.log").exists(),
-                                reason=f"the marina navigation logs are not at {DATA}")
+
+@pytest.fixture(scope="module")
+def nav():
+    """The real logs when at hand, else the synthetic mission: only their format matters."""
+    return marina_logs_folder()
 
 
-@needs_data
-def test_sector_scan_stays_in_its_sector_and_keeps_the_beam_budget():
-    logs = load_logs(DATA)
+def test_sector_scan_stays_in_its_sector_and_keeps_the_beam_budget(nav):
+    logs = load_logs(nav)
     mc = MarinaConfig()
     sim = SectorScanSimulator(logs, load_walls(), mc, SonarSimConfig(), 0,
                               np.deg2rad(60.0), max_steps=12)
@@ -38,9 +39,8 @@ def test_sector_scan_stays_in_its_sector_and_keeps_the_beam_budget():
     assert sim.done and len(sim) == 12
 
 
-@needs_data
-def test_marina_closed_loop_reproducible_and_equal_budget():
-    cfg = MarinaAttention(str(DATA), steps=8)
+def test_marina_closed_loop_reproducible_and_equal_budget(nav):
+    cfg = MarinaAttention(str(nav), steps=8)
     a = marina_seed(cfg, ["continuous", "salience"], 3)
     b = marina_seed(cfg, ["continuous", "salience"], 3)
     assert a["salience"]["pans_deg"] == b["salience"]["pans_deg"]

@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import marina_logs_folder
+from conftest import REAL_LOGS_REASON, marina_logs_folder, real_marina_folder
 from linesam.cli import main
 from linesam.datasets.marina.logs import (
     LineCounts,
@@ -45,28 +45,38 @@ from linesam.geometry import d_h
 from linesam.geometry.segments import segment_lines
 from linesam.geometry.transforms import between
 
-DATA = marina_logs_folder()
-needs_data = pytest.mark.skipif(not (DATA / "_040825_1735_DVL.log").exists(),
-                                reason=f"the marina navigation logs are not at {DATA}")
+
+@pytest.fixture(scope="module")
+def nav():
+    """Logs for the format tests: the real ones when at hand, else the synthetic mission."""
+    return marina_logs_folder()
 
 
 @pytest.fixture(scope="module")
-def logs():
-    return load_logs(DATA)
+def logs(nav):
+    return load_logs(nav)
 
 
-@needs_data
-def test_every_line_of_the_real_logs_is_accounted_for(logs):
-    c = logs.counts()
+@pytest.fixture(scope="module")
+def real_logs():
+    """The real logs, for the tests of their numbers (skipped, with the reason, without)."""
+    folder = real_marina_folder()
+    if folder is None:
+        pytest.skip(REAL_LOGS_REASON)
+    return load_logs(folder)
+
+
+def test_every_line_of_the_real_logs_is_accounted_for(real_logs):
+    c = real_logs.counts()
     assert c["DVL"]["data"] == 5045 and c["MTI"]["data"] == 33457
     assert c["DGPS"]["data"] == 3342 and c["IS_timestamps"]["data"] == 46259
     for name, fname in (("DVL", "DVL"), ("MTI", "MTI"), ("DGPS", "DGPS")):
-        n_lines = len((DATA / f"_040825_1735_{fname}.log").read_bytes().splitlines())
+        n_lines = len((real_logs.folder / f"_040825_1735_{fname}.log").read_bytes().splitlines())
         assert c[name]["total"] == n_lines
     assert c["DVL"]["invalid_bottom"] == 84 and c["DVL"]["invalid_water"] == 161
-    assert logs.setup.n_bins == 500 and np.isclose(np.rad2deg(logs.setup.step), 1.8)
-    assert np.all(np.isnan(logs.dvl["bottom_vx_mps"][logs.dvl["bottom_valid"] == 0]))
-    assert np.nanmax(np.abs(logs.dvl["bottom_vx_mps"])) < 2.0  # cm/s -> m/s
+    assert real_logs.setup.n_bins == 500 and np.isclose(np.rad2deg(real_logs.setup.step), 1.8)
+    assert np.all(np.isnan(real_logs.dvl["bottom_vx_mps"][real_logs.dvl["bottom_valid"] == 0]))
+    assert np.nanmax(np.abs(real_logs.dvl["bottom_vx_mps"])) < 2.0  # cm/s -> m/s
 
 
 def test_nmea_positions():
@@ -74,58 +84,54 @@ def test_nmea_positions():
                                [42 + 12.225 / 60, 3 + 6.2832 / 60])
 
 
-@needs_data
-def test_dgps_frame_and_dead_reckoning(logs):
-    gt = dgps_ground_truth(logs)
+def test_dgps_frame_and_dead_reckoning(real_logs):
+    gt = dgps_ground_truth(real_logs)
     np.testing.assert_allclose(gt.xy[0], 0.0, atol=1e-9)
     assert 600 < np.sum(np.hypot(*np.diff(gt.xy, axis=0).T)) < 800
     m = MountingConfig()
-    dr = dead_reckoning(logs, m, gt.at(np.array([logs.dvl["time"][0]]))[0])
+    dr = dead_reckoning(real_logs, m, gt.at(np.array([real_logs.dvl["time"][0]]))[0])
     err = np.hypot(*(dr.at(gt.time)[:, :2] - gt.xy).T)
     assert np.sqrt(np.mean(err**2)) < 4.5  # the default mounting is the joint fit
 
 
-@needs_data
-def test_mounting_joint_fit_on_the_real_logs(logs):
+def test_mounting_joint_fit_on_the_real_logs(real_logs):
     m = MountingConfig()
-    est = estimate_mounting(logs)
+    est = estimate_mounting(real_logs)
     # the defaults are the fit, and the fit is at the minimum of the DR error
     assert abs(est["compass_offset_deg"] - m.compass_offset_deg) < 0.05
     assert abs(est["dvl_yaw_deg"] - m.dvl_yaw_deg) < 0.05 and est["dvl_flip_y"] == m.dvl_flip_y
     assert est["dr_rmse_m"] <= 4.5
-    assert abs(dr_rmse(logs, m) - est["dr_rmse_m"]) < 0.01
+    assert abs(dr_rmse(real_logs, m) - est["dr_rmse_m"]) < 0.01
     for dd in (-1.0, 1.0):  # moving the determined difference raises the error
-        assert dr_rmse(logs, dataclasses.replace(m, dvl_yaw_deg=m.dvl_yaw_deg + dd)) > \
+        assert dr_rmse(real_logs, dataclasses.replace(m, dvl_yaw_deg=m.dvl_yaw_deg + dd)) > \
             est["dr_rmse_m"] + 0.1
     # a common rotation of both angles leaves dead reckoning unchanged: undetermined
     common = dataclasses.replace(m, compass_offset_deg=m.compass_offset_deg + 7.0,
                                  dvl_yaw_deg=m.dvl_yaw_deg + 7.0)
-    assert abs(dr_rmse(logs, common) - est["dr_rmse_m"]) < 1e-3
+    assert abs(dr_rmse(real_logs, common) - est["dr_rmse_m"]) < 1e-3
     w = est["hessian_eigenvalues"]
     assert abs(w[0]) < 1e-6 * w[1] and w[1] > 1.0
     assert abs(abs(est["hessian_eigenvectors"][0][0]) - np.sqrt(0.5)) < 1e-3
 
 
-@needs_data
-def test_shipped_wall_map_is_the_generated_one(logs, tmp_path):
-    walls = generate_walls(dgps_ground_truth(logs).xy)
+def test_shipped_wall_map_is_the_generated_one(real_logs, tmp_path):
+    walls = generate_walls(dgps_ground_truth(real_logs).xy)
     np.testing.assert_allclose(load_walls(), walls, atol=1e-3)
     doc = json.loads((Path(__file__).resolve().parents[1] / "src" / "linesam" / "data"
                       / "marina_walls_synthetic.json").read_text())
     assert doc["synthetic"] is True and "SYNTHETIC" in doc["description"]
     out = tmp_path / "walls.json"
-    assert main(["marina-walls", "--nav", str(DATA), "--out", str(out),
+    assert main(["marina-walls", "--nav", str(real_logs.folder), "--out", str(out),
                  "--figure", str(tmp_path / "w.png")]) == 0
     assert json.loads(out.read_text())["walls"] == doc["walls"]
     assert (tmp_path / "w.png").stat().st_size > 10_000
 
 
-@needs_data
-def test_wall_map_geometry(logs):
+def test_wall_map_geometry(real_logs):
     """No wall crosses (or comes within 2.5 m of) the DGPS track, no two walls cross."""
     from shapely.geometry import LineString
 
-    track = dgps_ground_truth(logs).xy
+    track = dgps_ground_truth(real_logs).xy
     walls = load_walls()
     assert len(walls) >= 30
     line = LineString(track)
@@ -155,7 +161,6 @@ def _short_logs(logs, n):
     return dataclasses.replace(logs, is_timestamps=Table(ts.path, cols, LineCounts(len(sel))))
 
 
-@needs_data
 def test_simulated_log_round_trip_and_wall_recovery(logs, tmp_path):
     short = _short_logs(logs, 1200)
     m = MountingConfig()
@@ -264,10 +269,9 @@ def _best_aligned_rmse(est, ref):
     return float(np.sqrt(np.mean(np.sum((rot - r) ** 2, axis=-1), axis=1)).min())
 
 
-@needs_data
-def test_marina_command_end_to_end(tmp_path, capsys):
+def test_marina_command_end_to_end(nav, tmp_path, capsys):
     out = tmp_path / "m"
-    code = main(["marina", "--simulate-sonar", "--nav", str(DATA), "--backends",
+    code = main(["marina", "--simulate-sonar", "--nav", str(nav), "--backends",
                  "dr,ekf,isam2,kf", "--max-steps", "25", "--out", str(out), "--quiet"])
     assert code == 0
     doc = json.loads((out / "results.json").read_text())
@@ -317,11 +321,10 @@ def test_marina_command_errors(tmp_path, capsys):
     assert not (tmp_path / "o2" / "results.json").exists()
 
 
-@needs_data
-def test_marina_with_a_broken_sonar_log_writes_nothing(tmp_path, capsys):
+def test_marina_with_a_broken_sonar_log_writes_nothing(nav, tmp_path, capsys):
     data = tmp_path / "d"
     data.mkdir()
-    for f in DATA.iterdir():
+    for f in nav.iterdir():
         (data / f.name).symlink_to(f)
     (data / "_040825_1735_IS.log").write_text("% h\n1093455407.0 1 0.0 1 2 3\n")
     out = tmp_path / "o"
@@ -331,7 +334,6 @@ def test_marina_with_a_broken_sonar_log_writes_nothing(tmp_path, capsys):
     assert not (out / "results.json").exists() and not (out / "report.md").exists()
 
 
-@needs_data
 def test_pointcloud_route_on_the_marina(logs, tmp_path):
     short = _short_logs(logs, 800)
     m = MountingConfig()
@@ -348,7 +350,6 @@ def test_pointcloud_route_on_the_marina(logs, tmp_path):
     assert min(best) < 0.5
 
 
-@needs_data
 def test_motion_correction_from_a_backend_estimate(logs, tmp_path):
     from linesam.backends import Context, create
 
@@ -371,7 +372,6 @@ def test_motion_correction_from_a_backend_estimate(logs, tmp_path):
     assert len(za) != len(zb) or not np.allclose(za, zb)  # the placement really changed
 
 
-@needs_data
 def test_merged_event_stream(logs, tmp_path):
     from linesam.datasets.marina.logs import event_stream
 
@@ -385,11 +385,12 @@ def test_merged_event_stream(logs, tmp_path):
         if ev.source == "IS":
             assert ev.beam[1].shape == (500,)
     assert np.all(np.diff(times) >= 0)
-    assert counts == {"DVL": 5045, "MTI": 33457, "DGPS": 3342, "IS": 300}
+    c = logs.counts()
+    assert counts == {"DVL": c["DVL"]["data"], "MTI": c["MTI"]["data"],
+                      "DGPS": c["DGPS"]["data"], "IS": 300}
 
 
-@needs_data
-def test_marina_command_with_in_loop_motion_correction(tmp_path, capsys):
+def test_marina_command_with_in_loop_motion_correction(nav, tmp_path, capsys):
     # "estimate": the pose back-ends place the beams with their own estimate (their own stream
     # of lines); the baseline keeps the dead-reckoning stream
     res = {}
@@ -397,7 +398,7 @@ def test_marina_command_with_in_loop_motion_correction(tmp_path, capsys):
         cfg = tmp_path / f"{mode}.toml"
         cfg.write_text(f'[marina]\nmotion_correction = "{mode}"\n')
         out = tmp_path / mode
-        code = main(["marina", "--simulate-sonar", "--nav", str(DATA), "--backends", "dr,ekf",
+        code = main(["marina", "--simulate-sonar", "--nav", str(nav), "--backends", "dr,ekf",
                      "--max-steps", "20", "--config", str(cfg), "--out", str(out), "--quiet"])
         assert code == 0
         res[mode] = with_marina_timing(json.loads((out / "results.json").read_text()))
@@ -411,32 +412,30 @@ def test_marina_command_with_in_loop_motion_correction(tmp_path, capsys):
     assert ekf_a["summary"]["online_ate_raw_m"] != ekf_b["summary"]["online_ate_raw_m"]
 
 
-@needs_data
-def test_marina_results_json_is_identical_across_runs_but_for_timing(tmp_path):
+def test_marina_results_json_is_identical_across_runs_but_for_timing(nav, tmp_path):
     docs = []
     for k in range(2):
         out = tmp_path / f"r{k}"
-        assert main(["marina", "--simulate-sonar", "--nav", str(DATA), "--backends", "dr,ekf,kf",
+        assert main(["marina", "--simulate-sonar", "--nav", str(nav), "--backends", "dr,ekf,kf",
                      "--max-steps", "12", "--out", str(out), "--quiet"]) == 0
         text = (out / "results.json").read_text()
         docs.append(text[:text.index(',\n "timing": ')])
     assert docs[0] == docs[1]
 
 
-@needs_data
-def test_odometry_covariance_matches_the_dead_reckoning_error(logs):
+def test_odometry_covariance_matches_the_dead_reckoning_error(real_logs):
     """The marina odometry's position variance (DVL + ``position_walk_std``) against the error
     of the dead-reckoned relative motion to DGPS (with the MTi heading) over steps of the marina's
     1.73 s during the sonar log, summed over 1 and 32 steps in the map frame: white (the sums
     grow as the modelled variance does) and of the modelled size (0.075, the former default,
     gives 3.5-4x too little)."""
     m = MountingConfig()
-    gt = dgps_ground_truth(logs)
-    head = Heading(logs, m)
-    t0 = max(logs.dvl["time"][0], logs.mti["time"][0], gt.time[0])
-    t1 = min(logs.dvl["time"][-1], logs.mti["time"][-1], gt.time[-1])
-    dr = dead_reckoning(logs, m, gt.at(np.array([t0]))[0], t0)
-    sonar = logs.is_timestamps["time"]
+    gt = dgps_ground_truth(real_logs)
+    head = Heading(real_logs, m)
+    t0 = max(real_logs.dvl["time"][0], real_logs.mti["time"][0], gt.time[0])
+    t1 = min(real_logs.dvl["time"][-1], real_logs.mti["time"][-1], gt.time[-1])
+    dr = dead_reckoning(real_logs, m, gt.at(np.array([t0]))[0], t0)
+    sonar = real_logs.is_timestamps["time"]
     t = np.arange(max(t0, sonar[0]), min(t1, sonar[-1]), 1.73)
     true = np.column_stack([gt.at(t), head.at(t)])
     odo = [dr.odometry(a, b, m) for a, b in itertools.pairwise(t)]

@@ -40,13 +40,15 @@ def default_nav() -> str:
                else cache)
 
 
-def require_nav(nav: str) -> str:
-    """``nav`` if it holds the marina navigation logs; else an error that says how to get them."""
+def require_nav(nav: str, flag: str = "--nav") -> str:
+    """``nav`` if it holds the marina navigation logs; else an error that says how to get them
+    (``flag``: the option that names the folder)."""
     from linesam.datasets.marina.logs import PREFIX
 
     if not (Path(nav) / f"{PREFIX}DGPS.log").exists():
         raise LinesamError(f"{nav}: no marina navigation logs there (run `linesam data fetch "
-                           "stpere`, or give --nav DIR with the logs)")
+                           f"stpere`, or give {flag} DIR with the logs; offline, `linesam data "
+                           "synth stpere DIR` writes a SYNTHETIC mission to give instead)")
     return nav
 
 

@@ -51,6 +51,7 @@ def cmd_marina(args: argparse.Namespace) -> int:
 def cmd_mounting(args: argparse.Namespace) -> int:
     from linesam.evaluation.marina import estimate_mounting
 
+    require_nav(args.data, "--data")  # missing logs: how to get them
     print(json.dumps(estimate_mounting(Path(args.data)), indent=1))
     return 0
 

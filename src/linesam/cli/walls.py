@@ -6,13 +6,20 @@ import argparse
 from importlib import resources
 from pathlib import Path
 
-from linesam.cli.common import default_nav
+from linesam.cli.common import default_nav, require_nav
 from linesam.data import WALLS_FILE
+from linesam.errors import LinesamError
 
 
 def cmd_walls(args: argparse.Namespace) -> int:
     from linesam.report.marina import make_wall_map
 
+    require_nav(args.nav)  # missing logs: how to get them
+    from linesam.datasets.marina.synthetic import is_synthetic
+
+    if is_synthetic(args.nav) and Path(args.out).resolve() == Path(_shipped()).resolve():
+        raise LinesamError(f"{args.nav} is a SYNTHETIC mission: its track does not regenerate "
+                           "the shipped wall map (give --out FILE)")
     res = make_wall_map(Path(args.nav), Path(args.out),
                         Path(args.figure) if args.figure else None)
     print(f"{res['walls']} walls -> {res['json']}"
@@ -20,8 +27,12 @@ def cmd_walls(args: argparse.Namespace) -> int:
     return 0
 
 
+def _shipped() -> str:
+    return str(resources.files("linesam.data").joinpath(WALLS_FILE))
+
+
 def register(sub) -> None:
-    shipped = str(resources.files("linesam.data").joinpath(WALLS_FILE))
+    shipped = _shipped()
     p = sub.add_parser("marina-walls", help="regenerate the synthetic marina wall map",
                        description="Build the SYNTHETIC marina wall map from the recorded DGPS "
                        "track (the outline of the free water the track sweeps, simplified into "

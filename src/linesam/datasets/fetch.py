@@ -10,6 +10,10 @@ Cache: ``$LINESAM_DATA`` if set, else the user data directory (``platformdirs``,
 ``~/.local/share/linesam``), one sub-folder per dataset; ``--data-dir`` overrides both.
 ``$LINESAM_DATA_URL`` replaces every source by one base URL (``{url}/{file}`` for single files,
 ``{url}/{archive}`` for the archive): used by the tests with a server on 127.0.0.1.
+
+Downloads use the standard library (``urllib.request``; proxies from the environment), each
+into a ``.part`` file beside its target that is renamed once complete and removed on any
+failure, with a stall timeout per file and an overall timeout per fetch.
 """
 
 from __future__ import annotations
@@ -156,34 +160,115 @@ def _sources(ds: Dataset) -> tuple[str, str]:
     return ds.mirror_base, ds.archive_url
 
 
-def _download(url: str, target: Path, progress: bool) -> None:
-    """Download ``url`` to ``target`` atomically (pooch's HTTP downloader; no hash here: the
-    caller verifies)."""
-    import pooch
+#: default stall timeout [s]: a file whose download makes no progress for this long fails
+STALL_TIMEOUT_S = 30.0
+#: default overall timeout [s] of one fetch (every file and the archive)
+TOTAL_TIMEOUT_S = 1800.0
 
-    fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".part")
-    os.close(fd)
+
+class DownloadError(Exception):
+    """One download failed: ``reason`` in words; ``host_down`` when the host itself did not
+    answer (no name, no connection, no response), so its other files need not be tried."""
+
+    def __init__(self, reason: str, host_down: bool = False) -> None:
+        super().__init__(reason)
+        self.reason = reason
+        self.host_down = host_down
+
+
+def _reason(exc: BaseException, stall_s: float) -> DownloadError:
+    """A urllib/socket failure as a :class:`DownloadError` in words."""
+    import socket
+    import urllib.error
+
+    if isinstance(exc, DownloadError):
+        return exc
+    if isinstance(exc, urllib.error.HTTPError):
+        return DownloadError(f"HTTP {exc.code} {exc.reason}")
+    cause = exc.reason if isinstance(exc, urllib.error.URLError) else exc
+    if isinstance(cause, socket.gaierror):
+        return DownloadError("cannot resolve the host name (no network or no DNS?)", True)
+    if isinstance(cause, TimeoutError | socket.timeout):
+        return DownloadError(f"no data for {stall_s:g} s (stall timeout)", True)
+    if isinstance(cause, ConnectionRefusedError):
+        return DownloadError("connection refused", True)
+    if isinstance(cause, OSError):
+        return DownloadError(f"network error: {cause.strerror or cause}", True)
+    return DownloadError(_why(exc) if isinstance(exc, Exception) else type(exc).__name__, True)
+
+
+def _download(url: str, target: Path, progress: bool, stall_s: float = STALL_TIMEOUT_S,
+              deadline: float | None = None, max_bytes: int = -1) -> None:
+    """Download ``url`` to ``target`` atomically (a ``.part`` file beside it, renamed once
+    complete; removed on any failure). No hash here: the caller verifies.
+
+    Fails with :class:`DownloadError` when no byte arrives for ``stall_s`` seconds (connecting,
+    waiting for the answer, or in the body), when ``time.monotonic()`` passes ``deadline``
+    (checked between reads: a fetch ends at most one stall timeout after it), on an HTTP error,
+    a body shorter than its ``Content-Length``, or more than ``max_bytes`` (>= 0) bytes."""
+    import time
+    import urllib.request
+
+    from tqdm import tqdm
+
+    from linesam import __version__
+    from linesam.io import atomic_path
+
+    def left() -> float:
+        if deadline is None:
+            return stall_s
+        rest = deadline - time.monotonic()
+        if rest <= 0:
+            raise DownloadError("overall timeout reached", True)
+        return min(stall_s, rest)
+
+    req = urllib.request.Request(url, headers={"User-Agent": f"linesam/{__version__}"})
     try:
-        pooch.HTTPDownloader(progressbar=progress, timeout=60)(url, tmp, None)
-        os.replace(tmp, target)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+        with urllib.request.urlopen(req, timeout=left()) as resp:
+            size = int(resp.headers.get("Content-Length") or -1)
+            if max_bytes >= 0 and size > max_bytes:
+                raise DownloadError(f"{size} bytes offered, {max_bytes} expected")
+            with atomic_path(target, suffix=".part") as tmp, tmp.open("wb") as out, tqdm(
+                    total=size if size >= 0 else None, unit="B", unit_scale=True,
+                    desc=target.name, disable=not progress, leave=False) as bar:
+                got = 0
+                while True:
+                    left()
+                    block = resp.read1(1 << 16)
+                    if not block:
+                        break
+                    got += len(block)
+                    if max_bytes >= 0 and got > max_bytes:
+                        raise DownloadError(f"more than the {max_bytes} bytes expected")
+                    out.write(block)
+                    bar.update(len(block))
+                if size >= 0 and got < size:
+                    raise DownloadError(f"truncated: {got} of {size} bytes")
+    except Exception as exc:  # every network failure, in words
+        raise _reason(exc, stall_s) from None
+
+
+def _host(url: str) -> str:
+    from urllib.parse import urlsplit
+
+    return urlsplit(url).netloc or url
 
 
 def _from_archive(ds: Dataset, url: str, want: list[DataFile], folder: Path,
-                  progress: bool, log) -> list[str]:
+                  progress: bool, log, stall_s: float = STALL_TIMEOUT_S,
+                  deadline: float | None = None) -> tuple[list[str], str | None]:
     """Download the publisher's zip, extract the wanted members (by file name) that verify;
-    returns the names taken."""
+    returns the names taken and why the archive failed (``None`` if it did not)."""
     taken: list[str] = []
     with tempfile.TemporaryDirectory(dir=folder, prefix=".archive-") as tmpd:
         zpath = Path(tmpd) / "archive.zip"
         try:
-            _download(url, zpath, progress)
+            _download(url, zpath, progress, stall_s, deadline)
             zf = zipfile.ZipFile(zpath)
-        except Exception as exc:  # any download or zip failure: report it
-            log(f"  archive {url}: {_why(exc)}")
-            return taken
+        except (DownloadError, zipfile.BadZipFile) as exc:
+            why = exc.reason if isinstance(exc, DownloadError) else f"not a zip file ({exc})"
+            log(f"  archive {url}: {why}")
+            return taken, why
         with zf:
             members = {Path(m).name: m for m in zf.namelist() if not m.endswith("/")}
             for f in want:
@@ -197,51 +282,85 @@ def _from_archive(ds: Dataset, url: str, want: list[DataFile], folder: Path,
                     taken.append(f.name)
                 else:
                     log(f"  archive member {members[f.name]}: hash mismatch, not used")
-    return taken
+    return taken, None
 
 
 def _why(exc: Exception) -> str:
     return str(exc).splitlines()[0] if str(exc) else type(exc).__name__
 
 
+def remedies(name: str, data_dir: str | Path | None = None) -> str:
+    """What to do when a dataset cannot be downloaded (one sentence per remedy)."""
+    folder = data_path(name, data_dir)
+    return (f"Without network access: copy the files into {folder} (`linesam data path {name}`;"
+            f" they are verified by `linesam data fetch {name}`), or serve them from a machine "
+            "you can reach and set LINESAM_DATA_URL to that base URL (each file is fetched as "
+            "URL/FILE); or run offline on a SYNTHETIC mission in the same format: `linesam data "
+            f"synth {name} DIR`, then `linesam marina --simulate-sonar --nav DIR --out OUT`.")
+
+
 def fetch(name: str, data_dir: str | Path | None = None, progress: bool = True,
-          log=print) -> dict[str, str]:
+          log=print, stall_s: float = STALL_TIMEOUT_S,
+          timeout_s: float = TOTAL_TIMEOUT_S) -> dict[str, str]:
     """Download and verify every file of dataset ``name`` not yet in the cache.
 
-    Returns the per-file status afterwards. A required file that no source supplies with the
-    right hash raises :class:`LinesamError`; an optional one (the sonar log) is reported.
+    Each file fails after ``stall_s`` seconds without progress; the whole fetch after
+    ``timeout_s`` seconds (plus at most one stall). Once a host did not answer (no name, no
+    connection, a stall), its other files are not tried. Returns the per-file status
+    afterwards. A required file that no source supplies with the right hash raises
+    :class:`LinesamError` naming why and the remedies (:func:`remedies`); an optional one (the
+    sonar log) is reported.
     """
+    import time
+
     ds = dataset(name)
     folder = data_path(name, data_dir)
     try:
         folder.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise LinesamError(f"data folder {folder} cannot be created: {exc.strerror}") from None
+    deadline = time.monotonic() + timeout_s
     mirror, archive = _sources(ds)
     todo = [f for f in ds.files if not verify(f, folder / f.name)]
+    reasons: dict[str, str] = {}  # host -> the first failure seen there
+    down: set[str] = set()
     for f in todo:
         target = folder / f.name
         url = f"{mirror}/{f.name}"
+        if _host(url) in down:
+            continue
         try:
-            _download(url, target, progress)
-        except Exception as exc:  # network errors of every kind: try the next
-            log(f"  {url}: {_why(exc)}")
+            _download(url, target, progress, stall_s, deadline, f.size)
+        except DownloadError as exc:
+            log(f"  {url}: {exc.reason}")
+            reasons.setdefault(_host(url), exc.reason)
+            if exc.host_down:
+                down.add(_host(url))
+                log(f"  {_host(url)} is not answering: its other files are not tried")
             continue
         if verify(f, target):
             log(f"  {f.name}: downloaded and verified")
         else:
             log(f"  {url}: hash mismatch, not used")
+            reasons.setdefault(_host(url), f"{f.name}: hash mismatch")
             target.unlink()
     left = [f for f in todo if not verify(f, folder / f.name)]
-    if left:
+    if left and time.monotonic() < deadline:
         log(f"  {len(left)} file(s) not from the mirror; trying the publisher's archive")
-        for n in _from_archive(ds, archive, left, folder, progress, log):
+        taken, why = _from_archive(ds, archive, left, folder, progress, log, stall_s, deadline)
+        for n in taken:
             log(f"  {n}: extracted and verified")
+        if why is not None:
+            reasons.setdefault(_host(archive), why)
+    elif left:
+        reasons.setdefault(_host(archive), "not tried: overall timeout reached")
     st = status(name, data_dir)
     missing = [f.name for f in ds.files if f.required and st[f.name] != "ok"]
     if missing:
-        raise LinesamError(f"dataset {name}: {', '.join(missing)} could not be downloaded "
-                           f"from {mirror} or {archive} (see the messages above)")
+        why = "; ".join(f"{h}: {r}" for h, r in reasons.items()) or "no source had them"
+        raise LinesamError(f"dataset {name}: {len(missing)} file(s) not downloaded "
+                           f"({', '.join(missing)}) from {mirror} or {archive}: {why}. "
+                           f"{remedies(name, data_dir)}")
     return st
 
 

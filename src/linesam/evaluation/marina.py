@@ -39,6 +39,7 @@ from linesam.datasets.marina.scenario import (
     marina_steps,
 )
 from linesam.datasets.marina.sonar_sim import SonarSimConfig, write_is_log
+from linesam.datasets.marina.synthetic import mission_label
 from linesam.datasets.marina.walls import load_walls
 from linesam.errors import ConfigError, InputError
 from linesam.evaluation.experiment import (
@@ -180,6 +181,7 @@ def evaluate_marina(data: Path | None, nav: Path, simulate: bool, backends: list
               "evaluation": cfg.evaluation.to_dict(), "backends": cfg.backends}
     result: dict[str, Any] = {
         "dataset": "marina", "sonar": "simulated (SYNTHETIC walls)" if simulate else "recorded",
+        "navigation": mission_label(logs.folder),  # "recorded", or a SYNTHETIC mission
         "log_lines": {**logs.counts(), "IS": {"data": fe.counts.data,
                                               "comments": fe.counts.comments,
                                               "blank": fe.counts.blank}},

@@ -21,6 +21,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
+from linesam.datasets.marina.synthetic import mission_label
 from linesam.evaluation.attention import (
     GOAL,
     MARINA_BASELINE,
@@ -380,9 +381,11 @@ def write_marina_attention(cfg: MarinaAttention, policies: list[str], seeds: lis
          if r["first_detection_step"][lab] is not None], float)).size else None),
         "detected": int(v.size)} for lab in labels} for p, rows in per_seed.items()}
     beams = per_seed[base][0]["beams"]
+    nav = mission_label(cfg.nav)  # "recorded", or a SYNTHETIC mission
     data: dict[str, Any] = {
         "linesam_version": __version__, "dataset": "marina", "baseline": base,
-        "backend": cfg.backend, "policies": policies, "seeds": seeds, "n_seeds": len(seeds),
+        "navigation": nav, "backend": cfg.backend, "policies": policies, "seeds": seeds,
+        "n_seeds": len(seeds),
         "seeds_label": seeds_label or f"{seeds[0]}-{seeds[-1]}", "steps": cfg.steps,
         "command": command,
         "intro": ("The MSIS is re-simulated beam by beam along the recorded track "
@@ -390,7 +393,9 @@ def write_marina_attention(cfg: MarinaAttention, policies: list[str], seeds: lis
                   "the SYNTHETIC wall map): `continuous` is the recorded set-up's 360 deg "
                   f"scan; the other policies choose a {cfg.sector_deg:g} deg sector each "
                   "step. Seeds are the sonar simulator's noise (speckle, noise floor, "
-                  "spurious returns); the track and the navigation logs are the recording's."),
+                  "spurious returns); "
+                  + ("the track and the navigation logs are the recording's." if nav ==
+                     "recorded" else f"the track and the navigation logs are a {nav}.")),
         "budget": (f"every policy gets the recording's beams at the recording's beam times: "
                    f"{per_seed[base][0]['beams_per_ping']} beams per step, {beams} beams per "
                    f"run ({cfg.steps} steps); the head steps 1.8 deg per beam, so a policy "

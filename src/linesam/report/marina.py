@@ -193,8 +193,11 @@ def _f(v, fmt):
 def report(res: dict[str, Any], figs) -> str:
     fe = res["front_end"]
     lines = [
-        "# linesam: St. Pere Pescador marina",
+        "# linesam: St. Pere Pescador marina"
+        + (" (SYNTHETIC mission)" if "SYNTHETIC" in res.get("navigation", "") else ""),
         "",
+        *([f"Navigation logs: **{res['navigation']}**.", ""]
+          if "SYNTHETIC" in res.get("navigation", "") else []),
         f"Sonar: **{res['sonar']}**. {res['steps']} steps over {res['mission_s']:.0f} s of "
         "mission. Trajectory errors are against DGPS at the step times: *raw* in the map frame "
         "(every back-end starts at the first DGPS fix with the MTi heading), *aligned* after the "

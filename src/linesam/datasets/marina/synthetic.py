@@ -55,7 +55,7 @@ _SETUP_ROW = "50 0.1 0.03141592653590"  # the published sonar set-up: 50 m, 0.1 
 class SyntheticMissionConfig(ConfigSection):
     """Parameters of :func:`write_mission` (SI units unless the name says otherwise)."""
 
-    steps: Annotated[int, Range(2, 100_000)] = 300  # sonar steps of step_beams beams
+    steps: Annotated[int, Range(1, 100_000)] = 300  # sonar steps of step_beams beams
     step_beams: Annotated[int, Range(1, 10_000)] = 25
     speed_mps: Annotated[float, Range(0.01, 5.0)] = 0.22
     speed_variation: Annotated[float, Range(0.0, 0.9)] = 0.15  # relative std, 30 s correlation
