@@ -345,7 +345,9 @@ def fetch(name: str, data_dir: str | Path | None = None, progress: bool = True,
             reasons.setdefault(_host(url), f"{f.name}: hash mismatch")
             target.unlink()
     left = [f for f in todo if not verify(f, folder / f.name)]
-    if left and time.monotonic() < deadline:
+    if left and _host(archive) in down:
+        log(f"  the publisher's archive is on {_host(archive)} too: not tried")
+    elif left and time.monotonic() < deadline:
         log(f"  {len(left)} file(s) not from the mirror; trying the publisher's archive")
         taken, why = _from_archive(ds, archive, left, folder, progress, log, stall_s, deadline)
         for n in taken:
