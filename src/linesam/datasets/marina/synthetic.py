@@ -62,7 +62,7 @@ class SyntheticMissionConfig(ConfigSection):
     wall_distance_m: Annotated[float, Range(1.0, 30.0)] = 8.0
     corner_smoothing_m: Annotated[float, Range(0.0, 50.0)] = 3.0  # Gaussian, along the route
     side_slip_std_deg: Annotated[float, Range(0.0, 45.0)] = 3.0  # heading - course, 60 s corr.
-    start_time: float = 946728000.0  # 2000-01-01T12:00:00Z: no real mission's date
+    start_time: Annotated[float, Range(0.0, 4e9)] = 946728000.0  # 2000-01-01T12:00:00Z
     lead_s: Annotated[float, Range(0.0, 600.0)] = 3.0  # navigation before the first beam
     beam_period_s: Annotated[float, Range(1e-3, 10.0)] = 0.068
     beam_jitter_s: Annotated[float, Range(0.0, 1.0)] = 0.002
@@ -76,7 +76,8 @@ class SyntheticMissionConfig(ConfigSection):
     dvl_period_s: Annotated[float, Range(1e-3, 10.0)] = 0.66
     dvl_bottom_std_cmps: Annotated[float, Range(0.0, 500.0)] = 3.0
     dvl_water_std_cmps: Annotated[float, Range(0.0, 500.0)] = 8.0
-    current_cmps: tuple[float, float] = (3.0, -2.0)  # east, north
+    current_cmps: tuple[Annotated[float, Range(-500.0, 500.0)],  # east
+                        Annotated[float, Range(-500.0, 500.0)]] = (3.0, -2.0)  # north
     dvl_bottom_dropout: Annotated[float, Range(0.0, 1.0)] = 0.02
     dvl_water_dropout: Annotated[float, Range(0.0, 1.0)] = 0.03
     altitude_m: Annotated[float, Range(0.1, 100.0)] = 1.9  # DVL height above the bottom
