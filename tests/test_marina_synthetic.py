@@ -165,3 +165,11 @@ def test_missing_logs_give_the_fetch_hint(tmp_path, capsys):
         assert "linesam data fetch stpere" in err and "linesam data synth stpere DIR" in err
         assert err.count("\n") == 1 and "cannot read" not in err, err
     assert not (tmp_path / "o").exists() and not (tmp_path / "a").exists()
+
+
+def test_registry_dataset_on_it_says_synthetic(mission):
+    from linesam.datasets.registry import dataset_info
+
+    info, source = dataset_info(f"marina:{mission}")
+    scen = info.load(source, seed=1, max_steps=3)
+    assert len(scen.steps) == 3 and "SYNTHETIC mission" in scen.metadata["navigation"]

@@ -7,6 +7,8 @@ voting front-end with dead-reckoned motion correction (:func:`~.scenario.build_s
 the truth is empty (no wall map of the real marina). Without it, the MSIS is simulated beam by
 beam at the recorded beam times over the SYNTHETIC wall map, continuous 360 deg scan
 (:class:`~.sector_sim.SectorScanSimulator`, noise from ``seed``); the truth is that wall map.
+The metadata's ``navigation`` says whether the logs are recorded or a SYNTHETIC mission
+(``linesam data synth``).
 """
 
 from __future__ import annotations
@@ -30,10 +32,15 @@ def default_folder() -> Path:
 def load(source: str | None = None, seed: int = 0, max_steps: int | None = None) -> Scenario:
     """The registry's loader: the marina from the logs in ``source`` (see the module
     docstring), its first ``max_steps`` steps if given (``None``: the whole mission)."""
+    from linesam.datasets.marina.synthetic import mission_label
+
     logs = load_logs(Path(source) if source else default_folder())
     cfg = MarinaConfig() if max_steps is None else MarinaConfig(max_steps=max_steps)
+    label = {"navigation": mission_label(logs.folder)}  # "recorded", or a SYNTHETIC mission
     if logs.is_path.exists():
-        return build_scenario(logs, logs.is_path, cfg)[0]
+        scen = build_scenario(logs, logs.is_path, cfg)[0]
+        scen.metadata.update(label)
+        return scen
     from linesam.datasets.marina.sector_sim import SectorScanSimulator
     from linesam.datasets.marina.sonar_sim import SonarSimConfig
     from linesam.datasets.marina.walls import load_walls
@@ -42,7 +49,8 @@ def load(source: str | None = None, seed: int = 0, max_steps: int | None = None)
                               2 * np.pi, max_steps or 0)
     steps = [sim.step(None) for _ in range(len(sim))]
     return Scenario("marina", steps, sim.truth,
-                    {**sim.metadata(), "initial_pose": np.asarray(sim.initial_pose, float)})
+                    {**sim.metadata(), "initial_pose": np.asarray(sim.initial_pose, float),
+                     **label})
 
 
 __all__ = ["default_folder", "load"]
