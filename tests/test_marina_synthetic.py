@@ -137,6 +137,10 @@ def test_synth_command_and_refusals(tmp_path, capsys):
     assert (real / f"{PREFIX}DGPS.log").read_text() == "1 2 3\n"
     assert main(["data", "synth", "nope", str(tmp_path / "x")]) == 2
     assert "available: stpere" in capsys.readouterr().err
+    # no recorded sonar log in a synthetic mission: say so, and how to run it
+    assert main(["marina", "--nav", str(out), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "a SYNTHETIC mission has none" in err and "--simulate-sonar" in err
     # the shipped wall map is not regenerated from a synthetic track
     assert main(["marina-walls", "--nav", str(out)]) == 2
     assert "SYNTHETIC mission" in capsys.readouterr().err

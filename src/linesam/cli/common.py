@@ -60,7 +60,10 @@ def real_sonar_folder(nav: str) -> str:
     folder = Path(nav)
     log = folder / f"{PREFIX}IS.log"
     if not log.exists():
+        from linesam.datasets.marina.synthetic import is_synthetic
+
         hint = ("run `linesam data fetch stpere`" if not (folder / f"{PREFIX}DGPS.log").exists()
+                else "a SYNTHETIC mission has none" if is_synthetic(folder)
                 else "the download of the sonar log did not succeed")
         raise LinesamError(f"{log}: no recorded sonar log ({hint}); give --data DIR with "
                            "it, or --simulate-sonar to run on a simulated one")
