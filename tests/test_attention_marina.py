@@ -12,15 +12,16 @@ from linesam.datasets.marina.sonar_sim import SonarSimConfig
 from linesam.datasets.marina.walls import load_walls
 from linesam.evaluation.attention import MarinaAttention, marina_seed
 
+DATA = marina_logs_folder()  # the real logs when at hand, else the synthetic mission
+# only the logs' format matters here; with the synthetic mission standing in, the guard below
+# no longer skips (kept so that tests written against it still read the same)
+needs_data = pytest.mark.skipif(not (DATA / "_040825_1735_DVL.log").exists(),
+                                reason=f"the marina navigation logs are not at {DATA}")
 
-@pytest.fixture(scope="module")
-def nav():
-    """The real logs when at hand, else the synthetic mission: only their format matters."""
-    return marina_logs_folder()
 
-
-def test_sector_scan_stays_in_its_sector_and_keeps_the_beam_budget(nav):
-    logs = load_logs(nav)
+@needs_data
+def test_sector_scan_stays_in_its_sector_and_keeps_the_beam_budget():
+    logs = load_logs(DATA)
     mc = MarinaConfig()
     sim = SectorScanSimulator(logs, load_walls(), mc, SonarSimConfig(), 0,
                               np.deg2rad(60.0), max_steps=12)
@@ -39,8 +40,9 @@ def test_sector_scan_stays_in_its_sector_and_keeps_the_beam_budget(nav):
     assert sim.done and len(sim) == 12
 
 
-def test_marina_closed_loop_reproducible_and_equal_budget(nav):
-    cfg = MarinaAttention(str(nav), steps=8)
+@needs_data
+def test_marina_closed_loop_reproducible_and_equal_budget():
+    cfg = MarinaAttention(str(DATA), steps=8)
     a = marina_seed(cfg, ["continuous", "salience"], 3)
     b = marina_seed(cfg, ["continuous", "salience"], 3)
     assert a["salience"]["pans_deg"] == b["salience"]["pans_deg"]
