@@ -156,6 +156,7 @@ def test_marina_run_on_it_is_labelled(mission, tmp_path):
     report = (out / "report.md").read_text()
     assert report.startswith("# linesam: St. Pere Pescador marina (SYNTHETIC mission)")
     assert "Navigation logs: **SYNTHETIC mission" in report
+    assert "along the synthetic trajectory" in report and "recorded trajectory" not in report
 
 
 def test_missing_logs_give_the_fetch_hint(tmp_path, capsys):

@@ -241,8 +241,9 @@ def report(res: dict[str, Any], figs) -> str:
                   + (f"; the thesis's constant p_D with the same settings: "
                      f"{const['final_found']} walls." if const else ".")]
     if "SYNTHETIC" in res["sonar"]:
+        track = "synthetic" if "SYNTHETIC" in res.get("navigation", "") else "recorded"
         lines += ["", "The wall map and the sonar log are SYNTHETIC (simulated along the "
-                  "recorded trajectory); map errors are against that synthetic map."]
+                  f"{track} trajectory); map errors are against that synthetic map."]
     lines += ["", "Log lines parsed: " + "; ".join(
         f"{k}: {v['data']} data, {v['comments']} comment, {v['blank']} blank"
         + (f" ({v['invalid_bottom']} rows with invalid bottom velocity, {v['invalid_water']} "
