@@ -178,3 +178,13 @@ def test_registry_dataset_on_it_says_synthetic(mission):
     info, source = dataset_info(f"marina:{mission}")
     scen = info.load(source, seed=1, max_steps=3)
     assert len(scen.steps) == 3 and "SYNTHETIC mission" in scen.metadata["navigation"]
+
+
+def test_attention_on_it_is_labelled(mission, tmp_path):
+    out = tmp_path / "a"
+    assert main(["attention", "--dataset", f"marina:{mission}", "--seeds", "0-1", "--steps", "4",
+                 "--policies", "salience", "--jobs", "1", "--out", str(out), "--quiet"]) == 0
+    doc = json.loads((out / "attention.json").read_text())
+    assert "SYNTHETIC mission" in doc["navigation"]
+    assert "along the synthetic track" in doc["intro"] and "recorded track" not in doc["intro"]
+    assert "are a SYNTHETIC mission" in (out / "report.md").read_text()

@@ -388,7 +388,8 @@ def write_marina_attention(cfg: MarinaAttention, policies: list[str], seeds: lis
         "n_seeds": len(seeds),
         "seeds_label": seeds_label or f"{seeds[0]}-{seeds[-1]}", "steps": cfg.steps,
         "command": command,
-        "intro": ("The MSIS is re-simulated beam by beam along the recorded track "
+        "intro": ("The MSIS is re-simulated beam by beam along the "
+                  + ("recorded" if nav == "recorded" else "synthetic") + " track "
                   "(linesam.datasets.marina.sector_sim, the echo model of sonar_sim over "
                   "the SYNTHETIC wall map): `continuous` is the recorded set-up's 360 deg "
                   f"scan; the other policies choose a {cfg.sector_deg:g} deg sector each "
