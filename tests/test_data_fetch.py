@@ -324,3 +324,19 @@ def test_unknown_dataset_and_data_dir_override(tmp_path, capsys, monkeypatch):
     assert main(["data", "path", "stpere"]) == 0
     default = capsys.readouterr().out.strip()
     assert default.endswith("stpere") and "linesam" in default
+
+
+def test_a_file_larger_than_registered_is_not_downloaded(server, synthetic_registry, tmp_path,
+                                                         monkeypatch, capsys):
+    root, url = server
+    for f in NAV:
+        shutil.copy(synthetic_registry / f.name, root / f.name)
+    setup = root / "_040825_1735_SETUP.log"
+    size = setup.stat().st_size
+    setup.write_bytes(b"x" * (size + 100))  # Content-Length says more than the registry
+    monkeypatch.setenv("LINESAM_DATA_URL", url)
+    data = tmp_path / "d"
+    err, _ = _fetch_error(["data", "fetch", "stpere", "--quiet", "--data-dir", str(data)], capsys)
+    assert f"{size + 100} bytes offered, {size} expected" in err and "1 file(s)" in err
+    assert not (data / "stpere" / setup.name).exists() and _parts(data) == []
+    assert (data / "stpere" / "_040825_1735_DGPS.log").exists()  # the others are kept
