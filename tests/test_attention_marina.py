@@ -12,7 +12,9 @@ from linesam.datasets.marina.sonar_sim import SonarSimConfig
 from linesam.datasets.marina.walls import load_walls
 from linesam.evaluation.attention import MarinaAttention, marina_seed
 
-DATA = marina_logs_folder()
+DATA = marina_logs_folder()  # the real logs when at hand, else the synthetic mission
+# only the logs' format matters here; with the synthetic mission standing in, the guard below
+# no longer skips (kept so that tests written against it still read the same)
 needs_data = pytest.mark.skipif(not (DATA / "_040825_1735_DVL.log").exists(),
                                 reason=f"the marina navigation logs are not at {DATA}")
 

@@ -40,13 +40,15 @@ def default_nav() -> str:
                else cache)
 
 
-def require_nav(nav: str) -> str:
-    """``nav`` if it holds the marina navigation logs; else an error that says how to get them."""
+def require_nav(nav: str, flag: str = "--nav") -> str:
+    """``nav`` if it holds the marina navigation logs; else an error that says how to get them
+    (``flag``: the option that names the folder)."""
     from linesam.datasets.marina.logs import PREFIX
 
     if not (Path(nav) / f"{PREFIX}DGPS.log").exists():
         raise LinesamError(f"{nav}: no marina navigation logs there (run `linesam data fetch "
-                           "stpere`, or give --nav DIR with the logs)")
+                           f"stpere`, or give {flag} DIR with the logs; offline, `linesam data "
+                           "synth stpere DIR` writes a SYNTHETIC mission to give instead)")
     return nav
 
 
@@ -58,7 +60,10 @@ def real_sonar_folder(nav: str) -> str:
     folder = Path(nav)
     log = folder / f"{PREFIX}IS.log"
     if not log.exists():
+        from linesam.datasets.marina.synthetic import is_synthetic
+
         hint = ("run `linesam data fetch stpere`" if not (folder / f"{PREFIX}DGPS.log").exists()
+                else "a SYNTHETIC mission has none" if is_synthetic(folder)
                 else "the download of the sonar log did not succeed")
         raise LinesamError(f"{log}: no recorded sonar log ({hint}); give --data DIR with "
                            "it, or --simulate-sonar to run on a simulated one")

@@ -233,8 +233,11 @@ def report(res: dict[str, Any], figs) -> str:
     cols = with_values([c for c in COLS if scored or c[0] not in _MAP_SCORES],
                        [d["summary"] for d in res["backends"].values()])
     lines = [
-        "# linesam: St. Pere Pescador marina",
+        "# linesam: St. Pere Pescador marina"
+        + (" (SYNTHETIC mission)" if "SYNTHETIC" in res.get("navigation", "") else ""),
         "",
+        *([f"Navigation logs: **{res['navigation']}**.", ""]
+          if "SYNTHETIC" in res.get("navigation", "") else []),
         f"Sonar: **{res['sonar']}**. {res['steps']} steps over {res['mission_s']:.0f} s of "
         "mission. Trajectory errors are against DGPS at the step times: *raw* in the map frame "
         "(every back-end starts at the first DGPS fix with the MTi heading), *aligned* after the "
@@ -280,8 +283,9 @@ def report(res: dict[str, Any], figs) -> str:
                   + (f"; the thesis's constant p_D with the same settings: "
                      f"{const['final_found']} walls." if const else ".")]
     if "SYNTHETIC" in res["sonar"]:
+        track = "synthetic" if "SYNTHETIC" in res.get("navigation", "") else "recorded"
         lines += ["", "The wall map and the sonar log are SYNTHETIC (simulated along the "
-                  "recorded trajectory); map errors are against that synthetic map."]
+                  f"{track} trajectory); map errors are against that synthetic map."]
     lines += ["", "Log lines parsed: " + "; ".join(
         f"{k}: {v['data']} data, {v['comments']} comment, {v['blank']} blank"
         + (f" ({v['invalid_bottom']} rows with invalid bottom velocity, {v['invalid_water']} "
