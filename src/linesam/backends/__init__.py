@@ -60,6 +60,8 @@ BUILTIN: dict[str, Declared] = {
                    "Sec. 4.5)", uses_true_pose=True),
     "phd": Declared("gmphd_map:GMPHDMap", "GM-PHD line mapping with the true pose (thesis "
                     "Sec. 4.5)", uses_true_pose=True),
+    "rbphd": Declared("rbphd:RBPHDSLAM", "RB-PHD-SLAM: particles over the trajectory, a "
+                      "GM-PHD line map each"),
     "submap": Declared("submap_slam:SubmapSLAM", "EKF sub-map SLAM with sequential map "
                        "joining"),
     "ukf": Declared("ukf_slam:UKFSLAM", "UKF-SLAM, pose + line map, branch-aware sigma "

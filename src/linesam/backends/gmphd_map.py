@@ -34,13 +34,12 @@ merges (label of the heaviest), which gives extracted landmarks a stable identit
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Annotated
+from typing import Annotated, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
 
 from linesam.association import gate, inv2
-from linesam.association.hypothesiser import aligned_innovations, map_d2
 from linesam.backends.base import Context, Estimate, Estimator, MapEstimate, register
 from linesam.backends.kf_map import joseph_update
 from linesam.backends.mapping import map_frame_measurements
@@ -225,41 +224,96 @@ def phd_update(
 ) -> tuple[Mixture, NDArray]:
     """One GM-PHD measurement update, vectorised over components and measurements.
 
-    ``p_d`` (J,) detection probability per component. Returns the updated mixture (missed
-    detections first, then one component per gated measurement-component pair) and, per
-    measurement, the share of it explained by the existing components (for birth).
+    ``z`` (M, 2), ``R`` (M, 2, 2) and ``seg`` (M, 2, 2) are map-frame lines, their covariances
+    and measured end points; ``p_d`` (J,) the detection probability per component. Returns the
+    updated mixture (missed detections first, then one component per gated
+    measurement-component pair) and, per measurement, the share of it explained by the existing
+    components (for birth). :func:`phd_update_groups` is the same update of many independent
+    mixtures at once (one per particle of ``rbphd``).
     """
+    upd = _update(mix, z[:, None], R[:, None], lambda rows, cols: seg[rows], p_d, kappa, gate2,
+                  None, 1)
+    return upd.mixture, upd.explained[0]
+
+
+class GroupUpdate(NamedTuple):
+    """:func:`phd_update_groups`: the updated mixture (with its components' group), and per
+    group and measurement (G, M) the share of the measurement explained by the group's
+    components and the PHD denominator ``kappa + sum_j p_D w_j q_j(z)``."""
+
+    mixture: Mixture
+    group: NDArray[np.int64]
+    explained: NDArray[np.float64]
+    denominator: NDArray[np.float64]
+
+
+def phd_update_groups(
+    mix: Mixture, group: NDArray, z: NDArray, R: NDArray, seg: NDArray, p_d: NDArray,
+    kappa: float, gate2: float,
+) -> GroupUpdate:
+    """The update of :func:`phd_update` applied to ``G`` independent mixtures stored as one:
+    component ``j`` belongs to mixture ``group[j]`` (in ``0..G-1``) and is updated with that
+    group's measurements ``z[group[j]]`` (``z`` (G, M, 2), ``R`` (G, M, 2, 2), ``seg`` (G, M,
+    2, 2): the same M measurements written in each group's map frame, e.g. with each
+    particle's pose). Vectorised over groups, components and measurements."""
+    group = np.asarray(group, dtype=np.int64)
+    G = z.shape[0]
+    zc = np.swapaxes(z[group], 0, 1)  # (M, J, 2): each component's own group's measurements
+    Rc = np.swapaxes(R[group], 0, 1)
+    return _update(mix, zc, Rc, lambda rows, cols: seg[group[cols], rows], p_d, kappa, gate2,
+                   group, G)
+
+
+def _update(mix: Mixture, zc: NDArray, Rc: NDArray, seg_of, p_d: NDArray, kappa: float,
+            gate2: float, group: NDArray | None, G: int) -> GroupUpdate:
+    """The GM-PHD update with measurement ``m`` of component ``j`` ``zc[m, j]``, ``Rc[m, j]``
+    (broadcast over ``j`` when shared) and end points ``seg_of(rows, cols)``; the sums over
+    components run per group (one group when ``group`` is None)."""
+    M = zc.shape[0]
     missed = mix.take(slice(None))
     missed.w = (1.0 - p_d) * mix.w
-    if len(z) == 0 or len(mix) == 0:
-        return missed, np.zeros(len(z))
-    inn = aligned_innovations(mix.m, mix.P, z, R)
-    nu, S_inv, det, d2, R_al = inn.nu, inn.S_inv, inn.det, map_d2(inn), inn.R_aligned
+    grp = np.zeros(len(mix), dtype=np.int64) if group is None else group
+    if M == 0 or len(mix) == 0:
+        return GroupUpdate(missed, grp, np.zeros((G, M)), np.full((G, M), kappa))
+    J = len(mix)
+    z_al, flip = align_to(mix.m[None, :, :], zc)  # each measurement in each component's chart
+    R_al = flip_covariance(np.broadcast_to(Rc, (M, J, 2, 2)), flip)
+    nu = z_al - mix.m[None]
+    S_inv, det = inv2(mix.P[None] + R_al)
+    d2 = np.einsum("mki,mkij,mkj->mk", nu, S_inv, nu)
     q = np.exp(-0.5 * d2) / (2.0 * np.pi * np.sqrt(det))
     q = np.where(d2 <= gate2, q, 0.0)
     num = p_d[None, :] * mix.w[None, :] * q  # (M, J)
-    denom = kappa + num.sum(axis=1, keepdims=True)
-    w_upd = num / denom
-    explained = w_upd.sum(axis=1)
+    if group is None:
+        denom = kappa + num.sum(axis=1, keepdims=True)  # (M, 1)
+        w_upd = num / denom
+        explained = w_upd.sum(axis=1)[None, :]
+        denominator = denom.T
+    else:
+        flat = (group[None, :] * M + np.arange(M)[:, None]).ravel()  # (group, measurement)
+        denominator = kappa + np.bincount(flat, num.ravel(), G * M).reshape(G, M)
+        w_upd = num / denominator[group].T
+        explained = np.bincount(flat, w_upd.ravel(), G * M).reshape(G, M)
     rows, cols = np.nonzero(num > 0)
     P = mix.P[cols]
     K = P @ S_inv[rows, cols]
     m = mix.m[cols] + np.einsum("kij,kj->ki", K, nu[rows, cols])
     P_upd = joseph_update(P, K, R_al[rows, cols])
-    ext = merge_extent(m, np.concatenate([mix.extent[cols], seg[rows]], axis=1))
+    ext = merge_extent(m, np.concatenate([mix.extent[cols], seg_of(rows, cols)], axis=1))
     upd = Mixture(w_upd[rows, cols], m, P_upd, mix.label[cols], ext)
-    return Mixture.concat([missed, upd]), explained
+    return GroupUpdate(Mixture.concat([missed, upd]), np.concatenate([grp, grp[cols]]),
+                       explained, denominator)
 
 
-def _merge_d2(mix: Mixture, Pinv: NDArray, heads: NDArray) -> NDArray:
-    """Merge distances (B, N): ``(m_i - m_j)^T P_i^-1 (m_i - m_j)`` for each head ``j`` of
-    ``heads`` (B,) and every component ``i``, ``m_i`` and ``P_i`` written in ``j``'s chart."""
-    mj = mix.m[heads]
-    flip = np.abs(angle_diff(mix.m[None, :, 1], mj[:, None, 1])) > np.pi / 2
-    dr = np.where(flip, -mix.m[None, :, 0], mix.m[None, :, 0]) - mj[:, None, 0]
-    dt = angle_diff(mix.m[None, :, 1] + np.where(flip, np.pi, 0.0), mj[:, None, 1])
-    off = np.where(flip, -Pinv[None, :, 0, 1], Pinv[None, :, 0, 1])
-    return Pinv[None, :, 0, 0] * dr * dr + 2.0 * off * dr * dt + Pinv[None, :, 1, 1] * dt * dt
+def _pair_d2(mix: Mixture, Pinv: NDArray, i: NDArray, j: NDArray) -> NDArray:
+    """Merge distances ``(m_i - m_j)^T P_i^-1 (m_i - m_j)`` of components ``i`` to heads ``j``
+    (index arrays broadcast together), ``m_i`` and ``P_i`` written in ``j``'s chart."""
+    mi, mj, Pi = mix.m[i], mix.m[j], Pinv[i]
+    flip = np.abs(angle_diff(mi[..., 1], mj[..., 1])) > np.pi / 2
+    dr = np.where(flip, -mi[..., 0], mi[..., 0]) - mj[..., 0]
+    dt = angle_diff(mi[..., 1] + np.where(flip, np.pi, 0.0), mj[..., 1])
+    off = np.where(flip, -Pi[..., 0, 1], Pi[..., 0, 1])
+    return Pi[..., 0, 0] * dr * dr + 2.0 * off * dr * dt + Pi[..., 1, 1] * dt * dt
 
 
 def prune_merge_cap(mix: Mixture, prune: float, merge: float, cap: int,
@@ -270,6 +324,7 @@ def prune_merge_cap(mix: Mixture, prune: float, merge: float, cap: int,
     ``(m_i - m_j)^T P_i^-1 (m_i - m_j)`` with ``m_i``, ``P_i`` written in ``j``'s chart. The
     greedy cluster assignment runs on rows of distances computed ``block`` heads at a time;
     the merged moments are then computed for all clusters at once.
+    :func:`prune_merge_cap_groups` reduces many independent mixtures at once.
     """
     mix = mix.take(mix.w > prune)
     if len(mix) == 0:
@@ -285,13 +340,59 @@ def prune_merge_cap(mix: Mixture, prune: float, merge: float, cap: int,
     while j < n:
         if j not in rows:  # distances of the next block of candidate heads
             cand = np.flatnonzero(head_of < 0)[:block]
-            D = _merge_d2(mix, Pinv, cand)
+            D = _pair_d2(mix, Pinv, np.arange(n)[None, :], cand[:, None])
             rows = {int(c): r for r, c in enumerate(cand)}
         close = (D[rows[j]] <= merge) & (head_of < 0)
         close[j] = True
         head_of[close] = j
         free = np.flatnonzero(head_of[j + 1:] < 0)
         j = j + 1 + int(free[0]) if len(free) else n
+    merged, _ = _merge_clusters(mix, head_of)
+    if len(merged) > cap:
+        merged = merged.take(np.argsort(-merged.w, kind="stable")[:cap])
+    return merged
+
+
+def prune_merge_cap_groups(mix: Mixture, group: NDArray, prune: float, merge: float,
+                           cap: int) -> tuple[Mixture, NDArray[np.int64]]:
+    """:func:`prune_merge_cap` of each group's mixture (component ``j`` in group ``group[j]``)
+    at once: the same greedy clusters, found in rounds in which every group takes its heaviest
+    unassigned component as a head (so the number of rounds is the largest number of heads of
+    a group, each round vectorised over all groups); ``cap`` applies per group. Returns the
+    reduced mixture, sorted by group and then by decreasing weight, and its groups."""
+    keep = mix.w > prune
+    mix, group = mix.take(keep), np.asarray(group, dtype=np.int64)[keep]
+    if len(mix) == 0:
+        return Mixture.empty(), np.zeros(0, dtype=np.int64)
+    order = np.lexsort((-mix.w, group))
+    mix, group = mix.take(order), group[order]
+    n = len(mix)
+    Pinv, _ = inv2(mix.P)
+    head_of = np.full(n, -1, dtype=np.int64)
+    head_of_group = np.full(int(group.max()) + 1, -1, dtype=np.int64)
+    free = np.arange(n)
+    while len(free):
+        g = group[free]
+        first = np.flatnonzero(np.r_[True, g[1:] != g[:-1]])  # each group's heaviest free
+        head_of_group[g[first]] = free[first]
+        h = head_of_group[g]
+        close = (_pair_d2(mix, Pinv, free, h) <= merge) | (free == h)
+        head_of[free[close]] = h[close]
+        free = free[~close]
+    merged, heads = _merge_clusters(mix, head_of)
+    mgroup = group[heads]
+    order = np.lexsort((-merged.w, mgroup))
+    merged, mgroup = merged.take(order), mgroup[order]
+    start = np.searchsorted(mgroup, mgroup, side="left")
+    ok = np.arange(len(mgroup)) - start < cap
+    return merged.take(ok), mgroup[ok]
+
+
+def _merge_clusters(mix: Mixture, head_of: NDArray) -> tuple[Mixture, NDArray]:
+    """The moment-matched merge of the clusters ``head_of`` (per component, the index of its
+    cluster's head), in head order, and the heads; each member aligned to its head's chart,
+    extents covering every member's end points, the head's label."""
+    n = len(mix)
     heads, cluster = np.unique(head_of, return_inverse=True)  # heads in weight order
     k = len(heads)
     m_al, flip = align_to(mix.m[head_of], mix.m)
@@ -314,10 +415,7 @@ def prune_merge_cap(mix: Mixture, prune: float, merge: float, cap: int,
     pts = np.full((k, int(size.max()), 2, 2), np.nan)
     pts[cluster, slot] = mix.extent
     ext = merge_extent(mean, pts.reshape(k, -1, 2))
-    merged = Mixture(wsum, mean, cov, mix.label[heads].copy(), ext)
-    if len(merged) > cap:
-        merged = merged.take(np.argsort(-merged.w, kind="stable")[:cap])
-    return merged
+    return Mixture(wsum, mean, cov, mix.label[heads].copy(), ext), heads
 
 
 def prune_merge_cap_reference(mix: Mixture, prune: float, merge: float, cap: int) -> Mixture:
