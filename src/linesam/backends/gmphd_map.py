@@ -45,7 +45,7 @@ from linesam.backends.kf_map import joseph_update
 from linesam.backends.mapping import map_frame_measurements
 from linesam.config import ConfigSection, Range
 from linesam.geometry.angles import angle_diff, wrap_angle
-from linesam.geometry.footprint import SensorView, lines_in_view, merge_extent
+from linesam.geometry.footprint import SensorView, lines_in_view, merge_extent, visible_length
 from linesam.geometry.lines import align_to, flip_covariance, normalise
 from linesam.steps import Step, SweptView
 
@@ -160,14 +160,14 @@ def seen_samples(lines: NDArray, extent: NDArray, pose: NDArray, view: SensorVie
 
 def swept_detectable(lines: NDArray, extent: NDArray, pose: NDArray, view: SweptView,
                      min_length: float, occluders: NDArray | None = None,
-                     lookahead: bool = True) -> NDArray[np.bool_]:
+                     lookahead: bool = True, samples: int = 41) -> NDArray[np.bool_]:
     """A scanning sonar's detections at this step (see :func:`detection_mask`): the line's
     seen part (over a full turn, occlusion included) spans at least ``view.min_span`` of head
     rotation (enough beams for the extractor's votes), more than ``min_length`` of it lies in
     the completed sector and, with ``lookahead``, none of it in the sector ahead of the head."""
     if len(lines) == 0:
         return np.zeros(0, dtype=bool)
-    rel, ds, seen = seen_samples(lines, extent, pose, view, occluders)
+    rel, ds, seen = seen_samples(lines, extent, pose, view, occluders, samples)
     # angular span of the seen part, measured about its circular mean (no wrap at +-pi)
     cm = np.angle(np.sum(np.where(seen, np.exp(1j * rel), 0.0), axis=1))
     dev = np.where(seen, wrap_angle(rel - cm[:, None]), np.nan)
@@ -186,8 +186,8 @@ def swept_detectable(lines: NDArray, extent: NDArray, pose: NDArray, view: Swept
 
 def detection_mask(lines: NDArray, extent: NDArray, pose: NDArray, view: SensorView | None,
                    min_length: float, extent_margin: float = 0.0,
-                   occluders: NDArray | None = None, lookahead: bool = True
-                   ) -> NDArray[np.bool_]:
+                   occluders: NDArray | None = None, lookahead: bool = True,
+                   samples: int = 41) -> NDArray[np.bool_]:
     """Which lines (K, 2) with extents (K, 2, 2) the sensor detects at this step from ``pose``.
 
     ``None``: all. A :class:`SensorView` (forward-looking sonar): in the field of view
@@ -197,13 +197,17 @@ def detection_mask(lines: NDArray, extent: NDArray, pose: NDArray, view: SensorV
     step and, with ``lookahead``, not seen in the sector still ahead of the head (the
     front-end extracts a line once, when the head has swept past its end); extents are first
     lengthened by ``extent_margin`` (a component knows only the part of its wall it has
-    seen)."""
+    seen). ``samples``: points per line at which the view is tested (fewer: faster, the seen
+    length coarser)."""
     if view is None or len(lines) == 0:
         return np.ones(len(lines), dtype=bool)
     if not isinstance(view, SweptView):
-        return lines_in_view(lines, extent, pose, view, min_length)
+        if samples == 41:  # lines_in_view's own sampling
+            return lines_in_view(lines, extent, pose, view, min_length)
+        vis, total = visible_length(lines, extent, pose, view, samples)  # lines_in_view's rule
+        return (vis > np.minimum(min_length, 0.5 * total)) & (vis > 0)
     return swept_detectable(lines, _grow(lines, extent, extent_margin), pose, view, min_length,
-                            occluders, lookahead)
+                            occluders, lookahead, samples)
 
 
 def in_buffer(lines: NDArray, extent: NDArray, pose: NDArray, view: SensorView | None,

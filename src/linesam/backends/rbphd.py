@@ -89,7 +89,9 @@ class RBPHDConfig(ConfigSection):
     ``use_heading`` (weight by a compass heading where the dataset has one); the rest are the
     per-particle GM-PHD's, as in ``phd`` (weights are expected numbers of lines, ``max_components``
     per particle, ``min_visible_length`` and ``extent_margin`` [m], ``scan_update_deg``
-    [deg])."""
+    [deg]); ``view_samples``: points per component at which the field of view is tested
+    (``phd`` tests 41; 11 keeps the test of a 10-m extent to 1-m spacing at a quarter of the
+    cost, which dominates a step)."""
 
     particles: Annotated[int, Range(1, 100_000)] = 100
     seed: Annotated[int, Range(0, 2**63 - 1)] = 0
@@ -110,6 +112,7 @@ class RBPHDConfig(ConfigSection):
     gate_probability: Annotated[float, Range(0.5, 1.0 - 1e-15)] = 0.99999
     min_visible_length: Annotated[float, Range(0.0, 1e3)] = 1.0
     fov_aware: bool = True
+    view_samples: Annotated[int, Range(2, 1000)] = 11
     extent_margin: Annotated[float, Range(0.0, 1e3)] = 0.0
     scan_update_deg: Annotated[float, Range(0.0, 3600.0)] = 360.0
 
@@ -285,7 +288,7 @@ class RBPHDSLAM(Estimator):
         lines_v = h(pg, mix.m, signed=True).line
         ext_v = transform_point_to_vehicle(pg[:, None, :], mix.extent)
         return detection_mask(lines_v, ext_v, np.zeros(3), view, c.min_visible_length,
-                              c.extent_margin, None, lookahead)
+                              c.extent_margin, None, lookahead, c.view_samples)
 
     def _birth(self, parts: list, explained: NDArray, z_m: NDArray, R_m: NDArray,
                seg_m: NDArray) -> tuple[Mixture, NDArray]:
