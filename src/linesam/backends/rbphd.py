@@ -44,8 +44,12 @@ with ``seed`` and a digest of the first step's content (``Context`` carries no r
 each run's data comes from its seed), so a run is reproducible and two seeds' runs draw
 independent particle noise.
 
-Tuned settings are chosen on the arena's tuning seeds 100000-100019 only (see
-``benchmarks/RESULTS.md``); the others are ``phd``'s defaults.
+Tuned: ``likelihood = "poisson"`` and ``resample_threshold = 0.5`` were chosen on the arena's
+tuning seeds 100000-100019 only (conditions ``slam``, ``slam_clutter``, ``slam_heavy``, 50
+steps, 100 particles), against ``"empty_map"`` (whose weights barely separate the particles:
+it resampled 0-3 times in 50 steps, and its mean ATE was about twice the Poisson one's) and a
+threshold of 0.2. ``view_samples`` is a speed setting; every other setting is ``phd``'s
+default, ``max_components`` per particle excepted (50, not tuned).
 """
 
 from __future__ import annotations
@@ -96,7 +100,7 @@ class RBPHDConfig(ConfigSection):
     particles: Annotated[int, Range(1, 100_000)] = 100
     seed: Annotated[int, Range(0, 2**63 - 1)] = 0
     resample_threshold: Annotated[float, Range(0.0, 1.0)] = 0.5
-    likelihood: Literal["empty_map", "poisson"] = "empty_map"
+    likelihood: Literal["empty_map", "poisson"] = "poisson"
     motion_noise_scale: Annotated[float, Range(0.0, 100.0)] = 1.0
     use_heading: bool = True
     p_survival: Annotated[float, Range(0.0, 1.0)] = 0.97
