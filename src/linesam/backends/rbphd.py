@@ -37,7 +37,8 @@ and the weights once (``phd``'s rule); poses are still predicted at every step. 
 not modelled (each particle would need its own occluders).
 
 The estimate: pose the weighted mean (heading the weighted circular mean), covariance the
-weighted sample covariance of the particles (heading differences wrapped), symmetric PSD; the
+weighted sample covariance of the particles (heading differences wrapped), symmetric PSD,
+both taken before a resampling of the step; the
 map is the highest-weight particle's components with weight above ``extract_threshold``, with
 their labels as ids and their observed extents. Random numbers come from one generator seeded
 with ``seed`` and a digest of the first step's content (``Context`` carries no run seed, and
@@ -190,6 +191,8 @@ class RBPHDSLAM(Estimator):
         self._gate2 = gate(config.gate_probability)
         self._scan: list = []
         self._swept = 0.0
+        self._best = 0  # the highest-weight particle while all weights are equal
+        self._moments: tuple[NDArray, NDArray] | None = None  # pose mean, covariance
         self.resamples = 0
         self.ess: list[float] = []
 
@@ -227,19 +230,23 @@ class RBPHDSLAM(Estimator):
             self.logw = self.logw - 0.5 * d * d / max(std, 1e-9) ** 2
         z, R = vehicle_measurements(step)
         part = (z, R, step.measurements.segments_vehicle, self.poses.copy(), step.view)
+        moments = None
         if c.scan_update_deg > 0 and isinstance(step.view, SweptView):
             self._scan.append(part)
             self._swept += step.view.fov
             if self._swept >= np.deg2rad(c.scan_update_deg) - 1e-9:
                 parts, self._scan, self._swept = self._scan, [], 0.0
-                self._update(parts)
+                moments = self._update(parts)
         else:
-            self._update([part])
-        self._trajectory.append(self._pose()[0])
+            moments = self._update([part])
+        self._moments = self._pose() if moments is None else moments
+        self._trajectory.append(self._moments[0].copy())
 
-    def _update(self, parts: list) -> None:
+    def _update(self, parts: list) -> tuple[NDArray, NDArray]:
         """Map update, weights, reduction, resampling and births from the gathered ``parts``
-        ``(z, R, segments (vehicle frame), poses (N, 3), view)``."""
+        ``(z, R, segments (vehicle frame), poses (N, 3), view)``. Returns the pose moments of
+        the weighted particles before resampling (the posterior's; resampling only adds
+        noise, and a particle drawn N times would shrink the covariance to nothing)."""
         c = self.config
         n = c.particles
         zm, Rm, sm = [], [], []
@@ -272,14 +279,18 @@ class RBPHDSLAM(Estimator):
         ess = effective_sample_size(w)
         self.ess.append(ess)
         explained = upd.explained
+        moments = self._pose()
         if ess < c.resample_threshold * n:
             idx = systematic_resample(w, float(self._rng.random()))
+            best = int(np.argmax(w))  # its copies are the best particles after resampling
+            self._best = int(np.flatnonzero(idx == best)[0]) if np.any(idx == best) else 0
             self.poses = self.poses[idx]
             self.mix, self.group = resample_groups(self.mix, self.group, idx)
             explained, z_m, R_m, seg_m = explained[idx], z_m[idx], R_m[idx], seg_m[idx]
             self.logw = np.zeros(n)
             self.resamples += 1
         self._births, self._births_group = self._birth(parts, explained, z_m, R_m, seg_m)
+        return moments
 
     def _detectable(self, mix: Mixture, group: NDArray, poses: NDArray, view,
                     lookahead: bool) -> NDArray[np.bool_]:
@@ -325,8 +336,8 @@ class RBPHDSLAM(Estimator):
         return mean, 0.5 * (cov + cov.T)
 
     def estimate(self) -> Estimate:
-        mean, cov = self._pose()
-        best = int(np.argmax(self.logw))
+        mean, cov = self._moments if self._moments is not None else self._pose()
+        best = int(np.argmax(self.logw)) if np.ptp(self.logw) > 0 else self._best
         sel = self.mix.take((self.group == best) & (self.mix.w > self.config.extract_threshold))
         flipped = sel.m[:, 0] < 0
         lines = normalise(sel.m)
