@@ -31,6 +31,7 @@ from linesam.factors.line_factor import (
     heading_factor,
     line_error,
     line_factor,
+    line_factors,
     line_prior,
     odometry_factor,
     pose_prior,
@@ -38,4 +39,4 @@ from linesam.factors.line_factor import (
 )
 
 __all__ = ["circle_error", "circle_factor", "heading_factor", "line_error", "line_factor",
-           "line_prior", "odometry_factor", "pose_prior", "scan_factor"]
+           "line_factors", "line_prior", "odometry_factor", "pose_prior", "scan_factor"]

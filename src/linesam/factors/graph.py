@@ -15,7 +15,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from linesam.factors.circle_factor import circle_factor
-from linesam.factors.line_factor import heading_factor, odometry_factor, pose_prior, scan_factor
+from linesam.factors.line_factor import (
+    heading_factor,
+    line_factors,
+    odometry_factor,
+    pose_prior,
+    scan_factor,
+)
 from linesam.geometry.transforms import compose, g
 
 
@@ -51,11 +57,22 @@ class GraphRecord:
     circle_priors: list[tuple[int, NDArray, NDArray]] = field(default_factory=list)
     circle_obs: list[tuple[int, int, NDArray, NDArray, NDArray]] = field(default_factory=list)
     circle_estimates: dict[int, NDArray] = field(default_factory=dict)  # c -> (3,), optional
+    # pose k -> (m,) the row of each kept measurement in its step's measurements (the
+    # measurement's id with the pose; for reports of rejected measurements); not exported
+    measurement_rows: dict[int, NDArray] = field(default_factory=dict)
 
 
-def build_graph(rec: GraphRecord, robust: str = "none", robust_k: float = 1.345
+def build_graph(rec: GraphRecord, robust: str = "none", robust_k: float = 1.345,
+                per_line: bool | None = None, weights: list[NDArray] | None = None
                 ) -> gtsam.NonlinearFactorGraph:
-    """The factor graph of a record (rebuilt from numbers: CustomFactors cannot be pickled)."""
+    """The factor graph of a record (rebuilt from numbers: CustomFactors cannot be pickled).
+
+    Each scan is one :func:`~linesam.factors.line_factor.scan_factor` or, with ``per_line``
+    (default: whenever a kernel ``robust`` is set, so that it acts on each line), its
+    :func:`~linesam.factors.line_factor.line_factors`; without a kernel both forms are the same
+    cost. ``weights`` (implies ``per_line``): per scan, a weight in [0, 1] of each measurement's
+    factor (its whitened error times ``sqrt(w)``; a zero weight leaves the factor out), for
+    graduated non-convexity; the other factors keep weight 1."""
     graph = gtsam.NonlinearFactorGraph()
     if rec.prior is not None:
         graph.add(pose_prior(X(0), *rec.prior))
@@ -64,9 +81,17 @@ def build_graph(rec: GraphRecord, robust: str = "none", robust_k: float = 1.345
     for k, heading, sigma in rec.headings:
         graph.add(heading_factor(X(k), heading, sigma))
     rb = None if robust == "none" else robust
-    for k, lines, z, R in rec.scans:
-        graph.add(scan_factor(X(k), [L(j) for j in lines], z, rec.scan_covs.get(k, R), rb,
-                              robust_k))
+    per_line = (rb is not None or weights is not None) if per_line is None else per_line
+    for s, (k, lines, z, R) in enumerate(rec.scans):
+        keys = [L(j) for j in lines]
+        cov = rec.scan_covs.get(k, R)
+        if not per_line and weights is None:
+            graph.add(scan_factor(X(k), keys, z, cov, rb, robust_k))
+            continue
+        w = None if weights is None else weights[s]
+        for f in line_factors(X(k), keys, z, cov, rb, robust_k, w):
+            if f is not None:
+                graph.add(f)
     graph.push_back(circle_graph(rec))
     return graph
 

@@ -20,6 +20,17 @@ Jacobians are with respect to GTSAM's tangent spaces: ``Pose2.retract`` applies
 :func:`scan_factor` puts all line observations of one pose (one scan) into one
 ``gtsam.CustomFactor`` (keys: the pose then the lines), which divides the number of Python
 callbacks by the number of lines per scan; :func:`line_factor` is the one-observation form.
+
+:func:`line_factors` is the same scan as one factor *per line*, so that a robust kernel or a
+GNC weight acts on each line alone (one outlier line does not down-weight its scan). With the
+scan's joint covariance ``S = L L^T`` (lower Cholesky factor ``L``) the whitened scan error is
+``w = L^-1 e``; since ``L^-1`` is lower triangular, line ``i``'s block ``w_i`` depends on the
+errors ``e_1..e_i`` only (the error of line ``i`` decorrelated from the lines before it), and
+``sum_i |w_i|^2 = e^T S^-1 e``: without a kernel the per-line factors are the scan factor
+exactly (same error, same linearisation). Factor ``i`` therefore has the keys of the pose and
+lines ``1..i``, an error ``w_i`` that is already whitened and a unit noise model (wrapped in the
+kernel, if any). With block-diagonal covariances (no joint one), ``L^-1`` is block-diagonal and
+factor ``i`` is :func:`line_factor` with its own covariance.
 """
 
 from __future__ import annotations
@@ -104,7 +115,7 @@ def scan_factor(pose_key: int, line_keys: Sequence[int], z: NDArray, R: NDArray,
     joint (2k, 2k) covariance (rows ``rho_1, theta_1, rho_2, ...``; the error is whitened with
     its Cholesky factor, so correlated lines of one scan are weighted correctly). ``robust``:
     None, "huber" or "cauchy" (``gtsam.noiseModel.Robust`` with parameter ``robust_k``, applied
-    to the whole scan's whitened error).
+    to the whole scan's whitened error; :func:`line_factors` applies it per line).
     """
     z = np.asarray(z, dtype=float).reshape(-1, 2)
     k = len(z)
@@ -122,11 +133,7 @@ def scan_factor(pose_key: int, line_keys: Sequence[int], z: NDArray, R: NDArray,
         cov = np.zeros((2 * k, 2 * k))
         for i in range(k):
             cov[2 * i:2 * i + 2, 2 * i:2 * i + 2] = R[i]
-    noise = gtsam.noiseModel.Gaussian.Covariance(cov)
-    if robust is not None:
-        est = {"huber": gtsam.noiseModel.mEstimator.Huber,
-               "cauchy": gtsam.noiseModel.mEstimator.Cauchy}[robust].Create(robust_k)
-        noise = gtsam.noiseModel.Robust.Create(est, noise)
+    noise = _robust(gtsam.noiseModel.Gaussian.Covariance(cov), robust, robust_k)
     keys = [int(pose_key), *map(int, line_keys)]
 
     def error(this: gtsam.CustomFactor, values: gtsam.Values, H: list | None) -> NDArray:
@@ -142,6 +149,74 @@ def scan_factor(pose_key: int, line_keys: Sequence[int], z: NDArray, R: NDArray,
         return e
 
     return gtsam.CustomFactor(noise, keys, error)
+
+
+def _robust(noise, robust: str | None, robust_k: float):
+    """``noise`` wrapped in the M-estimator ``robust`` ("huber", "cauchy"; None: unchanged)."""
+    if robust is None:
+        return noise
+    est = {"huber": gtsam.noiseModel.mEstimator.Huber,
+           "cauchy": gtsam.noiseModel.mEstimator.Cauchy}[robust].Create(robust_k)
+    return gtsam.noiseModel.Robust.Create(est, noise)
+
+
+def _whitened_line_factor(pose_key: int, line_keys: Sequence[int], z: NDArray, W: NDArray,
+                          noise) -> gtsam.CustomFactor:
+    """Line ``i = len(line_keys) - 1``'s factor of a decorrelated scan: error
+    ``W @ e_{1..i}`` (``W`` (2, 2(i + 1)): its rows of ``L^-1``), keys the pose then lines
+    ``1..i`` (see the module docstring)."""
+    k = len(z)
+    keys = [int(pose_key), *map(int, line_keys)]
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, H: list | None) -> NDArray:
+        p = values.atPose2(keys[0])
+        lines = np.array([values.atVector(kk) for kk in keys[1:]])
+        e, Jp, Jl = _scan_error(p.x(), p.y(), p.theta(), lines, z, k, H is not None)
+        if H is not None:
+            H[0] = W @ Jp
+            for j in range(k):
+                H[1 + j] = W[:, 2 * j:2 * j + 2] @ Jl[j]
+        return W @ e
+
+    return gtsam.CustomFactor(noise, keys, error)
+
+
+def line_factors(pose_key: int, line_keys: Sequence[int], z: NDArray, R: NDArray,
+                 robust: str | None = None, robust_k: float = 1.345,
+                 weights: NDArray | None = None) -> list[gtsam.CustomFactor | None]:
+    """One factor per line observation of one pose (the module docstring): the scan of
+    :func:`scan_factor` (same ``z``, ``R`` and kernels), decorrelated by the Cholesky factor of
+    its joint covariance where it has one, so that ``robust`` acts on each line's whitened
+    error. Factor ``i`` measures line ``i`` (keys: the pose, then lines ``1..i`` with a joint
+    covariance, line ``i`` alone without). ``weights`` (k,) in [0, 1]: factor ``i``'s whitened
+    error is scaled by ``sqrt(weights[i])`` (its cost by the weight; graduated
+    non-convexity); a zero weight gives ``None`` in its place (no factor)."""
+    z = np.asarray(z, dtype=float).reshape(-1, 2)
+    k = len(z)
+    R = np.asarray(R, dtype=float)
+    if k == 0 or len(line_keys) != k:
+        raise ValueError("line_factors needs one line key per measurement")
+    if not (np.all(np.isfinite(z)) and np.all(np.isfinite(R))):
+        raise ValueError("line_factors: non-finite measurement")
+    w = np.ones(k) if weights is None else np.asarray(weights, dtype=float).reshape(k)
+    if np.any(~np.isfinite(w)) or np.any(w < 0.0) or np.any(w > 1.0):
+        raise ValueError("line_factors: weights must be in [0, 1]")
+    if not (R.shape == (2 * k, 2 * k) and k > 1):
+        if R.size != 4 * k:
+            raise ValueError("line_factors: R must be (k, 2, 2) or (2k, 2k)")
+        R = R.reshape(k, 2, 2)
+        return [scan_factor(pose_key, [line_keys[i]], z[i:i + 1], R[i:i + 1] / w[i], robust,
+                            robust_k) if w[i] > 0 else None for i in range(k)]
+    try:
+        chol = np.linalg.cholesky(0.5 * (R + R.T))
+    except np.linalg.LinAlgError:
+        raise ValueError("line_factors: the joint covariance is not positive definite") \
+            from None
+    Winv = np.tril(np.linalg.inv(chol))  # L^-1, lower triangular (tril: exact zeros above)
+    noise = _robust(gtsam.noiseModel.Unit.Create(2), robust, robust_k)
+    return [_whitened_line_factor(pose_key, line_keys[:i + 1], z[:i + 1],
+                                  np.sqrt(w[i]) * Winv[2 * i:2 * i + 2, :2 * i + 2], noise)
+            if w[i] > 0 else None for i in range(k)]
 
 
 def line_factor(pose_key: int, line_key: int, z: NDArray, R: NDArray, **kw) -> gtsam.CustomFactor:

@@ -15,6 +15,9 @@ at the end a batch solve of the whole graph and two hindsight steps.
    (``"gn"``) has no such guarantee, so with another optimizer a solve ending above iSAM2's
    error is not taken: iSAM2's estimate is kept (``batch_init`` diagnostic
    ``"isam2_estimate"``, and a ``batch_warning``).
+   With ``optimizer = "gnc"``, :func:`gnc_step` then runs graduated non-convexity from that
+   solve, removes the measurements it rejects (and the lines only they measured) and solves the
+   rest again with LM; every later solve is LM's.
 3. :func:`realign_step`: hindsight realignment of the trajectory pieces after weak heading
    steps (:mod:`~linesam.backends.smoothers.realign`), re-solved if any moved.
 4. :func:`reassociation_rounds`: hindsight re-association
@@ -46,8 +49,13 @@ from linesam.backends.smoothers.frames import pose_marginals_map_frame
 from linesam.backends.smoothers.online import _LineSmoother
 from linesam.backends.smoothers.realign import realign_segments
 from linesam.backends.smoothers.reassociation import reassociate
-from linesam.backends.smoothers.records import _circles_of, line_numbering, renumbered
-from linesam.backends.smoothers.solve import optimize
+from linesam.backends.smoothers.records import (
+    _circles_of,
+    line_numbering,
+    renumbered,
+    without_measurements,
+)
+from linesam.backends.smoothers.solve import gnc, optimize
 from linesam.factors import graph_io
 from linesam.factors.graph import (
     GraphRecord,
@@ -100,10 +108,11 @@ def best_solve(solves: Solves, online: gtsam.Values, e_isam: float, cfg: Smoothe
     """The start, values and info of the solve of least final error; with an optimizer other
     than LM, iSAM2's estimate ``online`` (of error ``e_isam``) instead if that error is higher
     (start ``"isam2_estimate"``, no iterations). With LM the solve from iSAM2's estimate never
-    ends above it, so nothing is compared (the default path is LM's choice alone)."""
+    ends above it, so nothing is compared (the default path is LM's choice alone; "gnc"'s
+    solves are LM's)."""
     best = min(solves, key=lambda n: solves[n][1]["final_error"])
     values, info = solves[best]
-    if cfg.optimizer != "lm" and info["final_error"] > e_isam:
+    if cfg.optimizer not in ("lm", "gnc") and info["final_error"] > e_isam:
         kept = {"iterations": 0, "initial_error": e_isam, "final_error": e_isam,
                 "time_s": 0.0, "converged": True, "stop_reason": "isam2_estimate_kept"}
         return "isam2_estimate", online, kept
@@ -123,6 +132,42 @@ def resolve(rec: GraphRecord, init: gtsam.Values, n_poses: int, cfg: SmootherCon
         return None
     diagnostics["batch_time_s"] += info["time_s"]
     return Solved(rec, graph, values, info)
+
+
+def gnc_step(state: Solved, n_poses: int, cfg: SmootherConfig, diagnostics: dict[str, Any]
+             ) -> tuple[Solved, dict[int, int]]:
+    """Graduated non-convexity (:func:`~linesam.backends.smoothers.solve.gnc`) from the first
+    solve, then the record without the measurements it rejected (final weight below 0.5; a line
+    only they measured leaves the map), solved again with LM. Returns the new state and the new
+    id of each line of ``state.rec`` that stays. Sets the ``gnc_*`` diagnostics: the counts of
+    candidate (line) measurements, inliers and rejected ones, the rejected ones as
+    ``[pose, row]`` (the pose's index among the steps, the measurement's row in its step), the
+    lines removed, GNC's iterations and stopping reason. A failed re-solve keeps ``state``
+    (``gnc_warning``)."""
+    rec = state.rec
+    values, weights, info = gnc(rec, state.values, cfg)
+    keep = [w >= 0.5 for w in weights]
+    rejected = [[int(k), int(rec.measurement_rows[k][i]) if k in rec.measurement_rows else -1]
+                for (k, _, _, _), kp in zip(rec.scans, keep, strict=True)
+                for i in np.flatnonzero(~kp)]
+    n = sum(len(kp) for kp in keep)
+    diagnostics.update(gnc_candidates=n, gnc_inliers=n - len(rejected),
+                       gnc_rejected=len(rejected), gnc_rejected_measurements=rejected,
+                       gnc_iterations=info["iterations"], gnc_stop_reason=info["stop_reason"],
+                       gnc_converged=info["converged"])
+    diagnostics["batch_time_s"] += info["time_s"]
+    before = {j for _, ids, _, _ in rec.scans for j in ids}
+    identity = {j: j for j in before}
+    if not rejected:
+        diagnostics["gnc_removed_lines"] = 0
+        return state, identity
+    pruned = without_measurements(rec, keep)
+    new = resolve(pruned, values, n_poses, cfg, "gnc", diagnostics)
+    if new is None:
+        diagnostics["gnc_removed_lines"] = 0
+        return state, identity
+    diagnostics["gnc_removed_lines"] = len(before) - len(pruned.first_seen)
+    return new, line_numbering(pruned)
 
 
 def realign_step(state: Solved, retired_at: dict[int, int], n_poses: int, cfg: SmootherConfig,
@@ -211,6 +256,9 @@ class BatchSmoother(_LineSmoother):
         diag["batch_time_s"] = sum(i["time_s"] for _, i in solves.values())
         first = Solved(rec, graph, values, info)
         new_id = line_numbering(self.rec)  # rec's ids are renumbered
+        if cfg.optimizer == "gnc":  # rejected measurements leave; renumbered again
+            first, gnc_id = gnc_step(first, self.n_poses, cfg, diag)
+            new_id = {j: gnc_id[i] for j, i in new_id.items() if i in gnc_id}
         retired_at = {new_id[j]: k for j, k in self.retired_at.items() if j in new_id}
         state = realign_step(first, retired_at, self.n_poses, cfg, diag)
         state = reassociation_rounds(state, self.n_poses, cfg, diag)

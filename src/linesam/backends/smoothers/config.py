@@ -57,7 +57,13 @@ class SmootherConfig(SLAMConfig):
     :mod:`~linesam.backends.smoothers.solve`):
 
     * ``optimizer``: "lm" (linesam's Levenberg-Marquardt), "gn" or "dogleg" (GTSAM's);
-      ``max_iterations``.
+      ``max_iterations``; "gnc": the LM solve, then graduated non-convexity
+      (:func:`~linesam.backends.smoothers.solve.gnc`) on the line measurements (the prior,
+      odometry, compass and circle factors are known inliers) with the loss ``gnc_loss``
+      ("tls" truncated least squares, "gm" Geman-McClure) and the inlier threshold
+      ``gnc_inlier_probability`` (a measurement's factor cost ``0.5 d2`` against the chi-square
+      quantile, 2 dof); the measurements it rejects leave the graph (and a line only they
+      measured, the map) before the hindsight steps, which then solve with LM.
     * ``batch_init``: where the batch solve starts: "ladder" (from the iSAM2 estimate; from dead
       reckoning too only if that solve fails or does not converge; the lower final error wins),
       "both" (always both), "isam2" or "dead_reckoning" (§3).
@@ -88,7 +94,9 @@ class SmootherConfig(SLAMConfig):
       solves the whole graph.
     """
 
-    optimizer: Literal["lm", "gn", "dogleg"] = "lm"
+    optimizer: Literal["lm", "gn", "dogleg", "gnc"] = "lm"
+    gnc_loss: Literal["tls", "gm"] = "tls"
+    gnc_inlier_probability: Annotated[float, Range(0.5, 1 - 1e-12)] = 0.99
     max_iterations: Annotated[int, Range(1, 100_000)] = 100
     relinearize_threshold: Annotated[float, Range(0.0, 10.0)] = 0.1
     relinearize_skip: Annotated[int, Range(1, 1000)] = 10

@@ -6,7 +6,9 @@ factor, and the scan: its measurements are associated
 (:func:`~linesam.backends.smoothers.online_association.associate_scan`) at the predicted pose
 with the joint marginal of the last refresh propagated through the odometry, and the associated
 ones enter as one scan factor on the lines' current variables (with each pairing's curvature
-model error added to its noise); new lines are initialised through ``g``. Then the incremental
+model error added to its noise; with a robust kernel as one factor per line, so that the kernel
+weighs each line alone: :func:`~linesam.factors.line_factor.line_factors`); new lines are
+initialised through ``g``. Then the incremental
 solver updates (:class:`~linesam.backends.smoothers.solvers.IncrementalSolver`) and one joint
 query gives the new pose, the live lines and circles and their joint marginal: the step's
 estimate, rotated into the map frame (:mod:`~linesam.backends.smoothers.frames`). No marginal of
@@ -73,6 +75,7 @@ from linesam.factors.graph import (
 )
 from linesam.factors.line_factor import (
     heading_factor,
+    line_factors,
     odometry_factor,
     pose_prior,
     scan_factor,
@@ -236,6 +239,7 @@ class _LineSmoother(Estimator):
             return ids
         zk, Rk = z[keep].copy(), (R + model_error)[keep]  # + curvature error
         self.rec.scans.append((k, ids, zk, Rk))
+        self.rec.measurement_rows[k] = np.flatnonzero(keep)
         if np.any(model_error[keep]):
             self.rec.model_errors[k] = model_error[keep].copy()
         if Rj is not None:  # the kept lines' joint covariance
@@ -245,9 +249,12 @@ class _LineSmoother(Estimator):
         if self._online_merge:  # what the merge test needs, only when it is on
             self._together = grown(self._together, self.n_lines)
             self._together[np.ix_(ids, ids)] = True
-        rb = None if self.config.robust == "none" else self.config.robust
-        graph.add(scan_factor(X(k), self.solver.line_keys(ids), zk, Rk, rb,
-                              self.config.robust_k))
+        if self.config.robust == "none":  # one factor; with a kernel one per line
+            graph.add(scan_factor(X(k), self.solver.line_keys(ids), zk, Rk))
+        else:
+            for f in line_factors(X(k), self.solver.line_keys(ids), zk, Rk, self.config.robust,
+                                  self.config.robust_k):
+                graph.add(f)
         return ids
 
     def _associate(self, pred, P_pred, z, R, R_joint, vals

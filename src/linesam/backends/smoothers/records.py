@@ -44,6 +44,29 @@ def _keep_in_scan(rec: GraphRecord, s: int, keep: NDArray, ids: list[int]) -> tu
     return (k, ids, z[keep], R[keep], None if Rj is None else Rj[np.ix_(rows, rows)])
 
 
+def without_measurements(rec: GraphRecord, keep: list[NDArray]) -> GraphRecord:
+    """``rec`` with only the line measurements ``keep`` (per scan, a mask of its measurements):
+    a scan left empty goes, a line no kept measurement measures leaves the record
+    (``first_seen`` is rebuilt from the kept scans; ids unchanged, renumber before a solve), the
+    joint covariances, model errors and measurement rows keep their kept rows."""
+    out = GraphRecord(rec.prior, rec.odometry, rec.headings, [], {}, {}, {},
+                      rec.circle_priors, rec.circle_obs, dict(rec.circle_estimates), {})
+    for s, (k, ids, _, _) in enumerate(rec.scans):
+        kp = np.asarray(keep[s], dtype=bool)
+        scan = _keep_in_scan(rec, s, kp, [j for j, x in zip(ids, kp, strict=True) if x])
+        if scan is None:
+            continue
+        k, kept_ids, z, R, Rj = scan
+        out.scans.append((k, kept_ids, z, R))
+        if Rj is not None:
+            out.scan_covs[k] = Rj
+        if k in rec.model_errors:
+            out.model_errors[k] = rec.model_errors[k][kp]
+        if k in rec.measurement_rows:
+            out.measurement_rows[k] = rec.measurement_rows[k][kp]
+    return _with_first_seen(out)
+
+
 def _record_until(rec: GraphRecord, stop: int) -> GraphRecord:
     """The factors of ``rec`` on poses ``< stop`` (lines first seen as its kept scans say), and
     every circle's prior (a circle not yet measured is a variable its prior alone fixes)."""
@@ -100,7 +123,7 @@ def renumbered(rec: GraphRecord, values: gtsam.Values | None, n_poses: int
                       [(k, [new_id[j] for j in ids], z, R) for k, ids, z, R in rec.scans],
                       {new_id[j]: rec.first_seen[j] for j in used}, dict(rec.scan_covs),
                       dict(rec.model_errors), rec.circle_priors, rec.circle_obs,
-                      dict(rec.circle_estimates))
+                      dict(rec.circle_estimates), dict(rec.measurement_rows))
     if values is None:
         return out, None
     vals = gtsam.Values()
