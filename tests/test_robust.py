@@ -248,3 +248,22 @@ def test_isam2_robust_kernel_per_line_runs_and_records_rows():
 def _pose(v):
     p = v.atPose2(X(0))
     return np.array([p.x(), p.y(), p.theta()])
+
+
+def test_gnc_costs_and_removal_with_a_joint_scan_covariance():
+    """With a scan's joint covariance the measurement costs add up to the scan factor's error,
+    and a removed measurement takes its rows out of the joint covariance."""
+    rng, _, _, z, v = _scan(11, 3)
+    C = _correlated_cov(rng, 3)
+    rec = GraphRecord(scans=[(0, [0, 1, 2], z, np.stack([C[2 * i:2 * i + 2, 2 * i:2 * i + 2]
+                                                          for i in range(3)]))],
+                      scan_covs={0: C}, measurement_rows={0: np.array([0, 2, 3])})
+    rec.first_seen = {j: (0, z[j]) for j in range(3)}
+    costs = measurement_costs(rec, v)[0]
+    assert costs.sum() == pytest.approx(scan_factor(X(0), [L(0), L(1), L(2)], z, C).error(v),
+                                        rel=1e-9)
+    out = without_measurements(rec, [np.array([True, False, True])])
+    rows = [0, 1, 4, 5]
+    np.testing.assert_array_equal(out.scan_covs[0], C[np.ix_(rows, rows)])
+    np.testing.assert_array_equal(out.measurement_rows[0], [0, 3])
+    assert out.scans[0][1] == [0, 2] and sorted(out.first_seen) == [0, 2]

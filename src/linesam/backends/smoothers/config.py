@@ -40,8 +40,11 @@ class SmootherConfig(SLAMConfig):
 
     The online smoother (:mod:`~linesam.backends.smoothers.online`):
 
-    * ``robust``: "none", "huber" or "cauchy" on the line factors, parameter ``robust_k`` (also
-      in every batch solve).
+    * ``robust``: "none", "huber" or "cauchy" on the line factors, parameter ``robust_k`` (a
+      Mahalanobis distance; also in every batch solve). With a kernel each line measurement is
+      its own factor (:func:`~linesam.factors.line_factor.line_factors`: the scan decorrelated
+      by its joint covariance's Cholesky factor), so an outlier line down-weights itself, not
+      its scan.
     * ``min_prior_variance``: floor of the first pose's prior variances.
     * ``online_merge_probability``, ``online_merge_max_heading_std`` (of :class:`SLAMConfig`;
       off by default): two live lines that are the same line within this gate are tied; full

@@ -113,6 +113,11 @@ def gnc(rec: GraphRecord, initial: gtsam.Values, cfg: SmootherConfig
     factor with no clone() implemented"), so the schedule is run here around linesam's LM, on the
     same conventions (``GncParams``' defaults, its threshold as a factor cost).
 
+    With a scan's joint covariance a weight scales the line's decorrelated error, which holds
+    the errors of the lines before it in the scan too; the ``batch`` back-end then removes the
+    rejected measurements from their scans (the kept rows keep their joint covariance), so its
+    final graph is exact.
+
     Returns the values (every variable of ``initial``: one no inlier measures keeps its
     ``initial`` value), per scan the final weights, and ``info`` (iterations, converged, stop
     reason, the final weighted error, time)."""
