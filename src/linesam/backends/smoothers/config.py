@@ -66,7 +66,10 @@ class SmootherConfig(SLAMConfig):
       ("tls" truncated least squares, "gm" Geman-McClure) and the inlier threshold
       ``gnc_inlier_probability`` (a measurement's factor cost ``0.5 d2`` against the chi-square
       quantile, 2 dof); the measurements it rejects leave the graph (and a line only they
-      measured, the map) before the hindsight steps, which then solve with LM.
+      measured, the map) before the hindsight steps, which then solve with LM. 0.9 was chosen
+      among 0.9, 0.99 and 0.999 on the tuning seeds 100000-100019 (50 steps, conditions
+      ``slam_clutter`` and ``slam_heavy``, TLS) by the mean final ATE over both conditions
+      (benchmarks/robust_clutter.py).
     * ``batch_init``: where the batch solve starts: "ladder" (from the iSAM2 estimate; from dead
       reckoning too only if that solve fails or does not converge; the lower final error wins),
       "both" (always both), "isam2" or "dead_reckoning" (§3).
@@ -99,7 +102,7 @@ class SmootherConfig(SLAMConfig):
 
     optimizer: Literal["lm", "gn", "dogleg", "gnc"] = "lm"
     gnc_loss: Literal["tls", "gm"] = "tls"
-    gnc_inlier_probability: Annotated[float, Range(0.5, 1 - 1e-12)] = 0.99
+    gnc_inlier_probability: Annotated[float, Range(0.5, 1 - 1e-12)] = 0.9
     max_iterations: Annotated[int, Range(1, 100_000)] = 100
     relinearize_threshold: Annotated[float, Range(0.0, 10.0)] = 0.1
     relinearize_skip: Annotated[int, Range(1, 1000)] = 10
