@@ -267,3 +267,16 @@ def test_gnc_costs_and_removal_with_a_joint_scan_covariance():
     np.testing.assert_array_equal(out.scan_covs[0], C[np.ix_(rows, rows)])
     np.testing.assert_array_equal(out.measurement_rows[0], [0, 3])
     assert out.scans[0][1] == [0, 2] and sorted(out.first_seen) == [0, 2]
+
+
+@pytest.mark.parametrize(("data", "message"), [
+    ({"optimizer": "gncx"}, r"backends\.batch\.optimizer must be one of .*'gnc'"),
+    ({"gnc_loss": "huber"}, r"backends\.batch\.gnc_loss must be one of 'tls', 'gm'"),
+    ({"gnc_inlier_probability": 0.2}, r"backends\.batch\.gnc_inlier_probability = 0\.2 is out"),
+])
+def test_gnc_settings_are_validated(data, message):
+    from linesam.errors import ConfigError
+
+    assert SmootherConfig.from_mapping({"optimizer": "gnc", "gnc_loss": "gm"}).optimizer == "gnc"
+    with pytest.raises(ConfigError, match=message):
+        SmootherConfig.from_mapping(data, "backends.batch")
