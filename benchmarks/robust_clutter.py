@@ -61,6 +61,23 @@ def clutter_in(rec, steps) -> tuple[int, int]:
     return n, c
 
 
+def line_truths(rec, steps) -> tuple[dict[tuple[int, int], int], dict[int, int]]:
+    """The line of each measurement ``(pose, row)`` of a record, and each line's majority
+    ``truth_id`` among its measurements (-1: clutter, or no true measurement)."""
+    line_of: dict[tuple[int, int], int] = {}
+    votes: dict[int, list[int]] = {}
+    for k, ids, z, _ in rec.scans:
+        truth = steps[k].measurements.truth_id
+        for j, r in zip(ids, _rows_of(steps[k], z), strict=True):
+            line_of[(k, r)] = j
+            votes.setdefault(j, []).append(int(truth[r]) if r >= 0 else -1)
+    major = {}
+    for j, v in votes.items():
+        vals, counts = np.unique(v, return_counts=True)
+        major[j] = int(vals[np.argmax(counts)])
+    return line_of, major
+
+
 def batch_map(est, steps) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Normal-form lines (K, 2) of the batch's last graph at its optimum, their extents
     (K, 2, 2): the end points of their measured segments taken to the map frame at the final
@@ -135,8 +152,14 @@ def run_one(cfg: ExperimentConfig, cond: str, seed: int, online: dict[str, Any],
         if "gnc_rejected" in d:
             rej = d["gnc_rejected_measurements"]
             clutter_rej = sum(int(steps[k].measurements.truth_id[r] < 0) for k, r in rej)
+            line_of, major = line_truths(est.rec, steps)
+            # true measurements GNC rejected that were on a line of another landmark (or a
+            # clutter line): wrongly associated online
+            wrong = sum(int(steps[k].measurements.truth_id[r] >= 0
+                            and major[line_of[(k, r)]] != steps[k].measurements.truth_id[r])
+                        for k, r in rej)
             row.update(gnc_inliers=d["gnc_inliers"], gnc_rejected=d["gnc_rejected"],
-                       gnc_rejected_clutter=clutter_rej,
+                       gnc_rejected_clutter=clutter_rej, gnc_rejected_true_wrong_line=wrong,
                        gnc_rejected_true=d["gnc_rejected"] - clutter_rej,
                        gnc_removed_lines=d["gnc_removed_lines"],
                        gnc_stop=d["gnc_stop_reason"])
@@ -158,6 +181,7 @@ def table(runs: list[dict[str, Any]]) -> str:
     keys = ["ate_online", "ate_final", "nees_online", "nees_final", "ghosts", "found",
             "ghosts_multi", "found_multi",
             "gnc_inliers", "gnc_rejected", "gnc_rejected_clutter", "gnc_rejected_true",
+            "gnc_rejected_true_wrong_line",
             "gnc_removed_lines", "final_clutter_measurements"]
     lines = ["| condition | method | runs | " + " | ".join(keys) + " |",
              "|" + "---|" * (len(keys) + 3)]
