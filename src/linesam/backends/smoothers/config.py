@@ -40,8 +40,11 @@ class SmootherConfig(SLAMConfig):
 
     The online smoother (:mod:`~linesam.backends.smoothers.online`):
 
-    * ``robust``: "none", "huber" or "cauchy" on the line factors, parameter ``robust_k`` (also
-      in every batch solve).
+    * ``robust``: "none", "huber" or "cauchy" on the line factors, parameter ``robust_k`` (a
+      Mahalanobis distance; also in every batch solve). With a kernel each line measurement is
+      its own factor (:func:`~linesam.factors.line_factor.line_factors`: the scan decorrelated
+      by its joint covariance's Cholesky factor), so an outlier line down-weights itself, not
+      its scan.
     * ``min_prior_variance``: floor of the first pose's prior variances.
     * ``online_merge_probability``, ``online_merge_max_heading_std`` (of :class:`SLAMConfig`;
       off by default): two live lines that are the same line within this gate are tied; full
@@ -57,7 +60,16 @@ class SmootherConfig(SLAMConfig):
     :mod:`~linesam.backends.smoothers.solve`):
 
     * ``optimizer``: "lm" (linesam's Levenberg-Marquardt), "gn" or "dogleg" (GTSAM's);
-      ``max_iterations``.
+      ``max_iterations``; "gnc": the LM solve, then graduated non-convexity
+      (:func:`~linesam.backends.smoothers.solve.gnc`) on the line measurements (the prior,
+      odometry, compass and circle factors are known inliers) with the loss ``gnc_loss``
+      ("tls" truncated least squares, "gm" Geman-McClure) and the inlier threshold
+      ``gnc_inlier_probability`` (a measurement's factor cost ``0.5 d2`` against the chi-square
+      quantile, 2 dof); the measurements it rejects leave the graph (and a line only they
+      measured, the map) before the hindsight steps, which then solve with LM. 0.9 was chosen
+      among 0.9, 0.99 and 0.999 on the tuning seeds 100000-100019 (50 steps, conditions
+      ``slam_clutter`` and ``slam_heavy``, TLS) by the mean final ATE over both conditions
+      (benchmarks/robust_clutter.py).
     * ``batch_init``: where the batch solve starts: "ladder" (from the iSAM2 estimate; from dead
       reckoning too only if that solve fails or does not converge; the lower final error wins),
       "both" (always both), "isam2" or "dead_reckoning" (§3).
@@ -88,7 +100,9 @@ class SmootherConfig(SLAMConfig):
       solves the whole graph.
     """
 
-    optimizer: Literal["lm", "gn", "dogleg"] = "lm"
+    optimizer: Literal["lm", "gn", "dogleg", "gnc"] = "lm"
+    gnc_loss: Literal["tls", "gm"] = "tls"
+    gnc_inlier_probability: Annotated[float, Range(0.5, 1 - 1e-12)] = 0.9
     max_iterations: Annotated[int, Range(1, 100_000)] = 100
     relinearize_threshold: Annotated[float, Range(0.0, 10.0)] = 0.1
     relinearize_skip: Annotated[int, Range(1, 1000)] = 10
