@@ -19,8 +19,9 @@ from linesam.report.outputs import aggregate_runs
 
 
 def strip_timing(obj):
-    """Drop the top-level "timing" block (wall-clock times, kept apart by results_dict)."""
-    return {k: v for k, v in obj.items() if k != "timing"}
+    """Drop the top-level "timing" block (wall-clock times, kept apart by results_dict) and
+    the seed file's seal (the hash of its content, timing included)."""
+    return {k: v for k, v in obj.items() if k not in ("timing", "content_sha256")}
 
 
 def _no_times(obj):
@@ -33,10 +34,10 @@ def _no_times(obj):
 
 
 def _canon(path: Path) -> bytes:
-    """The file's bytes with the timing block cut out (it is the last key)."""
+    """The file's bytes with the timing block and the seal after it cut out (the last keys)."""
     text = path.read_text()
     cut = text.find('\n "timing": ')
-    assert cut > 0 and list(json.loads(text))[-1] == "timing"
+    assert cut > 0 and list(json.loads(text))[-2:] == ["timing", "content_sha256"]
     return (text[:cut].rstrip(",") + "\n}\n").encode()
 
 

@@ -56,7 +56,7 @@ from linesam.evaluation.experiment import (
     score_backend,
 )
 from linesam.evaluation.runner import BackendTrace, progress_observer, run_backend
-from linesam.evaluation.sweep import RunTask, execute, run_path
+from linesam.evaluation.sweep import RunTask, execute, read_results, run_path
 from linesam.io import ensure_writable_dir
 from linesam.steps import Scenario
 
@@ -454,7 +454,8 @@ def _marina_seed(cfg: dict, policies: list[str], seed: int) -> dict[str, Any]:
 def _run_all(fn, cfg: dict, digest: str, policies: list[str], seeds: list[int], folder: Path,
              jobs: int | None, quiet: bool, desc: str) -> list[dict[str, Any]]:
     """Every seed through the sweep executor (one atomic ``runs/seed-NNNN.json`` each, complete
-    ones reused by digest, Ctrl-C stops at once); the per-seed results in seed order."""
+    ones reused when intact and of this digest, Ctrl-C stops at once); the per-seed results in
+    seed order."""
     ensure_writable_dir(folder)
     tasks = [RunTask(run_path(folder, s), digest, cfg, tuple(policies), s) for s in seeds]
     ex = make_executor(None, jobs)
@@ -462,7 +463,7 @@ def _run_all(fn, cfg: dict, digest: str, policies: list[str], seeds: list[int], 
         execute(tasks, ex, quiet, desc=desc, fn=fn)
     finally:
         ex.close()
-    return [json.loads(t.path.read_text()) for t in tasks]
+    return read_results(tasks)
 
 
 def run_seeds(exp: AttentionExperiment, policies: list[str], seeds: list[int], out: Path,

@@ -2,7 +2,8 @@
 
 One interface, :class:`Executor`: :meth:`~Executor.map_unordered` takes a picklable top-level
 function and a list of ``(key, args)`` tasks and yields ``(key, result)`` as runs finish, in any
-order; :meth:`~Executor.abort` stops every queued and running task at once (Ctrl-C). Results
+order; :meth:`~Executor.abort` stops every queued and running task at once (Ctrl-C; the
+local executor kills its worker processes and reaps them before it returns). Results
 travel back to the caller, which writes them (so workers need no shared file system). Because a
 run's numbers depend only on its configuration and seed, every executor gives the same results.
 
@@ -19,10 +20,14 @@ A new executor is one class here with ``@register``.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import os
+import signal
+import threading
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any
 
 from linesam import bayes_tree_patch
@@ -57,6 +62,78 @@ class Executor(ABC):
         return self.name
 
 
+#: how long :func:`kill_descendants` waits for killed processes to end [s]
+KILL_WAIT_S = 0.3
+
+
+def _is_tracker(p) -> bool:
+    """Whether ``p`` is a resource tracker (it must outlive the workers; see below)."""
+    return any("resource_tracker" in a for a in p.cmdline())
+
+
+def kill_descendants(exclude: set[int] = frozenset(), timeout: float = KILL_WAIT_S) -> int:
+    """SIGKILL every process this one started (recursively), except the pids in ``exclude``
+    (descendants that existed before, someone else's), and reap them, waiting at most
+    ``timeout`` seconds; returns how many are still alive then (0 normally).
+
+    The resource trackers are killed too, after the workers (a tracker would free the pool's
+    named semaphores only after the workers are gone, which takes longer than the
+    interrupt's budget), so this process unlinks those semaphores itself: on Linux they are
+    ``/dev/shm/sem.loky-PID-*`` with this process's pid, which no other process can own."""
+    import psutil
+
+    procs = [p for p in psutil.Process().children(recursive=True) if p.pid not in exclude]
+    for p in sorted(procs, key=lambda p: _safe(_is_tracker, p)):  # the trackers last
+        with contextlib.suppress(psutil.Error):
+            p.kill()
+    _, alive = psutil.wait_procs(procs, timeout=timeout)
+    for sem in Path("/dev/shm").glob(f"sem.loky-{os.getpid()}-*"):
+        with contextlib.suppress(OSError):
+            sem.unlink()
+    return len(alive)
+
+
+def _safe(fn: Callable, p) -> bool:
+    import psutil
+
+    try:
+        return fn(p)
+    except psutil.Error:
+        return False
+
+
+@contextlib.contextmanager
+def _kill_on_sigint(exclude: set[int]) -> Iterator[None]:
+    """While the body runs, Ctrl-C first kills the workers (no waiting), then raises
+    :class:`KeyboardInterrupt`, so the pool's own abort finds them gone instead of waiting for
+    running tasks (a quarter of a second on a busy machine). Only where Python's default
+    handler is installed (the main thread, SIGINT not ignored)."""
+    if (threading.current_thread() is not threading.main_thread()
+            or signal.getsignal(signal.SIGINT) is not signal.default_int_handler):
+        yield
+        return
+
+    def handler(signum, frame):
+        _kill_workers(exclude)
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGINT, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
+def _kill_workers(exclude: set[int]) -> None:
+    """SIGKILL the pool's workers (new descendants but the resource tracker), no waiting."""
+    import psutil
+
+    for p in psutil.Process().children(recursive=True):
+        with contextlib.suppress(psutil.Error):
+            if p.pid not in exclude and not _is_tracker(p):
+                p.kill()
+
+
 def _keyed(fn: Callable, key: Any, args: tuple) -> tuple[Any, Any]:
     return key, fn(*args)
 
@@ -72,8 +149,9 @@ class SerialExecutor(Executor):
 
 @register
 class LocalExecutor(Executor):
-    """Worker processes on this machine (joblib, loky back-end); ``jobs`` defaults to the
-    number of cores."""
+    """Worker processes on this machine (loky's reusable process pool, as joblib uses);
+    ``jobs`` defaults to the number of cores. Ctrl-C kills the workers at once, and any
+    failure of the caller or a task aborts the pool (:meth:`abort`)."""
 
     name = "local"
 
@@ -81,7 +159,8 @@ class LocalExecutor(Executor):
         if scheduler is not None:
             raise ConfigError("--scheduler applies to --executor dask only")
         self.jobs = jobs or os.cpu_count() or 1
-        self._parallel = None
+        self._started = False
+        self._before: set[int] = set()  # this process's descendants before the pool started
 
     def map_unordered(self, fn, tasks):
         if not tasks:
@@ -89,22 +168,34 @@ class LocalExecutor(Executor):
         if self.jobs == 1 or len(tasks) == 1:
             yield from SerialExecutor().map_unordered(fn, tasks)
             return
-        from joblib import Parallel, delayed
+        from concurrent.futures import as_completed
 
-        self._parallel = Parallel(n_jobs=min(self.jobs, len(tasks)), backend="loky",
-                                  return_as="generator_unordered", pre_dispatch="n_jobs",
-                                  # at worker start, before a task can import gtsam
-                                  initializer=bayes_tree_patch.enable,
-                                  initargs=("a local worker",))
-        yield from self._parallel(delayed(_keyed)(fn, k, a) for k, a in tasks)
-
-    def abort(self) -> None:
-        # kill the loky workers now: running tasks are lost (their results were not written)
+        import psutil
         from joblib.externals.loky import get_reusable_executor
 
-        if self._parallel is not None:
-            get_reusable_executor().shutdown(wait=False, kill_workers=True)
-            self._parallel = None
+        self._before = {p.pid for p in psutil.Process().children(recursive=True)}
+        self._started = True
+        pool = get_reusable_executor(max_workers=min(self.jobs, len(tasks)),
+                                     # at worker start, before a task can import gtsam
+                                     initializer=bayes_tree_patch.enable,
+                                     initargs=("a local worker",))
+        with _kill_on_sigint(self._before):
+            futures = {pool.submit(_keyed, fn, k, a): k for k, a in tasks}
+            try:
+                for fut in as_completed(futures):
+                    yield fut.result()
+            except BaseException:
+                self.abort()
+                raise
+
+    def abort(self) -> None:
+        """Kill the pool's processes now and reap them, then stop the pool's resource tracker
+        (which frees the pool's semaphores): running tasks are lost (their results were not
+        written), and no process outlives the command."""
+        if not self._started:
+            return
+        self._started = False
+        kill_descendants(self._before)
 
     def describe(self) -> str:
         return f"local ({self.jobs} processes)"

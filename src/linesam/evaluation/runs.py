@@ -2,8 +2,9 @@
 
 Single seed: every condition's scenario, every back-end on it (:func:`single_run`). Many seeds
 and sweeps: one task per seed (and grid point) through an executor, each writing its atomic
-``runs/seed-NNNN.json`` (complete ones reused by their config digest; :func:`many_runs`,
-:func:`sweep_runs`). Any other dataset: one scenario, every back-end on it (:func:`stream_run`).
+``runs/seed-NNNN.json`` (complete ones reused: intact, of this seed and config digest;
+:func:`many_runs`, :func:`sweep_runs`). Any other dataset: one scenario, every back-end on it
+(:func:`stream_run`).
 Rendering these (figures, CSV, report) is :mod:`linesam.report.outputs`'s; it never runs.
 """
 
@@ -11,7 +12,6 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import json
 from pathlib import Path
 from typing import Any
 
@@ -28,7 +28,14 @@ from linesam.evaluation.experiment import (
     run_experiment,
     with_timing,
 )
-from linesam.evaluation.sweep import RunTask, Sweep, execute, run_path, sweep_tasks
+from linesam.evaluation.sweep import (
+    RunTask,
+    Sweep,
+    execute,
+    read_results,
+    run_path,
+    sweep_tasks,
+)
 from linesam.io import ensure_writable_dir
 from linesam.steps import Scenario
 
@@ -60,14 +67,15 @@ def many_runs(cfg: ExperimentConfig, backends: list[str], seeds: list[int], out:
               executor: str | Executor | None = None, scheduler: Any = None
               ) -> list[dict[str, Any]]:
     """Every seed through an executor, one ``out/runs/seed-NNNN.json`` each (complete ones
-    skipped); the per-seed results read back from their files, step times merged back in
+    skipped); the per-seed results read back from their files (verified: only files of this
+    configuration are ever aggregated), step times merged back in
     (:func:`~linesam.evaluation.experiment.with_timing`), in seed order."""
     ensure_writable_dir(out / "runs")
     digest = cfg.digest(backends)
     tasks = [RunTask(run_path(out / "runs", s), digest, cfg.to_dict(), tuple(backends), s)
              for s in seeds]
     _executed(tasks, executor, jobs, scheduler, quiet, "seeds")
-    return [with_timing(json.loads(t.path.read_text())) for t in tasks]
+    return [with_timing(doc) for doc in read_results(tasks)]
 
 
 def sweep_runs(sweep: Sweep, out: Path, executor: str | Executor | None = None,
@@ -79,8 +87,8 @@ def sweep_runs(sweep: Sweep, out: Path, executor: str | Executor | None = None,
     ensure_writable_dir(out)
     tasks = sweep_tasks(sweep, out)
     counts = _executed(tasks, executor, jobs, scheduler, quiet, "sweep")
-    return counts, [[json.loads(run_path(out / "points" / p.digest / "runs", s).read_text())
-                     for s in sweep.seeds] for p in sweep.points]
+    docs = iter(read_results(tasks))  # point-major, seeds in order (sweep_tasks)
+    return counts, [[next(docs) for _ in sweep.seeds] for _ in sweep.points]
 
 
 def stream_backends(scen: Scenario, backends: list[str] | None, label: str) -> list[str]:

@@ -3,10 +3,12 @@ result file per run, computed by any :mod:`~linesam.evaluation.executor`.
 
 A run is one seed of one grid point: every condition and back-end of that point on the seed's
 measurement streams (so back-ends are compared on the same streams). Its result is written
-atomically to ``<folder>/seed-NNNN.json`` by the calling process as soon as it arrives; a file
-whose ``config_digest`` matches is complete and is skipped when the sweep is run again, so an
-interrupted sweep resumes where it stopped. Ctrl-C aborts the executor at once: finished runs
-stay, running ones are lost and recomputed next time.
+atomically to ``<folder>/seed-NNNN.json`` by the calling process as soon as it arrives, sealed
+with the sha256 of its own content (``content_sha256``, the last key). A file whose seal, seed
+and ``config_digest`` match is complete and is skipped when the sweep is run again, so an
+interrupted sweep resumes where it stopped; any other (edited, truncated, of another
+configuration) is recomputed after a one-line warning. Ctrl-C aborts the executor at once:
+finished runs stay, running ones are lost and recomputed next time.
 
 The grid comes from a ``[sweep]`` table in the TOML configuration (the rest of the file is an
 ordinary experiment configuration, the base of every point):
@@ -27,6 +29,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import hashlib
 import itertools
 import json
 import sys
@@ -38,10 +41,10 @@ from typing import Any
 from tqdm import tqdm
 
 from linesam.config import keyed_error
-from linesam.errors import ConfigError
+from linesam.errors import ConfigError, InputError
 from linesam.evaluation.executor import Executor
 from linesam.evaluation.experiment import ExperimentConfig, results_dict, run_experiment
-from linesam.io import write_json
+from linesam.io import jsonable, keep_on_failure, make_dirs, write_json
 
 
 def run_seed(cfg_dict: dict[str, Any], backends: list[str], seed: int) -> dict[str, Any]:
@@ -65,32 +68,95 @@ def run_path(folder: Path, seed: int) -> Path:
     return folder / f"seed-{seed:04d}.json"
 
 
-def is_complete(path: Path, digest: str) -> bool:
+#: the key of a seed file that holds the sha256 of the rest of its content (the last key)
+SEAL = "content_sha256"
+
+
+def _content_hash(doc: dict[str, Any]) -> str:
+    """sha256 of ``doc`` without its seal, as canonical JSON (sorted keys, no spaces)."""
+    body = {k: v for k, v in doc.items() if k != SEAL}
+    return hashlib.sha256(json.dumps(jsonable(body), sort_keys=True, separators=(",", ":"),
+                                     allow_nan=False).encode()).hexdigest()
+
+
+def sealed(doc: dict[str, Any]) -> dict[str, Any]:
+    """``doc`` with its content hash added as the last key (what a seed file holds)."""
+    body = {k: v for k, v in doc.items() if k != SEAL}
+    return {**body, SEAL: _content_hash(body)}
+
+
+def check_run(path: Path, digest: str, seed: int) -> tuple[dict[str, Any] | None, str | None]:
+    """A seed file verified for reuse: ``(document without its seal, None)`` if it is intact
+    (its content hash matches), of configuration ``digest`` and of ``seed``; else
+    ``(None, why)``, where ``why`` is ``None`` for a missing file and one line otherwise."""
     try:
-        return json.loads(path.read_text())["config_digest"] == digest
-    except (OSError, ValueError, KeyError, TypeError):
-        return False
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        return None, None
+    except (OSError, UnicodeDecodeError) as exc:
+        return None, f"cannot be read ({getattr(exc, 'strerror', None) or exc})"
+    try:
+        doc = json.loads(text)
+    except (ValueError, RecursionError):
+        return None, "is not complete JSON (truncated or damaged)"
+    if not isinstance(doc, dict):
+        return None, "is not a JSON object"
+    seal = doc.get(SEAL)
+    if not isinstance(seal, str):
+        return None, f"has no {SEAL} (written by hand or by an older linesam)"
+    try:
+        intact = _content_hash(doc) == seal
+    except (ValueError, RecursionError):  # NaN or inf: never written by linesam
+        intact = False
+    if not intact:
+        return None, "does not match its content hash (edited or damaged)"
+    if doc.get("config_digest") != digest:
+        return None, (f"was made with another configuration (digest "
+                      f"{doc.get('config_digest')}, this run {digest})")
+    if doc.get("seed") != seed:
+        return None, f"holds seed {doc.get('seed')!r}, not {seed}"
+    del doc[SEAL]
+    return doc, None
 
 
-def _remove_partials(folders: set[Path]) -> None:
-    """Temporary files of writes that were killed (``.seed-NNNN.json.*``)."""
-    for f in folders:
-        for p in f.glob(".seed-*.json.*"):
-            p.unlink(missing_ok=True)
+def is_complete(path: Path, digest: str, seed: int) -> bool:
+    """Whether ``path`` is an intact seed file of ``digest`` and ``seed`` (:func:`check_run`)."""
+    return check_run(path, digest, seed)[0] is not None
+
+
+def read_results(tasks: list[RunTask]) -> list[dict[str, Any]]:
+    """The verified documents of ``tasks`` (after :func:`execute`), in task order; an
+    :class:`InputError` if one changed since (another process wrote into the folder)."""
+    docs = []
+    for t in tasks:
+        doc, why = check_run(t.path, t.digest, t.seed)
+        if doc is None:
+            raise InputError(f"{t.path}: {why or 'is missing'} after this run wrote it (another "
+                             "process writes into this output folder?)")
+        docs.append(doc)
+    return docs
 
 
 def execute(tasks: list[RunTask], executor: Executor, quiet: bool = False,
             desc: str = "runs", fn: Callable = run_seed) -> dict[str, int]:
-    """Compute every incomplete task with ``executor`` and write its file atomically.
+    """Compute every task without a reusable file with ``executor`` and write its file
+    (sealed, atomically); a file that exists but fails :func:`check_run` is recomputed after a
+    one-line warning on stderr, never trusted.
 
     Returns counts: ``total``, ``skipped`` (complete before), ``computed``. On Ctrl-C the
     executor is aborted and :class:`KeyboardInterrupt` propagates after a one-line note.
+    Written seed files are kept if the run fails later (:func:`linesam.io.keep_on_failure`).
     """
-    folders = {t.path.parent for t in tasks}
-    for f in folders:
-        f.mkdir(parents=True, exist_ok=True)
-    _remove_partials(folders)
-    todo = [t for t in tasks if not is_complete(t.path, t.digest)]
+    for f in sorted({t.path.parent for t in tasks}):
+        make_dirs(f)
+    todo = []
+    for t in tasks:
+        doc, why = check_run(t.path, t.digest, t.seed)
+        if doc is None:
+            todo.append(t)
+            if why is not None:
+                print(f"linesam: warning: {t.path} {why}; recomputing", file=sys.stderr,
+                      flush=True)
     done = 0
     with tqdm(total=len(tasks), initial=len(tasks) - len(todo), desc=desc, unit="run",
               disable=quiet) as bar:
@@ -102,7 +168,8 @@ def execute(tasks: list[RunTask], executor: Executor, quiet: bool = False,
                     raise ConfigError(f"{t.path}: the worker computed digest "
                                       f"{res.get('config_digest')}, expected {t.digest} "
                                       "(different linesam versions on the workers?)")
-                write_json(t.path, res)
+                write_json(t.path, sealed(res))
+                keep_on_failure(t.path)
                 done += 1
                 bar.update(1)
         except KeyboardInterrupt:
@@ -111,8 +178,6 @@ def execute(tasks: list[RunTask], executor: Executor, quiet: bool = False,
             print(f"linesam: {len(tasks) - len(todo) + done} of {len(tasks)} runs complete; "
                   "the same command resumes", file=sys.stderr, flush=True)
             raise
-        finally:
-            _remove_partials(folders)
     return {"total": len(tasks), "skipped": len(tasks) - len(todo), "computed": done}
 
 
