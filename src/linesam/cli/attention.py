@@ -5,9 +5,8 @@ from __future__ import annotations
 import argparse
 import shlex
 import sys
-from pathlib import Path
 
-from linesam.cli.common import positive_int
+from linesam.cli.common import output_folder, positive_int
 from linesam.errors import LinesamError
 
 
@@ -44,12 +43,12 @@ def cmd_attention(args: argparse.Namespace) -> int:
     # imported once the arguments are checked: the report imports matplotlib (~1 s)
     from linesam.report.attention import write_attention
 
-    out = Path(args.out)
     command = "linesam attention " + " ".join(shlex.quote(a) for a in sys.argv[2:]) \
         if len(sys.argv) > 1 and sys.argv[1] == "attention" else "linesam attention"
-    results = run_seeds(exp, policies, seeds, out, args.jobs, args.quiet)
-    data = write_attention(exp, policies, seeds, results, salience_runs(exp, policies, seeds[0]),
-                           out, args.seeds, command)
+    with output_folder(args.out, "attention") as out:
+        results = run_seeds(exp, policies, seeds, out, args.jobs, args.quiet)
+        data = write_attention(exp, policies, seeds, results,
+                               salience_runs(exp, policies, seeds[0]), out, args.seeds, command)
     if not args.quiet:
         print(f"{data['n_seeds']} seeds, back-end {data['backend']} -> {out / 'report.md'}")
         for p, st in data["per_policy"].items():
@@ -101,11 +100,11 @@ def _marina(args: argparse.Namespace, seeds: list[int], source: str | None) -> i
     # imported once the arguments are checked: the report imports matplotlib (~1 s)
     from linesam.report.attention import write_marina_attention
 
-    out = Path(args.out)
     command = "linesam attention " + " ".join(shlex.quote(a) for a in sys.argv[2:]) \
         if len(sys.argv) > 1 and sys.argv[1] == "attention" else "linesam attention"
-    results = marina_seeds(cfg, policies, seeds, out, args.jobs, args.quiet)
-    data = write_marina_attention(cfg, policies, seeds, results, out, args.seeds, command)
+    with output_folder(args.out, "attention") as out:
+        results = marina_seeds(cfg, policies, seeds, out, args.jobs, args.quiet)
+        data = write_marina_attention(cfg, policies, seeds, results, out, args.seeds, command)
     if not args.quiet:
         print(f"marina, {data['n_seeds']} seeds, back-end {data['backend']} -> "
               f"{out / 'report.md'}")

@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
+import shlex
+import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 from linesam.errors import LinesamError
@@ -74,3 +78,22 @@ def add_executor_args(p) -> None:
                    "local processes (default), serial, or a Dask cluster (linesam[dask])")
     p.add_argument("--scheduler", help="Dask scheduler address, e.g. tcp://HOST:8786 "
                    "(--executor dask; default: a local Dask cluster)")
+
+
+def command_line(command: str) -> str:
+    """The command as typed (``linesam run ...``) when it came from the command line, else
+    ``linesam COMMAND``."""
+    if sys.argv[1:2] == [command]:
+        return "linesam " + shlex.join(sys.argv[1:])
+    return f"linesam {command}"
+
+
+@contextlib.contextmanager
+def output_folder(out: str, command: str) -> Iterator[Path]:
+    """``--out`` held for this command (:func:`linesam.io.output_run`): created if needed,
+    locked against another run into it (a one-line error naming that run), and cleaned of
+    what this command created if it fails or is interrupted."""
+    from linesam.io import output_run
+
+    with output_run(Path(out), command_line(command)):
+        yield Path(out)

@@ -9,6 +9,7 @@ from pathlib import Path
 from linesam.cli.common import (
     backends_arg,
     default_nav,
+    output_folder,
     positive_int,
     real_sonar_folder,
     require_nav,
@@ -31,13 +32,14 @@ def cmd_marina(args: argparse.Namespace) -> int:
     if args.data is None and not args.simulate_sonar:
         args.data = real_sonar_folder(args.nav)  # the cache's recorded sonar log
     backends = backends_arg(args.backends, list(available()))
-    ev = evaluate_marina(Path(args.data) if args.data else None, Path(args.nav),
-                         args.simulate_sonar, backends, Path(args.out), cfg, args.quiet,
-                         args.max_steps)
-    # imported once the results are in: the report imports matplotlib (~1 s)
-    from linesam.report.marina import write_marina
+    with output_folder(args.out, "marina") as out:
+        ev = evaluate_marina(Path(args.data) if args.data else None, Path(args.nav),
+                             args.simulate_sonar, backends, out, cfg, args.quiet,
+                             args.max_steps)
+        # imported once the results are in: the report imports matplotlib (~1 s)
+        from linesam.report.marina import write_marina
 
-    res = write_marina(ev, Path(args.out))
+        res = write_marina(ev, out)
     if not args.quiet:
         print(f"{res['steps']} steps -> {Path(args.out) / 'report.md'}")
         for b, d in res["backends"].items():

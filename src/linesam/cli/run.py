@@ -6,7 +6,7 @@ import argparse
 import dataclasses
 from pathlib import Path
 
-from linesam.cli.common import add_executor_args, backends_arg, positive_int
+from linesam.cli.common import add_executor_args, backends_arg, output_folder, positive_int
 from linesam.config import config_file, parse_seeds
 from linesam.errors import LinesamError
 
@@ -40,22 +40,21 @@ def cmd_run(args: argparse.Namespace) -> int:
     backends = backends_arg(args.backends, cfg.default_backends)
     # imported once the arguments are checked: the report imports matplotlib (~1 s)
     from linesam.evaluation.runs import many_runs, single_run
-    from linesam.io import ensure_writable_dir
     from linesam.report.outputs import aggregate_runs, write_single
 
-    out = Path(args.out)
     if seeds is not None:
-        results = many_runs(cfg, backends, seeds, out, args.jobs, args.quiet, args.executor,
-                            args.scheduler)
-        agg = aggregate_runs(cfg, backends, seeds, results, out, args.seeds)
+        with output_folder(args.out, "run") as out:
+            results = many_runs(cfg, backends, seeds, out, args.jobs, args.quiet,
+                                args.executor, args.scheduler)
+            agg = aggregate_runs(cfg, backends, seeds, results, out, args.seeds)
         if not args.quiet:
             print(f"{agg['n_seeds']} seeds -> {out / 'report.md'}")
             for line in agg["findings"]:
                 print(line)
         return 0
     seed = cfg.seed if args.seed is None else args.seed
-    ensure_writable_dir(out)
-    res = write_single(*single_run(cfg, backends, seed, args.quiet), out)
+    with output_folder(args.out, "run") as out:
+        res = write_single(*single_run(cfg, backends, seed, args.quiet), out)
     if not args.quiet:
         print(f"seed {seed} -> {out / 'report.md'}")
         for cond, data in res["conditions"].items():
@@ -77,7 +76,6 @@ def _run_stream(args: argparse.Namespace, info, source: str | None) -> int:
     from linesam.backends import available
     from linesam.evaluation.experiment import ExperimentConfig
     from linesam.evaluation.runs import stream_backends, stream_run
-    from linesam.io import ensure_writable_dir
 
     if args.seeds is not None or args.conditions is not None:
         raise LinesamError(f"--seeds and --conditions do not apply to {info.usage} (one "
@@ -88,12 +86,12 @@ def _run_stream(args: argparse.Namespace, info, source: str | None) -> int:
     scen = info.load(source, args.seed or 0, args.steps)
     backends = stream_backends(scen, backends, args.dataset)
     file = Path(source) if info.source == "FILE" else None
-    ensure_writable_dir(Path(args.out))
     # imported once the arguments are checked: the report imports matplotlib (~1 s)
     from linesam.report.outputs import write_stream
 
-    res = write_stream(*stream_run(scen, cfg, backends, args.dataset, file, args.quiet),
-                       Path(args.out), file.name if file is not None else args.dataset)
+    with output_folder(args.out, "run") as out:
+        res = write_stream(*stream_run(scen, cfg, backends, args.dataset, file, args.quiet),
+                           out, file.name if file is not None else args.dataset)
     if not args.quiet:
         print(f"{res['n_steps']} steps -> {Path(args.out) / 'report.md'}")
         for b, d in res["conditions"]["steps"]["backends"].items():
@@ -118,8 +116,10 @@ def register(sub) -> None:
                    "mapping: every mapping-only back-end on low_noise and heavy_noise; the "
                    "default) or 'slam' (every registered back-end on slam, slam_no_arc and "
                    "nonlinear); a --config's [conditions] add to or override the preset's")
-    r.add_argument("--backends", help="comma-separated back-end names (default: the preset's; "
-                   "see `linesam backends`)")
+    r.add_argument("--backends", help="comma-separated back-end names (default on the arena: "
+                   "the preset's; on any other dataset: every registered back-end, only the "
+                   "pose-estimating ones when its steps have no true pose; see `linesam "
+                   "backends`)")
     seeds = r.add_mutually_exclusive_group()
     seeds.add_argument("--seed", type=int, help="seed of a single run (default: config's "
                        "seed, 0)")

@@ -4,9 +4,8 @@ executor, one result file per run, resumable."""
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
-from linesam.cli.common import add_executor_args, positive_int
+from linesam.cli.common import add_executor_args, output_folder, positive_int
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
@@ -25,10 +24,10 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     # imported once the arguments are checked: the report imports matplotlib (~1 s)
     from linesam.report.outputs import write_sweep
 
-    out = Path(args.out)
-    counts, results = sweep_runs(sweep, out, args.executor, args.jobs, args.scheduler,
-                                 args.quiet)
-    res = write_sweep(sweep, counts, results, out)
+    with output_folder(args.out, "sweep") as out:
+        counts, results = sweep_runs(sweep, out, args.executor, args.jobs, args.scheduler,
+                                     args.quiet)
+        res = write_sweep(sweep, counts, results, out)
     if not args.quiet:
         print(f"{len(res['points'])} points x {len(res['seeds'])} seeds: "
               f"{res['runs_computed']} computed, {res['runs_skipped']} already complete "

@@ -50,7 +50,7 @@ from linesam.evaluation.experiment import (
     score_backend,
 )
 from linesam.evaluation.runner import progress_observer, run_backend
-from linesam.io import ensure_writable_dir
+from linesam.io import ensure_writable_dir, note_created
 from linesam.metrics import trajectory as T
 from linesam.metrics.maps import EvaluationConfig
 
@@ -129,11 +129,24 @@ class MarinaEvaluation:
     walls: NDArray | None
 
 
+def is_simulated_log(path: Path) -> bool:
+    """Whether the ``_IS.log`` at ``path`` was written by linesam's sonar simulator (its
+    header says so in its first lines)."""
+    try:
+        with path.open("rb") as fh:
+            head = fh.read(512)
+    except OSError:
+        return False
+    return b"SYNTHETIC sonar log written by linesam" in head
+
+
 def evaluate_marina(data: Path | None, nav: Path, simulate: bool, backends: list[str],
                     out: Path, cfg: MarinaRunConfig, quiet: bool = False,
                     max_steps: int | None = None) -> MarinaEvaluation:
     """Run the front-end and ``backends`` on the marina and score them against DGPS; a
-    simulated sonar log is written into ``out``."""
+    simulated sonar log is written into ``out`` (recorded as created by the run, so
+    :func:`linesam.io.output_run` removes it if the run fails; a sonar log there that
+    linesam did not simulate is never overwritten: an :class:`InputError`)."""
     out = ensure_writable_dir(out)
     logs = load_logs(data if data is not None else nav)
     mcfg = cfg.marina if max_steps is None else dataclasses.replace(cfg.marina,
@@ -142,6 +155,12 @@ def evaluate_marina(data: Path | None, nav: Path, simulate: bool, backends: list
     if simulate:
         walls = load_walls()
         is_path = out / f"{PREFIX}IS.log"
+        if is_path.exists() and not is_simulated_log(is_path):
+            raise InputError(f"{is_path}: a sonar log that linesam did not simulate is in the "
+                             "output folder; --simulate-sonar would overwrite it (give "
+                             "another --out)")
+        if not is_path.exists():
+            note_created(is_path)  # removed again if the run fails
         with tqdm(total=len(logs.is_timestamps), desc="simulating sonar", unit="beam",
                   disable=quiet) as bar:
             write_is_log(logs, walls, is_path, mcfg.mounting, cfg.sonar_sim, progress=bar)
