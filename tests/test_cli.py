@@ -157,7 +157,7 @@ def test_no_partial_results_when_failing(tmp_path, monkeypatch, capsys):
     with pytest.raises(RuntimeError):
         main(["run", "--steps", "3", "--out", str(out), "--quiet"])
     assert not (out / "results.json").exists() and not (out / "report.md").exists()
-    assert Path(out).exists()
+    assert not Path(out).exists()  # the failed run created it: removed with what it wrote
 
 
 def test_bad_jobs_and_seed(tmp_path, capsys):

@@ -25,6 +25,7 @@ import functools
 import os
 import signal
 import threading
+import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -67,54 +68,86 @@ KILL_WAIT_S = 0.3
 
 
 def _is_tracker(p) -> bool:
-    """Whether ``p`` is a resource tracker (it must outlive the workers; see below)."""
-    return any("resource_tracker" in a for a in p.cmdline())
+    """Whether ``p`` (a ``psutil.Process``) is a resource tracker: it must outlive the
+    workers; an ended process is none."""
+    import psutil
+
+    try:
+        return any("resource_tracker" in a for a in p.cmdline())
+    except psutil.Error:
+        return False
 
 
-def kill_descendants(exclude: set[int] = frozenset(), timeout: float = KILL_WAIT_S) -> int:
-    """SIGKILL every process this one started (recursively), except the pids in ``exclude``
-    (descendants that existed before, someone else's), and reap them, waiting at most
-    ``timeout`` seconds; returns how many are still alive then (0 normally).
-
-    The resource trackers are killed too, after the workers (a tracker would free the pool's
-    named semaphores only after the workers are gone, which takes longer than the
-    interrupt's budget), so this process unlinks those semaphores itself: on Linux they are
-    ``/dev/shm/sem.loky-PID-*`` with this process's pid, which no other process can own."""
+def descendants(exclude: set[int] = frozenset()) -> list:
+    """This process's descendants (``psutil.Process``), recursively, but the pids in
+    ``exclude``; resource trackers last."""
     import psutil
 
     procs = [p for p in psutil.Process().children(recursive=True) if p.pid not in exclude]
-    for p in sorted(procs, key=lambda p: _safe(_is_tracker, p)):  # the trackers last
+    return sorted(procs, key=_is_tracker)
+
+
+def _gone(p) -> bool:
+    """Whether ``p`` has ended (reaped here if it is this process's child)."""
+    import psutil
+
+    try:
+        if os.waitpid(p.pid, os.WNOHANG)[0] == p.pid:
+            return True
+    except ChildProcessError:  # not our child (or reaped already): ask the system
+        try:
+            return not p.is_running() or p.status() == psutil.STATUS_ZOMBIE
+        except psutil.NoSuchProcess:
+            return True
+    return False
+
+
+def kill_descendants(procs: list, timeout: float = KILL_WAIT_S) -> int:
+    """SIGKILL ``procs`` (in order; from :func:`descendants`) and reap them, waiting at most
+    ``timeout`` seconds; returns how many are still alive then (0 normally).
+
+    The resource trackers among them are killed too (a tracker would free the pool's named
+    semaphores only once every worker is gone, longer than an interrupt may take), so this
+    process unlinks those semaphores itself: on Linux they are ``/dev/shm/sem.loky-PID-*``
+    with this process's pid, which no other process can own."""
+    import psutil
+
+    for p in procs:
         with contextlib.suppress(psutil.Error):
             p.kill()
-    _, alive = psutil.wait_procs(procs, timeout=timeout)
+    deadline = time.monotonic() + timeout
+    alive = list(procs)
+    while alive:
+        alive = [p for p in alive if not _gone(p)]
+        if not alive or time.monotonic() > deadline:
+            break
+        time.sleep(0.002)
     for sem in Path("/dev/shm").glob(f"sem.loky-{os.getpid()}-*"):
         with contextlib.suppress(OSError):
             sem.unlink()
     return len(alive)
 
 
-def _safe(fn: Callable, p) -> bool:
-    import psutil
-
-    try:
-        return fn(p)
-    except psutil.Error:
-        return False
-
-
 @contextlib.contextmanager
-def _kill_on_sigint(exclude: set[int]) -> Iterator[None]:
-    """While the body runs, Ctrl-C first kills the workers (no waiting), then raises
-    :class:`KeyboardInterrupt`, so the pool's own abort finds them gone instead of waiting for
-    running tasks (a quarter of a second on a busy machine). Only where Python's default
-    handler is installed (the main thread, SIGINT not ignored)."""
+def _kill_on_sigint(known: list, exclude: set[int]) -> Iterator[None]:
+    """While the body runs, Ctrl-C first SIGKILLs the workers in ``known`` (the pool's
+    processes as last seen; else looked up, but ``exclude``), without waiting, then raises
+    :class:`KeyboardInterrupt`: the caller's abort then only reaps them. Only where Python's
+    default handler is installed (the main thread, SIGINT not ignored)."""
     if (threading.current_thread() is not threading.main_thread()
             or signal.getsignal(signal.SIGINT) is not signal.default_int_handler):
         yield
         return
 
     def handler(signum, frame):
-        _kill_workers(exclude)
+        import psutil
+
+        if not known:  # before the first result: the workers may still be starting
+            known.extend(descendants(exclude))
+        for p in known:
+            if not _is_tracker(p):
+                with contextlib.suppress(psutil.Error):
+                    p.kill()
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGINT, handler)
@@ -122,16 +155,6 @@ def _kill_on_sigint(exclude: set[int]) -> Iterator[None]:
         yield
     finally:
         signal.signal(signal.SIGINT, signal.default_int_handler)
-
-
-def _kill_workers(exclude: set[int]) -> None:
-    """SIGKILL the pool's workers (new descendants but the resource tracker), no waiting."""
-    import psutil
-
-    for p in psutil.Process().children(recursive=True):
-        with contextlib.suppress(psutil.Error):
-            if p.pid not in exclude and not _is_tracker(p):
-                p.kill()
 
 
 def _keyed(fn: Callable, key: Any, args: tuple) -> tuple[Any, Any]:
@@ -161,6 +184,7 @@ class LocalExecutor(Executor):
         self.jobs = jobs or os.cpu_count() or 1
         self._started = False
         self._before: set[int] = set()  # this process's descendants before the pool started
+        self._procs: list = []  # the pool's processes (psutil), as last seen
 
     def map_unordered(self, fn, tasks):
         if not tasks:
@@ -179,23 +203,27 @@ class LocalExecutor(Executor):
                                      # at worker start, before a task can import gtsam
                                      initializer=bayes_tree_patch.enable,
                                      initargs=("a local worker",))
-        with _kill_on_sigint(self._before):
+        self._procs = []
+        with _kill_on_sigint(self._procs, self._before):
             futures = {pool.submit(_keyed, fn, k, a): k for k, a in tasks}
             try:
                 for fut in as_completed(futures):
+                    # the pool's processes as of now (workers exist once one result is in):
+                    # Ctrl-C then kills them without looking them up
+                    self._procs[:] = descendants(self._before)
                     yield fut.result()
             except BaseException:
                 self.abort()
                 raise
 
     def abort(self) -> None:
-        """Kill the pool's processes now and reap them, then stop the pool's resource tracker
-        (which frees the pool's semaphores): running tasks are lost (their results were not
-        written), and no process outlives the command."""
+        """Kill the pool's processes (its resource trackers too) and reap them: running
+        tasks are lost (their results were not written), and no process outlives the
+        command."""
         if not self._started:
             return
         self._started = False
-        kill_descendants(self._before)
+        kill_descendants(self._procs or descendants(self._before))
 
     def describe(self) -> str:
         return f"local ({self.jobs} processes)"

@@ -1,0 +1,128 @@
+"""Ctrl-C on `run`, `sweep`, `marina` and `attention`: exit 130 within 0.5 s of SIGINT, with no
+child process alive at exit, and nothing partial left in --out.
+
+Each case starts the real command in a subprocess, waits until it is in the middle of its work
+(a first result file, or for the marina the sonar simulation under way), records the command's
+descendants, sends SIGINT and times the exit. The marina case needs navigation logs:
+``$LINESAM_TEST_MARINA`` (any folder of marina logs), the dataset cache or
+``shared/datasets/stpere-marina`` (``conftest.marina_logs_folder``); without them it is skipped.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import psutil
+import pytest
+
+from conftest import marina_logs_folder
+
+#: the budget from SIGINT to the command's exit [s]
+BUDGET_S = 0.5
+
+SWEEP_TOML = """
+[arena.path]
+steps = 40
+[sweep]
+seeds = "0-5"
+backends = ["kf"]
+[sweep.grid]
+"conditions.heavy_noise.clutter_rate" = [0.0, 5.0]
+"""
+
+
+def _started(out: Path) -> bool:
+    return any(out.glob("runs/seed-*.json")) or any(out.glob("points/*/runs/seed-*.json"))
+
+
+def _simulating(out: Path) -> bool:
+    return any(out.glob("._040825_1735_IS.log.*"))
+
+
+def interrupt(args: list[str], out: Path, ready=_started, timeout: float = 300.0
+              ) -> tuple[int, float, list[psutil.Process], str]:
+    """Run ``linesam ARGS --out OUT``, SIGINT it once ``ready(out)``; the exit status, the
+    seconds from SIGINT to exit, the descendants it had then, and its stderr."""
+    cmd = [sys.executable, "-m", "linesam", *args, "--out", str(out), "--quiet"]
+    # a shell's background job inherits SIGINT ignored; give the child the default disposition
+    p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                         env={**os.environ, "PYTHONUNBUFFERED": "1"},
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    try:
+        t0 = time.monotonic()
+        while not ready(out) and p.poll() is None and time.monotonic() - t0 < timeout:
+            time.sleep(0.01)
+        assert p.poll() is None, f"finished before the interrupt: {p.communicate()[1]}"
+        assert ready(out), "did not get under way in time"
+        kids = psutil.Process(p.pid).children(recursive=True)
+        t = time.monotonic()
+        p.send_signal(signal.SIGINT)
+        rc = p.wait(timeout=30)
+        took = time.monotonic() - t
+    finally:
+        if p.poll() is None:
+            p.kill()
+    return rc, took, kids, p.stderr.read()
+
+
+def _alive(procs: list[psutil.Process]) -> list[int]:
+    out = []
+    for k in procs:
+        try:
+            if k.is_running() and k.status() != psutil.STATUS_ZOMBIE:
+                out.append(k.pid)
+        except psutil.NoSuchProcess:
+            pass
+    return out
+
+
+def _check(rc: int, took: float, kids: list[psutil.Process], err: str, out: Path,
+           workers: bool) -> None:
+    alive = _alive(kids)  # at once: the command has exited
+    print(f"SIGINT -> exit {took:.3f} s, {len(kids)} descendants, alive {alive}")
+    assert rc == 130, err
+    assert took < BUDGET_S, (took, err)
+    assert not alive, (alive, err)
+    assert not workers or kids, "no worker processes: the case does not test the pool"
+    assert "Traceback" not in err, err
+    left = [p for p in out.rglob(".*")] if out.exists() else []
+    assert not left, left  # no temporary file, no lock
+
+
+def test_ctrl_c_run(tmp_path):
+    out = tmp_path / "o"
+    res = interrupt(["run", "--seeds", "0-7", "--steps", "30", "--backends", "kf,phd",
+                     "--jobs", "2"], out)
+    _check(*res, out, workers=True)
+    assert "runs complete; the same command resumes" in res[3]
+
+
+def test_ctrl_c_sweep(tmp_path):
+    cfg = tmp_path / "s.toml"
+    cfg.write_text(SWEEP_TOML)
+    out = tmp_path / "o"
+    res = interrupt(["sweep", "--config", str(cfg), "--jobs", "2"], out)
+    _check(*res, out, workers=True)
+
+
+def test_ctrl_c_attention(tmp_path):
+    out = tmp_path / "o"
+    res = interrupt(["attention", "--seeds", "0-5", "--steps", "40", "--policies", "salience",
+                     "--jobs", "2"], out)
+    _check(*res, out, workers=True)
+
+
+def test_ctrl_c_marina(tmp_path):
+    nav = marina_logs_folder()
+    if not (nav / "_040825_1735_DGPS.log").exists():
+        pytest.skip(f"no marina navigation logs in {nav} (set LINESAM_TEST_MARINA)")
+    out = tmp_path / "m"
+    res = interrupt(["marina", "--simulate-sonar", "--nav", str(nav), "--backends", "dr",
+                     "--max-steps", "20"], out, ready=_simulating)
+    _check(*res, out, workers=False)
+    assert not out.exists()  # created by the run, interrupted: removed with the partial log
