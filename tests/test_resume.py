@@ -158,10 +158,13 @@ def _resume_property(tmp_path: Path, data) -> None:
         tasks[0].path.write_text(original[:cut])
     else:
         tasks[0].path.write_text(json.dumps(mutated, indent=data.draw(st.sampled_from([None, 1]))))
-    changed = mutated is None or mutated != doc
+    # changed as JSON (0.0 for 0 and true for 1 are changes, though Python's == says not)
+    changed = mutated is None or (json.dumps(mutated, sort_keys=True)
+                                  != json.dumps(doc, sort_keys=True))
     counts = execute(tasks, SerialExecutor(), quiet=True, fn=fake_run)
     assert counts["computed"] == (1 if changed else 0), (mutated, counts)
-    assert tasks[0].path.read_text() == original if changed else True
+    if changed:
+        assert tasks[0].path.read_text() == original
     assert check_run(tasks[0].path, DIGEST, 0)[0] == fake_run({"digest": DIGEST}, ["kf"], 0)
 
 
