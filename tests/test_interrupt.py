@@ -10,6 +10,7 @@ descendants, sends SIGINT and times the exit. The marina case needs navigation l
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -21,6 +22,7 @@ import psutil
 import pytest
 
 from conftest import marina_logs_folder
+from linesam.evaluation.sweep import check_run
 
 #: the budget from SIGINT to the command's exit [s]
 BUDGET_S = 0.5
@@ -92,6 +94,12 @@ def _check(rc: int, took: float, kids: list[psutil.Process], err: str, out: Path
     assert "Traceback" not in err, err
     left = [p for p in out.rglob(".*")] if out.exists() else []
     assert not left, left  # no temporary file, no lock
+    if workers:  # the complete seed files stay (the interrupt came after the first), intact
+        files = sorted(out.glob("runs/seed-*.json")) + sorted(out.glob("points/*/runs/*.json"))
+        assert files, err
+        for f in files:
+            doc = json.loads(f.read_text())
+            assert check_run(f, doc["config_digest"], doc["seed"])[0] is not None, f
 
 
 def test_ctrl_c_run(tmp_path):

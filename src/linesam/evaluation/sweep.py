@@ -168,8 +168,8 @@ def execute(tasks: list[RunTask], executor: Executor, quiet: bool = False,
                     raise ConfigError(f"{t.path}: the worker computed digest "
                                       f"{res.get('config_digest')}, expected {t.digest} "
                                       "(different linesam versions on the workers?)")
+                keep_on_failure(t.path)  # first: Ctrl-C may come as soon as it is written
                 write_json(t.path, sealed(res))
-                keep_on_failure(t.path)
                 done += 1
                 bar.update(1)
         except KeyboardInterrupt:
