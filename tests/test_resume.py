@@ -363,3 +363,30 @@ def test_a_failed_marina_run_removes_its_simulated_sonar_log(tmp_path, monkeypat
                  "--out", str(out), "--quiet"]) == 2
     assert "did not simulate" in capsys.readouterr().err
     assert real.read_text() == "% recorded\n1 2 3\n"
+
+
+def test_the_stream_default_back_ends_are_as_documented():
+    """`linesam run --dataset steps:FILE` without --backends: every registered back-end when
+    the steps carry true poses, only the pose-estimating ones otherwise (as `--help` and the
+    README say)."""
+    import dataclasses
+
+    from linesam.backends import available, pose_backends
+    from linesam.cli import build_parser
+    from linesam.datasets.registry import dataset_info
+    from linesam.evaluation.runs import stream_backends
+
+    info, source = dataset_info("arena")
+    scen = info.load(source, 0, 3)
+    assert stream_backends(scen, None, "x") == list(available())
+    blind = dataclasses.replace(scen, steps=[dataclasses.replace(s, true_pose=None)
+                                             for s in scen.steps])
+    assert stream_backends(blind, None, "x") == list(pose_backends())
+    assert set(pose_backends()) < set(available())  # the two defaults differ
+    run = build_parser()._subparsers._group_actions[0].choices["run"]
+    help_text = " ".join(run.format_help().split())
+    assert ("on any other dataset: every registered back-end, only the pose-estimating ones "
+            "when its steps have no true pose") in help_text
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    assert ("by default every registered back-end, only the\npose-estimating ones when the "
+            "file has no true poses") in readme
