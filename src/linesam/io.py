@@ -222,7 +222,7 @@ def _lock(folder: Path, command: str) -> tuple[int, Path]:
 
 def _unlock(fd: int, path: Path) -> None:
     with contextlib.suppress(FileNotFoundError):
-        path.unlink()  # while still holding it: a waiting run then locks a fresh file
+        path.unlink()  # while still holding it: a run that opened it meanwhile retries
     os.close(fd)
 
 
