@@ -332,7 +332,8 @@ def test_slam_report_counts_batch_below_isam2(tmp_path):
     online graph is <= iSAM2's (issue #9 asks for the count) and the smoothed/filter ratio."""
     out = tmp_path / "run"
     assert main(["run", "--preset", "slam", "--backends", "dr,ekf,isam2,batch", "--seeds", "0-1",
-                 "--steps", "25", "--jobs", "1", "--out", str(out), "--quiet"]) == 0
+                 "--conditions", "slam,slam_no_arc,nonlinear", "--steps", "25", "--jobs", "1",
+                 "--out", str(out), "--quiet"]) == 0
     report = (out / "report.md").read_text()
     for cond in ("slam", "slam_no_arc", "nonlinear"):
         line = next(x for x in report.splitlines()

@@ -48,7 +48,8 @@ DEFAULT_CONDITIONS: dict[str, dict[str, Any]] = {
     "heavy_noise": {"noise_std": [0.5, 5.0], "clutter_rate": 5.0},
 }
 #: SLAM conditions: vehicle-frame measurement noise and odometry that drifts visibly; the
-#: non-linear variant has large heading noise and turn rates.
+#: non-linear variant has large heading noise and turn rates; ``slam_clutter`` and
+#: ``slam_heavy`` add clutter lines (2 and 5 per step) to the ``slam`` odometry.
 SLAM_CONDITIONS: dict[str, dict[str, Any]] = {
     "slam": {"noise_frame": "vehicle", "noise_std": [0.15, 2.0], "clutter_rate": 0.0,
              "path": {"odometry_std": [0.05, 0.05, 2.0]}},
@@ -56,6 +57,12 @@ SLAM_CONDITIONS: dict[str, dict[str, Any]] = {
                     "include_arc": False, "path": {"odometry_std": [0.05, 0.05, 2.0]}},
     "nonlinear": {"noise_frame": "vehicle", "noise_std": [0.15, 2.0], "clutter_rate": 0.0,
                   "path": {"steering_std_deg": 60.0, "odometry_std": [0.1, 0.1, 10.0]}},
+    # clutter (issue 25): uniform clutter lines in the vehicle frame's (rho, theta) space
+    # (datasets/arena.py), with the ``slam`` odometry
+    "slam_clutter": {"noise_frame": "vehicle", "noise_std": [0.15, 2.0], "clutter_rate": 2.0,
+                     "path": {"odometry_std": [0.05, 0.05, 2.0]}},
+    "slam_heavy": {"noise_frame": "vehicle", "noise_std": [0.5, 5.0], "clutter_rate": 5.0,
+                   "path": {"odometry_std": [0.05, 0.05, 2.0]}},
 }
 
 
