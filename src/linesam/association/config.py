@@ -7,15 +7,21 @@ registered associators (:func:`linesam.association.base.available`).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal, Self
 
+from linesam.association import clutter
 from linesam.association.base import available
-from linesam.config import ConfigSection, Range, check_range
+from linesam.config import ConfigSection, Range, check_range, keyed_error
 
 #: the names of the registered associators, as the configuration's choices (the package
 #: registers its associators before this module is imported)
 Method = Literal[tuple(available())]  # type: ignore[valid-type]
+
+#: M-of-N of the "clutter" method when ``confirm_hits`` / ``confirm_looks`` are 0 (chosen on
+#: the tuning seeds 100000-100019 only: see :class:`AssociationConfig`)
+CLUTTER_CONFIRM = (2, 3)
 
 
 @dataclass(frozen=True)
@@ -24,12 +30,74 @@ class AssociationConfig(ConfigSection):
     joint gates, 2k dof for k pairs, use the same probability); ``new_landmark_probability``:
     beyond this gate of every landmark an unpaired measurement starts a landmark; ``method``:
     the associator, one of the registered names (``linesam.association.available()``: "gnn",
-    global nearest neighbour; "nn", greedy; "jcbb", joint compatibility branch and bound)."""
+    global nearest neighbour; "nn", greedy; "jcbb", joint compatibility branch and bound;
+    "clutter", the clutter-aware assignment with tentative lines of
+    :mod:`linesam.association.clutter`).
+
+    The clutter model (read by the "clutter" method; the tentative stage by every method whose
+    ``confirm_hits`` is above 1): ``p_detect`` and ``p_detect_outside``, a landmark's detection
+    probability in and out of the sonar's view (``min_visible_length`` [m] of its observed
+    extent in the sector); ``clutter_intensity`` [1 / (m rad), per scan] or ``"estimate"`` (from
+    the detections of dropped tentative lines, with a prior of ``clutter_prior_rate`` lines per
+    scan worth ``clutter_prior_scans`` scans, over ``rho in [0, clutter_rho_max]`` [m],
+    floored at ``min_clutter_intensity``); ``birth_intensity`` [1 / (m rad)]: of a measurement
+    of a line not yet in the map. Tentative lines: confirmed at ``confirm_hits`` (M) detections
+    within ``confirm_looks`` (N) looks, dropped otherwise or after ``tentative_max_unseen``
+    scans without a detection; a detection is a measurement within the
+    ``tentative_gate_probability`` gate (2 dof) of the line. 0 for M or N: the method's
+    default, :data:`CLUTTER_CONFIRM` for "clutter" and 1 (no tentative stage) for the others.
+    """
 
     gate_probability: Annotated[float, Range(0.5, 1 - 1e-12)] = 0.99
     new_landmark_probability: Annotated[float, Range(0.5, 1 - 1e-12)] = 0.9999
     method: Method = "gnn"
+    p_detect: Annotated[float, Range(1e-6, 1 - 1e-9)] = clutter.P_DETECT
+    p_detect_outside: Annotated[float, Range(0.0, 1 - 1e-9)] = clutter.P_DETECT_OUTSIDE
+    min_visible_length: Annotated[float, Range(0.0, 1e3)] = 0.5  # m
+    clutter_intensity: float | str = "estimate"  # 1 / (m rad), or "estimate"
+    clutter_rho_max: Annotated[float, Range(0.1, 1e4)] = 15.0  # m
+    clutter_prior_rate: Annotated[float, Range(0.0, 1e4)] = 1.0  # lines per scan
+    clutter_prior_scans: Annotated[float, Range(0.0, 1e6)] = 10.0
+    min_clutter_intensity: Annotated[float, Range(1e-12, 1e6)] = 1e-4  # 1 / (m rad)
+    birth_intensity: Annotated[float, Range(0.0, 1e6)] = clutter.BIRTH_INTENSITY
+    confirm_hits: Annotated[int, Range(0, 1000)] = 0
+    confirm_looks: Annotated[int, Range(0, 1000)] = 0
+    tentative_max_unseen: Annotated[int, Range(1, 100000)] = 5
+    tentative_gate_probability: Annotated[float, Range(0.5, 1 - 1e-12)] = 0.99
+
+    @classmethod
+    def from_mapping(cls, data: Any = None, where: str = "") -> Self:
+        # clutter_intensity is a number or "estimate": checked here (the generic coercion
+        # takes one type per field)
+        if not isinstance(data, dict) or "clutter_intensity" not in data:
+            return super().from_mapping(data, where)
+        rest = dict(data)
+        value = rest.pop("clutter_intensity")
+        key = f"{where}.clutter_intensity" if where else "clutter_intensity"
+        if value != "estimate":
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                raise keyed_error(key, f'{key} must be a number or "estimate", got {value!r}')
+            Range(1e-12, 1e6).check(key, float(value))
+            value = float(value)
+        obj = dataclasses.replace(super().from_mapping(rest, where), clutter_intensity=value)
+        obj.validate(where)
+        return obj
 
     def validate(self, where: str) -> None:
         check_range(where, "new_landmark_probability", self.new_landmark_probability,
                     self.gate_probability, 1 - 1e-12)
+        m, n = self.confirm_rule_counts()
+        if n < m:
+            raise keyed_error(f"{where}.confirm_looks" if where else "confirm_looks",
+                              f"{where + '.' if where else ''}confirm_looks = {n} must be at "
+                              f"least confirm_hits = {m}")
+
+    def confirm_rule_counts(self) -> tuple[int, int]:
+        """``(M, N)`` of the tentative stage, the method's defaults filled in."""
+        dm, dn = CLUTTER_CONFIRM if self.method == "clutter" else (1, 1)
+        m = self.confirm_hits or dm
+        return m, self.confirm_looks or max(dn, m)
+
+    def confirm_rule(self) -> clutter.MOfN:
+        m, n = self.confirm_rule_counts()
+        return clutter.MOfN(m, n, self.tentative_max_unseen)

@@ -24,7 +24,7 @@ from __future__ import annotations
 import functools
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -32,6 +32,9 @@ from numpy.typing import NDArray
 from linesam.association.base import gate, inv2
 from linesam.geometry.lines import align_to, flip_covariance, line_residual
 from linesam.geometry.transforms import h
+
+if TYPE_CHECKING:
+    from linesam.association.clutter import ClutterModel
 
 Pairs = Sequence[tuple[int, int]]
 
@@ -145,7 +148,11 @@ class Hypotheses:
     :class:`JointModel` of the given candidate pairs (``None``: the pairs are independent,
     their joint distance the sum of theirs); ``model``: what the update needs (a
     :class:`Linearisation` or :class:`MapInnovations`); ``pairs_cov``: the stacked measurement
-    covariance of a set of pairs as the joint distance uses it (``None`` when not known).
+    covariance of a set of pairs as the joint distance uses it (``None`` when not known);
+    ``log_det`` (M, L): ``log det S`` of each pair's innovation covariance [log(m^2 rad^2)]
+    (``None`` when not known); ``clutter``: the clutter model the clutter-aware associator
+    weighs the hypotheses with (:class:`~linesam.association.clutter.ClutterModel`; ``None``:
+    its defaults).
     """
 
     d2: NDArray
@@ -155,6 +162,8 @@ class Hypotheses:
     joint_model: Callable[[NDArray], JointModel] | None = None
     model: Linearisation | MapInnovations | None = None
     pairs_cov: Callable[[Pairs], NDArray] | None = None
+    log_det: NDArray | None = None
+    clutter: ClutterModel | None = None
 
     @property
     def ic_gate(self) -> float:
@@ -253,8 +262,10 @@ class LineHypothesiser:
             return stacked_model(pairs, nu[i, j], A, cols, P, pairs_cov(list(map(tuple,
                                                                                 pairs))))
 
+        with np.errstate(divide="ignore", invalid="ignore"):
+            log_det = np.where(det > 0, np.log(np.where(det > 0, det, 1.0)), np.inf)
         return Hypotheses(_masked(d2, allowed), d2, self.gate_probability,
-                          self.new_landmark_probability, joint_model, lin, pairs_cov)
+                          self.new_landmark_probability, joint_model, lin, pairs_cov, log_det)
 
 
 @dataclass(frozen=True)
@@ -274,8 +285,10 @@ class MapHypothesiser:
             return Hypotheses(d2, d2, self.gate_probability, self.new_landmark_probability)
         inn = aligned_innovations(means, covs, z, R)
         d2 = map_d2(inn)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            log_det = np.where(inn.det > 0, np.log(np.where(inn.det > 0, inn.det, 1.0)), np.inf)
         return Hypotheses(_masked(d2, allowed), d2, self.gate_probability,
-                          self.new_landmark_probability, model=inn)
+                          self.new_landmark_probability, model=inn, log_det=log_det)
 
 
 def stacked_model(pairs: NDArray, nu: NDArray, A: NDArray, cols: NDArray, P: NDArray,

@@ -56,6 +56,7 @@ A landmark with neither (a straight wall) is untouched.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from dataclasses import dataclass
 from typing import Annotated, NamedTuple
@@ -63,7 +64,13 @@ from typing import Annotated, NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from linesam.association import AssociationConfig, Hypotheses, associator, gate
+from linesam.association import Assignment, AssociationConfig, Hypotheses, associator, gate
+from linesam.association.clutter import (
+    ClutterModel,
+    TentativeLines,
+    detection_probability,
+    measurements_to_map,
+)
 from linesam.config import Range
 from linesam.geometry.angles import wrap_angle
 
@@ -158,16 +165,89 @@ class CurvatureTest(NamedTuple):
     rotation_var: float = 0.0  # [rad^2]: the update-only rotation error (0: off)
 
 
-def associate_scan(hyp: Hypotheses, cfg: SLAMAssociationConfig, heading_var: float = 0.0):
+class Scene(NamedTuple):
+    """What the clutter model and the tentative lines of a scan's association need beyond its
+    hypotheses: the pose of the association (map frame; in sub-maps the local map's frame) and
+    its (3, 3) covariance, the landmarks ``lines`` (L, 2, signed chart) as the hypotheses'
+    columns, the map's :class:`Extents` (observed extents; its tentative lines), the scan's
+    ``z`` (M, 2), ``R`` (M, 2, 2) and segments (M, 2, 2) in the vehicle frame, and the sonar's
+    view (``None``: unknown, every landmark in view)."""
+
+    pose: NDArray
+    pose_cov: NDArray
+    lines: NDArray
+    extents: Extents
+    z: NDArray
+    R: NDArray
+    segments: NDArray
+    view: object | None
+
+
+def clutter_model(cfg: SLAMAssociationConfig, scene: Scene, n_columns: int) -> ClutterModel:
+    """The :class:`~linesam.association.clutter.ClutterModel` of a scan: the field-of-view
+    aware ``p_D`` of each landmark (columns beyond the lines, e.g. circles: ``p_detect``) and
+    the configured or estimated clutter intensity."""
+    lines = np.asarray(scene.lines, float).reshape(-1, 2)
+    ends = np.full((len(lines), 2, 2), np.nan)
+    k = min(len(lines), len(scene.extents))
+    ends[:k] = scene.extents.ends[:k]
+    p = np.full(n_columns, cfg.p_detect)
+    p[:len(lines)] = detection_probability(lines, ends, scene.pose, scene.view, cfg.p_detect,
+                                           cfg.p_detect_outside, cfg.min_visible_length)
+    return ClutterModel(clutter_intensity(cfg, scene.extents.tentative), cfg.birth_intensity, p)
+
+
+def clutter_intensity(cfg: SLAMAssociationConfig, tentative: TentativeLines) -> float:
+    """``cfg.clutter_intensity``, or its estimate from ``tentative`` where it is
+    ``"estimate"`` [1 / (m rad)]."""
+    if cfg.clutter_intensity == "estimate":
+        return tentative.intensity(cfg.clutter_prior_rate, cfg.clutter_prior_scans,
+                                   cfg.clutter_rho_max, cfg.min_clutter_intensity)
+    return max(float(cfg.clutter_intensity), cfg.min_clutter_intensity)
+
+
+def associate_scan(hyp: Hypotheses, cfg: SLAMAssociationConfig, heading_var: float = 0.0,
+                   scene: Scene | None = None) -> Assignment:
     """The :class:`~linesam.association.base.Assignment` of ``hyp`` by the configured
     associator (``cfg.method``), with ``reject_ambiguous``; ``heading_var`` [rad^2]: the
     heading variance of the pose the association uses (the predicted pose, after a compass
     update where the step has one; in sub-maps the local map's, which starts at 0 with each
     local map): with ``unanchored_birth_max_heading_std`` on, a scan none of whose
-    measurements is paired starts no landmark while it is larger."""
+    measurements is paired starts no landmark while it is larger.
+
+    With a ``scene``: the "clutter" method weighs the hypotheses with the scan's
+    :func:`clutter_model`, and a measured line not in view of the sonar (its segment, or its
+    chord within range where the segment is unknown, in the vehicle frame:
+    :func:`~linesam.association.clutter.detection_probability`) is clutter; with a tentative
+    stage (``cfg.confirm_rule()``, M > 1) a
+    measurement that would start a landmark feeds the map's tentative lines
+    (:class:`~linesam.association.clutter.TentativeLines`, in ``scene.extents.tentative``)
+    and is new only when it confirms one; the others are dropped (held back)."""
     limit = cfg.unanchored_birth_max_heading_std
     births = not (limit > 0 and heading_var > np.deg2rad(limit) ** 2)
-    return associator(cfg.method).associate(hyp, cfg.reject_ambiguous, births)
+    visible = None
+    if scene is not None and cfg.method == "clutter":
+        # a measured line the sonar cannot have seen from where it is (vehicle frame: no pose
+        # error) can only be clutter: it pairs with nothing and starts nothing
+        visible = detection_probability(scene.z, scene.segments, np.zeros(3), scene.view,
+                                        1.0, 0.0, cfg.min_visible_length) > 0.5
+        hyp = dataclasses.replace(hyp, d2=np.where(visible[:, None], hyp.d2, np.inf),
+                                  clutter=clutter_model(cfg, scene, hyp.d2.shape[1]))
+    asg = associator(cfg.method).associate(hyp, cfg.reject_ambiguous, births)
+    rule = cfg.confirm_rule()
+    if scene is None or (rule.hits <= 1 and visible is None):
+        return asg
+    tent = scene.extents.tentative
+    if visible is not None:
+        asg = Assignment(asg.landmark, asg.new & visible, asg.d2, asg.gate)
+        tent.clutter_hits += int((~visible).sum())  # for the clutter estimate
+    z_m, R_m, seg_m = measurements_to_map(scene.pose, scene.pose_cov, scene.z, scene.R,
+                                          scene.segments)
+    in_view = detection_probability(tent.mean, tent.ends, scene.pose, scene.view, 1.0, 0.0,
+                                    cfg.min_visible_length) > 0.5
+    confirmed = tent.process(z_m, R_m, seg_m, asg.new, in_view,
+                             gate(cfg.tentative_gate_probability, 2), rule)
+    return Assignment(asg.landmark, confirmed, asg.d2, asg.gate)
 
 
 def _pair_blocks(var: NDArray, JJ: NDArray, n_lines: int) -> NDArray:
@@ -265,6 +345,9 @@ class Extents:
         self.curv = np.zeros((0, 10))
         self.tangent_ends = np.zeros((0, 2, 2))
         self.kappa = np.zeros(0)  # (L,) rad/m: curvature found when the landmark split
+        #: the map's tentative lines (the clutter-aware association's initiator; in the frame
+        #: of ``ends``, not in the estimator's state)
+        self.tentative = TentativeLines()
 
     def __len__(self) -> int:
         return len(self.ends)

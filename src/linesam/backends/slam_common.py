@@ -12,6 +12,7 @@ from linesam.association import Assignment, LineHypothesiser
 from linesam.backends.base import Estimate, MapEstimate
 from linesam.backends.slam_association import (
     Extents,
+    Scene,
     SLAMAssociationConfig,
     associate_scan,
     grown,
@@ -202,7 +203,8 @@ def process_with_extents(filt, extents: Extents, step: Step, cfg: SLAMAssociatio
     update_error = extents.rotation_error(lines, pose, z, seg, test)
     hyp = LineHypothesiser(cfg.gate_probability, cfg.new_landmark_probability).hypothesise(
         filt.x, filt.P, z, R, scan_covariance(step), model_error, check.allowed)
-    asg = associate_scan(hyp, cfg, heading_var)
+    asg = associate_scan(hyp, cfg, heading_var, Scene(pose, filt.P[:3, :3], lines.reshape(-1, 2),
+                                                      extents, z, R, seg, step.view))
     nis, dof = filt.process(hyp, asg, z, R, step.index, update_error)
     extents.add(filt.n_lines - len(extents))
     born = [(int(i), n_before + k) for k, i in enumerate(np.flatnonzero(asg.new))]

@@ -103,6 +103,7 @@ class _LineSmoother(Estimator):
         self._pending: list[tuple[int, int]] = []  # (measurement, line) for the extents
         self._observed: Observed | None = None  # their curvature observations (the check's)
         self._segments = np.zeros((0, 2, 2))
+        self._view = None
         self._nis: tuple[float | None, int] = (None, 0)
         self._step = -1
         self.dropped = 0
@@ -224,6 +225,7 @@ class _LineSmoother(Estimator):
         if not len(z):
             return []
         self._segments = step.measurements.segments_vehicle
+        self._view = step.view  # the clutter model's field of view (association only)
         Rj = scan_covariance(step)
         ids, keep, on_circles, model_error = self._associate(pred, P_pred, z, R, Rj, vals)
         for c in sorted({c for _, c in on_circles}):
@@ -265,7 +267,7 @@ class _LineSmoother(Estimator):
                                 and self.solver.active(L(j))) for j in range(n)], dtype=bool)
         a = associate_scan(pred, P_pred, z, R, R_joint, self._segments, self.lines, usable,
                            self.circles, self.circle_extent, self.extents,
-                           self.config.association)
+                           self.config.association, self._view)
         self._observed = a.check.observed  # for the extents, once the lines are solved
         self._nis = a.nis
         on_circles = [(int(i), int(a.circle[i])) for i in np.flatnonzero(a.circle >= 0)]

@@ -34,6 +34,7 @@ from linesam.backends.circle_map import BearingExtent, circle_compatibility
 from linesam.backends.slam_association import (
     ExtentCheck,
     Extents,
+    Scene,
     SLAMAssociationConfig,
     segments_to_map,
 )
@@ -65,11 +66,15 @@ class ScanAssociation:
 def associate_scan(pred: NDArray, P_pred: NDArray, z: NDArray, R: NDArray,
                    R_joint: NDArray | None, segments: NDArray, lines: NDArray,
                    usable: NDArray, circles: NDArray, circle_extent: BearingExtent,
-                   extents: Extents, cfg: SLAMAssociationConfig) -> ScanAssociation:
+                   extents: Extents, cfg: SLAMAssociationConfig, view=None) -> ScanAssociation:
     """Associate the scan ``z``, ``R`` (``R_joint``, its ``segments``) with the lines and
     circles at the predicted pose ``pred`` (see the module docstring). ``usable`` (n,): the
     lines that may take a measurement (not merged, not taken over by a circle, not
-    marginalised)."""
+    marginalised); ``view``: the step's sonar view (the clutter model's field of view;
+    ``None``: every line in view). With a tentative stage (``cfg.confirm_rule()``) a
+    measurement is ``new`` only when it confirms a tentative line
+    (:func:`~linesam.backends.slam_association.associate_scan`): an unconfirmed one adds no
+    factor and starts no line."""
     n, nc, m = len(lines), len(circles), len(z)
     heading_var = float(P_pred[2, 2])
     test = cfg.curvature_test()
@@ -95,10 +100,13 @@ def associate_scan(pred: NDArray, P_pred: NDArray, z: NDArray, R: NDArray,
             v, H = stacked.rows(pairs)
             return JointModel(pairs, v, H @ P_all @ H.T + stacked.cov(pairs))
 
+        log_det = None if hyp.log_det is None else np.hstack(  # circles: unit determinant
+            [hyp.log_det, np.zeros_like(d2c)])
         hyp = Hypotheses(np.hstack([hyp.d2, d2c]), np.hstack([hyp.individual, d2c]),
                          hyp.gate_probability, hyp.new_landmark_probability, joint_model,
-                         hyp.model, stacked.cov)
-    asg = assign(hyp, cfg, heading_var)
+                         hyp.model, stacked.cov, log_det)
+    asg = assign(hyp, cfg, heading_var, Scene(pred, P_all[:3, :3], np.asarray(lines, float),
+                                              extents, z, R, segments, view))
     pairs = asg.pairs
     nis: tuple[float | None, int] = (None, 0)
     if pairs:
