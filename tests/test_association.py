@@ -278,11 +278,11 @@ def test_map_hypothesiser_is_twin_aware():
 def test_association_table_lists_the_registered_associators():
     import typing
 
-    assert {"gnn", "nn", "jcbb"} <= set(available())
+    assert {"clutter", "gnn", "nn", "jcbb"} <= set(available())
     assert typing.get_args(AssociationConfig.hints()["method"]) == tuple(available())
     assert AssociationConfig.from_mapping({"method": "jcbb"}).method == "jcbb"
     with pytest.raises(ConfigError, match="backends.kf.association.method must be one of "
-                                          "'gnn', 'jcbb', 'nn'"):  # the registry's names
+                                          "'clutter', 'gnn', 'jcbb', 'nn'"):  # the registry's names
         AssociationConfig.from_mapping({"method": "hungarian"}, "backends.kf.association")
 
 
@@ -293,9 +293,10 @@ def test_association_table_lists_the_registered_associators():
      "backends.kf.gate_probability moved: write [backends.kf.association] gate_probability = "
      "0.9"),
     ('[backends.ekf.association]\nmethod = "hungarian"\n', 2,
-     "backends.ekf.association.method must be one of 'gnn', 'jcbb', 'nn', got 'hungarian'"),
+     "backends.ekf.association.method must be one of 'clutter', 'gnn', 'jcbb', 'nn', got "
+     "'hungarian'"),
     ('[backends.submap]\njoin_method = "x"\n', 2,
-     "backends.submap.join_method must be one of 'gnn', 'jcbb', 'nn'"),
+     "backends.submap.join_method must be one of 'clutter', 'gnn', 'jcbb', 'nn'"),
 ])
 def test_one_association_table_and_the_old_keys_say_the_new_spelling(tmp_path, text, line,
                                                                       message):

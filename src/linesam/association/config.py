@@ -19,8 +19,14 @@ from linesam.config import ConfigSection, Range, check_range, keyed_error
 #: registers its associators before this module is imported)
 Method = Literal[tuple(available())]  # type: ignore[valid-type]
 
-#: M-of-N of the "clutter" method when ``confirm_hits`` / ``confirm_looks`` are 0 (chosen on
-#: the tuning seeds 100000-100019 only: see :class:`AssociationConfig`)
+#: M-of-N of the "clutter" method when ``confirm_hits`` / ``confirm_looks`` are 0, chosen on
+#: the declared tuning seeds only (``linesam run --preset slam --backends dr,ekf --conditions
+#: slam,slam_no_arc,slam_clutter,slam_heavy --steps 50``, ekf, the 10 seeds 100000-100009 both
+#: candidates finished): 2 of 3 against 3 of 4, mean ATE slam 0.294 / 0.452 m, slam_no_arc
+#: 0.324 / 0.367, slam_clutter 0.325 / 0.347, slam_heavy 0.548 / 0.586; ghosts slam_clutter
+#: 0.8 / 0.2, slam_heavy 7.6 / 2.9. 3 of 4 holds new walls back too long (fewer walls found on
+#: every condition); 2 of 3 is kept. No other number of the clutter model was tuned: p_detect,
+#: p_detect_outside, the priors and gates are stated model values.
 CLUTTER_CONFIRM = (2, 3)
 
 
@@ -54,7 +60,7 @@ class AssociationConfig(ConfigSection):
     p_detect: Annotated[float, Range(1e-6, 1 - 1e-9)] = clutter.P_DETECT
     p_detect_outside: Annotated[float, Range(0.0, 1 - 1e-9)] = clutter.P_DETECT_OUTSIDE
     min_visible_length: Annotated[float, Range(0.0, 1e3)] = 0.5  # m
-    clutter_intensity: float | str = "estimate"  # 1 / (m rad), or "estimate"
+    clutter_intensity: Annotated[float, Range(1e-12, 1e6)] | Literal["estimate"] = "estimate"
     clutter_rho_max: Annotated[float, Range(0.1, 1e4)] = 15.0  # m
     clutter_prior_rate: Annotated[float, Range(0.0, 1e4)] = 1.0  # lines per scan
     clutter_prior_scans: Annotated[float, Range(0.0, 1e6)] = 10.0
@@ -67,21 +73,13 @@ class AssociationConfig(ConfigSection):
 
     @classmethod
     def from_mapping(cls, data: Any = None, where: str = "") -> Self:
-        # clutter_intensity is a number or "estimate": checked here (the generic coercion
-        # takes one type per field)
-        if not isinstance(data, dict) or "clutter_intensity" not in data:
+        # "estimate" is taken here; a number goes through the generic checks of the union's
+        # first type (which takes no string)
+        if not isinstance(data, dict) or data.get("clutter_intensity") != "estimate":
             return super().from_mapping(data, where)
-        rest = dict(data)
-        value = rest.pop("clutter_intensity")
-        key = f"{where}.clutter_intensity" if where else "clutter_intensity"
-        if value != "estimate":
-            if isinstance(value, bool) or not isinstance(value, int | float):
-                raise keyed_error(key, f'{key} must be a number or "estimate", got {value!r}')
-            Range(1e-12, 1e6).check(key, float(value))
-            value = float(value)
-        obj = dataclasses.replace(super().from_mapping(rest, where), clutter_intensity=value)
-        obj.validate(where)
-        return obj
+        rest = {k: v for k, v in data.items() if k != "clutter_intensity"}
+        return dataclasses.replace(super().from_mapping(rest, where),
+                                   clutter_intensity="estimate")
 
     def validate(self, where: str) -> None:
         check_range(where, "new_landmark_probability", self.new_landmark_probability,
