@@ -52,6 +52,12 @@ class AssociationConfig(ConfigSection):
     scans without a detection; a detection is a measurement within the
     ``tentative_gate_probability`` gate (2 dof) of the line. 0 for M or N: the method's
     default, :data:`CLUTTER_CONFIRM` for "clutter" and 1 (no tentative stage) for the others.
+
+    "clutter" is opt-in: on the evaluation seeds 1000-1019 (50 steps, every pose back-end) it
+    cut the ghost lines of ``slam_clutter`` from 63-78 to 1.2-1.5 and of ``slam_heavy`` from
+    39-73 to 8-9.5, but raised the mean ATE of ``slam`` by 0.010-0.035 m and of
+    ``slam_no_arc`` by 0.007-0.022 m (a new line's first detection is held back, and one seen
+    only once is never used), so the default stays "gnn".
     """
 
     gate_probability: Annotated[float, Range(0.5, 1 - 1e-12)] = 0.99
