@@ -53,11 +53,11 @@ class AssociationConfig(ConfigSection):
     ``tentative_gate_probability`` gate (2 dof) of the line. 0 for M or N: the method's
     default, :data:`CLUTTER_CONFIRM` for "clutter" and 1 (no tentative stage) for the others.
 
-    "clutter" is opt-in: on the evaluation seeds 1000-1019 (50 steps, every pose back-end) it
-    cut the ghost lines of ``slam_clutter`` from 63-78 to 1.2-1.5 and of ``slam_heavy`` from
-    39-73 to 8-9.5, but raised the mean ATE of ``slam`` by 0.010-0.035 m and of
-    ``slam_no_arc`` by 0.007-0.022 m (a new line's first detection is held back, and one seen
-    only once is never used), so the default stays "gnn".
+    "clutter" is opt-in: on the evaluation seeds 1000-1049 (50 steps, every pose back-end) it
+    cut the mean final ghost lines of ``slam_clutter`` from 63-79 to 1.3-1.4 and of
+    ``slam_heavy`` from 39-73 to 7.2-8.3, but raised the mean ATE of ``slam`` by 0.023-0.029 m
+    and of ``slam_no_arc`` by 0.023-0.027 m (a new line's first detection is held back, and
+    one seen only once is never used), so the default stays "gnn".
     """
 
     gate_probability: Annotated[float, Range(0.5, 1 - 1e-12)] = 0.99
