@@ -122,3 +122,17 @@ def test_solve_graph_writes_a_self_contained_report(tmp_path):
     assert ("| converged | yes |" if solve["converged"] else "| converged | no |") in md
     # solve.json last: a folder with it is complete
     assert (out / "solve.json").stat().st_mtime_ns >= (out / "report.html").stat().st_mtime_ns
+
+
+def test_compare_refuses_seed_files_the_aggregate_was_not_made_of(tmp_path, capsys):
+    a, b = tmp_path / "a", tmp_path / "b"
+    for d in (a, b):
+        assert main(["run", "--seeds", "0-2", "--steps", "6", "--jobs", "1", "--out", str(d),
+                     "--quiet"]) == 0
+    assert main(["compare", str(a), str(b), "--out", str(tmp_path / "ok")]) == 0
+    f = a / "runs" / "seed-0001.json"
+    f.write_text(f.read_text().replace('"seed": 1', '"seed": 1 ', 1).replace("0.", "9.", 1))
+    capsys.readouterr()
+    assert main(["compare", str(a), str(b), "--out", str(tmp_path / "mixed")]) == 2
+    err = capsys.readouterr().err
+    assert "seed-0001.json" in err and err.count("\n") == 1

@@ -48,8 +48,16 @@ def load_run(folder: Path) -> dict[str, Any]:
                     for m in METRICS:
                         if isinstance(st.get(m), dict):
                             values[(c, b, m)] = (st[m]["mean"], st[m].get("ci95"))
-            for f in sorted((folder / "runs").glob("seed-*.json")):
-                r = with_timing(json.loads(f.read_text()))
+            from linesam.evaluation.sweep import check_run
+
+            # only the seed files the aggregate was made of: intact, of its digest and seeds
+            for sd in data.get("seeds", []):
+                f = folder / "runs" / f"seed-{int(sd):04d}.json"
+                doc, why = check_run(f, data.get("config_digest", ""), int(sd))
+                if doc is None:
+                    raise InputError(f"{f}: {why or 'is missing'} (the aggregate of {folder} "
+                                     "was made of other seed files; rerun that folder)")
+                r = with_timing(doc)
                 for c, cd in r["conditions"].items():
                     for b, bd in cd["backends"].items():
                         for m in METRICS:
