@@ -7,7 +7,10 @@ changes`` when the work tree differs), the configuration digest of the run and t
 (:func:`environment`: the same code and configuration can give other numbers on another CPU or
 with other numerical packages; 6f481bd's marina front-end found 1,292 lines on session 6's
 machine and 1,290 on session 7's, from the same simulated log). The marina needs
-the navigation logs (``--nav`` or ``$LINESAM_DATA``).
+the navigation logs (``--nav`` or ``$LINESAM_DATA``). Before anything runs, every document's
+runs are checked against the seed roles (:mod:`linesam.evaluation.seed_roles`): a run that
+evaluates a tuning seed, or a seed on which a default it uses was chosen in-sample, stops the
+script with a one-line error (exit 2); each document's head states the seed roles it follows.
 
     .venv/bin/python scripts/make_results.py                 # all documents
     .venv/bin/python scripts/make_results.py --only marina   # one
@@ -27,22 +30,65 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 #: document name -> its runs, each (linesam arguments, prefix of its figures in docs/figures/);
-#: a document of several runs holds their reports one after the other
+#: a document of several runs holds their reports one after the other. Every run evaluates only
+#: evaluation seeds on which no default it uses was chosen (:func:`evaluation_of`, checked for
+#: every document before anything runs)
 DOCS: dict[str, list[tuple[list[str], str]]] = {
     "arena": [(["run", "--seeds", "0-19"], "")],
-    "slam": [(["run", "--preset", "slam", "--seeds", "0-49"], "slam_")],
-    "marina": [(["marina", "--simulate-sonar"], "")],
+    "slam": [(["run", "--preset", "slam", "--seeds", "1000-1049"], "slam_")],
+    "marina": [(["marina", "--simulate-sonar", "--config", "docs/marina-evaluation.toml"], "")],
     "attention": [
-        (["attention", "--seeds", "0-199"], ""),
-        (["attention", "--seeds", "0-199", "--policies", "salience,information", "--config",
+        (["attention", "--seeds", "1000-1199"], ""),
+        (["attention", "--seeds", "1000-1199", "--policies", "salience,information", "--config",
           "docs/attention-no-rescan.toml"], "norescan_"),
     ],
     "attention-marina": [
-        (["attention", "--dataset", "marina", "--seeds", "0-19", "--steps", "150"], "marina_"),
-        (["attention", "--dataset", "marina", "--seeds", "0-19", "--steps", "150",
+        (["attention", "--dataset", "marina", "--seeds", "1000-1019", "--steps", "150"],
+         "marina_"),
+        (["attention", "--dataset", "marina", "--seeds", "1000-1019", "--steps", "150",
           "--policies", "fixed"], "marina_fixed_"),
     ],
 }
+
+
+def _flag(args: list[str], name: str) -> str | None:
+    return args[args.index(name) + 1] if name in args else None
+
+
+def evaluation_of(args: list[str]) -> tuple[str, list[int], set[str]]:
+    """``(dataset, seeds, components)`` a ``linesam`` run evaluates, read from its arguments as
+    the command reads them: ``run`` the arena's ``--seeds``/``--seed`` with its back-ends,
+    ``attention`` its ``--seeds`` (default 0-19) with "attention" and its back-end, ``marina``
+    the simulated sonar's ``[sonar_sim] seed`` of its ``--config`` with every back-end."""
+    from linesam.backends import mapping_backends, names
+    from linesam.config import load_toml, parse_seeds
+
+    dataset = (_flag(args, "--dataset") or "arena").split(":")[0]
+    listed = _flag(args, "--backends")
+    if args[0] == "marina":
+        cfg = _flag(args, "--config")
+        seed = load_toml(ROOT / cfg).get("sonar_sim", {}).get("seed", 0) if cfg else 0
+        return "marina", [seed], set(listed.split(",") if listed else names())
+    if args[0] == "attention":
+        return (dataset, parse_seeds(_flag(args, "--seeds") or "0-19"),
+                {"attention", _flag(args, "--backend") or "ekf"})
+    if args[0] == "run":
+        seeds = _flag(args, "--seeds")
+        default = names() if _flag(args, "--preset") == "slam" else mapping_backends()
+        return (dataset, parse_seeds(seeds) if seeds else [int(_flag(args, "--seed") or 0)],
+                set(listed.split(",") if listed else default))
+    raise ValueError(f"evaluation_of: no seed roles known for `linesam {args[0]}`")
+
+
+def check_seed_roles(names: list[str]) -> None:
+    """A one-line ConfigError unless every run of the documents ``names`` evaluates only
+    evaluation seeds untouched by what it evaluates (:mod:`linesam.evaluation.seed_roles`)."""
+    from linesam.evaluation.seed_roles import check_evaluation
+
+    for name in names:
+        for args, _ in DOCS[name]:
+            check_evaluation(f"docs/results-{name}.md (`linesam {' '.join(args)}`)",
+                             *evaluation_of(args))
 
 
 def environment() -> str:
@@ -91,7 +137,9 @@ def make(name: str, linesam: str, out_root: Path, extra: list[str]) -> Path:
                                             "--", "src", "scripts", "pyproject.toml") else ""
     figs = ROOT / "docs" / "figures"
     figs.mkdir(parents=True, exist_ok=True)
-    heads, bodies = [], []
+    from linesam.evaluation.seed_roles import roles_markdown
+
+    heads, bodies, roles = [], [], []
     for i, (args, prefix) in enumerate(DOCS[name]):
         sub = name if len(DOCS[name]) == 1 else f"{name}-{i + 1}"
         out = out_root / sub
@@ -115,10 +163,12 @@ def make(name: str, linesam: str, out_root: Path, extra: list[str]) -> Path:
         bodies.append(re.sub(r"(!\[[^\]]*\])\(([^)/]+\.png)\)", relink, report))
         shown = " ".join(["linesam", *args, *run_extra, "--out", f"out/results/{sub}"])
         heads.append(f"`{shown}` (configuration digest `{digest_of(out)}`)")
+        roles.append(roles_markdown(*evaluation_of(args)))
     head = (f"<!-- generated by: scripts/make_results.py --only {name} (report.md of each run "
             f"copied here, figures in docs/figures/) -->\n"
             f"*Generated by `make results` from commit `{commit}`{dirty}: "
-            + "; ".join(heads) + f". Environment: {environment()}.*\n\n")
+            + "; ".join(heads) + f". Environment: {environment()}.*\n\n"
+            + "".join(f"{r}\n\n" for r in dict.fromkeys(roles)))
     doc = ROOT / "docs" / f"results-{name}.md"
     tmp = doc.with_suffix(".md.tmp")
     tmp.write_text(head + "\n\n".join(bodies))
@@ -127,14 +177,21 @@ def make(name: str, linesam: str, out_root: Path, extra: list[str]) -> Path:
     return doc
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
+    from linesam.errors import ConfigError
+
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--only", action="append", choices=sorted(DOCS),
                     help="regenerate only this document (repeatable)")
     ap.add_argument("--out", default="out/results", help="folder for the runs")
     ap.add_argument("--nav", help="marina navigation logs (default: $LINESAM_DATA)")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     linesam = str(Path(sys.executable).with_name("linesam"))
+    try:
+        check_seed_roles(args.only or list(DOCS))
+    except ConfigError as exc:
+        print(f"make_results.py: error: {exc}", file=sys.stderr)
+        return 2
     for name in args.only or list(DOCS):
         extra = ["--nav", args.nav] if args.nav else []
         make(name, linesam, ROOT / args.out, extra)

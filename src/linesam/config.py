@@ -56,6 +56,27 @@ class Range:
             raise keyed_error(key, f"{key} = {value!r} is out of range [{self.lo}, {self.hi}]")
 
 
+@dataclasses.dataclass(frozen=True)
+class Tunable:
+    """A numeric field ``linesam tune`` may search (``linesam.evaluation.tuning``): from ``lo``
+    to ``hi`` (inside the field's :class:`Range`, in the field's own units) on ``scale``
+    "linear", "log" (``lo > 0``) or "log1m" (``1 - value`` on a log scale: a probability near
+    1, ``hi < 1``); ``backends``: only for these back-ends (empty: every back-end whose section
+    has the field). Declared in the field's ``Annotated`` beside its ``Range``; it changes no
+    validation."""
+
+    lo: float
+    hi: float
+    scale: typing.Literal["linear", "log", "log1m"] = "linear"
+    backends: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        if not (self.lo < self.hi) or (self.scale == "log" and self.lo <= 0) or (
+                self.scale == "log1m" and self.hi >= 1):
+            raise ValueError(f"Tunable({self.lo}, {self.hi}, {self.scale!r}): empty range or "
+                             "one its scale cannot take")  # a declaration bug
+
+
 def check_range(where: str, key: str, value: float, lo: float, hi: float) -> None:
     """Raise ConfigError unless ``lo <= value <= hi`` (for checks relating two fields)."""
     Range(lo, hi).check(f"{where}.{key}" if where else key, value)

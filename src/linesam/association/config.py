@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from typing import Annotated, Literal
 
 from linesam.association.base import available
-from linesam.config import ConfigSection, Range, check_range
+from linesam.config import ConfigSection, Range, Tunable, check_range
 
 #: the names of the registered associators, as the configuration's choices (the package
 #: registers its associators before this module is imported)
@@ -26,8 +26,9 @@ class AssociationConfig(ConfigSection):
     the associator, one of the registered names (``linesam.association.available()``: "gnn",
     global nearest neighbour; "nn", greedy; "jcbb", joint compatibility branch and bound)."""
 
-    gate_probability: Annotated[float, Range(0.5, 1 - 1e-12)] = 0.99
-    new_landmark_probability: Annotated[float, Range(0.5, 1 - 1e-12)] = 0.9999
+    gate_probability: Annotated[float, Range(0.5, 1 - 1e-12), Tunable(0.9, 0.999, "log1m")] = 0.99
+    new_landmark_probability: Annotated[float, Range(0.5, 1 - 1e-12),
+                                        Tunable(0.999, 1 - 1e-6, "log1m")] = 0.9999
     method: Method = "gnn"
 
     def validate(self, where: str) -> None:

@@ -44,7 +44,7 @@ from linesam.association.hypothesiser import aligned_innovations, map_d2
 from linesam.backends.base import Context, Estimate, Estimator, MapEstimate, register
 from linesam.backends.kf_map import joseph_update
 from linesam.backends.mapping import map_frame_measurements
-from linesam.config import ConfigSection, Range
+from linesam.config import ConfigSection, Range, Tunable
 from linesam.geometry.angles import angle_diff, wrap_angle
 from linesam.geometry.footprint import SensorView, lines_in_view, merge_extent
 from linesam.geometry.lines import align_to, flip_covariance, normalise
@@ -56,13 +56,13 @@ class PHDConfig(ConfigSection):
     """GM-PHD parameters (weights are expected numbers of landmarks)."""
 
     p_survival: Annotated[float, Range(0.0, 1.0)] = 0.97
-    p_detect: Annotated[float, Range(0.0, 1.0 - 1e-9)] = 0.99
-    birth_weight: Annotated[float, Range(0.0, 10.0)] = 0.03
+    p_detect: Annotated[float, Range(0.0, 1.0 - 1e-9), Tunable(0.3, 0.995)] = 0.99
+    birth_weight: Annotated[float, Range(0.0, 10.0), Tunable(0.003, 0.3, "log")] = 0.03
     birth_cov_scale: Annotated[float, Range(1e-3, 1e3)] = 1.0
     prune_threshold: Annotated[float, Range(0.0, 1.0)] = 1e-5
     merge_threshold: Annotated[float, Range(0.0, 1e3)] = 4.0
     max_components: Annotated[int, Range(1, 100_000)] = 100
-    extract_threshold: Annotated[float, Range(0.0, 10.0)] = 0.5
+    extract_threshold: Annotated[float, Range(0.0, 10.0), Tunable(0.2, 0.8)] = 0.5
     clutter_density: Annotated[float, Range(0.0, 1e6)] | None = None
     min_clutter_density: Annotated[float, Range(1e-12, 1e6)] = 1e-3
     gate_probability: Annotated[float, Range(0.5, 1.0 - 1e-15)] = 0.99999

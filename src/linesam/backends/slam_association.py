@@ -24,7 +24,8 @@ pose the association used, i.e. the predicted pose; weight ``1 / (R_theta + max(
 heading variance of the predicted pose))``: the measurement's own theta variance plus a heading
 error that differs between the measurements' times; a heading error common to them shifts every
 theta alike and does not change the slope. Without the predicted heading variance the test split
-straight walls on ``nonlinear`` (10 deg odometry heading noise per step): EKF seeds 0-19, mean /
+straight walls on ``nonlinear`` (10 deg odometry heading noise per step; chosen in-sample,
+linesam.evaluation.seed_roles): EKF seeds 0-19, mean /
 median ATE 0.873 / 0.346 m with the test off, 0.986 / 0.814 with it, 0.906 / 0.468 with the
 variance). A pair whose measurement would make the slope significantly steeper than
 ``min_curvature`` (one-sided test at ``curvature_probability``, ``(|b| - b0) / se(b) > z``) is not
@@ -64,7 +65,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from linesam.association import AssociationConfig, Hypotheses, associator, gate
-from linesam.config import Range
+from linesam.config import Range, Tunable
 from linesam.geometry.angles import wrap_angle
 
 
@@ -80,7 +81,8 @@ class SLAMAssociationConfig(AssociationConfig):
     curvature test of the module docstring (needs the extent check; a negative margin: a
     landmark found curved takes no measurement that keeps it curved, wherever it lies);
     ``curvature_max_heading_std`` [deg]: no test at a step whose predicted heading std is
-    larger (measured, ``--preset slam --seeds 0-49``, EKF: with no limit the test split
+    larger (chosen in-sample, linesam.evaluation.seed_roles: ``--preset slam --seeds 0-49``,
+    EKF: with no limit the test split
     straight walls on ``nonlinear``, whose predicted heading std is >= 10 deg, and the EKF
     diverged in 4 seeds instead of 1, mean ATE 0.808 against 0.755 m without the test; at 8
     deg ``nonlinear`` equals no test and ``slam`` keeps the test's gain, NEES 3.51, ATE 0.269 m;
@@ -109,17 +111,21 @@ class SLAMAssociationConfig(AssociationConfig):
     off; :func:`associate`).
     At 4 deg seeds 0 and 4 fail later (18,669 and 5,018 against 15,048 and 2,798) and seed 1
     at the same step (16,051); with the cap above (10 deg) seeds 0 and 1 failed at 2,431 and 161
-    (benchmarks/RESULTS.md, session 9); off by default."""
+    (benchmarks/RESULTS.md, session 9); off by default. These three "off" defaults were chosen
+    in-sample (linesam.evaluation.seed_roles)."""
 
-    extent_tolerance: Annotated[float, Range(-1.0, 1e6)] = 3.0  # m; negative: no extent check
+    extent_tolerance: Annotated[float, Range(-1.0, 1e6),
+                                Tunable(0.5, 10.0, "log")] = 3.0  # m; negative: no check
     reject_ambiguous: bool = False
     curvature_probability: Annotated[float, Range(0.0, 1 - 1e-12)] = 0.99  # <= 0.5: no test
-    min_curvature: Annotated[float, Range(0.0, 1e3)] = 2.0  # deg/m
+    min_curvature: Annotated[float, Range(0.0, 1e3), Tunable(0.5, 8.0, "log")] = 2.0  # deg/m
     curvature_jitter: Annotated[float, Range(0.0, 90.0)] = 1.5  # deg
     curvature_margin: Annotated[float, Range(-1.0, 1e6)] = 0.0  # m
-    curvature_inflation: Annotated[float, Range(-1.0, 100.0)] = 1.0  # se; negative: off
+    curvature_inflation: Annotated[float, Range(-1.0, 100.0),
+                                   Tunable(0.0, 4.0)] = 1.0  # se; negative: off
     inflation_probability: Annotated[float, Range(0.5 + 1e-6, 1 - 1e-12)] = 0.7
-    curvature_max_heading_std: Annotated[float, Range(0.0, 180.0)] = 8.0  # deg
+    curvature_max_heading_std: Annotated[float, Range(0.0, 180.0),
+                                         Tunable(3.0, 20.0, "log")] = 8.0  # deg
     curvature_rotation_std: Annotated[float, Range(0.0, 180.0)] = 0.0  # deg; 0: off
     curvature_max_error: Annotated[float, Range(0.0, 180.0)] = 180.0  # deg
     unanchored_birth_max_heading_std: Annotated[float, Range(0.0, 180.0)] = 0.0  # deg; 0: off

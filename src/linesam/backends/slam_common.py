@@ -55,7 +55,8 @@ class OnlineMerge:
     measurements between them like two k-means centres, which drives them apart and makes both
     overconfident (see :class:`~linesam.backends.smoothers.SmootherConfig`).
 
-    **Off by default.** On 2,000-step runs with the arc it changed which tail events a run
+    **Off by default** (chosen in-sample, linesam.evaluation.seed_roles). On 2,000-step runs
+    with the arc it changed which tail events a run
     survives: ``linesam run --preset slam --backends ekf,isam2 --steps 2000 --seeds 0-7``, gate
     0.99 against off, isam2 mean ATE on ``slam`` 0.525 -> 0.932 m (seed 0 0.26 -> 4.1: at step
     594 a measurement of the merged bottom wall was 10.4 from it, beyond the 9.21 gate, where

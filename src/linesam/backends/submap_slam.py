@@ -68,7 +68,7 @@ from linesam.backends.slam_common import (
     process_with_extents,
     vehicle_measurements,
 )
-from linesam.config import Range
+from linesam.config import Range, Tunable
 from linesam.geometry.angles import angle_diff, wrap_angle
 from linesam.geometry.footprint import merge_extent
 from linesam.geometry.lines import align_to
@@ -89,16 +89,18 @@ class SubmapConfig(SLAMConfig):
     global map's base pose, so the new local map starts at the relocated pose: a young local
     map with a few lines cannot resolve the relocation's heading uncertainty itself (in the
     arena a curved wall's facet lines then alias under a rotation about the wall's centre),
-    the join matches all of its lines jointly instead (0: never, the default). Measured on the
+    the join matches all of its lines jointly instead (0: never, the default, chosen in-sample:
+    linesam.evaluation.seed_roles). Measured on the
     arena (``--steps 2000 --seed 0``): with the arc's lines following what is seen (the
     ``slam`` condition) 0 keeps the sub-map filter at 0.33 m ATE and 2 m makes it diverge
     (join 28, heading +35 deg); with ``arc_lines = "facets"`` it is the other way round (0:
     diverges at join 40, a young local map mis-associates facets after a return to the origin;
     2 m: 0.21 m). On ``slam_no_arc`` 2 m raises the 50-seed mean NEES from 3.40 to 3.55."""
 
-    max_lines: Annotated[int, Range(1, 100_000)] = 10
-    max_distance: Annotated[float, Range(1e-3, 1e6)] = 15.0
-    join_gate_probability: Annotated[float, Range(0.5, 1 - 1e-12)] = 0.99
+    max_lines: Annotated[int, Range(1, 100_000), Tunable(4, 30)] = 10
+    max_distance: Annotated[float, Range(1e-3, 1e6), Tunable(5.0, 40.0, "log")] = 15.0
+    join_gate_probability: Annotated[float, Range(0.5, 1 - 1e-12),
+                                     Tunable(0.9, 0.9999, "log1m")] = 0.99
     join_method: Method = "jcbb"
     close_on_move: Annotated[float, Range(0.0, 1e6)] = 0.0  # m; 0: never
 

@@ -38,7 +38,7 @@ from linesam.backends.base import Context, register
 from linesam.backends.ekf_slam import FilterSLAM
 from linesam.backends.line_ekf import LineEKF, joseph, update_cov
 from linesam.backends.slam_common import SLAMConfig
-from linesam.config import Range
+from linesam.config import Range, Tunable
 from linesam.errors import EstimationError
 from linesam.geometry.angles import angle_diff, wrap_angle
 from linesam.geometry.lines import align_to, line_residual
@@ -49,9 +49,9 @@ from linesam.geometry.transforms import compose, g, h
 class UKFConfig(SLAMConfig):
     """Scaled unscented transform parameters."""
 
-    alpha: Annotated[float, Range(1e-3, 10.0)] = 1.0
+    alpha: Annotated[float, Range(1e-3, 10.0), Tunable(0.1, 2.0, "log")] = 1.0
     beta: Annotated[float, Range(0.0, 10.0)] = 0.0
-    kappa: Annotated[float, Range(0.0, 100.0)] = 0.0
+    kappa: Annotated[float, Range(0.0, 100.0), Tunable(0.0, 3.0)] = 0.0
 
 
 def _psd_check(cov: NDArray, what: str, step_index: int) -> tuple[NDArray, NDArray]:

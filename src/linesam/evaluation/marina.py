@@ -54,7 +54,8 @@ from linesam.io import ensure_writable_dir
 from linesam.metrics import trajectory as T
 from linesam.metrics.maps import EvaluationConfig
 
-#: back-end settings for the marina, under any ``[backends.NAME]`` of the run's TOML. phd: the
+#: back-end settings for the marina, under any ``[backends.NAME]`` of the run's TOML, chosen
+#: in-sample on simulated sonar seeds 0-3 (linesam.evaluation.seed_roles). phd: the
 #: walls are static (no survival decay between the sparse looks of a scanning sonar) and the
 #: nominal detection probability is the voting front-end's: a wall seen over a whole head turn
 #: is extracted in 50-85 % of the turns (measured against the synthetic walls), and the PHD

@@ -3,7 +3,8 @@
 Plain data, so that a config file is validated (and ``linesam --help`` runs) without GTSAM:
 this module imports neither gtsam nor scipy.stats itself (its base :class:`SLAMConfig` comes
 from :mod:`linesam.backends.slam_common`). Which module each group of fields configures is
-named in the class docstring; why each default is what it is: docs/design-smoothers.md.
+named in the class docstring; why each default is what it is: docs/design-smoothers.md (the
+hindsight rules were chosen there in-sample, on arena seeds 0-99: linesam.evaluation.seed_roles).
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ from dataclasses import dataclass
 from typing import Annotated, Literal
 
 from linesam.backends.slam_common import SLAMConfig
-from linesam.config import Range
+from linesam.config import Range, Tunable
 
 
 @dataclass(frozen=True)
@@ -99,9 +100,11 @@ class SmootherConfig(SLAMConfig):
     fixed_lag_steps: Annotated[int, Range(0, 10_000_000)] = 0
     batch_init: Literal["ladder", "both", "isam2", "dead_reckoning"] = "ladder"
     reassociation_rounds: Annotated[int, Range(0, 100)] = 3
-    outlier_probability: Annotated[float, Range(0.5, 1 - 1e-12)] = 0.999
+    outlier_probability: Annotated[float, Range(0.5, 1 - 1e-12),
+                                   Tunable(0.99, 0.99999, "log1m", ("batch",))] = 0.999
     outlier_window: Annotated[int, Range(0, 10_000_000)] = 10
-    merge_probability: Annotated[float, Range(0.5, 1 - 1e-12)] = 0.99
+    merge_probability: Annotated[float, Range(0.5, 1 - 1e-12),
+                                 Tunable(0.9, 0.999, "log1m", ("batch",))] = 0.99
     realign_heading_std_deg: Annotated[float, Range(0.0, 180.0)] = 15.0
     realign_margin: Annotated[float, Range(0.0, 1e6)] = 0.0
     realign_candidates: Annotated[int, Range(1, 144)] = 3
@@ -115,4 +118,4 @@ class SmootherConfig(SLAMConfig):
     circle_min_lines: Annotated[int, Range(4, 1000)] = 4
     circle_min_measurements: Annotated[int, Range(1, 10_000_000)] = 10
     circle_check_steps: Annotated[int, Range(1, 10_000_000)] = 25
-    circle_prior_inflation: Annotated[float, Range(1.0, 1e12)] = 4.0
+    circle_prior_inflation: Annotated[float, Range(1.0, 1e12), Tunable(1.0, 100.0, "log")] = 4.0

@@ -4,7 +4,8 @@ Map frame: local East-North (x east, y north, metres) tangent to the WGS84 ellip
 first DGPS fix (``pymap3d.geodetic2enu``); headings ``psi`` anticlockwise from east.
 
 Mounting (configuration, defaults = the joint fit of ``linesam marina-mounting`` on this
-mission, :func:`estimate_mounting`):
+mission, :func:`estimate_mounting`; in-sample: fitted against the DGPS that scores the
+trajectories, linesam.evaluation.seed_roles):
 
 * compass: the MTi yaw reads like a compass (clockwise from north) with an offset:
   ``psi = pi/2 - (yaw + compass_offset)``; default ``compass_offset_deg = -86.53``;
@@ -56,6 +57,7 @@ class MountingConfig(ConfigSection):
     heading_std_deg: Annotated[float, Range(1e-3, 90.0)] = 3.0
     heading_rate_std_deg: Annotated[float, Range(1e-4, 90.0)] = 0.3
     # random walk of the dead-reckoned position [m / sqrt(s)] added to the odometry covariance.
+    # In-sample (linesam.evaluation.seed_roles): fitted against the DGPS that scores the runs.
     # Measured on the marina steps (1.73 s) against DGPS: the step odometry's position error is
     # white (lag-1 autocorrelation 0.03-0.05) and its variance summed over 1 to 128 steps is
     # 3.5-4.1x what the DVL variances plus a 0.075 walk predict, i.e. a walk of 0.15; the lines

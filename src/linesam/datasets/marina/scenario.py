@@ -66,7 +66,8 @@ class MarinaConfig(ConfigSection):
     # the lines of one scan share the motion correction's dead-reckoning error: joint
     # covariance R + J P_path J^T (scan_covariance), P_path scaled by scan_path_scale. Measured
     # on the simulated marina (walk 0.15): the modelled rho cross-covariance of two lines of one
-    # scan is 0.075 m^2 against 0.083 empirical. Over sonar seeds 0-3 (off -> on, mean aligned
+    # scan is 0.075 m^2 against 0.083 empirical. In-sample (linesam.evaluation.seed_roles):
+    # over sonar seeds 0-3 (off -> on, mean aligned
     # ATE): ekf 1.95 -> 1.84 m, ukf 1.95 -> 1.90, submap 2.40 -> 2.42, isam2 1.68 -> 1.71
     # (benchmarks/RESULTS.md). Not modelled: the lines' error is also correlated with the last
     # steps' odometry error (rho error against n . odometry error: correlation -0.66)
