@@ -30,6 +30,7 @@ COMMANDS = (
     "data",
     "import-bag",
     "compare",
+    "tune",
 )
 
 

@@ -138,7 +138,7 @@ def roles_markdown(dataset: str, seeds: list[int], components: set[str]) -> str:
     lines = [f"**Seed roles** (`linesam.evaluation.seed_roles`): tuning seeds "
              f"{spans_text(TUNING)} (`linesam tune`), evaluation seeds "
              f"{spans_text(EVALUATION)}; this document evaluates {dataset} seeds "
-             f"{spans_text(_as_spans(seeds))}."]
+             f"{spans_text(as_spans(seeds))}."]
     recs = affecting(dataset, components)
     if recs:
         lines.append(" Defaults chosen in-sample that affect it:\n")
@@ -149,7 +149,7 @@ def roles_markdown(dataset: str, seeds: list[int], components: set[str]) -> str:
     return "".join(lines)
 
 
-def _as_spans(seeds: list[int]) -> Spans:
+def as_spans(seeds: list[int]) -> Spans:
     """Sorted distinct seeds as maximal runs."""
     out: list[tuple[int, int]] = []
     for s in sorted(set(seeds)):

@@ -1,0 +1,103 @@
+"""``linesam tune``: Optuna search of one back-end's tunable parameters on tuning seeds,
+resumable, with ``best.toml`` for ``linesam run --config`` and a report."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import shlex
+import sys
+from pathlib import Path
+
+from linesam.cli.common import add_executor_args, positive_int
+from linesam.config import config_file, load_toml, parse_seeds
+from linesam.errors import LinesamError
+
+
+def cmd_tune(args: argparse.Namespace) -> int:
+    from linesam.backends import check_name, pose_backends
+    from linesam.evaluation.experiment import ExperimentConfig
+
+    check_name(args.backend)
+    positive_int("--trials", args.trials)
+    positive_int("--jobs", args.jobs)
+    positive_int("--steps", args.steps)
+    positive_int("--stop-after", args.stop_after)
+    if args.nees_weight < 0:
+        raise LinesamError(f"--nees-weight must be non-negative, got {args.nees_weight}")
+    seeds = parse_seeds(args.seeds)
+    preset = args.preset or ("slam" if args.backend in pose_backends() else "mapping")
+    with config_file(args.config):
+        base = load_toml(args.config) if args.config else {}
+        cfg = ExperimentConfig.from_mapping(base, preset)
+    if args.steps is not None:
+        cfg = dataclasses.replace(cfg, arena=dataclasses.replace(
+            cfg.arena, path=dataclasses.replace(cfg.arena.path, steps=args.steps)))
+    if args.conditions is not None:
+        names = [c.strip() for c in args.conditions.split(",") if c.strip()]
+        missing = [c for c in names if c not in cfg.conditions] or ([] if names else [""])
+        if missing:
+            raise LinesamError(f"--conditions: unknown condition {missing[0]!r} "
+                               f"(configured: {', '.join(cfg.conditions)})")
+        cfg = dataclasses.replace(cfg, conditions={c: cfg.conditions[c] for c in names})
+    from linesam.evaluation.tuning import TuneSpec
+
+    spec = TuneSpec(args.backend, cfg, seeds, args.trials, args.sampler_seed, args.nees_weight,
+                    allow_eval_seeds=args.allow_eval_seeds, base_toml=base)
+    spec.check()  # before the output folder and the heavy imports
+    from linesam.evaluation.executor import make_executor
+    from linesam.evaluation.tuning import tune
+    from linesam.io import ensure_writable_dir
+    from linesam.report.tuning import write_tune
+
+    out = ensure_writable_dir(Path(args.out))
+    ex = make_executor(args.executor, args.jobs, args.scheduler)
+    try:
+        res = tune(spec, out, ex, args.quiet, args.stop_after)
+    finally:
+        ex.close()
+    command = "linesam " + " ".join(shlex.quote(a) for a in sys.argv[1:]) \
+        if sys.argv and Path(sys.argv[0]).name in ("linesam", "__main__.py") else \
+        f"linesam tune --backend {args.backend} --trials {args.trials} --seeds {args.seeds}"
+    write_tune(res, out, command)
+    if not args.quiet:
+        print(f"{len(res.trials)} trials ({res.computed} run now); best trial "
+              f"{res.best.number}: {res.best.value:.4f} -> {out / 'best.toml'}, "
+              f"{out / 'report.md'}")
+    return 0
+
+
+def register(sub) -> None:
+    t = sub.add_parser("tune", help="tune a back-end's parameters with Optuna on tuning seeds",
+                       description="Search the tunable parameters of one back-end (declared "
+                       "beside its config fields) with Optuna's seeded TPE sampler and a "
+                       "median pruner on the arena's tuning seeds; the study is stored in "
+                       "--out/study.db, so the same command resumes it. Writes best.toml "
+                       "(for `linesam run --config`), trials.csv, trials.json and a report.")
+    t.add_argument("--backend", required=True, help="the back-end to tune (see `linesam "
+                   "backends`)")
+    t.add_argument("--trials", type=int, default=30, help="trials in the study, counting those "
+                   "already finished in --out (default 30; trial 0 is the defaults)")
+    t.add_argument("--seeds", default="100000-100009", help="tuning seeds (default "
+                   "100000-100009; 100000 and up, see linesam.evaluation.seed_roles)")
+    t.add_argument("--allow-eval-seeds", action="store_true", help="tune on seeds below "
+                   "100000 anyway (their results are then in-sample)")
+    t.add_argument("--preset", choices=["mapping", "slam"], help="base preset (default: slam "
+                   "for a pose-estimating back-end, else mapping)")
+    t.add_argument("--conditions", help="comma-separated subset of the preset's conditions")
+    t.add_argument("--config", help="base TOML configuration (its [backends.NAME] is where "
+                   "the search starts from)")
+    t.add_argument("--steps", type=int, help="override arena.path.steps")
+    t.add_argument("--sampler-seed", type=int, default=0, help="seed of the TPE sampler "
+                   "(default 0)")
+    t.add_argument("--nees-weight", type=float, default=0.1, help="metres of objective per "
+                   "unit of |log(mean NEES / nearest 95%% bound)| outside the bounds "
+                   "(default 0.1)")
+    t.add_argument("--stop-after", type=int, help="run at most this many trials now (the same "
+                   "command without it resumes)")
+    t.add_argument("--jobs", type=int, help="worker processes for a trial's seeds (default: "
+                   "cores)")
+    add_executor_args(t)
+    t.add_argument("--out", required=True, help="output folder (holds the resumable study)")
+    t.add_argument("--quiet", action="store_true", help="no per-trial lines or summary")
+    t.set_defaults(func=cmd_tune)

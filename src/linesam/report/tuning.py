@@ -1,0 +1,199 @@
+"""``linesam tune``'s outputs from a :class:`~linesam.evaluation.tuning.TuneResult`.
+
+``best.toml`` (the configuration ``linesam run --config`` takes: the tune's base configuration
+with the best trial's values in ``[backends.NAME]``), ``trials.csv`` and ``trials.json`` (every
+finished trial: state, objective, values, per-seed costs), ``history.png`` (objective per
+trial and the best so far), ``importances.png`` (parameter importances) and
+``report.md`` / ``report.html``.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import re
+from pathlib import Path
+from typing import Any
+
+from linesam.evaluation.tuning import TuneResult
+from linesam.io import save_figure, write_json, write_text
+from linesam.report.html import write_report
+
+_BARE = re.compile(r"^[A-Za-z0-9_-]+$")
+
+
+def _string(text: str) -> str:
+    """A TOML basic string: quote, backslash and control characters escaped."""
+    return '"' + "".join(f"\\{c}" if c in '"\\' else f"\\u{ord(c):04x}"
+                         if ord(c) < 0x20 or ord(c) == 0x7F else c for c in text) + '"'
+
+
+def _key(k: str) -> str:
+    return k if _BARE.match(k) else _string(k)
+
+
+def _value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int | float):
+        return repr(v)
+    if isinstance(v, str):
+        return _string(v)
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {v!r} as a TOML value")
+
+
+def to_toml(data: dict[str, Any], header: str = "") -> str:
+    """``data`` (tables of numbers, booleans, strings and lists; finite floats) as TOML text
+    that ``tomllib.loads`` reads back equal; ``header`` lines become comments."""
+    out = [f"# {ln}" for ln in header.splitlines()]
+
+    def table(d: dict[str, Any], path: list[str]) -> None:
+        scalars = {k: v for k, v in d.items() if not isinstance(v, dict)}
+        subs = {k: v for k, v in d.items() if isinstance(v, dict)}
+        if path and (scalars or not subs):
+            out.append(f"\n[{'.'.join(_key(p) for p in path)}]")
+        out.extend(f"{_key(k)} = {_value(v)}" for k, v in scalars.items())
+        for k, v in subs.items():
+            table(v, [*path, k])
+
+    table(data, [])
+    return "\n".join(out).lstrip("\n") + "\n"
+
+
+def best_toml(res: TuneResult) -> str:
+    """``best.toml``'s text."""
+    spec = res.spec
+    data = {k: v for k, v in spec.base_toml.items() if k != "backends"}
+    data["preset"] = spec.cfg.preset
+    backends = dict(spec.base_toml.get("backends", {}))
+    backends[spec.backend] = res.section
+    seeds = f"{spec.seeds[0]}-{spec.seeds[-1]}" if len(spec.seeds) > 1 else str(spec.seeds[0])
+    head = (f"linesam tune --backend {spec.backend}: best of {len(res.trials)} trials (trial "
+            f"{res.best.number}, objective {res.best.value:.6g}),\non seeds {seeds} "
+            f"({len(spec.seeds)}), conditions {', '.join(spec.cfg.conditions)}, sampler seed "
+            f"{spec.sampler_seed}.\nRun it: linesam run --config best.toml --preset "
+            f"{spec.cfg.preset} --backends {spec.backend} --seeds 1000-1049 --out DIR")
+    return to_toml({**data, "backends": backends}, head)
+
+
+def _fmt(v: Any) -> str:
+    if v is None:
+        return "n/a"
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    return str(v)
+
+
+def _history_figure(res: TuneResult, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 3.6))
+    for state, style in (("complete", dict(marker="o", color="C0")),
+                         ("pruned", dict(marker="x", color="C3"))):
+        pts = [(r.number, r.value if r.value is not None else
+                (sum(r.costs) / len(r.costs) if r.costs else None))
+               for r in res.trials if r.state == state]
+        pts = [p for p in pts if p[1] is not None]
+        if pts:
+            ax.scatter(*zip(*pts, strict=True), label=f"{state} (pruned: mean of its seeds)"
+                       if state == "pruned" else state, linestyle="none", **style)
+    best, xs, ys = float("inf"), [], []
+    for r in sorted(res.trials, key=lambda r: r.number):
+        if r.state == "complete" and r.value is not None:
+            best = min(best, r.value)
+        if best < float("inf"):
+            xs.append(r.number)
+            ys.append(best)
+    ax.step(xs, ys, where="post", color="k", label="best so far")
+    ax.set_xlabel("trial")
+    ax.set_ylabel("objective (lower is better)")
+    ax.set_title(f"{res.spec.backend}: optimisation history")
+    ax.legend(fontsize=8)
+    save_figure(fig, path)
+
+
+def _importance_figure(res: TuneResult, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    items = sorted(res.importances.items(), key=lambda kv: kv[1])
+    fig, ax = plt.subplots(figsize=(7, 0.5 + 0.4 * len(items)))
+    ax.barh([k for k, _ in items], [v for _, v in items], color="C0")
+    ax.set_xlabel("importance (share)")
+    ax.set_title(f"{res.spec.backend}: parameter importances")
+    save_figure(fig, path)
+
+
+def _trials_csv(res: TuneResult) -> str:
+    keys = [p.key for p in res.parameters]
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["trial", "state", "objective", "seeds_run", *keys])
+    for r in res.trials:
+        w.writerow([r.number, r.state, "" if r.value is None else repr(r.value), len(r.costs),
+                    *(repr(r.values[k]) if k in r.values else "" for k in keys)])
+    return buf.getvalue()
+
+
+def write_tune(res: TuneResult, out: Path, command: str) -> dict[str, Any]:
+    """Every output of a study into ``out``; returns ``trials.json``'s document."""
+    from linesam import __version__
+
+    spec = res.spec
+    doc = {"linesam_version": __version__, "command": command, "backend": spec.backend,
+           "seeds": spec.seeds, "conditions": list(spec.cfg.conditions),
+           "n_trials": spec.n_trials, "sampler_seed": spec.sampler_seed,
+           "nees_weight_m": spec.nees_weight, "best_trial": res.best.number,
+           "best_value": res.best.value, "best_values": res.best.values,
+           "importances": res.importances,
+           "parameters": [{"key": p.key, "lo": p.tunable.lo, "hi": p.tunable.hi,
+                           "scale": p.tunable.scale, "default": p.default}
+                          for p in res.parameters],
+           "trials": [r.__dict__ for r in res.trials]}
+    write_text(out / "best.toml", best_toml(res))
+    write_text(out / "trials.csv", _trials_csv(res))
+    write_json(out / "trials.json", doc)
+    _history_figure(res, out / "history.png")
+    if res.importances:
+        _importance_figure(res, out / "importances.png")
+    default = next((r for r in res.trials if r.number == 0), None)
+    n = {s: sum(r.state == s for r in res.trials) for s in ("complete", "pruned", "failed")}
+    lines = [f"# linesam tune: {spec.backend}", "",
+             f"`{command}` (linesam {__version__}). {len(res.trials)} finished trials "
+             f"({n['complete']} complete, {n['pruned']} pruned, {n['failed']} failed or "
+             f"interrupted), {res.computed} run by the last call; TPE sampler seeded "
+             f"{spec.sampler_seed}, median pruner after {spec.prune_startup} trials and "
+             f"{spec.prune_warmup} seed(s). Tuning seeds: {len(spec.seeds)} "
+             f"({spec.seeds[0]}-{spec.seeds[-1]}); conditions: "
+             f"{', '.join(spec.cfg.conditions)}.", "",
+             "Objective (lower is better), per seed and averaged over the conditions: "
+             + ("online ATE [m] + " f"{spec.nees_weight} m x |log(mean NEES / nearest 95 % "
+                "bound)| outside the bounds" if spec.pose else "ghosts - walls found at the "
+                "last step") + "; a trial's value is the mean over its seeds "
+             "(`linesam.evaluation.tuning`). These are tuning seeds: evaluate `best.toml` on "
+             "evaluation seeds (`linesam.evaluation.seed_roles`).", "",
+             "| parameter | range | scale | default | best |", "|---|---|---|---|---|"]
+    for p in res.parameters:
+        lines.append(f"| `{p.key}` | {_fmt(p.tunable.lo)} - {_fmt(p.tunable.hi)} | "
+                     f"{p.tunable.scale} | {_fmt(p.default)} | "
+                     f"{_fmt(res.best.values.get(p.key))} |")
+    lines += ["", f"Best: trial {res.best.number}, objective {res.best.value:.4f}"
+              + (f"; the defaults (trial 0): {default.value:.4f}" if default is not None
+                 and default.value is not None else "") + ". `best.toml` holds it.", "",
+              "![optimisation history](history.png)", ""]
+    if res.importances:
+        lines += ["Parameter importances (" + res.importance_note + "):", "",
+                  "![parameter importances](importances.png)", ""]
+    else:
+        lines += [f"Parameter importances: {res.importance_note}.", ""]
+    lines += ["Trials: `trials.csv`, `trials.json` (per-seed costs, ATE and NEES); the study: "
+              "`study.db` (Optuna SQLite; the same command resumes it).", ""]
+    write_report(out, "\n".join(lines))
+    return doc
