@@ -188,6 +188,11 @@ def seed_metrics(cfg_dict: dict[str, Any], backend: str, seed: int) -> dict[str,
         res = run_seed(cfg_dict, [backend], seed)
     except EstimationError as exc:
         return {"failed": " ".join(str(exc).split())}
+    return metrics_of(res, backend)
+
+
+def metrics_of(res: dict[str, Any], backend: str) -> dict[str, Any]:
+    """:func:`seed_metrics`'s scores of ``backend`` from one seed's ``results.json`` dict."""
     out = {}
     for c, data in res["conditions"].items():
         d = data["backends"][backend]
