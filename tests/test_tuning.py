@@ -233,3 +233,22 @@ def test_help_and_a_refused_tune_import_neither_optuna_nor_heavy_libraries(tmp_p
         r = subprocess.run([sys.executable, "-c", probe, *args], capture_output=True,
                            text=True, cwd=tmp_path, check=False)
         assert r.stderr.splitlines()[-1] == f"{code} []", (args, r.stderr)
+
+
+@pytest.mark.slow  # worker start-up: ~10 s idle, a minute and more on a busy machine
+def test_local_processes_give_the_serial_study(tmp_path):
+    from linesam.evaluation.executor import LocalExecutor
+
+    cfg = ExperimentConfig.from_mapping({"arena": {"path": {"steps": 6}},
+                                         "conditions": {"slam": {}}}, "slam")
+    cfg = ExperimentConfig(cfg.seed, cfg.arena, cfg.evaluation, {}, {"slam": cfg.conditions[
+        "slam"]}, "slam")
+    spec = T.TuneSpec("ekf", cfg, [100_000, 100_001], 2)
+    serial = T.tune(spec, tmp_path / "s", SerialExecutor(), quiet=True)
+    ex = LocalExecutor(2)
+    try:
+        local = T.tune(spec, tmp_path / "l", ex, quiet=True)
+    finally:
+        ex.close()
+    assert [(r.values, r.value, r.costs) for r in local.trials] == \
+        [(r.values, r.value, r.costs) for r in serial.trials]

@@ -6,7 +6,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import shlex
-import sys
 from pathlib import Path
 
 from linesam.cli.common import add_executor_args, positive_int
@@ -56,15 +55,25 @@ def cmd_tune(args: argparse.Namespace) -> int:
         res = tune(spec, out, ex, args.quiet, args.stop_after)
     finally:
         ex.close()
-    command = "linesam " + " ".join(shlex.quote(a) for a in sys.argv[1:]) \
-        if sys.argv and Path(sys.argv[0]).name in ("linesam", "__main__.py") else \
-        f"linesam tune --backend {args.backend} --trials {args.trials} --seeds {args.seeds}"
-    write_tune(res, out, command)
+    write_tune(res, out, _command(args))
     if not args.quiet:
         print(f"{len(res.trials)} trials ({res.computed} run now); best trial "
               f"{res.best.number}: {res.best.value:.4f} -> {out / 'best.toml'}, "
               f"{out / 'report.md'}")
     return 0
+
+
+def _command(args: argparse.Namespace) -> str:
+    """The command that resumes this study (the arguments that define it)."""
+    parts = ["linesam", "tune", "--backend", args.backend, "--trials", str(args.trials),
+             "--seeds", args.seeds]
+    for flag in ("preset", "conditions", "config", "steps"):
+        if getattr(args, flag) is not None:
+            parts += [f"--{flag}", str(getattr(args, flag))]
+    parts += ["--sampler-seed", str(args.sampler_seed), "--nees-weight", str(args.nees_weight)]
+    if args.allow_eval_seeds:
+        parts.append("--allow-eval-seeds")
+    return " ".join(shlex.quote(p) for p in [*parts, "--out", args.out])
 
 
 def register(sub) -> None:

@@ -264,8 +264,9 @@ class TuneResult:
     importance_note: str = ""
 
 
-def _run_trial(spec: TuneSpec, trial, params: list[Parameter], executor: Executor,
-               optuna) -> tuple[str, float | None]:
+def _run_trial(spec: TuneSpec, trial, params: list[Parameter], executor: Executor
+               ) -> tuple[str, float]:
+    """Ask the trial's values, run its seeds, report and maybe prune: ``(state, value)``."""
     values = {p.key: p.suggest(trial) for p in params}
     trial.set_user_attr("values", values)
     cfg = spec.trial_config(values).to_dict()
@@ -308,6 +309,7 @@ def _info(metrics: dict[str, Any]) -> dict[str, Any]:
 
 
 def _records(study, params: list[Parameter], optuna) -> list[TrialRecord]:
+    """Every finished trial of ``study`` (running and waiting ones left out)."""
     TS = optuna.trial.TrialState
     names = {TS.COMPLETE: "complete", TS.PRUNED: "pruned", TS.FAIL: "failed"}
     out = []
@@ -360,8 +362,9 @@ def tune(spec: TuneSpec, out: Path, executor: Executor, quiet: bool = False,
         study.set_user_attr("identity", ident)
     elif stored != ident:
         key = next(k for k in ident if stored.get(k) != ident[k])
+        why = " (the configuration or linesam's code changed)" if key == "config_digest" else ""
         raise ConfigError(f"{out / 'study.db'}: a study of {key} {stored.get(key)!r}, not "
-                          f"{ident[key]!r} (use another --out, or the same arguments to "
+                          f"{ident[key]!r}{why} (use another --out, or the same arguments to "
                           "resume it)")
     for t in study.get_trials(states=(TS.RUNNING,), deepcopy=False):
         study.tell(t.number, state=TS.FAIL)  # left by an interrupted run: redone
@@ -374,7 +377,7 @@ def tune(spec: TuneSpec, out: Path, executor: Executor, quiet: bool = False,
         study.sampler = optuna.samplers.TPESampler(seed=spec.sampler_seed + counted)
         trial = study.ask()
         try:
-            state, value = _run_trial(spec, trial, params, executor, optuna)
+            state, value = _run_trial(spec, trial, params, executor)
         except BaseException:
             study.tell(trial, state=TS.FAIL)
             raise

@@ -110,6 +110,9 @@ def _history_figure(res: TuneResult, path: Path) -> None:
             xs.append(r.number)
             ys.append(best)
     ax.step(xs, ys, where="post", color="k", label="best so far")
+    from matplotlib.ticker import MaxNLocator
+
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_xlabel("trial")
     ax.set_ylabel("objective (lower is better)")
     ax.set_title(f"{res.spec.backend}: optimisation history")
