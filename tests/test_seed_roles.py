@@ -81,7 +81,7 @@ def test_every_results_document_passes_its_seed_roles(make_results):
     (["attention", "--seeds", "0-199"], "attention.min_coverage = 0.8"),
     (["run", "--preset", "slam", "--seeds", "0-49"], "curvature_max_heading_std"),
     (["run", "--seeds", "100000-100009"], "which are tuning seeds"),
-    (["marina", "--simulate-sonar"], "marina phd p_detect = 0.3"),
+    (["marina", "--simulate-sonar"], "evaluates marina seeds 0, on which marina "),
 ])
 def test_make_results_refuses_an_in_sample_document(make_results, monkeypatch, capsys, args,
                                                     message):

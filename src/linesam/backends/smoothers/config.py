@@ -52,7 +52,8 @@ class SmootherConfig(SLAMConfig):
       ``circle_min_measurements`` measurements are searched for a circle tangent to at least
       ``circle_min_lines`` of them (:func:`~linesam.backends.circle_map.find_circle`); a circle
       found enters the graph with a prior of its fit, covariance times
-      ``circle_prior_inflation`` (why 4, not 100: §7), and takes those lines over.
+      ``circle_prior_inflation`` (why 4, not 100: §7; chosen in-sample, seed_roles), and takes
+      those lines over.
 
     The batch solve (:mod:`~linesam.backends.smoothers.batch`,
     :mod:`~linesam.backends.smoothers.solve`):

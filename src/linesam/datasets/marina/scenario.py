@@ -61,7 +61,8 @@ class MarinaConfig(ConfigSection):
     extra_line_std: tuple[Annotated[float, Range(0.0, 100.0)],  # m
                           Annotated[float, Range(0.0, 180.0)]] = (0.2, 2.0)  # deg
     # least head rotation over which the voting extractor's minimum votes come together
-    # (several returns per beam on an inclined wall; measured on the simulated log)
+    # (several returns per beam on an inclined wall; measured on the simulated log, sonar seed 0:
+    # in-sample, linesam.evaluation.seed_roles)
     detect_min_span_deg: Annotated[float, Range(0.0, 360.0)] = 24.0
     # the lines of one scan share the motion correction's dead-reckoning error: joint
     # covariance R + J P_path J^T (scan_covariance), P_path scaled by scan_path_scale. Measured
