@@ -88,6 +88,11 @@ def test_seed_cost_by_hand():
         (0.5 + 0.3 + 0.1 * math.log(30 * math.e / hi)) / 2)
     assert T.seed_cost(m, False, 0.1) == pytest.approx(((1 - 5) + (0 - 3)) / 2)
     assert T.seed_cost({"failed": "diverged"}, True, 0.1) == T.FAILED_RUN_COST
+    smoothed = {"conditions": {"a": {**m["conditions"]["a"], "ate_final_m": 0.2,
+                                     "mean_nees_final": 3.0, "n_poses": 41}}}
+    assert T.seed_cost(smoothed, True, 0.1) == pytest.approx(0.2)  # the final trajectory's
+    assert T.seed_cost(smoothed, True, 0.1, "online") == pytest.approx(0.5)
+    assert T.seed_cost(m, True, 0.1, "final") == T.seed_cost(m, True, 0.1, "online")
 
 
 _scalar = st.one_of(st.integers(-10**6, 10**6), st.booleans(), st.text(max_size=8),

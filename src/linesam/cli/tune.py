@@ -42,7 +42,8 @@ def cmd_tune(args: argparse.Namespace) -> int:
     from linesam.evaluation.tuning import TuneSpec
 
     spec = TuneSpec(args.backend, cfg, seeds, args.trials, args.sampler_seed, args.nees_weight,
-                    allow_eval_seeds=args.allow_eval_seeds, base_toml=base)
+                    allow_eval_seeds=args.allow_eval_seeds, base_toml=base,
+                    trajectory=args.trajectory)
     spec.check()  # before the output folder and the heavy imports
     from linesam.evaluation.executor import make_executor
     from linesam.evaluation.tuning import tune
@@ -70,7 +71,8 @@ def _command(args: argparse.Namespace) -> str:
     for flag in ("preset", "conditions", "config", "steps"):
         if getattr(args, flag) is not None:
             parts += [f"--{flag}", str(getattr(args, flag))]
-    parts += ["--sampler-seed", str(args.sampler_seed), "--nees-weight", str(args.nees_weight)]
+    parts += ["--sampler-seed", str(args.sampler_seed), "--nees-weight", str(args.nees_weight),
+              "--trajectory", args.trajectory]
     if args.allow_eval_seeds:
         parts.append("--allow-eval-seeds")
     return " ".join(shlex.quote(p) for p in [*parts, "--out", args.out])
@@ -102,6 +104,9 @@ def register(sub) -> None:
     t.add_argument("--nees-weight", type=float, default=0.1, help="metres of objective per "
                    "unit of |log(mean NEES / nearest 95%% bound)| outside the bounds "
                    "(default 0.1)")
+    t.add_argument("--trajectory", choices=["final", "online"], default="final",
+                   help="the trajectory the objective scores: a smoother's final one where the "
+                   "back-end gives one (default), or the online estimates")
     t.add_argument("--stop-after", type=int, help="run at most this many trials now (the same "
                    "command without it resumes)")
     t.add_argument("--jobs", type=int, help="worker processes for a trial's seeds (default: "

@@ -7,9 +7,11 @@ field's :class:`~linesam.config.Range`). A "log1m" field is searched as ``1 - va
 scale (Optuna parameter ``KEY:1-p``); the others by their own name.
 
 **Objective** (lower is better), per seed averaged over the conditions: for a pose-estimating
-back-end the online ATE [m] plus ``nees_weight`` [m] times how far the run's mean NEES lies
-outside its two-sided 95 % chi-square bounds, as ``|log(NEES / nearest bound)|`` (0 inside;
-bounds for the mean of the run's tested steps, :func:`linesam.metrics.trajectory.chi2_bounds`);
+back-end the ATE [m] plus ``nees_weight`` [m] times how far the run's mean NEES lies outside its
+two-sided 95 % chi-square bounds, as ``|log(NEES / nearest bound)|`` (0 inside; bounds for the
+mean of the run's tested steps, :func:`linesam.metrics.trajectory.chi2_bounds`), both of the
+final (smoothed) trajectory where the back-end gives one and ``trajectory`` is "final" (the
+default: the batch smoother's own settings act on nothing else), else of the online estimates;
 for a mapping back-end ghosts minus walls found at the last step. A run that raises
 :class:`~linesam.errors.EstimationError` costs :data:`FAILED_RUN_COST`. A trial's value is the
 mean over its seeds.
@@ -127,7 +129,8 @@ class TuneSpec:
     table is the base the trials change) over ``seeds``; ``n_trials`` complete or pruned
     trials; ``sampler_seed``; ``nees_weight`` [m]; the median pruner's ``prune_startup``
     trials and ``prune_warmup`` seeds before it prunes; ``base_toml``: the configuration file's
-    mapping (written back into ``best.toml``)."""
+    mapping (written back into ``best.toml``); ``trajectory``: which one the objective scores
+    (module docstring)."""
 
     backend: str
     cfg: ExperimentConfig
@@ -139,6 +142,7 @@ class TuneSpec:
     prune_warmup: int = 1
     allow_eval_seeds: bool = False
     base_toml: dict[str, Any] = field(default_factory=dict)
+    trajectory: typing.Literal["final", "online"] = "final"
 
     def check(self) -> None:
         """ConfigError unless the back-end has tunable fields, the budget is positive and the
@@ -165,7 +169,8 @@ class TuneSpec:
         """What a resumed study must agree on (stored in the study's attributes)."""
         return {"backend": self.backend, "seeds": seed_roles.spans_text(
             seed_roles.as_spans(self.seeds)), "config_digest": self.cfg.digest([self.backend]),
-            "sampler_seed": self.sampler_seed, "nees_weight": self.nees_weight}
+            "sampler_seed": self.sampler_seed, "nees_weight": self.nees_weight,
+            "trajectory": self.trajectory}
 
     def trial_config(self, values: dict[str, Any]) -> ExperimentConfig:
         """``cfg`` with the back-end's section changed by ``values`` (dotted key -> value),
@@ -199,6 +204,9 @@ def metrics_of(res: dict[str, Any], backend: str) -> dict[str, Any]:
         s = d["summary"]
         out[c] = {"ate_pos_m": s.get("ate_pos_m"), "mean_nees": s.get("mean_nees"),
                   "n_nees": sum(1 for r in d["steps"] if r.get("nees") not in (None, 0.0)),
+                  "ate_final_m": s.get("ate_final_trajectory_m"),
+                  "mean_nees_final": s.get("mean_nees_final_trajectory"),
+                  "n_poses": len(d["steps"]),
                   "final_found": s["final_found"], "final_spurious": s["final_spurious"]}
     return {"conditions": out}
 
@@ -218,16 +226,20 @@ def nees_excess(mean_nees: float | None, n_tested: int, dof: int = 3) -> float:
     return 0.0
 
 
-def seed_cost(metrics: dict[str, Any], pose: bool, nees_weight: float) -> float:
+def seed_cost(metrics: dict[str, Any], pose: bool, nees_weight: float,
+              trajectory: str = "final") -> float:
     """The objective of one seed's :func:`seed_metrics` (module docstring)."""
     if "failed" in metrics:
         return FAILED_RUN_COST
     costs = []
     for m in metrics["conditions"].values():
         if pose:
-            ate = m["ate_pos_m"]
+            if trajectory == "final" and m.get("ate_final_m") is not None:
+                ate, nees, n = m["ate_final_m"], m["mean_nees_final"], m["n_poses"]
+            else:
+                ate, nees, n = m["ate_pos_m"], m["mean_nees"], m["n_nees"]
             costs.append(FAILED_RUN_COST if ate is None or not math.isfinite(ate) else
-                         ate + nees_weight * nees_excess(m["mean_nees"], m["n_nees"]))
+                         ate + nees_weight * nees_excess(nees, n))
         else:
             costs.append(float(m["final_spurious"] - m["final_found"]))
     return sum(costs) / len(costs)
@@ -279,7 +291,7 @@ def _run_trial(spec: TuneSpec, trial, params: list[Parameter], executor: Executo
             got[i] = metrics
             while len(costs) in got:  # report in seed order
                 k = len(costs)
-                costs.append(seed_cost(got[k], spec.pose, spec.nees_weight))
+                costs.append(seed_cost(got[k], spec.pose, spec.nees_weight, spec.trajectory))
                 trial.report(sum(costs) / len(costs), k)
                 if trial.should_prune():
                     pruned = True

@@ -153,7 +153,8 @@ def write_tune(res: TuneResult, out: Path, command: str) -> dict[str, Any]:
     doc = {"linesam_version": __version__, "command": command, "backend": spec.backend,
            "seeds": spec.seeds, "conditions": list(spec.cfg.conditions),
            "n_trials": spec.n_trials, "sampler_seed": spec.sampler_seed,
-           "nees_weight_m": spec.nees_weight, "best_trial": res.best.number,
+           "nees_weight_m": spec.nees_weight, "trajectory": spec.trajectory,
+           "best_trial": res.best.number,
            "best_value": res.best.value, "best_values": res.best.values,
            "importances": res.importances,
            "parameters": [{"key": p.key, "lo": p.tunable.lo, "hi": p.tunable.hi,
@@ -177,11 +178,14 @@ def write_tune(res: TuneResult, out: Path, command: str) -> dict[str, Any]:
              f"({spec.seeds[0]}-{spec.seeds[-1]}); conditions: "
              f"{', '.join(spec.cfg.conditions)}.", "",
              "Objective (lower is better), per seed and averaged over the conditions: "
-             + ("online ATE [m] + " f"{spec.nees_weight} m x |log(mean NEES / nearest 95 % "
-                "bound)| outside the bounds" if spec.pose else "ghosts - walls found at the "
-                "last step") + "; a trial's value is the mean over its seeds "
-             "(`linesam.evaluation.tuning`). These are tuning seeds: evaluate `best.toml` on "
-             "evaluation seeds (`linesam.evaluation.seed_roles`).", "",
+             + (f"ATE [m] + {spec.nees_weight} m x |log(mean NEES / nearest 95 % bound)| "
+                f"outside the bounds, of the {spec.trajectory} trajectory"
+                + (" where the back-end gives one, else the online one"
+                   if spec.trajectory == "final" else "")
+                if spec.pose else "ghosts - walls found at the last step")
+             + "; a trial's value is the mean over its seeds (`linesam.evaluation.tuning`). "
+             "These are tuning seeds: evaluate `best.toml` on evaluation seeds "
+             "(`linesam.evaluation.seed_roles`).", "",
              "| parameter | range | scale | default | best |", "|---|---|---|---|---|"]
     for p in res.parameters:
         lines.append(f"| `{p.key}` | {_fmt(p.tunable.lo)} - {_fmt(p.tunable.hi)} | "
