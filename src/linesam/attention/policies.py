@@ -56,8 +56,7 @@ class AttentionConfig(ConfigSection):
     step; ``overlap_length`` l_0 and ``sigma_d`` of the weights; ``fixed_pan_deg`` of the
     passive baseline; full-scan rule ``min_coverage`` (fraction of bearings) and
     ``rescan_interval`` (steps).
-    The full-scan defaults (0.8, 10) were chosen in-sample (linesam.evaluation.seed_roles) on
-    arena seeds 0-59 with the EKF: with 0.25
+    The full-scan defaults (0.8, 10) were chosen on arena seeds 0-59 with the EKF: with 0.25
     and 20 the arena's arc side never entered the local map and the attentive policies found
     fewer walls than ``fixed`` (4.53 vs 4.83 of 5, seeds 0-29); with 0.8 and 10 they found
     4.97, at 20 of 50 pings spent on full scans.
@@ -69,7 +68,7 @@ class AttentionConfig(ConfigSection):
     overlap_length: Annotated[float, Range(1e-3, 1000.0)] = 2.0
     sigma_d: Annotated[float, Range(1e-3, 1000.0)] = 1.0
     fixed_pan_deg: Annotated[float, Range(-180.0, 180.0)] = 0.0
-    min_coverage: Annotated[float, Range(0.0, 1.0)] = 0.8
+    min_coverage: Annotated[float, Range(0.0, 1.0)] = 0.8  # and rescan_interval: in-sample
     rescan_interval: Annotated[int, Range(1, 1_000_000)] = 10
 
     def validate(self, where: str) -> None:
