@@ -261,10 +261,10 @@ class TrialRecord:
 
 @dataclass
 class TuneResult:
-    """A study's outcome: ``spec``, every ``trials`` record, the ``best`` one, the default
-    configuration's record (``default``, trial 0 is always the defaults), the best
-    ``section`` (the back-end's whole table), ``importances`` (Optuna parameter -> share;
-    empty when too few trials), ``computed`` trials this call ran, and ``parameters``."""
+    """A study's outcome: ``spec``, every ``trials`` record (trial 0 is always the defaults),
+    the ``best`` complete one, the best ``section`` (the back-end's whole table),
+    ``importances`` (Optuna parameter -> share; empty when too few trials), ``computed`` trials
+    this call ran, and ``parameters``."""
 
     spec: TuneSpec
     trials: list[TrialRecord]
@@ -423,5 +423,5 @@ def _optuna_value(p: Parameter, defaults: ConfigSection) -> float:
     return int(v) if p.integer else (1.0 - v if p.tunable.scale == "log1m" else v)
 
 
-__all__ = ["FAILED_RUN_COST", "Parameter", "TuneResult", "TuneSpec", "nees_excess",
+__all__ = ["FAILED_RUN_COST", "Parameter", "TuneResult", "TuneSpec", "metrics_of", "nees_excess",
            "parameters", "seed_cost", "seed_metrics", "tune"]
