@@ -146,7 +146,9 @@ def main(argv: list[str] | None = None) -> int:
                      f"{_cell(t, bootstrap_ci(cost['tuned']))} | "
                      f"{'n/a' if p is None else format(p['median_diff'], '+.4f')}, p {pv} | "
                      f"{verdict} |")
-    lines += ["", "Mean online ATE [m] and mean NEES per condition on the evaluation seeds "
+    scored = ("final (smoothed) trajectory's where there is one, else online"
+              if args.trajectory == "final" else "online")
+    lines += ["", f"Mean ATE [m] and mean NEES ({scored}) per condition on the evaluation seeds "
               "(default -> tuned):", "",
               "| back-end | " + " | ".join(f"{c} ATE | {c} NEES" for c in conds) + " |",
               "|---" * (1 + 2 * len(conds)) + "|"]
@@ -154,7 +156,15 @@ def main(argv: list[str] | None = None) -> int:
         cells = []
         for c in conds:
             for key in ("ate_pos_m", "mean_nees"):
-                v = [_mean([r["conditions"][c]["backends"][b]["summary"].get(key)
+                final = {"ate_pos_m": "ate_final_trajectory_m",
+                         "mean_nees": "mean_nees_final_trajectory"}[key]
+
+                def score(summary, key=key, final=final):
+                    if args.trajectory == "final" and summary.get(final) is not None:
+                        return summary[final]
+                    return summary.get(key)
+
+                v = [_mean([score(r["conditions"][c]["backends"][b]["summary"])
                             for r in runs[k]]) for k in ("default", "tuned")]
                 cells.append(f"{_cell(v[0])} -> {_cell(v[1])}")
         lines.append(f"| {b} | " + " | ".join(cells) + " |")
