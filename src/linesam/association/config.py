@@ -13,7 +13,7 @@ from typing import Annotated, Any, Literal, Self
 
 from linesam.association import clutter
 from linesam.association.base import available
-from linesam.config import ConfigSection, Range, check_range, keyed_error
+from linesam.config import ConfigSection, Range, Tunable, check_range, keyed_error
 
 #: the names of the registered associators, as the configuration's choices (the package
 #: registers its associators before this module is imported)
@@ -60,8 +60,9 @@ class AssociationConfig(ConfigSection):
     one seen only once is never used), so the default stays "gnn".
     """
 
-    gate_probability: Annotated[float, Range(0.5, 1 - 1e-12)] = 0.99
-    new_landmark_probability: Annotated[float, Range(0.5, 1 - 1e-12)] = 0.9999
+    gate_probability: Annotated[float, Range(0.5, 1 - 1e-12), Tunable(0.9, 0.999, "log1m")] = 0.99
+    new_landmark_probability: Annotated[float, Range(0.5, 1 - 1e-12),
+                                        Tunable(0.999, 1 - 1e-6, "log1m")] = 0.9999
     method: Method = "gnn"
     p_detect: Annotated[float, Range(1e-6, 1 - 1e-9)] = clutter.P_DETECT
     p_detect_outside: Annotated[float, Range(0.0, 1 - 1e-9)] = clutter.P_DETECT_OUTSIDE

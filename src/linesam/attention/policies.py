@@ -76,7 +76,7 @@ class AttentionConfig(ConfigSection):
     overlap_length: Annotated[float, Range(1e-3, 1000.0)] = 2.0
     sigma_d: Annotated[float, Range(1e-3, 1000.0)] = 1.0
     fixed_pan_deg: Annotated[float, Range(-180.0, 180.0)] = 0.0
-    min_coverage: Annotated[float, Range(0.0, 1.0)] = 0.8
+    min_coverage: Annotated[float, Range(0.0, 1.0)] = 0.8  # and rescan_interval: in-sample
     rescan_interval: Annotated[int, Range(1, 1_000_000)] = 10
     max_scan_fraction: Annotated[float, Range(0.01, 1.0)] = 0.4
     horizon: Annotated[int, Range(1, 10)] = 3
