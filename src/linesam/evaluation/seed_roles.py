@@ -55,7 +55,8 @@ class InSample:
 
 
 IN_SAMPLE: tuple[InSample, ...] = (
-    InSample("attention.min_coverage = 0.8, attention.rescan_interval = 10",
+    InSample("attention.min_coverage = 0.8, attention.rescan_interval = 10 (and "
+             "max_scan_fraction = 0.4, which reproduces those 10 steps at the 90 deg sonar)",
              "linesam.attention.policies", "arena", ((0, 59),), "walls found (EKF)",
              ("attention",)),
     InSample("association.curvature_max_heading_std = 8 deg", "linesam.backends.slam_association",
@@ -89,6 +90,10 @@ IN_SAMPLE: tuple[InSample, ...] = (
              "linesam.datasets.marina.navigation", "marina", None,
              "dead-reckoning RMSE against the DGPS that scores the trajectories",
              (*SLAM, "dr")),
+    InSample("voting min_length = 3 m (fragments cut short by a sector edge)",
+             "linesam.frontend.msis", "marina", ((0, 3),), "angle errors of extracted lines "
+             "against the synthetic walls (scripts/diag_sector_fragments.py; also tuning seeds "
+             "100000-100003)", (*SLAM, "dr", "kf", "phd", "rbphd", "attention")),
     InSample("marina position_walk_std = 0.15 m/sqrt(s)", "linesam.datasets.marina.navigation",
              "marina", None, "odometry error against the DGPS that scores the trajectories",
              (*SLAM, "dr")),

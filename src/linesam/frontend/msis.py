@@ -68,6 +68,7 @@ class VotingConfig(ConfigSection):
     #: 4.1 deg (their vote spread is confined to the peak window), 50-70 % lay over 1 m d_h from
     #: their wall; a sweeping 90 deg sector made 10 of ~345 lines that short per 4 seeds, the
     #: continuous scan none of ~480. Their voters are consumed, so they make no other line.
+    #: Chosen in-sample on those seeds (linesam.evaluation.seed_roles).
     min_length: Annotated[float, Range(0.0, 1000.0)] = 3.0
 
 
