@@ -206,5 +206,10 @@ class Scenario:
         return len(self.steps)
 
     def validate(self) -> None:
+        """:meth:`Step.validate` on every step, unless ``steps`` is a stream whose
+        ``prevalidated`` attribute says its reader already checked each step it yields (a
+        lazy file stream, :class:`linesam.datasets.steps_file.StepStream`)."""
+        if getattr(self.steps, "prevalidated", False):
+            return
         for step in self.steps:
             step.validate()

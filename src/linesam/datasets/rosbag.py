@@ -23,6 +23,7 @@ covariance is all zero gets that floor). Scans outside the odometry's time span 
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -140,6 +141,23 @@ def _open(bag: str | Path):
     return reader
 
 
+def _messages(path: Path, reader, conns) -> Iterator[tuple[int, Any, bytes]]:
+    """``(message number, connection, raw bytes)`` of ``conns``' messages, 1-based; a bag
+    that breaks off or is corrupt inside is an :class:`InputError` naming the message."""
+    it = iter(reader.messages(connections=conns))
+    n = 0
+    while True:
+        n += 1
+        try:
+            conn, _t, raw = next(it)
+        except StopIteration:
+            return
+        except Exception as exc:  # rosbags' ReaderError, struct/index/lz4 errors, ...
+            raise InputError(f"{path}: message {n}: corrupt bag ({type(exc).__name__}: "
+                             f"{exc})") from None
+        yield n, conn, raw
+
+
 def read_bag(bag: str | Path, cfg: BagImportConfig) -> dict[str, Any]:
     """The bag's odometry, IMU headings, scans and truth as arrays (see the module doc)."""
     path = Path(bag)
@@ -154,8 +172,13 @@ def read_bag(bag: str | Path, cfg: BagImportConfig) -> dict[str, Any]:
         data: dict[str, list] = {k: [] for k in ("odom", "imu", "scan", "truth")}
         by_topic = {odom: "odom", imu: "imu", scan: "scan", truth: "truth"}
         conns = [c for c in reader.connections if c.topic in by_topic]
-        for conn, _t, raw in reader.messages(connections=conns):
-            msg = reader.deserialize(raw, conn.msgtype)
+        for n, conn, raw in _messages(path, reader, conns):
+            try:
+                msg = reader.deserialize(raw, conn.msgtype)
+            except Exception as exc:  # rosbags' deserialisers raise many types on bad bytes
+                raise InputError(f"{path}: message {n} (topic {conn.topic}): cannot be "
+                                 f"decoded as {conn.msgtype} ({type(exc).__name__}: "
+                                 f"{exc})") from None
             kind = by_topic[conn.topic]
             ts = _stamp(msg)
             if kind in ("odom", "truth"):
@@ -273,4 +296,6 @@ def load(source: str | None, seed: int = 0, max_steps: int | None = None) -> Sce
     with tempfile.TemporaryDirectory(prefix="linesam-bag-") as tmp:
         steps_file = Path(tmp) / "steps.jsonl"
         bag_to_steps(source, steps_file, cfg)
-        return steps_load(str(steps_file), seed, max_steps)
+        scen = steps_load(str(steps_file), seed, max_steps)
+        scen.steps = list(scen.steps)  # read whole: the temporary file goes with the folder
+        return scen

@@ -16,14 +16,24 @@ frame), ``z_map``/``R_map`` (the same line in the map frame, if the producer has
 ``truth_id`` (1-based landmark number, -1 clutter); optional ``heading`` ``[psi, std]``
 (compass), ``truth`` ``[x, y, psi]`` (true pose) and ``view`` ``{"pan", "fov", "max_range",
 "max_incidence"}``. Covariances must be symmetric positive semi-definite (``R`` definite).
+Every magnitude is bounded (:data:`LIMITS`, the table in ``docs/steps-format.md``), so nothing
+a back-end computes from a valid file overflows.
+
+The file is read as a stream (:class:`StepStream`): :func:`read_steps` checks the header and the
+first two steps, then every pass over ``Scenario.steps`` reads the file again line by line,
+in chunks of :data:`CHUNK` steps validated together (vectorised), and yields each step as its
+chunk is checked; memory does not grow with the file. A bad line stops the pass there.
 
 Every error is an :class:`~linesam.errors.InputError` ``FILE:LINE: field 'NAME': problem``.
 """
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
+from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -43,6 +53,25 @@ _STEP_KEYS = {"t", "odom", "lines", "heading", "truth", "view"}
 _LINE_KEYS = {"z", "R", "segment", "z_map", "R_map", "truth_id"}
 _HEADER_KEYS = {"format", "version", "name", "clutter_density", "landmarks", "metadata"}
 
+#: The bounds of every number (``docs/steps-format.md``, "Bounds"); checked before anything is
+#: computed from it. Lengths [m], angles [rad], times [s].
+LIMITS: dict[str, float] = {
+    "time": 1e10,            # |t|: Unix seconds reach 1.7e9; a tenfold margin
+    "length": 1e6,           # |x|, |y|, rho, odometry dx/dy, segment and landmark coordinates
+    "angle": 1e3,            # |angle| before wrapping (about 160 turns)
+    "std_length": 1e3,       # largest standard deviation of a length (sqrt of a variance)
+    "std_angle": math.pi,    # largest standard deviation of an angle
+    "std_min": 1e-6,         # smallest standard deviation of a line measurement or a heading
+    "max_range": 1e4,        # view.max_range
+    "clutter_density": 1e6,  # header clutter_density
+    "lines": 10_000,         # line measurements in one step
+    "landmarks": 100_000,    # landmarks in the header
+    "line_bytes": 16 * 2**20,  # bytes in one line of the file
+}
+_INT_DIGITS = 20  # longer JSON integers are read as floats (beyond LIMITS anyway)
+#: steps validated together (vectorised checks); memory of a pass is O(CHUNK)
+CHUNK = 2048
+
 
 class _Where:
     def __init__(self, path: Path, line: int) -> None:
@@ -52,37 +81,45 @@ class _Where:
         return InputError(f"{self.path}:{self.line}: field '{field}': {why}")
 
 
-def _array(w: _Where, field: str, value: Any, shape: tuple[int, ...]) -> NDArray[np.float64]:
-    try:
-        a = np.array(value, dtype=float)
-    except (TypeError, ValueError):
-        raise w.fail(field, f"expected numbers of shape {shape}") from None
-    if a.shape != shape:
-        raise w.fail(field, f"expected shape {list(shape)}, got {list(a.shape)}")
-    if not np.all(np.isfinite(a)):
-        raise w.fail(field, "non-finite value")
-    return a
+def _loads(text: str) -> Any:
+    """JSON with ``NaN``/``Infinity`` read as NaN (rejected later as non-finite) and integers
+    of more than ``_INT_DIGITS`` digits read as floats (no 4300-digit conversion error)."""
+    return json.loads(text, parse_constant=lambda c: math.nan,
+                      parse_int=lambda s: int(s) if len(s) <= _INT_DIGITS else float(s))
 
 
-def _cov(w: _Where, field: str, value: Any, n: int, definite: bool) -> NDArray[np.float64]:
-    c = _array(w, field, value, (n, n))
-    scale = max(float(np.max(np.abs(c))), 1e-300)
-    if not np.allclose(c, c.T, rtol=1e-9, atol=1e-12 * scale):
-        raise w.fail(field, "covariance is not symmetric")
-    ev = np.linalg.eigvalsh(c)
-    if ev.min() < -1e-12 * scale or (definite and ev.min() <= 0):
-        kind = "definite" if definite else "semi-definite"
-        raise w.fail(field, f"covariance is not positive {kind} (smallest eigenvalue "
-                     f"{ev.min():.3g})")
-    return 0.5 * (c + c.T)
+_NUM = (int, float)
 
 
-def _number(w: _Where, field: str, value: Any, positive: bool = False) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-        raise w.fail(field, f"expected a finite number, got {value!r}")
-    if positive and value <= 0:
-        raise w.fail(field, f"must be positive, got {value!r}")
-    return float(value)
+def _vec(w: _Where, field: str, v: Any, n: int) -> list:
+    """``v`` as a list of ``n`` JSON numbers (bools and strings are not numbers)."""
+    if type(v) is not list or len(v) != n or not all(type(x) in _NUM for x in v):
+        raise w.fail(field, f"expected a list of {n} numbers, got {_short(v)}")
+    return v
+
+
+def _mat(w: _Where, field: str, v: Any, n: int) -> list:
+    """``v`` as ``n`` lists of ``n`` JSON numbers."""
+    if type(v) is not list or len(v) != n or not all(
+            type(r) is list and len(r) == n and all(type(x) in _NUM for x in r) for r in v):
+        raise w.fail(field, f"expected a {n}x{n} matrix of numbers, got {_short(v)}")
+    return v
+
+
+def _short(v: Any) -> str:
+    text = json.dumps(v, allow_nan=True) if not isinstance(v, float | int) else repr(v)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def _number(w: _Where, field: str, value: Any, lo: float, hi: float,
+            open_lo: bool = False) -> float:
+    """A finite JSON number in ``[lo, hi]`` (``(lo, hi]`` with ``open_lo``)."""
+    if type(value) not in _NUM or not math.isfinite(value):
+        raise w.fail(field, f"expected a finite number, got {_short(value)}")
+    v = float(value)
+    if not (lo < v <= hi if open_lo else lo <= v <= hi):
+        raise w.fail(field, f"{v!r} is outside {'(' if open_lo else '['}{lo:g}, {hi:g}]")
+    return v
 
 
 def _unknown(w: _Where, obj: dict, known: set[str], prefix: str) -> None:
@@ -92,39 +129,28 @@ def _unknown(w: _Where, obj: dict, known: set[str], prefix: str) -> None:
         raise w.fail(prefix + name, f"unknown key (known: {', '.join(sorted(known))})")
 
 
-def _line(w: _Where, k: int, item: Any, pose: NDArray | None):
-    f = f"lines[{k}]"
-    if not isinstance(item, dict):
-        raise w.fail(f, "expected an object with z and R")
-    _unknown(w, item, _LINE_KEYS, f + ".")
-    for key in ("z", "R"):
-        if key not in item:
-            raise w.fail(f"{f}.{key}", "missing")
-    z = _array(w, f + ".z", item["z"], (2,))
-    if z[0] < 0:
-        raise w.fail(f + ".z", f"rho must be >= 0 (normal form), got {z[0]}")
-    z[1] = wrap_angle(z[1])
-    R = _cov(w, f + ".R", item["R"], 2, definite=True)
-    seg = (_array(w, f + ".segment", item["segment"], (2, 2)) if "segment" in item
-           else np.full((2, 2), np.nan))
-    if "z_map" in item:
-        zm = _array(w, f + ".z_map", item["z_map"], (2,))
-        zm[1] = wrap_angle(zm[1])
-        Rm = _cov(w, f + ".R_map", item.get("R_map"), 2, definite=True)
-    elif pose is not None:
-        tm = g(pose, z)
-        zm, Rm = tm.line, tm.J_line @ R @ tm.J_line.T
-    else:
-        zm = Rm = None
-    tid = item.get("truth_id", -1)
-    if isinstance(tid, bool) or not isinstance(tid, int) or tid < -1:
-        raise w.fail(f + ".truth_id", f"expected an integer >= -1, got {tid!r}")
-    return z, R, seg, zm, Rm, tid
+def _array(w: _Where, field: str, value: Any, shape: tuple[int, ...], bound: float
+           ) -> NDArray[np.float64]:
+    """A header array (landmarks): numbers of ``shape``, finite, ``|v| <= bound``."""
+    a = _vec(w, field, value, shape[0]) if len(shape) == 1 else None
+    if a is None:
+        if type(value) is not list or len(value) != shape[0]:
+            raise w.fail(field, f"expected shape {list(shape)}, got {_short(value)}")
+        for i, r in enumerate(value):
+            _vec(w, f"{field}[{i}]", r, shape[1])
+        a = value
+    out = np.array(a, dtype=float)
+    if not np.all(np.isfinite(out)) or np.any(np.abs(out) > bound):
+        raise w.fail(field, f"every value must be finite and within +-{bound:g}")
+    return out
 
 
 def _landmarks(w: _Where, items: Any) -> GroundTruth:
     if not isinstance(items, list):
         raise w.fail("landmarks", "expected a list")
+    if len(items) > LIMITS["landmarks"]:
+        raise w.fail("landmarks", f"{len(items)} landmarks (at most {LIMITS['landmarks']:g})")
+    L, A = LIMITS["length"], LIMITS["angle"]
     out = []
     for i, lm in enumerate(items):
         f = f"landmarks[{i}]"
@@ -133,7 +159,7 @@ def _landmarks(w: _Where, items: Any) -> GroundTruth:
         _unknown(w, lm, {"name", "segment", "arc"}, f + ".")
         name = str(lm.get("name", f"L{i + 1}"))
         if "segment" in lm:
-            seg = _array(w, f + ".segment", lm["segment"], (2, 2))
+            seg = _array(w, f + ".segment", lm["segment"], (2, 2), L)
             if np.allclose(seg[0], seg[1]):
                 raise w.fail(f + ".segment", "the two end points coincide")
             out.append(Landmark(i + 1, name, segment=seg))
@@ -143,127 +169,458 @@ def _landmarks(w: _Where, items: Any) -> GroundTruth:
                 raise w.fail(f + ".arc", "expected an object centre, radius, start, span")
             _unknown(w, a, {"centre", "radius", "start", "span"}, f + ".arc.")
             try:
-                arc = Arc(tuple(_array(w, f + ".arc.centre", a.get("centre"), (2,))),
-                          _number(w, f + ".arc.radius", a.get("radius"), positive=True),
-                          _number(w, f + ".arc.start", a.get("start")),
-                          _number(w, f + ".arc.span", a.get("span"), positive=True))
+                arc = Arc(tuple(_array(w, f + ".arc.centre", a.get("centre"), (2,), L)),
+                          _number(w, f + ".arc.radius", a.get("radius"), 0.0, L, open_lo=True),
+                          _number(w, f + ".arc.start", a.get("start"), -A, A),
+                          _number(w, f + ".arc.span", a.get("span"), 0.0, 2 * math.pi,
+                                  open_lo=True))
             except ValueError as exc:
                 raise w.fail(f + ".arc", str(exc)) from None
             out.append(Landmark(i + 1, name, arc=arc))
     return GroundTruth(tuple(out))
 
 
-def read_steps(path: str | Path) -> Scenario:
-    """Parse a step-stream file into a :class:`~linesam.steps.Scenario` (all of it validated
-    before anything runs)."""
-    p = Path(path)
-    try:
-        raw = p.read_bytes()
-    except FileNotFoundError:
-        raise InputError(f"{p}: no such file") from None
-    except OSError as exc:
-        raise InputError(f"{p}: cannot read ({exc.strerror})") from None
-    try:
-        text = raw.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        line = raw[:exc.start].count(b"\n") + 1
-        raise InputError(f"{p}:{line}: not UTF-8 text (byte {exc.start})") from None
-    header: dict | None = None
-    steps: list[Step] = []
-    last_t = -math.inf
-    truth = GroundTruth(())
-    for n, line in enumerate(text.splitlines(), start=1):
-        if not line.strip():
-            continue
-        w = _Where(p, n)
-        try:
-            obj = json.loads(line, parse_constant=lambda c: float("nan"))
-        except json.JSONDecodeError as exc:
-            raise InputError(f"{p}:{n}: not JSON ({exc.msg}, column {exc.colno})") from None
-        if not isinstance(obj, dict):
-            raise InputError(f"{p}:{n}: expected a JSON object")
-        if header is None:
-            if obj.get("format") != FORMAT:
-                raise w.fail("format", f"expected {FORMAT!r} on the first line")
-            if obj.get("version") != VERSION:
-                raise w.fail("version", f"expected {VERSION}, got {obj.get('version')!r}")
-            _unknown(w, obj, _HEADER_KEYS, "")
-            header = obj
-            if "landmarks" in obj:
-                truth = _landmarks(w, obj["landmarks"])
-            if "clutter_density" in obj:
-                cd = _number(w, "clutter_density", obj["clutter_density"])
-                if cd < 0:
-                    raise w.fail("clutter_density", "must be >= 0")
-            if not isinstance(obj.get("metadata", {}), dict):
-                raise w.fail("metadata", "expected an object")
-            continue
+@dataclass(frozen=True)
+class _Header:
+    name: str
+    truth: GroundTruth
+    clutter_density: float
+    metadata: dict[str, Any]
+
+
+def _header(w: _Where, obj: dict, stem: str) -> _Header:
+    if obj.get("format") != FORMAT:
+        raise w.fail("format", f"expected {FORMAT!r} on the first line")
+    if obj.get("version") != VERSION:
+        raise w.fail("version", f"expected {VERSION}, got {_short(obj.get('version'))}")
+    _unknown(w, obj, _HEADER_KEYS, "")
+    truth = _landmarks(w, obj["landmarks"]) if "landmarks" in obj else GroundTruth(())
+    cd = (_number(w, "clutter_density", obj["clutter_density"], 0.0,
+                  LIMITS["clutter_density"]) if "clutter_density" in obj else 0.0)
+    if not isinstance(obj.get("metadata", {}), dict):
+        raise w.fail("metadata", "expected an object")
+    return _Header(str(obj.get("name", stem)), truth, cd, dict(obj.get("metadata", {})))
+
+
+class _Chunk:
+    """The raw numbers of up to :data:`CHUNK` steps, checked together by :meth:`steps`."""
+
+    def __init__(self, last_t: float) -> None:
+        self.last_t = last_t             # time of the step before the chunk's first
+        self.lineno: list[int] = []
+        self.t: list[float] = []
+        self.odom: list[int] = []        # chunk rows with odometry
+        self.delta: list[list] = []
+        self.qcov: list[list] = []
+        self.pose: list[int] = []        # rows with a true pose
+        self.truth: list[list] = []
+        self.head: list[int] = []
+        self.heading: list[list] = []
+        self.view: list[tuple[int, list]] = []
+        self.n_lines: list[int] = []
+        self.l_row: list[int] = []       # per line: its row and its index in the step
+        self.l_k: list[int] = []
+        self.z: list[list] = []
+        self.R: list[list] = []
+        self.seg: list[int] = []         # lines with a segment
+        self.segs: list[list] = []
+        self.zm: list[int] = []          # lines with z_map / R_map
+        self.zms: list[list] = []
+        self.Rms: list[list] = []
+        self.tid: list[int] = []
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+    def add(self, w: _Where, obj: dict, first: bool, n_landmarks: int) -> None:
+        """Structural checks of one step (keys, types, shapes, integers) and its numbers
+        collected; the numeric checks wait for :meth:`steps`."""
         _unknown(w, obj, _STEP_KEYS, "")
         if "t" not in obj:
             raise w.fail("t", "missing")
-        t = _number(w, "t", obj["t"])
-        if t <= last_t:
-            raise w.fail("t", f"time must increase (previous step {last_t}, this {t})")
-        last_t = t
-        odo = None
-        if steps:
+        t = obj["t"]
+        if type(t) not in _NUM or not abs(t) <= LIMITS["time"]:
+            raise w.fail("t", f"expected a finite time within +-{LIMITS['time']:g} s, got "
+                         f"{_short(t)}")
+        if t <= self.last_t:
+            raise w.fail("t", f"time must increase (previous step {self.last_t}, this {t})")
+        row = len(self.t)
+        if not first:
             if "odom" not in obj:
                 raise w.fail("odom", "missing (every step but the first needs odometry)")
             o = obj["odom"]
             if not isinstance(o, dict):
                 raise w.fail("odom", "expected an object with delta and cov")
             _unknown(w, o, {"delta", "cov"}, "odom.")
-            delta = _array(w, "odom.delta", o.get("delta"), (3,))
-            delta[2] = wrap_angle(delta[2])
-            odo = Odometry(delta, _cov(w, "odom.cov", o.get("cov"), 3, definite=False))
-        pose = None
+            d = _vec(w, "odom.delta", o.get("delta"), 3)
+            q = _mat(w, "odom.cov", o.get("cov"), 3)
         if "truth" in obj:
-            pose = _array(w, "truth", obj["truth"], (3,))
-            pose[2] = wrap_angle(pose[2])
-        heading = None
+            tr = _vec(w, "truth", obj["truth"], 3)
         if "heading" in obj:
-            hd = _array(w, "heading", obj["heading"], (2,))
-            if hd[1] <= 0:
-                raise w.fail("heading", "its standard deviation must be positive")
-            heading = (float(wrap_angle(hd[0])), float(hd[1]))
-        view = None
+            hd = _vec(w, "heading", obj["heading"], 2)
         if "view" in obj:
             v = obj["view"]
             if not isinstance(v, dict):
                 raise w.fail("view", "expected an object")
             _unknown(w, v, {"pan", "fov", "max_range", "max_incidence"}, "view.")
-            view = SensorView(_number(w, "view.pan", v.get("pan", 0.0)),
-                              _number(w, "view.fov", v.get("fov"), positive=True),
-                              _number(w, "view.max_range", v.get("max_range"), positive=True),
-                              _number(w, "view.max_incidence", v.get("max_incidence"),
-                                      positive=True))
+            vals = [v.get("pan", 0.0), v.get("fov"), v.get("max_range"), v.get("max_incidence")]
+            for name, x in zip(("pan", "fov", "max_range", "max_incidence"), vals, strict=True):
+                if type(x) not in _NUM:
+                    raise w.fail(f"view.{name}", f"expected a finite number, got {_short(x)}")
         items = obj.get("lines", [])
         if not isinstance(items, list):
             raise w.fail("lines", "expected a list")
-        parsed = [_line(w, k, it, pose) for k, it in enumerate(items)]
-        if parsed:
-            z, R, seg, zm, Rm, tid = zip(*parsed, strict=True)
-            with_map = all(x is not None for x in zm)
-            meas = LineMeasurements(np.array(z), np.array(R), np.array(seg),
-                                    np.array(zm) if with_map else None,
-                                    np.array(Rm) if with_map else None,
-                                    np.array(tid, dtype=np.int64))
-        else:
-            meas = LineMeasurements.empty(with_map=pose is not None)
-        steps.append(Step(len(steps), t, odo, meas, view, pose, heading))
-    if header is None:
+        if len(items) > LIMITS["lines"]:
+            raise w.fail("lines", f"{len(items)} lines (at most {LIMITS['lines']:g} per step)")
+        parsed = [self._line(w, k, it, n_landmarks) for k, it in enumerate(items)]
+        # everything checked: record the step
+        self.lineno.append(w.line)
+        self.t.append(t)
+        self.last_t = t
+        if not first:
+            self.odom.append(row)
+            self.delta.append(d)
+            self.qcov.append(q)
+        if "truth" in obj:
+            self.pose.append(row)
+            self.truth.append(tr)
+        if "heading" in obj:
+            self.head.append(row)
+            self.heading.append(hd)
+        if "view" in obj:
+            self.view.append((row, vals))
+        self.n_lines.append(len(items))
+        for k, (z, R, seg, zm, Rm, tid) in enumerate(parsed):
+            j = len(self.z)
+            self.l_row.append(row)
+            self.l_k.append(k)
+            self.z.append(z)
+            self.R.append(R)
+            if seg is not None:
+                self.seg.append(j)
+                self.segs.append(seg)
+            if zm is not None:
+                self.zm.append(j)
+                self.zms.append(zm)
+                self.Rms.append(Rm)
+            self.tid.append(tid)
+
+    @staticmethod
+    def _line(w: _Where, k: int, item: Any, n_landmarks: int) -> tuple:
+        f = f"lines[{k}]"
+        if not isinstance(item, dict):
+            raise w.fail(f, "expected an object with z and R")
+        _unknown(w, item, _LINE_KEYS, f + ".")
+        for key in ("z", "R"):
+            if key not in item:
+                raise w.fail(f"{f}.{key}", "missing")
+        z = _vec(w, f + ".z", item["z"], 2)
+        R = _mat(w, f + ".R", item["R"], 2)
+        seg = _mat(w, f + ".segment", item["segment"], 2) if "segment" in item else None
+        zm = Rm = None
+        if ("z_map" in item) != ("R_map" in item):
+            raise w.fail(f + (".R_map" if "z_map" in item else ".z_map"),
+                         "missing (z_map and R_map come together)")
+        if "z_map" in item:
+            zm = _vec(w, f + ".z_map", item["z_map"], 2)
+            Rm = _mat(w, f + ".R_map", item["R_map"], 2)
+        tid = item.get("truth_id", -1)
+        if type(tid) is not int or not (tid == -1 or 1 <= tid <= n_landmarks):
+            allowed = f"-1 or 1..{n_landmarks}" if n_landmarks else "-1 (no landmarks given)"
+            raise w.fail(f + ".truth_id", f"expected {allowed}, got {_short(tid)}")
+        return z, R, seg, zm, Rm, tid
+
+    def steps(self, path: Path, first_index: int) -> list[Step]:
+        """Check every number of the chunk (the first bad one, in file order, is the error)
+        and build its steps; ``first_index`` is the index of the chunk's first step."""
+        n = len(self.t)
+        fails: list[tuple[int, str, str]] = []  # (row, field, why) of each failed check
+
+        def check(rows: list[int] | NDArray, bad: NDArray, field: Any, why: Any) -> None:
+            """``bad`` per item of ``rows``; ``field``/``why``: text or a function of the
+            item's index."""
+            idx = np.flatnonzero(bad.reshape(len(bad), -1).any(axis=1)) if len(bad) else []
+            if len(idx):
+                i = int(idx[0])
+                fails.append((int(rows[i]), field(i) if callable(field) else field,
+                              why(i) if callable(why) else why))
+
+        L, A = LIMITS["length"], LIMITS["angle"]
+        sl2, sa2 = LIMITS["std_length"] ** 2, LIMITS["std_angle"] ** 2
+        smin2 = LIMITS["std_min"] ** 2
+        t = np.array(self.t, dtype=float)
+        delta = np.array(self.delta, dtype=float).reshape(-1, 3)
+        q = np.array(self.qcov, dtype=float).reshape(-1, 3, 3)
+        lim3 = np.array([L, L, A])
+        check(self.odom, ~(np.abs(delta) <= lim3), "odom.delta",
+              f"must be finite with |dx|, |dy| <= {L:g} m and |dpsi| <= {A:g} rad")
+        _cov_checks(check, self.odom, q, "odom.cov", np.array([sl2, sl2, sa2]), 0.0,
+                    definite=False)
+        truth = np.array(self.truth, dtype=float).reshape(-1, 3)
+        check(self.pose, ~(np.abs(truth) <= lim3), "truth",
+              f"must be finite with |x|, |y| <= {L:g} m and |psi| <= {A:g} rad")
+        heading = np.array(self.heading, dtype=float).reshape(-1, 2)
+        if len(heading):
+            check(self.head, ~(np.abs(heading[:, 0]) <= A), "heading",
+                  f"psi must be finite, |psi| <= {A:g} rad")
+            check(self.head, ~((heading[:, 1] >= LIMITS["std_min"])
+                               & (heading[:, 1] <= LIMITS["std_angle"])), "heading",
+                  lambda i: f"its standard deviation {heading[i, 1]!r} is outside "
+                  f"[{LIMITS['std_min']:g}, {LIMITS['std_angle']:g}] rad")
+        views = []
+        for row, vals in self.view:
+            w = _Where(path, self.lineno[row])
+            try:
+                views.append((row, SensorView(
+                    _number(w, "view.pan", vals[0], -A, A),
+                    _number(w, "view.fov", vals[1], 0.0, 2 * math.pi, open_lo=True),
+                    _number(w, "view.max_range", vals[2], 0.0, LIMITS["max_range"],
+                            open_lo=True),
+                    _number(w, "view.max_incidence", vals[3], 0.0, math.pi, open_lo=True))))
+            except InputError as exc:
+                fails.append((row, "", str(exc)))
+        # lines
+        lrow = np.array(self.l_row, dtype=np.int64)
+        z = np.array(self.z, dtype=float).reshape(-1, 2)
+        R = np.array(self.R, dtype=float).reshape(-1, 2, 2)
+        lk = self.l_k
+
+        def lf(name: str, sel: list[int] | None = None):
+            return lambda i: f"lines[{lk[i if sel is None else sel[i]]}].{name}"
+
+        lim2 = np.array([L, A])
+        check(lrow, ~(np.abs(z) <= lim2), lf("z"),
+              f"must be finite with rho <= {L:g} m and |theta| <= {A:g} rad")
+        check(lrow, z[:, 0] < 0, lf("z"), lambda i: f"rho must be >= 0 (normal form), got "
+              f"{z[i, 0]!r}")
+        _cov_checks(check, lrow, R, lf("R"), np.array([sl2, sa2]), smin2, definite=True)
+        seg = np.full((len(z), 2, 2), np.nan)
+        if self.seg:
+            s = np.array(self.segs, dtype=float)
+            check(lrow[self.seg], ~(np.abs(s) <= L), lf("segment", self.seg),
+                  f"every value must be finite and within +-{L:g} m")
+            seg[self.seg] = s
+        zm_given = np.array(self.zms, dtype=float).reshape(-1, 2)
+        Rm_given = np.array(self.Rms, dtype=float).reshape(-1, 2, 2)
+        if self.zm:
+            zr = lrow[self.zm]
+            check(zr, ~(np.abs(zm_given) <= lim2), lf("z_map", self.zm),
+                  f"must be finite with rho <= {L:g} m and |theta| <= {A:g} rad")
+            check(zr, zm_given[:, 0] < 0, lf("z_map", self.zm), "rho must be >= 0 (normal "
+                  "form)")
+            _cov_checks(check, zr, Rm_given, lf("R_map", self.zm), np.array([sl2, sa2]),
+                        smin2, definite=True)
+        if fails:
+            row, field, why = min(fails, key=lambda f: f[0])
+            raise _Where(path, self.lineno[row]).fail(field, why) if field \
+                else InputError(why)
+        # all valid: wrap the angles, take lines to the map frame where the pose is known
+        t_ok = t
+        delta[:, 2] = wrap_angle(delta[:, 2])
+        truth[:, 2] = wrap_angle(truth[:, 2])
+        z[:, 1] = wrap_angle(z[:, 1])
+        R = 0.5 * (R + np.swapaxes(R, 1, 2))
+        q = 0.5 * (q + np.swapaxes(q, 1, 2))
+        pose_row = np.full(n, -1, dtype=np.int64)
+        pose_row[self.pose] = np.arange(len(self.pose))
+        zm = np.full((len(z), 2), np.nan)
+        Rm = np.full((len(z), 2, 2), np.nan)
+        has_map = np.zeros(len(z), dtype=bool)
+        if self.zm:
+            zm_given[:, 1] = wrap_angle(zm_given[:, 1])
+            zm[self.zm] = zm_given
+            Rm[self.zm] = 0.5 * (Rm_given + np.swapaxes(Rm_given, 1, 2))
+            has_map[self.zm] = True
+        need = ~has_map & (pose_row[lrow] >= 0) if len(z) else has_map
+        if np.any(need):
+            tm = g(truth[pose_row[lrow[need]]], z[need])
+            zm[need] = tm.line
+            Rm[need] = tm.J_line @ R[need] @ np.swapaxes(tm.J_line, 1, 2)
+            has_map[need] = True
+        tid = np.array(self.tid, dtype=np.int64)
+        odo_of = dict(zip(self.odom, range(len(self.odom)), strict=True))
+        head_of = dict(zip(self.head, range(len(self.head)), strict=True))
+        view_of = dict(views)
+        out = []
+        a = 0
+        for row in range(n):
+            b = a + self.n_lines[row]
+            pr = int(pose_row[row])
+            if b > a:
+                with_map = bool(has_map[a:b].all())
+                meas = LineMeasurements(z[a:b], R[a:b], seg[a:b],
+                                        zm[a:b] if with_map else None,
+                                        Rm[a:b] if with_map else None, tid[a:b])
+            else:
+                meas = LineMeasurements.empty(with_map=pr >= 0)
+            o = odo_of.get(row)
+            h = head_of.get(row)
+            out.append(Step(first_index + row, float(t_ok[row]),
+                            None if o is None else Odometry(delta[o], q[o]), meas,
+                            view_of.get(row), None if pr < 0 else truth[pr],
+                            None if h is None else (float(wrap_angle(heading[h, 0])),
+                                                    float(heading[h, 1]))))
+            a = b
+        return out
+
+
+def _cov_checks(check, rows, c: NDArray, field: Any, max_var: NDArray, min_var: float,
+                definite: bool) -> None:
+    """Symmetric, diagonal in ``[min_var, max_var]`` (per axis), positive (semi-)definite."""
+    if not len(c):
+        return
+    finite = np.all(np.isfinite(c), axis=(1, 2))
+    check(rows, ~finite, field, "non-finite value in a covariance")
+    d = np.diagonal(c, axis1=1, axis2=2)
+    check(rows, ~((d >= min_var) & (d <= max_var)), field,
+          f"variances must lie in [{min_var:g}, {'/'.join(f'{v:.4g}' for v in max_var)}] "
+          "(the standard deviations of docs/steps-format.md's bounds)")
+    cf = np.where(finite[:, None, None], c, 0.0)
+    scale = np.maximum(np.abs(cf).max(axis=(1, 2)), 1e-300)
+    asym = np.abs(cf - np.swapaxes(cf, 1, 2)).max(axis=(1, 2))
+    check(rows, asym > 1e-9 * scale, field, "covariance is not symmetric")
+    ev = np.linalg.eigvalsh(0.5 * (cf + np.swapaxes(cf, 1, 2)))[:, 0]
+    bad = ev <= 0 if definite else ev < -1e-12 * scale
+    kind = "definite" if definite else "semi-definite"
+    check(rows, bad, field, lambda i: f"covariance is not positive {kind} (smallest eigenvalue "
+          f"{ev[i]:.3g})")
+
+
+class StepStream:
+    """The steps of a step-stream file, read lazily: each iteration reads the file again from
+    the start (chunk by chunk, memory O(:data:`CHUNK`)) and raises the file's first error when
+    it reaches it. ``max_steps`` stops the stream early. ``len()`` counts the non-blank lines
+    without parsing them (the first full pass corrects it); indexing reads up to the index.
+    ``prevalidated``: every step yielded passed checks stricter than
+    :meth:`~linesam.steps.Step.validate` (so :meth:`Scenario.validate` skips them)."""
+
+    prevalidated = True
+
+    def __init__(self, path: Path, max_steps: int | None = None) -> None:
+        self.path, self.max_steps = path, max_steps
+        self._len: int | None = None
+
+    def __iter__(self) -> Iterator[Step]:
+        return _read(self.path, self.max_steps)[1]
+
+    def __len__(self) -> int:
+        if self._len is None:
+            count = -1  # the header
+            with _open(self.path) as fh:
+                for raw in fh:
+                    count += bool(raw.strip())
+            self._len = max(count, 0) if self.max_steps is None \
+                else min(max(count, 0), self.max_steps)
+        return self._len
+
+    def __getitem__(self, k: int | slice) -> Any:
+        if isinstance(k, slice):
+            if (k.start or 0) >= 0 and (k.stop is None or k.stop >= 0) and (k.step or 1) > 0:
+                return list(itertools.islice(self, k.start, k.stop, k.step))
+            return list(self)[k]
+        if k < 0:
+            return list(self)[k]
+        for i, st in enumerate(self):
+            if i == k:
+                return st
+        raise IndexError(k)
+
+
+def _open(p: Path):
+    try:
+        return p.open("rb")
+    except FileNotFoundError:
+        raise InputError(f"{p}: no such file") from None
+    except OSError as exc:
+        raise InputError(f"{p}: cannot read ({exc.strerror})") from None
+
+
+def _objects(p: Path) -> Iterator[tuple[int, Any]]:
+    """``(line number, JSON value)`` of every non-blank line, each line at most
+    ``LIMITS["line_bytes"]`` long (read with that limit: a huge line is never held whole)."""
+    limit = int(LIMITS["line_bytes"])
+    with _open(p) as fh:
+        for n in itertools.count(1):
+            raw = fh.readline(limit + 1)
+            if not raw:
+                return
+            if len(raw) > limit and not raw.endswith(b"\n"):
+                raise InputError(f"{p}:{n}: line longer than {limit} bytes")
+            if not raw.strip():
+                continue
+            try:
+                text = raw.decode("utf-8")
+            except UnicodeDecodeError as exc:
+                raise InputError(f"{p}:{n}: not UTF-8 text (byte {exc.start} of the line)"
+                                 ) from None
+            try:
+                obj = _loads(text)
+            except json.JSONDecodeError as exc:
+                raise InputError(f"{p}:{n}: not JSON ({exc.msg}, column {exc.colno})") from None
+            except (ValueError, RecursionError) as exc:
+                raise InputError(f"{p}:{n}: not JSON ({type(exc).__name__})") from None
+            if not isinstance(obj, dict):
+                raise InputError(f"{p}:{n}: expected a JSON object")
+            yield n, obj
+
+
+def _read(p: Path, max_steps: int | None) -> tuple[_Header, Iterator[Step]]:
+    """The header (read at once) and an iterator over the steps (lazy, in chunks)."""
+    objects = _objects(p)
+    first = next(objects, None)
+    if first is None:
         raise InputError(f"{p}: empty (expected a header line and steps)")
-    if len(steps) < 2:
-        raise InputError(f"{p}: fewer than two steps")
-    with_truth = [s.true_pose is not None for s in steps]
-    if any(with_truth) and not all(with_truth):
-        k = with_truth.index(not with_truth[0])
-        raise InputError(f"{p}: step {k}: field 'truth': given on some steps only (all or "
-                         "none)")
-    meta = dict(header.get("metadata", {}))
-    meta.update(dataset="steps", file=str(p),
-                clutter_density=float(header.get("clutter_density", 0.0)))
-    return Scenario(str(header.get("name", p.stem)), steps, truth, meta)
+    header = _header(_Where(p, first[0]), first[1], p.stem)
+
+    def steps() -> Iterator[Step]:
+        n_lm = len(header.truth.landmarks)
+        count, truth0 = 0, None
+        limit = math.inf if max_steps is None else max_steps
+        chunk, pending = _Chunk(-math.inf), None
+        while count < limit:
+            for n, obj in objects:
+                w = _Where(p, n)
+                try:
+                    chunk.add(w, obj, count + len(chunk) == 0, n_lm)
+                except InputError as exc:
+                    pending = exc
+                    break
+                if len(chunk) >= CHUNK or count + len(chunk) >= limit:
+                    break
+            if not len(chunk):
+                if pending is not None:
+                    raise pending
+                break
+            out = chunk.steps(p, count)  # the chunk's errors come before a pending one
+            for st, n in zip(out, chunk.lineno, strict=True):
+                has = st.true_pose is not None
+                truth0 = has if truth0 is None else truth0
+                if has != truth0:
+                    raise _Where(p, n).fail("truth", "given on some steps only (all or "
+                                            f"none; the first step "
+                                            f"{'has' if truth0 else 'has none'})")
+                yield st
+            count += len(out)
+            if pending is not None:
+                raise pending
+            chunk = _Chunk(chunk.last_t)
+        if count < 2 and count < limit:
+            raise InputError(f"{p}: fewer than two steps")
+
+    return header, steps()
+
+
+def read_steps(path: str | Path, max_steps: int | None = None) -> Scenario:
+    """A step-stream file as a :class:`~linesam.steps.Scenario` whose ``steps`` is a lazy
+    :class:`StepStream` (at most ``max_steps`` steps). The header and the first two steps are
+    checked here; the rest as a pass over ``steps`` reaches them."""
+    p = Path(path)
+    header, it = _read(p, max_steps)
+    for _ in itertools.islice(it, 2):  # a file of fewer than two steps fails here
+        pass
+    meta = dict(header.metadata)
+    meta.update(dataset="steps", file=str(p), clutter_density=header.clutter_density)
+    return Scenario(header.name, StepStream(p, max_steps), header.truth, meta)  # type: ignore[arg-type]
 
 
 def _f(a: Any) -> Any:
@@ -329,7 +686,4 @@ def load(source: str | None, seed: int = 0, max_steps: int | None = None) -> Sce
     ``source`` (``seed`` unused: nothing is simulated), its first ``max_steps`` steps if given."""
     if not source:
         raise InputError("steps: needs a file (steps:FILE)")
-    scen = read_steps(source)
-    if max_steps is not None:
-        scen.steps = scen.steps[:max_steps]
-    return scen
+    return read_steps(source, max_steps)

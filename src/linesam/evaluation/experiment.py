@@ -40,7 +40,7 @@ from linesam.errors import ConfigError
 from linesam.evaluation.runner import BackendTrace, progress_observer, run_backend
 from linesam.metrics import trajectory as T
 from linesam.metrics.maps import EvaluationConfig, score_map
-from linesam.steps import Scenario
+from linesam.steps import Scenario, Step
 
 #: The thesis's two conditions (Sec. 4.5): low noise, then heavy noise with clutter lines.
 DEFAULT_CONDITIONS: dict[str, dict[str, Any]] = {
@@ -276,11 +276,12 @@ def summarise_trajectory(
     return out
 
 
-def seen_landmarks(scenario: Scenario) -> list[set[int]]:
-    """Per step, the 1-based landmark numbers measured at least once so far."""
+def seen_landmarks(scenario: Scenario | list[Step]) -> list[set[int]]:
+    """Per step (of a scenario, or a list of steps), the 1-based landmark numbers measured at
+    least once so far."""
     out: list[set[int]] = []
     seen: set[int] = set()
-    for st in scenario.steps:
+    for st in scenario.steps if isinstance(scenario, Scenario) else scenario:
         ids = st.measurements.truth_id
         seen |= {int(i) for i in ids if i > 0} if ids is not None else set()
         out.append(set(seen))
@@ -301,9 +302,9 @@ def score_backend(name: str, scenario: Scenario, trace: BackendTrace, cfg: Exper
     """Score one back-end's per-step estimates (and step times) on a scenario."""
     truth = scenario.truth
     estimates, result = trace.estimates, trace.result
-    seen_per_step = seen_per_step or seen_landmarks(scenario)
+    seen_per_step = seen_per_step or seen_landmarks(trace.steps)
     rows = []
-    for st, e, dt, seen_k in zip(scenario.steps, estimates, trace.times, seen_per_step,
+    for st, e, dt, seen_k in zip(trace.steps, estimates, trace.times, seen_per_step,
                                  strict=True):
         row = {"step": st.index, "time_s": dt,
                **score_map(e.map.lines, truth, seen_k, cfg.evaluation,
@@ -316,9 +317,9 @@ def score_backend(name: str, scenario: Scenario, trace: BackendTrace, cfg: Exper
                        nis=e.nis, nis_dof=e.nis_dof)
         rows.append(row)
     summary = summarise(rows, len(truth.landmarks))
-    if estimates[-1].pose is not None and scenario.steps[0].true_pose is not None:
+    if estimates[-1].pose is not None and trace.steps[0].true_pose is not None:
         online = np.array([e.pose for e in estimates])
-        true_poses = np.array([st.true_pose for st in scenario.steps])
+        true_poses = np.array([st.true_pose for st in trace.steps])
         summary.update(summarise_trajectory(rows, online, true_poses,
                                             result.smoothed_trajectory,
                                             result.smoothed_covariances))
@@ -335,11 +336,12 @@ def run_condition(
     and score every step."""
     scenario.validate()
     context = context_of(scenario)
-    seen_per_step = seen_landmarks(scenario)
+    seen_per_step = None  # from the first back-end's steps: a lazy stream is read once more
     runs: dict[str, BackendRun] = {}
     for name in backends:
         est = create(name, cfg.backends.get(name, {}), context)
         trace = run_backend(est, scenario.steps, progress_observer(progress))
+        seen_per_step = seen_per_step or seen_landmarks(trace.steps)
         runs[name] = score_backend(name, scenario, trace, cfg, seen_per_step)
     return ConditionRun(scenario.name, scenario, runs)
 
