@@ -52,6 +52,7 @@ VERSION = 1
 _STEP_KEYS = {"t", "odom", "lines", "heading", "truth", "view"}
 _LINE_KEYS = {"z", "R", "segment", "z_map", "R_map", "truth_id"}
 _HEADER_KEYS = {"format", "version", "name", "clutter_density", "landmarks", "metadata"}
+_VIEW_KEYS = {"pan", "fov", "max_range", "max_incidence"}
 
 #: The bounds of every number (``docs/steps-format.md``, "Bounds"); checked before anything is
 #: computed from it. Lengths [m], angles [rad], times [s].
@@ -68,12 +69,17 @@ LIMITS: dict[str, float] = {
     "landmarks": 100_000,    # landmarks in the header
     "line_bytes": 16 * 2**20,  # bytes in one line of the file
 }
-_INT_DIGITS = 20  # longer JSON integers are read as floats (beyond LIMITS anyway)
+_INT_DIGITS = 15  # longer JSON integers are read as floats (beyond LIMITS anyway)
+#: view fields and their bounds: pan in [lo, hi], the others in (lo, hi]
+_VIEW_BOUNDS = (("pan", -LIMITS["angle"], LIMITS["angle"]), ("fov", 0.0, 2 * math.pi),
+                ("max_range", 0.0, LIMITS["max_range"]), ("max_incidence", 0.0, math.pi))
 #: steps validated together (vectorised checks); memory of a pass is O(CHUNK)
 CHUNK = 2048
 
 
 class _Where:
+    __slots__ = ("line", "path")
+
     def __init__(self, path: Path, line: int) -> None:
         self.path, self.line = path, line
 
@@ -202,193 +208,212 @@ def _header(w: _Where, obj: dict, stem: str) -> _Header:
     return _Header(str(obj.get("name", stem)), truth, cd, dict(obj.get("metadata", {})))
 
 
+def _line_error(w: _Where, k: int, item: Any, n_landmarks: int) -> None:
+    """Raise the structural error of line measurement ``k`` (``item``)."""
+    f = f"lines[{k}]"
+    if not isinstance(item, dict):
+        raise w.fail(f, "expected an object with z and R")
+    _unknown(w, item, _LINE_KEYS, f + ".")
+    if "z" not in item or "R" not in item:
+        raise w.fail(f + (".R" if "z" in item else ".z"), "missing")
+    if ("z_map" in item) != ("R_map" in item):
+        raise w.fail(f + (".R_map" if "z_map" in item else ".z_map"),
+                     "missing (z_map and R_map come together)")
+    allowed = f"-1 or 1..{n_landmarks}" if n_landmarks else "-1 (no landmarks)"
+    raise w.fail(f + ".truth_id", f"expected {allowed}, got {_short(item.get('truth_id'))}")
+
+
+def _ok(v: Any, shape: tuple[int, ...]) -> bool:
+    """``v`` is nested lists of JSON numbers of ``shape`` (bools and strings are not)."""
+    if type(v) is not list or len(v) != shape[0]:
+        return False
+    if len(shape) == 1:
+        return all(type(x) in _NUM for x in v)
+    return all(_ok(r, shape[1:]) for r in v)
+
+
+_SHAPE_TEXT = {(2,): "a list of 2 numbers", (3,): "a list of 3 numbers", (4,): "4 numbers",
+               (2, 2): "a 2x2 matrix of numbers", (3, 3): "a 3x3 matrix of numbers"}
+
+
 class _Chunk:
-    """The raw numbers of up to :data:`CHUNK` steps, checked together by :meth:`steps`."""
+    """The raw values of up to :data:`CHUNK` steps. :meth:`add` checks a step's structure
+    (keys, objects, integers, time order); :meth:`steps` converts and checks every number of
+    the chunk at once (shapes, types, bounds, covariances) and builds the steps."""
 
     def __init__(self, last_t: float) -> None:
         self.last_t = last_t             # time of the step before the chunk's first
         self.lineno: list[int] = []
         self.t: list[float] = []
         self.odom: list[int] = []        # chunk rows with odometry
-        self.delta: list[list] = []
-        self.qcov: list[list] = []
+        self.delta: list[Any] = []
+        self.qcov: list[Any] = []
         self.pose: list[int] = []        # rows with a true pose
-        self.truth: list[list] = []
+        self.truth: list[Any] = []
         self.head: list[int] = []
-        self.heading: list[list] = []
-        self.view: list[tuple[int, list]] = []
+        self.heading: list[Any] = []
+        self.vrow: list[int] = []
+        self.views: list[list] = []
         self.n_lines: list[int] = []
         self.l_row: list[int] = []       # per line: its row and its index in the step
         self.l_k: list[int] = []
-        self.z: list[list] = []
-        self.R: list[list] = []
+        self.z: list[Any] = []
+        self.R: list[Any] = []
         self.seg: list[int] = []         # lines with a segment
-        self.segs: list[list] = []
+        self.segs: list[Any] = []
         self.zm: list[int] = []          # lines with z_map / R_map
-        self.zms: list[list] = []
-        self.Rms: list[list] = []
+        self.zms: list[Any] = []
+        self.Rms: list[Any] = []
         self.tid: list[int] = []
 
     def __len__(self) -> int:
         return len(self.t)
 
     def add(self, w: _Where, obj: dict, first: bool, n_landmarks: int) -> None:
-        """Structural checks of one step (keys, types, shapes, integers) and its numbers
-        collected; the numeric checks wait for :meth:`steps`."""
-        _unknown(w, obj, _STEP_KEYS, "")
-        if "t" not in obj:
+        """Structural checks of one step; its numbers are kept for :meth:`steps`."""
+        if not obj.keys() <= _STEP_KEYS:
+            _unknown(w, obj, _STEP_KEYS, "")
+        t = obj.get("t")
+        if t is None:
             raise w.fail("t", "missing")
-        t = obj["t"]
         if type(t) not in _NUM or not abs(t) <= LIMITS["time"]:
             raise w.fail("t", f"expected a finite time within +-{LIMITS['time']:g} s, got "
                          f"{_short(t)}")
         if t <= self.last_t:
             raise w.fail("t", f"time must increase (previous step {self.last_t}, this {t})")
         row = len(self.t)
+        o = obj.get("odom")
         if not first:
-            if "odom" not in obj:
+            if o is None:
                 raise w.fail("odom", "missing (every step but the first needs odometry)")
-            o = obj["odom"]
-            if not isinstance(o, dict):
+            if type(o) is not dict:
                 raise w.fail("odom", "expected an object with delta and cov")
-            _unknown(w, o, {"delta", "cov"}, "odom.")
-            d = _vec(w, "odom.delta", o.get("delta"), 3)
-            q = _mat(w, "odom.cov", o.get("cov"), 3)
-        if "truth" in obj:
-            tr = _vec(w, "truth", obj["truth"], 3)
-        if "heading" in obj:
-            hd = _vec(w, "heading", obj["heading"], 2)
-        if "view" in obj:
-            v = obj["view"]
-            if not isinstance(v, dict):
+            if not o.keys() <= {"delta", "cov"}:
+                _unknown(w, o, {"delta", "cov"}, "odom.")
+        v = obj.get("view")
+        if v is not None:
+            if type(v) is not dict:
                 raise w.fail("view", "expected an object")
-            _unknown(w, v, {"pan", "fov", "max_range", "max_incidence"}, "view.")
-            vals = [v.get("pan", 0.0), v.get("fov"), v.get("max_range"), v.get("max_incidence")]
-            for name, x in zip(("pan", "fov", "max_range", "max_incidence"), vals, strict=True):
-                if type(x) not in _NUM:
-                    raise w.fail(f"view.{name}", f"expected a finite number, got {_short(x)}")
+            if not v.keys() <= _VIEW_KEYS:
+                _unknown(w, v, _VIEW_KEYS, "view.")
         items = obj.get("lines", [])
-        if not isinstance(items, list):
+        if type(items) is not list:
             raise w.fail("lines", "expected a list")
         if len(items) > LIMITS["lines"]:
             raise w.fail("lines", f"{len(items)} lines (at most {LIMITS['lines']:g} per step)")
-        parsed = [self._line(w, k, it, n_landmarks) for k, it in enumerate(items)]
-        # everything checked: record the step
+        for k, item in enumerate(items):
+            if (type(item) is not dict or not item.keys() <= _LINE_KEYS or "z" not in item
+                    or "R" not in item or ("z_map" in item) != ("R_map" in item)):
+                _line_error(w, k, item, n_landmarks)
+            tid = item.get("truth_id", -1)
+            if type(tid) is not int or not (tid == -1 or 0 < tid <= n_landmarks):
+                _line_error(w, k, item, n_landmarks)
+        # the structure is sound: record the step
         self.lineno.append(w.line)
         self.t.append(t)
         self.last_t = t
         if not first:
             self.odom.append(row)
-            self.delta.append(d)
-            self.qcov.append(q)
+            self.delta.append(o.get("delta"))
+            self.qcov.append(o.get("cov"))
         if "truth" in obj:
             self.pose.append(row)
-            self.truth.append(tr)
+            self.truth.append(obj["truth"])
         if "heading" in obj:
             self.head.append(row)
-            self.heading.append(hd)
-        if "view" in obj:
-            self.view.append((row, vals))
+            self.heading.append(obj["heading"])
+        if v is not None:
+            self.vrow.append(row)
+            self.views.append([v.get("pan", 0.0), v.get("fov"), v.get("max_range"),
+                               v.get("max_incidence")])
         self.n_lines.append(len(items))
-        for k, (z, R, seg, zm, Rm, tid) in enumerate(parsed):
+        for k, item in enumerate(items):
             j = len(self.z)
             self.l_row.append(row)
             self.l_k.append(k)
-            self.z.append(z)
-            self.R.append(R)
-            if seg is not None:
+            self.z.append(item["z"])
+            self.R.append(item["R"])
+            if "segment" in item:
                 self.seg.append(j)
-                self.segs.append(seg)
-            if zm is not None:
+                self.segs.append(item["segment"])
+            if "z_map" in item:
                 self.zm.append(j)
-                self.zms.append(zm)
-                self.Rms.append(Rm)
-            self.tid.append(tid)
-
-    @staticmethod
-    def _line(w: _Where, k: int, item: Any, n_landmarks: int) -> tuple:
-        f = f"lines[{k}]"
-        if not isinstance(item, dict):
-            raise w.fail(f, "expected an object with z and R")
-        _unknown(w, item, _LINE_KEYS, f + ".")
-        for key in ("z", "R"):
-            if key not in item:
-                raise w.fail(f"{f}.{key}", "missing")
-        z = _vec(w, f + ".z", item["z"], 2)
-        R = _mat(w, f + ".R", item["R"], 2)
-        seg = _mat(w, f + ".segment", item["segment"], 2) if "segment" in item else None
-        zm = Rm = None
-        if ("z_map" in item) != ("R_map" in item):
-            raise w.fail(f + (".R_map" if "z_map" in item else ".z_map"),
-                         "missing (z_map and R_map come together)")
-        if "z_map" in item:
-            zm = _vec(w, f + ".z_map", item["z_map"], 2)
-            Rm = _mat(w, f + ".R_map", item["R_map"], 2)
-        tid = item.get("truth_id", -1)
-        if type(tid) is not int or not (tid == -1 or 1 <= tid <= n_landmarks):
-            allowed = f"-1 or 1..{n_landmarks}" if n_landmarks else "-1 (no landmarks given)"
-            raise w.fail(f + ".truth_id", f"expected {allowed}, got {_short(tid)}")
-        return z, R, seg, zm, Rm, tid
+                self.zms.append(item["z_map"])
+                self.Rms.append(item["R_map"])
+            self.tid.append(item.get("truth_id", -1))
 
     def steps(self, path: Path, first_index: int) -> list[Step]:
         """Check every number of the chunk (the first bad one, in file order, is the error)
         and build its steps; ``first_index`` is the index of the chunk's first step."""
-        n = len(self.t)
         fails: list[tuple[int, str, str]] = []  # (row, field, why) of each failed check
 
-        def check(rows: list[int] | NDArray, bad: NDArray, field: Any, why: Any) -> None:
+        def check(rows: Any, bad: NDArray, field: Any, why: Any) -> None:
             """``bad`` per item of ``rows``; ``field``/``why``: text or a function of the
             item's index."""
-            idx = np.flatnonzero(bad.reshape(len(bad), -1).any(axis=1)) if len(bad) else []
+            if not len(bad):
+                return
+            idx = np.flatnonzero(bad.reshape(len(bad), -1).any(axis=1))
             if len(idx):
                 i = int(idx[0])
                 fails.append((int(rows[i]), field(i) if callable(field) else field,
                               why(i) if callable(why) else why))
 
+        def arr(values: list, shape: tuple[int, ...], rows: Any, field: Any) -> NDArray:
+            """``values`` as a float array (len, *shape); an item of another shape or with
+            a value that is not a number is a failure (and NaN in the array)."""
+            if not values:
+                return np.zeros((0, *shape))
+            try:
+                a = np.array(values)
+            except (ValueError, OverflowError):
+                a = None
+            if a is not None and a.dtype.kind in "fiu" and a.shape == (len(values), *shape):
+                return a.astype(float, copy=False)
+            good = [_ok(v, shape) for v in values]
+            i = good.index(False)
+            fails.append((int(rows[i]), field(i) if callable(field) else field,
+                          f"expected {_SHAPE_TEXT.get(shape, shape)}, got {_short(values[i])}"))
+            nan = np.full(shape, np.nan).tolist()
+            return np.array([v if ok else nan for v, ok in zip(values, good, strict=True)],
+                            dtype=float)
+
         L, A = LIMITS["length"], LIMITS["angle"]
         sl2, sa2 = LIMITS["std_length"] ** 2, LIMITS["std_angle"] ** 2
         smin2 = LIMITS["std_min"] ** 2
         t = np.array(self.t, dtype=float)
-        delta = np.array(self.delta, dtype=float).reshape(-1, 3)
-        q = np.array(self.qcov, dtype=float).reshape(-1, 3, 3)
+        delta = arr(self.delta, (3,), self.odom, "odom.delta")
+        q = arr(self.qcov, (3, 3), self.odom, "odom.cov")
         lim3 = np.array([L, L, A])
         check(self.odom, ~(np.abs(delta) <= lim3), "odom.delta",
               f"must be finite with |dx|, |dy| <= {L:g} m and |dpsi| <= {A:g} rad")
         _cov_checks(check, self.odom, q, "odom.cov", np.array([sl2, sl2, sa2]), 0.0,
                     definite=False)
-        truth = np.array(self.truth, dtype=float).reshape(-1, 3)
+        truth = arr(self.truth, (3,), self.pose, "truth")
         check(self.pose, ~(np.abs(truth) <= lim3), "truth",
               f"must be finite with |x|, |y| <= {L:g} m and |psi| <= {A:g} rad")
-        heading = np.array(self.heading, dtype=float).reshape(-1, 2)
-        if len(heading):
-            check(self.head, ~(np.abs(heading[:, 0]) <= A), "heading",
-                  f"psi must be finite, |psi| <= {A:g} rad")
-            check(self.head, ~((heading[:, 1] >= LIMITS["std_min"])
-                               & (heading[:, 1] <= LIMITS["std_angle"])), "heading",
-                  lambda i: f"its standard deviation {heading[i, 1]!r} is outside "
-                  f"[{LIMITS['std_min']:g}, {LIMITS['std_angle']:g}] rad")
-        views = []
-        for row, vals in self.view:
-            w = _Where(path, self.lineno[row])
-            try:
-                views.append((row, SensorView(
-                    _number(w, "view.pan", vals[0], -A, A),
-                    _number(w, "view.fov", vals[1], 0.0, 2 * math.pi, open_lo=True),
-                    _number(w, "view.max_range", vals[2], 0.0, LIMITS["max_range"],
-                            open_lo=True),
-                    _number(w, "view.max_incidence", vals[3], 0.0, math.pi, open_lo=True))))
-            except InputError as exc:
-                fails.append((row, "", str(exc)))
+        heading = arr(self.heading, (2,), self.head, "heading")
+        check(self.head, ~(np.abs(heading[:, 0]) <= A), "heading",
+              f"psi must be finite, |psi| <= {A:g} rad")
+        check(self.head, ~((heading[:, 1] >= LIMITS["std_min"])
+                           & (heading[:, 1] <= LIMITS["std_angle"])), "heading",
+              lambda i: f"its standard deviation {heading[i, 1]!r} is outside "
+              f"[{LIMITS['std_min']:g}, {LIMITS['std_angle']:g}] rad")
+        views = arr(self.views, (4,), self.vrow, "view")
+        for col, (name, lo, hi) in enumerate(_VIEW_BOUNDS):
+            x = views[:, col]
+            check(self.vrow, ~((x > lo if name != "pan" else x >= lo) & (x <= hi)),
+                  f"view.{name}", lambda i, x=x, lo=lo, hi=hi, name=name:
+                  f"{x[i]!r} is outside {'[' if name == 'pan' else '('}{lo:g}, {hi:g}]")
         # lines
         lrow = np.array(self.l_row, dtype=np.int64)
-        z = np.array(self.z, dtype=float).reshape(-1, 2)
-        R = np.array(self.R, dtype=float).reshape(-1, 2, 2)
         lk = self.l_k
 
         def lf(name: str, sel: list[int] | None = None):
             return lambda i: f"lines[{lk[i if sel is None else sel[i]]}].{name}"
 
         lim2 = np.array([L, A])
+        z = arr(self.z, (2,), lrow, lf("z"))
+        R = arr(self.R, (2, 2), lrow, lf("R"))
         check(lrow, ~(np.abs(z) <= lim2), lf("z"),
               f"must be finite with rho <= {L:g} m and |theta| <= {A:g} rad")
         check(lrow, z[:, 0] < 0, lf("z"), lambda i: f"rho must be >= 0 (normal form), got "
@@ -396,14 +421,14 @@ class _Chunk:
         _cov_checks(check, lrow, R, lf("R"), np.array([sl2, sa2]), smin2, definite=True)
         seg = np.full((len(z), 2, 2), np.nan)
         if self.seg:
-            s = np.array(self.segs, dtype=float)
+            s = arr(self.segs, (2, 2), lrow[self.seg], lf("segment", self.seg))
             check(lrow[self.seg], ~(np.abs(s) <= L), lf("segment", self.seg),
                   f"every value must be finite and within +-{L:g} m")
             seg[self.seg] = s
-        zm_given = np.array(self.zms, dtype=float).reshape(-1, 2)
-        Rm_given = np.array(self.Rms, dtype=float).reshape(-1, 2, 2)
         if self.zm:
             zr = lrow[self.zm]
+            zm_given = arr(self.zms, (2,), zr, lf("z_map", self.zm))
+            Rm_given = arr(self.Rms, (2, 2), zr, lf("R_map", self.zm))
             check(zr, ~(np.abs(zm_given) <= lim2), lf("z_map", self.zm),
                   f"must be finite with rho <= {L:g} m and |theta| <= {A:g} rad")
             check(zr, zm_given[:, 0] < 0, lf("z_map", self.zm), "rho must be >= 0 (normal "
@@ -412,10 +437,14 @@ class _Chunk:
                         smin2, definite=True)
         if fails:
             row, field, why = min(fails, key=lambda f: f[0])
-            raise _Where(path, self.lineno[row]).fail(field, why) if field \
-                else InputError(why)
-        # all valid: wrap the angles, take lines to the map frame where the pose is known
-        t_ok = t
+            raise _Where(path, self.lineno[row]).fail(field, why)
+        return self._build(first_index, t, delta, q, truth, heading, views, z, R, seg, lrow)
+
+    def _build(self, first_index: int, t, delta, q, truth, heading, views, z, R, seg, lrow
+               ) -> list[Step]:
+        """The steps of a checked chunk: angles wrapped, covariances symmetrised, lines taken
+        to the map frame with the true pose where the file gives no ``z_map``."""
+        n = len(t)
         delta[:, 2] = wrap_angle(delta[:, 2])
         truth[:, 2] = wrap_angle(truth[:, 2])
         z[:, 1] = wrap_angle(z[:, 1])
@@ -427,9 +456,11 @@ class _Chunk:
         Rm = np.full((len(z), 2, 2), np.nan)
         has_map = np.zeros(len(z), dtype=bool)
         if self.zm:
-            zm_given[:, 1] = wrap_angle(zm_given[:, 1])
-            zm[self.zm] = zm_given
-            Rm[self.zm] = 0.5 * (Rm_given + np.swapaxes(Rm_given, 1, 2))
+            zg = np.array(self.zms, dtype=float)
+            zg[:, 1] = wrap_angle(zg[:, 1])
+            zm[self.zm] = zg
+            Rg = np.array(self.Rms, dtype=float)
+            Rm[self.zm] = 0.5 * (Rg + np.swapaxes(Rg, 1, 2))
             has_map[self.zm] = True
         need = ~has_map & (pose_row[lrow] >= 0) if len(z) else has_map
         if np.any(need):
@@ -440,7 +471,10 @@ class _Chunk:
         tid = np.array(self.tid, dtype=np.int64)
         odo_of = dict(zip(self.odom, range(len(self.odom)), strict=True))
         head_of = dict(zip(self.head, range(len(self.head)), strict=True))
-        view_of = dict(views)
+        view_of = {r: SensorView(*map(float, views[i])) for i, r in enumerate(self.vrow)}
+        hd = [(float(a), float(b)) for a, b in zip(wrap_angle(heading[:, 0]), heading[:, 1],
+                                                  strict=True)]
+        ts = t.tolist()
         out = []
         a = 0
         for row in range(n):
@@ -455,11 +489,10 @@ class _Chunk:
                 meas = LineMeasurements.empty(with_map=pr >= 0)
             o = odo_of.get(row)
             h = head_of.get(row)
-            out.append(Step(first_index + row, float(t_ok[row]),
+            out.append(Step(first_index + row, ts[row],
                             None if o is None else Odometry(delta[o], q[o]), meas,
                             view_of.get(row), None if pr < 0 else truth[pr],
-                            None if h is None else (float(wrap_angle(heading[h, 0])),
-                                                    float(heading[h, 1]))))
+                            None if h is None else hd[h]))
             a = b
         return out
 
@@ -535,9 +568,23 @@ def _open(p: Path):
         raise InputError(f"{p}: cannot read ({exc.strerror})") from None
 
 
-def _objects(p: Path) -> Iterator[tuple[int, Any]]:
-    """``(line number, JSON value)`` of every non-blank line, each line at most
-    ``LIMITS["line_bytes"]`` long (read with that limit: a huge line is never held whole)."""
+def _bool_path(v: Any, prefix: str = "") -> str | None:
+    """The field of the first JSON ``true``/``false`` inside ``v`` (a step has none)."""
+    if type(v) is bool:
+        return prefix or "(value)"
+    items = v.items() if type(v) is dict else enumerate(v) if type(v) is list else ()
+    for k, x in items:
+        found = _bool_path(x, f"{prefix}[{k}]" if type(k) is int else
+                           (f"{prefix}.{k}" if prefix else str(k)))
+        if found:
+            return found
+    return None
+
+
+def _objects(p: Path) -> Iterator[tuple[int, Any, bool]]:
+    """``(line number, JSON value, whether the line's text has a true or false)`` of every
+    non-blank line, each line at most ``LIMITS["line_bytes"]`` long (read with that limit: a
+    huge line is never held whole)."""
     limit = int(LIMITS["line_bytes"])
     with _open(p) as fh:
         for n in itertools.count(1):
@@ -561,7 +608,7 @@ def _objects(p: Path) -> Iterator[tuple[int, Any]]:
                 raise InputError(f"{p}:{n}: not JSON ({type(exc).__name__})") from None
             if not isinstance(obj, dict):
                 raise InputError(f"{p}:{n}: expected a JSON object")
-            yield n, obj
+            yield n, obj, b"true" in raw or b"false" in raw
 
 
 def _read(p: Path, max_steps: int | None) -> tuple[_Header, Iterator[Step]]:
@@ -578,9 +625,12 @@ def _read(p: Path, max_steps: int | None) -> tuple[_Header, Iterator[Step]]:
         limit = math.inf if max_steps is None else max_steps
         chunk, pending = _Chunk(-math.inf), None
         while count < limit:
-            for n, obj in objects:
+            for n, obj, has_bool in objects:
                 w = _Where(p, n)
                 try:
+                    bad = _bool_path(obj) if has_bool else None
+                    if bad:  # numpy would read a bool as 0 or 1
+                        raise w.fail(bad, "expected a number, got true or false")
                     chunk.add(w, obj, count + len(chunk) == 0, n_lm)
                 except InputError as exc:
                     pending = exc
