@@ -13,7 +13,8 @@ its type and its bounds in one place, the annotation:
         frame: Literal["map", "vehicle"] = "map"
 
 ``from_mapping`` takes a (possibly partial) mapping, rejects unknown keys, wrongly typed values,
-non-finite numbers (TOML has ``nan`` and ``inf``), numbers outside their :class:`Range` and
+non-finite numbers (TOML has ``nan`` and ``inf``), numbers outside their :class:`Range` (a
+number without one is still bounded by :data:`MAGNITUDE`) and
 strings outside their ``Literal`` with a :class:`~linesam.errors.ConfigError` naming the dotted
 key (``exc.key``), fills the rest with the defaults, then calls ``validate`` for the few checks
 that relate two fields. :func:`config_file` adds the file and the key's line to such a message.
@@ -61,10 +62,22 @@ def check_range(where: str, key: str, value: float, lo: float, hi: float) -> Non
     Range(lo, hi).check(f"{where}.{key}" if where else key, value)
 
 
-def _number(where: str, value: Any, integer: bool) -> int | float:
+#: the largest magnitude of any configuration number, also of those without a :class:`Range`
+#: (far beyond every physical bound; a larger one is a typo that would overflow downstream)
+MAGNITUDE = 1e15
+#: Python's limit on the digits of an integer it converts from text (``tomllib`` fails past it)
+MAX_INT_DIGITS = 4300
+
+
+def _number(where: str, value: Any, integer: bool, ranged: bool = False) -> int | float:
+    """``value`` as a finite number; within :data:`MAGNITUDE` unless ``ranged`` (the field
+    declares its own :class:`Range`)."""
     if integer:
         if isinstance(value, bool) or not isinstance(value, int):
             raise keyed_error(where, f"{where} must be an integer, got {value!r}")
+        if not ranged and abs(value) > MAGNITUDE:
+            raise keyed_error(where, f"{where} = {value:.3e} is beyond the largest "
+                              f"configuration magnitude {MAGNITUDE:g}")
         return value
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise keyed_error(where, f"{where} must be a number, got {value!r}")
@@ -74,15 +87,19 @@ def _number(where: str, value: Any, integer: bool) -> int | float:
         v = math.inf
     if not math.isfinite(v):
         raise keyed_error(where, f"{where} must be a finite number, got {value!r}")
+    if not ranged and abs(v) > MAGNITUDE:
+        raise keyed_error(where, f"{where} = {v:g} is beyond the largest configuration "
+                          f"magnitude {MAGNITUDE:g}")
     return v
 
 
-def _coerce(where: str, tp: Any, value: Any) -> Any:
-    """``value`` converted to the annotation ``tp`` and checked against its bounds."""
+def _coerce(where: str, tp: Any, value: Any, ranged: bool = False) -> Any:
+    """``value`` converted to the annotation ``tp`` and checked against its bounds
+    (``ranged``: ``tp`` is the base of an annotation with a :class:`Range`)."""
     origin = typing.get_origin(tp)
     if origin is typing.Annotated:
         base, *meta = typing.get_args(tp)
-        out = _coerce(where, base, value)
+        out = _coerce(where, base, value, any(isinstance(m, Range) for m in meta))
         for m in meta:
             if isinstance(m, Range):
                 m.check(where, out)
@@ -108,7 +125,7 @@ def _coerce(where: str, tp: Any, value: Any) -> Any:
         args = [a for a in typing.get_args(tp) if a is not type(None)]
         return _coerce(where, args[0], value)
     if tp is float or tp is int:
-        return _number(where, value, tp is int)
+        return _number(where, value, tp is int, ranged)
     if tp is bool:
         if not isinstance(value, bool):
             raise keyed_error(where, f"{where} must be true or false, got {value!r}")
@@ -185,6 +202,11 @@ def load_toml(path: str | Path) -> dict[str, Any]:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{p}: {exc}") from None
+    except ValueError:  # an integer beyond Python's conversion limit (4300 digits)
+        long = re.search(r"[0-9_]{%d,}" % MAX_INT_DIGITS, text)  # noqa: UP031
+        line = f"{text[:long.start()].count(chr(10)) + 1}:" if long else ""
+        raise ConfigError(f"{p}:{line} an integer of more than {MAX_INT_DIGITS} digits "
+                          f"(configuration numbers are bounded by {MAGNITUDE:g})") from None
 
 
 def _key_path(text: str) -> str:
@@ -231,6 +253,21 @@ def config_file(path: str | Path | None) -> Iterator[None]:
             with contextlib.suppress(OSError, UnicodeDecodeError):
                 line = key_line(Path(path).read_text(encoding="utf-8"), key)
         raise ConfigError(f"{path}:{'' if line is None else f'{line}:'} {msg}") from None
+
+
+#: Physical bounds of the numbers linesam reads from data files (step files, graph files),
+#: declared once (the table in ``docs/steps-format.md``) and checked before anything is computed
+#: from them: lengths [m], angles [rad] (before wrapping), times [s]. A covariance's variances
+#: lie within the squares of the standard deviations' bounds.
+DATA_LIMITS: dict[str, float] = {
+    "time": 1e10,            # |t|: Unix seconds reach 1.7e9; a tenfold margin
+    "length": 1e6,           # |x|, |y|, rho, dx, dy, end points, centres, radii: 1000 km
+    "angle": 1e3,            # |angle| before wrapping (about 160 turns)
+    "std_length": 1e3,       # largest standard deviation of a length
+    "std_angle": math.pi,    # largest standard deviation of an angle
+    "std_min": 1e-6,         # smallest standard deviation of a measurement or a heading
+    "max_range": 1e4,        # a sonar's range
+}
 
 
 #: most seeds one ``--seeds`` may name (each is a full run; more is a typo, not a plan)

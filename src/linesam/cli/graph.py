@@ -16,12 +16,28 @@ def cmd_solve_graph(args: argparse.Namespace) -> int:
     from linesam.evaluation.graph import solve_graph
     from linesam.report.graph import write_graph_solution
 
-    info = write_graph_solution(solve_graph(args.graph, args.optimizer, args.max_iterations),
-                                args.out)
+    sol = solve_graph(args.graph, args.optimizer, args.max_iterations)
+    _require_finite(args.graph, sol)
+    info = write_graph_solution(sol, args.out)
     print(f"{info['poses']} poses, {info['lines']} lines, {info['iterations']} iterations, "
           f"error {info['initial_error']:.4g} -> {info['final_error']:.4g}"
           + ("" if info["converged"] else " (did not converge)"))
     return 0
+
+
+def _require_finite(graph: str, sol) -> None:
+    """A solution with a non-finite error, pose or line is an error, not "converged"."""
+    import numpy as np
+
+    for name in ("initial_error", "final_error"):
+        if not np.isfinite(sol.info[name]):
+            raise LinesamError(f"{graph}: the solve's {name.replace('_', ' ')} is "
+                               f"{sol.info[name]} (nothing written)")
+    for name, values in (("pose", sol.poses), ("line", sol.lines)):
+        bad = [k for k, v in enumerate(values) if not np.all(np.isfinite(v))]
+        if bad:
+            raise LinesamError(f"{graph}: the solve left {name} {bad[0]} non-finite "
+                               "(nothing written)")
 
 
 def register(sub) -> None:

@@ -40,6 +40,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from linesam.config import DATA_LIMITS
 from linesam.errors import InputError
 from linesam.geometry import wrap_angle
 from linesam.geometry.footprint import SensorView
@@ -54,16 +55,10 @@ _LINE_KEYS = {"z", "R", "segment", "z_map", "R_map", "truth_id"}
 _HEADER_KEYS = {"format", "version", "name", "clutter_density", "landmarks", "metadata"}
 _VIEW_KEYS = {"pan", "fov", "max_range", "max_incidence"}
 
-#: The bounds of every number (``docs/steps-format.md``, "Bounds"); checked before anything is
-#: computed from it. Lengths [m], angles [rad], times [s].
+#: The bounds of every number and size (``docs/steps-format.md``, "Bounds"): the data files'
+#: physical bounds (:data:`linesam.config.DATA_LIMITS`) plus the file's own sizes.
 LIMITS: dict[str, float] = {
-    "time": 1e10,            # |t|: Unix seconds reach 1.7e9; a tenfold margin
-    "length": 1e6,           # |x|, |y|, rho, odometry dx/dy, segment and landmark coordinates
-    "angle": 1e3,            # |angle| before wrapping (about 160 turns)
-    "std_length": 1e3,       # largest standard deviation of a length (sqrt of a variance)
-    "std_angle": math.pi,    # largest standard deviation of an angle
-    "std_min": 1e-6,         # smallest standard deviation of a line measurement or a heading
-    "max_range": 1e4,        # view.max_range
+    **DATA_LIMITS,
     "clutter_density": 1e6,  # header clutter_density
     "lines": 10_000,         # line measurements in one step
     "landmarks": 100_000,    # landmarks in the header

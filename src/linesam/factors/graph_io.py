@@ -25,6 +25,13 @@ triangle, row by row. Units: metres and radians, map frame; measurements in the 
                             # in the vehicle frame
     CIRCLE c cx cy r        # an estimate (optional; a solve starts a circle without one at
                             # its prior)
+
+Bounds (:data:`linesam.config.DATA_LIMITS`, checked as each field is read): lengths (x, y, dx,
+dy, rho, mx, my, cx, cy, r) within +-1e6 m, angles (psi, dpsi, theta, the heading) within
++-1e3 rad, a HEADING sigma in [1e-6, pi] rad, every covariance entry within +-1e6 (the square
+of the largest standard deviation) and positive definite; a SCAN or CIRCLE_SCAN has at most
+:data:`MAX_SCAN_LINES` lines and a SCAN_COV exactly the fields its n declares (counted before
+anything is allocated).
 """
 
 from __future__ import annotations
@@ -34,6 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
+from linesam.config import DATA_LIMITS
 from linesam.errors import InputError
 from linesam.factors.graph import GraphRecord
 
@@ -86,6 +94,12 @@ def graph_text(rec: GraphRecord, poses: np.ndarray | None = None,
 
 #: largest pose or line id (GTSAM keys hold 56-bit indices; far more than any graph needs)
 MAX_ID = 2**31 - 1
+#: most lines in one SCAN, CIRCLE_SCAN or SCAN_COV record
+MAX_SCAN_LINES = 10_000
+_LEN, _ANG = DATA_LIMITS["length"], DATA_LIMITS["angle"]
+_COV = DATA_LIMITS["std_length"] ** 2  # largest magnitude of a covariance entry
+#: the bound of each named field (a name's stem: rho_3 -> rho); others are lengths
+_ANGLES = {"psi", "dpsi", "theta"}
 _TRI3 = ["c_xx", "c_xy", "c_xpsi", "c_yy", "c_ypsi", "c_psipsi"]
 _TRI3_CIRCLE = ["c_cxcx", "c_cxcy", "c_cxr", "c_cycy", "c_cyr", "c_rr"]
 
@@ -100,7 +114,9 @@ class _Fields:
     def error(self, message: str) -> InputError:
         return InputError(f"{self.where} {message}")
 
-    def num(self, i: int, name: str) -> float:
+    def num(self, i: int, name: str, bound: float | None = None) -> float:
+        """A finite number within ``+-bound`` (default: by the field's name, an angle's or a
+        length's bound)."""
         text = self._field(i, name)
         try:
             v = float(text)
@@ -108,6 +124,10 @@ class _Fields:
             raise self.error(f"field {name} is not a number: {text!r}") from None
         if not np.isfinite(v):
             raise self.error(f"field {name} is not finite: {text!r}")
+        if bound is None:
+            bound = _ANG if name.split("_")[0] in _ANGLES else _LEN
+        if abs(v) > bound:
+            raise self.error(f"field {name} = {v:g} is outside +-{bound:g}")
         return v
 
     def ident(self, i: int, name: str, lo: int = 0) -> int:
@@ -128,11 +148,12 @@ class _Fields:
         return v
 
     def cov3(self, start: int, names: list[str] = _TRI3) -> np.ndarray:
-        return self._pd(_from_tri3([self.num(start + i, nm) for i, nm in enumerate(names)]),
+        return self._pd(_from_tri3([self.num(start + i, nm, _COV)
+                                    for i, nm in enumerate(names)]),
                         f"{names[0]}..{names[-1]}")
 
     def cov2(self, start: int, suffix: str) -> np.ndarray:
-        rr, rt, tt = (self.num(start + i, f"{nm}{suffix}")
+        rr, rt, tt = (self.num(start + i, f"{nm}{suffix}", _COV)
                       for i, nm in enumerate(["r_rr", "r_rt", "r_tt"]))
         return self._pd(np.array([[rr, rt], [rt, tt]]), f"r_rr{suffix}..r_tt{suffix}")
 
@@ -154,6 +175,19 @@ class _Fields:
         """At most ``n`` fields (a missing one is named when it is read)."""
         if len(self.fields) > n:
             raise self.error(f"record has {len(self.fields)} fields, expected {n}")
+
+    def exactly(self, n: int, what: str) -> None:
+        """Exactly ``n`` fields (checked before a record's arrays are allocated)."""
+        if len(self.fields) != n:
+            raise self.error(f"record has {len(self.fields)} fields, but {what} needs {n}")
+
+    def lines(self, i: int) -> int:
+        """A record's line count ``n``: 1 to :data:`MAX_SCAN_LINES`."""
+        m = self.ident(i, "n", lo=1)
+        if m > MAX_SCAN_LINES:
+            raise self.error(f"field n = {m}: more lines than a scan can hold "
+                             f"({MAX_SCAN_LINES})")
+        return m
 
 
 def read_graph(path: str | Path) -> tuple[GraphRecord, int, dict[int, np.ndarray],
@@ -217,10 +251,14 @@ def read_graph(path: str | Path) -> tuple[GraphRecord, int, dict[int, np.ndarray
         elif kind == "HEADING":
             rd.count(3)
             k = rd.ident(0, "k")
-            rec.headings.append((k, rd.num(1, "psi"), rd.positive(2, "sigma")))
+            sigma = rd.positive(2, "sigma")
+            if not DATA_LIMITS["std_min"] <= sigma <= DATA_LIMITS["std_angle"]:
+                raise rd.error(f"field sigma = {sigma:g} is outside [{DATA_LIMITS['std_min']:g}, "
+                               f"{DATA_LIMITS['std_angle']:g}] rad")
+            rec.headings.append((k, rd.num(1, "psi"), sigma))
             refs.append((rd, k))
         elif kind == "SCAN":
-            k, m = rd.ident(0, "k"), rd.ident(1, "n", lo=1)  # the writer never writes empty scans
+            k, m = rd.ident(0, "k"), rd.lines(1)  # the writer never writes empty scans
             rd.count(2 + 6 * m)
             ids, z, R = [], [], []
             for o in range(m):
@@ -237,17 +275,15 @@ def read_graph(path: str | Path) -> tuple[GraphRecord, int, dict[int, np.ndarray
             for j, zi in zip(ids, z, strict=True):
                 first_seen.setdefault(j, (k, np.array(zi)))
         elif kind == "SCAN_COV":
-            k, m = rd.ident(0, "k"), rd.ident(1, "n", lo=1)
-            if m > 10_000:
-                raise rd.error(f"field n = {m}: more lines than a scan can hold (10000)")
+            k, m = rd.ident(0, "k"), rd.lines(1)
             if k in scan_cov_at:
                 raise rd.error(f"pose {k} already has a SCAN_COV record (line "
                                f"{scan_cov_at[k][0].lineno})")
             d = 2 * m
-            rd.count(2 + d * (d + 1) // 2)
+            rd.exactly(2 + d * (d + 1) // 2, f"the upper triangle of a {d}x{d} covariance")
             iu = np.triu_indices(d)
             C = np.zeros((d, d))
-            C[iu] = [rd.num(2 + i, f"c_{a + 1}_{b + 1}")
+            C[iu] = [rd.num(2 + i, f"c_{a + 1}_{b + 1}", _COV)
                      for i, (a, b) in enumerate(zip(*iu, strict=True))]
             C = C + np.triu(C, 1).T
             rec.scan_covs[k] = rd._pd(C, f"c_1_1..c_{d}_{d}")
@@ -272,7 +308,7 @@ def read_graph(path: str | Path) -> tuple[GraphRecord, int, dict[int, np.ndarray
             rec.circle_priors.append((c, mean, rd.cov3(4, _TRI3_CIRCLE)))
             circle_prior_at[c] = rd
         elif kind == "CIRCLE_SCAN":
-            k, c, m = rd.ident(0, "k"), rd.ident(1, "c"), rd.ident(2, "n", lo=1)
+            k, c, m = rd.ident(0, "k"), rd.ident(1, "c"), rd.lines(2)
             rd.count(3 + 7 * m)
             mid, z, R = [], [], []
             for o in range(m):
