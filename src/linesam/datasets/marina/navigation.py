@@ -33,7 +33,8 @@ import pymap3d
 from numpy.typing import NDArray
 
 from linesam.config import ConfigSection, Range
-from linesam.datasets.marina.logs import MarinaLogs
+from linesam.datasets.marina.logs import MarinaLogs, Table
+from linesam.errors import InputError
 from linesam.geometry.angles import wrap_angle
 from linesam.geometry.transforms import between
 
@@ -78,9 +79,56 @@ class GroundTruth2D:
                          np.interp(t, self.time, self.xy[:, 1])], axis=-1)
 
 
-def dgps_ground_truth(logs: MarinaLogs) -> GroundTruth2D:
+def _row_line(t: Table, i: int) -> str:
+    return f"{t.path}:{t.line_numbers[i]}"
+
+
+def check_dgps(logs: MarinaLogs) -> NDArray[np.bool_]:
+    """The valid DGPS fixes (status > 0); an :class:`InputError` naming the file and line
+    unless there are two or more at strictly increasing times (interpolation and speeds need
+    both)."""
     g = logs.dgps
     ok = g["status"] > 0
+    if ok.sum() < 2:
+        raise InputError(f"{g.path}: field status: {int(ok.sum())} valid fix(es) (status > 0);"
+                         " the ground truth needs at least two")
+    t = g["time"][ok]
+    same = np.flatnonzero(np.diff(t) <= 0)
+    if len(same):
+        i = np.flatnonzero(ok)[same[0] + 1]
+        raise InputError(f"{_row_line(g, i)}: field time: {float(g['time'][i])!r} repeats the "
+                         "previous valid fix's time (fixes must be at increasing times)")
+    return ok
+
+
+def check_dead_reckoning(logs: MarinaLogs) -> None:
+    """An :class:`InputError` naming the file unless dead reckoning is possible: two or more
+    DVL rows, at least one with a valid (bottom or water) velocity, two or more MTi rows, and
+    the MTi times overlapping the DVL times."""
+    d, m = logs.dvl, logs.mti
+    if len(d) < 2:
+        raise InputError(f"{d.path}: {len(d)} data row(s); dead reckoning needs at least two")
+    if not np.any((d["bottom_valid"] == 1) | (d["water_valid"] == 1)):
+        raise InputError(f"{d.path}: fields bottom_status, water_status: no row has a valid "
+                         "velocity (status 1, no 32767): nothing to dead-reckon")
+    if len(m) < 2:
+        raise InputError(f"{m.path}: {len(m)} data row(s); the heading needs at least two")
+    _overlap(d, m)
+
+
+def _overlap(a: Table, b: Table) -> None:
+    """The time spans of two logs must overlap."""
+    lo = max(a["time"][0], b["time"][0])
+    hi = min(a["time"][-1], b["time"][-1])
+    if hi <= lo:
+        raise InputError(f"{b.path}: field time: its span [{b['time'][0]:.1f}, "
+                         f"{b['time'][-1]:.1f}] s does not overlap {a.path.name}'s "
+                         f"[{a['time'][0]:.1f}, {a['time'][-1]:.1f}] s")
+
+
+def dgps_ground_truth(logs: MarinaLogs) -> GroundTruth2D:
+    g = logs.dgps
+    ok = check_dgps(logs)
     lat0, lon0 = float(g["lat_deg"][ok][0]), float(g["lon_deg"][ok][0])
     e, n, _ = pymap3d.geodetic2enu(g["lat_deg"][ok], g["lon_deg"][ok],
                                    np.zeros(int(ok.sum())), lat0, lon0, 0.0)
@@ -155,6 +203,7 @@ def dead_reckoning(logs: MarinaLogs, m: MountingConfig, start_xy=(0.0, 0.0),
                    t_start: float | None = None) -> DeadReckoning:
     """Integrate the DVL velocity with the MTi heading from ``start_xy`` at ``t_start``
     (default: the first DVL row); invalid samples hold the last valid velocity."""
+    check_dead_reckoning(logs)
     d = logs.dvl
     t = d["time"]
     v, var, src = vehicle_velocity(logs, m)
@@ -185,9 +234,16 @@ def course_offset(logs: MarinaLogs, min_speed: float = 0.15, window_s: float = 5
     gt = dgps_ground_truth(logs)
     t, xy = gt.time, gt.xy
     k = max(1, round(window_s / np.median(np.diff(t))))
+    if k >= len(t):
+        raise InputError(f"{logs.dgps.path}: {len(t)} valid fixes over "
+                         f"{t[-1] - t[0]:.1f} s; the course over ground needs fixes more than "
+                         f"{window_s:g} s apart")
     vel = (xy[k:] - xy[:-k]) / (t[k:] - t[:-k])[:, None]
     tm = 0.5 * (t[k:] + t[:-k])
     moving = np.hypot(vel[:, 0], vel[:, 1]) > min_speed
+    if not moving.any():
+        raise InputError(f"{logs.dgps.path}: fields latitude, longitude: the vehicle never "
+                         f"moves faster than {min_speed:g} m/s; the compass offset needs motion")
     cog = np.arctan2(vel[:, 1], vel[:, 0])
     yaw = np.interp(tm, logs.mti["time"], np.unwrap(np.deg2rad(logs.mti["yaw"])))
     # psi = pi/2 - yaw - offset  ->  offset = pi/2 - yaw - cog (circular mean while moving)
@@ -201,6 +257,7 @@ def dr_rmse(logs: MarinaLogs, m: MountingConfig, gt: GroundTruth2D | None = None
     """Raw dead-reckoning position RMSE [m] against DGPS (DR started at the DGPS position of
     the first DVL row, errors at every DGPS fix)."""
     gt = dgps_ground_truth(logs) if gt is None else gt
+    _overlap(logs.dvl, logs.dgps)
     dr = dead_reckoning(logs, m, gt.at(np.array([logs.dvl["time"][0]]))[0])
     err = np.hypot(*(dr.at(gt.time)[:, :2] - gt.xy).T)
     return float(np.sqrt(np.mean(err**2)))
@@ -242,6 +299,8 @@ def estimate_mounting(logs: MarinaLogs, min_speed: float = 0.15, window_s: float
     from scipy.optimize import minimize
 
     gt = dgps_ground_truth(logs)
+    check_dead_reckoning(logs)
+    _overlap(logs.dvl, logs.dgps)
     off0, spread, n_moving = course_offset(logs, min_speed, window_s)
     sigma_off = spread / np.sqrt(max(n_moving, 1))  # standard error of the course offset
 
@@ -279,10 +338,14 @@ def estimate_mounting(logs: MarinaLogs, min_speed: float = 0.15, window_s: float
     w, V = np.linalg.eigh(H)
     # width of the determined difference: the change that raises the RMSE by 10 %
     # (rmse^2 * 0.21 = 0.5 * lambda_max * delta^2)
-    tol10 = float(np.sqrt(0.42 * f0 / w[-1])) if w[-1] > 0 else float("inf")
+    if not w[-1] > 0:
+        raise InputError(f"{logs.dvl.path}: the dead-reckoning error does not change with the "
+                         "DVL yaw (no motion in the valid DVL rows): the logs determine no "
+                         "mounting")
+    tol10 = float(np.sqrt(0.42 * f0 / w[-1]))
     m = MountingConfig(compass_offset_deg=float(x[0]), dvl_yaw_deg=float(x[1]), dvl_flip_y=flip)
     walk = relative_motion_walk(logs, m, gt)
-    return {"compass_offset_deg": float(x[0]), "dvl_yaw_deg": float(x[1]), "dvl_flip_y": flip,
+    out = {"compass_offset_deg": float(x[0]), "dvl_yaw_deg": float(x[1]), "dvl_flip_y": flip,
             "position_walk_std": walk,
             "dr_rmse_m": rmse,
             "determined": "dvl_yaw_deg - compass_offset_deg",
@@ -296,3 +359,19 @@ def estimate_mounting(logs: MarinaLogs, min_speed: float = 0.15, window_s: float
             "course_offset_deg": off0, "compass_spread_deg": spread,
             "course_offset_sigma_deg": float(sigma_off),
             "moving_samples": n_moving, "evaluations": nfev}
+    bad = _non_finite(out)
+    if bad:
+        raise InputError(f"{logs.folder}: the mounting fit has a non-finite {bad[0]} (the logs "
+                         "do not determine it)")
+    return out
+
+
+def _non_finite(d: dict) -> list[str]:
+    """The keys of ``d`` whose numbers (scalars or nested lists) are not all finite."""
+    out = []
+    for k, v in d.items():
+        if isinstance(v, bool | str):
+            continue
+        if not np.all(np.isfinite(np.asarray(v, dtype=float))):
+            out.append(k)
+    return out
