@@ -18,6 +18,7 @@ from numpy.typing import NDArray
 from linesam.association import Assignment, Hypotheses
 from linesam.association.hypothesiser import block_diagonal
 from linesam.backends.motion import motion
+from linesam.config import DATA_LIMITS
 from linesam.errors import EstimationError
 from linesam.geometry.angles import wrap_angle
 from linesam.geometry.transforms import g
@@ -88,7 +89,13 @@ class LineEKF:
         return float(y @ y)
 
     def update_heading(self, psi: float, sigma: float, step_index: int) -> None:
-        """Linear update with an absolute heading observation ``psi`` (std ``sigma``)."""
+        """Linear update with an absolute heading observation ``psi`` [rad] (std ``sigma``
+        [rad], within ``DATA_LIMITS``' ``[std_min, std_angle]``: a larger one would make the
+        innovation variance infinite and the covariance NaN)."""
+        lo, hi = DATA_LIMITS["std_min"], DATA_LIMITS["std_angle"]
+        if not (np.isfinite(psi) and lo <= sigma <= hi):
+            raise EstimationError(f"step {step_index}: heading {psi!r} with std {sigma!r} "
+                                  f"(need a finite heading, std in [{lo:g}, {hi:g}] rad)")
         v = float(wrap_angle(psi - self.x[2]))
         S = self.P[2, 2] + sigma**2
         if not S > 0:

@@ -391,14 +391,14 @@ class _Chunk:
               f"psi must be finite, |psi| <= {A:g} rad")
         check(self.head, ~((heading[:, 1] >= LIMITS["std_min"])
                            & (heading[:, 1] <= LIMITS["std_angle"])), "heading",
-              lambda i: f"its standard deviation {heading[i, 1]!r} is outside "
+              lambda i: f"its standard deviation {float(heading[i, 1])!r} is outside "
               f"[{LIMITS['std_min']:g}, {LIMITS['std_angle']:g}] rad")
         views = arr(self.views, (4,), self.vrow, "view")
         for col, (name, lo, hi) in enumerate(_VIEW_BOUNDS):
             x = views[:, col]
             check(self.vrow, ~((x > lo if name != "pan" else x >= lo) & (x <= hi)),
                   f"view.{name}", lambda i, x=x, lo=lo, hi=hi, name=name:
-                  f"{x[i]!r} is outside {'[' if name == 'pan' else '('}{lo:g}, {hi:g}]")
+                  f"{float(x[i])!r} is outside {'[' if name == 'pan' else '('}{lo:g}, {hi:g}]")
         # lines
         lrow = np.array(self.l_row, dtype=np.int64)
         lk = self.l_k
@@ -412,7 +412,7 @@ class _Chunk:
         check(lrow, ~(np.abs(z) <= lim2), lf("z"),
               f"must be finite with rho <= {L:g} m and |theta| <= {A:g} rad")
         check(lrow, z[:, 0] < 0, lf("z"), lambda i: f"rho must be >= 0 (normal form), got "
-              f"{z[i, 0]!r}")
+              f"{float(z[i, 0])!r}")
         _cov_checks(check, lrow, R, lf("R"), np.array([sl2, sa2]), smin2, definite=True)
         seg = np.full((len(z), 2, 2), np.nan)
         if self.seg:

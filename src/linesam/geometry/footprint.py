@@ -8,11 +8,14 @@ about the vehicle heading, within ``max_range``) and is seen at an incidence ang
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
+from linesam.config import DATA_LIMITS
+from linesam.errors import InputError
 from linesam.geometry.angles import angle_diff
 from linesam.geometry.lines import normal, point_on_line, project_to_line
 
@@ -26,6 +29,19 @@ class SensorView:
     fov: float
     max_range: float
     max_incidence: float
+
+    def __post_init__(self) -> None:
+        """Finite numbers, ``0 < fov <= 2 pi``, ``0 < max_range <= DATA_LIMITS["max_range"]``,
+        ``0 < max_incidence <= pi`` (a view from a reader that let a bad one through fails
+        here, not as NaN visibilities)."""
+        bad = (not math.isfinite(self.pan) or not 0 < self.fov <= 2 * math.pi
+               or not 0 < self.max_range <= DATA_LIMITS["max_range"]
+               or not 0 < self.max_incidence <= math.pi)
+        if bad:
+            raise InputError(f"sensor view pan={self.pan!r}, fov={self.fov!r}, max_range="
+                             f"{self.max_range!r}, max_incidence={self.max_incidence!r} outside "
+                             f"its bounds (fov (0, 2 pi], max_range (0, "
+                             f"{DATA_LIMITS['max_range']:g}] m, max_incidence (0, pi])")
 
 
 def visible_length(
