@@ -122,6 +122,12 @@ def _interp_cov(t: NDArray, covs: NDArray, tq: float) -> NDArray:
     return (1 - w) * covs[i - 1] + w * covs[i]
 
 
+def _brief(exc: Exception, limit: int = 160) -> str:
+    """A library's exception as one short line (rosbags quotes whole message definitions)."""
+    text = f"{type(exc).__name__}: {' '.join(str(exc).split())}"
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
 def _open(bag: str | Path):
     """An open rosbags reader of ``bag`` (one-line errors for a missing extra or a bad bag)."""
     try:
@@ -137,7 +143,7 @@ def _open(bag: str | Path):
         reader = AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
         reader.open()
     except Exception as exc:  # rosbags raises its own error types per format
-        raise InputError(f"{path}: not a readable ROS 1 or ROS 2 bag ({exc})") from None
+        raise InputError(f"{path}: not a readable ROS 1 or ROS 2 bag ({_brief(exc)})") from None
     return reader
 
 
@@ -153,8 +159,7 @@ def _messages(path: Path, reader, conns) -> Iterator[tuple[int, Any, bytes]]:
         except StopIteration:
             return
         except Exception as exc:  # rosbags' ReaderError, struct/index/lz4 errors, ...
-            raise InputError(f"{path}: message {n}: corrupt bag ({type(exc).__name__}: "
-                             f"{exc})") from None
+            raise InputError(f"{path}: message {n}: corrupt bag ({_brief(exc)})") from None
         yield n, conn, raw
 
 
@@ -164,11 +169,14 @@ def read_bag(bag: str | Path, cfg: BagImportConfig) -> dict[str, Any]:
     reader = _open(path)
     try:
         topics = {c.topic: c.msgtype for c in reader.connections}
-        odom = _pick(topics, cfg.odom, (ODOM,), "odometry", True, exclude=cfg.truth)
-        truth = _pick(topics, cfg.truth, (ODOM,), "truth", False, exclude=odom) \
-            if cfg.truth is not None else None
-        imu = _pick(topics, cfg.imu, (IMU,), "IMU", False)
-        scan = _pick(topics, cfg.scan, (SCAN, CLOUD), "scan", True)
+        try:
+            odom = _pick(topics, cfg.odom, (ODOM,), "odometry", True, exclude=cfg.truth)
+            truth = _pick(topics, cfg.truth, (ODOM,), "truth", False, exclude=odom) \
+                if cfg.truth is not None else None
+            imu = _pick(topics, cfg.imu, (IMU,), "IMU", False)
+            scan = _pick(topics, cfg.scan, (SCAN, CLOUD), "scan", True)
+        except InputError as exc:  # name the bag
+            raise InputError(f"{path}: {exc}") from None
         data: dict[str, list] = {k: [] for k in ("odom", "imu", "scan", "truth")}
         by_topic = {odom: "odom", imu: "imu", scan: "scan", truth: "truth"}
         conns = [c for c in reader.connections if c.topic in by_topic]
@@ -177,8 +185,7 @@ def read_bag(bag: str | Path, cfg: BagImportConfig) -> dict[str, Any]:
                 msg = reader.deserialize(raw, conn.msgtype)
             except Exception as exc:  # rosbags' deserialisers raise many types on bad bytes
                 raise InputError(f"{path}: message {n} (topic {conn.topic}): cannot be "
-                                 f"decoded as {conn.msgtype} ({type(exc).__name__}: "
-                                 f"{exc})") from None
+                                 f"decoded as {conn.msgtype} ({_brief(exc)})") from None
             kind = by_topic[conn.topic]
             ts = _stamp(msg)
             if kind in ("odom", "truth"):

@@ -275,6 +275,10 @@ def relative_motion_walk(logs: MarinaLogs, m: MountingConfig, gt: GroundTruth2D 
     out = []
     for T in windows_s:
         t1 = np.arange(gt.time[0] + T + 1.0, gt.time[-1] - 1.0, every_s)
+        if len(t1) < 2:
+            raise InputError(f"{logs.dgps.path}: field time: the fixes span "
+                             f"{gt.time[-1] - gt.time[0]:.1f} s, too short for two {T:g} s "
+                             f"windows {every_s:g} s apart")
         a = np.column_stack([gt.at(t1 - T), head.at(t1 - T)])
         b = np.column_stack([gt.at(t1), head.at(t1)])
         e = between(dr.at(t1 - T), dr.at(t1))[:, :2] - between(a, b)[:, :2]
