@@ -33,7 +33,8 @@ def fuzz(n: int):
 # ---- tokens and lines ------------------------------------------------------------------------
 
 ODD_NUMBERS = ["nan", "NaN", "inf", "-inf", "Infinity", "1e400", "-1e400", "--5", "-", "+",
-               "1_0", "0x10", "1e", ".", "", "٣", "\x00", "５", "1.5.2", "32767", "-0"]
+               "1_0", "0x10", "1e", ".", "", "٣", "\x00", "５", "1.5.2", "32767", "-0",
+               "1e308", "-1e300", "1e-300", "99999999999999999999", "1" + "0" * 400]
 number = st.one_of(
     st.integers(-10**6, 10**6).map(str),
     st.floats(allow_nan=True, allow_infinity=True).map(repr),
@@ -187,7 +188,8 @@ KEYS = sorted({k for c in SECTIONS for k in c.hints()} | {
     "condition", "backend", "include_arc", "nope"})
 
 scalar = st.one_of(
-    st.integers(-10**20, 10**20), st.floats(allow_nan=True, allow_infinity=True),
+    st.integers(-10**20, 10**20), st.integers(-10**400, 10**400),
+    st.floats(allow_nan=True, allow_infinity=True),
     st.floats(-1e3, 1e3), st.booleans(), st.sampled_from(["map", "vehicle", "gnn", "lm", "x", ""]),
     st.text(max_size=5))
 value = st.recursive(scalar, lambda inner: st.one_of(
@@ -409,6 +411,7 @@ def test_fuzz_sweep_configs(tmp_path, n):
 # ---- JSON inputs: step-stream files and run folders (linesam compare) --------------------------
 
 json_leaf = st.one_of(st.none(), st.booleans(), st.integers(-10**30, 10**30),
+                      st.integers(-10**400, 10**400), st.sampled_from([1e300, -1e300, 1e-300]),
                       st.floats(allow_nan=True, allow_infinity=True), st.text(max_size=4))
 json_value = st.recursive(json_leaf, lambda inner: st.one_of(
     st.lists(inner, max_size=3), st.dictionaries(st.text(max_size=6), inner, max_size=3)),
@@ -471,11 +474,11 @@ def test_fuzz_steps_file(tmp_path, steps_records, n):
         recs[i] = data.draw(mutated_json(recs[i]))
         path.write_text("\n".join(json.dumps(r) for r in recs) + "\n")
         try:
-            scen = read_steps(path)
+            steps = list(read_steps(path).steps)  # a lazy stream: errors come as it is read
         except InputError as exc:
             assert str(exc).startswith(f"{path}") and "\n" not in str(exc)
             return
-        for s in scen.steps:
+        for s in steps:
             s.validate()  # finite everywhere
 
     check()
