@@ -5,7 +5,8 @@ each step: odometry, a true pose, a compass heading, a view and three lines with
 segment and landmark number, about 600 bytes) and reads each in a fresh process through
 ``linesam.datasets.steps_file.read_steps``, the path ``linesam run --dataset steps:FILE``
 takes: the time to the first step, the time of a whole pass over ``Scenario.steps`` (each step
-validated, none kept) and the peak RSS (``VmHWM`` of ``/proc/self/status``) against the same
+validated, none kept; wall-clock and CPU time, the CPU time being what a shared machine's load
+does not inflate) and the peak RSS (``VmHWM`` of ``/proc/self/status``) against the same
 process's peak after its imports. Prints absolute figures, per-step times and the ratios to
 the smallest file.
 """
@@ -18,7 +19,6 @@ import os
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -38,13 +38,13 @@ t0 = time.perf_counter()
 scen = read_steps(sys.argv[1])
 first = next(iter(scen.steps))
 t_first = time.perf_counter() - t0
-t0 = time.perf_counter()
+t0, c0 = time.perf_counter(), time.process_time()
 n = 0
 for st in scen.steps:
     n += 1
-t_pass = time.perf_counter() - t0
+t_pass, c_pass = time.perf_counter() - t0, time.process_time() - c0
 peak = hwm()
-print(n, t_first, t_pass, base, peak)
+print(n, t_first, t_pass, c_pass, base, peak)
 """
 
 WALLS = [[[0, 0], [40, 0]], [[40, 0], [40, 30]], [[40, 30], [0, 30]], [[0, 30], [0, 0]],
@@ -91,9 +91,9 @@ def measure(path: Path) -> dict[str, float]:
     env["PYTHONPATH"] = src + os.pathsep + env.get("PYTHONPATH", "")
     out = subprocess.run([sys.executable, "-c", CHILD, str(path)], capture_output=True,
                          text=True, env=env, check=True).stdout.split()
-    n, t_first, t_pass, base, peak = out
+    n, t_first, t_pass, c_pass, base, peak = out
     return {"steps": int(n), "first_s": float(t_first), "pass_s": float(t_pass),
-            "base_mb": int(base) / 1024, "peak_mb": int(peak) / 1024}
+            "cpu_s": float(c_pass), "base_mb": int(base) / 1024, "peak_mb": int(peak) / 1024}
 
 
 def main() -> None:
@@ -101,29 +101,29 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=1_000_000, help="largest file [steps]")
     args = ap.parse_args()
     sizes = [max(args.steps // 100, 2), max(args.steps // 10, 2), args.steps]
+    print(f"load average before: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     rows = []
     with tempfile.TemporaryDirectory(prefix="bench-steps-") as tmp:
         for n in sizes:
             p = Path(tmp) / f"steps-{n}.jsonl"
-            t0 = time.perf_counter()
             size = write_file(p, n)
-            t_write = time.perf_counter() - t0
             r = measure(p)
             assert r["steps"] == n, r
-            r.update(file_mb=size / 2**20, write_s=t_write)
+            r["file_mb"] = size / 2**20
             rows.append(r)
             p.unlink()
+    print(f"load average after: {os.getloadavg()[0]:.1f}")
     first = rows[0]
-    print("| steps | file [MB] | first step [s] | pass [s] | per step [us] | RSS after imports "
-          "[MB] | peak RSS [MB] | growth over imports [MB] | pass / smallest's | "
-          "peak growth / smallest's |")
-    print("|" + "---|" * 10)
     g0 = first["peak_mb"] - first["base_mb"]
+    print("| steps | file [MB] | first step [s] | pass, wall [s] | pass, CPU [s] | CPU per step "
+          "[us] | peak RSS after imports [MB] | peak RSS [MB] | growth [MB] | CPU / smallest's "
+          "| growth / smallest's |")
+    print("|" + "---|" * 11)
     for r in rows:
         grow = r["peak_mb"] - r["base_mb"]
         print(f"| {r['steps']:,} | {r['file_mb']:.0f} | {r['first_s']:.3f} | {r['pass_s']:.1f} | "
-              f"{1e6 * r['pass_s'] / r['steps']:.1f} | {r['base_mb']:.0f} | {r['peak_mb']:.0f} | "
-              f"{grow:.0f} | {r['pass_s'] / first['pass_s']:.1f} | "
+              f"{r['cpu_s']:.1f} | {1e6 * r['cpu_s'] / r['steps']:.1f} | {r['base_mb']:.0f} | "
+              f"{r['peak_mb']:.0f} | {grow:.0f} | {r['cpu_s'] / first['cpu_s']:.1f} | "
               f"{grow / g0 if g0 > 0 else float('nan'):.2f} |")
 
 
