@@ -70,6 +70,8 @@ _VIEW_BOUNDS = (("pan", -LIMITS["angle"], LIMITS["angle"]), ("fov", 0.0, 2 * mat
                 ("max_range", 0.0, LIMITS["max_range"]), ("max_incidence", 0.0, math.pi))
 #: steps validated together (vectorised checks); memory of a pass is O(CHUNK)
 CHUNK = 2048
+#: the first chunk's size: loading a file checks its header and first steps at once
+FIRST_CHUNK = 16
 
 
 class _Where:
@@ -630,7 +632,8 @@ def _read(p: Path, max_steps: int | None) -> tuple[_Header, Iterator[Step]]:
                 except InputError as exc:
                     pending = exc
                     break
-                if len(chunk) >= CHUNK or count + len(chunk) >= limit:
+                if len(chunk) >= (CHUNK if count else FIRST_CHUNK) \
+                        or count + len(chunk) >= limit:
                     break
             if not len(chunk):
                 if pending is not None:
