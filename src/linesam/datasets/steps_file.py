@@ -622,7 +622,15 @@ def _read(p: Path, max_steps: int | None) -> tuple[_Header, Iterator[Step]]:
         limit = math.inf if max_steps is None else max_steps
         chunk, pending = _Chunk(-math.inf), None
         while count < limit:
-            for n, obj, has_bool in objects:
+            while pending is None:
+                try:  # a line that is not JSON waits for the chunk's earlier lines
+                    item = next(objects, None)
+                except InputError as exc:
+                    pending = exc
+                    break
+                if item is None:
+                    break
+                n, obj, has_bool = item
                 w = _Where(p, n)
                 try:
                     bad = _bool_path(obj) if has_bool else None
