@@ -455,6 +455,16 @@ def test_steps_stream_yields_before_reading_the_end(tmp_path, steps_lines):
     with pytest.raises(InputError, match=rf"^{p}:{CHUNK + 12}: not JSON"):
         list(it)
     assert len(list(read_steps(p, max_steps=5).steps)) == 5  # never reaches the broken line
+    # a back-end runs on the first steps before the stream reaches the broken line
+    from linesam.backends import create
+    from linesam.evaluation.experiment import context_of
+    from linesam.evaluation.runner import run_backend
+
+    done = []
+    with pytest.raises(InputError, match=rf"^{p}:{CHUNK + 12}:"):
+        run_backend(create("dr", {}, context_of(scen)), scen.steps,
+                    lambda st, est, dt: done.append(st.index))
+    assert done == list(range(CHUNK + 10))
 
 
 def test_steps_truth_on_some_steps_names_the_line(tmp_path, steps_lines):
