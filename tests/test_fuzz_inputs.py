@@ -349,6 +349,10 @@ STEP_CASES = {  # the reported classes: (record, mutation, field named)
     "truth_id 0": (3, lambda r: r["lines"][0].__setitem__("truth_id", 0), "truth_id"),
     "1e300 odometry": (2, lambda r: r["odom"].__setitem__("delta", [1e300, 0, 0]),
                        "odom.delta"),
+    "8.99e307 variance (eigvalsh overflowed)": (2, lambda r: r["odom"]["cov"][1].__setitem__(
+        1, 8.98846567431158e+307), "odom.cov"),
+    "1e307 covariance entry": (2, lambda r: r["odom"]["cov"][0].__setitem__(1, 1e307),
+                               "odom.cov"),
     "boolean in a covariance": (2, lambda r: r["odom"]["cov"][0].__setitem__(0, True),
                                 "odom.cov"),
     "string number": (2, lambda r: r["truth"].__setitem__(0, "1.5"), "truth"),

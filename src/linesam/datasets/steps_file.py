@@ -505,7 +505,12 @@ def _cov_checks(check, rows, c: NDArray, field: Any, max_var: NDArray, min_var: 
     check(rows, ~((d >= min_var) & (d <= max_var)), field,
           f"variances must lie in [{min_var:g}, {'/'.join(f'{v:.4g}' for v in max_var)}] "
           "(the standard deviations of docs/steps-format.md's bounds)")
-    cf = np.where(finite[:, None, None], c, 0.0)
+    # a PSD matrix has |c_ij| <= sqrt(c_ii c_jj): larger entries are refused before eigvalsh,
+    # which would overflow on them
+    inside = finite & np.all(np.abs(np.where(finite[:, None, None], c, 0.0)) <= max_var.max(),
+                             axis=(1, 2))
+    check(rows, ~inside, field, f"an entry beyond +-{max_var.max():.4g}")
+    cf = np.where(inside[:, None, None], c, np.eye(c.shape[-1]))
     scale = np.maximum(np.abs(cf).max(axis=(1, 2)), 1e-300)
     asym = np.abs(cf - np.swapaxes(cf, 1, 2)).max(axis=(1, 2))
     check(rows, asym > 1e-9 * scale, field, "covariance is not symmetric")

@@ -306,7 +306,8 @@ def estimate_mounting(logs: MarinaLogs, min_speed: float = 0.15, window_s: float
     check_dead_reckoning(logs)
     _overlap(logs.dvl, logs.dgps)
     off0, spread, n_moving = course_offset(logs, min_speed, window_s)
-    sigma_off = spread / np.sqrt(max(n_moving, 1))  # standard error of the course offset
+    # standard error of the course offset (floored: identical courses give a spread of 0)
+    sigma_off = max(spread / np.sqrt(max(n_moving, 1)), 1e-6)
 
     def f(x: NDArray, flip: bool) -> float:
         m = MountingConfig(compass_offset_deg=float(x[0]), dvl_yaw_deg=float(x[1]),
