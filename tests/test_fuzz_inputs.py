@@ -140,9 +140,12 @@ def test_fuzz_marina_navigation(tmp_path, n):
 
     folder = tmp_path / "m"
 
+    calls: list[int] = []
+
     @fuzz(n)
     @given(marina_logs())
     def check(case):
+        calls.append(1)
         texts, fit = case
         write_logs(folder, texts)
         try:
@@ -161,6 +164,7 @@ def test_fuzz_marina_navigation(tmp_path, n):
             assert np.all(np.isfinite(v))
 
     check()
+    assert len(calls) >= n  # every example ran (none filtered away)
 
 
 # ---- ROS bags ----------------------------------------------------------------------------------
@@ -217,9 +221,12 @@ def test_fuzz_ros1_bags(tmp_path, bag_bytes, n):
 
     bag, out = tmp_path / "c.bag", tmp_path / "c.jsonl"
 
+    calls: list[int] = []
+
     @fuzz(n)
     @given(CORRUPTIONS)
     def check(ops):
+        calls.append(1)
         bag.write_bytes(corrupt(bag_bytes, ops))
         out.unlink(missing_ok=True)
         try:
@@ -232,6 +239,7 @@ def test_fuzz_ros1_bags(tmp_path, bag_bytes, n):
                                        for s in steps[1:])
 
     check()
+    assert len(calls) >= n  # every example ran (none filtered away)
 
 
 # ---- graph files -------------------------------------------------------------------------------
@@ -290,10 +298,13 @@ def test_fuzz_graph_magnitudes(tmp_path, n):
 
     g, out = tmp_path / "g.txt", tmp_path / "o"
 
+    calls: list[int] = []
+
     @fuzz(n)
     @given(st.lists(st.tuples(st.integers(1, len(GRAPH) - 1), st.integers(1, 14),
                               st.sampled_from(HUGE)), min_size=1, max_size=3))
     def check(edits):
+        calls.append(1)
         rows = [r.split() for r in GRAPH]
         for r, f, v in edits:
             if f < len(rows[r]):
@@ -313,6 +324,7 @@ def test_fuzz_graph_magnitudes(tmp_path, n):
             assert "inf" not in text and "nan" not in text, name
 
     check()
+    assert len(calls) >= n  # every example ran (none filtered away)
 
 
 # ---- step files --------------------------------------------------------------------------------
@@ -401,9 +413,12 @@ def test_fuzz_steps_magnitudes(tmp_path, steps_lines, n):
 
     p = tmp_path / "s.jsonl"
 
+    calls: list[int] = []
+
     @fuzz(n)
     @given(st.data())
     def check(data):
+        calls.append(1)
         recs = json.loads(json.dumps(steps_lines))
         for _ in range(data.draw(st.integers(1, 3))):
             i = data.draw(st.integers(1, len(recs) - 1))
@@ -435,6 +450,7 @@ def test_fuzz_steps_magnitudes(tmp_path, steps_lines, n):
                 assert np.all(np.isfinite(e.map.lines))
 
     check()
+    assert len(calls) >= n  # every example ran (none filtered away)
 
 
 def test_steps_stream_yields_before_reading_the_end(tmp_path, steps_lines):
