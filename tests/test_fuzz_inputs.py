@@ -525,3 +525,12 @@ def test_config_numbers_without_range_are_bounded():
         with pytest.raises(ConfigError, match="^s.x = .* beyond the largest configuration "
                            + re.escape(f"magnitude {MAGNITUDE:g}")):
             _coerce("s.x", tp, v)
+
+
+@given(st.integers(1, 40), st.data())
+def test_scan_cov_missing_field_names_match_the_triangle(d, data):
+    from linesam.factors.graph_io import _tri_name
+
+    iu = np.triu_indices(d)
+    i = data.draw(st.integers(0, len(iu[0]) - 1))
+    assert _tri_name(d, i) == f"c_{iu[0][i] + 1}_{iu[1][i] + 1}"

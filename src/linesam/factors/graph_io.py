@@ -57,6 +57,16 @@ def _from_tri3(v) -> np.ndarray:
     return np.array([[a, b, c], [b, d, e], [c, e, f]])
 
 
+def _tri_name(d: int, i: int) -> str:
+    """The name ``c_a_b`` of the ``i``-th value (0-based) of a d x d upper triangle, row by
+    row, found without building the triangle's indices."""
+    a = 0
+    while i >= d - a:
+        i -= d - a
+        a += 1
+    return f"c_{a + 1}_{a + i + 1}"
+
+
 def _fmt(vals) -> str:
     return " ".join(f"{float(v):.17g}" for v in vals)
 
@@ -176,11 +186,6 @@ class _Fields:
         if len(self.fields) > n:
             raise self.error(f"record has {len(self.fields)} fields, expected {n}")
 
-    def exactly(self, n: int, what: str) -> None:
-        """Exactly ``n`` fields (checked before a record's arrays are allocated)."""
-        if len(self.fields) != n:
-            raise self.error(f"record has {len(self.fields)} fields, but {what} needs {n}")
-
     def lines(self, i: int) -> int:
         """A record's line count ``n``: 1 to :data:`MAX_SCAN_LINES`."""
         m = self.ident(i, "n", lo=1)
@@ -280,7 +285,10 @@ def read_graph(path: str | Path) -> tuple[GraphRecord, int, dict[int, np.ndarray
                 raise rd.error(f"pose {k} already has a SCAN_COV record (line "
                                f"{scan_cov_at[k][0].lineno})")
             d = 2 * m
-            rd.exactly(2 + d * (d + 1) // 2, f"the upper triangle of a {d}x{d} covariance")
+            need = 2 + d * (d + 1) // 2
+            if len(f) < need:  # named before the d x d matrix is allocated
+                raise rd.error(f"record is missing field {_tri_name(d, len(f) - 2)}")
+            rd.count(need)
             iu = np.triu_indices(d)
             C = np.zeros((d, d))
             C[iu] = [rd.num(2 + i, f"c_{a + 1}_{b + 1}", _COV)
