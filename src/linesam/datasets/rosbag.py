@@ -23,6 +23,7 @@ covariance is all zero gets that floor). Scans outside the odometry's time span 
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -121,6 +122,12 @@ def _interp_cov(t: NDArray, covs: NDArray, tq: float) -> NDArray:
     return (1 - w) * covs[i - 1] + w * covs[i]
 
 
+def _brief(exc: Exception, limit: int = 160) -> str:
+    """A library's exception as one short line (rosbags quotes whole message definitions)."""
+    text = f"{type(exc).__name__}: {' '.join(str(exc).split())}"
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
 def _open(bag: str | Path):
     """An open rosbags reader of ``bag`` (one-line errors for a missing extra or a bad bag)."""
     try:
@@ -136,8 +143,24 @@ def _open(bag: str | Path):
         reader = AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
         reader.open()
     except Exception as exc:  # rosbags raises its own error types per format
-        raise InputError(f"{path}: not a readable ROS 1 or ROS 2 bag ({exc})") from None
+        raise InputError(f"{path}: not a readable ROS 1 or ROS 2 bag ({_brief(exc)})") from None
     return reader
+
+
+def _messages(path: Path, reader, conns) -> Iterator[tuple[int, Any, bytes]]:
+    """``(message number, connection, raw bytes)`` of ``conns``' messages, 1-based; a bag
+    that breaks off or is corrupt inside is an :class:`InputError` naming the message."""
+    it = iter(reader.messages(connections=conns))
+    n = 0
+    while True:
+        n += 1
+        try:
+            conn, _t, raw = next(it)
+        except StopIteration:
+            return
+        except Exception as exc:  # rosbags' ReaderError, struct/index/lz4 errors, ...
+            raise InputError(f"{path}: message {n}: corrupt bag ({_brief(exc)})") from None
+        yield n, conn, raw
 
 
 def read_bag(bag: str | Path, cfg: BagImportConfig) -> dict[str, Any]:
@@ -146,16 +169,23 @@ def read_bag(bag: str | Path, cfg: BagImportConfig) -> dict[str, Any]:
     reader = _open(path)
     try:
         topics = {c.topic: c.msgtype for c in reader.connections}
-        odom = _pick(topics, cfg.odom, (ODOM,), "odometry", True, exclude=cfg.truth)
-        truth = _pick(topics, cfg.truth, (ODOM,), "truth", False, exclude=odom) \
-            if cfg.truth is not None else None
-        imu = _pick(topics, cfg.imu, (IMU,), "IMU", False)
-        scan = _pick(topics, cfg.scan, (SCAN, CLOUD), "scan", True)
+        try:
+            odom = _pick(topics, cfg.odom, (ODOM,), "odometry", True, exclude=cfg.truth)
+            truth = _pick(topics, cfg.truth, (ODOM,), "truth", False, exclude=odom) \
+                if cfg.truth is not None else None
+            imu = _pick(topics, cfg.imu, (IMU,), "IMU", False)
+            scan = _pick(topics, cfg.scan, (SCAN, CLOUD), "scan", True)
+        except InputError as exc:  # name the bag
+            raise InputError(f"{path}: {exc}") from None
         data: dict[str, list] = {k: [] for k in ("odom", "imu", "scan", "truth")}
         by_topic = {odom: "odom", imu: "imu", scan: "scan", truth: "truth"}
         conns = [c for c in reader.connections if c.topic in by_topic]
-        for conn, _t, raw in reader.messages(connections=conns):
-            msg = reader.deserialize(raw, conn.msgtype)
+        for n, conn, raw in _messages(path, reader, conns):
+            try:
+                msg = reader.deserialize(raw, conn.msgtype)
+            except Exception as exc:  # rosbags' deserialisers raise many types on bad bytes
+                raise InputError(f"{path}: message {n} (topic {conn.topic}): cannot be "
+                                 f"decoded as {conn.msgtype} ({_brief(exc)})") from None
             kind = by_topic[conn.topic]
             ts = _stamp(msg)
             if kind in ("odom", "truth"):
@@ -273,4 +303,6 @@ def load(source: str | None, seed: int = 0, max_steps: int | None = None) -> Sce
     with tempfile.TemporaryDirectory(prefix="linesam-bag-") as tmp:
         steps_file = Path(tmp) / "steps.jsonl"
         bag_to_steps(source, steps_file, cfg)
-        return steps_load(str(steps_file), seed, max_steps)
+        scen = steps_load(str(steps_file), seed, max_steps)
+        scen.steps = list(scen.steps)  # read whole: the temporary file goes with the folder
+        return scen
