@@ -51,6 +51,12 @@ steps, 100 particles), against ``"empty_map"`` (whose weights barely separate th
 it resampled 0-3 times in 50 steps, and its mean ATE was about twice the Poisson one's) and a
 threshold of 0.2. ``view_samples`` is a speed setting; every other setting is ``phd``'s
 default, ``max_components`` per particle excepted (50, not tuned).
+
+Known weakness: the pose covariance is overconfident. On evaluation seeds 1000-1019 (50
+steps, 100 particles) the mean NEES was 56.6 on ``slam`` (ekf 3.5), 32.6 on ``slam_clutter``,
+4.5 on ``slam_heavy``, 30.8 on the marina; 300 particles did not fix it on tuning seeds
+100000-100002, and the filter resampled in 35-44 of 50 steps (so the particles come to share
+few ancestors); the cause is not yet measured further.
 """
 
 from __future__ import annotations
