@@ -92,3 +92,40 @@ def real_marina():
     if folder is None:
         pytest.skip(REAL_LOGS_REASON)
     return folder
+
+
+def gtsam_numeric_jacobian(factor, values, keys, whitened: bool = False, eps: float = 1e-6):
+    """Central differences of a GTSAM factor's error (whitened or not) in each variable's
+    tangent space: poses (keys of symbol ``x``) by ``retract``, vectors by addition."""
+    import gtsam
+
+    err = factor.whitenedError if whitened else factor.unwhitenedError
+    out = []
+    for key in keys:
+        is_pose = gtsam.Symbol(key).chr() == ord("x")
+        dim = 3 if is_pose else len(values.atVector(key))
+        J = np.zeros((len(err(values)), dim))
+        for i in range(dim):
+            d = np.zeros(dim)
+            d[i] = eps
+            vp, vm = gtsam.Values(values), gtsam.Values(values)
+            if is_pose:
+                vp.update(key, values.atPose2(key).retract(d))
+                vm.update(key, values.atPose2(key).retract(-d))
+            else:
+                vp.update(key, values.atVector(key) + d)
+                vm.update(key, values.atVector(key) - d)
+            J[:, i] = (err(vp) - err(vm)) / (2 * eps)
+        out.append(J)
+    return np.hstack(out)
+
+
+def run_backend_on(name, scenario, **cfg):
+    """A back-end created with ``cfg`` (and the first true pose as its prior) after every step
+    of ``scenario``."""
+    from linesam.backends import Context, create
+
+    est = create(name, cfg, Context(initial_pose=scenario.steps[0].true_pose))
+    for s in scenario.steps:
+        est.step(s)
+    return est

@@ -7,6 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from conftest import gtsam_numeric_jacobian
 from linesam.backends import Context, create
 from linesam.backends.circle_map import (
     BearingExtent,
@@ -34,24 +35,7 @@ CIRCLE = np.array([3.0, 0.0, np.sqrt(74.0)])
 
 def _numeric(factor, values, keys, eps=1e-6):
     """Central differences of the unwhitened error in each variable's tangent space."""
-    out = []
-    for key in keys:
-        is_pose = gtsam.Symbol(key).chr() == ord("x")
-        dim = 3 if is_pose else len(values.atVector(key))
-        J = np.zeros((len(factor.unwhitenedError(values)), dim))
-        for i in range(dim):
-            d = np.zeros(dim)
-            d[i] = eps
-            vp, vm = gtsam.Values(values), gtsam.Values(values)
-            if is_pose:
-                vp.update(key, values.atPose2(key).retract(d))
-                vm.update(key, values.atPose2(key).retract(-d))
-            else:
-                vp.update(key, values.atVector(key) + d)
-                vm.update(key, values.atVector(key) - d)
-            J[:, i] = (factor.unwhitenedError(vp) - factor.unwhitenedError(vm)) / (2 * eps)
-        out.append(J)
-    return np.hstack(out)
+    return gtsam_numeric_jacobian(factor, values, keys, eps=eps)
 
 
 def _analytic(factor, values):

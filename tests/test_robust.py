@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from linesam.backends import Context, create
+from conftest import gtsam_numeric_jacobian, run_backend_on
 from linesam.backends.smoothers.config import SmootherConfig
 from linesam.backends.smoothers.records import without_measurements
 from linesam.backends.smoothers.solve import _gnc_weights, gnc, measurement_costs
@@ -35,24 +35,7 @@ def _correlated_cov(rng, k):
 
 def _numeric(factor, values, keys, eps=1e-6):
     """Central differences of the whitened error in each variable's tangent space."""
-    out = []
-    for key in keys:
-        pose = gtsam.Symbol(key).chr() == ord("x")
-        dim = 3 if pose else 2
-        cols = []
-        for i in range(dim):
-            d = np.zeros(dim)
-            d[i] = eps
-            vp, vm = gtsam.Values(values), gtsam.Values(values)
-            if pose:
-                vp.update(key, values.atPose2(key).retract(d))
-                vm.update(key, values.atPose2(key).retract(-d))
-            else:
-                vp.update(key, values.atVector(key) + d)
-                vm.update(key, values.atVector(key) - d)
-            cols.append((factor.whitenedError(vp) - factor.whitenedError(vm)) / (2 * eps))
-        out.append(np.stack(cols, axis=1))
-    return np.hstack(out)
+    return gtsam_numeric_jacobian(factor, values, keys, whitened=True, eps=eps)
 
 
 def _scan(seed, k=3):
@@ -214,11 +197,7 @@ def _arena(seed, clutter):
     return make_arena(cfg, seed)
 
 
-def _run(name, sc, **cfg):
-    est = create(name, cfg, Context(initial_pose=sc.steps[0].true_pose))
-    for s in sc.steps:
-        est.step(s)
-    return est
+_run = run_backend_on
 
 
 def test_batch_gnc_reports_inliers_and_rejected_measurements():

@@ -3,6 +3,7 @@ import json
 import numpy as np
 import pytest
 
+from conftest import run_backend_on
 from linesam.backends import Context, create
 from linesam.backends.smoothers import solve_graph_file
 from linesam.cli import main
@@ -18,11 +19,7 @@ def _scenario(steps=40, seed=0):
     return make_arena(cfg, seed)
 
 
-def _run(name, sc, **cfg):
-    est = create(name, cfg, Context(initial_pose=sc.steps[0].true_pose))
-    for s in sc.steps:
-        est.step(s)
-    return est
+_run = run_backend_on
 
 
 def test_smoothers_beat_dead_reckoning_and_agree():
