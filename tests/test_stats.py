@@ -53,4 +53,4 @@ def test_aggregate_carries_cis_and_paired_comparisons(tmp_path):
     assert pair["median_diff"] == float(np.median(d))
     text = (tmp_path / "report.md").read_text()
     assert "## Confidence intervals and paired comparisons" in text
-    assert "| kf vs phd | final_spurious |" in text
+    assert "| kf vs phd | ghosts (final) |" in text and "final_spurious" not in text
