@@ -76,7 +76,7 @@ def test_slam_run_end_to_end(tmp_path, capsys):
     assert code == 0
     res = json.loads((out / "results.json").read_text())
     b = res["conditions"]["slam"]["backends"]
-    assert set(b) == {"dr", "ekf", "ukf", "submap", "batch", "isam2", "kf", "phd"}
+    assert set(b) == {"dr", "ekf", "ukf", "submap", "batch", "isam2", "rbphd", "kf", "phd"}
     truth = np.loadtxt((out / "traj_slam_truth.tum").read_text().splitlines()[1:])
     for name in ("dr", "ekf", "ukf", "submap"):
         s = b[name]["summary"]
