@@ -76,6 +76,9 @@ from linesam.metrics.maps import EvaluationConfig
 #: 3.06 m; so the model error inside the local maps' EKF updates is what hurts here.
 MARINA_BACKEND_DEFAULTS: dict[str, dict] = {
     "phd": {"p_detect": 0.3, "p_survival": 1.0},
+    # rbphd's maps are phd's (per particle): the same settings (with its defaults, p_D 0.99
+    # and survival 0.97, it found 1 wall on sonar seed 1000, aligned ATE 3.74 m vs dr's 3.06)
+    "rbphd": {"p_detect": 0.3, "p_survival": 1.0},
     "submap": {"join_method": "gnn", "association": {"curvature_inflation": -1.0}}}
 #: the thesis's constant-p_D GM-PHD, run beside ``phd`` for comparison (same settings)
 PHD_CONSTANT = "phd_const_pd"
