@@ -3,7 +3,11 @@
 Both build the same graph online, one step at a time: a prior on the first pose,
 ``BetweenFactorPose2`` odometry, a heading factor where the step has a compass reading, one
 :func:`~linesam.factors.line_factor.scan_factor` per scan holding all of its line observations
-(the custom factor with the piecewise model) and, for a curved wall, circle factors. Each scan
+(the custom factor with the piecewise model; with a robust kernel, ``robust != "none"``, one
+factor per line instead, :func:`~linesam.factors.line_factor.line_factors`, so a kernel weighs
+each line, with the scan's joint covariance decorrelated by its Cholesky factor) and, for a
+curved wall, circle factors. With ``optimizer = "gnc"`` the batch re-solves with graduated
+non-convexity and drops what it rejects (:func:`~linesam.backends.smoothers.solve.gnc`). Each scan
 is associated at the current estimate with the *joint* marginal covariance of the current pose
 and the landmarks (one Bayes-tree query per step). After every step the iSAM2 estimate and that
 marginal are the back-end's estimate. At the end ``isam2`` reports its last estimate of every
