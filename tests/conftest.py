@@ -94,9 +94,11 @@ def real_marina():
     return folder
 
 
-def gtsam_numeric_jacobian(factor, values, keys, whitened: bool = False, eps: float = 1e-6):
+def gtsam_numeric_jacobian(factor, values, keys, whitened: bool = False, eps: float = 1e-6,
+                           per_key: bool = False):
     """Central differences of a GTSAM factor's error (whitened or not) in each variable's
-    tangent space: poses (keys of symbol ``x``) by ``retract``, vectors by addition."""
+    tangent space: poses (keys of symbol ``x``) by ``retract``, vectors by addition. One
+    matrix with the keys' blocks side by side, or (``per_key``) the list of blocks."""
     import gtsam
 
     err = factor.whitenedError if whitened else factor.unwhitenedError
@@ -117,7 +119,7 @@ def gtsam_numeric_jacobian(factor, values, keys, whitened: bool = False, eps: fl
                 vm.update(key, values.atVector(key) - d)
             J[:, i] = (err(vp) - err(vm)) / (2 * eps)
         out.append(J)
-    return np.hstack(out)
+    return out if per_key else np.hstack(out)
 
 
 def run_backend_on(name, scenario, **cfg):

@@ -2,6 +2,7 @@ import gtsam
 import numpy as np
 import pytest
 
+from conftest import gtsam_numeric_jacobian
 from linesam.factors import heading_factor, line_error, line_factor, odometry_factor, scan_factor
 from linesam.factors.line_factor import pose_prior
 from linesam.geometry import d_h, h, normalise
@@ -11,28 +12,7 @@ X, L = (lambda i: gtsam.symbol("x", i)), (lambda i: gtsam.symbol("l", i))
 
 def _numeric_jacobians(factor, values, keys, eps=1e-6):
     """Central differences of the unwhitened error in each variable's tangent space."""
-    def err(v):
-        return factor.unwhitenedError(v)
-
-    out = []
-    for key in keys:
-        is_pose = gtsam.Symbol(key).chr() == ord("x")
-        dim = 3 if is_pose else 2
-        J = np.zeros((len(err(values)), dim))
-        for i in range(dim):
-            d = np.zeros(dim)
-            d[i] = eps
-            vp, vm = gtsam.Values(values), gtsam.Values(values)
-            if is_pose:
-                p = values.atPose2(key)
-                vp.update(key, p.retract(d))
-                vm.update(key, p.retract(-d))
-            else:
-                vp.update(key, values.atVector(key) + d)
-                vm.update(key, values.atVector(key) - d)
-            J[:, i] = (err(vp) - err(vm)) / (2 * eps)
-        out.append(J)
-    return out
+    return gtsam_numeric_jacobian(factor, values, keys, eps=eps, per_key=True)
 
 
 def _analytic(factor, values):
