@@ -107,6 +107,24 @@ def _pose_vec(p: gtsam.Pose2) -> NDArray:
     return np.array([p.x(), p.y(), p.theta()])
 
 
+def _checked_scan(line_keys: Sequence[int], z: NDArray, R: NDArray, who: str
+                  ) -> tuple[NDArray, NDArray, bool]:
+    """A scan's ``z`` as (k, 2) and ``R`` as (k, 2, 2), or as the (2k, 2k) joint covariance
+    (then ``True``), after the checks every scan factor needs (``who`` names the caller)."""
+    z = np.asarray(z, dtype=float).reshape(-1, 2)
+    k = len(z)
+    R = np.asarray(R, dtype=float)
+    if k == 0 or len(line_keys) != k:
+        raise ValueError(f"{who} needs one line key per measurement")
+    if not (np.all(np.isfinite(z)) and np.all(np.isfinite(R))):
+        raise ValueError(f"{who}: non-finite measurement")
+    if R.shape == (2 * k, 2 * k) and k > 1:
+        return z, R, True
+    if R.size != 4 * k:
+        raise ValueError(f"{who}: R must be (k, 2, 2) or (2k, 2k)")
+    return z, R.reshape(k, 2, 2), False
+
+
 def scan_factor(pose_key: int, line_keys: Sequence[int], z: NDArray, R: NDArray,
                 robust: str | None = None, robust_k: float = 1.345) -> gtsam.CustomFactor:
     """One CustomFactor for all line observations of one pose.
@@ -117,19 +135,11 @@ def scan_factor(pose_key: int, line_keys: Sequence[int], z: NDArray, R: NDArray,
     None, "huber" or "cauchy" (``gtsam.noiseModel.Robust`` with parameter ``robust_k``, applied
     to the whole scan's whitened error; :func:`line_factors` applies it per line).
     """
-    z = np.asarray(z, dtype=float).reshape(-1, 2)
+    z, R, joint = _checked_scan(line_keys, z, R, "scan_factor")
     k = len(z)
-    R = np.asarray(R, dtype=float)
-    if k == 0 or len(line_keys) != k:
-        raise ValueError("scan_factor needs one line key per measurement")
-    if not (np.all(np.isfinite(z)) and np.all(np.isfinite(R))):
-        raise ValueError("scan_factor: non-finite measurement")
-    if R.shape == (2 * k, 2 * k) and k > 1:  # the scan's joint covariance
+    if joint:  # the scan's joint covariance
         cov = 0.5 * (R + R.T)
     else:
-        if R.size != 4 * k:
-            raise ValueError("scan_factor: R must be (k, 2, 2) or (2k, 2k)")
-        R = R.reshape(k, 2, 2)
         cov = np.zeros((2 * k, 2 * k))
         for i in range(k):
             cov[2 * i:2 * i + 2, 2 * i:2 * i + 2] = R[i]
@@ -191,20 +201,12 @@ def line_factors(pose_key: int, line_keys: Sequence[int], z: NDArray, R: NDArray
     covariance, line ``i`` alone without). ``weights`` (k,) in [0, 1]: factor ``i``'s whitened
     error is scaled by ``sqrt(weights[i])`` (its cost by the weight; graduated
     non-convexity); a zero weight gives ``None`` in its place (no factor)."""
-    z = np.asarray(z, dtype=float).reshape(-1, 2)
+    z, R, joint = _checked_scan(line_keys, z, R, "line_factors")
     k = len(z)
-    R = np.asarray(R, dtype=float)
-    if k == 0 or len(line_keys) != k:
-        raise ValueError("line_factors needs one line key per measurement")
-    if not (np.all(np.isfinite(z)) and np.all(np.isfinite(R))):
-        raise ValueError("line_factors: non-finite measurement")
     w = np.ones(k) if weights is None else np.asarray(weights, dtype=float).reshape(k)
     if np.any(~np.isfinite(w)) or np.any(w < 0.0) or np.any(w > 1.0):
         raise ValueError("line_factors: weights must be in [0, 1]")
-    if not (R.shape == (2 * k, 2 * k) and k > 1):
-        if R.size != 4 * k:
-            raise ValueError("line_factors: R must be (k, 2, 2) or (2k, 2k)")
-        R = R.reshape(k, 2, 2)
+    if not joint:
         return [scan_factor(pose_key, [line_keys[i]], z[i:i + 1], R[i:i + 1] / w[i], robust,
                             robust_k) if w[i] > 0 else None for i in range(k)]
     try:
