@@ -123,7 +123,8 @@ def stream_run(scen: Scenario, cfg: ExperimentConfig, backends: list[str], datas
     timing = res.pop("timing", None)
     res["dataset"] = dataset
     if input_file is not None:
-        res["input_sha256"] = hashlib.sha256(input_file.read_bytes()).hexdigest()
+        with open(input_file, "rb") as fh:  # streamed: a step file can be gigabytes
+            res["input_sha256"] = hashlib.file_digest(fh, "sha256").hexdigest()
     res.update(name=scen.name, n_steps=len(scen.steps), n_landmarks=len(scen.truth.landmarks))
     if timing is not None:
         res["timing"] = timing  # wall-clock times stay apart, last
