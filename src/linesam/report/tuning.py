@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import csv
 import io
-import re
 from pathlib import Path
 from typing import Any
 
@@ -19,47 +18,14 @@ from linesam.evaluation.tuning import TuneResult
 from linesam.io import save_figure, write_json, write_text
 from linesam.report.html import write_report
 
-_BARE = re.compile(r"^[A-Za-z0-9_-]+$")
-
-
-def _string(text: str) -> str:
-    """A TOML basic string: quote, backslash and control characters escaped."""
-    return '"' + "".join(f"\\{c}" if c in '"\\' else f"\\u{ord(c):04x}"
-                         if ord(c) < 0x20 or ord(c) == 0x7F else c for c in text) + '"'
-
-
-def _key(k: str) -> str:
-    return k if _BARE.match(k) else _string(k)
-
-
-def _value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int | float):
-        return repr(v)
-    if isinstance(v, str):
-        return _string(v)
-    if isinstance(v, list | tuple):
-        return "[" + ", ".join(_value(x) for x in v) + "]"
-    raise TypeError(f"cannot write {v!r} as a TOML value")
-
 
 def to_toml(data: dict[str, Any], header: str = "") -> str:
     """``data`` (tables of numbers, booleans, strings and lists; finite floats) as TOML text
-    that ``tomllib.loads`` reads back equal; ``header`` lines become comments."""
-    out = [f"# {ln}" for ln in header.splitlines()]
+    (tomli-w) that ``tomllib.loads`` reads back equal; ``header`` lines become comments."""
+    import tomli_w
 
-    def table(d: dict[str, Any], path: list[str]) -> None:
-        scalars = {k: v for k, v in d.items() if not isinstance(v, dict)}
-        subs = {k: v for k, v in d.items() if isinstance(v, dict)}
-        if path and (scalars or not subs):
-            out.append(f"\n[{'.'.join(_key(p) for p in path)}]")
-        out.extend(f"{_key(k)} = {_value(v)}" for k, v in scalars.items())
-        for k, v in subs.items():
-            table(v, [*path, k])
-
-    table(data, [])
-    return "\n".join(out).lstrip("\n") + "\n"
+    head = "".join(f"# {ln}\n" for ln in header.splitlines())
+    return head + tomli_w.dumps(data)
 
 
 def best_toml(res: TuneResult) -> str:
