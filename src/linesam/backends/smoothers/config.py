@@ -100,6 +100,19 @@ class SmootherConfig(SLAMConfig):
       at its optimum, and the whole graph is solved only for the best rotation, no rotation and
       the kept association, which decide (about half the time, §5); false: every hypothesis
       solves the whole graph.
+
+    Multiple hypotheses at weak heading steps (:mod:`~linesam.backends.smoothers.hypotheses`;
+    full iSAM2 only, after Hsiao and Kaess, MH-iSAM2, ICRA 2019):
+
+    * ``hypotheses`` > 1 (1: off): at an odometry step of heading std above
+      ``hypothesis_heading_std_deg`` the smoother branches into up to that many hypotheses:
+      the prediction as is and rotated by the best minima of a rigid score of the step's scan
+      against the map (at least ``hypothesis_separation_deg`` apart), each associated and
+      solved by its own iSAM2. Each is scored by its graph's chi-square (twice GTSAM's error)
+      plus the new-landmark gate per measurement that started a line or was dropped; one whose
+      score exceeds the best's by more than ``hypothesis_prune`` leaves, and
+      ``hypothesis_steps`` poses after the branch (or at the next weak step, or at the end)
+      only the best is kept. The estimate, the record (and so ``batch``) are the best's.
     """
 
     optimizer: Literal["lm", "gn", "dogleg", "gnc"] = "lm"
@@ -134,3 +147,8 @@ class SmootherConfig(SLAMConfig):
     circle_min_measurements: Annotated[int, Range(1, 10_000_000)] = 10
     circle_check_steps: Annotated[int, Range(1, 10_000_000)] = 25
     circle_prior_inflation: Annotated[float, Range(1.0, 1e12), Tunable(1.0, 100.0, "log")] = 4.0
+    hypotheses: Annotated[int, Range(1, 16)] = 1
+    hypothesis_heading_std_deg: Annotated[float, Range(0.0, 180.0)] = 15.0
+    hypothesis_separation_deg: Annotated[float, Range(0.0, 180.0)] = 20.0
+    hypothesis_prune: Annotated[float, Range(0.0, 1e9)] = 20.0
+    hypothesis_steps: Annotated[int, Range(1, 10_000_000)] = 10

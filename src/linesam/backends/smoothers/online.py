@@ -29,6 +29,8 @@ estimate of all poses, with iSAM2's marginals.
 
 from __future__ import annotations
 
+import copy
+
 import gtsam
 import numpy as np
 from numpy.typing import NDArray
@@ -60,6 +62,7 @@ from linesam.backends.slam_common import (
 )
 from linesam.backends.smoothers.config import SmootherConfig
 from linesam.backends.smoothers.frames import _body_to_map
+from linesam.backends.smoothers.hypotheses import Hypotheses
 from linesam.backends.smoothers.online_association import associate_scan
 from linesam.backends.smoothers.records import renumbered
 from linesam.backends.smoothers.solvers import IncrementalSolver, make_solver
@@ -133,9 +136,22 @@ class _LineSmoother(Estimator):
         self.circle_obs = self.rec.circle_obs
         self._full_cov: NDArray | None = None  # (pose, lines, circles) of the last refresh
         self._circle_pending: list[tuple[int, int]] = []
+        # multiple hypotheses at weak heading steps (SmootherConfig.hypotheses; full iSAM2)
+        self._rotation = 0.0  # [rad] added to the next prediction's heading (a hypothesis's)
+        self._mh = (Hypotheses(config) if config.hypotheses > 1 and not config.fixed_lag_steps
+                    else None)
 
     # -- one step ---------------------------------------------------------------------------
     def step(self, step: Step) -> None:
+        """One step (:meth:`advance`); with multiple hypotheses on, every live hypothesis
+        takes it and the best is this smoother's state
+        (:class:`~linesam.backends.smoothers.hypotheses.Hypotheses`)."""
+        if self._mh is None:
+            self.advance(step)
+        else:
+            self._mh.step(self, step)
+
+    def advance(self, step: Step) -> None:
         """Add the step's pose, odometry (or the first pose's prior), compass reading and scan
         to the graph, update the solver and refresh the estimate; order: predict, online merge,
         copies, heading, scan, circle search, update."""
@@ -195,6 +211,8 @@ class _LineSmoother(Estimator):
         self.rec.odometry.append((k, u.copy(), Q.copy()))
         graph.add(odometry_factor(X(k - 1), X(k), u, Q))
         pred, F, G = motion(self.pose, u)
+        if self._rotation:  # a hypothesis's heading, rotated about the predicted position
+            pred[2] = wrap_angle(pred[2] + self._rotation)
         # the joint (pose, lines) marginal propagated like an EKF prediction (with circles,
         # the joint (pose, lines, circles) one)
         P_pred = (self._full_cov if len(self.circles) else self.joint_cov).copy()
@@ -202,6 +220,19 @@ class _LineSmoother(Estimator):
         P_pred[:, :3] = P_pred[:, :3] @ F.T
         P_pred[:3, :3] += G @ Q @ G.T
         return pred, P_pred
+
+    def clone(self) -> _LineSmoother:
+        """An independent copy of this smoother (its own iSAM2: ``solver.clone()``); config and
+        context are shared, the hypotheses' manager is not copied."""
+        solver, mh = self.solver, self._mh
+        self.solver = self._mh = None  # type: ignore[assignment]
+        try:
+            twin = copy.deepcopy(self, {id(self.config): self.config,
+                                        id(self.context): self.context})
+        finally:
+            self.solver, self._mh = solver, mh
+        twin.solver = solver.clone()
+        return twin
 
     def _renew(self, graph, vals) -> None:
         """New copies of the live lines and of the circles (full iSAM2, every
@@ -467,8 +498,16 @@ class _LineSmoother(Estimator):
         return self.solver.all_poses(self.n_poses)
 
     def result(self) -> Result:
-        """The diagnostics both smoothers report; each adds its own."""
+        """The diagnostics both smoothers report; each adds its own. With multiple hypotheses
+        the best one is kept first (its state, record and estimate are reported)."""
+        if self._mh is not None:
+            self._mh.finish(self)
         r = super().result()
+        if self._mh is not None:
+            r.diagnostics.update(self._mh.diagnostics())
+        elif self.config.hypotheses > 1:
+            r.diagnostics["hypotheses_note"] = ("one hypothesis: the fixed-lag smoother "
+                                                "cannot copy its state (full iSAM2 can)")
         r.diagnostics["online_merges"] = len(self.merged)
         if self.config.circle_landmarks and not self._circles_on:
             r.diagnostics["circle_note"] = ("no circle landmarks: the fixed-lag smoother "

@@ -98,6 +98,12 @@ class IncrementalSolver(Protocol):
     def values(self) -> gtsam.Values:
         """The estimate of every variable of the unsplit graph (``X``, ``L``, ``C`` keys)."""
 
+    def clone(self) -> IncrementalSolver:
+        """An independent copy (full iSAM2 only: the multiple hypotheses)."""
+
+    def chi2(self) -> float:
+        """Twice the error of every factor at the current estimate (full iSAM2 only)."""
+
 
 def make_solver(config: SmootherConfig) -> _FullISAM2 | _FixedLag:
     """The solver ``config`` asks for: full iSAM2, or the fixed-lag smoother if
@@ -162,6 +168,22 @@ class _FullISAM2:
         Ct = 0.5 * (cov + cov.T) * self.copy_fraction + np.eye(d) * 1e-15
         return gtsam.BetweenFactorVector(k1, k2, np.zeros(d),
                                          gtsam.noiseModel.Gaussian.Covariance(Ct))
+
+    def clone(self) -> _FullISAM2:
+        """An independent copy: GTSAM's ISAM2 copy constructor clones the Bayes tree, the
+        linearisation point and the deltas (the factors, immutable, are shared)."""
+        twin = _FullISAM2.__new__(_FullISAM2)
+        twin.isam = gtsam.ISAM2(self.isam)
+        twin.lp = None if self.lp is None else twin.isam.getLinearizationPoint()
+        twin.copy_fraction, twin.lines_last = self.copy_fraction, self.lines_last
+        twin._current = dict(self._current)
+        twin._at_root = set(self._at_root)
+        return twin
+
+    def chi2(self) -> float:
+        """Twice GTSAM's error of every factor (ties of copies and merges included) at the
+        current estimate: a chi-square value (dimensionless)."""
+        return 2.0 * float(self.isam.getFactorsUnsafe().error(self.isam.calculateEstimate()))
 
     def retire(self, key: int) -> None:
         """``key`` (``L(j)``) takes no more measurements: no longer kept at the root."""
@@ -292,6 +314,12 @@ class _FixedLag:
 
     def retire(self, key: int) -> None:
         """Nothing kept at the root: nothing to do."""
+
+    def clone(self) -> _FixedLag:
+        raise NotImplementedError("no multiple hypotheses in the fixed-lag smoother")
+
+    def chi2(self) -> float:
+        raise NotImplementedError("no multiple hypotheses in the fixed-lag smoother")
 
     def merge(self, a: int, b: int, cov: NDArray, graph) -> None:
         raise NotImplementedError("no online merge in the fixed-lag smoother")

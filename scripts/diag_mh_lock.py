@@ -1,0 +1,130 @@
+"""Diagnostics (read-only, uses the truth): which seeds of a condition lock onto the arena's
+rotational alias, and at which step.
+
+Per seed and back-end (``name`` or ``name:key=value,key=value`` for a config override, e.g.
+``isam2:hypotheses=3``): the online estimate's heading error [deg] at every step; a seed is
+*locked* when the final heading error exceeds ``--lock-deg`` (30 deg); its *lock step* is the
+first step from which the heading error stays beyond ``--lock-deg`` to the end, with that step's
+odometry heading std [deg] (a *weak* step: above ``--weak-deg``, the smoothers' realignment
+threshold, 15 deg) and whether it is a return to the origin (the true position within 0.1 m of
+it). Also per seed: the ATE [m] (position RMSE of the online estimates), the mean NEES over the
+steps (``linesam.metrics.trajectory.nees_consistency``) and the time per step [ms].
+
+    PYTHONPATH=src nice -n 10 .venv/bin/python scripts/diag_mh_lock.py --condition nonlinear \\
+        --seeds 100000-100029 --backends isam2 ekf ukf --out /tmp/lock.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from typing import Any
+
+import numpy as np
+
+from linesam.backends import create
+from linesam.config import parse_seeds
+from linesam.datasets.arena import make_arena
+from linesam.evaluation.experiment import ExperimentConfig, context_of
+from linesam.metrics import trajectory as T
+
+
+def parse_backend(spec: str) -> tuple[str, dict[str, Any]]:
+    """``name`` or ``name:key=value,...`` (values parsed as JSON where they parse)."""
+    name, _, rest = spec.partition(":")
+    cfg: dict[str, Any] = {}
+    for item in filter(None, rest.split(",")):
+        key, _, value = item.partition("=")
+        try:
+            cfg[key] = json.loads(value)
+        except json.JSONDecodeError:
+            cfg[key] = value
+    return name, cfg
+
+
+def run_seed(condition: str, seed: int, spec: str, lock_deg: float, weak_deg: float
+             ) -> dict[str, Any]:
+    """One back-end on one seed: the row described in the module docstring."""
+    exp = ExperimentConfig.from_mapping({}, "slam")
+    sc = make_arena(exp.arena_for(condition), seed)
+    name, cfg = parse_backend(spec)
+    est = create(name, cfg, context_of(sc))
+    err, nees, odo_std, at_origin, times = [], [], [], [], []
+    for st in sc.steps:
+        t0 = time.perf_counter()
+        est.step(st)
+        e = est.estimate()
+        times.append(time.perf_counter() - t0)
+        d = T.pose_error(e.pose, st.true_pose)
+        err.append(float(np.rad2deg(d[2])))
+        nees.append(T.nees(e.pose, e.pose_cov, st.true_pose))
+        odo_std.append(0.0 if st.odometry is None else
+                       float(np.rad2deg(np.sqrt(st.odometry.cov[2, 2]))))
+        at_origin.append(bool(np.hypot(*st.true_pose[:2]) < 0.1))
+    res = est.result()
+    err_a = np.abs(np.array(err))
+    beyond = err_a > lock_deg
+    locked = bool(beyond[-1])
+    lock_step = None
+    if locked:
+        inside = np.flatnonzero(~beyond)
+        lock_step = int(inside[-1] + 1) if len(inside) else 0
+    online = np.array([p for p in est._trajectory])
+    true = np.array([st.true_pose for st in sc.steps])
+    weak = [int(k) for k in np.flatnonzero(np.array(odo_std) > weak_deg)]
+    return {
+        "seed": seed, "backend": spec, "locked": locked, "lock_step": lock_step,
+        "lock_step_odo_std_deg": None if lock_step is None else odo_std[lock_step],
+        "lock_step_at_origin": None if lock_step is None else at_origin[lock_step],
+        "final_heading_err_deg": err[-1], "weak_steps": weak,
+        "ate_m": T.ate(online, true)[0],
+        "mean_nees": T.nees_consistency(nees)[0],
+        "ms_per_step": 1e3 * float(np.mean(times)),
+        "diagnostics": {k: v for k, v in res.diagnostics.items()
+                        if isinstance(v, int | float | str) and k.startswith("mh_")},
+    }
+
+
+def summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """Locked seeds, mean ATE, mean NEES and time per step over the rows of one back-end."""
+    return {"seeds": len(rows), "locked": sum(r["locked"] for r in rows),
+            "locked_seeds": [r["seed"] for r in rows if r["locked"]],
+            "mean_ate_m": float(np.mean([r["ate_m"] for r in rows])),
+            "mean_nees": float(np.mean([r["mean_nees"] for r in rows])),
+            "median_nees": float(np.median([r["mean_nees"] for r in rows])),
+            "ms_per_step": float(np.mean([r["ms_per_step"] for r in rows]))}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--condition", default="nonlinear")
+    ap.add_argument("--seeds", default="100000-100029")
+    ap.add_argument("--backends", nargs="+", default=["isam2", "ekf", "ukf"])
+    ap.add_argument("--lock-deg", type=float, default=30.0)
+    ap.add_argument("--weak-deg", type=float, default=15.0)
+    ap.add_argument("--out", default=None)
+    a = ap.parse_args()
+    out: dict[str, Any] = {"condition": a.condition, "seeds": a.seeds, "rows": [],
+                           "summary": {}}
+    for spec in a.backends:
+        rows = [run_seed(a.condition, s, spec, a.lock_deg, a.weak_deg)
+                for s in parse_seeds(a.seeds)]
+        out["rows"] += rows
+        s = out["summary"][spec] = summary(rows)
+        print(f"{a.condition} {spec}: locked {s['locked']}/{s['seeds']} {s['locked_seeds']}; "
+              f"mean ATE {s['mean_ate_m']:.3f} m, mean NEES {s['mean_nees']:.2f} (median "
+              f"{s['median_nees']:.2f}), {s['ms_per_step']:.2f} ms/step")
+        for r in rows:
+            if r["locked"]:
+                print(f"  seed {r['seed']}: final heading err {r['final_heading_err_deg']:+.1f}"
+                      f" deg, locked from step {r['lock_step']} (odometry heading std "
+                      f"{r['lock_step_odo_std_deg']:.1f} deg, return to origin "
+                      f"{r['lock_step_at_origin']}); weak steps {r['weak_steps']}")
+    if a.out:
+        with open(a.out, "w") as f:
+            json.dump(out, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
