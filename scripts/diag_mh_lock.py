@@ -8,7 +8,9 @@ first step from which the heading error stays beyond ``--lock-deg`` to the end, 
 odometry heading std [deg] (a *weak* step: above ``--weak-deg``, the smoothers' realignment
 threshold, 15 deg) and whether it is a return to the origin (the true position within 0.1 m of
 it). Also per seed: the ATE [m] (position RMSE of the online estimates), the mean NEES over the
-steps (``linesam.metrics.trajectory.nees_consistency``) and the time per step [ms].
+steps (``linesam.metrics.trajectory.nees_consistency``), the time per step [ms] and, for the
+final (smoothed) trajectory (``batch``: after its hindsight steps), its ATE and whether its last
+heading error exceeds ``--lock-deg``.
 
     PYTHONPATH=src nice -n 10 .venv/bin/python scripts/diag_mh_lock.py --condition nonlinear \\
         --seeds 100000-100029 --backends isam2 ekf ukf --out /tmp/lock.json
@@ -50,12 +52,13 @@ def run_seed(condition: str, seed: int, spec: str, lock_deg: float, weak_deg: fl
     sc = make_arena(exp.arena_for(condition), seed)
     name, cfg = parse_backend(spec)
     est = create(name, cfg, context_of(sc))
-    err, nees, odo_std, at_origin, times = [], [], [], [], []
+    err, nees, odo_std, at_origin, times, online = [], [], [], [], [], []
     for st in sc.steps:
         t0 = time.perf_counter()
         est.step(st)
         e = est.estimate()
         times.append(time.perf_counter() - t0)
+        online.append(e.pose.copy())
         d = T.pose_error(e.pose, st.true_pose)
         err.append(float(np.rad2deg(d[2])))
         nees.append(T.nees(e.pose, e.pose_cov, st.true_pose))
@@ -70,7 +73,9 @@ def run_seed(condition: str, seed: int, spec: str, lock_deg: float, weak_deg: fl
     if locked:
         inside = np.flatnonzero(~beyond)
         lock_step = int(inside[-1] + 1) if len(inside) else 0
-    online = np.array([p for p in est._trajectory])
+    online = np.array(online)
+    if res.trajectory is not None and len(res.trajectory) != len(online):
+        raise RuntimeError(f"{spec}: {len(res.trajectory)} trajectory poses, {len(online)} steps")
     true = np.array([st.true_pose for st in sc.steps])
     weak = [int(k) for k in np.flatnonzero(np.array(odo_std) > weak_deg)]
     return {
@@ -81,6 +86,12 @@ def run_seed(condition: str, seed: int, spec: str, lock_deg: float, weak_deg: fl
         "ate_m": T.ate(online, true)[0],
         "mean_nees": T.nees_consistency(nees)[0],
         "ms_per_step": 1e3 * float(np.mean(times)),
+        # the final (smoothed) trajectory, where the back-end has one (batch: after hindsight)
+        "final_traj_ate_m": (None if res.smoothed_trajectory is None
+                             else T.ate(res.smoothed_trajectory, true)[0]),
+        "final_traj_locked": (None if res.smoothed_trajectory is None else bool(
+            abs(np.rad2deg(T.pose_error(res.smoothed_trajectory[-1], true[-1])[2]))
+            > lock_deg)),
         "diagnostics": {k: v for k, v in res.diagnostics.items()
                         if isinstance(v, int | float | str) and k.startswith("mh_")},
     }
@@ -93,7 +104,10 @@ def summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
             "mean_ate_m": float(np.mean([r["ate_m"] for r in rows])),
             "mean_nees": float(np.mean([r["mean_nees"] for r in rows])),
             "median_nees": float(np.median([r["mean_nees"] for r in rows])),
-            "ms_per_step": float(np.mean([r["ms_per_step"] for r in rows]))}
+            "ms_per_step": float(np.mean([r["ms_per_step"] for r in rows])),
+            "final_traj_locked": sum(bool(r["final_traj_locked"]) for r in rows),
+            "final_traj_mean_ate_m": (None if rows[0]["final_traj_ate_m"] is None else
+                                      float(np.mean([r["final_traj_ate_m"] for r in rows])))}
 
 
 def main() -> None:
@@ -114,7 +128,8 @@ def main() -> None:
         s = out["summary"][spec] = summary(rows)
         print(f"{a.condition} {spec}: locked {s['locked']}/{s['seeds']} {s['locked_seeds']}; "
               f"mean ATE {s['mean_ate_m']:.3f} m, mean NEES {s['mean_nees']:.2f} (median "
-              f"{s['median_nees']:.2f}), {s['ms_per_step']:.2f} ms/step")
+              f"{s['median_nees']:.2f}), {s['ms_per_step']:.2f} ms/step; final trajectory: "
+              f"locked {s['final_traj_locked']}, mean ATE {s['final_traj_mean_ate_m']}")
         for r in rows:
             if r["locked"]:
                 print(f"  seed {r['seed']}: final heading err {r['final_heading_err_deg']:+.1f}"

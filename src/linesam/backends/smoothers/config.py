@@ -109,7 +109,7 @@ class SmootherConfig(SLAMConfig):
       the prediction as is and rotated by the best minima of a rigid score of the step's scan
       against the map (at least ``hypothesis_separation_deg`` apart), each associated and
       solved by its own iSAM2. Each is scored by its graph's chi-square (twice GTSAM's error)
-      plus the new-landmark gate per measurement that started a line or was dropped; one whose
+      plus ``hypothesis_new_cost`` per measurement that started a line or was dropped; one whose
       score exceeds the best's by more than ``hypothesis_prune`` leaves, and
       ``hypothesis_steps`` poses after the branch (or at the next weak step, or at the end)
       only the best is kept. The estimate, the record (and so ``batch``) are the best's.
@@ -152,3 +152,4 @@ class SmootherConfig(SLAMConfig):
     hypothesis_separation_deg: Annotated[float, Range(0.0, 180.0)] = 20.0
     hypothesis_prune: Annotated[float, Range(0.0, 1e9)] = 20.0
     hypothesis_steps: Annotated[int, Range(1, 10_000_000)] = 10
+    hypothesis_new_cost: Annotated[float, Range(0.0, 1e6)] = 13.8

@@ -11,8 +11,8 @@ rigid score of the step's scan against the map (:func:`candidate_rotations`); ea
 a copy of the whole smoother (:meth:`~linesam.backends.smoothers.online._LineSmoother.clone`,
 its own iSAM2) associated and solved at its own prediction, and every later step goes to every
 live hypothesis. Score of a hypothesis (:func:`score`): its graph's chi-square at its estimate
-(twice GTSAM's error; odometry, compass, scans, ties) plus the new-landmark gate per measurement
-that started a line or was dropped (so a hypothesis cannot gain by explaining less); all
+(twice GTSAM's error; odometry, compass, scans, ties) plus ``hypothesis_new_cost`` per
+measurement that started a line or was dropped (so a hypothesis cannot gain by explaining less); all
 hypotheses hold the same measurements, so the scores compare. After each step a hypothesis
 whose score exceeds the best's by more than ``hypothesis_prune`` leaves; ``hypothesis_steps``
 poses after the branch, at the next weak step and at the end only the best is kept. The best
@@ -64,9 +64,10 @@ def rigid_costs(pred: NDArray, heading_var: float, pos_cov: NDArray, z: NDArray,
 
 
 def candidate_rotations(cost: NDArray, k: int, separation: float, margin: float) -> list[float]:
-    """Up to ``k`` rotations [rad] of :data:`GRID` at local minima of ``cost`` (circular), the
-    lowest first, each at least ``separation`` [rad] from no rotation and from the others, and
-    within ``margin`` of the least cost near no rotation (within ``separation`` / 2)."""
+    """Up to ``k`` rotations [rad] of :data:`GRID` at local minima of ``cost`` (circular) other
+    than no rotation, the lowest first, each at least ``separation`` [rad] from the others, and
+    within ``margin`` of the least cost near no rotation (within ``separation`` / 2). A minimum
+    near no rotation is kept: the prediction as is may associate with another basin."""
     near = np.abs(GRID) <= 0.5 * separation
     ref = float(cost[near].min())
     left, right = np.roll(cost, 1), np.roll(cost, -1)
@@ -74,7 +75,7 @@ def candidate_rotations(cost: NDArray, k: int, separation: float, margin: float)
     out: list[float] = []
     for i in minima[np.argsort(cost[minima], kind="stable")]:
         d = float(GRID[i])
-        if abs(d) < separation or any(abs(wrap_angle(d - c)) < separation for c in out):
+        if d == 0.0 or any(abs(wrap_angle(d - c)) < separation for c in out):
             continue
         out.append(d)
         if len(out) == k:
@@ -82,10 +83,10 @@ def candidate_rotations(cost: NDArray, k: int, separation: float, margin: float)
     return out
 
 
-def score(h: _LineSmoother, new_gate: float) -> float:
-    """A hypothesis's score: its chi-square plus ``new_gate`` per measurement that started a
+def score(h: _LineSmoother, new_cost: float) -> float:
+    """A hypothesis's score: its chi-square plus ``new_cost`` per measurement that started a
     line or was dropped (see the module docstring)."""
-    return h.solver.chi2() + new_gate * (h.n_lines + h.dropped)
+    return h.solver.chi2() + new_cost * (h.n_lines + h.dropped)
 
 
 class Hypotheses:
@@ -96,6 +97,7 @@ class Hypotheses:
         self.alts: list[_LineSmoother] = []
         self.branched_at = 0  # pose index of the live branch
         self.new_gate = float(chi2.ppf(config.association.new_landmark_probability, 2))
+        self.new_cost = config.hypothesis_new_cost
         self.branches: list[dict[str, Any]] = []  # per branch: step, rotations [deg], kept
         self.switches = 0  # steps at which another hypothesis became the best
         self.pruned = 0
@@ -106,44 +108,59 @@ class Hypotheses:
                     > np.deg2rad(self.cfg.hypothesis_heading_std_deg))
 
     def step(self, host: _LineSmoother, step: Step) -> None:
-        """``step`` to every live hypothesis (branching first at a weak heading step), then
+        """``step`` to every live hypothesis (at a weak heading step each branches first), then
         the pruning."""
-        if self._is_weak(host, step):
-            self._keep_best(host)
-            self._branch(host, step)
-        else:
-            host.advance(step)
-            for a in list(self.alts):
-                try:
-                    a.advance(step)
-                except EstimationError:  # a failed hypothesis leaves
-                    self.alts.remove(a)
+        weak = self._is_weak(host, step)
+        if weak and host.n_poses - self.branched_at > self.cfg.hypothesis_steps:
+            self._keep_best(host)  # the live set is too old: only the best branches
+        if weak and not self.alts:
+            self.branched_at = host.n_poses
+        parents = [host, *self.alts]
+        children = ([self._children(h, step) for h in parents] if weak
+                    else [([], [])] * len(parents))
+        alive = []
+        for h, (rots, kids) in zip(parents, children, strict=True):
+            try:
+                h.advance(step)
+            except EstimationError:
+                if h is host:  # the smoother's own state: as without hypotheses
+                    raise
+                continue
+            alive.append(h)
+            kept = self._distinct(h, kids)
+            alive += kept
+            if weak:
+                self.branches.append({"step": int(step.index), "kept": len(kept),
+                                      "rotations_deg": [round(float(np.rad2deg(d)), 1)
+                                                        for d in rots]})
+        self.alts = alive[1:]
         if self.alts:
             self._prune(host)
 
-    def _branch(self, host: _LineSmoother, step: Step) -> None:
-        """Branch at the weak step: the candidate rotations of the prediction (copies of the
-        smoother), then the smoother's own prediction; a copy whose solved heading is within
-        half the separation of another's is the same hypothesis and leaves."""
+    def _children(self, h: _LineSmoother, step: Step
+                  ) -> tuple[list[float], list[_LineSmoother]]:
+        """The candidate rotations [rad] (:func:`candidate_rotations`) of ``h``'s prediction at
+        the weak step and the copies of ``h`` each at one, associated and solved (before ``h``
+        takes the step itself)."""
         cfg = self.cfg
-        live = np.flatnonzero(host.alive & ~host.retired)
+        live = np.flatnonzero(h.alive & ~h.retired)
         z = step.measurements.z_vehicle
         rots: list[float] = []
         if len(live) and len(z):
             u, Q = step.odometry.delta, step.odometry.cov
-            pred = host.pose.copy()
-            c = np.cos(pred[2]), np.sin(pred[2])
-            pred[:2] += [c[0] * u[0] - c[1] * u[1], c[1] * u[0] + c[0] * u[1]]
+            pred = h.pose.copy()
+            c, s_ = np.cos(pred[2]), np.sin(pred[2])
+            pred[:2] += [c * u[0] - s_ * u[1], s_ * u[0] + c * u[1]]
             pred[2] = wrap_angle(pred[2] + u[2])
-            cost = rigid_costs(pred, float(host.pose_cov[2, 2] + Q[2, 2]),
-                               host.pose_cov[:2, :2] + Q[:2, :2], z,
-                               step.measurements.R_vehicle, host.lines[live], self.new_gate)
+            cost = rigid_costs(pred, float(h.pose_cov[2, 2] + Q[2, 2]),
+                               h.pose_cov[:2, :2] + Q[:2, :2], z,
+                               step.measurements.R_vehicle, h.lines[live], self.new_gate)
             rots = candidate_rotations(cost, cfg.hypotheses - 1,
                                        np.deg2rad(cfg.hypothesis_separation_deg),
                                        cfg.hypothesis_prune)
-        twins = []
+        kids = []
         for d in rots:
-            t = host.clone()
+            t = h.clone()
             t._rotation = d
             try:
                 t.advance(step)
@@ -151,29 +168,31 @@ class Hypotheses:
                 continue
             finally:
                 t._rotation = 0.0
-            twins.append((d, t))
-        host.advance(step)
+            kids.append(t)
+        return rots, kids
+
+    def _distinct(self, h: _LineSmoother, kids: list[_LineSmoother]) -> list[_LineSmoother]:
+        """The copies of ``h`` whose solved heading is at least half the separation from
+        ``h``'s and from each other's (the others reached the same hypothesis)."""
+        half = 0.5 * np.deg2rad(self.cfg.hypothesis_separation_deg)
         kept: list[_LineSmoother] = []
-        half = 0.5 * np.deg2rad(cfg.hypothesis_separation_deg)
-        for _, t in twins:
-            if all(abs(wrap_angle(t.pose[2] - o.pose[2])) >= half for o in [host, *kept]):
+        for t in kids:
+            if all(abs(wrap_angle(t.pose[2] - o.pose[2])) >= half for o in [h, *kept]):
                 kept.append(t)
-        self.alts = kept
-        self.branched_at = host.n_poses - 1
-        self.branches.append({"step": int(step.index),
-                              "rotations_deg": [round(float(np.rad2deg(d)), 1) for d in rots],
-                              "kept": len(kept)})
+        return kept
 
     def _prune(self, host: _LineSmoother) -> None:
-        """Drop the hypotheses beyond ``hypothesis_prune`` of the best (all but the best
-        ``hypothesis_steps`` poses after the branch); the best becomes the smoother's state."""
+        """Drop the hypotheses beyond ``hypothesis_prune`` of the best and all but the best
+        ``hypotheses`` (all but the best ``hypothesis_steps`` poses after the live set's first
+        branch); the best becomes the smoother's state."""
         hyps = [host, *self.alts]
-        s = np.array([score(h, self.new_gate) for h in hyps])
+        s = np.array([score(h, self.new_cost) for h in hyps])
         best = int(np.argmin(s))
         if host.n_poses - self.branched_at > self.cfg.hypothesis_steps:
             keep = [best]
         else:
-            keep = [i for i in range(len(hyps)) if s[i] - s[best] <= self.cfg.hypothesis_prune]
+            keep = [int(i) for i in np.argsort(s, kind="stable")[:self.cfg.hypotheses]
+                    if s[i] - s[best] <= self.cfg.hypothesis_prune]
         self.pruned += len(hyps) - len(keep)
         holder = list(hyps)  # holder[i]: the object that holds hypothesis i's state
         if best != 0:
@@ -188,7 +207,7 @@ class Hypotheses:
         reported = host._trajectory
         host.__dict__, other.__dict__ = other.__dict__, host.__dict__
         host._mh, other._mh = self, None
-        host._trajectory = reported
+        host._trajectory, other._trajectory = reported, list(reported)  # not shared
         reported[-1] = host.pose.copy()
 
     def _keep_best(self, host: _LineSmoother) -> None:
@@ -200,7 +219,7 @@ class Hypotheses:
         """At the end: the best hypothesis becomes the smoother's state, the others leave."""
         if self.alts:
             hyps = [host, *self.alts]
-            best = int(np.argmin([score(h, self.new_gate) for h in hyps]))
+            best = int(np.argmin([score(h, self.new_cost) for h in hyps]))
             if best:
                 self._swap(host, hyps[best])
                 self.switches += 1
