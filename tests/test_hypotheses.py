@@ -1,0 +1,146 @@
+"""Multiple hypotheses at weak heading steps (backends/smoothers/hypotheses.py): the rigid score
+and its candidates, the solver copy, the pruning and swap on constructed hypotheses, and runs
+on the arena's ``nonlinear`` condition (a seed that locks onto the rotated map without them)."""
+
+import numpy as np
+import pytest
+
+from linesam.backends.smoothers import hypotheses as H
+from linesam.geometry.angles import wrap_angle
+from linesam.geometry.transforms import h as observe
+from test_smoothers import _preset_scenario, _run
+
+#: tuning seed (seed_roles: chosen nothing) whose isam2 locks onto the alias at step 11
+LOCKING_SEED = 100008
+
+
+def _heading_err_deg(est, step) -> float:
+    return float(np.rad2deg(wrap_angle(est.pose[2] - step.true_pose[2])))
+
+
+def test_candidate_rotations_are_separated_minima_within_the_margin():
+    cost = np.full(len(H.GRID), 50.0)
+    at = {0.0: 10.0, 60.0: 8.0, 65.0: 7.0, -60.0: 12.0, 120.0: 40.0, 30.0: 45.0}
+    for deg, c in at.items():
+        cost[np.argmin(np.abs(H.GRID - np.deg2rad(deg)))] = c
+    got = np.rad2deg(H.candidate_rotations(cost, 3, np.deg2rad(20.0), margin=20.0))
+    # 65 (lowest) hides 60 (within the separation); 120 is beyond the margin (10 + 20);
+    # no rotation itself is never a candidate
+    np.testing.assert_allclose(got, [65.0, -60.0], atol=1e-9)
+    assert H.candidate_rotations(cost, 1, np.deg2rad(20.0), 20.0) == [np.deg2rad(65.0)]
+
+
+def test_rigid_score_finds_the_true_rotation_and_the_symmetric_alias():
+    """A square room seen from its centre: a scan fits the map at the true heading and at the
+    room's 90 deg symmetry; the prior on the rotation orders them."""
+    lines = np.array([[5.0, 0.0], [5.0, np.pi / 2], [5.0, np.pi], [5.0, -np.pi / 2]])
+    true = np.array([0.0, 0.0, 0.3])
+    z = observe(true, lines[:2]).line  # two walls seen
+    R = np.tile(np.diag([0.01, 1e-3]), (2, 1, 1))
+    pred = true.copy()
+    pred[2] -= np.deg2rad(10.0)  # the prediction 10 deg off
+    cost = H.rigid_costs(pred, np.deg2rad(30.0) ** 2, np.zeros((2, 2)), z, R, lines, 13.8)
+    best = np.rad2deg(H.GRID[np.argmin(cost)])
+    assert abs(best - 10.0) <= 2.5
+    cands = np.rad2deg(H.candidate_rotations(cost, 3, np.deg2rad(20.0), 100.0))
+    assert any(abs(c - 10.0) <= 2.5 for c in cands)
+    assert any(abs(c - 100.0) <= 2.5 for c in cands) or any(abs(c + 80.0) <= 2.5 for c in cands)
+
+
+class _Fake:
+    """A hypothesis of known score (chi-square only)."""
+
+    def __init__(self, chi2: float, heading: float) -> None:
+        self.solver = type("S", (), {"chi2": lambda s, v=chi2: v})()
+        self.n_lines, self.dropped = 0, 0
+        self.pose = np.array([0.0, 0.0, heading])
+        self._trajectory = [np.zeros(3), self.pose.copy()]
+        self._mh = None
+        self.n_poses = 2
+
+
+def test_pruning_drops_the_unlikely_and_swaps_the_best_into_the_smoother():
+    from linesam.backends.smoothers.config import SmootherConfig
+
+    mh = H.Hypotheses(SmootherConfig(hypotheses=3, hypothesis_prune=20.0))
+    host, good, bad = _Fake(30.0, 0.0), _Fake(10.0, 1.0), _Fake(60.0, 2.0)
+    host._mh = mh
+    reported = host._trajectory
+    mh.alts = [good, bad]
+    mh._prune(host)
+    # the best (10) is the smoother's state now; the old host (30) is within 20 of it and
+    # lives on; 60 is beyond and leaves
+    assert host.solver.chi2() == 10.0 and host.pose[2] == 1.0
+    assert [a.solver.chi2() for a in mh.alts] == [30.0]
+    assert host._mh is mh and mh.alts[0]._mh is None
+    assert host._trajectory is reported and reported[-1][2] == 1.0  # what was reported
+    assert mh.switches == 1 and mh.pruned == 1
+    # after ``hypothesis_steps`` poses only the best is kept
+    host.n_poses = mh.branched_at + mh.cfg.hypothesis_steps + 1
+    mh._prune(host)
+    assert mh.alts == [] and host.solver.chi2() == 10.0
+
+
+def test_a_copy_of_the_smoother_is_independent():
+    """A copy advanced with the same steps ends where the original does; advancing a copy
+    differently leaves the original as a smoother never copied."""
+    sc = _preset_scenario("nonlinear", LOCKING_SEED, 30)
+    ref = _run("isam2", sc)
+    a = _run("isam2", _preset_scenario("nonlinear", LOCKING_SEED, 15))
+    b = a.clone()
+    c = a.clone()
+    c._rotation = 1.0  # a rotated hypothesis
+    c.advance(sc.steps[15])
+    for st in sc.steps[15:]:
+        a.advance(st)
+        b.advance(st)
+    np.testing.assert_array_equal(a.smoothed_isam2(), ref.smoothed_isam2())
+    np.testing.assert_array_equal(b.smoothed_isam2(), ref.smoothed_isam2())
+    assert abs(wrap_angle(c.pose[2] - a.solver.all_poses(16)[15, 2])) > 0.1
+
+
+def test_hypotheses_undo_the_lock_onto_the_rotated_map_and_batch_keeps_the_survivor():
+    """Without hypotheses isam2 locks onto the map rotated by about 60 deg at the return to
+    the origin of step 11 and stays there; with three, the rotated hypothesis loses as the
+    later scans arrive and the estimate ends on the truth. The covariances reported are
+    symmetric PSD; batch's online smoother keeps the same survivor (its record)."""
+    sc = _preset_scenario("nonlinear", LOCKING_SEED)
+    off = _run("isam2", sc)
+    assert abs(_heading_err_deg(off, sc.steps[-1])) > 30.0
+    from linesam.backends import Context, create
+
+    on = create("isam2", {"hypotheses": 3}, Context(initial_pose=sc.steps[0].true_pose))
+    for st in sc.steps:
+        on.step(st)
+        P = on.estimate().pose_cov
+        np.testing.assert_allclose(P, P.T, atol=1e-12)
+        assert np.linalg.eigvalsh(P).min() > 0.0
+    assert abs(_heading_err_deg(on, sc.steps[-1])) < 10.0
+    r = on.result()
+    assert r.diagnostics["mh_branches"] >= 1 and r.diagnostics["mh_switches"] >= 1
+    assert len(r.trajectory) == len(sc.steps)
+    for P in r.smoothed_covariances:
+        np.testing.assert_allclose(P, P.T, atol=1e-9)
+        assert np.linalg.eigvalsh(P).min() > 0.0
+    batch = _run("batch", sc, hypotheses=3)
+    assert [ids for _, ids, _, _ in batch.rec.scans] == [ids for _, ids, _, _ in on.rec.scans]
+    assert [ids for _, ids, _, _ in off.rec.scans] != [ids for _, ids, _, _ in on.rec.scans]
+    br = batch.result()
+    assert abs(np.rad2deg(wrap_angle(br.smoothed_trajectory[-1, 2]
+                                     - sc.steps[-1].true_pose[2]))) < 10.0
+
+
+def test_no_weak_step_no_hypothesis():
+    """The ``slam`` condition (odometry heading std 2 deg per step) has no weak step: with
+    hypotheses on, the estimates are those without, bit for bit."""
+    sc = _preset_scenario("slam", 3, 30)
+    off, on = _run("isam2", sc), _run("isam2", sc, hypotheses=3)
+    np.testing.assert_array_equal(off.smoothed_isam2(), on.smoothed_isam2())
+    assert on.result().diagnostics["mh_branches"] == 0
+
+
+@pytest.mark.parametrize("lag", [5])
+def test_the_fixed_lag_smoother_runs_one_hypothesis(lag):
+    sc = _preset_scenario("nonlinear", LOCKING_SEED, 15)
+    r = _run("isam2", sc, hypotheses=3, fixed_lag_steps=lag).result()
+    assert "hypotheses_note" in r.diagnostics and "mh_branches" not in r.diagnostics
