@@ -52,8 +52,23 @@ def run_seed(condition: str, seed: int, spec: str, lock_deg: float, weak_deg: fl
     sc = make_arena(exp.arena_for(condition), seed)
     name, cfg = parse_backend(spec)
     est = create(name, cfg, context_of(sc))
+    log: list[tuple[int, list[tuple[float, float]]]] = []  # hypotheses' (error, score)
+    mh = getattr(est, "_mh", None)
+    if mh is not None:  # each pruning's hypotheses: heading error against the truth, score
+        from linesam.backends.smoothers.hypotheses import score
+        prune, now = mh._prune, {}
+
+        def traced(host):
+            t = now["true"]
+            log.append((now["k"], [(float(np.rad2deg(T.pose_error(h.pose, t)[2])),
+                                    score(h, mh.new_cost)) for h in [host, *mh.alts]]))
+            prune(host)
+
+        mh._prune = traced
     err, nees, odo_std, at_origin, times, online = [], [], [], [], [], []
     for st in sc.steps:
+        if mh is not None:
+            now.update(true=st.true_pose, k=st.index)
         t0 = time.perf_counter()
         est.step(st)
         e = est.estimate()
@@ -79,6 +94,7 @@ def run_seed(condition: str, seed: int, spec: str, lock_deg: float, weak_deg: fl
     true = np.array([st.true_pose for st in sc.steps])
     weak = [int(k) for k in np.flatnonzero(np.array(odo_std) > weak_deg)]
     return {
+        "windows": _windows(log, lock_deg / 2),
         "seed": seed, "backend": spec, "locked": locked, "lock_step": lock_step,
         "lock_step_odo_std_deg": None if lock_step is None else odo_std[lock_step],
         "lock_step_at_origin": None if lock_step is None else at_origin[lock_step],
@@ -95,6 +111,25 @@ def run_seed(condition: str, seed: int, spec: str, lock_deg: float, weak_deg: fl
         "diagnostics": {k: v for k, v in res.diagnostics.items()
                         if isinstance(v, int | float | str) and k.startswith("mh_")},
     }
+
+
+def _windows(log: list, near_deg: float) -> list[dict[str, Any]]:
+    """The runs of consecutive steps with more than one hypothesis: first and last step,
+    whether one was within ``near_deg`` of the truth's heading at any step, and at the last
+    step the best's heading error and the score of the nearest-to-truth minus the best's."""
+    out, cur = [], []
+    for k, hs in [*log, (None, None)]:
+        if cur and (k is None or k != cur[-1][0] + 1):
+            last = cur[-1][1]
+            near = min(last, key=lambda e: abs(e[0]))
+            best = min(last, key=lambda e: e[1])
+            out.append({"from": cur[0][0], "to": cur[-1][0],
+                        "truth_present": any(abs(e[0]) < near_deg for _, h in cur for e in h),
+                        "best_err_deg": best[0], "truth_minus_best": near[1] - best[1]})
+            cur = []
+        if k is not None:
+            cur.append((k, hs))
+    return out
 
 
 def summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
@@ -136,6 +171,10 @@ def main() -> None:
                       f" deg, locked from step {r['lock_step']} (odometry heading std "
                       f"{r['lock_step_odo_std_deg']:.1f} deg, return to origin "
                       f"{r['lock_step_at_origin']}); weak steps {r['weak_steps']}")
+                for w in r["windows"]:
+                    print(f"    hypotheses steps {w['from']}-{w['to']}: one near the truth "
+                          f"{w['truth_present']}, best's error {w['best_err_deg']:+.0f} deg, "
+                          f"nearest-to-truth minus best score {w['truth_minus_best']:+.1f}")
     if a.out:
         with open(a.out, "w") as f:
             json.dump(out, f, indent=1)
