@@ -6,6 +6,7 @@ Per seed, ``ekf`` and ``ukf`` are run twice on the same stream:
 * ``own``: with their own association; every pairing of a measurement with an existing line is
   checked against the truth: a line's label is the truth id of the measurement that started it
   (1-4 the walls, 5 the arc), and a pairing is *wrong* when the measurement's truth id differs;
+  a *duplicate* is a line started for a wall that already has one (a missed pairing);
 * ``oracle``: with the truth's association (the association component replaced, in this
   process only, by one that pairs each measurement with the line of its wall, an arc measurement
   with the nearest arc line within the individual gate, and starts a line otherwise), so that
@@ -71,7 +72,7 @@ def run_seed(condition: str, seed: int, name: str, oracle: bool, lock_deg: float
     sc = make_arena(ExperimentConfig.from_mapping({}, "slam").arena_for(condition), seed)
     est = create(name, {}, context_of(sc))
     label: dict[int, int] = {}  # stable line id -> truth id of its first measurement
-    wrong = pairs = 0
+    wrong = pairs = duplicates = 0
     poses, nees, err = [], [], []
     _STATE["oracle"] = oracle
     for st in sc.steps:
@@ -87,6 +88,7 @@ def run_seed(condition: str, seed: int, name: str, oracle: bool, lock_deg: float
                 wrong += int(label[int(ids_before[j])] != truth[i])
             new_ids = np.asarray(est.filter.ids)[len(ids_before):]
             for j, i in zip(new_ids, np.flatnonzero(asg.new), strict=True):
+                duplicates += int(truth[i] != ARC and truth[i] in label.values())
                 label[int(j)] = int(truth[i])
         e = est.estimate()
         poses.append(e.pose.copy())
@@ -95,7 +97,8 @@ def run_seed(condition: str, seed: int, name: str, oracle: bool, lock_deg: float
     true = np.array([st.true_pose for st in sc.steps])
     return {"seed": seed, "backend": name, "oracle": oracle,
             "ate_m": T.ate(np.array(poses), true)[0], "mean_nees": T.nees_consistency(nees)[0],
-            "locked": abs(err[-1]) > lock_deg, "pairs": pairs, "wrong": wrong}
+            "locked": abs(err[-1]) > lock_deg, "pairs": pairs, "wrong": wrong,
+            "duplicates": duplicates}
 
 
 def main() -> None:
@@ -118,10 +121,20 @@ def main() -> None:
                   f"mean ATE {np.mean(by[name]):.3f} m, mean NEES "
                   f"{np.mean([x['mean_nees'] for x in r]):.2f}, wrong pairings "
                   f"{sum(x['wrong'] for x in r)}/{sum(x['pairs'] for x in r)}, seeds with any "
-                  f"{sum(x['wrong'] > 0 for x in r)}")
+                  f"{sum(x['wrong'] > 0 for x in r)}, duplicate lines "
+                  f"{sum(x['duplicates'] for x in r)} (seeds with any "
+                  f"{sum(x['duplicates'] > 0 for x in r)})")
         d = by["ukf"] - by["ekf"]
         print(f"{a.condition} {mode}: UKF - EKF ATE mean {d.mean():+.4f} m (std {d.std():.4f}),"
               f" UKF better in {int((d < 0).sum())}/{len(d)}")
+        r = {(x["backend"], x["seed"]): x for x in rows if x["oracle"] == oracle}
+        clean = [s for s in seeds if all(r[b, s]["wrong"] == 0 and r[b, s]["duplicates"] == 0
+                                         for b in ("ekf", "ukf"))]
+        if clean:
+            dc = np.array([r["ukf", s]["ate_m"] - r["ekf", s]["ate_m"] for s in clean])
+            print(f"  seeds where neither made a wrong pairing or a duplicate: {len(clean)}; "
+                  f"UKF - EKF ATE mean {dc.mean():+.4f} m (std {dc.std():.4f}), UKF better in "
+                  f"{int((dc < 0).sum())}")
     if a.out:
         with open(a.out, "w") as f:
             json.dump(rows, f, indent=1)
