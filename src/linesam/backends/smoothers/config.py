@@ -112,7 +112,9 @@ class SmootherConfig(SLAMConfig):
       plus ``hypothesis_new_cost`` per measurement that started a line or was dropped; one whose
       score exceeds the best's by more than ``hypothesis_prune`` leaves, and
       ``hypothesis_steps`` poses after the branch (or at the next weak step, or at the end)
-      only the best is kept. The estimate, the record (and so ``batch``) are the best's.
+      only the best is kept. The estimate, the record (and so ``batch``) are the best's; while
+      several live, the reported one changes only for a score lower by more than
+      ``hypothesis_switch``.
     """
 
     optimizer: Literal["lm", "gn", "dogleg", "gnc"] = "lm"
@@ -153,3 +155,4 @@ class SmootherConfig(SLAMConfig):
     hypothesis_prune: Annotated[float, Range(0.0, 1e9)] = 20.0
     hypothesis_steps: Annotated[int, Range(1, 10_000_000)] = 10
     hypothesis_new_cost: Annotated[float, Range(0.0, 1e6)] = 13.8
+    hypothesis_switch: Annotated[float, Range(0.0, 1e9)] = 0.0

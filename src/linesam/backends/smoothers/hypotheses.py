@@ -15,9 +15,11 @@ live hypothesis. Score of a hypothesis (:func:`score`): its graph's chi-square a
 measurement that started a line or was dropped (so a hypothesis cannot gain by explaining less); all
 hypotheses hold the same measurements, so the scores compare. After each step a hypothesis
 whose score exceeds the best's by more than ``hypothesis_prune`` leaves; ``hypothesis_steps``
-poses after the branch, at the next weak step and at the end only the best is kept. The best
-hypothesis is always the smoother's own state (its estimate, record and so ``batch``'s start),
-the others are held by :class:`Hypotheses`. Angles in radians, map frame, counter-clockwise.
+poses after the branch, at the next weak step and at the end only the best is kept. The
+reported hypothesis is the smoother's own state (its estimate, record and so ``batch``'s
+start), the others are held by :class:`Hypotheses`; while several live, another becomes the
+smoother's state only when its score is lower by more than ``hypothesis_switch`` (0: the best
+always). Angles in radians, map frame, counter-clockwise.
 """
 
 from __future__ import annotations
@@ -193,6 +195,8 @@ class Hypotheses:
         else:
             keep = [int(i) for i in np.argsort(s, kind="stable")[:self.cfg.hypotheses]
                     if s[i] - s[best] <= self.cfg.hypothesis_prune]
+            if 0 in keep and s[0] - s[best] <= self.cfg.hypothesis_switch:
+                best = 0  # the reported hypothesis stays until another beats it clearly
         self.pruned += len(hyps) - len(keep)
         holder = list(hyps)  # holder[i]: the object that holds hypothesis i's state
         if best != 0:
