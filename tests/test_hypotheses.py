@@ -144,3 +144,21 @@ def test_the_fixed_lag_smoother_runs_one_hypothesis(lag):
     sc = _preset_scenario("nonlinear", LOCKING_SEED, 15)
     r = _run("isam2", sc, hypotheses=3, fixed_lag_steps=lag).result()
     assert "hypotheses_note" in r.diagnostics and "mh_branches" not in r.diagnostics
+
+
+def test_the_reported_hypothesis_changes_only_for_a_clear_margin():
+    """``hypothesis_switch``: a hypothesis lower by less than the margin is kept alive but
+    does not become the smoother's state; lower by more, it does."""
+    from linesam.backends.smoothers.config import SmootherConfig
+
+    mh = H.Hypotheses(SmootherConfig(hypotheses=3, hypothesis_prune=50.0, hypothesis_switch=25.0))
+    host, close = _Fake(30.0, 0.0), _Fake(10.0, 1.0)
+    host._mh = mh
+    mh.alts = [close]
+    mh._prune(host)
+    assert host.solver.chi2() == 30.0 and mh.alts == [close] and mh.switches == 0
+    clear = _Fake(1.0, 2.0)
+    mh.alts = [close, clear]
+    mh._prune(host)
+    assert host.solver.chi2() == 1.0 and mh.switches == 1
+    assert sorted(a.solver.chi2() for a in mh.alts) == [10.0, 30.0]
