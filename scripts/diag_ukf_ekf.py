@@ -17,6 +17,13 @@ Printed per back-end and mode: locked seeds (final heading error > ``--lock-deg`
 (mean, seeds the UKF is better).
 
     PYTHONPATH=src nice -n 10 .venv/bin/python scripts/diag_ukf_ekf.py --seeds 1000-1049
+
+Measured at f660ec9 on ``nonlinear`` seeds 1000-1049: own association: ekf locked 18, ukf 16,
+mean ATE 0.726 vs 0.815 m, wrong pairings 520/4356 vs 483/4322, duplicate lines 41 vs 56; the
+three seeds of largest difference give +0.079 of the +0.090 m mean. The truth's association:
+both locked 0, mean ATE 0.290 vs 0.290 m, mean NEES 3.97 vs 3.88, UKF - EKF -0.0007 m (std
+0.0153), the UKF better in 23 of 50: the deficit is the association's, and with it right the
+UKF is not better than the EKF here.
 """
 
 from __future__ import annotations
