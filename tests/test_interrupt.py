@@ -1,5 +1,6 @@
-"""Ctrl-C on `run`, `sweep`, `marina` and `attention`: exit 130 within 0.5 s of SIGINT, with no
-child process alive at exit, and nothing partial left in --out.
+"""Ctrl-C on `run`, `sweep` (local and Dask executors), `marina` and `attention`: exit 130
+within 0.5 s of SIGINT, with no process of the command alive at exit, and nothing partial left
+in --out.
 
 Each case starts the real command in a subprocess, waits until it is in the middle of its work
 (a first result file, or for the marina the sonar simulation under way), records the command's
@@ -53,7 +54,7 @@ def interrupt(args: list[str], out: Path, ready=_started, timeout: float = 300.0
     cmd = [sys.executable, "-m", "linesam", *args, "--out", str(out), "--quiet"]
     # a shell's background job inherits SIGINT ignored; give the child the default disposition
     p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                         env={**os.environ, "PYTHONUNBUFFERED": "1"},
+                         env={**os.environ, "PYTHONUNBUFFERED": "1", MARK: str(out)},
                          preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         t0 = time.monotonic()
@@ -62,6 +63,7 @@ def interrupt(args: list[str], out: Path, ready=_started, timeout: float = 300.0
         assert p.poll() is None, f"finished before the interrupt: {p.communicate()[1]}"
         assert ready(out), "did not get under way in time"
         kids = psutil.Process(p.pid).children(recursive=True)
+        assert p.pid in _marked(str(out)), "the environment mark is not seen: no check"
         t = time.monotonic()
         p.send_signal(signal.SIGINT)
         rc = p.wait(timeout=30)
@@ -70,6 +72,25 @@ def interrupt(args: list[str], out: Path, ready=_started, timeout: float = 300.0
         if p.poll() is None:
             p.kill()
     return rc, took, kids, p.stderr.read()
+
+
+#: an environment variable every process the command starts inherits (any start method)
+MARK = "LINESAM_TEST_INTERRUPT"
+
+
+def _marked(value: str) -> list[int]:
+    """The live processes whose environment has ``MARK=value``: the command's descendants,
+    also those it started after the interrupt (a relaunched resource tracker) or whose
+    parent died (re-parented)."""
+    found = []
+    for proc in psutil.process_iter():
+        try:
+            if (proc.environ().get(MARK) == value
+                    and proc.status() != psutil.STATUS_ZOMBIE):
+                found.append(proc.pid)
+        except psutil.Error:
+            pass
+    return found
 
 
 def _alive(procs: list[psutil.Process]) -> list[int]:
@@ -85,7 +106,7 @@ def _alive(procs: list[psutil.Process]) -> list[int]:
 
 def _check(rc: int, took: float, kids: list[psutil.Process], err: str, out: Path,
            workers: bool) -> None:
-    alive = _alive(kids)  # at once: the command has exited
+    alive = _alive(kids) + _marked(str(out))  # at once: the command has exited
     print(f"SIGINT -> exit {took:.3f} s, {len(kids)} descendants, alive {alive}")
     assert rc == 130, err
     assert took < BUDGET_S, (took, err)
@@ -134,3 +155,18 @@ def test_ctrl_c_marina(tmp_path):
                      "--max-steps", "20"], out, ready=_simulating)
     _check(*res, out, workers=False)
     assert not out.exists()  # created by the run, interrupted: removed with the partial log
+
+
+def test_ctrl_c_sweep_dask(tmp_path):
+    """The local Dask cluster: its worker processes (started by in-process nannies) are
+    killed, the resource tracker stopped, and no log line of Dask's is printed."""
+    pytest.importorskip("distributed")
+    cfg = tmp_path / "s.toml"
+    cfg.write_text(SWEEP_TOML)
+    out = tmp_path / "o"
+    res = interrupt(["sweep", "--config", str(cfg), "--executor", "dask", "--jobs", "2"], out)
+    _check(*res, out, workers=True)
+    lines = res[3].splitlines()
+    assert len(lines) == 2 and lines[0].endswith(" of 12 runs complete; the same command "
+                                                 "resumes"), res[3]  # nothing of Dask's
+

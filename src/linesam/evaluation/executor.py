@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import logging
 import os
 import signal
 import threading
@@ -129,11 +130,13 @@ def kill_descendants(procs: list, timeout: float = KILL_WAIT_S) -> int:
 
 
 @contextlib.contextmanager
-def _kill_on_sigint(known: list, exclude: set[int]) -> Iterator[None]:
+def _kill_on_sigint(known: list, exclude: set[int],
+                    before: Callable[[], None] | None = None) -> Iterator[None]:
     """While the body runs, Ctrl-C first SIGKILLs the workers in ``known`` (the pool's
     processes as last seen; else looked up, but ``exclude``), without waiting, then raises
-    :class:`KeyboardInterrupt`: the caller's abort then only reaps them. Only where Python's
-    default handler is installed (the main thread, SIGINT not ignored)."""
+    :class:`KeyboardInterrupt`: the caller's abort then only reaps them. ``before`` is called
+    first (a Dask nanny told not to restart its worker). Only where Python's default handler
+    is installed (the main thread, SIGINT not ignored)."""
     if (threading.current_thread() is not threading.main_thread()
             or signal.getsignal(signal.SIGINT) is not signal.default_int_handler):
         yield
@@ -142,6 +145,8 @@ def _kill_on_sigint(known: list, exclude: set[int]) -> Iterator[None]:
     def handler(signum, frame):
         import psutil
 
+        if before is not None:
+            before()
         if not known:  # before the first result: the workers may still be starting
             known.extend(descendants(exclude))
         for p in known:
@@ -155,6 +160,16 @@ def _kill_on_sigint(known: list, exclude: set[int]) -> Iterator[None]:
         yield
     finally:
         signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
+def _stop_resource_tracker() -> None:
+    """Stop this process's ``multiprocessing`` resource tracker (started for the Dask
+    nannies' worker processes) and wait for it: it unlinks what is still registered with it
+    and exits. One is started again if something registers a resource later."""
+    from multiprocessing import resource_tracker
+
+    with contextlib.suppress(Exception):
+        resource_tracker._resource_tracker._stop()
 
 
 def _keyed(fn: Callable, key: Any, args: tuple) -> tuple[Any, Any]:
@@ -232,23 +247,44 @@ class LocalExecutor(Executor):
 @register
 class DaskExecutor(Executor):
     """A Dask cluster: ``scheduler`` is its address (``tcp://host:8786``), or a
-    ``distributed.Client``/``LocalCluster`` object; without either, a local cluster is
-    started."""
+    ``distributed.Client``/``LocalCluster`` object; without either, a local cluster of
+    ``jobs`` worker processes is started here (and closed by :meth:`close`).
+
+    Ctrl-C or a failure aborts: queued and running tasks are cancelled; on the local cluster
+    started here its nannies are first told not to restart their workers, then the worker
+    processes are SIGKILLed and reaped (Dask's own shutdown would ask a busy worker to stop
+    and wait 4 s before it kills it), and :meth:`close` then only tears down the in-process
+    scheduler and nannies. Workers of a remote cluster are not this process's to kill: their
+    tasks are cancelled."""
 
     name = "dask"
 
     def __init__(self, jobs: int | None = None, scheduler: Any = None) -> None:
         try:
-            from distributed import Client
+            from distributed import Client, LocalCluster
         except ImportError:
             raise ConfigError("--executor dask needs the dask extra: pip install "
                               "'linesam[dask]'") from None
         self._own = not hasattr(scheduler, "submit")
+        self._cluster = None  # the LocalCluster started here
+        self._before: set[int] = set()
+        self._procs: list = []  # the local cluster's processes (psutil), as last seen
+        self._aborted = False
         if hasattr(scheduler, "submit"):
             self.client = scheduler
         elif scheduler is None:
-            self.client = Client(n_workers=jobs or os.cpu_count() or 1, threads_per_worker=1,
-                                 processes=True, dashboard_address=None)
+            import psutil
+
+            self._before = {p.pid for p in psutil.Process().children(recursive=True)}
+            try:
+                self._cluster = LocalCluster(n_workers=jobs or os.cpu_count() or 1,
+                                             threads_per_worker=1, processes=True,
+                                             dashboard_address=None)
+                self.client = Client(self._cluster)
+            except BaseException:  # Ctrl-C while it starts: no worker outlives the command
+                kill_descendants(descendants(self._before))
+                raise
+            self._procs = descendants(self._before)
         else:
             try:
                 self.client = Client(scheduler, timeout="10s")
@@ -259,26 +295,62 @@ class DaskExecutor(Executor):
         self.client.register_worker_callbacks(
             functools.partial(bayes_tree_patch.enable, "a dask worker"))
 
+    def _no_restart(self) -> None:
+        """Tell the local cluster's nannies that their workers going away is no failure (so
+        they do not start new ones when this process kills them)."""
+        if self._cluster is not None:
+            for nanny in list(self._cluster.workers.values()):
+                with contextlib.suppress(AttributeError):
+                    nanny.close_gracefully(reason="linesam: aborted")
+
     def map_unordered(self, fn, tasks):
         from distributed import as_completed
 
         keys = {}
-        for key, args in tasks:
-            fut = self.client.submit(fn, *args, pure=False)
-            keys[fut.key] = key
-            self._futures.append(fut)
-        for fut in as_completed(self._futures):
-            yield keys[fut.key], fut.result()
+        with contextlib.ExitStack() as stack:
+            if self._cluster is not None:
+                stack.enter_context(_kill_on_sigint(self._procs, self._before, self._no_restart))
+            try:
+                for key, args in tasks:
+                    fut = self.client.submit(fn, *args, pure=False)
+                    keys[fut.key] = key
+                    self._futures.append(fut)
+                for fut in as_completed(self._futures):
+                    yield keys[fut.key], fut.result()
+            except BaseException:
+                self.abort()
+                raise
         self._futures = []
 
     def abort(self) -> None:
+        """Cancel the queued and running tasks; on the local cluster started here, kill and
+        reap its worker processes too (see the class doc)."""
+        if self._cluster is not None and not self._aborted:
+            self._aborted = True
+            self._no_restart()
+            # the scheduler's and nannies' warnings about the lost workers are this abort
+            logging.getLogger("distributed").setLevel(logging.CRITICAL)
+            # the workers, not the resource tracker: the semaphores of the nannies' queues
+            # are still registered with it (stopped in close(), which unlinks them)
+            kill_descendants([p for p in descendants(self._before) if not _is_tracker(p)])
         if self._futures:
-            self.client.cancel(self._futures, force=True)
+            if self._cluster is None:  # its workers are gone: nothing to tell them
+                self.client.cancel(self._futures, force=True)
             self._futures = []
 
     def close(self) -> None:
-        if self._own:
-            self.client.close()
+        """Disconnect; a local cluster started here is closed (after an abort, at once: its
+        workers are dead, and whatever is left of it is killed)."""
+        if not self._own:
+            return
+        timeout = 1 if self._aborted else None
+        with contextlib.suppress(Exception):
+            self.client.close(timeout=timeout)
+        if self._cluster is not None:
+            with contextlib.suppress(Exception):
+                self._cluster.close(timeout=timeout)
+            _stop_resource_tracker()
+            kill_descendants(descendants(self._before))  # none normally
 
     def describe(self) -> str:
         return f"dask ({self.client.scheduler.address})"
