@@ -326,16 +326,50 @@ def test_a_failed_run_removes_what_it_created_and_nothing_else(tmp_path, monkeyp
     (out / "results.json").write_text("{}\n")
     assert main([*RUN, "--out", str(out)]) == 2
     assert sorted(p.name for p in out.iterdir()) == ["notes.txt", "results.json"]
-    # many seeds: complete seed files stay (a rerun resumes), the rest goes
-    monkeypatch.setattr(outputs, "write_report", broken)
+    # many seeds, failing after the runs: everything goes, the complete seed files too (the
+    # error says so, in its one line) ...
     seeds = tmp_path / "seeds"
+    capsys.readouterr()
     assert main([*RUN, "--seeds", "0-1", "--out", str(seeds)]) == 2
+    err = capsys.readouterr().err
+    assert err == ("linesam: error: the report failed; removed the 2 complete result files it "
+                   "wrote with the rest (--keep-runs keeps them for the same command to "
+                   "resume)\n"), err
+    assert not seeds.exists()
+    # ... unless --keep-runs: then they stay, and the same command resumes from them
+    assert main([*RUN, "--seeds", "0-1", "--keep-runs", "--out", str(seeds)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.endswith("; kept the 2 complete result files it wrote "
+                                                 "(--keep-runs): the same command resumes "
+                                                 "from them\n"), err
     assert sorted(p.relative_to(seeds).as_posix() for p in seeds.rglob("*")) == [
         "runs", "runs/seed-0000.json", "runs/seed-0001.json"]
     monkeypatch.undo()
-    capsys.readouterr()
     assert main([*RUN, "--seeds", "0-1", "--out", str(seeds)]) == 0
     assert capsys.readouterr().err == ""  # both reused, no warning
+
+
+def test_a_failed_run_puts_back_the_files_it_replaced(tmp_path, monkeypatch, capsys):
+    """A second run into a finished run's folder that fails half-way leaves the first run's
+    files as they were (content and all), and removes the ones only it wrote."""
+    import linesam.report.outputs as outputs
+
+    out = tmp_path / "o"
+    assert main([*RUN, "--seeds", "0-1", "--out", str(out)]) == 0
+    before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    (out / "runs" / "seed-0001.json").unlink()  # recomputed by the next run
+
+    def broken(*args, **kwargs):
+        raise LinesamError("the report failed")
+
+    monkeypatch.setattr(outputs, "write_report", broken)
+    # another configuration: every seed file and aggregate.json is replaced, then it fails
+    assert main([*RUN[:1], "--steps", "3", *RUN[3:], "--seeds", "0-1", "--out", str(out)]) == 2
+    assert "the report failed" in capsys.readouterr().err
+    after = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    del before[out / "runs" / "seed-0001.json"]
+    assert after == before  # seed 0 and aggregate.json back as they were; seed 1 removed
+    assert not [p for p in out.rglob(".*")]  # no copy of an old content left behind
 
 
 def test_a_failed_marina_run_removes_its_simulated_sonar_log(tmp_path, monkeypatch, capsys):

@@ -5,12 +5,23 @@ fails half-way never leaves a truncated result file behind. Temporary names hold
 pid and a random part (``.NAME.linesam-PID-RANDOM.tmp``, created exclusively), so no other
 file can be mistaken for one; a writer removes only its own.
 
-:func:`output_run` holds one command's output folder: one run at a time per folder (an advisory
-``fcntl`` lock on ``.linesam.lock``, which the kernel releases when its holder dies, so a stale
-lock file is simply taken over), and a record of what the run created (files, folders). If the
-run fails (an exception, a user error, Ctrl-C) it removes exactly those, except the files it
-marked to keep (complete per-seed results, which a rerun resumes from), and the folder itself
-if the run created it and it is empty again. It never removes anything it did not create.
+:func:`output_run` holds one command's output folder, :func:`output_files` one command's
+output files (``--out FILE``): one run at a time per folder or file (an advisory ``fcntl``
+lock on ``.linesam.lock`` in the folder, ``.NAME.linesam.lock`` beside a file; the kernel
+releases it when its holder dies, so a stale lock file is simply taken over), and a record of
+what the run created (files, folders). It never removes anything it did not create. If the run
+does not succeed it removes what it created, and the folders it created once they are empty
+again, with one exception, the files marked with :func:`keep_on_failure` (complete, sealed
+per-seed results, which the same command resumes from):
+
+* interrupted (Ctrl-C, :class:`KeyboardInterrupt`): those files are kept;
+* failed (any other exception, a user error included): removed too, unless the run was
+  started with :func:`keeping_runs` (``--keep-runs``). A failure is most often one that the
+  same command meets again (a bad input, a bug), so by default it leaves nothing behind.
+
+A file that existed before and that the run replaced (an earlier run's result) gets its old
+content back (kept under a temporary name, a hard link, until the run ends), so a failed run
+leaves ``--out`` as it found it, but for the kept files.
 """
 
 from __future__ import annotations
@@ -23,6 +34,8 @@ import fcntl
 import json
 import math
 import os
+import secrets
+import shutil
 import sys
 import tempfile
 from collections.abc import Iterator
@@ -46,13 +59,38 @@ class OutputRun:
     files: list[Path] = field(default_factory=list)
     dirs: list[Path] = field(default_factory=list)
     kept: set[Path] = field(default_factory=set)
+    #: files that existed before and this run replaced: (file, hard link to its old content)
+    replaced: list[tuple[Path, Path]] = field(default_factory=list)
 
-    def remove_files(self) -> None:
-        """Remove the files this run created, newest first, except those marked to keep."""
+    def remove_files(self, keep: bool = True) -> int:
+        """Remove the files this run created, newest first, except (``keep``) those marked to
+        keep; returns how many of the marked ones it removed."""
+        removed = 0
         for p in reversed(self.files):
-            if p not in self.kept:
-                with contextlib.suppress(FileNotFoundError):
-                    p.unlink()
+            if keep and p in self.kept:
+                continue
+            with contextlib.suppress(FileNotFoundError):
+                p.unlink()
+                removed += p in self.kept
+        return removed
+
+    def restore(self, keep: bool = True) -> None:
+        """Put back the earlier content of every file this run replaced, except (``keep``)
+        those marked to keep; their copies of the old content are removed."""
+        for target, old in reversed(self.replaced):
+            with contextlib.suppress(FileNotFoundError):
+                if keep and target in self.kept:
+                    old.unlink()
+                else:
+                    os.replace(old, target)
+        self.replaced.clear()
+
+    def drop_backups(self) -> None:
+        """The run succeeded: forget the old content of the files it replaced."""
+        for _, old in self.replaced:
+            with contextlib.suppress(FileNotFoundError):
+                old.unlink()
+        self.replaced.clear()
 
     def remove_dirs(self) -> None:
         """Remove the folders this run created that are empty, deepest first."""
@@ -63,6 +101,19 @@ class OutputRun:
 
 _CURRENT: contextvars.ContextVar[OutputRun | None] = contextvars.ContextVar(
     "linesam_output_run", default=None)
+_KEEP_RUNS: contextvars.ContextVar[bool] = contextvars.ContextVar("linesam_keep_runs",
+                                                                  default=False)
+
+
+@contextlib.contextmanager
+def keeping_runs(keep: bool = True) -> Iterator[None]:
+    """Runs started inside keep their :func:`keep_on_failure` files when they fail with an
+    error too, not only when interrupted (``--keep-runs``)."""
+    token = _KEEP_RUNS.set(keep)
+    try:
+        yield
+    finally:
+        _KEEP_RUNS.reset(token)
 
 
 def note_created(path: str | Path) -> None:
@@ -73,8 +124,32 @@ def note_created(path: str | Path) -> None:
         run.files.append(p)
 
 
+def _back_up(target: Path) -> None:
+    """Before ``target`` (which exists) is replaced in the current run: keep its content
+    under a temporary name (a hard link; a copy where the file system has none), so that a
+    failed run puts it back. Once per file and run; never for a file the run created."""
+    run = _CURRENT.get()
+    p = target.absolute()
+    if run is None or p in run.files or any(t == p for t, _ in run.replaced):
+        return
+    for _ in range(10):
+        old = p.parent / f"{temp_name(p)}{secrets.token_hex(6)}.old"
+        try:
+            try:
+                os.link(p, old)
+            except OSError as exc:
+                if exc.errno == errno.EEXIST:
+                    continue
+                shutil.copy2(p, old)  # no hard links here
+        except FileNotFoundError:  # gone meanwhile: nothing to put back
+            return
+        run.replaced.append((p, old))
+        return
+
+
 def keep_on_failure(path: str | Path) -> None:
-    """Keep ``path`` even if the current run fails (a complete result a rerun resumes from)."""
+    """Keep ``path`` if the current run is interrupted (or fails, with :func:`keeping_runs`):
+    a complete result the same command resumes from."""
     run = _CURRENT.get()
     if run is not None:
         run.kept.add(Path(path).absolute())
@@ -126,6 +201,8 @@ def atomic_path(path: str | Path, suffix: str = "") -> Iterator[Path]:
         os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the file normal permissions
         if not os.path.lexists(target):
             note_created(target)
+        elif os.path.isfile(target):
+            _back_up(target)
         os.replace(tmp, target)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
@@ -182,12 +259,23 @@ def _holder(text: str) -> dict[str, Any]:
     return info if isinstance(info, dict) else {}
 
 
-def _lock(folder: Path, command: str) -> tuple[int, Path]:
-    """Take ``folder``'s lock (a non-blocking ``flock``) and write who holds it; raise a
-    :class:`LinesamError` naming the holder if another process has it."""
-    path = folder / LOCK_NAME
+def lock_path(target: Path, is_file: bool = False) -> Path:
+    """The lock file of an output folder (``.linesam.lock`` in it) or of an output file
+    (``.NAME.linesam.lock`` beside it)."""
+    return target.parent / f".{target.name}{LOCK_NAME}" if is_file else target / LOCK_NAME
+
+
+def _lock(target: Path, command: str, is_file: bool = False) -> tuple[int, Path]:
+    """Take the lock of ``target`` (a folder, or a file with ``is_file``; a non-blocking
+    ``flock``) and write who holds it; raise a :class:`LinesamError` naming the holder if
+    another process has it."""
+    path = lock_path(target, is_file)
     for _ in range(10):  # retried if the file was replaced between open() and flock()
-        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+        try:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+        except OSError as exc:
+            raise LinesamError(f"output folder {path.parent} cannot be written: "
+                               f"{exc.strerror or exc}") from None
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError as exc:
@@ -199,7 +287,7 @@ def _lock(folder: Path, command: str) -> tuple[int, Path]:
             os.close(fd)
             who = (f"pid {info.get('pid', '?')}, `{info.get('command', '?')}`, started "
                    f"{info.get('started', '?')}") if info else "details not yet written"
-            raise LinesamError(f"{folder} is in use by another linesam run ({who}); wait for "
+            raise LinesamError(f"{target} is in use by another linesam run ({who}); wait for "
                                "it to finish or give another --out") from None
         try:
             same = os.stat(path).st_ino == os.fstat(fd).st_ino
@@ -226,26 +314,82 @@ def _unlock(fd: int, path: Path) -> None:
     os.close(fd)
 
 
+def _finish(run: OutputRun, exc: BaseException | None) -> None:
+    """Remove what ``run`` created unless it succeeded (``exc`` is ``None``) and put back what
+    it replaced; see the module doc for the files marked to keep. A failure's message (a
+    :class:`LinesamError`'s, still one line; else a note on stderr) says what became of the
+    complete result files."""
+    if exc is None:
+        run.drop_backups()
+        return
+    interrupted = isinstance(exc, KeyboardInterrupt)
+    keep = interrupted or _KEEP_RUNS.get()
+    removed = run.remove_files(keep=keep)
+    run.restore(keep=keep)
+    kept = sum(p.is_file() for p in run.kept) if keep and not interrupted else 0
+    note = ""
+    if kept:
+        note = (f"kept the {kept} complete result file{'s' if kept > 1 else ''} it wrote "
+                "(--keep-runs): the same command resumes from them")
+    elif removed:
+        note = (f"removed the {removed} complete result file{'s' if removed > 1 else ''} it "
+                "wrote with the rest (--keep-runs keeps them for the same command to resume)")
+    if not note:
+        return
+    if isinstance(exc, LinesamError) and exc.args:
+        exc.args = (f"{exc.args[0]}; {note}", *exc.args[1:])
+    else:
+        print(f"linesam: note: the failed run {note}", file=sys.stderr)
+
+
+@contextlib.contextmanager
+def _held(run: OutputRun, command: str, targets: list[tuple[Path, bool]]) -> Iterator[OutputRun]:
+    """``run`` current while the body runs, ``targets`` (path, is a file) created and locked;
+    cleaned up after (:func:`_finish`), locks released, empty created folders removed."""
+    token = _CURRENT.set(run)
+    locks: list[tuple[int, Path]] = []
+    exc: BaseException | None = None
+    try:
+        for target, is_file in targets:
+            folder = target.parent if is_file else target
+            try:
+                make_dirs(folder)
+            except OSError as exc:
+                raise LinesamError(f"output folder {folder} cannot be written: "
+                                   f"{exc.strerror or exc}") from None
+            locks.append(_lock(target, command, is_file))  # first: a refused run writes nothing
+            ensure_writable_dir(folder)
+        yield run
+    except BaseException as e:
+        exc = e
+        raise
+    finally:
+        _CURRENT.reset(token)
+        _finish(run, exc)
+        for fd, path in reversed(locks):
+            _unlock(fd, path)
+        if exc is not None:
+            run.remove_dirs()  # the folder too, if this run created it and it is empty
+
+
 @contextlib.contextmanager
 def output_run(folder: str | Path, command: str) -> Iterator[OutputRun]:
     """Hold ``folder`` for one run (see the module doc): created if needed, locked against
     other runs (a :class:`LinesamError` naming the other run's pid, command and start time),
     and cleaned of what this run created if the body raises anything."""
     folder = Path(folder)
-    run = OutputRun(folder.absolute())
-    token = _CURRENT.set(run)
-    fd = None
-    ok = False
-    try:
-        ensure_writable_dir(folder)
-        fd, lock_path = _lock(folder, command)
+    with _held(OutputRun(folder.absolute()), command, [(folder, False)]) as run:
         yield run
-        ok = True
-    finally:
-        _CURRENT.reset(token)
-        if not ok:
-            run.remove_files()
-        if fd is not None:
-            _unlock(fd, lock_path)
-        if not ok:
-            run.remove_dirs()  # the folder too, if this run created it and it is empty
+
+
+@contextlib.contextmanager
+def output_files(paths: list[str | Path], command: str) -> Iterator[OutputRun]:
+    """Hold the output files ``paths`` for one run (``--out FILE``), as :func:`output_run`
+    holds a folder: their folders created if needed, each file locked (``.NAME.linesam.lock``
+    beside it), and what the run created removed if the body raises anything. A file that
+    existed before is replaced only when the run writes it (atomically), never removed."""
+    files = list(dict.fromkeys(Path(p).absolute() for p in paths))
+    if not files:
+        raise ValueError("output_files needs at least one path")
+    with _held(OutputRun(files[0].parent), command, [(f, True) for f in files]) as run:
+        yield run

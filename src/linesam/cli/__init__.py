@@ -69,6 +69,11 @@ def main(argv: list[str] | None = None) -> int:
     created = _new_folder(args)
     try:
         bayes_tree_patch.enable(f"linesam {args.command}")  # before the command imports gtsam
+        if getattr(args, "keep_runs", False):
+            from linesam.io import keeping_runs
+
+            with keeping_runs():
+                return int(args.func(args))
         return int(args.func(args))
     except LinesamError as exc:  # one line, even when a library's message has several
         _remove_if_empty(created)

@@ -102,3 +102,27 @@ def output_folder(out: str, command: str) -> Iterator[Path]:
 
     with output_run(Path(out), command_line(command)):
         yield Path(out)
+
+
+@contextlib.contextmanager
+def output_paths(paths: list[str], command: str) -> Iterator[list[Path]]:
+    """The output files of this command (``--out FILE``, ``--figure FILE``) held for it
+    (:func:`linesam.io.output_files`): their folders created if needed, each file locked
+    against another run writing it, and what this command created removed if it fails or is
+    interrupted. A path that is a folder is an error."""
+    from linesam.io import output_files
+
+    for p in paths:
+        if Path(p).is_dir():
+            raise LinesamError(f"{p} is a folder; give the file to write")
+    with output_files([Path(p) for p in paths], command_line(command)):
+        yield [Path(p) for p in paths]
+
+
+def add_keep_runs_arg(p) -> None:
+    """``--keep-runs``: a failed run keeps its complete seed files (Ctrl-C always does)."""
+    p.add_argument("--keep-runs", action="store_true", help="if the command fails with an "
+                   "error, keep the complete, verified per-seed result files it wrote, so that "
+                   "the same command resumes from them (by default a failed run removes "
+                   "everything it created; an interrupted one, Ctrl-C, always keeps them)")
+

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from linesam.cli.common import output_folder
 from linesam.errors import LinesamError
 
 
@@ -15,10 +16,11 @@ def cmd_compare(args: argparse.Namespace) -> int:
         if not any((Path(d) / f).is_file() for f in ("results.json", "aggregate.json")):
             raise LinesamError(f"{d}: no results.json or aggregate.json (not a linesam run "
                                "folder)")
-    from linesam.report.compare import compare
-
     labels = [s.strip() for s in args.labels.split(",")] if args.labels else None
-    res = compare([Path(d) for d in args.dirs], Path(args.out), labels)
+    with output_folder(args.out, "compare") as out:  # locked, cleaned if it fails
+        from linesam.report.compare import compare
+
+        res = compare([Path(d) for d in args.dirs], out, labels)
     if not args.quiet:
         print(f"{len(res['runs'])} runs, {len(res['rows'])} rows, {len(res['paired'])} paired "
               f"tests -> {Path(args.out) / 'report.html'}")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from linesam.cli.common import positive_int
+from linesam.cli.common import output_folder, positive_int
 from linesam.errors import LinesamError
 
 
@@ -13,12 +13,14 @@ def cmd_solve_graph(args: argparse.Namespace) -> int:
     positive_int("--max-iterations", args.max_iterations)
     if not Path(args.graph).is_file():  # before gtsam and matplotlib load (~1-2 s)
         raise LinesamError(f"{args.graph}: no such graph file")
-    from linesam.evaluation.graph import solve_graph
-    from linesam.report.graph import write_graph_solution
+    # --out held from here (locked, cleaned of what this command wrote if it fails)
+    with output_folder(args.out, "solve-graph") as out:
+        from linesam.evaluation.graph import solve_graph
+        from linesam.report.graph import write_graph_solution
 
-    sol = solve_graph(args.graph, args.optimizer, args.max_iterations)
-    _require_finite(args.graph, sol)
-    info = write_graph_solution(sol, args.out, report=True)
+        sol = solve_graph(args.graph, args.optimizer, args.max_iterations)
+        _require_finite(args.graph, sol)
+        info = write_graph_solution(sol, out, report=True)
     print(f"{info['poses']} poses, {info['lines']} lines, {info['iterations']} iterations, "
           f"error {info['initial_error']:.4g} -> {info['final_error']:.4g}"
           + ("" if info["converged"] else " (did not converge)"))

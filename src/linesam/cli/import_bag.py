@@ -28,8 +28,12 @@ def cmd_import_bag(args: argparse.Namespace) -> int:
     x, y, yaw = _floats("--sensor-pose", args.sensor_pose, 3)
     cfg = BagImportConfig(args.odom, args.imu, args.scan, args.truth,
                           (x, y, math.radians(yaw)), args.heading_std)
-    res = bag_to_steps(Path(args.bag), Path(args.out), cfg, lambda n: tqdm(
-        total=n, desc="scans", unit="scan", disable=args.quiet))
+    from linesam.cli.common import output_paths
+
+    # --out locked against another import into it, removed if this import created it and fails
+    with output_paths([args.out], "import-bag"):
+        res = bag_to_steps(Path(args.bag), Path(args.out), cfg, lambda n: tqdm(
+            total=n, desc="scans", unit="scan", disable=args.quiet))
     if not args.quiet:
         print(f"{res['steps']} steps, {res['lines']} lines -> {args.out} (topics: "
               + ", ".join(f"{k} {v}" for k, v in res["topics"].items() if v) + ")")

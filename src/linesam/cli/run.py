@@ -6,7 +6,13 @@ import argparse
 import dataclasses
 from pathlib import Path
 
-from linesam.cli.common import add_executor_args, backends_arg, output_folder, positive_int
+from linesam.cli.common import (
+    add_executor_args,
+    add_keep_runs_arg,
+    backends_arg,
+    output_folder,
+    positive_int,
+)
 from linesam.config import config_file, parse_seeds
 from linesam.errors import LinesamError
 
@@ -126,6 +132,7 @@ def register(sub) -> None:
     seeds.add_argument("--seeds", help="many seeds, e.g. 0-19 or 0,3,5-7 (run in parallel)")
     r.add_argument("--jobs", type=int, help="worker processes for --seeds (default: cores)")
     add_executor_args(r)
+    add_keep_runs_arg(r)
     r.add_argument("--config", help="TOML configuration file (see README)")
     r.add_argument("--conditions", help="comma-separated subset of the configured conditions")
     r.add_argument("--steps", type=int, help="override arena.path.steps")

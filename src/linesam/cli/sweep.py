@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import argparse
 
-from linesam.cli.common import add_executor_args, output_folder, positive_int
+from linesam.cli.common import add_executor_args, add_keep_runs_arg, output_folder, positive_int
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
@@ -45,6 +45,7 @@ def register(sub) -> None:
     s.add_argument("--seeds", help="override [sweep] seeds, e.g. 0-19")
     s.add_argument("--jobs", type=int, help="worker processes (local executor; default: cores)")
     add_executor_args(s)
+    add_keep_runs_arg(s)
     s.add_argument("--out", required=True, help="output folder")
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=cmd_sweep)

@@ -6,7 +6,7 @@ import argparse
 from importlib import resources
 from pathlib import Path
 
-from linesam.cli.common import default_nav, require_nav
+from linesam.cli.common import default_nav, output_paths, require_nav
 from linesam.data import WALLS_FILE
 from linesam.errors import LinesamError
 
@@ -20,8 +20,12 @@ def cmd_walls(args: argparse.Namespace) -> int:
     if is_synthetic(args.nav) and Path(args.out).resolve() == Path(_shipped()).resolve():
         raise LinesamError(f"{args.nav} is a SYNTHETIC mission: its track does not regenerate "
                            "the shipped wall map (give --out FILE)")
-    res = make_wall_map(Path(args.nav), Path(args.out),
-                        Path(args.figure) if args.figure else None)
+    files = [args.out] + ([args.figure] if args.figure else [])
+    if args.figure and Path(args.figure).absolute() == Path(args.out).absolute():
+        raise LinesamError(f"--figure {args.figure} is the --out file")
+    with output_paths(files, "marina-walls"):  # locked, cleaned of what it wrote if it fails
+        res = make_wall_map(Path(args.nav), Path(args.out),
+                            Path(args.figure) if args.figure else None)
     print(f"{res['walls']} walls -> {res['json']}"
           + (f", figure {res['figure']}" if res["figure"] else ""))
     return 0

@@ -145,7 +145,9 @@ def execute(tasks: list[RunTask], executor: Executor, quiet: bool = False,
 
     Returns counts: ``total``, ``skipped`` (complete before), ``computed``. On Ctrl-C the
     executor is aborted and :class:`KeyboardInterrupt` propagates after a one-line note.
-    Written seed files are kept if the run fails later (:func:`linesam.io.keep_on_failure`).
+    Written seed files are marked to keep (:func:`linesam.io.keep_on_failure`): an interrupted
+    run keeps them, so the same command resumes; a run that fails with an error removes them
+    unless started with ``--keep-runs``.
     """
     for f in sorted({t.path.parent for t in tasks}):
         make_dirs(f)
