@@ -129,6 +129,14 @@ def test_ctrl_c_run(tmp_path):
                      "--jobs", "2"], out)
     _check(*res, out, workers=True)
     assert "runs complete; the same command resumes" in res[3]
+    # it does: the kept seed files are reused, not recomputed
+    from linesam.cli import main
+
+    kept = {f: f.stat().st_mtime_ns for f in out.glob("runs/seed-*.json")}
+    assert main(["run", "--seeds", "0-7", "--steps", "30", "--backends", "kf,phd", "--jobs",
+                 "1", "--out", str(out), "--quiet"]) == 0
+    assert {f: f.stat().st_mtime_ns for f in kept} == kept
+    assert len(list(out.glob("runs/seed-*.json"))) == 8
 
 
 def test_ctrl_c_sweep(tmp_path):
@@ -170,3 +178,28 @@ def test_ctrl_c_sweep_dask(tmp_path):
     assert len(lines) == 2 and lines[0].endswith(" of 12 runs complete; the same command "
                                                  "resumes"), res[3]  # nothing of Dask's
 
+
+
+def test_a_failed_task_on_the_local_dask_cluster_leaves_no_worker():
+    """A task's error aborts the Dask executor: the local cluster's workers are killed and
+    reaped, and closing it after takes well under Dask's own 4 s wait for a busy worker."""
+    pytest.importorskip("distributed")
+    import operator
+
+    from linesam.evaluation.executor import DaskExecutor
+
+    before = {p.pid for p in psutil.Process().children(recursive=True)}
+    ex = DaskExecutor(jobs=2)
+    try:
+        assert len(psutil.Process().children(recursive=True)) > len(before)  # workers up
+        with pytest.raises(ZeroDivisionError):
+            list(ex.map_unordered(operator.truediv, [(0, (1, 1)), (1, (1, 0))]))
+    finally:
+        t = time.monotonic()
+        ex.close()
+        took = time.monotonic() - t
+    left = [p for p in psutil.Process().children(recursive=True)
+            if p.pid not in before and p.status() != psutil.STATUS_ZOMBIE]
+    print(f"close after the abort: {took:.3f} s")
+    assert not left, left
+    assert took < 2.0, took
