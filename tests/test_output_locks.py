@@ -159,3 +159,20 @@ def test_an_output_file_that_is_a_folder_is_one_line(tmp_path, capsys, inputs, c
     err = capsys.readouterr().err
     assert err == f"linesam: error: {folder} is a folder; give the file to write\n", err
     assert not any(folder.iterdir()) and [p.name for p in tmp_path.iterdir()] == ["afolder"]
+
+
+def test_a_refused_second_file_releases_the_first(tmp_path, capsys):
+    """Two outputs, the second held by another run: refused, the first's lock released and
+    the folder it made for it removed."""
+    from linesam.io import output_files
+
+    fig = tmp_path / "figs" / "walls.png"
+    with output_files([fig], "linesam marina-walls --figure x"):
+        assert main(["marina-walls", "--nav", str(synthetic_marina_folder()), "--out",
+                     str(tmp_path / "new" / "walls.json"), "--figure", str(fig)]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"linesam: error: {fig} is in use by another linesam run (pid "
+                              f"{os.getpid()}, `linesam marina-walls --figure x`"), err
+        assert sorted(p.name for p in tmp_path.rglob("*")) == [".walls.png.linesam.lock",
+                                                                "figs"]
+    assert [p.name for p in tmp_path.rglob("*")] == ["figs"]  # made by the holder, not removed

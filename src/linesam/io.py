@@ -141,7 +141,9 @@ def _back_up(target: Path) -> None:
                 if exc.errno == errno.EEXIST:
                     continue
                 shutil.copy2(p, old)  # no hard links here
-        except FileNotFoundError:  # gone meanwhile: nothing to put back
+        except OSError:  # gone meanwhile, or no room for a copy: nothing to put back
+            with contextlib.suppress(OSError):
+                old.unlink()
             return
         run.replaced.append((p, old))
         return
@@ -354,9 +356,9 @@ def _held(run: OutputRun, command: str, targets: list[tuple[Path, bool]]) -> Ite
             folder = target.parent if is_file else target
             try:
                 make_dirs(folder)
-            except OSError as exc:
+            except OSError as err:
                 raise LinesamError(f"output folder {folder} cannot be written: "
-                                   f"{exc.strerror or exc}") from None
+                                   f"{err.strerror or err}") from None
             locks.append(_lock(target, command, is_file))  # first: a refused run writes nothing
             ensure_writable_dir(folder)
         yield run
