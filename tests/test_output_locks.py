@@ -176,3 +176,12 @@ def test_a_refused_second_file_releases_the_first(tmp_path, capsys):
         assert sorted(p.name for p in tmp_path.rglob("*")) == [".walls.png.linesam.lock",
                                                                 "figs"]
     assert [p.name for p in tmp_path.rglob("*")] == ["figs"]  # made by the holder, not removed
+
+
+def test_compare_never_writes_into_a_compared_folder(tmp_path, capsys, inputs):
+    a, b = inputs["dir"] / "a", inputs["dir"] / "b"
+    before = {p: p.read_bytes() for p in a.rglob("*") if p.is_file()}
+    assert main(["compare", str(a), str(b), "--out", str(a)]) == 2
+    err = capsys.readouterr().err
+    assert err == f"linesam: error: --out {a} is one of the compared folders; give another\n"
+    assert {p: p.read_bytes() for p in a.rglob("*") if p.is_file()} == before

@@ -16,6 +16,9 @@ def cmd_compare(args: argparse.Namespace) -> int:
         if not any((Path(d) / f).is_file() for f in ("results.json", "aggregate.json")):
             raise LinesamError(f"{d}: no results.json or aggregate.json (not a linesam run "
                                "folder)")
+    same = [d for d in args.dirs if Path(d).resolve() == Path(args.out).resolve()]
+    if same:  # its report.md and report.html are the run's, not compare's to replace
+        raise LinesamError(f"--out {args.out} is one of the compared folders; give another")
     labels = [s.strip() for s in args.labels.split(",")] if args.labels else None
     with output_folder(args.out, "compare") as out:  # locked, cleaned if it fails
         from linesam.report.compare import compare
