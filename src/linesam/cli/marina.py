@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from pathlib import Path
 
@@ -20,6 +21,7 @@ from linesam.errors import LinesamError
 
 def cmd_marina(args: argparse.Namespace) -> int:
     from linesam.backends import available
+    from linesam.datasets.marina.scenario import parse_window
     from linesam.evaluation.marina import MarinaRunConfig, evaluate_marina
 
     if args.data is not None and args.simulate_sonar:
@@ -27,6 +29,15 @@ def cmd_marina(args: argparse.Namespace) -> int:
     positive_int("--max-steps", args.max_steps)
     with config_file(args.config):  # a bad configuration is reported before missing data
         cfg = MarinaRunConfig.load(args.config)
+    label = "[marina] window"
+    if args.window is not None:  # over the configuration's [marina] window
+        try:
+            parse_window(args.window)
+        except ValueError as exc:
+            raise LinesamError(f"--window: {exc}") from None
+        cfg = dataclasses.replace(cfg, marina=dataclasses.replace(cfg.marina,
+                                                                  window=args.window))
+        label = "--window"
     if args.data is None:
         require_nav(args.nav)
     if args.data is None and not args.simulate_sonar:
@@ -35,7 +46,7 @@ def cmd_marina(args: argparse.Namespace) -> int:
     with output_folder(args.out, "marina") as out:
         ev = evaluate_marina(Path(args.data) if args.data else None, Path(args.nav),
                              args.simulate_sonar, backends, out, cfg, args.quiet,
-                             args.max_steps)
+                             args.max_steps, label)
         # imported once the results are in: the report imports matplotlib (~1 s)
         from linesam.report.marina import write_marina
 
@@ -58,6 +69,31 @@ def cmd_mounting(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_folds(args: argparse.Namespace) -> int:
+    from linesam.backends import available
+    from linesam.config import parse_seeds
+    from linesam.evaluation.marina import MarinaRunConfig
+    from linesam.evaluation.marina_folds import check_fit_seeds, run_folds
+
+    seeds = parse_seeds(args.fit_seeds)
+    check_fit_seeds(seeds)  # before anything runs
+    with config_file(args.config):
+        cfg = MarinaRunConfig.load(args.config)
+    if cfg.marina.window:
+        raise LinesamError(f"{args.config}: [marina] window: the folds choose the halves "
+                           "themselves (remove the key)")
+    require_nav(args.nav)
+    backends = backends_arg(args.backends, list(available()))
+    with output_folder(args.out, "marina-folds") as out:
+        fr = run_folds(Path(args.nav), cfg, backends, out, seeds, args.config, args.quiet)
+        from linesam.report.marina_folds import write_folds
+
+        write_folds(fr, out)
+    if not args.quiet:
+        print(f"-> {Path(args.out) / 'report.md'}")
+    return 0
+
+
 def register(sub) -> None:
     nav = default_nav()
     mr = sub.add_parser("marina", help="the St. Pere Pescador marina pipeline",
@@ -75,6 +111,10 @@ def register(sub) -> None:
     mr.add_argument("--backends", help="comma-separated back-ends (default: all)")
     mr.add_argument("--config", help="TOML with [marina], [sonar_sim], [evaluation], [backends]")
     mr.add_argument("--max-steps", type=int, help="stop after this many steps")
+    mr.add_argument("--window", help="run on part of the mission only: first-half, "
+                    "second-half or T0:T1 (mission seconds from the start of the span the "
+                    "navigation logs and the sonar beam times all cover; overrides [marina] "
+                    "window)")
     mr.add_argument("--out", required=True, help="output folder")
     mr.add_argument("--quiet", action="store_true")
     mr.set_defaults(func=cmd_marina)
@@ -84,3 +124,20 @@ def register(sub) -> None:
                         "surface's Hessian and which combination the logs determine.")
     mo.add_argument("--data", default=nav, help="folder of the navigation logs")
     mo.set_defaults(func=cmd_mounting)
+    fo = sub.add_parser("marina-folds", help="the marina out of sample: fit on one half of "
+                        "the mission, score on the other",
+                        description="Two folds by time: fit the mounting, the odometry walk, "
+                        "the PHD p_detect and the sub-map settings on one half of the mission "
+                        "(simulated sonar on tuning seeds), score every back-end on the other "
+                        "half (the configuration's sonar seed) with those settings and with the "
+                        "whole-mission ones; writes each fold's settings as a TOML for "
+                        "`linesam marina --config`, report.md and folds.json.")
+    fo.add_argument("--nav", default=nav, help="folder of the navigation logs")
+    fo.add_argument("--config", help="the base (in-sample) TOML of `linesam marina`; its "
+                    "[sonar_sim] seed scores")
+    fo.add_argument("--fit-seeds", default="100000",
+                    help="tuning sonar seeds of the fitting runs (default 100000)")
+    fo.add_argument("--backends", help="comma-separated back-ends scored (default: all)")
+    fo.add_argument("--out", required=True, help="output folder")
+    fo.add_argument("--quiet", action="store_true")
+    fo.set_defaults(func=cmd_folds)

@@ -30,13 +30,15 @@ from tqdm import tqdm
 from linesam import source_digest
 from linesam.backends import config_class, create, pose_backends
 from linesam.config import ConfigSection, load_toml
-from linesam.datasets.marina.logs import PREFIX, load_logs
+from linesam.datasets.marina.logs import PREFIX, load_logs, window_logs
 from linesam.datasets.marina.scenario import (
     FrontEndStats,
     MarinaConfig,
     build_scenario,
     marina_scenario,
     marina_steps,
+    mission_span,
+    mission_window,
 )
 from linesam.datasets.marina.sonar_sim import SonarSimConfig, write_is_log
 from linesam.datasets.marina.synthetic import mission_label
@@ -147,15 +149,28 @@ def is_simulated_log(path: Path) -> bool:
 
 def evaluate_marina(data: Path | None, nav: Path, simulate: bool, backends: list[str],
                     out: Path, cfg: MarinaRunConfig, quiet: bool = False,
-                    max_steps: int | None = None) -> MarinaEvaluation:
+                    max_steps: int | None = None,
+                    window_label: str = "[marina] window") -> MarinaEvaluation:
     """Run the front-end and ``backends`` on the marina and score them against DGPS; a
     simulated sonar log is written into ``out`` (recorded as created by the run, so
     :func:`linesam.io.output_run` removes it if the run fails; a sonar log there that
-    linesam did not simulate is never overwritten: an :class:`InputError`)."""
+    linesam did not simulate is never overwritten: an :class:`InputError`).
+
+    With ``[marina] window`` every log is cut to that time window first
+    (:func:`~linesam.datasets.marina.logs.window_logs`, in the whole mission's map frame): the
+    sonar is simulated at the window's beam times only, dead reckoning and every back-end start
+    at the DGPS position at the start of the span the window's logs cover, and every metric is
+    computed over the window's steps; ``window_label`` names the setting in errors."""
     out = ensure_writable_dir(out)
     logs = load_logs(data if data is not None else nav)
     mcfg = cfg.marina if max_steps is None else dataclasses.replace(cfg.marina,
                                                                    max_steps=max_steps)
+    window = None
+    if mcfg.window:  # every log cut to the window: simulation, steps and metrics inside it
+        n0 = mission_span(logs)[0]
+        t0, t1 = mission_window(logs, mcfg.window, window_label)
+        logs = window_logs(logs, t0, t1)
+        window = {"spec": mcfg.window, "mission_s": [t0 - n0, t1 - n0], "unix_s": [t0, t1]}
     walls = None
     if simulate:
         walls = load_walls()
@@ -168,7 +183,8 @@ def evaluate_marina(data: Path | None, nav: Path, simulate: bool, backends: list
             note_created(is_path)  # removed again if the run fails
         with tqdm(total=len(logs.is_timestamps), desc="simulating sonar", unit="beam",
                   disable=quiet) as bar:
-            write_is_log(logs, walls, is_path, mcfg.mounting, cfg.sonar_sim, progress=bar)
+            write_is_log(logs, walls, is_path, mcfg.reference_mounting(), cfg.sonar_sim,
+                         progress=bar)
     else:
         is_path = logs.is_path
         if not is_path.exists():
@@ -208,7 +224,7 @@ def evaluate_marina(data: Path | None, nav: Path, simulate: bool, backends: list
         "log_lines": {**logs.counts(), "IS": {"data": fe.counts.data,
                                               "comments": fe.counts.comments,
                                               "blank": fe.counts.blank}},
-        "steps": len(scen.steps), "mission_s": mission_s,
+        "steps": len(scen.steps), "mission_s": mission_s, "window": window,
         "front_end": {"beams": fe.beams, "returns": fe.returns, "lines": fe.lines,
                       "seconds": fe.seconds, "beams_per_s": fe.beams / max(fe.seconds, 1e-9),
                       "real_time_factor": mission_s / max(fe.seconds, 1e-9)},

@@ -332,6 +332,11 @@ class MarinaLogs:
     mti: Table
     dgps: Table
     is_timestamps: Table | None
+    #: (lat, lon) [deg] of the map frame's origin; ``None``: the first valid DGPS fix. A time
+    #: window (:func:`window_logs`) keeps the whole mission's origin (the wall map's frame)
+    dgps_origin: tuple[float, float] | None = None
+    #: the rows' time window [s, Unix] when cut by :func:`window_logs`, else ``None``
+    window: tuple[float, float] | None = None
 
     def counts(self) -> dict[str, dict[str, int]]:
         out = {}
@@ -348,6 +353,33 @@ class MarinaLogs:
     @property
     def is_path(self) -> Path:
         return self.folder / f"{PREFIX}IS.log"
+
+
+def _rows(t: Table, keep: NDArray[np.bool_]) -> Table:
+    """The rows ``keep`` of ``t`` (its comment and blank line counts kept, data rows counted
+    anew)."""
+    c = LineCounts(int(keep.sum()), t.counts.comments, t.counts.blank)
+    return Table(t.path, {k: v[keep] for k, v in t.columns.items()}, c, t.line_numbers[keep])
+
+
+def window_logs(logs: MarinaLogs, t0: float, t1: float) -> MarinaLogs:
+    """The navigation logs' rows (DVL, MTi, DGPS, sonar beam times) with ``t0 <= time <= t1``
+    [s, Unix], in the whole mission's map frame (:attr:`MarinaLogs.dgps_origin` set to its
+    first valid fix), so that a window's positions and the wall map share one frame."""
+    if not t1 > t0:
+        raise InputError(f"{logs.folder}: time window [{t0:.3f}, {t1:.3f}] s is empty")
+    ok = logs.dgps["status"] > 0
+    origin = logs.dgps_origin
+    if origin is None and ok.any():
+        i = int(np.flatnonzero(ok)[0])
+        origin = (float(logs.dgps["lat_deg"][i]), float(logs.dgps["lon_deg"][i]))
+
+    def cut(t: Table) -> Table:
+        return _rows(t, (t["time"] >= t0) & (t["time"] <= t1))
+
+    ts = logs.is_timestamps
+    return MarinaLogs(logs.folder, logs.setup, cut(logs.dvl), cut(logs.mti), cut(logs.dgps),
+                      None if ts is None else cut(ts), origin, (float(t0), float(t1)))
 
 
 def load_logs(folder: str | Path, prefix: str = PREFIX) -> MarinaLogs:

@@ -131,7 +131,7 @@ def _overlap(a: Table, b: Table) -> None:
 def dgps_ground_truth(logs: MarinaLogs) -> GroundTruth2D:
     g = logs.dgps
     ok = check_dgps(logs)
-    lat0, lon0 = float(g["lat_deg"][ok][0]), float(g["lon_deg"][ok][0])
+    lat0, lon0 = logs.dgps_origin or (float(g["lat_deg"][ok][0]), float(g["lon_deg"][ok][0]))
     e, n, _ = pymap3d.geodetic2enu(g["lat_deg"][ok], g["lon_deg"][ok],
                                    np.zeros(int(ok.sum())), lat0, lon0, 0.0)
     return GroundTruth2D(g["time"][ok], np.stack([e, n], axis=1), (lat0, lon0))

@@ -11,6 +11,8 @@ heading (DGPS has no heading). The sonar log is streamed; only the half-turn buf
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import time
 from collections.abc import Generator
 from dataclasses import dataclass, field
@@ -20,14 +22,16 @@ from typing import Annotated, Literal, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from linesam.config import ConfigSection, Range
+from linesam.config import ConfigSection, Range, keyed_error
 from linesam.datasets.marina.logs import LineCounts, MarinaLogs, stream_is
 from linesam.datasets.marina.navigation import (
     Heading,
     MountingConfig,
+    check_dgps,
     dead_reckoning,
     dgps_ground_truth,
 )
+from linesam.errors import InputError
 from linesam.frontend.msis import BeamConfig, VotingConfig, VotingExtractor, beam_returns
 from linesam.frontend.pointcloud import PointCloudConfig, extract_lines_pointcloud
 from linesam.geometry.angles import angle_diff, wrap_angle
@@ -74,6 +78,92 @@ class MarinaConfig(ConfigSection):
     # steps' odometry error (rho error against n . odometry error: correlation -0.66)
     scan_covariance: bool = True
     scan_path_scale: Annotated[float, Range(0.0, 1e4)] = 1.0
+    # the part of the mission to run (:func:`mission_window`): "" the whole mission,
+    # "first-half", "second-half", or "T0:T1" in mission seconds (from the start of the span
+    # the navigation logs and the sonar beam times all cover)
+    window: str = ""
+    # compass offset [deg] of the reference heading (the steps' ``true_pose`` heading and the
+    # simulated sonar's world); unset: the mounting's. Set when the mounting is fitted on part
+    # of the mission (linesam.evaluation.marina_folds), so that a fitted offset changes the
+    # estimator and not the world it is scored in
+    reference_compass_offset_deg: Annotated[float, Range(-360.0, 360.0)] | None = None
+
+    def validate(self, where: str) -> None:
+        if self.window:
+            try:
+                parse_window(self.window)
+            except ValueError as exc:
+                key = f"{where}.window" if where else "window"
+                raise keyed_error(key, f"{key}: {exc}") from None
+
+    def reference_mounting(self) -> MountingConfig:
+        """The mounting of the reference heading and the simulated world."""
+        if self.reference_compass_offset_deg is None:
+            return self.mounting
+        return dataclasses.replace(self.mounting,
+                                   compass_offset_deg=self.reference_compass_offset_deg)
+
+
+#: the named windows of :func:`parse_window`
+WINDOWS = ("first-half", "second-half")
+
+
+def parse_window(spec: str) -> tuple[str, float, float]:
+    """``"first-half"`` / ``"second-half"`` -> ``(name, nan, nan)``; ``"T0:T1"`` (mission
+    seconds, 0 <= T0 < T1) -> ``("", T0, T1)``; a ``ValueError`` saying what is wrong."""
+    if spec in WINDOWS:
+        return spec, float("nan"), float("nan")
+    a, sep, b = spec.partition(":")
+    try:
+        t0, t1 = float(a), float(b)
+    except ValueError:
+        t0 = t1 = float("nan")
+    if not sep or not (math.isfinite(t0) and math.isfinite(t1)):
+        raise ValueError(f"{spec!r} is not first-half, second-half or T0:T1 (mission seconds)")
+    if not 0 <= t0 < t1:
+        raise ValueError(f"{spec!r}: needs 0 <= T0 < T1 (mission seconds)")
+    return "", t0, t1
+
+
+def navigation_span(logs: MarinaLogs) -> tuple[float, float]:
+    """The time span [s, Unix] that the DVL, MTi and valid DGPS rows all cover."""
+    t_gps = logs.dgps["time"][logs.dgps["status"] > 0]
+    if len(t_gps) == 0:
+        check_dgps(logs)  # says what is wrong
+    return (float(max(logs.dvl["time"][0], logs.mti["time"][0], t_gps[0])),
+            float(min(logs.dvl["time"][-1], logs.mti["time"][-1], t_gps[-1])))
+
+
+def mission_span(logs: MarinaLogs) -> tuple[float, float]:
+    """The mission's time span [s, Unix]: the :func:`navigation_span`, cut to the sonar beam
+    times (``_IS_timestamps.log``) when there are any, i.e. the time in which steps are made
+    (the real mission's beams end 334 s before its navigation logs)."""
+    n0, n1 = navigation_span(logs)
+    ts = logs.is_timestamps
+    if ts is not None and len(ts):
+        b0, b1 = float(ts["time"][0]), float(ts["time"][-1])
+        if b0 < n1 and b1 > n0:
+            n0, n1 = max(n0, b0), min(n1, b1)
+    return n0, n1
+
+
+def mission_window(logs: MarinaLogs, spec: str, label: str = "[marina] window"
+                   ) -> tuple[float, float]:
+    """The window ``spec`` (:func:`parse_window`) as ``(t0, t1)`` [s, Unix] inside the
+    :func:`mission_span` of ``logs`` (halves split at its midpoint; ``T0:T1`` counted from its
+    start); an :class:`InputError` naming ``label`` when it does not fit the mission."""
+    try:
+        name, a, b = parse_window(spec)
+    except ValueError as exc:
+        raise InputError(f"{label}: {exc}") from None
+    n0, n1 = mission_span(logs)
+    span = n1 - n0
+    if name:
+        return (n0, n0 + span / 2) if name == "first-half" else (n0 + span / 2, n1)
+    if b > span:
+        raise InputError(f"{label}: {spec!r} ends after the mission, whose logs "
+                         f"({logs.folder}) span {span:.1f} s")
+    return n0 + a, n0 + b
 
 
 class PoseEstimate(Protocol):
@@ -188,6 +278,9 @@ def marina_steps(logs: MarinaLogs, is_path: str | Path, cfg: MarinaConfig,
     motion correction of the following beams on that pose instead of dead reckoning."""
     m = cfg.mounting
     gt, head, t_nav0, t_nav1, start = _navigation_span(logs, m)
+    # the reference heading (true_pose): the mounting's, or the reference compass offset's
+    ref_head = head if cfg.reference_compass_offset_deg is None else Heading(
+        logs, cfg.reference_mounting())
     dr = dead_reckoning(logs, m, start[:2], t_nav0)
     source = PoseSource(dr)
     extractor = VotingExtractor(cfg.voting)
@@ -245,7 +338,7 @@ def marina_steps(logs: MarinaLogs, is_path: str | Path, cfg: MarinaConfig,
                     ts - 0.5 * (ts - t_oldest), ts, m)[1] * cfg.scan_path_scale)
                 R = np.stack([R_joint[2 * i:2 * i + 2, 2 * i:2 * i + 2]
                               for i in range(len(R))])
-            true_pose = np.r_[gt.at(np.array([ts]))[0], head.at(np.array([ts]))[0]]
+            true_pose = np.r_[gt.at(np.array([ts]))[0], ref_head.at(np.array([ts]))[0]]
             tm = g(true_pose, lines.z)
             meas = LineMeasurements(lines.z, R, lines.segments, tm.line,
                                     tm.J_line @ R @ np.swapaxes(tm.J_line, -1, -2),
