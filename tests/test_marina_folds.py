@@ -72,6 +72,7 @@ def test_window_logs_keep_the_whole_missions_frame(nav):
 
 def test_marina_window_errors_are_one_line(nav, tmp_path, capsys):
     for args, msg in ((["--window", "middle"], "--window: 'middle' is not first-half"),
+                      (["--window", "9:2"], "--window: '9:2': needs 0 <= T0 < T1"),
                       (["--window", "0:99999"], "--window: '0:99999' ends after the mission")):
         out = tmp_path / "o"
         code = main(["marina", "--simulate-sonar", "--nav", str(nav), "--backends", "dr",
@@ -79,12 +80,13 @@ def test_marina_window_errors_are_one_line(nav, tmp_path, capsys):
         err = capsys.readouterr().err
         assert code == 2 and msg in err and err.count("\n") == 1, err
         assert not (out / "results.json").exists() and not (out / f"{PREFIX}IS.log").exists()
-    cfg = tmp_path / "w.toml"
-    cfg.write_text('[sonar_sim]\nseed = 3\n[marina]\nwindow = "2-9"\n')
+    cfg = tmp_path / "w.toml"  # the window is the command line's, not the configuration's
+    cfg.write_text('[sonar_sim]\nseed = 3\n[marina]\nwindow = "first-half"\n')
     code = main(["marina", "--simulate-sonar", "--nav", str(nav), "--config", str(cfg),
                  "--out", str(tmp_path / "o2"), "--quiet"])
     err = capsys.readouterr().err
-    assert code == 2 and f"{cfg}:4" in err and "marina.window" in err and err.count("\n") == 1
+    assert code == 2 and f"{cfg}:4" in err and "unknown key marina.window" in err
+    assert err.count("\n") == 1
 
 
 def test_marina_on_a_window_scores_inside_it(nav, tmp_path, capsys):

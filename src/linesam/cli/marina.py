@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 from pathlib import Path
 
@@ -29,15 +28,11 @@ def cmd_marina(args: argparse.Namespace) -> int:
     positive_int("--max-steps", args.max_steps)
     with config_file(args.config):  # a bad configuration is reported before missing data
         cfg = MarinaRunConfig.load(args.config)
-    label = "[marina] window"
-    if args.window is not None:  # over the configuration's [marina] window
+    if args.window is not None:  # checked before anything runs; its span once logs are read
         try:
             parse_window(args.window)
         except ValueError as exc:
             raise LinesamError(f"--window: {exc}") from None
-        cfg = dataclasses.replace(cfg, marina=dataclasses.replace(cfg.marina,
-                                                                  window=args.window))
-        label = "--window"
     if args.data is None:
         require_nav(args.nav)
     if args.data is None and not args.simulate_sonar:
@@ -46,7 +41,7 @@ def cmd_marina(args: argparse.Namespace) -> int:
     with output_folder(args.out, "marina") as out:
         ev = evaluate_marina(Path(args.data) if args.data else None, Path(args.nav),
                              args.simulate_sonar, backends, out, cfg, args.quiet,
-                             args.max_steps, label)
+                             args.max_steps, args.window)
         # imported once the results are in: the report imports matplotlib (~1 s)
         from linesam.report.marina import write_marina
 
@@ -79,9 +74,6 @@ def cmd_folds(args: argparse.Namespace) -> int:
     check_fit_seeds(seeds)  # before anything runs
     with config_file(args.config):
         cfg = MarinaRunConfig.load(args.config)
-    if cfg.marina.window:
-        raise LinesamError(f"{args.config}: [marina] window: the folds choose the halves "
-                           "themselves (remove the key)")
     require_nav(args.nav)
     backends = backends_arg(args.backends, list(available()))
     with output_folder(args.out, "marina-folds") as out:
@@ -113,8 +105,7 @@ def register(sub) -> None:
     mr.add_argument("--max-steps", type=int, help="stop after this many steps")
     mr.add_argument("--window", help="run on part of the mission only: first-half, "
                     "second-half or T0:T1 (mission seconds from the start of the span the "
-                    "navigation logs and the sonar beam times all cover; overrides [marina] "
-                    "window)")
+                    "navigation logs and the sonar beam times all cover)")
     mr.add_argument("--out", required=True, help="output folder")
     mr.add_argument("--quiet", action="store_true")
     mr.set_defaults(func=cmd_marina)

@@ -149,14 +149,15 @@ def is_simulated_log(path: Path) -> bool:
 
 def evaluate_marina(data: Path | None, nav: Path, simulate: bool, backends: list[str],
                     out: Path, cfg: MarinaRunConfig, quiet: bool = False,
-                    max_steps: int | None = None,
-                    window_label: str = "[marina] window") -> MarinaEvaluation:
+                    max_steps: int | None = None, window: str | None = None,
+                    window_label: str = "--window") -> MarinaEvaluation:
     """Run the front-end and ``backends`` on the marina and score them against DGPS; a
     simulated sonar log is written into ``out`` (recorded as created by the run, so
     :func:`linesam.io.output_run` removes it if the run fails; a sonar log there that
     linesam did not simulate is never overwritten: an :class:`InputError`).
 
-    With ``[marina] window`` every log is cut to that time window first
+    With ``window`` (:func:`~linesam.datasets.marina.scenario.parse_window`: first-half,
+    second-half or T0:T1 mission seconds) every log is cut to that time window first
     (:func:`~linesam.datasets.marina.logs.window_logs`, in the whole mission's map frame): the
     sonar is simulated at the window's beam times only, dead reckoning and every back-end start
     at the DGPS position at the start of the span the window's logs cover, and every metric is
@@ -165,12 +166,12 @@ def evaluate_marina(data: Path | None, nav: Path, simulate: bool, backends: list
     logs = load_logs(data if data is not None else nav)
     mcfg = cfg.marina if max_steps is None else dataclasses.replace(cfg.marina,
                                                                    max_steps=max_steps)
-    window = None
-    if mcfg.window:  # every log cut to the window: simulation, steps and metrics inside it
+    cut = None
+    if window:  # every log cut to the window: simulation, steps and metrics inside it
         n0 = mission_span(logs)[0]
-        t0, t1 = mission_window(logs, mcfg.window, window_label)
+        t0, t1 = mission_window(logs, window, window_label)
         logs = window_logs(logs, t0, t1)
-        window = {"spec": mcfg.window, "mission_s": [t0 - n0, t1 - n0], "unix_s": [t0, t1]}
+        cut = {"spec": window, "mission_s": [t0 - n0, t1 - n0], "unix_s": [t0, t1]}
     walls = None
     if simulate:
         walls = load_walls()
@@ -224,13 +225,14 @@ def evaluate_marina(data: Path | None, nav: Path, simulate: bool, backends: list
         "log_lines": {**logs.counts(), "IS": {"data": fe.counts.data,
                                               "comments": fe.counts.comments,
                                               "blank": fe.counts.blank}},
-        "steps": len(scen.steps), "mission_s": mission_s, "window": window,
+        "steps": len(scen.steps), "mission_s": mission_s, "window": cut,
         "front_end": {"beams": fe.beams, "returns": fe.returns, "lines": fe.lines,
                       "seconds": fe.seconds, "beams_per_s": fe.beams / max(fe.seconds, 1e-9),
                       "real_time_factor": mission_s / max(fe.seconds, 1e-9)},
         "config": config,
         "config_digest": hashlib.sha256(json.dumps(
-            {"config": config, "backends": backends, "linesam_sources": source_digest()},
+            {"config": config, "backends": backends, "linesam_sources": source_digest(),
+             **({"window": window} if window else {})},
             sort_keys=True,
             default=str).encode()).hexdigest()[:16],
         "backends": {},

@@ -125,7 +125,7 @@ def fit_fold(nav: Path, window: str, base: MarinaRunConfig, seeds: list[int], wo
     mounting = dataclasses.replace(base.marina.mounting,
                                    **{k: fit[k] for k in MOUNTING_KEYS})
     mcfg = dataclasses.replace(
-        base.marina, mounting=mounting, window=window,
+        base.marina, mounting=mounting,
         reference_compass_offset_deg=base.marina.reference_mounting().compass_offset_deg)
     exp = ExperimentConfig(evaluation=base.evaluation, backends=base.backends)
     walls = load_walls()
@@ -244,9 +244,9 @@ def run_folds(nav: Path, base: MarinaRunConfig, backends: list[str], out: Path,
         for kind, c in (("fold", cfg), ("in-sample", base)):
             if not quiet:
                 print(f"fold {i}: scoring the {score_half} ({kind} settings)", flush=True)
-            c = dataclasses.replace(c, marina=dataclasses.replace(c.marina, window=score_half))
             runs[(score_half, kind)] = evaluate_marina(
-                None, nav, True, backends, out / f"score-{score_half}-{kind}", c, quiet=True)
+                None, nav, True, backends, out / f"score-{score_half}-{kind}", c, quiet=True,
+                window=score_half)
     whole = estimate_mounting(load_logs(nav))
     config = {"base": {"marina": base.marina.to_dict(), "sonar_sim": base.sonar_sim.to_dict(),
                        "evaluation": base.evaluation.to_dict(), "backends": base.backends},

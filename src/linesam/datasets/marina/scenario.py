@@ -22,7 +22,7 @@ from typing import Annotated, Literal, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from linesam.config import ConfigSection, Range, keyed_error
+from linesam.config import ConfigSection, Range
 from linesam.datasets.marina.logs import LineCounts, MarinaLogs, stream_is
 from linesam.datasets.marina.navigation import (
     Heading,
@@ -78,23 +78,11 @@ class MarinaConfig(ConfigSection):
     # steps' odometry error (rho error against n . odometry error: correlation -0.66)
     scan_covariance: bool = True
     scan_path_scale: Annotated[float, Range(0.0, 1e4)] = 1.0
-    # the part of the mission to run (:func:`mission_window`): "" the whole mission,
-    # "first-half", "second-half", or "T0:T1" in mission seconds (from the start of the span
-    # the navigation logs and the sonar beam times all cover)
-    window: str = ""
     # compass offset [deg] of the reference heading (the steps' ``true_pose`` heading and the
     # simulated sonar's world); unset: the mounting's. Set when the mounting is fitted on part
     # of the mission (linesam.evaluation.marina_folds), so that a fitted offset changes the
     # estimator and not the world it is scored in
     reference_compass_offset_deg: Annotated[float, Range(-360.0, 360.0)] | None = None
-
-    def validate(self, where: str) -> None:
-        if self.window:
-            try:
-                parse_window(self.window)
-            except ValueError as exc:
-                key = f"{where}.window" if where else "window"
-                raise keyed_error(key, f"{key}: {exc}") from None
 
     def reference_mounting(self) -> MountingConfig:
         """The mounting of the reference heading and the simulated world."""
@@ -147,7 +135,7 @@ def mission_span(logs: MarinaLogs) -> tuple[float, float]:
     return n0, n1
 
 
-def mission_window(logs: MarinaLogs, spec: str, label: str = "[marina] window"
+def mission_window(logs: MarinaLogs, spec: str, label: str = "--window"
                    ) -> tuple[float, float]:
     """The window ``spec`` (:func:`parse_window`) as ``(t0, t1)`` [s, Unix] inside the
     :func:`mission_span` of ``logs`` (halves split at its midpoint; ``T0:T1`` counted from its
