@@ -218,3 +218,32 @@ def test_make_results_knows_the_folds_document():
         make_results.DOCS["marina-folds"][0][0])
     assert dataset == "marina" and seeds == [1000] and {"phd", "submap", "ekf"} <= components
     make_results.check_seed_roles(["marina-folds"])
+
+
+def test_marina_folds_command_end_to_end(nav, tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(MF, "P_DETECT_GRID", (0.3,))
+    monkeypatch.setattr(MF, "CURVATURE_GRID", (-1.0,))
+    monkeypatch.setattr(MF, "join_methods", lambda: ["gnn"])
+    out = tmp_path / "f"
+    code = main(["marina-folds", "--nav", str(nav), "--backends", "dr,kf,submap", "--out",
+                 str(out), "--quiet"])
+    assert code == 0, capsys.readouterr().err
+    res = json.loads((out / "folds.json").read_text())
+    assert set(res["scores"]) == {f"{h}/{k}" for h in ("first-half", "second-half")
+                                  for k in ("fold", "in-sample")}
+    for h in ("first-half", "second-half"):
+        fold, ins = res["scores"][f"{h}/fold"], res["scores"][f"{h}/in-sample"]
+        assert fold["sonar_log_sha256"] == ins["sonar_log_sha256"]  # one world per half
+        assert fold["window"]["spec"] == h and fold["steps"] == ins["steps"]
+        assert fold["config_digest"] != ins["config_digest"]
+        # dead reckoning with the in-sample mounting scores what that run's results say
+        run = json.loads((out / f"score-{h}-in-sample" / "results.json").read_text())
+        assert ins["backends"]["dr"]["ate_aligned_m"] == \
+            run["backends"]["dr"]["summary"]["online_ate_aligned_m"]
+    assert res["fits"]["first-half"]["scored_on"] == "second-half"
+    for i in (1, 2):
+        assert MarinaRunConfig.load(str(out / f"fold{i}.toml")).sonar_sim.seed == 0
+    text = (out / "report.md").read_text()
+    assert "## Fold 1: fitted on the first-half, scored on the second-half" in text
+    assert "| submap |" in text and "saw the same simulated sonar log" in text
+    assert (out / "fig_marina_folds.png").stat().st_size > 10_000

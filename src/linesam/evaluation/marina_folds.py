@@ -222,6 +222,11 @@ def _scores(ev: MarinaEvaluation) -> dict[str, dict[str, Any]]:
     return out
 
 
+def _sha256(path: Path) -> str:
+    with path.open("rb") as fh:
+        return hashlib.file_digest(fh, "sha256").hexdigest()
+
+
 def run_folds(nav: Path, base: MarinaRunConfig, backends: list[str], out: Path,
               fit_seeds: list[int], config_path: str | None = None,
               quiet: bool = False) -> FoldsResult:
@@ -270,6 +275,8 @@ def run_folds(nav: Path, base: MarinaRunConfig, backends: list[str], out: Path,
         "scores": {f"{half}/{kind}": {"window": ev.result["window"],
                                       "steps": ev.result["steps"],
                                       "config_digest": ev.result["config_digest"],
+                                      "sonar_log_sha256": _sha256(
+                                          out / f"score-{half}-{kind}" / f"{PREFIX}IS.log"),
                                       "backends": _scores(ev)}
                    for (half, kind), ev in runs.items()},
     }

@@ -49,6 +49,28 @@ def scores_table(res: dict[str, Any], half: str) -> list[str]:
     return rows
 
 
+def comparison(res: dict[str, Any], half: str) -> str:
+    """One sentence: on ``half``, how the fold's aligned ATE compares with the in-sample one
+    per pose back-end, and whether both runs saw the same simulated sonar log."""
+    fold, ins = res["scores"][f"{half}/fold"], res["scores"][f"{half}/in-sample"]
+    d = {n: f["ate_aligned_m"] - ins["backends"][n]["ate_aligned_m"]
+         for n, f in fold["backends"].items()
+         if f.get("ate_aligned_m") is not None
+         and ins["backends"].get(n, {}).get("ate_aligned_m") is not None}
+    same = fold["sonar_log_sha256"] == ins["sonar_log_sha256"]
+    if not d:
+        return ""
+    worse = sorted(n for n, v in d.items() if v > 0.005)
+    better = sorted(n for n, v in d.items() if v < -0.005)
+    return (f"Aligned ATE out of sample minus in-sample: mean {np.mean(list(d.values())):+.2f} m "
+            f"over {len(d)} pose back-ends (range {min(d.values()):+.2f} to "
+            f"{max(d.values()):+.2f} m); higher for {', '.join(worse) or 'none'}, lower for "
+            f"{', '.join(better) or 'none'} (|change| <= 0.005 m counted as equal). Both runs "
+            f"of this half {'saw the same' if same else 'saw DIFFERENT'} simulated sonar log "
+            f"(sha256 {fold['sonar_log_sha256'][:12]}"
+            f"{'' if same else ' / ' + ins['sonar_log_sha256'][:12]}).")
+
+
 def fitted_table(res: dict[str, Any]) -> list[str]:
     """Markdown rows: each fitted value per fold against the in-sample default and the same
     mounting fit on the whole mission."""
@@ -149,7 +171,8 @@ def report(res: dict[str, Any]) -> str:
                   f"Scored: {_window_text(sc)}; settings `{res['fits'][fit_half]['toml']}` "
                   f"(configuration digest of the scoring run `{sc['config_digest']}`, "
                   f"in-sample run `{res['scores'][f'{score_half}/in-sample']['config_digest']}`"
-                  ").", "", *scores_table(res, score_half), ""]
+                  ").", "", *scores_table(res, score_half), "", comparison(res, score_half),
+                  ""]
     lines += ["## Fitted values against the in-sample values", "", *fitted_table(res), "",
               "The last column is the same mounting fit (`linesam marina-mounting`) on the whole "
               "mission: the in-sample position_walk_std 0.15 m/sqrt(s) came from another "
