@@ -34,6 +34,7 @@ import json
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -342,20 +343,10 @@ class _Chunk:
     def steps(self, path: Path, first_index: int) -> list[Step]:
         """Check every number of the chunk (the first bad one, in file order, is the error)
         and build its steps; ``first_index`` is the index of the chunk's first step."""
-        fails: list[tuple[int, str, str]] = []  # (row, field, why) of each failed check
+        fails: list[tuple[int, int, str, str]] = []  # (row, rank, field, why) of each failure
 
-        def check(rows: Any, bad: NDArray, field: Any, why: Any) -> None:
-            """``bad`` per item of ``rows``; ``field``/``why``: text or a function of the
-            item's index."""
-            if not len(bad):
-                return
-            idx = np.flatnonzero(bad.reshape(len(bad), -1).any(axis=1))
-            if len(idx):
-                i = int(idx[0])
-                fails.append((int(rows[i]), field(i) if callable(field) else field,
-                              why(i) if callable(why) else why))
-
-        def arr(values: list, shape: tuple[int, ...], rows: Any, field: Any) -> NDArray:
+        def arr(values: list, shape: tuple[int, ...], rows: Any, field: Any, rank: int
+                ) -> NDArray:
             """``values`` as a float array (len, *shape); an item of another shape or with
             a value that is not a number is a failure (and NaN in the array)."""
             if not values:
@@ -368,77 +359,106 @@ class _Chunk:
                 return a.astype(float, copy=False)
             good = [_ok(v, shape) for v in values]
             i = good.index(False)
-            fails.append((int(rows[i]), field(i) if callable(field) else field,
+            fails.append((int(rows[i]), rank, field(i) if callable(field) else field,
                           f"expected {_SHAPE_TEXT.get(shape, shape)}, got {_short(values[i])}"))
             nan = np.full(shape, np.nan).tolist()
             return np.array([v if ok else nan for v, ok in zip(values, good, strict=True)],
                             dtype=float)
 
+        lrow = np.array(self.l_row, dtype=np.int64)
+        lf = self._field
+        zr = lrow[self.zm]
+        return self.checked(
+            path, first_index, fails, np.array(self.t, dtype=float),
+            arr(self.delta, (3,), self.odom, "odom.delta", 0),
+            arr(self.qcov, (3, 3), self.odom, "odom.cov", 1),
+            arr(self.truth, (3,), self.pose, "truth", 4),
+            arr(self.heading, (2,), self.head, "heading", 6),
+            arr(self.views, (4,), self.vrow, "view", 8),
+            arr(self.z, (2,), lrow, lf("z"), 10), arr(self.R, (2, 2), lrow, lf("R"), 11),
+            arr(self.segs, (2, 2), lrow[self.seg], lf("segment", self.seg), 14),
+            arr(self.zms, (2,), zr, lf("z_map", self.zm), 16),
+            arr(self.Rms, (2, 2), zr, lf("R_map", self.zm), 17),
+            np.array(self.tid, dtype=np.int64))
+
+    def _field(self, name: str, sel: Any = None) -> Any:
+        """The field name of line ``i`` (of ``sel`` if given) as a function of ``i``."""
+        lk = self.l_k
+        return lambda i: f"lines[{lk[i if sel is None else sel[i]]}].{name}"
+
+    def checked(self, path: Path, first_index: int, fails: list[tuple[int, int, str, str]],
+                t: NDArray, delta: NDArray, q: NDArray, truth: NDArray, heading: NDArray,
+                views: NDArray, z: NDArray, R: NDArray, segs: NDArray, zms: NDArray,
+                Rms: NDArray, tid: NDArray) -> list[Step]:
+        """The numeric checks of the chunk's float arrays (rows as the index lists say;
+        ``fails`` holds the conversion's failures) and its steps; raises the failure of the
+        earliest line (of a line's failures, the first in the order of the checks, ``rank``:
+        a field's conversion, then its bounds, field by field)."""
+
+        def check(rows: Any, bad: NDArray, field: Any, why: Any, rank: int) -> None:
+            """``bad`` per item of ``rows``; ``field``/``why``: text or a function of the
+            item's index."""
+            if not len(bad):
+                return
+            idx = np.flatnonzero(bad.reshape(len(bad), -1).any(axis=1))
+            if len(idx):
+                i = int(idx[0])
+                fails.append((int(rows[i]), rank, field(i) if callable(field) else field,
+                              why(i) if callable(why) else why))
+
         L, A = LIMITS["length"], LIMITS["angle"]
         sl2, sa2 = LIMITS["std_length"] ** 2, LIMITS["std_angle"] ** 2
         smin2 = LIMITS["std_min"] ** 2
-        t = np.array(self.t, dtype=float)
-        delta = arr(self.delta, (3,), self.odom, "odom.delta")
-        q = arr(self.qcov, (3, 3), self.odom, "odom.cov")
         lim3 = np.array([L, L, A])
         check(self.odom, ~(np.abs(delta) <= lim3), "odom.delta",
-              f"must be finite with |dx|, |dy| <= {L:g} m and |dpsi| <= {A:g} rad")
-        _cov_checks(check, self.odom, q, "odom.cov", np.array([sl2, sl2, sa2]), 0.0,
-                    definite=False)
-        truth = arr(self.truth, (3,), self.pose, "truth")
+              f"must be finite with |dx|, |dy| <= {L:g} m and |dpsi| <= {A:g} rad", 2)
+        _cov_checks(partial(check, rank=3), self.odom, q, "odom.cov",
+                    np.array([sl2, sl2, sa2]), 0.0, definite=False)
         check(self.pose, ~(np.abs(truth) <= lim3), "truth",
-              f"must be finite with |x|, |y| <= {L:g} m and |psi| <= {A:g} rad")
-        heading = arr(self.heading, (2,), self.head, "heading")
+              f"must be finite with |x|, |y| <= {L:g} m and |psi| <= {A:g} rad", 5)
         check(self.head, ~(np.abs(heading[:, 0]) <= A), "heading",
-              f"psi must be finite, |psi| <= {A:g} rad")
+              f"psi must be finite, |psi| <= {A:g} rad", 7)
         check(self.head, ~((heading[:, 1] >= LIMITS["std_min"])
                            & (heading[:, 1] <= LIMITS["std_angle"])), "heading",
               lambda i: f"its standard deviation {float(heading[i, 1])!r} is outside "
-              f"[{LIMITS['std_min']:g}, {LIMITS['std_angle']:g}] rad")
-        views = arr(self.views, (4,), self.vrow, "view")
+              f"[{LIMITS['std_min']:g}, {LIMITS['std_angle']:g}] rad", 7)
         for col, (name, lo, hi) in enumerate(_VIEW_BOUNDS):
             x = views[:, col]
             check(self.vrow, ~((x > lo if name != "pan" else x >= lo) & (x <= hi)),
                   f"view.{name}", lambda i, x=x, lo=lo, hi=hi, name=name:
-                  f"{float(x[i])!r} is outside {'[' if name == 'pan' else '('}{lo:g}, {hi:g}]")
+                  f"{float(x[i])!r} is outside {'[' if name == 'pan' else '('}{lo:g}, {hi:g}]",
+                  9)
         # lines
-        lrow = np.array(self.l_row, dtype=np.int64)
-        lk = self.l_k
-
-        def lf(name: str, sel: list[int] | None = None):
-            return lambda i: f"lines[{lk[i if sel is None else sel[i]]}].{name}"
-
+        lrow = np.asarray(self.l_row, dtype=np.int64)
+        lf = self._field
         lim2 = np.array([L, A])
-        z = arr(self.z, (2,), lrow, lf("z"))
-        R = arr(self.R, (2, 2), lrow, lf("R"))
         check(lrow, ~(np.abs(z) <= lim2), lf("z"),
-              f"must be finite with rho <= {L:g} m and |theta| <= {A:g} rad")
+              f"must be finite with rho <= {L:g} m and |theta| <= {A:g} rad", 12)
         check(lrow, z[:, 0] < 0, lf("z"), lambda i: f"rho must be >= 0 (normal form), got "
-              f"{float(z[i, 0])!r}")
-        _cov_checks(check, lrow, R, lf("R"), np.array([sl2, sa2]), smin2, definite=True)
+              f"{float(z[i, 0])!r}", 12)
+        _cov_checks(partial(check, rank=13), lrow, R, lf("R"), np.array([sl2, sa2]), smin2,
+                    definite=True)
         seg = np.full((len(z), 2, 2), np.nan)
-        if self.seg:
-            s = arr(self.segs, (2, 2), lrow[self.seg], lf("segment", self.seg))
-            check(lrow[self.seg], ~(np.abs(s) <= L), lf("segment", self.seg),
-                  f"every value must be finite and within +-{L:g} m")
-            seg[self.seg] = s
-        if self.zm:
+        if len(self.seg):
+            check(lrow[self.seg], ~(np.abs(segs) <= L), lf("segment", self.seg),
+                  f"every value must be finite and within +-{L:g} m", 15)
+            seg[self.seg] = segs
+        if len(self.zm):
             zr = lrow[self.zm]
-            zm_given = arr(self.zms, (2,), zr, lf("z_map", self.zm))
-            Rm_given = arr(self.Rms, (2, 2), zr, lf("R_map", self.zm))
-            check(zr, ~(np.abs(zm_given) <= lim2), lf("z_map", self.zm),
-                  f"must be finite with rho <= {L:g} m and |theta| <= {A:g} rad")
-            check(zr, zm_given[:, 0] < 0, lf("z_map", self.zm), "rho must be >= 0 (normal "
-                  "form)")
-            _cov_checks(check, zr, Rm_given, lf("R_map", self.zm), np.array([sl2, sa2]),
-                        smin2, definite=True)
+            check(zr, ~(np.abs(zms) <= lim2), lf("z_map", self.zm),
+                  f"must be finite with rho <= {L:g} m and |theta| <= {A:g} rad", 18)
+            check(zr, zms[:, 0] < 0, lf("z_map", self.zm), "rho must be >= 0 (normal "
+                  "form)", 18)
+            _cov_checks(partial(check, rank=19), zr, Rms, lf("R_map", self.zm),
+                        np.array([sl2, sa2]), smin2, definite=True)
         if fails:
-            row, field, why = min(fails, key=lambda f: f[0])
+            row, _, field, why = min(fails, key=lambda f: f[:2])
             raise _Where(path, self.lineno[row]).fail(field, why)
-        return self._build(first_index, t, delta, q, truth, heading, views, z, R, seg, lrow)
+        return self._build(first_index, t, delta, q, truth, heading, views, z, R, seg, lrow,
+                           zms, Rms, tid)
 
-    def _build(self, first_index: int, t, delta, q, truth, heading, views, z, R, seg, lrow
-               ) -> list[Step]:
+    def _build(self, first_index: int, t, delta, q, truth, heading, views, z, R, seg, lrow,
+               zms, Rms, tid) -> list[Step]:
         """The steps of a checked chunk: angles wrapped, covariances symmetrised, lines taken
         to the map frame with the true pose where the file gives no ``z_map``."""
         n = len(t)
@@ -452,12 +472,11 @@ class _Chunk:
         zm = np.full((len(z), 2), np.nan)
         Rm = np.full((len(z), 2, 2), np.nan)
         has_map = np.zeros(len(z), dtype=bool)
-        if self.zm:
-            zg = np.array(self.zms, dtype=float)
+        if len(self.zm):
+            zg = zms.copy()
             zg[:, 1] = wrap_angle(zg[:, 1])
             zm[self.zm] = zg
-            Rg = np.array(self.Rms, dtype=float)
-            Rm[self.zm] = 0.5 * (Rg + np.swapaxes(Rg, 1, 2))
+            Rm[self.zm] = 0.5 * (Rms + np.swapaxes(Rms, 1, 2))
             has_map[self.zm] = True
         need = ~has_map & (pose_row[lrow] >= 0) if len(z) else has_map
         if np.any(need):
@@ -465,7 +484,6 @@ class _Chunk:
             zm[need] = tm.line
             Rm[need] = tm.J_line @ R[need] @ np.swapaxes(tm.J_line, 1, 2)
             has_map[need] = True
-        tid = np.array(self.tid, dtype=np.int64)
         odo_of = dict(zip(self.odom, range(len(self.odom)), strict=True))
         head_of = dict(zip(self.head, range(len(self.head)), strict=True))
         view_of = {r: SensorView(*map(float, views[i])) for i, r in enumerate(self.vrow)}
