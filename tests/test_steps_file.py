@@ -105,3 +105,140 @@ def test_fuzz_only_input_error_escapes(data):
             read_steps(p)
         except InputError:
             pass
+
+
+# ---- the fast path (msgspec, vectorised) against the per-line path ----------------------------
+
+from test_fuzz import fuzz, mutated_json  # noqa: E402
+
+TOKENS = ["NaN", "-Infinity", "1e400", "1" + "0" * 5000, "-0", "true", "null", "1.0e-400",
+          "12345678901234567890", "9007199254740993", '"1.5"', "[]", "{}", "1e300", "0",
+          "-1", "3", "99"]
+
+
+@pytest.fixture(scope="module")
+def records():
+    cfg = ExperimentConfig.from_mapping({"preset": "slam", "arena": {"path": {"steps": 20}}})
+    scen = make_arena(cfg.arena_for("slam"), np.random.SeedSequence(7))
+    return [json.loads(x) for x in steps_text(scen).splitlines()]
+
+
+def _outcome(path, fast: bool):
+    """(error message or None, the steps yielded before it) of a pass over ``path``."""
+    from linesam.datasets.steps_file import _read
+
+    got = []
+    try:
+        _, it = _read(path, None, fast=fast)
+        for s in it:
+            got.append(s)
+    except InputError as exc:
+        return str(exc), got
+    return None, got
+
+
+def _bits(a):
+    return None if a is None else (np.asarray(a).dtype.str, np.shape(a), np.asarray(a).tobytes())
+
+
+def _step_bits(s):
+    m = s.measurements
+    o = s.odometry
+    return (s.index, repr(s.time), None if o is None else (_bits(o.delta), _bits(o.cov)),
+            tuple(_bits(x) for x in (m.z_vehicle, m.R_vehicle, m.segments_vehicle, m.z_map,
+                                     m.R_map, m.truth_id, m.R_joint)),
+            s.view, _bits(s.true_pose), s.heading)
+
+
+def _same_outcome(path):
+    fast, slow = _outcome(path, True), _outcome(path, False)
+    assert fast[0] == slow[0]
+    assert [_step_bits(s) for s in fast[1]] == [_step_bits(s) for s in slow[1]]
+    return fast
+
+
+@pytest.mark.parametrize("n", [200, pytest.param(3000, marks=pytest.mark.slow)])
+def test_fast_path_matches_the_per_line_path(tmp_path, records, monkeypatch, n):
+    """Mutated files (arbitrary JSON values, deleted keys, raw tokens json reads and msgspec
+    refuses or reads alike, repeated keys): the same error, or the same steps bit for bit,
+    over several chunks."""
+    from linesam.datasets import steps_file
+
+    monkeypatch.setattr(steps_file, "CHUNK", 6)
+    monkeypatch.setattr(steps_file, "FIRST_CHUNK", 4)
+    p = tmp_path / "s.jsonl"
+
+    @fuzz(n)
+    @given(st.data())
+    def check(data):
+        recs = json.loads(json.dumps(records))
+        raw: dict[int, str] = {}
+        for _ in range(data.draw(st.integers(0, 3))):
+            i = data.draw(st.integers(1, len(recs) - 1))
+            kind = data.draw(st.sampled_from(["json", "token", "repeat"]))
+            if kind == "json":
+                recs[i] = data.draw(mutated_json(recs[i]))
+                raw.pop(i, None)
+            elif kind == "token" and isinstance(recs[i], dict):
+                path = data.draw(st.sampled_from(
+                    [q for q in _leaf_paths(recs[i]) if q]))
+                parent = recs[i]
+                for k in path[:-1]:
+                    parent = parent[k]
+                parent[path[-1]] = "@TOKEN@"
+                raw[i] = json.dumps(recs[i]).replace(
+                    '"@TOKEN@"', data.draw(st.sampled_from(TOKENS)), 1)
+            elif isinstance(recs[i], dict) and recs[i]:
+                key = data.draw(st.sampled_from(sorted(recs[i])))
+                raw[i] = json.dumps(recs[i])[:-1] + f', "{key}": ' \
+                    + data.draw(st.sampled_from(TOKENS)) + "}"
+        lines = [raw.get(i, json.dumps(r)) for i, r in enumerate(recs)]
+        p.write_text("\n".join(lines) + "\n")
+        _same_outcome(p)
+
+    check()
+
+
+def _leaf_paths(obj, prefix=()):
+    yield prefix
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            yield from _leaf_paths(v, (*prefix, k))
+    elif isinstance(obj, list):
+        for i, v in enumerate(obj):
+            yield from _leaf_paths(v, (*prefix, i))
+
+
+@pytest.mark.parametrize(("edit", "error"), [
+    (lambda r: r[1].__setitem__("odom", None), None),  # the first step's odometry: ignored
+    (lambda r: r[1].__setitem__("odom", {"delta": [1, 2]}), None),
+    (lambda r: r[3].__setitem__("view", None), None),
+    (lambda r: r[3].__setitem__("truth_id", 1), "unknown key"),
+    (lambda r: r[4]["lines"][0].pop("R_map"), "lines[0].R_map"),
+    (lambda r: r[5].__setitem__("t", r[4]["t"]), "time must increase"),
+    (lambda r: r[5].__setitem__("odom", None), "missing"),
+    (lambda r: r[6]["lines"][0].__setitem__("truth_id", 0), "truth_id"),
+    (lambda r: r[7].__setitem__("truth", None), "truth"),
+])
+def test_fast_path_edge_cases(tmp_path, records, edit, error):
+    recs = json.loads(json.dumps(records))
+    edit(recs)
+    p = tmp_path / "s.jsonl"
+    p.write_text("\n".join(json.dumps(r) for r in recs) + "\n")
+    msg, got = _same_outcome(p)
+    if error is None:
+        assert msg is None and len(got) == len(recs) - 1
+    else:
+        assert msg is not None and error in msg, msg
+
+
+def test_valid_file_takes_the_fast_path(arena_file, monkeypatch):
+    """A valid file never reaches the per-line path (its speed is the fast path's)."""
+    from linesam.datasets import steps_file
+
+    def refuse(*a, **k):
+        raise AssertionError("per-line path used")
+
+    monkeypatch.setattr(steps_file, "_slow_chunk", refuse)
+    _, path = arena_file
+    assert len(list(read_steps(path).steps)) == 12

@@ -29,6 +29,7 @@ Every error is an :class:`~linesam.errors.InputError` ``FILE:LINE: field 'NAME':
 
 from __future__ import annotations
 
+import gc
 import itertools
 import json
 import math
@@ -38,6 +39,7 @@ from functools import partial
 from pathlib import Path
 from typing import Any
 
+import msgspec
 import numpy as np
 from numpy.typing import NDArray
 
@@ -484,31 +486,33 @@ class _Chunk:
             zm[need] = tm.line
             Rm[need] = tm.J_line @ R[need] @ np.swapaxes(tm.J_line, 1, 2)
             has_map[need] = True
-        odo_of = dict(zip(self.odom, range(len(self.odom)), strict=True))
-        head_of = dict(zip(self.head, range(len(self.head)), strict=True))
-        view_of = {r: SensorView(*map(float, views[i])) for i, r in enumerate(self.vrow)}
-        hd = [(float(a), float(b)) for a, b in zip(wrap_angle(heading[:, 0]), heading[:, 1],
-                                                  strict=True)]
-        ts = t.tolist()
+        # the per-step objects, from per-row lists (row views of the arrays)
+        odo: list[Odometry | None] = [None] * n
+        for r, d, c in zip(self.odom, delta, q, strict=True):
+            odo[r] = Odometry(d, c)
+        pose: list[NDArray | None] = [None] * n
+        for r, x in zip(self.pose, truth, strict=True):
+            pose[r] = x
+        head: list[tuple[float, float] | None] = [None] * n
+        for r, hp, hs in zip(self.head, wrap_angle(heading[:, 0]).tolist(),
+                             heading[:, 1].tolist(), strict=True):
+            head[r] = (hp, hs)
+        view: list[SensorView | None] = [None] * n
+        for r, v in zip(self.vrow, views.tolist(), strict=True):
+            view[r] = SensorView(*v)
+        counts = np.asarray(self.n_lines, dtype=np.int64)
+        ends = np.cumsum(counts)
+        full = (np.bincount(lrow[~has_map], minlength=n) == 0).tolist()  # every line in map
         out = []
-        a = 0
-        for row in range(n):
-            b = a + self.n_lines[row]
-            pr = int(pose_row[row])
+        for row, a, b, ts in zip(range(n), (ends - counts).tolist(), ends.tolist(), t.tolist(),
+                                 strict=True):
             if b > a:
-                with_map = bool(has_map[a:b].all())
-                meas = LineMeasurements(z[a:b], R[a:b], seg[a:b],
-                                        zm[a:b] if with_map else None,
-                                        Rm[a:b] if with_map else None, tid[a:b])
+                meas = LineMeasurements(z[a:b], R[a:b], seg[a:b], zm[a:b] if full[row] else None,
+                                        Rm[a:b] if full[row] else None, tid[a:b])
             else:
-                meas = LineMeasurements.empty(with_map=pr >= 0)
-            o = odo_of.get(row)
-            h = head_of.get(row)
-            out.append(Step(first_index + row, ts[row],
-                            None if o is None else Odometry(delta[o], q[o]), meas,
-                            view_of.get(row), None if pr < 0 else truth[pr],
-                            None if h is None else hd[h]))
-            a = b
+                meas = LineMeasurements.empty(with_map=pose[row] is not None)
+            out.append(Step(first_index + row, ts, odo[row], meas, view[row], pose[row],
+                            head[row]))
         return out
 
 
@@ -601,10 +605,9 @@ def _bool_path(v: Any, prefix: str = "") -> str | None:
     return None
 
 
-def _objects(p: Path) -> Iterator[tuple[int, Any, bool]]:
-    """``(line number, JSON value, whether the line's text has a true or false)`` of every
-    non-blank line, each line at most ``LIMITS["line_bytes"]`` long (read with that limit: a
-    huge line is never held whole)."""
+def _lines(p: Path) -> Iterator[tuple[int, bytes]]:
+    """``(line number, bytes)`` of every non-blank line, each at most ``LIMITS["line_bytes"]``
+    long (read with that limit: a huge line is never held whole)."""
     limit = int(LIMITS["line_bytes"])
     with _open(p) as fh:
         for n in itertools.count(1):
@@ -613,64 +616,206 @@ def _objects(p: Path) -> Iterator[tuple[int, Any, bool]]:
                 return
             if len(raw) > limit and not raw.endswith(b"\n"):
                 raise InputError(f"{p}:{n}: line longer than {limit} bytes")
-            if not raw.strip():
-                continue
-            try:
-                text = raw.decode("utf-8")
-            except UnicodeDecodeError as exc:
-                raise InputError(f"{p}:{n}: not UTF-8 text (byte {exc.start} of the line)"
-                                 ) from None
-            try:
-                obj = _loads(text)
-            except json.JSONDecodeError as exc:
-                raise InputError(f"{p}:{n}: not JSON ({exc.msg}, column {exc.colno})") from None
-            except (ValueError, RecursionError) as exc:
-                raise InputError(f"{p}:{n}: not JSON ({type(exc).__name__})") from None
-            if not isinstance(obj, dict):
-                raise InputError(f"{p}:{n}: expected a JSON object")
-            yield n, obj, b"true" in raw or b"false" in raw
+            if not raw.isspace():
+                yield n, raw
 
 
-def _read(p: Path, max_steps: int | None) -> tuple[_Header, Iterator[Step]]:
-    """The header (read at once) and an iterator over the steps (lazy, in chunks)."""
-    objects = _objects(p)
-    first = next(objects, None)
+def _object(p: Path, n: int, raw: bytes) -> dict:
+    """Line ``n`` (``raw``) as a JSON object (:func:`_loads`)."""
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise InputError(f"{p}:{n}: not UTF-8 text (byte {exc.start} of the line)") from None
+    try:
+        obj = _loads(text)
+    except json.JSONDecodeError as exc:
+        raise InputError(f"{p}:{n}: not JSON ({exc.msg}, column {exc.colno})") from None
+    except (ValueError, RecursionError) as exc:
+        raise InputError(f"{p}:{n}: not JSON ({type(exc).__name__})") from None
+    if not isinstance(obj, dict):
+        raise InputError(f"{p}:{n}: expected a JSON object")
+    return obj
+
+
+# The fast path: a step as msgspec decodes and type-checks it in C. It accepts a subset of what
+# the per-line path (:func:`_object`, :meth:`_Chunk.add`) accepts, with the same numbers (JSON
+# integers as floats, the last of repeated keys); whatever it refuses goes to that path, which
+# names the error. No NaN/Infinity, no bools, no strings, no numbers beyond the float range;
+# "absent" and ``null`` differ where the per-line path tells them apart (UNSET).
+_V2 = tuple[float, float]
+_V3 = tuple[float, float, float]
+_M2 = tuple[_V2, _V2]
+_M3 = tuple[_V3, _V3, _V3]
+
+
+class _JOdom(msgspec.Struct, forbid_unknown_fields=True, gc=False):
+    delta: _V3
+    cov: _M3
+
+
+class _JView(msgspec.Struct, forbid_unknown_fields=True, gc=False):
+    fov: float
+    max_range: float
+    max_incidence: float
+    pan: float = 0.0
+
+
+class _JLine(msgspec.Struct, forbid_unknown_fields=True, gc=False):
+    z: _V2
+    R: _M2
+    segment: _M2 | msgspec.UnsetType = msgspec.UNSET
+    z_map: _V2 | msgspec.UnsetType = msgspec.UNSET
+    R_map: _M2 | msgspec.UnsetType = msgspec.UNSET
+    truth_id: int = -1
+
+
+class _JStep(msgspec.Struct, forbid_unknown_fields=True, gc=False):
+    t: float
+    odom: _JOdom | None = None  # null: as absent (the per-line path's obj.get)
+    lines: list[_JLine] = []
+    heading: _V2 | msgspec.UnsetType = msgspec.UNSET
+    truth: _V3 | msgspec.UnsetType = msgspec.UNSET
+    view: _JView | None = None
+
+
+_decode = msgspec.json.Decoder(_JStep).decode
+_UNSET = msgspec.UNSET
+_chain = itertools.chain.from_iterable
+
+
+def _flat(values: list, shape: tuple[int, ...]) -> NDArray[np.float64]:
+    """Fixed-shape tuples of floats as one array (len, *shape)."""
+    it = _chain(values) if len(shape) == 1 else _chain(_chain(values))
+    return np.fromiter(it, dtype=float, count=len(values) * math.prod(shape)).reshape(
+        len(values), *shape)
+
+
+def _fast_chunk(group: list[tuple[int, bytes]], first: bool, last_t: float, n_landmarks: int
+                ) -> tuple[_Chunk, tuple[NDArray, ...]] | None:
+    """:func:`_fast_decode` with the cyclic garbage collector paused: the decoded objects
+    (about 90 a step, no cycles among them, all freed before it returns) would otherwise
+    trigger a collection every few steps, each scanning every object still alive."""
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        return _fast_decode(group, first, last_t, n_landmarks)
+    finally:
+        if enabled:
+            gc.enable()
+
+
+def _fast_decode(group: list[tuple[int, bytes]], first: bool, last_t: float, n_landmarks: int
+                 ) -> tuple[_Chunk, tuple[NDArray, ...]] | None:
+    """The lines of ``group`` decoded at once (:data:`_decode`) with :meth:`_Chunk.add`'s
+    checks vectorised: a chunk and the float arrays :meth:`_Chunk.checked` takes, or ``None``
+    when a line fails any of them (the per-line path then finds and names the failure).
+    ``first``: the group starts with the file's first step (no odometry needed, any ignored)."""
+    try:
+        S = [_decode(raw) for _, raw in group]
+    except (msgspec.DecodeError, RecursionError):
+        return None
+    n = len(S)
+    t = np.array([s.t for s in S], dtype=float)
+    if not (t[0] > last_t and np.all(np.abs(t) <= LIMITS["time"]) and np.all(t[1:] > t[:-1])):
+        return None
+    o0 = 1 if first else 0
+    odoms = [s.odom for s in S[o0:]]
+    if any(o is None for o in odoms):
+        return None
+    per_step = [s.lines for s in S]
+    n_lines = [len(x) for x in per_step]
+    if max(n_lines) > LIMITS["lines"]:
+        return None
+    flat = list(_chain(per_step))
+    tids = [ln.truth_id for ln in flat]
+    if tids and (min(tids) < -1 or max(tids) > n_landmarks or 0 in tids):
+        return None
+    seg = [j for j, ln in enumerate(flat) if ln.segment is not _UNSET]
+    zm = [j for j, ln in enumerate(flat) if ln.z_map is not _UNSET]
+    if zm != [j for j, ln in enumerate(flat) if ln.R_map is not _UNSET]:
+        return None
+    c = _Chunk(float(t[-1]))
+    c.lineno = [ln for ln, _ in group]
+    c.t = t  # type: ignore[assignment]
+    c.odom = list(range(o0, n))
+    c.pose = [i for i, s in enumerate(S) if s.truth is not _UNSET]
+    c.head = [i for i, s in enumerate(S) if s.heading is not _UNSET]
+    c.vrow = [i for i, s in enumerate(S) if s.view is not None]
+    c.n_lines = n_lines
+    counts = np.array(n_lines, dtype=np.int64)
+    c.l_row = np.repeat(np.arange(n), counts)  # type: ignore[assignment]
+    c.l_k = (np.arange(len(flat)) - np.repeat(np.cumsum(counts) - counts, counts)).tolist()
+    c.seg, c.zm = seg, zm
+    views = [S[i].view for i in c.vrow]
+    arrays = (
+        t, _flat([o.delta for o in odoms], (3,)), _flat([o.cov for o in odoms], (3, 3)),
+        _flat([S[i].truth for i in c.pose], (3,)), _flat([S[i].heading for i in c.head], (2,)),
+        _flat([(v.pan, v.fov, v.max_range, v.max_incidence) for v in views], (4,)),
+        _flat([ln.z for ln in flat], (2,)), _flat([ln.R for ln in flat], (2, 2)),
+        _flat([flat[j].segment for j in seg], (2, 2)), _flat([flat[j].z_map for j in zm], (2,)),
+        _flat([flat[j].R_map for j in zm], (2, 2)), np.array(tids, dtype=np.int64))
+    return c, arrays
+
+
+def _slow_chunk(p: Path, group: list[tuple[int, bytes]], chunk: _Chunk, first: bool,
+                n_landmarks: int) -> InputError | None:
+    """The per-line path: each line of ``group`` parsed and structure-checked into ``chunk``
+    up to the first failure, which it returns (the chunk's numbers are checked after)."""
+    for n, raw in group:
+        w = _Where(p, n)
+        try:
+            obj = _object(p, n, raw)
+            bad = _bool_path(obj) if b"true" in raw or b"false" in raw else None
+            if bad:  # numpy would read a bool as 0 or 1
+                raise w.fail(bad, "expected a number, got true or false")
+            chunk.add(w, obj, first and not len(chunk), n_landmarks)
+        except InputError as exc:
+            return exc
+    return None
+
+
+def _read(p: Path, max_steps: int | None, fast: bool = True
+          ) -> tuple[_Header, Iterator[Step]]:
+    """The header (read at once) and an iterator over the steps (lazy, in chunks). ``fast``:
+    try :func:`_fast_chunk` on each chunk before the per-line path (``False``: the per-line
+    path only, for tests comparing the two)."""
+    lines = _lines(p)
+    first = next(lines, None)
     if first is None:
         raise InputError(f"{p}: empty (expected a header line and steps)")
-    header = _header(_Where(p, first[0]), first[1], p.stem)
+    header = _header(_Where(p, first[0]), _object(p, *first), p.stem)
 
     def steps() -> Iterator[Step]:
         n_lm = len(header.truth.landmarks)
-        count, truth0 = 0, None
+        count, truth0, last_t = 0, None, -math.inf
         limit = math.inf if max_steps is None else max_steps
-        chunk, pending = _Chunk(-math.inf), None
         while count < limit:
-            while pending is None:
-                try:  # a line that is not JSON waits for the chunk's earlier lines
-                    item = next(objects, None)
+            want = min(CHUNK if count else FIRST_CHUNK, limit - count)
+            group: list[tuple[int, bytes]] = []
+            pending = None
+            while len(group) < want:
+                try:  # an unreadable line waits for the chunk's earlier lines
+                    item = next(lines, None)
                 except InputError as exc:
                     pending = exc
                     break
                 if item is None:
                     break
-                n, obj, has_bool = item
-                w = _Where(p, n)
-                try:
-                    bad = _bool_path(obj) if has_bool else None
-                    if bad:  # numpy would read a bool as 0 or 1
-                        raise w.fail(bad, "expected a number, got true or false")
-                    chunk.add(w, obj, count + len(chunk) == 0, n_lm)
-                except InputError as exc:
-                    pending = exc
-                    break
-                if len(chunk) >= (CHUNK if count else FIRST_CHUNK) \
-                        or count + len(chunk) >= limit:
-                    break
-            if not len(chunk):
+                group.append(item)
+            if not group:
                 if pending is not None:
                     raise pending
                 break
-            out = chunk.steps(p, count)  # the chunk's errors come before a pending one
+            got = _fast_chunk(group, count == 0, last_t, n_lm) if fast else None
+            if got is not None:
+                chunk = got[0]
+                out = chunk.checked(p, count, [], *got[1])
+            else:
+                chunk = _Chunk(last_t)
+                pending = _slow_chunk(p, group, chunk, count == 0, n_lm) or pending
+                if not len(chunk):
+                    raise pending  # type: ignore[misc]
+                out = chunk.steps(p, count)  # the chunk's errors come before a pending one
             for st, n in zip(out, chunk.lineno, strict=True):
                 has = st.true_pose is not None
                 truth0 = has if truth0 is None else truth0
@@ -680,9 +825,9 @@ def _read(p: Path, max_steps: int | None) -> tuple[_Header, Iterator[Step]]:
                                             f"{'has' if truth0 else 'has none'})")
                 yield st
             count += len(out)
+            last_t = chunk.last_t
             if pending is not None:
                 raise pending
-            chunk = _Chunk(chunk.last_t)
         if count < 2 and count < limit:
             raise InputError(f"{p}: fewer than two steps")
 
