@@ -116,11 +116,20 @@ TOKENS = ["NaN", "-Infinity", "1e400", "1" + "0" * 5000, "-0", "true", "null", "
           "-1", "3", "99"]
 
 
-@pytest.fixture(scope="module")
-def records():
+@pytest.fixture(scope="module", params=["truth", "no truth"])
+def records(request):
+    """A 20-step arena file; "no truth": without true poses, and map-frame lines on a few
+    lines only (steps with and without ``z_map``)."""
     cfg = ExperimentConfig.from_mapping({"preset": "slam", "arena": {"path": {"steps": 20}}})
     scen = make_arena(cfg.arena_for("slam"), np.random.SeedSequence(7))
-    return [json.loads(x) for x in steps_text(scen).splitlines()]
+    recs = [json.loads(x) for x in steps_text(scen).splitlines()]
+    if request.param == "no truth":
+        for k, r in enumerate(recs[1:]):
+            r.pop("truth")
+            for j, ln in enumerate(r["lines"]):
+                if (k + j) % 3:
+                    ln.pop("z_map"), ln.pop("R_map")
+    return recs
 
 
 def _outcome(path, fast: bool):
@@ -219,6 +228,8 @@ def _leaf_paths(obj, prefix=()):
     (lambda r: r[5].__setitem__("odom", None), "missing"),
     (lambda r: r[6]["lines"][0].__setitem__("truth_id", 0), "truth_id"),
     (lambda r: r[7].__setitem__("truth", None), "truth"),
+    (lambda r: r[8].__setitem__("truth", [1e7, 0, 0]), "truth"),
+    (lambda r: r[9].__setitem__("lines", []), None),
 ])
 def test_fast_path_edge_cases(tmp_path, records, edit, error):
     recs = json.loads(json.dumps(records))
@@ -242,3 +253,21 @@ def test_valid_file_takes_the_fast_path(arena_file, monkeypatch):
     monkeypatch.setattr(steps_file, "_slow_chunk", refuse)
     _, path = arena_file
     assert len(list(read_steps(path).steps)) == 12
+
+
+def test_map_frame_lines_only_when_every_line_of_the_step_has_one(tmp_path):
+    head = {"format": "linesam-steps", "version": 1}
+    line = {"z": [2.0, 0.5], "R": [[0.01, 0], [0, 0.001]]}
+    mapped = {**line, "z_map": [3.0, 7.0], "R_map": [[0.02, 0], [0, 0.002]]}
+    cov = [[0.01, 0, 0], [0, 0.01, 0], [0, 0, 0.001]]
+    recs = [head, {"t": 0, "lines": [mapped, mapped]},
+            {"t": 1, "odom": {"delta": [1, 0, 0], "cov": cov}, "lines": [mapped, line]},
+            {"t": 2, "odom": {"delta": [1, 0, 0], "cov": cov}, "lines": []}]
+    p = tmp_path / "m.jsonl"
+    p.write_text("\n".join(json.dumps(r) for r in recs) + "\n")
+    a, b, c = read_steps(p).steps
+    assert np.allclose(a.measurements.z_map, [[3.0, 7.0 - 2 * np.pi]] * 2)
+    assert np.allclose(a.measurements.R_map, [[[0.02, 0], [0, 0.002]]] * 2)
+    assert b.measurements.z_map is None and b.measurements.R_map is None
+    assert len(c.measurements) == 0 and c.measurements.z_map is None
+    assert c.odometry is not None and a.odometry is None
