@@ -60,9 +60,11 @@ def _odom(ts, t, pose, var, ros1):
             covariance=np.zeros(36)))
 
 
-def write_bag(path, ros1: bool, cloud: bool, seed: int = 0, duration: float = 50.0):
-    """A vehicle on an ellipse in the basin: 10 Hz odometry (drifting) and IMU, 1 Hz sonar
-    scans (LaserScan or PointCloud2), and the true pose on /ground_truth."""
+def write_bag(path, ros1: bool, cloud: bool, seed: int = 0, duration: float = 50.0,
+              imu_std: float = 0.01, truth_offset: float = 0.0):
+    """A vehicle on an ellipse in the basin: 10 Hz odometry (drifting) and IMU (heading std
+    ``imu_std`` [rad]), 1 Hz sonar scans (LaserScan or PointCloud2), and the true pose on
+    /ground_truth (shifted by ``truth_offset`` [m] in x)."""
     rng = np.random.default_rng(seed)
     ts = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
     g = ts.types
@@ -102,9 +104,10 @@ def write_bag(path, ros1: bool, cloud: bool, seed: int = 0, duration: float = 50
         for k in range(n):
             tk = 100.0 + t[k]
             put("/odom", tk, _odom(ts, tk, odo[k], (1e-4 * k + 1e-6, 3e-6 * k + 1e-8), ros1))
-            put("/ground_truth", tk, _odom(ts, tk, true[k], (1e-6, 1e-8), ros1))
+            put("/ground_truth", tk, _odom(ts, tk, true[k] + [truth_offset, 0, 0], (1e-6, 1e-8),
+                                           ros1))
             cov = np.zeros(9)
-            cov[8] = 0.01**2
+            cov[8] = imu_std**2
             put("/imu", tk, g["sensor_msgs/msg/Imu"](
                 header=_header(ts, tk, "imu", ros1),
                 orientation=_quat(ts, true[k, 2] + rng.normal(0, 0.01)),
@@ -171,4 +174,36 @@ def test_bag_errors_are_one_line(tmp_path, capsys):
     assert "several odometry topics" in err and err.count("\n") == 1
     assert main(["import-bag", str(bag), "--odom", "/imu", "--out", str(tmp_path / "s")]) == 2
     assert "not nav_msgs/msg/Odometry" in capsys.readouterr().err
+    for bad in ("0", "1e-9", "181", "nan"):  # outside the file's bounds on a heading's std
+        with pytest.raises(SystemExit) as exc:
+            main(["import-bag", str(bag), "--heading-std", bad, "--out", str(tmp_path / "s")])
+        assert exc.value.code == 2
+        err = capsys.readouterr().err
+        assert "--heading-std" in err and "expected degrees in" in err and err.count("\n") == 1
     assert not (tmp_path / "s").exists()
+
+
+@pytest.mark.parametrize(("edit", "field"), [
+    ({"imu_std": 1e-9}, "'heading': its standard deviation 1e-09"),  # below 1e-6 rad
+    ({"truth_offset": 2e6}, "'truth': must be finite with |x|, |y| <= 1e+06 m"),
+], ids=["heading-std-below-the-bound", "true-pose-beyond-1000-km"])
+def test_bag_with_values_beyond_the_bounds_is_refused_and_nothing_written(
+        tmp_path, capsys, edit, field):
+    """What the step-stream reader would refuse is refused before the file is written."""
+    from linesam.datasets.steps_file import read_steps
+
+    bag = tmp_path / "b2"
+    write_bag(bag, False, False, duration=6.0, **edit)
+    out = tmp_path / "out" / "s.jsonl"
+    out.parent.mkdir()
+    code = main(["import-bag", str(bag), "--out", str(out), "--truth", "/ground_truth",
+                 "--odom", "/odom", "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1 and "Traceback" not in err, err
+    assert f"{bag}: not imported" in err and f"{out}:2: field {field}" in err, err
+    assert list(out.parent.iterdir()) == []  # nothing written, no temporary left
+    # the same bag within the bounds imports, and the reader takes what was written
+    write_bag(tmp_path / "ok", False, False, duration=6.0)
+    assert main(["import-bag", str(tmp_path / "ok"), "--out", str(out), "--truth",
+                 "/ground_truth", "--odom", "/odom", "--quiet"]) == 0
+    assert len(list(read_steps(out).steps)) == 6

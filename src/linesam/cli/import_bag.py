@@ -17,6 +17,22 @@ def _floats(flag: str, text: str, n: int) -> tuple[float, ...]:
     return vals
 
 
+def _heading_std(text: str) -> float:
+    """``--heading-std`` [deg] within the step-stream file's bounds on a heading's std."""
+    import math
+
+    from linesam.datasets.steps_file import LIMITS
+
+    lo, hi = math.degrees(LIMITS["std_min"]), math.degrees(LIMITS["std_angle"])
+    try:
+        v = float(text)
+    except ValueError:
+        v = math.nan
+    if not lo <= v <= hi:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected degrees in [{lo:.3g}, {hi:g}]")
+    return v
+
+
 def cmd_import_bag(args: argparse.Namespace) -> int:
     import math
     from pathlib import Path
@@ -51,7 +67,7 @@ def register(sub) -> None:
     p.add_argument("--truth", help="nav_msgs/Odometry topic of the true pose (optional)")
     p.add_argument("--sensor-pose", default="0,0,0",
                    help="sonar mounting x,y [m],yaw [deg] on the vehicle (default 0,0,0)")
-    p.add_argument("--heading-std", type=float, default=2.0,
+    p.add_argument("--heading-std", type=_heading_std, default=2.0,
                    help="heading std [deg] when the IMU gives no covariance (default 2)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_import_bag)

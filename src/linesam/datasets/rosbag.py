@@ -18,6 +18,10 @@ to that time (yaw unwrapped). The step's odometry is ``between(pose_{k-1}, pose_
 covariance is the growth of the pose covariance between the two times, rotated into the
 previous vehicle frame, its eigenvalues floored at ``min_odom_std``^2 (a bag whose odometry
 covariance is all zero gets that floor). Scans outside the odometry's time span are dropped.
+
+The file is checked as :func:`linesam.datasets.steps_file.read_steps` checks it (every bound of
+``steps_file.LIMITS``) before it is written: a bag whose values fall outside is refused with
+the reader's one-line error and nothing is written.
 """
 
 from __future__ import annotations
@@ -31,7 +35,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from linesam.datasets.steps_file import header_record
+from linesam.datasets.steps_file import check_steps_data, header_record
 from linesam.datasets.steps_file import load as steps_load
 from linesam.errors import InputError
 from linesam.frontend.pointcloud import PointCloudConfig, extract_lines_pointcloud
@@ -277,7 +281,13 @@ def _convert(bag, out_file, cfg: BagImportConfig, d: dict[str, Any], progress) -
         raise InputError(f"{bag}: topic {d['topics']['truth']} does not cover every scan")
     head = header_record(Path(bag).stem, metadata={"source_bag": str(bag), **{
         f"topic_{k}": v for k, v in d["topics"].items() if v}})
-    write_text(out_file, "\n".join(json.dumps(r) for r in [head, *recs]) + "\n")
+    text = "\n".join(json.dumps(r) for r in [head, *recs]) + "\n"
+    try:  # the reader's own checks and bounds, before anything is written
+        check_steps_data(text.encode("utf-8"), out_file)
+    except InputError as exc:
+        raise InputError(f"{bag}: not imported, the step-stream file would be refused "
+                         f"({exc})") from None
+    write_text(out_file, text)
     return {"steps": len(recs), "lines": n_lines, "topics": d["topics"]}
 
 

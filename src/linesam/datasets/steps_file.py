@@ -30,6 +30,7 @@ Every error is an :class:`~linesam.errors.InputError` ``FILE:LINE: field 'NAME':
 from __future__ import annotations
 
 import gc
+import io
 import itertools
 import json
 import math
@@ -605,11 +606,12 @@ def _bool_path(v: Any, prefix: str = "") -> str | None:
     return None
 
 
-def _lines(p: Path) -> Iterator[tuple[int, bytes]]:
-    """``(line number, bytes)`` of every non-blank line, each at most ``LIMITS["line_bytes"]``
-    long (read with that limit: a huge line is never held whole)."""
+def _lines(p: Path, data: bytes | None = None) -> Iterator[tuple[int, bytes]]:
+    """``(line number, bytes)`` of every non-blank line of file ``p`` (of ``data`` if given),
+    each at most ``LIMITS["line_bytes"]`` long (read with that limit: a huge line is never
+    held whole)."""
     limit = int(LIMITS["line_bytes"])
-    with _open(p) as fh:
+    with _open(p) if data is None else io.BytesIO(data) as fh:
         for n in itertools.count(1):
             raw = fh.readline(limit + 1)
             if not raw:
@@ -774,12 +776,13 @@ def _slow_chunk(p: Path, group: list[tuple[int, bytes]], chunk: _Chunk, first: b
     return None
 
 
-def _read(p: Path, max_steps: int | None, fast: bool = True
+def _read(p: Path, max_steps: int | None, fast: bool = True, data: bytes | None = None
           ) -> tuple[_Header, Iterator[Step]]:
-    """The header (read at once) and an iterator over the steps (lazy, in chunks). ``fast``:
-    try :func:`_fast_chunk` on each chunk before the per-line path (``False``: the per-line
-    path only, for tests comparing the two)."""
-    lines = _lines(p)
+    """The header (read at once) and an iterator over the steps (lazy, in chunks) of file
+    ``p`` (of ``data``, named ``p``, if given). ``fast``: try :func:`_fast_chunk` on each
+    chunk before the per-line path (``False``: the per-line path only, for tests comparing
+    the two)."""
+    lines = _lines(p, data)
     first = next(lines, None)
     if first is None:
         raise InputError(f"{p}: empty (expected a header line and steps)")
@@ -845,6 +848,14 @@ def read_steps(path: str | Path, max_steps: int | None = None) -> Scenario:
     meta = dict(header.metadata)
     meta.update(dataset="steps", file=str(p), clutter_density=header.clutter_density)
     return Scenario(header.name, StepStream(p, max_steps), header.truth, meta)  # type: ignore[arg-type]
+
+
+def check_steps_data(data: bytes, name: str | Path) -> int:
+    """Check step-stream file content ``data`` (not yet written) as :func:`read_steps` and a
+    whole pass over its steps would, every line and every bound: its number of steps, or the
+    :class:`~linesam.errors.InputError` the reader would raise, naming ``name`` as the file."""
+    _, it = _read(Path(name), None, data=data)
+    return sum(1 for _ in it)
 
 
 def _f(a: Any) -> Any:
