@@ -230,8 +230,14 @@ def _leaf_paths(obj, prefix=()):
     (lambda r: r[7].__setitem__("truth", None), "truth"),
     (lambda r: r[8].__setitem__("truth", [1e7, 0, 0]), "truth"),
     (lambda r: r[9].__setitem__("lines", []), None),
+    # an integer time ends a chunk (read fast), the next chunk's first line goes back in time
+    (lambda r: r[16].__setitem__("t", 99), "time must increase (previous step 99.0, this"),
 ])
-def test_fast_path_edge_cases(tmp_path, records, edit, error):
+def test_fast_path_edge_cases(tmp_path, records, monkeypatch, edit, error):
+    from linesam.datasets import steps_file
+
+    monkeypatch.setattr(steps_file, "CHUNK", 6)
+    monkeypatch.setattr(steps_file, "FIRST_CHUNK", 4)
     recs = json.loads(json.dumps(records))
     edit(recs)
     p = tmp_path / "s.jsonl"

@@ -312,7 +312,7 @@ class _Chunk:
         # the structure is sound: record the step
         self.lineno.append(w.line)
         self.t.append(t)
-        self.last_t = t
+        self.last_t = float(t)  # as the fast path keeps it (the next error prints it)
         if not first:
             self.odom.append(row)
             self.delta.append(o.get("delta"))
