@@ -170,11 +170,12 @@ def _same_outcome(path):
 def test_fast_path_matches_the_per_line_path(tmp_path, records, monkeypatch, n):
     """Mutated files (arbitrary JSON values, deleted keys, raw tokens json reads and msgspec
     refuses or reads alike, repeated keys): the same error, or the same steps bit for bit,
-    over several chunks."""
+    over several chunks of several batches."""
     from linesam.datasets import steps_file
 
     monkeypatch.setattr(steps_file, "CHUNK", 6)
     monkeypatch.setattr(steps_file, "FIRST_CHUNK", 4)
+    monkeypatch.setattr(steps_file, "_BATCH", 4)  # chunks of two batches
     p = tmp_path / "s.jsonl"
 
     @fuzz(n)
@@ -238,6 +239,7 @@ def test_fast_path_edge_cases(tmp_path, records, monkeypatch, edit, error):
 
     monkeypatch.setattr(steps_file, "CHUNK", 6)
     monkeypatch.setattr(steps_file, "FIRST_CHUNK", 4)
+    monkeypatch.setattr(steps_file, "_BATCH", 4)  # chunks of two batches
     recs = json.loads(json.dumps(records))
     edit(recs)
     p = tmp_path / "s.jsonl"

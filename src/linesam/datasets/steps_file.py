@@ -29,6 +29,7 @@ Every error is an :class:`~linesam.errors.InputError` ``FILE:LINE: field 'NAME':
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import io
 import itertools
@@ -692,34 +693,44 @@ def _flat(values: list, shape: tuple[int, ...]) -> NDArray[np.float64]:
         len(values), *shape)
 
 
-def _fast_chunk(group: list[tuple[int, bytes]], first: bool, last_t: float, n_landmarks: int
-                ) -> tuple[_Chunk, tuple[NDArray, ...]] | None:
-    """:func:`_fast_decode` with the cyclic garbage collector paused: the decoded objects
-    (about 90 a step, no cycles among them, all freed before it returns) would otherwise
-    trigger a collection every few steps, each scanning every object still alive."""
+@contextlib.contextmanager
+def _gc_paused() -> Iterator[None]:
+    """The cyclic garbage collector paused (if it runs) inside the block."""
     enabled = gc.isenabled()
     gc.disable()
     try:
-        return _fast_decode(group, first, last_t, n_landmarks)
+        yield
     finally:
         if enabled:
             gc.enable()
 
 
-def _fast_decode(group: list[tuple[int, bytes]], first: bool, last_t: float, n_landmarks: int
-                 ) -> tuple[_Chunk, tuple[NDArray, ...]] | None:
-    """The lines of ``group`` decoded at once (:data:`_decode`) with :meth:`_Chunk.add`'s
-    checks vectorised: a chunk and the float arrays :meth:`_Chunk.checked` takes, or ``None``
-    when a line fails any of them (the per-line path then finds and names the failure).
-    ``first``: the group starts with the file's first step (no odometry needed, any ignored)."""
+def _fast_steps(p: Path, group: list[tuple[int, bytes]], first_index: int, last_t: float,
+                n_landmarks: int) -> tuple[_Chunk, list[Step]] | None:
+    """The steps of ``group`` by the fast path (:func:`_fast_decode`, then the checks of
+    :meth:`_Chunk.checked`), or ``None`` for the per-line path. The garbage collector is
+    paused meanwhile: the decoded objects (about 90 a step, no cycles among them, freed
+    before the steps are built) and the steps would otherwise trigger a collection every few
+    dozen steps, each scanning every object still alive."""
+    with _gc_paused():
+        got = _fast_decode(group, first_index == 0, last_t, n_landmarks)
+        if got is None:
+            return None
+        return got[0], got[0].checked(p, first_index, [], *got[1])
+
+
+def _fast_batch(group: list[tuple[int, bytes]], first: bool, n_landmarks: int
+                ) -> list | None:
+    """Up to :data:`_BATCH` lines decoded (:data:`_decode`) and turned into float arrays, or
+    ``None`` when a line fails a check of :meth:`_Chunk.add` (but the time order, which the
+    caller checks). Returns ``[t, odometry rows, delta, cov, pose rows, truth, heading rows,
+    heading, view rows, views, lines per step, z, R, rows of lines with a segment (line
+    index), segments, map-frame lines (line index), z_map, R_map, truth ids]``."""
     try:
         S = [_decode(raw) for _, raw in group]
     except (msgspec.DecodeError, RecursionError):
         return None
     n = len(S)
-    t = np.array([s.t for s in S], dtype=float)
-    if not (t[0] > last_t and np.all(np.abs(t) <= LIMITS["time"]) and np.all(t[1:] > t[:-1])):
-        return None
     o0 = 1 if first else 0
     odoms = [s.odom for s in S[o0:]]
     if any(o is None for o in odoms):
@@ -736,27 +747,62 @@ def _fast_decode(group: list[tuple[int, bytes]], first: bool, last_t: float, n_l
     zm = [j for j, ln in enumerate(flat) if ln.z_map is not _UNSET]
     if zm != [j for j, ln in enumerate(flat) if ln.R_map is not _UNSET]:
         return None
+    pose = [i for i, s in enumerate(S) if s.truth is not _UNSET]
+    head = [i for i, s in enumerate(S) if s.heading is not _UNSET]
+    vrow = [i for i, s in enumerate(S) if s.view is not None]
+    views = [S[i].view for i in vrow]
+    return [
+        np.array([s.t for s in S], dtype=float), np.arange(o0, n),
+        _flat([o.delta for o in odoms], (3,)), _flat([o.cov for o in odoms], (3, 3)),
+        np.array(pose, dtype=np.int64), _flat([S[i].truth for i in pose], (3,)),
+        np.array(head, dtype=np.int64), _flat([S[i].heading for i in head], (2,)),
+        np.array(vrow, dtype=np.int64),
+        _flat([(v.pan, v.fov, v.max_range, v.max_incidence) for v in views], (4,)),
+        np.array(n_lines, dtype=np.int64),
+        _flat([ln.z for ln in flat], (2,)), _flat([ln.R for ln in flat], (2, 2)),
+        np.array(seg, dtype=np.int64), _flat([flat[j].segment for j in seg], (2, 2)),
+        np.array(zm, dtype=np.int64), _flat([flat[j].z_map for j in zm], (2,)),
+        _flat([flat[j].R_map for j in zm], (2, 2)), np.array(tids, dtype=np.int64)]
+
+
+#: lines decoded at a time by the fast path (its objects stay in the CPU's caches)
+_BATCH = 128
+_ROW_INDEX, _LINE_INDEX = (1, 4, 6, 8), (13, 15)  # the index columns of _fast_batch
+
+
+def _fast_decode(group: list[tuple[int, bytes]], first: bool, last_t: float, n_landmarks: int
+                 ) -> tuple[_Chunk, tuple[NDArray, ...]] | None:
+    """The lines of ``group`` decoded (:func:`_fast_batch`, batch by batch) with
+    :meth:`_Chunk.add`'s checks vectorised: a chunk and the float arrays
+    :meth:`_Chunk.checked` takes, or ``None`` when a line fails any of them (the per-line
+    path then finds and names the failure). ``first``: the group starts with the file's first
+    step (no odometry needed, any ignored)."""
+    parts = []
+    rows = lines = 0
+    for b in range(0, len(group), _BATCH):
+        part = _fast_batch(group[b:b + _BATCH], first and b == 0, n_landmarks)
+        if part is None:
+            return None
+        for k in _ROW_INDEX:
+            part[k] += rows
+        for k in _LINE_INDEX:
+            part[k] += lines
+        rows += len(part[0])
+        lines += len(part[11])
+        parts.append(part)
+    (t, odom, delta, q, pose, truth, head, heading, vrow, views, counts, z, R, seg, segs, zm,
+     zms, Rms, tid) = (np.concatenate(col) for col in zip(*parts, strict=True))
+    if not (t[0] > last_t and np.all(np.abs(t) <= LIMITS["time"]) and np.all(t[1:] > t[:-1])):
+        return None
     c = _Chunk(float(t[-1]))
     c.lineno = [ln for ln, _ in group]
     c.t = t  # type: ignore[assignment]
-    c.odom = list(range(o0, n))
-    c.pose = [i for i, s in enumerate(S) if s.truth is not _UNSET]
-    c.head = [i for i, s in enumerate(S) if s.heading is not _UNSET]
-    c.vrow = [i for i, s in enumerate(S) if s.view is not None]
-    c.n_lines = n_lines
-    counts = np.array(n_lines, dtype=np.int64)
-    c.l_row = np.repeat(np.arange(n), counts)  # type: ignore[assignment]
-    c.l_k = (np.arange(len(flat)) - np.repeat(np.cumsum(counts) - counts, counts)).tolist()
+    c.odom, c.pose, c.head, c.vrow = odom.tolist(), pose.tolist(), head.tolist(), vrow.tolist()
+    c.n_lines = counts.tolist()
+    c.l_row = np.repeat(np.arange(len(t)), counts)  # type: ignore[assignment]
+    c.l_k = (np.arange(len(z)) - np.repeat(np.cumsum(counts) - counts, counts)).tolist()
     c.seg, c.zm = seg, zm
-    views = [S[i].view for i in c.vrow]
-    arrays = (
-        t, _flat([o.delta for o in odoms], (3,)), _flat([o.cov for o in odoms], (3, 3)),
-        _flat([S[i].truth for i in c.pose], (3,)), _flat([S[i].heading for i in c.head], (2,)),
-        _flat([(v.pan, v.fov, v.max_range, v.max_incidence) for v in views], (4,)),
-        _flat([ln.z for ln in flat], (2,)), _flat([ln.R for ln in flat], (2, 2)),
-        _flat([flat[j].segment for j in seg], (2, 2)), _flat([flat[j].z_map for j in zm], (2,)),
-        _flat([flat[j].R_map for j in zm], (2, 2)), np.array(tids, dtype=np.int64))
-    return c, arrays
+    return c, (t, delta, q, truth, heading, views, z, R, segs, zms, Rms, tid)
 
 
 def _slow_chunk(p: Path, group: list[tuple[int, bytes]], chunk: _Chunk, first: bool,
@@ -779,7 +825,7 @@ def _slow_chunk(p: Path, group: list[tuple[int, bytes]], chunk: _Chunk, first: b
 def _read(p: Path, max_steps: int | None, fast: bool = True, data: bytes | None = None
           ) -> tuple[_Header, Iterator[Step]]:
     """The header (read at once) and an iterator over the steps (lazy, in chunks) of file
-    ``p`` (of ``data``, named ``p``, if given). ``fast``: try :func:`_fast_chunk` on each
+    ``p`` (of ``data``, named ``p``, if given). ``fast``: try :func:`_fast_steps` on each
     chunk before the per-line path (``False``: the per-line path only, for tests comparing
     the two)."""
     lines = _lines(p, data)
@@ -809,10 +855,9 @@ def _read(p: Path, max_steps: int | None, fast: bool = True, data: bytes | None 
                 if pending is not None:
                     raise pending
                 break
-            got = _fast_chunk(group, count == 0, last_t, n_lm) if fast else None
+            got = _fast_steps(p, group, count, last_t, n_lm) if fast else None
             if got is not None:
-                chunk = got[0]
-                out = chunk.checked(p, count, [], *got[1])
+                chunk, out = got
             else:
                 chunk = _Chunk(last_t)
                 pending = _slow_chunk(p, group, chunk, count == 0, n_lm) or pending
