@@ -607,20 +607,34 @@ def _bool_path(v: Any, prefix: str = "") -> str | None:
     return None
 
 
-def _lines(p: Path, data: bytes | None = None) -> Iterator[tuple[int, bytes]]:
-    """``(line number, bytes)`` of every non-blank line of file ``p`` (of ``data`` if given),
-    each at most ``LIMITS["line_bytes"]`` long (read with that limit: a huge line is never
-    held whole)."""
-    limit = int(LIMITS["line_bytes"])
-    with _open(p) if data is None else io.BytesIO(data) as fh:
-        for n in itertools.count(1):
-            raw = fh.readline(limit + 1)
+class _Lines:
+    """The non-blank lines of file ``p`` (of ``data`` if given), read in order, each at most
+    ``LIMITS["line_bytes"]`` long (read with that limit: a huge line is never held whole)."""
+
+    def __init__(self, p: Path, data: bytes | None = None) -> None:
+        self.p, self.n = p, 0
+        self.fh = _open(p) if data is None else io.BytesIO(data)
+
+    def take(self, k: int) -> tuple[list[tuple[int, bytes]], InputError | None]:
+        """Up to ``k`` more ``(line number, bytes)``; and the error of the line after them
+        if it is too long (then nothing more is read)."""
+        limit = int(LIMITS["line_bytes"])
+        readline, n, out = self.fh.readline, self.n, []
+        while len(out) < k:
+            raw = readline(limit + 1)
             if not raw:
-                return
+                break
+            n += 1
             if len(raw) > limit and not raw.endswith(b"\n"):
-                raise InputError(f"{p}:{n}: line longer than {limit} bytes")
+                self.n = n
+                return out, InputError(f"{self.p}:{n}: line longer than {limit} bytes")
             if not raw.isspace():
-                yield n, raw
+                out.append((n, raw))
+        self.n = n
+        return out, None
+
+    def close(self) -> None:
+        self.fh.close()
 
 
 def _object(p: Path, n: int, raw: bytes) -> dict:
@@ -828,29 +842,31 @@ def _read(p: Path, max_steps: int | None, fast: bool = True, data: bytes | None 
     ``p`` (of ``data``, named ``p``, if given). ``fast``: try :func:`_fast_steps` on each
     chunk before the per-line path (``False``: the per-line path only, for tests comparing
     the two)."""
-    lines = _lines(p, data)
-    first = next(lines, None)
-    if first is None:
-        raise InputError(f"{p}: empty (expected a header line and steps)")
-    header = _header(_Where(p, first[0]), _object(p, *first), p.stem)
+    lines = _Lines(p, data)
+    try:
+        first, error = lines.take(1)
+        if error is not None:
+            raise error
+        if not first:
+            raise InputError(f"{p}: empty (expected a header line and steps)")
+        header = _header(_Where(p, first[0][0]), _object(p, *first[0]), p.stem)
+    except BaseException:
+        lines.close()
+        raise
 
     def steps() -> Iterator[Step]:
+        try:
+            yield from chunks()
+        finally:
+            lines.close()
+
+    def chunks() -> Iterator[Step]:
         n_lm = len(header.truth.landmarks)
         count, truth0, last_t = 0, None, -math.inf
         limit = math.inf if max_steps is None else max_steps
         while count < limit:
-            want = min(CHUNK if count else FIRST_CHUNK, limit - count)
-            group: list[tuple[int, bytes]] = []
-            pending = None
-            while len(group) < want:
-                try:  # an unreadable line waits for the chunk's earlier lines
-                    item = next(lines, None)
-                except InputError as exc:
-                    pending = exc
-                    break
-                if item is None:
-                    break
-                group.append(item)
+            # an unreadable line waits for the chunk's earlier lines
+            group, pending = lines.take(min(CHUNK if count else FIRST_CHUNK, limit - count))
             if not group:
                 if pending is not None:
                     raise pending
@@ -864,14 +880,17 @@ def _read(p: Path, max_steps: int | None, fast: bool = True, data: bytes | None 
                 if not len(chunk):
                     raise pending  # type: ignore[misc]
                 out = chunk.steps(p, count)  # the chunk's errors come before a pending one
-            for st, n in zip(out, chunk.lineno, strict=True):
-                has = st.true_pose is not None
-                truth0 = has if truth0 is None else truth0
-                if has != truth0:
-                    raise _Where(p, n).fail("truth", "given on some steps only (all or "
-                                            f"none; the first step "
-                                            f"{'has' if truth0 else 'has none'})")
+            has = np.zeros(len(out), dtype=bool)
+            has[chunk.pose] = True
+            truth0 = bool(has[0]) if truth0 is None else truth0
+            odd = np.flatnonzero(has != truth0)
+            # not ``yield from``: a value sent in (the runner sends estimates) is ignored
+            for st in out[:odd[0]] if len(odd) else out:  # noqa: UP028
                 yield st
+            if len(odd):
+                raise _Where(p, chunk.lineno[odd[0]]).fail(
+                    "truth", f"given on some steps only (all or none; the first step "
+                    f"{'has' if truth0 else 'has none'})")
             count += len(out)
             last_t = chunk.last_t
             if pending is not None:
