@@ -279,3 +279,12 @@ def test_map_frame_lines_only_when_every_line_of_the_step_has_one(tmp_path):
     assert b.measurements.z_map is None and b.measurements.R_map is None
     assert len(c.measurements) == 0 and c.measurements.z_map is None
     assert c.odometry is not None and a.odometry is None
+
+
+def test_bool_under_a_key_with_a_newline_is_one_line(tmp_path):
+    """(found by tests/test_fuzz.py: the key went into the message unescaped)"""
+    p = tmp_path / "b.jsonl"
+    p.write_text('{"format": "linesam-steps", "version": 1}\n{"t": {"\\n": false}}\n')
+    with pytest.raises(InputError) as exc:
+        list(read_steps(p).steps)
+    assert "\n" not in str(exc.value) and "field 't.\\n'" in str(exc.value), str(exc.value)

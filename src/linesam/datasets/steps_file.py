@@ -344,7 +344,7 @@ class _Chunk:
                 self.Rms.append(item["R_map"])
             self.tid.append(item.get("truth_id", -1))
 
-    def steps(self, path: Path, first_index: int) -> list[Step]:
+    def steps(self, path: Path, first_index: int) -> Iterator[Step]:
         """Check every number of the chunk (the first bad one, in file order, is the error)
         and build its steps; ``first_index`` is the index of the chunk's first step."""
         fails: list[tuple[int, int, str, str]] = []  # (row, rank, field, why) of each failure
@@ -393,7 +393,7 @@ class _Chunk:
     def checked(self, path: Path, first_index: int, fails: list[tuple[int, int, str, str]],
                 t: NDArray, delta: NDArray, q: NDArray, truth: NDArray, heading: NDArray,
                 views: NDArray, z: NDArray, R: NDArray, segs: NDArray, zms: NDArray,
-                Rms: NDArray, tid: NDArray) -> list[Step]:
+                Rms: NDArray, tid: NDArray) -> Iterator[Step]:
         """The numeric checks of the chunk's float arrays (rows as the index lists say;
         ``fails`` holds the conversion's failures) and its steps; raises the failure of the
         earliest line (of a line's failures, the first in the order of the checks, ``rank``:
@@ -462,9 +462,10 @@ class _Chunk:
                            zms, Rms, tid)
 
     def _build(self, first_index: int, t, delta, q, truth, heading, views, z, R, seg, lrow,
-               zms, Rms, tid) -> list[Step]:
-        """The steps of a checked chunk: angles wrapped, covariances symmetrised, lines taken
-        to the map frame with the true pose where the file gives no ``z_map``."""
+               zms, Rms, tid) -> Iterator[Step]:
+        """The steps of a checked chunk, each made as it is taken (few are alive at once, so
+        the garbage collector's passes stay short): angles wrapped, covariances symmetrised,
+        lines taken to the map frame with the true pose where the file gives no ``z_map``."""
         n = len(t)
         delta[:, 2] = wrap_angle(delta[:, 2])
         truth[:, 2] = wrap_angle(truth[:, 2])
@@ -505,7 +506,6 @@ class _Chunk:
         counts = np.asarray(self.n_lines, dtype=np.int64)
         ends = np.cumsum(counts)
         full = (np.bincount(lrow[~has_map], minlength=n) == 0).tolist()  # every line in map
-        out = []
         for row, a, b, ts in zip(range(n), (ends - counts).tolist(), ends.tolist(), t.tolist(),
                                  strict=True):
             if b > a:
@@ -513,9 +513,7 @@ class _Chunk:
                                         Rm[a:b] if full[row] else None, tid[a:b])
             else:
                 meas = LineMeasurements.empty(with_map=pose[row] is not None)
-            out.append(Step(first_index + row, ts, odo[row], meas, view[row], pose[row],
-                            head[row]))
-        return out
+            yield Step(first_index + row, ts, odo[row], meas, view[row], pose[row], head[row])
 
 
 def _cov_checks(check, rows, c: NDArray, field: Any, max_var: NDArray, min_var: float,
@@ -600,8 +598,9 @@ def _bool_path(v: Any, prefix: str = "") -> str | None:
         return prefix or "(value)"
     items = v.items() if type(v) is dict else enumerate(v) if type(v) is list else ()
     for k, x in items:
+        name = repr(k)[1:-1] if type(k) is str else k  # a key with a newline stays on one line
         found = _bool_path(x, f"{prefix}[{k}]" if type(k) is int else
-                           (f"{prefix}.{k}" if prefix else str(k)))
+                           (f"{prefix}.{name}" if prefix else name))
         if found:
             return found
     return None
@@ -720,12 +719,12 @@ def _gc_paused() -> Iterator[None]:
 
 
 def _fast_steps(p: Path, group: list[tuple[int, bytes]], first_index: int, last_t: float,
-                n_landmarks: int) -> tuple[_Chunk, list[Step]] | None:
+                n_landmarks: int) -> tuple[_Chunk, Iterator[Step]] | None:
     """The steps of ``group`` by the fast path (:func:`_fast_decode`, then the checks of
-    :meth:`_Chunk.checked`), or ``None`` for the per-line path. The garbage collector is
-    paused meanwhile: the decoded objects (about 90 a step, no cycles among them, freed
-    before the steps are built) and the steps would otherwise trigger a collection every few
-    dozen steps, each scanning every object still alive."""
+    :meth:`_Chunk.checked`; the steps are made as they are taken), or ``None`` for the
+    per-line path. The garbage collector is paused meanwhile: the decoded objects (about 90 a
+    step, no cycles among them, all freed before it returns) would otherwise trigger a
+    collection every few steps, each scanning every object still alive."""
     with _gc_paused():
         got = _fast_decode(group, first_index == 0, last_t, n_landmarks)
         if got is None:
@@ -880,18 +879,19 @@ def _read(p: Path, max_steps: int | None, fast: bool = True, data: bytes | None 
                 if not len(chunk):
                     raise pending  # type: ignore[misc]
                 out = chunk.steps(p, count)  # the chunk's errors come before a pending one
-            has = np.zeros(len(out), dtype=bool)
+            rows = len(chunk.lineno)
+            has = np.zeros(rows, dtype=bool)
             has[chunk.pose] = True
             truth0 = bool(has[0]) if truth0 is None else truth0
             odd = np.flatnonzero(has != truth0)
             # not ``yield from``: a value sent in (the runner sends estimates) is ignored
-            for st in out[:odd[0]] if len(odd) else out:  # noqa: UP028
+            for st in itertools.islice(out, int(odd[0]) if len(odd) else None):  # noqa: UP028
                 yield st
             if len(odd):
                 raise _Where(p, chunk.lineno[odd[0]]).fail(
                     "truth", f"given on some steps only (all or none; the first step "
                     f"{'has' if truth0 else 'has none'})")
-            count += len(out)
+            count += rows
             last_t = chunk.last_t
             if pending is not None:
                 raise pending
