@@ -101,6 +101,12 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=1_000_000, help="largest file [steps]")
     args = ap.parse_args()
     sizes = [max(args.steps // 100, 2), max(args.steps // 10, 2), args.steps]
+    root = Path(__file__).resolve().parents[1]
+    commit = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"],
+                            capture_output=True, text=True).stdout.strip() or "unknown"
+    dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--", "src"],
+                           capture_output=True, text=True).stdout.strip()
+    print(f"commit {commit}{' (src modified)' if dirty else ''}")
     print(f"load average before: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     rows = []
     with tempfile.TemporaryDirectory(prefix="bench-steps-") as tmp:
