@@ -24,6 +24,13 @@ first two steps, then every pass over ``Scenario.steps`` reads the file again li
 in chunks of :data:`CHUNK` steps validated together (vectorised), and yields each step as its
 chunk is checked; memory does not grow with the file. A bad line stops the pass there.
 
+Two paths read a chunk. The fast one decodes and type-checks its lines with ``msgspec`` (in C,
+batch by batch) and checks keys, times and truth ids over the whole chunk at once; when any
+line fails there, the per-line path (``json``, :meth:`_Chunk.add`) reads the chunk again and
+names the first failure. Both feed the same numeric checks (:meth:`_Chunk.checked`), so they
+accept the same files, give the same errors and make the same steps
+(``tests/test_steps_file.py`` compares them on mutated files).
+
 Every error is an :class:`~linesam.errors.InputError` ``FILE:LINE: field 'NAME': problem``.
 """
 
