@@ -288,3 +288,21 @@ def test_bool_under_a_key_with_a_newline_is_one_line(tmp_path):
     with pytest.raises(InputError) as exc:
         list(read_steps(p).steps)
     assert "\n" not in str(exc.value) and "field 't.\\n'" in str(exc.value), str(exc.value)
+
+
+def test_each_step_has_its_own_view(tmp_path):
+    head = {"format": "linesam-steps", "version": 1}
+    cov = [[0.01, 0, 0], [0, 0.01, 0], [0, 0, 0.001]]
+    fovs = [1.0, 1.0, 2.0, 1.0, None, 3.0]
+    recs = [head]
+    for k, fov in enumerate(fovs):
+        r = {"t": k} | ({"odom": {"delta": [1, 0, 0], "cov": cov}} if k else {})
+        if fov is not None:
+            r["view"] = {"pan": 0.1 * (k == 5), "fov": fov, "max_range": 20,
+                         "max_incidence": 1}
+        recs.append(r)
+    p = tmp_path / "v.jsonl"
+    p.write_text("\n".join(json.dumps(r) for r in recs) + "\n")
+    got = [s.view for s in read_steps(p).steps]
+    assert [None if v is None else v.fov for v in got] == fovs
+    assert got[5].pan == 0.1 and got[0].pan == 0.0 and got[0] is got[1]

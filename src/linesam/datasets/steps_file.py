@@ -508,8 +508,11 @@ class _Chunk:
                              heading[:, 1].tolist(), strict=True):
             head[r] = (hp, hs)
         view: list[SensorView | None] = [None] * n
+        last: tuple[list[float], SensorView | None] = ([], None)
         for r, v in zip(self.vrow, views.tolist(), strict=True):
-            view[r] = SensorView(*v)
+            if v != last[0]:  # a fixed sonar's view repeats: one (frozen) object for the run
+                last = (v, SensorView(*v))
+            view[r] = last[1]
         counts = np.asarray(self.n_lines, dtype=np.int64)
         ends = np.cumsum(counts)
         full = (np.bincount(lrow[~has_map], minlength=n) == 0).tolist()  # every line in map
