@@ -788,8 +788,9 @@ def _fast_batch(group: list[tuple[int, bytes]], first: bool, n_landmarks: int
         _flat([flat[j].R_map for j in zm], (2, 2)), np.array(tids, dtype=np.int64)]
 
 
-#: lines decoded at a time by the fast path (its objects stay in the CPU's caches)
-_BATCH = 128
+#: lines decoded at a time by the fast path: its objects stay in the CPU caches (32 was the
+#: fastest of 8-512 on the benchmark file, 128 about 20 % slower, 512 about 60 %)
+_BATCH = 32
 _ROW_INDEX, _LINE_INDEX = (1, 4, 6, 8), (13, 15)  # the index columns of _fast_batch
 
 
