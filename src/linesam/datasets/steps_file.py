@@ -24,19 +24,31 @@ first two steps, then every pass over ``Scenario.steps`` reads the file again li
 in chunks of :data:`CHUNK` steps validated together (vectorised), and yields each step as its
 chunk is checked; memory does not grow with the file. A bad line stops the pass there.
 
+Two paths read a chunk. The fast one decodes and type-checks its lines with ``msgspec`` (in C,
+batch by batch) and checks keys, times and truth ids over the whole chunk at once; when any
+line fails there, the per-line path (``json``, :meth:`_Chunk.add`) reads the chunk again and
+names the first failure. Both feed the same numeric checks (:meth:`_Chunk.checked`), so they
+accept the same files, give the same errors and make the same steps
+(``tests/test_steps_file.py`` compares them on mutated files).
+
 Every error is an :class:`~linesam.errors.InputError` ``FILE:LINE: field 'NAME': problem``.
 """
 
 from __future__ import annotations
 
+import contextlib
+import gc
+import io
 import itertools
 import json
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
+import msgspec
 import numpy as np
 from numpy.typing import NDArray
 
@@ -308,7 +320,7 @@ class _Chunk:
         # the structure is sound: record the step
         self.lineno.append(w.line)
         self.t.append(t)
-        self.last_t = t
+        self.last_t = float(t)  # as the fast path keeps it (the next error prints it)
         if not first:
             self.odom.append(row)
             self.delta.append(o.get("delta"))
@@ -339,23 +351,13 @@ class _Chunk:
                 self.Rms.append(item["R_map"])
             self.tid.append(item.get("truth_id", -1))
 
-    def steps(self, path: Path, first_index: int) -> list[Step]:
+    def steps(self, path: Path, first_index: int) -> Iterator[Step]:
         """Check every number of the chunk (the first bad one, in file order, is the error)
         and build its steps; ``first_index`` is the index of the chunk's first step."""
-        fails: list[tuple[int, str, str]] = []  # (row, field, why) of each failed check
+        fails: list[tuple[int, int, str, str]] = []  # (row, rank, field, why) of each failure
 
-        def check(rows: Any, bad: NDArray, field: Any, why: Any) -> None:
-            """``bad`` per item of ``rows``; ``field``/``why``: text or a function of the
-            item's index."""
-            if not len(bad):
-                return
-            idx = np.flatnonzero(bad.reshape(len(bad), -1).any(axis=1))
-            if len(idx):
-                i = int(idx[0])
-                fails.append((int(rows[i]), field(i) if callable(field) else field,
-                              why(i) if callable(why) else why))
-
-        def arr(values: list, shape: tuple[int, ...], rows: Any, field: Any) -> NDArray:
+        def arr(values: list, shape: tuple[int, ...], rows: Any, field: Any, rank: int
+                ) -> NDArray:
             """``values`` as a float array (len, *shape); an item of another shape or with
             a value that is not a number is a failure (and NaN in the array)."""
             if not values:
@@ -368,79 +370,109 @@ class _Chunk:
                 return a.astype(float, copy=False)
             good = [_ok(v, shape) for v in values]
             i = good.index(False)
-            fails.append((int(rows[i]), field(i) if callable(field) else field,
+            fails.append((int(rows[i]), rank, field(i) if callable(field) else field,
                           f"expected {_SHAPE_TEXT.get(shape, shape)}, got {_short(values[i])}"))
             nan = np.full(shape, np.nan).tolist()
             return np.array([v if ok else nan for v, ok in zip(values, good, strict=True)],
                             dtype=float)
 
+        lrow = np.array(self.l_row, dtype=np.int64)
+        lf = self._field
+        zr = lrow[self.zm]
+        return self.checked(
+            path, first_index, fails, np.array(self.t, dtype=float),
+            arr(self.delta, (3,), self.odom, "odom.delta", 0),
+            arr(self.qcov, (3, 3), self.odom, "odom.cov", 1),
+            arr(self.truth, (3,), self.pose, "truth", 4),
+            arr(self.heading, (2,), self.head, "heading", 6),
+            arr(self.views, (4,), self.vrow, "view", 8),
+            arr(self.z, (2,), lrow, lf("z"), 10), arr(self.R, (2, 2), lrow, lf("R"), 11),
+            arr(self.segs, (2, 2), lrow[self.seg], lf("segment", self.seg), 14),
+            arr(self.zms, (2,), zr, lf("z_map", self.zm), 16),
+            arr(self.Rms, (2, 2), zr, lf("R_map", self.zm), 17),
+            np.array(self.tid, dtype=np.int64))
+
+    def _field(self, name: str, sel: Any = None) -> Any:
+        """The field name of line ``i`` (of ``sel`` if given) as a function of ``i``."""
+        lk = self.l_k
+        return lambda i: f"lines[{lk[i if sel is None else sel[i]]}].{name}"
+
+    def checked(self, path: Path, first_index: int, fails: list[tuple[int, int, str, str]],
+                t: NDArray, delta: NDArray, q: NDArray, truth: NDArray, heading: NDArray,
+                views: NDArray, z: NDArray, R: NDArray, segs: NDArray, zms: NDArray,
+                Rms: NDArray, tid: NDArray) -> Iterator[Step]:
+        """The numeric checks of the chunk's float arrays (rows as the index lists say;
+        ``fails`` holds the conversion's failures) and its steps; raises the failure of the
+        earliest line (of a line's failures, the first in the order of the checks, ``rank``:
+        a field's conversion, then its bounds, field by field)."""
+
+        def check(rows: Any, bad: NDArray, field: Any, why: Any, rank: int) -> None:
+            """``bad`` per item of ``rows``; ``field``/``why``: text or a function of the
+            item's index."""
+            if not len(bad):
+                return
+            idx = np.flatnonzero(bad.reshape(len(bad), -1).any(axis=1))
+            if len(idx):
+                i = int(idx[0])
+                fails.append((int(rows[i]), rank, field(i) if callable(field) else field,
+                              why(i) if callable(why) else why))
+
         L, A = LIMITS["length"], LIMITS["angle"]
         sl2, sa2 = LIMITS["std_length"] ** 2, LIMITS["std_angle"] ** 2
         smin2 = LIMITS["std_min"] ** 2
-        t = np.array(self.t, dtype=float)
-        delta = arr(self.delta, (3,), self.odom, "odom.delta")
-        q = arr(self.qcov, (3, 3), self.odom, "odom.cov")
         lim3 = np.array([L, L, A])
         check(self.odom, ~(np.abs(delta) <= lim3), "odom.delta",
-              f"must be finite with |dx|, |dy| <= {L:g} m and |dpsi| <= {A:g} rad")
-        _cov_checks(check, self.odom, q, "odom.cov", np.array([sl2, sl2, sa2]), 0.0,
-                    definite=False)
-        truth = arr(self.truth, (3,), self.pose, "truth")
+              f"must be finite with |dx|, |dy| <= {L:g} m and |dpsi| <= {A:g} rad", 2)
+        _cov_checks(partial(check, rank=3), self.odom, q, "odom.cov",
+                    np.array([sl2, sl2, sa2]), 0.0, definite=False)
         check(self.pose, ~(np.abs(truth) <= lim3), "truth",
-              f"must be finite with |x|, |y| <= {L:g} m and |psi| <= {A:g} rad")
-        heading = arr(self.heading, (2,), self.head, "heading")
+              f"must be finite with |x|, |y| <= {L:g} m and |psi| <= {A:g} rad", 5)
         check(self.head, ~(np.abs(heading[:, 0]) <= A), "heading",
-              f"psi must be finite, |psi| <= {A:g} rad")
+              f"psi must be finite, |psi| <= {A:g} rad", 7)
         check(self.head, ~((heading[:, 1] >= LIMITS["std_min"])
                            & (heading[:, 1] <= LIMITS["std_angle"])), "heading",
               lambda i: f"its standard deviation {float(heading[i, 1])!r} is outside "
-              f"[{LIMITS['std_min']:g}, {LIMITS['std_angle']:g}] rad")
-        views = arr(self.views, (4,), self.vrow, "view")
+              f"[{LIMITS['std_min']:g}, {LIMITS['std_angle']:g}] rad", 7)
         for col, (name, lo, hi) in enumerate(_VIEW_BOUNDS):
             x = views[:, col]
             check(self.vrow, ~((x > lo if name != "pan" else x >= lo) & (x <= hi)),
                   f"view.{name}", lambda i, x=x, lo=lo, hi=hi, name=name:
-                  f"{float(x[i])!r} is outside {'[' if name == 'pan' else '('}{lo:g}, {hi:g}]")
+                  f"{float(x[i])!r} is outside {'[' if name == 'pan' else '('}{lo:g}, {hi:g}]",
+                  9)
         # lines
-        lrow = np.array(self.l_row, dtype=np.int64)
-        lk = self.l_k
-
-        def lf(name: str, sel: list[int] | None = None):
-            return lambda i: f"lines[{lk[i if sel is None else sel[i]]}].{name}"
-
+        lrow = np.asarray(self.l_row, dtype=np.int64)
+        lf = self._field
         lim2 = np.array([L, A])
-        z = arr(self.z, (2,), lrow, lf("z"))
-        R = arr(self.R, (2, 2), lrow, lf("R"))
         check(lrow, ~(np.abs(z) <= lim2), lf("z"),
-              f"must be finite with rho <= {L:g} m and |theta| <= {A:g} rad")
+              f"must be finite with rho <= {L:g} m and |theta| <= {A:g} rad", 12)
         check(lrow, z[:, 0] < 0, lf("z"), lambda i: f"rho must be >= 0 (normal form), got "
-              f"{float(z[i, 0])!r}")
-        _cov_checks(check, lrow, R, lf("R"), np.array([sl2, sa2]), smin2, definite=True)
+              f"{float(z[i, 0])!r}", 12)
+        _cov_checks(partial(check, rank=13), lrow, R, lf("R"), np.array([sl2, sa2]), smin2,
+                    definite=True)
         seg = np.full((len(z), 2, 2), np.nan)
-        if self.seg:
-            s = arr(self.segs, (2, 2), lrow[self.seg], lf("segment", self.seg))
-            check(lrow[self.seg], ~(np.abs(s) <= L), lf("segment", self.seg),
-                  f"every value must be finite and within +-{L:g} m")
-            seg[self.seg] = s
-        if self.zm:
+        if len(self.seg):
+            check(lrow[self.seg], ~(np.abs(segs) <= L), lf("segment", self.seg),
+                  f"every value must be finite and within +-{L:g} m", 15)
+            seg[self.seg] = segs
+        if len(self.zm):
             zr = lrow[self.zm]
-            zm_given = arr(self.zms, (2,), zr, lf("z_map", self.zm))
-            Rm_given = arr(self.Rms, (2, 2), zr, lf("R_map", self.zm))
-            check(zr, ~(np.abs(zm_given) <= lim2), lf("z_map", self.zm),
-                  f"must be finite with rho <= {L:g} m and |theta| <= {A:g} rad")
-            check(zr, zm_given[:, 0] < 0, lf("z_map", self.zm), "rho must be >= 0 (normal "
-                  "form)")
-            _cov_checks(check, zr, Rm_given, lf("R_map", self.zm), np.array([sl2, sa2]),
-                        smin2, definite=True)
+            check(zr, ~(np.abs(zms) <= lim2), lf("z_map", self.zm),
+                  f"must be finite with rho <= {L:g} m and |theta| <= {A:g} rad", 18)
+            check(zr, zms[:, 0] < 0, lf("z_map", self.zm), "rho must be >= 0 (normal "
+                  "form)", 18)
+            _cov_checks(partial(check, rank=19), zr, Rms, lf("R_map", self.zm),
+                        np.array([sl2, sa2]), smin2, definite=True)
         if fails:
-            row, field, why = min(fails, key=lambda f: f[0])
+            row, _, field, why = min(fails, key=lambda f: f[:2])
             raise _Where(path, self.lineno[row]).fail(field, why)
-        return self._build(first_index, t, delta, q, truth, heading, views, z, R, seg, lrow)
+        return self._build(first_index, t, delta, q, truth, heading, views, z, R, seg, lrow,
+                           zms, Rms, tid)
 
-    def _build(self, first_index: int, t, delta, q, truth, heading, views, z, R, seg, lrow
-               ) -> list[Step]:
-        """The steps of a checked chunk: angles wrapped, covariances symmetrised, lines taken
-        to the map frame with the true pose where the file gives no ``z_map``."""
+    def _build(self, first_index: int, t, delta, q, truth, heading, views, z, R, seg, lrow,
+               zms, Rms, tid) -> Iterator[Step]:
+        """The steps of a checked chunk, each made as it is taken (few are alive at once, so
+        the garbage collector's passes stay short): angles wrapped, covariances symmetrised,
+        lines taken to the map frame with the true pose where the file gives no ``z_map``."""
         n = len(t)
         delta[:, 2] = wrap_angle(delta[:, 2])
         truth[:, 2] = wrap_angle(truth[:, 2])
@@ -452,12 +484,11 @@ class _Chunk:
         zm = np.full((len(z), 2), np.nan)
         Rm = np.full((len(z), 2, 2), np.nan)
         has_map = np.zeros(len(z), dtype=bool)
-        if self.zm:
-            zg = np.array(self.zms, dtype=float)
+        if len(self.zm):
+            zg = zms.copy()
             zg[:, 1] = wrap_angle(zg[:, 1])
             zm[self.zm] = zg
-            Rg = np.array(self.Rms, dtype=float)
-            Rm[self.zm] = 0.5 * (Rg + np.swapaxes(Rg, 1, 2))
+            Rm[self.zm] = 0.5 * (Rms + np.swapaxes(Rms, 1, 2))
             has_map[self.zm] = True
         need = ~has_map & (pose_row[lrow] >= 0) if len(z) else has_map
         if np.any(need):
@@ -465,33 +496,34 @@ class _Chunk:
             zm[need] = tm.line
             Rm[need] = tm.J_line @ R[need] @ np.swapaxes(tm.J_line, 1, 2)
             has_map[need] = True
-        tid = np.array(self.tid, dtype=np.int64)
-        odo_of = dict(zip(self.odom, range(len(self.odom)), strict=True))
-        head_of = dict(zip(self.head, range(len(self.head)), strict=True))
-        view_of = {r: SensorView(*map(float, views[i])) for i, r in enumerate(self.vrow)}
-        hd = [(float(a), float(b)) for a, b in zip(wrap_angle(heading[:, 0]), heading[:, 1],
-                                                  strict=True)]
-        ts = t.tolist()
-        out = []
-        a = 0
-        for row in range(n):
-            b = a + self.n_lines[row]
-            pr = int(pose_row[row])
+        # the per-step objects, from per-row lists (row views of the arrays)
+        odo: list[Odometry | None] = [None] * n
+        for r, d, c in zip(self.odom, delta, q, strict=True):
+            odo[r] = Odometry(d, c)
+        pose: list[NDArray | None] = [None] * n
+        for r, x in zip(self.pose, truth, strict=True):
+            pose[r] = x
+        head: list[tuple[float, float] | None] = [None] * n
+        for r, hp, hs in zip(self.head, wrap_angle(heading[:, 0]).tolist(),
+                             heading[:, 1].tolist(), strict=True):
+            head[r] = (hp, hs)
+        view: list[SensorView | None] = [None] * n
+        last: tuple[list[float], SensorView | None] = ([], None)
+        for r, v in zip(self.vrow, views.tolist(), strict=True):
+            if v != last[0]:  # a fixed sonar's view repeats: one (frozen) object for the run
+                last = (v, SensorView(*v))
+            view[r] = last[1]
+        counts = np.asarray(self.n_lines, dtype=np.int64)
+        ends = np.cumsum(counts)
+        full = (np.bincount(lrow[~has_map], minlength=n) == 0).tolist()  # every line in map
+        for row, a, b, ts in zip(range(n), (ends - counts).tolist(), ends.tolist(), t.tolist(),
+                                 strict=True):
             if b > a:
-                with_map = bool(has_map[a:b].all())
-                meas = LineMeasurements(z[a:b], R[a:b], seg[a:b],
-                                        zm[a:b] if with_map else None,
-                                        Rm[a:b] if with_map else None, tid[a:b])
+                meas = LineMeasurements(z[a:b], R[a:b], seg[a:b], zm[a:b] if full[row] else None,
+                                        Rm[a:b] if full[row] else None, tid[a:b])
             else:
-                meas = LineMeasurements.empty(with_map=pr >= 0)
-            o = odo_of.get(row)
-            h = head_of.get(row)
-            out.append(Step(first_index + row, ts[row],
-                            None if o is None else Odometry(delta[o], q[o]), meas,
-                            view_of.get(row), None if pr < 0 else truth[pr],
-                            None if h is None else hd[h]))
-            a = b
-        return out
+                meas = LineMeasurements.empty(with_map=pose[row] is not None)
+            yield Step(first_index + row, ts, odo[row], meas, view[row], pose[row], head[row])
 
 
 def _cov_checks(check, rows, c: NDArray, field: Any, max_var: NDArray, min_var: float,
@@ -576,95 +608,304 @@ def _bool_path(v: Any, prefix: str = "") -> str | None:
         return prefix or "(value)"
     items = v.items() if type(v) is dict else enumerate(v) if type(v) is list else ()
     for k, x in items:
+        name = repr(k)[1:-1] if type(k) is str else k  # a key with a newline stays on one line
         found = _bool_path(x, f"{prefix}[{k}]" if type(k) is int else
-                           (f"{prefix}.{k}" if prefix else str(k)))
+                           (f"{prefix}.{name}" if prefix else name))
         if found:
             return found
     return None
 
 
-def _objects(p: Path) -> Iterator[tuple[int, Any, bool]]:
-    """``(line number, JSON value, whether the line's text has a true or false)`` of every
-    non-blank line, each line at most ``LIMITS["line_bytes"]`` long (read with that limit: a
-    huge line is never held whole)."""
-    limit = int(LIMITS["line_bytes"])
-    with _open(p) as fh:
-        for n in itertools.count(1):
-            raw = fh.readline(limit + 1)
+class _Lines:
+    """The non-blank lines of file ``p`` (of ``data`` if given), read in order, each at most
+    ``LIMITS["line_bytes"]`` long (read with that limit: a huge line is never held whole)."""
+
+    def __init__(self, p: Path, data: bytes | None = None) -> None:
+        self.p, self.n = p, 0
+        self.fh = _open(p) if data is None else io.BytesIO(data)
+
+    def take(self, k: int) -> tuple[list[tuple[int, bytes]], InputError | None]:
+        """Up to ``k`` more ``(line number, bytes)``; and the error of the line after them
+        if it is too long (then nothing more is read)."""
+        limit = int(LIMITS["line_bytes"])
+        readline, n, out = self.fh.readline, self.n, []
+        while len(out) < k:
+            raw = readline(limit + 1)
             if not raw:
-                return
+                break
+            n += 1
             if len(raw) > limit and not raw.endswith(b"\n"):
-                raise InputError(f"{p}:{n}: line longer than {limit} bytes")
-            if not raw.strip():
-                continue
-            try:
-                text = raw.decode("utf-8")
-            except UnicodeDecodeError as exc:
-                raise InputError(f"{p}:{n}: not UTF-8 text (byte {exc.start} of the line)"
-                                 ) from None
-            try:
-                obj = _loads(text)
-            except json.JSONDecodeError as exc:
-                raise InputError(f"{p}:{n}: not JSON ({exc.msg}, column {exc.colno})") from None
-            except (ValueError, RecursionError) as exc:
-                raise InputError(f"{p}:{n}: not JSON ({type(exc).__name__})") from None
-            if not isinstance(obj, dict):
-                raise InputError(f"{p}:{n}: expected a JSON object")
-            yield n, obj, b"true" in raw or b"false" in raw
+                self.n = n
+                return out, InputError(f"{self.p}:{n}: line longer than {limit} bytes")
+            if not raw.isspace():
+                out.append((n, raw))
+        self.n = n
+        return out, None
+
+    def close(self) -> None:
+        self.fh.close()
 
 
-def _read(p: Path, max_steps: int | None) -> tuple[_Header, Iterator[Step]]:
-    """The header (read at once) and an iterator over the steps (lazy, in chunks)."""
-    objects = _objects(p)
-    first = next(objects, None)
-    if first is None:
-        raise InputError(f"{p}: empty (expected a header line and steps)")
-    header = _header(_Where(p, first[0]), first[1], p.stem)
+def _object(p: Path, n: int, raw: bytes) -> dict:
+    """Line ``n`` (``raw``) as a JSON object (:func:`_loads`)."""
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise InputError(f"{p}:{n}: not UTF-8 text (byte {exc.start} of the line)") from None
+    try:
+        obj = _loads(text)
+    except json.JSONDecodeError as exc:
+        raise InputError(f"{p}:{n}: not JSON ({exc.msg}, column {exc.colno})") from None
+    except (ValueError, RecursionError) as exc:
+        raise InputError(f"{p}:{n}: not JSON ({type(exc).__name__})") from None
+    if not isinstance(obj, dict):
+        raise InputError(f"{p}:{n}: expected a JSON object")
+    return obj
+
+
+# The fast path: a step as msgspec decodes and type-checks it in C. It accepts a subset of what
+# the per-line path (:func:`_object`, :meth:`_Chunk.add`) accepts, with the same numbers (JSON
+# integers as floats, the last of repeated keys); whatever it refuses goes to that path, which
+# names the error. No NaN/Infinity, no bools, no strings, no numbers beyond the float range;
+# "absent" and ``null`` differ where the per-line path tells them apart (UNSET).
+_V2 = tuple[float, float]
+_V3 = tuple[float, float, float]
+_M2 = tuple[_V2, _V2]
+_M3 = tuple[_V3, _V3, _V3]
+
+
+class _JOdom(msgspec.Struct, forbid_unknown_fields=True, gc=False):
+    delta: _V3
+    cov: _M3
+
+
+class _JView(msgspec.Struct, forbid_unknown_fields=True, gc=False):
+    fov: float
+    max_range: float
+    max_incidence: float
+    pan: float = 0.0
+
+
+class _JLine(msgspec.Struct, forbid_unknown_fields=True, gc=False):
+    z: _V2
+    R: _M2
+    segment: _M2 | msgspec.UnsetType = msgspec.UNSET
+    z_map: _V2 | msgspec.UnsetType = msgspec.UNSET
+    R_map: _M2 | msgspec.UnsetType = msgspec.UNSET
+    truth_id: int = -1
+
+
+class _JStep(msgspec.Struct, forbid_unknown_fields=True, gc=False):
+    t: float
+    odom: _JOdom | None = None  # null: as absent (the per-line path's obj.get)
+    lines: list[_JLine] = []
+    heading: _V2 | msgspec.UnsetType = msgspec.UNSET
+    truth: _V3 | msgspec.UnsetType = msgspec.UNSET
+    view: _JView | None = None
+
+
+_decode = msgspec.json.Decoder(_JStep).decode
+_UNSET = msgspec.UNSET
+_chain = itertools.chain.from_iterable
+
+
+def _flat(values: list, shape: tuple[int, ...]) -> NDArray[np.float64]:
+    """Fixed-shape tuples of floats as one array (len, *shape)."""
+    it = _chain(values) if len(shape) == 1 else _chain(_chain(values))
+    return np.fromiter(it, dtype=float, count=len(values) * math.prod(shape)).reshape(
+        len(values), *shape)
+
+
+@contextlib.contextmanager
+def _gc_paused() -> Iterator[None]:
+    """The cyclic garbage collector paused (if it runs) inside the block."""
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if enabled:
+            gc.enable()
+
+
+def _fast_steps(p: Path, group: list[tuple[int, bytes]], first_index: int, last_t: float,
+                n_landmarks: int) -> tuple[_Chunk, Iterator[Step]] | None:
+    """The steps of ``group`` by the fast path (:func:`_fast_decode`, then the checks of
+    :meth:`_Chunk.checked`; the steps are made as they are taken), or ``None`` for the
+    per-line path. The garbage collector is paused meanwhile: the decoded objects (about 90 a
+    step, no cycles among them, all freed before it returns) would otherwise trigger a
+    collection every few steps, each scanning every object still alive."""
+    with _gc_paused():
+        got = _fast_decode(group, first_index == 0, last_t, n_landmarks)
+        if got is None:
+            return None
+        return got[0], got[0].checked(p, first_index, [], *got[1])
+
+
+def _fast_batch(group: list[tuple[int, bytes]], first: bool, n_landmarks: int
+                ) -> list | None:
+    """Up to :data:`_BATCH` lines decoded (:data:`_decode`) and turned into float arrays, or
+    ``None`` when a line fails a check of :meth:`_Chunk.add` (but the time order, which the
+    caller checks). Returns ``[t, odometry rows, delta, cov, pose rows, truth, heading rows,
+    heading, view rows, views, lines per step, z, R, rows of lines with a segment (line
+    index), segments, map-frame lines (line index), z_map, R_map, truth ids]``."""
+    try:
+        S = [_decode(raw) for _, raw in group]
+    except (msgspec.DecodeError, RecursionError):
+        return None
+    n = len(S)
+    o0 = 1 if first else 0
+    odoms = [s.odom for s in S[o0:]]
+    if any(o is None for o in odoms):
+        return None
+    per_step = [s.lines for s in S]
+    n_lines = [len(x) for x in per_step]
+    if max(n_lines) > LIMITS["lines"]:
+        return None
+    flat = list(_chain(per_step))
+    tids = [ln.truth_id for ln in flat]
+    if tids and (min(tids) < -1 or max(tids) > n_landmarks or 0 in tids):
+        return None
+    seg = [j for j, ln in enumerate(flat) if ln.segment is not _UNSET]
+    zm = [j for j, ln in enumerate(flat) if ln.z_map is not _UNSET]
+    if zm != [j for j, ln in enumerate(flat) if ln.R_map is not _UNSET]:
+        return None
+    pose = [i for i, s in enumerate(S) if s.truth is not _UNSET]
+    head = [i for i, s in enumerate(S) if s.heading is not _UNSET]
+    vrow = [i for i, s in enumerate(S) if s.view is not None]
+    views = [S[i].view for i in vrow]
+    return [
+        np.array([s.t for s in S], dtype=float), np.arange(o0, n),
+        _flat([o.delta for o in odoms], (3,)), _flat([o.cov for o in odoms], (3, 3)),
+        np.array(pose, dtype=np.int64), _flat([S[i].truth for i in pose], (3,)),
+        np.array(head, dtype=np.int64), _flat([S[i].heading for i in head], (2,)),
+        np.array(vrow, dtype=np.int64),
+        _flat([(v.pan, v.fov, v.max_range, v.max_incidence) for v in views], (4,)),
+        np.array(n_lines, dtype=np.int64),
+        _flat([ln.z for ln in flat], (2,)), _flat([ln.R for ln in flat], (2, 2)),
+        np.array(seg, dtype=np.int64), _flat([flat[j].segment for j in seg], (2, 2)),
+        np.array(zm, dtype=np.int64), _flat([flat[j].z_map for j in zm], (2,)),
+        _flat([flat[j].R_map for j in zm], (2, 2)), np.array(tids, dtype=np.int64)]
+
+
+#: lines decoded at a time by the fast path: its objects stay in the CPU caches (32 was the
+#: fastest of 8-512 on the benchmark file, 128 about 20 % slower, 512 about 60 %)
+_BATCH = 32
+_ROW_INDEX, _LINE_INDEX = (1, 4, 6, 8), (13, 15)  # the index columns of _fast_batch
+
+
+def _fast_decode(group: list[tuple[int, bytes]], first: bool, last_t: float, n_landmarks: int
+                 ) -> tuple[_Chunk, tuple[NDArray, ...]] | None:
+    """The lines of ``group`` decoded (:func:`_fast_batch`, batch by batch) with
+    :meth:`_Chunk.add`'s checks vectorised: a chunk and the float arrays
+    :meth:`_Chunk.checked` takes, or ``None`` when a line fails any of them (the per-line
+    path then finds and names the failure). ``first``: the group starts with the file's first
+    step (no odometry needed, any ignored)."""
+    parts = []
+    rows = lines = 0
+    for b in range(0, len(group), _BATCH):
+        part = _fast_batch(group[b:b + _BATCH], first and b == 0, n_landmarks)
+        if part is None:
+            return None
+        for k in _ROW_INDEX:
+            part[k] += rows
+        for k in _LINE_INDEX:
+            part[k] += lines
+        rows += len(part[0])
+        lines += len(part[11])
+        parts.append(part)
+    (t, odom, delta, q, pose, truth, head, heading, vrow, views, counts, z, R, seg, segs, zm,
+     zms, Rms, tid) = (np.concatenate(col) for col in zip(*parts, strict=True))
+    if not (t[0] > last_t and np.all(np.abs(t) <= LIMITS["time"]) and np.all(t[1:] > t[:-1])):
+        return None
+    c = _Chunk(float(t[-1]))
+    c.lineno = [ln for ln, _ in group]
+    c.t = t  # type: ignore[assignment]
+    c.odom, c.pose, c.head, c.vrow = odom.tolist(), pose.tolist(), head.tolist(), vrow.tolist()
+    c.n_lines = counts.tolist()
+    c.l_row = np.repeat(np.arange(len(t)), counts)  # type: ignore[assignment]
+    c.l_k = (np.arange(len(z)) - np.repeat(np.cumsum(counts) - counts, counts)).tolist()
+    c.seg, c.zm = seg, zm
+    return c, (t, delta, q, truth, heading, views, z, R, segs, zms, Rms, tid)
+
+
+def _slow_chunk(p: Path, group: list[tuple[int, bytes]], chunk: _Chunk, first: bool,
+                n_landmarks: int) -> InputError | None:
+    """The per-line path: each line of ``group`` parsed and structure-checked into ``chunk``
+    up to the first failure, which it returns (the chunk's numbers are checked after)."""
+    for n, raw in group:
+        w = _Where(p, n)
+        try:
+            obj = _object(p, n, raw)
+            bad = _bool_path(obj) if b"true" in raw or b"false" in raw else None
+            if bad:  # numpy would read a bool as 0 or 1
+                raise w.fail(bad, "expected a number, got true or false")
+            chunk.add(w, obj, first and not len(chunk), n_landmarks)
+        except InputError as exc:
+            return exc
+    return None
+
+
+def _read(p: Path, max_steps: int | None, fast: bool = True, data: bytes | None = None
+          ) -> tuple[_Header, Iterator[Step]]:
+    """The header (read at once) and an iterator over the steps (lazy, in chunks) of file
+    ``p`` (of ``data``, named ``p``, if given). ``fast``: try :func:`_fast_steps` on each
+    chunk before the per-line path (``False``: the per-line path only, for tests comparing
+    the two)."""
+    lines = _Lines(p, data)
+    try:
+        first, error = lines.take(1)
+        if error is not None:
+            raise error
+        if not first:
+            raise InputError(f"{p}: empty (expected a header line and steps)")
+        header = _header(_Where(p, first[0][0]), _object(p, *first[0]), p.stem)
+    except BaseException:
+        lines.close()
+        raise
 
     def steps() -> Iterator[Step]:
+        try:
+            yield from chunks()
+        finally:
+            lines.close()
+
+    def chunks() -> Iterator[Step]:
         n_lm = len(header.truth.landmarks)
-        count, truth0 = 0, None
+        count, truth0, last_t = 0, None, -math.inf
         limit = math.inf if max_steps is None else max_steps
-        chunk, pending = _Chunk(-math.inf), None
         while count < limit:
-            while pending is None:
-                try:  # a line that is not JSON waits for the chunk's earlier lines
-                    item = next(objects, None)
-                except InputError as exc:
-                    pending = exc
-                    break
-                if item is None:
-                    break
-                n, obj, has_bool = item
-                w = _Where(p, n)
-                try:
-                    bad = _bool_path(obj) if has_bool else None
-                    if bad:  # numpy would read a bool as 0 or 1
-                        raise w.fail(bad, "expected a number, got true or false")
-                    chunk.add(w, obj, count + len(chunk) == 0, n_lm)
-                except InputError as exc:
-                    pending = exc
-                    break
-                if len(chunk) >= (CHUNK if count else FIRST_CHUNK) \
-                        or count + len(chunk) >= limit:
-                    break
-            if not len(chunk):
+            # an unreadable line waits for the chunk's earlier lines
+            group, pending = lines.take(min(CHUNK if count else FIRST_CHUNK, limit - count))
+            if not group:
                 if pending is not None:
                     raise pending
                 break
-            out = chunk.steps(p, count)  # the chunk's errors come before a pending one
-            for st, n in zip(out, chunk.lineno, strict=True):
-                has = st.true_pose is not None
-                truth0 = has if truth0 is None else truth0
-                if has != truth0:
-                    raise _Where(p, n).fail("truth", "given on some steps only (all or "
-                                            f"none; the first step "
-                                            f"{'has' if truth0 else 'has none'})")
+            got = _fast_steps(p, group, count, last_t, n_lm) if fast else None
+            if got is not None:
+                chunk, out = got
+            else:
+                chunk = _Chunk(last_t)
+                pending = _slow_chunk(p, group, chunk, count == 0, n_lm) or pending
+                if not len(chunk):
+                    raise pending  # type: ignore[misc]
+                out = chunk.steps(p, count)  # the chunk's errors come before a pending one
+            rows = len(chunk.lineno)
+            has = np.zeros(rows, dtype=bool)
+            has[chunk.pose] = True
+            truth0 = bool(has[0]) if truth0 is None else truth0
+            odd = np.flatnonzero(has != truth0)
+            # not ``yield from``: a value sent in (the runner sends estimates) is ignored
+            for st in itertools.islice(out, int(odd[0]) if len(odd) else None):  # noqa: UP028
                 yield st
-            count += len(out)
+            if len(odd):
+                raise _Where(p, chunk.lineno[odd[0]]).fail(
+                    "truth", f"given on some steps only (all or none; the first step "
+                    f"{'has' if truth0 else 'has none'})")
+            count += rows
+            last_t = chunk.last_t
             if pending is not None:
                 raise pending
-            chunk = _Chunk(chunk.last_t)
         if count < 2 and count < limit:
             raise InputError(f"{p}: fewer than two steps")
 
@@ -682,6 +923,14 @@ def read_steps(path: str | Path, max_steps: int | None = None) -> Scenario:
     meta = dict(header.metadata)
     meta.update(dataset="steps", file=str(p), clutter_density=header.clutter_density)
     return Scenario(header.name, StepStream(p, max_steps), header.truth, meta)  # type: ignore[arg-type]
+
+
+def check_steps_data(data: bytes, name: str | Path) -> int:
+    """Check step-stream file content ``data`` (not yet written) as :func:`read_steps` and a
+    whole pass over its steps would, every line and every bound: its number of steps, or the
+    :class:`~linesam.errors.InputError` the reader would raise, naming ``name`` as the file."""
+    _, it = _read(Path(name), None, data=data)
+    return sum(1 for _ in it)
 
 
 def _f(a: Any) -> Any:
