@@ -63,13 +63,15 @@ class Tunable:
     to ``hi`` (inside the field's :class:`Range`, in the field's own units) on ``scale``
     "linear", "log" (``lo > 0``) or "log1m" (``1 - value`` on a log scale: a probability near
     1, ``hi < 1``); ``backends``: only for these back-ends (empty: every back-end whose section
-    has the field). Declared in the field's ``Annotated`` beside its ``Range``; it changes no
-    validation."""
+    has the field); ``policies``: the attention policies that read the field (a field of
+    ``[attention]`` is tuned only for these; ``linesam tune --policy``). Declared in the field's
+    ``Annotated`` beside its ``Range``; it changes no validation."""
 
     lo: float
     hi: float
     scale: typing.Literal["linear", "log", "log1m"] = "linear"
     backends: tuple[str, ...] = ()
+    policies: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if not (self.lo < self.hi) or (self.scale == "log" and self.lo <= 0) or (

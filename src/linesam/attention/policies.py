@@ -41,11 +41,16 @@ from linesam.attention.salience import (
     salience_map,
 )
 from linesam.backends.base import Estimate
-from linesam.config import ConfigSection, Range
+from linesam.config import ConfigSection, Range, Tunable
 from linesam.errors import ConfigError
 from linesam.geometry.angles import wrap_angle
 from linesam.geometry.transforms import compose
 from linesam.steps import LineMeasurements, Odometry, Step
+
+#: the policies that read ``sigma_d`` (the salience map's distance weight; ``plan`` does not),
+#: and those that read ``overlap_length`` and the full-scan rule (Tunable ``policies``)
+_SALIENCE = ("salience", "information")
+_ATTENTIVE = (*_SALIENCE, "plan")
 
 
 @dataclass(frozen=True)
@@ -73,14 +78,18 @@ class AttentionConfig(ConfigSection):
     grid_spacing: Annotated[float, Range(0.01, 100.0)] = 0.5
     pan_limit_deg: Annotated[float, Range(0.0, 180.0)] = 180.0
     pan_rate_deg: Annotated[float, Range(0.1, 360.0)] = 90.0
-    overlap_length: Annotated[float, Range(1e-3, 1000.0)] = 2.0
-    sigma_d: Annotated[float, Range(1e-3, 1000.0)] = 1.0
+    overlap_length: Annotated[float, Range(1e-3, 1000.0),
+                              Tunable(0.5, 8.0, "log", policies=_ATTENTIVE)] = 2.0
+    sigma_d: Annotated[float, Range(1e-3, 1000.0),
+                       Tunable(0.25, 4.0, "log", policies=_SALIENCE)] = 1.0
     fixed_pan_deg: Annotated[float, Range(-180.0, 180.0)] = 0.0
-    min_coverage: Annotated[float, Range(0.0, 1.0)] = 0.8  # and rescan_interval: in-sample
-    rescan_interval: Annotated[int, Range(1, 1_000_000)] = 10
-    max_scan_fraction: Annotated[float, Range(0.01, 1.0)] = 0.4
-    horizon: Annotated[int, Range(1, 10)] = 3
-    map_weight: Annotated[float, Range(0.0, 100.0)] = 1.0
+    min_coverage: Annotated[float, Range(0.0, 1.0),
+                            Tunable(0.2, 1.0, policies=_ATTENTIVE)] = 0.8
+    rescan_interval: Annotated[int, Range(1, 1_000_000)] = 1
+    max_scan_fraction: Annotated[float, Range(0.01, 1.0),
+                                 Tunable(0.1, 0.8, policies=_ATTENTIVE)] = 0.4
+    horizon: Annotated[int, Range(1, 10), Tunable(1, 5, policies=("plan",))] = 3
+    map_weight: Annotated[float, Range(0.0, 100.0), Tunable(0.0, 4.0, policies=("plan",))] = 1.0
 
     def validate(self, where: str) -> None:
         if abs(self.fixed_pan_deg) > self.pan_limit_deg:

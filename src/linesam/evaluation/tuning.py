@@ -1,10 +1,14 @@
-"""Hyper-parameter search of one back-end on the arena (``linesam tune``), with Optuna.
+"""Hyper-parameter search of one back-end, or of one attention policy, on the arena
+(``linesam tune``), with Optuna.
 
 **Search space**: the back-end's tunable fields (:func:`parameters`): every numeric field of its
 configuration section, nested tables included (``association.gate_probability``), whose
 annotation carries a :class:`~linesam.config.Tunable` (range and scale, declared beside the
 field's :class:`~linesam.config.Range`). A "log1m" field is searched as ``1 - value`` on a log
-scale (Optuna parameter ``KEY:1-p``); the others by their own name.
+scale (Optuna parameter ``KEY:1-p``); the others by their own name. A **policy study**
+(``policy`` set, ``linesam tune --policy``) searches instead the fields of ``[attention]``
+(:class:`~linesam.attention.AttentionConfig`) whose Tunable names that policy
+(:func:`policy_parameters`), in the closed loop of ``linesam attention`` with its back-end.
 
 **Objective** (lower is better), per seed averaged over the conditions: for a pose-estimating
 back-end the ATE [m] plus ``nees_weight`` [m] times how far the run's mean NEES lies outside its
@@ -14,7 +18,11 @@ final (smoothed) trajectory where the back-end gives one and ``trajectory`` is "
 default: the batch smoother's own settings act on nothing else), else of the online estimates;
 for a mapping back-end ghosts minus walls found at the last step. A run that raises
 :class:`~linesam.errors.EstimationError` costs :data:`FAILED_RUN_COST`. A trial's value is the
-mean over its seeds.
+mean over its seeds. A policy study's objective (:func:`policy_value`) is the policy's mean
+ATE [m] over the seeds plus ``walls_weight`` [m per wall] times how far its mean walls found
+(final map) lies below the ``fixed`` policy's on the same seeds (0 when not below): the
+attention goal's two criteria, the walls one as a penalty. ``fixed``'s runs do not depend on
+the searched fields; they run once per study (stored in the study) and every trial reads them.
 
 **Seeds** are tuning seeds (:mod:`linesam.evaluation.seed_roles`) unless ``allow_eval_seeds``.
 A trial's seeds run through an executor (:mod:`linesam.evaluation.executor`: serial, local
@@ -42,6 +50,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from linesam.attention.policies import AttentionConfig
 from linesam.backends import config_class, pose_backends
 from linesam.config import ConfigSection, Range, Tunable
 from linesam.errors import ConfigError, EstimationError
@@ -87,19 +96,23 @@ class Parameter:
         return int(v) if self.integer else (1.0 - v if self.tunable.scale == "log1m" else v)
 
 
-def _fields(cls: type[ConfigSection], prefix: str, backend: str) -> list[Parameter]:
+def _fields(cls: type[ConfigSection], prefix: str, backend: str,
+            policy: str | None = None) -> list[Parameter]:
+    """The tunable fields of ``cls`` for ``backend`` (a back-end section), or for ``policy``
+    (``[attention]``: only the fields whose Tunable names the policy)."""
     out: list[Parameter] = []
     defaults = cls()
     for name, tp in cls.hints().items():
         value = getattr(defaults, name)
         if isinstance(value, ConfigSection):
-            out += _fields(type(value), f"{prefix}{name}.", backend)
+            out += _fields(type(value), f"{prefix}{name}.", backend, policy)
             continue
         if typing.get_origin(tp) is not typing.Annotated:
             continue
         base, *meta = typing.get_args(tp)
         tun = next((m for m in meta if isinstance(m, Tunable)), None)
-        if tun is None or (tun.backends and backend not in tun.backends):
+        if tun is None or (policy is None and tun.backends and backend not in tun.backends) \
+                or (policy is not None and policy not in tun.policies):
             continue
         out.append(Parameter(f"{prefix}{name}", tun, base is int, value,
                              next((m for m in meta if isinstance(m, Range)), None)))
@@ -110,6 +123,12 @@ def parameters(backend: str) -> list[Parameter]:
     """The tunable fields of back-end ``backend``'s configuration section, in declaration
     order (nested tables where they are declared)."""
     return _fields(config_class(backend), "", backend)
+
+
+def policy_parameters(policy: str) -> list[Parameter]:
+    """The tunable fields of ``[attention]`` that policy ``policy`` reads (its Tunable's
+    ``policies``), in declaration order."""
+    return _fields(AttentionConfig, "", "", policy)
 
 
 def set_dotted(section: dict[str, Any], key: str, value: Any) -> dict[str, Any]:
@@ -130,7 +149,10 @@ class TuneSpec:
     trials; ``sampler_seed``; ``nees_weight`` [m]; the median pruner's ``prune_startup``
     trials and ``prune_warmup`` seeds before it prunes; ``base_toml``: the configuration file's
     mapping (written back into ``best.toml``); ``trajectory``: which one the objective scores
-    (module docstring)."""
+    (module docstring). A policy study sets ``policy`` and ``attention`` (the
+    :class:`~linesam.evaluation.attention.AttentionExperiment` whose ``[attention]`` table the
+    trials change; ``backend`` is its back-end, ``cfg`` its experiment) and ``walls_weight``
+    [m per wall]."""
 
     backend: str
     cfg: ExperimentConfig
@@ -143,13 +165,33 @@ class TuneSpec:
     allow_eval_seeds: bool = False
     base_toml: dict[str, Any] = field(default_factory=dict)
     trajectory: typing.Literal["final", "online"] = "final"
+    policy: str | None = None
+    attention: Any = None
+    walls_weight: float = 1.0
+
+    @staticmethod
+    def for_policy(policy: str, exp: Any, seeds: list[int], n_trials: int, **kw: Any
+                   ) -> TuneSpec:
+        """A policy study of ``policy`` in the closed loop of attention experiment ``exp``."""
+        return TuneSpec(exp.backend, exp.experiment, seeds, n_trials, policy=policy,
+                        attention=exp, **kw)
+
+    @property
+    def subject(self) -> str:
+        """What is tuned: "policy NAME" or "back-end NAME"."""
+        return f"policy {self.policy}" if self.policy else f"back-end {self.backend}"
+
+    def params(self) -> list[Parameter]:
+        return policy_parameters(self.policy) if self.policy else parameters(self.backend)
 
     def check(self) -> None:
-        """ConfigError unless the back-end has tunable fields, the budget is positive and the
-        seeds are tuning seeds (or evaluation seeds are allowed explicitly)."""
-        if not parameters(self.backend):
-            raise ConfigError(f"back-end {self.backend} declares no tunable parameters "
-                              "(Tunable in its config section)")
+        """ConfigError unless the back-end (policy) has tunable fields, the budget is positive
+        and the seeds are tuning seeds (or evaluation seeds are allowed explicitly)."""
+        if not self.params():
+            where = "[attention] (Tunable(..., policies=...) in AttentionConfig)" \
+                if self.policy else "its config section"
+            raise ConfigError(f"{self.subject} declares no tunable parameters (Tunable in "
+                              f"{where})")
         if self.n_trials < 1:
             raise ConfigError(f"--trials must be at least 1, got {self.n_trials}")
         if not self.seeds:
@@ -167,10 +209,27 @@ class TuneSpec:
 
     def identity(self) -> dict[str, Any]:
         """What a resumed study must agree on (stored in the study's attributes)."""
-        return {"backend": self.backend, "seeds": seed_roles.spans_text(
-            seed_roles.as_spans(self.seeds)), "config_digest": self.cfg.digest([self.backend]),
-            "sampler_seed": self.sampler_seed, "nees_weight": self.nees_weight,
-            "trajectory": self.trajectory}
+        seeds = seed_roles.spans_text(seed_roles.as_spans(self.seeds))
+        if self.policy:
+            return {"policy": self.policy, "backend": self.backend, "seeds": seeds,
+                    "config_digest": self.attention.digest(["fixed", self.policy]),
+                    "sampler_seed": self.sampler_seed, "walls_weight": self.walls_weight}
+        return {"backend": self.backend, "seeds": seeds,
+                "config_digest": self.cfg.digest([self.backend]),
+                "sampler_seed": self.sampler_seed, "nees_weight": self.nees_weight,
+                "trajectory": self.trajectory}
+
+    def base_section(self) -> dict[str, Any]:
+        """The table the trials change: ``[attention]`` or ``[backends.NAME]``."""
+        if self.policy:
+            return {k: v for k, v in self.base_toml.get("attention", {}).items()}
+        return dict(self.cfg.backends.get(self.backend, {}))
+
+    def defaults(self) -> ConfigSection:
+        """The base table's values (trial 0 of a new study)."""
+        if self.policy:
+            return self.attention.attention
+        return config_class(self.backend).from_mapping(self.cfg.backends.get(self.backend, {}))
 
     def trial_config(self, values: dict[str, Any]) -> ExperimentConfig:
         """``cfg`` with the back-end's section changed by ``values`` (dotted key -> value),
@@ -181,6 +240,17 @@ class TuneSpec:
         config_class(self.backend).from_mapping(section, f"backends.{self.backend}")
         return dataclasses.replace(self.cfg, backends={**self.cfg.backends,
                                                        self.backend: section})
+
+    def trial_tasks(self, values: dict[str, Any]) -> tuple[Any, list[tuple[int, tuple]]]:
+        """The function and the per-seed tasks (index, arguments) of a trial of ``values``."""
+        if self.policy:
+            att = AttentionConfig.from_mapping({**self.attention.attention.to_dict(),
+                                                **values}, "attention")
+            cfg = dataclasses.replace(self.attention, attention=att).to_dict()
+            return policy_seed_metrics, [(i, (cfg, self.policy, s))
+                                         for i, s in enumerate(self.seeds)]
+        cfg = self.trial_config(values).to_dict()
+        return seed_metrics, [(i, (cfg, self.backend, s)) for i, s in enumerate(self.seeds)]
 
 
 def seed_metrics(cfg_dict: dict[str, Any], backend: str, seed: int) -> dict[str, Any]:
@@ -209,6 +279,46 @@ def metrics_of(res: dict[str, Any], backend: str) -> dict[str, Any]:
                   "n_poses": len(d["steps"]),
                   "final_found": s["final_found"], "final_spurious": s["final_spurious"]}
     return {"conditions": out}
+
+
+def policy_seed_metrics(cfg_dict: dict[str, Any], policy: str, seed: int) -> dict[str, Any]:
+    """One seed of a policy study, in a worker: ``policy``'s closed loop in the attention
+    experiment ``cfg_dict`` (``AttentionExperiment.to_dict()``): its ATE [m], walls found
+    (final map) and full-scan steps, or ``{"failed": message}`` when the back-end raised
+    EstimationError."""
+    from linesam.evaluation.attention import AttentionExperiment, closed_loop, score_run
+
+    exp = AttentionExperiment.from_mapping(cfg_dict)
+    try:
+        run, scen = closed_loop(exp, policy, seed)
+        sc = score_run(exp, run, scen)
+    except EstimationError as exc:
+        return {"failed": " ".join(str(exc).split())}
+    return {"ate_m": sc["ate_m"], "walls_found": sc["walls_found"],
+            "scan_steps": sc["scan_steps"]}
+
+
+def _policy_ate(m: dict[str, Any]) -> float:
+    ate = None if "failed" in m else m["ate_m"]
+    return FAILED_RUN_COST if ate is None or not math.isfinite(ate) else float(ate)
+
+
+def policy_value(metrics: list[dict[str, Any]], fixed: list[dict[str, Any]],
+                 walls_weight: float) -> float:
+    """A policy study's objective over the first ``len(metrics)`` seeds: the mean ATE [m]
+    (:data:`FAILED_RUN_COST` for a failed run) plus ``walls_weight`` [m per wall] times
+    ``max(0, mean walls found by fixed - mean walls found by the policy)`` on those seeds
+    (``fixed[i]`` is seed ``i``'s fixed run; a failed run found no wall)."""
+    n = len(metrics)
+    if n == 0 or len(fixed) < n:
+        raise ValueError("policy_value: needs fixed's metrics of every seed")
+
+    def walls(m: dict[str, Any]) -> float:
+        return 0.0 if "failed" in m else float(m["walls_found"])
+
+    ate = sum(_policy_ate(m) for m in metrics) / n
+    deficit = sum(walls(f) - walls(m) for f, m in zip(fixed[:n], metrics, strict=True)) / n
+    return ate + walls_weight * max(0.0, deficit)
 
 
 def nees_excess(mean_nees: float | None, n_tested: int, dof: int = 3) -> float:
@@ -276,23 +386,25 @@ class TuneResult:
     importance_note: str = ""
 
 
-def _run_trial(spec: TuneSpec, trial, params: list[Parameter], executor: Executor
-               ) -> tuple[str, float]:
-    """Ask the trial's values, run its seeds, report and maybe prune: ``(state, value)``."""
+def _run_trial(spec: TuneSpec, trial, params: list[Parameter], executor: Executor,
+               fixed: list[dict[str, Any]] | None = None) -> tuple[str, float]:
+    """Ask the trial's values, run its seeds, report and maybe prune: ``(state, value)``.
+    ``fixed``: a policy study's fixed runs, per seed."""
     values = {p.key: p.suggest(trial) for p in params}
     trial.set_user_attr("values", values)
-    cfg = spec.trial_config(values).to_dict()
-    tasks = [(i, (cfg, spec.backend, s)) for i, s in enumerate(spec.seeds)]
+    fn, tasks = spec.trial_tasks(values)
     got: dict[int, dict[str, Any]] = {}
-    costs: list[float] = []
+    done: list[dict[str, Any]] = []
+    value = math.nan
     pruned = False
     try:
-        for i, metrics in executor.map_unordered(seed_metrics, tasks):
+        for i, metrics in executor.map_unordered(fn, tasks):
             got[i] = metrics
-            while len(costs) in got:  # report in seed order
-                k = len(costs)
-                costs.append(seed_cost(got[k], spec.pose, spec.nees_weight, spec.trajectory))
-                trial.report(sum(costs) / len(costs), k)
+            while len(done) in got:  # report in seed order
+                k = len(done)
+                done.append(got[k])
+                value = _value(spec, done, fixed)
+                trial.report(value, k)
                 if trial.should_prune():
                     pruned = True
                     break
@@ -302,14 +414,30 @@ def _run_trial(spec: TuneSpec, trial, params: list[Parameter], executor: Executo
     except BaseException:
         executor.abort()
         raise
-    trial.set_user_attr("costs", costs)
-    trial.set_user_attr("seed_info", [_info(got[k]) for k in range(len(costs))])
-    return ("pruned" if pruned else "complete"), sum(costs) / len(costs)
+    trial.set_user_attr("costs", [_policy_ate(m) if spec.policy else
+                                  seed_cost(m, spec.pose, spec.nees_weight, spec.trajectory)
+                                  for m in done])
+    trial.set_user_attr("seed_info", [_info(m, f) for m, f in
+                                      zip(done, fixed or [None] * len(done), strict=False)])
+    return ("pruned" if pruned else "complete"), value
 
 
-def _info(metrics: dict[str, Any]) -> dict[str, Any]:
+def _value(spec: TuneSpec, done: list[dict[str, Any]],
+           fixed: list[dict[str, Any]] | None) -> float:
+    """The objective of the seeds run so far (in seed order)."""
+    if spec.policy:
+        assert fixed is not None
+        return policy_value(done, fixed, spec.walls_weight)
+    costs = [seed_cost(m, spec.pose, spec.nees_weight, spec.trajectory) for m in done]
+    return sum(costs) / len(costs)
+
+
+def _info(metrics: dict[str, Any], fixed: dict[str, Any] | None = None) -> dict[str, Any]:
     if "failed" in metrics:
         return {"failed": metrics["failed"]}
+    if "conditions" not in metrics:  # a policy study's seed
+        return {**metrics, "fixed_walls_found": None if fixed is None or "failed" in fixed
+                else fixed["walls_found"]}
     conds = list(metrics["conditions"].values())
 
     def mean(key):
@@ -318,6 +446,24 @@ def _info(metrics: dict[str, Any]) -> dict[str, Any]:
 
     return {"ate_pos_m": mean("ate_pos_m"), "mean_nees": mean("mean_nees"),
             "final_found": mean("final_found"), "final_spurious": mean("final_spurious")}
+
+
+def _fixed_runs(spec: TuneSpec, study, executor: Executor, quiet: bool) -> list[dict[str, Any]]:
+    """A policy study's ``fixed`` runs per seed: stored in the study, else run now (they do
+    not depend on the searched fields)."""
+    stored = study.user_attrs.get("fixed")
+    if stored is not None and len(stored) == len(spec.seeds):
+        return stored
+    cfg = spec.attention.to_dict()
+    got = dict(executor.map_unordered(policy_seed_metrics, [
+        (i, (cfg, "fixed", s)) for i, s in enumerate(spec.seeds)]))
+    out = [got[i] for i in range(len(spec.seeds))]
+    study.set_user_attr("fixed", out)
+    if not quiet:
+        print(f"fixed: {len(out)} seed(s), mean walls found "
+              f"{sum(m.get('walls_found', 0) for m in out) / len(out):.3f}",
+              file=sys.stderr, flush=True)
+    return out
 
 
 def _records(study, params: list[Parameter], optuna) -> list[TrialRecord]:
@@ -361,7 +507,7 @@ def tune(spec: TuneSpec, out: Path, executor: Executor, quiet: bool = False,
     spec.check()
     ensure_writable_dir(out)
     optuna.logging.set_verbosity(optuna.logging.WARNING)
-    params = parameters(spec.backend)
+    params = spec.params()
     TS = optuna.trial.TrialState
     storage = f"sqlite:///{(out / 'study.db').resolve()}"
     pruner = optuna.pruners.MedianPruner(n_startup_trials=spec.prune_startup,
@@ -381,7 +527,8 @@ def tune(spec: TuneSpec, out: Path, executor: Executor, quiet: bool = False,
     for t in study.get_trials(states=(TS.RUNNING,), deepcopy=False):
         study.tell(t.number, state=TS.FAIL)  # left by an interrupted run: redone
     counted = len(study.get_trials(states=(TS.COMPLETE, TS.PRUNED), deepcopy=False))
-    defaults = config_class(spec.backend).from_mapping(spec.cfg.backends.get(spec.backend, {}))
+    defaults = spec.defaults()
+    fixed = _fixed_runs(spec, study, executor, quiet) if spec.policy else None
     computed = 0
     while counted < spec.n_trials and (stop_after is None or computed < stop_after):
         if counted == 0 and not study.get_trials(states=(TS.WAITING,), deepcopy=False):
@@ -389,7 +536,7 @@ def tune(spec: TuneSpec, out: Path, executor: Executor, quiet: bool = False,
         study.sampler = optuna.samplers.TPESampler(seed=spec.sampler_seed + counted)
         trial = study.ask()
         try:
-            state, value = _run_trial(spec, trial, params, executor)
+            state, value = _run_trial(spec, trial, params, executor, fixed)
         except BaseException:
             study.tell(trial, state=TS.FAIL)
             raise
@@ -406,7 +553,7 @@ def tune(spec: TuneSpec, out: Path, executor: Executor, quiet: bool = False,
     if not done:
         raise ConfigError(f"{out / 'study.db'}: no complete trial yet (all pruned or failed)")
     best = min(done, key=lambda r: (r.value, r.number))
-    section = dict(spec.cfg.backends.get(spec.backend, {}))
+    section = spec.base_section()
     for k, v in best.values.items():
         section = set_dotted(section, k, v)
     imp, note = _importances(study, optuna)
@@ -424,4 +571,5 @@ def _optuna_value(p: Parameter, defaults: ConfigSection) -> float:
 
 
 __all__ = ["FAILED_RUN_COST", "Parameter", "TuneResult", "TuneSpec", "metrics_of", "nees_excess",
-           "parameters", "seed_cost", "seed_metrics", "tune"]
+           "parameters", "policy_parameters", "policy_seed_metrics", "policy_value", "seed_cost",
+           "seed_metrics", "tune"]

@@ -1,10 +1,11 @@
 """``linesam tune``'s outputs from a :class:`~linesam.evaluation.tuning.TuneResult`.
 
 ``best.toml`` (the configuration ``linesam run --config`` takes: the tune's base configuration
-with the best trial's values in ``[backends.NAME]``), ``trials.csv`` and ``trials.json`` (every
-finished trial: state, objective, values, per-seed costs), ``history.png`` (objective per
-trial and the best so far), ``importances.png`` (parameter importances) and
-``report.md`` / ``report.html``.
+with the best trial's values in ``[backends.NAME]``; of a policy study the configuration
+``linesam attention --config`` takes, the best values in ``[attention]``), ``trials.csv`` and
+``trials.json`` (every finished trial: state, objective, values, per-seed costs),
+``history.png`` (objective per trial and the best so far), ``importances.png`` (parameter
+importances) and ``report.md`` / ``report.html``.
 """
 
 from __future__ import annotations
@@ -28,16 +29,28 @@ def to_toml(data: dict[str, Any], header: str = "") -> str:
     return head + tomli_w.dumps(data)
 
 
+def _seeds_text(seeds: list[int]) -> str:
+    return f"{seeds[0]}-{seeds[-1]}" if len(seeds) > 1 else str(seeds[0])
+
+
 def best_toml(res: TuneResult) -> str:
     """``best.toml``'s text."""
     spec = res.spec
+    if spec.policy:  # an attention configuration: the base file with the best [attention]
+        data = {k: v for k, v in spec.base_toml.items() if k != "attention"}
+        head = (f"linesam tune --policy {spec.policy}: best of {len(res.trials)} trials (trial "
+                f"{res.best.number}, objective {res.best.value:.6g}),\non seeds "
+                f"{_seeds_text(spec.seeds)} ({len(spec.seeds)}), back-end {spec.backend}, "
+                f"sampler seed {spec.sampler_seed}.\nRun it: linesam attention --config "
+                f"best.toml --policies {spec.policy} --seeds 1000-1049 --out DIR")
+        return to_toml({**data, "attention": res.section}, head)
     data = {k: v for k, v in spec.base_toml.items() if k != "backends"}
     data["preset"] = spec.cfg.preset
     backends = dict(spec.base_toml.get("backends", {}))
     backends[spec.backend] = res.section
-    seeds = f"{spec.seeds[0]}-{spec.seeds[-1]}" if len(spec.seeds) > 1 else str(spec.seeds[0])
     head = (f"linesam tune --backend {spec.backend}: best of {len(res.trials)} trials (trial "
-            f"{res.best.number}, objective {res.best.value:.6g}),\non seeds {seeds} "
+            f"{res.best.number}, objective {res.best.value:.6g}),\non seeds "
+            f"{_seeds_text(spec.seeds)} "
             f"({len(spec.seeds)}), conditions {', '.join(spec.cfg.conditions)}, sampler seed "
             f"{spec.sampler_seed}.\nRun it: linesam run --config best.toml --preset "
             f"{spec.cfg.preset} --backends {spec.backend} --seeds 1000-1049 --out DIR")
@@ -81,7 +94,7 @@ def _history_figure(res: TuneResult, path: Path) -> None:
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_xlabel("trial")
     ax.set_ylabel("objective (lower is better)")
-    ax.set_title(f"{res.spec.backend}: optimisation history")
+    ax.set_title(f"{res.spec.policy or res.spec.backend}: optimisation history")
     ax.legend(fontsize=8)
     save_figure(fig, path)
 
@@ -96,7 +109,7 @@ def _importance_figure(res: TuneResult, path: Path) -> None:
     fig, ax = plt.subplots(figsize=(7, 0.5 + 0.4 * len(items)))
     ax.barh([k for k, _ in items], [v for _, v in items], color="C0")
     ax.set_xlabel("importance (share)")
-    ax.set_title(f"{res.spec.backend}: parameter importances")
+    ax.set_title(f"{res.spec.policy or res.spec.backend}: parameter importances")
     save_figure(fig, path)
 
 
@@ -117,9 +130,10 @@ def write_tune(res: TuneResult, out: Path, command: str) -> dict[str, Any]:
 
     spec = res.spec
     doc = {"linesam_version": __version__, "command": command, "backend": spec.backend,
-           "seeds": spec.seeds, "conditions": list(spec.cfg.conditions),
+           "policy": spec.policy, "seeds": spec.seeds, "conditions": list(spec.cfg.conditions),
            "n_trials": spec.n_trials, "sampler_seed": spec.sampler_seed,
            "nees_weight_m": spec.nees_weight, "trajectory": spec.trajectory,
+           "walls_weight_m": spec.walls_weight if spec.policy else None,
            "best_trial": res.best.number,
            "best_value": res.best.value, "best_values": res.best.values,
            "importances": res.importances,
@@ -135,21 +149,29 @@ def write_tune(res: TuneResult, out: Path, command: str) -> dict[str, Any]:
         _importance_figure(res, out / "importances.png")
     default = next((r for r in res.trials if r.number == 0), None)
     n = {s: sum(r.state == s for r in res.trials) for s in ("complete", "pruned", "failed")}
-    lines = [f"# linesam tune: {spec.backend}", "",
+    if spec.policy:
+        objective = (f"the policy's mean ATE (position) [m] over the seeds + {spec.walls_weight}"
+                     " m per wall x max(0, mean walls found by `fixed` - mean walls found by "
+                     f"the policy) on the same seeds (final map), in the closed loop of "
+                     f"`linesam attention` with back-end {spec.backend}")
+        where = f"back-end {spec.backend}, closed loop with `fixed` as the walls reference"
+    else:
+        objective = ("per seed and averaged over the conditions: "
+                     + (f"ATE [m] + {spec.nees_weight} m x |log(mean NEES / nearest 95 % "
+                        f"bound)| outside the bounds, of the {spec.trajectory} trajectory"
+                        + (" where the back-end gives one, else the online one"
+                           if spec.trajectory == "final" else "")
+                        if spec.pose else "ghosts - walls found at the last step")
+                     + "; a trial's value is the mean over its seeds")
+        where = f"conditions: {', '.join(spec.cfg.conditions)}"
+    lines = [f"# linesam tune: {spec.subject}", "",
              f"`{command}` (linesam {__version__}). {len(res.trials)} finished trials "
              f"({n['complete']} complete, {n['pruned']} pruned, {n['failed']} failed or "
              f"interrupted), {res.computed} run by the last call; TPE sampler seeded "
              f"{spec.sampler_seed}, median pruner after {spec.prune_startup} trials and "
              f"{spec.prune_warmup} seed(s). Tuning seeds: {len(spec.seeds)} "
-             f"({spec.seeds[0]}-{spec.seeds[-1]}); conditions: "
-             f"{', '.join(spec.cfg.conditions)}.", "",
-             "Objective (lower is better), per seed and averaged over the conditions: "
-             + (f"ATE [m] + {spec.nees_weight} m x |log(mean NEES / nearest 95 % bound)| "
-                f"outside the bounds, of the {spec.trajectory} trajectory"
-                + (" where the back-end gives one, else the online one"
-                   if spec.trajectory == "final" else "")
-                if spec.pose else "ghosts - walls found at the last step")
-             + "; a trial's value is the mean over its seeds (`linesam.evaluation.tuning`). "
+             f"({_seeds_text(spec.seeds)}); {where}.", "",
+             f"Objective (lower is better): {objective} (`linesam.evaluation.tuning`). "
              "These are tuning seeds: evaluate `best.toml` on evaluation seeds "
              "(`linesam.evaluation.seed_roles`).", "",
              "| parameter | range | scale | default | best |", "|---|---|---|---|---|"]
