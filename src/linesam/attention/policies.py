@@ -78,23 +78,44 @@ class AttentionConfig(ConfigSection):
     grid_spacing: Annotated[float, Range(0.01, 100.0)] = 0.5
     pan_limit_deg: Annotated[float, Range(0.0, 180.0)] = 180.0
     pan_rate_deg: Annotated[float, Range(0.1, 360.0)] = 90.0
+    # None: the policy's own default (POLICY_DEFAULTS, else SHARED_DEFAULTS)
     overlap_length: Annotated[float, Range(1e-3, 1000.0),
-                              Tunable(0.5, 8.0, "log", policies=_ATTENTIVE)] = 2.0
+                              Tunable(0.5, 8.0, "log", policies=_ATTENTIVE)] | None = None
     sigma_d: Annotated[float, Range(1e-3, 1000.0),
-                       Tunable(0.25, 4.0, "log", policies=_SALIENCE)] = 1.0
+                       Tunable(0.25, 4.0, "log", policies=_SALIENCE)] | None = None
     fixed_pan_deg: Annotated[float, Range(-180.0, 180.0)] = 0.0
     min_coverage: Annotated[float, Range(0.0, 1.0),
-                            Tunable(0.2, 1.0, policies=_ATTENTIVE)] = 0.8
+                            Tunable(0.2, 1.0, policies=_ATTENTIVE)] | None = None
     rescan_interval: Annotated[int, Range(1, 1_000_000)] = 1
     max_scan_fraction: Annotated[float, Range(0.01, 1.0),
-                                 Tunable(0.1, 0.8, policies=_ATTENTIVE)] = 0.4
-    horizon: Annotated[int, Range(1, 10), Tunable(1, 5, policies=("plan",))] = 3
-    map_weight: Annotated[float, Range(0.0, 100.0), Tunable(0.0, 4.0, policies=("plan",))] = 1.0
+                                 Tunable(0.1, 0.8, policies=_ATTENTIVE)] | None = None
+    horizon: Annotated[int, Range(1, 10), Tunable(1, 5, policies=("plan",))] | None = None
+    map_weight: Annotated[float, Range(0.0, 100.0),
+                          Tunable(0.0, 4.0, policies=("plan",))] | None = None
 
     def validate(self, where: str) -> None:
         if abs(self.fixed_pan_deg) > self.pan_limit_deg:
             raise ConfigError(f"{where}.fixed_pan_deg {self.fixed_pan_deg} is beyond "
                               f"pan_limit_deg {self.pan_limit_deg}")
+
+    def for_policy(self, name: str) -> AttentionConfig:
+        """This configuration as policy ``name`` reads it: every field left unset (None)
+        replaced by the policy's default (:data:`POLICY_DEFAULTS`, else
+        :data:`SHARED_DEFAULTS`)."""
+        own = POLICY_DEFAULTS.get(name, {})
+        return dataclasses.replace(self, **{k: own.get(k, v) for k, v in SHARED_DEFAULTS.items()
+                                            if getattr(self, k) is None})
+
+
+#: the defaults of the per-policy fields of :class:`AttentionConfig` that a policy without an
+#: entry in :data:`POLICY_DEFAULTS` reads (module docstring: where they come from)
+SHARED_DEFAULTS: dict[str, float | int] = {
+    "overlap_length": 2.0, "sigma_d": 1.0, "min_coverage": 0.8, "max_scan_fraction": 0.4,
+    "horizon": 3, "map_weight": 1.0}
+
+#: per attentive policy, its defaults that differ from :data:`SHARED_DEFAULTS` (chosen by
+#: ``linesam tune --policy`` on tuning seeds; :class:`AttentionConfig`)
+POLICY_DEFAULTS: dict[str, dict[str, float | int]] = {}
 
 
 def strip_truth(step: Step) -> Step:
@@ -128,7 +149,7 @@ class Policy(abc.ABC):
 
     def __init__(self, cfg: AttentionConfig, limits: SensorLimits, meas_cov: NDArray,
                  initial_pose: NDArray, rng: np.random.Generator) -> None:
-        self.cfg = cfg
+        self.cfg = cfg.for_policy(self.name)  # the policy's own defaults where cfg sets none
         self.limits = limits
         self.meas_cov = np.asarray(meas_cov, float)
         self.rng = rng

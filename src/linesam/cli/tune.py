@@ -60,11 +60,15 @@ def _policy_spec(args: argparse.Namespace, seeds: list[int]):
     """``--policy``: a study of an attention policy's ``[attention]`` fields in the closed loop
     of ``linesam attention`` (its ``--config``, ``--backend`` and ``--steps``)."""
     from linesam.attention.policies import available_policies
-    from linesam.evaluation.tuning import TuneSpec
+    from linesam.evaluation.tuning import TuneSpec, check_tuning_seeds, policy_parameters
 
     if args.policy not in available_policies():
         raise LinesamError(f"--policy: unknown policy {args.policy!r} (available: "
                            f"{', '.join(available_policies())})")
+    if not policy_parameters(args.policy):
+        raise LinesamError(f"policy {args.policy} declares no tunable parameters (Tunable "
+                           "with policies=... in AttentionConfig)")
+    check_tuning_seeds(seeds, args.allow_eval_seeds)  # before the experiment's heavy imports
     for flag in ("preset", "conditions"):
         if getattr(args, flag) is not None:
             raise LinesamError(f"--{flag} is for a back-end study; --policy runs the attention "

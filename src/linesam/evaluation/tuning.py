@@ -44,6 +44,7 @@ import copy
 import dataclasses
 import math
 import sys
+import types
 import typing
 import warnings
 from dataclasses import dataclass, field
@@ -101,12 +102,14 @@ def _fields(cls: type[ConfigSection], prefix: str, backend: str,
     """The tunable fields of ``cls`` for ``backend`` (a back-end section), or for ``policy``
     (``[attention]``: only the fields whose Tunable names the policy)."""
     out: list[Parameter] = []
-    defaults = cls()
+    defaults = cls() if policy is None else AttentionConfig().for_policy(policy)
     for name, tp in cls.hints().items():
         value = getattr(defaults, name)
         if isinstance(value, ConfigSection):
             out += _fields(type(value), f"{prefix}{name}.", backend, policy)
             continue
+        if typing.get_origin(tp) in (typing.Union, types.UnionType):  # X | None: X's marks
+            tp = next(a for a in typing.get_args(tp) if a is not type(None))
         if typing.get_origin(tp) is not typing.Annotated:
             continue
         base, *meta = typing.get_args(tp)
@@ -140,6 +143,19 @@ def set_dotted(section: dict[str, Any], key: str, value: Any) -> dict[str, Any]:
         node = node.setdefault(p, {})
     node[last] = value
     return out
+
+
+def check_tuning_seeds(seeds: list[int], allow_eval_seeds: bool = False) -> None:
+    """ConfigError unless ``seeds`` names a seed and every one is a tuning seed (or
+    ``allow_eval_seeds``)."""
+    if not seeds:
+        raise ConfigError("--seeds names no seed")
+    bad = [s for s in seeds if not seed_roles.in_spans(s, seed_roles.TUNING)]
+    if bad and not allow_eval_seeds:
+        raise ConfigError(f"--seeds: {bad[0]} is not a tuning seed (tuning seeds: "
+                          f"{seed_roles.spans_text(seed_roles.TUNING)}); tuning on "
+                          "evaluation seeds makes their results in-sample (pass "
+                          "--allow-eval-seeds to do it anyway)")
 
 
 @dataclass(frozen=True)
@@ -194,14 +210,7 @@ class TuneSpec:
                               f"{where})")
         if self.n_trials < 1:
             raise ConfigError(f"--trials must be at least 1, got {self.n_trials}")
-        if not self.seeds:
-            raise ConfigError("--seeds names no seed")
-        bad = [s for s in self.seeds if not seed_roles.in_spans(s, seed_roles.TUNING)]
-        if bad and not self.allow_eval_seeds:
-            raise ConfigError(f"--seeds: {bad[0]} is not a tuning seed (tuning seeds: "
-                              f"{seed_roles.spans_text(seed_roles.TUNING)}); tuning on "
-                              "evaluation seeds makes their results in-sample (pass "
-                              "--allow-eval-seeds to do it anyway)")
+        check_tuning_seeds(self.seeds, self.allow_eval_seeds)
 
     @property
     def pose(self) -> bool:
@@ -228,7 +237,7 @@ class TuneSpec:
     def defaults(self) -> ConfigSection:
         """The base table's values (trial 0 of a new study)."""
         if self.policy:
-            return self.attention.attention
+            return self.attention.attention.for_policy(self.policy)
         return config_class(self.backend).from_mapping(self.cfg.backends.get(self.backend, {}))
 
     def trial_config(self, values: dict[str, Any]) -> ExperimentConfig:
