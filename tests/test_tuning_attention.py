@@ -40,6 +40,17 @@ def test_declared_ranges_lie_inside_the_fields_bounds_around_the_defaults(policy
             AttentionConfig.from_mapping({p.key: int(end) if p.integer else end})
 
 
+def test_unset_fields_read_the_policys_defaults_and_set_ones_win():
+    from linesam.attention.policies import POLICY_DEFAULTS, SHARED_DEFAULTS
+
+    for p in ("fixed", "salience", "information", "plan"):
+        own = AttentionConfig().for_policy(p)
+        for k, v in SHARED_DEFAULTS.items():
+            assert getattr(own, k) == POLICY_DEFAULTS.get(p, {}).get(k, v)
+        assert AttentionConfig(min_coverage=0.0).for_policy(p).min_coverage == 0.0
+    assert AttentionConfig().min_coverage is None  # unset until a policy reads it
+
+
 def test_policy_value_by_hand():
     fixed = [{"ate_m": 0.3, "walls_found": 5}, {"ate_m": 0.3, "walls_found": 4}]
     pol = [{"ate_m": 0.2, "walls_found": 4}, {"ate_m": 0.4, "walls_found": 4}]
@@ -87,8 +98,9 @@ def test_policy_study_resumes_without_repeating_trials_or_fixeds_runs(tmp_path, 
     FIXED_CALLS.clear()
     whole = T.tune(_spec(7), tmp_path / "whole", SerialExecutor(), quiet=True)
     assert whole.computed == 7 and FIXED_CALLS == SEEDS
-    assert whole.trials[0].values == {"overlap_length": 2.0, "sigma_d": 1.0,
-                                      "min_coverage": 0.8, "max_scan_fraction": 0.4}
+    own = AttentionConfig().for_policy("salience")  # trial 0: the policy's defaults
+    assert whole.trials[0].values == {k: getattr(own, k) for k in (
+        "overlap_length", "sigma_d", "min_coverage", "max_scan_fraction")}
     part = tmp_path / "part"
     FIXED_CALLS.clear()
     first = T.tune(_spec(7), part, SerialExecutor(), quiet=True, stop_after=3)

@@ -15,10 +15,11 @@ field of view (the *equal ping budget*): a policy only decides where that ping l
   turning at most the pan rate per step;
 * ``information``: the same with each segment weighted by its expected pose information.
 
-The attentive policies (salience, information) ask for a deliberate full scan (a sweep of
-``ceil(2 pi / fov)`` pings, within the same budget) when the local map is empty, when nothing
-in it is salient, or when its segments cover less than ``min_coverage`` of the bearings
-around the vehicle (at most once every ``rescan_interval`` steps).
+The attentive policies (salience, information, plan) ask for a deliberate full scan (a sweep
+of ``ceil(2 pi / fov)`` pings, within the same budget) when the local map is empty, when
+nothing in it is salient, or when its segments cover less than ``min_coverage`` of the
+bearings around the vehicle (at most once every ``ceil(n_scan / max_scan_fraction)`` steps).
+Their defaults are per policy (:class:`AttentionConfig`), tuned on tuning seeds.
 """
 
 from __future__ import annotations
@@ -60,19 +61,30 @@ class AttentionConfig(ConfigSection):
     ``grid_spacing`` g_s; ``pan_limit_deg`` (180: continuous rotation); ``pan_rate_deg`` per
     step; ``overlap_length`` l_0 and ``sigma_d`` of the weights; ``fixed_pan_deg`` of the
     passive baseline; full-scan rule ``min_coverage`` (fraction of bearings),
-    ``rescan_interval`` (steps, a minimum) and ``max_scan_fraction``: a new full scan starts at
-    least ``ceil(n_scan / max_scan_fraction)`` steps after the last one, ``n_scan`` the pings one
-    full scan takes with this sensor (4 at 90 deg fov and pan rate, 12 at 30 deg), so at most
-    that share of the pings goes to coverage rescans whatever the sensor. The default 0.4
-    reproduces the 10-step interval at the 90 deg sonar the defaults were chosen with (so results
-    there are unchanged); at 30 deg a 10-step interval had the attentive policies scanning on
-    every ping (49.8 of 50 on tuning seeds 100000-100019), identical to the sweep.
+    ``rescan_interval`` (steps, a minimum; default 1: no floor beyond the next rule) and
+    ``max_scan_fraction``: a new full scan starts at least ``ceil(n_scan / max_scan_fraction)``
+    steps after the last one, ``n_scan`` the pings one full scan takes with this sensor (4 at
+    90 deg fov and pan rate, 12 at 30 deg), so at most that share of the pings goes to coverage
+    rescans whatever the sensor (at 30 deg a fixed 10-step interval had the attentive policies
+    scanning on every ping, 49.8 of 50 on tuning seeds 100000-100019, identical to the sweep).
     Planning (``plan``): ``horizon`` (steps looked ahead) and ``map_weight`` (nats of a line's
     entropy against nats of the pose's).
-    The full-scan defaults (0.8, 10) were chosen on arena seeds 0-59 with the EKF: with 0.25
-    and 20 the arena's arc side never entered the local map and the attentive policies found
-    fewer walls than ``fixed`` (4.53 vs 4.83 of 5, seeds 0-29); with 0.8 and 10 they found
-    4.97, at 20 of 50 pings spent on full scans.
+
+    **Per-policy defaults.** ``overlap_length``, ``sigma_d``, ``min_coverage``,
+    ``max_scan_fraction``, ``horizon`` and ``map_weight`` left unset (None) take the reading
+    policy's default (:meth:`for_policy`: :data:`POLICY_DEFAULTS`, else
+    :data:`SHARED_DEFAULTS`); a value set in ``[attention]`` applies to every policy.
+    ``salience`` and ``information`` read tuned values: ``linesam tune --policy`` (8 trials of
+    seeded TPE, sampler seed 0, trial 0 the shared defaults) on arena tuning seeds
+    100000-100019 with the EKF, 50 steps, 90 deg sonar, objective mean ATE [m] + 1 m per wall
+    of mean walls found below ``fixed``'s; its best trial (4, the same values for both)
+    scored 0.1839 (salience) and 0.1837 (information) against 0.1936 and 0.1858 of the shared
+    defaults (``docs/results-tuning-attention.md``). ``plan``'s best trial was the shared
+    defaults (0.1787), which it keeps. The shared defaults' origins: ``min_coverage`` 0.8 with a
+    10-step interval (which ``max_scan_fraction`` 0.4 gives at 90 deg) was chosen on arena
+    seeds 0-59 by walls found (with 0.25 and 20 the arc side never entered the local map);
+    ``overlap_length`` 2 m (the support a line fit needs), ``sigma_d`` 1 m, ``horizon`` 3 and
+    ``map_weight`` 1 were set a priori (the thesis fixes the weights, not their values).
     """
 
     grid_spacing: Annotated[float, Range(0.01, 100.0)] = 0.5
@@ -113,9 +125,14 @@ SHARED_DEFAULTS: dict[str, float | int] = {
     "overlap_length": 2.0, "sigma_d": 1.0, "min_coverage": 0.8, "max_scan_fraction": 0.4,
     "horizon": 3, "map_weight": 1.0}
 
-#: per attentive policy, its defaults that differ from :data:`SHARED_DEFAULTS` (chosen by
-#: ``linesam tune --policy`` on tuning seeds; :class:`AttentionConfig`)
-POLICY_DEFAULTS: dict[str, dict[str, float | int]] = {}
+#: per attentive policy, its defaults that differ from :data:`SHARED_DEFAULTS`: the best trial
+#: of ``linesam tune --policy`` on arena tuning seeds 100000-100019 where it beat the shared
+#: defaults there (:class:`AttentionConfig`); ``plan`` kept the shared ones
+_TUNED_SALIENCE: dict[str, float | int] = {
+    "overlap_length": 7.301127915259496, "sigma_d": 1.1399171694513264,
+    "min_coverage": 0.9781474879719074, "max_scan_fraction": 0.6003711955720553}
+POLICY_DEFAULTS: dict[str, dict[str, float | int]] = {
+    "salience": _TUNED_SALIENCE, "information": _TUNED_SALIENCE}
 
 
 def strip_truth(step: Step) -> Step:

@@ -55,8 +55,9 @@ class InSample:
 
 
 IN_SAMPLE: tuple[InSample, ...] = (
-    InSample("attention.min_coverage = 0.8, attention.rescan_interval = 10 (and "
-             "max_scan_fraction = 0.4, which reproduces those 10 steps at the 90 deg sonar)",
+    InSample("attention.min_coverage = 0.8 and max_scan_fraction = 0.4 (a 10-step rescan "
+             "interval at the 90 deg sonar) of the plan policy (salience and information: "
+             "re-derived on tuning seeds 100000-100019; plan's tuning kept these)",
              "linesam.attention.policies", "arena", ((0, 59),), "walls found (EKF)",
              ("attention",)),
     InSample("association.curvature_max_heading_std = 8 deg", "linesam.backends.slam_association",
