@@ -197,3 +197,66 @@ def test_cli_tunes_a_policy_resumes_and_best_toml_runs_in_attention(tmp_path, ca
                  str(run)]) == 0
     used = json.loads((run / "attention.json").read_text())["config"]["attention"]
     assert {k: used[k] for k in best["attention"]} == best["attention"]
+
+
+# --- scripts/tuning_attention.py: the re-derivation table from finished studies --------------
+
+
+def _script():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "tuning_attention.py"
+    spec = importlib.util.spec_from_file_location("tuning_attention", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _study(policy, values0, best, trials=2):
+    keys = [q.key for q in T.policy_parameters(policy)]
+    info = [{"ate_m": 0.2, "walls_found": 5, "scan_steps": 20, "fixed_walls_found": 5}]
+    rows = [{"number": i, "state": "complete", "value": 0.2 - 0.01 * i, "costs": [0.2],
+             "seed_info": info, "values": values0 if i == 0 else best}
+            for i in range(trials)]
+    return {"command": f"linesam tune --policy {policy}", "seeds": [100_000, 100_001],
+            "parameters": [{"key": k} for k in keys], "best_values": best,
+            "best_value": rows[-1]["value"], "best_trial": trials - 1, "trials": rows}
+
+
+def test_script_writes_the_rederivation_table_from_finished_studies(tmp_path, monkeypatch):
+    mod = _script()
+    monkeypatch.setattr(mod.subprocess, "run", _no_tune_run(mod.subprocess.run))
+    studies = tmp_path / "studies"
+    for p in ("salience", "plan"):
+        own = AttentionConfig().for_policy(p)
+        v0 = {q.key: getattr(own, q.key) for q in T.policy_parameters(p)}
+        (studies / p).mkdir(parents=True)
+        (studies / p / "trials.json").write_text(json.dumps(_study(p, v0, dict(v0))))
+    per = {p: {"ate_m": {"median": 0.1 + i / 100}, "walls_found": {"mean": 5.0}}
+           for i, p in enumerate(("fixed", "salience", "plan"))}
+    ev = tmp_path / "attention.json"
+    ev.write_text(json.dumps({"per_policy": per, "seeds": list(range(1000, 1010)),
+                              "command": "linesam attention", "config_digest": "abc"}))
+    doc = tmp_path / "doc.md"
+    assert mod.main(["--policies", "salience,plan", "--trials", "2", "--tune-seeds",
+                     "100000-100001", "--out", str(studies), "--old-doc",
+                     "17c934d:docs/results-attention.md", "--new-eval", str(ev),
+                     "--doc", str(doc)]) == 0
+    text = doc.read_text()
+    # the old document's numbers (committed at 17c934d) beside the new evaluation's
+    assert "| salience | 2 (2 / 0) | 0.2000 / 0.1900 (trial 1) |" in text
+    assert "| 0.188 / 0.11 | 4.96 / 5 (4.86 / 5) |" in text
+    assert "| plan | `horizon` | 3 | 3 | 3 (kept) |" in text
+    # refused: an evaluation on tuning seeds
+    ev.write_text(json.dumps({"per_policy": per, "seeds": [100_000, 100_001],
+                              "command": "x", "config_digest": "abc"}))
+    assert mod.main(["--old-doc", "17c934d:docs/results-attention.md", "--new-eval",
+                     str(ev), "--doc", str(doc), "--out", str(studies)]) == 2
+
+
+def _no_tune_run(real):
+    def run(cmd, *a, **kw):  # git may run; a tune must not (the studies are finished)
+        assert cmd[0] == "git", cmd
+        return real(cmd, *a, **kw)
+    return run
