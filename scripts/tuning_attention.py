@@ -106,6 +106,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--old-doc", required=True, help="REV:docs/results-attention.md before")
     ap.add_argument("--new-eval", default="out/results/attention-1/attention.json")
     ap.add_argument("--doc", default=str(ROOT / "docs" / "results-tuning-attention.md"))
+    ap.add_argument("--studies-commit", help="the commit whose code ran the studies (a study "
+                    "is bound to its code; stated in the document)")
     args = ap.parse_args(argv)
 
     from linesam.attention.policies import POLICY_DEFAULTS, SHARED_DEFAULTS, AttentionConfig
@@ -166,7 +168,7 @@ def main(argv: list[str] | None = None) -> int:
                          f"{_num(d['best_values'][k])} | {_num(getattr(adopted, k))}"
                          + (" (tuned)" if k in POLICY_DEFAULTS.get(p, {}) else " (kept)")
                          + " |")
-    lines += ["", "| policy | trials (complete / pruned) | objective on tuning seeds: old "
+    lines += ["", "| policy | trials counted (complete / pruned) | objective on tuning seeds: old "
               "defaults (trial 0) / best (trial) | adopted | evaluation median ATE [m]: old "
               "/ new | evaluation mean walls found: old / new (fixed: old / new) |",
               "|---|---|---|---|---|---|"]
@@ -176,7 +178,8 @@ def main(argv: list[str] | None = None) -> int:
         states = [t["state"] for t in d["trials"]]
         tuned = bool(POLICY_DEFAULTS.get(p))
         lines.append(
-            f"| {p} | {len(states)} ({states.count('complete')} / {states.count('pruned')}) | "
+            f"| {p} | {states.count('complete') + states.count('pruned')} "
+            f"({states.count('complete')} / {states.count('pruned')}) | "
             f"{t0['value']:.4f} / {d['best_value']:.4f} (trial {d['best_trial']}) | "
             f"{'tuned values' if tuned else 'old defaults kept'} | "
             f"{_num(old.get(p, {}).get('ate_median_m'))} / {_num(new[p]['ate_median_m'])} | "
@@ -192,7 +195,9 @@ def main(argv: list[str] | None = None) -> int:
               f"names); new: `{new_doc['command']}` (configuration digest "
               f"`{new_doc['config_digest']}`, `docs/results-attention.md`). Studies: "
               f"`{args.out}/POLICY/` (`study.db` resumable, `report.md`, `trials.csv`, "
-              "`best.toml` for `linesam attention --config`).", ""]
+              "`best.toml` for `linesam attention --config`)"
+              + (f", run by the code of commit `{args.studies_commit}`" if args.studies_commit
+                 else "") + ".", ""]
     doc = Path(args.doc)
     tmp = doc.with_suffix(".md.tmp")
     tmp.write_text("\n".join(lines))
