@@ -510,7 +510,9 @@ def tune(spec: TuneSpec, out: Path, executor: Executor, quiet: bool = False,
          stop_after: int | None = None) -> TuneResult:
     """Run (or resume) the study of ``spec`` in ``out/study.db`` until ``n_trials`` trials are
     complete or pruned; ``stop_after``: run at most that many trials in this call (then the
-    same call resumes). Trial 0 of a new study is the back-end's defaults (its base section)."""
+    same call resumes). Trial 0 of a new study is the defaults: the back-end's base section,
+    or of a policy study the ``[attention]`` values the policy reads
+    (:meth:`~linesam.attention.AttentionConfig.for_policy`)."""
     import optuna
 
     spec.check()
