@@ -257,3 +257,18 @@ def test_local_processes_give_the_serial_study(tmp_path):
         ex.close()
     assert [(r.values, r.value, r.costs) for r in local.trials] == \
         [(r.values, r.value, r.costs) for r in serial.trials]
+
+
+def test_a_second_study_into_a_held_out_folder_exits_2_and_keeps_the_study(tmp_path, capsys):
+    from linesam.io import output_run
+
+    out = tmp_path / "t"
+    base = ["tune", "--backend", "ekf", "--seeds", "100000-100001", "--conditions", "slam",
+            "--steps", "6", "--jobs", "1", "--quiet", "--trials", "2", "--out", str(out)]
+    assert main(base) == 0
+    study = (out / "study.db").read_bytes()
+    with output_run(out, "linesam tune (another one)"):  # flock: per open file, so this holds
+        code = main([*base[:-4], "--trials", "3", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1 and "is in use by another linesam run" in err, err
+    assert (out / "study.db").read_bytes() == study and len(_trials(out)) == 2

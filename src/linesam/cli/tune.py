@@ -9,7 +9,7 @@ import dataclasses
 import shlex
 from pathlib import Path
 
-from linesam.cli.common import add_executor_args, positive_int
+from linesam.cli.common import add_executor_args, output_folder, positive_int
 from linesam.config import config_file, load_toml, parse_seeds
 from linesam.errors import LinesamError
 
@@ -99,13 +99,16 @@ def _run(args: argparse.Namespace, spec) -> int:
     from linesam.io import ensure_writable_dir
     from linesam.report.tuning import write_tune
 
-    out = ensure_writable_dir(Path(args.out))
-    ex = make_executor(args.executor, args.jobs, args.scheduler)
-    try:
-        res = tune(spec, out, ex, args.quiet, args.stop_after)
-    finally:
-        ex.close()
-    write_tune(res, out, _command(args))
+    # one study run at a time per --out (its study.db is written by Optuna, not recorded, so a
+    # failed or interrupted run keeps it and the same command resumes)
+    with output_folder(args.out, "tune"):
+        out = ensure_writable_dir(Path(args.out))
+        ex = make_executor(args.executor, args.jobs, args.scheduler)
+        try:
+            res = tune(spec, out, ex, args.quiet, args.stop_after)
+        finally:
+            ex.close()
+        write_tune(res, out, _command(args))
     if not args.quiet:
         print(f"{len(res.trials)} trials ({res.computed} run now); best trial "
               f"{res.best.number}: {res.best.value:.4f} -> {out / 'best.toml'}, "
