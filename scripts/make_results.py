@@ -14,6 +14,7 @@ script with a one-line error (exit 2); each document's head states the seed role
 
     .venv/bin/python scripts/make_results.py                 # all documents
     .venv/bin/python scripts/make_results.py --only marina   # one
+    .venv/bin/python scripts/make_results.py --only attention-marina-mission --reuse  # resume
 """
 
 from __future__ import annotations
@@ -47,6 +48,12 @@ DOCS: dict[str, list[tuple[list[str], str]]] = {
          "marina_"),
         (["attention", "--dataset", "marina", "--seeds", "1000-1019", "--steps", "150",
           "--policies", "fixed"], "marina_fixed_"),
+    ],
+    # issue 28: the whole mission (1,744 steps), every sector policy against the continuous scan
+    "attention-marina-mission": [
+        (["attention", "--dataset", "marina", "--seeds", "1000-1019", "--steps", "all",
+          "--policies", "fixed,sweep,salience,information,plan", "--jobs", "1"],
+         "marina_mission_"),
     ],
 }
 
@@ -130,7 +137,8 @@ def digest_of(out: Path) -> str:
                      "attention.json")
 
 
-def make(name: str, linesam: str, out_root: Path, extra: list[str]) -> Path:
+def make(name: str, linesam: str, out_root: Path, extra: list[str], reuse: bool = False
+         ) -> Path:
     commit = git("rev-parse", "--short=12", "HEAD")  # the code that runs, before any copy
     # only the code counts: the documents and figures this script writes are not the code
     dirty = " + uncommitted changes" if git("status", "--porcelain", "--untracked-files=no",
@@ -145,8 +153,11 @@ def make(name: str, linesam: str, out_root: Path, extra: list[str]) -> Path:
         out = out_root / sub
         run_extra = extra if "marina" in args or args[0] == "marina" else []
         # a fresh run: seed files left in ``out`` by an earlier run of the same configuration
-        # (same digest, possibly older code) would be reused by the resume logic
-        shutil.rmtree(out, ignore_errors=True)
+        # (same digest, possibly older code) would be reused by the resume logic; with
+        # ``--reuse`` they are (a seed file is reused only when its digest, which includes the
+        # package's sources, matches and its content hash verifies)
+        if not reuse:
+            shutil.rmtree(out, ignore_errors=True)
         # inside the repository the run gets a relative --out (it runs from ROOT), so the
         # reports that print their command show no machine-specific path
         shown = out.relative_to(ROOT) if out.is_relative_to(ROOT) else out
@@ -185,6 +196,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="regenerate only this document (repeatable)")
     ap.add_argument("--out", default="out/results", help="folder for the runs")
     ap.add_argument("--nav", help="marina navigation logs (default: $LINESAM_DATA)")
+    ap.add_argument("--reuse", action="store_true", help="keep the seed files already in the "
+                    "runs' folders (same digest: same sources and configuration) instead of a "
+                    "fresh run, e.g. to finish a long run that was started by hand")
     args = ap.parse_args(argv)
     linesam = str(Path(sys.executable).with_name("linesam"))
     try:
@@ -194,7 +208,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     for name in args.only or list(DOCS):
         extra = ["--nav", args.nav] if args.nav else []
-        make(name, linesam, ROOT / args.out, extra)
+        make(name, linesam, ROOT / args.out, extra, args.reuse)
     return 0
 
 

@@ -64,3 +64,66 @@ def test_sector_scan_prior_is_the_first_steps_true_pose():
     assert sim.step(None).odometry is not None
     cfg = MarinaAttention(str(DATA), steps=20)
     assert marina_seed(cfg, ["continuous"], 0)["continuous"]["mean_nees"] < 6.0
+
+
+@needs_data
+def test_whole_mission_report_checks_budget_and_issue_28_goal(tmp_path):
+    """The marina report on (short) runs labelled as the whole mission: the ghosts metric,
+    the comparisons against sweep and the issue-28 goal block; unequal budgets are refused."""
+    import dataclasses
+    import json
+
+    from linesam.report.attention import write_marina_attention
+
+    cfg = MarinaAttention(str(DATA), steps=4)
+    pols = ["continuous", "sweep", "salience"]
+    res = [{"seed": s, "policies": marina_seed(cfg, pols, s)} for s in (1000, 1001)]
+    whole = dataclasses.replace(cfg, steps=0)
+    data = write_marina_attention(whole, pols, [1000, 1001], res, tmp_path)
+    mg = data["mission_goal"]
+    assert mg["best"] == "salience" and set(mg["policies"]) == {"salience"}
+    g = mg["policies"]["salience"]
+    assert g["ate_met"] == (g["ate_median"] <= g["ate_median_baseline"])
+    assert "final_spurious" in data["comparisons"]["salience"]
+    assert "final_spurious" in data["vs_sweep"]["salience"]
+    md = (tmp_path / "report.md").read_text()
+    assert "## Issue 28: the whole mission" in md and "ghost lines" in md
+    assert "4 (the whole mission)" in md
+    json.loads((tmp_path / "attention.json").read_text())
+    res[1]["policies"]["sweep"]["beams"] += 25
+    with pytest.raises(ValueError, match="beam budgets differ"):
+        write_marina_attention(whole, pols, [1000, 1001], res, tmp_path / "bad")
+
+
+@needs_data
+def test_whole_mission_is_1744_steps_at_equal_beams():
+    """`--steps all` (0): every beam time of the recording, 25 per step, for any policy."""
+    from conftest import real_marina_folder
+
+    real = real_marina_folder()
+    if real is None:
+        pytest.skip("the real marina logs are not at hand")
+    sim = SectorScanSimulator(load_logs(real), load_walls(), MarinaConfig(), SonarSimConfig(),
+                              0, np.deg2rad(90.0), max_steps=0)
+    assert len(sim) == 1744
+    assert len(sim.times) // sim.cfg.step_beams == 1744
+
+
+def test_steps_all_on_the_cli():
+    from linesam.cli.attention import steps_arg
+    from linesam.errors import LinesamError
+
+    assert steps_arg("all") == 0 and steps_arg("ALL") == 0 and steps_arg("12") == 12
+    assert steps_arg(None) is None
+    for bad in ("0", "-3", "many"):
+        with pytest.raises(LinesamError, match="--steps"):
+            steps_arg(bad)
+
+
+@needs_data
+def test_marina_runs_keep_a_decimated_series():
+    cfg = MarinaAttention(str(DATA), steps=23)
+    r = marina_seed(cfg, ["continuous"], 1000)["continuous"]["series"]
+    assert r["step"] == [0, 10, 20, 22]
+    assert all(len(v) == 4 for v in r.values())
+    assert all(np.isfinite(r["nees"])) and r["pos_err_m"][0] < 0.05

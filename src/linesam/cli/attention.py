@@ -16,7 +16,7 @@ def cmd_attention(args: argparse.Namespace) -> int:
     from linesam.datasets.registry import dataset_info
 
     positive_int("--jobs", args.jobs)
-    positive_int("--steps", args.steps)
+    args.steps = steps_arg(args.steps)
     seeds = parse_seeds(args.seeds)
     if len(seeds) < 2:
         raise LinesamError("--seeds needs at least two seeds for the paired comparisons")
@@ -28,6 +28,8 @@ def cmd_attention(args: argparse.Namespace) -> int:
 
     if info.name == "marina":  # each steerable dataset has its own attention experiment
         return _marina(args, seeds, source)
+    if args.steps == 0:
+        raise LinesamError("--steps all is for the marina (the arena's path has no end)")
     exp = AttentionExperiment.load(args.config, args.backend)
     if args.steps is not None:
         import dataclasses
@@ -59,6 +61,19 @@ def cmd_attention(args: argparse.Namespace) -> int:
                   f"(p = {g['ate_p_value']:.3g}), walls {g['walls_mean_policy']:.2f} vs "
                   f"{g['walls_mean_baseline']:.2f}: {'met' if g['met'] else 'NOT met'}")
     return 0
+
+
+def steps_arg(text: str | None) -> int | None:
+    """``--steps``: a positive number of steps, or ``all`` (0: the whole mission)."""
+    if text is None:
+        return None
+    if text.strip().lower() == "all":
+        return 0
+    try:
+        n = int(text)
+    except ValueError:
+        raise LinesamError(f"--steps must be a positive integer or 'all', got {text!r}") from None
+    return positive_int("--steps", n)
 
 
 def _marina(args: argparse.Namespace, seeds: list[int], source: str | None) -> int:
@@ -112,6 +127,10 @@ def _marina(args: argparse.Namespace, seeds: list[int], source: str | None) -> i
             print(f"  goal {p}: median ATE {100 * g['ate_relative_change']:+.1f} % vs "
                   f"continuous (p = {g['ate_p_value']:.3g}), walls {g['walls_mean_policy']:.2f}"
                   f" vs {g['walls_mean_baseline']:.2f}: {'met' if g['met'] else 'NOT met'}")
+        mg = data.get("mission_goal")
+        if mg and mg.get("policies"):
+            print(f"  whole-mission goal (issue 28), best attentive policy {mg['best']}: "
+                  f"{'met' if mg['met'] else 'NOT met'}")
     return 0
 
 
@@ -135,7 +154,8 @@ def register(sub) -> None:
     r.add_argument("--seeds", default="0-19", help="seeds, e.g. 0-199 or 0,3,5-7 "
                    "(default: 0-19)")
     r.add_argument("--config", help="TOML config (see linesam.evaluation.attention)")
-    r.add_argument("--steps", type=int, help="steps per run (overrides the config)")
+    r.add_argument("--steps", help="steps per run (overrides the config); marina: `all` runs "
+                   "the whole mission (1,744 steps of the recording)")
     r.add_argument("--jobs", type=int, help="worker processes (default: cores)")
     r.add_argument("--out", default="results/attention", help="output directory")
     r.add_argument("--quiet", action="store_true", help="no progress bar or summary")

@@ -202,8 +202,10 @@ def first_detection(steps: list[dict[str, Any]], n_landmarks: int) -> dict[str, 
 
 
 def score_run(exp: AttentionExperiment | ExperimentConfig, run: LoopRun, scen: Scenario,
-              backend: str | None = None) -> dict[str, Any]:
-    """The per-seed scores of one closed-loop run (see :data:`METRICS`)."""
+              backend: str | None = None, series_every: int = 0) -> dict[str, Any]:
+    """The per-seed scores of one closed-loop run (see :data:`METRICS`); with
+    ``series_every`` > 0 also ``"series"``: every that many steps (and the last) the step, the
+    position error [m] (unaligned), the pose NEES, walls found, ghost lines and map lines."""
     ecfg = exp.experiment if isinstance(exp, AttentionExperiment) else exp
     name = backend or exp.backend
     br = score_backend(name, scen, run, ecfg)
@@ -212,7 +214,18 @@ def score_run(exp: AttentionExperiment | ExperimentConfig, run: LoopRun, scen: S
     P = final.pose_cov
     covs = final.map.covs
     ld = [float(np.linalg.slogdet(0.5 * (c + c.T))[1]) for c in covs]
-    return {
+    extra: dict[str, Any] = {}
+    if series_every > 0:
+        rows = br.steps
+        pick = sorted({*range(0, len(rows), series_every), len(rows) - 1})
+        extra["series"] = {
+            "step": [int(rows[i]["step"]) for i in pick],
+            "pos_err_m": [round(float(rows[i].get("pos_err", np.nan)), 4) for i in pick],
+            "nees": [round(float(rows[i].get("nees", np.nan)), 4) for i in pick],
+            "found": [int(rows[i]["found"]) for i in pick],
+            "spurious": [int(rows[i]["spurious"]) for i in pick],
+            "n_lines": [int(rows[i]["n_lines"]) for i in pick]}
+    return extra | {
         "ate_m": s["ate_pos_m"],
         "ate_heading_deg": s["ate_heading_deg"],
         "final_pos_err_m": s["final_pos_err_m"],
@@ -304,16 +317,19 @@ def paired(policy_vals: np.ndarray, fixed_vals: np.ndarray, seed: int = 0,
     return out
 
 
-def comparisons(per_seed: dict[str, list[dict[str, Any]]], baseline: str = "fixed"
+def comparisons(per_seed: dict[str, list[dict[str, Any]]], baseline: str = "fixed",
+                metrics: dict[str, tuple[str, str, bool]] | None = None
                 ) -> dict[str, dict[str, Any]]:
-    """Every policy against the ``baseline``, every metric of :data:`METRICS`."""
+    """Every policy against the ``baseline``, every metric of ``metrics`` (default
+    :data:`METRICS`)."""
     base = per_seed[baseline]
     out = {}
     for p, rows in per_seed.items():
         if p == baseline:
             continue
         out[p] = {m: paired(np.array([r[m] for r in rows], float),
-                            np.array([r[m] for r in base], float)) for m in METRICS}
+                            np.array([r[m] for r in base], float))
+                  for m in (metrics or METRICS)}
     return out
 
 
@@ -352,6 +368,42 @@ def goal_check(comp: dict[str, dict[str, Any]], per_seed: dict[str, list[dict]],
 
 #: the marina's baseline: the continuous 360 deg scan of the recorded set-up
 MARINA_BASELINE = "continuous"
+#: the marina's metrics: the arena's and the ghost lines (final map lines matching no wall)
+MARINA_METRICS: dict[str, tuple[str, str, bool]] = METRICS | {
+    "final_spurious": ("ghost lines (final map)", "", True)}
+#: issue 28's goal on the whole mission, for the best attentive policy: median aligned ATE and
+#: median ghosts not above the continuous scan's, median (over seeds) mean pose NEES <= 6
+MISSION_GOAL = {"nees_max": 6.0}
+
+
+def mission_goal_check(per_seed: dict[str, list[dict[str, Any]]],
+                       baseline: str = MARINA_BASELINE) -> dict[str, Any]:
+    """Issue 28's whole-mission goal (:data:`MISSION_GOAL`) per attentive policy, and which
+    attentive policy is the best (lowest median ATE) with whether it meets the goal. The
+    medians are over seeds; the paired tests are in :func:`comparisons`."""
+    from linesam.attention.policies import is_attentive
+
+    def med(p: str, k: str) -> float:
+        return float(np.median([r[k] for r in per_seed[p]]))
+
+    out: dict[str, Any] = {"policies": {}}
+    for p in per_seed:
+        if not is_attentive(p):
+            continue
+        ate, gh, nees = med(p, "ate_m"), med(p, "final_spurious"), med(p, "mean_nees")
+        g = {"ate_median": ate, "ate_median_baseline": med(baseline, "ate_m"),
+             "ghosts_median": gh, "ghosts_median_baseline": med(baseline, "final_spurious"),
+             "nees_median": nees}
+        g["ate_met"] = bool(ate <= g["ate_median_baseline"])
+        g["ghosts_met"] = bool(gh <= g["ghosts_median_baseline"])
+        g["nees_met"] = bool(nees <= MISSION_GOAL["nees_max"])
+        g["met"] = g["ate_met"] and g["ghosts_met"] and g["nees_met"]
+        out["policies"][p] = g
+    if out["policies"]:
+        best = min(out["policies"], key=lambda p: out["policies"][p]["ate_median"])
+        out["best"] = best
+        out["met"] = out["policies"][best]["met"]
+    return out
 
 
 @dataclass(frozen=True)
@@ -430,7 +482,7 @@ def marina_seed(cfg: MarinaAttention, policies: list[str], seed: int) -> dict[st
                             np.random.default_rng(np.random.SeedSequence([seed, 0xA77E])))
         run = run_closed_loop(_Continuous(sim) if p == MARINA_BASELINE else sim, est, pol)
         scen = Scenario(f"marina/{p}", run.steps, sim.truth, sim.metadata())
-        sc = score_run(exp, run, scen, cfg.backend)
+        sc = score_run(exp, run, scen, cfg.backend, series_every=10)
         sc["beams_per_ping"] = mc.step_beams
         sc["beams"] = mc.step_beams * len(run.steps)
         out[p] = sc | {"modes": run.modes,
@@ -499,7 +551,9 @@ def salience_runs(exp: AttentionExperiment, policies: list[str], seed: int
 __all__ = [
     "DEFAULT_BACKEND",
     "MARINA_BASELINE",
+    "MARINA_METRICS",
     "METRICS",
+    "MISSION_GOAL",
     "AttentionExperiment",
     "LoopRun",
     "MarinaAttention",
@@ -508,6 +562,7 @@ __all__ = [
     "goal_check",
     "marina_seed",
     "marina_seeds",
+    "mission_goal_check",
     "paired",
     "policy_names",
     "rank_biserial",

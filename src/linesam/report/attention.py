@@ -25,12 +25,15 @@ from linesam.datasets.marina.synthetic import mission_label
 from linesam.evaluation.attention import (
     GOAL,
     MARINA_BASELINE,
+    MARINA_METRICS,
     METRICS,
+    MISSION_GOAL,
     AttentionExperiment,
     LoopRun,
     MarinaAttention,
     comparisons,
     goal_check,
+    mission_goal_check,
 )
 from linesam.geometry.transforms import transform_point_to_map
 from linesam.io import save_figure, write_json
@@ -158,7 +161,7 @@ def _fmt(x: Any, nd: int = 3) -> str:
 def _comparison_row(p: str, m: str, c: dict[str, Any]) -> str:
     """One Markdown row of a paired comparison (policy, metric, medians, CI, r, W/T/L, p)."""
     ci = c.get("median_diff_ci95", [None, None])
-    return (f"| {p} | {METRICS[m][0]} | {_fmt(c['median_baseline'])} | "
+    return (f"| {p} | {MARINA_METRICS[m][0]} | {_fmt(c['median_baseline'])} | "
             f"{_fmt(c['median_policy'])} | {_fmt(c.get('median_diff'))} "
             f"[{_fmt(ci[0])}, {_fmt(ci[1])}] | {_fmt(c.get('rank_biserial'))} | "
             f"{c.get('wins')}/{c.get('ties')}/{c.get('losses')} | {_fmt(c.get('p_value'))} |")
@@ -201,11 +204,13 @@ def report_md(data: dict[str, Any], figs: list[tuple[str, str]]) -> str:
             f"({_fmt(g['walls_mean_policy'], 2)}) vs {_fmt(g['walls_median_baseline'], 1)} "
             f"({_fmt(g['walls_mean_baseline'], 2)}) | {'yes' if g['walls_met'] else 'no'} | "
             f"**{'met' if g['met'] else 'NOT met'}** |")
+    lines += _mission_goal_md(data)
     lines += ["", "## Per policy (median [10 %, 90 %] over seeds)", ""]
-    keys = list(METRICS) + ["measurements", "scan_steps", "mean_policy_ms"]
+    mets = {k: MARINA_METRICS[k] for k in data.get("metric_keys", list(METRICS))}
+    keys = list(mets) + ["measurements", "scan_steps", "mean_policy_ms"]
     lines.append("| policy | " + " | ".join(
-        METRICS[k][0] + (f" [{METRICS[k][1]}]" if k in METRICS and METRICS[k][1] else "")
-        if k in METRICS else {"measurements": "line measurements per run",
+        mets[k][0] + (f" [{mets[k][1]}]" if k in mets and mets[k][1] else "")
+        if k in mets else {"measurements": "line measurements per run",
                               "scan_steps": "full-scan steps",
                               "mean_policy_ms": "policy time per step [ms]"}[k]
         for k in keys) + " |")
@@ -222,14 +227,15 @@ def report_md(data: dict[str, Any], figs: list[tuple[str, str]]) -> str:
     rows = [(p, m, c) for p, comp in data["comparisons"].items() for m, c in comp.items()]
     extra = data.get("vs_sweep")
     if extra:
+        shown = data.get("vs_sweep_metrics", ("ate_m", "walls_found"))
         rows_extra = [(p, m, c) for p, comp in extra.items() for m, c in comp.items()
-                      if m in ("ate_m", "walls_found")]
+                      if m in shown]
     lines += [_comparison_row(p, m, c) for p, m, c in rows]
     if extra:
         lines += ["", "## The attentive policies against `sweep` (context, not the goal)", "",
                   "The same paired statistics with `sweep` (continuous scanning, no estimate "
-                  "used) as the reference: how much of the gain over `fixed` the salience map "
-                  "adds beyond looking around.", "",
+                  f"used) as the reference: how much of the gain over `{base}` the salience "
+                  "map adds beyond looking around.", "",
                   "| policy | metric | median sweep | median policy | median diff [95 % CI] | "
                   "rank-biserial r | seeds policy lower / equal / higher than sweep | "
                   "Wilcoxon p |", "|---|---|---|---|---|---|---|---|"]
@@ -248,6 +254,34 @@ def report_md(data: dict[str, Any], figs: list[tuple[str, str]]) -> str:
     lines += ["## Configuration", "", "```json", json.dumps(exp, indent=1, sort_keys=True),
               "```", ""]
     return "\n".join(lines)
+
+
+def _mission_goal_md(data: dict[str, Any]) -> list[str]:
+    """The whole-mission goal of issue 28 (marina, ``mission_goal`` in the data), if any."""
+    mg = data.get("mission_goal")
+    if not mg or not mg.get("policies"):
+        return []
+    base = data.get("baseline", MARINA_BASELINE)
+    comp = data["comparisons"]
+    out = ["", "## Issue 28: the whole mission", "",
+           f"The best attentive policy (lowest median ATE) must have a median aligned ATE and "
+           f"median ghost lines not above `{base}`'s and a median mean pose NEES <= "
+           f"{MISSION_GOAL['nees_max']:g}. Best attentive policy: `{mg['best']}`, goal "
+           f"**{'met' if mg['met'] else 'NOT met'}**. (The best policy is picked on the "
+           "evaluation seeds themselves, as the goal is worded; each policy's row is listed.)",
+           "", f"| policy | median ATE [m] (vs {base}) | p (ATE) | median ghosts (vs {base}) "
+           f"| p (ghosts) | median mean NEES | ATE | ghosts | NEES | met |",
+           "|---|---|---|---|---|---|---|---|---|---|"]
+    for p, g in mg["policies"].items():
+        c = comp.get(p, {})
+        out.append(
+            f"| {p} | {_fmt(g['ate_median'])} ({_fmt(g['ate_median_baseline'])}) | "
+            f"{_fmt(c.get('ate_m', {}).get('p_value'))} | {_fmt(g['ghosts_median'], 1)} "
+            f"({_fmt(g['ghosts_median_baseline'], 1)}) | "
+            f"{_fmt(c.get('final_spurious', {}).get('p_value'))} | {_fmt(g['nees_median'])} | "
+            + " | ".join("yes" if g[k] else "no" for k in ("ate_met", "ghosts_met", "nees_met"))
+            + f" | **{'met' if g['met'] else 'NOT met'}** |")
+    return out
 
 
 DEFINITIONS = (
@@ -368,12 +402,21 @@ def write_marina_attention(cfg: MarinaAttention, policies: list[str], seeds: lis
     """Sector scanning vs the continuous scan on the marina, from the per-seed ``results``
     (:func:`linesam.evaluation.attention.marina_seeds`); same outputs as the arena's."""
     from linesam import __version__
+    from linesam.attention.policies import is_attentive
 
     base = MARINA_BASELINE
     per_seed = {p: [r["policies"][p] for r in results] for p in policies}
-    comp = comparisons(per_seed, base)
+    budgets = {p: {r["beams"] for r in rows} for p, rows in per_seed.items()}
+    if len({b for v in budgets.values() for b in v}) != 1:  # per seed the same beams
+        raise ValueError(f"the policies' beam budgets differ: {budgets}")
+    comp = comparisons(per_seed, base, MARINA_METRICS)
     goal = goal_check(comp, per_seed, base)
-    keys = list(METRICS) + ["measurements", "scan_steps", "mean_policy_ms", "mean_backend_ms"]
+    att = [p for p in per_seed if is_attentive(p)]
+    vs_sweep = comparisons({"sweep": per_seed["sweep"], **{p: per_seed[p] for p in att}},
+                           "sweep", MARINA_METRICS) if "sweep" in per_seed and att else None
+    steps = per_seed[base][0]["pings"]
+    keys = list(MARINA_METRICS) + ["measurements", "scan_steps", "mean_policy_ms",
+                                   "mean_backend_ms"]
     per_policy = {p: {k: _pct(np.array([r[k] for r in rows], float)) for k in keys}
                   for p, rows in per_seed.items()}
     n_lm = per_seed[base][0]["n_landmarks"]
@@ -388,7 +431,8 @@ def write_marina_attention(cfg: MarinaAttention, policies: list[str], seeds: lis
         "linesam_version": __version__, "dataset": "marina", "baseline": base,
         "navigation": nav, "backend": cfg.backend, "policies": policies, "seeds": seeds,
         "n_seeds": len(seeds),
-        "seeds_label": seeds_label or f"{seeds[0]}-{seeds[-1]}", "steps": cfg.steps,
+        "seeds_label": seeds_label or f"{seeds[0]}-{seeds[-1]}",
+        "steps": f"{steps} (the whole mission)" if cfg.steps == 0 else steps,
         "command": command,
         "intro": ("The MSIS is re-simulated beam by beam along the "
                   + ("recorded" if nav == "recorded" else "synthetic") + " track "
@@ -401,11 +445,14 @@ def write_marina_attention(cfg: MarinaAttention, policies: list[str], seeds: lis
                      "recorded" else f"the track and the navigation logs are a {nav}.")),
         "budget": (f"every policy gets the recording's beams at the recording's beam times: "
                    f"{per_seed[base][0]['beams_per_ping']} beams per step, {beams} beams per "
-                   f"run ({cfg.steps} steps); the head steps 1.8 deg per beam, so a policy "
-                   "chooses only where those beams point."),
+                   f"run ({steps} steps), the same for every policy (checked); the head steps "
+                   "1.8 deg per beam, so a policy chooses only where those beams point."),
         "config_digest": cfg.digest(policies), "config": cfg.to_dict(),
         "definitions": DEFINITIONS,
         "goal": goal, "comparisons": comp, "per_policy": per_policy,
+        "metric_keys": list(MARINA_METRICS), "vs_sweep": vs_sweep,
+        "vs_sweep_metrics": ["ate_m", "walls_found", "final_spurious", "mean_nees"],
+        "mission_goal": mission_goal_check(per_seed, base) if cfg.steps == 0 else None,
         "first_detection": first, "first_detection_labels": labels,
         "per_seed": {p: [r | {"seed": s} for r, s in zip(rows, seeds, strict=True)]
                      for p, rows in per_seed.items()},
