@@ -10,6 +10,16 @@
 2. What a user runs per step in ``linesam attention``: the policy's ``choose`` (local map,
    salience map, argmax) and the back-end's ``step`` + ``estimate`` on the arena (EKF), per
    policy, over one 50-step closed loop; printed with their ratio.
+3. ``--marina NAV``: each policy's decision step on the marina's real path, inside the closed
+   loop at the marina's map size: one whole-mission (or ``--marina-steps``) sector-scan closed
+   loop (:class:`~linesam.datasets.marina.sector_sim.SectorScanSimulator`, EKF, tuning sonar
+   seed 100000) driven by ``--drive`` (default ``plan``); every policy is stepped on the same
+   stream (each observes every step and the estimate after it and chooses a pan; only the
+   driver's pan is pinged), so all are timed on the same local maps. Per policy: the thread CPU
+   time of ``choose`` per step (``time.thread_time``: the work itself, not the waits for a core
+   on a shared machine), median and p95 over all steps and over the late mission (the last
+   quarter of the steps), the ratio of the medians to ``fixed``'s, and the local map's size.
+   ``--profile`` adds a cProfile of the slowest policy's steps in the late mission.
 """
 
 from __future__ import annotations
@@ -49,10 +59,118 @@ def time_salience(n: int, gs: float, repeat: int, rng) -> tuple[float, float, in
     return float(np.median(t)), float(np.median(c)), len(pts)
 
 
+MARINA_POLICIES = ("fixed", "sweep", "random", "salience", "information", "plan")
+
+
+def marina_policy_times(nav: str, drive: str = "plan", steps: int = 0, seed: int = 100000,
+                        profile: bool = False) -> dict:
+    """The decision step of every policy of :data:`MARINA_POLICIES` on one marina closed loop
+    driven by ``drive`` (see the module docstring): per policy the thread CPU seconds of each
+    ``choose`` (list), the local-map size per step, and with ``profile`` the pstats text of the
+    slowest policy's late steps."""
+    import cProfile
+    import io
+    import pstats
+    from pathlib import Path
+
+    from linesam.attention import SensorLimits, create_policy
+    from linesam.attention.policies import strip_truth
+    from linesam.backends import Context, create
+    from linesam.datasets.marina.logs import load_logs
+    from linesam.datasets.marina.scenario import MarinaConfig
+    from linesam.datasets.marina.sector_sim import SectorScanSimulator
+    from linesam.datasets.marina.sonar_sim import SonarSimConfig
+    from linesam.datasets.marina.walls import load_walls
+    from linesam.evaluation.attention import MarinaAttention
+    from linesam.evaluation.runner import timed_step
+
+    logs = load_logs(Path(nav))
+    cfg = MarinaAttention(nav, steps=steps)
+    mc = MarinaConfig()
+    sim = SectorScanSimulator(logs, load_walls(), mc, SonarSimConfig(seed=seed), seed,
+                              np.deg2rad(cfg.sector_deg), steps)
+    ctx = Context(initial_pose=np.asarray(sim.initial_pose, float).copy())
+    est = create(cfg.backend, {}, ctx)
+    lim = SensorLimits(np.deg2rad(cfg.sector_deg), mc.beams.max_range,
+                       np.deg2rad(mc.voting.max_incidence_deg), np.pi,
+                       mc.step_beams * logs.setup.step)
+    R = np.diag([mc.extra_line_std[0] ** 2, np.deg2rad(mc.extra_line_std[1]) ** 2])
+    pols = {p: create_policy(p, cfg.attention, lim, R, ctx.initial_pose,
+                             np.random.default_rng(np.random.SeedSequence([seed, 0xA77E])))
+            for p in MARINA_POLICIES}
+    cpu: dict[str, list[float]] = {p: [] for p in pols}
+    lmap_size: list[int] = []
+    late = int(0.75 * len(sim))
+    prof = cProfile.Profile() if profile else None
+    slowest = "plan"
+    while not sim.done:
+        odo = sim.odometry
+        pans = {}
+        for p, pol in pols.items():
+            if prof is not None and p == slowest and sim.k >= late:
+                prof.enable()
+            c0 = time.thread_time()
+            pans[p] = pol.choose(odo)
+            cpu[p].append(time.thread_time() - c0)
+            if prof is not None and p == slowest and sim.k >= late:
+                prof.disable()
+        last = pols["salience"].last
+        lmap_size.append(len(last.local_map) if last is not None and last.local_map is not None
+                         else 0)
+        step = sim.step(pans[drive])
+        e, _ = timed_step(est, step)
+        seen = strip_truth(step)
+        for pol in pols.values():
+            pol.observe(seen, e)
+    out = {"cpu_s": cpu, "local_map": lmap_size, "late_from": late, "steps": len(lmap_size),
+           "map_lines": len(e.map)}
+    if prof is not None:
+        buf = io.StringIO()
+        pstats.Stats(prof, stream=buf).sort_stats("cumulative").print_stats(25)
+        out["profile"] = buf.getvalue()
+    return out
+
+
+def marina_table(res: dict) -> str:
+    """The Markdown table of :func:`marina_policy_times`' result [ms]."""
+    late = res["late_from"]
+    lm = np.array(res["local_map"])
+    rows = ["| policy | median CPU [ms/step] | p95 | late-mission median | late p95 | "
+            "median / fixed (late) | max |", "|---|---|---|---|---|---|---|"]
+    base = float(np.median(res["cpu_s"]["fixed"][late:]))
+    for p, t in res["cpu_s"].items():
+        t = 1e3 * np.array(t)
+        tl = t[late:]
+        rows.append(f"| {p} | {np.median(t):.3f} | {np.percentile(t, 95):.3f} | "
+                    f"{np.median(tl):.3f} | {np.percentile(tl, 95):.3f} | "
+                    f"{np.median(tl) / (1e3 * base):.1f}x | {t.max():.2f} |")
+    rows.append("")
+    rows.append(f"{res['steps']} steps; local map (lines within range of the predicted pose): "
+                f"median {np.median(lm):.0f}, late median {np.median(lm[late:]):.0f}, max "
+                f"{lm.max()}; map lines at the end {res['map_lines']}.")
+    return "\n".join(rows)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--repeat", type=int, default=200)
+    ap.add_argument("--marina", metavar="NAV", help="marina navigation logs: time every "
+                    "policy's decision step in a whole-mission closed loop (only that)")
+    ap.add_argument("--marina-steps", type=int, default=0, help="steps (0: the whole mission)")
+    ap.add_argument("--drive", default="plan", choices=MARINA_POLICIES,
+                    help="the policy whose pans are pinged")
+    ap.add_argument("--profile", action="store_true", help="cProfile plan's late steps")
     a = ap.parse_args()
+    if a.marina:
+        print(f"load average before: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+        c0 = time.process_time()
+        res = marina_policy_times(a.marina, a.drive, a.marina_steps, profile=a.profile)
+        print(marina_table(res))
+        print(f"\nload average after: {os.getloadavg()[0]:.1f}; process CPU "
+              f"{time.process_time() - c0:.0f} s")
+        if a.profile:
+            print(res["profile"])
+        return
     rng = np.random.default_rng(0)
     print(f"load average before: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     print("| segments | g_s [m] | grid points | wall [ms] | CPU [ms] | CPU vs 5 ms target |")

@@ -132,3 +132,80 @@ def test_attention_run_with_plan_labels_the_sweep_as_baseline(tmp_path):
     assert c["median_baseline"] == pytest.approx(float(np.median(sweep_ate)))
     assert "median_fixed" not in c
     assert len(data["per_seed"]["plan"][0]["pans_deg"]) == 8
+
+
+def _reference_gains(lmap, pose_cov, odometry, lim, pan, meas_cov, horizon, map_weight=1.0):
+    """The module docstring's recursion written plainly: per target, per step, per line, with
+    numpy's inv and slogdet (the vectorised plan_gains must agree with it)."""
+    from linesam.attention.planning import reach_steps
+    from linesam.attention.salience import segment_weights
+    from linesam.geometry.transforms import (
+        compose,
+        h,
+        transform_point_to_map,
+        transform_point_to_vehicle,
+    )
+
+    targets = candidate_targets(lim)
+    H = max(horizon, reach_steps(lim))
+    pans = pan_sequences(lim, pan, targets, H)
+    seg_map = transform_point_to_map(lmap.pose, lmap.segments)
+    out = np.zeros(len(targets))
+    for t in range(len(targets)):
+        P = 0.5 * (pose_cov + pose_cov.T)
+        S = [c + 1e-12 * np.eye(2) for c in lmap.covs]
+        pose = np.asarray(lmap.pose, float)
+        for j in range(H):
+            c, s = np.cos(pose[2]), np.sin(pose[2])
+            G = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+            P = P + G @ odometry.cov @ G.T
+            if j > 0:
+                pose = compose(pose, odometry.delta)
+            seg = transform_point_to_vehicle(pose, seg_map)
+            u = np.array([[np.cos(pans[t, j]), np.sin(pans[t, j])]])
+            v = segment_weights(u, seg, lim)[1][0]
+            if not np.any(v > 0):
+                continue
+            tr = h(pose, lmap.lines_map)
+            info = np.zeros((3, 3))
+            S_new = []
+            for n in range(len(S)):
+                J, Jl = tr.J_pose[n], tr.J_line[n]
+                info += v[n] * J.T @ np.linalg.inv(meas_cov + Jl @ S[n] @ Jl.T) @ J
+                li = v[n] * Jl.T @ np.linalg.inv(meas_cov + J @ P @ J.T) @ Jl
+                S_new.append(np.linalg.inv(np.linalg.inv(S[n]) + li))
+                out[t] += map_weight * 0.5 * (np.linalg.slogdet(S[n])[1]
+                                              - np.linalg.slogdet(S_new[n])[1])
+            P_new = np.linalg.inv(np.linalg.inv(P) + info)
+            out[t] += 0.5 * (np.linalg.slogdet(P)[1] - np.linalg.slogdet(P_new)[1])
+            P, S = P_new, S_new
+    return np.maximum(out, 0.0), pans[:, 0]
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_vectorised_plan_gains_match_the_plain_recursion(seed):
+    from linesam.geometry.segments import segment_lines
+    from linesam.geometry.transforms import transform_point_to_map
+
+    rng = np.random.default_rng(seed)
+    n = 12
+    r = 25 * np.sqrt(rng.uniform(0.02, 1, n))
+    a = rng.uniform(-np.pi, np.pi, n)
+    mid = np.stack([r * np.cos(a), r * np.sin(a)], 1)
+    ang = rng.uniform(-np.pi, np.pi, n)
+    half = rng.uniform(1, 8, n)[:, None] * np.stack([np.cos(ang), np.sin(ang)], 1)
+    seg = np.stack([mid - half, mid + half], 1)
+    pose = np.array([rng.normal(), rng.normal(), rng.uniform(-3, 3)])
+    covs = np.array([[[x, 0.3 * np.sqrt(x * y)], [0.3 * np.sqrt(x * y), y]]
+                     for x, y in rng.uniform(1e-4, 1e-1, (n, 2))])
+    lm = LocalMap(seg, np.arange(n), covs, segment_lines(transform_point_to_map(pose, seg)),
+                  pose)
+    lim = SensorLimits(np.pi / 2, 30.0, np.deg2rad(60), np.pi, np.deg2rad(45))
+    odo = Odometry(np.array([0.3, 0.02, 0.03]), np.diag([1e-3, 2e-3, 1e-4]))
+    Pc = np.array([[0.2, 0.05, 0.01], [0.05, 0.3, -0.02], [0.01, -0.02, 0.02]])
+    Rm = np.array([[0.09, 0.002], [0.002, 0.003]])
+    g, f = plan_gains(lm, Pc, odo, lim, 0.4, Rm, 3, map_weight=0.7)
+    g_ref, f_ref = _reference_gains(lm, Pc, odo, lim, 0.4, Rm, 3, map_weight=0.7)
+    assert g.max() > 0.1
+    np.testing.assert_allclose(f, f_ref)
+    np.testing.assert_allclose(g, g_ref, rtol=1e-6, atol=1e-9)

@@ -74,21 +74,47 @@ def reach_steps(limits: SensorLimits) -> int:
     return int(np.ceil(turn / limits.pan_rate - 1e-9)) + 1
 
 
-def _inv2(A: NDArray) -> NDArray:
-    """Inverses of (..., 2, 2) matrices in closed form (numpy's inv costs 10x more here)."""
+def _inv2(A: NDArray) -> tuple[NDArray, NDArray]:
+    """Inverses and determinants of (..., 2, 2) matrices in closed form (numpy's inv costs
+    10x more here)."""
     a, b, c, d = A[..., 0, 0], A[..., 0, 1], A[..., 1, 0], A[..., 1, 1]
     det = a * d - b * c
-    return np.stack([np.stack([d, -b], -1), np.stack([-c, a], -1)], -2) / det[..., None, None]
+    r = 1.0 / det
+    out = np.empty_like(A)
+    out[..., 0, 0] = d * r
+    out[..., 0, 1] = -b * r
+    out[..., 1, 0] = -c * r
+    out[..., 1, 1] = a * r
+    return out, det
 
 
-def _logdet2(A: NDArray) -> NDArray:
-    det = A[..., 0, 0] * A[..., 1, 1] - A[..., 0, 1] * A[..., 1, 0]
-    return np.log(np.where(det > 0, det, np.nan))
+def _inv3(A: NDArray) -> tuple[NDArray, NDArray]:
+    """Inverses and determinants of (..., 3, 3) matrices in closed form (the adjugate)."""
+    a, b, c = A[..., 0, 0], A[..., 0, 1], A[..., 0, 2]
+    d, e, f = A[..., 1, 0], A[..., 1, 1], A[..., 1, 2]
+    g, h_, i = A[..., 2, 0], A[..., 2, 1], A[..., 2, 2]
+    co = np.empty_like(A)
+    co[..., 0, 0] = e * i - f * h_
+    co[..., 0, 1] = c * h_ - b * i
+    co[..., 0, 2] = b * f - c * e
+    co[..., 1, 0] = f * g - d * i
+    co[..., 1, 1] = a * i - c * g
+    co[..., 1, 2] = c * d - a * f
+    co[..., 2, 0] = d * h_ - e * g
+    co[..., 2, 1] = b * g - a * h_
+    co[..., 2, 2] = a * e - b * d
+    det = a * co[..., 0, 0] + b * co[..., 1, 0] + c * co[..., 2, 0]
+    return co / det[..., None, None], det
 
 
-def _logdet(A: NDArray) -> NDArray:
-    sign, ld = np.linalg.slogdet(A)
-    return np.where(sign > 0, ld, -np.inf)
+def _logdet(det: NDArray) -> NDArray:
+    """``log det`` where the determinant is positive, else nan."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.log(np.where(det > 0, det, np.nan))
+
+
+def _sym(A: NDArray) -> NDArray:
+    return 0.5 * (A + np.swapaxes(A, -1, -2))
 
 
 def plan_gains(lmap: LocalMap, pose_cov: NDArray, odometry: Odometry | None,
@@ -97,59 +123,95 @@ def plan_gains(lmap: LocalMap, pose_cov: NDArray, odometry: Odometry | None,
                ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Expected entropy reduction [nats] of each candidate pan sequence (see the module
     docstring) and the sequences' first pans: two (T,) arrays. ``extend``: lengthen the
-    horizon to :func:`reach_steps`."""
+    horizon to :func:`reach_steps`.
+
+    Hot path (the marina's policy step): everything that does not depend on the recursion is
+    computed for the whole horizon at once (the poses, the overlap weights of all ``T x H``
+    pans in one :func:`segment_weights` call, the Jacobians of all ``H x N`` pose-line pairs);
+    the recursion over the horizon uses batched matmuls and closed-form 2x2 / 3x3 inverses and
+    determinants."""
     targets = candidate_targets(limits)
-    horizon = max(horizon, reach_steps(limits)) if extend else horizon
-    pans = pan_sequences(limits, current_pan, targets, horizon)
+    H = max(horizon, reach_steps(limits)) if extend else horizon
+    pans = pan_sequences(limits, current_pan, targets, H)
     T, N = len(targets), len(lmap)
     if N == 0:
         return np.zeros(T), pans[:, 0]
     delta = np.zeros(3) if odometry is None else np.asarray(odometry.delta, float)
     Q = np.zeros((3, 3)) if odometry is None else np.asarray(odometry.cov, float)
     R = np.asarray(meas_cov, float)
-    eye2 = 1e-12 * np.eye(2)
-    P = np.broadcast_to(0.5 * (pose_cov + pose_cov.T), (T, 3, 3)).copy()
-    S_l = np.broadcast_to(lmap.covs + eye2, (T, N, 2, 2)).copy()
-    seg_map = None
+    # the predicted poses over the horizon: the vehicle repeats the coming step's odometry
+    poses = np.empty((H, 3))
+    poses[0] = lmap.pose
+    for j in range(1, H):
+        poses[j] = compose(poses[j - 1], delta)
+    # motion noise of step j rotated into the map frame (with the heading before the step)
+    head = poses[np.maximum(np.arange(H) - 1, 0), 2]
+    c, s = np.cos(head), np.sin(head)
+    G = np.zeros((H, 3, 3))
+    G[:, 0, 0], G[:, 0, 1], G[:, 1, 0], G[:, 1, 1], G[:, 2, 2] = c, -s, s, c, 1.0
+    GQG = G @ Q @ np.swapaxes(G, -1, -2)
+    # the segments in each step's vehicle frame (H, N, 2, 2), the overlaps v (H, T, N)
+    c0, s0 = np.cos(lmap.pose[2]), np.sin(lmap.pose[2])
+    seg_map = lmap.segments @ np.array([[c0, s0], [-s0, c0]]) + lmap.pose[:2]
+    seg = transform_point_to_vehicle(poses[:, None, None, :], seg_map[None])
+    seg[0] = lmap.segments
+    unit = np.stack([np.cos(pans.T), np.sin(pans.T)], axis=-1).reshape(H * T, 2)
+    w = np.asarray(segment_weights(unit, seg.reshape(H * N, 2, 2), limits,
+                                   overlap_length)[1], float).reshape(H, T, H, N)
+    v_all = w[np.arange(H), :, np.arange(H), :]  # the block of each step's own segments
+    tr = h(poses[:, None, :], lmap.lines_map)
+    J_all, Jl_all = tr.J_pose, tr.J_line  # (H, N, 2, 3), (H, N, 2, 2)
+    # the Jacobians' structure (geometry.transforms.h): J_pose = [[u0, u1, 0], [0, 0, -1]],
+    # J_line = [[l0, l1], [0, 1]] (l0 = +-1); every 2x2 product below is written out on its
+    # three symmetric components, each a (T, N) array
+    u0, u1 = J_all[..., 0, 0], J_all[..., 0, 1]  # (H, N)
+    l0, l1 = Jl_all[..., 0, 0], Jl_all[..., 0, 1]
+    r00, r01, r11 = R[0, 0], 0.5 * (R[0, 1] + R[1, 0]), R[1, 1]
+    P = np.broadcast_to(_sym(np.asarray(pose_cov, float)), (T, 3, 3)).copy()
+    cov = lmap.covs + 1e-12 * np.eye(2)
+    la = np.broadcast_to(cov[:, 0, 0], (T, N))  # each line's covariance: (rho, rho)
+    lb = np.broadcast_to(0.5 * (cov[:, 0, 1] + cov[:, 1, 0]), (T, N))  # (rho, theta)
+    ld = np.broadcast_to(cov[:, 1, 1], (T, N))  # (theta, theta)
     gain = np.zeros(T)
-    pose = np.asarray(lmap.pose, float)
-    for j in range(horizon):
-        # each step's motion: the covariance grows by the odometry noise rotated into the map
-        c, s = np.cos(pose[2]), np.sin(pose[2])
-        G = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-        P = P + G @ Q @ G.T
-        if j > 0:  # the vehicle repeats the coming step's odometry
-            if seg_map is None:  # the local map's segments in the map frame, once
-                c0, s0 = np.cos(lmap.pose[2]), np.sin(lmap.pose[2])
-                Rot0 = np.array([[c0, -s0], [s0, c0]])
-                seg_map = lmap.segments @ Rot0.T + lmap.pose[:2]
-            pose = compose(pose, delta)
-            seg = transform_point_to_vehicle(pose, seg_map)
-        else:
-            seg = lmap.segments
-        unit = np.stack([np.cos(pans[:, j]), np.sin(pans[:, j])], axis=1)
-        _, w_ov, _ = segment_weights(unit, seg, limits, overlap_length)
-        v = np.asarray(w_ov, float)  # (T, N)
+    info = np.empty((T, 3, 3))
+    for j in range(H):
+        P = P + GQG[j]
+        v = v_all[j]  # (T, N)
         if not np.any(v > 0):
             continue
-        tr = h(pose, lmap.lines_map)
-        J, Jl = tr.J_pose, tr.J_line  # (N, 2, 3), (N, 2, 2)
-        Jt, Jlt = np.swapaxes(J, -1, -2), np.swapaxes(Jl, -1, -2)
-        # pose update (information form), each line's uncertainty as extra noise
-        S_pose = R + Jl @ S_l @ Jlt  # (T, N, 2, 2)
-        info = np.einsum("tn,nij,tnjk,nkl->til", v, Jt, _inv2(S_pose), J, optimize=True)
-        P_new = np.linalg.inv(np.linalg.inv(P) + info)
-        P_new = 0.5 * (P_new + np.swapaxes(P_new, -1, -2))
-        # each line's update, the pose's uncertainty as extra noise
-        S_line = R + np.einsum("nij,tjk,nkl->tnil", J, P, Jt, optimize=True)
-        line_info = v[..., None, None] * (Jlt @ _inv2(S_line) @ Jl)
-        S_l_new = _inv2(_inv2(S_l) + line_info)
-        S_l_new = 0.5 * (S_l_new + np.swapaxes(S_l_new, -1, -2))
-        g_pose = 0.5 * (_logdet(P) - _logdet(P_new))
-        g_line = 0.5 * np.nan_to_num(_logdet2(S_l) - _logdet2(S_l_new), nan=0.0).sum(axis=1)
+        a0, a1, b0, b1 = u0[j], u1[j], l0[j], l1[j]  # (N,)
+        # pose update (information form): S = R + J_l Sigma_l J_l^T, info = sum v J^T S^-1 J
+        s00 = r00 + b0 * b0 * la + 2 * b0 * b1 * lb + b1 * b1 * ld
+        s01 = r01 + b0 * lb + b1 * ld
+        s11 = r11 + ld
+        det = s00 * s11 - s01 * s01
+        A00, A01, A11 = v * s11 / det, -v * s01 / det, v * s00 / det  # v S^-1
+        info[:, 0, 0] = A00 @ (a0 * a0)
+        info[:, 0, 1] = info[:, 1, 0] = A00 @ (a0 * a1)
+        info[:, 1, 1] = A00 @ (a1 * a1)
+        info[:, 0, 2] = info[:, 2, 0] = -(A01 @ a0)
+        info[:, 1, 2] = info[:, 2, 1] = -(A01 @ a1)
+        info[:, 2, 2] = A11.sum(axis=1)
+        P_inv, det_P = _inv3(P)
+        P_new = _sym(_inv3(P_inv + info)[0])
+        # each line's update: S = R + J P J^T, Sigma_l^-1 += v J_l^T S^-1 J_l
+        p00, p01, p11 = P[:, 0, 0, None], P[:, 0, 1, None], P[:, 1, 1, None]
+        q00 = r00 + p00 * (a0 * a0) + 2 * p01 * (a0 * a1) + p11 * (a1 * a1)
+        q01 = r01 - (P[:, 0, 2, None] * a0 + P[:, 1, 2, None] * a1)
+        q11 = r11 + P[:, 2, 2, None]
+        det = v / (q00 * q11 - q01 * q01)
+        B00, B01, B11 = q11 * det, -q01 * det, q00 * det  # v S^-1
+        det_l = la * ld - lb * lb
+        i00 = ld / det_l + b0 * b0 * B00
+        i01 = -lb / det_l + b0 * (B00 * b1 + B01)
+        i11 = la / det_l + B00 * b1 * b1 + 2 * B01 * b1 + B11
+        det_i = i00 * i11 - i01 * i01
+        la, lb, ld = i11 / det_i, -i01 / det_i, i00 / det_i
+        g_pose = 0.5 * (_logdet(det_P) - _logdet(_inv3(P_new)[1]))
+        g_line = 0.5 * np.nan_to_num(_logdet(det_l) + _logdet(det_i), nan=0.0).sum(axis=1)
         gain += np.nan_to_num(g_pose, nan=0.0, posinf=0.0, neginf=0.0) + map_weight * \
             np.nan_to_num(g_line, nan=0.0, posinf=0.0, neginf=0.0)
-        P, S_l = P_new, S_l_new
+        P = P_new
     return np.maximum(gain, 0.0), pans[:, 0]
 
 
