@@ -49,10 +49,11 @@ DOCS: dict[str, list[tuple[list[str], str]]] = {
         (["attention", "--dataset", "marina", "--seeds", "1000-1019", "--steps", "150",
           "--policies", "fixed"], "marina_fixed_"),
     ],
-    # issue 28: the whole mission (1,744 steps), every sector policy against the continuous scan
+    # issue 28: the whole mission (1,744 steps), the attentive sector policies and the sweep
+    # against the continuous scan (the fixed sector is left out: ~40 s CPU per run and seed)
     "attention-marina-mission": [
         (["attention", "--dataset", "marina", "--seeds", "1000-1019", "--steps", "all",
-          "--policies", "fixed,sweep,salience,information,plan", "--jobs", "1"],
+          "--policies", "sweep,salience,information,plan", "--jobs", "1"],
          "marina_mission_"),
     ],
 }
