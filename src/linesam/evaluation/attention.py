@@ -453,13 +453,40 @@ class _Continuous:
         return self.sim.step(None)
 
 
-def marina_seed(cfg: MarinaAttention, policies: list[str], seed: int) -> dict[str, Any]:
-    """Every policy on the marina with the sonar simulator's noise seed ``seed``; policy
-    ``continuous`` is the 360 deg scan, the others choose the sector each step."""
+def marina_closed_loop(cfg: MarinaAttention, policy: str, seed: int, logs=None, walls=None
+                       ) -> tuple[LoopRun, Scenario]:
+    """One policy on the marina with the sonar simulator's noise seed ``seed``: ``continuous``
+    is the 360 deg scan, any other policy chooses the sector each step. ``logs`` / ``walls``:
+    already loaded navigation logs and wall map (default: loaded from ``cfg.nav``)."""
     from linesam.datasets.marina.logs import load_logs
     from linesam.datasets.marina.scenario import MarinaConfig
     from linesam.datasets.marina.sector_sim import SectorScanSimulator
     from linesam.datasets.marina.sonar_sim import SonarSimConfig
+    from linesam.datasets.marina.walls import load_walls
+
+    logs = load_logs(Path(cfg.nav)) if logs is None else logs
+    walls = load_walls() if walls is None else walls
+    mc = MarinaConfig()
+    R = np.diag([mc.extra_line_std[0] ** 2, np.deg2rad(mc.extra_line_std[1]) ** 2])
+    sim = SectorScanSimulator(logs, walls, mc, SonarSimConfig(seed=seed), seed,
+                              np.deg2rad(cfg.sector_deg), cfg.steps)
+    ctx = Context(initial_pose=np.asarray(sim.initial_pose, float).copy())
+    est = create(cfg.backend, {}, ctx)
+    lim = SensorLimits(np.deg2rad(cfg.sector_deg), mc.beams.max_range,
+                       np.deg2rad(mc.voting.max_incidence_deg), np.pi,
+                       mc.step_beams * logs.setup.step)
+    pol = create_policy("fixed" if policy == MARINA_BASELINE else policy, cfg.attention, lim,
+                        R, ctx.initial_pose,
+                        np.random.default_rng(np.random.SeedSequence([seed, 0xA77E])))
+    run = run_closed_loop(_Continuous(sim) if policy == MARINA_BASELINE else sim, est, pol)
+    return run, Scenario(f"marina/{policy}", run.steps, sim.truth, sim.metadata())
+
+
+def marina_seed(cfg: MarinaAttention, policies: list[str], seed: int) -> dict[str, Any]:
+    """Every policy on the marina with the sonar simulator's noise seed ``seed``
+    (:func:`marina_closed_loop`), scored."""
+    from linesam.datasets.marina.logs import load_logs
+    from linesam.datasets.marina.scenario import MarinaConfig
     from linesam.datasets.marina.walls import load_walls
     from linesam.metrics.maps import EvaluationConfig
 
@@ -467,21 +494,9 @@ def marina_seed(cfg: MarinaAttention, policies: list[str], seed: int) -> dict[st
     walls = load_walls()
     mc = MarinaConfig()
     exp = ExperimentConfig(evaluation=EvaluationConfig(local_dh=True))
-    R = np.diag([mc.extra_line_std[0] ** 2, np.deg2rad(mc.extra_line_std[1]) ** 2])
     out = {}
     for p in policies:
-        sim = SectorScanSimulator(logs, walls, mc, SonarSimConfig(seed=seed), seed,
-                                  np.deg2rad(cfg.sector_deg), cfg.steps)
-        ctx = Context(initial_pose=np.asarray(sim.initial_pose, float).copy())
-        est = create(cfg.backend, {}, ctx)
-        lim = SensorLimits(np.deg2rad(cfg.sector_deg), mc.beams.max_range,
-                           np.deg2rad(mc.voting.max_incidence_deg), np.pi,
-                           mc.step_beams * logs.setup.step)
-        pol = create_policy("fixed" if p == MARINA_BASELINE else p, cfg.attention, lim, R,
-                            ctx.initial_pose,
-                            np.random.default_rng(np.random.SeedSequence([seed, 0xA77E])))
-        run = run_closed_loop(_Continuous(sim) if p == MARINA_BASELINE else sim, est, pol)
-        scen = Scenario(f"marina/{p}", run.steps, sim.truth, sim.metadata())
+        run, scen = marina_closed_loop(cfg, p, seed, logs, walls)
         sc = score_run(exp, run, scen, cfg.backend, series_every=10)
         sc["beams_per_ping"] = mc.step_beams
         sc["beams"] = mc.step_beams * len(run.steps)
@@ -560,6 +575,7 @@ __all__ = [
     "closed_loop",
     "comparisons",
     "goal_check",
+    "marina_closed_loop",
     "marina_seed",
     "marina_seeds",
     "mission_goal_check",
