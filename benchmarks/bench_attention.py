@@ -101,7 +101,7 @@ def marina_policy_times(nav: str, drive: str = "plan", steps: int = 0, seed: int
     cpu: dict[str, list[float]] = {p: [] for p in pols}
     lmap_size: list[int] = []
     late = int(0.75 * len(sim))
-    prof = cProfile.Profile() if profile else None
+    prof = cProfile.Profile(time.thread_time) if profile else None  # CPU, not wall
     slowest = "plan"
     while not sim.done:
         odo = sim.odometry

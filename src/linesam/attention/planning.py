@@ -193,7 +193,8 @@ def plan_gains(lmap: LocalMap, pose_cov: NDArray, odometry: Odometry | None,
         info[:, 1, 2] = info[:, 2, 1] = -(A01 @ a1)
         info[:, 2, 2] = A11.sum(axis=1)
         P_inv, det_P = _inv3(P)
-        P_new = _sym(_inv3(P_inv + info)[0])
+        P_new, det_info = _inv3(P_inv + info)  # det P' = 1 / det(P^-1 + info)
+        P_new = _sym(P_new)
         # each line's update: S = R + J P J^T, Sigma_l^-1 += v J_l^T S^-1 J_l
         p00, p01, p11 = P[:, 0, 0, None], P[:, 0, 1, None], P[:, 1, 1, None]
         q00 = r00 + p00 * (a0 * a0) + 2 * p01 * (a0 * a1) + p11 * (a1 * a1)
@@ -207,10 +208,11 @@ def plan_gains(lmap: LocalMap, pose_cov: NDArray, odometry: Odometry | None,
         i11 = la / det_l + B00 * b1 * b1 + 2 * B01 * b1 + B11
         det_i = i00 * i11 - i01 * i01
         la, lb, ld = i11 / det_i, -i01 / det_i, i00 / det_i
-        g_pose = 0.5 * (_logdet(det_P) - _logdet(_inv3(P_new)[1]))
-        g_line = 0.5 * np.nan_to_num(_logdet(det_l) + _logdet(det_i), nan=0.0).sum(axis=1)
-        gain += np.nan_to_num(g_pose, nan=0.0, posinf=0.0, neginf=0.0) + map_weight * \
-            np.nan_to_num(g_line, nan=0.0, posinf=0.0, neginf=0.0)
+        g_pose = 0.5 * (_logdet(det_P) + _logdet(det_info))
+        g_l = _logdet(det_l) + _logdet(det_i)
+        g_line = 0.5 * np.where(np.isfinite(g_l), g_l, 0.0).sum(axis=1)
+        gain += np.where(np.isfinite(g_pose), g_pose, 0.0) + map_weight * \
+            np.where(np.isfinite(g_line), g_line, 0.0)
         P = P_new
     return np.maximum(gain, 0.0), pans[:, 0]
 

@@ -277,9 +277,11 @@ class SaliencePolicy(Policy):
                    int(np.ceil(self.scan_length() / self.cfg.max_scan_fraction - 1e-9)))
 
     def _full_scan_due(self, anything_salient: bool, lmap: LocalMap) -> bool:
-        sparse = self.coverage(lmap) < self.cfg.min_coverage
-        return (not anything_salient) or (
-            sparse and self.k - self._last_scan >= self.rescan_interval())
+        if not anything_salient:
+            return True
+        # the coverage only when a rescan may start (it costs ~1/3 of plan's step)
+        return (self.cfg.min_coverage > 0 and self.k - self._last_scan >= self.rescan_interval()
+                and self.coverage(lmap) < self.cfg.min_coverage)
 
     def _start_scan(self, pose: NDArray, lmap: LocalMap, sal: SalienceMap | None) -> Decision:
         self._scan_left = self.scan_length() - 1
