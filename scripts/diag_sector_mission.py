@@ -36,7 +36,8 @@ from linesam.datasets.marina.walls import load_walls
 from linesam.evaluation.attention import MARINA_BASELINE, MarinaAttention, marina_closed_loop
 from linesam.evaluation.seed_roles import TUNING, in_spans
 from linesam.geometry.angles import angle_diff
-from linesam.geometry.transforms import transform_point_to_map
+from linesam.geometry.segments import segment_lines
+from linesam.geometry.transforms import h, transform_point_to_map
 from linesam.metrics import trajectory as T
 from linesam.metrics.maps import EvaluationConfig, associate, overlaps, score_map
 
@@ -63,6 +64,8 @@ def diagnose(cfg: MarinaAttention, policy: str, seed: int, logs, walls, edge_deg
     edge = np.deg2rad(edge_deg)
     err, nees, n_meas = [], [], []
     fe = {"interior": [0, 0], "edge": [0, 0]}  # [measurements, front-end ghosts]
+    d2: dict[str, list[float]] = {"interior": [], "edge": []}  # measurement NEES (2 dof)
+    wall_lines = np.array([segment_lines(lm.segment[None])[0] for lm in truth.landmarks])
     ghost_meas: list[np.ndarray] = []
     measured: set[int] = set()
     ever: set[int] = set()
@@ -88,10 +91,16 @@ def diagnose(cfg: MarinaAttention, policy: str, seed: int, logs, walls, edge_deg
             pan = run.pans[k]
             off = np.abs(angle_diff(b, pan))  # bearing of each end point from the centre
             at_edge = np.any(np.abs(off - half) <= edge, axis=1)
+        j_near = np.argmin(D, axis=1)
+        wl = h(st.true_pose, wall_lines[j_near]).line  # the wall in the vehicle frame
+        err_z = np.stack([m.z_vehicle[:, 0] - wl[:, 0],
+                          angle_diff(m.z_vehicle[:, 1], wl[:, 1])], axis=1)
+        nz = np.einsum("mi,mij,mj->m", err_z, np.linalg.inv(m.R_vehicle), err_z)
         for flag, key in ((False, "interior"), (True, "edge")):
             sel = at_edge == flag
             fe[key][0] += int(sel.sum())
             fe[key][1] += int((sel & ~ok).sum())
+            d2[key] += [float(x) for x in nz[sel & ok]]
         if np.any(~ok):  # the ghost measurement's line and midpoint (map frame, true pose)
             ghost_meas.append(np.c_[m.z_map[~ok], seg_map[~ok].mean(axis=1)])
     final = run.estimates[-1]
@@ -125,7 +134,12 @@ def diagnose(cfg: MarinaAttention, policy: str, seed: int, logs, walls, edge_deg
         "walls_final": len(sc.represented), "walls_ever": len(ever),
         "walls_measured": len(measured), "map_lines": len(final.map),
         "ghosts_final": len(ghosts), "ghosts_near_frontend_ghost": from_fe,
-        "measurements": fe, "nees_quarters": [float(np.mean(x)) for x in q],
+        "measurements": fe,
+        "measurement_nees": {k: {"n": len(v), "mean": float(np.mean(v)) if v else None,
+                                 "median": float(np.median(v)) if v else None,
+                                 "share_over_chi2_99": float(np.mean(np.array(v) > 9.21))
+                                 if v else None} for k, v in d2.items()},
+        "nees_quarters": [float(np.mean(x)) for x in q],
         "mean_nees": float(np.mean(nees)), "scan_steps": int(sum(m == "scan" for m in run.modes)),
     }
 
