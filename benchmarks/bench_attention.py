@@ -19,7 +19,8 @@
    time of ``choose`` per step (``time.thread_time``: the work itself, not the waits for a core
    on a shared machine), median and p95 over all steps and over the late mission (the last
    quarter of the steps), the ratio of the medians to ``fixed``'s, and the local map's size.
-   ``--profile`` adds a cProfile of the slowest policy's steps in the late mission.
+   ``--profile`` adds a cProfile (thread CPU time) of the slowest policy's odd-numbered steps
+   in the late mission; those steps are left out of its timing (the profiler's overhead).
 """
 
 from __future__ import annotations
@@ -106,14 +107,18 @@ def marina_policy_times(nav: str, drive: str = "plan", steps: int = 0, seed: int
     while not sim.done:
         odo = sim.odometry
         pans = {}
+        # profiled: every other late step of the slowest policy, left out of its times
+        profiled = prof is not None and sim.k >= late and sim.k % 2 == 1
         for p, pol in pols.items():
-            if prof is not None and p == slowest and sim.k >= late:
+            if profiled and p == slowest:
                 prof.enable()
+                pans[p] = pol.choose(odo)
+                prof.disable()
+                cpu[p].append(np.nan)
+                continue
             c0 = time.thread_time()
             pans[p] = pol.choose(odo)
             cpu[p].append(time.thread_time() - c0)
-            if prof is not None and p == slowest and sim.k >= late:
-                prof.disable()
         last = pols["salience"].last
         lmap_size.append(len(last.local_map) if last is not None and last.local_map is not None
                          else 0)
@@ -141,6 +146,7 @@ def marina_table(res: dict) -> str:
     for p, t in res["cpu_s"].items():
         t = 1e3 * np.array(t)
         tl = t[late:]
+        t, tl = t[np.isfinite(t)], tl[np.isfinite(tl)]  # profiled steps are not timed
         rows.append(f"| {p} | {np.median(t):.3f} | {np.percentile(t, 95):.3f} | "
                     f"{np.median(tl):.3f} | {np.percentile(tl, 95):.3f} | "
                     f"{np.median(tl) / (1e3 * base):.1f}x | {t.max():.2f} |")

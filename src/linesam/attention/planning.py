@@ -31,6 +31,8 @@ local map once per :meth:`~linesam.attention.policies.SaliencePolicy.rescan_inte
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -38,7 +40,7 @@ from linesam.attention.local_map import LocalMap, local_map
 from linesam.attention.policies import Decision, SaliencePolicy, register_policy
 from linesam.attention.salience import SensorLimits, pan_step, segment_weights
 from linesam.geometry.angles import wrap_angle
-from linesam.geometry.transforms import compose, h, transform_point_to_vehicle
+from linesam.geometry.transforms import h, transform_point_to_vehicle
 from linesam.steps import Odometry
 
 
@@ -109,8 +111,7 @@ def _inv3(A: NDArray) -> tuple[NDArray, NDArray]:
 
 def _logdet(det: NDArray) -> NDArray:
     """``log det`` where the determinant is positive, else nan."""
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return np.log(np.where(det > 0, det, np.nan))
+    return np.log(det, out=np.full(np.shape(det), np.nan), where=det > 0)
 
 
 def _sym(A: NDArray) -> NDArray:
@@ -141,9 +142,14 @@ def plan_gains(lmap: LocalMap, pose_cov: NDArray, odometry: Odometry | None,
     R = np.asarray(meas_cov, float)
     # the predicted poses over the horizon: the vehicle repeats the coming step's odometry
     poses = np.empty((H, 3))
-    poses[0] = lmap.pose
-    for j in range(1, H):
-        poses[j] = compose(poses[j - 1], delta)
+    x, y, psi = (float(q) for q in lmap.pose)
+    dx, dy, dpsi = (float(q) for q in delta)
+    poses[0] = x, y, psi
+    for j in range(1, H):  # compose (geometry.transforms) on floats: H - 1 tiny steps
+        c, s = math.cos(psi), math.sin(psi)
+        x, y, psi = x + c * dx - s * dy, y + s * dx + c * dy, psi + dpsi
+        poses[j] = x, y, psi
+    poses[:, 2] = wrap_angle(poses[:, 2])
     # motion noise of step j rotated into the map frame (with the heading before the step)
     head = poses[np.maximum(np.arange(H) - 1, 0), 2]
     c, s = np.cos(head), np.sin(head)
