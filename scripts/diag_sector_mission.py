@@ -22,6 +22,7 @@ Per policy and seed, from one whole-mission closed loop
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -151,6 +152,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--policies", default="continuous,sweep,plan")
     ap.add_argument("--steps", type=int, default=0, help="0: the whole mission")
     ap.add_argument("--edge-deg", type=float, default=5.0)
+    ap.add_argument("--min-coverage", type=float, help="the policies' full-scan rule "
+                    "(default: the marina's, no coverage-triggered rescans)")
     ap.add_argument("--out", help="JSON of every row")
     a = ap.parse_args(argv)
     seeds = parse_seeds(a.seeds)
@@ -160,6 +163,9 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         return 2
     cfg = MarinaAttention(a.nav, steps=a.steps)
+    if a.min_coverage is not None:
+        cfg = dataclasses.replace(cfg, attention=dataclasses.replace(
+            cfg.attention, min_coverage=a.min_coverage))
     logs, walls = load_logs(Path(a.nav)), load_walls()
     print(f"load average {os.getloadavg()[0]:.1f}", flush=True)
     rows = []
