@@ -25,7 +25,7 @@ from linesam.attention.salience import reach, segment_weights
 from linesam.backends import Estimate, MapEstimate, pose_backends
 from linesam.cli import main
 from linesam.datasets.arena import ArenaSimulator, make_arena
-from linesam.errors import ConfigError
+from linesam.errors import ConfigError, LinesamError
 from linesam.evaluation.attention import (
     AttentionExperiment,
     closed_loop,
@@ -367,3 +367,24 @@ def test_closed_loop_runs_with_every_pose_backend(backend):
     assert len(run.estimates) == len(scen.steps) == 16
     assert np.all(np.isfinite(run.estimates[-1].pose))
     assert any(m == "salience" for m in run.modes)  # it leaves the initial full scan
+
+
+def test_a_failed_attention_run_keeps_its_seed_files_only_with_keep_runs(tmp_path, capsys,
+                                                                          monkeypatch):
+    import linesam.report.attention as report
+
+    def broken(*args, **kwargs):
+        raise LinesamError("the report failed")
+
+    monkeypatch.setattr(report, "write_attention", broken)
+    args = ["attention", "--seeds", "0-1", "--steps", "6", "--policies", "salience",
+            "--jobs", "1", "--quiet"]
+    out = tmp_path / "a"
+    assert main([*args, "--out", str(out)]) == 2
+    assert "the report failed; removed the" in capsys.readouterr().err
+    assert not out.exists()
+    assert main([*args, "--keep-runs", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "kept the" in err and "(--keep-runs)" in err, err
+    assert sorted(p.name for p in (out / "runs").iterdir()) == ["seed-0000.json",
+                                                               "seed-0001.json"]

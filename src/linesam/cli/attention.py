@@ -6,7 +6,7 @@ import argparse
 import shlex
 import sys
 
-from linesam.cli.common import output_folder, positive_int
+from linesam.cli.common import add_keep_runs_arg, output_folder, positive_int
 from linesam.errors import LinesamError
 
 
@@ -159,4 +159,5 @@ def register(sub) -> None:
     r.add_argument("--jobs", type=int, help="worker processes (default: cores)")
     r.add_argument("--out", default="results/attention", help="output directory")
     r.add_argument("--quiet", action="store_true", help="no progress bar or summary")
+    add_keep_runs_arg(r)
     r.set_defaults(func=cmd_attention)
