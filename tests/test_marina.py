@@ -212,6 +212,10 @@ def test_simulated_log_round_trip_and_wall_recovery(logs, tmp_path):
          ":1: field percent_good: not a number: 'x'"),
         ("", "no data rows"),
         ("% only comments\n\n", "no data rows"),
+        # a velocity beyond the sensor's 16-bit cm/s (hypothesis found it: DR went to inf)
+        ("1093455408.100 2004 8 25 17 35 1.0 48.0 -2.0 1.0 1 1e308 -1.0 0.5 1 1.8 1.9 1.9 143 "
+         "142 149 100 207.7 -0.5 1.6 14.3 1488 12.8 0.5 1.5 0.08 -0.25\n",
+         ":1: field bottom_vx: 1e+308 is outside [-32768, 32767] cm/s"),
     ],
 )
 def test_malformed_dvl(tmp_path, content, message):

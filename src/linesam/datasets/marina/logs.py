@@ -202,10 +202,14 @@ def read_setup(path: str | Path) -> SonarSetup:
 
 
 def read_dvl(path: str | Path) -> Table:
-    """DVL log; adds ``bottom_valid`` / ``water_valid`` flags (status 1 and no 32767 in the
-    velocities) and velocities in m/s (``*_mps``); invalid rows are kept, flagged."""
+    """DVL log (velocities in [-32768, 32767] cm/s, the sensor's 16-bit range, else an
+    :class:`InputError` naming the row); adds ``bottom_valid`` / ``water_valid`` flags
+    (status 1 and no 32767 in the velocities) and velocities in m/s (``*_mps``); invalid rows
+    are kept, flagged."""
     t = read_table(path, DVL_COLUMNS)
     for kind in ("water", "bottom"):
+        for a in "xyz":  # 16-bit cm/s (32767: no measurement); beyond it a velocity is noise
+            check_bounds(t, f"{kind}_v{a}", -32768.0, INVALID, " cm/s")
         v = np.stack([t[f"{kind}_v{a}"] for a in "xyz"], axis=1)
         ok = (t[f"{kind}_status"] == 1) & np.all(v != INVALID, axis=1)
         t.columns[f"{kind}_valid"] = ok.astype(float)
