@@ -98,11 +98,11 @@ def test_whole_mission_report_checks_budget_and_issue_28_goal(tmp_path):
 @needs_data
 def test_whole_mission_is_1744_steps_at_equal_beams():
     """`--steps all` (0): every beam time of the recording, 25 per step, for any policy."""
-    from conftest import real_marina_folder
+    from conftest import REAL_LOGS_REASON, real_marina_folder
 
     real = real_marina_folder()
-    if real is None:
-        pytest.skip("the real marina logs are not at hand")
+    if real is None:  # the synthetic mission is shorter
+        pytest.skip(REAL_LOGS_REASON)
     sim = SectorScanSimulator(load_logs(real), load_walls(), MarinaConfig(), SonarSimConfig(),
                               0, np.deg2rad(90.0), max_steps=0)
     assert len(sim) == 1744
