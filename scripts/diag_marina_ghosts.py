@@ -53,7 +53,7 @@ import numpy as np
 
 from linesam.backends import create
 from linesam.evaluation.experiment import context_of
-from linesam.evaluation.marina import MarinaRunConfig, evaluate_marina
+from linesam.evaluation.marina import MarinaRunConfig, evaluate_marina, trajectory_scores
 from linesam.evaluation.runner import run_backend
 from linesam.geometry import transforms as T
 from linesam.metrics.maps import score_map
@@ -133,8 +133,7 @@ def main() -> None:
             out[name] = score_map(lines_c, truth, seen, ecfg, ext_c)
         rows[b] = {k: {"lines": v.n_lines, "walls": v.found, "duplicates": v.duplicates,
                        "ghosts": v.spurious} for k, v in out.items()}
-        aligned, _, _ = se2_align(est[:, :2], true[:, :2])
-        rows[b]["aligned ATE m"] = float(np.sqrt(np.mean(np.sum((aligned - true[:, :2])**2, 1))))
+        rows[b]["aligned ATE m"] = trajectory_scores(est[:, :2], true[:, :2])["ate_aligned_m"]
     print(f"sonar seed {args.seed}: lines / walls / duplicates / ghosts")
     for b, r in rows.items():
         print(b)
