@@ -5,6 +5,8 @@ import json
 import numpy as np
 import pytest
 
+from linesam.errors import InputError
+
 pytest.importorskip("rosbags")
 
 from rosbags.typesys import Stores, get_typestore
@@ -207,3 +209,20 @@ def test_bag_with_values_beyond_the_bounds_is_refused_and_nothing_written(
     assert main(["import-bag", str(tmp_path / "ok"), "--out", str(out), "--truth",
                  "/ground_truth", "--odom", "/odom", "--quiet"]) == 0
     assert len(list(read_steps(out).steps)) == 6
+
+
+def test_yaw_of_any_quaternion_scale_without_overflow_and_bad_ones_refused():
+    from types import SimpleNamespace as Q
+
+    from linesam.datasets.rosbag import _yaw
+
+    a = 0.7
+    unit = Q(w=np.cos(a / 2), x=0.0, y=0.0, z=np.sin(a / 2))
+    assert _yaw(unit, "b") == pytest.approx(a)
+    scaled = Q(w=unit.w * 1e300, x=0.0, y=0.0, z=unit.z * 1e300)  # the fuzz test's overflow
+    assert _yaw(scaled, "b") == pytest.approx(a)
+    assert abs(_yaw(Q(w=0.9991610267903256, x=0.0, y=0.0, z=-7.362299739548926e306), "b")) \
+        == pytest.approx(np.pi)
+    for bad in (Q(w=0.0, x=0.0, y=0.0, z=0.0), Q(w=np.nan, x=0.0, y=0.0, z=1.0)):
+        with pytest.raises(InputError, match=r"^bag x: orientation .* is not a rotation$"):
+            _yaw(bad, "bag x")

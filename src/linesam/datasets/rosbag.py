@@ -61,8 +61,16 @@ class BagImportConfig:
     pointcloud: PointCloudConfig = field(default_factory=PointCloudConfig)
 
 
-def _yaw(q) -> float:
-    return float(np.arctan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y**2 + q.z**2)))
+def _yaw(q, where: str) -> float:
+    """Yaw [rad] of quaternion ``q`` (any non-zero scale: it is divided by its largest component
+    first, so no product overflows); a non-finite or zero quaternion is an :class:`InputError`
+    naming ``where``."""
+    v = np.array([q.w, q.x, q.y, q.z], dtype=float)
+    big = np.max(np.abs(v)) if np.all(np.isfinite(v)) else np.nan
+    if not big > 0:  # NaN or zero
+        raise InputError(f"{where}: orientation {v.tolist()} is not a rotation")
+    w, x, y, z = v / big
+    return float(np.arctan2(2.0 * (w * z + x * y), w * w + x * x - y * y - z * z))
 
 
 def _stamp(msg) -> float:
@@ -196,10 +204,12 @@ def read_bag(bag: str | Path, cfg: BagImportConfig) -> dict[str, Any]:
                 p = msg.pose.pose
                 c = np.asarray(msg.pose.covariance, dtype=float).reshape(6, 6)[
                     np.ix_([0, 1, 5], [0, 1, 5])]
-                data[kind].append((ts, [p.position.x, p.position.y, _yaw(p.orientation)], c))
+                data[kind].append((ts, [p.position.x, p.position.y, _yaw(
+                    p.orientation, f"{path}: message {n} (topic {conn.topic})")], c))
             elif kind == "imu":
                 var = float(msg.orientation_covariance[8])
-                data["imu"].append((ts, _yaw(msg.orientation), var))
+                data["imu"].append((ts, _yaw(msg.orientation,
+                                             f"{path}: message {n} (topic {conn.topic})"), var))
             else:
                 xy = _scan_xy(msg) if conn.msgtype == SCAN else _cloud_xy(msg)
                 data["scan"].append((ts, xy))
