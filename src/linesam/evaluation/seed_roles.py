@@ -89,14 +89,16 @@ IN_SAMPLE: tuple[InSample, ...] = (
              ((0, 3),), "mean aligned ATE", SLAM),
     InSample("marina compass_offset_deg, dvl_yaw_deg, dvl_flip_y (mounting)",
              "linesam.datasets.marina.navigation", "marina", None,
-             "dead-reckoning RMSE against the DGPS that scores the trajectories",
+             "dead-reckoning RMSE against the DGPS that scores the trajectories (fitted on "
+             "each half and scored on the other: docs/results-marina-folds.md)",
              (*SLAM, "dr")),
     InSample("voting min_length = 3 m (fragments cut short by a sector edge)",
              "linesam.frontend.msis", "marina", ((0, 3),), "angle errors of extracted lines "
              "against the synthetic walls (scripts/diag_sector_fragments.py; also tuning seeds "
              "100000-100003)", (*SLAM, "dr", "kf", "phd", "rbphd", "attention")),
     InSample("marina position_walk_std = 0.15 m/sqrt(s)", "linesam.datasets.marina.navigation",
-             "marina", None, "odometry error against the DGPS that scores the trajectories",
+             "marina", None, "odometry error against the DGPS that scores the trajectories "
+             "(fitted on each half and scored on the other: docs/results-marina-folds.md)",
              (*SLAM, "dr")),
 )
 
