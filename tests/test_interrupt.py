@@ -203,3 +203,21 @@ def test_a_failed_task_on_the_local_dask_cluster_leaves_no_worker():
     print(f"close after the abort: {took:.3f} s")
     assert not left, left
     assert took < 2.0, took
+
+
+def test_a_failed_task_on_the_local_dask_cluster_prints_nothing_of_dasks(capfd):
+    """The task's exception reaches the caller (linesam's one-line error); the worker does not
+    print Dask's own "Compute Failed" traceback to the shared stderr beside it."""
+    pytest.importorskip("distributed")
+    import operator
+
+    from linesam.evaluation.executor import DaskExecutor
+
+    ex = DaskExecutor(jobs=1)
+    try:
+        with pytest.raises(ZeroDivisionError):
+            list(ex.map_unordered(operator.truediv, [(0, (1, 0))]))
+    finally:
+        ex.close()
+    err = capfd.readouterr().err
+    assert "Compute Failed" not in err and "Traceback" not in err, err

@@ -277,9 +277,12 @@ class DaskExecutor(Executor):
 
             self._before = {p.pid for p in psutil.Process().children(recursive=True)}
             try:
+                # silence_logs: a failing task's "Compute Failed" traceback is the worker's
+                # log, printed beside linesam's own one-line error for the same exception
                 self._cluster = LocalCluster(n_workers=jobs or os.cpu_count() or 1,
                                              threads_per_worker=1, processes=True,
-                                             dashboard_address=None)
+                                             dashboard_address=None,
+                                             silence_logs=logging.CRITICAL)
                 self.client = Client(self._cluster)
             except BaseException:  # Ctrl-C while it starts: no worker outlives the command
                 kill_descendants(descendants(self._before))
