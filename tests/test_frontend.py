@@ -88,6 +88,83 @@ def test_voting_drops_fragments_shorter_than_min_length():
     np.testing.assert_allclose(kept.z[:, 1], 0.0, atol=0.05)
 
 
+def _sector_passes(walls, seed, cfg, half_deg=45.0, passes=3, per_beam=3, noise=0.1):
+    """A static sonar at the origin sweeping ``passes`` times across +- ``half_deg``, ``per_beam``
+    returns per beam (range noise ``noise`` m), as a sector scan's buffer holds them; the
+    extracted lines, and per line the walls its voters hit (index per voter)."""
+    rng = np.random.default_rng(seed)
+    half = np.deg2rad(half_deg)
+    one = -half + STEP * np.arange(round(2 * half / STEP) + 1)
+    angles = np.concatenate([one if k % 2 == 0 else one[::-1] for k in range(passes)])
+    hits = ray_segment_hits(np.zeros(2), np.stack([np.cos(angles), np.sin(angles)], 1), walls)
+    r, wall = hits.min(axis=1), hits.argmin(axis=1)
+    idx = np.repeat(np.flatnonzero(np.isfinite(r)), per_beam)
+    ex = VotingExtractor(cfg)
+    ex.add_beams(np.zeros((len(angles), 3)), angles, np.arange(len(angles)) * 0.07, idx,
+                 r[idx] + rng.normal(0, noise, len(idx)), np.full(len(idx), 200.0))
+    out = ex.extract(np.zeros(3))
+    return out, [wall[idx][v] for v in ex.last_voters]
+
+
+def _corner(length=6.0, dist=15.0, angle_deg=40.0):
+    """Two walls ``length`` m long meeting at ``dist`` m ahead, bent by ``angle_deg``."""
+    a = np.deg2rad(angle_deg)
+    c = np.array([dist, 0.0])
+    return np.array([[c + [0.0, -length], c],
+                     [c, c + length * np.array([-np.sin(a), np.cos(a)])]])
+
+
+def _spans(voter_walls) -> int:
+    """Lines whose voters hold at least 20 % of each of the two walls."""
+    return sum(int(np.min(np.bincount(w, minlength=2)) >= 0.2 * len(w)) for w in voter_walls)
+
+
+def test_voting_corner_makes_no_line_spanning_both_walls():
+    """Two 6 m walls meeting at 40 deg, 15 m ahead, three sector passes: without the bend check
+    some seeds give a line whose voters lie on both walls; with max_bend_deg none does, and
+    both walls are still found (d_h < 0.5 m) on every seed."""
+    walls = _corner()
+    truth = segment_lines(walls)
+    off = VotingConfig(min_votes=18, max_bend_deg=0.0)
+    on = VotingConfig(min_votes=18, max_bend_deg=5.0)
+    assert sum(_spans(_sector_passes(walls, s, off)[1]) for s in range(8)) >= 1
+    for s in range(8):
+        out, vw = _sector_passes(walls, s, on)
+        assert _spans(vw) == 0, s
+        D = d_h(out.z[:, None], truth[None], np.deg2rad(10))
+        assert np.all(D.min(axis=0) < 0.5), (s, D)
+
+
+def test_voting_bend_check_keeps_a_straight_wall():
+    """A straight 12 m wall 15 m ahead: the bend check changes nothing (the same lines, each on
+    the wall)."""
+    walls = np.array([[[15.0, -6.0], [15.0, 6.0]]])
+    for s in range(4):
+        lines = [_sector_passes(walls, s, VotingConfig(min_votes=18, max_bend_deg=b))[0]
+                 for b in (0.0, 5.0)]
+        for out in lines:
+            assert len(out.z) >= 1, s
+            np.testing.assert_allclose(out.z, np.tile([15.0, 0.0], (len(out.z), 1)), atol=0.15)
+        np.testing.assert_array_equal(lines[0].z, lines[1].z)
+
+
+def test_bent_minority_splits_a_corner_not_a_line():
+    from linesam.frontend.msis import _bent_minority
+
+    rng = np.random.default_rng(1)
+    s = np.linspace(-3, 3, 60)
+    straight = np.c_[np.full(60, 10.0) + rng.normal(0, 0.05, 60), s]
+    assert _bent_minority(straight, 0.0, np.deg2rad(5)) is None
+    a = np.deg2rad(30)  # the upper 20 points bend away by 30 deg
+    bent = straight.copy()
+    up = s > 1.0
+    bent[up, 0] = 10.0 - (s[up] - 1.0) * np.tan(a)
+    minor = _bent_minority(bent, 0.0, np.deg2rad(5))
+    assert minor is not None and minor.sum() < 30
+    assert np.mean(minor[up]) > 0.8 and np.mean(minor[~up]) < 0.1
+    assert _bent_minority(bent, 0.0, np.deg2rad(40)) is None  # a bend below the limit
+
+
 @settings(max_examples=30, deadline=None)
 @given(st.floats(0.5, 10.0), st.floats(-np.pi, np.pi), st.integers(0, 1000))
 def test_tls_fit_and_covariance(rho, theta, seed):

@@ -23,6 +23,7 @@ fragment; its voters are removed from the buffer, and the search repeats (at mos
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Annotated
 
@@ -70,6 +71,22 @@ class VotingConfig(ConfigSection):
     #: continuous scan none of ~480. Their voters are consumed, so they make no other line.
     #: Chosen in-sample on those seeds (linesam.evaluation.seed_roles).
     min_length: Annotated[float, Range(0.0, 1000.0)] = 3.0
+    #: largest angle [deg] between the voted line and the total-least-squares line through its
+    #: voters' beam-centre points (0: no check). A return votes for every line through its
+    #: beam's aperture (1 m across at 20 m), so on a short run, or at a corner where two walls
+    #: meet at a shallow angle, a cell rotated off the returns' own line can win; such a peak is
+    #: rejected (its cell blocked, its voters kept for the other cells). Measured on the marina
+    #: whole mission, sonar seed 100000 (scripts/diag_sector_corners.py): the ghost lines'
+    #: angle error against their wall was 5.8 deg median (good lines 1.3) while their voters'
+    #: own fit was 3.8 deg off; 26 % of ghosts held returns of two walls.
+    max_fit_angle_deg: Annotated[float, Range(0.0, 90.0)] = 0.0
+    #: largest bend [deg] of a line's support (0: no check): the voters' beam-centre points,
+    #: ordered along the line, are split where two total-least-squares lines fit them best
+    #: (each side at least a quarter of them); when the two sides' lines differ by more than
+    #: this and the split is significant (F test, p < 0.001), the voters are two walls meeting
+    #: at a corner: the peak is rejected and the smaller side's returns wait for the next
+    #: extraction, so the larger side makes its own line.
+    max_bend_deg: Annotated[float, Range(0.0, 90.0)] = 0.0
 
 
 def beam_returns(bins: NDArray, bin_size: float, cfg: BeamConfig) -> tuple[NDArray, NDArray,
@@ -142,6 +159,9 @@ class VotingExtractor:
         self.dth = TWO_PI / self.n_theta
         self._last_angle: float | None = None
         self.step = np.deg2rad(1.8)  # angular step between beams, updated from the data
+        #: per line of the latest :meth:`extract`, its voters' indices into the buffer as it
+        #: was before that extraction (for diagnostics: which returns made which line)
+        self.last_voters: list[NDArray] = []
 
     def add_beams(self, sonar_poses: NDArray, angles: NDArray, times: NDArray,
                   beam_idx: NDArray, ranges: NDArray, intensity: NDArray) -> None:
@@ -189,6 +209,7 @@ class VotingExtractor:
         out_R: list = []
         out_seg: list = []
         out_v: list = []
+        self.last_voters = []
         if len(self.buffer) == 0:
             return _empty_lines()
         buf = self.buffer
@@ -201,8 +222,11 @@ class VotingExtractor:
         # one vote per (return, cell)
         pair = np.unique(ret * (self.n_theta * n_rho) + cell)
         ret_u, cell_u = pair // (self.n_theta * n_rho), pair % (self.n_theta * n_rho)
+        px = o[:, 0] + buf.r * np.cos(b)  # the returns' beam-centre points (vehicle frame)
+        py = o[:, 1] + buf.r * np.sin(b)
         blocked = np.zeros(self.n_theta * n_rho, dtype=bool)  # sector not fully scanned yet
         found = 0
+        rejected = 0
         deferred = np.zeros(len(buf), dtype=bool)
         while found < c.max_lines:
             use = alive[ret_u] & ~deferred[ret_u]
@@ -218,8 +242,6 @@ class VotingExtractor:
             # the line's support: every live return near the candidate line (not only this
             # cell's voters), so a line is never accepted from a part of its returns
             th, rh = t_best * self.dth, (r_best + 0.5) * c.rho_step
-            px = o[:, 0] + buf.r * np.cos(b)
-            py = o[:, 1] + buf.r * np.sin(b)
             near = alive & (np.abs(px * np.cos(th) + py * np.sin(th) - rh)
                             <= 3 * c.rho_step + buf.r * np.deg2rad(c.aperture_deg))
             support = near | np.isin(np.arange(len(buf)), voters)
@@ -229,9 +251,23 @@ class VotingExtractor:
                 deferred |= support
                 blocked[best] = True
                 continue
+            pts = np.stack([px[voters], py[voters]], axis=1)
+            if c.max_fit_angle_deg > 0 and \
+                    _fit_angle(pts, th) > np.deg2rad(c.max_fit_angle_deg):
+                rejected += 1  # a peak its voters do not line up with (max_fit_angle_deg)
+                if rejected > _MAX_REJECTED:
+                    break
+                blocked[best] = True
+                continue
+            if c.max_bend_deg > 0:
+                minor = _bent_minority(pts, th, np.deg2rad(c.max_bend_deg))
+                if minor is not None:
+                    rejected += 1  # two collinear runs: the smaller waits (max_bend_deg)
+                    if rejected > _MAX_REJECTED:
+                        break
+                    deferred[voters[minor]] = True
+                    continue
             line, R = self._gaussian(voters, ret_u, cell_u, alive, t_best, r_best, n_rho)
-            pts = np.stack([o[voters, 0] + buf.r[voters] * np.cos(b[voters]),
-                            o[voters, 1] + buf.r[voters] * np.sin(b[voters])], axis=1)
             s = project_to_line(line, pts)
             if s.max() - s.min() < c.min_length:  # a fragment (see VotingConfig.min_length)
                 alive[voters] = False
@@ -243,6 +279,7 @@ class VotingExtractor:
             out_R.append(R)
             out_seg.append(np.stack([foot + s.min() * dirv, foot + s.max() * dirv]))
             out_v.append(int(acc[best]))
+            self.last_voters.append(voters)
             alive[voters] = False
         self.buffer = buf.take(alive)
         if not out_z:
@@ -277,6 +314,74 @@ class VotingExtractor:
         if mean[0] < 0:
             cov[0, 1] = cov[1, 0] = -cov[0, 1]
         return line, 0.5 * (cov + cov.T)
+
+
+#: at most this many peaks rejected by the fit-angle check per extraction (bounds the work)
+_MAX_REJECTED = 200
+
+
+def _fit_angle(pts: NDArray, theta: float) -> float:
+    """Angle [rad, 0..pi/2] between the normal ``theta`` and the normal of the total-least-
+    squares line through ``pts`` (K, 2); 0 for fewer than 3 points."""
+    if len(pts) < 3:
+        return 0.0
+    c = pts - pts.mean(axis=0)
+    _, vec = np.linalg.eigh(c.T @ c)
+    th_fit = np.arctan2(vec[1, 0], vec[0, 0])  # the smallest eigenvalue's vector: the normal
+    return float(abs(angle_diff(2 * theta, 2 * th_fit)) / 2)
+
+
+def _bent_minority(pts: NDArray, theta: float, max_bend: float) -> NDArray | None:
+    """The smaller side (a boolean mask over ``pts`` (K, 2)) when the points, ordered along the
+    line of normal ``theta``, are two straight runs bent by more than ``max_bend`` [rad] (the
+    best split of two total-least-squares lines, each side at least a quarter of the points,
+    significant by an F test at p < 0.001); else None."""
+    k = len(pts)
+    if k < 12:
+        return None
+    d = np.array([-np.sin(theta), np.cos(theta)])
+    order = np.argsort(pts @ d)
+    p = pts[order]
+    n = np.arange(1, k + 1)[:, None]
+    # prefix sums of the points' moments: every split's two TLS fits in one pass
+    s1 = np.cumsum(p, axis=0)
+    s2 = np.cumsum(np.stack([p[:, 0] ** 2, p[:, 0] * p[:, 1], p[:, 1] ** 2], axis=1), axis=0)
+
+    def fits(m1, m2, cnt):
+        mean = m1 / cnt
+        cxx = m2[:, 0] / cnt[:, 0] - mean[:, 0] ** 2
+        cxy = m2[:, 1] / cnt[:, 0] - mean[:, 0] * mean[:, 1]
+        cyy = m2[:, 2] / cnt[:, 0] - mean[:, 1] ** 2
+        tr, det = cxx + cyy, cxx * cyy - cxy**2
+        lam = tr / 2 - np.sqrt(np.maximum(tr**2 / 4 - det, 0.0))  # smallest eigenvalue
+        ang = 0.5 * np.arctan2(2 * cxy, cxx - cyy)  # the direction of the largest
+        return lam * cnt[:, 0], ang
+
+    lo, hi = max(k // 4, 5), k - max(k // 4, 5)
+    if hi <= lo:
+        return None
+    i = np.arange(lo, hi)  # the left side holds points [0, i)
+    sse_l, ang_l = fits(s1[i - 1], s2[i - 1], n[i - 1].astype(float))
+    sse_r, ang_r = fits(s1[-1] - s1[i - 1], s2[-1] - s2[i - 1], (k - n[i - 1]).astype(float))
+    sse2 = sse_l + sse_r
+    j = int(np.argmin(sse2))
+    sse1, _ = fits(s1[-1:], s2[-1:], np.array([[float(k)]]))
+    bend = abs(float(angle_diff(2 * ang_l[j], 2 * ang_r[j]))) / 2
+    f = ((sse1[0] - sse2[j]) / 3) / max(sse2[j] / (k - 6), 1e-12)
+    if bend <= max_bend or f < _F_CRIT(k - 6):
+        return None
+    minor = np.zeros(k, dtype=bool)
+    left = i[j] <= k - i[j]
+    minor[order[: i[j]] if left else order[i[j]:]] = True
+    return minor
+
+
+@functools.lru_cache(maxsize=4096)
+def _F_CRIT(dof: int) -> float:
+    """The 0.999 quantile of F(3, dof) (a split adds three parameters)."""
+    from scipy.stats import f as f_dist
+
+    return float(f_dist.ppf(0.999, 3, max(dof, 1)))
 
 
 def _empty_lines() -> ExtractedLines:
