@@ -125,7 +125,7 @@ def test_voting_corner_makes_no_line_spanning_both_walls():
     both walls are still found (d_h < 0.5 m) on every seed."""
     walls = _corner()
     truth = segment_lines(walls)
-    off = VotingConfig(min_votes=18, max_bend_deg=0.0)
+    off = VotingConfig(min_votes=18, max_bend_deg=0.0, max_fit_angle_deg=0.0)
     on = VotingConfig(min_votes=18, max_bend_deg=5.0)
     assert sum(_spans(_sector_passes(walls, s, off)[1]) for s in range(8)) >= 1
     for s in range(8):
@@ -146,6 +146,21 @@ def test_voting_bend_check_keeps_a_straight_wall():
             assert len(out.z) >= 1, s
             np.testing.assert_allclose(out.z, np.tile([15.0, 0.0], (len(out.z), 1)), atol=0.15)
         np.testing.assert_array_equal(lines[0].z, lines[1].z)
+
+
+def test_fit_angle_of_points_against_a_normal():
+    from linesam.frontend.msis import _fit_angle
+
+    rng = np.random.default_rng(2)
+    s = np.linspace(-4, 4, 40)
+    th = 0.7
+    pts = 10 * np.array([np.cos(th), np.sin(th)]) + s[:, None] * np.array([-np.sin(th),
+                                                                             np.cos(th)])
+    pts += rng.normal(0, 0.02, pts.shape)
+    assert _fit_angle(pts, th) < np.deg2rad(0.5)
+    assert _fit_angle(pts, th + np.pi) < np.deg2rad(0.5)  # the twin: the same line
+    assert abs(_fit_angle(pts, th + np.deg2rad(5)) - np.deg2rad(5)) < np.deg2rad(0.5)
+    assert _fit_angle(pts[:2], th + 1.0) == 0.0  # too few points: no check
 
 
 def test_bent_minority_splits_a_corner_not_a_line():

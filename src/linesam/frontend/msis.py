@@ -14,7 +14,10 @@ and line normals within ``max_incidence`` of the beam. The accumulator has the s
 resolution (``theta_step`` x ``rho_step``). The best cell is accepted when it has at least
 ``min_votes`` votes and the sector holding it has been fully scanned: its voters' beams lie
 inside the buffered sweep with ``edge_beams`` beams of margin at both ends (the head has swept
-past the line, and the line was not cut off by the start of the buffer); the line's Gaussian
+past the line, and the line was not cut off by the start of the buffer) and its voters'
+beam-centre points, fitted by total least squares, lie along it within ``max_fit_angle_deg``
+(else the cell is blocked and the next best tried; optionally ``max_bend_deg`` rejects a
+support of two bent runs, a corner); the line's Gaussian
 comes from the spread of the cells its voters voted for near the peak (plus the cell's
 quantisation variance); a line whose voters span less than ``min_length`` is dropped as a
 fragment; its voters are removed from the buffer, and the search repeats (at most
@@ -78,8 +81,11 @@ class VotingConfig(ConfigSection):
     #: rejected (its cell blocked, its voters kept for the other cells). Measured on the marina
     #: whole mission, sonar seed 100000 (scripts/diag_sector_corners.py): the ghost lines'
     #: angle error against their wall was 5.8 deg median (good lines 1.3) while their voters'
-    #: own fit was 3.8 deg off; 26 % of ghosts held returns of two walls.
-    max_fit_angle_deg: Annotated[float, Range(0.0, 90.0)] = 0.0
+    #: own fit was 3.8 deg off; 26 % of ghosts held returns of two walls. 2 deg chosen on that
+    #: tuning seed (linesam.evaluation.seed_roles) from 0 / 2 / 3: ghost line measurements of
+    #: the plan policy's sector scan 94 / 48 / 59 (of ~1060), of the continuous scan 38 / 35 / 38
+    #: (of ~1330).
+    max_fit_angle_deg: Annotated[float, Range(0.0, 90.0)] = 2.0
     #: largest bend [deg] of a line's support (0: no check): the voters' beam-centre points,
     #: ordered along the line, are split where two total-least-squares lines fit them best
     #: (each side at least a quarter of them); when the two sides' lines differ by more than
