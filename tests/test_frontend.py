@@ -148,6 +148,36 @@ def test_voting_bend_check_keeps_a_straight_wall():
         np.testing.assert_array_equal(lines[0].z, lines[1].z)
 
 
+def test_support_checks_only_on_sector_passes():
+    """The head reversing within the buffer (a sector scan) turns the support checks on; a
+    continuous scan's lines are the plain voting's, whatever max_fit_angle_deg says."""
+    walls = np.array([[[4.0, -6.0], [4.0, 6.0]], [[-5.0, 3.0], [6.0, 3.0]]])
+    pose = np.zeros(3)
+    angles, hit, r = _synthetic_scan(walls, pose, n_beams=300)
+    idx = np.flatnonzero(hit)
+    outs = []
+    for fit in (0.0, 2.0, 0.01):
+        ex = VotingExtractor(VotingConfig(buffer_angle_deg=360.0, min_votes=10,
+                                          max_fit_angle_deg=fit))
+        ex.add_beams(np.tile(pose, (len(angles), 1)), angles, np.arange(len(angles)) * 0.07,
+                     idx, r[idx], np.full(len(idx), 200.0))
+        assert not ex.multi_pass
+        outs.append(ex.extract(pose))
+    assert len(outs[0].z) >= 2
+    for o in outs[1:]:
+        np.testing.assert_array_equal(o.z, outs[0].z)
+    walls1 = walls[:1] + np.array([11.0, 0.0])  # 15 m ahead, swept three times
+    ex = VotingExtractor(VotingConfig(min_votes=18, max_fit_angle_deg=0.01))
+    one = -np.pi / 4 + STEP * np.arange(51)
+    ang = np.r_[one, one[::-1], one]
+    ex.add_beams(np.zeros((len(ang), 3)), ang, np.arange(len(ang)) * 0.07, np.zeros(0, int),
+                 np.zeros(0), np.zeros(0))
+    assert ex.multi_pass
+    out, _ = _sector_passes(walls1, 0, VotingConfig(min_votes=18, max_fit_angle_deg=0.01))
+    ref, _ = _sector_passes(walls1, 0, VotingConfig(min_votes=18, max_fit_angle_deg=0.0))
+    assert len(ref.z) >= 1 and len(out.z) < len(ref.z)  # an impossible limit: lines rejected
+
+
 def test_fit_angle_of_points_against_a_normal():
     from linesam.frontend.msis import _fit_angle
 

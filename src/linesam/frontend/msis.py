@@ -16,8 +16,9 @@ resolution (``theta_step`` x ``rho_step``). The best cell is accepted when it ha
 inside the buffered sweep with ``edge_beams`` beams of margin at both ends (the head has swept
 past the line, and the line was not cut off by the start of the buffer) and its voters'
 beam-centre points, fitted by total least squares, lie along it within ``max_fit_angle_deg``
-(else the cell is blocked and the next best tried; optionally ``max_bend_deg`` rejects a
-support of two bent runs, a corner); the line's Gaussian
+(checked when the buffer holds several passes of a sector scan; a peak that fails is blocked
+and the next best tried; optionally ``max_bend_deg`` rejects a support of two bent runs, a
+corner); the line's Gaussian
 comes from the spread of the cells its voters voted for near the peak (plus the cell's
 quantisation variance); a line whose voters span less than ``min_length`` is dropped as a
 fragment; its voters are removed from the buffer, and the search repeats (at most
@@ -78,7 +79,10 @@ class VotingConfig(ConfigSection):
     #: voters' beam-centre points (0: no check). A return votes for every line through its
     #: beam's aperture (1 m across at 20 m), so on a short run, or at a corner where two walls
     #: meet at a shallow angle, a cell rotated off the returns' own line can win; such a peak is
-    #: rejected (its cell blocked, its voters kept for the other cells). Measured on the marina
+    #: rejected (its cell blocked, its voters kept for the other cells). Sector scans only (the
+    #: buffer holding several passes, :attr:`VotingExtractor.multi_pass`): on the continuous
+    #: scan it cost the EKF on sonar seed 100000 (walls 28 -> 23, aligned ATE 1.71 -> 1.99 m,
+    #: `linesam marina --simulate-sonar`) for 3 fewer ghost measurements. Measured on the marina
     #: whole mission, sonar seed 100000 (scripts/diag_sector_corners.py): the ghost lines'
     #: angle error against their wall was 5.8 deg median (good lines 1.3) while their voters'
     #: own fit was 3.8 deg off; 26 % of ghosts held returns of two walls. 2 deg chosen on that
@@ -165,6 +169,8 @@ class VotingExtractor:
         self.dth = TWO_PI / self.n_theta
         self._last_angle: float | None = None
         self.step = np.deg2rad(1.8)  # angular step between beams, updated from the data
+        self._direction = 0.0  # sign of the head's latest rotation step
+        self._reversal_rot = -np.inf  # cumulative rotation at the head's latest reversal
         #: per line of the latest :meth:`extract`, its voters' indices into the buffer as it
         #: was before that extraction (for diagnostics: which returns made which line)
         self.last_voters: list[NDArray] = []
@@ -179,6 +185,12 @@ class VotingExtractor:
         if len(d) > 1:
             self.step = float(np.median(np.abs(d[1:]))) or self.step
         rot = self.rotation + steps
+        sg = np.sign(d)
+        turn = np.r_[self._direction, sg[sg != 0]]
+        rev = np.flatnonzero((turn[1:] != turn[:-1]) & (turn[:-1] != 0))
+        if len(rev):  # the head reversed (a sector scan): the rotation at the last reversal
+            self._reversal_rot = float(rot[sg != 0][rev[-1]])
+        self._direction = float(turn[-1])
         if len(angles):
             self.rotation = float(rot[-1])
             self._last_angle = float(angles[-1])
@@ -233,6 +245,7 @@ class VotingExtractor:
         blocked = np.zeros(self.n_theta * n_rho, dtype=bool)  # sector not fully scanned yet
         found = 0
         rejected = 0
+        passes = self.multi_pass
         deferred = np.zeros(len(buf), dtype=bool)
         while found < c.max_lines:
             use = alive[ret_u] & ~deferred[ret_u]
@@ -258,14 +271,14 @@ class VotingExtractor:
                 blocked[best] = True
                 continue
             pts = np.stack([px[voters], py[voters]], axis=1)
-            if c.max_fit_angle_deg > 0 and \
+            if c.max_fit_angle_deg > 0 and passes and \
                     _fit_angle(pts, th) > np.deg2rad(c.max_fit_angle_deg):
                 rejected += 1  # a peak its voters do not line up with (max_fit_angle_deg)
                 if rejected > _MAX_REJECTED:
                     break
                 blocked[best] = True
                 continue
-            if c.max_bend_deg > 0:
+            if c.max_bend_deg > 0 and passes:
                 minor = _bent_minority(pts, th, np.deg2rad(c.max_bend_deg))
                 if minor is not None:
                     rejected += 1  # two collinear runs: the smaller waits (max_bend_deg)
@@ -292,6 +305,13 @@ class VotingExtractor:
             return _empty_lines()
         return ExtractedLines(np.array(out_z), np.array(out_R), np.array(out_seg),
                               np.array(out_v))
+
+    @property
+    def multi_pass(self) -> bool:
+        """The buffer holds several passes of a sector scan (the head reversed within its
+        ``buffer_angle``): only then do the support checks (``max_fit_angle_deg``,
+        ``max_bend_deg``) apply, so a continuous scan's lines are those of the plain voting."""
+        return self._reversal_rot > self.rotation - np.deg2rad(self.cfg.buffer_angle_deg)
 
     def _sector_scanned(self, voter_rot: NDArray) -> bool:
         """The sector holding the line has been fully scanned: its voters' beams lie inside the
