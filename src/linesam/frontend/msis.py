@@ -85,11 +85,12 @@ class VotingConfig(ConfigSection):
     #: `linesam marina --simulate-sonar`) for 3 fewer ghost measurements. Measured on the marina
     #: whole mission, sonar seed 100000 (scripts/diag_sector_corners.py): the ghost lines'
     #: angle error against their wall was 5.8 deg median (good lines 1.3) while their voters'
-    #: own fit was 3.8 deg off; 26 % of ghosts held returns of two walls. 2 deg chosen on that
-    #: tuning seed (linesam.evaluation.seed_roles) from 0 / 2 / 3: ghost line measurements of
-    #: the plan policy's sector scan 94 / 48 / 59 (of ~1060), of the continuous scan 38 / 35 / 38
-    #: (of ~1330).
-    max_fit_angle_deg: Annotated[float, Range(0.0, 90.0)] = 2.0
+    #: own fit was 3.8 deg off; 26 % of ghosts held returns of two walls. With 0 / 2 / 3 deg
+    #: the plan policy's ghost line measurements were 94 / 48 / 59 (of ~1060). But the final
+    #: map did not follow (plan, whole mission, tuning seeds, 0 -> 2 deg): seed 100000 ATE
+    #: 2.22 -> 2.52 m, walls 27 -> 20, ghosts 18 -> 28; seed 100001 ATE 1.98 -> 2.54 m,
+    #: walls 17 -> 23, ghosts 31 -> 25 (scripts/diag_sector_mission.py). So it is off by default.
+    max_fit_angle_deg: Annotated[float, Range(0.0, 90.0)] = 0.0
     #: largest bend [deg] of a line's support (0: no check): the voters' beam-centre points,
     #: ordered along the line, are split where two total-least-squares lines fit them best
     #: (each side at least a quarter of them); when the two sides' lines differ by more than
