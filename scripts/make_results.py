@@ -54,10 +54,9 @@ DOCS: dict[str, list[tuple[list[str], str]]] = {
     ],
     # issue 28: the whole mission (1,744 steps), the attentive sector policies and the sweep
     # against the continuous scan (the fixed sector is left out: ~40 s CPU per run and seed);
-    # seeds 1000-1010: the 11 of 1000-1019 that the machine (load 7-16 on 2 cores) ran by the
-    # deadline of session 28
+    # evaluation sonar seeds 1000-1019 (the issue's 20)
     "attention-marina-mission": [
-        (["attention", "--dataset", "marina", "--seeds", "1000-1010", "--steps", "all",
+        (["attention", "--dataset", "marina", "--seeds", "1000-1019", "--steps", "all",
           "--policies", "sweep,salience,information,plan", "--jobs", "1"],
          "marina_mission_"),
     ],
