@@ -61,7 +61,7 @@ def run_seed(condition: str, seed: int, spec: str, lock_deg: float, weak_deg: fl
         def traced(host):
             t = now["true"]
             log.append((now["k"], [(float(np.rad2deg(T.pose_error(h.pose, t)[2])),
-                                    score(h, mh.new_cost)) for h in [host, *mh.alts]]))
+                                    score(h, mh.cfg)) for h in [host, *mh.alts]]))
             prune(host)
 
         mh._prune = traced

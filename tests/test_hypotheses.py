@@ -53,6 +53,8 @@ class _Fake:
     def __init__(self, chi2: float, heading: float) -> None:
         self.solver = type("S", (), {"chi2": lambda s, v=chi2: v})()
         self.n_lines, self.dropped = 0, 0
+        self.assoc_terms = np.zeros(len(H.TERMS))
+        self._mh_born = 0
         self.pose = np.array([0.0, 0.0, heading])
         self._trajectory = [np.zeros(3), self.pose.copy()]
         self._mh = None
@@ -75,8 +77,8 @@ def test_pruning_drops_the_unlikely_and_swaps_the_best_into_the_smoother():
     assert host._mh is mh and mh.alts[0]._mh is None
     assert host._trajectory is reported and reported[-1][2] == 1.0  # what was reported
     assert mh.switches == 1 and mh.pruned == 1
-    # after ``hypothesis_steps`` poses only the best is kept
-    host.n_poses = mh.branched_at + mh.cfg.hypothesis_steps + 1
+    # ``hypothesis_steps`` poses after the two parted (both born at 0) only the best is kept
+    host.n_poses = mh.cfg.hypothesis_steps + 1
     mh._prune(host)
     assert mh.alts == [] and host.solver.chi2() == 10.0
 
@@ -162,3 +164,98 @@ def test_the_reported_hypothesis_changes_only_for_a_clear_margin():
     mh._prune(host)
     assert host.solver.chi2() == 1.0 and mh.switches == 1
     assert sorted(a.solver.chi2() for a in mh.alts) == [10.0, 30.0]
+
+
+def test_association_terms_of_a_hand_made_scan():
+    """Three usable lines, in view (p_D 0.9, 0.9) and out of view (0.05); measurement 0 pairs
+    with line 0, 1 starts a line, one more is dropped: each term as written by hand."""
+    p = np.array([0.9, 0.9, 0.05])
+    t = H.association_terms(np.array([0, -1]), np.array([False, True]), 1, 0, -7.0,
+                            np.ones(3, bool), p, 0.9, 1e-4, 1e-3)
+    want = [-7.0, -2 * np.log(0.9), -2 * (np.log(0.1) + np.log(0.95)), 0.0,
+            -2 * np.log(1e-3), -2 * np.log(1.1e-3)]
+    np.testing.assert_allclose(t, want, rtol=1e-12)
+    # a line that may not take measurements (not usable) is no missed detection
+    t2 = H.association_terms(np.array([0, -1]), np.array([False, True]), 1, 0, -7.0,
+                             np.array([True, False, True]), p, 0.9, 1e-4, 1e-3)
+    assert t2[2] == pytest.approx(-2 * np.log(0.95))
+
+
+def test_the_likelihood_prefers_the_association_that_explains_the_lines_in_view():
+    """Two walls in view, two measurements. The truth pairs both (distances 1 and 2, each
+    innovation covariance diag(0.01, 1e-3)); an alias pairs one of them better (distance 0.5)
+    and starts a line from the other, leaving a wall in view unmeasured. The chi-square alone
+    (the pairs' distances) prefers the alias; the likelihood the truth."""
+    S = np.diag([0.01, 1e-3])
+    chi2_truth, chi2_alias = 1.0 + 2.0, 0.5
+    ld1 = float(np.linalg.slogdet(2 * np.pi * S)[1])
+    p = np.array([0.9, 0.9])
+    truth = chi2_truth + H.association_terms(np.array([0, 1]), np.zeros(2, bool), 0, 0,
+                                            2 * ld1, np.ones(2, bool), p, 0.9, 1e-4,
+                                            1e-3).sum()
+    alias = chi2_alias + H.association_terms(np.array([0, -1]), np.array([False, True]), 0, 0, ld1,
+                                      np.ones(2, bool), p, 0.9, 1e-4, 1e-3).sum()
+    assert chi2_alias < chi2_truth and truth < alias
+    # the missed wall alone costs -2 log(1 - 0.9) = 4.6, the new line -2 log(1e-3) = 13.8
+    assert alias - truth == pytest.approx(0.5 - 3.0 - ld1 + 2 * np.log(0.9) - 2 * np.log(0.1)
+                                          - 2 * np.log(1e-3))
+
+
+def test_score_is_the_chi_square_plus_the_weighted_terms():
+    from linesam.backends.smoothers.config import SmootherConfig
+
+    h = _Fake(10.0, 0.0)
+    h.assoc_terms = np.array([-5.0, 1.0, 4.0, 0.0, 13.8, 0.0])
+    h.n_lines, h.dropped = 2, 1
+    assert H.score(h, SmootherConfig()) == pytest.approx(10.0 + 13.8)
+    assert H.score(h, SmootherConfig(hypothesis_missed_weight=0.5)) == pytest.approx(21.8)
+    assert H.score(h, SmootherConfig(hypothesis_score="chi2", hypothesis_new_cost=13.8)) \
+        == pytest.approx(10.0 + 3 * 13.8)
+
+
+def test_sequential_pruning_keeps_a_close_hypothesis_until_its_maximum_age():
+    """A hypothesis within ``hypothesis_prune`` of the best lives on while the evidence has not
+    separated them, and leaves ``hypothesis_steps`` poses after it and the best parted; one
+    beyond the margin leaves at once."""
+    from linesam.backends.smoothers.config import SmootherConfig
+
+    mh = H.Hypotheses(SmootherConfig(hypotheses=3, hypothesis_prune=20.0, hypothesis_steps=20))
+    host, close, far = _Fake(10.0, 0.0), _Fake(15.0, 1.0), _Fake(31.0, 2.0)
+    host._mh = mh
+    close._mh_born = far._mh_born = 11  # branched off at pose 11
+    host.n_poses = 12
+    mh.alts = [close, far]
+    mh._prune(host)
+    assert mh.alts == [close] and mh.pruned == 1  # 31 - 10 > 20: separated
+    host.n_poses = 31  # 20 poses after the branch: still undecided, still alive
+    mh._prune(host)
+    assert mh.alts == [close]
+    host.n_poses = 32  # beyond the maximum age: only the best
+    mh._prune(host)
+    assert mh.alts == [] and host.solver.chi2() == 10.0 and mh.pruned == 2
+
+
+def test_the_odometry_mode_is_always_a_copy_and_its_heading_is_held():
+    """With ``hypothesis_mode_std_deg`` > 0 the candidates at a weak step start with no rotation
+    (the odometry's own mode, whatever the rigid score's minima), and a copy's prediction is
+    conditioned on its heading with that std: heading variance ``P s / (P + s)``, the position
+    block by the same rank-one update; the graph's odometry factor is the step's own."""
+
+    sc = _preset_scenario("nonlinear", LOCKING_SEED, 12)
+    a = _run("isam2", _preset_scenario("nonlinear", LOCKING_SEED, 11), hypotheses=3,
+             hypothesis_mode_std_deg=10.0)
+    mh = a._mh
+    step = sc.steps[11]
+    assert mh._is_weak(a, step)
+    rots, kids = mh._children(a, step)
+    assert rots[0] == 0.0 and len(kids) >= 1
+    assert len(rots) >= 2  # and the rigid minima besides
+    import gtsam
+
+    free, held = a.clone(), a.clone()
+    held._mode_var = s = np.deg2rad(10.0) ** 2
+    _, P = free._predict(step, free.n_poses, gtsam.NonlinearFactorGraph())
+    _, Ph = held._predict(step, held.n_poses, gtsam.NonlinearFactorGraph())
+    assert Ph[2, 2] == pytest.approx(P[2, 2] * s / (P[2, 2] + s))
+    np.testing.assert_allclose(Ph, P - np.outer(P[:, 2], P[2]) / (P[2, 2] + s), atol=1e-12)
+    np.testing.assert_array_equal(held.rec.odometry[-1][2], free.rec.odometry[-1][2])

@@ -108,13 +108,21 @@ class SmootherConfig(SLAMConfig):
       ``hypothesis_heading_std_deg`` the smoother branches into up to that many hypotheses:
       the prediction as is and rotated by the best minima of a rigid score of the step's scan
       against the map (at least ``hypothesis_separation_deg`` apart), each associated and
-      solved by its own iSAM2. Each is scored by its graph's chi-square (twice GTSAM's error)
-      plus ``hypothesis_new_cost`` per measurement that started a line or was dropped; one whose
-      score exceeds the best's by more than ``hypothesis_prune`` leaves, and
-      ``hypothesis_steps`` poses after the branch (or at the next weak step, or at the end)
-      only the best is kept. The estimate, the record (and so ``batch``) are the best's; while
-      several live, the reported one changes only for a score lower by more than
-      ``hypothesis_switch``.
+      solved by its own iSAM2 (``hypothesis_mode_std_deg`` > 0: also a copy at the prediction
+      itself, and each copy's predicted heading held within that std of its rotation for its
+      association). Each is scored (``hypothesis_score`` "likelihood") by twice its negative
+      log-likelihood: its graph's chi-square plus its scans' association terms (the clutter
+      model's ``log det 2 pi S``, ``-log p_D`` per pair, ``-log(1 - p_D)`` per line in view not
+      measured, times ``hypothesis_missed_weight``, ``-log beta`` per line started,
+      ``-log(kappa + beta)`` per measurement dropped), or ("chi2") the chi-square plus
+      ``hypothesis_new_cost`` per measurement that started a line or was dropped. One whose
+      score exceeds the best's by more than ``hypothesis_prune`` leaves (a sequential
+      likelihood-ratio test), as does one ``hypothesis_steps`` poses after it and the best
+      parted (the maximum age), and at the end only the best is kept. The estimate, the record
+      (and so ``batch``) are the best's; while several live, the reported one changes only for
+      a score lower by more than ``hypothesis_switch``. The score, the age, the mode std and
+      the missed weight were chosen on the tuning seeds 100000-100059 (``nonlinear``,
+      scripts/diag_mh_lock.py; the hypotheses module's docstring has the numbers).
     """
 
     optimizer: Literal["lm", "gn", "dogleg", "gnc"] = "lm"
@@ -153,6 +161,9 @@ class SmootherConfig(SLAMConfig):
     hypothesis_heading_std_deg: Annotated[float, Range(0.0, 180.0)] = 15.0
     hypothesis_separation_deg: Annotated[float, Range(0.0, 180.0)] = 20.0
     hypothesis_prune: Annotated[float, Range(0.0, 1e9)] = 20.0
-    hypothesis_steps: Annotated[int, Range(1, 10_000_000)] = 10
+    hypothesis_steps: Annotated[int, Range(1, 10_000_000)] = 20
     hypothesis_new_cost: Annotated[float, Range(0.0, 1e6)] = 13.8
     hypothesis_switch: Annotated[float, Range(0.0, 1e9)] = 0.0
+    hypothesis_score: Literal["likelihood", "chi2"] = "likelihood"
+    hypothesis_mode_std_deg: Annotated[float, Range(0.0, 180.0)] = 0.0
+    hypothesis_missed_weight: Annotated[float, Range(0.0, 1.0)] = 1.0

@@ -10,16 +10,31 @@ prediction as is, the prediction's heading rotated (about its position) by the b
 rigid score of the step's scan against the map (:func:`candidate_rotations`); each hypothesis is
 a copy of the whole smoother (:meth:`~linesam.backends.smoothers.online._LineSmoother.clone`,
 its own iSAM2) associated and solved at its own prediction, and every later step goes to every
-live hypothesis. Score of a hypothesis (:func:`score`): its graph's chi-square at its estimate
-(twice GTSAM's error; odometry, compass, scans, ties) plus ``hypothesis_new_cost`` per
-measurement that started a line or was dropped (so a hypothesis cannot gain by explaining less); all
-hypotheses hold the same measurements, so the scores compare. After each step a hypothesis
-whose score exceeds the best's by more than ``hypothesis_prune`` leaves; ``hypothesis_steps``
-poses after the branch, at the next weak step and at the end only the best is kept. The
+live hypothesis (with ``hypothesis_mode_std_deg`` > 0 also a copy at the prediction
+itself, the odometry's own mode, and every copy's predicted heading held within that std of its
+rotation for the association: :meth:`~linesam.backends.smoothers.online._LineSmoother._predict`).
+Score of a hypothesis (:func:`score`): twice its negative log-likelihood (``hypothesis_score``
+"likelihood"), its graph's chi-square at its estimate (twice GTSAM's error; odometry, so the
+prior of its rotation, compass, scans, ties) plus its scans' association terms
+(:func:`association_terms`: ``log det 2 pi S`` of the pairs, ``-2 log p_D`` per pair,
+``-2 log(1 - p_D)`` per line in view not measured, ``-2 log beta`` per line started,
+``-2 log(kappa + beta)`` per measurement dropped; the clutter model of
+:mod:`linesam.association.clutter`), or ("chi2") the chi-square plus ``hypothesis_new_cost`` per
+measurement that started a line or was dropped; all hypotheses hold the same measurements, so
+the scores compare. After each step (a sequential likelihood-ratio test) a hypothesis whose
+score exceeds the best's by more than ``hypothesis_prune`` leaves, as does one that has lived
+``hypothesis_steps`` poses since it and the best parted (the test's maximum age), and only the
+best ``hypotheses`` are kept; at the end only the best. The
 reported hypothesis is the smoother's own state (its estimate, record and so ``batch``'s
 start), the others are held by :class:`Hypotheses`; while several live, another becomes the
 smoother's state only when its score is lower by more than ``hypothesis_switch`` (0: the best
-always). Angles in radians, map frame, counter-clockwise.
+always). Chosen on the tuning seeds 100000-100059 of the ``nonlinear`` arena
+(scripts/diag_mh_lock.py, linesam.evaluation.seed_roles): the likelihood score (13 of 60 seeds
+locked onto the alias, against 19 with "chi2"), ``hypothesis_steps`` 20 (10, 20, 40: 13 locked
+each, mean NEES 148, 146, 146), ``hypothesis_mode_std_deg`` 0 (0, 5, 10: 13, 15, 14 locked)
+and ``hypothesis_missed_weight`` 1 (0: 17 locked with either mode std; 0.5: 14, and 1: 14,
+with mode std 10).
+Angles in radians, map frame, counter-clockwise.
 """
 
 from __future__ import annotations
@@ -85,10 +100,55 @@ def candidate_rotations(cost: NDArray, k: int, separation: float, margin: float)
     return out
 
 
-def score(h: _LineSmoother, new_cost: float) -> float:
-    """A hypothesis's score: its chi-square plus ``new_cost`` per measurement that started a
-    line or was dropped (see the module docstring)."""
-    return h.solver.chi2() + new_cost * (h.n_lines + h.dropped)
+#: the terms of :func:`association_terms`, in order
+TERMS = ("log_det", "paired", "missed", "circle", "new", "dropped")
+
+
+def association_terms(line: NDArray, new: NDArray, dropped: int, circle_pairs: int,
+                      log_det: float, usable: NDArray, p_detect: NDArray, p_circle: float,
+                      clutter: float, birth: float) -> NDArray:
+    """(6,) one scan's association cost beyond its pairs' squared Mahalanobis distances, by
+    term (:data:`TERMS`), on the chi-square scale (twice a negative log-likelihood):
+    ``log det(2 pi S)`` of the pairs' joint innovation covariance (``log_det``),
+    ``-2 log p_D,j`` per line ``j`` paired, ``-2 log(1 - p_D,j)`` per ``usable`` line not
+    paired (``p_detect`` (n,): each line's field-of-view aware detection probability at the
+    predicted pose, :func:`~linesam.association.clutter.detection_probability`),
+    ``-2 log p_circle`` per circle pair, ``-2 log beta`` per measurement that starts a line
+    (``new`` (m,); ``birth`` beta [1 / (m rad)]) and ``-2 log(kappa + beta)`` per measurement
+    ``dropped`` (unexplained: clutter ``kappa`` or a line not started). ``line`` (m,): the line
+    each measurement pairs with, -1 if none. With the pairs' distances (the graph's chi-square,
+    :func:`score`) the sum is the association likelihood of :mod:`linesam.association.clutter`
+    over the scans: the prediction-error decomposition of the hypothesis's likelihood."""
+    p = np.clip(np.asarray(p_detect, float), 1e-9, 1.0 - 1e-9)
+    line = np.asarray(line)
+    paired = np.zeros(len(p), dtype=bool)
+    paired[line[(line >= 0) & (line < len(p))]] = True
+    missed = np.asarray(usable, bool) & ~paired
+    tiny = 1e-300
+    return np.array([log_det, -2.0 * np.log(p[paired]).sum(), -2.0 * np.log1p(-p[missed]).sum(),
+                     -2.0 * circle_pairs * np.log(max(p_circle, tiny)),
+                     -2.0 * int(np.count_nonzero(new)) * np.log(max(birth, tiny)),
+                     -2.0 * dropped * np.log(max(clutter + birth, tiny))])
+
+
+def _weights(cfg: SmootherConfig) -> NDArray:
+    """(6,) the weights of :data:`TERMS` in the score: 1, the missed detections'
+    ``hypothesis_missed_weight``."""
+    w = np.ones(len(TERMS))
+    w[TERMS.index("missed")] = cfg.hypothesis_missed_weight
+    return w
+
+
+def score(h: _LineSmoother, cfg: SmootherConfig) -> float:
+    """A hypothesis's score, twice its negative log-likelihood up to a constant all share
+    (lower: likelier): with ``hypothesis_score`` "likelihood" its graph's chi-square (the
+    pairs', odometry's and compass's squared distances at its estimate, so the odometry prior
+    of its rotation too) plus its scans' :func:`association_terms`, summed (``h.assoc_terms``); with
+    "chi2" the chi-square plus ``hypothesis_new_cost`` per measurement that started a line or
+    was dropped."""
+    if cfg.hypothesis_score == "likelihood":
+        return h.solver.chi2() + float(h.assoc_terms @ _weights(cfg))
+    return h.solver.chi2() + cfg.hypothesis_new_cost * (h.n_lines + h.dropped)
 
 
 class Hypotheses:
@@ -97,7 +157,6 @@ class Hypotheses:
     def __init__(self, config: SmootherConfig) -> None:
         self.cfg = config
         self.alts: list[_LineSmoother] = []
-        self.branched_at = 0  # pose index of the live branch
         self.new_gate = float(chi2.ppf(config.association.new_landmark_probability, 2))
         self.new_cost = config.hypothesis_new_cost
         self.branches: list[dict[str, Any]] = []  # per branch: step, rotations [deg], kept
@@ -113,10 +172,6 @@ class Hypotheses:
         """``step`` to every live hypothesis (at a weak heading step each branches first), then
         the pruning."""
         weak = self._is_weak(host, step)
-        if weak and host.n_poses - self.branched_at > self.cfg.hypothesis_steps:
-            self._keep_best(host)  # the live set is too old: only the best branches
-        if weak and not self.alts:
-            self.branched_at = host.n_poses
         parents = [host, *self.alts]
         children = ([self._children(h, step) for h in parents] if weak
                     else [([], [])] * len(parents))
@@ -160,18 +215,21 @@ class Hypotheses:
             rots = candidate_rotations(cost, cfg.hypotheses - 1,
                                        np.deg2rad(cfg.hypothesis_separation_deg),
                                        cfg.hypothesis_prune)
+        modes = [0.0, *rots] if cfg.hypothesis_mode_std_deg > 0 else rots
         kids = []
-        for d in rots:
+        for d in modes:
             t = h.clone()
+            t._mh_born = h.n_poses
             t._rotation = d
+            t._mode_var = np.deg2rad(cfg.hypothesis_mode_std_deg) ** 2
             try:
                 t.advance(step)
             except EstimationError:
                 continue
             finally:
-                t._rotation = 0.0
+                t._rotation = t._mode_var = 0.0
             kids.append(t)
-        return rots, kids
+        return modes, kids
 
     def _distinct(self, h: _LineSmoother, kids: list[_LineSmoother]) -> list[_LineSmoother]:
         """The copies of ``h`` whose solved heading is at least half the separation from
@@ -184,19 +242,19 @@ class Hypotheses:
         return kept
 
     def _prune(self, host: _LineSmoother) -> None:
-        """Drop the hypotheses beyond ``hypothesis_prune`` of the best and all but the best
-        ``hypotheses`` (all but the best ``hypothesis_steps`` poses after the live set's first
-        branch); the best becomes the smoother's state."""
+        """Drop the hypotheses whose score exceeds the best's by more than ``hypothesis_prune``
+        (a sequential likelihood-ratio test: the evidence has separated them), those that have
+        lived ``hypothesis_steps`` poses since they and the best parted (the test's maximum
+        age) and all but the best ``hypotheses``; the best becomes the smoother's state."""
         hyps = [host, *self.alts]
-        s = np.array([score(h, self.new_cost) for h in hyps])
+        s = np.array([score(h, self.cfg) for h in hyps])
         best = int(np.argmin(s))
-        if host.n_poses - self.branched_at > self.cfg.hypothesis_steps:
-            keep = [best]
-        else:
-            keep = [int(i) for i in np.argsort(s, kind="stable")[:self.cfg.hypotheses]
-                    if s[i] - s[best] <= self.cfg.hypothesis_prune]
-            if 0 in keep and s[0] - s[best] <= self.cfg.hypothesis_switch:
-                best = 0  # the reported hypothesis stays until another beats it clearly
+        now, born_best = host.n_poses, hyps[best]._mh_born
+        young = [now - max(h._mh_born, born_best) <= self.cfg.hypothesis_steps for h in hyps]
+        keep = [int(i) for i in np.argsort(s, kind="stable")[:self.cfg.hypotheses]
+                if i == best or (s[i] - s[best] <= self.cfg.hypothesis_prune and young[i])]
+        if 0 in keep and s[0] - s[best] <= self.cfg.hypothesis_switch:
+            best = 0  # the reported hypothesis stays until another beats it clearly
         self.pruned += len(hyps) - len(keep)
         holder = list(hyps)  # holder[i]: the object that holds hypothesis i's state
         if best != 0:
@@ -214,16 +272,11 @@ class Hypotheses:
         host._trajectory, other._trajectory = reported, list(reported)  # not shared
         reported[-1] = host.pose.copy()
 
-    def _keep_best(self, host: _LineSmoother) -> None:
-        """Only the best hypothesis is kept (the smoother's state after the last pruning)."""
-        self.pruned += len(self.alts)
-        self.alts = []
-
     def finish(self, host: _LineSmoother) -> None:
         """At the end: the best hypothesis becomes the smoother's state, the others leave."""
         if self.alts:
             hyps = [host, *self.alts]
-            best = int(np.argmin([score(h, self.new_cost) for h in hyps]))
+            best = int(np.argmin([score(h, self.cfg) for h in hyps]))
             if best:
                 self._swap(host, hyps[best])
                 self.switches += 1

@@ -36,6 +36,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from linesam import bayes_tree_patch
+from linesam.association.clutter import detection_probability
 from linesam.association.hypothesiser import block_diagonal
 from linesam.backends.base import Context, Estimate, Estimator, Result, register
 from linesam.backends.circle_map import (
@@ -49,6 +50,7 @@ from linesam.backends.motion import motion
 from linesam.backends.slam_association import (
     Extents,
     Observed,
+    clutter_intensity,
     grown,
     merge_pairs,
     segments_to_map,
@@ -62,7 +64,7 @@ from linesam.backends.slam_common import (
 )
 from linesam.backends.smoothers.config import SmootherConfig
 from linesam.backends.smoothers.frames import _body_to_map
-from linesam.backends.smoothers.hypotheses import Hypotheses
+from linesam.backends.smoothers.hypotheses import TERMS, Hypotheses, association_terms
 from linesam.backends.smoothers.online_association import associate_scan
 from linesam.backends.smoothers.records import renumbered
 from linesam.backends.smoothers.solvers import IncrementalSolver, make_solver
@@ -138,8 +140,12 @@ class _LineSmoother(Estimator):
         self._circle_pending: list[tuple[int, int]] = []
         # multiple hypotheses at weak heading steps (SmootherConfig.hypotheses; full iSAM2)
         self._rotation = 0.0  # [rad] added to the next prediction's heading (a hypothesis's)
+        self._mode_var = 0.0  # [rad^2] > 0: the next prediction's heading held to it (a mode's)
         self._mh = (Hypotheses(config) if config.hypotheses > 1 and not config.fixed_lag_steps
                     else None)
+        self._scored = self._mh is not None  # copies (``clone``) keep it, not the manager
+        self.assoc_terms = np.zeros(len(TERMS))  # the scans' hypotheses.association_terms
+        self._mh_born = 0  # the pose at which this hypothesis branched off (0: the first)
 
     # -- one step ---------------------------------------------------------------------------
     def step(self, step: Step) -> None:
@@ -219,6 +225,9 @@ class _LineSmoother(Estimator):
         P_pred[:3, :] = F @ P_pred[:3, :]
         P_pred[:, :3] = P_pred[:, :3] @ F.T
         P_pred[:3, :3] += G @ Q @ G.T
+        if self._mode_var:  # a hypothesis's mode: conditioned on heading = pred's, var _mode_var
+            P_pred -= np.outer(P_pred[:, 2], P_pred[2, :]) / (P_pred[2, 2] + self._mode_var)
+            P_pred = 0.5 * (P_pred + P_pred.T)
         return pred, P_pred
 
     def clone(self) -> _LineSmoother:
@@ -322,9 +331,30 @@ class _LineSmoother(Estimator):
             keep[i] = True
             self._pending.append((i, ids[-1]))
             self._n_measured[ids[-1]] += 1
-        self.dropped += int((~keep).sum()) - len(on_circles)
+        dropped = int((~keep).sum()) - len(on_circles)
+        self.dropped += dropped
+        if self._scored:
+            self.assoc_terms += self._association_terms(a, pred, usable, dropped,
+                                                        len(on_circles))
         self.extents.record_splits(born, a.gated, a.check)
         return ids, keep, on_circles, a.model_error
+
+    def _association_terms(self, a, pred: NDArray, usable: NDArray, dropped: int,
+                           circle_pairs: int) -> NDArray:
+        """The scan's :func:`~linesam.backends.smoothers.hypotheses.association_terms` (the
+        hypotheses' score), with each usable line's field-of-view aware ``p_D`` at the
+        predicted pose ``pred`` and the association's clutter and birth intensities."""
+        a_cfg = self.config.association
+        n = len(usable)
+        ends = np.full((n, 2, 2), np.nan)
+        k = min(n, len(self.extents))
+        ends[:k] = self.extents.ends[:k]
+        p = detection_probability(self.lines[:n], ends, pred, self._view, a_cfg.p_detect,
+                                  a_cfg.p_detect_outside, a_cfg.min_visible_length)
+        return association_terms(a.line, a.new & (a.line < 0), dropped, circle_pairs,
+                                a.log_det, usable, p, a_cfg.p_detect,
+                                clutter_intensity(a_cfg, self.extents.tentative),
+                                a_cfg.birth_intensity)
 
     def _new_line(self, pred: NDArray, z: NDArray, vals) -> int:
         """Start line ``n_lines`` from measurement ``z`` at the predicted pose (through ``g``,

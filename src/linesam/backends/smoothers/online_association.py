@@ -48,7 +48,10 @@ class ScanAssociation:
     ``line`` (m,): the existing line it updates, -1 if none; ``circle`` (m,): the circle it
     updates, -1 if none; ``new`` (m,): it starts a new line (neither associated nor ambiguous;
     a measurement with none of the three is dropped); ``nis``: the normalised innovation squared
-    of the associated pairs and its degrees of freedom (``(None, 0)`` if none); ``model_error``
+    of the associated pairs and its degrees of freedom (``(None, 0)`` if none); ``log_det``:
+    ``log det(2 pi S)`` of their joint innovation covariance ``S`` (0 if none; with the NIS the
+    pairs' Gaussian log-likelihood, :func:`~linesam.backends.smoothers.hypotheses.
+    association_terms`); ``model_error``
     (m, 2, 2): the curvature model error of each measurement's line pairing, added to its
     factor's noise (zero where none); ``gated`` (m, n): within the association gate of each
     usable line; ``check``: the scan's extent check (for :meth:`Extents.record_splits` and,
@@ -58,6 +61,7 @@ class ScanAssociation:
     circle: NDArray[np.int64]
     new: NDArray[np.bool_]
     nis: tuple[float | None, int]
+    log_det: float
     model_error: NDArray[np.float64]
     gated: NDArray[np.bool_]
     check: ExtentCheck
@@ -109,13 +113,16 @@ def associate_scan(pred: NDArray, P_pred: NDArray, z: NDArray, R: NDArray,
                                               extents, z, R, segments, view))
     pairs = asg.pairs
     nis: tuple[float | None, int] = (None, 0)
+    log_det = 0.0
     if pairs:
         v, H = stacked.rows(np.array(pairs, dtype=np.int64))
         Rp = stacked.cov(pairs)
         if update_error is not None:  # the factor's noise; not the gate's
             Rp = Rp + block_diagonal([update_error[i, j] if j < n else np.zeros((2, 2))
                                       for i, j in pairs])
-        nis = (float(v @ np.linalg.solve(H @ P_all @ H.T + Rp, v)), 2 * len(pairs))
+        S = H @ P_all @ H.T + Rp
+        nis = (float(v @ np.linalg.solve(S, v)), 2 * len(pairs))
+        log_det = float(np.linalg.slogdet(2.0 * np.pi * S)[1])
     landmark = asg.landmark
     line = np.where((landmark >= 0) & (landmark < n), landmark, -1)
     circle = np.where(landmark >= n, (landmark - n) // max(m, 1), -1)
@@ -126,7 +133,7 @@ def associate_scan(pred: NDArray, P_pred: NDArray, z: NDArray, R: NDArray,
         err[i_] = model_error[i_, j_]
         if update_error is not None:
             err[i_] += update_error[i_, j_]
-    return ScanAssociation(line, circle, asg.new.copy(), nis, err, gated, check)
+    return ScanAssociation(line, circle, asg.new.copy(), nis, log_det, err, gated, check)
 
 
 class _Stacked:
