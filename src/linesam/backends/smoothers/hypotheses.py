@@ -173,6 +173,8 @@ class Hypotheses:
         the pruning."""
         weak = self._is_weak(host, step)
         parents = [host, *self.alts]
+        for h in parents:  # the association terms only where the scores compare
+            h._scored = weak or bool(self.alts)
         children = ([self._children(h, step) for h in parents] if weak
                     else [([], [])] * len(parents))
         alive = []

@@ -143,8 +143,11 @@ class _LineSmoother(Estimator):
         self._mode_var = 0.0  # [rad^2] > 0: the next prediction's heading held to it (a mode's)
         self._mh = (Hypotheses(config) if config.hypotheses > 1 and not config.fixed_lag_steps
                     else None)
-        self._scored = self._mh is not None  # copies (``clone``) keep it, not the manager
-        self.assoc_terms = np.zeros(len(TERMS))  # the scans' hypotheses.association_terms
+        # the scans' hypotheses.association_terms, summed over the steps at which several
+        # hypotheses live or branch (``_scored``, set by the manager; before a branch the terms
+        # are common to all its hypotheses, so the scores' differences are the same)
+        self.assoc_terms = np.zeros(len(TERMS))
+        self._scored = False
         self._mh_born = 0  # the pose at which this hypothesis branched off (0: the first)
 
     # -- one step ---------------------------------------------------------------------------
