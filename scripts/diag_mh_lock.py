@@ -8,7 +8,8 @@ first step from which the heading error stays beyond ``--lock-deg`` to the end, 
 odometry heading std [deg] (a *weak* step: above ``--weak-deg``, the smoothers' realignment
 threshold, 15 deg) and whether it is a return to the origin (the true position within 0.1 m of
 it). Also per seed: the ATE [m] (position RMSE of the online estimates), the mean NEES over the
-steps (``linesam.metrics.trajectory.nees_consistency``), the time per step [ms] and, for the
+steps (``linesam.metrics.trajectory.nees_consistency``), the time per step [ms] (wall and
+process CPU) and, for the
 final (smoothed) trajectory (``batch``: after its hindsight steps), its ATE and whether its last
 heading error exceeds ``--lock-deg``.
 
@@ -65,14 +66,15 @@ def run_seed(condition: str, seed: int, spec: str, lock_deg: float, weak_deg: fl
             prune(host)
 
         mh._prune = traced
-    err, nees, odo_std, at_origin, times, online = [], [], [], [], [], []
+    err, nees, odo_std, at_origin, times, cpu, online = [], [], [], [], [], [], []
     for st in sc.steps:
         if mh is not None:
             now.update(true=st.true_pose, k=st.index)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         est.step(st)
         e = est.estimate()
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
         online.append(e.pose.copy())
         d = T.pose_error(e.pose, st.true_pose)
         err.append(float(np.rad2deg(d[2])))
@@ -102,6 +104,7 @@ def run_seed(condition: str, seed: int, spec: str, lock_deg: float, weak_deg: fl
         "ate_m": T.ate(online, true)[0],
         "mean_nees": T.nees_consistency(nees)[0],
         "ms_per_step": 1e3 * float(np.mean(times)),
+        "cpu_ms_per_step": 1e3 * float(np.mean(cpu)),
         # the final (smoothed) trajectory, where the back-end has one (batch: after hindsight)
         "final_traj_ate_m": (None if res.smoothed_trajectory is None
                              else T.ate(res.smoothed_trajectory, true)[0]),
@@ -140,6 +143,7 @@ def summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
             "mean_nees": float(np.mean([r["mean_nees"] for r in rows])),
             "median_nees": float(np.median([r["mean_nees"] for r in rows])),
             "ms_per_step": float(np.mean([r["ms_per_step"] for r in rows])),
+            "cpu_ms_per_step": float(np.mean([r["cpu_ms_per_step"] for r in rows])),
             "final_traj_locked": sum(bool(r["final_traj_locked"]) for r in rows),
             "final_traj_mean_ate_m": (None if rows[0]["final_traj_ate_m"] is None else
                                       float(np.mean([r["final_traj_ate_m"] for r in rows])))}
@@ -163,7 +167,8 @@ def main() -> None:
         s = out["summary"][spec] = summary(rows)
         print(f"{a.condition} {spec}: locked {s['locked']}/{s['seeds']} {s['locked_seeds']}; "
               f"mean ATE {s['mean_ate_m']:.3f} m, mean NEES {s['mean_nees']:.2f} (median "
-              f"{s['median_nees']:.2f}), {s['ms_per_step']:.2f} ms/step; final trajectory: "
+              f"{s['median_nees']:.2f}), {s['ms_per_step']:.2f} ms/step (CPU "
+              f"{s['cpu_ms_per_step']:.2f}); final trajectory: "
               f"locked {s['final_traj_locked']}, mean ATE {s['final_traj_mean_ate_m']}")
         for r in rows:
             if r["locked"]:

@@ -259,3 +259,21 @@ def test_the_odometry_mode_is_always_a_copy_and_its_heading_is_held():
     assert Ph[2, 2] == pytest.approx(P[2, 2] * s / (P[2, 2] + s))
     np.testing.assert_allclose(Ph, P - np.outer(P[:, 2], P[2]) / (P[2, 2] + s), atol=1e-12)
     np.testing.assert_array_equal(held.rec.odometry[-1][2], free.rec.odometry[-1][2])
+
+
+def test_expected_detection_averages_the_view_over_the_heading():
+    """A wall 5 m ahead (known from y = -1 to 1 m) is in a 90 deg view at the predicted heading
+    but not at the Gauss-Hermite points sqrt(3) 40 deg = 69 deg to either side: its ``p_D`` is
+    4/6 p_detect + 2/6 p_outside; with no heading variance p_detect, with a small one too."""
+    from linesam.geometry.footprint import SensorView
+
+    view = SensorView(0.0, np.deg2rad(90.0), 10.0, np.deg2rad(60.0))
+    lines = np.array([[5.0, 0.0]])
+    ends = np.array([[[5.0, -1.0], [5.0, 1.0]]])
+    pred = np.zeros(3)
+    args = (view, 0.9, 0.05, 0.5)
+    assert H.expected_detection(lines, ends, pred, 0.0, *args)[0] == pytest.approx(0.9)
+    assert H.expected_detection(lines, ends, pred, np.deg2rad(5.0) ** 2, *args)[0] \
+        == pytest.approx(0.9)
+    got = H.expected_detection(lines, ends, pred, np.deg2rad(40.0) ** 2, *args)[0]
+    assert got == pytest.approx(4 / 6 * 0.9 + 2 / 6 * 0.05)

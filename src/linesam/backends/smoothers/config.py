@@ -113,16 +113,18 @@ class SmootherConfig(SLAMConfig):
       association). Each is scored (``hypothesis_score`` "likelihood") by twice its negative
       log-likelihood: its graph's chi-square plus its scans' association terms (the clutter
       model's ``log det 2 pi S``, ``-log p_D`` per pair, ``-log(1 - p_D)`` per line in view not
-      measured, times ``hypothesis_missed_weight``, ``-log beta`` per line started,
+      measured, times ``hypothesis_missed_weight``; with ``hypothesis_detection_heading`` each
+      ``p_D`` averaged over the predicted heading's uncertainty; ``-log beta`` per line started,
       ``-log(kappa + beta)`` per measurement dropped), or ("chi2") the chi-square plus
       ``hypothesis_new_cost`` per measurement that started a line or was dropped. One whose
       score exceeds the best's by more than ``hypothesis_prune`` leaves (a sequential
       likelihood-ratio test), as does one ``hypothesis_steps`` poses after it and the best
       parted (the maximum age), and at the end only the best is kept. The estimate, the record
       (and so ``batch``) are the best's; while several live, the reported one changes only for
-      a score lower by more than ``hypothesis_switch``. The score, the age, the mode std and
-      the missed weight were chosen on the tuning seeds 100000-100059 (``nonlinear``,
-      scripts/diag_mh_lock.py; the hypotheses module's docstring has the numbers).
+      a score lower by more than ``hypothesis_switch``. The score, the age, the mode std, the
+      missed weight and the heading-averaged ``p_D`` were chosen on the tuning seeds
+      100000-100059 (``nonlinear``, scripts/diag_mh_lock.py; the hypotheses module's docstring
+      has the numbers).
     """
 
     optimizer: Literal["lm", "gn", "dogleg", "gnc"] = "lm"
@@ -167,3 +169,4 @@ class SmootherConfig(SLAMConfig):
     hypothesis_score: Literal["likelihood", "chi2"] = "likelihood"
     hypothesis_mode_std_deg: Annotated[float, Range(0.0, 180.0)] = 0.0
     hypothesis_missed_weight: Annotated[float, Range(0.0, 1.0)] = 1.0
+    hypothesis_detection_heading: bool = True

@@ -17,7 +17,9 @@ Score of a hypothesis (:func:`score`): twice its negative log-likelihood (``hypo
 "likelihood"), its graph's chi-square at its estimate (twice GTSAM's error; odometry, so the
 prior of its rotation, compass, scans, ties) plus its scans' association terms
 (:func:`association_terms`: ``log det 2 pi S`` of the pairs, ``-2 log p_D`` per pair,
-``-2 log(1 - p_D)`` per line in view not measured, ``-2 log beta`` per line started,
+``-2 log(1 - p_D)`` per line in view not measured (with ``hypothesis_detection_heading``
+each ``p_D`` averaged over the predicted heading: :func:`expected_detection`), ``-2 log beta``
+per line started,
 ``-2 log(kappa + beta)`` per measurement dropped; the clutter model of
 :mod:`linesam.association.clutter`), or ("chi2") the chi-square plus ``hypothesis_new_cost`` per
 measurement that started a line or was dropped; all hypotheses hold the same measurements, so
@@ -32,8 +34,9 @@ always). Chosen on the tuning seeds 100000-100059 of the ``nonlinear`` arena
 (scripts/diag_mh_lock.py, linesam.evaluation.seed_roles): the likelihood score (13 of 60 seeds
 locked onto the alias, against 19 with "chi2"), ``hypothesis_steps`` 20 (10, 20, 40: 13 locked
 each, mean NEES 148, 146, 146), ``hypothesis_mode_std_deg`` 0 (0, 5, 10: 13, 15, 14 locked)
-and ``hypothesis_missed_weight`` 1 (0: 17 locked with either mode std; 0.5: 14, and 1: 14,
-with mode std 10).
+``hypothesis_missed_weight`` 1 (0: 17 locked with either mode std; 0.5: 14, and 1: 14,
+with mode std 10) and ``hypothesis_detection_heading`` true (13 locked either way; mean ATE
+0.575 against 0.590 m, mean NEES 137 against 146).
 Angles in radians, map frame, counter-clockwise.
 """
 
@@ -97,6 +100,32 @@ def candidate_rotations(cost: NDArray, k: int, separation: float, margin: float)
         out.append(d)
         if len(out) == k:
             break
+    return out
+
+
+#: the heading offsets [in heading stds] and weights of :func:`expected_detection`: the
+#: three-point Gauss-Hermite rule (exact for polynomials of degree 5 of a Gaussian heading)
+_GH_OFFSETS = np.array([-np.sqrt(3.0), 0.0, np.sqrt(3.0)])
+_GH_WEIGHTS = np.array([1.0, 4.0, 1.0]) / 6.0
+
+
+def expected_detection(lines: NDArray, ends: NDArray, pred: NDArray, heading_var: float,
+                       view, p_detect: float, p_outside: float, min_length: float) -> NDArray:
+    """(n,) each line's detection probability (:func:`~linesam.association.clutter.
+    detection_probability`: ``p_detect`` in the sonar's view, ``p_outside`` out of it) averaged
+    over the predicted heading, Gaussian of mean ``pred[2]`` and variance ``heading_var``
+    [rad^2] (three-point Gauss-Hermite rule; the position as predicted): a line at the edge of
+    the view from a heading known to 20 deg is seen or not about as often as the heading puts
+    it in or out. ``heading_var`` 0: the view at ``pred``."""
+    from linesam.association.clutter import detection_probability
+
+    if heading_var <= 0.0:
+        return detection_probability(lines, ends, pred, view, p_detect, p_outside, min_length)
+    out = np.zeros(len(lines))
+    for o, w in zip(_GH_OFFSETS, _GH_WEIGHTS, strict=True):
+        pose = np.array([pred[0], pred[1], wrap_angle(pred[2] + o * np.sqrt(heading_var))])
+        out += w * detection_probability(lines, ends, pose, view, p_detect, p_outside,
+                                         min_length)
     return out
 
 

@@ -36,7 +36,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from linesam import bayes_tree_patch
-from linesam.association.clutter import detection_probability
 from linesam.association.hypothesiser import block_diagonal
 from linesam.backends.base import Context, Estimate, Estimator, Result, register
 from linesam.backends.circle_map import (
@@ -64,7 +63,12 @@ from linesam.backends.slam_common import (
 )
 from linesam.backends.smoothers.config import SmootherConfig
 from linesam.backends.smoothers.frames import _body_to_map
-from linesam.backends.smoothers.hypotheses import TERMS, Hypotheses, association_terms
+from linesam.backends.smoothers.hypotheses import (
+    TERMS,
+    Hypotheses,
+    association_terms,
+    expected_detection,
+)
 from linesam.backends.smoothers.online_association import associate_scan
 from linesam.backends.smoothers.records import renumbered
 from linesam.backends.smoothers.solvers import IncrementalSolver, make_solver
@@ -337,23 +341,27 @@ class _LineSmoother(Estimator):
         dropped = int((~keep).sum()) - len(on_circles)
         self.dropped += dropped
         if self._scored:
-            self.assoc_terms += self._association_terms(a, pred, usable, dropped,
-                                                        len(on_circles))
+            self.assoc_terms += self._association_terms(a, pred, float(P_pred[2, 2]), usable,
+                                                        dropped, len(on_circles))
         self.extents.record_splits(born, a.gated, a.check)
         return ids, keep, on_circles, a.model_error
 
-    def _association_terms(self, a, pred: NDArray, usable: NDArray, dropped: int,
-                           circle_pairs: int) -> NDArray:
+    def _association_terms(self, a, pred: NDArray, heading_var: float, usable: NDArray,
+                           dropped: int, circle_pairs: int) -> NDArray:
         """The scan's :func:`~linesam.backends.smoothers.hypotheses.association_terms` (the
         hypotheses' score), with each usable line's field-of-view aware ``p_D`` at the
-        predicted pose ``pred`` and the association's clutter and birth intensities."""
+        predicted pose ``pred`` (with ``hypothesis_detection_heading``: averaged over its
+        heading, variance ``heading_var`` [rad^2], :func:`~linesam.backends.smoothers.
+        hypotheses.expected_detection`) and the association's clutter and birth intensities."""
         a_cfg = self.config.association
         n = len(usable)
         ends = np.full((n, 2, 2), np.nan)
         k = min(n, len(self.extents))
         ends[:k] = self.extents.ends[:k]
-        p = detection_probability(self.lines[:n], ends, pred, self._view, a_cfg.p_detect,
-                                  a_cfg.p_detect_outside, a_cfg.min_visible_length)
+        p = expected_detection(self.lines[:n], ends, pred,
+                               heading_var if self.config.hypothesis_detection_heading else 0.0,
+                               self._view, a_cfg.p_detect, a_cfg.p_detect_outside,
+                               a_cfg.min_visible_length)
         return association_terms(a.line, a.new & (a.line < 0), dropped, circle_pairs,
                                 a.log_det, usable, p, a_cfg.p_detect,
                                 clutter_intensity(a_cfg, self.extents.tentative),
