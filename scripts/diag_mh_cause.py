@@ -14,6 +14,8 @@ when the final heading error exceeds ``--lock-deg`` (30 deg). Its cause:
   weak step but the pruning dropped the last one, beyond ``hypothesis_prune`` of the best, past
   its maximum age, or beyond the ``hypotheses`` best;
 * ``score_at_end``: a near hypothesis was alive to the end and lost the final choice;
+* ``turned_later``: a near hypothesis won (the others left), then, alone, turned onto the
+  alias at a later step that was not weak;
 * ``no_branch``: no weak step before the lock step (a single hypothesis turned).
 
 With each pruning that dropped (or finally outscored) the last near hypothesis: its score minus
@@ -144,7 +146,7 @@ def run_seed(condition: str, seed: int, cfg: dict[str, Any], near_deg: float,
         out["cause"] = "score_at_end"
         out["gap"] = _gap(min(near, key=lambda r: r["score"]), best)
     else:
-        out["cause"] = "lost_later"  # near ones left while another near one was best
+        out["cause"] = "turned_later"  # a near one won, then alone turned at a later step
     return out
 
 
