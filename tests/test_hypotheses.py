@@ -277,3 +277,28 @@ def test_expected_detection_averages_the_view_over_the_heading():
         == pytest.approx(0.9)
     got = H.expected_detection(lines, ends, pred, np.deg2rad(40.0) ** 2, *args)[0]
     assert got == pytest.approx(4 / 6 * 0.9 + 2 / 6 * 0.05)
+
+
+def test_the_reported_covariance_is_the_mixtures_while_several_live():
+    """Two hypotheses 60 deg apart with scores 0 and 2 log 3 (likelihoods 3 : 1): the reported
+    covariance is 3/4 P_best + 1/4 (P_other + d d^T) about the best's pose; alone (or with
+    ``hypothesis_mixture_cov`` false) the best's own."""
+    from linesam.backends.smoothers.config import SmootherConfig
+
+    mh = H.Hypotheses(SmootherConfig(hypotheses=3, hypothesis_prune=50.0))
+    best, other = _Fake(0.0, 0.0), _Fake(2 * np.log(3.0), np.deg2rad(60.0))
+    best.pose_cov = np.diag([0.01, 0.01, 1e-3])
+    other.pose_cov = np.diag([0.02, 0.02, 2e-3])
+    best._mh = mh
+    mh.alts = [other]
+    mh._prune(best)
+    assert mh.alts == [other] and best.solver.chi2() == 0.0
+    d = other.pose - best.pose
+    want = 0.75 * best.pose_cov + 0.25 * (other.pose_cov + np.outer(d, d))
+    np.testing.assert_allclose(mh.pose_cov(best), want, rtol=1e-12)
+    assert mh.pose_cov(best)[2, 2] > 0.25 * np.deg2rad(60.0) ** 2
+    off = H.Hypotheses(SmootherConfig(hypotheses=3, hypothesis_mixture_cov=False))
+    off.alts, off.scores = [other], mh.scores
+    np.testing.assert_array_equal(off.pose_cov(best), best.pose_cov)
+    mh.alts = []
+    np.testing.assert_array_equal(mh.pose_cov(best), best.pose_cov)

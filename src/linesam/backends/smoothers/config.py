@@ -120,11 +120,12 @@ class SmootherConfig(SLAMConfig):
       score exceeds the best's by more than ``hypothesis_prune`` leaves (a sequential
       likelihood-ratio test), as does one ``hypothesis_steps`` poses after it and the best
       parted (the maximum age), and at the end only the best is kept. The estimate, the record
-      (and so ``batch``) are the best's; while several live, the reported one changes only for
-      a score lower by more than ``hypothesis_switch``. The score, the age, the mode std, the
-      missed weight and the heading-averaged ``p_D`` were chosen on the tuning seeds
-      100000-100059 (``nonlinear``, scripts/diag_mh_lock.py; the hypotheses module's docstring
-      has the numbers).
+      (and so ``batch``) are the best's; while several live, the reported one changes only for a
+      score lower by more than ``hypothesis_switch``, and (``hypothesis_mixture_cov``) the
+      reported pose covariance is the hypotheses' mixture's, weighted by their likelihoods. The
+      score, the age, the mode std, the missed weight, the heading-averaged ``p_D`` and the
+      mixture covariance were chosen on the tuning seeds 100000-100059 (``nonlinear``,
+      scripts/diag_mh_lock.py; the hypotheses module's docstring has the numbers).
     """
 
     optimizer: Literal["lm", "gn", "dogleg", "gnc"] = "lm"
@@ -170,3 +171,4 @@ class SmootherConfig(SLAMConfig):
     hypothesis_mode_std_deg: Annotated[float, Range(0.0, 180.0)] = 0.0
     hypothesis_missed_weight: Annotated[float, Range(0.0, 1.0)] = 1.0
     hypothesis_detection_heading: bool = True
+    hypothesis_mixture_cov: bool = True

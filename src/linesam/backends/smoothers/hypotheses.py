@@ -30,13 +30,16 @@ best ``hypotheses`` are kept; at the end only the best. The
 reported hypothesis is the smoother's own state (its estimate, record and so ``batch``'s
 start), the others are held by :class:`Hypotheses`; while several live, another becomes the
 smoother's state only when its score is lower by more than ``hypothesis_switch`` (0: the best
-always). Chosen on the tuning seeds 100000-100059 of the ``nonlinear`` arena
-(scripts/diag_mh_lock.py, linesam.evaluation.seed_roles): the likelihood score (13 of 60 seeds
-locked onto the alias, against 19 with "chi2"), ``hypothesis_steps`` 20 (10, 20, 40: 13 locked
-each, mean NEES 148, 146, 146), ``hypothesis_mode_std_deg`` 0 (0, 5, 10: 13, 15, 14 locked)
-``hypothesis_missed_weight`` 1 (0: 17 locked with either mode std; 0.5: 14, and 1: 14,
-with mode std 10) and ``hypothesis_detection_heading`` true (13 locked either way; mean ATE
-0.575 against 0.590 m, mean NEES 137 against 146).
+always), and its reported pose covariance is the second moment of the hypotheses' mixture about
+its pose (:meth:`Hypotheses.pose_cov`; ``hypothesis_mixture_cov``). Chosen on the tuning seeds
+100000-100059 of the ``nonlinear`` arena (scripts/diag_mh_lock.py,
+linesam.evaluation.seed_roles): the likelihood score (13 of 60 seeds locked onto the alias,
+against 19 with "chi2"), ``hypothesis_steps`` 20 (10, 20, 40: 13 locked each, mean NEES 148,
+146, 146), ``hypothesis_mode_std_deg`` 0 (0, 5, 10: 13, 15, 14 locked),
+``hypothesis_missed_weight`` 1 (0: 17 locked with either mode std; 0.5: 14, and 1: 14, with mode
+std 10), ``hypothesis_detection_heading`` true (13 locked either way; mean ATE 0.575 against
+0.590 m, mean NEES 137 against 146) and ``hypothesis_mixture_cov`` true (the same estimates;
+mean NEES 96 against 137, median 5.0 against 42).
 Angles in radians, map frame, counter-clockwise.
 """
 
@@ -189,6 +192,7 @@ class Hypotheses:
         self.new_gate = float(chi2.ppf(config.association.new_landmark_probability, 2))
         self.new_cost = config.hypothesis_new_cost
         self.branches: list[dict[str, Any]] = []  # per branch: step, rotations [deg], kept
+        self.scores: list[float] = []  # of the smoother's state and of alts, last pruning
         self.switches = 0  # steps at which another hypothesis became the best
         self.pruned = 0
 
@@ -293,6 +297,26 @@ class Hypotheses:
             holder[0], holder[best] = hyps[best], host
             self.switches += 1
         self.alts = [holder[i] for i in keep if i != best]
+        self.scores = [float(s[best]), *(float(s[i]) for i in keep if i != best)]
+
+    def pose_cov(self, host: _LineSmoother) -> NDArray:
+        """(3, 3) the reported pose's covariance (map frame): while several hypotheses live, the
+        second moment about the reported pose of their mixture, each weighted by its likelihood
+        ``exp(-score / 2)`` (scores of the last pruning): ``sum_i w_i (P_i + d_i d_i^T)``,
+        ``d_i`` the hypothesis's pose minus the reported one (heading wrapped); else the
+        reported hypothesis's own. With ``hypothesis_mixture_cov`` false always its own."""
+        if not (self.alts and self.cfg.hypothesis_mixture_cov):
+            return host.pose_cov.copy()
+        hyps = [host, *self.alts]
+        sc = np.asarray(self.scores[:len(hyps)])
+        w = np.exp(-0.5 * (sc - sc.min()))
+        w /= w.sum()
+        P = np.zeros((3, 3))
+        for wi, h in zip(w, hyps, strict=True):
+            d = h.pose - host.pose
+            d[2] = wrap_angle(d[2])
+            P += wi * (h.pose_cov + np.outer(d, d))
+        return 0.5 * (P + P.T)
 
     def _swap(self, host: _LineSmoother, other: _LineSmoother) -> None:
         """Exchange the states of ``host`` and ``other``; the host keeps the trajectory it

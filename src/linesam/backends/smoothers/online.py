@@ -527,7 +527,8 @@ class _LineSmoother(Estimator):
     def estimate(self) -> Estimate:
         live = np.flatnonzero(self.alive)
         m = map_estimate(self.lines[live], self.line_covs[live], live, self.extents.ends[live])
-        return Estimate(self._step, m, self.pose.copy(), self.pose_cov.copy(), *self._nis)
+        cov = self.pose_cov.copy() if self._mh is None else self._mh.pose_cov(self)
+        return Estimate(self._step, m, self.pose.copy(), cov, *self._nis)
 
     def graph_text(self, poses: NDArray | None) -> str:
         rec, _ = renumbered(self.rec, None, self.n_poses)  # merged lines leave gaps
