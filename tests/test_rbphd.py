@@ -17,7 +17,10 @@ from linesam.backends.gmphd_map import (
     prune_merge_cap_groups,
 )
 from linesam.backends.rbphd import (
+    RBPHDConfig,
     effective_sample_size,
+    musso_bandwidth,
+    regularise,
     resample_groups,
     set_log_likelihood,
     systematic_resample,
@@ -191,3 +194,71 @@ def test_rbphd_keeps_fewer_ghost_lines_than_ekf_under_clutter():
         ghosts[name] = score_map(e.map.lines, sc.truth, seen, EvaluationConfig(),
                                  e.map.extents).spurious
     assert ghosts["rbphd"] < ghosts["ekf"], ghosts
+
+
+def test_musso_bandwidth_by_hand():
+    # (4 / (n (d + 2)))^(1 / (d + 4)) with n = 100, d = 3: 0.008^(1/7)
+    assert musso_bandwidth(100) == pytest.approx(0.008 ** (1 / 7), rel=1e-12)
+    assert musso_bandwidth(400) < musso_bandwidth(100)
+
+
+def test_regularisation_keeps_the_mean_and_adds_h2_times_the_covariance():
+    rng = np.random.default_rng(3)
+    cov = np.array([[0.04, 0.01, 0.0], [0.01, 0.09, 0.002], [0.0, 0.002, 0.001]])
+    poses = np.tile([1.0, -2.0, 0.3], (200_000, 1))
+    moved = regularise(poses, cov, 0.5, rng)
+    d = moved - poses
+    np.testing.assert_allclose(d.mean(axis=0), 0.0, atol=3e-3)
+    np.testing.assert_allclose(np.cov(d.T), 0.25 * cov, rtol=0.03, atol=2e-5)
+    # a singular covariance (no heading spread) moves no heading
+    flat = cov.copy()
+    flat[2, :] = flat[:, 2] = 0.0
+    np.testing.assert_allclose(regularise(poses[:10], flat, 0.5, rng)[:, 2], 0.3, atol=1e-12)
+
+
+def test_reported_covariance_includes_the_kernel():
+    sc = _arena(100000, 12)  # a tuning seed
+    plain = create("rbphd", {"particles": 30}, context_of(sc))
+    reg = create("rbphd", {"particles": 30, "jitter": "gaussian", "jitter_scale": 2.0},
+                 context_of(sc))
+    h = 2.0 * musso_bandwidth(30)
+    for est, k in ((plain, 1.0), (reg, 1.0 + h * h)):
+        for s in sc.steps:
+            est.step(s)
+        mean, cov = est._pose()  # the moments every estimate reports (before a resampling)
+        w = est.weights()
+        d = est.poses - mean
+        d[:, 2] = np.angle(np.exp(1j * d[:, 2]))
+        sample = (w[:, None] * d).T @ d
+        np.testing.assert_allclose(cov, k * sample, rtol=1e-9, atol=1e-15)
+        assert est.resamples > 0
+
+
+def test_regularised_run_is_reproducible():
+    sc = _arena(100001, 12)
+    cfg = {"particles": 20, "jitter": "gaussian"}
+    a, b = _run("rbphd", sc, cfg), _run("rbphd", sc, cfg)
+    np.testing.assert_array_equal(a[-1].pose, b[-1].pose)
+    np.testing.assert_array_equal(a[-1].pose_cov, b[-1].pose_cov)
+    assert not np.array_equal(a[-1].pose, _run("rbphd", sc, {"particles": 20})[-1].pose)
+
+
+@pytest.mark.parametrize("key,value", [("jitter", "uniform"), ("jitter_scale", -1.0),
+                                       ("occlusion", 3)])
+def test_a_bad_config_value_is_a_one_line_error(key, value):
+    from linesam.errors import ConfigError
+
+    with pytest.raises(ConfigError) as err:
+        RBPHDConfig.from_mapping({key: value}, "backends.rbphd")
+    assert "\n" not in str(err.value) and key in str(err.value)
+
+
+def test_grouped_occlusion_hides_a_line_only_behind_its_own_groups_wall():
+    from linesam.geometry.segments import nearest_hit_grouped
+
+    # a ray along +x from the origin; group 0 has a wall at x = 2, group 1 none (NaN padding)
+    seg = np.full((2, 1, 2, 2), np.nan)
+    seg[0, 0] = [[2.0, -1.0], [2.0, 1.0]]
+    u = np.array([[1.0, 0.0], [1.0, 0.0]])
+    hit = nearest_hit_grouped(np.zeros(2), u, seg, np.array([0, 1]), block=1)
+    assert hit[0] == pytest.approx(2.0) and np.isinf(hit[1])

@@ -116,13 +116,16 @@ def _grow(lines: NDArray, extent: NDArray, margin: float) -> NDArray:
 
 
 def seen_samples(lines: NDArray, extent: NDArray, pose: NDArray, view: SensorView,
-                 occluders: NDArray | None = None, samples: int = 41
-                 ) -> tuple[NDArray, NDArray, NDArray]:
+                 occluders: NDArray | None = None, samples: int = 41,
+                 occluder_group: NDArray | None = None) -> tuple[NDArray, NDArray, NDArray]:
     """Sample points of each line's extent (K, 2) lines, (K, 2, 2) extents, the chord within
     ``max_range`` where unknown) as the sonar at ``pose`` sees them over a full turn: bearing
     from the pose relative to the vehicle heading (K, S) [rad], spacing (K,) [m] and a mask
     (K, S) of samples within range, within ``max_incidence`` and not hidden behind one of
-    the ``occluders`` (W, 2, 2) segments (a hit more than 1 m nearer than the sample)."""
+    the ``occluders`` (W, 2, 2) segments (a hit more than 1 m nearer than the sample). With
+    ``occluder_group`` (K,), ``occluders`` is (G, W, 2, 2), each group's segments padded with
+    NaN, and line ``k`` is hidden only by group ``occluder_group[k]``'s (``rbphd``: each
+    particle's own map)."""
     from linesam.geometry.lines import normal, point_on_line, project_to_line
 
     o = np.asarray(pose[:2], dtype=float)
@@ -146,11 +149,14 @@ def seen_samples(lines: NDArray, extent: NDArray, pose: NDArray, view: SensorVie
     seen = ((hi > lo)[:, None] & (rng <= view.max_range)
             & (cos_inc >= np.cos(view.max_incidence) - 1e-12))
     if occluders is not None and len(occluders) and np.any(seen):
-        from linesam.geometry.segments import ray_segment_hits
+        from linesam.geometry.segments import nearest_hit_grouped, ray_segment_hits
 
         idx = np.flatnonzero(seen.ravel())
         u = d.reshape(-1, 2)[idx] / np.maximum(rng.ravel()[idx], 1e-9)[:, None]
-        hit = ray_segment_hits(o, u, occluders).min(axis=1)
+        if occluder_group is None:
+            hit = ray_segment_hits(o, u, occluders).min(axis=1)
+        else:
+            hit = nearest_hit_grouped(o, u, occluders, np.asarray(occluder_group)[idx // samples])
         flat = seen.ravel()
         flat[idx] = hit >= rng.ravel()[idx] - 1.0
         seen = flat.reshape(seen.shape)
@@ -160,14 +166,15 @@ def seen_samples(lines: NDArray, extent: NDArray, pose: NDArray, view: SensorVie
 
 def swept_detectable(lines: NDArray, extent: NDArray, pose: NDArray, view: SweptView,
                      min_length: float, occluders: NDArray | None = None,
-                     lookahead: bool = True, samples: int = 41) -> NDArray[np.bool_]:
+                     lookahead: bool = True, samples: int = 41,
+                     occluder_group: NDArray | None = None) -> NDArray[np.bool_]:
     """A scanning sonar's detections at this step (see :func:`detection_mask`): the line's
     seen part (over a full turn, occlusion included) spans at least ``view.min_span`` of head
     rotation (enough beams for the extractor's votes), more than ``min_length`` of it lies in
     the completed sector and, with ``lookahead``, none of it in the sector ahead of the head."""
     if len(lines) == 0:
         return np.zeros(0, dtype=bool)
-    rel, ds, seen = seen_samples(lines, extent, pose, view, occluders, samples)
+    rel, ds, seen = seen_samples(lines, extent, pose, view, occluders, samples, occluder_group)
     # angular span of the seen part, measured about its circular mean (no wrap at +-pi)
     cm = np.angle(np.sum(np.where(seen, np.exp(1j * rel), 0.0), axis=1))
     dev = np.where(seen, wrap_angle(rel - cm[:, None]), np.nan)
@@ -187,7 +194,8 @@ def swept_detectable(lines: NDArray, extent: NDArray, pose: NDArray, view: Swept
 def detection_mask(lines: NDArray, extent: NDArray, pose: NDArray, view: SensorView | None,
                    min_length: float, extent_margin: float = 0.0,
                    occluders: NDArray | None = None, lookahead: bool = True,
-                   samples: int = 41) -> NDArray[np.bool_]:
+                   samples: int = 41, occluder_group: NDArray | None = None
+                   ) -> NDArray[np.bool_]:
     """Which lines (K, 2) with extents (K, 2, 2) the sensor detects at this step from ``pose``.
 
     ``None``: all. A :class:`SensorView` (forward-looking sonar): in the field of view
@@ -207,7 +215,7 @@ def detection_mask(lines: NDArray, extent: NDArray, pose: NDArray, view: SensorV
         vis, total = visible_length(lines, extent, pose, view, samples)  # lines_in_view's rule
         return (vis > np.minimum(min_length, 0.5 * total)) & (vis > 0)
     return swept_detectable(lines, _grow(lines, extent, extent_margin), pose, view, min_length,
-                            occluders, lookahead, samples)
+                            occluders, lookahead, samples, occluder_group)
 
 
 def in_buffer(lines: NDArray, extent: NDArray, pose: NDArray, view: SensorView | None,

@@ -79,7 +79,7 @@ from linesam.backends.gmphd_map import (
 )
 from linesam.backends.slam_common import odometry_of, vehicle_measurements
 from linesam.config import ConfigSection, Range
-from linesam.geometry.angles import angle_diff, circular_mean
+from linesam.geometry.angles import angle_diff, circular_mean, wrap_angle
 from linesam.geometry.lines import flip_covariance, normalise
 from linesam.geometry.transforms import (
     compose,
@@ -108,6 +108,7 @@ class RBPHDConfig(ConfigSection):
     seed: Annotated[int, Range(0, 2**63 - 1)] = 0
     resample_threshold: Annotated[float, Range(0.0, 1.0)] = 0.5
     likelihood: Literal["empty_map", "poisson"] = "poisson"
+    likelihood_exponent: Annotated[float, Range(1e-3, 1.0)] = 1.0
     motion_noise_scale: Annotated[float, Range(0.0, 100.0)] = 1.0
     use_heading: bool = True
     p_survival: Annotated[float, Range(0.0, 1.0)] = 0.97
@@ -126,6 +127,30 @@ class RBPHDConfig(ConfigSection):
     view_samples: Annotated[int, Range(2, 1000)] = 11
     extent_margin: Annotated[float, Range(0.0, 1e3)] = 0.0
     scan_update_deg: Annotated[float, Range(0.0, 3600.0)] = 360.0
+    occlusion: bool = False
+    jitter: Literal["none", "gaussian"] = "none"
+    jitter_scale: Annotated[float, Range(0.0, 100.0)] = 1.0
+
+
+def musso_bandwidth(n: int, dim: int = 3) -> float:
+    """The optimal bandwidth of a Gaussian kernel for ``n`` equally weighted samples of a
+    ``dim``-dimensional Gaussian density (Musso, Oudjane and Le Gland 2001, eq. 2.8):
+    ``h = (4 / (n (dim + 2)))^(1 / (dim + 4))``, in units of the sample standard deviation
+    (0.50 for 100 particles in 3 dimensions)."""
+    return float((4.0 / (n * (dim + 2.0))) ** (1.0 / (dim + 4.0)))
+
+
+def regularise(poses: NDArray, cov: NDArray, h: float, rng: np.random.Generator) -> NDArray:
+    """Poses (N, 3) ``(x, y, psi)`` [m, m, rad] (map frame) moved by the regularised particle
+    filter's kernel (Musso et al. 2001): ``x_i + h L e_i``, ``L L^T = cov`` (the weighted
+    sample covariance before resampling, 3 x 3; a singular one is factored through its
+    eigen-decomposition), ``e_i ~ N(0, I)``; heading wrapped. The kernel's covariance is
+    ``h^2 cov``."""
+    vals, vecs = np.linalg.eigh(0.5 * (cov + cov.T))
+    L = vecs * np.sqrt(np.clip(vals, 0.0, None))[None, :]
+    out = poses + h * rng.standard_normal(poses.shape) @ L.T
+    out[:, 2] = wrap_angle(out[:, 2])
+    return out
 
 
 def systematic_resample(weights: NDArray, u: float) -> NDArray[np.int64]:
@@ -201,6 +226,9 @@ class RBPHDSLAM(Estimator):
         self._moments: tuple[NDArray, NDArray] | None = None  # pose mean, covariance
         self.resamples = 0
         self.ess: list[float] = []
+        #: the regularisation kernel's bandwidth (in sample standard deviations), 0 without
+        self._h = config.jitter_scale * musso_bandwidth(n) if config.jitter == "gaussian" \
+            else 0.0
 
     def _start(self, step: Step) -> None:
         """The generator (``seed`` and a digest of the first step) and the prior particles."""
@@ -276,7 +304,7 @@ class RBPHDSLAM(Estimator):
         upd = phd_update_groups(pred, group, z_m, R_m, seg_m, p_d, self.kappa, self._gate2)
         if z_m.shape[1] or len(pred):
             expected = np.bincount(group, p_d * pred.w, minlength=n)
-            self.logw = self.logw + set_log_likelihood(
+            self.logw = self.logw + c.likelihood_exponent * set_log_likelihood(
                 c.likelihood, upd.explained, upd.denominator, expected, self.kappa)
         self.logw -= self.logw.max()
         self.mix, self.group = prune_merge_cap_groups(
@@ -291,6 +319,10 @@ class RBPHDSLAM(Estimator):
             best = int(np.argmax(w))  # its copies are the best particles after resampling
             self._best = int(np.flatnonzero(idx == best)[0]) if np.any(idx == best) else 0
             self.poses = self.poses[idx]
+            if c.jitter == "gaussian":
+                # the kernel is h^2 times the sample covariance (moments: the kernel density's)
+                sample_cov = moments[1] / (1.0 + self._h**2)
+                self.poses = regularise(self.poses, sample_cov, self._h, self._rng)
             self.mix, self.group = resample_groups(self.mix, self.group, idx)
             explained, z_m, R_m, seg_m = explained[idx], z_m[idx], R_m[idx], seg_m[idx]
             self.logw = np.zeros(n)
@@ -308,8 +340,26 @@ class RBPHDSLAM(Estimator):
         pg = poses[group]
         lines_v = h(pg, mix.m, signed=True).line
         ext_v = transform_point_to_vehicle(pg[:, None, :], mix.extent)
+        occ = self._occluders(poses) if c.occlusion and isinstance(view, SweptView) else None
         return detection_mask(lines_v, ext_v, np.zeros(3), view, c.min_visible_length,
-                              c.extent_margin, None, lookahead, c.view_samples)
+                              c.extent_margin, occ, lookahead, c.view_samples,
+                              None if occ is None else group)
+
+    def _occluders(self, poses: NDArray) -> NDArray:
+        """Each particle's occluders in its vehicle frame at ``poses`` (N, 3): the observed
+        extents of its components above ``extract_threshold`` (``phd``'s rule, from the
+        mixture before this update), (N, W, 2, 2) padded with NaN."""
+        c = self.config
+        heavy = (self.mix.w > c.extract_threshold) & np.all(np.isfinite(self.mix.extent),
+                                                            axis=(1, 2))
+        gi = self.group[heavy]  # the mixture is sorted by group
+        counts = np.bincount(gi, minlength=c.particles)
+        occ = np.full((c.particles, int(counts.max(initial=0)), 2, 2), np.nan)
+        if len(gi):
+            slot = np.arange(len(gi)) - (np.cumsum(counts) - counts)[gi]
+            occ[gi, slot] = transform_point_to_vehicle(poses[gi][:, None, :],
+                                                       self.mix.extent[heavy])
+        return occ
 
     def _birth(self, parts: list, explained: NDArray, z_m: NDArray, R_m: NDArray,
                seg_m: NDArray) -> tuple[Mixture, NDArray]:
@@ -339,6 +389,7 @@ class RBPHDSLAM(Estimator):
         d = self.poses - mean
         d[:, 2] = angle_diff(self.poses[:, 2], mean[2])
         cov = (w[:, None] * d).T @ d
+        cov = (1.0 + self._h**2) * cov  # the kernel density's covariance (h = 0: no kernel)
         return mean, 0.5 * (cov + cov.T)
 
     def estimate(self) -> Estimate:

@@ -59,6 +59,33 @@ def ray_segment_hits(
     return np.where(ok, t, np.inf)
 
 
+def nearest_hit_grouped(origin: ArrayLike, directions: ArrayLike, segments: ArrayLike,
+                        group: ArrayLike, block: int = 4096) -> NDArray[np.float64]:
+    """Distance along each ray to the nearest segment of its own group, ``inf`` where it
+    misses them all: ``origin`` (2,), ``directions`` (R, 2) unit vectors, ``segments``
+    (G, W, 2, 2) (each group's segments, padded with NaN, which nothing hits), ``group`` (R,)
+    the group of each ray -> (R,). The rays are taken ``block`` at a time (memory)."""
+    u_all = np.asarray(directions, dtype=float)
+    seg = np.asarray(segments, dtype=float)
+    grp = np.asarray(group, dtype=np.int64)
+    o = np.asarray(origin, dtype=float)
+    out = np.full(len(u_all), np.inf)
+    if seg.shape[1] == 0:
+        return out
+    for a in range(0, len(u_all), block):
+        u = u_all[a:a + block, None, :]
+        s = seg[grp[a:a + block]]  # (B, W, 2, 2)
+        p, q = s[..., 0, :], s[..., 1, :]
+        e = q - p
+        denom = _cross(u, e)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = _cross(p - o, e) / denom
+            w = _cross(p - o, u) / denom
+        ok = (np.abs(denom) > 1e-12) & (t > 1e-9) & (w >= 0.0) & (w <= 1.0)
+        out[a:a + block] = np.where(ok, t, np.inf).min(axis=1)
+    return out
+
+
 @dataclass(frozen=True)
 class Arc:
     """A circular arc: ``centre`` (x, y) [m], ``radius`` [m], ``start`` and ``span`` [rad]."""
