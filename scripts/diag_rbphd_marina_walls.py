@@ -39,7 +39,7 @@ import numpy as np
 import linesam.backends.rbphd as rb
 from linesam.backends import create
 from linesam.backends.gmphd_map import prune_merge_cap
-from linesam.evaluation.experiment import context_of
+from linesam.evaluation.experiment import ExperimentConfig, context_of, score_backend
 from linesam.evaluation.marina import MarinaRunConfig, evaluate_marina, trajectory_scores
 from linesam.evaluation.runner import run_backend
 from linesam.geometry import transforms as T
@@ -133,8 +133,10 @@ def main() -> None:
           f"(real-time factor {mission / cpu:.0f}), resamples {est.resamples}")
     ate = {k: trajectory_scores(p[:, :2], true[:, :2])["ate_aligned_m"]
            for k, p in (("mean", mean_poses), ("best", best_traj))}
+    exp = ExperimentConfig(evaluation=ecfg, backends=cfg.backends)
+    nees = score_backend("rbphd", scen, trace, exp).summary["mean_nees"]
     print(f"  aligned ATE: mean poses {ate['mean']:.2f} m, best particle's trajectory "
-          f"{ate['best']:.2f} m")
+          f"{ate['best']:.2f} m; mean NEES {nees:.1f}")
     maps: dict[str, tuple] = {}
     final = trace.estimates[-1].map
     maps["rbphd as scored"] = (final.lines, final.extents, final.weights)

@@ -262,3 +262,39 @@ def test_grouped_occlusion_hides_a_line_only_behind_its_own_groups_wall():
     u = np.array([[1.0, 0.0], [1.0, 0.0]])
     hit = nearest_hit_grouped(np.zeros(2), u, seg, np.array([0, 1]), block=1)
     assert hit[0] == pytest.approx(2.0) and np.isinf(hit[1])
+
+
+def test_grouped_occluders_give_each_groups_own_detections():
+    from linesam.backends.gmphd_map import detection_mask
+    from linesam.steps import SweptView
+
+    # a wall 8 m ahead (x = 8) behind a nearer wall (x = 4) that only group 0's map holds
+    view = SweptView(0.0, np.deg2rad(90.0), 30.0, np.deg2rad(60.0), lookahead=0.0)
+    far = np.array([[8.0, 0.0]])
+    far_ext = np.array([[[8.0, -3.0], [8.0, 3.0]]])
+    occ = np.full((2, 1, 2, 2), np.nan)
+    occ[0, 0] = [[4.0, -5.0], [4.0, 5.0]]
+    lines, ext = np.repeat(far, 2, axis=0), np.repeat(far_ext, 2, axis=0)
+    grouped = detection_mask(lines, ext, np.zeros(3), view, 1.0, 0.0, occ, False,
+                             occluder_group=np.array([0, 1]))
+    alone = [detection_mask(far, far_ext, np.zeros(3), view, 1.0, 0.0, o, False)
+             for o in (occ[0], np.zeros((0, 2, 2)))]
+    assert grouped.tolist() == [False, True] == [bool(a[0]) for a in alone]
+
+
+def test_each_particles_occluders_are_its_heavy_components_in_its_vehicle_frame():
+    from linesam.backends import Context
+
+    est = create("rbphd", {"particles": 3, "occlusion": True}, Context())
+    ext = np.array([[[4.0, -1.0], [4.0, 1.0]], [[0.0, 5.0], [2.0, 5.0]],
+                    [[1.0, 1.0], [1.0, 2.0]]])
+    est.mix = Mixture(np.array([0.9, 0.2, 0.8]), np.array([[4.0, 0.0], [5.0, np.pi / 2],
+                                                            [1.0, 0.0]]),
+                      np.stack([np.eye(2)] * 3), np.arange(3), ext)
+    est.group = np.array([0, 0, 2])  # particle 0: one heavy, one light; particle 1: none
+    poses = np.array([[1.0, 0.0, np.pi / 2], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    occ = est._occluders(poses)
+    assert occ.shape == (3, 1, 2, 2)
+    # particle 0 at (1, 0) heading +y: the wall at x = 4 is 3 m to its right (y_v = -3)
+    np.testing.assert_allclose(occ[0, 0], [[-1.0, -3.0], [1.0, -3.0]], atol=1e-12)
+    assert np.all(np.isnan(occ[1])) and np.allclose(occ[2, 0], ext[2])

@@ -33,8 +33,21 @@ one vectorised call over particles, components and measurements
 
 With a scanning sonar (:class:`~linesam.steps.SweptView`) the steps of ``scan_update_deg`` of
 head rotation are gathered, each with every particle's pose at that step, and update the maps
-and the weights once (``phd``'s rule); poses are still predicted at every step. Occlusion is
-not modelled (each particle would need its own occluders).
+and the weights once (``phd``'s rule); poses are still predicted at every step. With
+``occlusion`` (off by default) each particle's components above ``extract_threshold`` hide,
+for that particle only, the walls behind them (``phd``'s occlusion rule per particle,
+:func:`~linesam.backends.gmphd_map.seen_samples` with grouped occluders).
+
+Options against the overconfident covariance (both off by default; see the measurements
+below): ``jitter = "gaussian"``, the regularised particle filter (Musso, Oudjane and Le Gland
+2001): after a resampling each pose moves by ``h L e``, ``L L^T`` the weighted sample
+covariance before the resampling, ``e ~ N(0, I)``, ``h = jitter_scale`` times the optimal
+Gaussian bandwidth (:func:`musso_bandwidth`, 0.50 for 100 particles), and the reported
+covariance is the kernel density's, ``(1 + h^2)`` times the sample covariance;
+``likelihood_exponent`` ``beta``, a tempered set likelihood (each weight multiplied by
+``g^beta``, the power or fractional posterior of generalised Bayes): the particle weights act
+as if the step's measurements carried ``beta`` times their information, which keeps more
+particles alive at the price of a less selective weighting.
 
 The estimate: pose the weighted mean (heading the weighted circular mean), covariance the
 weighted sample covariance of the particles (heading differences wrapped), symmetric PSD,
@@ -55,8 +68,26 @@ default, ``max_components`` per particle excepted (50, not tuned).
 Known weakness: the pose covariance is overconfident. On evaluation seeds 1000-1019 (50
 steps, 100 particles) the mean NEES was 56.6 on ``slam`` (ekf 3.5), 32.6 on ``slam_clutter``,
 4.5 on ``slam_heavy``, 30.8 on the marina; 300 particles did not fix it on tuning seeds
-100000-100002, and the filter resampled in 35-44 of 50 steps (so the particles come to share
-few ancestors); the cause is not yet measured further.
+100000-100002, and the filter resampled in 35-44 of 50 steps. Measured cause
+(``scripts/diag_rbphd_nees.py``, ``slam``, tuning seeds 100000-100005): the particles'
+histories coalesce (Bailey, Nieto and Nebot 2006): at step 50 all 100 share one ancestor 6-25
+steps back, so the error of the map that ancestor drew is common to every particle and not in
+their spread; the mean NEES of the first 15 steps is 3.4-11.0, of the last 15 7.6-59.4.
+
+Measured on the arena's tuning seeds 100000-100019 (``slam`` / ``slam_clutter`` /
+``slam_heavy``, 50 steps, 100 particles, ``scripts/diag_rbphd_consistency.py``; mean NEES and
+mean ATE [m]; 95 % interval of a 20-seed mean of chi-square(3): [2.02, 4.16]):
+
+| setting | slam | slam_clutter | slam_heavy | all three | CPU ms/step |
+|---|---|---|---|---|---|
+| default | 43.6 / 0.306 | 34.7 / 0.394 | 5.7 / 0.518 | 28.0 / 0.406 | 11.5 |
+| ``jitter = "gaussian"`` | 39.3 / 0.421 | 43.7 / 0.454 | 3.1 / 0.501 | 28.7 / 0.458 | 11.9 |
+| ``likelihood_exponent = 0.5`` | 11.0 / 0.365 | 6.8 / 0.368 | 3.2 / 0.526 | 7.0 / 0.419 | 13.7 |
+| ``likelihood_exponent = 0.25`` | 4.7 / 0.404 | 3.0 / 0.436 | 2.9 / 0.609 | 3.6 / 0.483 | 14.0 |
+
+The kernel does not help (the coalesced map, not the current pose, carries the error);
+tempering brings the NEES to the consistent range at 0.25 but costs ATE, so neither is the
+default (a default must be no worse in ATE on the tuning seeds).
 """
 
 from __future__ import annotations
