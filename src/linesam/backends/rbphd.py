@@ -83,11 +83,13 @@ mean ATE [m]; 95 % interval of a 20-seed mean of chi-square(3): [2.02, 4.16]):
 | default | 43.6 / 0.306 | 34.7 / 0.394 | 5.7 / 0.518 | 28.0 / 0.406 | 11.5 |
 | ``jitter = "gaussian"`` | 39.3 / 0.421 | 43.7 / 0.454 | 3.1 / 0.501 | 28.7 / 0.458 | 11.9 |
 | ``likelihood_exponent = 0.5`` | 11.0 / 0.365 | 6.8 / 0.368 | 3.2 / 0.526 | 7.0 / 0.419 | 13.7 |
+| ``likelihood_exponent = 0.75`` | 22.7 / 0.347 | 19.9 / 0.373 | 5.6 / 0.521 | 16.1 / 0.414 | 14.5 |
 | ``likelihood_exponent = 0.25`` | 4.7 / 0.404 | 3.0 / 0.436 | 2.9 / 0.609 | 3.6 / 0.483 | 14.0 |
 
 The kernel does not help (the coalesced map, not the current pose, carries the error);
-tempering brings the NEES to the consistent range at 0.25 but costs ATE, so neither is the
-default (a default must be no worse in ATE on the tuning seeds).
+tempering brings the NEES to the consistent range at 0.25 but costs ATE at every exponent
+tried, so neither is the default (a default must be no worse in ATE on the tuning seeds). CPU
+times were taken on a loaded machine (``slam_heavy`` alone: 17-22 ms per step).
 """
 
 from __future__ import annotations

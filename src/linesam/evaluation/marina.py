@@ -78,9 +78,14 @@ from linesam.metrics.maps import EvaluationConfig
 #: 3.06 m; so the model error inside the local maps' EKF updates is what hurts here.
 MARINA_BACKEND_DEFAULTS: dict[str, dict] = {
     "phd": {"p_detect": 0.3, "p_survival": 1.0},
-    # rbphd's maps are phd's (per particle): the same settings (with its defaults, p_D 0.99
-    # and survival 0.97, it found 1 wall on sonar seed 1000, aligned ATE 3.74 m vs dr's 3.06)
-    "rbphd": {"p_detect": 0.3, "p_survival": 1.0},
+    # rbphd's maps are phd's (per particle): phd's survival (with its defaults, p_D 0.99 and
+    # survival 0.97, it found 1 wall on sonar seed 1000, aligned ATE 3.74 m vs dr's 3.06) and
+    # half phd's p_D, chosen on tuning sonar seed 100000 (scripts/diag_rbphd_marina_walls.py):
+    # at phd's 0.3 it found 13 walls, 27 ghosts, aligned ATE 3.00 m (the PHD dropped walls
+    # that the pose error made it miss, as phd does with those poses: 12-14 walls); at 0.15
+    # 17 walls, 30 ghosts, 2.09 m. Per-particle occlusion (rbphd's ``occlusion``) made it
+    # worse there: 11 walls, 6.33 m.
+    "rbphd": {"p_detect": 0.15, "p_survival": 1.0},
     "submap": {"join_method": "gnn", "association": {"curvature_inflation": -1.0}}}
 #: the thesis's constant-p_D GM-PHD, run beside ``phd`` for comparison (same settings)
 PHD_CONSTANT = "phd_const_pd"
