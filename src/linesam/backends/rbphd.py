@@ -90,6 +90,13 @@ The kernel does not help (the coalesced map, not the current pose, carries the e
 tempering brings the NEES to the consistent range at 0.25 but costs ATE at every exponent
 tried, so neither is the default (a default must be no worse in ATE on the tuning seeds). CPU
 times were taken on a loaded machine (``slam_heavy`` alone: 17-22 ms per step).
+``likelihood_exponent = 0.25`` scored once on evaluation seeds 1000-1049 (``linesam run
+--preset slam --backends rbphd --seeds 1000-1049 --conditions slam,slam_clutter,slam_heavy``
+with ``[backends.rbphd] likelihood_exponent = 0.25``): mean per-seed NEES 3.22 / 2.76 / 2.70
+(inside [2.36, 3.72], the 95 % interval of a 50-seed mean of chi-square(3)), ATE 0.402 /
+0.447 / 0.553 m, walls 3.62 / 2.76 / 2.28, ghosts 0.62 / 1.42 / 1.48, against the default's
+(docs/results-slam.md, the same seeds) NEES 72.9 / 29.2 / 6.0, ATE 0.450 / 0.380 / 0.469 m,
+walls 3.88 / 3.74 / 3.40, ghosts 0.50 / 0.48 / 0.62.
 """
 
 from __future__ import annotations
