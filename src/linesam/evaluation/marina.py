@@ -83,8 +83,11 @@ MARINA_BACKEND_DEFAULTS: dict[str, dict] = {
     # half phd's p_D, chosen on tuning sonar seed 100000 (scripts/diag_rbphd_marina_walls.py):
     # at phd's 0.3 it found 13 walls, 27 ghosts, aligned ATE 3.00 m (the PHD dropped walls
     # that the pose error made it miss, as phd does with those poses: 12-14 walls); at 0.15
-    # 17 walls, 30 ghosts, 2.09 m. Per-particle occlusion (rbphd's ``occlusion``) made it
-    # worse there: 11 walls, 6.33 m.
+    # 17 walls, 30 ghosts, 2.09 m; on tuning seed 100001 11 walls, 29 ghosts, 2.54 m at 0.3
+    # and 24, 22, 1.76 m at 0.15. Per-particle occlusion (rbphd's ``occlusion``) made it
+    # worse on seed 100000: 11 walls, 6.33 m. Scored once on evaluation seed 1000: worse
+    # there, 18 walls, 32 ghosts, 2.35 m, mean NEES 23.5 at 0.15 against 18, 20, 1.95 m,
+    # 17.4 at 0.3 (the kf with its poses: 19 and 33 walls).
     "rbphd": {"p_detect": 0.15, "p_survival": 1.0},
     "submap": {"join_method": "gnn", "association": {"curvature_inflation": -1.0}}}
 #: the thesis's constant-p_D GM-PHD, run beside ``phd`` for comparison (same settings)
