@@ -16,6 +16,7 @@ from linesam.association.clutter import (
     ClutterModel,
     MOfN,
     TentativeLines,
+    TrackScore,
     detection_probability,
     measurements_to_map,
     pair_costs,
@@ -226,3 +227,127 @@ def test_a_line_seen_once_never_enters_the_map_and_one_seen_twice_does(name):
     est = create(name, {"association": {"method": "clutter", "confirm_hits": 1}}, Context())
     est.step(next(iter(_stream(1, set()))))
     assert len(est.estimate().map.lines) == 3
+
+
+# -- the track score (TrackScore) and the smoothers' held-back detections ----------------------
+
+SCORE = TrackScore.from_rates(0.01, 0.1, 5)
+R1 = np.diag([0.01, np.deg2rad(1.0) ** 2])[None]
+NOSEG = np.full((1, 2, 2), np.nan)
+
+
+def _look(tent: TentativeLines, z, in_view, rule=SCORE, kappa=0.02):
+    z = np.asarray(z, float).reshape(-1, 2)
+    m = len(z)
+    return tent.process(z, np.broadcast_to(R1, (m, 2, 2)).copy(), np.full((m, 2, 2), np.nan),
+                        np.ones(m, bool), np.asarray(in_view, bool), 9.21, rule,
+                        clutter=kappa, birth=1e-3, p_detect=0.9)
+
+
+def test_the_track_score_thresholds_are_walds():
+    assert SCORE.confirm == pytest.approx(np.log(0.9 / 0.01))
+    assert SCORE.drop == pytest.approx(np.log(0.99 / 0.1))
+
+
+def test_a_consistent_line_confirms_on_its_score_and_clutter_does_not():
+    rng = np.random.default_rng(1)
+    tent = TentativeLines()
+    wall = np.array([3.0, 0.2])
+    # first detection: log(p_D beta / kappa), below the confirm threshold
+    assert not _look(tent, wall, []).any()
+    assert tent.score.tolist() == pytest.approx([np.log(0.9 * 1e-3 / 0.02)])
+    # the second, close to the first: log(p_D N(nu; 0, S) / kappa) by hand
+    z2 = wall + np.array([0.01, 0.001])
+    S, nu = 2 * R1[0], z2 - wall
+    gain = (np.log(0.9) - 0.5 * nu @ np.linalg.solve(S, nu) - np.log(2 * np.pi)
+            - 0.5 * np.log(np.linalg.det(S)) - np.log(0.02))
+    before = tent.score[0]
+    confirmed = _look(tent, z2, [True])
+    assert before + gain >= SCORE.confirm and confirmed.tolist() == [True]
+    assert len(tent) == 0 and tent.confirmed == 1
+    # clutter: a line anywhere at each scan, never twice in one place; nothing confirms
+    tent = TentativeLines()
+    for _ in range(30):
+        z = np.array([rng.uniform(0, 15), rng.uniform(-np.pi, np.pi)])
+        assert not _look(tent, z, np.ones(len(tent), bool)).any()
+    assert tent.confirmed == 0 and tent.dropped > 0
+    # M of N would confirm clutter that lands twice in one place; the score with a wide
+    # measurement (kappa large against N(nu; 0, S)) does not
+    for rule, want in ((MOfN(2, 3, 5), True), (SCORE, False)):
+        tent = TentativeLines()
+        _look(tent, wall, [], rule, kappa=5.0)
+        assert _look(tent, wall + [0.2, 0.02], [True], rule, kappa=5.0).tolist() == [want]
+
+
+def test_a_miss_in_view_lowers_the_score_and_out_of_view_changes_nothing():
+    rule = TrackScore.from_rates(0.01, 0.01, 5)  # drop log(99) = 4.595: two misses of 2.303
+    tent = TentativeLines()
+    _look(tent, [3.0, 0.2], [], rule)
+    s0, n = tent.score.copy(), np.zeros((0, 2))
+    _look(tent, n, [False], rule)  # out of view: no look, the score stays
+    assert tent.score.tolist() == s0.tolist() and tent.looks.tolist() == [1]
+    _look(tent, n, [True], rule)  # a miss in view: log(1 - p_D)
+    assert tent.score.tolist() == pytest.approx((s0 + np.log(0.1)).tolist())
+    assert len(tent) == 1
+    _look(tent, n, [True], rule)  # the second: 2 log(0.1) below its peak, beyond the drop
+    assert len(tent) == 0 and tent.dropped == 1 and tent.clutter_hits == 1
+    # with beta = 0.1 (drop log(9.9) = 2.293) one miss in view drops it
+    tent = TentativeLines()
+    _look(tent, [3.0, 0.2], [])
+    _look(tent, n, [True])
+    assert len(tent) == 0
+
+
+@pytest.mark.parametrize("held", [True, False])
+def test_the_smoothers_add_each_held_back_detection_once(held):
+    """Three walls seen from a still vehicle at every step: with the score rule each is held
+    back at its first scan and confirmed at its second. With ``held_back_factors`` every
+    detection of every wall is in exactly one factor (the first scan's three added at the
+    second); without, the first scan's are lost."""
+    from linesam.backends import Context, create
+
+    n_steps = 6
+    cfg = {"association": {"method": "clutter", "tentative_rule": "score"},
+           "held_back_factors": held}
+    est = create("isam2", cfg, Context())
+    for step in _stream(n_steps, set()):
+        est.step(step)
+    assert len(est.estimate().map.lines) == 3
+    rec = est.rec
+    assert est.held_factors == (3 if held else 0)
+    assert est.result().diagnostics["held_back_factors"] == est.held_factors
+    n_meas = sum(len(ids) for _, ids, _, _ in rec.scans)
+    assert n_meas == 3 * n_steps - (0 if held else 3)
+    for k, ids, _, _ in rec.scans:  # one wall once per scan, and each row once
+        assert len(set(ids)) == len(ids)
+        rows = rec.measurement_rows[k]
+        assert sorted(rows.tolist()) == sorted(set(rows.tolist())) and len(rows) == len(ids)
+    assert len({k for k, _, _, _ in rec.scans}) == len(rec.scans)  # one scan entry per pose
+    assert (0 in {k for k, _, _, _ in rec.scans}) == held
+    # the online graph: a prior, the odometry, one factor per scan entry and per held detection
+    # (a held one is its own factor online, one more row of its pose's scan in the record)
+    fg = est.solver.isam.getFactorsUnsafe()
+    n_factors = sum(1 for i in range(fg.size()) if fg.at(i) is not None)
+    assert n_factors == 1 + (n_steps - 1) + len(rec.scans) - (1 if held else 0) + (
+        3 if held else 0)
+    # the record's graph has the online graph's cost at the online estimate
+    from linesam.factors.graph import build_graph
+
+    assert build_graph(rec).error(est.solver.values()) == pytest.approx(
+        fg.error(est.solver.values()), rel=1e-9)
+    assert est.dropped == (0 if held else 3)
+
+
+def test_the_score_rule_in_the_table():
+    c = AssociationConfig.from_mapping({"method": "clutter", "tentative_rule": "score",
+                                        "false_confirm_probability": 1e-3})
+    rule = c.confirm_rule()
+    assert isinstance(rule, TrackScore) and c.tentative_stage()
+    assert rule.confirm == pytest.approx(np.log(0.9 / 1e-3))
+    assert not AssociationConfig().tentative_stage()
+    with pytest.raises(ConfigError, match=r"^a.false_confirm_probability = 0.7 is out of range"):
+        AssociationConfig.from_mapping({"false_confirm_probability": 0.7}, "a")
+    with pytest.raises(ConfigError, match=r"^a.false_drop_probability = 0.0 is out of range"):
+        AssociationConfig.from_mapping({"false_drop_probability": 0.0}, "a")
+    with pytest.raises(ConfigError, match=r"^a.tentative_rule"):
+        AssociationConfig.from_mapping({"tentative_rule": "sprt"}, "a")

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import functools
 from abc import ABC, abstractmethod
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
@@ -58,12 +58,17 @@ class Assignment:
     new-landmark gate of every landmark); an unpaired measurement that is not new is
     :attr:`dropped` (ambiguous: inside some gate but not paired). ``d2`` (M, L): the individual
     squared Mahalanobis distances the association used (masked pairs are infinite).
+    ``held`` (with a tentative stage): per new measurement that confirmed a tentative landmark,
+    that landmark's earlier detections, held back from every estimator until now
+    (:class:`~linesam.association.clutter.Detection`; a smoother may add them as factors on
+    their poses; a filter cannot, and ignores them); empty otherwise.
     """
 
     landmark: NDArray[np.int64]
     new: NDArray[np.bool_]
     d2: NDArray[np.float64]
     gate: float
+    held: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         lm, new, d2 = (_frozen(self.landmark, np.int64), _frozen(self.new, bool),
@@ -85,6 +90,8 @@ class Assignment:
         rows = np.flatnonzero(paired)
         if np.any(~(d2[rows, lm[rows]] <= self.gate)):
             raise ValueError("a pair lies outside the individual gate")
+        if any(not (0 <= i < m and new[i]) for i in self.held):
+            raise ValueError("held detections of a measurement that starts no landmark")
 
     @property
     def pairs(self) -> list[tuple[int, int]]:

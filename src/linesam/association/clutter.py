@@ -160,17 +160,68 @@ def measurements_to_map(pose: NDArray, pose_cov: NDArray, z: NDArray, R: NDArray
 class MOfN:
     """The confirm / drop rule of a tentative line: confirmed at ``hits`` detections within
     ``looks`` looks; dropped when that can no longer happen or after ``max_unseen`` scans
-    without a detection. ``hits = 1``: every line is confirmed at once (no tentative stage)."""
+    without a detection. ``hits = 1``: every line is confirmed at once (no tentative stage).
+    (The track score is kept by :class:`TentativeLines` for every rule; this one ignores it.)"""
 
     hits: int
     looks: int
     max_unseen: int
 
-    def confirmed(self, hits: NDArray) -> NDArray[np.bool_]:
+    def confirmed(self, hits: NDArray, score: NDArray | None = None) -> NDArray[np.bool_]:
         return hits >= self.hits
 
-    def dropped(self, hits: NDArray, looks: NDArray, unseen: NDArray) -> NDArray[np.bool_]:
+    def dropped(self, hits: NDArray, looks: NDArray, unseen: NDArray,
+                score: NDArray | None = None, peak: NDArray | None = None
+                ) -> NDArray[np.bool_]:
         return (looks - hits > self.looks - self.hits) | (unseen > self.max_unseen)
+
+
+@dataclass(frozen=True)
+class TrackScore:
+    """The likelihood-ratio confirm / drop rule of a tentative line (a sequential probability
+    ratio test on its track score, after Blackman and Popoli, *Design and Analysis of Modern
+    Tracking Systems*, 1999, Sec. 6.2; the score is kept by :class:`TentativeLines`).
+
+    The score ``L`` is the log-likelihood ratio of "a line" against "clutter" of the line's
+    detections and misses: ``log(p_D beta / kappa)`` at its first detection, then per look
+    ``log(p_D N(nu; 0, S) / kappa)`` for a detection (``nu``, ``S``: the map-frame innovation
+    of the measurement against the tentative line and its covariance, line covariance plus
+    measurement's), ``log(1 - p_D)`` for a miss in view, nothing out of view. Confirmed when
+    ``L >= confirm``, ``log((1 - beta_err) / alpha)`` for a false-confirm probability
+    ``alpha`` and a false-drop probability ``beta_err``; dropped when ``L`` falls ``drop`` below
+    the highest score it has had (the deletion by score drop; ``drop = log((1 - alpha) /
+    beta_err)``), or after ``max_unseen`` scans without a detection."""
+
+    confirm: float
+    drop: float
+    max_unseen: int
+
+    @classmethod
+    def from_rates(cls, false_confirm: float, false_drop: float, max_unseen: int
+                   ) -> TrackScore:
+        """The thresholds of Wald's test for the error probabilities ``false_confirm``
+        (``alpha``) and ``false_drop`` (``beta_err``)."""
+        return cls(float(np.log((1.0 - false_drop) / false_confirm)),
+                   float(np.log((1.0 - false_confirm) / false_drop)), max_unseen)
+
+    def confirmed(self, hits: NDArray, score: NDArray | None = None) -> NDArray[np.bool_]:
+        return np.asarray(score) >= self.confirm
+
+    def dropped(self, hits: NDArray, looks: NDArray, unseen: NDArray,
+                score: NDArray | None = None, peak: NDArray | None = None
+                ) -> NDArray[np.bool_]:
+        return (np.asarray(score) < np.asarray(peak) - self.drop) | (unseen > self.max_unseen)
+
+
+class Detection(NamedTuple):
+    """A tentative line's detection as measured: the scan's ``stamp`` (the caller's, e.g. the
+    smoother's pose index; -1 unknown), the measurement's ``row`` in its scan, its vehicle-frame
+    line ``z`` (2,) [m, rad] and covariance ``R`` (2, 2)."""
+
+    stamp: int
+    row: int
+    z: NDArray
+    R: NDArray
 
 
 def _extremes(points: NDArray, line: NDArray) -> NDArray:
@@ -184,10 +235,14 @@ def _extremes(points: NDArray, line: NDArray) -> NDArray:
 class TentativeLines:
     """Tentative lines of one map (module docstring), map frame: ``mean`` (T, 2) signed chart,
     ``cov`` (T, 2, 2), ``ends`` (T, 2, 2) the extreme end points of their detections' segments,
-    ``hits``, ``looks`` and ``unseen`` (T,) counters; ``scans`` processed and ``clutter_hits``,
+    ``hits``, ``looks`` and ``unseen`` (T,) counters, ``score`` and ``peak`` (T,) the track
+    score and its highest value so far (:class:`TrackScore`), ``history`` (T lists) the
+    :class:`Detection` of each line's detections; ``scans`` processed and ``clutter_hits``,
     the measurements found to be clutter (the detections of the lines dropped, and those the
     association counts in; for the clutter estimate); ``confirmed`` and
-    ``dropped`` count the lines so far."""
+    ``dropped`` count the lines so far; ``released`` (after :meth:`process`): per measurement
+    that confirmed a line, the line's earlier detections (what a smoother may add as factors
+    on their poses)."""
 
     mean: NDArray = field(default_factory=lambda: np.zeros((0, 2)))
     cov: NDArray = field(default_factory=lambda: np.zeros((0, 2, 2)))
@@ -195,10 +250,14 @@ class TentativeLines:
     hits: NDArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     looks: NDArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     unseen: NDArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    score: NDArray = field(default_factory=lambda: np.zeros(0))
+    peak: NDArray = field(default_factory=lambda: np.zeros(0))
+    history: list[list[Detection]] = field(default_factory=list)
     scans: int = 0
     clutter_hits: int = 0
     confirmed: int = 0
     dropped: int = 0
+    released: dict[int, list[Detection]] = field(default_factory=dict)
 
     def __len__(self) -> int:
         return len(self.mean)
@@ -210,26 +269,39 @@ class TentativeLines:
         return max(rate / (rho_max * 2.0 * np.pi), floor)
 
     def _keep(self, keep: NDArray[np.bool_]) -> None:
-        for name in ("mean", "cov", "ends", "hits", "looks", "unseen"):
+        for name in ("mean", "cov", "ends", "hits", "looks", "unseen", "score", "peak"):
             setattr(self, name, getattr(self, name)[keep])
+        self.history = [h for h, k in zip(self.history, keep, strict=True) if k]
 
     def process(self, z: NDArray, R: NDArray, seg: NDArray, candidates: NDArray[np.bool_],
-                in_view: NDArray[np.bool_], gate2: float, rule: MOfN) -> NDArray[np.bool_]:
+                in_view: NDArray[np.bool_], gate2: float, rule: MOfN | TrackScore, *,
+                clutter: float = CLUTTER_INTENSITY, birth: float = BIRTH_INTENSITY,
+                p_detect: float = P_DETECT, stamp: int = -1,
+                vehicle: tuple[NDArray, NDArray] | None = None) -> NDArray[np.bool_]:
         """One scan: map-frame measurements ``z`` (M, 2), ``R`` (M, 2, 2), segments ``seg``
         (M, 2, 2); ``candidates`` (M,) those that would start a landmark; ``in_view`` (T,)
         the tentative lines in view at this scan. Each candidate detects the tentative line
         of a global nearest-neighbour assignment within ``gate2`` (squared Mahalanobis) or
-        starts one; returns the (M,) candidates whose detection confirmed a line (now removed
-        from the tentative ones, to start a landmark)."""
+        starts one; returns the (M,) candidates whose detection confirmed a line by ``rule``
+        (now removed from the tentative ones, to start a landmark), and sets :attr:`released`.
+        The track score (:class:`TrackScore`) uses the scan's ``clutter`` intensity
+        ``kappa`` and ``birth`` intensity ``beta`` [1 / (m rad)] and ``p_detect``; each
+        detection is kept as a :class:`Detection` with ``stamp`` and, where given, the
+        ``vehicle``-frame ``(z, R)`` of the scan (else the map-frame ones)."""
         from scipy.optimize import linear_sum_assignment
 
         m = len(z)
         out = np.zeros(m, dtype=bool)
+        zv, Rv = vehicle if vehicle is not None else (z, R)
+        kappa = max(float(clutter), 1e-300)
+        view = np.asarray(in_view, bool)[: len(self)]
+        self.released = {}
         self.scans += 1
-        self.looks = self.looks + np.asarray(in_view, bool)[: len(self)]
+        self.looks = self.looks + view
         self.unseen = self.unseen + 1
         idx = np.flatnonzero(candidates)
         hit_by = np.full(len(self), -1, dtype=np.int64)
+        gain = np.where(view, np.log1p(-p_detect), 0.0)  # a miss in view, nothing out of it
         if len(self) and len(idx):
             inn = aligned_innovations(self.mean, self.cov, z[idx], R[idx])
             d2 = np.where(inn.det > 0, map_d2(inn), np.inf)
@@ -238,6 +310,8 @@ class TentativeLines:
             ok = cost[rows, cols] <= gate2
             for r, t in zip(rows[ok], cols[ok], strict=True):
                 hit_by[t] = idx[r]
+                gain[t] = (np.log(p_detect) - 0.5 * d2[r, t] - np.log(2.0 * np.pi)
+                           - 0.5 * np.log(inn.det[r, t]) - np.log(kappa))
                 K = self.cov[t] @ inn.S_inv[r, t]
                 self.mean[t] = self.mean[t] + K @ inn.nu[r, t]
                 self.mean[t, 1] = wrap_angle(self.mean[t, 1])
@@ -247,8 +321,14 @@ class TentativeLines:
                 self.ends[t] = _extremes(np.concatenate([self.ends[t], seg[idx[r]]]),
                                          self.mean[t])
             self.hits = self.hits + (hit_by >= 0)
-            self.looks = self.looks + ((hit_by >= 0) & ~np.asarray(in_view, bool)[: len(self)])
+            self.looks = self.looks + ((hit_by >= 0) & ~view)
             self.unseen = np.where(hit_by >= 0, 0, self.unseen)
+        self.score = self.score + gain
+        self.peak = np.maximum(self.peak, self.score)
+        past = [list(h) for h in self.history]  # the detections before this scan
+        for t in np.flatnonzero(hit_by >= 0):
+            i = int(hit_by[t])
+            self.history[t].append(Detection(stamp, i, zv[i].copy(), Rv[i].copy()))
         fresh = np.setdiff1d(idx, hit_by[hit_by >= 0])
         if len(fresh):
             self.mean = np.concatenate([self.mean, z[fresh]])
@@ -258,13 +338,20 @@ class TentativeLines:
             self.hits = np.concatenate([self.hits, one])
             self.looks = np.concatenate([self.looks, one])
             self.unseen = np.concatenate([self.unseen, 0 * one])
+            first = np.full(len(fresh), np.log(p_detect) + np.log(max(birth, 1e-300))
+                            - np.log(kappa))
+            self.score = np.concatenate([self.score, first])
+            self.peak = np.concatenate([self.peak, first])
+            self.history += [[Detection(stamp, int(i), zv[i].copy(), Rv[i].copy())]
+                             for i in fresh]
+            past += [[] for _ in fresh]
             hit_by = np.concatenate([hit_by, fresh])
-        done = rule.confirmed(self.hits) & (hit_by >= 0)
+        done = rule.confirmed(self.hits, self.score) & (hit_by >= 0)
         out[hit_by[done]] = True
-        gone = ~done & rule.dropped(self.hits, self.looks, self.unseen)
+        self.released = {int(hit_by[t]): past[t] for t in np.flatnonzero(done)}
+        gone = ~done & rule.dropped(self.hits, self.looks, self.unseen, self.score, self.peak)
         self.clutter_hits += int(self.hits[gone].sum())
         self.confirmed += int(done.sum())
         self.dropped += int(gone.sum())
         self._keep(~(done | gone))
         return out
-

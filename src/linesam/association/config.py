@@ -52,6 +52,11 @@ class AssociationConfig(ConfigSection):
     scans without a detection; a detection is a measurement within the
     ``tentative_gate_probability`` gate (2 dof) of the line. 0 for M or N: the method's
     default, :data:`CLUTTER_CONFIRM` for "clutter" and 1 (no tentative stage) for the others.
+    ``tentative_rule = "score"`` replaces M of N by the track score's sequential test
+    (:class:`~linesam.association.clutter.TrackScore`): confirmed at a score of
+    ``log((1 - beta) / alpha)``, dropped ``log((1 - alpha) / beta)`` below its peak, with
+    ``alpha = false_confirm_probability`` and ``beta = false_drop_probability`` (each in
+    ``(0, 0.5]``).
 
     "clutter" is opt-in: on the evaluation seeds 1000-1049 (50 steps, every pose back-end) it
     cut the mean final ghost lines of ``slam_clutter`` from 63-79 to 1.3-1.4 and of
@@ -77,6 +82,9 @@ class AssociationConfig(ConfigSection):
     confirm_looks: Annotated[int, Range(0, 1000)] = 0
     tentative_max_unseen: Annotated[int, Range(1, 100000)] = 5
     tentative_gate_probability: Annotated[float, Range(0.5, 1 - 1e-12)] = 0.99
+    tentative_rule: Literal["m_of_n", "score"] = "m_of_n"
+    false_confirm_probability: Annotated[float, Range(1e-12, 0.5)] = 0.01
+    false_drop_probability: Annotated[float, Range(1e-12, 0.5)] = 0.1
 
     @classmethod
     def from_mapping(cls, data: Any = None, where: str = "") -> Self:
@@ -103,6 +111,18 @@ class AssociationConfig(ConfigSection):
         m = self.confirm_hits or dm
         return m, self.confirm_looks or max(dn, m)
 
-    def confirm_rule(self) -> clutter.MOfN:
+    def confirm_rule(self) -> clutter.MOfN | clutter.TrackScore:
+        """The tentative stage's rule: M of N, or the track score's test (``tentative_rule =
+        "score"``, thresholds from ``false_confirm_probability`` and
+        ``false_drop_probability``)."""
+        if self.tentative_rule == "score":
+            return clutter.TrackScore.from_rates(self.false_confirm_probability,
+                                                 self.false_drop_probability,
+                                                 self.tentative_max_unseen)
         m, n = self.confirm_rule_counts()
         return clutter.MOfN(m, n, self.tentative_max_unseen)
+
+    def tentative_stage(self) -> bool:
+        """Whether new lines are held as tentative (the score rule, or M above 1)."""
+        rule = self.confirm_rule()
+        return isinstance(rule, clutter.TrackScore) or rule.hits > 1

@@ -187,6 +187,7 @@ class Scene(NamedTuple):
     R: NDArray
     segments: NDArray
     view: object | None
+    stamp: int = -1
 
 
 def clutter_model(cfg: SLAMAssociationConfig, scene: Scene, n_columns: int) -> ClutterModel:
@@ -225,10 +226,12 @@ def associate_scan(hyp: Hypotheses, cfg: SLAMAssociationConfig, heading_var: flo
     :func:`clutter_model`, and a measured line not in view of the sonar (its segment, or its
     chord within range where the segment is unknown, in the vehicle frame:
     :func:`~linesam.association.clutter.detection_probability`) is clutter; with a tentative
-    stage (``cfg.confirm_rule()``, M > 1) a
+    stage (``cfg.tentative_stage()``: M > 1, or the track score) a
     measurement that would start a landmark feeds the map's tentative lines
     (:class:`~linesam.association.clutter.TentativeLines`, in ``scene.extents.tentative``)
-    and is new only when it confirms one; the others are dropped (held back)."""
+    and is new only when it confirms one; the others are dropped (held back). The
+    assignment's ``held`` gives each confirming measurement the line's earlier detections
+    (stamped with ``scene.stamp``)."""
     limit = cfg.unanchored_birth_max_heading_std
     births = not (limit > 0 and heading_var > np.deg2rad(limit) ** 2)
     visible = None
@@ -240,8 +243,8 @@ def associate_scan(hyp: Hypotheses, cfg: SLAMAssociationConfig, heading_var: flo
         hyp = dataclasses.replace(hyp, d2=np.where(visible[:, None], hyp.d2, np.inf),
                                   clutter=clutter_model(cfg, scene, hyp.d2.shape[1]))
     asg = associator(cfg.method).associate(hyp, cfg.reject_ambiguous, births)
-    rule = cfg.confirm_rule()
-    if scene is None or (rule.hits <= 1 and visible is None):
+    tentative = cfg.tentative_stage()
+    if scene is None or (not tentative and visible is None):
         return asg
     tent = scene.extents.tentative
     if visible is not None:
@@ -252,8 +255,11 @@ def associate_scan(hyp: Hypotheses, cfg: SLAMAssociationConfig, heading_var: flo
     in_view = detection_probability(tent.mean, tent.ends, scene.pose, scene.view, 1.0, 0.0,
                                     cfg.min_visible_length) > 0.5
     confirmed = tent.process(z_m, R_m, seg_m, asg.new, in_view,
-                             gate(cfg.tentative_gate_probability, 2), rule)
-    return Assignment(asg.landmark, confirmed, asg.d2, asg.gate)
+                             gate(cfg.tentative_gate_probability, 2), cfg.confirm_rule(),
+                             clutter=clutter_intensity(cfg, tent), birth=cfg.birth_intensity,
+                             p_detect=cfg.p_detect, stamp=scene.stamp,
+                             vehicle=(scene.z, scene.R))
+    return Assignment(asg.landmark, confirmed, asg.d2, asg.gate, tent.released)
 
 
 def _pair_blocks(var: NDArray, JJ: NDArray, n_lines: int) -> NDArray:

@@ -35,6 +35,11 @@ class SmootherConfig(SLAMConfig):
       that many poses, tied to the last one with :data:`~linesam.backends.smoothers.solvers.
       COPY_FRACTION` of its marginal covariance; 0: one variable per line. Keeps the step time
       nearly flat with the run's length (§2.2, §2.3).
+    * ``held_back_factors``: with a tentative stage in the association (``[backends.NAME.
+      association]``, :mod:`linesam.association.clutter`), a line confirmed at a scan gets a
+      factor for each of its earlier detections, on the pose that made it (they were held back
+      while the line was tentative and are in no other factor); false: the line starts from the
+      confirming measurement alone, as in the filters.
     * ``lines_last``: full iSAM2 orders every line's current variable and the new pose last in
       every update and re-eliminates the lines already there, so the step's joint query stays at
       the root clique; false: GTSAM's ordering (§2.5).
@@ -150,6 +155,7 @@ class SmootherConfig(SLAMConfig):
     circle_check_steps: Annotated[int, Range(1, 10_000_000)] = 25
     circle_prior_inflation: Annotated[float, Range(1.0, 1e12), Tunable(1.0, 100.0, "log")] = 4.0
     hypotheses: Annotated[int, Range(1, 16)] = 1
+    held_back_factors: bool = True
     hypothesis_heading_std_deg: Annotated[float, Range(0.0, 180.0)] = 15.0
     hypothesis_separation_deg: Annotated[float, Range(0.0, 180.0)] = 20.0
     hypothesis_prune: Annotated[float, Range(0.0, 1e9)] = 20.0

@@ -113,6 +113,8 @@ class _LineSmoother(Estimator):
         self._nis: tuple[float | None, int] = (None, 0)
         self._step = -1
         self.dropped = 0
+        self.held_factors = 0  # detections held back while tentative, added at confirmation
+        self._held: list[tuple[int, int, int, NDArray, NDArray]] = []  # (pose, row, line, z, R)
         self.alive = np.zeros(0, dtype=bool)  # lines not merged into another
         self._together = np.zeros((0, 0), dtype=bool)  # measured in one scan
         self.merged: list[tuple[int, int, int, float]] = []  # (step, kept, merged, d2)
@@ -262,6 +264,8 @@ class _LineSmoother(Estimator):
         self._view = step.view  # the clutter model's field of view (association only)
         Rj = scan_covariance(step)
         ids, keep, on_circles, model_error = self._associate(pred, P_pred, z, R, Rj, vals)
+        for held in self._held:
+            self._add_held(*held, graph)
         for c in sorted({c for _, c in on_circles}):
             rows = [i for i, cc in on_circles if cc == c]
             mids = self._segments[rows].mean(axis=1)
@@ -305,11 +309,12 @@ class _LineSmoother(Estimator):
                                 and self.solver.active(L(j))) for j in range(n)], dtype=bool)
         a = associate_scan(pred, P_pred, z, R, R_joint, self._segments, self.lines, usable,
                            self.circles, self.circle_extent, self.extents,
-                           self.config.association, self._view)
+                           self.config.association, self._view, self.n_poses)
         self._observed = a.check.observed  # for the extents, once the lines are solved
         self._nis = a.nis
         on_circles = [(int(i), int(a.circle[i])) for i in np.flatnonzero(a.circle >= 0)]
         ids, keep, born = [], np.zeros(len(z), dtype=bool), []
+        self._held = []
         for i in range(len(z)):
             if a.line[i] >= 0:
                 ids.append(int(a.line[i]))
@@ -317,6 +322,10 @@ class _LineSmoother(Estimator):
                 j = self._new_line(pred, z[i], vals)
                 born.append((i, j))
                 ids.append(j)
+                if self.config.held_back_factors:
+                    self._held += [(d.stamp, d.row, j, d.z, d.R) for d in a.held.get(i, [])
+                                   if 0 <= d.stamp < self.n_poses
+                                   and self.solver.active(X(d.stamp))]
             else:
                 continue
             keep[i] = True
@@ -325,6 +334,39 @@ class _LineSmoother(Estimator):
         self.dropped += int((~keep).sum()) - len(on_circles)
         self.extents.record_splits(born, a.gated, a.check)
         return ids, keep, on_circles, a.model_error
+
+    def _add_held(self, k: int, row: int, j: int, z: NDArray, R: NDArray, graph) -> None:
+        """A detection of line ``j`` held back while it was tentative (pose ``k``, the
+        measurement's ``row`` in its step, vehicle-frame ``z`` (2,), ``R`` (2, 2)): one factor
+        in ``graph``, and in the record one more measurement of pose ``k``'s scan (a scan of its
+        own where ``k`` kept none; its joint covariance, where it has one, grows by the block
+        ``R``: the held detection's correlation with the scan's other lines is not kept)."""
+        if self.config.robust == "none":
+            graph.add(scan_factor(X(k), self.solver.line_keys([j]), z[None], R[None]))
+        else:
+            for f in line_factors(X(k), self.solver.line_keys([j]), z[None], R[None],
+                                  self.config.robust, self.config.robust_k):
+                graph.add(f)
+        scans = self.rec.scans
+        at = next((s for s in range(len(scans) - 1, -1, -1) if scans[s][0] <= k), -1)
+        if at >= 0 and scans[at][0] == k:
+            _, ids, zs, Rs = scans[at]
+            scans[at] = (k, [*ids, j], np.vstack([zs, z[None]]), np.concatenate([Rs, R[None]]))
+            if k in self.rec.scan_covs:
+                Rj = self.rec.scan_covs[k]
+                grown_cov = np.zeros((len(Rj) + 2,) * 2)
+                grown_cov[:-2, :-2], grown_cov[-2:, -2:] = Rj, R
+                self.rec.scan_covs[k] = grown_cov
+            if k in self.rec.model_errors:
+                self.rec.model_errors[k] = np.concatenate([self.rec.model_errors[k],
+                                                           np.zeros((1, 2, 2))])
+        else:
+            scans.insert(at + 1, (k, [j], z[None].copy(), R[None].copy()))
+        rows = self.rec.measurement_rows
+        rows[k] = np.append(rows.get(k, np.zeros(0, dtype=np.int64)), row).astype(np.int64)
+        self._n_measured[j] += 1
+        self.held_factors += 1
+        self.dropped -= 1  # counted as dropped at its scan; it is used now
 
     def _new_line(self, pred: NDArray, z: NDArray, vals) -> int:
         """Start line ``n_lines`` from measurement ``z`` at the predicted pose (through ``g``,
@@ -509,6 +551,7 @@ class _LineSmoother(Estimator):
             r.diagnostics["hypotheses_note"] = ("one hypothesis: the fixed-lag smoother "
                                                 "cannot copy its state (full iSAM2 can)")
         r.diagnostics["online_merges"] = len(self.merged)
+        r.diagnostics["held_back_factors"] = self.held_factors
         if self.config.circle_landmarks and not self._circles_on:
             r.diagnostics["circle_note"] = ("no circle landmarks: the fixed-lag smoother "
                                             "cannot hold them (full iSAM2 can)")

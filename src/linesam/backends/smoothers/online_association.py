@@ -23,7 +23,7 @@ one scan) and the joint distances are those of the mixed (pose, lines, circles) 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -52,7 +52,9 @@ class ScanAssociation:
     (m, 2, 2): the curvature model error of each measurement's line pairing, added to its
     factor's noise (zero where none); ``gated`` (m, n): within the association gate of each
     usable line; ``check``: the scan's extent check (for :meth:`Extents.record_splits` and,
-    once the lines are solved, :meth:`Extents.widen`)."""
+    once the lines are solved, :meth:`Extents.widen`); ``held``: per ``new`` measurement that
+    confirmed a tentative line, that line's earlier detections
+    (:class:`~linesam.association.clutter.Detection`, stamped with their pose index)."""
 
     line: NDArray[np.int64]
     circle: NDArray[np.int64]
@@ -61,17 +63,20 @@ class ScanAssociation:
     model_error: NDArray[np.float64]
     gated: NDArray[np.bool_]
     check: ExtentCheck
+    held: dict = field(default_factory=dict)
 
 
 def associate_scan(pred: NDArray, P_pred: NDArray, z: NDArray, R: NDArray,
                    R_joint: NDArray | None, segments: NDArray, lines: NDArray,
                    usable: NDArray, circles: NDArray, circle_extent: BearingExtent,
-                   extents: Extents, cfg: SLAMAssociationConfig, view=None) -> ScanAssociation:
+                   extents: Extents, cfg: SLAMAssociationConfig, view=None, stamp: int = -1
+                   ) -> ScanAssociation:
     """Associate the scan ``z``, ``R`` (``R_joint``, its ``segments``) with the lines and
     circles at the predicted pose ``pred`` (see the module docstring). ``usable`` (n,): the
     lines that may take a measurement (not merged, not taken over by a circle, not
     marginalised); ``view``: the step's sonar view (the clutter model's field of view;
-    ``None``: every line in view). With a tentative stage (``cfg.confirm_rule()``) a
+    ``None``: every line in view); ``stamp``: the scan's pose index (what the tentative lines'
+    detections are stamped with). With a tentative stage (``cfg.tentative_stage()``) a
     measurement is ``new`` only when it confirms a tentative line
     (:func:`~linesam.backends.slam_association.associate_scan`): an unconfirmed one adds no
     factor and starts no line."""
@@ -106,7 +111,7 @@ def associate_scan(pred: NDArray, P_pred: NDArray, z: NDArray, R: NDArray,
                          hyp.gate_probability, hyp.new_landmark_probability, joint_model,
                          hyp.model, stacked.cov, log_det)
     asg = assign(hyp, cfg, heading_var, Scene(pred, P_all[:3, :3], np.asarray(lines, float),
-                                              extents, z, R, segments, view))
+                                              extents, z, R, segments, view, stamp))
     pairs = asg.pairs
     nis: tuple[float | None, int] = (None, 0)
     if pairs:
@@ -126,7 +131,7 @@ def associate_scan(pred: NDArray, P_pred: NDArray, z: NDArray, R: NDArray,
         err[i_] = model_error[i_, j_]
         if update_error is not None:
             err[i_] += update_error[i_, j_]
-    return ScanAssociation(line, circle, asg.new.copy(), nis, err, gated, check)
+    return ScanAssociation(line, circle, asg.new.copy(), nis, err, gated, check, asg.held)
 
 
 class _Stacked:
