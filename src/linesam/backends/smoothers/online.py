@@ -393,6 +393,9 @@ class _LineSmoother(Estimator):
             return
         taking = np.flatnonzero(self.alive & ~self.retired
                                 & (self._n_measured >= CIRCLE_ABSORB_MEASUREMENTS))
+        # lines born at this step have no estimate yet (they join at its refresh); with held
+        # back factors a line can be born with enough measurements
+        taking = taking[taking < len(self.lines)]
         for c in range(len(self.circles)):  # lines of a known circle's wall born since
             ok = tangent_to(self.circles[c], self.circle_covs[c], self.circle_inside[c],
                             self.lines[taking], self.line_covs[taking],
