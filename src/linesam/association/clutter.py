@@ -242,7 +242,7 @@ class TentativeLines:
     association counts in; for the clutter estimate); ``confirmed`` and
     ``dropped`` count the lines so far; ``released`` (after :meth:`process`): per measurement
     that confirmed a line, the line's earlier detections (what a smoother may add as factors
-    on their poses)."""
+    on their poses), and ``discarded``, the detections of each line dropped (diagnostics)."""
 
     mean: NDArray = field(default_factory=lambda: np.zeros((0, 2)))
     cov: NDArray = field(default_factory=lambda: np.zeros((0, 2, 2)))
@@ -258,6 +258,7 @@ class TentativeLines:
     confirmed: int = 0
     dropped: int = 0
     released: dict[int, list[Detection]] = field(default_factory=dict)
+    discarded: list[list[Detection]] = field(default_factory=list)
 
     def __len__(self) -> int:
         return len(self.mean)
@@ -295,7 +296,7 @@ class TentativeLines:
         zv, Rv = vehicle if vehicle is not None else (z, R)
         kappa = max(float(clutter), 1e-300)
         view = np.asarray(in_view, bool)[: len(self)]
-        self.released = {}
+        self.released, self.discarded = {}, []
         self.scans += 1
         self.looks = self.looks + view
         self.unseen = self.unseen + 1
@@ -350,6 +351,7 @@ class TentativeLines:
         out[hit_by[done]] = True
         self.released = {int(hit_by[t]): past[t] for t in np.flatnonzero(done)}
         gone = ~done & rule.dropped(self.hits, self.looks, self.unseen, self.score, self.peak)
+        self.discarded = [self.history[t] for t in np.flatnonzero(gone)]
         self.clutter_hits += int(self.hits[gone].sum())
         self.confirmed += int(done.sum())
         self.dropped += int(gone.sum())
