@@ -1,5 +1,6 @@
 """Clutter-aware association: each measurement's hypotheses weighed by their likelihoods, and
-tentative landmarks confirmed after M detections in N looks (the initiator / deleter pattern).
+tentative landmarks confirmed after M detections in N looks or by their track score (the
+initiator / deleter pattern).
 
 **Hypotheses and their weights.** A scan's measurement ``z_i`` (vehicle frame, ``(rho, theta)``
 [m, rad]) is either a detection of landmark ``j``, with density ``p_D,j N(nu_ij; 0, S_ij)``
@@ -33,9 +34,15 @@ above) and confirmed at its ``M``-th detection within ``N`` looks: only then doe
 measurement that confirmed it start a landmark in the estimator (the filters' state, the
 smoother's graph, through :attr:`Assignment.new`); until then it is not in the map, corrects no
 pose and adds no factor. It is dropped when ``M`` detections can no longer be reached within
-``N`` looks, or after ``max_unseen`` scans without a detection. Its earlier detections are not
-used again (the landmark starts from the confirming measurement alone): no information is
-counted twice.
+``N`` looks, or after ``max_unseen`` scans without a detection. Instead of M of N, the track
+score (:class:`TrackScore`, ``tentative_rule = "score"``): a sequential probability ratio test
+on the log-likelihood ratio of the line's detections and misses (line against clutter), so that
+a line is confirmed by how consistent its detections are, not only by their count. The
+filters start the landmark from the confirming measurement alone: its earlier detections are
+not used (a filter cannot apply a past measurement to a past pose); the smoothers can, and add
+them as factors on the poses that made them (:attr:`~linesam.association.base.Assignment.held`,
+``[backends.isam2] held_back_factors``). Each detection enters one estimator once: no
+information is counted twice.
 
 **Clutter intensity.** Fixed (``clutter_intensity`` [1 / (m rad)]) or ``"estimate"``: the
 running mean per scan of the measurements known to be clutter (the detections of dropped
