@@ -343,8 +343,14 @@ def test_the_score_rule_in_the_table():
                                         "false_confirm_probability": 1e-3})
     rule = c.confirm_rule()
     assert isinstance(rule, TrackScore) and c.tentative_stage()
-    assert rule.confirm == pytest.approx(np.log(0.9 / 1e-3))
+    assert rule.confirm == pytest.approx(np.log(0.99 / 1e-3))  # beta: the default 0.01
     assert not AssociationConfig().tentative_stage()
+    # "auto": the score for "clutter" unless M or N is given; M of N (M = 1) for the others
+    assert AssociationConfig.from_mapping({"method": "clutter"}).rule_name() == "score"
+    assert AssociationConfig.from_mapping({"method": "clutter", "confirm_hits": 2}
+                                          ).rule_name() == "m_of_n"
+    assert AssociationConfig.from_mapping({"method": "gnn"}).rule_name() == "m_of_n"
+    assert not AssociationConfig.from_mapping({"method": "jcbb"}).tentative_stage()
     with pytest.raises(ConfigError, match=r"^a.false_confirm_probability = 0.7 is out of range"):
         AssociationConfig.from_mapping({"false_confirm_probability": 0.7}, "a")
     with pytest.raises(ConfigError, match=r"^a.false_drop_probability = 0.0 is out of range"):

@@ -29,6 +29,16 @@ Method = Literal[tuple(available())]  # type: ignore[valid-type]
 #: p_detect_outside, the priors and gates are stated model values.
 CLUTTER_CONFIRM = (2, 3)
 
+#: ``(alpha, beta)`` of the track score's test (``tentative_rule = "score"``, the "clutter"
+#: method's default rule), chosen on tuning seeds only (``linesam run --preset slam --backends
+#: ekf,isam2 --conditions slam,slam_no_arc,slam_clutter,slam_heavy``, the seeds from 100000 on
+#: that all three candidates finished, 100000-100006): alpha 0.1 / 0.01 / 0.01 with beta 0.01 /
+#: 0.01 / 0.1, ekf mean ATE slam 0.318 / 0.463 / 0.463 m (M of N 2 of 3: 0.308), slam_no_arc
+#: 0.305 / 0.355 / 0.355 (0.305), slam_clutter 0.275 / 0.353 / 0.353 (0.281), slam_heavy
+#: 0.675 / 0.639 / 0.646 (0.529); ghosts slam_clutter 0.0 / 0.4 / 0.4 (1.0), slam_heavy 1.3 /
+#: 0.9 / 1.0 (7.7). alpha 0.01 needs a third detection of most walls even without clutter.
+CLUTTER_SCORE_RATES = (0.1, 0.01)
+
 
 @dataclass(frozen=True)
 class AssociationConfig(ConfigSection):
@@ -52,7 +62,9 @@ class AssociationConfig(ConfigSection):
     scans without a detection; a detection is a measurement within the
     ``tentative_gate_probability`` gate (2 dof) of the line. 0 for M or N: the method's
     default, :data:`CLUTTER_CONFIRM` for "clutter" and 1 (no tentative stage) for the others.
-    ``tentative_rule = "score"`` replaces M of N by the track score's sequential test
+    ``tentative_rule``: "auto" (the default) is "score" for "clutter" unless ``confirm_hits``
+    or ``confirm_looks`` is set, "m_of_n" otherwise; "score" replaces M of N by the track
+    score's sequential test
     (:class:`~linesam.association.clutter.TrackScore`): confirmed at a score of
     ``log((1 - beta) / alpha)``, dropped ``log((1 - alpha) / beta)`` below its peak, with
     ``alpha = false_confirm_probability`` and ``beta = false_drop_probability`` (each in
@@ -82,9 +94,9 @@ class AssociationConfig(ConfigSection):
     confirm_looks: Annotated[int, Range(0, 1000)] = 0
     tentative_max_unseen: Annotated[int, Range(1, 100000)] = 5
     tentative_gate_probability: Annotated[float, Range(0.5, 1 - 1e-12)] = 0.99
-    tentative_rule: Literal["m_of_n", "score"] = "m_of_n"
-    false_confirm_probability: Annotated[float, Range(1e-12, 0.5)] = 0.01
-    false_drop_probability: Annotated[float, Range(1e-12, 0.5)] = 0.1
+    tentative_rule: Literal["auto", "m_of_n", "score"] = "auto"
+    false_confirm_probability: Annotated[float, Range(1e-12, 0.5)] = CLUTTER_SCORE_RATES[0]
+    false_drop_probability: Annotated[float, Range(1e-12, 0.5)] = CLUTTER_SCORE_RATES[1]
 
     @classmethod
     def from_mapping(cls, data: Any = None, where: str = "") -> Self:
@@ -115,12 +127,19 @@ class AssociationConfig(ConfigSection):
         """The tentative stage's rule: M of N, or the track score's test (``tentative_rule =
         "score"``, thresholds from ``false_confirm_probability`` and
         ``false_drop_probability``)."""
-        if self.tentative_rule == "score":
+        if self.rule_name() == "score":
             return clutter.TrackScore.from_rates(self.false_confirm_probability,
                                                  self.false_drop_probability,
                                                  self.tentative_max_unseen)
         m, n = self.confirm_rule_counts()
         return clutter.MOfN(m, n, self.tentative_max_unseen)
+
+    def rule_name(self) -> str:
+        """``tentative_rule`` with "auto" resolved (see the class docstring)."""
+        if self.tentative_rule != "auto":
+            return self.tentative_rule
+        counts_set = self.confirm_hits or self.confirm_looks
+        return "score" if self.method == "clutter" and not counts_set else "m_of_n"
 
     def tentative_stage(self) -> bool:
         """Whether new lines are held as tentative (the score rule, or M above 1)."""
