@@ -39,7 +39,11 @@ class SmootherConfig(SLAMConfig):
       association]``, :mod:`linesam.association.clutter`), a line confirmed at a scan gets a
       factor for each of its earlier detections, on the pose that made it (they were held back
       while the line was tentative and are in no other factor); false: the line starts from the
-      confirming measurement alone, as in the filters.
+      confirming measurement alone, as in the filters. On by default (it acts only with a
+      tentative stage), chosen on tuning seeds only: isam2, ``tentative_rule = "score"`` with
+      alpha 0.01 / beta 0.1, seeds 100000-100017, on / off mean final ATE slam 0.268 / 0.346 m,
+      slam_no_arc 0.271 / 0.303, slam_clutter 0.469 / 0.291 (worse: mean NEES 11.4 / 3.2),
+      slam_heavy 0.480 / 0.514.
     * ``lines_last``: full iSAM2 orders every line's current variable and the new pose last in
       every update and re-eliminates the lines already there, so the step's joint query stays at
       the root clique; false: GTSAM's ordering (§2.5).
