@@ -357,3 +357,21 @@ def test_the_score_rule_in_the_table():
         AssociationConfig.from_mapping({"false_drop_probability": 0.0}, "a")
     with pytest.raises(ConfigError, match=r"^a.tentative_rule"):
         AssociationConfig.from_mapping({"tentative_rule": "sprt"}, "a")
+
+
+def test_a_line_born_with_its_held_back_detections_survives_the_circle_search():
+    """A strict confirm threshold: each wall is confirmed at its third detection or later, so
+    it is born with at least three measurements (enough for a circle to take it); the circle
+    search at that very step must skip it (it has no estimate until the step's refresh; it
+    raised an IndexError)."""
+    from linesam.backends import Context, create
+
+    cfg = {"association": {"method": "clutter", "false_confirm_probability": 1e-6},
+           "circle_check_steps": 1}
+    est = create("isam2", cfg, Context())
+    n_steps = 8
+    for step in _stream(n_steps, set()):
+        est.step(step)
+    assert len(est.estimate().map.lines) == 3
+    assert est.held_factors >= 6 and est._n_measured.min() >= 3
+    assert sum(len(ids) for _, ids, _, _ in est.rec.scans) == 3 * n_steps
