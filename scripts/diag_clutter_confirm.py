@@ -72,7 +72,7 @@ def main() -> None:
     cfg = ExperimentConfig.load(a.config, "slam")
     for cond in a.conditions.split(","):
         comp, fate, walls_missed = Counter(), Counter(), Counter()
-        n_found, n_ghost, n_runs, n_conf, n_det = 0, 0, 0, [], []
+        n_found, n_ghost, n_runs, n_conf, n_det, ghost_dh = 0, 0, 0, [], [], []
         for seed in parse_seeds(a.seeds):
             sc = make_arena(cfg.arena_for(cond), np.random.SeedSequence(seed))
             rec = Recorder()
@@ -92,12 +92,18 @@ def main() -> None:
             n_ghost += score.spurious
             # the k-th confirmed line is the k-th landmark born (no merge in these runs)
             status = dict(zip(e.map.ids.tolist(), score.status, strict=True))
+            numbers = [lm.index for lm in sc.truth.landmarks]
+            D = sc.truth.distance_matrix(e.map.lines, cfg.evaluation.h)
+            row = {int(i): n for n, i in enumerate(e.map.ids.tolist())}
             for k, dets in enumerate(rec.confirmed):
                 ids = [int(truth[s][r]) for s, r in dets]
                 c = kind(ids)
                 comp[c] += 1
                 fate[(c, status.get(k, "gone"))] += 1
                 n_conf.append(len(dets))
+                if c == "one wall" and status.get(k) == GHOST:  # why a wall's line is a ghost
+                    d = float(D[row[k], numbers.index(ids[0])])
+                    ghost_dh.append(d)
             for dets in rec.dropped:
                 n_det.append(len(dets))
             confirmed_walls = {int(truth[s][r]) for dets in rec.confirmed for s, r in dets}
@@ -120,6 +126,11 @@ def main() -> None:
         only = sum(v for (c, s), v in fate.items() if s == GHOST and c == "clutter only")
         print(f"  ghosts at the end (per run): {ghosts / n_runs:.2f}, of which from clutter "
               f"only {only / n_runs:.2f}")
+        far = sum(d > cfg.evaluation.match_threshold for d in ghost_dh)
+        print(f"  lines of one wall's detections that end as ghosts: {len(ghost_dh)}, d_h to "
+              f"their wall median {np.median(ghost_dh) if ghost_dh else float('nan'):.2f} m; "
+              f"{far} beyond the {cfg.evaluation.match_threshold} m match threshold, "
+              f"{len(ghost_dh) - far} within it (their observed extent misses the wall)")
         print("  walls seen and not found (per run): "
               + ", ".join(f"{k} {v / n_runs:.2f}" for k, v in walls_missed.items()))
 
