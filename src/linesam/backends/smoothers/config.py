@@ -35,6 +35,15 @@ class SmootherConfig(SLAMConfig):
       that many poses, tied to the last one with :data:`~linesam.backends.smoothers.solvers.
       COPY_FRACTION` of its marginal covariance; 0: one variable per line. Keeps the step time
       nearly flat with the run's length (§2.2, §2.3).
+    * ``held_back_factors``: with a tentative stage in the association (``[backends.NAME.
+      association]``, :mod:`linesam.association.clutter`), a line confirmed at a scan gets a
+      factor for each of its earlier detections, on the pose that made it (they were held back
+      while the line was tentative and are in no other factor); false: the line starts from the
+      confirming measurement alone, as in the filters. On by default (it acts only with a
+      tentative stage), chosen on tuning seeds only: isam2, ``tentative_rule = "score"`` with
+      alpha 0.01 / beta 0.1, seeds 100000-100017, on / off mean final ATE slam 0.268 / 0.346 m,
+      slam_no_arc 0.271 / 0.303, slam_clutter 0.469 / 0.291 (worse: mean NEES 11.4 / 3.2),
+      slam_heavy 0.480 / 0.514.
     * ``lines_last``: full iSAM2 orders every line's current variable and the new pose last in
       every update and re-eliminates the lines already there, so the step's joint query stays at
       the root clique; false: GTSAM's ordering (§2.5).
@@ -161,6 +170,7 @@ class SmootherConfig(SLAMConfig):
     circle_check_steps: Annotated[int, Range(1, 10_000_000)] = 25
     circle_prior_inflation: Annotated[float, Range(1.0, 1e12), Tunable(1.0, 100.0, "log")] = 4.0
     hypotheses: Annotated[int, Range(1, 16)] = 1
+    held_back_factors: bool = True
     hypothesis_heading_std_deg: Annotated[float, Range(0.0, 180.0)] = 15.0
     hypothesis_separation_deg: Annotated[float, Range(0.0, 180.0)] = 20.0
     hypothesis_prune: Annotated[float, Range(0.0, 1e9)] = 20.0
