@@ -37,8 +37,9 @@ ROOT = Path(__file__).resolve().parents[1]
 DOCS: dict[str, list[tuple[list[str], str]]] = {
     "arena": [(["run", "--seeds", "0-19"], "")],
     "slam": [(["run", "--preset", "slam", "--seeds", "1000-1049"], "slam_")],
-    # issue 25: the clutter-aware association (docs/slam-clutter.toml, chosen on tuning seeds
-    # 100000-100029) on the slam preset's conditions with and without clutter
+    # issue 25: the clutter-aware association (docs/slam-clutter.toml, its track-score thresholds
+    # chosen on tuning seeds 100000-100006) on the slam preset's conditions with and without
+    # clutter
     "slam-clutter": [(["run", "--preset", "slam", "--config", "docs/slam-clutter.toml",
                        "--seeds", "1000-1049", "--backends", "dr,ekf,ukf,submap,isam2,batch",
                        "--conditions", "slam,slam_no_arc,slam_clutter,slam_heavy"],
