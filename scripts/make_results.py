@@ -46,6 +46,13 @@ DOCS: dict[str, list[tuple[list[str], str]]] = {
         (["attention", "--seeds", "1000-1199", "--policies", "salience,information", "--config",
           "docs/attention-no-rescan.toml"], "norescan_"),
     ],
+    # issue 28: the narrow-sector arena (30 deg sonar, 30 deg per step pan), where pointing
+    # matters; joint's defaults were chosen on tuning seeds 100000-100019
+    "attention-narrow": [
+        (["attention", "--config", "docs/attention-narrow.toml", "--policies",
+          "fixed,sweep,salience,information,plan,joint", "--seeds", "1000-1199", "--jobs", "1"],
+         "narrow_"),
+    ],
     "attention-marina": [
         (["attention", "--dataset", "marina", "--seeds", "1000-1019", "--steps", "150"],
          "marina_"),

@@ -264,7 +264,7 @@ class _PoisonedSim:
         return dataclasses.replace(s, true_pose=self.rng.normal(size=3) * 50, measurements=bad)
 
 
-@pytest.mark.parametrize("policy", ["salience", "information"])
+@pytest.mark.parametrize("policy", ["salience", "information", "plan", "joint"])
 def test_policy_never_reads_the_truth(policy):
     from linesam.backends import Context, create
     from linesam.evaluation.attention import run_closed_loop

@@ -8,10 +8,13 @@ evaluation; imports back-ends, steps and geometry only, and never sees the truth
 * :mod:`~linesam.attention.policies`: fixed, sweep, random, salience, information (a registry);
 * :mod:`~linesam.attention.planning`: ``plan``, a look-ahead over the pan-rate limit that
   maximises the expected entropy reduction of the pose and of the lines;
+* :mod:`~linesam.attention.joint`: ``joint``, the look-ahead on the joint pose-line covariance
+  with lines visible by ray casting and an exploration value in place of full scans;
 * :mod:`~linesam.attention.loop`: the policy's half of the closed loop, a step stream pinged
   where the policy points (the evaluation's run loop runs the back-end on it).
 """
 
+from linesam.attention.joint import JointPlanningPolicy
 from linesam.attention.local_map import LocalMap, keep_in_range, local_map
 from linesam.attention.loop import Pointing, pointed_steps
 from linesam.attention.planning import PlanningPolicy
@@ -36,6 +39,7 @@ from linesam.attention.salience import (
 __all__ = [
     "AttentionConfig",
     "Decision",
+    "JointPlanningPolicy",
     "LocalMap",
     "PlanningPolicy",
     "Pointing",

@@ -67,8 +67,9 @@ class AttentionConfig(ConfigSection):
     90 deg fov and pan rate, 12 at 30 deg), so at most that share of the pings goes to coverage
     rescans whatever the sensor (at 30 deg a fixed 10-step interval had the attentive policies
     scanning on every ping, 49.8 of 50 on tuning seeds 100000-100019, identical to the sweep).
-    Planning (``plan``): ``horizon`` (steps looked ahead) and ``map_weight`` (nats of a line's
-    entropy against nats of the pose's).
+    Planning (``plan``, ``joint``): ``horizon`` (steps looked ahead) and ``map_weight`` (nats
+    of a line's entropy against nats of the pose's); ``explore_weight`` (``joint``: nats of a
+    ping along fully stale bearings where the map knows nothing, :mod:`linesam.attention.joint`).
 
     **Per-policy defaults.** ``overlap_length``, ``sigma_d``, ``min_coverage``,
     ``max_scan_fraction``, ``horizon`` and ``map_weight`` left unset (None) take the reading
@@ -103,7 +104,9 @@ class AttentionConfig(ConfigSection):
                                  Tunable(0.1, 0.8, policies=_ATTENTIVE)] | None = None
     horizon: Annotated[int, Range(1, 10), Tunable(1, 5, policies=("plan",))] | None = None
     map_weight: Annotated[float, Range(0.0, 100.0),
-                          Tunable(0.0, 4.0, policies=("plan",))] | None = None
+                          Tunable(0.0, 4.0, policies=("plan", "joint"))] | None = None
+    explore_weight: Annotated[float, Range(0.0, 1000.0),
+                              Tunable(0.1, 10.0, "log", policies=("joint",))] | None = None
 
     def validate(self, where: str) -> None:
         if abs(self.fixed_pan_deg) > self.pan_limit_deg:
@@ -123,7 +126,7 @@ class AttentionConfig(ConfigSection):
 #: entry in :data:`POLICY_DEFAULTS` reads (module docstring: where they come from)
 SHARED_DEFAULTS: dict[str, float | int] = {
     "overlap_length": 2.0, "sigma_d": 1.0, "min_coverage": 0.8, "max_scan_fraction": 0.4,
-    "horizon": 3, "map_weight": 1.0}
+    "horizon": 3, "map_weight": 1.0, "explore_weight": 1.0}
 
 #: per attentive policy, its defaults that differ from :data:`SHARED_DEFAULTS`: the best trial
 #: of ``linesam tune --policy`` on arena tuning seeds 100000-100019 where it beat the shared
@@ -131,8 +134,10 @@ SHARED_DEFAULTS: dict[str, float | int] = {
 _TUNED_SALIENCE: dict[str, float | int] = {
     "overlap_length": 7.301127915259496, "sigma_d": 1.1399171694513264,
     "min_coverage": 0.9781474879719074, "max_scan_fraction": 0.6003711955720553}
+#: ``joint`` (:mod:`linesam.attention.joint`): chosen on narrow-sector arena tuning seeds
+_JOINT: dict[str, float | int] = {"map_weight": 0.0, "explore_weight": 1.0}
 POLICY_DEFAULTS: dict[str, dict[str, float | int]] = {
-    "salience": _TUNED_SALIENCE, "information": _TUNED_SALIENCE}
+    "salience": _TUNED_SALIENCE, "information": _TUNED_SALIENCE, "joint": _JOINT}
 
 
 def strip_truth(step: Step) -> Step:

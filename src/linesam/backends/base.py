@@ -64,7 +64,10 @@ class MapEstimate:
 class Estimate:
     """The estimate after one step. ``pose``/``pose_cov`` are ``None`` for mapping-only methods
     (they use the true pose). ``nis``/``nis_dof``: normalised innovation squared of the step's
-    update and its degrees of freedom (2 per associated measurement; ``None``/0 if none)."""
+    update and its degrees of freedom (2 per associated measurement; ``None``/0 if none).
+    ``pose_line_cov`` (K, 3, 2): the cross-covariance of the pose (rows, map frame) with each
+    map line (columns: the line's ``(rho, theta)`` in the normal form reported in ``map``), for
+    the back-ends whose state holds both (the filters); ``None`` where there is none."""
 
     step: int
     map: MapEstimate
@@ -72,6 +75,7 @@ class Estimate:
     pose_cov: NDArray[np.float64] | None = None
     nis: float | None = None
     nis_dof: int = 0
+    pose_line_cov: NDArray[np.float64] | None = None
 
 
 @dataclass

@@ -172,9 +172,14 @@ def line_blocks(P: NDArray, offset: int = 3) -> NDArray:
 def pose_estimate(step: int, x: NDArray, P: NDArray, ids: NDArray, ends: NDArray, nis=None,
                   dof=0) -> Estimate:
     """The estimate of a state ``x = (pose, signed-chart lines)`` with covariance ``P``, the
-    lines' ``ids`` and measured end points ``ends`` (:func:`map_estimate`)."""
+    lines' ``ids`` and measured end points ``ends`` (:func:`map_estimate`), and the pose-line
+    cross-covariances in the reported chart (a line reported with its rho negated has its
+    rho column negated)."""
+    k = (len(x) - 3) // 2
+    cross = P[:3, 3:3 + 2 * k].reshape(3, k, 2).transpose(1, 0, 2).copy()
+    cross[:, :, 0] *= np.where(x[3:3 + 2 * k:2] < 0, -1.0, 1.0)[:, None]
     return Estimate(step, map_estimate(x[3:], line_blocks(P), ids, ends), x[:3].copy(),
-                    P[:3, :3].copy(), nis, dof)
+                    P[:3, :3].copy(), nis, dof, cross)
 
 
 def process_with_extents(filt, extents: Extents, step: Step, cfg: SLAMAssociationConfig

@@ -1,0 +1,267 @@
+"""``joint``: a look-ahead over pan sequences on the joint pose-and-line covariance, with an
+exploration value for the bearings the map does not know, in place of fixed full scans.
+
+Like ``plan`` (:mod:`linesam.attention.planning`), ``joint`` scores pan sequences reachable
+under the pan-rate limit over ``horizon`` steps (at least :func:`reach_steps`: 7 at 30 deg
+per step) and pings the first pan of the best (receding horizon); the vehicle is assumed to
+repeat the coming step's odometry. It differs in four ways, each measured against an oracle
+that knows the truth (``scripts/diag_attention_ceiling.py``: pointing with the true future
+poses, the true walls and the EKF's full covariance gave 0.79x the sweep's median ATE on
+tuning seeds 100000-100019 of the narrow-sector arena, ``plan`` 1.11x):
+
+* **the joint covariance**: the state of the look-ahead is the pose and the local map's lines
+  with the estimate's pose-line cross-covariances (:attr:`Estimate.pose_line_cov`; the
+  lines' mutual cross-covariances are not reported and are neglected; without
+  ``pose_line_cov`` the covariance is block-diagonal), propagated with the motion Jacobians
+  and updated in covariance form as the EKF would;
+* **visibility by ray casting** the local map's segments (map frame): ``beams`` rays over the
+  field of view from each predicted pose; a line is expected to be measured when at least
+  ``min_hits`` rays hit it first within range and the incidence limit, so a nearer segment
+  occludes a farther one;
+* **the objective**: the sum over the horizon of the pose marginal's entropy reduction
+  [nats] against the same horizon with no ping (what the ATE, an average over steps, pays
+  for), plus ``map_weight`` times the lines' entropy reduction, plus the exploration value;
+* **exploration** instead of full scans: the bearings around the vehicle (map frame) are
+  binned by the field of view; each bin remembers the last step a ping looked along it. A
+  ping is worth ``explore_weight`` [nats] times the mean, over its rays, of the ray's bin's
+  staleness ``min(1, age / n_scan)`` where the ray hits no known segment within range
+  (``n_scan`` the pings of one look-around with this sensor: 12 at 30 deg; age in steps), each
+  bin counted once per sequence. An empty map is all unknown, so the first pings look round.
+
+Angles [rad]: pans relative to the vehicle x axis; poses and bearings in the map frame.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from linesam.attention.local_map import LocalMap, local_map
+from linesam.attention.planning import candidate_targets, pan_sequences, reach_steps
+from linesam.attention.policies import Decision, Policy, register_policy
+from linesam.attention.salience import SensorLimits
+from linesam.backends.base import Estimate
+from linesam.geometry.transforms import compose, h
+from linesam.steps import Odometry
+
+#: rays per candidate ping and the hits a line needs to count as measured
+BEAMS = 16
+MIN_HITS = 2
+
+
+def predicted_poses(pose: NDArray, odometry: Odometry | None, H: int
+                    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """The poses (H, 3) of the coming ``H`` pings (map frame; the first is ``pose``, then the
+    coming odometry repeated), the motion Jacobians ``F`` (H, 3, 3) into each pose (identity
+    for the first) and the motion noise ``G Q G^T`` (H, 3, 3) into each (zero for the first)."""
+    delta = np.zeros(3) if odometry is None else np.asarray(odometry.delta, float)
+    Q = np.zeros((3, 3)) if odometry is None else np.asarray(odometry.cov, float)
+    poses = np.empty((H, 3))
+    poses[0] = pose
+    F = np.broadcast_to(np.eye(3), (H, 3, 3)).copy()
+    GQG = np.zeros((H, 3, 3))
+    for j in range(1, H):
+        prev = poses[j - 1]
+        c, s = np.cos(prev[2]), np.sin(prev[2])
+        poses[j] = compose(prev, delta)
+        F[j, 0, 2] = -s * delta[0] - c * delta[1]
+        F[j, 1, 2] = c * delta[0] - s * delta[1]
+        G = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        GQG[j] = G @ Q @ G.T
+    return poses, F, GQG
+
+
+def ray_visibility(seg_map: NDArray, poses: NDArray, pans: NDArray, limits: SensorLimits,
+                   beams: int = BEAMS, min_hits: int = MIN_HITS
+                   ) -> tuple[NDArray[np.bool_], NDArray[np.bool_], NDArray[np.float64]]:
+    """Ray-cast ``seg_map`` (N, 2, 2) map-frame segments from ``poses`` (H, 3) with ``pans``
+    (T, H): which lines a ping would measure (H, T, N) (at least ``min_hits`` rays hit the
+    segment first, within range and the incidence limit), which rays hit no segment within
+    range (H, T, beams), and the rays' map-frame bearings (H, T, beams)."""
+    H = len(poses)
+    T = pans.shape[0]
+    off = np.linspace(-limits.fov / 2, limits.fov / 2, beams)
+    bearing = poses[:, None, None, 2] + pans.T[:, :, None] + off  # (H, T, B)
+    u = np.stack([np.cos(bearing), np.sin(bearing)], axis=-1)[..., None, :]  # (H,T,B,1,2)
+    N = len(seg_map)
+    if N == 0:
+        return np.zeros((H, T, 0), bool), np.ones((H, T, beams), bool), bearing
+    o = poses[:, None, None, None, :2]
+    p, q = seg_map[:, 0], seg_map[:, 1]  # (N, 2)
+    e = q - p
+
+    def cross(a, b):
+        return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+    denom = cross(u, e)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = cross(p - o, e) / denom
+        w = cross(p - o, u) / denom
+    hit = (np.abs(denom) > 1e-12) & (t > 1e-9) & (w >= 0.0) & (w <= 1.0)
+    t = np.where(hit, t, np.inf)  # (H, T, B, N)
+    first = np.argmin(t, axis=-1)
+    rng = np.take_along_axis(t, first[..., None], axis=-1)[..., 0]
+    nrm = np.stack([-e[:, 1], e[:, 0]], axis=-1)
+    nrm = nrm / np.maximum(np.hypot(*nrm.T), 1e-12)[:, None]
+    cos_inc = np.abs(np.einsum("htbi,ni->htbn", u[..., 0, :], nrm))
+    cos_first = np.take_along_axis(cos_inc, first[..., None], axis=-1)[..., 0]
+    good = (rng <= limits.max_range) & (cos_first >= np.cos(limits.max_incidence))
+    counts = np.zeros((H, T, N))
+    hh, tt, _ = np.nonzero(good)
+    np.add.at(counts, (hh, tt, first[good]), 1.0)
+    return counts >= min_hits, ~(rng <= limits.max_range), bearing
+
+
+def joint_prior(lmap: LocalMap, estimate: Estimate) -> NDArray[np.float64]:
+    """The (3 + 2N) covariance of the pose and the local map's N lines (map frame, reported
+    chart): the pose block, the lines' blocks, and the pose-line cross-covariances where the
+    estimate reports them (:attr:`Estimate.pose_line_cov`) and the result is positive
+    definite; otherwise block-diagonal."""
+    N = len(lmap)
+    n = 3 + 2 * N
+    P = np.zeros((n, n))
+    P[:3, :3] = 0.5 * (estimate.pose_cov + estimate.pose_cov.T)
+    for i in range(N):
+        P[3 + 2 * i:5 + 2 * i, 3 + 2 * i:5 + 2 * i] = lmap.covs[i]
+    cross = estimate.pose_line_cov
+    ids = estimate.map.ids
+    if cross is None or N == 0 or len(cross) != len(ids) or np.any(lmap.ids < 0):
+        return P
+    pos = {int(k): r for r, k in enumerate(ids)}
+    if len(pos) != len(ids) or any(int(k) not in pos for k in lmap.ids):
+        return P
+    Pc = P.copy()
+    for i, k in enumerate(lmap.ids):
+        c = cross[pos[int(k)]]
+        Pc[:3, 3 + 2 * i:5 + 2 * i] = c
+        Pc[3 + 2 * i:5 + 2 * i, :3] = c.T
+    try:
+        np.linalg.cholesky(Pc + 1e-12 * np.eye(n))
+    except np.linalg.LinAlgError:
+        return P
+    return Pc
+
+
+def _logdet3(P: NDArray) -> NDArray:
+    d = np.linalg.det(P[..., :3, :3])
+    return np.log(np.maximum(d, 1e-300))
+
+
+def joint_gains(lmap: LocalMap, P0: NDArray, seg_map: NDArray, poses: NDArray, F: NDArray,
+                GQG: NDArray, pans: NDArray, limits: SensorLimits, meas_cov: NDArray,
+                staleness: NDArray | None, map_weight: float = 0.0,
+                explore_weight: float = 1.0) -> NDArray[np.float64]:
+    """The score [nats] of each candidate pan sequence ``pans`` (T, H) (module docstring).
+
+    ``P0`` the joint covariance at the first ping's predicted pose (:func:`joint_prior`),
+    ``seg_map`` (N, 2, 2) the local map's segments in the map frame, ``poses``/``F``/``GQG``
+    from :func:`predicted_poses`, ``staleness(bearings)`` -> the staleness in [0, 1] of
+    map-frame bearings (any shape), or ``None`` for no exploration value."""
+    T, H = pans.shape
+    N = len(lmap)
+    vis, unknown, bearing = ray_visibility(seg_map, poses, pans, limits)
+    gain = np.zeros(T)
+    if staleness is not None and explore_weight > 0:
+        nbin = max(1, int(np.ceil(2 * np.pi / min(limits.fov, limits.pan_rate) - 1e-9)))
+        b = np.floor(np.mod(bearing + np.pi, 2 * np.pi) / (2 * np.pi) * nbin).astype(int)
+        b = np.minimum(b, nbin - 1)
+        stale = staleness(bearing)  # (H, T, B)
+        claimed = np.zeros((T, nbin), bool)
+        for j in range(H):
+            val = np.where(unknown[j], stale[j], 0.0)  # (T, B)
+            fresh = ~np.take_along_axis(claimed, b[j], axis=1)
+            gain += explore_weight * np.mean(val * fresh, axis=1)
+            np.put_along_axis(claimed, b[j], True, axis=1)
+    if N == 0:
+        return gain
+    R = np.asarray(meas_cov, float)
+    tr = h(poses[:, None, :], lmap.lines_map[None])
+    Jp, Jl = tr.J_pose, tr.J_line  # (H, N, 2, 3), (H, N, 2, 2)
+    n = P0.shape[0]
+    P = np.broadcast_to(P0, (T, n, n)).copy()
+    Pn = P0.copy()  # the same horizon without a ping
+    ld_lines0 = np.array([np.linalg.slogdet(lmap.covs[i])[1] for i in range(N)])
+    for j in range(H):
+        if j > 0:
+            for Q in (P, Pn):
+                Q[..., :3, :] = F[j] @ Q[..., :3, :]
+                Q[..., :, :3] = Q[..., :, :3] @ F[j].T
+                Q[..., :3, :3] += GQG[j]
+        for i in range(N):
+            m = vis[j, :, i]
+            if not np.any(m):
+                continue
+            Hm = np.zeros((2, n))
+            Hm[:, :3] = Jp[j, i]
+            Hm[:, 3 + 2 * i:5 + 2 * i] = Jl[j, i]
+            PHt = P @ Hm.T  # (T, n, 2)
+            S = Hm @ PHt + R
+            K = np.linalg.solve(S, np.swapaxes(PHt, -1, -2))  # (T, 2, n) = S^-1 H P
+            P = P - m[:, None, None] * (PHt @ K)
+            P = 0.5 * (P + np.swapaxes(P, -1, -2))
+        gain += 0.5 * (_logdet3(Pn) - _logdet3(P))
+    if map_weight > 0:
+        idx = 3 + 2 * np.arange(N)
+        blocks = P[:, idx[:, None] + np.arange(2)[None, :, None],
+                   idx[:, None] + np.arange(2)[None, None, :]]  # (T, N, 2, 2)
+        ld = np.log(np.maximum(np.linalg.det(blocks), 1e-300))
+        gain += map_weight * 0.5 * np.sum(ld_lines0[None] - ld, axis=1)
+    return gain
+
+
+@register_policy
+class JointPlanningPolicy(Policy):
+    name = "joint"
+    description = ("look-ahead over pan sequences on the joint pose-line covariance, lines "
+                   "visible by ray casting the map, exploration of unknown bearings in place "
+                   "of full scans")
+    attentive = True
+
+    def __init__(self, *a, **kw) -> None:
+        super().__init__(*a, **kw)
+        lim = self.limits
+        self.n_scan = max(1, int(np.ceil(2 * np.pi / min(lim.fov, lim.pan_rate) - 1e-9)))
+        self._seen_at = np.full(self.n_scan, -10**9, dtype=float)
+        self._odometry: Odometry | None = None
+
+    def _bins(self, bearing: NDArray) -> NDArray:
+        b = np.floor(np.mod(bearing + np.pi, 2 * np.pi) / (2 * np.pi) * self.n_scan)
+        return np.minimum(b.astype(int), self.n_scan - 1)
+
+    def staleness(self, bearing: NDArray) -> NDArray:
+        """``min(1, age / n_scan)`` of map-frame bearings [rad] (age in steps since a ping
+        last looked along the bearing's bin)."""
+        return np.minimum(1.0, (self.k - self._seen_at[self._bins(bearing)]) / self.n_scan)
+
+    def choose(self, odometry: Odometry | None) -> float:
+        self._odometry = odometry
+        pan = super().choose(odometry)
+        d = self.last
+        lim = self.limits
+        if d is not None:  # the bins this ping looks along (at the predicted heading)
+            off = np.linspace(-lim.fov / 2, lim.fov / 2, BEAMS)
+            self._seen_at[self._bins(d.pose[2] + pan + off)] = self.k - 1
+        return pan
+
+    def _decide(self, pose: NDArray) -> Decision:
+        lim = self.limits
+        H = max(self.cfg.horizon, reach_steps(lim))
+        pans = pan_sequences(lim, self.pan, candidate_targets(lim), H)
+        e = self.estimate
+        lmap = local_map(e, pose, lim.max_range)
+        poses, F, GQG = predicted_poses(pose, self._odometry, H)
+        if e is None or e.pose_cov is None:
+            lmap = local_map(None, pose, lim.max_range)
+            P0 = np.diag([1e-6] * 3)
+        else:
+            P0 = joint_prior(lmap, e)
+        c, s = np.cos(pose[2]), np.sin(pose[2])
+        seg_map = lmap.segments @ np.array([[c, s], [-s, c]]) + pose[:2]
+        gains = joint_gains(lmap, P0, seg_map, poses, F, GQG, pans, lim, self.meas_cov,
+                            self.staleness, self.cfg.map_weight, self.cfg.explore_weight)
+        best = int(np.argmax(gains))
+        return Decision(float(pans[best, 0]), self.name, pose, lmap)
+
+
+__all__ = ["JointPlanningPolicy", "joint_gains", "joint_prior", "predicted_poses",
+           "ray_visibility"]
