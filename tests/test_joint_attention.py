@@ -55,6 +55,12 @@ def test_joint_gains_turn_towards_the_only_wall_and_exploration_towards_stale_be
     g = joint_gains(lmap, P0, lmap.segments, poses, F, GQG, pans, LIM, R, None,
                     explore_weight=0.0)
     assert g.max() > 0 and angle_diff(pans[int(np.argmax(g)), 0], 0.0) > 0  # turns left
+    # the lines' entropy counts with map_weight: more gain where the wall is seen, none added
+    # where it is not
+    gm = joint_gains(lmap, P0, lmap.segments, poses, F, GQG, pans, LIM, R, None,
+                     map_weight=1.0, explore_weight=0.0)
+    best, blind = int(np.argmax(g)), int(np.argmin(g))
+    assert gm[best] > g[best] and gm[blind] == pytest.approx(g[blind])
     # no map: exploration only; bearings to the right are stale, the left ones fresh
     empty = _lmap([(5.0, 0.0)])
     empty = LocalMap(empty.segments[:0], empty.ids[:0], empty.covs[:0], empty.lines_map[:0],

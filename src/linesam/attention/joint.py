@@ -201,9 +201,8 @@ def joint_gains(lmap: LocalMap, P0: NDArray, seg_map: NDArray, poses: NDArray, F
             P = 0.5 * (P + np.swapaxes(P, -1, -2))
         gain += 0.5 * (_logdet3(Pn) - _logdet3(P))
     if map_weight > 0:
-        idx = 3 + 2 * np.arange(N)
-        blocks = P[:, idx[:, None] + np.arange(2)[None, :, None],
-                   idx[:, None] + np.arange(2)[None, None, :]]  # (T, N, 2, 2)
+        blocks = np.stack([P[:, k:k + 2, k:k + 2] for k in 3 + 2 * np.arange(N)],
+                          axis=1)  # (T, N, 2, 2)
         ld = np.log(np.maximum(np.linalg.det(blocks), 1e-300))
         gain += map_weight * 0.5 * np.sum(ld_lines0[None] - ld, axis=1)
     return gain
