@@ -14,7 +14,9 @@ true walls, so they are only ever run here):
 * ``clairvoyant``: at each step, every reachable pan (one pan-rate step left, none, right) is
   tried on copies of the simulator and the EKF, and the one whose estimate after the step is
   nearest the true position is taken: it knows the noise of the coming ping, so its ATE is a
-  loose lower bound (optimistic) on what any pointing can do one step at a time.
+  loose lower bound (optimistic) on what any pointing can do one step at a time;
+* ``joint_truepose``: the registered ``joint`` policy with the true future motion in its
+  look-ahead (from its own estimated pose), to separate what the pose prediction costs.
 
 Per policy (the registered ones named in ``--policies`` and the oracles) the script prints the
 median ATE and its ratio to the sweep's, walls found, the share of steps with no line measured,
@@ -38,6 +40,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from linesam.attention import Decision, Policy, create_policy
+from linesam.attention.joint import JointPlanningPolicy
 from linesam.attention.planning import candidate_targets, pan_sequences, reach_steps
 from linesam.backends import Context, create
 from linesam.backends.motion import motion
@@ -45,7 +48,7 @@ from linesam.config import parse_seeds
 from linesam.datasets.arena import ArenaSimulator, SonarConfig, observe
 from linesam.evaluation.attention import AttentionExperiment, run_closed_loop, score_run
 from linesam.geometry.angles import wrap_angle
-from linesam.geometry.transforms import between, h
+from linesam.geometry.transforms import between, compose, h
 from linesam.steps import GroundTruth, Scenario
 
 #: the prior of a wall not yet in the state [m^2, rad^2] (the arena's size)
@@ -209,6 +212,34 @@ class ClairvoyantPolicy(Policy):
         return Decision(best, "clairvoyant", pose)
 
 
+class JointTruePoses(JointPlanningPolicy):
+    """``joint`` with the true future poses in its look-ahead (what the pose prediction
+    costs it: the vehicle does not repeat its odometry, e.g. at the end of a leg)."""
+
+    name = "joint_truepose"
+
+    def __init__(self, *a, sim: ArenaSimulator, **kw) -> None:
+        super().__init__(*a, **kw)
+        self.cfg = a[0].for_policy("joint")  # joint's own defaults
+        self.sim = sim
+
+    def horizon_poses(self, pose: NDArray, H: int):
+        sim = self.sim
+        k = sim.k
+        true = sim.poses[k:k + H]
+        # the estimate's error at the first ping carried along the true motion
+        poses = np.array([compose(pose, between(true[0], t)) for t in true])
+        if len(poses) < H:
+            poses = np.vstack([poses, np.repeat(poses[-1:], H - len(poses), axis=0)])
+        Q = np.zeros((3, 3)) if sim.odometry is None else np.asarray(sim.odometry.cov, float)
+        F = np.broadcast_to(np.eye(3), (H, 3, 3)).copy()
+        GQG = np.zeros((H, 3, 3))
+        for j in range(1, H):
+            _, F[j], G = motion(poses[j - 1], between(poses[j - 1], poses[j]))
+            GQG[j] = G @ Q @ G.T
+        return poses, F, GQG
+
+
 def run_one(exp: AttentionExperiment, policy: str, seed: int, map_weight: float = 0.0):
     """One closed loop of a registered policy or an oracle on ``seed``: (run, scenario)."""
     arena = exp.arena
@@ -220,6 +251,8 @@ def run_one(exp: AttentionExperiment, policy: str, seed: int, map_weight: float 
     args = (exp.attention, exp.limits(), arena.sonar.noise_cov, ctx.initial_pose, rng)
     if policy == "oracle":
         pol = OraclePolicy(*args, sim=sim, backend=est, map_weight=map_weight)
+    elif policy == "joint_truepose":
+        pol = JointTruePoses(*args, sim=sim)
     elif policy == "clairvoyant":
         pol = ClairvoyantPolicy(*args, sim=sim, backend=est)
     else:

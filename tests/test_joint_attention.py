@@ -124,7 +124,7 @@ def test_joint_policy_closed_loop_respects_the_rate_and_ignores_the_truth():
     assert set(a.modes) == {"joint"}  # no full scans
     pol = create_policy("joint", AttentionConfig(), LIM, R, np.zeros(3),
                         np.random.default_rng(0))
-    assert pol.cfg.map_weight == 0.0 and pol.cfg.explore_weight > 0
+    assert pol.cfg.map_weight == 0.0 and pol.cfg.explore_weight == 3.0
 
 
 def _diag():

@@ -28,6 +28,10 @@ tuning seeds 100000-100019 of the narrow-sector arena, ``plan`` 1.11x):
   (``n_scan`` the pings of one look-around with this sensor: 12 at 30 deg; age in steps), each
   bin counted once per sequence. An empty map is all unknown, so the first pings look round.
 
+Defaults (``joint``'s entry of :data:`~linesam.attention.policies.POLICY_DEFAULTS`, a small
+grid on narrow-sector tuning seeds 100000-100019): ``explore_weight`` 3, ``map_weight`` 0,
+the shared ``horizon`` 3 (extended to :func:`reach_steps`).
+
 Angles [rad]: pans relative to the vehicle x axis; poses and bearings in the map frame.
 """
 
@@ -242,13 +246,18 @@ class JointPlanningPolicy(Policy):
             self._seen_at[self._bins(d.pose[2] + pan + off)] = self.k - 1
         return pan
 
+    def horizon_poses(self, pose: NDArray, H: int) -> tuple[NDArray, NDArray, NDArray]:
+        """The look-ahead's poses, motion Jacobians and motion noise (:func:`predicted_poses`
+        with the coming step's odometry repeated)."""
+        return predicted_poses(pose, self._odometry, H)
+
     def _decide(self, pose: NDArray) -> Decision:
         lim = self.limits
         H = max(self.cfg.horizon, reach_steps(lim))
         pans = pan_sequences(lim, self.pan, candidate_targets(lim), H)
         e = self.estimate
         lmap = local_map(e, pose, lim.max_range)
-        poses, F, GQG = predicted_poses(pose, self._odometry, H)
+        poses, F, GQG = self.horizon_poses(pose, H)
         if e is None or e.pose_cov is None:
             lmap = local_map(None, pose, lim.max_range)
             P0 = np.diag([1e-6] * 3)

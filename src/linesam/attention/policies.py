@@ -134,8 +134,13 @@ SHARED_DEFAULTS: dict[str, float | int] = {
 _TUNED_SALIENCE: dict[str, float | int] = {
     "overlap_length": 7.301127915259496, "sigma_d": 1.1399171694513264,
     "min_coverage": 0.9781474879719074, "max_scan_fraction": 0.6003711955720553}
-#: ``joint`` (:mod:`linesam.attention.joint`): chosen on narrow-sector arena tuning seeds
-_JOINT: dict[str, float | int] = {"map_weight": 0.0, "explore_weight": 1.0}
+#: ``joint`` (:mod:`linesam.attention.joint`): a small grid on the narrow-sector arena
+#: (``docs/attention-narrow.toml``) tuning seeds 100000-100019, EKF, 50 steps, by median ATE
+#: [m] (sweep 0.266) and mean walls found (sweep 4.95): explore_weight 0.3 / 1 / 3 / 10 with
+#: map_weight 0 gave 0.292 / 0.245 / 0.245 / 0.284 m and 4.30 / 4.50 / 4.90 / 4.90 walls;
+#: map_weight 0.3 (at 3) 0.246 m, 4.90; horizon 10 (at 3) 0.244 m, 4.75; the horizon stays
+#: the shared 3 (extended to reach_steps, 7 at 30 deg per step)
+_JOINT: dict[str, float | int] = {"map_weight": 0.0, "explore_weight": 3.0}
 POLICY_DEFAULTS: dict[str, dict[str, float | int]] = {
     "salience": _TUNED_SALIENCE, "information": _TUNED_SALIENCE, "joint": _JOINT}
 
