@@ -78,17 +78,16 @@ from linesam.metrics.maps import EvaluationConfig
 #: 3.06 m; so the model error inside the local maps' EKF updates is what hurts here.
 MARINA_BACKEND_DEFAULTS: dict[str, dict] = {
     "phd": {"p_detect": 0.3, "p_survival": 1.0},
-    # rbphd's maps are phd's (per particle): phd's survival (with its defaults, p_D 0.99 and
-    # survival 0.97, it found 1 wall on sonar seed 1000, aligned ATE 3.74 m vs dr's 3.06) and
-    # half phd's p_D, chosen on tuning sonar seed 100000 (scripts/diag_rbphd_marina_walls.py):
-    # at phd's 0.3 it found 13 walls, 27 ghosts, aligned ATE 3.00 m (the PHD dropped walls
-    # that the pose error made it miss, as phd does with those poses: 12-14 walls); at 0.15
-    # 17 walls, 30 ghosts, 2.09 m; on tuning seed 100001 11 walls, 29 ghosts, 2.54 m at 0.3
-    # and 24, 22, 1.76 m at 0.15. Per-particle occlusion (rbphd's ``occlusion``) made it
-    # worse on seed 100000: 11 walls, 6.33 m. Scored once on evaluation seed 1000: worse
-    # there, 18 walls, 32 ghosts, 2.35 m, mean NEES 23.5 at 0.15 against 18, 20, 1.95 m,
-    # 17.4 at 0.3 (the kf with its poses: 19 and 33 walls).
-    "rbphd": {"p_detect": 0.15, "p_survival": 1.0},
+    # rbphd's maps are phd's (per particle): phd's survival and p_D (with its defaults, p_D
+    # 0.99 and survival 0.97, it found 1 wall on sonar seed 1000, aligned ATE 3.74 m vs dr's
+    # 3.06). Half phd's p_D, 0.15, was better on tuning sonar seeds 100000 and 100001
+    # (scripts/diag_rbphd_marina_walls.py; walls / ghosts / aligned ATE at 0.3 -> 0.15:
+    # 13 / 27 / 3.00 m -> 17 / 30 / 2.09 m and 11 / 29 / 2.54 m -> 24 / 22 / 1.76 m) but worse
+    # on evaluation seed 1000 (18 / 20 / 1.95 m, mean NEES 17.4 -> 18 / 32 / 2.35 m, 23.5; the
+    # kf with its poses: 33 -> 19 walls), and issue 25 lets no marina default get worse: it is
+    # not the default (set ``[backends.rbphd] p_detect = 0.15`` to use it). Per-particle
+    # occlusion (rbphd's ``occlusion``) made it worse on seed 100000: 11 walls, 6.33 m.
+    "rbphd": {"p_detect": 0.3, "p_survival": 1.0},
     "submap": {"join_method": "gnn", "association": {"curvature_inflation": -1.0}}}
 #: the thesis's constant-p_D GM-PHD, run beside ``phd`` for comparison (same settings)
 PHD_CONSTANT = "phd_const_pd"

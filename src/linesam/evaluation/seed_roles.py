@@ -81,8 +81,7 @@ IN_SAMPLE: tuple[InSample, ...] = (
     InSample("marina detect_min_span_deg = 24 deg (voting front-end)",
              "linesam.datasets.marina.scenario", "marina", ((0, 0),),
              "detections on the simulated sonar log", (*SLAM, "dr", "phd")),
-    InSample("marina phd p_detect = 0.3, p_survival = 1 (and rbphd's p_survival = 1; its "
-             "p_detect = 0.15 was chosen on tuning sonar seed 100000)",
+    InSample("marina phd (and rbphd) p_detect = 0.3, p_survival = 1",
              "linesam.evaluation.marina", "marina", ((0, 0),), "walls found", ("phd", "rbphd")),
     InSample("marina submap join_method = gnn, association.curvature_inflation = -1",
              "linesam.evaluation.marina", "marina", ((0, 3),), "aligned ATE", ("submap",)),
