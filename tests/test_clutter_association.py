@@ -367,7 +367,7 @@ def test_a_line_born_with_its_held_back_detections_survives_the_circle_search():
     from linesam.backends import Context, create
 
     cfg = {"association": {"method": "clutter", "false_confirm_probability": 1e-6},
-           "circle_check_steps": 1}
+           "circle_check_steps": 1, "held_back_factors": True}
     est = create("isam2", cfg, Context())
     n_steps = 8
     for step in _stream(n_steps, set()):

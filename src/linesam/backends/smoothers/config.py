@@ -39,11 +39,14 @@ class SmootherConfig(SLAMConfig):
       association]``, :mod:`linesam.association.clutter`), a line confirmed at a scan gets a
       factor for each of its earlier detections, on the pose that made it (they were held back
       while the line was tentative and are in no other factor); false: the line starts from the
-      confirming measurement alone, as in the filters. On by default (it acts only with a
-      tentative stage), chosen on tuning seeds only: isam2, ``tentative_rule = "score"`` with
-      alpha 0.01 / beta 0.1, seeds 100000-100017, on / off mean final ATE slam 0.268 / 0.346 m,
-      slam_no_arc 0.271 / 0.303, slam_clutter 0.469 / 0.291 (worse: mean NEES 11.4 / 3.2),
-      slam_heavy 0.480 / 0.514.
+      confirming measurement alone, as in the filters. Off by default, chosen on tuning seeds
+      only (isam2, ``docs/slam-clutter.toml``, seeds 100000-100017, on / off): mean final ATE
+      slam 0.221 / 0.267 m, slam_no_arc 0.253 / 0.262, slam_clutter 0.382 / 0.257, slam_heavy
+      0.492 / 0.543 (mean of the four 0.337 / 0.332), mean NEES worse with it in all four:
+      4.44 / 3.76, 3.93 / 3.43, 9.52 / 3.29, 6.37 / 4.68. (At alpha 0.01 / beta 0.1, seeds
+      100000-100017: slam 0.268 / 0.346, slam_no_arc 0.271 / 0.303, slam_clutter 0.469 /
+      0.291, slam_heavy 0.480 / 0.514.) Why the held detections make the smoother overconfident
+      is not measured.
     * ``lines_last``: full iSAM2 orders every line's current variable and the new pose last in
       every update and re-eliminates the lines already there, so the step's joint query stays at
       the root clique; false: GTSAM's ordering (§2.5).
@@ -170,7 +173,7 @@ class SmootherConfig(SLAMConfig):
     circle_check_steps: Annotated[int, Range(1, 10_000_000)] = 25
     circle_prior_inflation: Annotated[float, Range(1.0, 1e12), Tunable(1.0, 100.0, "log")] = 4.0
     hypotheses: Annotated[int, Range(1, 16)] = 1
-    held_back_factors: bool = True
+    held_back_factors: bool = False
     hypothesis_heading_std_deg: Annotated[float, Range(0.0, 180.0)] = 15.0
     hypothesis_separation_deg: Annotated[float, Range(0.0, 180.0)] = 20.0
     hypothesis_prune: Annotated[float, Range(0.0, 1e9)] = 20.0
