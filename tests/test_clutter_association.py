@@ -357,6 +357,28 @@ def test_the_score_rule_in_the_table():
         AssociationConfig.from_mapping({"false_drop_probability": 0.0}, "a")
     with pytest.raises(ConfigError, match=r"^a.tentative_rule"):
         AssociationConfig.from_mapping({"tentative_rule": "sprt"}, "a")
+    # M of N's counts beside the score's rule would be silently ignored: refused
+    with pytest.raises(ConfigError,
+                       match=r'^a.confirm_hits is M of N\'s; tentative_rule = "score"'):
+        AssociationConfig.from_mapping({"tentative_rule": "score", "confirm_hits": 3}, "a")
+    with pytest.raises(ConfigError, match=r"^a.confirm_looks is M of N's"):
+        AssociationConfig.from_mapping({"tentative_rule": "score", "confirm_looks": 3}, "a")
+
+
+def test_a_score_rule_with_m_of_n_counts_is_a_one_line_error_naming_the_line(tmp_path):
+    import subprocess
+    import sys
+
+    cfg = tmp_path / "c.toml"
+    cfg.write_text('[backends.ekf.association]\nmethod = "clutter"\ntentative_rule = "score"\n'
+                   "confirm_hits = 3\n")
+    r = subprocess.run([sys.executable, "-m", "linesam", "run", "--backends", "ekf", "--steps",
+                        "3", "--config", str(cfg), "--out", str(tmp_path / "o")],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.count("\n") == 1 and "confirm_hits" in r.stderr, r.stderr
+    assert f"{cfg}:4" in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert not (tmp_path / "o").exists()
 
 
 def test_a_line_born_with_its_held_back_detections_survives_the_circle_search():

@@ -50,25 +50,23 @@ class AssociationConfig(ConfigSection):
     "clutter", the clutter-aware assignment with tentative lines of
     :mod:`linesam.association.clutter`).
 
-    The clutter model (read by the "clutter" method; the tentative stage by every method whose
-    ``confirm_hits`` is above 1): ``p_detect`` and ``p_detect_outside``, a landmark's detection
-    probability in and out of the sonar's view (``min_visible_length`` [m] of its observed
-    extent in the sector); ``clutter_intensity`` [1 / (m rad), per scan] or ``"estimate"`` (from
-    the detections of dropped tentative lines, with a prior of ``clutter_prior_rate`` lines per
-    scan worth ``clutter_prior_scans`` scans, over ``rho in [0, clutter_rho_max]`` [m],
-    floored at ``min_clutter_intensity``); ``birth_intensity`` [1 / (m rad)]: of a measurement
-    of a line not yet in the map. Tentative lines: confirmed at ``confirm_hits`` (M) detections
-    within ``confirm_looks`` (N) looks, dropped otherwise or after ``tentative_max_unseen``
-    scans without a detection; a detection is a measurement within the
-    ``tentative_gate_probability`` gate (2 dof) of the line. 0 for M or N: the method's
-    default, :data:`CLUTTER_CONFIRM` for "clutter" and 1 (no tentative stage) for the others.
-    ``tentative_rule``: "auto" (the default) is "score" for "clutter" unless ``confirm_hits``
-    or ``confirm_looks`` is set, "m_of_n" otherwise; "score" replaces M of N by the track
-    score's sequential test
-    (:class:`~linesam.association.clutter.TrackScore`): confirmed at a score of
-    ``log((1 - beta) / alpha)``, dropped ``log((1 - alpha) / beta)`` below its peak, with
-    ``alpha = false_confirm_probability`` and ``beta = false_drop_probability`` (each in
-    ``(0, 0.5]``).
+    The clutter model (read by the "clutter" method; the tentative stage by every method whose rule
+    holds lines back: the track score, or M of N with ``confirm_hits`` above 1): ``p_detect`` and
+    ``p_detect_outside``, a landmark's detection probability in and out of the sonar's view
+    (``min_visible_length`` [m] of its observed extent in the sector); ``clutter_intensity`` [1 / (m
+    rad), per scan] or ``"estimate"`` (from the detections of dropped tentative lines, with a prior
+    of ``clutter_prior_rate`` lines per scan worth ``clutter_prior_scans`` scans, over ``rho in [0,
+    clutter_rho_max]`` [m], floored at ``min_clutter_intensity``); ``birth_intensity`` [1 / (m
+    rad)]: of a measurement of a line not yet in the map. Tentative lines: confirmed at
+    ``confirm_hits`` (M) detections within ``confirm_looks`` (N) looks, dropped otherwise or after
+    ``tentative_max_unseen`` scans without a detection; a detection is a measurement within the
+    ``tentative_gate_probability`` gate (2 dof) of the line. 0 for M or N: the method's default,
+    :data:`CLUTTER_CONFIRM` for "clutter" and 1 (no tentative stage) for the others.
+    ``tentative_rule``: "auto" (the default) is "score" for "clutter" unless ``confirm_hits`` or
+    ``confirm_looks`` is set, "m_of_n" otherwise; "score" replaces M of N by the track score's
+    sequential test (:class:`~linesam.association.clutter.TrackScore`): confirmed at a score of
+    ``log((1 - beta) / alpha)``, dropped ``log((1 - alpha) / beta)`` below its peak, with ``alpha =
+    false_confirm_probability`` and ``beta = false_drop_probability`` (each in ``(0, 0.5]``).
 
     "clutter" is opt-in: on the evaluation seeds 1000-1049 (50 steps, every pose back-end) it
     cut the mean final ghost lines of ``slam_clutter`` from 63-79 to 1.3-1.4 and of
@@ -117,6 +115,11 @@ class AssociationConfig(ConfigSection):
     def validate(self, where: str) -> None:
         check_range(where, "new_landmark_probability", self.new_landmark_probability,
                     self.gate_probability, 1 - 1e-12)
+        if self.tentative_rule == "score" and (self.confirm_hits or self.confirm_looks):
+            key = "confirm_hits" if self.confirm_hits else "confirm_looks"
+            raise keyed_error(f"{where}.{key}" if where else key,
+                              f"{where + '.' if where else ''}{key} is M of N's; "
+                              f"tentative_rule = \"score\" does not read it")
         m, n = self.confirm_rule_counts()
         if n < m:
             raise keyed_error(f"{where}.confirm_looks" if where else "confirm_looks",
