@@ -67,7 +67,8 @@ class Estimate:
     update and its degrees of freedom (2 per associated measurement; ``None``/0 if none).
     ``pose_line_cov`` (K, 3, 2): the cross-covariance of the pose (rows, map frame) with each
     map line (columns: the line's ``(rho, theta)`` in the normal form reported in ``map``), for
-    the back-ends whose state holds both (the filters); ``None`` where there is none."""
+    the back-ends whose state holds both (ekf and ukf; submap only at the steps its local map
+    is empty, when its state is the global map's); ``None`` where there is none."""
 
     step: int
     map: MapEstimate
