@@ -72,13 +72,14 @@ class AssociationConfig(ConfigSection):
     cut the mean final ghost lines of ``slam_clutter`` from 63-79 to 1.3-1.4 and of
     ``slam_heavy`` from 39-73 to 7.2-8.3, but raised the mean ATE of ``slam`` by 0.023-0.029 m
     and of ``slam_no_arc`` by 0.023-0.027 m (a new line's first detection is held back, and
-    one seen only once is never used), so the default stays "gnn". Those were M of N (2 of 3);
-    with the track score (``docs/slam-clutter.toml``: every pose back-end, held-back factors in
-    the smoothers), scored once on 1000-1049: mean final ATE ekf / isam2 / batch ``slam``
-    0.295 / 0.209 / 0.200 m (gnn, last session's notes: ekf 0.269, isam2 0.223), ``slam_no_arc``
-    0.322 / 0.260 / 0.255, ``slam_clutter`` 0.305 / 0.246 / 0.242 (ghosts 0.12-0.30),
-    ``slam_heavy`` 0.476 / 0.427 / 0.417 (dead reckoning 0.720; ghosts 0.40-0.86, walls found
-    4.24-4.34 of 5). The EKF stays worse than gnn on ``slam``: the default stays "gnn".
+    one seen only once is never used), so the default stays "gnn". Those were M of N (2 of 3); with
+    the track score (``docs/slam-clutter.toml``: every pose back-end, no held-back factors;
+    docs/results-slam-clutter.md), scored once on 1000-1049: mean ATE ekf / isam2 final / batch
+    final ``slam`` 0.295 / 0.251 / 0.245 m (gnn, docs/results-slam.md: ekf 0.269, isam2 final
+    0.223), ``slam_no_arc`` 0.322 / 0.286 / 0.277, ``slam_clutter`` 0.305 / 0.255 / 0.257 (ghosts
+    0.10-0.30, walls found 4.64-4.76, mean NEES 3.07-3.09), ``slam_heavy`` 0.476 / 0.437 / 0.438
+    (dead reckoning 0.720; ghosts 0.44-0.86, walls found 4.24-4.34 of 5). It is worse than gnn on
+    ``slam`` for every back-end: the default stays "gnn".
     """
 
     gate_probability: Annotated[float, Range(0.5, 1 - 1e-12), Tunable(0.9, 0.999, "log1m")] = 0.99
