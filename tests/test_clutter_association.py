@@ -323,6 +323,8 @@ def test_the_smoothers_add_each_held_back_detection_once(held):
         rows = rec.measurement_rows[k]
         assert sorted(rows.tolist()) == sorted(set(rows.tolist())) and len(rows) == len(ids)
     assert len({k for k, _, _, _ in rec.scans}) == len(rec.scans)  # one scan entry per pose
+    for j, (k0, _) in rec.first_seen.items():  # a line's first measurement is its earliest
+        assert k0 == min(k for k, ids, _, _ in rec.scans if j in ids)
     assert (0 in {k for k, _, _, _ in rec.scans}) == held
     # the online graph: a prior, the odometry, one factor per scan entry and per held detection
     # (a held one is its own factor online, one more row of its pose's scan in the record)

@@ -403,6 +403,13 @@ class _LineSmoother(Estimator):
                                                            np.zeros((1, 2, 2))])
         else:
             scans.insert(at + 1, (k, [j], z[None].copy(), R[None].copy()))
+            at += 1
+        if self._online_merge:  # measured with the pose's other lines: never merged with them
+            seen = scans[at][1]
+            self._together = grown(self._together, self.n_lines)
+            self._together[np.ix_(seen, seen)] = True
+        if self.rec.first_seen.get(j, (k + 1,))[0] > k:  # the line's first measurement is now k's
+            self.rec.first_seen[j] = (k, z.copy())
         rows = self.rec.measurement_rows
         rows[k] = np.append(rows.get(k, np.zeros(0, dtype=np.int64)), row).astype(np.int64)
         self._n_measured[j] += 1
