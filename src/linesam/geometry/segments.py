@@ -46,9 +46,13 @@ def ray_segment_hits(
 
     ``origin`` (2,), ``directions`` (R, 2) unit vectors, ``segments`` (S, 2, 2) -> (R, S).
     """
-    o = np.asarray(origin, dtype=float)
-    u = np.asarray(directions, dtype=float)[:, None, :]
-    s = np.asarray(segments, dtype=float)[None]
+    return _hits(np.asarray(origin, dtype=float), np.asarray(directions, dtype=float)[:, None, :],
+                 np.asarray(segments, dtype=float)[None])
+
+
+def _hits(o: NDArray, u: NDArray, s: NDArray) -> NDArray[np.float64]:
+    """Distance along rays ``u`` (..., 1, 2) from ``o`` (2,) to segments ``s`` (..., S, 2, 2),
+    broadcast -> (..., S); ``inf`` where a ray misses (or the segment is NaN)."""
     p, q = s[..., 0, :], s[..., 1, :]
     e = q - p
     denom = _cross(u, e)
@@ -72,17 +76,8 @@ def nearest_hit_grouped(origin: ArrayLike, directions: ArrayLike, segments: Arra
     out = np.full(len(u_all), np.inf)
     if seg.shape[1] == 0:
         return out
-    for a in range(0, len(u_all), block):
-        u = u_all[a:a + block, None, :]
-        s = seg[grp[a:a + block]]  # (B, W, 2, 2)
-        p, q = s[..., 0, :], s[..., 1, :]
-        e = q - p
-        denom = _cross(u, e)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t = _cross(p - o, e) / denom
-            w = _cross(p - o, u) / denom
-        ok = (np.abs(denom) > 1e-12) & (t > 1e-9) & (w >= 0.0) & (w <= 1.0)
-        out[a:a + block] = np.where(ok, t, np.inf).min(axis=1)
+    for a in range(0, len(u_all), block):  # each ray against its group's (B, W, 2, 2)
+        out[a:a + block] = _hits(o, u_all[a:a + block, None, :], seg[grp[a:a + block]]).min(axis=1)
     return out
 
 
