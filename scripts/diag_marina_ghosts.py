@@ -73,17 +73,23 @@ def _moved(lines: np.ndarray, extents: np.ndarray, est: np.ndarray, true: np.nda
     return out, ext
 
 
-def _kf_map_with(steps: list, poses: np.ndarray, kf_config: dict, context):
-    """The kf mapper's final map from ``steps`` with each step's measurements placed in the
-    map frame from ``poses`` (K, 3) instead of the true ones."""
-    moved = []
+def moved_steps(steps: list, poses: np.ndarray) -> list:
+    """The steps with their measurements placed in the map frame from ``poses`` (K, 3)
+    instead of the true ones (and ``poses`` as their true pose)."""
+    out = []
     for st, p in zip(steps, poses, strict=True):
         m = st.measurements
         tm = T.g(p, m.z_vehicle)
         R = tm.J_line @ m.R_vehicle @ np.swapaxes(tm.J_line, -1, -2)
-        moved.append(dataclasses.replace(st, true_pose=p, measurements=dataclasses.replace(
+        out.append(dataclasses.replace(st, true_pose=p, measurements=dataclasses.replace(
             m, z_map=tm.line, R_map=R)))
-    trace = run_backend(create("kf", kf_config, context), moved)
+    return out
+
+
+def _kf_map_with(steps: list, poses: np.ndarray, kf_config: dict, context):
+    """The kf mapper's final map from ``steps`` with each step's measurements placed in the
+    map frame from ``poses`` (K, 3) instead of the true ones."""
+    trace = run_backend(create("kf", kf_config, context), moved_steps(steps, poses))
     return trace.estimates[-1].map
 
 

@@ -31,6 +31,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -42,21 +43,11 @@ from linesam.backends.gmphd_map import prune_merge_cap
 from linesam.evaluation.experiment import ExperimentConfig, context_of, score_backend
 from linesam.evaluation.marina import MarinaRunConfig, evaluate_marina, trajectory_scores
 from linesam.evaluation.runner import run_backend
-from linesam.geometry import transforms as T
 from linesam.geometry.lines import normalise
 from linesam.metrics.maps import associate, overlaps, score_map
 
-
-def _moved_steps(steps: list, poses: np.ndarray) -> list:
-    """The steps with their measurements placed in the map frame from ``poses`` (K, 3)."""
-    out = []
-    for st, p in zip(steps, poses, strict=True):
-        m = st.measurements
-        tm = T.g(p, m.z_vehicle)
-        R = tm.J_line @ m.R_vehicle @ np.swapaxes(tm.J_line, -1, -2)
-        out.append(dataclasses.replace(st, true_pose=p, measurements=dataclasses.replace(
-            m, z_map=tm.line, R_map=R)))
-    return out
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from diag_marina_ghosts import moved_steps  # scripts/: the same placement of the measurements
 
 
 def _rep(lines, extents, truth, ecfg) -> np.ndarray:
@@ -150,7 +141,7 @@ def main() -> None:
     maps["weighted mixture, extracted"] = (normalise(ext.m), ext.extent, ext.w)
     phd_cfg = cfg.backends.get("phd", {})
     for label, poses in (("mean poses", mean_poses), ("best trajectory", best_traj)):
-        moved = _moved_steps(scen.steps, poses)
+        moved = moved_steps(scen.steps, poses)
         kf = create("kf", cfg.backends.get("kf", {}), ctx)
         kmap = run_backend(kf, moved).estimates[-1].map
         maps[f"kf with the {label}"] = (kmap.lines, kmap.extents, kmap.weights)
