@@ -83,14 +83,14 @@ def run_seed(condition: str, seed: int, cfg: dict[str, Any], near_deg: float,
         hyps = [host, *mh.alts]
         rows = [{"err_deg": _err_deg(h.pose, now["true"]), "chi2": h.solver.chi2(),
                  "terms": h.assoc_terms.copy(), "score": H.score(h, mh.cfg),
-                 "born": h._mh_born, "id": id(h.__dict__)} for h in hyps]
+                 "lineage": h._lineage, "id": id(h.__dict__)} for h in hyps]
         prune(host)
         kept = {id(h.__dict__) for h in [host, *mh.alts]}
         best = min(rows, key=lambda r: r["score"])
         for r in rows:
             r["kept"] = r["id"] in kept
             r["minus_best"] = r["score"] - best["score"]
-            age = host.n_poses - max(r["born"], best["born"])
+            age = host.n_poses - H.parted(r["lineage"], best["lineage"])
             r["why"] = (None if r["kept"] else
                         "score" if r["minus_best"] > mh.cfg.hypothesis_prune else
                         "age" if age > mh.cfg.hypothesis_steps else "cap")

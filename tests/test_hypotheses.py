@@ -55,6 +55,7 @@ class _Fake:
         self.n_lines, self.dropped = 0, 0
         self.assoc_terms = np.zeros(len(H.TERMS))
         self._mh_born = 0
+        self._lineage: tuple = ()
         self.pose = np.array([0.0, 0.0, heading])
         self._trajectory = [np.zeros(3), self.pose.copy()]
         self._mh = None
@@ -223,6 +224,7 @@ def test_sequential_pruning_keeps_a_close_hypothesis_until_its_maximum_age():
     host, close, far = _Fake(10.0, 0.0), _Fake(15.0, 1.0), _Fake(31.0, 2.0)
     host._mh = mh
     close._mh_born = far._mh_born = 11  # branched off at pose 11
+    close._lineage, far._lineage = ((11, 1),), ((11, 2),)
     host.n_poses = 12
     mh.alts = [close, far]
     mh._prune(host)
@@ -233,6 +235,27 @@ def test_sequential_pruning_keeps_a_close_hypothesis_until_its_maximum_age():
     host.n_poses = 32  # beyond the maximum age: only the best
     mh._prune(host)
     assert mh.alts == [] and host.solver.chi2() == 10.0 and mh.pruned == 2
+
+
+def test_the_maximum_age_counts_from_where_the_lineages_parted():
+    """The host branches at pose 10 (copy B), B at pose 20 (copy C, the best). The host and C
+    parted at 10, when B left the host's line, not at C's birth: at pose 31 (21 poses on)
+    the host is past its maximum age (20) and leaves; B, parted from C at 20, stays."""
+    from linesam.backends.smoothers.config import SmootherConfig
+
+    mh = H.Hypotheses(SmootherConfig(hypotheses=3, hypothesis_prune=20.0, hypothesis_steps=20))
+    host, b, c = _Fake(15.0, 0.0), _Fake(12.0, 1.0), _Fake(10.0, 2.0)
+    host._mh = mh
+    b._mh_born, b._lineage = 10, ((10, 1),)
+    c._mh_born, c._lineage = 20, ((10, 1), (20, 2))
+    host.n_poses = 31
+    mh.alts = [b, c]
+    mh._prune(host)
+    assert host.solver.chi2() == 10.0  # C is the smoother's state
+    assert [a.solver.chi2() for a in mh.alts] == [12.0]  # B lives, the old host left
+    assert H.parted((), ((10, 1), (20, 2))) == 10
+    assert H.parted(((10, 1),), ((10, 1), (20, 2))) == 20
+    assert H.parted(((10, 1),), ((12, 2),)) == 10  # two copies of the host's line
 
 
 def test_the_odometry_mode_is_always_a_copy_and_its_heading_is_held():
@@ -302,3 +325,53 @@ def test_the_reported_covariance_is_the_mixtures_while_several_live():
     np.testing.assert_array_equal(off.pose_cov(best), best.pose_cov)
     mh.alts = []
     np.testing.assert_array_equal(mh.pose_cov(best), best.pose_cov)
+
+
+def test_held_terms_move_a_detection_from_dropped_to_paired():
+    R = np.diag([0.01, 1e-3])
+    t = H.held_terms(9.0, R, 0.9)
+    want = np.zeros(len(H.TERMS))
+    want[0] = np.linalg.slogdet(2 * np.pi * R)[1]
+    want[1], want[5] = -2 * np.log(0.9), -9.0
+    np.testing.assert_allclose(t, want, rtol=1e-12)
+    assert H.dropped_cost(1e-4, 1e-3) == pytest.approx(-2 * np.log(1.1e-3))
+
+
+def test_a_held_detection_counts_once_in_the_score():
+    """With the tentative stage and held-back factors, a detection dropped at its scan that
+    later enters the graph as a factor (its line confirmed) is no longer in the dropped term:
+    over a ``slam_clutter`` run scored at every step, the dropped term is the sum, over the
+    scans, of the scan's cost per dropped measurement times the measurements of that scan
+    that no factor holds at the end."""
+    from linesam.backends import create
+    from linesam.evaluation.experiment import context_of
+
+    sc = _preset_scenario("slam_clutter", 100003, 25)
+    cfg = {"hypotheses": 3, "held_back_factors": True,
+           "association": {"method": "clutter", "tentative_rule": "score",
+                           "false_confirm_probability": 0.1, "false_drop_probability": 0.01}}
+    sm = create("isam2", cfg, context_of(sc))
+    per_drop: dict[int, float] = {}
+    terms = sm._association_terms
+
+    def traced(a, pred, heading_var, usable, dropped, circle_pairs):
+        t = terms(a, pred, heading_var, usable, dropped, circle_pairs)
+        if dropped:
+            per_drop[sm.n_poses] = t[H.TERMS.index("dropped")] / dropped
+        return t
+
+    sm._association_terms = traced
+    sm._scored = True  # the score's books at every step, as while several hypotheses live
+    for st in sc.steps:
+        sm.advance(st)
+    assert sm.held_factors > 0
+    on_circles = {}
+    for k, _, z, _, _ in sm.rec.circle_obs:
+        on_circles[k] = on_circles.get(k, 0) + len(z)
+    want = 0.0
+    for st in sc.steps:
+        k = st.index
+        left = (len(st.measurements.z_vehicle) - len(sm.rec.measurement_rows.get(k, []))
+                - on_circles.get(k, 0))
+        want += per_drop.get(k, 0.0) * left
+    assert sm.assoc_terms[H.TERMS.index("dropped")] == pytest.approx(want, rel=1e-9)

@@ -134,6 +134,7 @@ def expected_detection(lines: NDArray, ends: NDArray, pred: NDArray, heading_var
 
 #: the terms of :func:`association_terms`, in order
 TERMS = ("log_det", "paired", "missed", "circle", "new", "dropped")
+_TINY = 1e-300  # the floor of an intensity under a log
 
 
 def association_terms(line: NDArray, new: NDArray, dropped: int, circle_pairs: int,
@@ -156,11 +157,30 @@ def association_terms(line: NDArray, new: NDArray, dropped: int, circle_pairs: i
     paired = np.zeros(len(p), dtype=bool)
     paired[line[(line >= 0) & (line < len(p))]] = True
     missed = np.asarray(usable, bool) & ~paired
-    tiny = 1e-300
     return np.array([log_det, -2.0 * np.log(p[paired]).sum(), -2.0 * np.log1p(-p[missed]).sum(),
-                     -2.0 * circle_pairs * np.log(max(p_circle, tiny)),
-                     -2.0 * int(np.count_nonzero(new)) * np.log(max(birth, tiny)),
-                     -2.0 * dropped * np.log(max(clutter + birth, tiny))])
+                     -2.0 * circle_pairs * np.log(max(p_circle, _TINY)),
+                     -2.0 * int(np.count_nonzero(new)) * np.log(max(birth, _TINY)),
+                     -2.0 * dropped * np.log(max(clutter + birth, _TINY))])
+
+
+def dropped_cost(clutter: float, birth: float) -> float:
+    """``-2 log(kappa + beta)``: one dropped measurement's term of :func:`association_terms`
+    (``clutter`` kappa, ``birth`` beta [1 / (m rad)])."""
+    return -2.0 * float(np.log(max(clutter + birth, _TINY)))
+
+
+def held_terms(cost: float, R: NDArray, p_detect: float) -> NDArray:
+    """(6,) the change of :data:`TERMS` when a detection dropped at its scan (its
+    :func:`dropped_cost` ``cost`` then) enters the graph as a factor of the line it confirmed
+    (``held_back_factors``): it leaves the dropped term and is counted as that line's
+    detection, ``log det(2 pi R)`` of its covariance ``R`` (2, 2) (the line was not in the map
+    at its scan: no innovation covariance beyond the measurement's) and ``-2 log p_detect``
+    (it was seen). Its squared distance is the graph's, at the estimate."""
+    out = np.zeros(len(TERMS))
+    out[TERMS.index("log_det")] = float(np.linalg.slogdet(2.0 * np.pi * np.asarray(R))[1])
+    out[TERMS.index("paired")] = -2.0 * float(np.log(np.clip(p_detect, 1e-9, 1.0)))
+    out[TERMS.index("dropped")] = -cost
+    return out
 
 
 def _weights(cfg: SmootherConfig) -> NDArray:
@@ -183,6 +203,18 @@ def score(h: _LineSmoother, cfg: SmootherConfig) -> float:
     return h.solver.chi2() + cfg.hypothesis_new_cost * (h.n_lines + h.dropped)
 
 
+def parted(a: tuple[tuple[int, int], ...], b: tuple[tuple[int, int], ...]) -> int:
+    """The pose at which two hypotheses parted, from their lineages (each a hypothesis's
+    branches from the first: (pose at which the copy was made, the copy's id), the parent
+    keeping its own): after their common branches, the earliest next branch of either (the
+    first copy that left the other's line). Identical lineages (one hypothesis): 0."""
+    n = 0
+    while n < min(len(a), len(b)) and a[n] == b[n]:
+        n += 1
+    nxt = [x[n][0] for x in (a, b) if len(x) > n]
+    return min(nxt) if nxt else 0
+
+
 class Hypotheses:
     """The hypotheses besides the smoother's own state (the best), and their books."""
 
@@ -195,6 +227,7 @@ class Hypotheses:
         self.scores: list[float] = []  # of the smoother's state and of alts, last pruning
         self.switches = 0  # steps at which another hypothesis became the best
         self.pruned = 0
+        self._serial = 0  # branches made (each copy's id in its lineage)
 
     def _is_weak(self, host: _LineSmoother, step: Step) -> bool:
         odo = step.odometry
@@ -254,7 +287,8 @@ class Hypotheses:
         kids = []
         for d in modes:
             t = h.clone()
-            t._mh_born = h.n_poses
+            self._serial += 1
+            t._lineage = (*h._lineage, (h.n_poses, self._serial))
             t._rotation = d
             t._mode_var = np.deg2rad(cfg.hypothesis_mode_std_deg) ** 2
             try:
@@ -279,13 +313,15 @@ class Hypotheses:
     def _prune(self, host: _LineSmoother) -> None:
         """Drop the hypotheses whose score exceeds the best's by more than ``hypothesis_prune``
         (a sequential likelihood-ratio test: the evidence has separated them), those that have
-        lived ``hypothesis_steps`` poses since they and the best parted (the test's maximum
-        age) and all but the best ``hypotheses``; the best becomes the smoother's state."""
+        lived ``hypothesis_steps`` poses since they and the best parted (:func:`parted`, from
+        their lineages; the test's maximum age) and all but the best ``hypotheses``; the best
+        becomes the smoother's state."""
         hyps = [host, *self.alts]
         s = np.array([score(h, self.cfg) for h in hyps])
         best = int(np.argmin(s))
-        now, born_best = host.n_poses, hyps[best]._mh_born
-        young = [now - max(h._mh_born, born_best) <= self.cfg.hypothesis_steps for h in hyps]
+        now, line_best = host.n_poses, hyps[best]._lineage
+        young = [now - parted(h._lineage, line_best) <= self.cfg.hypothesis_steps
+                 for h in hyps]
         keep = [int(i) for i in np.argsort(s, kind="stable")[:self.cfg.hypotheses]
                 if i == best or (s[i] - s[best] <= self.cfg.hypothesis_prune and young[i])]
         if 0 in keep and s[0] - s[best] <= self.cfg.hypothesis_switch:

@@ -67,7 +67,9 @@ from linesam.backends.smoothers.hypotheses import (
     TERMS,
     Hypotheses,
     association_terms,
+    dropped_cost,
     expected_detection,
+    held_terms,
 )
 from linesam.backends.smoothers.online_association import associate_scan
 from linesam.backends.smoothers.records import renumbered
@@ -154,7 +156,13 @@ class _LineSmoother(Estimator):
         # are common to all its hypotheses, so the scores' differences are the same)
         self.assoc_terms = np.zeros(len(TERMS))
         self._scored = False
-        self._mh_born = 0  # the pose at which this hypothesis branched off (0: the first)
+        # this hypothesis's branches from the first: (pose, copy id) per copy made
+        # (hypotheses.parted: the pose at which two hypotheses parted)
+        self._lineage: tuple[tuple[int, int], ...] = ()
+        # with held-back factors: each dropped measurement's -2 log(kappa + beta) by (pose,
+        # row), so that a held detection that becomes a factor leaves the dropped term
+        self._keep_drop_costs = bool(self._mh is not None and config.held_back_factors)
+        self._drop_costs: dict[tuple[int, int], float] = {}
 
     # -- one step ---------------------------------------------------------------------------
     def step(self, step: Step) -> None:
@@ -349,6 +357,13 @@ class _LineSmoother(Estimator):
             self._n_measured[ids[-1]] += 1
         dropped = int((~keep).sum()) - len(on_circles)
         self.dropped += dropped
+        if self._keep_drop_costs:  # what each dropped measurement costs, should it be held
+            cost = dropped_cost(clutter_intensity(self.config.association,
+                                                  self.extents.tentative),
+                                self.config.association.birth_intensity)
+            off = a.circle < 0
+            self._drop_costs.update({(self.n_poses, int(i)): cost
+                                     for i in np.flatnonzero(~keep & off)})
         if self._scored:
             self.assoc_terms += self._association_terms(a, pred, float(P_pred[2, 2]), usable,
                                                         dropped, len(on_circles))
@@ -415,6 +430,9 @@ class _LineSmoother(Estimator):
         self._n_measured[j] += 1
         self.held_factors += 1
         self.dropped -= 1  # counted as dropped at its scan; it is used now
+        cost = self._drop_costs.pop((k, row), None)
+        if self._scored and cost is not None:  # in the score as a detection now, not dropped
+            self.assoc_terms += held_terms(cost, R, self.config.association.p_detect)
 
     def _new_line(self, pred: NDArray, z: NDArray, vals) -> int:
         """Start line ``n_lines`` from measurement ``z`` at the predicted pose (through ``g``,
