@@ -221,3 +221,34 @@ def test_a_failed_task_on_the_local_dask_cluster_prints_nothing_of_dasks(capfd):
         ex.close()
     err = capfd.readouterr().err
     assert "Compute Failed" not in err and "Traceback" not in err, err
+
+
+def test_two_local_dask_clusters_side_by_side_print_nothing_of_dasks(capfd):
+    """Two runs on one machine (e.g. CI beside a clean-clone check): the second local cluster's
+    scheduler takes its own free local HTTP port instead of Dask's default 8787, so neither
+    prints Dask's "Port 8787 is already in use" warning into the run's stderr; closing the first
+    leaves the second working (the shared resource tracker is stopped only by the last)."""
+    pytest.importorskip("distributed")
+    import operator
+    import warnings
+
+    from linesam.evaluation.executor import DaskExecutor
+
+    opened = []
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            a = DaskExecutor(jobs=1)
+            opened.append(a)
+            b = DaskExecutor(jobs=1)
+            opened.append(b)
+            ports = [ex.client.scheduler_info()["services"].get("dashboard") for ex in (a, b)]
+            opened.remove(a)
+            a.close()
+            assert list(b.map_unordered(operator.add, [(0, (1, 2))])) == [(0, 3)]
+        finally:
+            for ex in opened:
+                ex.close()
+    said = [str(w.message) for w in caught] + [capfd.readouterr().err]
+    assert not any("already in use" in s for s in said), said
+    assert 8787 not in ports and ports[0] != ports[1], ports

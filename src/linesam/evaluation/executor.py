@@ -258,6 +258,7 @@ class DaskExecutor(Executor):
     tasks are cancelled."""
 
     name = "dask"
+    _local = 0  # local clusters open in this process (they share one resource tracker)
 
     def __init__(self, jobs: int | None = None, scheduler: Any = None) -> None:
         try:
@@ -270,6 +271,7 @@ class DaskExecutor(Executor):
         self._before: set[int] = set()
         self._procs: list = []  # the local cluster's processes (psutil), as last seen
         self._aborted = False
+        self._counted = False  # counted in _local (until closed)
         if hasattr(scheduler, "submit"):
             self.client = scheduler
         elif scheduler is None:
@@ -278,16 +280,21 @@ class DaskExecutor(Executor):
             self._before = {p.pid for p in psutil.Process().children(recursive=True)}
             try:
                 # silence_logs: a failing task's "Compute Failed" traceback is the worker's
-                # log, printed beside linesam's own one-line error for the same exception
+                # log, printed beside linesam's own one-line error for the same exception.
+                # dashboard_address: the scheduler serves HTTP even without a dashboard, on
+                # 8787 unless told; a free local port lets two runs start side by side
+                # without Dask's "Port 8787 is already in use" warning
                 self._cluster = LocalCluster(n_workers=jobs or os.cpu_count() or 1,
                                              threads_per_worker=1, processes=True,
-                                             dashboard_address=None,
+                                             dashboard_address="127.0.0.1:0",
                                              silence_logs=logging.CRITICAL)
                 self.client = Client(self._cluster)
             except BaseException:  # Ctrl-C while it starts: no worker outlives the command
                 kill_descendants(descendants(self._before))
                 raise
             self._procs = descendants(self._before)
+            DaskExecutor._local += 1
+            self._counted = True
         else:
             try:
                 self.client = Client(scheduler, timeout="10s")
@@ -352,7 +359,10 @@ class DaskExecutor(Executor):
         if self._cluster is not None:
             with contextlib.suppress(Exception):
                 self._cluster.close(timeout=timeout)
-            _stop_resource_tracker()
+            DaskExecutor._local -= self._counted
+            self._counted = False
+            if DaskExecutor._local == 0:  # another's workers still hold the tracker's pipe
+                _stop_resource_tracker()
             kill_descendants(descendants(self._before))  # none normally
 
     def describe(self) -> str:
