@@ -60,6 +60,13 @@ DOCS: dict[str, list[tuple[list[str], str]]] = {
           "fixed,sweep,salience,information,plan,joint", "--seeds", "1000-1199", "--jobs", "1"],
          "narrow_"),
     ],
+    # issue 28: the arena with piers (three interior walls that occlude, `[arena] layout =
+    # "piers"`, placed by geometry) and the narrow sector; no goal, attentive vs sweep
+    "attention-piers": [
+        (["attention", "--config", "docs/attention-piers.toml", "--policies",
+          "fixed,sweep,salience,information,plan,joint", "--seeds", "1000-1099", "--jobs", "1"],
+         "piers_"),
+    ],
     "attention-marina": [
         (["attention", "--dataset", "marina", "--seeds", "1000-1019", "--steps", "150"],
          "marina_"),

@@ -10,6 +10,8 @@ from linesam.geometry.segments import (
     arc_tangent_angles,
     point_segment_distance,
     ray_segment_hits,
+    segment_segment_distance,
+    segments_intersect,
 )
 from linesam.steps import SensorView
 
@@ -88,3 +90,33 @@ def test_merge_extent_ignores_nan():
     pts = np.array([[[2.0, -1.0], [2.0, 3.0], [np.nan, np.nan]]])
     np.testing.assert_allclose(merge_extent(line, pts)[0], [[2.0, -1.0], [2.0, 3.0]])
     assert np.all(np.isnan(merge_extent(line, np.full((1, 2, 2), np.nan))))
+
+
+_coord = st.floats(-5.0, 5.0, allow_nan=False)
+
+
+@given(st.lists(_coord, min_size=8, max_size=8))
+def test_segment_segment_distance_matches_dense_sampling(c):
+    a = np.array(c[:4]).reshape(2, 2)
+    b = np.array(c[4:]).reshape(2, 2)
+    d = float(segment_segment_distance(a, b))
+    u = np.linspace(0.0, 1.0, 2001)[:, None]
+    pa = a[0] + u * (a[1] - a[0])
+    dense = point_segment_distance(pa, b).min()  # an upper bound, 5e-3 of a's length coarse
+    assert d <= dense + 1e-9
+    assert d >= dense - np.hypot(*(a[1] - a[0])) / 2000 - 1e-9
+    assert float(segment_segment_distance(b, a)) == d
+    assert bool(segments_intersect(a, b)) == (d <= 1e-12)
+
+
+def test_segments_intersect_cases():
+    x = np.array([[0.0, 0.0], [2.0, 0.0]])
+    assert segments_intersect(x, [[1.0, -1.0], [1.0, 1.0]])  # crossing
+    assert segments_intersect(x, [[2.0, 0.0], [3.0, 1.0]])  # touching at an end
+    assert segments_intersect(x, [[1.0, 0.0], [3.0, 0.0]])  # collinear overlap
+    assert not segments_intersect(x, [[2.5, 0.0], [3.0, 0.0]])  # collinear apart
+    assert not segments_intersect(x, [[1.0, 0.5], [1.0, 1.0]])
+    assert float(segment_segment_distance(x, [[1.0, 0.5], [1.0, 1.0]])) == 0.5
+    many = segment_segment_distance(np.stack([x, x + 1.0])[:, None],
+                                    np.stack([x, x + 5.0])[None])
+    assert many.shape == (2, 2) and many[0, 0] == 0.0

@@ -10,11 +10,14 @@ in the thesis's figures; arena coordinates are linesam's own, consistent with th
 5. an arc of the circle with centre (3, 0) and radius sqrt(74) from (8, -7) anticlockwise
    through (3 + sqrt(74), 0) to (8, 7); scored against its closest tangent.
 
-The arena is convex. The vehicle starts at the origin with a random heading, drives
-``leg_steps`` steps forward with random steering, returns to the origin (one step) with a new
-random heading, and repeats. A forward-looking sonar (ray cast over its field of view, nearest
-hit per beam, incidence limit) yields one line per detected wall and one or more tangent lines
-per visible piece of the arc.
+The five-wall arena is convex. ``[arena] layout = "piers"`` adds three free-standing interior
+walls (piers, :data:`PIERS`), numbered after the walls and the arc (6-8, or 5-7 without the
+arc), which occlude what lies behind them. The vehicle starts at the origin with a random
+heading, drives ``leg_steps`` steps forward with random steering, returns to the origin (one
+step) with a new random heading, and repeats; every path segment, the returns included, keeps
+``wall_margin`` from every pier. A forward-looking sonar (ray cast over its field of view,
+nearest hit per beam over all walls, piers and the arc, incidence limit) yields one line per
+detected wall or pier and one or more tangent lines per visible piece of the arc.
 """
 
 from __future__ import annotations
@@ -29,7 +32,12 @@ from numpy.typing import NDArray
 from linesam.config import ConfigSection, Range
 from linesam.geometry.angles import wrap_angle
 from linesam.geometry.lines import normalise, project_to_line, signed_distance
-from linesam.geometry.segments import Arc, arc_tangent_angles, ray_segment_hits
+from linesam.geometry.segments import (
+    Arc,
+    arc_tangent_angles,
+    ray_segment_hits,
+    segment_segment_distance,
+)
 from linesam.geometry.transforms import between, g, h, transform_point_to_vehicle
 from linesam.steps import (
     GroundTruth,
@@ -44,22 +52,58 @@ from linesam.steps import (
 ARC_CENTRE = (3.0, 0.0)
 ARC_RADIUS = float(np.sqrt(74.0))
 
+Layout = Literal["five_walls", "piers"]
+#: The interior walls of each layout: (name, (end point, end point)) in the map frame [m].
+#: The piers are placed by geometry, not by results: about 3 m long, their nearest points
+#: 3.4 m from the origin (within a 10-step leg's reach) on bearings about 60, 180 and -60 deg,
+#: so that each stands about halfway between the start and the walls behind it and, seen
+#: from the origin, hides 45-47 deg of them; each is turned 11-15 deg from square to its
+#: bearing so that no two piers, and no pier and straight wall, are parallel (pier normals 71,
+#: 165 and -45 deg; walls 90, +-150 and -90). Their lines pass 3.4 m from the origin (far
+#: from the normal-form ambiguity at rho = 0), they keep at least 2.8 m from the outer walls
+#: and 3.9 m from each other, and the start is 3.4 m from each, so a vehicle with the default
+#: 1 m ``wall_margin`` can leave the origin in every direction
+#: (``scripts/diag_arena_piers.py`` prints these figures and what the piers hide).
+PIERS: dict[str, tuple[tuple[str, tuple[tuple[float, float], tuple[float, float]]], ...]] = {
+    "five_walls": (),
+    "piers": (
+        ("north pier", ((0.3, 3.5), (3.2, 2.5))),
+        ("west pier", ((-3.9, -1.5), (-3.1, 1.5))),
+        ("south pier", ((0.7, -4.1), (2.8, -2.0))),
+    ),
+}
 
-def arena_truth(include_arc: bool = True) -> GroundTruth:
-    """The five ground-truth landmarks of the arena (map frame, metres); without the arc
-    (landmark 5) when ``include_arc`` is false (the right side is then open)."""
+
+def _names(layout: str) -> list[str]:
+    if layout not in PIERS:
+        raise ValueError(f"unknown arena layout {layout!r} (known: {', '.join(PIERS)})")
+    return [name for name, _ in PIERS[layout]]
+
+
+def pier_segments(layout: Layout = "five_walls") -> NDArray[np.float64]:
+    """The layout's interior walls as segments ``(P, 2, 2)`` (map frame, metres)."""
+    _names(layout)
+    return np.array([ends for _, ends in PIERS[layout]], dtype=float).reshape(-1, 2, 2)
+
+
+def arena_truth(include_arc: bool = True, layout: Layout = "five_walls") -> GroundTruth:
+    """The ground-truth landmarks of the arena (map frame, metres): the four walls, the arc
+    (landmark 5; left out when ``include_arc`` is false, the right side is then open) and the
+    layout's piers (:data:`PIERS`), numbered on from the last of those."""
     phi0 = float(np.arctan2(-7.0, 5.0))
     arc = Arc(ARC_CENTRE, ARC_RADIUS, start=phi0, span=-2.0 * phi0)
     seg = lambda a, b: np.array([a, b], dtype=float)  # noqa: E731
-    return GroundTruth(
-        (
-            Landmark(1, "top wall", seg((-4, 7), (8, 7))),
-            Landmark(2, "upper-left wall", seg((-8, 0), (-4, 7))),
-            Landmark(3, "lower-left wall", seg((-4, -7), (-8, 0))),
-            Landmark(4, "bottom wall", seg((8, -7), (-4, -7))),
-            *([Landmark(5, "arc", arc=arc)] if include_arc else []),
-        )
-    )
+    walls = [
+        Landmark(1, "top wall", seg((-4, 7), (8, 7))),
+        Landmark(2, "upper-left wall", seg((-8, 0), (-4, 7))),
+        Landmark(3, "lower-left wall", seg((-4, -7), (-8, 0))),
+        Landmark(4, "bottom wall", seg((8, -7), (-4, -7))),
+        *([Landmark(5, "arc", arc=arc)] if include_arc else []),
+    ]
+    piers = [Landmark(len(walls) + 1 + i, name, ends)
+             for i, (name, ends) in enumerate(zip(_names(layout), pier_segments(layout),
+                                                  strict=True))]
+    return GroundTruth((*walls, *piers))
 
 
 _OdoStd = Annotated[float, Range(0.0, 10.0)]
@@ -130,6 +174,8 @@ class SonarConfig(ConfigSection):
 
 
 def _inside(truth: GroundTruth, p: NDArray, margin: float) -> bool:
+    """Whether ``p`` is at least ``margin`` inside the convex boundary ``truth`` (its straight
+    walls with the origin on their inside, its arcs around their centre)."""
     for lm in truth.landmarks:
         if lm.arc is not None:
             if np.hypot(*(p - np.asarray(lm.arc.centre))) > lm.arc.radius - margin:
@@ -139,12 +185,29 @@ def _inside(truth: GroundTruth, p: NDArray, margin: float) -> bool:
     return True
 
 
-def simulate_path(cfg: PathConfig, truth: GroundTruth, rng: np.random.Generator) -> NDArray:
+def _clear(a: NDArray, b: NDArray, piers: NDArray, margin: float) -> bool:
+    """Whether the path segment from ``a`` to ``b`` and the straight return from ``b`` to the
+    origin both keep at least ``margin`` from every pier segment of ``piers`` (P, 2, 2), and
+    neither touches one (also with ``margin`` 0)."""
+    if not len(piers):
+        return True
+    legs = np.array([[a, b], [b, (0.0, 0.0)]])  # (2, 2, 2)
+    d = segment_segment_distance(legs[:, None], piers[None])
+    return bool(np.all((d >= margin) & (d > 0.0)))
+
+
+def simulate_path(cfg: PathConfig, truth: GroundTruth, rng: np.random.Generator,
+                  piers: NDArray | None = None) -> NDArray:
     """True poses ``(steps, 3)``: legs of ``leg_steps`` forward steps from the origin.
 
-    Steering that would take the vehicle within ``wall_margin`` of a wall is re-drawn (up to 50
-    times, widening); a vehicle boxed in turns round.
+    ``truth`` is the convex boundary (the five-wall arena, :func:`arena_truth` without piers);
+    ``piers`` ``(P, 2, 2)`` are interior wall segments (:func:`pier_segments`). Steering that
+    would take the vehicle within ``wall_margin`` of a wall, or bring the step or the straight
+    line back to the origin (the leg's return) within ``wall_margin`` of a pier, is re-drawn
+    (up to 50 times, widening); a vehicle boxed in turns round (and stays where it is if even
+    that is not clear of the piers). Without piers the draws are those of the five-wall arena.
     """
+    piers = np.zeros((0, 2, 2)) if piers is None else np.asarray(piers, dtype=float)
     poses = np.zeros((cfg.steps, 3))
     poses[0] = (0.0, 0.0, rng.uniform(-np.pi, np.pi))
     in_leg = 0
@@ -158,11 +221,14 @@ def simulate_path(cfg: PathConfig, truth: GroundTruth, rng: np.random.Generator)
         for attempt in range(50):
             psi = wrap_angle(prev[2] + rng.normal(0.0, steer * (1 + attempt / 5)))
             nxt = prev[:2] + cfg.step_length * np.array([np.cos(psi), np.sin(psi)])
-            if _inside(truth, nxt, cfg.wall_margin):
+            if _inside(truth, nxt, cfg.wall_margin) and _clear(prev[:2], nxt, piers,
+                                                              cfg.wall_margin):
                 break
         else:
             psi = wrap_angle(prev[2] + np.pi)
             nxt = prev[:2] + cfg.step_length * np.array([np.cos(psi), np.sin(psi)])
+            if not _clear(prev[:2], nxt, piers, cfg.wall_margin):
+                nxt = prev[:2].copy()
         poses[k] = (nxt[0], nxt[1], psi)
         in_leg += 1
     return poses
@@ -288,11 +354,15 @@ def _noisy_measurements(pose, true_map, seg_map, ids, n_clutter, cfg: SonarConfi
 class ArenaConfig(ConfigSection):
     """The arena dataset: path and sonar sections; ``include_arc = false`` removes landmark 5
     (every wall is then a true line, the setting in which SLAM filters can be consistent; with
-    ``sonar.arc_lines = "facets"`` the arc's measured lines are fixed lines too)."""
+    ``sonar.arc_lines = "facets"`` the arc's measured lines are fixed lines too); ``layout``
+    "five_walls" (convex, nothing occludes anything) or "piers" (three interior walls that
+    occlude the walls behind them and that the path keeps ``wall_margin`` from, :data:`PIERS`).
+    """
 
     path: PathConfig = PathConfig()
     sonar: SonarConfig = SonarConfig()
     include_arc: bool = True
+    layout: Layout = "five_walls"
 
 
 class ArenaSimulator:
@@ -311,8 +381,9 @@ class ArenaSimulator:
         ss = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
         r_path, self._r_sonar, r_odo = (np.random.default_rng(s) for s in ss.spawn(3))
         self.cfg = cfg
-        self.truth = arena_truth(cfg.include_arc)
-        self.poses = simulate_path(cfg.path, arena_truth(), r_path)  # same with or without arc
+        self.truth = arena_truth(cfg.include_arc, cfg.layout)
+        # the boundary with the arc: the path is the same with or without it
+        self.poses = simulate_path(cfg.path, arena_truth(), r_path, pier_segments(cfg.layout))
         odo_std = np.array(cfg.path.odometry_std) * np.array([1.0, 1.0, np.pi / 180.0])
         self._odometry: list[Odometry | None] = [None]
         for k in range(1, len(self.poses)):
@@ -379,6 +450,7 @@ def load(source: str | None = None, seed: int = 0, max_steps: int | None = None)
 
 
 __all__ = [
+    "PIERS",
     "ArenaConfig",
     "ArenaSimulator",
     "PathConfig",
@@ -387,5 +459,6 @@ __all__ = [
     "load",
     "make_arena",
     "observe",
+    "pier_segments",
     "simulate_path",
 ]

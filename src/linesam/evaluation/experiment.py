@@ -5,6 +5,7 @@ An :class:`ExperimentConfig` comes from a TOML file (all keys optional, unknown 
 .. code-block:: toml
 
     seed = 0
+    [arena]                 # include_arc = true, layout = "five_walls" | "piers"
     [arena.path]            # linesam.datasets.arena.PathConfig
     [arena.sonar]           # linesam.datasets.arena.SonarConfig
     [evaluation]            # linesam.metrics.maps.EvaluationConfig
@@ -145,13 +146,14 @@ class ExperimentConfig:
         return ExperimentConfig.from_mapping(load_toml(path) if path else {}, preset)
 
     def arena_for(self, condition: str) -> ArenaConfig:
-        """The arena configuration of a condition: its sonar keys and its ``path`` table
-        override the ``[arena]`` sections."""
+        """The arena configuration of a condition: its sonar keys, its ``path`` table and its
+        ``include_arc`` / ``layout`` override the ``[arena]`` sections."""
         over = self.conditions[condition]
         where = f"conditions.{condition}"
         if not isinstance(over, dict):
             raise ConfigError(f"{where} must be a table")
-        sonar_over = {k: v for k, v in over.items() if k not in ("path", "include_arc")}
+        sonar_over = {k: v for k, v in over.items()
+                      if k not in ("path", "include_arc", "layout")}
         path_over = over.get("path", {})
         if not isinstance(path_over, dict):
             raise ConfigError(f"{where}.path must be a table")
@@ -161,7 +163,8 @@ class ExperimentConfig:
         include_arc = over.get("include_arc", self.arena.include_arc)
         if not isinstance(include_arc, bool):
             raise ConfigError(f"{where}.include_arc must be true or false")
-        return ArenaConfig(path=path, sonar=sonar, include_arc=include_arc)
+        top = ArenaConfig.from_mapping({"layout": over.get("layout", self.arena.layout)}, where)
+        return ArenaConfig(path=path, sonar=sonar, include_arc=include_arc, layout=top.layout)
 
     def to_dict(self) -> dict[str, Any]:
         return {

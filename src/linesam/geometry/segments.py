@@ -39,6 +39,30 @@ def _cross(a: NDArray, b: NDArray) -> NDArray:
     return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
 
 
+def segment_segment_distance(a: ArrayLike, b: ArrayLike) -> NDArray[np.float64]:
+    """Euclidean distance between segments ``a`` (..., 2, 2) and ``b`` (..., 2, 2) [m]
+    (broadcasting): 0 where they cross, else the least of the four end-point-to-segment
+    distances (which is 0 where one touches the other)."""
+    a = np.asarray(a, dtype=float)
+    b = np.asarray(b, dtype=float)
+    p, r = a[..., 0, :], a[..., 1, :] - a[..., 0, :]
+    q, s = b[..., 0, :], b[..., 1, :] - b[..., 0, :]
+    # a proper crossing: each segment's end points strictly on both sides of the other's line
+    crossing = ((_cross(r, q - p) * _cross(r, q + s - p) < 0)
+                & (_cross(s, p - q) * _cross(s, p + r - q) < 0))
+    ends = np.stack([point_segment_distance(b[..., 0, :], a),
+                     point_segment_distance(b[..., 1, :], a),
+                     point_segment_distance(a[..., 0, :], b),
+                     point_segment_distance(a[..., 1, :], b)], axis=-1).min(axis=-1)
+    return np.where(crossing, 0.0, ends)
+
+
+def segments_intersect(a: ArrayLike, b: ArrayLike, atol: float = 1e-12) -> NDArray[np.bool_]:
+    """Whether segments ``a`` and ``b`` (..., 2, 2) share a point (within ``atol`` [m];
+    touching and collinear overlap count)."""
+    return segment_segment_distance(a, b) <= atol
+
+
 def ray_segment_hits(
     origin: ArrayLike, directions: ArrayLike, segments: ArrayLike
 ) -> NDArray[np.float64]:
@@ -187,4 +211,6 @@ __all__ = [
     "point_segment_distance",
     "ray_segment_hits",
     "segment_lines",
+    "segment_segment_distance",
+    "segments_intersect",
 ]
