@@ -19,8 +19,9 @@
    time of ``choose`` per step (``time.thread_time``: the work itself, not the waits for a core
    on a shared machine), median and p95 over all steps and over the late mission (the last
    quarter of the steps), the ratio of the medians to ``fixed``'s, and the local map's size.
-   ``--profile`` adds a cProfile (thread CPU time) of the slowest policy's odd-numbered steps
-   in the late mission; those steps are left out of its timing (the profiler's overhead).
+   ``--profile`` adds a cProfile (thread CPU time) of ``--profile-policy``'s (default
+   ``joint``, the slowest) odd-numbered steps in the late mission; those steps are left out of
+   its timing (the profiler's overhead).
 """
 
 from __future__ import annotations
@@ -60,15 +61,15 @@ def time_salience(n: int, gs: float, repeat: int, rng) -> tuple[float, float, in
     return float(np.median(t)), float(np.median(c)), len(pts)
 
 
-MARINA_POLICIES = ("fixed", "sweep", "random", "salience", "information", "plan")
+MARINA_POLICIES = ("fixed", "sweep", "random", "salience", "information", "plan", "joint")
 
 
 def marina_policy_times(nav: str, drive: str = "plan", steps: int = 0, seed: int = 100000,
-                        profile: bool = False) -> dict:
+                        profile: bool = False, slowest: str = "joint") -> dict:
     """The decision step of every policy of :data:`MARINA_POLICIES` on one marina closed loop
     driven by ``drive`` (see the module docstring): per policy the thread CPU seconds of each
-    ``choose`` (list), the local-map size per step, and with ``profile`` the pstats text of the
-    slowest policy's late steps."""
+    ``choose`` (list), the local-map size per step, and with ``profile`` the pstats text of
+    policy ``slowest``'s late steps."""
     import cProfile
     import io
     import pstats
@@ -103,7 +104,6 @@ def marina_policy_times(nav: str, drive: str = "plan", steps: int = 0, seed: int
     lmap_size: list[int] = []
     late = int(0.75 * len(sim))
     prof = cProfile.Profile(time.thread_time) if profile else None  # CPU, not wall
-    slowest = "plan"
     while not sim.done:
         odo = sim.odometry
         pans = {}
@@ -165,12 +165,15 @@ def main() -> None:
     ap.add_argument("--marina-steps", type=int, default=0, help="steps (0: the whole mission)")
     ap.add_argument("--drive", default="plan", choices=MARINA_POLICIES,
                     help="the policy whose pans are pinged")
-    ap.add_argument("--profile", action="store_true", help="cProfile plan's late steps")
+    ap.add_argument("--profile", action="store_true",
+                    help="cProfile the late steps of --profile-policy")
+    ap.add_argument("--profile-policy", default="joint", choices=MARINA_POLICIES)
     a = ap.parse_args()
     if a.marina:
         print(f"load average before: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
         c0 = time.process_time()
-        res = marina_policy_times(a.marina, a.drive, a.marina_steps, profile=a.profile)
+        res = marina_policy_times(a.marina, a.drive, a.marina_steps, profile=a.profile,
+                                  slowest=a.profile_policy)
         print(marina_table(res))
         print(f"\nload average after: {os.getloadavg()[0]:.1f}; process CPU "
               f"{time.process_time() - c0:.0f} s")
@@ -191,7 +194,7 @@ def main() -> None:
     print()
     print("| policy | policy choose [ms/step] | ekf step+estimate [ms/step] | policy / back-end |")
     print("|---|---|---|---|")
-    for p in ("fixed", "sweep", "random", "salience", "information"):
+    for p in ("fixed", "sweep", "random", "salience", "information", "plan", "joint"):
         pt, bt = [], []
         for seed in range(5):
             run, _ = closed_loop(exp, p, seed)

@@ -9,11 +9,14 @@ import pytest
 
 from linesam.attention import AttentionConfig, LocalMap, SensorLimits, create_policy
 from linesam.attention.joint import joint_gains, joint_prior, predicted_poses, ray_visibility
-from linesam.attention.planning import candidate_targets, pan_sequences
+from linesam.attention.planning import candidate_targets, pan_sequences, reach_steps
 from linesam.backends import Context, Estimate, MapEstimate, create
 from linesam.datasets.arena import ArenaSimulator
 from linesam.evaluation.attention import AttentionExperiment, closed_loop
 from linesam.geometry.angles import angle_diff
+from linesam.geometry.segments import segment_lines
+from linesam.geometry.transforms import h
+from linesam.steps import Odometry
 
 R = np.diag([0.15**2, np.deg2rad(2.0) ** 2])
 LIM = SensorLimits(np.deg2rad(30.0), 10.0, np.deg2rad(60.0), np.pi, np.deg2rad(30.0))
@@ -155,3 +158,157 @@ def test_ceiling_oracle_prefers_the_sequence_that_sees_walls():
     none = d.oracle_gains(P, lines, poses, np.diag([1e-3, 1e-3, 1e-4]), seqs,
                           lambda j, pan: np.zeros((0, 2)), R)
     np.testing.assert_array_equal(none, 0.0)
+
+
+# ---------------------------------------------------------------- the optimised gains' reference
+# The straightforward implementation the optimised ``ray_visibility`` / ``joint_gains`` replaced
+# (commit 1212452): every ray of every (step, sequence) cast, and the EKF's line-by-line updates
+# on the full (T, 3 + 2N, 3 + 2N) joint covariance. The optimised code must give the same.
+
+def _ref_ray_visibility(seg_map, poses, pans, limits, beams=16, min_hits=2):
+    """Ray-cast ``seg_map`` (N, 2, 2) map-frame segments from ``poses`` (H, 3) with ``pans``
+    (T, H): which lines a ping would measure (H, T, N) (at least ``min_hits`` rays hit the
+    segment first, within range and the incidence limit), which rays hit no segment within
+    range (H, T, beams), and the rays' map-frame bearings (H, T, beams)."""
+    H = len(poses)
+    T = pans.shape[0]
+    off = np.linspace(-limits.fov / 2, limits.fov / 2, beams)
+    bearing = poses[:, None, None, 2] + pans.T[:, :, None] + off  # (H, T, B)
+    u = np.stack([np.cos(bearing), np.sin(bearing)], axis=-1)[..., None, :]  # (H,T,B,1,2)
+    N = len(seg_map)
+    if N == 0:
+        return np.zeros((H, T, 0), bool), np.ones((H, T, beams), bool), bearing
+    o = poses[:, None, None, None, :2]
+    p, q = seg_map[:, 0], seg_map[:, 1]  # (N, 2)
+    e = q - p
+
+    def cross(a, b):
+        return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+    denom = cross(u, e)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = cross(p - o, e) / denom
+        w = cross(p - o, u) / denom
+    hit = (np.abs(denom) > 1e-12) & (t > 1e-9) & (w >= 0.0) & (w <= 1.0)
+    t = np.where(hit, t, np.inf)  # (H, T, B, N)
+    first = np.argmin(t, axis=-1)
+    rng = np.take_along_axis(t, first[..., None], axis=-1)[..., 0]
+    nrm = np.stack([-e[:, 1], e[:, 0]], axis=-1)
+    nrm = nrm / np.maximum(np.hypot(*nrm.T), 1e-12)[:, None]
+    cos_inc = np.abs(np.einsum("htbi,ni->htbn", u[..., 0, :], nrm))
+    cos_first = np.take_along_axis(cos_inc, first[..., None], axis=-1)[..., 0]
+    good = (rng <= limits.max_range) & (cos_first >= np.cos(limits.max_incidence))
+    counts = np.zeros((H, T, N))
+    hh, tt, _ = np.nonzero(good)
+    np.add.at(counts, (hh, tt, first[good]), 1.0)
+    return counts >= min_hits, ~(rng <= limits.max_range), bearing
+
+
+def _ref_logdet3(P):
+    d = np.linalg.det(P[..., :3, :3])
+    return np.log(np.maximum(d, 1e-300))
+
+
+def _ref_joint_gains(lmap, P0, seg_map, poses, F, GQG, pans, limits, meas_cov, staleness,
+                     map_weight=0.0, explore_weight=1.0):
+    """The score [nats] of each candidate pan sequence ``pans`` (T, H) (module docstring).
+
+    ``P0`` the joint covariance at the first ping's predicted pose (:func:`joint_prior`),
+    ``seg_map`` (N, 2, 2) the local map's segments in the map frame, ``poses``/``F``/``GQG``
+    from :func:`predicted_poses`, ``staleness(bearings)`` -> the staleness in [0, 1] of
+    map-frame bearings (any shape), or ``None`` for no exploration value."""
+    T, H = pans.shape
+    N = len(lmap)
+    vis, unknown, bearing = _ref_ray_visibility(seg_map, poses, pans, limits)
+    gain = np.zeros(T)
+    if staleness is not None and explore_weight > 0:
+        nbin = max(1, int(np.ceil(2 * np.pi / min(limits.fov, limits.pan_rate) - 1e-9)))
+        b = np.floor(np.mod(bearing + np.pi, 2 * np.pi) / (2 * np.pi) * nbin).astype(int)
+        b = np.minimum(b, nbin - 1)
+        stale = staleness(bearing)  # (H, T, B)
+        claimed = np.zeros((T, nbin), bool)
+        for j in range(H):
+            val = np.where(unknown[j], stale[j], 0.0)  # (T, B)
+            fresh = ~np.take_along_axis(claimed, b[j], axis=1)
+            gain += explore_weight * np.mean(val * fresh, axis=1)
+            np.put_along_axis(claimed, b[j], True, axis=1)
+    if N == 0:
+        return gain
+    R = np.asarray(meas_cov, float)
+    tr = h(poses[:, None, :], lmap.lines_map[None])
+    Jp, Jl = tr.J_pose, tr.J_line  # (H, N, 2, 3), (H, N, 2, 2)
+    n = P0.shape[0]
+    P = np.broadcast_to(P0, (T, n, n)).copy()
+    Pn = P0.copy()  # the same horizon without a ping
+    ld_lines0 = np.array([np.linalg.slogdet(lmap.covs[i])[1] for i in range(N)])
+    for j in range(H):
+        if j > 0:
+            for Q in (P, Pn):
+                Q[..., :3, :] = F[j] @ Q[..., :3, :]
+                Q[..., :, :3] = Q[..., :, :3] @ F[j].T
+                Q[..., :3, :3] += GQG[j]
+        for i in range(N):
+            m = vis[j, :, i]
+            if not np.any(m):
+                continue
+            Hm = np.zeros((2, n))
+            Hm[:, :3] = Jp[j, i]
+            Hm[:, 3 + 2 * i:5 + 2 * i] = Jl[j, i]
+            PHt = P @ Hm.T  # (T, n, 2)
+            S = Hm @ PHt + R
+            K = np.linalg.solve(S, np.swapaxes(PHt, -1, -2))  # (T, 2, n) = S^-1 H P
+            P = P - m[:, None, None] * (PHt @ K)
+            P = 0.5 * (P + np.swapaxes(P, -1, -2))
+        gain += 0.5 * (_ref_logdet3(Pn) - _ref_logdet3(P))
+    if map_weight > 0:
+        blocks = np.stack([P[:, k:k + 2, k:k + 2] for k in 3 + 2 * np.arange(N)],
+                          axis=1)  # (T, N, 2, 2)
+        ld = np.log(np.maximum(np.linalg.det(blocks), 1e-300))
+        gain += map_weight * 0.5 * np.sum(ld_lines0[None] - ld, axis=1)
+    return gain
+
+
+def _random_case(rng, n_lines, lim):
+    """A random local map around the origin with a line through the map origin and one through
+    the vehicle, a random joint covariance (with line-line cross terms), a look-ahead."""
+    mid = rng.uniform(-0.8, 0.8, (n_lines, 2)) * lim.max_range
+    ang = rng.uniform(-np.pi, np.pi, n_lines)
+    half = rng.uniform(1.0, 8.0, n_lines)[:, None] * np.stack([np.cos(ang), np.sin(ang)], 1)
+    seg = np.stack([mid - half, mid + half], 1)
+    pose = np.r_[rng.uniform(-3, 3, 2), rng.uniform(-np.pi, np.pi)]
+    seg[0] = [[-4.0, -4.0 * np.tan(ang[0])], [4.0, 4.0 * np.tan(ang[0])]]  # through the origin
+    d = np.array([np.cos(ang[1]), np.sin(ang[1])])
+    seg[1] = [pose[:2] - 5 * d, pose[:2] + 3 * d]  # through the vehicle
+    lines = segment_lines(seg)
+    A = rng.normal(size=(3 + 2 * n_lines, 3 + 2 * n_lines)) * 0.05
+    P0 = A @ A.T + np.diag(np.r_[0.2, 0.2, 0.01, np.tile([0.05, 0.002], n_lines)])
+    covs = np.stack([P0[3 + 2 * i:5 + 2 * i, 3 + 2 * i:5 + 2 * i] for i in range(n_lines)])
+    lmap = LocalMap(seg, np.arange(n_lines), covs, lines, pose)
+    odo = Odometry(np.r_[rng.uniform(0.2, 1.5), rng.normal(0, 0.1), rng.normal(0, 0.1)],
+                   np.diag([0.02, 0.01, 0.003]))
+    H = reach_steps(lim)
+    poses, F, GQG = predicted_poses(pose, odo, H)
+    pans = pan_sequences(lim, rng.uniform(-np.pi, np.pi), candidate_targets(lim), H)
+    return lmap, P0, seg, poses, F, GQG, pans
+
+
+@pytest.mark.parametrize("lim", [LIM, SensorLimits(np.pi / 2, 30.0, np.deg2rad(60.0), np.pi,
+                                                   np.pi / 4)], ids=["narrow", "marina"])
+def test_optimised_joint_gains_equal_the_reference_on_random_maps(lim):
+    rng = np.random.default_rng(7)
+    phase = rng.uniform(0, 2 * np.pi, 1)
+    stale = lambda b: 0.5 + 0.5 * np.sin(3 * b + phase)  # noqa: E731
+    for case in range(12):
+        n_lines = [0, 1, 2, 5, 12, 20][case % 6]
+        lmap, P0, seg, poses, F, GQG, pans = _random_case(rng, max(n_lines, 2), lim)
+        if n_lines == 0:
+            lmap = LocalMap(seg[:0], lmap.ids[:0], lmap.covs[:0], lmap.lines_map[:0], lmap.pose)
+            P0, seg = P0[:3, :3], seg[:0]
+        for want, got in zip(_ref_ray_visibility(seg, poses, pans, lim),
+                             ray_visibility(seg, poses, pans, lim), strict=True):
+            np.testing.assert_array_equal(got, want)
+        for mw, ew in ((0.0, 3.0), (0.7, 0.0)):
+            args = (lmap, P0, seg, poses, F, GQG, pans, lim, R, stale, mw, ew)
+            want, got = _ref_joint_gains(*args), joint_gains(*args)
+            np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)
+            assert int(np.argmax(got)) == int(np.argmax(want))

@@ -75,45 +75,55 @@ def predicted_poses(pose: NDArray, odometry: Odometry | None, H: int
     return poses, F, GQG
 
 
+def _cross2(a: NDArray, b: NDArray) -> NDArray:
+    """z component of the 2-d cross products ``a x b`` (broadcast over leading axes)."""
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
 def ray_visibility(seg_map: NDArray, poses: NDArray, pans: NDArray, limits: SensorLimits,
                    beams: int = BEAMS, min_hits: int = MIN_HITS
                    ) -> tuple[NDArray[np.bool_], NDArray[np.bool_], NDArray[np.float64]]:
     """Ray-cast ``seg_map`` (N, 2, 2) map-frame segments from ``poses`` (H, 3) with ``pans``
     (T, H): which lines a ping would measure (H, T, N) (at least ``min_hits`` rays hit the
     segment first, within range and the incidence limit), which rays hit no segment within
-    range (H, T, beams), and the rays' map-frame bearings (H, T, beams)."""
+    range (H, T, beams), and the rays' map-frame bearings (H, T, beams).
+
+    The rays are cast once per distinct pan of each step (the sequences share most of their
+    pans) and the results indexed back to the (H, T) grid."""
     H = len(poses)
     T = pans.shape[0]
     off = np.linspace(-limits.fov / 2, limits.fov / 2, beams)
     bearing = poses[:, None, None, 2] + pans.T[:, :, None] + off  # (H, T, B)
-    u = np.stack([np.cos(bearing), np.sin(bearing)], axis=-1)[..., None, :]  # (H,T,B,1,2)
     N = len(seg_map)
     if N == 0:
         return np.zeros((H, T, 0), bool), np.ones((H, T, beams), bool), bearing
-    o = poses[:, None, None, None, :2]
-    p, q = seg_map[:, 0], seg_map[:, 1]  # (N, 2)
-    e = q - p
-
-    def cross(a, b):
-        return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
-
-    denom = cross(u, e)
+    # distinct (step, pan) pairs: rows of the (H * T) grid with equal pans at one step
+    # pans lie in [-pi, pi]: step j's keys in [8 j - 4, 8 j + 4], equal only for equal pans
+    key = (pans.T + 8.0 * np.arange(H)[:, None]).ravel()
+    _, rep, inv = np.unique(key, return_index=True, return_inverse=True)
+    hu = rep // T  # the step of each distinct pair; rep its first (h, t) cell, flattened
+    bu = bearing.reshape(H * T, beams)[rep]  # (U, B)
+    u = np.stack([np.cos(bu), np.sin(bu)], axis=-1)[..., None, :]  # (U, B, 1, 2)
+    o = poses[hu, None, None, :2]  # (U, 1, 1, 2)
+    p, e = seg_map[:, 0], seg_map[:, 1] - seg_map[:, 0]  # (N, 2)
+    denom = _cross2(u, e)  # (U, B, N)
+    po = p - o
     with np.errstate(divide="ignore", invalid="ignore"):
-        t = cross(p - o, e) / denom
-        w = cross(p - o, u) / denom
+        t = _cross2(po, e) / denom
+        w = _cross2(po, u) / denom
     hit = (np.abs(denom) > 1e-12) & (t > 1e-9) & (w >= 0.0) & (w <= 1.0)
-    t = np.where(hit, t, np.inf)  # (H, T, B, N)
-    first = np.argmin(t, axis=-1)
+    t = np.where(hit, t, np.inf)
+    first = np.argmin(t, axis=-1)  # (U, B)
     rng = np.take_along_axis(t, first[..., None], axis=-1)[..., 0]
     nrm = np.stack([-e[:, 1], e[:, 0]], axis=-1)
     nrm = nrm / np.maximum(np.hypot(*nrm.T), 1e-12)[:, None]
-    cos_inc = np.abs(np.einsum("htbi,ni->htbn", u[..., 0, :], nrm))
-    cos_first = np.take_along_axis(cos_inc, first[..., None], axis=-1)[..., 0]
+    cos_first = np.abs(np.einsum("ubi,ubi->ub", u[..., 0, :], nrm[first]))
     good = (rng <= limits.max_range) & (cos_first >= np.cos(limits.max_incidence))
-    counts = np.zeros((H, T, N))
-    hh, tt, _ = np.nonzero(good)
-    np.add.at(counts, (hh, tt, first[good]), 1.0)
-    return counts >= min_hits, ~(rng <= limits.max_range), bearing
+    uu = np.broadcast_to(np.arange(len(rep))[:, None], first.shape)
+    counts = np.bincount((uu * N + first)[good], minlength=len(rep) * N).reshape(-1, N)
+    vis = (counts >= min_hits)[inv].reshape(H, T, N)
+    unknown = ~(rng <= limits.max_range)[inv].reshape(H, T, beams)
+    return vis, unknown, bearing
 
 
 def joint_prior(lmap: LocalMap, estimate: Estimate) -> NDArray[np.float64]:
@@ -146,9 +156,16 @@ def joint_prior(lmap: LocalMap, estimate: Estimate) -> NDArray[np.float64]:
     return Pc
 
 
+def _det3(A: NDArray) -> NDArray:
+    """Determinants of (..., 3, 3) matrices in closed form."""
+    return (A[..., 0, 0] * (A[..., 1, 1] * A[..., 2, 2] - A[..., 1, 2] * A[..., 2, 1])
+            - A[..., 0, 1] * (A[..., 1, 0] * A[..., 2, 2] - A[..., 1, 2] * A[..., 2, 0])
+            + A[..., 0, 2] * (A[..., 1, 0] * A[..., 2, 1] - A[..., 1, 1] * A[..., 2, 0]))
+
+
 def _logdet3(P: NDArray) -> NDArray:
-    d = np.linalg.det(P[..., :3, :3])
-    return np.log(np.maximum(d, 1e-300))
+    """``log det`` of the pose block (the leading 3x3) of (..., n, n) covariances, floored."""
+    return np.log(np.maximum(_det3(P[..., :3, :3]), 1e-300))
 
 
 def joint_gains(lmap: LocalMap, P0: NDArray, seg_map: NDArray, poses: NDArray, F: NDArray,
@@ -160,7 +177,12 @@ def joint_gains(lmap: LocalMap, P0: NDArray, seg_map: NDArray, poses: NDArray, F
     ``P0`` the joint covariance at the first ping's predicted pose (:func:`joint_prior`),
     ``seg_map`` (N, 2, 2) the local map's segments in the map frame, ``poses``/``F``/``GQG``
     from :func:`predicted_poses`, ``staleness(bearings)`` -> the staleness in [0, 1] of
-    map-frame bearings (any shape), or ``None`` for no exploration value."""
+    map-frame bearings (any shape), or ``None`` for no exploration value.
+
+    The lines a ping measures at one step have independent noise, so they are applied as one
+    stacked update per step (equal to the EKF's line-by-line updates), with the rows of the
+    lines a sequence does not see zeroed; with ``map_weight`` 0 the lines no sequence ever
+    sees are marginalised out of the state first (they change no pose covariance)."""
     T, H = pans.shape
     N = len(lmap)
     vis, unknown, bearing = ray_visibility(seg_map, poses, pans, limits)
@@ -168,47 +190,64 @@ def joint_gains(lmap: LocalMap, P0: NDArray, seg_map: NDArray, poses: NDArray, F
     if staleness is not None and explore_weight > 0:
         nbin = max(1, int(np.ceil(2 * np.pi / min(limits.fov, limits.pan_rate) - 1e-9)))
         b = np.floor(np.mod(bearing + np.pi, 2 * np.pi) / (2 * np.pi) * nbin).astype(int)
-        b = np.minimum(b, nbin - 1)
-        stale = staleness(bearing)  # (H, T, B)
-        claimed = np.zeros((T, nbin), bool)
-        for j in range(H):
-            val = np.where(unknown[j], stale[j], 0.0)  # (T, B)
-            fresh = ~np.take_along_axis(claimed, b[j], axis=1)
-            gain += explore_weight * np.mean(val * fresh, axis=1)
-            np.put_along_axis(claimed, b[j], True, axis=1)
+        b = np.minimum(b, nbin - 1)  # (H, T, B)
+        # a bin counts in the first step of the sequence that looks along it (every ray
+        # of that step in the bin), never later
+        hh, tt = np.meshgrid(np.arange(H), np.arange(T), indexing="ij")
+        first = np.full((T, nbin), H)
+        np.minimum.at(first, (np.broadcast_to(tt[..., None], b.shape), b),
+                      np.broadcast_to(hh[..., None], b.shape))
+        fresh = first[tt[..., None], b] == hh[..., None]
+        val = np.where(unknown & fresh, staleness(bearing), 0.0)
+        gain += explore_weight * val.mean(axis=2).sum(axis=0)
     if N == 0:
         return gain
-    R = np.asarray(meas_cov, float)
-    tr = h(poses[:, None, :], lmap.lines_map[None])
-    Jp, Jl = tr.J_pose, tr.J_line  # (H, N, 2, 3), (H, N, 2, 2)
-    n = P0.shape[0]
-    P = np.broadcast_to(P0, (T, n, n)).copy()
-    Pn = P0.copy()  # the same horizon without a ping
-    ld_lines0 = np.array([np.linalg.slogdet(lmap.covs[i])[1] for i in range(N)])
+    seen = vis.any(axis=(0, 1))  # the lines some sequence measures at some step
+    if not seen.any():
+        return gain
+    # the state: the pose and the lines seen (all lines with map_weight: an unseen line's
+    # covariance still changes through its cross-covariance with the pose)
+    keep = np.arange(N) if map_weight > 0 else np.flatnonzero(seen)
+    meas = np.flatnonzero(seen[keep])  # the measured lines' positions in the kept state
+    K, M = len(keep), len(meas)
+    n = 3 + 2 * K
+    idx = np.r_[0, 1, 2, (3 + 2 * keep[:, None] + np.arange(2)).ravel()]
+    P = np.broadcast_to(P0[np.ix_(idx, idx)], (T, n, n)).copy()
+    tr = h(poses[:, None, :], lmap.lines_map[keep[meas]][None])
+    # the stacked measurement Jacobians of every step, (H, 2M, n)
+    Hs = np.zeros((H, M, 2, n))
+    Hs[..., :3] = tr.J_pose
+    Hs[..., 3:].reshape(H, M, 2, K, 2)[:, np.arange(M), :, meas, :] = np.swapaxes(
+        tr.J_line, 0, 1)
+    Hs = Hs.reshape(H, 2 * M, n)
+    mask = np.repeat(vis[:, :, keep[meas]], 2, axis=2).astype(float)  # (H, T, 2M)
+    Rs = np.kron(np.eye(M), np.asarray(meas_cov, float))
+    Pn = P0[:3, :3].copy()  # the pose block of the same horizon without a ping
+    det, det_n = np.empty((H, T)), np.empty(H)
     for j in range(H):
         if j > 0:
-            for Q in (P, Pn):
-                Q[..., :3, :] = F[j] @ Q[..., :3, :]
-                Q[..., :, :3] = Q[..., :, :3] @ F[j].T
-                Q[..., :3, :3] += GQG[j]
-        for i in range(N):
-            m = vis[j, :, i]
-            if not np.any(m):
-                continue
-            Hm = np.zeros((2, n))
-            Hm[:, :3] = Jp[j, i]
-            Hm[:, 3 + 2 * i:5 + 2 * i] = Jl[j, i]
-            PHt = P @ Hm.T  # (T, n, 2)
-            S = Hm @ PHt + R
-            K = np.linalg.solve(S, np.swapaxes(PHt, -1, -2))  # (T, 2, n) = S^-1 H P
-            P = P - m[:, None, None] * (PHt @ K)
+            P[..., :3, :] = F[j] @ P[..., :3, :]
+            P[..., :, :3] = P[..., :, :3] @ F[j].T
+            P[..., :3, :3] += GQG[j]
+            Pn = F[j] @ Pn @ F[j].T + GQG[j]
+        mj = mask[j]
+        if mj.any():  # one update with every line; an unseen line's rows are zeroed
+            PHt = (P @ Hs[j].T) * mj[:, None, :]  # (T, n, 2M)
+            S = (Hs[j] @ PHt) * mj[:, :, None] + Rs  # (T, 2M, 2M)
+            P = P - PHt @ np.linalg.solve(S, np.swapaxes(PHt, -1, -2))
             P = 0.5 * (P + np.swapaxes(P, -1, -2))
-        gain += 0.5 * (_logdet3(Pn) - _logdet3(P))
+        det[j] = _det3(P[:, :3, :3])
+        det_n[j] = _det3(Pn)
+    floor = 1e-300
+    gain += 0.5 * np.sum(np.log(np.maximum(det_n, floor))[:, None]
+                         - np.log(np.maximum(det, floor)), axis=0)
     if map_weight > 0:
-        blocks = np.stack([P[:, k:k + 2, k:k + 2] for k in 3 + 2 * np.arange(N)],
-                          axis=1)  # (T, N, 2, 2)
-        ld = np.log(np.maximum(np.linalg.det(blocks), 1e-300))
-        gain += map_weight * 0.5 * np.sum(ld_lines0[None] - ld, axis=1)
+        k = 3 + 2 * np.arange(N)
+        a, b_, d = P[:, k, k], P[:, k, k + 1], P[:, k + 1, k + 1]  # (T, N)
+        ld = np.log(np.maximum(a * d - b_ * b_, floor))
+        c = lmap.covs
+        ld0 = np.log(c[:, 0, 0] * c[:, 1, 1] - c[:, 0, 1] * c[:, 1, 0])
+        gain += map_weight * 0.5 * np.sum(ld0[None] - ld, axis=1)
     return gain
 
 
