@@ -97,9 +97,10 @@ def ray_visibility(seg_map: NDArray, poses: NDArray, pans: NDArray, limits: Sens
     N = len(seg_map)
     if N == 0:
         return np.zeros((H, T, 0), bool), np.ones((H, T, beams), bool), bearing
-    # distinct (step, pan) pairs: rows of the (H * T) grid with equal pans at one step
-    # pans lie in [-pi, pi]: step j's keys in [8 j - 4, 8 j + 4], equal only for equal pans
-    key = (pans.T + 8.0 * np.arange(H)[:, None]).ravel()
+    # distinct (step, pan) pairs of the (H, T) grid: step j's keys lie in j span +- |pan|max,
+    # apart from the other steps', and equal only for equal pans
+    span = 2.0 * float(np.abs(pans).max()) + 1.0
+    key = (pans.T + span * np.arange(H)[:, None]).ravel()
     _, rep, inv = np.unique(key, return_index=True, return_inverse=True)
     hu = rep // T  # the step of each distinct pair; rep its first (h, t) cell, flattened
     bu = bearing.reshape(H * T, beams)[rep]  # (U, B)
