@@ -375,3 +375,27 @@ def test_a_held_detection_counts_once_in_the_score():
                 - on_circles.get(k, 0))
         want += per_drop.get(k, 0.0) * left
     assert sm.assoc_terms[H.TERMS.index("dropped")] == pytest.approx(want, rel=1e-9)
+
+
+def test_the_swept_branch_keeps_one_copy_per_basin():
+    """``hypothesis_sweep_deg`` 30: at the locking seed's weak step 11 a copy at each of the 11
+    rotations of the grid (-150..180 deg) is associated and solved; several solve to one
+    heading (four to the map rotated by -120 deg), and only the lowest-scored of each such
+    basin is kept: the kept copies' solved headings are pairwise at least half the separation
+    apart, the lowest score first, and one of them is on the truth."""
+    sc = _preset_scenario("nonlinear", LOCKING_SEED, 12)
+    a = _run("isam2", _preset_scenario("nonlinear", LOCKING_SEED, 11), hypotheses=3,
+             hypothesis_sweep_deg=30.0)
+    mh, step = a._mh, sc.steps[11]
+    assert mh._is_weak(a, step)
+    a._scored = True
+    rots, kids = mh._swept(a, step)
+    assert 2 <= len(kids) < 11 and len(rots) == len(kids)
+    half = 0.5 * np.deg2rad(mh.cfg.hypothesis_separation_deg)
+    for i, t in enumerate(kids):
+        for o in kids[:i]:
+            assert abs(wrap_angle(t.pose[2] - o.pose[2])) >= half
+    s = [H.score(t, mh.cfg) for t in kids]
+    assert s == sorted(s)
+    assert min(abs(_heading_err_deg(t, step)) for t in kids) < 5.0
+    assert len({t._lineage for t in kids}) == len(kids)

@@ -138,6 +138,13 @@ class SmootherConfig(SLAMConfig):
       score, the age, the mode std, the missed weight, the heading-averaged ``p_D`` and the
       mixture covariance were chosen on the tuning seeds 100000-100059 (``nonlinear``,
       scripts/diag_mh_lock.py; the hypotheses module's docstring has the numbers).
+    * ``hypothesis_sweep_deg`` > 0 (0: off): at a weak step the copies are made at every
+      rotation of a grid that many degrees apart within ``hypothesis_sweep_range_deg`` either
+      side (none excluded) instead of at the rigid score's minima, and of the copies that solve
+      to one heading (within half the separation) only the lowest-scored is kept. Off: on the
+      tuning seeds 100000-100039 (``nonlinear``, hypotheses 3) it makes the truth's basin a
+      hypothesis at every locked seed's branch but locks as many seeds (10 of 40 at 30 deg over
+      180, 11 at 15 deg, against 9 off), the truth losing on its score afterwards.
     """
 
     optimizer: Literal["lm", "gn", "dogleg", "gnc"] = "lm"
@@ -185,3 +192,5 @@ class SmootherConfig(SLAMConfig):
     hypothesis_missed_weight: Annotated[float, Range(0.0, 1.0)] = 1.0
     hypothesis_detection_heading: bool = True
     hypothesis_mixture_cov: bool = True
+    hypothesis_sweep_deg: Annotated[float, Range(0.0, 180.0)] = 0.0
+    hypothesis_sweep_range_deg: Annotated[float, Range(0.0, 180.0)] = 180.0

@@ -271,6 +271,8 @@ class Hypotheses:
         live = np.flatnonzero(h.alive & ~h.retired)
         z = step.measurements.z_vehicle
         rots: list[float] = []
+        if cfg.hypothesis_sweep_deg > 0 and len(live) and len(z):
+            return self._swept(h, step)
         if len(live) and len(z):
             u, Q = step.odometry.delta, step.odometry.cov
             pred = h.pose.copy()
@@ -299,6 +301,38 @@ class Hypotheses:
                 t._rotation = t._mode_var = 0.0
             kids.append(t)
         return modes, kids
+
+    def _swept(self, h: _LineSmoother, step: Step) -> tuple[list[float], list[_LineSmoother]]:
+        """Copies of ``h`` at every rotation of a grid (``hypothesis_sweep_deg`` apart, within
+        ``hypothesis_sweep_range_deg`` either side, none excluded), each associated and solved;
+        of those that solve to one heading (within half the separation) the lowest score, the
+        lowest first."""
+        cfg = self.cfg
+        step_deg, span = cfg.hypothesis_sweep_deg, cfg.hypothesis_sweep_range_deg
+        n = int(np.floor(span / step_deg + 1e-9))
+        rots = [float(np.deg2rad(step_deg * i)) for i in range(-n, n + 1) if i]
+        rots = [d for d in rots if abs(d) < np.pi or d == np.pi]
+        half = 0.5 * np.deg2rad(cfg.hypothesis_separation_deg)
+        kids: list[tuple[float, float, _LineSmoother]] = []
+        for d in rots:
+            t = h.clone()
+            t._rotation = d
+            try:
+                t.advance(step)
+            except EstimationError:
+                continue
+            finally:
+                t._rotation = 0.0
+            kids.append((score(t, cfg), d, t))
+        kids.sort(key=lambda e: e[0])
+        out: list[tuple[float, _LineSmoother]] = []
+        for _, d, t in kids:
+            if all(abs(wrap_angle(t.pose[2] - o.pose[2])) >= half for _, o in out):
+                out.append((d, t))
+        for _, t in out:
+            self._serial += 1
+            t._lineage = (*h._lineage, (h.n_poses, self._serial))
+        return [d for d, _ in out], [t for _, t in out]
 
     def _distinct(self, h: _LineSmoother, kids: list[_LineSmoother]) -> list[_LineSmoother]:
         """The copies of ``h`` whose solved heading is at least half the separation from
