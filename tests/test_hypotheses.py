@@ -399,3 +399,16 @@ def test_the_swept_branch_keeps_one_copy_per_basin():
     assert s == sorted(s)
     assert min(abs(_heading_err_deg(t, step)) for t in kids) < 5.0
     assert len({t._lineage for t in kids}) == len(kids)
+
+
+def test_a_paired_walls_duplicate_is_not_a_missed_detection():
+    """``twins``: an unpaired line within the gate of a paired one (0.7 m in front of the same
+    wall, as the duplicate a branch started at tuning seed 100027 step 11) is the paired wall's
+    duplicate; one farther, at another angle, or with no line paired is not."""
+    lines = np.array([[7.0, -1.55], [6.3, -1.58], [7.1, -2.6], [8.5, -1.55], [7.0, 3.14]])
+    paired = np.array([True, False, False, False, False])
+    np.testing.assert_array_equal(H.twins(lines, paired, 1.0, np.deg2rad(10.0)),
+                                  [False, True, False, False, False])
+    assert not H.twins(lines, np.zeros(5, bool), 1.0, np.deg2rad(10.0)).any()
+    wrap = np.array([[7.0, np.pi - 0.01], [7.2, -np.pi + 0.01]])
+    np.testing.assert_array_equal(H.twins(wrap, np.array([True, False]), 1.0, 0.1), [False, True])

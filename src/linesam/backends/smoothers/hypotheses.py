@@ -163,6 +163,21 @@ def association_terms(line: NDArray, new: NDArray, dropped: int, circle_pairs: i
                      -2.0 * dropped * np.log(max(clutter + birth, _TINY))])
 
 
+def twins(lines: NDArray, paired: NDArray, rho_tol: float, theta_tol: float) -> NDArray:
+    """(n,) the lines of ``lines`` (n, 2; map-frame rho, theta) not ``paired`` (n,) that are
+    within ``rho_tol`` [m] and ``theta_tol`` [rad] of a paired one: a duplicate of a wall the
+    scan measured (a wall gives one detection), not a missed detection of its own."""
+    lines, paired = np.asarray(lines, float), np.asarray(paired, bool)
+    out = np.zeros(len(lines), dtype=bool)
+    if not paired.any():
+        return out
+    P = lines[paired]
+    for j in np.flatnonzero(~paired):
+        out[j] = bool(np.any((np.abs(P[:, 0] - lines[j, 0]) < rho_tol)
+                             & (np.abs(wrap_angle(P[:, 1] - lines[j, 1])) < theta_tol)))
+    return out
+
+
 def dropped_cost(clutter: float, birth: float) -> float:
     """``-2 log(kappa + beta)``: one dropped measurement's term of :func:`association_terms`
     (``clutter`` kappa, ``birth`` beta [1 / (m rad)])."""
