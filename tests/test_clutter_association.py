@@ -128,6 +128,25 @@ def test_unseen_tentative_lines_expire():
         assert len(tent) == (1 if k < 2 else 0)  # dropped past 2 scans unseen
 
 
+def test_unseen_in_view_keeps_a_tentative_line_out_of_view_until_it_is_seen_again():
+    # issue 25 (scripts/diag_heavy_tentative.py): a wall detected, out of the sonar's view
+    # for more than max_unseen scans, then detected again: with unseen_in_view the scans out
+    # of view do not age the line, so the second detection confirms it instead of starting a
+    # new tentative line; scans in view without a detection still age it
+    R = np.diag([0.01, 0.001])[None]
+    seg, wall, none = np.full((1, 2, 2), np.nan), np.array([[3.0, 0.2]]), np.zeros((0, 2))
+    for in_view, want in ((False, [True]), (True, [False])):
+        rule = MOfN(2, 10, 2, unseen_in_view=True)
+        tent = TentativeLines()
+        tent.process(wall, R, seg, np.array([True]), np.zeros(0, bool), 9.21, rule)
+        for _ in range(5 if not in_view else 3):
+            tent.process(none, np.zeros((0, 2, 2)), np.zeros((0, 2, 2)), np.zeros(0, bool),
+                         np.full(len(tent), in_view), 9.21, rule)
+        assert len(tent) == (0 if in_view else 1)
+        assert tent.process(wall + [0.05, 0.01], R, seg, np.array([True]),
+                            np.full(len(tent), True), 9.21, rule).tolist() == want
+
+
 def test_detection_probability_follows_the_field_of_view():
     view = SensorView(0.0, np.deg2rad(60), 10.0, np.deg2rad(80))
     lines = np.array([[5.0, 0.0], [5.0, np.pi], [20.0, 0.0]])  # ahead, behind, out of range

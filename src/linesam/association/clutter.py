@@ -167,12 +167,15 @@ def measurements_to_map(pose: NDArray, pose_cov: NDArray, z: NDArray, R: NDArray
 class MOfN:
     """The confirm / drop rule of a tentative line: confirmed at ``hits`` detections within
     ``looks`` looks; dropped when that can no longer happen or after ``max_unseen`` scans
-    without a detection. ``hits = 1``: every line is confirmed at once (no tentative stage).
-    (The track score is kept by :class:`TentativeLines` for every rule; this one ignores it.)"""
+    without a detection (``unseen_in_view``: counting only the scans in which the line was in
+    view, :class:`TentativeLines`). ``hits = 1``: every line is confirmed at once (no tentative
+    stage). (The track score is kept by :class:`TentativeLines` for every rule; this one
+    ignores it.)"""
 
     hits: int
     looks: int
     max_unseen: int
+    unseen_in_view: bool = False
 
     def confirmed(self, hits: NDArray, score: NDArray | None = None) -> NDArray[np.bool_]:
         return hits >= self.hits
@@ -197,19 +200,22 @@ class TrackScore:
     ``L >= confirm``, ``log((1 - beta_err) / alpha)`` for a false-confirm probability
     ``alpha`` and a false-drop probability ``beta_err``; dropped when ``L`` falls ``drop`` below
     the highest score it has had (the deletion by score drop; ``drop = log((1 - alpha) /
-    beta_err)``), or after ``max_unseen`` scans without a detection."""
+    beta_err)``), or after ``max_unseen`` scans without a detection (``unseen_in_view``:
+    counting only the scans in which the line was in view, as the score does)."""
 
     confirm: float
     drop: float
     max_unseen: int
+    unseen_in_view: bool = False
 
     @classmethod
-    def from_rates(cls, false_confirm: float, false_drop: float, max_unseen: int
-                   ) -> TrackScore:
+    def from_rates(cls, false_confirm: float, false_drop: float, max_unseen: int,
+                   unseen_in_view: bool = False) -> TrackScore:
         """The thresholds of Wald's test for the error probabilities ``false_confirm``
         (``alpha``) and ``false_drop`` (``beta_err``)."""
         return cls(float(np.log((1.0 - false_drop) / false_confirm)),
-                   float(np.log((1.0 - false_confirm) / false_drop)), max_unseen)
+                   float(np.log((1.0 - false_confirm) / false_drop)), max_unseen,
+                   unseen_in_view)
 
     def confirmed(self, hits: NDArray, score: NDArray | None = None) -> NDArray[np.bool_]:
         return np.asarray(score) >= self.confirm
@@ -306,7 +312,9 @@ class TentativeLines:
         self.released, self.discarded = {}, []
         self.scans += 1
         self.looks = self.looks + view
-        self.unseen = self.unseen + 1
+        # scans without a detection: every scan, or (the rule's ``unseen_in_view``) only
+        # those in which the line was in view: out of view a scan is no evidence
+        self.unseen = self.unseen + (view if getattr(rule, "unseen_in_view", False) else 1)
         idx = np.flatnonzero(candidates)
         hit_by = np.full(len(self), -1, dtype=np.int64)
         gain = np.where(view, np.log1p(-p_detect), 0.0)  # a miss in view, nothing out of it

@@ -59,9 +59,11 @@ class AssociationConfig(ConfigSection):
     clutter_rho_max]`` [m], floored at ``min_clutter_intensity``); ``birth_intensity`` [1 / (m
     rad)]: of a measurement of a line not yet in the map. Tentative lines: confirmed at
     ``confirm_hits`` (M) detections within ``confirm_looks`` (N) looks, dropped otherwise or after
-    ``tentative_max_unseen`` scans without a detection; a detection is a measurement within the
-    ``tentative_gate_probability`` gate (2 dof) of the line. 0 for M or N: the method's default,
-    :data:`CLUTTER_CONFIRM` for "clutter" and 1 (no tentative stage) for the others.
+    ``tentative_max_unseen`` scans without a detection (``tentative_unseen_in_view``: only the
+    scans in which the line was in view count; off by default); a detection is a measurement
+    within the ``tentative_gate_probability`` gate (2 dof) of the line. 0 for M or N: the
+    method's default, :data:`CLUTTER_CONFIRM` for "clutter" and 1 (no tentative stage) for the
+    others.
     ``tentative_rule``: "auto" (the default) is "score" for "clutter" unless ``confirm_hits`` or
     ``confirm_looks`` is set, "m_of_n" otherwise; "score" replaces M of N by the track score's
     sequential test (:class:`~linesam.association.clutter.TrackScore`): confirmed at a score of
@@ -98,6 +100,7 @@ class AssociationConfig(ConfigSection):
     confirm_hits: Annotated[int, Range(0, 1000)] = 0
     confirm_looks: Annotated[int, Range(0, 1000)] = 0
     tentative_max_unseen: Annotated[int, Range(1, 100000)] = 5
+    tentative_unseen_in_view: bool = False
     tentative_gate_probability: Annotated[float, Range(0.5, 1 - 1e-12)] = 0.99
     tentative_rule: Literal["auto", "m_of_n", "score"] = "auto"
     false_confirm_probability: Annotated[float, Range(1e-12, 0.5)] = CLUTTER_SCORE_RATES[0]
@@ -140,9 +143,10 @@ class AssociationConfig(ConfigSection):
         if self.rule_name() == "score":
             return clutter.TrackScore.from_rates(self.false_confirm_probability,
                                                  self.false_drop_probability,
-                                                 self.tentative_max_unseen)
+                                                 self.tentative_max_unseen,
+                                                 self.tentative_unseen_in_view)
         m, n = self.confirm_rule_counts()
-        return clutter.MOfN(m, n, self.tentative_max_unseen)
+        return clutter.MOfN(m, n, self.tentative_max_unseen, self.tentative_unseen_in_view)
 
     def rule_name(self) -> str:
         """``tentative_rule`` with "auto" resolved (see the class docstring)."""
