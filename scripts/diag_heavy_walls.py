@@ -23,6 +23,23 @@ d_h beyond ``match_threshold`` (split by the online heading error at its measure
 within it but with no extent overlap). Tuning seeds only (>= 100000). Not for ``submap`` (its
 measurement-to-line record is per sub-map).
 
+Finding (tuning seeds 100000-100029, slam_heavy; walls not represented at the end, total over
+the 30 runs):
+
+    cause                                                         ekf  ukf  isam2  batch
+    confirmed, kept, d_h > 1 m, |online heading err| > 5 deg        9    9     10     10
+    confirmed, kept, d_h > 1 m, |online heading err| <= 5 deg       1    2      3      3
+    never confirmed, >= 2 detections split over >= 2 tentative      6    6      6      6
+    never confirmed, 1 detection                                    5    5      5      5
+    never confirmed, >= 2 detections in one tentative, score short  4    4      4      4
+    never seen                                                      3    3      3      3
+    (walls found per run: ekf 4.07, ukf 4.03, isam2 3.97, batch 3.97; no wall's line was
+    deleted, merged away or a duplicate of another wall; batch scored on its online map)
+
+The heading class is the dead-reckoning heading drift the map inherits: the lines take the
+online heading error at their measurements (mean 12.6 deg, theta error 14.3 deg, 4.1 deg
+apart; the online heading tracks dead reckoning's in seeds 100004 and 100009, 3 walls each).
+
 Filters: rows -> line ids from each step's assignment; smoothers: from their graph record
 (``rec.scans`` with ``rec.measurement_rows``). Walls are scored as ``linesam run`` scores them
 (the last online estimate, for batch too).
