@@ -100,6 +100,11 @@ class AssociationConfig(ConfigSection):
     confirm_hits: Annotated[int, Range(0, 1000)] = 0
     confirm_looks: Annotated[int, Range(0, 1000)] = 0
     tentative_max_unseen: Annotated[int, Range(1, 100000)] = 5
+    #: off: measured on tuning seeds 100000-100029 (ekf / isam2, --config docs/slam-clutter.toml
+    #: with it on; issue 25): slam_heavy walls +0.03 / +0.03, ATE/DR 0.689 -> 0.667 / 0.707 ->
+    #: 0.684 (from 2 seeds); slam_clutter walls +0.07 / +0.07 but ghosts 0.27 -> 0.33 / 0.17 ->
+    #: 0.20 and ATE/DR 0.440 -> 0.466 / 0.422 -> 0.444; slam walls +0.03 / +0.03, ATE/DR 0.409
+    #: -> 0.408 / 0.404 -> 0.391
     tentative_unseen_in_view: bool = False
     tentative_gate_probability: Annotated[float, Range(0.5, 1 - 1e-12)] = 0.99
     tentative_rule: Literal["auto", "m_of_n", "score"] = "auto"
