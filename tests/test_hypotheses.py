@@ -54,7 +54,6 @@ class _Fake:
         self.solver = type("S", (), {"chi2": lambda s, v=chi2: v})()
         self.n_lines, self.dropped = 0, 0
         self.assoc_terms = np.zeros(len(H.TERMS))
-        self._mh_born = 0
         self._lineage: tuple = ()
         self.pose = np.array([0.0, 0.0, heading])
         self._trajectory = [np.zeros(3), self.pose.copy()]
@@ -223,7 +222,6 @@ def test_sequential_pruning_keeps_a_close_hypothesis_until_its_maximum_age():
     mh = H.Hypotheses(SmootherConfig(hypotheses=3, hypothesis_prune=20.0, hypothesis_steps=20))
     host, close, far = _Fake(10.0, 0.0), _Fake(15.0, 1.0), _Fake(31.0, 2.0)
     host._mh = mh
-    close._mh_born = far._mh_born = 11  # branched off at pose 11
     close._lineage, far._lineage = ((11, 1),), ((11, 2),)
     host.n_poses = 12
     mh.alts = [close, far]
@@ -246,8 +244,8 @@ def test_the_maximum_age_counts_from_where_the_lineages_parted():
     mh = H.Hypotheses(SmootherConfig(hypotheses=3, hypothesis_prune=20.0, hypothesis_steps=20))
     host, b, c = _Fake(15.0, 0.0), _Fake(12.0, 1.0), _Fake(10.0, 2.0)
     host._mh = mh
-    b._mh_born, b._lineage = 10, ((10, 1),)
-    c._mh_born, c._lineage = 20, ((10, 1), (20, 2))
+    b._lineage = ((10, 1),)
+    c._lineage = ((10, 1), (20, 2))
     host.n_poses = 31
     mh.alts = [b, c]
     mh._prune(host)
@@ -402,13 +400,31 @@ def test_the_swept_branch_keeps_one_copy_per_basin():
 
 
 def test_a_paired_walls_duplicate_is_not_a_missed_detection():
-    """``twins``: an unpaired line within the gate of a paired one (0.7 m in front of the same
-    wall, as the duplicate a branch started at tuning seed 100027 step 11) is the paired wall's
-    duplicate; one farther, at another angle, or with no line paired is not."""
+    """``duplicates_of_paired``: an unpaired line within the gate of a paired one (0.7 m in front of
+    the same wall, as the duplicate a branch started at tuning seed 100027 step 11) is the paired
+    wall's duplicate; one farther, at another angle, or with no line paired is not."""
     lines = np.array([[7.0, -1.55], [6.3, -1.58], [7.1, -2.6], [8.5, -1.55], [7.0, 3.14]])
     paired = np.array([True, False, False, False, False])
-    np.testing.assert_array_equal(H.twins(lines, paired, 1.0, np.deg2rad(10.0)),
+    np.testing.assert_array_equal(H.duplicates_of_paired(lines, paired, 1.0, np.deg2rad(10.0)),
                                   [False, True, False, False, False])
-    assert not H.twins(lines, np.zeros(5, bool), 1.0, np.deg2rad(10.0)).any()
+    assert not H.duplicates_of_paired(lines, np.zeros(5, bool), 1.0, np.deg2rad(10.0)).any()
     wrap = np.array([[7.0, np.pi - 0.01], [7.2, -np.pi + 0.01]])
-    np.testing.assert_array_equal(H.twins(wrap, np.array([True, False]), 1.0, 0.1), [False, True])
+    np.testing.assert_array_equal(H.duplicates_of_paired(wrap, np.array([True, False]), 1.0, 0.1),
+                                  [False, True])
+    # near the map origin the duplicate may be written in the other normal form (-rho, theta + pi)
+    origin = np.array([[0.2, 0.5], [0.3, 0.5 - np.pi], [0.3, 0.5 + 0.5]])
+    np.testing.assert_array_equal(
+        H.duplicates_of_paired(origin, np.array([True, False, False]), 1.0, np.deg2rad(10.0)),
+        [False, True, False])
+
+
+def test_a_sweep_finer_than_one_degree_is_a_config_error():
+    """``hypothesis_sweep_deg`` is 0 (off) or at least 1 deg: 0.01 would make 36,000 iSAM2
+    copies per weak step; the error names the key."""
+    from linesam.backends.smoothers.config import SmootherConfig
+    from linesam.errors import ConfigError
+
+    assert SmootherConfig.from_mapping({"hypothesis_sweep_deg": 0.0}).hypothesis_sweep_deg == 0
+    assert SmootherConfig.from_mapping({"hypothesis_sweep_deg": 30.0}).hypothesis_sweep_deg == 30
+    with pytest.raises(ConfigError, match="hypothesis_sweep_deg"):
+        SmootherConfig.from_mapping({"hypothesis_sweep_deg": 0.01}, "backends.isam2")

@@ -168,7 +168,8 @@ class MOfN:
     """The confirm / drop rule of a tentative line: confirmed at ``hits`` detections within
     ``looks`` looks; dropped when that can no longer happen or after ``max_unseen`` scans
     without a detection (``unseen_in_view``: counting only the scans in which the line was in
-    view, :class:`TentativeLines`). ``hits = 1``: every line is confirmed at once (no tentative
+    view, :class:`TentativeLines`; a line that stays out of view is then never dropped: out of
+    view is no look either). ``hits = 1``: every line is confirmed at once (no tentative
     stage). (The track score is kept by :class:`TentativeLines` for every rule; this one
     ignores it.)"""
 
@@ -314,7 +315,7 @@ class TentativeLines:
         self.looks = self.looks + view
         # scans without a detection: every scan, or (the rule's ``unseen_in_view``) only
         # those in which the line was in view: out of view a scan is no evidence
-        self.unseen = self.unseen + (view if getattr(rule, "unseen_in_view", False) else 1)
+        self.unseen = self.unseen + (view if rule.unseen_in_view else 1)
         idx = np.flatnonzero(candidates)
         hit_by = np.full(len(self), -1, dtype=np.int64)
         gain = np.where(view, np.log1p(-p_detect), 0.0)  # a miss in view, nothing out of it

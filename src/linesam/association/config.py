@@ -60,7 +60,8 @@ class AssociationConfig(ConfigSection):
     rad)]: of a measurement of a line not yet in the map. Tentative lines: confirmed at
     ``confirm_hits`` (M) detections within ``confirm_looks`` (N) looks, dropped otherwise or after
     ``tentative_max_unseen`` scans without a detection (``tentative_unseen_in_view``: only the
-    scans in which the line was in view count; off by default); a detection is a measurement
+    scans in which the line was in view count, so with M of N a tentative line that stays out
+    of view is never dropped; off by default); a detection is a measurement
     within the ``tentative_gate_probability`` gate (2 dof) of the line. 0 for M or N: the
     method's default, :data:`CLUTTER_CONFIRM` for "clutter" and 1 (no tentative stage) for the
     others.

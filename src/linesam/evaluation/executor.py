@@ -27,10 +27,11 @@ import os
 import signal
 import threading
 import time
+import weakref
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 from linesam import bayes_tree_patch
 from linesam.errors import ConfigError
@@ -258,7 +259,9 @@ class DaskExecutor(Executor):
     tasks are cancelled."""
 
     name = "dask"
-    _local = 0  # local clusters open in this process (they share one resource tracker)
+    #: this process's executors with a local cluster open (they share one resource tracker);
+    #: weak, so one never closed (an exception before close, garbage) does not count forever
+    _open_local: ClassVar[weakref.WeakSet] = weakref.WeakSet()
 
     def __init__(self, jobs: int | None = None, scheduler: Any = None) -> None:
         try:
@@ -271,7 +274,6 @@ class DaskExecutor(Executor):
         self._before: set[int] = set()
         self._procs: list = []  # the local cluster's processes (psutil), as last seen
         self._aborted = False
-        self._counted = False  # counted in _local (until closed)
         if hasattr(scheduler, "submit"):
             self.client = scheduler
         elif scheduler is None:
@@ -293,8 +295,7 @@ class DaskExecutor(Executor):
                 kill_descendants(descendants(self._before))
                 raise
             self._procs = descendants(self._before)
-            DaskExecutor._local += 1
-            self._counted = True
+            DaskExecutor._open_local.add(self)
         else:
             try:
                 self.client = Client(scheduler, timeout="10s")
@@ -359,9 +360,8 @@ class DaskExecutor(Executor):
         if self._cluster is not None:
             with contextlib.suppress(Exception):
                 self._cluster.close(timeout=timeout)
-            DaskExecutor._local -= self._counted
-            self._counted = False
-            if DaskExecutor._local == 0:  # another's workers still hold the tracker's pipe
+            DaskExecutor._open_local.discard(self)
+            if not DaskExecutor._open_local:  # another's workers still hold the tracker's pipe
                 _stop_resource_tracker()
             kill_descendants(descendants(self._before))  # none normally
 

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from typing import Annotated, Literal
 
 from linesam.backends.slam_common import SLAMConfig
-from linesam.config import Range, Tunable
+from linesam.config import Range, Tunable, keyed_error
 
 
 @dataclass(frozen=True)
@@ -140,7 +140,9 @@ class SmootherConfig(SLAMConfig):
       scripts/diag_mh_lock.py; the hypotheses module's docstring has the numbers).
     * ``hypothesis_sweep_deg`` > 0 (0: off): at a weak step the copies are made at every
       rotation of a grid that many degrees apart within ``hypothesis_sweep_range_deg`` either
-      side (none excluded) instead of at the rigid score's minima, and of the copies that solve
+      side (none excluded; no odometry-mode copy, ``hypothesis_mode_std_deg`` does not apply;
+      at least 1 deg: finer grids cost one iSAM2 copy per grid point) instead of at the rigid
+      score's minima, and of the copies that solve
       to one heading (within half the separation) only the lowest-scored is kept. Off: on the
       tuning seeds 100000-100039 (``nonlinear``, hypotheses 3) it makes the truth's basin a
       hypothesis at every locked seed's branch but locks as many seeds (10 of 40 at 30 deg over
@@ -148,9 +150,9 @@ class SmootherConfig(SLAMConfig):
     * ``hypothesis_twin_rho_m`` > 0 (0: off): in the score's missed-detection term a line not
       paired that is within that many metres and ``hypothesis_twin_deg`` of a line the scan
       paired is the paired wall's duplicate (a wall gives one detection), not a miss
-      (:func:`~linesam.backends.smoothers.hypotheses.twins`). 1 m and 10 deg, chosen on the
-      tuning seeds 100000-100079 (``nonlinear``, hypotheses 3): locked 13 of 80 against 14 off
-      (none newly locked), mean ATE 0.506 against 0.544 m (8 of the 10 seeds that change
+      (:func:`~linesam.backends.smoothers.hypotheses.duplicates_of_paired`). 1 m and 10 deg, chosen
+      on the tuning seeds 100000-100079 (``nonlinear``, hypotheses 3): locked 13 of 80 against 14
+      off (none newly locked), mean ATE 0.506 against 0.544 m (8 of the 10 seeds that change
       improve), mean NEES 73.2 against 75.1; 1.5 m and 15 deg: the same on 100000-100039.
     """
 
@@ -203,3 +205,10 @@ class SmootherConfig(SLAMConfig):
     hypothesis_sweep_range_deg: Annotated[float, Range(0.0, 180.0)] = 180.0
     hypothesis_twin_rho_m: Annotated[float, Range(0.0, 1e3)] = 1.0
     hypothesis_twin_deg: Annotated[float, Range(0.0, 180.0)] = 10.0
+
+    def validate(self, where: str) -> None:
+        super().validate(where)
+        if 0.0 < self.hypothesis_sweep_deg < 1.0:
+            key = f"{where}.hypothesis_sweep_deg" if where else "hypothesis_sweep_deg"
+            raise keyed_error(key, f"{key} = {self.hypothesis_sweep_deg} must be 0 (off) or at "
+                                   f"least 1 deg (one iSAM2 copy per grid point)")

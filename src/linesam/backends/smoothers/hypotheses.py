@@ -54,6 +54,7 @@ from scipy.stats import chi2
 from linesam.errors import EstimationError
 from linesam.factors.line_factor import line_error
 from linesam.geometry.angles import wrap_angle
+from linesam.geometry.lines import align_to
 
 if TYPE_CHECKING:  # (online imports this module)
     from linesam.backends.smoothers.config import SmootherConfig
@@ -163,18 +164,23 @@ def association_terms(line: NDArray, new: NDArray, dropped: int, circle_pairs: i
                      -2.0 * dropped * np.log(max(clutter + birth, _TINY))])
 
 
-def twins(lines: NDArray, paired: NDArray, rho_tol: float, theta_tol: float) -> NDArray:
+def duplicates_of_paired(lines: NDArray, paired: NDArray, rho_tol: float, theta_tol: float
+                         ) -> NDArray:
     """(n,) the lines of ``lines`` (n, 2; map-frame rho, theta) not ``paired`` (n,) that are
     within ``rho_tol`` [m] and ``theta_tol`` [rad] of a paired one: a duplicate of a wall the
-    scan measured (a wall gives one detection), not a missed detection of its own."""
+    scan measured (a wall gives one detection), not a missed detection of its own. Each line
+    is compared in the parameterisation closest to the paired line's
+    (:func:`~linesam.geometry.lines.align_to`), so a duplicate of a line near the map origin
+    written as ``(-rho, theta + pi)`` is one too."""
     lines, paired = np.asarray(lines, float), np.asarray(paired, bool)
     out = np.zeros(len(lines), dtype=bool)
-    if not paired.any():
+    if not paired.any() or paired.all():
         return out
-    P = lines[paired]
-    for j in np.flatnonzero(~paired):
-        out[j] = bool(np.any((np.abs(P[:, 0] - lines[j, 0]) < rho_tol)
-                             & (np.abs(wrap_angle(P[:, 1] - lines[j, 1])) < theta_tol)))
+    P, U = lines[paired], lines[~paired]
+    A, _ = align_to(P[:, None, :], U[None, :, :])  # (n paired, n unpaired, 2)
+    near = ((np.abs(A[..., 0] - P[:, None, 0]) < rho_tol)
+            & (np.abs(wrap_angle(A[..., 1] - P[:, None, 1])) < theta_tol))
+    out[~paired] = near.any(axis=0)
     return out
 
 

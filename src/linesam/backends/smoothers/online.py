@@ -68,9 +68,9 @@ from linesam.backends.smoothers.hypotheses import (
     Hypotheses,
     association_terms,
     dropped_cost,
+    duplicates_of_paired,
     expected_detection,
     held_terms,
-    twins,
 )
 from linesam.backends.smoothers.online_association import associate_scan
 from linesam.backends.smoothers.records import renumbered
@@ -390,8 +390,9 @@ class _LineSmoother(Estimator):
         if self.config.hypothesis_twin_rho_m > 0:  # a paired wall's duplicate: not missed
             paired = np.zeros(n, dtype=bool)
             paired[a.line[(a.line >= 0) & (a.line < n)]] = True
-            usable = usable & ~twins(self.lines[:n], paired, self.config.hypothesis_twin_rho_m,
-                                     np.deg2rad(self.config.hypothesis_twin_deg))
+            usable = usable & ~duplicates_of_paired(
+                self.lines[:n], paired, self.config.hypothesis_twin_rho_m,
+                np.deg2rad(self.config.hypothesis_twin_deg))
         return association_terms(a.line, a.new & (a.line < 0), dropped, circle_pairs,
                                 a.log_det, usable, p, a_cfg.p_detect,
                                 clutter_intensity(a_cfg, self.extents.tentative),
