@@ -155,3 +155,106 @@ def test_ceiling_oracle_prefers_the_sequence_that_sees_walls():
     none = d.oracle_gains(P, lines, poses, np.diag([1e-3, 1e-3, 1e-4]), seqs,
                           lambda j, pan: np.zeros((0, 2)), R)
     np.testing.assert_array_equal(none, 0.0)
+
+
+# --- the vehicle's plan in the look-ahead, the first step's motion noise, the motion option
+
+
+def _odo(dx, dpsi=0.0, q=1e-3):
+    from linesam.steps import Odometry
+    return Odometry(np.array([dx, 0.0, dpsi]), np.diag([q, q, q / 10]))
+
+
+def test_predicted_poses_follow_the_plan_after_the_first_step():
+    """Step j >= 1 composes the plan's motion j (here: a turn back after one step) with its
+    covariance; without a plan the coming odometry repeats."""
+    plan = [_odo(0.5), _odo(0.5), _odo(0.0, np.pi, q=4e-3), _odo(0.5)]
+    poses, _, GQG = predicted_poses(np.zeros(3), _odo(0.5), 5, plan)
+    np.testing.assert_allclose(poses[:3, :2], [[0, 0], [0.5, 0], [0.5, 0]], atol=1e-12)
+    assert abs(angle_diff(poses[2, 2], np.pi)) < 1e-12
+    np.testing.assert_allclose(poses[3:, :2], [[0.0, 0], [-0.5, 0]], atol=1e-12)  # repeats
+    assert GQG[2, 0, 0] == pytest.approx(4e-3) and GQG[1, 0, 0] == pytest.approx(1e-3)
+    plain, _, _ = predicted_poses(np.zeros(3), _odo(0.5), 5)
+    np.testing.assert_allclose(plain[:, 0], 0.5 * np.arange(5))
+
+
+def test_joint_reads_the_simulators_plan_only_with_motion_plan():
+    calls = []
+
+    def plan(H):
+        calls.append(H)
+        return [_odo(0.5), _odo(0.0, np.pi), _odo(0.0, np.pi)]
+
+    for motion, follows in (("plan", True), ("odometry", False)):
+        pol = create_policy("joint", AttentionConfig(motion=motion), LIM, R, np.zeros(3),
+                            np.random.default_rng(0))
+        pol.choose(_odo(0.5), plan)
+        poses, _, _ = pol.horizon_poses(np.zeros(3), 4)
+        # the plan turns the vehicle round on the spot; the odometry drives on
+        assert bool(abs(poses[3, 0]) < 1e-12) is follows
+        assert bool(poses[3, 0] > 1.0) is not follows
+    assert calls == [7, 4]  # only the "plan" policy asked: its choice (H 7), then ours
+
+
+def test_the_closed_loop_hands_the_arena_plan_to_the_policy():
+    """The arena's plan is its commanded path (the true relative motion, the odometry's
+    covariance); joint on it points differently from joint repeating the odometry."""
+    from linesam.geometry.transforms import between
+    narrow = {"arena": {"path": {"steps": 40}, "sonar": {"fov_deg": 30.0}}}
+    exp = AttentionExperiment.from_mapping(narrow | {"attention": {"pan_rate_deg": 30.0}})
+    sim = ArenaSimulator(exp.arena, 100001)
+    sim.step(0.0)
+    sim.step(0.0)
+    plan = sim.planned_motion(3)
+    assert len(plan) == 3
+    for j, o in enumerate(plan):
+        np.testing.assert_allclose(o.delta, between(sim.poses[1 + j], sim.poses[2 + j]))
+    np.testing.assert_allclose(plan[0].cov, sim.odometry.cov)
+    assert len(sim.planned_motion(100)) == len(sim) - 2
+    pans = {}
+    for motion in ("odometry", "plan"):
+        e = AttentionExperiment.from_mapping(
+            narrow | {"attention": {"pan_rate_deg": 30.0, "motion": motion}})
+        pans[motion] = closed_loop(e, "joint", 100001)[0].pans
+    assert np.any(np.abs(np.asarray(pans["odometry"]) - np.asarray(pans["plan"])) > 1e-9)
+
+
+def test_joint_starts_its_look_ahead_after_the_coming_steps_motion_noise(monkeypatch):
+    """The estimate is of step k - 1 and the ping of step k: the prior of the look-ahead is
+    the estimate's joint covariance predicted through the coming odometry (pose block
+    F P F^T + G Q G^T, the pose-line cross-covariance F C)."""
+    import linesam.attention.joint as jm
+    from linesam.backends.motion import motion
+    lmap = _lmap([(5.0, 0.0)], cov=0.01)
+    mp = MapEstimate(lmap.lines_map, lmap.covs, np.ones(1), np.array([0]),
+                     np.full((1, 2, 2), np.nan))
+    base = np.array([1.0, -2.0, 0.7])
+    C = np.array([[[0.004, 0.0], [0.001, 0.0], [0.0, 0.0005]]])
+    P = np.diag([0.02, 0.03, 0.004])
+    e = Estimate(0, mp, base, P, pose_line_cov=C)
+    odo = _odo(0.5, 0.1, q=2e-3)
+    P1 = jm.predict_prior(joint_prior(lmap, e), base, odo)
+    _, F, G = motion(base, odo.delta)
+    np.testing.assert_allclose(P1[:3, :3], F @ P @ F.T + G @ odo.cov @ G.T)
+    np.testing.assert_allclose(P1[:3, 3:5], F @ C[0])
+    np.testing.assert_allclose(P1[3:, 3:], lmap.covs[0])
+    assert jm.predict_prior(P1, base, None) is P1
+    # the policy hands that prior to the look-ahead
+    seen = []
+    real = jm.joint_gains
+    monkeypatch.setattr(jm, "joint_gains", lambda lm, P0, *a, **k: (seen.append(P0),
+                                                                    real(lm, P0, *a, **k))[1])
+    pol = create_policy("joint", AttentionConfig(), LIM, R, base, np.random.default_rng(0))
+    pol.estimate = e
+    pol.choose(odo)
+    lm = pol.last.local_map
+    np.testing.assert_allclose(seen[0][:3, :3], F @ P @ F.T + G @ odo.cov @ G.T)
+    assert len(lm) == 1 and seen[0].shape == (5, 5)
+
+
+def test_attention_motion_must_be_odometry_or_plan():
+    from linesam.errors import ConfigError
+    with pytest.raises(ConfigError, match="attention.motion must be one of 'odometry', 'plan'"):
+        AttentionConfig.from_mapping({"motion": "truth"}, "attention")
+    assert AttentionConfig.from_mapping({"motion": "plan"}, "attention").motion == "plan"
+    assert AttentionConfig().for_policy("plan").motion == "odometry"

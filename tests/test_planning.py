@@ -209,3 +209,19 @@ def test_vectorised_plan_gains_match_the_plain_recursion(seed):
     assert g.max() > 0.1
     np.testing.assert_allclose(f, f_ref)
     np.testing.assert_allclose(g, g_ref, rtol=1e-6, atol=1e-9)
+
+
+def test_plan_gains_follow_the_commanded_motion_when_given():
+    """A wall ahead; the odometry drives on (keep looking ahead), the plan turns the vehicle
+    left by 90 deg after the coming step (the wall is then on its right: look right)."""
+    lim = _lim()
+    lmap = _wall(5.0, 0.0)
+    odo = Odometry(np.array([0.2, 0.0, 0.0]), np.diag([1e-3, 1e-3, 1e-4]))
+    turn = Odometry(np.array([0.0, 0.0, np.pi / 2]), np.diag([1e-3, 1e-3, 1e-4]))
+    still = Odometry(np.zeros(3), np.diag([1e-3, 1e-3, 1e-4]))
+    g, _ = plan_gains(lmap, np.diag([0.1, 0.1, 0.01]), odo, lim, 0.0, R, 3)
+    gp, _ = plan_gains(lmap, np.diag([0.1, 0.1, 0.01]), odo, lim, 0.0, R, 3,
+                       plan=[odo, turn, still])
+    targets = candidate_targets(lim)
+    assert abs(angle_diff(targets[int(np.argmax(g))], 0.0)) < 0.3
+    assert angle_diff(targets[int(np.argmax(gp))], 0.0) < -1.0  # to the right

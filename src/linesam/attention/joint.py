@@ -3,11 +3,15 @@ exploration value for the bearings the map does not know, in place of fixed full
 
 Like ``plan`` (:mod:`linesam.attention.planning`), ``joint`` scores pan sequences reachable
 under the pan-rate limit over ``horizon`` steps (at least :func:`reach_steps`: 7 at 30 deg
-per step) and pings the first pan of the best (receding horizon); the vehicle is assumed to
-repeat the coming step's odometry. It differs in four ways, each measured against an oracle
-that knows the truth (``scripts/diag_attention_ceiling.py``: pointing with the true future
-poses, the true walls and the EKF's full covariance gave 0.79x the sweep's median ATE on
-tuning seeds 100000-100019 of the narrow-sector arena, ``plan`` 1.11x):
+per step) and pings the first pan of the best (receding horizon). The look-ahead starts from
+the estimate after the last step predicted through the coming step's odometry (pose and
+covariance: :func:`predict_prior`) and then follows, with ``[attention] motion = "plan"``, the
+vehicle's commanded motion where the simulator declares it (``planned_motion``,
+:mod:`linesam.attention.loop`), else the coming odometry repeated. It differs in four ways,
+each measured against an oracle that knows the truth (``scripts/diag_attention_ceiling.py``:
+pointing with the true future poses, the true walls and the EKF's full covariance gave 0.79x
+the sweep's median ATE on tuning seeds 100000-100019 of the narrow-sector arena, ``plan``
+1.11x):
 
 * **the joint covariance**: the state of the look-ahead is the pose and the local map's lines
   with the estimate's pose-line cross-covariances (:attr:`Estimate.pose_line_cov`; the
@@ -37,15 +41,18 @@ Angles [rad]: pans relative to the vehicle x axis; poses and bearings in the map
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 from numpy.typing import NDArray
 
 from linesam.attention.local_map import LocalMap, local_map
 from linesam.attention.planning import candidate_targets, pan_sequences, reach_steps
-from linesam.attention.policies import Decision, Policy, register_policy
+from linesam.attention.policies import Decision, PlanSource, Policy, register_policy
 from linesam.attention.salience import SensorLimits
 from linesam.backends.base import Estimate
-from linesam.geometry.transforms import compose, h
+from linesam.backends.motion import motion
+from linesam.geometry.transforms import h
 from linesam.steps import Odometry
 
 #: rays per candidate ping and the hits a line needs to count as measured
@@ -53,26 +60,50 @@ BEAMS = 16
 MIN_HITS = 2
 
 
-def predicted_poses(pose: NDArray, odometry: Odometry | None, H: int
+def predicted_poses(pose: NDArray, odometry: Odometry | None, H: int,
+                    plan: Sequence[Odometry] | None = None
                     ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
-    """The poses (H, 3) of the coming ``H`` pings (map frame; the first is ``pose``, then the
-    coming odometry repeated), the motion Jacobians ``F`` (H, 3, 3) into each pose (identity
-    for the first) and the motion noise ``G Q G^T`` (H, 3, 3) into each (zero for the first)."""
-    delta = np.zeros(3) if odometry is None else np.asarray(odometry.delta, float)
-    Q = np.zeros((3, 3)) if odometry is None else np.asarray(odometry.cov, float)
+    """The poses (H, 3) of the coming ``H`` pings (map frame), the motion Jacobians ``F`` (H,
+    3, 3) into each pose and the motion noise ``G Q G^T`` (H, 3, 3) into each.
+
+    The first pose is ``pose`` (the coming ping's, predicted with the coming odometry), with
+    ``F`` identity and zero noise: the coming step's own motion is put into the prior
+    (:func:`predict_prior`). Pose ``j >= 1`` composes step ``j``'s motion: ``plan[j]``
+    (:data:`~linesam.attention.policies.PlanSource`: ``plan[0]`` is the coming step's, not
+    used here; past its end the last entry repeats) with its covariance, or without a plan
+    the coming odometry repeated."""
+    if plan is not None and len(plan) > 1:
+        steps = [plan[min(j, len(plan) - 1)] for j in range(H)]
+        deltas = np.array([np.asarray(o.delta, float) for o in steps]).reshape(H, 3)
+        Qs = np.array([np.asarray(o.cov, float) for o in steps]).reshape(H, 3, 3)
+    else:
+        delta = np.zeros(3) if odometry is None else np.asarray(odometry.delta, float)
+        Q = np.zeros((3, 3)) if odometry is None else np.asarray(odometry.cov, float)
+        deltas, Qs = np.broadcast_to(delta, (H, 3)), np.broadcast_to(Q, (H, 3, 3))
     poses = np.empty((H, 3))
     poses[0] = pose
     F = np.broadcast_to(np.eye(3), (H, 3, 3)).copy()
     GQG = np.zeros((H, 3, 3))
     for j in range(1, H):
-        prev = poses[j - 1]
-        c, s = np.cos(prev[2]), np.sin(prev[2])
-        poses[j] = compose(prev, delta)
-        F[j, 0, 2] = -s * delta[0] - c * delta[1]
-        F[j, 1, 2] = c * delta[0] - s * delta[1]
-        G = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-        GQG[j] = G @ Q @ G.T
+        poses[j], F[j], G = motion(poses[j - 1], deltas[j])
+        GQG[j] = G @ Qs[j] @ G.T
     return poses, F, GQG
+
+
+def predict_prior(P: NDArray, base: NDArray, odometry: Odometry | None) -> NDArray[np.float64]:
+    """The joint covariance ``P`` (pose first, map frame) of the estimate after the last step,
+    at pose ``base``, predicted through the coming step's odometry to the coming ping's pose
+    (the EKF's prediction: the pose rows and columns by ``F``, plus ``G Q G^T``): the ping of
+    step ``k`` is made after step ``k``'s motion noise, which the estimate of step ``k - 1``
+    does not hold. Unchanged without odometry (the first step)."""
+    if odometry is None:
+        return P
+    _, F, G = motion(np.asarray(base, float), np.asarray(odometry.delta, float))
+    out = np.array(P, float, copy=True)
+    out[:3, :] = F @ out[:3, :]
+    out[:, :3] = out[:, :3] @ F.T
+    out[:3, :3] += G @ np.asarray(odometry.cov, float) @ G.T
+    return 0.5 * (out + out.T)
 
 
 def ray_visibility(seg_map: NDArray, poses: NDArray, pans: NDArray, limits: SensorLimits,
@@ -236,9 +267,9 @@ class JointPlanningPolicy(Policy):
         last looked along the bearing's bin)."""
         return np.minimum(1.0, (self.k - self._seen_at[self._bins(bearing)]) / self.n_scan)
 
-    def choose(self, odometry: Odometry | None) -> float:
+    def choose(self, odometry: Odometry | None, plan: PlanSource | None = None) -> float:
         self._odometry = odometry
-        pan = super().choose(odometry)
+        pan = super().choose(odometry, plan)
         d = self.last
         lim = self.limits
         if d is not None:  # the bins this ping looks along (at the predicted heading)
@@ -248,8 +279,10 @@ class JointPlanningPolicy(Policy):
 
     def horizon_poses(self, pose: NDArray, H: int) -> tuple[NDArray, NDArray, NDArray]:
         """The look-ahead's poses, motion Jacobians and motion noise (:func:`predicted_poses`
-        with the coming step's odometry repeated)."""
-        return predicted_poses(pose, self._odometry, H)
+        from the coming ping's predicted pose ``pose``: with ``motion = "plan"`` along the
+        simulator's commanded motion where it declares one, else the coming odometry
+        repeated)."""
+        return predicted_poses(pose, self._odometry, H, self.planned_motion(H))
 
     def _decide(self, pose: NDArray) -> Decision:
         lim = self.limits
@@ -261,8 +294,8 @@ class JointPlanningPolicy(Policy):
         if e is None or e.pose_cov is None:
             lmap = local_map(None, pose, lim.max_range)
             P0 = np.diag([1e-6] * 3)
-        else:
-            P0 = joint_prior(lmap, e)
+        else:  # the estimate's (step k - 1) covariance predicted to the coming ping (step k)
+            P0 = predict_prior(joint_prior(lmap, e), self.base_pose(), self._odometry)
         c, s = np.cos(pose[2]), np.sin(pose[2])
         seg_map = lmap.segments @ np.array([[c, s], [-s, c]]) + pose[:2]
         gains = joint_gains(lmap, P0, seg_map, poses, F, GQG, pans, lim, self.meas_cov,
@@ -271,5 +304,5 @@ class JointPlanningPolicy(Policy):
         return Decision(float(pans[best, 0]), self.name, pose, lmap)
 
 
-__all__ = ["JointPlanningPolicy", "joint_gains", "joint_prior", "predicted_poses",
-           "ray_visibility"]
+__all__ = ["JointPlanningPolicy", "joint_gains", "joint_prior", "predict_prior",
+           "predicted_poses", "ray_visibility"]

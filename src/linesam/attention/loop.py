@@ -8,7 +8,11 @@ observes the step *with the truth removed* (:func:`~linesam.attention.policies.s
 and that estimate before it chooses the next pan. The back-end itself is run (and timed) by
 the evaluation's run loop, not here.
 The simulator is any object with ``done``, ``odometry`` (of the next step) and ``step(pan)``
-(e.g. :class:`linesam.datasets.arena.ArenaSimulator`); this module imports no dataset.
+(e.g. :class:`linesam.datasets.arena.ArenaSimulator`), and optionally ``planned_motion(H)``:
+the vehicle's commanded motion of the coming steps (what its planner and controller know, not
+a sensor reading; :data:`~linesam.attention.policies.PlanSource`), which is handed to the
+policy with the odometry (a policy reads it only with ``[attention] motion = "plan"``). This
+module imports no dataset: the data flow is simulator -> loop -> policy.
 """
 
 from __future__ import annotations
@@ -18,12 +22,16 @@ from collections.abc import Generator
 from dataclasses import dataclass, field
 from typing import Protocol
 
-from linesam.attention.policies import Decision, Policy, strip_truth
+from linesam.attention.policies import Decision, PlanSource, Policy, strip_truth
 from linesam.backends.base import Estimate
 from linesam.steps import Odometry, Step
 
 
 class SteppedSimulator(Protocol):
+    """What the loop needs of a simulator; it may also offer ``planned_motion`` (a
+    :data:`~linesam.attention.policies.PlanSource`, see the module docstring), looked up with
+    :func:`plan_source` since a protocol cannot declare an optional method."""
+
     @property
     def done(self) -> bool: ...
 
@@ -44,13 +52,20 @@ class Pointing:
     decisions: dict[int, Decision] = field(default_factory=dict)
 
 
+def plan_source(sim: SteppedSimulator) -> PlanSource | None:
+    """The simulator's ``planned_motion`` if it declares one, else ``None``."""
+    plan = getattr(sim, "planned_motion", None)
+    return plan if callable(plan) else None
+
+
 def pointed_steps(sim: SteppedSimulator, policy: Policy, record: Pointing,
                   keep_decisions: tuple[int, ...] = ()) -> Generator[Step, Estimate, None]:
     """The simulator's steps to its end, each pinged where ``policy`` chooses (see the module
     docstring); every step's estimate must be sent back. ``record`` is filled on the way."""
+    plan = plan_source(sim)
     while not sim.done:
         t0 = time.perf_counter()
-        pan = policy.choose(sim.odometry)
+        pan = policy.choose(sim.odometry, plan)
         record.policy_times.append(time.perf_counter() - t0)
         step = sim.step(pan)
         step.validate()
@@ -64,4 +79,4 @@ def pointed_steps(sim: SteppedSimulator, policy: Policy, record: Pointing,
             record.decisions[step.index] = policy.last
 
 
-__all__ = ["Pointing", "SteppedSimulator", "pointed_steps"]
+__all__ = ["Pointing", "SteppedSimulator", "plan_source", "pointed_steps"]

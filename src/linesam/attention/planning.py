@@ -6,7 +6,8 @@ are target bearings every half field of view (or half the pan rate, if smaller) 
 vehicle; the head turns towards a target at
 most the pan rate per step, so each target gives a pan sequence ``pan_1 .. pan_H`` reachable
 under the rate limit. The vehicle is assumed to repeat the coming step's odometry over the
-horizon (the only motion the policy knows).
+horizon, or with ``[attention] motion = "plan"`` to follow the commanded motion the simulator
+declares (:data:`~linesam.attention.policies.PlanSource`).
 
 Along each sequence the expected information is accumulated in information form, with the
 estimate's pose covariance ``P`` (3x3, map frame) and each local-map line's covariance
@@ -32,12 +33,13 @@ local map once per :meth:`~linesam.attention.policies.SaliencePolicy.rescan_inte
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 from numpy.typing import NDArray
 
 from linesam.attention.local_map import LocalMap, local_map
-from linesam.attention.policies import Decision, SaliencePolicy, register_policy
+from linesam.attention.policies import Decision, PlanSource, SaliencePolicy, register_policy
 from linesam.attention.salience import SensorLimits, pan_step, segment_weights
 from linesam.geometry.angles import wrap_angle
 from linesam.geometry.transforms import h, transform_point_to_vehicle
@@ -120,11 +122,15 @@ def _sym(A: NDArray) -> NDArray:
 
 def plan_gains(lmap: LocalMap, pose_cov: NDArray, odometry: Odometry | None,
                limits: SensorLimits, current_pan: float, meas_cov: NDArray, horizon: int,
-               map_weight: float = 1.0, overlap_length: float = 2.0, extend: bool = True
+               map_weight: float = 1.0, overlap_length: float = 2.0, extend: bool = True,
+               plan: Sequence[Odometry] | None = None
                ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Expected entropy reduction [nats] of each candidate pan sequence (see the module
     docstring) and the sequences' first pans: two (T,) arrays. ``extend``: lengthen the
-    horizon to :func:`reach_steps`.
+    horizon to :func:`reach_steps`. ``plan``: the commanded motion of the coming steps
+    (:data:`~linesam.attention.policies.PlanSource`; ``plan[0]`` the coming step's, whose
+    odometry is used; past its end the last entry repeats) for the steps after the first, in
+    place of the coming odometry repeated.
 
     Hot path (the marina's policy step): everything that does not depend on the recursion is
     computed for the whole horizon at once (the poses, the overlap weights of all ``T x H``
@@ -139,13 +145,19 @@ def plan_gains(lmap: LocalMap, pose_cov: NDArray, odometry: Odometry | None,
         return np.zeros(T), pans[:, 0]
     delta = np.zeros(3) if odometry is None else np.asarray(odometry.delta, float)
     Q = np.zeros((3, 3)) if odometry is None else np.asarray(odometry.cov, float)
+    deltas, Qs = np.broadcast_to(delta, (H, 3)), np.broadcast_to(Q, (H, 3, 3))
+    if plan is not None and len(plan) > 1:  # step j >= 1 along the commanded motion
+        steps = [plan[min(j, len(plan) - 1)] for j in range(1, H)]
+        deltas = np.vstack([delta, *(np.asarray(o.delta, float) for o in steps)])
+        Qs = np.stack([Q, *(np.asarray(o.cov, float) for o in steps)])
     R = np.asarray(meas_cov, float)
-    # the predicted poses over the horizon: the vehicle repeats the coming step's odometry
+    # the predicted poses over the horizon: the vehicle repeats the coming step's odometry,
+    # or follows the plan
     poses = np.empty((H, 3))
     x, y, psi = (float(q) for q in lmap.pose)
-    dx, dy, dpsi = (float(q) for q in delta)
     poses[0] = x, y, psi
     for j in range(1, H):  # compose (geometry.transforms) on floats: H - 1 tiny steps
+        dx, dy, dpsi = (float(q) for q in deltas[j])
         c, s = math.cos(psi), math.sin(psi)
         x, y, psi = x + c * dx - s * dy, y + s * dx + c * dy, psi + dpsi
         poses[j] = x, y, psi
@@ -155,7 +167,7 @@ def plan_gains(lmap: LocalMap, pose_cov: NDArray, odometry: Odometry | None,
     c, s = np.cos(head), np.sin(head)
     G = np.zeros((H, 3, 3))
     G[:, 0, 0], G[:, 0, 1], G[:, 1, 0], G[:, 1, 1], G[:, 2, 2] = c, -s, s, c, 1.0
-    GQG = G @ Q @ np.swapaxes(G, -1, -2)
+    GQG = G @ Qs @ np.swapaxes(G, -1, -2)
     # the segments in each step's vehicle frame (H, N, 2, 2), the overlaps v (H, T, N)
     c0, s0 = np.cos(lmap.pose[2]), np.sin(lmap.pose[2])
     seg_map = lmap.segments @ np.array([[c0, s0], [-s0, c0]]) + lmap.pose[:2]
@@ -231,9 +243,9 @@ class PlanningPolicy(SaliencePolicy):
 
     _odometry: Odometry | None = None
 
-    def choose(self, odometry: Odometry | None) -> float:
+    def choose(self, odometry: Odometry | None, plan: PlanSource | None = None) -> float:
         self._odometry = odometry
-        return super().choose(odometry)
+        return super().choose(odometry, plan)
 
     def _decide(self, pose: NDArray) -> Decision:
         lmap = local_map(self.estimate, pose, self.limits.max_range)
@@ -245,7 +257,9 @@ class PlanningPolicy(SaliencePolicy):
             return self._start_scan(pose, lmap, None)
         gains, first = plan_gains(lmap, e.pose_cov, self._odometry, self.limits, self.pan,
                                   self.meas_cov, self.cfg.horizon, self.cfg.map_weight,
-                                  self.cfg.overlap_length)
+                                  self.cfg.overlap_length,
+                                  plan=self.planned_motion(max(self.cfg.horizon,
+                                                               reach_steps(self.limits))))
         best = int(np.argmax(gains))
         if self._full_scan_due(bool(gains[best] > 0), lmap):
             return self._start_scan(pose, lmap, None)

@@ -26,8 +26,9 @@ from __future__ import annotations
 
 import abc
 import dataclasses
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Annotated, ClassVar
+from typing import Annotated, ClassVar, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -70,9 +71,15 @@ class AttentionConfig(ConfigSection):
     Planning (``plan``, ``joint``): ``horizon`` (steps looked ahead) and ``map_weight`` (nats
     of a line's entropy against nats of the pose's); ``explore_weight`` (``joint``: nats of a
     ping along fully stale bearings where the map knows nothing, :mod:`linesam.attention.joint`).
+    ``motion`` (``plan``, ``joint``): the relative motion the look-ahead assumes after the
+    coming step: "odometry" repeats the coming step's odometry; "plan" takes the vehicle's
+    commanded motion of the coming steps when the simulator declares it (:data:`PlanSource`,
+    ``planned_motion`` of :class:`~linesam.attention.loop.SteppedSimulator`), and the odometry
+    repeated when it does not. Either way the look-ahead starts from the estimated pose.
 
     **Per-policy defaults.** ``overlap_length``, ``sigma_d``, ``min_coverage``,
-    ``max_scan_fraction``, ``horizon`` and ``map_weight`` left unset (None) take the reading
+    ``max_scan_fraction``, ``horizon``, ``map_weight``, ``explore_weight`` and ``motion`` left
+    unset (None) take the reading
     policy's default (:meth:`for_policy`: :data:`POLICY_DEFAULTS`, else
     :data:`SHARED_DEFAULTS`); a value set in ``[attention]`` applies to every policy.
     ``salience`` and ``information`` read tuned values: ``linesam tune --policy`` (8 trials of
@@ -107,6 +114,7 @@ class AttentionConfig(ConfigSection):
                           Tunable(0.0, 4.0, policies=("plan", "joint"))] | None = None
     explore_weight: Annotated[float, Range(0.0, 1000.0),
                               Tunable(0.1, 10.0, "log", policies=("joint",))] | None = None
+    motion: Literal["odometry", "plan"] | None = None
 
     def validate(self, where: str) -> None:
         if abs(self.fixed_pan_deg) > self.pan_limit_deg:
@@ -124,14 +132,14 @@ class AttentionConfig(ConfigSection):
 
 #: the defaults of the per-policy fields of :class:`AttentionConfig` that a policy without an
 #: entry in :data:`POLICY_DEFAULTS` reads (module docstring: where they come from)
-SHARED_DEFAULTS: dict[str, float | int] = {
+SHARED_DEFAULTS: dict[str, float | int | str] = {
     "overlap_length": 2.0, "sigma_d": 1.0, "min_coverage": 0.8, "max_scan_fraction": 0.4,
-    "horizon": 3, "map_weight": 1.0, "explore_weight": 1.0}
+    "horizon": 3, "map_weight": 1.0, "explore_weight": 1.0, "motion": "odometry"}
 
 #: per attentive policy, its defaults that differ from :data:`SHARED_DEFAULTS`: the best trial
 #: of ``linesam tune --policy`` on arena tuning seeds 100000-100019 where it beat the shared
 #: defaults there (:class:`AttentionConfig`); ``plan`` kept the shared ones
-_TUNED_SALIENCE: dict[str, float | int] = {
+_TUNED_SALIENCE: dict[str, float | int | str] = {
     "overlap_length": 7.301127915259496, "sigma_d": 1.1399171694513264,
     "min_coverage": 0.9781474879719074, "max_scan_fraction": 0.6003711955720553}
 #: ``joint`` (:mod:`linesam.attention.joint`): a small grid on the narrow-sector arena
@@ -140,9 +148,17 @@ _TUNED_SALIENCE: dict[str, float | int] = {
 #: map_weight 0 gave 0.292 / 0.245 / 0.245 / 0.284 m and 4.30 / 4.50 / 4.90 / 4.90 walls;
 #: map_weight 0.3 (at 3) 0.246 m, 4.90; horizon 10 (at 3) 0.244 m, 4.75; the horizon stays
 #: the shared 3 (extended to reach_steps, 7 at 30 deg per step)
-_JOINT: dict[str, float | int] = {"map_weight": 0.0, "explore_weight": 3.0}
-POLICY_DEFAULTS: dict[str, dict[str, float | int]] = {
+_JOINT: dict[str, float | int | str] = {"map_weight": 0.0, "explore_weight": 3.0}
+POLICY_DEFAULTS: dict[str, dict[str, float | int | str]] = {
     "salience": _TUNED_SALIENCE, "information": _TUNED_SALIENCE, "joint": _JOINT}
+
+
+#: the vehicle's commanded motion of the coming steps, as a simulator declares it
+#: (:class:`~linesam.attention.loop.SteppedSimulator`): ``plan(H)`` -> up to ``H`` odometry-like
+#: entries, the first for the coming step (the interval of its odometry), each with the
+#: commanded relative motion (vehicle frame of the step's start) and the covariance the
+#: odometry of that step will have; fewer near the end of the run
+PlanSource = Callable[[int], Sequence[Odometry]]
 
 
 def strip_truth(step: Step) -> Step:
@@ -185,12 +201,24 @@ class Policy(abc.ABC):
         self._pose = np.asarray(initial_pose, float).copy()
         self.k = 0
         self.last: Decision | None = None
+        self._plan: PlanSource | None = None
+
+    def base_pose(self) -> NDArray[np.float64]:
+        """The estimated pose after the last step (map frame; the initial pose before any)."""
+        e = self.estimate
+        return (self._pose if e is None or e.pose is None else np.asarray(e.pose, float)).copy()
 
     def predicted_pose(self, odometry: Odometry | None) -> NDArray[np.float64]:
         """The estimated pose composed with the coming step's odometry (map frame)."""
-        base = self._pose if self.estimate is None or self.estimate.pose is None \
-            else self.estimate.pose
-        return base.copy() if odometry is None else compose(base, odometry.delta)
+        base = self.base_pose()
+        return base if odometry is None else compose(base, odometry.delta)
+
+    def planned_motion(self, H: int) -> list[Odometry] | None:
+        """The commanded motion of the coming ``H`` steps (:data:`PlanSource`) when the config
+        asks for it (``motion = "plan"``) and the simulator declared a plan, else ``None``."""
+        if self.cfg.motion != "plan" or self._plan is None:
+            return None
+        return list(self._plan(H))[:H] or None
 
     def observe(self, step: Step, estimate: Estimate) -> None:
         """Take in the step just measured (truth removed) and the estimate after it."""
@@ -200,8 +228,10 @@ class Policy(abc.ABC):
         if estimate.pose is not None:
             self._pose = np.asarray(estimate.pose, float)
 
-    def choose(self, odometry: Odometry | None) -> float:
-        """The pan [rad] of the coming step's ping."""
+    def choose(self, odometry: Odometry | None, plan: PlanSource | None = None) -> float:
+        """The pan [rad] of the coming step's ping; ``plan``: the simulator's commanded motion
+        of the coming steps, if it declares one (read by :meth:`planned_motion`)."""
+        self._plan = plan
         d = self._decide(self.predicted_pose(odometry))
         self.pan = self._clip(d.pan)
         d.pan = self.pan
@@ -395,8 +425,8 @@ def create_policy(name: str, cfg: AttentionConfig, limits: SensorLimits, meas_co
     return cls(cfg, limits, meas_cov, initial_pose, rng)
 
 
-__all__ = ["AttentionConfig", "Decision", "Policy", "available_policies", "create_policy",
-           "is_attentive", "register_policy", "strip_truth"]
+__all__ = ["AttentionConfig", "Decision", "PlanSource", "Policy", "available_policies",
+           "create_policy", "is_attentive", "register_policy", "strip_truth"]
 
 
 def policy_names(text: str | None) -> list[str]:

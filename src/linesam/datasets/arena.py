@@ -305,6 +305,8 @@ class ArenaSimulator:
     x axis]. Streams: ``SeedSequence(seed).spawn(3)`` -> path, detection/noise, odometry.
     Steps must be taken in order; :attr:`odometry` (step k's odometry, ``None`` for k = 0) is
     known before the ping, so a policy can predict the pose of the ping it chooses.
+    :meth:`planned_motion` is the vehicle's commanded path over the coming steps (the legs and
+    the returns to the origin), what its planner and controller know.
     """
 
     def __init__(self, cfg: ArenaConfig, seed: int | np.random.SeedSequence) -> None:
@@ -315,6 +317,8 @@ class ArenaSimulator:
         self.poses = simulate_path(cfg.path, arena_truth(), r_path)  # same with or without arc
         odo_std = np.array(cfg.path.odometry_std) * np.array([1.0, 1.0, np.pi / 180.0])
         self._odometry: list[Odometry | None] = [None]
+        # the commanded motion of each step (step 0: none) with its odometry's covariance
+        self._commanded: list[Odometry] = [Odometry(np.zeros(3), np.zeros((3, 3)))]
         for k in range(1, len(self.poses)):
             true_delta = between(self.poses[k - 1], self.poses[k])
             scale = max(1.0, float(np.hypot(*true_delta[:2])) / cfg.path.step_length)
@@ -322,6 +326,7 @@ class ArenaSimulator:
             noisy = true_delta + r_odo.normal(size=3) * np.sqrt(np.diag(cov))
             noisy[2] = wrap_angle(noisy[2])
             self._odometry.append(Odometry(noisy, cov))
+            self._commanded.append(Odometry(true_delta, cov))
         self.k = 0
 
     def __len__(self) -> int:
@@ -335,6 +340,17 @@ class ArenaSimulator:
     def odometry(self) -> Odometry | None:
         """The odometry of the next step (from the previous pose to the next ping's pose)."""
         return self._odometry[self.k]
+
+    def planned_motion(self, H: int) -> list[Odometry]:
+        """The vehicle's commanded motion of the coming ``H`` steps (fewer at the end of the
+        path): the first is step ``k``'s (the interval of :attr:`odometry`), each the relative
+        motion from the step's start pose (vehicle frame; [m, m, rad]) with the covariance that
+        step's odometry has. The path is the plan (the controller follows it exactly), so the
+        commanded motion equals the true relative motion: it is what the vehicle's planner
+        knows, not a sensor reading, and it says nothing of the pose the vehicle is at (a
+        policy starts from its estimate). The closed loop hands it to the policy
+        (:mod:`linesam.attention.loop`)."""
+        return self._commanded[self.k:self.k + max(0, int(H))]
 
     def step(self, pan: float | None = None) -> Step:
         """Ping the sonar at the next pose with ``pan`` [rad] (``None``: ``sonar.pan_deg``)."""
