@@ -16,7 +16,11 @@ true walls, so they are only ever run here):
   nearest the true position is taken: it knows the noise of the coming ping, so its ATE is a
   loose lower bound (optimistic) on what any pointing can do one step at a time;
 * ``joint_truepose``: the registered ``joint`` policy with the true future motion in its
-  look-ahead (from its own estimated pose), to separate what the pose prediction costs.
+  look-ahead (from its own estimated pose), to separate what the pose prediction costs;
+* ``joint_odometry`` / ``joint_plan``: ``joint`` with ``[attention] motion`` forced to
+  "odometry" (the coming odometry repeated) or "plan" (the simulator's commanded motion,
+  :meth:`linesam.datasets.arena.ArenaSimulator.planned_motion`, which on the arena is the true
+  relative motion, so ``joint_plan`` should match ``joint_truepose``).
 
 Per policy (the registered ones named in ``--policies`` and the oracles) the script prints the
 median ATE and its ratio to the sweep's, walls found, the share of steps with no line measured,
@@ -253,6 +257,9 @@ def run_one(exp: AttentionExperiment, policy: str, seed: int, map_weight: float 
         pol = OraclePolicy(*args, sim=sim, backend=est, map_weight=map_weight)
     elif policy == "joint_truepose":
         pol = JointTruePoses(*args, sim=sim)
+    elif policy in ("joint_odometry", "joint_plan"):
+        att = dataclasses.replace(exp.attention, motion=policy.split("_")[1])
+        pol = create_policy("joint", att, *args[1:])
     elif policy == "clairvoyant":
         pol = ClairvoyantPolicy(*args, sim=sim, backend=est)
     else:
