@@ -415,3 +415,25 @@ def test_optimised_joint_gains_equal_the_reference_on_random_maps(lim):
             want, got = _ref_joint_gains(*args), joint_gains(*args)
             np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)
             assert int(np.argmax(got)) == int(np.argmax(want))
+
+
+@pytest.mark.parametrize("policy", ["joint", "plan"])
+def test_motion_plan_on_a_simulator_without_a_plan_repeats_the_odometry_and_warns(
+        monkeypatch, policy):
+    """The marina's simulator declares no planned_motion: motion = "plan" there points as
+    motion = "odometry" does, and says so once (a UserWarning), not silently."""
+    import warnings
+    monkeypatch.delattr(ArenaSimulator, "planned_motion")
+    narrow = {"arena": {"path": {"steps": 20}, "sonar": {"fov_deg": 30.0}}}
+    pans = {}
+    for motion in ("odometry", "plan"):
+        e = AttentionExperiment.from_mapping(
+            narrow | {"attention": {"pan_rate_deg": 30.0, "motion": motion}})
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            pans[motion] = closed_loop(e, policy, 100002)[0].pans
+        mine = [w for w in caught if "declares no planned_motion" in str(w.message)]
+        assert len(mine) == (1 if motion == "plan" else 0)
+        if mine:
+            assert issubclass(mine[0].category, UserWarning) and policy in str(mine[0].message)
+    np.testing.assert_array_equal(pans["plan"], pans["odometry"])

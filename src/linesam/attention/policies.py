@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import abc
 import dataclasses
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Annotated, ClassVar, Literal
@@ -75,7 +76,8 @@ class AttentionConfig(ConfigSection):
     coming step: "odometry" repeats the coming step's odometry; "plan" takes the vehicle's
     commanded motion of the coming steps when the simulator declares it (:data:`PlanSource`,
     ``planned_motion`` of :class:`~linesam.attention.loop.SteppedSimulator`), and the odometry
-    repeated when it does not. Either way the look-ahead starts from the estimated pose.
+    repeated, with a warning, when it does not (:meth:`Policy.planned_motion`). Either way
+    the look-ahead starts from the estimated pose.
 
     **Per-policy defaults.** ``overlap_length``, ``sigma_d``, ``min_coverage``,
     ``max_scan_fraction``, ``horizon``, ``map_weight``, ``explore_weight`` and ``motion`` left
@@ -202,6 +204,7 @@ class Policy(abc.ABC):
         self.k = 0
         self.last: Decision | None = None
         self._plan: PlanSource | None = None
+        self._warned_no_plan = False
 
     def base_pose(self) -> NDArray[np.float64]:
         """The estimated pose after the last step (map frame; the initial pose before any)."""
@@ -215,8 +218,18 @@ class Policy(abc.ABC):
 
     def planned_motion(self, H: int) -> list[Odometry] | None:
         """The commanded motion of the coming ``H`` steps (:data:`PlanSource`) when the config
-        asks for it (``motion = "plan"``) and the simulator declared a plan, else ``None``."""
-        if self.cfg.motion != "plan" or self._plan is None:
+        asks for it (``motion = "plan"``) and the simulator declared a plan, else ``None``.
+        With ``motion = "plan"`` on a simulator that declares none (the marina's sector
+        simulator) the look-ahead falls back to the coming odometry repeated and a
+        ``UserWarning`` says so, once per policy."""
+        if self.cfg.motion != "plan":
+            return None
+        if self._plan is None:
+            if not self._warned_no_plan:
+                self._warned_no_plan = True
+                warnings.warn(f"attention.motion = 'plan' but the simulator declares no "
+                              f"planned_motion: {self.name} repeats the coming odometry",
+                              UserWarning, stacklevel=2)
             return None
         return list(self._plan(H))[:H] or None
 
