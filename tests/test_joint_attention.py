@@ -261,6 +261,8 @@ def test_attention_motion_must_be_odometry_or_plan():
         AttentionConfig.from_mapping({"motion": "truth"}, "attention")
     assert AttentionConfig.from_mapping({"motion": "plan"}, "attention").motion == "plan"
     assert AttentionConfig().for_policy("plan").motion == "odometry"
+    assert AttentionConfig().for_policy("joint").motion == "plan"  # joint's default
+    assert AttentionConfig(motion="odometry").for_policy("joint").motion == "odometry"
 
 
 # ---------------------------------------------------------------- the optimised gains' reference

@@ -149,8 +149,12 @@ _TUNED_SALIENCE: dict[str, float | int | str] = {
 #: [m] (sweep 0.266) and mean walls found (sweep 4.95): explore_weight 0.3 / 1 / 3 / 10 with
 #: map_weight 0 gave 0.292 / 0.245 / 0.245 / 0.284 m and 4.30 / 4.50 / 4.90 / 4.90 walls;
 #: map_weight 0.3 (at 3) 0.246 m, 4.90; horizon 10 (at 3) 0.244 m, 4.75; the horizon stays
-#: the shared 3 (extended to reach_steps, 7 at 30 deg per step)
-_JOINT: dict[str, float | int | str] = {"map_weight": 0.0, "explore_weight": 3.0}
+#: the shared 3 (extended to reach_steps, 7 at 30 deg per step). motion "plan" (the
+#: simulator's commanded motion; the odometry repeated where none is declared): on tuning seeds
+#: 100000-100039 (scripts/diag_attention_ceiling.py) median ATE 0.246 m = 0.89x the sweep's
+#: 0.276, "odometry" 0.255 = 0.92x, the true future motion (joint_truepose) 0.249 = 0.90x
+_JOINT: dict[str, float | int | str] = {"map_weight": 0.0, "explore_weight": 3.0,
+                                       "motion": "plan"}
 POLICY_DEFAULTS: dict[str, dict[str, float | int | str]] = {
     "salience": _TUNED_SALIENCE, "information": _TUNED_SALIENCE, "joint": _JOINT}
 
