@@ -255,6 +255,9 @@ class _PoisonedSim:
     def odometry(self):
         return self.sim.odometry
 
+    def planned_motion(self, H):  # a declared input (the commanded motion), not a step's truth
+        return self.sim.planned_motion(H)
+
     def step(self, pan=None):
         s = self.sim.step(pan)
         m = s.measurements
