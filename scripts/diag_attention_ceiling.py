@@ -20,7 +20,11 @@ true walls, so they are only ever run here):
 * ``joint_odometry`` / ``joint_plan``: ``joint`` with ``[attention] motion`` forced to
   "odometry" (the coming odometry repeated) or "plan" (the simulator's commanded motion,
   :meth:`linesam.datasets.arena.ArenaSimulator.planned_motion`, which on the arena is the true
-  relative motion, so ``joint_plan`` should match ``joint_truepose``).
+  relative motion, so ``joint_plan`` should match ``joint_truepose``);
+* a ``_noprior`` suffix on any joint variant (e.g. ``joint_plan_noprior``): the same with the
+  look-ahead's prior NOT predicted through the coming step's motion noise
+  (:func:`linesam.attention.joint.predict_prior` replaced by the identity), to measure what that
+  prediction changes.
 
 Per policy (the registered ones named in ``--policies`` and the oracles) the script prints the
 median ATE and its ratio to the sweep's, walls found, the share of steps with no line measured,
@@ -246,6 +250,11 @@ class JointTruePoses(JointPlanningPolicy):
 
 def run_one(exp: AttentionExperiment, policy: str, seed: int, map_weight: float = 0.0):
     """One closed loop of a registered policy or an oracle on ``seed``: (run, scenario)."""
+    if policy.endswith("_noprior"):
+        from unittest import mock
+        with mock.patch("linesam.attention.joint.predict_prior", lambda P, base, odo: P):
+            run, scen = run_one(exp, policy.removesuffix("_noprior"), seed, map_weight)
+        return run, Scenario(f"arena/{policy}", scen.steps, scen.truth, scen.metadata)
     arena = exp.arena
     sim = ArenaSimulator(arena, np.random.SeedSequence(seed))
     ctx = Context(clutter_density=float(sim.metadata()["clutter_density"]),
