@@ -16,7 +16,15 @@ true walls, so they are only ever run here):
   nearest the true position is taken: it knows the noise of the coming ping, so its ATE is a
   loose lower bound (optimistic) on what any pointing can do one step at a time;
 * ``joint_truepose``: the registered ``joint`` policy with the true future motion in its
-  look-ahead (from its own estimated pose), to separate what the pose prediction costs.
+  look-ahead (from its own estimated pose), to separate what the pose prediction costs;
+* ``joint_odometry`` / ``joint_plan``: ``joint`` with ``[attention] motion`` forced to
+  "odometry" (the coming odometry repeated) or "plan" (the simulator's commanded motion,
+  :meth:`linesam.datasets.arena.ArenaSimulator.planned_motion`, which on the arena is the true
+  relative motion, so ``joint_plan`` should match ``joint_truepose``);
+* a ``_noprior`` suffix on any joint variant (e.g. ``joint_plan_noprior``): the same with the
+  look-ahead's prior NOT predicted through the coming step's motion noise
+  (:func:`linesam.attention.joint.predict_prior` replaced by the identity), to measure what that
+  prediction changes.
 
 Per policy (the registered ones named in ``--policies`` and the oracles) the script prints the
 median ATE and its ratio to the sweep's, walls found, the share of steps with no line measured,
@@ -242,6 +250,11 @@ class JointTruePoses(JointPlanningPolicy):
 
 def run_one(exp: AttentionExperiment, policy: str, seed: int, map_weight: float = 0.0):
     """One closed loop of a registered policy or an oracle on ``seed``: (run, scenario)."""
+    if policy.endswith("_noprior"):
+        from unittest import mock
+        with mock.patch("linesam.attention.joint.predict_prior", lambda P, base, odo: P):
+            run, scen = run_one(exp, policy.removesuffix("_noprior"), seed, map_weight)
+        return run, Scenario(f"arena/{policy}", scen.steps, scen.truth, scen.metadata)
     arena = exp.arena
     sim = ArenaSimulator(arena, np.random.SeedSequence(seed))
     ctx = Context(clutter_density=float(sim.metadata()["clutter_density"]),
@@ -253,6 +266,9 @@ def run_one(exp: AttentionExperiment, policy: str, seed: int, map_weight: float 
         pol = OraclePolicy(*args, sim=sim, backend=est, map_weight=map_weight)
     elif policy == "joint_truepose":
         pol = JointTruePoses(*args, sim=sim)
+    elif policy in ("joint_odometry", "joint_plan"):
+        att = dataclasses.replace(exp.attention, motion=policy.split("_")[1])
+        pol = create_policy("joint", att, *args[1:])
     elif policy == "clairvoyant":
         pol = ClairvoyantPolicy(*args, sim=sim, backend=est)
     else:
