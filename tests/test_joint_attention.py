@@ -215,7 +215,7 @@ def test_the_closed_loop_hands_the_arena_plan_to_the_policy():
     np.testing.assert_allclose(plan[0].cov, sim.odometry.cov)
     assert len(sim.planned_motion(100)) == len(sim) - 2
     pans = {}
-    for motion in ("odometry", "plan"):
+    for motion in ("odometry", "plan", "auto"):
         e = AttentionExperiment.from_mapping(
             narrow | {"attention": {"pan_rate_deg": 30.0, "motion": motion}})
         pans[motion] = closed_loop(e, "joint", 100001)[0].pans
@@ -257,11 +257,12 @@ def test_joint_starts_its_look_ahead_after_the_coming_steps_motion_noise(monkeyp
 
 def test_attention_motion_must_be_odometry_or_plan():
     from linesam.errors import ConfigError
-    with pytest.raises(ConfigError, match="attention.motion must be one of 'odometry', 'plan'"):
+    with pytest.raises(ConfigError,
+                       match="attention.motion must be one of 'odometry', 'plan', 'auto'"):
         AttentionConfig.from_mapping({"motion": "truth"}, "attention")
     assert AttentionConfig.from_mapping({"motion": "plan"}, "attention").motion == "plan"
     assert AttentionConfig().for_policy("plan").motion == "odometry"
-    assert AttentionConfig().for_policy("joint").motion == "plan"  # joint's default
+    assert AttentionConfig().for_policy("joint").motion == "auto"  # joint's default
     assert AttentionConfig(motion="odometry").for_policy("joint").motion == "odometry"
 
 
@@ -423,12 +424,13 @@ def test_optimised_joint_gains_equal_the_reference_on_random_maps(lim):
 def test_motion_plan_on_a_simulator_without_a_plan_repeats_the_odometry_and_warns(
         monkeypatch, policy):
     """The marina's simulator declares no planned_motion: motion = "plan" there points as
-    motion = "odometry" does, and says so once (a UserWarning), not silently."""
+    motion = "odometry" does, and says so once (a UserWarning), not silently; "auto" (joint's
+    default) points the same without a warning."""
     import warnings
     monkeypatch.delattr(ArenaSimulator, "planned_motion")
     narrow = {"arena": {"path": {"steps": 20}, "sonar": {"fov_deg": 30.0}}}
     pans = {}
-    for motion in ("odometry", "plan"):
+    for motion in ("odometry", "plan", "auto"):
         e = AttentionExperiment.from_mapping(
             narrow | {"attention": {"pan_rate_deg": 30.0, "motion": motion}})
         with warnings.catch_warnings(record=True) as caught:
@@ -439,3 +441,4 @@ def test_motion_plan_on_a_simulator_without_a_plan_repeats_the_odometry_and_warn
         if mine:
             assert issubclass(mine[0].category, UserWarning) and policy in str(mine[0].message)
     np.testing.assert_array_equal(pans["plan"], pans["odometry"])
+    np.testing.assert_array_equal(pans["auto"], pans["odometry"])  # "auto": silently

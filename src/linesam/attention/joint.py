@@ -5,8 +5,8 @@ Like ``plan`` (:mod:`linesam.attention.planning`), ``joint`` scores pan sequence
 under the pan-rate limit over ``horizon`` steps (at least :func:`reach_steps`: 7 at 30 deg
 per step) and pings the first pan of the best (receding horizon). The look-ahead starts from
 the estimate after the last step predicted through the coming step's odometry (pose and
-covariance: :func:`predict_prior`) and then follows, with ``[attention] motion = "plan"``
-(joint's default), the vehicle's commanded motion where the simulator declares it
+covariance: :func:`predict_prior`) and then follows, with ``[attention] motion = "auto"``
+(joint's default) or "plan", the vehicle's commanded motion where the simulator declares it
 (``planned_motion``, :mod:`linesam.attention.loop`), else the coming odometry repeated. It
 differs in four ways, each measured against an oracle that knows the truth
 (``scripts/diag_attention_ceiling.py``:

@@ -11,8 +11,8 @@ The simulator is any object with ``done``, ``odometry`` (of the next step) and `
 (e.g. :class:`linesam.datasets.arena.ArenaSimulator`), and optionally ``planned_motion(H)``:
 the vehicle's commanded motion of the coming steps (what its planner and controller know, not
 a sensor reading; :data:`~linesam.attention.policies.PlanSource`), which is handed to the
-policy with the odometry (a policy reads it only with ``[attention] motion = "plan"``). This
-module imports no dataset: the data flow is simulator -> loop -> policy.
+policy with the odometry (a policy reads it only with ``[attention] motion = "plan"`` or
+"auto"). This module imports no dataset: the data flow is simulator -> loop -> policy.
 """
 
 from __future__ import annotations

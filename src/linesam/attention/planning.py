@@ -6,8 +6,8 @@ are target bearings every half field of view (or half the pan rate, if smaller) 
 vehicle; the head turns towards a target at
 most the pan rate per step, so each target gives a pan sequence ``pan_1 .. pan_H`` reachable
 under the rate limit. The vehicle is assumed to repeat the coming step's odometry over the
-horizon, or with ``[attention] motion = "plan"`` to follow the commanded motion the simulator
-declares (:data:`~linesam.attention.policies.PlanSource`).
+horizon, or with ``[attention] motion = "plan"`` or "auto" to follow the commanded motion the
+simulator declares (:data:`~linesam.attention.policies.PlanSource`).
 
 Along each sequence the expected information is accumulated in information form, with the
 estimate's pose covariance ``P`` (3x3, map frame) and each local-map line's covariance

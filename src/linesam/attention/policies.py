@@ -76,8 +76,10 @@ class AttentionConfig(ConfigSection):
     coming step: "odometry" repeats the coming step's odometry; "plan" takes the vehicle's
     commanded motion of the coming steps when the simulator declares it (:data:`PlanSource`,
     ``planned_motion`` of :class:`~linesam.attention.loop.SteppedSimulator`), and the odometry
-    repeated, with a warning, when it does not (:meth:`Policy.planned_motion`). Either way
-    the look-ahead starts from the estimated pose.
+    repeated, with a warning, when it does not (:meth:`Policy.planned_motion`); "auto" (joint's
+    default) the plan where the simulator declares one and the odometry repeated, without a
+    warning, where it does not (the marina's sector simulator). Either way the look-ahead
+    starts from the estimated pose.
 
     **Per-policy defaults.** ``overlap_length``, ``sigma_d``, ``min_coverage``,
     ``max_scan_fraction``, ``horizon``, ``map_weight``, ``explore_weight`` and ``motion`` left
@@ -116,7 +118,7 @@ class AttentionConfig(ConfigSection):
                           Tunable(0.0, 4.0, policies=("plan", "joint"))] | None = None
     explore_weight: Annotated[float, Range(0.0, 1000.0),
                               Tunable(0.1, 10.0, "log", policies=("joint",))] | None = None
-    motion: Literal["odometry", "plan"] | None = None
+    motion: Literal["odometry", "plan", "auto"] | None = None
 
     def validate(self, where: str) -> None:
         if abs(self.fixed_pan_deg) > self.pan_limit_deg:
@@ -149,12 +151,13 @@ _TUNED_SALIENCE: dict[str, float | int | str] = {
 #: [m] (sweep 0.266) and mean walls found (sweep 4.95): explore_weight 0.3 / 1 / 3 / 10 with
 #: map_weight 0 gave 0.292 / 0.245 / 0.245 / 0.284 m and 4.30 / 4.50 / 4.90 / 4.90 walls;
 #: map_weight 0.3 (at 3) 0.246 m, 4.90; horizon 10 (at 3) 0.244 m, 4.75; the horizon stays
-#: the shared 3 (extended to reach_steps, 7 at 30 deg per step). motion "plan" (the
-#: simulator's commanded motion; the odometry repeated where none is declared): on tuning seeds
-#: 100000-100039 (scripts/diag_attention_ceiling.py) median ATE 0.246 m = 0.89x the sweep's
-#: 0.276, "odometry" 0.255 = 0.92x, the true future motion (joint_truepose) 0.249 = 0.90x
+#: the shared 3 (extended to reach_steps, 7 at 30 deg per step). motion "auto" (the
+#: simulator's commanded motion, as "plan"; the odometry repeated where none is declared): on
+#: tuning seeds 100000-100039 (scripts/diag_attention_ceiling.py) median ATE 0.246 m = 0.89x
+#: the sweep's 0.276, "odometry" 0.255 = 0.92x, the true future motion (joint_truepose) 0.249
+#: = 0.90x
 _JOINT: dict[str, float | int | str] = {"map_weight": 0.0, "explore_weight": 3.0,
-                                       "motion": "plan"}
+                                       "motion": "auto"}
 POLICY_DEFAULTS: dict[str, dict[str, float | int | str]] = {
     "salience": _TUNED_SALIENCE, "information": _TUNED_SALIENCE, "joint": _JOINT}
 
@@ -225,11 +228,11 @@ class Policy(abc.ABC):
         asks for it (``motion = "plan"``) and the simulator declared a plan, else ``None``.
         With ``motion = "plan"`` on a simulator that declares none (the marina's sector
         simulator) the look-ahead falls back to the coming odometry repeated and a
-        ``UserWarning`` says so, once per policy."""
-        if self.cfg.motion != "plan":
+        ``UserWarning`` says so, once per policy; ``motion = "auto"`` falls back silently."""
+        if self.cfg.motion not in ("plan", "auto"):
             return None
         if self._plan is None:
-            if not self._warned_no_plan:
+            if self.cfg.motion == "plan" and not self._warned_no_plan:
                 self._warned_no_plan = True
                 warnings.warn(f"attention.motion = 'plan' but the simulator declares no "
                               f"planned_motion: {self.name} repeats the coming odometry",
