@@ -49,6 +49,15 @@ def test_ray_visibility_sees_the_wall_in_view_and_a_near_wall_occludes_a_far_one
     assert not ray_visibility(far, poses, pans[:1], LIM)[0].any()
 
 
+def test_ray_visibility_of_no_candidate_sequence_is_empty():
+    """No pan sequence (T = 0, e.g. every target out of reach): empty (H, 0, ...) answers,
+    not an error from the distinct-pan bookkeeping."""
+    poses = np.zeros((2, 3))
+    vis, unknown, bearing = ray_visibility(np.stack([_wall(5.0, 0.0)]), poses,
+                                           np.zeros((0, 2)), LIM)
+    assert vis.shape == (2, 0, 1) and unknown.shape[:2] == (2, 0) and bearing.shape[:2] == (2, 0)
+
+
 def test_joint_gains_turn_towards_the_only_wall_and_exploration_towards_stale_bearings():
     lmap = _lmap([(5.0, np.pi / 2)])  # a wall to the left
     poses, F, GQG = predicted_poses(np.zeros(3), None, 7)

@@ -53,6 +53,7 @@ from linesam.attention.policies import Decision, PlanSource, Policy, register_po
 from linesam.attention.salience import SensorLimits
 from linesam.backends.base import Estimate
 from linesam.backends.motion import motion
+from linesam.geometry.segments import cross2
 from linesam.geometry.transforms import h
 from linesam.steps import Odometry
 
@@ -107,11 +108,6 @@ def predict_prior(P: NDArray, base: NDArray, odometry: Odometry | None) -> NDArr
     return 0.5 * (out + out.T)
 
 
-def _cross2(a: NDArray, b: NDArray) -> NDArray:
-    """z component of the 2-d cross products ``a x b`` (broadcast over leading axes)."""
-    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
-
-
 def ray_visibility(seg_map: NDArray, poses: NDArray, pans: NDArray, limits: SensorLimits,
                    beams: int = BEAMS, min_hits: int = MIN_HITS
                    ) -> tuple[NDArray[np.bool_], NDArray[np.bool_], NDArray[np.float64]]:
@@ -127,8 +123,8 @@ def ray_visibility(seg_map: NDArray, poses: NDArray, pans: NDArray, limits: Sens
     off = np.linspace(-limits.fov / 2, limits.fov / 2, beams)
     bearing = poses[:, None, None, 2] + pans.T[:, :, None] + off  # (H, T, B)
     N = len(seg_map)
-    if N == 0:
-        return np.zeros((H, T, 0), bool), np.ones((H, T, beams), bool), bearing
+    if N == 0 or pans.size == 0:
+        return np.zeros((H, T, N), bool), np.ones((H, T, beams), bool), bearing
     # distinct (step, pan) pairs of the (H, T) grid: step j's keys lie in j span +- |pan|max,
     # apart from the other steps', and equal only for equal pans
     span = 2.0 * float(np.abs(pans).max()) + 1.0
@@ -139,11 +135,11 @@ def ray_visibility(seg_map: NDArray, poses: NDArray, pans: NDArray, limits: Sens
     u = np.stack([np.cos(bu), np.sin(bu)], axis=-1)[..., None, :]  # (U, B, 1, 2)
     o = poses[hu, None, None, :2]  # (U, 1, 1, 2)
     p, e = seg_map[:, 0], seg_map[:, 1] - seg_map[:, 0]  # (N, 2)
-    denom = _cross2(u, e)  # (U, B, N)
+    denom = cross2(u, e)  # (U, B, N)
     po = p - o
     with np.errstate(divide="ignore", invalid="ignore"):
-        t = _cross2(po, e) / denom
-        w = _cross2(po, u) / denom
+        t = cross2(po, e) / denom
+        w = cross2(po, u) / denom
     hit = (np.abs(denom) > 1e-12) & (t > 1e-9) & (w >= 0.0) & (w <= 1.0)
     t = np.where(hit, t, np.inf)
     first = np.argmin(t, axis=-1)  # (U, B)
@@ -196,11 +192,6 @@ def _det3(A: NDArray) -> NDArray:
             + A[..., 0, 2] * (A[..., 1, 0] * A[..., 2, 1] - A[..., 1, 1] * A[..., 2, 0]))
 
 
-def _logdet3(P: NDArray) -> NDArray:
-    """``log det`` of the pose block (the leading 3x3) of (..., n, n) covariances, floored."""
-    return np.log(np.maximum(_det3(P[..., :3, :3]), 1e-300))
-
-
 def joint_gains(lmap: LocalMap, P0: NDArray, seg_map: NDArray, poses: NDArray, F: NDArray,
                 GQG: NDArray, pans: NDArray, limits: SensorLimits, meas_cov: NDArray,
                 staleness: NDArray | None, map_weight: float = 0.0,
@@ -250,8 +241,8 @@ def joint_gains(lmap: LocalMap, P0: NDArray, seg_map: NDArray, poses: NDArray, F
     # the stacked measurement Jacobians of every step, (H, 2M, n)
     Hs = np.zeros((H, M, 2, n))
     Hs[..., :3] = tr.J_pose
-    Hs[..., 3:].reshape(H, M, 2, K, 2)[:, np.arange(M), :, meas, :] = np.swapaxes(
-        tr.J_line, 0, 1)
+    cols = 3 + 2 * meas[:, None] + np.arange(2)  # (M, 2): each measured line's columns
+    Hs[:, np.arange(M)[:, None, None], np.arange(2)[None, :, None], cols[:, None, :]] = tr.J_line
     Hs = Hs.reshape(H, 2 * M, n)
     mask = np.repeat(vis[:, :, keep[meas]], 2, axis=2).astype(float)  # (H, T, 2M)
     Rs = np.kron(np.eye(M), np.asarray(meas_cov, float))
@@ -279,7 +270,7 @@ def joint_gains(lmap: LocalMap, P0: NDArray, seg_map: NDArray, poses: NDArray, F
         a, b_, d = P[:, k, k], P[:, k, k + 1], P[:, k + 1, k + 1]  # (T, N)
         ld = np.log(np.maximum(a * d - b_ * b_, floor))
         c = lmap.covs
-        ld0 = np.log(c[:, 0, 0] * c[:, 1, 1] - c[:, 0, 1] * c[:, 1, 0])
+        ld0 = np.log(np.maximum(c[:, 0, 0] * c[:, 1, 1] - c[:, 0, 1] * c[:, 1, 0], floor))
         gain += map_weight * 0.5 * np.sum(ld0[None] - ld, axis=1)
     return gain
 

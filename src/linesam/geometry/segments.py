@@ -35,7 +35,8 @@ def point_segment_distance(points: ArrayLike, segments: ArrayLike) -> NDArray[np
     return np.linalg.norm(p - closest, axis=-1)
 
 
-def _cross(a: NDArray, b: NDArray) -> NDArray:
+def cross2(a: NDArray, b: NDArray) -> NDArray:
+    """z components of the 2-d cross products ``a x b`` (broadcast over leading axes)."""
     return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
 
 
@@ -48,8 +49,8 @@ def segment_segment_distance(a: ArrayLike, b: ArrayLike) -> NDArray[np.float64]:
     p, r = a[..., 0, :], a[..., 1, :] - a[..., 0, :]
     q, s = b[..., 0, :], b[..., 1, :] - b[..., 0, :]
     # a proper crossing: each segment's end points strictly on both sides of the other's line
-    crossing = ((_cross(r, q - p) * _cross(r, q + s - p) < 0)
-                & (_cross(s, p - q) * _cross(s, p + r - q) < 0))
+    crossing = ((cross2(r, q - p) * cross2(r, q + s - p) < 0)
+                & (cross2(s, p - q) * cross2(s, p + r - q) < 0))
     ends = np.stack([point_segment_distance(b[..., 0, :], a),
                      point_segment_distance(b[..., 1, :], a),
                      point_segment_distance(a[..., 0, :], b),
@@ -79,10 +80,10 @@ def _hits(o: NDArray, u: NDArray, s: NDArray) -> NDArray[np.float64]:
     broadcast -> (..., S); ``inf`` where a ray misses (or the segment is NaN)."""
     p, q = s[..., 0, :], s[..., 1, :]
     e = q - p
-    denom = _cross(u, e)
+    denom = cross2(u, e)
     with np.errstate(divide="ignore", invalid="ignore"):
-        t = _cross(p - o, e) / denom
-        w = _cross(p - o, u) / denom
+        t = cross2(p - o, e) / denom
+        w = cross2(p - o, u) / denom
     ok = (np.abs(denom) > 1e-12) & (t > 1e-9) & (w >= 0.0) & (w <= 1.0)
     return np.where(ok, t, np.inf)
 
