@@ -29,7 +29,6 @@ from linesam.backends import create
 from linesam.backends.smoothers import hypotheses as H
 from linesam.config import parse_seeds
 from linesam.datasets.arena import make_arena
-from linesam.errors import EstimationError
 from linesam.evaluation.experiment import ExperimentConfig, context_of
 from linesam.geometry.angles import wrap_angle
 
@@ -44,15 +43,10 @@ def sweep(h, step, true, grid: np.ndarray) -> list[dict[str, Any]]:
     rows = []
     for d in grid:
         t = h.clone()
-        t._rotation = float(d)
         t._scored = True
         before = t.assoc_terms.copy()
-        try:
-            t.advance(step)
-        except EstimationError:
+        if not H.advance_rotated(t, step, float(d)):
             continue
-        finally:
-            t._rotation = 0.0
         rows.append({"rot_deg": float(np.rad2deg(d)), "err_deg": _err_deg(t.pose, true),
                      "score": H.score(t, cfg), "terms": t.assoc_terms - before,
                      "new": int(t.n_lines - h.n_lines)})

@@ -184,6 +184,21 @@ def duplicates_of_paired(lines: NDArray, paired: NDArray, rho_tol: float, theta_
     return out
 
 
+def advance_rotated(t: _LineSmoother, step: Step, rotation: float, mode_var: float = 0.0
+                    ) -> bool:
+    """Let the copy ``t`` take ``step`` with its predicted heading rotated by ``rotation``
+    [rad] (and, ``mode_var`` [rad^2] > 0, held to that heading with that variance); False
+    where its solve fails (then ``t`` is not to be used)."""
+    t._rotation, t._mode_var = rotation, mode_var
+    try:
+        t.advance(step)
+    except EstimationError:
+        return False
+    finally:
+        t._rotation = t._mode_var = 0.0
+    return True
+
+
 def dropped_cost(clutter: float, birth: float) -> float:
     """``-2 log(kappa + beta)``: one dropped measurement's term of :func:`association_terms`
     (``clutter`` kappa, ``birth`` beta [1 / (m rad)])."""
@@ -312,15 +327,8 @@ class Hypotheses:
             t = h.clone()
             self._serial += 1
             t._lineage = (*h._lineage, (h.n_poses, self._serial))
-            t._rotation = d
-            t._mode_var = np.deg2rad(cfg.hypothesis_mode_std_deg) ** 2
-            try:
-                t.advance(step)
-            except EstimationError:
-                continue
-            finally:
-                t._rotation = t._mode_var = 0.0
-            kids.append(t)
+            if advance_rotated(t, step, d, np.deg2rad(cfg.hypothesis_mode_std_deg) ** 2):
+                kids.append(t)
         return modes, kids
 
     def _swept(self, h: _LineSmoother, step: Step) -> tuple[list[float], list[_LineSmoother]]:
@@ -337,14 +345,8 @@ class Hypotheses:
         kids: list[tuple[float, float, _LineSmoother]] = []
         for d in rots:
             t = h.clone()
-            t._rotation = d
-            try:
-                t.advance(step)
-            except EstimationError:
-                continue
-            finally:
-                t._rotation = 0.0
-            kids.append((score(t, cfg), d, t))
+            if advance_rotated(t, step, d):
+                kids.append((score(t, cfg), d, t))
         kids.sort(key=lambda e: e[0])
         out: list[tuple[float, _LineSmoother]] = []
         for _, d, t in kids:
