@@ -108,6 +108,19 @@ def predict_prior(P: NDArray, base: NDArray, odometry: Odometry | None) -> NDArr
     return 0.5 * (out + out.T)
 
 
+def scan_pings(limits: SensorLimits) -> int:
+    """The pings of one look-around with this sensor (360 deg over the narrower of the field
+    of view and the pan rate, rounded up): 12 at 30 deg."""
+    return max(1, int(np.ceil(2 * np.pi / min(limits.fov, limits.pan_rate) - 1e-9)))
+
+
+def bearing_bins(bearing: NDArray, n: int) -> NDArray[np.int_]:
+    """The bin in ``0 .. n - 1`` of map-frame bearings [rad] (any shape), ``n`` equal bins of
+    the circle from -pi."""
+    b = np.floor(np.mod(bearing + np.pi, 2 * np.pi) / (2 * np.pi) * n).astype(int)
+    return np.minimum(b, n - 1)
+
+
 def ray_visibility(seg_map: NDArray, poses: NDArray, pans: NDArray, limits: SensorLimits,
                    beams: int = BEAMS, min_hits: int = MIN_HITS
                    ) -> tuple[NDArray[np.bool_], NDArray[np.bool_], NDArray[np.float64]]:
@@ -212,9 +225,8 @@ def joint_gains(lmap: LocalMap, P0: NDArray, seg_map: NDArray, poses: NDArray, F
     vis, unknown, bearing = ray_visibility(seg_map, poses, pans, limits)
     gain = np.zeros(T)
     if staleness is not None and explore_weight > 0:
-        nbin = max(1, int(np.ceil(2 * np.pi / min(limits.fov, limits.pan_rate) - 1e-9)))
-        b = np.floor(np.mod(bearing + np.pi, 2 * np.pi) / (2 * np.pi) * nbin).astype(int)
-        b = np.minimum(b, nbin - 1)  # (H, T, B)
+        nbin = scan_pings(limits)
+        b = bearing_bins(bearing, nbin)  # (H, T, B)
         # a bin counts in the first step of the sequence that looks along it (every ray
         # of that step in the bin), never later
         hh, tt = np.meshgrid(np.arange(H), np.arange(T), indexing="ij")
@@ -286,13 +298,12 @@ class JointPlanningPolicy(Policy):
     def __init__(self, *a, **kw) -> None:
         super().__init__(*a, **kw)
         lim = self.limits
-        self.n_scan = max(1, int(np.ceil(2 * np.pi / min(lim.fov, lim.pan_rate) - 1e-9)))
+        self.n_scan = scan_pings(lim)
         self._seen_at = np.full(self.n_scan, -10**9, dtype=float)
         self._odometry: Odometry | None = None
 
     def _bins(self, bearing: NDArray) -> NDArray:
-        b = np.floor(np.mod(bearing + np.pi, 2 * np.pi) / (2 * np.pi) * self.n_scan)
-        return np.minimum(b.astype(int), self.n_scan - 1)
+        return bearing_bins(bearing, self.n_scan)
 
     def staleness(self, bearing: NDArray) -> NDArray:
         """``min(1, age / n_scan)`` of map-frame bearings [rad] (age in steps since a ping
