@@ -138,6 +138,15 @@ TERMS = ("log_det", "paired", "missed", "circle", "new", "dropped")
 _TINY = 1e-300  # the floor of an intensity under a log
 
 
+def paired_lines(line: NDArray, n: int) -> NDArray[np.bool_]:
+    """(n,) which of the map's first ``n`` lines a measurement of the scan was paired with
+    (``line`` per measurement: a line index, negative for none)."""
+    paired = np.zeros(n, dtype=bool)
+    line = np.asarray(line)
+    paired[line[(line >= 0) & (line < n)]] = True
+    return paired
+
+
 def association_terms(line: NDArray, new: NDArray, dropped: int, circle_pairs: int,
                       log_det: float, usable: NDArray, p_detect: NDArray, p_circle: float,
                       clutter: float, birth: float) -> NDArray:
@@ -155,8 +164,7 @@ def association_terms(line: NDArray, new: NDArray, dropped: int, circle_pairs: i
     over the scans: the prediction-error decomposition of the hypothesis's likelihood."""
     p = np.clip(np.asarray(p_detect, float), 1e-9, 1.0 - 1e-9)
     line = np.asarray(line)
-    paired = np.zeros(len(p), dtype=bool)
-    paired[line[(line >= 0) & (line < len(p))]] = True
+    paired = paired_lines(line, len(p))
     missed = np.asarray(usable, bool) & ~paired
     return np.array([log_det, -2.0 * np.log(p[paired]).sum(), -2.0 * np.log1p(-p[missed]).sum(),
                      -2.0 * circle_pairs * np.log(max(p_circle, _TINY)),

@@ -71,6 +71,7 @@ from linesam.backends.smoothers.hypotheses import (
     duplicates_of_paired,
     expected_detection,
     held_terms,
+    paired_lines,
 )
 from linesam.backends.smoothers.online_association import associate_scan
 from linesam.backends.smoothers.records import renumbered
@@ -388,10 +389,8 @@ class _LineSmoother(Estimator):
                                self._view, a_cfg.p_detect, a_cfg.p_detect_outside,
                                a_cfg.min_visible_length)
         if self.config.hypothesis_twin_rho_m > 0:  # a paired wall's duplicate: not missed
-            paired = np.zeros(n, dtype=bool)
-            paired[a.line[(a.line >= 0) & (a.line < n)]] = True
             usable = usable & ~duplicates_of_paired(
-                self.lines[:n], paired, self.config.hypothesis_twin_rho_m,
+                self.lines[:n], paired_lines(a.line, n), self.config.hypothesis_twin_rho_m,
                 np.deg2rad(self.config.hypothesis_twin_deg))
         return association_terms(a.line, a.new & (a.line < 0), dropped, circle_pairs,
                                 a.log_det, usable, p, a_cfg.p_detect,
