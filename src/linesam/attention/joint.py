@@ -53,7 +53,7 @@ from linesam.attention.policies import Decision, PlanSource, Policy, register_po
 from linesam.attention.salience import SensorLimits
 from linesam.backends.base import Estimate
 from linesam.backends.motion import motion
-from linesam.geometry.segments import cross2
+from linesam.geometry.segments import ray_distances
 from linesam.geometry.transforms import h
 from linesam.steps import Odometry
 
@@ -147,14 +147,8 @@ def ray_visibility(seg_map: NDArray, poses: NDArray, pans: NDArray, limits: Sens
     bu = bearing.reshape(H * T, beams)[rep]  # (U, B)
     u = np.stack([np.cos(bu), np.sin(bu)], axis=-1)[..., None, :]  # (U, B, 1, 2)
     o = poses[hu, None, None, :2]  # (U, 1, 1, 2)
-    p, e = seg_map[:, 0], seg_map[:, 1] - seg_map[:, 0]  # (N, 2)
-    denom = cross2(u, e)  # (U, B, N)
-    po = p - o
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = cross2(po, e) / denom
-        w = cross2(po, u) / denom
-    hit = (np.abs(denom) > 1e-12) & (t > 1e-9) & (w >= 0.0) & (w <= 1.0)
-    t = np.where(hit, t, np.inf)
+    e = seg_map[:, 1] - seg_map[:, 0]  # (N, 2)
+    t = ray_distances(o, u, seg_map)  # (U, B, N), inf where a ray misses
     first = np.argmin(t, axis=-1)  # (U, B)
     rng = np.take_along_axis(t, first[..., None], axis=-1)[..., 0]
     nrm = np.stack([-e[:, 1], e[:, 0]], axis=-1)

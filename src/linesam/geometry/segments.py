@@ -71,13 +71,15 @@ def ray_segment_hits(
 
     ``origin`` (2,), ``directions`` (R, 2) unit vectors, ``segments`` (S, 2, 2) -> (R, S).
     """
-    return _hits(np.asarray(origin, dtype=float), np.asarray(directions, dtype=float)[:, None, :],
-                 np.asarray(segments, dtype=float)[None])
+    return ray_distances(np.asarray(origin, dtype=float),
+                         np.asarray(directions, dtype=float)[:, None, :],
+                         np.asarray(segments, dtype=float)[None])
 
 
-def _hits(o: NDArray, u: NDArray, s: NDArray) -> NDArray[np.float64]:
-    """Distance along rays ``u`` (..., 1, 2) from ``o`` (2,) to segments ``s`` (..., S, 2, 2),
-    broadcast -> (..., S); ``inf`` where a ray misses (or the segment is NaN)."""
+def ray_distances(o: NDArray, u: NDArray, s: NDArray) -> NDArray[np.float64]:
+    """Distance along rays ``u`` (..., 1, 2; unit vectors) from ``o`` (2,) or (..., 1, 1, 2)
+    to segments ``s`` (..., S, 2, 2), broadcast -> (..., S) [m]; ``inf`` where a ray misses
+    (or the segment is NaN)."""
     p, q = s[..., 0, :], s[..., 1, :]
     e = q - p
     denom = cross2(u, e)
@@ -102,7 +104,8 @@ def nearest_hit_grouped(origin: ArrayLike, directions: ArrayLike, segments: Arra
     if seg.shape[1] == 0:
         return out
     for a in range(0, len(u_all), block):  # each ray against its group's (B, W, 2, 2)
-        out[a:a + block] = _hits(o, u_all[a:a + block, None, :], seg[grp[a:a + block]]).min(axis=1)
+        out[a:a + block] = ray_distances(o, u_all[a:a + block, None, :],
+                                         seg[grp[a:a + block]]).min(axis=1)
     return out
 
 
@@ -210,6 +213,7 @@ __all__ = [
     "angle_diff",
     "arc_tangent_angles",
     "point_segment_distance",
+    "ray_distances",
     "ray_segment_hits",
     "segment_lines",
     "segment_segment_distance",
