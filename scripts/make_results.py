@@ -78,7 +78,7 @@ DOCS: dict[str, list[tuple[list[str], str]]] = {
     # evaluation sonar seeds 1000-1019 (the 20)
     "attention-marina-mission": [
         (["attention", "--dataset", "marina", "--seeds", "1000-1019", "--steps", "all",
-          "--policies", "sweep,salience,information,plan", "--jobs", "2"],
+          "--policies", "sweep,salience,information,plan,joint", "--jobs", "2"],
          "marina_mission_"),
     ],
 }
