@@ -24,16 +24,41 @@ from __future__ import annotations
 
 import argparse
 import collections
+import dataclasses
 
 import numpy as np
 from diag_attention_ceiling import run_one
 
 from linesam.config import parse_seeds
+from linesam.datasets.arena import observe
 from linesam.evaluation.attention import AttentionExperiment
 from linesam.geometry.angles import wrap_angle
 from linesam.metrics.maps import associate, score_map
 
 CLASSES = ("never measured", "off, stale", "off, recent", "near, no overlap", "no line")
+
+
+def measurable_steps(exp: AttentionExperiment, run, wall: int, n_pans: int = 24
+                     ) -> tuple[list[int], list[int]]:
+    """The steps at which a noise-free ping from the true pose would measure ``wall`` at some
+    pan of ``n_pans`` over the pan limits, and the steps at which it would at the pan the
+    policy chose (the simulator's detection rule, p_D 1, no clutter)."""
+    sonar = dataclasses.replace(exp.arena.sonar, noise_std=(0.0, 0.0), p_detect=1.0,
+                                clutter_rate=0.0, noise_frame="map")
+    lim = exp.limits()
+    pans = np.linspace(-lim.pan_limit, lim.pan_limit, n_pans)
+    rng = np.random.default_rng(0)
+    truth = run.truth if hasattr(run, "truth") else None
+    anywhere, chosen = [], []
+    for i, (s, pan) in enumerate(zip(run.steps, run.pans, strict=True)):
+        def sees(p: float, s=s) -> bool:
+            m = observe(truth, np.asarray(s.true_pose, float), sonar, sonar.view(float(p)), rng)
+            return wall in set(np.asarray(m.truth_id).tolist())
+        if any(sees(p) for p in pans):
+            anywhere.append(i)
+        if sees(pan):
+            chosen.append(i)
+    return anywhere, chosen
 
 
 def missing_walls(exp: AttentionExperiment, policy: str, seed: int, stale: int) -> list[dict]:
@@ -55,6 +80,10 @@ def missing_walls(exp: AttentionExperiment, policy: str, seed: int, stale: int) 
         row = {"seed": seed, "wall": lm.index, "n_meas": len(meas), "d_h": dmin}
         if not meas:
             row["class"] = CLASSES[0]
+            run.truth = truth
+            anywhere, chosen = measurable_steps(exp, run, lm.index)
+            row |= {"measurable": len(anywhere), "at_chosen_pan": len(chosen),
+                    "first_measurable": anywhere[0] if anywhere else -1}
         elif dmin <= cfg.match_threshold:
             row["class"] = CLASSES[3]
         elif dmin > 3 * cfg.match_threshold:
@@ -95,6 +124,12 @@ def main(argv=None) -> None:
                   f"{np.median([r['heading_err_deg'] for r in off]):.1f} deg, last measured at "
                   f"step {np.median([r['last'] for r in off]):.0f}, measured "
                   f"{np.median([r['n_meas'] for r in off]):.0f} times")
+        never = [r for r in rows[p] if r["class"] == CLASSES[0]]
+        if never:
+            print(f"{p}: never measured (seed, wall, steps measurable at some pan, at the "
+                  f"chosen pan, first measurable step): "
+                  + ", ".join(f"({r['seed']}, {r['wall']}, {r['measurable']}, "
+                              f"{r['at_chosen_pan']}, {r['first_measurable']})" for r in never))
         by_wall = collections.Counter(r["wall"] for r in rows[p])
         print(f"{p}: missing per wall {dict(sorted(by_wall.items()))}; seeds "
               f"{sorted({r['seed'] for r in rows[p]})}")
