@@ -17,7 +17,8 @@
    stream (each observes every step and the estimate after it and chooses a pan; only the
    driver's pan is pinged), so all are timed on the same local maps. Per policy: the thread CPU
    time of ``choose`` per step (``time.thread_time``: the work itself, not the waits for a core
-   on a shared machine), median and p95 over all steps and over the late mission (the last
+   on a shared machine; ``joint_coverage`` is ``joint`` with ``[attention] explore =
+   "coverage"``), median and p95 over all steps and over the late mission (the last
    quarter of the steps), the ratio of the medians to ``fixed``'s, and the local map's size.
    ``--profile`` adds a cProfile (thread CPU time) of ``--profile-policy``'s (default
    ``joint``, the slowest) odd-numbered steps in the late mission; those steps are left out of
@@ -61,7 +62,10 @@ def time_salience(n: int, gs: float, repeat: int, rng) -> tuple[float, float, in
     return float(np.median(t)), float(np.median(c)), len(pts)
 
 
-MARINA_POLICIES = ("fixed", "sweep", "random", "salience", "information", "plan", "joint")
+MARINA_POLICIES = ("fixed", "sweep", "random", "salience", "information", "plan", "joint",
+                   "joint_coverage")
+#: timed variants: name -> (registered policy, [attention] settings)
+VARIANTS = {"joint_coverage": ("joint", {"explore": "coverage"})}
 
 
 def marina_policy_times(nav: str, drive: str = "plan", steps: int = 0, seed: int = 100000,
@@ -97,9 +101,15 @@ def marina_policy_times(nav: str, drive: str = "plan", steps: int = 0, seed: int
                        np.deg2rad(mc.voting.max_incidence_deg), np.pi,
                        mc.step_beams * logs.setup.step)
     R = np.diag([mc.extra_line_std[0] ** 2, np.deg2rad(mc.extra_line_std[1]) ** 2])
-    pols = {p: create_policy(p, cfg.attention, lim, R, ctx.initial_pose,
+    import dataclasses
+
+    def make(p: str):
+        name, over = VARIANTS.get(p, (p, {}))
+        return create_policy(name, dataclasses.replace(cfg.attention, **over), lim, R,
+                             ctx.initial_pose,
                              np.random.default_rng(np.random.SeedSequence([seed, 0xA77E])))
-            for p in MARINA_POLICIES}
+
+    pols = {p: make(p) for p in MARINA_POLICIES}
     cpu: dict[str, list[float]] = {p: [] for p in pols}
     lmap_size: list[int] = []
     late = int(0.75 * len(sim))

@@ -32,6 +32,13 @@ the sweep's median ATE on tuning seeds 100000-100019 of the narrow-sector arena,
   staleness ``min(1, age / n_scan)`` where the ray hits no known segment within range
   (``n_scan`` the pings of one look-around with this sensor: 12 at 30 deg; age in steps), each
   bin counted once per sequence. An empty map is all unknown, so the first pings look round.
+  With ``[attention] explore = "coverage"`` the staleness is kept per map-frame cell instead
+  (:mod:`linesam.attention.coverage`): a ping is worth ``explore_weight`` times the share of
+  its rays' samples (16 per ray over the range) whose cells are stale, each cell counted once
+  per sequence, a ray's samples counted up to the first known segment it hits. A bearing bin
+  looked along while a wall was beyond the range no longer hides that wall when the vehicle
+  comes within range of it (scripts/diag_attention_walls.py: with the bins, ``joint`` left the
+  arc unmeasured on narrow-sector seeds where the arc was measurable on 19-28 of 50 steps).
 
 Defaults (``joint``'s entry of :data:`~linesam.attention.policies.POLICY_DEFAULTS`, a small
 grid on narrow-sector tuning seeds 100000-100019): ``explore_weight`` 3, ``map_weight`` 0,
@@ -47,6 +54,7 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import NDArray
 
+from linesam.attention.coverage import SAMPLES, CoverageGrid, ray_samples
 from linesam.attention.local_map import LocalMap, local_map
 from linesam.attention.planning import candidate_targets, pan_sequences, reach_steps
 from linesam.attention.policies import Decision, PlanSource, Policy, register_policy
@@ -122,12 +130,13 @@ def bearing_bins(bearing: NDArray, n: int) -> NDArray[np.int_]:
 
 
 def ray_visibility(seg_map: NDArray, poses: NDArray, pans: NDArray, limits: SensorLimits,
-                   beams: int = BEAMS, min_hits: int = MIN_HITS
-                   ) -> tuple[NDArray[np.bool_], NDArray[np.bool_], NDArray[np.float64]]:
+                   beams: int = BEAMS, min_hits: int = MIN_HITS, ranges: bool = False
+                   ) -> tuple[NDArray, ...]:
     """Ray-cast ``seg_map`` (N, 2, 2) map-frame segments from ``poses`` (H, 3) with ``pans``
     (T, H): which lines a ping would measure (H, T, N) (at least ``min_hits`` rays hit the
     segment first, within range and the incidence limit), which rays hit no segment within
-    range (H, T, beams), and the rays' map-frame bearings (H, T, beams).
+    range (H, T, beams), and the rays' map-frame bearings (H, T, beams); with ``ranges`` also
+    each ray's distance [m] to the first segment it hits (H, T, beams; inf for none).
 
     The rays are cast once per distinct pan of each step (the sequences share most of their
     pans) and the results indexed back to the (H, T) grid."""
@@ -137,7 +146,8 @@ def ray_visibility(seg_map: NDArray, poses: NDArray, pans: NDArray, limits: Sens
     bearing = poses[:, None, None, 2] + pans.T[:, :, None] + off  # (H, T, B)
     N = len(seg_map)
     if N == 0 or pans.size == 0:
-        return np.zeros((H, T, N), bool), np.ones((H, T, beams), bool), bearing
+        out = np.zeros((H, T, N), bool), np.ones((H, T, beams), bool), bearing
+        return (*out, np.full((H, T, beams), np.inf)) if ranges else out
     # distinct (step, pan) pairs of the (H, T) grid: step j's keys lie in j span +- |pan|max,
     # apart from the other steps', and equal only for equal pans
     span = 2.0 * float(np.abs(pans).max()) + 1.0
@@ -159,7 +169,34 @@ def ray_visibility(seg_map: NDArray, poses: NDArray, pans: NDArray, limits: Sens
     counts = np.bincount((uu * N + first)[good], minlength=len(rep) * N).reshape(-1, N)
     vis = (counts >= min_hits)[inv].reshape(H, T, N)
     unknown = ~(rng <= limits.max_range)[inv].reshape(H, T, beams)
+    if ranges:
+        return vis, unknown, bearing, rng[inv].reshape(H, T, beams)
     return vis, unknown, bearing
+
+
+def ping_cells(limits: SensorLimits, grid: CoverageGrid, beams: int = BEAMS) -> int:
+    """The distinct cells of ``grid`` an unobstructed ping's ray samples reach (from a pose
+    off the cell corners): the normaliser of :func:`coverage_gains`."""
+    off = np.linspace(-limits.fov / 2, limits.fov / 2, beams)
+    pts, _ = ray_samples(np.full(2, 0.37 * grid.cell), off, np.full(beams, np.inf),
+                         limits.max_range)
+    return len(np.unique(grid.keys(pts)))
+
+
+def coverage_gains(grid: CoverageGrid, poses: NDArray, bearing: NDArray, first_hit: NDArray,
+                   max_range: float, k: float, per_ping: float) -> NDArray[np.float64]:
+    """(T,) the coverage exploration value of each sequence (module docstring): the sum over
+    the cells its rays reach (``poses`` (H, 3), map-frame ``bearing`` and ``first_hit`` [m]
+    (H, T, B) from :func:`ray_visibility`), each cell once, of the cell's staleness at step
+    ``k``, over ``per_ping`` (:func:`ping_cells`: a fully stale, unobstructed ping is worth
+    about 1, as with the bearing bins)."""
+    T = bearing.shape[1]
+    pts, reach = ray_samples(poses[:, None, None, :2], bearing, first_hit, max_range)
+    tt = np.broadcast_to(np.arange(T)[None, :, None, None], reach.shape)[reach]
+    pr = pts[reach]
+    _, first = np.unique(grid.keys(pr) * T + tt, return_index=True)
+    vals = grid.value(pr[first], k)
+    return np.bincount(tt[first], weights=vals, minlength=T) / per_ping
 
 
 def joint_prior(lmap: LocalMap, estimate: Estimate) -> NDArray[np.float64]:
@@ -202,13 +239,16 @@ def _det3(A: NDArray) -> NDArray:
 def joint_gains(lmap: LocalMap, P0: NDArray, seg_map: NDArray, poses: NDArray, F: NDArray,
                 GQG: NDArray, pans: NDArray, limits: SensorLimits, meas_cov: NDArray,
                 staleness: NDArray | None, map_weight: float = 0.0,
-                explore_weight: float = 1.0) -> NDArray[np.float64]:
+                explore_weight: float = 1.0, coverage: CoverageGrid | None = None,
+                k: float = 0.0) -> NDArray[np.float64]:
     """The score [nats] of each candidate pan sequence ``pans`` (T, H) (module docstring).
 
     ``P0`` the joint covariance at the first ping's predicted pose (:func:`joint_prior`),
     ``seg_map`` (N, 2, 2) the local map's segments in the map frame, ``poses``/``F``/``GQG``
     from :func:`predicted_poses`, ``staleness(bearings)`` -> the staleness in [0, 1] of
-    map-frame bearings (any shape), or ``None`` for no exploration value.
+    map-frame bearings (any shape), or ``None`` for no exploration value; ``coverage`` (with
+    the policy's step ``k``): the exploration value from that grid instead
+    (:func:`coverage_gains`; ``staleness`` is then not read).
 
     The lines a ping measures at one step have independent noise, so they are applied as one
     stacked update per step (equal to the EKF's line-by-line updates), with the rows of the
@@ -216,9 +256,14 @@ def joint_gains(lmap: LocalMap, P0: NDArray, seg_map: NDArray, poses: NDArray, F
     sees are marginalised out of the state first (they change no pose covariance)."""
     T, H = pans.shape
     N = len(lmap)
-    vis, unknown, bearing = ray_visibility(seg_map, poses, pans, limits)
+    vis, unknown, bearing, first_hit = ray_visibility(seg_map, poses, pans, limits,
+                                                      ranges=True)
     gain = np.zeros(T)
-    if staleness is not None and explore_weight > 0:
+    if coverage is not None and explore_weight > 0:
+        gain += explore_weight * coverage_gains(coverage, poses, bearing, first_hit,
+                                                limits.max_range, k,
+                                                ping_cells(limits, coverage))
+    elif staleness is not None and explore_weight > 0:
         nbin = scan_pings(limits)
         b = bearing_bins(bearing, nbin)  # (H, T, B)
         # a bin counts in the first step of the sequence that looks along it (every ray
@@ -295,6 +340,9 @@ class JointPlanningPolicy(Policy):
         self.n_scan = scan_pings(lim)
         self._seen_at = np.full(self.n_scan, -10**9, dtype=float)
         self._odometry: Odometry | None = None
+        self.coverage = (CoverageGrid(lim.max_range / SAMPLES, self.n_scan)
+                         if self.cfg.explore == "coverage" else None)
+        self._seg_map = np.zeros((0, 2, 2))
 
     def _bins(self, bearing: NDArray) -> NDArray:
         return bearing_bins(bearing, self.n_scan)
@@ -312,6 +360,11 @@ class JointPlanningPolicy(Policy):
         if d is not None:  # the bins this ping looks along (at the predicted heading)
             off = np.linspace(-lim.fov / 2, lim.fov / 2, BEAMS)
             self._seen_at[self._bins(d.pose[2] + pan + off)] = self.k - 1
+            if self.coverage is not None:  # the cells its rays reach (the known map occludes)
+                _, _, bearing, hit = ray_visibility(self._seg_map, d.pose[None],
+                                                    np.array([[pan]]), lim, ranges=True)
+                pts, reach = ray_samples(d.pose[:2], bearing, hit, lim.max_range)
+                self.coverage.mark(pts[reach], self.k - 1)
         return pan
 
     def horizon_poses(self, pose: NDArray, H: int) -> tuple[NDArray, NDArray, NDArray]:
@@ -335,11 +388,13 @@ class JointPlanningPolicy(Policy):
             P0 = predict_prior(joint_prior(lmap, e), self.base_pose(), self._odometry)
         c, s = np.cos(pose[2]), np.sin(pose[2])
         seg_map = lmap.segments @ np.array([[c, s], [-s, c]]) + pose[:2]
+        self._seg_map = seg_map
         gains = joint_gains(lmap, P0, seg_map, poses, F, GQG, pans, lim, self.meas_cov,
-                            self.staleness, self.cfg.map_weight, self.cfg.explore_weight)
+                            self.staleness, self.cfg.map_weight, self.cfg.explore_weight,
+                            self.coverage, self.k)
         best = int(np.argmax(gains))
         return Decision(float(pans[best, 0]), self.name, pose, lmap)
 
 
-__all__ = ["JointPlanningPolicy", "joint_gains", "joint_prior", "predict_prior",
+__all__ = ["JointPlanningPolicy", "coverage_gains", "joint_gains", "joint_prior", "predict_prior",
            "predicted_poses", "ray_visibility"]

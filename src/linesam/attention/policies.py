@@ -71,7 +71,9 @@ class AttentionConfig(ConfigSection):
     scanning on every ping, 49.8 of 50 on tuning seeds 100000-100019, identical to the sweep).
     Planning (``plan``, ``joint``): ``horizon`` (steps looked ahead) and ``map_weight`` (nats
     of a line's entropy against nats of the pose's); ``explore_weight`` (``joint``: nats of a
-    ping along fully stale bearings where the map knows nothing, :mod:`linesam.attention.joint`).
+    ping along fully stale bearings where the map knows nothing, :mod:`linesam.attention.joint`);
+    ``explore`` (``joint``): the staleness kept per map-frame bearing bin ("bearings") or per
+    map-frame cell ("coverage", :mod:`linesam.attention.coverage`).
     ``motion`` (``plan``, ``joint``): the relative motion the look-ahead assumes after the
     coming step: "odometry" repeats the coming step's odometry; "plan" takes the vehicle's
     commanded motion of the coming steps when the simulator declares it (:data:`PlanSource`,
@@ -82,7 +84,8 @@ class AttentionConfig(ConfigSection):
     starts from the estimated pose.
 
     **Per-policy defaults.** ``overlap_length``, ``sigma_d``, ``min_coverage``,
-    ``max_scan_fraction``, ``horizon``, ``map_weight``, ``explore_weight`` and ``motion`` left
+    ``max_scan_fraction``, ``horizon``, ``map_weight``, ``explore_weight``, ``motion`` and
+    ``explore`` left
     unset (None) take the reading
     policy's default (:meth:`for_policy`: :data:`POLICY_DEFAULTS`, else
     :data:`SHARED_DEFAULTS`); a value set in ``[attention]`` applies to every policy.
@@ -119,6 +122,7 @@ class AttentionConfig(ConfigSection):
     explore_weight: Annotated[float, Range(0.0, 1000.0),
                               Tunable(0.1, 10.0, "log", policies=("joint",))] | None = None
     motion: Literal["odometry", "plan", "auto"] | None = None
+    explore: Literal["bearings", "coverage"] | None = None
 
     def validate(self, where: str) -> None:
         if abs(self.fixed_pan_deg) > self.pan_limit_deg:
@@ -138,7 +142,8 @@ class AttentionConfig(ConfigSection):
 #: entry in :data:`POLICY_DEFAULTS` reads (module docstring: where they come from)
 SHARED_DEFAULTS: dict[str, float | int | str] = {
     "overlap_length": 2.0, "sigma_d": 1.0, "min_coverage": 0.8, "max_scan_fraction": 0.4,
-    "horizon": 3, "map_weight": 1.0, "explore_weight": 1.0, "motion": "odometry"}
+    "horizon": 3, "map_weight": 1.0, "explore_weight": 1.0, "motion": "odometry",
+    "explore": "bearings"}
 
 #: per attentive policy, its defaults that differ from :data:`SHARED_DEFAULTS`: the best trial
 #: of ``linesam tune --policy`` on arena tuning seeds 100000-100019 where it beat the shared
