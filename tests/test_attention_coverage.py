@@ -48,6 +48,13 @@ def test_marks_survive_the_grid_growing_anywhere(points, cell):
     assert g.value(away[None], len(pts))[0] == 1.0
 
 
+def test_cell_keys_round_trip():
+    g = CoverageGrid(0.7, revisit=3)
+    pts = np.array([[0.0, 0.0], [-1e3, 5e2], [12.3, -0.01], [-0.01, -0.01]])
+    np.testing.assert_array_equal(g.key_cells(g.keys(pts)), g.cells(pts))
+    assert len(set(g.keys(pts).tolist())) == len(pts)
+
+
 def test_ray_samples_stop_at_the_first_hit():
     pts, reach = ray_samples(np.zeros(2), np.array([0.0, np.pi / 2]), np.array([2.5, np.inf]),
                              10.0)

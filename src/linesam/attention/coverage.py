@@ -55,17 +55,30 @@ class CoverageGrid:
 
     def keys(self, pts: NDArray) -> NDArray[np.int64]:
         """One integer per cell of points (..., 2): equal for points in one cell."""
-        c = self.cells(pts) + _OFF
-        return c[..., 0] * (2 * _OFF) + c[..., 1]
+        return self.cell_keys(self.cells(pts))
+
+    @staticmethod
+    def cell_keys(c: NDArray) -> NDArray[np.int64]:
+        """:meth:`keys` of integer cells (..., 2)."""
+        return (c[..., 0] + _OFF) * (2 * _OFF) + (c[..., 1] + _OFF)
+
+    @staticmethod
+    def key_cells(key: NDArray) -> NDArray[np.int64]:
+        """The integer cells (..., 2) of :meth:`keys` (...)."""
+        return np.stack(np.divmod(np.asarray(key, np.int64), 2 * _OFF), axis=-1) - _OFF
 
     def value(self, pts: NDArray, k: float) -> NDArray[np.float64]:
         """The staleness in [0, 1] at step ``k`` of the cells of points (..., 2)."""
-        c = self.cells(pts) - self._lo
-        shape = np.array(self._last.shape)
-        inside = np.all((c >= 0) & (c < shape), axis=-1)
-        last = np.full(c.shape[:-1], -np.inf)
-        ci = c[inside]
-        last[inside] = self._last[ci[:, 0], ci[:, 1]]
+        return self.cell_value(self.cells(pts), k)
+
+    def cell_value(self, c: NDArray, k: float) -> NDArray[np.float64]:
+        """:meth:`value` of integer cells (..., 2)."""
+        nx, ny = self._last.shape
+        if not self._last.size:
+            return np.ones(c.shape[:-1])
+        x, y = c[..., 0] - self._lo[0], c[..., 1] - self._lo[1]
+        inside = (x >= 0) & (x < nx) & (y >= 0) & (y < ny)
+        last = np.where(inside, self._last.ravel()[np.where(inside, x * ny + y, 0)], -np.inf)
         return np.minimum(1.0, (k - last) / self.revisit)
 
     def mark(self, pts: NDArray, k: float) -> None:

@@ -189,13 +189,24 @@ def coverage_gains(grid: CoverageGrid, poses: NDArray, bearing: NDArray, first_h
     the cells its rays reach (``poses`` (H, 3), map-frame ``bearing`` and ``first_hit`` [m]
     (H, T, B) from :func:`ray_visibility`), each cell once, of the cell's staleness at step
     ``k``, over ``per_ping`` (:func:`ping_cells`: a fully stale, unobstructed ping is worth
-    about 1, as with the bearing bins)."""
-    T = bearing.shape[1]
-    pts, reach = ray_samples(poses[:, None, None, :2], bearing, first_hit, max_range)
-    tt = np.broadcast_to(np.arange(T)[None, :, None, None], reach.shape)[reach]
-    pr = pts[reach]
-    _, first = np.unique(grid.keys(pr) * T + tt, return_index=True)
-    vals = grid.value(pr[first], k)
+    about 1, as with the bearing bins).
+
+    The rays are sampled once per distinct (step, pan) pair (the sequences share many of
+    them); each sequence's cells are then counted once."""
+    H, T = bearing.shape[:2]
+    # distinct (step, pan) pairs: equal first-beam bearings at one step are one ping
+    span = 2.0 * float(np.abs(bearing[..., 0]).max()) + 1.0
+    _, rep, inv = np.unique((bearing[..., 0] + span * np.arange(H)[:, None]).ravel(),
+                            return_index=True, return_inverse=True)
+    hu, tu = np.divmod(rep, T)
+    pts, reach = ray_samples(poses[hu, None, :2], bearing[hu, tu], first_hit[hu, tu],
+                             max_range)  # (U, B, S, 2), (U, B, S)
+    keys = np.where(reach, grid.keys(pts), -1)  # -1: beyond the first hit
+    kt = keys[inv.reshape(H, T).T]  # (T, H, B, S): each sequence's pings' samples
+    m = kt >= 0
+    tt = np.broadcast_to(np.arange(T)[:, None, None, None], kt.shape)[m]
+    u, first = np.unique(kt[m] * T + tt, return_index=True)  # a cell once per sequence
+    vals = grid.cell_value(grid.key_cells(u // T), k)
     return np.bincount(tt[first], weights=vals, minlength=T) / per_ping
 
 
