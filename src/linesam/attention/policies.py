@@ -160,7 +160,11 @@ _TUNED_SALIENCE: dict[str, float | int | str] = {
 #: simulator's commanded motion, as "plan"; the odometry repeated where none is declared): on
 #: tuning seeds 100000-100039 (scripts/diag_attention_ceiling.py) median ATE 0.246 m = 0.89x
 #: the sweep's 0.276, "odometry" 0.255 = 0.92x, the true future motion (joint_truepose) 0.249
-#: = 0.90x
+#: = 0.90x. explore "bearings" stays the default: on tuning seeds 100000-100119
+#: (scripts/diag_attention_ceiling.py) "coverage" with explore_weight 3 gave median ATE 0.241 m
+#: = 0.91x the sweep's 0.265 (bins 0.225 = 0.85x; coverage against bins p 0.12), walls fewer
+#: than the sweep's on 7 seeds and more on 13 (bins 19 and 10); explore_weight 10 (100000-100039)
+#: 0.272 m
 _JOINT: dict[str, float | int | str] = {"map_weight": 0.0, "explore_weight": 3.0,
                                        "motion": "auto"}
 POLICY_DEFAULTS: dict[str, dict[str, float | int | str]] = {
