@@ -164,7 +164,8 @@ _TUNED_SALIENCE: dict[str, float | int | str] = {
 #: (scripts/diag_attention_ceiling.py) "coverage" with explore_weight 3 gave median ATE 0.241 m
 #: = 0.91x the sweep's 0.265 (bins 0.225 = 0.85x; coverage against bins p 0.12), walls fewer
 #: than the sweep's on 7 seeds and more on 13 (bins 19 and 10); explore_weight 10 (100000-100039)
-#: 0.272 m
+#: 0.272 m; explore_weight 1 (100040-100119) 0.220 m = 0.87x the sweep's 0.254, but mean walls
+#: 4.05 against the sweep's 4.86
 _JOINT: dict[str, float | int | str] = {"map_weight": 0.0, "explore_weight": 3.0,
                                        "motion": "auto"}
 POLICY_DEFAULTS: dict[str, dict[str, float | int | str]] = {
