@@ -28,6 +28,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import time
 
@@ -101,8 +102,6 @@ def marina_policy_times(nav: str, drive: str = "plan", steps: int = 0, seed: int
                        np.deg2rad(mc.voting.max_incidence_deg), np.pi,
                        mc.step_beams * logs.setup.step)
     R = np.diag([mc.extra_line_std[0] ** 2, np.deg2rad(mc.extra_line_std[1]) ** 2])
-    import dataclasses
-
     def make(p: str):
         name, over = VARIANTS.get(p, (p, {}))
         return create_policy(name, dataclasses.replace(cfg.attention, **over), lim, R,

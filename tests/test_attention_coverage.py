@@ -70,7 +70,8 @@ NO_SEGMENTS = np.zeros((0, 2, 2))
 
 def _gains(grid, poses, pans, seg=NO_SEGMENTS, k=0):
     _, _, bearing, hit = ray_visibility(seg, poses, pans, LIM, ranges=True)
-    return coverage_gains(grid, poses, bearing, hit, LIM.max_range, k, ping_cells(LIM, grid))
+    return coverage_gains(grid, poses, pans, bearing, hit, LIM.max_range, k,
+                          ping_cells(LIM, grid))
 
 
 def test_coverage_values_a_wall_the_vehicle_comes_within_range_of():

@@ -49,6 +49,7 @@ Angles [rad]: pans relative to the vehicle x axis; poses and bearings in the map
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 
 import numpy as np
@@ -129,6 +130,20 @@ def bearing_bins(bearing: NDArray, n: int) -> NDArray[np.int_]:
     return np.minimum(b, n - 1)
 
 
+def distinct_pings(pans: NDArray) -> tuple[NDArray[np.int_], NDArray[np.int_]]:
+    """The distinct (step, pan) pairs of the sequences ``pans`` (T, H) (the sequences share
+    many): the first flattened (h, t) cell of each pair and each cell's pair, (H * T,)."""
+    H = pans.shape[1]
+    if pans.size == 0:
+        return np.zeros(0, int), np.zeros(0, int)
+    # step j's keys lie in j span +- |pan|max, apart from the other steps', and equal only for
+    # equal pans
+    span = 2.0 * float(np.abs(pans).max()) + 1.0
+    _, rep, inv = np.unique((pans.T + span * np.arange(H)[:, None]).ravel(),
+                            return_index=True, return_inverse=True)
+    return rep, inv.ravel()
+
+
 def ray_visibility(seg_map: NDArray, poses: NDArray, pans: NDArray, limits: SensorLimits,
                    beams: int = BEAMS, min_hits: int = MIN_HITS, ranges: bool = False
                    ) -> tuple[NDArray, ...]:
@@ -148,11 +163,7 @@ def ray_visibility(seg_map: NDArray, poses: NDArray, pans: NDArray, limits: Sens
     if N == 0 or pans.size == 0:
         out = np.zeros((H, T, N), bool), np.ones((H, T, beams), bool), bearing
         return (*out, np.full((H, T, beams), np.inf)) if ranges else out
-    # distinct (step, pan) pairs of the (H, T) grid: step j's keys lie in j span +- |pan|max,
-    # apart from the other steps', and equal only for equal pans
-    span = 2.0 * float(np.abs(pans).max()) + 1.0
-    key = (pans.T + span * np.arange(H)[:, None]).ravel()
-    _, rep, inv = np.unique(key, return_index=True, return_inverse=True)
+    rep, inv = distinct_pings(pans)
     hu = rep // T  # the step of each distinct pair; rep its first (h, t) cell, flattened
     bu = bearing.reshape(H * T, beams)[rep]  # (U, B)
     u = np.stack([np.cos(bu), np.sin(bu)], axis=-1)[..., None, :]  # (U, B, 1, 2)
@@ -174,30 +185,33 @@ def ray_visibility(seg_map: NDArray, poses: NDArray, pans: NDArray, limits: Sens
     return vis, unknown, bearing
 
 
+@functools.lru_cache(maxsize=64)
+def _ping_cells(fov: float, max_range: float, cell: float, beams: int) -> int:
+    off = np.linspace(-fov / 2, fov / 2, beams)
+    pts, _ = ray_samples(np.full(2, 0.37 * cell), off, np.full(beams, np.inf), max_range)
+    return len(np.unique(CoverageGrid(cell, 1.0).keys(pts)))
+
+
 def ping_cells(limits: SensorLimits, grid: CoverageGrid, beams: int = BEAMS) -> int:
     """The distinct cells of ``grid`` an unobstructed ping's ray samples reach (from a pose
-    off the cell corners): the normaliser of :func:`coverage_gains`."""
-    off = np.linspace(-limits.fov / 2, limits.fov / 2, beams)
-    pts, _ = ray_samples(np.full(2, 0.37 * grid.cell), off, np.full(beams, np.inf),
-                         limits.max_range)
-    return len(np.unique(grid.keys(pts)))
+    off the cell corners): the normaliser of :func:`coverage_gains` (computed once per
+    sensor and cell size)."""
+    return _ping_cells(float(limits.fov), float(limits.max_range), grid.cell, beams)
 
 
-def coverage_gains(grid: CoverageGrid, poses: NDArray, bearing: NDArray, first_hit: NDArray,
-                   max_range: float, k: float, per_ping: float) -> NDArray[np.float64]:
-    """(T,) the coverage exploration value of each sequence (module docstring): the sum over
-    the cells its rays reach (``poses`` (H, 3), map-frame ``bearing`` and ``first_hit`` [m]
-    (H, T, B) from :func:`ray_visibility`), each cell once, of the cell's staleness at step
-    ``k``, over ``per_ping`` (:func:`ping_cells`: a fully stale, unobstructed ping is worth
-    about 1, as with the bearing bins).
+def coverage_gains(grid: CoverageGrid, poses: NDArray, pans: NDArray, bearing: NDArray,
+                   first_hit: NDArray, max_range: float, k: float, per_ping: float
+                   ) -> NDArray[np.float64]:
+    """(T,) the coverage exploration value of each sequence ``pans`` (T, H) (module
+    docstring): the sum over the cells its rays reach (``poses`` (H, 3), map-frame
+    ``bearing`` and ``first_hit`` [m] (H, T, B) from :func:`ray_visibility`), each cell once,
+    of the cell's staleness at step ``k``, over ``per_ping`` (:func:`ping_cells`: a fully
+    stale, unobstructed ping is worth about 1, as with the bearing bins).
 
-    The rays are sampled once per distinct (step, pan) pair (the sequences share many of
-    them); each sequence's cells are then counted once."""
+    The rays are sampled once per distinct (step, pan) pair (:func:`distinct_pings`); each
+    sequence's cells are then counted once."""
     H, T = bearing.shape[:2]
-    # distinct (step, pan) pairs: equal first-beam bearings at one step are one ping
-    span = 2.0 * float(np.abs(bearing[..., 0]).max()) + 1.0
-    _, rep, inv = np.unique((bearing[..., 0] + span * np.arange(H)[:, None]).ravel(),
-                            return_index=True, return_inverse=True)
+    rep, inv = distinct_pings(pans)
     hu, tu = np.divmod(rep, T)
     pts, reach = ray_samples(poses[hu, None, :2], bearing[hu, tu], first_hit[hu, tu],
                              max_range)  # (U, B, S, 2), (U, B, S)
@@ -271,7 +285,7 @@ def joint_gains(lmap: LocalMap, P0: NDArray, seg_map: NDArray, poses: NDArray, F
                                                       ranges=True)
     gain = np.zeros(T)
     if coverage is not None and explore_weight > 0:
-        gain += explore_weight * coverage_gains(coverage, poses, bearing, first_hit,
+        gain += explore_weight * coverage_gains(coverage, poses, pans, bearing, first_hit,
                                                 limits.max_range, k,
                                                 ping_cells(limits, coverage))
     elif staleness is not None and explore_weight > 0:
