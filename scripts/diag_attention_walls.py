@@ -38,7 +38,7 @@ from linesam.metrics.maps import associate, score_map
 CLASSES = ("never measured", "off, stale", "off, recent", "near, no overlap", "no line")
 
 
-def measurable_steps(exp: AttentionExperiment, run, wall: int, n_pans: int = 24
+def measurable_steps(exp: AttentionExperiment, run, truth, wall: int, n_pans: int = 24
                      ) -> tuple[list[int], list[int]]:
     """The steps at which a noise-free ping from the true pose would measure ``wall`` at some
     pan of ``n_pans`` over the pan limits, and the steps at which it would at the pan the
@@ -48,7 +48,6 @@ def measurable_steps(exp: AttentionExperiment, run, wall: int, n_pans: int = 24
     lim = exp.limits()
     pans = np.linspace(-lim.pan_limit, lim.pan_limit, n_pans)
     rng = np.random.default_rng(0)
-    truth = run.truth if hasattr(run, "truth") else None
     anywhere, chosen = [], []
     for i, (s, pan) in enumerate(zip(run.steps, run.pans, strict=True)):
         def sees(p: float, s=s) -> bool:
@@ -80,8 +79,7 @@ def missing_walls(exp: AttentionExperiment, policy: str, seed: int, stale: int) 
         row = {"seed": seed, "wall": lm.index, "n_meas": len(meas), "d_h": dmin}
         if not meas:
             row["class"] = CLASSES[0]
-            run.truth = truth
-            anywhere, chosen = measurable_steps(exp, run, lm.index)
+            anywhere, chosen = measurable_steps(exp, run, truth, lm.index)
             row |= {"measurable": len(anywhere), "at_chosen_pan": len(chosen),
                     "first_measurable": anywhere[0] if anywhere else -1}
         elif dmin <= cfg.match_threshold:
