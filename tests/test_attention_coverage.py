@@ -115,3 +115,30 @@ def test_attention_explore_must_be_bearings_or_coverage():
     with pytest.raises(ConfigError, match="attention.explore must be one of"):
         AttentionConfig.from_mapping({"explore": "cells"}, "attention")
     assert AttentionConfig().for_policy("joint").explore == "bearings"
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(1, 6), st.integers(1, 4), st.integers(0, 3), st.integers(0, 2**32 - 1))
+def test_coverage_gains_equal_each_sequences_set_of_cells(T, H, n_walls, seed):
+    """coverage_gains (distinct pings, a bounding-box bitmap) equals the plain definition: per
+    sequence, the set of cells its rays' samples reach before the first hit, each cell's
+    staleness summed once."""
+    rng = np.random.default_rng(seed)
+    g = CoverageGrid(LIM.max_range / SAMPLES, revisit=12)
+    g.mark(rng.uniform(-15, 15, (200, 2)), 3)  # covered at step 3, stale by k = 9
+    g.mark(rng.uniform(-15, 15, (200, 2)), 8)
+    mid = rng.uniform(-8, 8, (n_walls, 2))
+    d = rng.normal(size=(n_walls, 2))
+    seg = np.stack([mid - 3 * d, mid + 3 * d], 1)
+    poses = np.c_[rng.uniform(-2, 2, (H, 2)), rng.uniform(-np.pi, np.pi, H)]
+    pans = rng.choice(np.deg2rad([-60.0, -30.0, 0.0, 30.0]), size=(T, H))
+    got = _gains(g, poses, pans, seg, k=9)
+    _, _, bearing, hit = ray_visibility(seg, poses, pans, LIM, ranges=True)
+    for t in range(T):
+        keys = set()
+        for j in range(H):
+            pts, reach = ray_samples(poses[j, :2], bearing[j, t], hit[j, t], LIM.max_range)
+            keys |= set(g.keys(pts[reach]).tolist())
+        k = np.array(sorted(keys), np.int64)
+        want = g.cell_value(g.key_cells(k), 9).sum() if len(k) else 0.0
+        assert got[t] == pytest.approx(want / ping_cells(LIM, g), rel=1e-12, abs=1e-12)

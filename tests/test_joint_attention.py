@@ -6,11 +6,26 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from linesam.attention import AttentionConfig, LocalMap, SensorLimits, create_policy
-from linesam.attention.joint import joint_gains, joint_prior, predicted_poses, ray_visibility
-from linesam.attention.planning import candidate_targets, pan_sequences, reach_steps
+from linesam.attention.joint import (
+    Sequences,
+    candidate_sequence_set,
+    joint_gains,
+    joint_prior,
+    predicted_poses,
+    ray_visibility,
+)
+from linesam.attention.planning import (
+    candidate_sequences,
+    candidate_targets,
+    pan_sequences,
+    reach_steps,
+)
 from linesam.backends import Context, Estimate, MapEstimate, create
+from linesam.backends.motion import motion as motion_model
 from linesam.datasets.arena import ArenaSimulator
 from linesam.evaluation.attention import AttentionExperiment, closed_loop
 from linesam.geometry.angles import angle_diff
@@ -451,3 +466,45 @@ def test_motion_plan_on_a_simulator_without_a_plan_repeats_the_odometry_and_warn
             assert issubclass(mine[0].category, UserWarning) and policy in str(mine[0].message)
     np.testing.assert_array_equal(pans["plan"], pans["odometry"])
     np.testing.assert_array_equal(pans["auto"], pans["odometry"])  # "auto": silently
+
+
+# --- the hot path's shortcuts (the marina's policy step) keep the arithmetic they replace ---
+
+@settings(max_examples=60, deadline=None)
+@given(st.floats(-np.pi, np.pi), st.floats(-3.0, 3.0), st.floats(-3.0, 3.0),
+       st.sampled_from([np.pi, -np.pi, np.pi - 1e-15, 0.0, 1.0]), st.integers(1, 8))
+def test_predicted_poses_repeat_the_motion_model_bit_for_bit(psi, dx, dy, dpsi, H):
+    """The float loop of predicted_poses gives the poses, Jacobians and noise of composing
+    backends.motion.motion step by step, to the last bit (headings across +-pi too)."""
+    odo = Odometry(np.array([dx, dy, dpsi]), np.diag([0.02, 0.01, 0.003]))
+    poses, F, GQG = predicted_poses(np.array([1.0, -2.0, psi]), odo, H)
+    want, Fw, Gw = [np.array([1.0, -2.0, psi])], [np.eye(3)], [np.zeros((3, 3))]
+    for _ in range(1, H):
+        x, Fj, G = motion_model(want[-1], odo.delta)
+        want.append(x)
+        Fw.append(Fj)
+        Gw.append(G @ odo.cov @ G.T)
+    np.testing.assert_array_equal(poses, np.array(want))
+    np.testing.assert_array_equal(F, np.array(Fw))
+    np.testing.assert_array_equal(GQG, np.array(Gw))
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(1, 12), st.integers(1, 6), st.integers(0, 2**32 - 1))
+def test_prefix_groups_are_the_sequences_sharing_their_first_pans(T, H, seed):
+    pans = np.random.default_rng(seed).choice([-0.5, 0.0, 0.5], size=(T, H))
+    seq = Sequences.of(pans)
+    prev = np.zeros(T, int)
+    for j, (rep, parent, group) in enumerate(seq.groups):
+        same = np.all(pans[:, None, :j + 1] == pans[None, :, :j + 1], axis=-1)
+        assert np.array_equal(group[:, None] == group[None, :], same)
+        assert np.array_equal(group[rep], np.arange(len(rep)))  # rep: a member of its group
+        assert np.array_equal(parent, prev[rep])  # the group it came from at step j - 1
+        prev = group
+
+
+def test_candidate_sequences_are_the_pan_sequences_cached_and_read_only():
+    a = candidate_sequences(LIM, 0.3, 7)
+    np.testing.assert_array_equal(a, pan_sequences(LIM, 0.3, candidate_targets(LIM), 7))
+    assert candidate_sequences(LIM, 0.3, 7) is a and not a.flags.writeable
+    assert candidate_sequence_set(LIM, 0.3, 7).pans is a

@@ -40,6 +40,12 @@ the sweep's median ATE on tuning seeds 100000-100019 of the narrow-sector arena,
   comes within range of it (scripts/diag_attention_walls.py: with the bins, ``joint`` left the
   arc unmeasured on narrow-sector seeds where the arc was measurable on 19-28 of 50 steps).
 
+Hot path (the marina's policy step): the candidate sequences, their distinct (step, pan)
+pings and their shared prefixes are built once per sensor, current pan and horizon
+(:func:`candidate_sequence_set`, cached); rays are cast and sampled once per distinct ping
+and the covariance is propagated once per distinct prefix, each result indexed back to the
+sequences (the gains equal those of the plain per-sequence recursion).
+
 Defaults (``joint``'s entry of :data:`~linesam.attention.policies.POLICY_DEFAULTS`, a small
 grid on narrow-sector tuning seeds 100000-100019): ``explore_weight`` 3, ``map_weight`` 0,
 the shared ``horizon`` 3 (extended to :func:`reach_steps`).
@@ -50,18 +56,21 @@ Angles [rad]: pans relative to the vehicle x axis; poses and bearings in the map
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
 from linesam.attention.coverage import SAMPLES, CoverageGrid, ray_samples
 from linesam.attention.local_map import LocalMap, local_map
-from linesam.attention.planning import candidate_targets, pan_sequences, reach_steps
+from linesam.attention.planning import candidate_sequences, reach_steps
 from linesam.attention.policies import Decision, PlanSource, Policy, register_policy
 from linesam.attention.salience import SensorLimits
 from linesam.backends.base import Estimate
 from linesam.backends.motion import motion
+from linesam.geometry.angles import TWO_PI
 from linesam.geometry.segments import ray_distances
 from linesam.geometry.transforms import h
 from linesam.steps import Odometry
@@ -93,11 +102,23 @@ def predicted_poses(pose: NDArray, odometry: Odometry | None, H: int,
         deltas, Qs = np.broadcast_to(delta, (H, 3)), np.broadcast_to(Q, (H, 3, 3))
     poses = np.empty((H, 3))
     poses[0] = pose
-    F = np.broadcast_to(np.eye(3), (H, 3, 3)).copy()
-    GQG = np.zeros((H, 3, 3))
-    for j in range(1, H):
-        poses[j], F[j], G = motion(poses[j - 1], deltas[j])
-        GQG[j] = G @ Qs[j] @ G.T
+    F = np.zeros((H, 3, 3))
+    F[:, 0, 0] = F[:, 1, 1] = F[:, 2, 2] = 1.0
+    G = np.zeros((H, 3, 3))
+    G[:, 2, 2] = 1.0
+    x, y, psi = (float(q) for q in pose)
+    for j in range(1, H):  # backends.motion.motion on floats (the same arithmetic)
+        dx, dy, dpsi = (float(q) for q in deltas[j])
+        c, s = math.cos(psi), math.sin(psi)
+        F[j, 0, 2], F[j, 1, 2] = -s * dx - c * dy, c * dx - s * dy
+        G[j, 0, 0], G[j, 0, 1], G[j, 1, 0], G[j, 1, 1] = c, -s, s, c
+        x, y = x + c * dx - s * dy, y + s * dx + c * dy
+        psi = math.pi - (math.pi - (psi + dpsi)) % TWO_PI  # angles.wrap_angle
+        if psi <= -math.pi:
+            psi += TWO_PI
+        poses[j] = x, y, psi
+    GQG = G @ Qs @ np.swapaxes(G, -1, -2)
+    GQG[0] = 0.0
     return poses, F, GQG
 
 
@@ -144,9 +165,55 @@ def distinct_pings(pans: NDArray) -> tuple[NDArray[np.int_], NDArray[np.int_]]:
     return rep, inv.ravel()
 
 
+def prefix_groups(pans: NDArray, inv: NDArray
+                  ) -> tuple[tuple[NDArray[np.int_], NDArray[np.int_], NDArray[np.int_]], ...]:
+    """Per step ``j`` of the sequences ``pans`` (T, H) with :func:`distinct_pings`' ``inv``:
+    the sequences sharing their first ``j + 1`` pans (a group): each group's first sequence,
+    its parent group at step ``j - 1`` (0 at step 0) and each sequence's group (T,)."""
+    T, H = pans.shape
+    pid = inv.reshape(H, T)
+    group = np.zeros(T, int)
+    out = []
+    for j in range(H):
+        _, rep, new = np.unique(group * (H * T) + pid[j], return_index=True,
+                                return_inverse=True)
+        out.append((rep, group[rep], new.ravel()))
+        group = out[-1][2]
+    return tuple(out)
+
+
+@dataclass(frozen=True)
+class Sequences:
+    """Candidate pan sequences (T, H) [rad] with what :func:`joint_gains` derives from the
+    pans alone: the distinct (step, pan) pairs (:func:`distinct_pings`) and the shared
+    prefixes (:func:`prefix_groups`). Built once per sensor, current pan and horizon by
+    :func:`candidate_sequence_set`."""
+
+    pans: NDArray[np.float64]
+    pings: tuple[NDArray[np.int_], NDArray[np.int_]]
+    groups: tuple[tuple[NDArray[np.int_], NDArray[np.int_], NDArray[np.int_]], ...]
+
+    @classmethod
+    def of(cls, pans: NDArray) -> Sequences:
+        pans = np.asarray(pans, float)
+        pings = distinct_pings(pans)
+        return cls(pans, pings, prefix_groups(pans, pings[1]))
+
+
+@functools.lru_cache(maxsize=512)
+def _candidate_set(limits: SensorLimits, current: float, horizon: int) -> Sequences:
+    return Sequences.of(candidate_sequences(limits, current, horizon))
+
+
+def candidate_sequence_set(limits: SensorLimits, current: float, horizon: int) -> Sequences:
+    """:class:`Sequences` of :func:`~linesam.attention.planning.candidate_sequences` (cached:
+    the pans a policy reaches repeat)."""
+    return _candidate_set(limits, float(current), int(horizon))
+
+
 def ray_visibility(seg_map: NDArray, poses: NDArray, pans: NDArray, limits: SensorLimits,
-                   beams: int = BEAMS, min_hits: int = MIN_HITS, ranges: bool = False
-                   ) -> tuple[NDArray, ...]:
+                   beams: int = BEAMS, min_hits: int = MIN_HITS, ranges: bool = False,
+                   pings: tuple[NDArray, NDArray] | None = None) -> tuple[NDArray, ...]:
     """Ray-cast ``seg_map`` (N, 2, 2) map-frame segments from ``poses`` (H, 3) with ``pans``
     (T, H): which lines a ping would measure (H, T, N) (at least ``min_hits`` rays hit the
     segment first, within range and the incidence limit), which rays hit no segment within
@@ -154,7 +221,8 @@ def ray_visibility(seg_map: NDArray, poses: NDArray, pans: NDArray, limits: Sens
     each ray's distance [m] to the first segment it hits (H, T, beams; inf for none).
 
     The rays are cast once per distinct pan of each step (the sequences share most of their
-    pans) and the results indexed back to the (H, T) grid."""
+    pans; ``pings``: :func:`distinct_pings` of ``pans`` if already known) and the results
+    indexed back to the (H, T) grid."""
     H = len(poses)
     T = pans.shape[0]
     off = np.linspace(-limits.fov / 2, limits.fov / 2, beams)
@@ -163,7 +231,7 @@ def ray_visibility(seg_map: NDArray, poses: NDArray, pans: NDArray, limits: Sens
     if N == 0 or pans.size == 0:
         out = np.zeros((H, T, N), bool), np.ones((H, T, beams), bool), bearing
         return (*out, np.full((H, T, beams), np.inf)) if ranges else out
-    rep, inv = distinct_pings(pans)
+    rep, inv = distinct_pings(pans) if pings is None else pings
     hu = rep // T  # the step of each distinct pair; rep its first (h, t) cell, flattened
     bu = bearing.reshape(H * T, beams)[rep]  # (U, B)
     u = np.stack([np.cos(bu), np.sin(bu)], axis=-1)[..., None, :]  # (U, B, 1, 2)
@@ -200,8 +268,8 @@ def ping_cells(limits: SensorLimits, grid: CoverageGrid, beams: int = BEAMS) -> 
 
 
 def coverage_gains(grid: CoverageGrid, poses: NDArray, pans: NDArray, bearing: NDArray,
-                   first_hit: NDArray, max_range: float, k: float, per_ping: float
-                   ) -> NDArray[np.float64]:
+                   first_hit: NDArray, max_range: float, k: float, per_ping: float,
+                   pings: tuple[NDArray, NDArray] | None = None) -> NDArray[np.float64]:
     """(T,) the coverage exploration value of each sequence ``pans`` (T, H) (module
     docstring): the sum over the cells its rays reach (``poses`` (H, 3), map-frame
     ``bearing`` and ``first_hit`` [m] (H, T, B) from :func:`ray_visibility`), each cell once,
@@ -211,17 +279,26 @@ def coverage_gains(grid: CoverageGrid, poses: NDArray, pans: NDArray, bearing: N
     The rays are sampled once per distinct (step, pan) pair (:func:`distinct_pings`); each
     sequence's cells are then counted once."""
     H, T = bearing.shape[:2]
-    rep, inv = distinct_pings(pans)
+    rep, inv = distinct_pings(pans) if pings is None else pings
     hu, tu = np.divmod(rep, T)
     pts, reach = ray_samples(poses[hu, None, :2], bearing[hu, tu], first_hit[hu, tu],
-                             max_range)  # (U, B, S, 2), (U, B, S)
-    keys = np.where(reach, grid.keys(pts), -1)  # -1: beyond the first hit
-    kt = keys[inv.reshape(H, T).T]  # (T, H, B, S): each sequence's pings' samples
-    m = kt >= 0
-    tt = np.broadcast_to(np.arange(T)[:, None, None, None], kt.shape)[m]
-    u, first = np.unique(kt[m] * T + tt, return_index=True)  # a cell once per sequence
-    vals = grid.cell_value(grid.key_cells(u // T), k)
-    return np.bincount(tt[first], weights=vals, minlength=T) / per_ping
+                             max_range)  # (U, B, S, 2), (U, B, S): up to the first hit
+    ping = np.broadcast_to(np.arange(len(rep))[:, None, None], reach.shape)[reach]
+    # the integer cells of the samples reached (CoverageGrid.cells, kept in floats: exact)
+    q = np.floor(pts / grid.cell)
+    x, y = q[..., 0][reach], q[..., 1][reach]
+    if not len(x):
+        return np.zeros(T)
+    # the cells' index in the samples' bounding box, ordered as the grid's keys (x, then y)
+    lo = np.array([x.min(), y.min()])
+    nx, ny = int(x.max() - lo[0]) + 1, int(y.max() - lo[1]) + 1
+    loc = ((x - lo[0]) * ny + (y - lo[1])).astype(np.int64)
+    hit = np.zeros((len(rep), nx * ny), bool)  # the cells each distinct ping reaches
+    hit[ping, loc] = True
+    cover = hit[inv.reshape(H, T)].any(axis=0)  # (T, cells): each sequence's cells, once
+    t, c = np.nonzero(cover)
+    vals = grid.cell_value(np.stack(np.divmod(c, ny), axis=-1) + lo.astype(np.int64), k)
+    return np.bincount(t, weights=vals, minlength=T) / per_ping
 
 
 def joint_prior(lmap: LocalMap, estimate: Estimate) -> NDArray[np.float64]:
@@ -233,20 +310,19 @@ def joint_prior(lmap: LocalMap, estimate: Estimate) -> NDArray[np.float64]:
     n = 3 + 2 * N
     P = np.zeros((n, n))
     P[:3, :3] = 0.5 * (estimate.pose_cov + estimate.pose_cov.T)
-    for i in range(N):
-        P[3 + 2 * i:5 + 2 * i, 3 + 2 * i:5 + 2 * i] = lmap.covs[i]
+    r = 3 + 2 * np.arange(N)[:, None] + np.arange(2)  # (N, 2): each line's rows
+    P[r[:, :, None], r[:, None, :]] = lmap.covs
     cross = estimate.pose_line_cov
     ids = estimate.map.ids
     if cross is None or N == 0 or len(cross) != len(ids) or np.any(lmap.ids < 0):
         return P
-    pos = {int(k): r for r, k in enumerate(ids)}
+    pos = {int(k): row for row, k in enumerate(ids)}
     if len(pos) != len(ids) or any(int(k) not in pos for k in lmap.ids):
         return P
     Pc = P.copy()
-    for i, k in enumerate(lmap.ids):
-        c = cross[pos[int(k)]]
-        Pc[:3, 3 + 2 * i:5 + 2 * i] = c
-        Pc[3 + 2 * i:5 + 2 * i, :3] = c.T
+    c = np.asarray(cross, float)[[pos[int(k)] for k in lmap.ids]]  # (N, 3, 2)
+    Pc[:3, 3:] = c.transpose(1, 0, 2).reshape(3, 2 * N)
+    Pc[3:, :3] = Pc[:3, 3:].T
     try:
         np.linalg.cholesky(Pc + 1e-12 * np.eye(n))
     except np.linalg.LinAlgError:
@@ -265,7 +341,7 @@ def joint_gains(lmap: LocalMap, P0: NDArray, seg_map: NDArray, poses: NDArray, F
                 GQG: NDArray, pans: NDArray, limits: SensorLimits, meas_cov: NDArray,
                 staleness: NDArray | None, map_weight: float = 0.0,
                 explore_weight: float = 1.0, coverage: CoverageGrid | None = None,
-                k: float = 0.0) -> NDArray[np.float64]:
+                k: float = 0.0, seq: Sequences | None = None) -> NDArray[np.float64]:
     """The score [nats] of each candidate pan sequence ``pans`` (T, H) (module docstring).
 
     ``P0`` the joint covariance at the first ping's predicted pose (:func:`joint_prior`),
@@ -273,7 +349,8 @@ def joint_gains(lmap: LocalMap, P0: NDArray, seg_map: NDArray, poses: NDArray, F
     from :func:`predicted_poses`, ``staleness(bearings)`` -> the staleness in [0, 1] of
     map-frame bearings (any shape), or ``None`` for no exploration value; ``coverage`` (with
     the policy's step ``k``): the exploration value from that grid instead
-    (:func:`coverage_gains`; ``staleness`` is then not read).
+    (:func:`coverage_gains`; ``staleness`` is then not read); ``seq``: ``Sequences.of(pans)``
+    if already built (the policy's are cached).
 
     The lines a ping measures at one step have independent noise, so they are applied as one
     stacked update per step (equal to the EKF's line-by-line updates), with the rows of the
@@ -281,13 +358,14 @@ def joint_gains(lmap: LocalMap, P0: NDArray, seg_map: NDArray, poses: NDArray, F
     sees are marginalised out of the state first (they change no pose covariance)."""
     T, H = pans.shape
     N = len(lmap)
+    seq = Sequences.of(pans) if seq is None else seq
     vis, unknown, bearing, first_hit = ray_visibility(seg_map, poses, pans, limits,
-                                                      ranges=True)
+                                                      ranges=True, pings=seq.pings)
     gain = np.zeros(T)
     if coverage is not None and explore_weight > 0:
         gain += explore_weight * coverage_gains(coverage, poses, pans, bearing, first_hit,
                                                 limits.max_range, k,
-                                                ping_cells(limits, coverage))
+                                                ping_cells(limits, coverage), seq.pings)
     elif staleness is not None and explore_weight > 0:
         nbin = scan_pings(limits)
         b = bearing_bins(bearing, nbin)  # (H, T, B)
@@ -312,7 +390,6 @@ def joint_gains(lmap: LocalMap, P0: NDArray, seg_map: NDArray, poses: NDArray, F
     K, M = len(keep), len(meas)
     n = 3 + 2 * K
     idx = np.r_[0, 1, 2, (3 + 2 * keep[:, None] + np.arange(2)).ravel()]
-    P = np.broadcast_to(P0[np.ix_(idx, idx)], (T, n, n)).copy()
     tr = h(poses[:, None, :], lmap.lines_map[keep[meas]][None])
     # the stacked measurement Jacobians of every step, (H, 2M, n)
     Hs = np.zeros((H, M, 2, n))
@@ -321,28 +398,35 @@ def joint_gains(lmap: LocalMap, P0: NDArray, seg_map: NDArray, poses: NDArray, F
     Hs[:, np.arange(M)[:, None, None], np.arange(2)[None, :, None], cols[:, None, :]] = tr.J_line
     Hs = Hs.reshape(H, 2 * M, n)
     mask = np.repeat(vis[:, :, keep[meas]], 2, axis=2).astype(float)  # (H, T, 2M)
-    Rs = np.kron(np.eye(M), np.asarray(meas_cov, float))
+    Rs = np.zeros((M, 2, M, 2))
+    Rs[np.arange(M), :, np.arange(M), :] = np.asarray(meas_cov, float)
+    Rs = Rs.reshape(2 * M, 2 * M)
+    # the sequences that share their first j + 1 pans share the covariance after step j: it
+    # is propagated once per distinct prefix (group), from its parent group of step j - 1
+    P = P0[np.ix_(idx, idx)][None]  # (groups, n, n)
     Pn = P0[:3, :3].copy()  # the pose block of the same horizon without a ping
     det, det_n = np.empty((H, T)), np.empty(H)
-    for j in range(H):
+    for j, (rep, parent, group) in enumerate(seq.groups):
+        P = P[parent]
         if j > 0:
             P[..., :3, :] = F[j] @ P[..., :3, :]
             P[..., :, :3] = P[..., :, :3] @ F[j].T
             P[..., :3, :3] += GQG[j]
             Pn = F[j] @ Pn @ F[j].T + GQG[j]
-        mj = mask[j]
-        if mj.any():  # one update with every line; an unseen line's rows are zeroed
-            PHt = (P @ Hs[j].T) * mj[:, None, :]  # (T, n, 2M)
-            S = (Hs[j] @ PHt) * mj[:, :, None] + Rs  # (T, 2M, 2M)
+        if mask[j].any():  # one update with every line; an unseen line's rows are zeroed
+            mj = mask[j][rep]
+            PHt = (P @ Hs[j].T) * mj[:, None, :]  # (groups, n, 2M)
+            S = (Hs[j] @ PHt) * mj[:, :, None] + Rs  # (groups, 2M, 2M)
             P = P - PHt @ np.linalg.solve(S, np.swapaxes(PHt, -1, -2))
             P = 0.5 * (P + np.swapaxes(P, -1, -2))
-        det[j] = _det3(P[:, :3, :3])
+        det[j] = _det3(P[:, :3, :3])[group]
         det_n[j] = _det3(Pn)
     floor = 1e-300
     gain += 0.5 * np.sum(np.log(np.maximum(det_n, floor))[:, None]
                          - np.log(np.maximum(det, floor)), axis=0)
     if map_weight > 0:
         k = 3 + 2 * np.arange(N)
+        P = P[group]  # each sequence's final covariance
         a, b_, d = P[:, k, k], P[:, k, k + 1], P[:, k + 1, k + 1]  # (T, N)
         ld = np.log(np.maximum(a * d - b_ * b_, floor))
         c = lmap.covs
@@ -402,7 +486,8 @@ class JointPlanningPolicy(Policy):
     def _decide(self, pose: NDArray) -> Decision:
         lim = self.limits
         H = max(self.cfg.horizon, reach_steps(lim))
-        pans = pan_sequences(lim, self.pan, candidate_targets(lim), H)
+        seq = candidate_sequence_set(lim, self.pan, H)
+        pans = seq.pans
         e = self.estimate
         lmap = local_map(e, pose, lim.max_range)
         poses, F, GQG = self.horizon_poses(pose, H)
@@ -416,10 +501,11 @@ class JointPlanningPolicy(Policy):
         self._seg_map = seg_map
         gains = joint_gains(lmap, P0, seg_map, poses, F, GQG, pans, lim, self.meas_cov,
                             self.staleness, self.cfg.map_weight, self.cfg.explore_weight,
-                            self.coverage, self.k)
+                            self.coverage, self.k, seq)
         best = int(np.argmax(gains))
         return Decision(float(pans[best, 0]), self.name, pose, lmap)
 
 
-__all__ = ["JointPlanningPolicy", "coverage_gains", "joint_gains", "joint_prior", "predict_prior",
-           "predicted_poses", "ray_visibility"]
+__all__ = ["JointPlanningPolicy", "Sequences", "candidate_sequence_set", "coverage_gains",
+           "joint_gains", "joint_prior", "predict_prior", "predicted_poses", "prefix_groups",
+           "ray_visibility"]

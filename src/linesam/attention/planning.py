@@ -32,6 +32,7 @@ local map once per :meth:`~linesam.attention.policies.SaliencePolicy.rescan_inte
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 
@@ -69,6 +70,20 @@ def pan_sequences(limits: SensorLimits, current: float, targets: NDArray, horizo
                                                                   limits.pan_limit)
         out[:, j] = pan
     return out
+
+
+@functools.lru_cache(maxsize=512)
+def _candidate_sequences(limits: SensorLimits, current: float, horizon: int) -> NDArray:
+    out = pan_sequences(limits, current, candidate_targets(limits), horizon)
+    out.flags.writeable = False
+    return out
+
+
+def candidate_sequences(limits: SensorLimits, current: float, horizon: int
+                        ) -> NDArray[np.float64]:
+    """:func:`pan_sequences` towards every :func:`candidate_targets` bearing (T, H) [rad],
+    cached per sensor, current pan and horizon (the pans a policy reaches repeat): read-only."""
+    return _candidate_sequences(limits, float(current), int(horizon))
 
 
 def reach_steps(limits: SensorLimits) -> int:
@@ -137,10 +152,9 @@ def plan_gains(lmap: LocalMap, pose_cov: NDArray, odometry: Odometry | None,
     pans in one :func:`segment_weights` call, the Jacobians of all ``H x N`` pose-line pairs);
     the recursion over the horizon uses batched matmuls and closed-form 2x2 / 3x3 inverses and
     determinants."""
-    targets = candidate_targets(limits)
     H = max(horizon, reach_steps(limits)) if extend else horizon
-    pans = pan_sequences(limits, current_pan, targets, H)
-    T, N = len(targets), len(lmap)
+    pans = candidate_sequences(limits, current_pan, H)
+    T, N = len(pans), len(lmap)
     if N == 0:
         return np.zeros(T), pans[:, 0]
     delta = np.zeros(3) if odometry is None else np.asarray(odometry.delta, float)
@@ -266,4 +280,5 @@ class PlanningPolicy(SaliencePolicy):
         return Decision(float(first[best]), self.name, pose, lmap)
 
 
-__all__ = ["PlanningPolicy", "candidate_targets", "pan_sequences", "plan_gains", "reach_steps"]
+__all__ = ["PlanningPolicy", "candidate_sequences", "candidate_targets", "pan_sequences",
+           "plan_gains", "reach_steps"]
