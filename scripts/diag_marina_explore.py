@@ -1,0 +1,134 @@
+"""Does the marina's whole-mission ATE follow the walls the sector finds? Policy variants on
+the marina sector re-simulation, paired per sonar seed (diagnosis, not a results document).
+
+    PYTHONPATH=src python scripts/diag_marina_explore.py --seeds 100000-100009 \\
+        --variants sweep,joint,joint:explore=coverage --json out/diag/marina-explore.json
+
+A variant is a registered policy (``continuous`` is the 360 deg scan) with optional
+``[attention]`` overrides after a colon (``joint:explore=coverage,explore_weight=1``), each
+validated by :class:`~linesam.attention.AttentionConfig`. Per seed and variant: the aligned
+ATE [m], walls found, final spurious lines, line measurements and the map's lines (the
+scores of ``linesam attention --dataset marina``); then the medians, each variant's paired
+Wilcoxon test against the first variant, and the Spearman correlation, over the seeds, of
+the ATE difference with the walls difference against the first variant. Use tuning sonar
+seeds (100000 and up) when the result chooses anything.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+from scipy import stats
+
+KEYS = ("ate_m", "walls_found", "final_spurious", "measurements", "map_lines", "mean_nees")
+
+
+def parse_variant(spec: str) -> tuple[str, str, dict[str, object]]:
+    """``"joint:explore=coverage,explore_weight=1"`` -> (label, policy, overrides)."""
+    policy, _, rest = spec.partition(":")
+    over: dict[str, object] = {}
+    for item in filter(None, rest.split(",")):
+        key, eq, val = item.partition("=")
+        if not eq:
+            raise SystemExit(f"variant {spec!r}: {item!r} is not key=value")
+        try:
+            over[key.strip()] = float(val)
+        except ValueError:
+            over[key.strip()] = val.strip()
+    return spec, policy.strip(), over
+
+
+def run_one(nav: str, steps: int, spec: str, seed: int) -> dict[str, float]:
+    from linesam.attention import AttentionConfig
+    from linesam.evaluation.attention import MarinaAttention, marina_seed
+
+    _, policy, over = parse_variant(spec)
+    cfg = MarinaAttention(nav, steps=steps)
+    att = AttentionConfig.from_mapping(cfg.attention.to_dict() | over, "attention")
+    cfg = dataclasses.replace(cfg, attention=att)
+    sc = marina_seed(cfg, [policy], seed)[policy]
+    return {k: float(sc[k]) for k in KEYS}
+
+
+def seeds_of(text: str) -> list[int]:
+    out: list[int] = []
+    for part in text.split(","):
+        a, _, b = part.partition("-")
+        out += list(range(int(a), int(b or a) + 1))
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--nav", default=os.environ.get("LINESAM_DATA", "/work/shared/datasets")
+                    + "/stpere-marina")
+    ap.add_argument("--seeds", default="100000-100003")
+    ap.add_argument("--steps", type=int, default=0, help="steps (0: the whole mission)")
+    ap.add_argument("--variants", default="sweep,joint,joint:explore=coverage")
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--json", help="write the per-seed scores here")
+    a = ap.parse_args()
+    if not Path(a.nav).is_dir():
+        sys.exit(f"diag_marina_explore: no navigation logs at {a.nav} (--nav)")
+    variants = _split_variants(a.variants)
+    for v in variants:  # validate the overrides before the runs
+        from linesam.attention import AttentionConfig
+        from linesam.evaluation.attention import MarinaAttention
+        AttentionConfig.from_mapping(MarinaAttention(a.nav).attention.to_dict()
+                                     | parse_variant(v)[2], "attention")
+    seeds = seeds_of(a.seeds)
+    jobs = [(v, s) for s in seeds for v in variants]
+    with ProcessPoolExecutor(a.jobs) as ex:
+        futs = {job: ex.submit(run_one, a.nav, a.steps, *job) for job in jobs}
+        res: dict[str, dict[int, dict[str, float]]] = {v: {} for v in variants}
+        for i, ((v, s), f) in enumerate(futs.items()):
+            res[v][s] = f.result()
+            print(f"[{i + 1}/{len(jobs)}] seed {s} {v}: " + ", ".join(
+                f"{k} {res[v][s][k]:.3g}" for k in KEYS), flush=True)
+    base = variants[0]
+    print(f"\n{len(seeds)} seeds {a.seeds}, steps {a.steps or 'all'}")
+    print("| variant | " + " | ".join(f"median {k}" for k in KEYS) + " | ATE vs "
+          f"{base} (p) | walls fewer/more | Spearman(dATE, dwalls) (p) |")
+    print("|---" * (len(KEYS) + 4) + "|")
+    for v in variants:
+        arr = {k: np.array([res[v][s][k] for s in seeds]) for k in KEYS}
+        row = f"| {v} | " + " | ".join(f"{np.median(arr[k]):.3g}" for k in KEYS)
+        if v == base or len(seeds) < 2:
+            print(row + " | – | – | – |")
+            continue
+        b = {k: np.array([res[base][s][k] for s in seeds]) for k in KEYS}
+        da, dw = arr["ate_m"] - b["ate_m"], arr["walls_found"] - b["walls_found"]
+        p = stats.wilcoxon(da).pvalue if np.any(da) else 1.0
+        rho = stats.spearmanr(da, dw) if np.ptp(dw) and np.ptp(da) else None
+        ratio = np.median(arr["ate_m"]) / np.median(b["ate_m"])
+        print(row + f" | {ratio:.2f}x ({p:.2g}) | {int(np.sum(dw < 0))}/{int(np.sum(dw > 0))} | "
+              + (f"{rho.statistic:.2f} ({rho.pvalue:.2g})" if rho is not None else "–") + " |")
+    if a.json:
+        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(a.json + ".tmp")
+        tmp.write_text(json.dumps({"seeds": seeds, "steps": a.steps, "scores": res}, indent=1))
+        tmp.replace(a.json)
+
+
+def _split_variants(text: str) -> list[str]:
+    """Split ``"sweep,joint:explore=coverage,explore_weight=1,joint"`` into variants: a comma
+    starts a new variant unless what follows is an override (``key=value``)."""
+    out: list[str] = []
+    for part in text.split(","):
+        if "=" in part and out and ":" in out[-1] and ":" not in part:
+            out[-1] += "," + part
+        else:
+            out.append(part)
+    return out
+
+
+if __name__ == "__main__":
+    main()
