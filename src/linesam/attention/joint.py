@@ -389,7 +389,7 @@ def joint_gains(lmap: LocalMap, P0: NDArray, seg_map: NDArray, poses: NDArray, F
     meas = np.flatnonzero(seen[keep])  # the measured lines' positions in the kept state
     K, M = len(keep), len(meas)
     n = 3 + 2 * K
-    idx = np.r_[0, 1, 2, (3 + 2 * keep[:, None] + np.arange(2)).ravel()]
+    idx = np.concatenate([np.arange(3), (3 + 2 * keep[:, None] + np.arange(2)).ravel()])
     tr = h(poses[:, None, :], lmap.lines_map[keep[meas]][None])
     # the stacked measurement Jacobians of every step, (H, 2M, n)
     Hs = np.zeros((H, M, 2, n))
@@ -405,8 +405,8 @@ def joint_gains(lmap: LocalMap, P0: NDArray, seg_map: NDArray, poses: NDArray, F
     # is propagated once per distinct prefix (group), from its parent group of step j - 1
     P = P0[np.ix_(idx, idx)][None]  # (groups, n, n)
     Pn = P0[:3, :3].copy()  # the pose block of the same horizon without a ping
-    det, det_n = np.empty((H, T)), np.empty(H)
-    for j, (rep, parent, group) in enumerate(seq.groups):
+    pose_blocks, Pns = [], np.empty((H, 3, 3))  # each step's pose blocks, per group
+    for j, (rep, parent, _) in enumerate(seq.groups):
         P = P[parent]
         if j > 0:
             P[..., :3, :] = F[j] @ P[..., :3, :]
@@ -419,14 +419,19 @@ def joint_gains(lmap: LocalMap, P0: NDArray, seg_map: NDArray, poses: NDArray, F
             S = (Hs[j] @ PHt) * mj[:, :, None] + Rs  # (groups, 2M, 2M)
             P = P - PHt @ np.linalg.solve(S, np.swapaxes(PHt, -1, -2))
             P = 0.5 * (P + np.swapaxes(P, -1, -2))
-        det[j] = _det3(P[:, :3, :3])[group]
-        det_n[j] = _det3(Pn)
+        pose_blocks.append(P[:, :3, :3])
+        Pns[j] = Pn
+    # the determinants of every step at once, indexed back to the sequences
+    dets = _det3(np.concatenate(pose_blocks))
+    start = np.cumsum([0] + [len(b) for b in pose_blocks])
+    det = np.stack([dets[start[j]:start[j + 1]][g[2]] for j, g in enumerate(seq.groups)])
+    det_n = _det3(Pns)
     floor = 1e-300
     gain += 0.5 * np.sum(np.log(np.maximum(det_n, floor))[:, None]
                          - np.log(np.maximum(det, floor)), axis=0)
     if map_weight > 0:
         k = 3 + 2 * np.arange(N)
-        P = P[group]  # each sequence's final covariance
+        P = P[seq.groups[-1][2]]  # each sequence's final covariance
         a, b_, d = P[:, k, k], P[:, k, k + 1], P[:, k + 1, k + 1]  # (T, N)
         ld = np.log(np.maximum(a * d - b_ * b_, floor))
         c = lmap.covs
