@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
 import sys
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -68,16 +67,22 @@ def seeds_of(text: str) -> list[int]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--nav", default=os.environ.get("LINESAM_DATA", "/work/shared/datasets")
-                    + "/stpere-marina")
+    ap.add_argument("--nav", help="marina navigation logs (default: as `linesam attention "
+                    "--dataset marina`: the dataset cache, else ../shared/datasets/stpere-marina)")
     ap.add_argument("--seeds", default="100000-100003")
     ap.add_argument("--steps", type=int, default=0, help="steps (0: the whole mission)")
     ap.add_argument("--variants", default="sweep,joint,joint:explore=coverage")
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--json", help="write the per-seed scores here")
     a = ap.parse_args()
-    if not Path(a.nav).is_dir():
-        sys.exit(f"diag_marina_explore: no navigation logs at {a.nav} (--nav)")
+    from linesam.cli.common import default_nav, require_nav
+    from linesam.errors import LinesamError
+
+    try:
+        a.nav = require_nav(a.nav or default_nav())
+    except LinesamError as exc:
+        print(f"diag_marina_explore: {exc}", file=sys.stderr)
+        sys.exit(2)
     variants = _split_variants(a.variants)
     for v in variants:  # validate the overrides before the runs
         from linesam.attention import AttentionConfig
