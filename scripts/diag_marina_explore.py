@@ -56,14 +56,6 @@ def run_one(nav: str, steps: int, spec: str, seed: int) -> dict[str, float]:
     return {k: float(sc[k]) for k in KEYS}
 
 
-def seeds_of(text: str) -> list[int]:
-    out: list[int] = []
-    for part in text.split(","):
-        a, _, b = part.partition("-")
-        out += list(range(int(a), int(b or a) + 1))
-    return out
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -75,21 +67,22 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--json", help="write the per-seed scores here")
     a = ap.parse_args()
+    from linesam.attention import AttentionConfig
     from linesam.cli.common import default_nav, require_nav
+    from linesam.config import parse_seeds
     from linesam.errors import LinesamError
+    from linesam.evaluation.attention import MarinaAttention
 
     try:
         a.nav = require_nav(a.nav or default_nav())
+        seeds = parse_seeds(a.seeds)
     except LinesamError as exc:
         print(f"diag_marina_explore: {exc}", file=sys.stderr)
         sys.exit(2)
     variants = _split_variants(a.variants)
+    base_att = MarinaAttention(a.nav).attention.to_dict()
     for v in variants:  # validate the overrides before the runs
-        from linesam.attention import AttentionConfig
-        from linesam.evaluation.attention import MarinaAttention
-        AttentionConfig.from_mapping(MarinaAttention(a.nav).attention.to_dict()
-                                     | parse_variant(v)[2], "attention")
-    seeds = seeds_of(a.seeds)
+        AttentionConfig.from_mapping(base_att | parse_variant(v)[2], "attention")
     jobs = [(v, s) for s in seeds for v in variants]
     with ProcessPoolExecutor(a.jobs) as ex:
         futs = {job: ex.submit(run_one, a.nav, a.steps, *job) for job in jobs}
