@@ -317,6 +317,32 @@ def test_a_miss_in_view_lowers_the_score_and_out_of_view_changes_nothing():
     assert len(tent) == 0
 
 
+def test_the_held_gate_keeps_agreeing_detections_and_rejects_displaced_ones():
+    """``held_gate_probability``: a held detection is compared with the confirming measurement
+    in the map frame (the two poses' joint marginal); the still stream's walls agree, so every
+    held detection is added, and a detection moved 1 m along its normal (10 of its rho std)
+    is rejected and counted, as is another wall's."""
+    from linesam.backends import Context, create
+
+    cfg = {"association": {"method": "clutter", "tentative_rule": "score"},
+           "held_back_factors": True, "held_gate_probability": 0.99}
+    est = create("isam2", cfg, Context())
+    for step in _stream(6, set()):
+        est.step(step)
+    assert est.held_factors == 3 and est.held_rejected == 0
+    diag = est.result().diagnostics
+    assert diag["held_back_factors"] == 3 and diag["held_back_rejected"] == 0
+    R = np.diag([0.01, np.deg2rad(1.0) ** 2])
+    z = h(np.zeros(3), WALLS).line
+    held = [(2, 0, 0, z[0], R), (3, 0, 0, z[0] + [1.0, 0.0], R), (4, 0, 0, z[0], R),
+            (5, 1, 0, z[1], R)]  # the last: another wall's detection
+    kept = est._gate_held(est.pose, est.pose_cov, z[0], R, held)
+    assert [k for k, *_ in kept] == [2, 4] and est.held_rejected == 2
+    # the confirming measurement taken at a pose turned 10 deg (the held pose not): rejected
+    turned = est.pose + [0.0, 0.0, np.deg2rad(10.0)]
+    assert est._gate_held(turned, est.pose_cov, z[0], R, [held[0]]) == []
+
+
 @pytest.mark.parametrize("held", [True, False])
 def test_the_smoothers_add_each_held_back_detection_once(held):
     """Three walls seen from a still vehicle at every step: with the score rule each is held

@@ -47,6 +47,11 @@ class SmootherConfig(SLAMConfig):
       100000-100017: slam 0.268 / 0.346, slam_no_arc 0.271 / 0.303, slam_clutter 0.469 /
       0.291, slam_heavy 0.480 / 0.514.) Why the held detections make the smoother overconfident
       is not measured.
+    * ``held_gate_probability`` (with ``held_back_factors``; 0: off): a held detection adds
+      its factor only if it agrees with the confirming measurement, both in the map frame
+      (its pose's current estimate and marginal; the predicted pose), within this chi-square(2)
+      quantile (:meth:`~linesam.backends.smoothers.online._LineSmoother._gate_held`); the
+      others are counted in the diagnostics' ``held_back_rejected``.
     * ``lines_last``: full iSAM2 orders every line's current variable and the new pose last in
       every update and re-eliminates the lines already there, so the step's joint query stays at
       the root clique; false: GTSAM's ordering (§2.5).
@@ -190,6 +195,7 @@ class SmootherConfig(SLAMConfig):
     circle_prior_inflation: Annotated[float, Range(1.0, 1e12), Tunable(1.0, 100.0, "log")] = 4.0
     hypotheses: Annotated[int, Range(1, 16)] = 1
     held_back_factors: bool = False
+    held_gate_probability: Annotated[float, Range(0.0, 0.999999)] = 0.0
     hypothesis_heading_std_deg: Annotated[float, Range(0.0, 180.0)] = 15.0
     hypothesis_separation_deg: Annotated[float, Range(0.0, 180.0)] = 20.0
     hypothesis_prune: Annotated[float, Range(0.0, 1e9)] = 20.0

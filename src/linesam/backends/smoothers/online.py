@@ -36,6 +36,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from linesam import bayes_tree_patch
+from linesam.association.base import gate
 from linesam.association.hypothesiser import block_diagonal
 from linesam.backends.base import Context, Estimate, Estimator, Result, register
 from linesam.backends.circle_map import (
@@ -94,6 +95,7 @@ from linesam.factors.line_factor import (
     scan_factor,
 )
 from linesam.geometry.angles import wrap_angle
+from linesam.geometry.lines import align_to
 from linesam.geometry.transforms import g
 from linesam.steps import Step
 
@@ -124,6 +126,8 @@ class _LineSmoother(Estimator):
         self._step = -1
         self.dropped = 0
         self.held_factors = 0  # detections held back while tentative, added at confirmation
+        self.held_rejected = 0  # held detections outside held_gate_probability's gate
+        self._motion_jacobian = np.eye(3)  # of the last prediction (map frame)
         self._held: list[tuple[int, int, int, NDArray, NDArray]] = []  # (pose, row, line, z, R)
         self.alive = np.zeros(0, dtype=bool)  # lines not merged into another
         self._together = np.zeros((0, 0), dtype=bool)  # measured in one scan
@@ -236,6 +240,7 @@ class _LineSmoother(Estimator):
         self.rec.odometry.append((k, u.copy(), Q.copy()))
         graph.add(odometry_factor(X(k - 1), X(k), u, Q))
         pred, F, G = motion(self.pose, u)
+        self._motion_jacobian = F  # for the held detections' gate (_gate_held)
         if self._rotation:  # a hypothesis's heading, rotated about the predicted position
             pred[2] = wrap_angle(pred[2] + self._rotation)
         # the joint (pose, lines) marginal propagated like an EKF prediction (with circles,
@@ -349,9 +354,11 @@ class _LineSmoother(Estimator):
                 born.append((i, j))
                 ids.append(j)
                 if self.config.held_back_factors:
-                    self._held += [(d.stamp, d.row, j, d.z, d.R) for d in a.held.get(i, [])
-                                   if 0 <= d.stamp < self.n_poses
-                                   and self.solver.active(X(d.stamp))]
+                    held = [(d.stamp, d.row, j, d.z, d.R) for d in a.held.get(i, [])
+                            if 0 <= d.stamp < self.n_poses and self.solver.active(X(d.stamp))]
+                    if held and self.config.held_gate_probability > 0:
+                        held = self._gate_held(pred, P_pred[:3, :3], z[i], R[i], held)
+                    self._held += held
             else:
                 continue
             keep[i] = True
@@ -396,6 +403,56 @@ class _LineSmoother(Estimator):
                                 a.log_det, usable, p, a_cfg.p_detect,
                                 clutter_intensity(a_cfg, self.extents.tentative),
                                 a_cfg.birth_intensity)
+
+    def _gate_held(self, pred: NDArray, P_pose: NDArray, z: NDArray, R: NDArray,
+                   held: list[tuple[int, int, int, NDArray, NDArray]]
+                   ) -> list[tuple[int, int, int, NDArray, NDArray]]:
+        """The held detections ``held`` ((pose, row, line, z, R), vehicle frame) of a line
+        confirmed by measurement ``z``, ``R`` (vehicle frame) at the predicted pose ``pred``
+        (map-frame covariance ``P_pose``) that agree with it. Both are taken to the map frame
+        (``g``, signed chart, the detection aligned to the confirming line's), the detection at
+        its pose's current estimate; the difference's covariance holds both measurement
+        covariances and the joint marginal of the detection's pose and the predicted pose (the
+        last pose's joint with it, carried through this step's motion Jacobian), so the drift
+        the two poses share cancels. Kept when the squared Mahalanobis distance is within the
+        chi-square(2) ``held_gate_probability`` quantile; the rest are counted in
+        :attr:`held_rejected` and add no factor."""
+        limit = gate(self.config.held_gate_probability)
+        last = self.n_poses - 1
+        F = self._motion_jacobian
+        t0 = g(pred, z[None], signed=True)
+        l0, J0, Jz0 = t0.line[0], t0.J_pose[0], t0.J_line[0]
+        base = J0 @ P_pose @ J0.T + Jz0 @ R @ Jz0.T
+        T_last = _body_to_map(self.solver.pose(X(last))[2])
+        kept = []
+        for h in held:
+            k, zk, Rk = h[0], h[3], h[4]
+            xk = self.solver.pose(X(k))
+            Tk = _body_to_map(xk[2])
+            if k == last:
+                P_kk = Tk @ self.solver.cov(X(k)) @ Tk.T
+                P_kl = P_kk
+            else:
+                J = self.solver.joint([X(k), X(last)])
+                P_kk = Tk @ J[:3, :3] @ Tk.T
+                P_kl = Tk @ J[:3, 3:] @ T_last.T
+            P_k0 = P_kl @ F.T  # the detection's pose with the predicted pose
+            tk = g(xk, zk[None], signed=True)
+            lk, flip = align_to(l0, tk.line[0])
+            D = np.diag([-1.0 if flip else 1.0, 1.0])  # the twin's Jacobian
+            Jk, Jzk = D @ tk.J_pose[0], D @ tk.J_line[0]
+            S = (base + Jk @ P_kk @ Jk.T + Jzk @ Rk @ Jzk.T
+                 - Jk @ P_k0 @ J0.T - J0 @ P_k0.T @ Jk.T)
+            nu = lk - l0
+            try:
+                d2 = float(nu @ np.linalg.solve(0.5 * (S + S.T), nu))
+            except np.linalg.LinAlgError:
+                d2 = np.inf
+            if d2 <= limit:
+                kept.append(h)
+            else:
+                self.held_rejected += 1
+        return kept
 
     def _add_held(self, k: int, row: int, j: int, z: NDArray, R: NDArray, graph) -> None:
         """A detection of line ``j`` held back while it was tentative (pose ``k``, the
@@ -628,6 +685,7 @@ class _LineSmoother(Estimator):
                                                 "cannot copy its state (full iSAM2 can)")
         r.diagnostics["online_merges"] = len(self.merged)
         r.diagnostics["held_back_factors"] = self.held_factors
+        r.diagnostics["held_back_rejected"] = self.held_rejected
         if self.config.circle_landmarks and not self._circles_on:
             r.diagnostics["circle_note"] = ("no circle landmarks: the fixed-lag smoother "
                                             "cannot hold them (full iSAM2 can)")
