@@ -16,6 +16,30 @@ masks allow (its own choice if that is an arc line), else starts one. The map is
 back-end: with the configured association (``--config``) and with the oracle.
 
 Use tuning seeds (100000 and up) when the answer chooses anything.
+
+Finding (tuning seeds 100000-100029; "own" is ``docs/slam-clutter.toml``; the dr ATE 0.739 m;
+``--conditions slam,slam_heavy --delay 0 3``, with and without ``--gated``):
+
+    condition   back-end  association               walls  ghosts  ATE online  ATE final  NEES
+    slam        batch     own                        4.67   0.10     0.299      0.245     3.71
+    slam        batch     oracle                     4.67   0.23     0.346      0.269    16.30
+    slam        batch     oracle, gated              4.33   0.83     0.670      0.524    31.12
+    slam_heavy  batch     own                        3.97   0.70     0.523      0.495     4.02
+    slam_heavy  batch     oracle                     4.20   0.93     0.600      0.429    10.45
+    slam_heavy  batch     oracle, gated              4.17   1.07     0.655      0.456    11.68
+    slam_heavy  batch     oracle gated, 3 dropped    3.77   0.93     0.663      0.584     8.62
+    (isam2 has the same walls, ghosts, online ATE and NEES; its final ATE: slam_heavy own
+    0.497, oracle 0.508; the kf mapper with the true poses and every measurement finds 4.63
+    walls on slam_heavy, with 42 ghosts)
+
+So the truth's association is no ceiling for these estimators: pairing a measurement the gate
+would refuse (a large innovation after a long, noisy odometry step: the arena path's legs
+start again at the origin every 11 steps) breaks the linearisation, and online it is worse
+than the smoother's own (NEES 10-31). Dropping those measurements instead (``--gated``)
+starves the estimate where its pose is worst (seed 100002, slam: ATE 1.135 m against 0.192
+m; walls 3 and 4 refused for steps 22-36), where the own association starts a duplicate and
+merges it later. On slam_heavy perfect association gives batch's final trajectory 0.58x
+dead reckoning (own 0.67x) but still 4.20 walls: 4.5 walls needs nearly the true poses.
 """
 
 from __future__ import annotations
