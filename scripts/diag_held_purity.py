@@ -11,6 +11,25 @@ against those of the detections released with it. Printed per condition: confirm
 held detections, the share from another landmark or clutter, confirmations with any such,
 and confirmations whose confirming measurement is itself clutter. Then, per condition, the
 NEES and ATE of the run (mean over seeds). Use tuning seeds (100000 and up).
+
+Finding (isam2, tuning seeds 100000-100017, ``docs/slam-clutter.toml``; mean NEES / mean
+online ATE [m] for slam, slam_clutter, slam_heavy):
+
+    held detections                                  slam          slam_clutter  slam_heavy
+    not added (--held-off; the default)              3.76 / 0.296  3.29 / 0.311  4.68 / 0.571
+    all added                                        4.44 / 0.295  9.52 / 0.397  6.37 / 0.540
+    all but another landmark's (--drop-held foreign) 4.44 / 0.295 10.31 / 0.409  3.87 / 0.463
+    all but the arc's tangents (--drop-held arc)     4.20 / 0.285  4.60 / 0.312  6.44 / 0.562
+    neither (--drop-held both)                       4.20 / 0.285  4.71 / 0.316  3.81 / 0.485
+    gated, held_gate_probability 0.99                4.12 / 0.278  6.77 / 0.349  5.08 / 0.517
+    gated, 0.9                                       4.14 / 0.280  6.25 / 0.341  4.43 / 0.498
+
+Held detections from another landmark or clutter are 0 %, 3.2 % and 10.9 % of those released.
+On slam_clutter the NEES comes from two seeds (100010: 61.9, ATE 1.59 m; 100017: 51.5, 1.28
+m; 6.5 and 3.2 without the held factors) and the arc's tangents carry it (several tangents of
+the curved wall grouped into one tentative line, added without the curvature model error a
+paired measurement gets); on slam_heavy the foreign detections do. The gate
+(:meth:`~linesam.backends.smoothers.online._LineSmoother._gate_held`) removes part of both.
 """
 
 from __future__ import annotations
