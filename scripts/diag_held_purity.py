@@ -26,9 +26,11 @@ online ATE [m] for slam, slam_clutter, slam_heavy):
 
 Held detections from another landmark or clutter are 0 %, 3.2 % and 10.9 % of those released.
 On slam_clutter the NEES comes from two seeds (100010: 61.9, ATE 1.59 m; 100017: 51.5, 1.28
-m; 6.5 and 3.2 without the held factors) and the arc's tangents carry it (several tangents of
-the curved wall grouped into one tentative line, added without the curvature model error a
-paired measurement gets); on slam_heavy the foreign detections do. The gate
+m; 6.5 and 3.2 without the held factors) and the arc's tangents carry it: tangents of the
+curved wall grouped into one tentative line are held, and a held factor has no curvature
+model error (``_add_held`` books zeros) where a paired measurement may have one. Which of the
+two (the grouping or the missing model error) is not separated. On slam_heavy the foreign
+detections carry it. The gate
 (:meth:`~linesam.backends.smoothers.online._LineSmoother._gate_held`) removes part of both.
 """
 
