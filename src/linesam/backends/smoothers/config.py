@@ -46,7 +46,9 @@ class SmootherConfig(SLAMConfig):
       4.44 / 3.76, 3.93 / 3.43, 9.52 / 3.29, 6.37 / 4.68. (At alpha 0.01 / beta 0.1, seeds
       100000-100017: slam 0.268 / 0.346, slam_no_arc 0.271 / 0.303, slam_clutter 0.469 /
       0.291, slam_heavy 0.480 / 0.514.) Why the held detections make the smoother overconfident
-      is not measured.
+      (``scripts/diag_held_purity.py``, same seeds): on slam_clutter the arc's tangents held
+      in one tentative line (NEES 9.52 without them 4.60), on slam_heavy the detections of
+      another landmark or clutter among the held ones (6.37 without them 3.87).
     * ``held_gate_probability`` (with ``held_back_factors``; 0: off): a held detection adds
       its factor only if it agrees with the confirming measurement, both in the map frame
       (its pose's current estimate and marginal; the predicted pose), within this chi-square(2)
