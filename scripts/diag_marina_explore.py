@@ -4,6 +4,9 @@ the marina sector re-simulation, paired per sonar seed (diagnosis, not a results
     PYTHONPATH=src python scripts/diag_marina_explore.py --seeds 100000-100009 \\
         --variants sweep,joint,joint:explore=coverage --json out/diag/marina-explore.json
 
+``--from`` takes the per-seed scores of earlier ``--json`` files and runs only what they lack
+(a table over runs made at different times; the same ``--steps``).
+
 A variant is a registered policy (``continuous`` is the 360 deg scan) with optional
 ``[attention]`` overrides after a colon (``joint:explore=coverage,explore_weight=1``), each
 validated by :class:`~linesam.attention.AttentionConfig`. Per seed and variant: the aligned
@@ -66,6 +69,9 @@ def main() -> None:
     ap.add_argument("--variants", default="sweep,joint,joint:explore=coverage")
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--json", help="write the per-seed scores here")
+    ap.add_argument("--from", dest="sources", nargs="+", default=[], metavar="JSON",
+                    help="scores written by earlier --json runs (same --steps): a (variant, "
+                         "seed) found there is not run again")
     a = ap.parse_args()
     from linesam.attention import AttentionConfig
     from linesam.cli.common import default_nav, require_nav
@@ -83,10 +89,26 @@ def main() -> None:
     base_att = MarinaAttention(a.nav).attention.to_dict()
     for v in variants:  # validate the overrides before the runs
         AttentionConfig.from_mapping(base_att | parse_variant(v)[2], "attention")
-    jobs = [(v, s) for s in seeds for v in variants]
-    with ProcessPoolExecutor(a.jobs) as ex:
+    res: dict[str, dict[int, dict[str, float]]] = {v: {} for v in variants}
+    for src in a.sources:
+        try:
+            old = json.loads(Path(src).read_text())
+            if old["steps"] != a.steps:
+                raise ValueError(f"steps {old['steps']}, not {a.steps}")
+            for v in variants:
+                for s in seeds:
+                    sc = old["scores"].get(v, {}).get(str(s))
+                    if sc is not None and s not in res[v]:
+                        res[v][s] = {k: float(sc[k]) for k in KEYS}
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            print(f"diag_marina_explore: {src}: not a --json file of this run ({exc})",
+                  file=sys.stderr)
+            sys.exit(2)
+    jobs = [(v, s) for s in seeds for v in variants if s not in res[v]]
+    if a.sources:
+        print(f"{sum(map(len, res.values()))} scores from --from, {len(jobs)} to run")
+    with ProcessPoolExecutor(max(1, min(a.jobs, len(jobs)))) as ex:
         futs = {job: ex.submit(run_one, a.nav, a.steps, *job) for job in jobs}
-        res: dict[str, dict[int, dict[str, float]]] = {v: {} for v in variants}
         for i, ((v, s), f) in enumerate(futs.items()):
             res[v][s] = f.result()
             print(f"[{i + 1}/{len(jobs)}] seed {s} {v}: " + ", ".join(
