@@ -89,6 +89,9 @@ def test_a_second_run_into_the_same_output_exits_2_naming_the_first(tmp_path, ca
             time.sleep(0.002)
         assert first.poll() is None, first.communicate()[1]
         os.kill(first.pid, signal.SIGSTOP)  # held mid-run while the second one tries
+        # kill() returns before the child has stopped (a write of its own may still land in
+        # the output after the listing below): wait until it has
+        os.waitpid(first.pid, os.WUNTRACED)
         try:
             listing = {p: p.stat().st_mtime_ns for p in tmp_path.rglob("*")}
             code = main([*argv, "--out", str(out)])
