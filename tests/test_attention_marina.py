@@ -127,3 +127,16 @@ def test_marina_runs_keep_a_decimated_series():
     assert r["step"] == [0, 10, 20, 22]
     assert all(len(v) == 4 for v in r.values())
     assert all(np.isfinite(r["nees"])) and r["pos_err_m"][0] < 0.05
+
+
+def test_marina_joint_reads_its_own_explore_weight_and_the_arena_keeps_its_default():
+    from linesam.attention import AttentionConfig
+    from linesam.evaluation.attention import MARINA_EXPLORE_WEIGHT
+
+    att = MarinaAttention("nav").attention
+    assert att.for_policy("joint").explore_weight == MARINA_EXPLORE_WEIGHT == 40.0
+    assert AttentionConfig().for_policy("joint").explore_weight == 3.0  # the arena's
+    # the other policies' settings are the marina's as before (grid 2 m, no rescans)
+    sal = att.for_policy("salience")
+    assert sal.grid_spacing == 2.0 and sal.min_coverage == 0.0
+    assert sal.overlap_length == AttentionConfig().for_policy("salience").overlap_length

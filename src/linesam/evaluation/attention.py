@@ -406,19 +406,30 @@ def mission_goal_check(per_seed: dict[str, list[dict[str, Any]]],
     return out
 
 
+#: ``joint``'s explore weight on the marina (only ``joint`` reads it; the arena keeps its
+#: default 3, :data:`linesam.attention.policies.POLICY_DEFAULTS`), chosen on the tuning sonar
+#: seeds 100000-100011 only (whole mission, EKF, scripts/diag_marina_explore.py): median aligned
+#: ATE 2.91 / 3.00 / 2.29 / 2.25 / 2.16 / 2.15 m at weights 3 / 5 / 10 / 20 / 40 / 80 against
+#: the continuous scan's 2.38 m; median ghost lines 23.5 / 26.5 / 22.5 / 21 / 18.5 / 24
+#: (continuous 18.5); 40 over 80 for its ghosts (no difference between 20, 40 and 80 is
+#: significant on 12 seeds: 40 vs 20 0.96x, p 0.62)
+MARINA_EXPLORE_WEIGHT = 40.0
+
+
 @dataclass(frozen=True)
 class MarinaAttention:
     """Sector scanning on the marina (:mod:`linesam.datasets.marina.sector_sim`): the
     navigation logs' folder, steps per run (0: the whole mission), the sector width [deg],
     the back-end and the policy settings (grid spacing 2 m: the range is 30 m; no
-    coverage-triggered rescans: walls do not surround the vehicle in a marina)."""
+    coverage-triggered rescans: walls do not surround the vehicle in a marina; ``joint``'s
+    :data:`MARINA_EXPLORE_WEIGHT`)."""
 
     nav: str
     steps: int = 150
     sector_deg: float = 90.0
     backend: str = DEFAULT_BACKEND
     attention: AttentionConfig = field(default_factory=lambda: AttentionConfig(
-        grid_spacing=2.0, min_coverage=0.0))
+        grid_spacing=2.0, min_coverage=0.0, explore_weight=MARINA_EXPLORE_WEIGHT))
 
     def to_dict(self) -> dict[str, Any]:
         return {"nav": self.nav, "steps": self.steps, "sector_deg": self.sector_deg,
