@@ -225,7 +225,7 @@ def ray_visibility(seg_map: NDArray, poses: NDArray, pans: NDArray, limits: Sens
     indexed back to the (H, T) grid."""
     H = len(poses)
     T = pans.shape[0]
-    off = np.linspace(-limits.fov / 2, limits.fov / 2, beams)
+    off = ray_offsets(limits.fov, beams)
     bearing = poses[:, None, None, 2] + pans.T[:, :, None] + off  # (H, T, B)
     N = len(seg_map)
     if N == 0 or pans.size == 0:
@@ -239,13 +239,13 @@ def ray_visibility(seg_map: NDArray, poses: NDArray, pans: NDArray, limits: Sens
     e = seg_map[:, 1] - seg_map[:, 0]  # (N, 2)
     t = ray_distances(o, u, seg_map)  # (U, B, N), inf where a ray misses
     first = np.argmin(t, axis=-1)  # (U, B)
-    rng = np.take_along_axis(t, first[..., None], axis=-1)[..., 0]
-    nrm = np.stack([-e[:, 1], e[:, 0]], axis=-1)
-    nrm = nrm / np.maximum(np.hypot(*nrm.T), 1e-12)[:, None]
-    cos_first = np.abs(np.einsum("ubi,ubi->ub", u[..., 0, :], nrm[first]))
+    rng = t.min(axis=-1)
+    norm = np.maximum(np.hypot(e[:, 0], e[:, 1]), 1e-12)
+    nx, ny = -e[:, 1] / norm, e[:, 0] / norm  # the segments' unit normals
+    cos_first = np.abs(u[..., 0, 0] * nx[first] + u[..., 0, 1] * ny[first])
     good = (rng <= limits.max_range) & (cos_first >= np.cos(limits.max_incidence))
-    uu = np.broadcast_to(np.arange(len(rep))[:, None], first.shape)
-    counts = np.bincount((uu * N + first)[good], minlength=len(rep) * N).reshape(-1, N)
+    cell = np.arange(len(rep))[:, None] * N + first  # (U, B): each ray's (ping, line)
+    counts = np.bincount(cell[good], minlength=len(rep) * N).reshape(-1, N)
     vis = (counts >= min_hits)[inv].reshape(H, T, N)
     unknown = ~(rng <= limits.max_range)[inv].reshape(H, T, beams)
     if ranges:
@@ -254,8 +254,17 @@ def ray_visibility(seg_map: NDArray, poses: NDArray, pans: NDArray, limits: Sens
 
 
 @functools.lru_cache(maxsize=64)
-def _ping_cells(fov: float, max_range: float, cell: float, beams: int) -> int:
+def ray_offsets(fov: float, beams: int) -> NDArray[np.float64]:
+    """The ``beams`` rays' bearings [rad] over the field of view ``fov`` [rad] relative to the
+    pan (cached, read-only)."""
     off = np.linspace(-fov / 2, fov / 2, beams)
+    off.flags.writeable = False
+    return off
+
+
+@functools.lru_cache(maxsize=64)
+def _ping_cells(fov: float, max_range: float, cell: float, beams: int) -> int:
+    off = ray_offsets(fov, beams)
     pts, _ = ray_samples(np.full(2, 0.37 * cell), off, np.full(beams, np.inf), max_range)
     return len(np.unique(CoverageGrid(cell, 1.0).keys(pts)))
 
@@ -371,12 +380,13 @@ def joint_gains(lmap: LocalMap, P0: NDArray, seg_map: NDArray, poses: NDArray, F
         b = bearing_bins(bearing, nbin)  # (H, T, B)
         # a bin counts in the first step of the sequence that looks along it (every ray
         # of that step in the bin), never later
-        hh, tt = np.meshgrid(np.arange(H), np.arange(T), indexing="ij")
-        first = np.full((T, nbin), H)
-        np.minimum.at(first, (np.broadcast_to(tt[..., None], b.shape), b),
-                      np.broadcast_to(hh[..., None], b.shape))
-        fresh = first[tt[..., None], b] == hh[..., None]
-        val = np.where(unknown & fresh, staleness(bearing), 0.0)
+        tt = np.arange(T)[None, :, None]
+        looks = np.zeros((H, T, nbin), bool)  # which bins each step of a sequence looks along
+        looks[np.arange(H)[:, None, None], tt, b] = True
+        first = np.where(looks.any(axis=0), looks.argmax(axis=0), H)  # (T, nbin)
+        use = unknown & (first[tt, b] == np.arange(H)[:, None, None])
+        val = np.zeros(b.shape)
+        val[use] = staleness(bearing[use])
         gain += explore_weight * val.mean(axis=2).sum(axis=0)
     if N == 0:
         return gain
@@ -472,7 +482,7 @@ class JointPlanningPolicy(Policy):
         d = self.last
         lim = self.limits
         if d is not None:  # the bins this ping looks along (at the predicted heading)
-            off = np.linspace(-lim.fov / 2, lim.fov / 2, BEAMS)
+            off = ray_offsets(lim.fov, BEAMS)
             self._seen_at[self._bins(d.pose[2] + pan + off)] = self.k - 1
             if self.coverage is not None:  # the cells its rays reach (the known map occludes)
                 _, _, bearing, hit = ray_visibility(self._seg_map, d.pose[None],
