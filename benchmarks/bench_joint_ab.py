@@ -39,6 +39,7 @@ def baseline_module(rev: str):
     path.write_text(src)
     spec = importlib.util.spec_from_file_location("joint_baseline", path)
     mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # dataclasses look their module up while it executes
     keep = pol.register_policy
     pol.register_policy = lambda cls: cls  # the baseline's class stays out of the registry
     try:

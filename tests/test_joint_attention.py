@@ -508,3 +508,35 @@ def test_candidate_sequences_are_the_pan_sequences_cached_and_read_only():
     np.testing.assert_array_equal(a, pan_sequences(LIM, 0.3, candidate_targets(LIM), 7))
     assert candidate_sequences(LIM, 0.3, 7) is a and not a.flags.writeable
     assert candidate_sequence_set(LIM, 0.3, 7).pans is a
+
+
+def test_joint_ab_benchmark_records_real_calls_and_loads_a_revision():
+    """benchmarks/bench_joint_ab.py: the recorded calls of a short marina loop replay to the
+    same gains, and a revision's module (HEAD's) loads beside this tree's and agrees on them
+    (the benchmark's bit-identity check is not vacuous: a perturbed input changes them)."""
+    import shutil
+    import subprocess
+    import sys
+
+    from conftest import marina_logs_folder
+
+    root = Path(__file__).resolve().parents[1]
+    if shutil.which("git") is None or subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=root, capture_output=True).returncode != 0:
+        pytest.skip("not a git checkout (the benchmark loads a revision with git show)")
+    spec = importlib.util.spec_from_file_location("bench_joint_ab",
+                                                  root / "benchmarks" / "bench_joint_ab.py")
+    bench = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = bench
+    spec.loader.exec_module(bench)
+    calls = bench.record_calls(str(marina_logs_folder()), 40, 100000)
+    assert len(calls) == 40 and any(len(args[0]) for args, _ in calls)  # lines in the map
+    old = bench.baseline_module("HEAD")
+    assert old.JointPlanningPolicy is not create_policy.__globals__.get("JointPlanningPolicy")
+    changed = 0
+    for args, kw in calls:
+        g = joint_gains(*args, **kw)
+        np.testing.assert_array_equal(g, old.joint_gains(*args, **kw))
+        P0 = args[1] * 4.0  # a wider prior changes the expected information
+        changed += not np.array_equal(g, joint_gains(args[0], P0, *args[2:], **kw))
+    assert changed > 0
