@@ -226,3 +226,21 @@ def test_yaw_of_any_quaternion_scale_without_overflow_and_bad_ones_refused():
     for bad in (Q(w=0.0, x=0.0, y=0.0, z=0.0), Q(w=np.nan, x=0.0, y=0.0, z=1.0)):
         with pytest.raises(InputError, match=r"^bag x: orientation .* is not a rotation$"):
             _yaw(bad, "bag x")
+
+
+def test_signalling_nan_ranges_and_points_are_dropped_without_a_warning():
+    """A corrupt bag's float32 ranges or points can hold a signalling NaN, whose cast to
+    float64 raises numpy's "invalid value" warning; the reader drops it silently."""
+    import types
+    import warnings
+
+    from linesam.datasets.rosbag import _scan_xy
+
+    snan = np.array([0x7FA00000], dtype=np.uint32).view(np.float32)[0]
+    ranges = np.array([1.0, snan, 2.0], dtype=np.float32)
+    msg = types.SimpleNamespace(ranges=ranges, angle_min=0.0, angle_increment=np.pi / 2,
+                                range_min=0.1, range_max=10.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        xy = _scan_xy(msg)
+    np.testing.assert_allclose(xy, [[1.0, 0.0], [-2.0, 0.0]], atol=1e-12)

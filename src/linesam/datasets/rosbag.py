@@ -93,12 +93,14 @@ def _cloud_xy(msg) -> NDArray[np.float64]:
                     "offsets": [v[1] for v in dt.values()], "itemsize": msg.point_step})
     n = msg.width * msg.height
     arr = np.frombuffer(np.asarray(msg.data, dtype=np.uint8).tobytes(), dtype=rec, count=n)
-    xy = np.stack([arr["x"], arr["y"]], axis=1).astype(float)
+    with np.errstate(invalid="ignore"):  # signalling NaNs become NaN, dropped below
+        xy = np.stack([arr["x"], arr["y"]], axis=1).astype(float)
     return xy[np.all(np.isfinite(xy), axis=1)]
 
 
 def _scan_xy(msg) -> NDArray[np.float64]:
-    r = np.asarray(msg.ranges, dtype=float)
+    with np.errstate(invalid="ignore"):  # a signalling NaN (a corrupt range) becomes NaN,
+        r = np.asarray(msg.ranges, dtype=float)  # dropped below as not finite
     a = msg.angle_min + msg.angle_increment * np.arange(len(r))
     ok = np.isfinite(r) & (r >= msg.range_min) & (r <= msg.range_max)
     return np.stack([r[ok] * np.cos(a[ok]), r[ok] * np.sin(a[ok])], axis=1)
