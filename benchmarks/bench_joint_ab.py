@@ -16,6 +16,7 @@ two return bit-identical gains on every call (a faster step must choose the same
 from __future__ import annotations
 
 import argparse
+import copy
 import importlib.util
 import subprocess
 import sys
@@ -51,7 +52,7 @@ def baseline_module(rev: str):
 
 def record_calls(nav: str, steps: int, seed: int) -> list[tuple[tuple, dict]]:
     """The arguments of every ``joint_gains`` call of one marina closed loop, the policy's
-    staleness frozen into a function of the bearings as it was at the call."""
+    staleness read from a copy of the policy as it was at the call."""
     import linesam.attention.joint as J
     from linesam.evaluation.attention import MarinaAttention, marina_seed
 
@@ -59,13 +60,9 @@ def record_calls(nav: str, steps: int, seed: int) -> list[tuple[tuple, dict]]:
     real = J.joint_gains
 
     def spy(*a, **kw):
-        pol = a[9].__self__  # the policy's bound staleness
-        k, seen, n = float(pol.k), pol._seen_at.copy(), pol.n_scan
-
-        def stale(b, k=k, seen=seen, n=n):
-            return np.minimum(1.0, (k - seen[J.bearing_bins(b, n)]) / n)
-
-        calls.append(((*a[:9], stale, *a[10:]), kw))
+        snap = copy.copy(a[9].__self__)  # the policy whose bound staleness this is, frozen
+        snap._seen_at = snap._seen_at.copy()  # as it is now (its step k is copied already)
+        calls.append(((*a[:9], snap.staleness, *a[10:]), kw))
         return real(*a, **kw)
 
     J.joint_gains = spy

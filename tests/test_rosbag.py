@@ -228,9 +228,9 @@ def test_yaw_of_any_quaternion_scale_without_overflow_and_bad_ones_refused():
             _yaw(bad, "bag x")
 
 
-def test_signalling_nan_ranges_and_points_are_dropped_without_a_warning():
-    """A corrupt bag's float32 ranges or points can hold a signalling NaN, whose cast to
-    float64 raises numpy's "invalid value" warning; the reader drops it silently."""
+def test_signalling_nan_ranges_are_dropped_without_a_warning():
+    """A corrupt bag's float32 ranges can hold a signalling NaN, whose cast to float64 raises
+    numpy's "invalid value" warning; the reader drops it silently."""
     import types
     import warnings
 

@@ -380,11 +380,11 @@ def joint_gains(lmap: LocalMap, P0: NDArray, seg_map: NDArray, poses: NDArray, F
         b = bearing_bins(bearing, nbin)  # (H, T, B)
         # a bin counts in the first step of the sequence that looks along it (every ray
         # of that step in the bin), never later
-        tt = np.arange(T)[None, :, None]
+        hh, tt = np.arange(H)[:, None, None], np.arange(T)[None, :, None]
         looks = np.zeros((H, T, nbin), bool)  # which bins each step of a sequence looks along
-        looks[np.arange(H)[:, None, None], tt, b] = True
+        looks[hh, tt, b] = True
         first = np.where(looks.any(axis=0), looks.argmax(axis=0), H)  # (T, nbin)
-        use = unknown & (first[tt, b] == np.arange(H)[:, None, None])
+        use = unknown & (first[tt, b] == hh)
         val = np.zeros(b.shape)
         val[use] = staleness(bearing[use])
         gain += explore_weight * val.mean(axis=2).sum(axis=0)
